@@ -1,0 +1,35 @@
+"""The `stbtools` command."""
+
+from __future__ import annotations
+
+import typer
+
+from stbtools import __version__
+from stbtools.cli.demo import demo
+from stbtools.cli.denoise import denoise
+from stbtools.cli.segment import segment
+
+app = typer.Typer(
+    name="stbtools",
+    help="Dataset tooling for robotic strawberry harvesting under occlusion: RGB-D frames to clean "
+    "per-berry point clouds.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+app.command()(demo)
+app.command()(denoise)
+app.command()(segment)
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"stbtools {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    """Dataset tooling for robotic strawberry harvesting under occlusion."""

@@ -1,0 +1,166 @@
+"""The frames folder: the on-disk form of RGB-D frames that every stage reads.
+
+Layout::
+
+    FRAMES/camera.json        width, height, fx, fy, cx, cy, depth_scale [, model, distortion]
+    FRAMES/rgb/<id>.png       colour (PNG or JPEG)
+    FRAMES/depth/<id>.png     uint16 depth in 1/depth_scale metres (or <id>.npy, float32 metres)
+    FRAMES/masks/...          optional detector masks (see stbtools.io.masks)
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from stbtools.errors import InputError
+from stbtools.io.atomic import atomic_write, write_json
+from stbtools.io.images import read_image, write_png
+from stbtools.types import Camera, Frame
+
+CAMERA_FILE = "camera.json"
+RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
+# Float depth above this many metres is almost surely millimetres saved as float.
+MAX_PLAUSIBLE_DEPTH_M = 50.0
+
+
+def read_camera(path: str | Path) -> Camera:
+    """Read and validate ``camera.json``."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError("missing camera intrinsics file", path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"malformed JSON: {exc}", path) from None
+    if not isinstance(data, dict):
+        raise InputError("expected a JSON object with width, height, fx, fy, cx, cy", path)
+    missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in data]
+    if missing:
+        raise InputError(f"missing intrinsics: {', '.join(missing)}", path)
+    try:
+        camera = Camera(
+            width=_int(data["width"]),
+            height=_int(data["height"]),
+            fx=float(data["fx"]),
+            fy=float(data["fy"]),
+            cx=float(data["cx"]),
+            cy=float(data["cy"]),
+            depth_scale=float(data.get("depth_scale", 1000.0)),
+            model=str(data.get("model", "pinhole")),
+            distortion=tuple(float(d) for d in data.get("distortion", ())),
+        )
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"intrinsics must be numbers: {exc}", path) from None
+    values = (camera.width, camera.height, camera.fx, camera.fy, camera.depth_scale)
+    if min(values) <= 0 or not all(np.isfinite(values)):
+        raise InputError("width, height, fx, fy and depth_scale must be positive", path)
+    return camera
+
+
+def _int(value: object) -> int:
+    if isinstance(value, bool) or not float(value).is_integer():  # type: ignore[arg-type]
+        raise ValueError(f"{value!r} is not a whole number")
+    return int(float(value))  # type: ignore[arg-type]
+
+
+def write_camera(path: str | Path, camera: Camera) -> None:
+    write_json(path, camera.to_dict())
+
+
+def list_frames(folder: str | Path) -> list[str]:
+    """Sorted frame ids (file stems) of the colour images of a frames folder."""
+    folder = Path(folder)
+    rgb_dir = folder / "rgb"
+    if not folder.is_dir():
+        raise InputError("not a frames folder (no such directory)", folder)
+    try:
+        ids = sorted(p.stem for p in rgb_dir.iterdir() if p.suffix.lower() in RGB_SUFFIXES)
+    except OSError as exc:
+        raise InputError(f"cannot list colour images: {exc.strerror or exc}", rgb_dir) from None
+    if not ids:
+        raise InputError("no colour images (expected rgb/<frame>.png)", rgb_dir)
+    return ids
+
+
+def frame_files(folder: str | Path, frame_id: str) -> tuple[Path, Path]:
+    """The colour and depth files of one frame (the depth path is where it should be, even if missing)."""
+    folder = Path(folder)
+    rgb = next((p for s in RGB_SUFFIXES if (p := folder / "rgb" / f"{frame_id}{s}").exists()), None)
+    if rgb is None:
+        raise InputError("missing colour image", folder / "rgb" / f"{frame_id}.png")
+    depth = folder / "depth" / f"{frame_id}.png"
+    if not depth.exists() and (folder / "depth" / f"{frame_id}.npy").exists():
+        depth = folder / "depth" / f"{frame_id}.npy"
+    return rgb, depth
+
+
+def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) -> Frame:
+    """Read and validate one frame of a frames folder (``camera`` defaults to its camera.json)."""
+    folder = Path(folder)
+    camera = camera or read_camera(folder / CAMERA_FILE)
+    rgb_path, depth_path = frame_files(folder, frame_id)
+    if not depth_path.exists():
+        raise InputError("missing depth image", depth_path)
+    rgb = read_image(rgb_path, color=True)
+    depth = _read_depth(depth_path)
+    if rgb.shape[:2] != depth.shape:
+        raise InputError(
+            f"depth is {_size(depth.shape)} but the colour image {rgb_path.name} is {_size(rgb.shape)}",
+            depth_path,
+        )
+    if rgb.shape[:2] != (camera.height, camera.width):
+        raise InputError(
+            f"image is {_size(rgb.shape)} but camera.json says {camera.width}x{camera.height}",
+            rgb_path,
+        )
+    if not np.any(depth > 0):  # NaN compares false, so all-NaN is caught too
+        raise InputError("depth image has no valid measurement (all zero or NaN)", depth_path)
+    return Frame(frame_id, rgb, depth, camera)
+
+
+def _read_depth(path: Path) -> np.ndarray:
+    if path.suffix == ".npy":
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"not a readable .npy array: {exc}", path) from None
+        if depth.ndim != 2 or depth.dtype.kind not in "fu":
+            raise InputError(f"expected a (h, w) float depth array, got {depth.dtype} {depth.shape}", path)
+        if depth.dtype == np.uint16:
+            return depth
+        return check_float_depth(depth.astype(np.float32), path)
+    depth = read_image(path, color=False)
+    if depth.dtype != np.uint16:
+        raise InputError(f"depth PNG must be 16-bit, got {depth.dtype.itemsize * 8}-bit", path)
+    return depth
+
+
+def check_float_depth(depth: np.ndarray, path: Path | None = None) -> np.ndarray:
+    """Validate float depth in metres: NaN/inf are holes; negatives and millimetre-sized values fail."""
+    finite = depth[np.isfinite(depth)]
+    if finite.size and finite.min() < 0:
+        raise InputError(f"float depth has negative values (min {finite.min():.3f})", path)
+    if finite.size and finite.max() > MAX_PLAUSIBLE_DEPTH_M:
+        raise InputError(
+            f"float depth reaches {finite.max():.0f}; float depth must be metres (is it millimetres?)",
+            path,
+        )
+    return depth
+
+
+def _size(shape: tuple[int, ...]) -> str:
+    return f"{shape[1]}x{shape[0]}"
+
+
+def write_frame(folder: str | Path, frame: Frame) -> None:
+    """Write one frame (colour PNG, depth as uint16 PNG or float32 .npy) into a frames folder."""
+    folder = Path(folder)
+    write_png(folder / "rgb" / f"{frame.id}.png", frame.rgb)
+    if frame.depth.dtype == np.uint16:
+        write_png(folder / "depth" / f"{frame.id}.png", frame.depth)
+    else:
+        with atomic_write(folder / "depth" / f"{frame.id}.npy") as handle:
+            np.save(handle, frame.depth.astype(np.float32))

@@ -1,0 +1,219 @@
+"""The segment stage: instance masks select each berry's points from the denoised scene, then a
+per-instance outlier filter removes what the mask caught of the background and of flying pixels.
+
+Filters (``SegmentConfig.outlier``):
+
+- ``mad`` (published): keep points whose distance to the centroid is at most median + k * MAD;
+- ``statistical``: Open3D-style mean distance to the k nearest neighbours, within mean + r * std;
+- ``radius``: keep points with enough neighbours within a radius;
+- ``none``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment_by_colour
+from stbtools.config import to_dict
+from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame, frame_samples
+from stbtools.errors import ConfigError, InputError
+from stbtools.io.atomic import write_json
+from stbtools.io.clouds import write_ply
+from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
+from stbtools.io.images import write_png
+from stbtools.io.masks import MaskSource, open_masks
+from stbtools.types import Instance
+
+OutlierMethod = Literal["mad", "statistical", "radius", "none"]
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Parameters of the segment stage; the defaults are the published method's values."""
+
+    outlier: OutlierMethod = "mad"
+    """Per-instance outlier filter: mad (published), statistical, radius or none."""
+    mad_factor: float = 3.0
+    """mad: keep distances to the centroid up to median + mad_factor * MAD."""
+    statistical_neighbours: int = 20
+    """statistical: neighbours k whose mean distance is compared."""
+    statistical_std_ratio: float = 2.0
+    """statistical: keep mean distances up to mean + ratio * std."""
+    radius_m: float = 0.004
+    """radius: neighbourhood radius, metres."""
+    radius_min_neighbours: int = 8
+    """radius: neighbours a point needs within radius_m to be kept."""
+    mask_erosion_px: int = 1
+    """Pixels eroded off each mask's border before extraction: a mask's rim is where flying
+    pixels (depth mixed with the background) live; 0 keeps masks as given."""
+    min_score: float = 0.5
+    """Detections scoring below this are dropped (the published YOLO confidence)."""
+    min_points: int = 30
+    """Instances left with fewer points are dropped, with the reason recorded."""
+
+    def __post_init__(self) -> None:
+        if self.outlier not in ("mad", "statistical", "radius", "none"):
+            raise ConfigError(f"outlier must be mad, statistical, radius or none, got {self.outlier!r}")
+        if self.mask_erosion_px < 0 or self.min_points < 1 or not 0 <= self.min_score <= 1:
+            raise ConfigError("mask_erosion_px >= 0, min_points >= 1 and 0 <= min_score <= 1 are required")
+
+
+@dataclass(frozen=True)
+class Dropped:
+    """An instance the stage dropped, and why."""
+
+    id: int
+    label: str
+    reason: str
+
+
+@dataclass(frozen=True, eq=False)
+class Segmentation:
+    """Result of the segment stage for one frame: kept instances (with clouds) and dropped ones."""
+
+    instances: list[Instance]
+    dropped: list[Dropped]
+
+
+def remove_outliers(points: np.ndarray, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
+    """(n,) bool keep-mask of (n, 3) points under ``config.outlier``."""
+    n = len(points)
+    if config.outlier == "none" or n < 3:
+        return np.ones(n, bool)
+    if config.outlier == "mad":
+        dist = np.linalg.norm(points - points.mean(axis=0), axis=1)
+        median = np.median(dist)
+        return dist <= median + config.mad_factor * np.median(np.abs(dist - median))
+    tree = cKDTree(points)
+    if config.outlier == "statistical":
+        k = min(config.statistical_neighbours, n - 1)
+        mean_dist = tree.query(points, k + 1)[0][:, 1:].mean(axis=1)
+        return mean_dist <= mean_dist.mean() + config.statistical_std_ratio * mean_dist.std()
+    counts = tree.query_ball_point(points, config.radius_m, return_length=True) - 1
+    return counts >= config.radius_min_neighbours
+
+
+def extract_instances(
+    scene: DenoisedFrame, detections: list[Instance], config: SegmentConfig = SegmentConfig()
+) -> Segmentation:
+    """Give each detection the scene points under its mask, filtered for outliers.
+
+    Parameters
+    ----------
+    scene : the denoised frame.
+    detections : instances whose ``mask`` is (h, w) bool, the frame's image size.
+    """
+    h, w = scene.depth_m.shape
+    kept, dropped = [], []
+    for det in detections:
+        if det.mask.shape != (h, w):
+            raise InputError(f"mask of instance {det.id} is {det.mask.shape[1]}x{det.mask.shape[0]}, the frame is {w}x{h}")
+        if det.score < config.min_score:
+            dropped.append(Dropped(det.id, det.label, f"score {det.score:.2f} below {config.min_score}"))
+            continue
+        cloud = scene.cloud(scene.pixels(_erode(det.mask, config.mask_erosion_px)))
+        if len(cloud):
+            cloud = cloud.select(remove_outliers(cloud.points, config))
+        if len(cloud) < config.min_points:
+            dropped.append(Dropped(det.id, det.label, f"{len(cloud)} points after filtering, fewer than {config.min_points}"))
+            continue
+        kept.append(replace(det, cloud=cloud))
+    return Segmentation(kept, dropped)
+
+
+def _erode(mask: np.ndarray, pixels: int) -> np.ndarray:
+    if pixels == 0:
+        return mask
+    kernel = np.ones((2 * pixels + 1, 2 * pixels + 1), np.uint8)
+    return cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+
+
+def segment_frames(
+    frames_dir: str | Path,
+    out_dir: str | Path,
+    denoise: DenoiseConfig = DenoiseConfig(),
+    config: SegmentConfig = SegmentConfig(),
+    masks: str | Path | None = None,
+    class_map: dict[str, str] | None = None,
+    colour: ColourSegmentConfig = ColourSegmentConfig(),
+    overlay: bool = False,
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+) -> list[Outcome]:
+    """Segment every frame of a frames folder into ``out_dir/<frame>/``: one PLY per berry and
+    ``instances.json`` (written last, so its presence means the frame is complete).
+
+    ``masks`` is a detector's output (see :func:`stbtools.io.masks.open_masks`), ``"colour"`` for
+    the built-in colour segmenter, or None: ``frames_dir/masks`` if it exists, else colour.
+    """
+    frames_dir = Path(frames_dir)
+    camera = read_camera(frames_dir / CAMERA_FILE)
+    if masks is None:
+        masks = frames_dir / "masks" if (frames_dir / "masks").exists() else "colour"
+    source = None if masks == "colour" else open_masks(masks, class_map)
+    samples = frame_samples(frames_dir)
+    if source is not None:
+        _check_mask_names(source, samples)
+    settings = {"denoise": to_dict(denoise), "segment": to_dict(config),
+                "masks": "colour" if source is None else f"{source.kind}:{Path(masks).resolve()}"}  # fmt: skip
+    if source is None:
+        settings["colour"] = to_dict(colour)
+    else:
+        samples = [replace(s, inputs=s.inputs + _mask_files(Path(masks), s.id)) for s in samples]
+    output = OutputFolder(out_dir, "segment", settings, overwrite)
+
+    def process(sample: Sample) -> list[str]:
+        frame = read_frame(frames_dir, sample.id, camera)
+        if source is None:
+            detections = segment_by_colour(frame.rgb, colour)
+        else:
+            detections = source.read(sample.id, sample.inputs[1].name, frame.depth.shape)
+        result = extract_instances(denoise_frame(frame, denoise), detections, config)
+        folder = output.root / sample.id
+        records, written = [], []
+        for inst in result.instances:
+            name = f"{inst.id:03d}_{inst.label}.ply"
+            write_ply(folder / name, inst.cloud)
+            written.append(f"{sample.id}/{name}")
+            records.append({
+                "id": inst.id, "label": inst.label, "score": round(float(inst.score), 6),
+                "class_name": inst.class_name, "points": len(inst.cloud),
+                "centroid_m": [round(float(c), 6) for c in inst.cloud.points.mean(axis=0)], "file": name,
+            })  # fmt: skip
+        if overlay:
+            write_png(folder / "overlay.png", draw_instances(frame.rgb, detections))
+            written.append(f"{sample.id}/overlay.png")
+        write_json(folder / "instances.json", {
+            "frame": sample.id, "instances": records,
+            "dropped": [{"id": d.id, "label": d.label, "reason": d.reason} for d in result.dropped],
+        })  # fmt: skip
+        return [*written, f"{sample.id}/instances.json"]
+
+    return run_batch(samples, process, output, on_outcome)
+
+
+def _check_mask_names(source: MaskSource, samples: list[Sample]) -> None:
+    """A COCO file naming images the frames folder does not have was made for other frames."""
+    names = source.frame_names()
+    if names is None:
+        return
+    missing = sorted(names - {s.inputs[1].name for s in samples})
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise InputError(f"annotates images that are not in the frames folder: {shown}", source.path)
+
+
+def _mask_files(masks: Path, frame_id: str) -> tuple[Path, ...]:
+    """The mask files of one frame, hashed with its inputs so that changed masks are redone."""
+    if masks.is_file():
+        return (masks,)
+    own = sorted(masks.glob(f"{frame_id}.*")) + sorted((masks / frame_id).glob("*.png"))
+    return tuple(p for p in own if p.is_file())

@@ -1,0 +1,91 @@
+"""A model of the Intel RealSense D435i depth sensor, applied to ideal rendered depth.
+
+Stereo depth error grows with the square of range because the sensor measures disparity
+d = f B / z with a roughly constant sub-pixel error; so noise is added in disparity and converted
+back, which gives sigma_z = z^2 s / (f B). Each artefact can be switched off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from stbtools.types import Camera
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """D435i depth artefacts (defaults: the values of real units, design section 6)."""
+
+    baseline_m: float = 0.05
+    """Stereo baseline B, metres."""
+    subpixel_std_px: float = 0.08
+    """Disparity noise s (standard deviation), pixels; 0 turns noise off."""
+    depth_unit_m: float = 0.001
+    """Quantisation step of the output depth, metres (RealSense 1 mm)."""
+    min_range_m: float = 0.17
+    """Nearer surfaces read 0 (no measurement)."""
+    max_range_m: float = 3.0
+    """Farther surfaces read 0."""
+    flying_pixel_fraction: float = 0.5
+    """Share of pixels on a depth edge that take a depth between the two sides; 0 turns them off."""
+    edge_step_m: float = 0.02
+    """A jump in true depth between neighbouring pixels larger than this makes a depth edge, metres."""
+    grazing_hole_deg: float = 80.0
+    """Surfaces seen at a larger angle of incidence read 0; 90 turns holes off."""
+
+
+def simulate_depth(
+    depth_m: np.ndarray,
+    camera: Camera,
+    rng: np.random.Generator,
+    config: SensorConfig = SensorConfig(),
+    incidence_cos: np.ndarray | None = None,
+) -> np.ndarray:
+    """Turn ideal depth into what a D435i would report.
+
+    Parameters
+    ----------
+    depth_m : (h, w) float, metres; 0 or inf where nothing is hit.
+    camera : intrinsics; ``fx`` is the disparity focal length.
+    rng : the only source of randomness, so the same generator state gives the same image.
+    incidence_cos : (h, w) float, cosine of the angle between view ray and surface normal, for holes
+        at grazing angles; None skips them.
+
+    Returns
+    -------
+    (h, w) uint16 depth in ``config.depth_unit_m`` units, 0 = no measurement.
+    """
+    z = np.where(np.isfinite(depth_m), depth_m, 0.0).astype(np.float64)
+    valid = z > 0
+    if config.flying_pixel_fraction > 0:
+        z = _flying_pixels(z, valid, rng, config)
+    if config.subpixel_std_px > 0:
+        fb = camera.fx * config.baseline_m
+        disparity = np.where(valid, fb / np.where(valid, z, 1.0), 0.0)
+        disparity += rng.normal(0.0, config.subpixel_std_px, z.shape)
+        z = np.where(valid & (disparity > 0), fb / np.maximum(disparity, 1e-9), 0.0)
+    keep = valid & (z >= config.min_range_m) & (z <= config.max_range_m)
+    if incidence_cos is not None and config.grazing_hole_deg < 90:
+        keep &= incidence_cos > np.cos(np.radians(config.grazing_hole_deg))
+    units = np.rint(z / config.depth_unit_m)
+    return np.where(keep, np.clip(units, 0, 65535), 0).astype(np.uint16)
+
+
+def _flying_pixels(
+    z: np.ndarray, valid: np.ndarray, rng: np.random.Generator, config: SensorConfig
+) -> np.ndarray:
+    """Mix foreground and background depth on both sides of each depth edge, as stereo matching
+    windows that straddle an edge do."""
+    big = np.where(valid, z, np.inf)
+    near = np.where(valid, z, 0.0)
+    kernel = np.ones((3, 3), np.uint8)
+    local_min = cv2.erode(np.where(np.isfinite(big), big, 1e6).astype(np.float32), kernel)
+    local_max = cv2.dilate(near.astype(np.float32), kernel)
+    edge = valid & (local_max - local_min > config.edge_step_m)
+    fly = edge & (rng.random(z.shape) < config.flying_pixel_fraction)
+    alpha = rng.random(z.shape)
+    mixed = alpha * local_min + (1 - alpha) * local_max
+    return np.where(fly, mixed, z)

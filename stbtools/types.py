@@ -1,0 +1,110 @@
+"""The data passed between stages: plain numpy arrays in small frozen dataclasses.
+
+Units are metres and radians. Images are row-major (height, width); colour is RGB order (OpenCV's
+BGR stays inside the I/O functions). The camera frame is OpenCV's: x right, y down, z forward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+
+Ripeness = Literal["ripe", "unripe"]
+RIPENESS: tuple[str, ...] = ("ripe", "unripe")
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics of a depth-aligned colour camera.
+
+    ``depth_scale`` is in depth units per metre: 1000 for RealSense uint16 depth (1 mm units),
+    5000 for TUM. Float depth images are metres and ignore it.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    depth_scale: float = 1000.0
+    model: str = "pinhole"
+    distortion: tuple[float, ...] = ()
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) float64 intrinsic matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["distortion"] = list(self.distortion)
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One RGB-D frame: ``rgb`` (h, w, 3) uint8, ``depth`` (h, w) uint16 in camera units or
+    float32 metres, aligned to the colour image. 0 or NaN depth means no measurement."""
+
+    id: str
+    rgb: np.ndarray
+    depth: np.ndarray
+    camera: Camera
+
+    def depth_m(self) -> np.ndarray:
+        """(h, w) float32 depth in metres, 0 where there is no measurement."""
+        return depth_to_metres(self.depth, self.camera.depth_scale)
+
+
+def depth_to_metres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+    """Depth image in metres (float32, 0 = no measurement) from uint16 units or float metres."""
+    if depth.dtype == np.uint16:
+        return depth.astype(np.float32) * np.float32(1.0 / depth_scale)
+    out = np.asarray(depth, dtype=np.float32).copy()
+    out[~np.isfinite(out)] = 0.0
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Cloud:
+    """A point cloud: ``points`` (n, 3) float64 metres; optional ``colors`` (n, 3) uint8 RGB and
+    ``normals`` (n, 3) float64 unit vectors."""
+
+    points: np.ndarray
+    colors: np.ndarray | None = None
+    normals: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
+        object.__setattr__(self, "points", pts)
+        for name, dtype in (("colors", np.uint8), ("normals", np.float64)):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.asarray(value, dtype=dtype).reshape(-1, 3)
+                if len(value) != len(pts):
+                    raise ValueError(f"{name} has {len(value)} rows for {len(pts)} points")
+                object.__setattr__(self, name, value)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def select(self, index: np.ndarray) -> Cloud:
+        """The cloud restricted to ``index`` (boolean mask or integer indices)."""
+        pick = lambda a: None if a is None else a[index]  # noqa: E731
+        return Cloud(self.points[index], pick(self.colors), pick(self.normals))
+
+
+@dataclass(frozen=True, eq=False)
+class Instance:
+    """One segmented berry: a (h, w) bool ``mask``, its ripeness, detector ``score`` in [0, 1],
+    the detector's ``class_name``, and once extracted, its points."""
+
+    id: int
+    label: Ripeness
+    score: float
+    mask: np.ndarray
+    class_name: str = ""
+    cloud: Cloud | None = None

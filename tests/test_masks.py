@@ -1,0 +1,455 @@
+"""Tests of stbtools.io.masks: every layout read back against known masks, and every bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from stbtools.errors import InputError
+from stbtools.io.masks import DEFAULT_CLASS_MAP, open_masks, parse_class_map
+
+SHAPE = (48, 64)  # (height, width) of the test frames
+
+
+def disc(centre: tuple[float, float], radius: float, shape: tuple[int, int] = SHAPE) -> np.ndarray:
+    """(h, w) bool mask of pixels whose centre lies within ``radius`` of ``centre`` (x, y)."""
+    ys, xs = np.mgrid[: shape[0], : shape[1]]
+    return (xs + 0.5 - centre[0]) ** 2 + (ys + 0.5 - centre[1]) ** 2 <= radius**2
+
+
+def disc_polygon(centre: tuple[float, float], radius: float, n: int = 48) -> np.ndarray:
+    """(n, 2) vertices (x, y) of a regular polygon approximating a disc."""
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return np.stack([centre[0] + radius * np.cos(angles), centre[1] + radius * np.sin(angles)], axis=1)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return (a & b).sum() / (a | b).sum()
+
+
+def write_png(path: Path, image: np.ndarray) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), image)
+    return path
+
+
+def write_json(path: Path, data: object) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data))
+    return path
+
+
+def truncate(path: Path) -> Path:
+    path.write_bytes(path.read_bytes()[:-20])
+    return path
+
+
+def coco_rle_string(mask: np.ndarray) -> str:
+    """Encode a mask as cocoapi's ``rleToString`` does, independently of the reader under test."""
+    flat = mask.flatten(order="F")
+    edges = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    counts = np.diff(np.concatenate([[0], edges, [flat.size]])).tolist()
+    if flat[0]:
+        counts.insert(0, 0)  # runs start with zeros, so an "on" first pixel needs an empty run
+    chars = []
+    for i, run in enumerate(counts):
+        x = run - counts[i - 2] if i > 2 else run
+        more = True
+        while more:
+            c = x & 0x1F
+            x >>= 5
+            more = x != -1 if c & 0x10 else x != 0
+            chars.append(chr(48 + (c | 0x20 if more else c)))
+    return "".join(chars)
+
+
+def read_f1(path: Path, shape: tuple[int, int] = SHAPE, **options) -> list:
+    """The instances of frame 'f1' (colour image 'f1.png') in the masks at ``path``."""
+    return open_masks(path, **options).read("f1", "f1.png", shape)
+
+
+def assert_input_error(call, path: Path, *fragments: str) -> InputError:
+    with pytest.raises(InputError) as info:
+        call()
+    assert info.value.path == path
+    for fragment in fragments:
+        assert fragment in info.value.message
+    assert "\n" not in info.value.message
+    return info.value
+
+
+# --- class maps ---------------------------------------------------------------------------
+
+
+def test_parse_class_map_normalises_names_and_values():
+    assert parse_class_map(" Red Berry = RIPE ,0=unripe") == {"red berry": "ripe", "0": "unripe"}
+    assert parse_class_map("  ") == {}
+
+
+@pytest.mark.parametrize("text", ["ripe", "a=ripe,b", "=ripe", "a=rotten", "a=b=ripe"])
+def test_parse_class_map_rejects_bad_entries(text):
+    with pytest.raises(InputError) as info:
+        parse_class_map(text)
+    assert info.value.path is None
+
+
+def test_default_class_map_has_only_berry_ripeness():
+    assert set(DEFAULT_CLASS_MAP.values()) == {"ripe", "unripe"}
+    assert DEFAULT_CLASS_MAP["strawberry"] == "ripe"
+    assert DEFAULT_CLASS_MAP["green"] == "unripe"
+    assert "flower" not in DEFAULT_CLASS_MAP
+
+
+# --- layout detection ---------------------------------------------------------------------
+
+
+def test_unknown_layouts_are_rejected(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert_input_error(lambda: open_masks(empty), empty, "no masks found")
+    other = tmp_path / "labels.csv"
+    other.write_text("x")
+    assert_input_error(lambda: open_masks(other), other, "no masks found")
+    missing = tmp_path / "missing"
+    assert_input_error(lambda: open_masks(missing), missing)
+
+
+def test_bad_class_map_value_is_rejected(tmp_path):
+    coco = write_json(tmp_path / "c.json", {"images": [], "annotations": [], "categories": []})
+    with pytest.raises(InputError):
+        open_masks(coco, class_map={"berry": "rotten"})
+
+
+# --- COCO ---------------------------------------------------------------------------------
+
+
+def coco_file(
+    tmp_path: Path, segmentations: list, shape: tuple[int, int] = SHAPE, **extra
+) -> Path:
+    """A COCO file annotating 'frames/f1.png' of ``shape`` with one annotation per segmentation,
+    all of category 'Ripe Strawberry ', and an unannotated 'f2.png'."""
+    annotations = [
+        {"id": 10 + i, "image_id": 1, "category_id": 5, "segmentation": seg, **extra}
+        for i, seg in enumerate(segmentations)
+    ]
+    data = {
+        "images": [
+            {"id": 1, "file_name": "frames/f1.png", "width": shape[1], "height": shape[0]},
+            {"id": 2, "file_name": "f2.png", "width": SHAPE[1], "height": SHAPE[0]},
+        ],
+        "annotations": annotations,
+        "categories": [{"id": 5, "name": "Ripe Strawberry "}],
+    }
+    return write_json(tmp_path / "coco.json", data)
+
+
+def test_coco_polygons(tmp_path):
+    polygon = disc_polygon((30, 20), 12).ravel().tolist()
+    square = [10, 30, 20, 30, 20, 40, 10, 40]
+    source = open_masks(coco_file(tmp_path, [[polygon], [square]], score=0.75))
+    assert source.kind == "coco"
+    assert source.frame_names() == {"f1.png", "f2.png"}
+    instances = source.read("f1", "/data/rgb/f1.png", SHAPE)
+    assert [i.id for i in instances] == [1, 2]
+    assert iou(instances[0].mask, disc((30, 20), 12)) > 0.95
+    # Pixel (x, y) covers [x, x + 1] x [y, y + 1], so the square covers exactly 10 x 10 pixels.
+    expected = np.zeros(SHAPE, dtype=bool)
+    expected[30:40, 10:20] = True
+    np.testing.assert_array_equal(instances[1].mask, expected)
+    for instance in instances:
+        assert instance.mask.shape == SHAPE and instance.mask.dtype == bool
+        assert (instance.label, instance.score) == ("ripe", 0.75)
+        assert instance.class_name == "Ripe Strawberry "
+    assert source.read("f2", "f2.png", SHAPE) == []
+    assert source.read("f3", "f3.png", SHAPE) == []
+
+
+def test_coco_multi_polygon_is_a_union(tmp_path):
+    left, right = [5, 5, 25, 5, 25, 25, 5, 25], [15, 5, 35, 5, 35, 25, 15, 25]
+    (instance,) = read_f1(coco_file(tmp_path, [[left, right]]))
+    expected = np.zeros(SHAPE, dtype=bool)
+    expected[5:25, 5:35] = True
+    np.testing.assert_array_equal(instance.mask, expected)
+
+
+def test_coco_uncompressed_rle_is_column_major(tmp_path):
+    height, width = 3, 4
+    # Column-major runs: 1 off, 2 on (rest of column 0), 3 off (column 1), 6 on (columns 2, 3).
+    expected = np.array([[0, 0, 1, 1], [1, 0, 1, 1], [1, 0, 1, 1]], dtype=bool)
+    path = coco_file(tmp_path, [{"counts": [1, 2, 3, 6], "size": [height, width]}], (height, width))
+    (instance,) = read_f1(path, (height, width))
+    np.testing.assert_array_equal(instance.mask, expected)
+    assert instance.score == 1.0
+
+
+def test_coco_compressed_rle_hand_example(tmp_path):
+    # "X1n05K" on a 10x10 image: 'X'=40 -> 8 with more; '1' -> 1<<5: run 40. 'n'=62 -> 30 with
+    # more; '0' -> 0: run 30. '5': run 5. 'K'=27 = -5 as 5-bit signed, plus the run two before
+    # (30): run 25. Column-major: columns 0-3 off, 4-6 on, column 7 rows 0-4 off, then on.
+    expected = np.zeros((10, 10), dtype=bool)
+    expected[:, 4:7] = True
+    expected[5:, 7] = True
+    expected[:, 8:] = True
+    assert coco_rle_string(expected) == "X1n05K"
+    path = coco_file(tmp_path, [{"counts": "X1n05K", "size": [10, 10]}], (10, 10))
+    (instance,) = read_f1(path, (10, 10))
+    np.testing.assert_array_equal(instance.mask, expected)
+
+
+def test_coco_compressed_rle_round_trip(tmp_path):
+    big = disc((30, 20), 15)
+    starts_on = np.zeros(SHAPE, dtype=bool)
+    starts_on[:7, :] = True  # first run of zeros is empty
+    speckled = np.random.default_rng(0).random(SHAPE) < 0.3  # many short runs, negative deltas
+    last_column = np.zeros(SHAPE, dtype=bool)
+    last_column[:, -1] = True  # a first run over 1024 needs three characters
+    masks = [big, starts_on, speckled, last_column]
+    segs = [{"counts": coco_rle_string(m), "size": list(SHAPE)} for m in masks]
+    instances = read_f1(coco_file(tmp_path, segs))
+    for instance, mask in zip(instances, masks, strict=True):
+        np.testing.assert_array_equal(instance.mask, mask)
+
+
+def coco_data(tmp_path: Path) -> dict:
+    rle = {"counts": coco_rle_string(disc((20, 20), 8)), "size": list(SHAPE)}
+    return json.loads(coco_file(tmp_path, [rle]).read_text())
+
+
+@pytest.mark.parametrize(
+    ("mutate", "fragment"),
+    [
+        (lambda d: d.pop("categories"), "no 'categories'"),
+        (lambda d: d["images"][0].pop("file_name"), "images[0] has no 'file_name'"),
+        (lambda d: d["annotations"][0].pop("segmentation"), "annotation 10 has no 'segmentation'"),
+        (lambda d: d["annotations"][0].update(category_id=99), "category_id 99"),
+        (lambda d: d["annotations"][0].update(image_id=99), "image_id 99"),
+        (lambda d: d["annotations"][0].update(score=1.5), "score 1.5"),
+        (lambda d: d["categories"][0].update(name="leaf"), "--class-map 'leaf=ripe'"),
+        (lambda d: d["annotations"][0].update(segmentation=[[1, 2, 3, 4]]), "at least 3"),
+        (lambda d: d["annotations"][0].update(segmentation=[]), "empty"),
+        (lambda d: d["annotations"][0]["segmentation"].update(counts=[5, 5]), "cover 10 pixels"),
+        (lambda d: d["annotations"][0]["segmentation"].update(counts=[SHAPE[0] * SHAPE[1]]), "empty"),
+        (lambda d: d["annotations"][0]["segmentation"].update(counts="X1n0~"), "invalid character"),
+        (lambda d: d["annotations"][0]["segmentation"].update(counts="X"), "truncated"),
+        (lambda d: d["annotations"][0]["segmentation"].update(size=[10, 10]), "RLE size"),
+        (lambda d: d["images"].append(dict(d["images"][0], id=3)), "all have the file name"),
+    ],
+)
+def test_coco_bad_input(tmp_path, mutate, fragment):
+    data = coco_data(tmp_path)
+    mutate(data)
+    path = write_json(tmp_path / "coco.json", data)
+    assert_input_error(lambda: read_f1(path), path, fragment)
+
+
+def test_coco_size_mismatch_names_image_and_sizes(tmp_path):
+    path = coco_file(tmp_path, [[[1, 1, 9, 1, 9, 9]]])
+    source = open_masks(path)
+    fragments = ("frames/f1.png", "64x48", "640x480")
+    assert_input_error(lambda: source.read("f1", "f1.png", (480, 640)), path, *fragments)
+
+
+def test_coco_unreadable_json(tmp_path):
+    path = truncate(coco_file(tmp_path, [[[1, 1, 9, 1, 9, 9]]]))
+    assert_input_error(lambda: open_masks(path), path, "invalid JSON")
+    bare = write_json(tmp_path / "results.json", [{"image_id": 1}])
+    assert_input_error(lambda: open_masks(bare), bare, "bare list")
+
+
+# --- YOLO-seg -----------------------------------------------------------------------------
+
+
+def yolo_line(cls: int, polygon: np.ndarray, score: float | None = None) -> str:
+    normalised = (polygon / (SHAPE[1], SHAPE[0])).ravel()
+    values = [str(cls), *(f"{v:.6f}" for v in normalised)]
+    return " ".join(values + ([f"{score}"] if score is not None else []))
+
+
+def test_yolo_with_classes_txt_and_confidence(tmp_path):
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    (labels / "classes.txt").write_text("unripe_strawberry\nripe_strawberry\n")
+    lines = [yolo_line(1, disc_polygon((30, 20), 12), 0.9), "", yolo_line(0, disc_polygon((12, 12), 6))]
+    (labels / "f1.txt").write_text("\n".join(lines) + "\n")
+    source = open_masks(labels)
+    assert source.kind == "yolo" and source.frame_names() is None
+    first, second = source.read("f1", "f1.png", SHAPE)
+    assert (first.id, first.label, first.class_name, first.score) == (1, "ripe", "ripe_strawberry", 0.9)
+    assert (second.id, second.label, second.score) == (2, "unripe", 1.0)
+    assert second.class_name == "unripe_strawberry"
+    assert iou(first.mask, disc((30, 20), 12)) > 0.95
+    assert iou(second.mask, disc((12, 12), 6)) > 0.8
+    assert source.read("f2", "f2.png", SHAPE) == []
+
+
+@pytest.mark.parametrize(
+    ("file", "text"),
+    [
+        ("data.yaml", "path: x  # comment\nnames:\n  0: green\n  1: red\nnc: 2\n"),
+        ("dataset.yaml", "nc: 2\nnames: ['green', \"red\"]\n"),
+        ("data.yaml", "names:\n  - green\n  - red\n"),
+        ("data.yaml", "names: {0: green, 1: red}\n"),
+    ],
+)
+def test_yolo_names_from_yaml_in_parent(tmp_path, file, text):
+    (tmp_path / file).write_text(text)
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    (labels / "f1.txt").write_text(yolo_line(1, disc_polygon((30, 20), 10)))
+    (instance,) = read_f1(labels)
+    assert (instance.class_name, instance.label) == ("red", "ripe")
+
+
+def test_yolo_without_names_uses_the_index(tmp_path):
+    txt = tmp_path / "f1.txt"
+    txt.write_text(yolo_line(0, disc_polygon((30, 20), 10)))
+    (instance,) = read_f1(tmp_path, class_map={"0": "unripe"})
+    assert (instance.class_name, instance.label) == ("0", "unripe")
+    assert_input_error(lambda: read_f1(tmp_path), txt, "class '0'", "--class-map '0=ripe'")
+
+
+@pytest.mark.parametrize(
+    ("line", "fragment"),
+    [
+        ("0 0.1 0.1 0.5 0.1", "at least 3 points"),
+        ("0 0.5 0.5 0.2 0.2 0.9", "at least 3 points"),
+        ("0 0.1 0.1 0.9 0.1 1.2 0.9", "[0, 1]"),
+        ("0 0.1 0.1 0.9 0.1 abc 0.9", "expected numbers"),
+        ("0 0.1 0.1 0.9 0.1 0.5 0.9 1.3", "score 1.3"),
+        ("7 0.1 0.1 0.9 0.1 0.5 0.9", "class index 7 is not in"),
+        ("-1 0.1 0.1 0.9 0.1 0.5 0.9", "non-negative integer"),
+    ],
+)
+def test_yolo_bad_lines_name_file_and_line(tmp_path, line, fragment):
+    (tmp_path / "classes.txt").write_text("ripe\n")
+    txt = tmp_path / "f1.txt"
+    txt.write_text(f"0 0.1 0.1 0.9 0.1 0.5 0.9\n{line}\n")
+    assert_input_error(lambda: read_f1(tmp_path), txt, "line 2", fragment)
+
+
+def test_yolo_bad_names_file(tmp_path):
+    (tmp_path / "f1.txt").write_text("0 0.1 0.1 0.9 0.1 0.5 0.9\n")
+    yaml = tmp_path / "data.yaml"
+    yaml.write_text("nc: 1\n")
+    assert_input_error(lambda: open_masks(tmp_path), yaml, "names")
+
+
+# --- instance-id PNGs ---------------------------------------------------------------------
+
+
+def id_image(dtype=np.uint16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    a, b = disc((20, 20), 8), disc((45, 30), 10)
+    ids = np.zeros(SHAPE, dtype=dtype)
+    ids[a], ids[b] = 7, 3
+    return ids, a, b
+
+
+def test_id_png_without_sidecar(tmp_path):
+    ids, a, b = id_image()
+    write_png(tmp_path / "f1.png", ids)
+    source = open_masks(tmp_path, default_class="unripe")
+    assert source.kind == "id-png"
+    first, second = source.read("f1", "f1.png", SHAPE)
+    assert (first.id, second.id) == (3, 7)
+    np.testing.assert_array_equal(first.mask, b)
+    np.testing.assert_array_equal(second.mask, a)
+    assert {i.class_name for i in (first, second)} == {"unripe"}
+    assert source.read("f2", "f2.png", SHAPE) == []
+
+
+def test_id_png_with_sidecar(tmp_path):
+    ids, a, _ = id_image(np.uint8)
+    write_png(tmp_path / "f1.png", ids)
+    write_json(tmp_path / "f1.json", {"3": "green", "7": {"class": "ripe", "score": 0.5}})
+    first, second = read_f1(tmp_path)
+    assert (first.id, first.label, first.score) == (3, "unripe", 1.0)
+    assert (second.id, second.label, second.score, second.class_name) == (7, "ripe", 0.5, "ripe")
+    np.testing.assert_array_equal(second.mask, a)
+
+
+@pytest.mark.parametrize(
+    ("sidecar", "fragment"),
+    [
+        ({"3": "ripe"}, "instance 7"),
+        ({"3": "ripe", "7": "ripe", "9": "ripe"}, "instance 9: the mask is empty"),
+        ({"3": "ripe", "7": {"score": 0.5}}, "no string 'class'"),
+        ({"3": "ripe", "7": {"class": "ripe", "score": -0.1}}, "score -0.1"),
+        ({"3": "ripe", "x": "ripe"}, "'x'"),
+        ({"3": "ripe", "7": "stem"}, "class 'stem'"),
+    ],
+)
+def test_id_png_bad_sidecar(tmp_path, sidecar, fragment):
+    write_png(tmp_path / "f1.png", id_image()[0])
+    path = write_json(tmp_path / "f1.json", sidecar)
+    assert_input_error(lambda: read_f1(tmp_path), path, fragment)
+
+
+def test_id_png_bad_images(tmp_path):
+    png = write_png(tmp_path / "f1.png", id_image()[0])
+    source = open_masks(tmp_path)
+    message = "mask is 64x48 but the frame is 640x480"
+    assert_input_error(lambda: source.read("f1", "f1.png", (480, 640)), png, message)
+    truncate(png)
+    assert_input_error(lambda: source.read("f1", "f1.png", SHAPE), png, "truncated")
+    write_png(png, np.zeros((*SHAPE, 3), np.uint8))
+    assert_input_error(lambda: source.read("f1", "f1.png", SHAPE), png, "single-channel")
+    png.write_bytes(b"not a png at all, really not")
+    assert_input_error(lambda: source.read("f1", "f1.png", SHAPE), png, "not a PNG")
+    write_png(png, id_image()[0])
+    sidecar = tmp_path / "f1.json"
+    sidecar.write_text('{"3": "ripe"')
+    assert_input_error(lambda: source.read("f1", "f1.png", SHAPE), sidecar, "invalid JSON")
+
+
+# --- folder of one PNG per mask -----------------------------------------------------------
+
+
+def test_mask_folder(tmp_path):
+    a, b, c = disc((20, 20), 8), disc((45, 30), 10), disc((10, 40), 5)
+    frame = tmp_path / "f1"
+    write_png(frame / "10_unripe_0.87.png", b.astype(np.uint8) * 255)
+    write_png(frame / "2_ripe-berry.png", a.astype(np.uint8))
+    write_png(frame / "mask.png", c.astype(np.uint8) * 255)
+    source = open_masks(tmp_path, class_map={"Ripe-Berry": "ripe"})
+    assert source.kind == "mask-folder"
+    instances = source.read("f1", "f1.png", SHAPE)
+    got = [(i.id, i.class_name, i.label, i.score) for i in instances]
+    assert got == [
+        (1, "ripe-berry", "ripe", 1.0),
+        (2, "unripe", "unripe", 0.87),
+        (3, "strawberry", "ripe", 1.0),
+    ]
+    for instance, mask in zip(instances, (a, b, c), strict=True):
+        np.testing.assert_array_equal(instance.mask, mask)
+    assert source.read("f2", "f2.png", SHAPE) == []
+
+
+def test_user_class_map_overrides_defaults(tmp_path):
+    write_png(tmp_path / "f1" / "0_red.png", disc((20, 20), 8).astype(np.uint8))
+    (instance,) = read_f1(tmp_path, class_map={"RED ": "unripe"})
+    assert instance.label == "unripe"
+
+
+@pytest.mark.parametrize(
+    ("name", "image", "fragment"),
+    [
+        ("0_ripe.png", np.zeros(SHAPE, np.uint8), "mask 0_ripe.png: the mask is empty"),
+        ("0_ripe.png", np.ones((24, 32), np.uint8), "mask is 32x24 but the frame is 64x48"),
+        ("0_ripe_1.5.png", np.ones(SHAPE, np.uint8), "score 1.5"),
+        ("0_rotten.png", np.ones(SHAPE, np.uint8), "class 'rotten'"),
+    ],
+)
+def test_mask_folder_bad_masks(tmp_path, name, image, fragment):
+    write_png(tmp_path / "f1" / "1_ripe.png", disc((20, 20), 8).astype(np.uint8))
+    path = write_png(tmp_path / "f1" / name, image)
+    assert_input_error(lambda: read_f1(tmp_path), path, fragment)
+
+
+def test_mask_folder_truncated_png(tmp_path):
+    mask = disc((20, 20), 8).astype(np.uint8) * 255
+    path = truncate(write_png(tmp_path / "f1" / "0_ripe.png", mask))
+    assert_input_error(lambda: read_f1(tmp_path), path, "truncated")
