@@ -20,7 +20,7 @@ square root of the area ratio), or as fractions of the image area.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -56,6 +56,9 @@ class ColourSegmentConfig:
     """Lower hue of the wrapped part of the deep-red core (H units)."""
     ripe_core_sat_min: int = 120
     """Minimum saturation of a deep-red core pixel (S units)."""
+    ripe_core_val_min: int = 65
+    """Minimum value of a deep-red core pixel (V units). Lit fruit is brighter than the dark red
+    panel and monitor trim, which then have no core."""
     ripe_min_core_fraction: float = 0.25
     """Minimum fraction (0..1) of a ripe piece's band pixels that are deep-red core. Rejects
     orange-brown wood, whose hue sits in the ripe band but never in the core."""
@@ -142,46 +145,45 @@ def segment_by_colour(
     h, s, v = cv2.split(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV))
     scale = np.sqrt(h.size / _REFERENCE_AREA_PX)
 
-    ripe = _in_hue(h, 0, c.ripe_hue_max, c.ripe_hue_wrap_min) & (s >= c.ripe_sat_min) & (v >= c.ripe_val_min)
-    core = _in_hue(h, 0, c.ripe_core_hue_max, c.ripe_core_hue_wrap_min) & (s >= c.ripe_core_sat_min)
-    unripe = _in_hue(h, c.unripe_hue_min, c.unripe_hue_max) & (s >= c.unripe_sat_min) & (v >= c.unripe_val_min)
-    yellow = h <= c.unripe_yellow_hue_max
-    green = h >= c.unripe_green_hue_min
+    ripe_band = _in_hue(h, 0, c.ripe_hue_max, c.ripe_hue_wrap_min) & (s >= c.ripe_sat_min) & (v >= c.ripe_val_min)
+    core = (
+        _in_hue(h, 0, c.ripe_core_hue_max, c.ripe_core_hue_wrap_min)
+        & (s >= c.ripe_core_sat_min)
+        & (v >= c.ripe_core_val_min)
+    )
+    taken = np.zeros(h.shape, bool)  # pixels already in an instance, so masks never overlap
+    found: list[tuple[Ripeness, float, np.ndarray]] = []
+    for score, mask in _berries(
+        ripe_band, lambda px: core[px].mean() >= c.ripe_min_core_fraction, c.ripe_min_solidity, c, scale
+    ):
+        found.append(("ripe", score, mask & ~taken))
+        taken |= mask
 
-    def ripe_colour_ok(band: np.ndarray) -> bool:
-        return core[band].mean() >= c.ripe_min_core_fraction
+    # Ripe-band pixels left out of every ripe berry join the unripe band: mostly the orange tip of
+    # an unripe berry, whose shoulders are yellow-green.
+    unripe_band = (
+        (_in_hue(h, c.unripe_hue_min, c.unripe_hue_max) | (ripe_band & ~taken))
+        & (s >= c.unripe_sat_min)
+        & (v >= c.unripe_val_min)
+    )
+    yellow = _in_hue(h, c.unripe_hue_min, c.unripe_yellow_hue_max)
+    green = _in_hue(h, c.unripe_green_hue_min, c.unripe_hue_max)
 
-    def unripe_colour_ok(band: np.ndarray) -> bool:
+    def unripe_colours(px: np.ndarray) -> bool:
         return (
-            yellow[band].mean() >= c.unripe_min_yellow_fraction
-            and green[band].mean() >= c.unripe_min_green_fraction
+            yellow[px].mean() >= c.unripe_min_yellow_fraction
+            and green[px].mean() >= c.unripe_min_green_fraction
         )
 
-    found: list[tuple[float, Ripeness, np.ndarray]] = []
-    classes = (
-        ("ripe", ripe, ripe_colour_ok, c.ripe_min_solidity),
-        ("unripe", unripe, unripe_colour_ok, c.unripe_min_solidity),
-    )
-    for label, band, colour_ok, min_solidity in classes:
-        for mask, band_px in _pieces(_clean(band, c, scale), band, c, h.size):
-            solidity, aspect = _shape(mask)
-            if solidity >= min_solidity and aspect <= c.max_aspect and colour_ok(band_px):
-                score = float(np.clip(band_px.sum() / mask.sum() * solidity, 0.0, 1.0))
-                found.append((score, label, mask))
-
-    # Hole filling can make a mask of one class cover a few pixels of another; the more confident
-    # instance keeps them.
-    taken = np.zeros(h.shape, bool)
-    kept = []
-    for score, label, mask in sorted(found, key=lambda f: -f[0]):
-        mask = mask & ~taken
+    for score, mask in _berries(unripe_band & ~taken, unripe_colours, c.unripe_min_solidity, c, scale):
+        found.append(("unripe", score, mask & ~taken))
         taken |= mask
-        ys, xs = np.nonzero(mask)
-        kept.append((xs.mean(), ys.mean(), score, label, mask))
-    kept.sort(key=lambda k: (k[0], k[1]))
+
+    centres = [np.argwhere(mask).mean(axis=0) for _, _, mask in found]  # (row, col)
+    order = sorted(range(len(found)), key=lambda i: (centres[i][1], centres[i][0]))
     return [
-        Instance(id=i, label=label, score=score, mask=mask, class_name=label)
-        for i, (_, _, score, label, mask) in enumerate(kept, start=1)
+        Instance(id=n, label=found[i][0], score=found[i][1], mask=found[i][2], class_name=found[i][0])
+        for n, i in enumerate(order, start=1)
     ]
 
 
@@ -191,20 +193,20 @@ def _in_hue(h: np.ndarray, lo: int, hi: int, wrap_min: int | None = None) -> np.
     return inside | (h >= wrap_min) if wrap_min is not None else inside
 
 
-def _clean(band: np.ndarray, c: ColourSegmentConfig, scale: float) -> np.ndarray:
-    """(h, w) uint8 0/1: ``band`` opened then closed with elliptical kernels scaled to the image."""
-    mask = band.astype(np.uint8)
-    for op, size_px in ((cv2.MORPH_OPEN, c.open_kernel_px), (cv2.MORPH_CLOSE, c.close_kernel_px)):
-        k = max(1, int(round(size_px * scale))) | 1  # odd, so the kernel has a centre pixel
-        mask = cv2.morphologyEx(mask, op, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    return mask
+def _berries(
+    band: np.ndarray,
+    colours_ok: Callable[[np.ndarray], bool],
+    min_solidity: float,
+    c: ColourSegmentConfig,
+    scale: float,
+) -> Iterator[tuple[float, np.ndarray]]:
+    """Yield ``(score, mask)`` for each berry-like piece of a (h, w) bool colour ``band``.
 
-
-def _pieces(mask: np.ndarray, band: np.ndarray, c: ColourSegmentConfig, image_area: int):
-    """Yield ``(piece, band_px)``: each berry-sized, hole-filled piece of ``mask`` after splitting
-    touching berries, as full-size (h, w) bool masks, and the piece's pixels that are in ``band``."""
-    min_area, max_area = c.min_area_fraction * image_area, c.max_area_fraction * image_area
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    ``colours_ok`` receives the (h, w) bool mask of the piece's band pixels. ``mask`` is (h, w)
+    bool, hole-filled; ``score`` is the fraction of it in the band times its solidity.
+    """
+    min_area, max_area = c.min_area_fraction * band.size, c.max_area_fraction * band.size
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(_clean(band, c, scale), connectivity=8)
     for k in range(1, n):
         x, y, w, hgt, area = stats[k]
         # Two touching berries may exceed max_area together; anything larger is never fruit.
@@ -213,10 +215,26 @@ def _pieces(mask: np.ndarray, band: np.ndarray, c: ColourSegmentConfig, image_ar
         roi = (slice(y, y + hgt), slice(x, x + w))
         for part in _split(labels[roi] == k, c):
             filled = _fill_holes(part)
-            if min_area <= filled.sum() <= max_area:
-                piece = np.zeros(mask.shape, bool)
-                piece[roi] = filled
-                yield piece, piece & band
+            area = filled.sum()
+            if not min_area <= area <= max_area:
+                continue
+            solidity, aspect = _shape(filled)
+            if solidity < min_solidity or aspect > c.max_aspect:
+                continue
+            mask = np.zeros(band.shape, bool)
+            mask[roi] = filled
+            in_band = mask & band
+            if colours_ok(in_band):
+                yield float(min(1.0, in_band.sum() / area * solidity)), mask
+
+
+def _clean(band: np.ndarray, c: ColourSegmentConfig, scale: float) -> np.ndarray:
+    """(h, w) uint8 0/1: ``band`` opened then closed with elliptical kernels scaled to the image."""
+    mask = band.astype(np.uint8)
+    for op, size_px in ((cv2.MORPH_OPEN, c.open_kernel_px), (cv2.MORPH_CLOSE, c.close_kernel_px)):
+        k = max(1, int(round(size_px * scale))) | 1  # odd, so the kernel has a centre pixel
+        mask = cv2.morphologyEx(mask, op, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    return mask
 
 
 def _split(component: np.ndarray, c: ColourSegmentConfig) -> list[np.ndarray]:

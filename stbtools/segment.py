@@ -18,6 +18,8 @@ from typing import Literal
 
 import cv2
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
@@ -26,11 +28,11 @@ from stbtools.config import to_dict
 from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame, frame_samples
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import write_json
-from stbtools.io.clouds import write_ply
+from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
 from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
 from stbtools.io.images import write_png
 from stbtools.io.masks import MaskSource, open_masks
-from stbtools.types import Instance
+from stbtools.types import Instance, Ripeness
 
 OutlierMethod = Literal["mad", "statistical", "radius", "none"]
 
@@ -58,6 +60,9 @@ class SegmentConfig:
     """Detections scoring below this are dropped (the published YOLO confidence)."""
     min_points: int = 30
     """Instances left with fewer points are dropped, with the reason recorded."""
+    cluster_link_m: float = 0.003
+    """Clouds without masks: points closer than this, metres, belong to one berry (about 3 pixel
+    spacings of a D435i at 0.6 m, and less than the gap between neighbouring berries)."""
 
     def __post_init__(self) -> None:
         if self.outlier not in ("mad", "statistical", "radius", "none"):
@@ -99,6 +104,27 @@ def remove_outliers(points: np.ndarray, config: SegmentConfig = SegmentConfig())
         return mean_dist <= mean_dist.mean() + config.statistical_std_ratio * mean_dist.std()
     counts = tree.query_ball_point(points, config.radius_m, return_length=True) - 1
     return counts >= config.radius_min_neighbours
+
+
+def split_clusters(points: np.ndarray, config: SegmentConfig = SegmentConfig()) -> list[np.ndarray]:
+    """Split a masked scene cloud with no per-instance masks into berries.
+
+    Points within ``config.cluster_link_m`` of each other are linked; each connected group of at
+    least ``config.min_points`` points, after the outlier filter, is one berry. Returns the index
+    arrays into (n, 3) ``points``, largest cluster first.
+    """
+    pairs = cKDTree(points).query_pairs(config.cluster_link_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
+    _, labels = connected_components(graph, directed=False)
+    clusters = []
+    for label in np.argsort(-np.bincount(labels), kind="stable"):
+        index = np.flatnonzero(labels == label)
+        if len(index) < config.min_points:
+            break
+        index = index[remove_outliers(points[index], config)]
+        if len(index) >= config.min_points:
+            clusters.append(index)
+    return clusters
 
 
 def extract_instances(
@@ -177,27 +203,80 @@ def segment_frames(
         else:
             detections = source.read(sample.id, sample.inputs[1].name, frame.depth.shape)
         result = extract_instances(denoise_frame(frame, denoise), detections, config)
-        folder = output.root / sample.id
-        records, written = [], []
-        for inst in result.instances:
-            name = f"{inst.id:03d}_{inst.label}.ply"
-            write_ply(folder / name, inst.cloud)
-            written.append(f"{sample.id}/{name}")
-            records.append({
-                "id": inst.id, "label": inst.label, "score": round(float(inst.score), 6),
-                "class_name": inst.class_name, "points": len(inst.cloud),
-                "centroid_m": [round(float(c), 6) for c in inst.cloud.points.mean(axis=0)], "file": name,
-            })  # fmt: skip
+        written = []
         if overlay:
-            write_png(folder / "overlay.png", draw_instances(frame.rgb, detections))
+            write_png(output.root / sample.id / "overlay.png", draw_instances(frame.rgb, detections))
             written.append(f"{sample.id}/overlay.png")
-        write_json(folder / "instances.json", {
-            "frame": sample.id, "instances": records,
-            "dropped": [{"id": d.id, "label": d.label, "reason": d.reason} for d in result.dropped],
-        })  # fmt: skip
-        return [*written, f"{sample.id}/instances.json"]
+        return written + write_segmentation(output.root, sample.id, result)
 
     return run_batch(samples, process, output, on_outcome)
+
+
+def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[str]:
+    """Write ``root/<frame_id>/``: one PLY per instance, then ``instances.json`` (last, so that its
+    presence means the frame is complete). Returns the paths written, relative to ``root``."""
+    folder = root / frame_id
+    records, written = [], []
+    for inst in result.instances:
+        name = f"{inst.id:03d}_{inst.label}.ply"
+        write_ply(folder / name, inst.cloud)
+        written.append(f"{frame_id}/{name}")
+        records.append({
+            "id": inst.id, "label": inst.label, "score": round(float(inst.score), 6),
+            "class_name": inst.class_name, "points": len(inst.cloud),
+            "centroid_m": [round(float(c), 6) for c in inst.cloud.points.mean(axis=0)], "file": name,
+        })  # fmt: skip
+    write_json(folder / "instances.json", {
+        "frame": frame_id, "instances": records,
+        "dropped": [{"id": d.id, "label": d.label, "reason": d.reason} for d in result.dropped],
+    })  # fmt: skip
+    return [*written, f"{frame_id}/instances.json"]
+
+
+def segment_clouds(
+    clouds_dir: str | Path,
+    out_dir: str | Path,
+    denoise: DenoiseConfig = DenoiseConfig(),
+    config: SegmentConfig = SegmentConfig(),
+    label: Ripeness = "ripe",
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+) -> list[Outcome]:
+    """Segment masked scene clouds (one file per frame, all berries of the frame, no per-berry
+    masks) into berries with :func:`split_clusters`; same output as :func:`segment_frames`.
+
+    Points outside the denoise range (e.g. the zero-depth points at the origin that a mask
+    extraction leaves) are dropped first. Clouds without colour carry no ripeness: ``label`` is
+    given to every berry.
+    """
+    clouds_dir = Path(clouds_dir)
+    files = cloud_files(clouds_dir)
+    if not files:
+        raise InputError(f"no point clouds ({', '.join(CLOUD_SUFFIXES)}) in the folder", clouds_dir)
+    settings = {"denoise": to_dict(denoise), "segment": to_dict(config), "label": label, "input": "clouds"}
+    output = OutputFolder(out_dir, "segment", settings, overwrite)
+
+    def process(sample: Sample) -> list[str]:
+        cloud = read_cloud(sample.inputs[0])
+        z = cloud.points[:, 2]
+        cloud = cloud.select((z >= denoise.min_range_m) & (z <= denoise.max_range_m))
+        clusters = split_clusters(cloud.points, config)
+        instances = [Instance(k, label, 1.0, None, cloud=cloud.select(index))
+                     for k, index in enumerate(clusters, start=1)]  # fmt: skip
+        return write_segmentation(output.root, sample.id, Segmentation(instances, []))
+
+    return run_batch([Sample(p.stem, (p,)) for p in files], process, output, on_outcome)
+
+
+def cloud_files(folder: str | Path) -> list[Path]:
+    """The point-cloud files directly in ``folder``, sorted (an empty list if it holds none)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    try:
+        return sorted(p for p in folder.iterdir() if p.suffix.lower() in CLOUD_SUFFIXES)
+    except OSError as exc:
+        raise InputError(f"cannot list the folder: {exc.strerror or exc}", folder) from None
 
 
 def _check_mask_names(source: MaskSource, samples: list[Sample]) -> None:

@@ -99,12 +99,13 @@ class Cloud:
 
 @dataclass(frozen=True, eq=False)
 class Instance:
-    """One segmented berry: a (h, w) bool ``mask``, its ripeness, detector ``score`` in [0, 1],
-    the detector's ``class_name``, and once extracted, its points."""
+    """One segmented berry: a (h, w) bool ``mask`` (None for a berry found in a cloud without an
+    image), its ripeness, detector ``score`` in [0, 1], the detector's ``class_name``, and once
+    extracted, its points."""
 
     id: int
     label: Ripeness
     score: float
-    mask: np.ndarray
+    mask: np.ndarray | None
     class_name: str = ""
     cloud: Cloud | None = None
