@@ -56,6 +56,10 @@ class SegmentConfig:
     mask_erosion_px: int = 1
     """Pixels eroded off each mask's border before extraction: a mask's rim is where flying
     pixels (depth mixed with the background) live; 0 keeps masks as given."""
+    depth_edge_m: float = 0.01
+    """Mask pixels whose 3x3 neighbourhood in the denoised depth spans more than this, metres, are
+    dropped: stereo matching leaves flying pixels on both sides of every depth edge, also where a
+    mask meets a nearer leaf or berry inside its outline; 0 turns it off."""
     min_score: float = 0.5
     """Detections scoring below this are dropped (the published YOLO confidence)."""
     min_points: int = 30
@@ -145,7 +149,10 @@ def extract_instances(
         if det.score < config.min_score:
             dropped.append(Dropped(det.id, det.label, f"score {det.score:.2f} below {config.min_score}"))
             continue
-        cloud = scene.cloud(scene.pixels(_erode(det.mask, config.mask_erosion_px)))
+        mask = _erode(det.mask, config.mask_erosion_px)
+        if config.depth_edge_m > 0:
+            mask = mask & ~_depth_edges(scene.depth_m, mask, config.depth_edge_m)
+        cloud = scene.cloud(scene.pixels(mask))
         if len(cloud):
             cloud = cloud.select(remove_outliers(cloud.points, config))
         if len(cloud) < config.min_points:
@@ -153,6 +160,22 @@ def extract_instances(
             continue
         kept.append(replace(det, cloud=cloud))
     return Segmentation(kept, dropped)
+
+
+def _depth_edges(depth_m: np.ndarray, mask: np.ndarray, step_m: float) -> np.ndarray:
+    """(h, w) bool: pixels near ``mask`` whose 3x3 neighbourhood spans more than ``step_m`` of depth
+    (pixels without depth do not count as neighbours). Computed on the mask's bounding box only."""
+    edges = np.zeros_like(mask)
+    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+    if w == 0:
+        return edges
+    y0, x0 = max(y - 1, 0), max(x - 1, 0)
+    crop = depth_m[y0 : y + h + 1, x0 : x + w + 1]
+    kernel = np.ones((3, 3), np.uint8)
+    high = cv2.dilate(crop, kernel)
+    low = cv2.erode(np.where(crop > 0, crop, np.float32(np.inf)), kernel)
+    edges[y0 : y + h + 1, x0 : x + w + 1] = (high - low) > step_m
+    return edges
 
 
 def _erode(mask: np.ndarray, pixels: int) -> np.ndarray:
