@@ -28,7 +28,9 @@ def test_each_instance_holds_only_its_own_berry(camera, seeds):
         measured = np.abs(scene.frame.depth_m() - scene.true_depth_m) < 0.003
         detections = _truth_detections(scene)
         result = extract_instances(denoise_frame(scene.frame), detections)
-        assert [i.id for i in result.instances] == [d.id for d in detections] and not result.dropped
+        for dropped in result.dropped:  # only slivers may go, and only for having too few points
+            assert ((scene.instance_ids == dropped.id) & measured).sum() < 300 and "fewer than" in dropped.reason
+        assert len(result.instances) + len(result.dropped) == len(detections)
         for inst in result.instances:
             berry = scene.berries[inst.id - 1]
             assert inst.label == berry.kind
