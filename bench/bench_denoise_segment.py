@@ -55,7 +55,7 @@ if ARGS is not None and not ARGS.no_pin and hasattr(os, "sched_setaffinity"):
 
 import statistics  # noqa: E402
 import time  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
+from dataclasses import dataclass, field, replace  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -76,6 +76,15 @@ TARGET_MS = 30.0
 MAX_COUNT_DIFF = 0.15
 MIN_MATCHED = 0.95
 MATCH_M = 0.001
+
+# stbtools' extra mask filters, which the published chain does not have, turned off (only those
+# SegmentConfig has: the bench keeps working if one is renamed or removed).
+_EXTRA_FILTERS_OFF = {"mask_erosion_px": 0, "depth_edge_m": 0.0}
+LIKE_FOR_LIKE = replace(SegmentConfig(), **{k: v for k, v in _EXTRA_FILTERS_OFF.items() if hasattr(SegmentConfig(), k)})
+
+
+def describe(config: SegmentConfig) -> str:
+    return ", ".join(f"{k}={getattr(config, k)}" for k in _EXTRA_FILTERS_OFF if hasattr(config, k))
 
 
 # --------------------------------------------------------------------------- baseline: Open3D
@@ -303,40 +312,39 @@ def main(args: argparse.Namespace) -> int:
 
     # ---- agreement of the results, per berry
     # Systematic differences between the chains (both start from the same median-filtered depth,
-    # so matching points are the very same pixels, at distance 0):
+    # so matching points are the very same pixels: see the "same px" column):
     # - stbtools erodes each mask by 1 pixel (SegmentConfig.mask_erosion_px=1), the baseline does
-    #   not: the rim ring of each mask (about 2 pi r pixels) is missing from ours. erosion 0 is
-    #   the like-for-like comparison;
+    #   not: the rim ring of each mask (about 2 pi r pixels, ~5 % of a berry) is missing from ours;
+    # - stbtools drops mask pixels on depth edges (SegmentConfig.depth_edge_m, 3x3 depth span above
+    #   1 cm), the baseline does not: the berry's rim against the wall and where a leaf covers it;
     # - the baseline's statistical outlier removal on the whole scene removes points at depth
-    #   edges (berry rims against the wall 0.3 m behind, leaf edges), which stbtools keeps;
-    # - the MAD filter's threshold depends on the set it sees, so those differences move it a bit;
-    # - the voxel density filters agree to the pixel or nearly (float32 vs float64 voxel keys
-    #   at voxel boundaries; see the "voxel filter" line above).
+    #   edges too (about 1 % of a berry's mask here), which stbtools with these filters off keeps;
+    # - the MAD filter's threshold depends on the set it sees, so the above moves it a little;
+    # - the voxel density filters agree nearly to the pixel (float32 voxel keys in stbtools,
+    #   float64 in Open3D, differ at voxel boundaries; see the "voxel filter" line above).
+    # "like for like" turns stbtools' extra mask filters off; the default keeps them.
     baseline = baseline_chain(frame, detections)
     problems = []
-    results = {}
-    for erosion in (0, 1):
-        seg = extract_instances(denoise_frame(frame), detections, SegmentConfig(mask_erosion_px=erosion))
+    for name, seg_config in (("like for like", LIKE_FOR_LIKE), ("stbtools default", SegmentConfig())):
+        seg = extract_instances(denoise_frame(frame), detections, seg_config)
         ours = {inst.id: inst.cloud.points for inst in seg.instances}
         rows = [compare(d.id, ours.get(d.id, np.zeros((0, 3))), base) for d, base in zip(detections, baseline)]
-        results[erosion] = rows
-        label = "like for like" if erosion == 0 else "stbtools default"
-        print_agreement(f"agreement per berry, stbtools mask_erosion_px={erosion} ({label}) vs Open3D chain:", rows)
+        print_agreement(f"agreement per berry, {name} ({describe(seg_config)}) vs Open3D chain:", rows)
         bad = [a.id for a in rows if not a.ok()]
         if bad:
-            problems.append(f"erosion {erosion}: berries {bad} disagree (count within {MAX_COUNT_DIFF:.0%}, "
+            problems.append(f"{name}: berries {bad} disagree (count within {MAX_COUNT_DIFF:.0%}, "
                             f">= {MIN_MATCHED:.0%} of points within {MATCH_M * 1000:.0f} mm both ways)")  # fmt: skip
 
     # ---- timing
     print("\ntiming ...", flush=True)
     ours_total, ours_denoise, ours_segment = time_stbtools(frame, detections, SegmentConfig(), args.repeats, args.warmup)
-    ours0_total, _, _ = time_stbtools(frame, detections, SegmentConfig(mask_erosion_px=0), args.repeats, 1)
+    ours0_total, _, _ = time_stbtools(frame, detections, LIKE_FOR_LIKE, args.repeats, 1)
     base_total, base_parts = time_baseline(frame, detections, args.baseline_repeats)
 
     ratio = base_total.median_ms / ours_total.median_ms
     print(f"\n{'ms per frame (wall)':<38} {'median':>9} {'min':>9} {'cpu med':>9} {'cores':>6}")
     for name, t in (("stbtools (denoise + segment)", ours_total), ("  denoise_frame", ours_denoise),
-                    ("  extract_instances (5 berries)", ours_segment), ("stbtools, mask_erosion_px=0", ours0_total),
+                    ("  extract_instances (5 berries)", ours_segment), ("stbtools, like for like", ours0_total),
                     ("Open3D chain", base_total)):  # fmt: skip
         print(f"{name:<38} {t.median_ms:>9.2f} {t.min_ms:>9.2f} {t.cpu_median_ms:>9.2f} {t.cores:>6.2f}")
     for name, ms in base_parts.items():

@@ -96,6 +96,9 @@ class ColourSegmentConfig:
     split_max_neck_ratio: float = 0.75
     """Two peaks stay one berry when the distance-to-edge on the cut between them exceeds this
     fraction (0..1) of the lower peak: a wide neck is a notch in one berry, not two berries."""
+    split_min_share: float = 0.35
+    """No split unless every piece has at least this fraction (0..1) of the candidate's area: the
+    small side lobes of a berry notched by its calyx are not berries."""
     appendage_ratio: float = 0.2
     """Each piece is opened with a disc of this fraction (0..1) of its equivalent diameter, which
     strips attached stems and red trim lines without eroding the berry."""
@@ -277,7 +280,11 @@ def _split(component: np.ndarray, c: ColourSegmentConfig) -> list[np.ndarray]:
             if neck[(lo == la) & (hi == lb)].max() > c.split_max_neck_ratio * min(peak_of[la], peak_of[lb]):
                 root[root == root[la]] = root[lb]
     labels = root[nearest]
-    return [labels == r for r in np.unique(labels[component])]
+    pieces = [labels == r for r in np.unique(labels[component])]
+    area = np.count_nonzero(component)
+    if min(np.count_nonzero(p) for p in pieces) < c.split_min_share * area:
+        return [component]
+    return pieces
 
 
 def _strip_appendages(mask: np.ndarray, ratio: float) -> np.ndarray:

@@ -23,6 +23,11 @@ console = Console(stderr=True, highlight=False)
 out = Console(highlight=False)
 
 
+def error_line(message: str) -> None:
+    """One unwrapped line on stderr, so that a long path stays greppable."""
+    console.print(Text("error: ", style="bold red") + Text(message), soft_wrap=True)
+
+
 def reports_errors(fn: Callable) -> Callable:
     """Turn a typed stbtools error into one line on stderr and a non-zero exit status."""
 
@@ -31,7 +36,7 @@ def reports_errors(fn: Callable) -> Callable:
         try:
             return fn(*args, **kwargs)
         except StbError as exc:
-            console.print(Text("error: ", style="bold red") + Text(str(exc)))
+            error_line(str(exc))
             raise typer.Exit(exc.exit_code) from None
 
     return wrapper
@@ -72,6 +77,6 @@ def summarise(outcomes: Sequence[Outcome], out_dir: Path, what: str) -> None:
     out.print(table)
     for outcome in outcomes:
         if outcome.status == "failed":
-            console.print(Text("error: ", style="bold red") + Text(f"{outcome.sample}: {outcome.message}"))
+            error_line(f"{outcome.sample}: {outcome.message}")
     if counts["failed"]:
         raise typer.Exit(1)

@@ -1,0 +1,179 @@
+"""The command line: real runs on generated frames, resume, and every bad input as one clear line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from stbtools.cli.main import app
+
+runner = CliRunner()
+
+
+def stb(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def _error_lines(result) -> list[str]:
+    return [line for line in result.output.splitlines() if line.startswith("error:")]
+
+
+def _no_temporaries(folder: Path) -> bool:
+    return not list(folder.rglob("*.tmp"))
+
+
+def test_help_lists_the_command_groups():
+    result = stb("--help")
+    assert result.exit_code == 0
+    for command in ("denoise", "segment", "demo"):
+        assert command in result.output
+    assert "--voxel-size-m" in stb("denoise", "--help").output
+
+
+def test_denoise_writes_one_cloud_per_frame_and_resumes(synthetic_frames, tmp_path):
+    out = tmp_path / "den"
+    first = stb("denoise", synthetic_frames, out)
+    assert first.exit_code == 0, first.output
+    assert sorted(p.name for p in out.glob("*.ply")) == ["000000.ply", "000001.ply", "000002.ply"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["stage"] == "denoise" and manifest["config"]["voxel_size_m"] == 0.05
+    before = (out / "000001.ply").read_bytes()
+    again = stb("denoise", synthetic_frames, out)
+    assert again.exit_code == 0 and "3 (resumed)" in again.output
+    assert (out / "000001.ply").read_bytes() == before
+
+
+def test_same_inputs_give_the_same_bytes(synthetic_frames, tmp_path):
+    for name in ("a", "b"):
+        assert stb("segment", synthetic_frames, tmp_path / name).exit_code == 0
+    for path in (tmp_path / "a").rglob("*.ply"):
+        assert path.read_bytes() == (tmp_path / "b" / path.relative_to(tmp_path / "a")).read_bytes()
+
+
+def test_another_config_into_the_same_folder_is_refused(synthetic_frames, tmp_path):
+    out = tmp_path / "den"
+    assert stb("denoise", synthetic_frames, out).exit_code == 0
+    result = stb("denoise", synthetic_frames, out, "--voxel-size-m", "0.02")
+    assert result.exit_code == 2
+    assert _error_lines(result) == [f"error: {out}: holds results made with another config "
+                                    "(voxel_size_m 0.05 -> 0.02); use --overwrite or another folder"]  # fmt: skip
+    assert stb("denoise", synthetic_frames, out, "--voxel-size-m", "0.02", "--overwrite").exit_code == 0
+
+
+def test_other_inputs_into_the_same_folder_are_refused(synthetic_frames, frames_copy, tmp_path):
+    out = tmp_path / "den"
+    assert stb("denoise", synthetic_frames, out).exit_code == 0
+    depth = frames_copy / "depth" / "000000.png"
+    cv2.imwrite(str(depth), (cv2.imread(str(depth), cv2.IMREAD_UNCHANGED) + 5).astype(np.uint16))
+    result = stb("denoise", frames_copy, out)
+    assert result.exit_code == 2 and "made from other inputs" in result.output
+
+
+def test_segment_uses_the_frames_masks_and_writes_instances(synthetic_frames, tmp_path):
+    out = tmp_path / "seg"
+    result = stb("segment", synthetic_frames, out, "--overlay")
+    assert result.exit_code == 0, result.output
+    index = json.loads((out / "000000" / "instances.json").read_text())
+    truth = json.loads((synthetic_frames / "truth" / "000000.json").read_text())["berries"]
+    assert index["frame"] == "000000" and index["instances"]
+    for inst in index["instances"]:
+        assert inst["label"] == truth[inst["id"] - 1]["kind"]
+        assert (out / "000000" / inst["file"]).exists()
+        centre = np.array(truth[inst["id"] - 1]["centre_m"])
+        assert np.linalg.norm(np.array(inst["centroid_m"]) - centre) < 0.02  # the visible side's centroid
+    assert (out / "000000" / "overlay.png").exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["masks"].startswith("id-png:")
+
+
+def test_a_bad_frame_is_reported_and_the_others_processed(frames_copy, tmp_path):
+    depth = frames_copy / "depth" / "000001.png"
+    depth.write_bytes(depth.read_bytes()[:1000])
+    out = tmp_path / "seg"
+    result = stb("segment", frames_copy, out)
+    assert result.exit_code == 1
+    assert _error_lines(result) == [f"error: 000001: {depth}: truncated PNG (no IEND chunk)"]
+    assert (out / "000000" / "instances.json").exists() and (out / "000002" / "instances.json").exists()
+    assert not (out / "000001").exists() and _no_temporaries(out)
+    log = [json.loads(line) for line in (out / "batch-log.jsonl").read_text().splitlines()]
+    assert [r["status"] for r in log if r["sample"] == "000001"] == ["failed"]
+
+
+@pytest.mark.parametrize(
+    "breakage,message",
+    [
+        (lambda f: (f / "camera.json").unlink(), "camera.json: missing camera intrinsics file"),
+        (lambda f: (f / "camera.json").write_text("{"), "camera.json: malformed JSON"),
+        (lambda f: (f / "masks" / "000000.json").unlink() or (f / "masks" / "000000.png").write_bytes(b"x"), ""),
+    ],
+)
+def test_broken_frames_folders(frames_copy, tmp_path, breakage, message):
+    breakage(frames_copy)
+    result = stb("segment", frames_copy, tmp_path / "seg")
+    assert result.exit_code != 0
+    lines = _error_lines(result)
+    assert lines and all(str(frames_copy) in line for line in lines)
+    assert message in lines[0]
+
+
+def test_mask_of_the_wrong_size_fails_that_frame(frames_copy, tmp_path):
+    cv2.imwrite(str(frames_copy / "masks" / "000002.png"), np.ones((100, 100), np.uint16))
+    (frames_copy / "masks" / "000002.json").write_text('{"1": "ripe"}')
+    result = stb("segment", frames_copy, tmp_path / "seg")
+    assert result.exit_code == 1
+    assert _error_lines(result) == [f"error: 000002: {frames_copy / 'masks' / '000002.png'}: "
+                                    "mask is 100x100 but the frame is 640x480"]  # fmt: skip
+
+
+def test_empty_mask_fails_that_frame(frames_copy, tmp_path):
+    (frames_copy / "masks" / "000000.json").write_text('{"1": "ripe", "9": "ripe"}')
+    result = stb("segment", frames_copy, tmp_path / "seg")
+    assert result.exit_code == 1 and "000000" in _error_lines(result)[0] and "empty" in _error_lines(result)[0]
+
+
+def test_coco_file_naming_an_image_that_is_not_there(synthetic_frames, tmp_path):
+    coco = tmp_path / "dets.json"
+    coco.write_text(json.dumps({
+        "images": [{"id": 1, "file_name": "000000.png", "width": 640, "height": 480},
+                   {"id": 2, "file_name": "elsewhere.png", "width": 640, "height": 480}],
+        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "segmentation": [[100, 100, 140, 100, 140, 140, 100, 140]]}],
+        "categories": [{"id": 1, "name": "ripe"}],
+    }))  # fmt: skip
+    result = stb("segment", synthetic_frames, tmp_path / "seg", "--masks", coco)
+    assert result.exit_code == 2
+    assert _error_lines(result) == [f"error: {coco}: annotates images that are not in the frames folder: elsewhere.png"]
+
+
+def test_unreadable_input_folder(tmp_path):
+    result = stb("denoise", tmp_path / "missing", tmp_path / "out")
+    assert result.exit_code == 2
+    assert _error_lines(result) == [f"error: {tmp_path / 'missing'}: not a frames folder (no such directory)"]
+
+
+def test_output_folder_with_foreign_files_is_refused(synthetic_frames, tmp_path):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "notes.txt").write_text("mine")
+    result = stb("denoise", synthetic_frames, tmp_path / "out")
+    assert result.exit_code == 2 and "holds no stbtools manifest" in result.output
+    assert (tmp_path / "out" / "notes.txt").read_text() == "mine"
+
+
+def test_segment_real_scans_folder(seed_data, tmp_path):
+    result = stb("segment", seed_data / "real-scans", tmp_path / "seg")
+    assert result.exit_code == 0, result.output
+    index = json.loads((tmp_path / "seg" / "segmented_0000" / "instances.json").read_text())
+    assert len(index["instances"]) >= 4
+
+
+def test_demo_runs_end_to_end(tmp_path):
+    result = stb("demo", tmp_path / "demo", "--frames", "2")
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
+    assert summary["berries_found"] == summary["berries_visible"] > 0
+    assert summary["labels_correct"] == summary["berries_found"]
+    assert summary["max_error_mm"] < 3.0
