@@ -111,11 +111,14 @@ class ColourSegmentConfig:
     ripe_min_solidity: float = 0.55
     """Minimum area / convex-hull area (0..1) of a ripe piece. Low, so that berries crossed by a
     stem or half hidden behind another berry pass; nothing else red is lobed."""
+    ripe_max_aspect: float = 2.6
+    """Maximum long / short side of a ripe piece's minimum-area rectangle. Rejects the red panel,
+    strips and trim, keeps the crescent left visible of a half-hidden berry."""
     unripe_min_solidity: float = 0.6
     """Minimum area / convex-hull area (0..1) of an unripe piece. Rejects lobed leaf clusters."""
-    max_aspect: float = 2.6
-    """Maximum long / short side of a piece's minimum-area rectangle. Rejects strips, stems and
-    panels, keeps the crescent left of a half-hidden berry."""
+    unripe_max_aspect: float = 2.2
+    """Maximum long / short side of an unripe piece's minimum-area rectangle. Rejects single
+    leaves, stems and the spread calyx of a berry behind another."""
 
 
 _DEFAULT = ColourSegmentConfig()
@@ -172,16 +175,16 @@ def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -
             and fraction(hsv_px, c.unripe_green_hue_min, c.unripe_hue_max, sat, val) >= c.unripe_min_green_fraction
         )
 
-    classes: tuple[tuple[Ripeness, np.ndarray, Callable[[np.ndarray], bool], float], ...] = (
+    classes: tuple[tuple[Ripeness, np.ndarray, Callable[[np.ndarray], bool], float, float], ...] = (
         ("ripe", _band(hsv, 0, c.ripe_hue_max, c.ripe_sat_min, c.ripe_val_min, c.ripe_hue_wrap_min),
-         ripe_colours, c.ripe_min_solidity),
+         ripe_colours, c.ripe_min_solidity, c.ripe_max_aspect),
         ("unripe", _band(hsv, c.unripe_hue_min, c.unripe_hue_max, c.unripe_sat_min, c.unripe_val_min),
-         unripe_colours, c.unripe_min_solidity),
+         unripe_colours, c.unripe_min_solidity, c.unripe_max_aspect),
     )
     taken = np.zeros(hsv.shape[:2], bool)  # pixels already in an instance, so masks never overlap
     found: list[tuple[float, float, Ripeness, float, np.ndarray]] = []
-    for label, band, colours_ok, min_solidity in classes:
-        for score, roi, piece in _berries(hsv, band, colours_ok, min_solidity, c):
+    for label, band, colours_ok, min_solidity, max_aspect in classes:
+        for score, roi, piece in _berries(hsv, band, colours_ok, min_solidity, max_aspect, c):
             piece &= ~taken[roi]
             taken[roi] |= piece
             mask = np.zeros(taken.shape, bool)
@@ -209,6 +212,7 @@ def _berries(
     band: np.ndarray,
     colours_ok: Callable[[np.ndarray], bool],
     min_solidity: float,
+    max_aspect: float,
     c: ColourSegmentConfig,
 ) -> Iterator[_Piece]:
     """Yield each berry-like piece of a (h, w) uint8 0/255 colour ``band`` of ``hsv`` (h, w, 3).
@@ -237,7 +241,7 @@ def _berries(
             if not min_area <= area <= max_area:
                 continue
             solidity, aspect = _shape(piece)
-            if solidity < min_solidity or aspect > c.max_aspect:
+            if solidity < min_solidity or aspect > max_aspect:
                 continue
             in_band = piece & (band[roi] > 0)
             if colours_ok(hsv[roi][in_band]):
