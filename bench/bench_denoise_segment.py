@@ -18,8 +18,9 @@ frame into per-berry point clouds:
 
 Everything runs on one core. ``OMP_NUM_THREADS=1`` is NOT enough for Open3D 0.20: its wheel is built
 with TBB, not OpenMP (``libOpen3D.so`` links ``libtbb.so.12`` and no ``libgomp``), and TBB ignores
-the OpenMP variables; measured here, ``remove_statistical_outlier`` and ``estimate_normals`` still
-used ~1.8-1.9 of the 2 cores with OMP_NUM_THREADS=1. TBB does respect the process's CPU affinity,
+the OpenMP variables; measured here (2 cores), ``remove_statistical_outlier`` and
+``estimate_normals`` alone still used ~1.8-1.9 cores with OMP_NUM_THREADS=1, and the whole Open3D
+chain ~1.5 (``--no-pin``). TBB does respect the process's CPU affinity,
 so this script pins itself to one CPU (``os.sched_setaffinity``) before importing numpy, OpenCV or
 Open3D; the table's "cores" column (process CPU time / wall time) shows that it worked (1.00).
 ``--no-pin`` turns the pinning off, to see what Open3D does with all cores.
@@ -64,11 +65,11 @@ from scipy.spatial import cKDTree  # noqa: E402
 
 from stbtools.denoise import DenoiseConfig, denoise_depth, denoise_frame  # noqa: E402
 from stbtools.segment import SegmentConfig, extract_instances  # noqa: E402
-from stbtools.synth.ellipsoids import D435I_COLOUR_1280, berry_scene  # noqa: E402
+from stbtools.synth.ellipsoids import D435I_COLOUR_1280, Ellipsoid, berry_scene  # noqa: E402
 from stbtools.types import Frame, Instance  # noqa: E402
 
 cv2.setNumThreads(1)
-o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # (the brief's "set_verbose_level" does not exist)
+o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # (0.20 has no "set_verbose_level")
 
 TARGET_RATIO = 20.0
 TARGET_MS = 30.0
@@ -203,32 +204,41 @@ class Agreement:
     ours_matched: float  # fraction of our points within MATCH_M of a baseline point
     theirs_matched: float  # and the other way round
     identical: float  # fraction of our points within 1 um of a baseline point: the same pixel (neighbours are >= 0.3 mm apart)
+    ours_rms_mm: float  # RMS distance of our points to the true berry surface
+    theirs_rms_mm: float  # and of the baseline's
 
     @property
     def count_diff(self) -> float:
         return self.ours / self.theirs - 1.0
 
-    def ok(self) -> bool:
-        return abs(self.count_diff) <= MAX_COUNT_DIFF and min(self.ours_matched, self.theirs_matched) >= MIN_MATCHED
+    def ok(self, both_ways: bool) -> bool:
+        """Counts within MAX_COUNT_DIFF and MIN_MATCHED of our points matched; ``both_ways`` also
+        demands it of the baseline's points (only fair when stbtools' extra mask filters are off)."""
+        matched = min(self.ours_matched, self.theirs_matched) if both_ways else self.ours_matched
+        return abs(self.count_diff) <= MAX_COUNT_DIFF and matched >= MIN_MATCHED
 
 
-def compare(k: int, ours: np.ndarray, theirs: np.ndarray) -> Agreement:
+def compare(k: int, ours: np.ndarray, theirs: np.ndarray, truth: Ellipsoid) -> Agreement:
     if len(ours) == 0 or len(theirs) == 0:
-        return Agreement(k, len(ours), max(len(theirs), 1), float("inf"), 0.0, 0.0, 0.0)
+        return Agreement(k, len(ours), max(len(theirs), 1), float("inf"), 0.0, 0.0, 0.0, float("inf"), float("inf"))
     d_ours = cKDTree(theirs).query(ours)[0]
     d_theirs = cKDTree(ours).query(theirs)[0]
+    rms = lambda points: 1000.0 * float(np.sqrt(np.mean(truth.surface_distance(points) ** 2)))  # noqa: E731
     return Agreement(
         k, len(ours), len(theirs), 500.0 * (d_ours.mean() + d_theirs.mean()),
         float(np.mean(d_ours <= MATCH_M)), float(np.mean(d_theirs <= MATCH_M)), float(np.mean(d_ours <= 1e-6)),
+        rms(ours), rms(theirs),
     )  # fmt: skip
 
 
-def print_agreement(title: str, rows: list[Agreement]) -> None:
+def print_agreement(title: str, rows: list[Agreement], both_ways: bool) -> None:
     print(f"\n{title}")
-    print(f"  {'berry':>5} {'stbtools':>9} {'Open3D':>7} {'count':>7} {'mean NN':>8} {'ours<=1mm':>10} {'o3d<=1mm':>9} {'same px':>8}  ok")
+    print(f"  {'berry':>5} {'stbtools':>9} {'Open3D':>7} {'count':>7} {'mean NN':>8} {'ours<=1mm':>10} {'o3d<=1mm':>9} "
+          f"{'same px':>8} {'truth RMS ours/o3d':>19}  ok")  # fmt: skip
     for a in rows:
         print(f"  {a.id:>5} {a.ours:>9} {a.theirs:>7} {a.count_diff:>+7.1%} {a.mean_nn_mm:>6.3f}mm "
-              f"{a.ours_matched:>10.1%} {a.theirs_matched:>9.1%} {a.identical:>8.1%}  {'yes' if a.ok() else 'NO'}")  # fmt: skip
+              f"{a.ours_matched:>10.1%} {a.theirs_matched:>9.1%} {a.identical:>8.1%} "
+              f"{a.ours_rms_mm:>9.2f} /{a.theirs_rms_mm:>5.2f}mm  {'yes' if a.ok(both_ways) else 'NO'}")  # fmt: skip
 
 
 # --------------------------------------------------------------------------- timing
@@ -323,17 +333,23 @@ def main(args: argparse.Namespace) -> int:
     # - the voxel density filters agree nearly to the pixel (float32 voxel keys in stbtools,
     #   float64 in Open3D, differ at voxel boundaries; see the "voxel filter" line above).
     # "like for like" turns stbtools' extra mask filters off; the default keeps them.
+    # Checks: like for like, counts within 15 % and >= 95 % of the points of each chain within 1 mm
+    # of the other's. With stbtools' defaults its filters remove more (the rims), by design: then
+    # the counts must still be within 15 % and >= 95 % of our points be baseline points, but the
+    # baseline's rim points have no partner in ours (printed, not demanded); the "truth RMS"
+    # column (distance to the true ellipsoid) says whether what the filters removed was bad.
     baseline = baseline_chain(frame, detections)
     problems = []
-    for name, seg_config in (("like for like", LIKE_FOR_LIKE), ("stbtools default", SegmentConfig())):
+    for name, seg_config, both_ways in (("like for like", LIKE_FOR_LIKE, True), ("stbtools default", SegmentConfig(), False)):
         seg = extract_instances(denoise_frame(frame), detections, seg_config)
         ours = {inst.id: inst.cloud.points for inst in seg.instances}
-        rows = [compare(d.id, ours.get(d.id, np.zeros((0, 3))), base) for d, base in zip(detections, baseline)]
-        print_agreement(f"agreement per berry, {name} ({describe(seg_config)}) vs Open3D chain:", rows)
-        bad = [a.id for a in rows if not a.ok()]
+        rows = [compare(d.id, ours.get(d.id, np.zeros((0, 3))), base, truth)
+                for d, base, truth in zip(detections, baseline, synthetic.berries)]  # fmt: skip
+        print_agreement(f"agreement per berry, {name} ({describe(seg_config)}) vs Open3D chain:", rows, both_ways)
+        bad = [a.id for a in rows if not a.ok(both_ways)]
         if bad:
-            problems.append(f"{name}: berries {bad} disagree (count within {MAX_COUNT_DIFF:.0%}, "
-                            f">= {MIN_MATCHED:.0%} of points within {MATCH_M * 1000:.0f} mm both ways)")  # fmt: skip
+            problems.append(f"{name}: berries {bad} disagree (count within {MAX_COUNT_DIFF:.0%}, >= {MIN_MATCHED:.0%} "
+                            f"of points within {MATCH_M * 1000:.0f} mm{' both ways' if both_ways else ''})")  # fmt: skip
 
     # ---- timing
     print("\ntiming ...", flush=True)

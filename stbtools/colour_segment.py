@@ -1,6 +1,6 @@
 """Built-in colour segmenter: strawberry instances from an RGB image when no detector masks exist.
 
-The method is simple and fast (a 1280x720 frame in about 10 ms on one core):
+The method is simple and fast (about 10 ms for a 1280x720 frame):
 
 1. Threshold HSV into two disjoint hue bands, *ripe* (red, wrapping around hue 0) and *unripe*
    (yellow to green). Saturation and value floors drop the grey wall, white flowers, the pale
@@ -123,9 +123,7 @@ class ColourSegmentConfig:
 
 _DEFAULT = ColourSegmentConfig()
 
-# (score, roi, mask): roi is (row slice, col slice) of the image; mask is the piece's (h, w) bool
-# mask within that roi.
-_Piece = tuple[float, tuple[slice, slice], np.ndarray]
+_Piece = tuple[float, tuple[slice, slice], np.ndarray]  # (score, roi, mask within the roi)
 
 
 def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -> list[Instance]:
@@ -151,41 +149,39 @@ def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -
     InputError
         If ``rgb`` is not an (h, w, 3) uint8 array.
     """
-    if not (isinstance(rgb, np.ndarray) and rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3):
-        raise InputError(
-            f"expected an (h, w, 3) uint8 RGB image, got shape {getattr(rgb, 'shape', None)} "
-            f"dtype {getattr(rgb, 'dtype', type(rgb).__name__)}"
-        )
+    is_image = isinstance(rgb, np.ndarray) and rgb.ndim == 3 and rgb.shape[2] == 3 and rgb.size > 0
+    if not (is_image and rgb.dtype == np.uint8):
+        shape, dtype = getattr(rgb, "shape", None), getattr(rgb, "dtype", type(rgb).__name__)
+        raise InputError(f"expected a non-empty (h, w, 3) uint8 RGB image, got shape {shape}, dtype {dtype}")
     c = config
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    # Bands as _band arguments: (hue lo, hue hi, saturation min, value min[, wrap hue min]).
+    ripe = (0, c.ripe_hue_max, c.ripe_sat_min, c.ripe_val_min, c.ripe_hue_wrap_min)
+    core = (0, c.ripe_core_hue_max, c.ripe_core_sat_min, c.ripe_core_val_min, c.ripe_core_hue_wrap_min)
+    unripe = (c.unripe_hue_min, c.unripe_hue_max, c.unripe_sat_min, c.unripe_val_min)
+    yellow = (c.unripe_hue_min, c.unripe_yellow_hue_max, c.unripe_sat_min, c.unripe_val_min)
+    green = (c.unripe_green_hue_min, c.unripe_hue_max, c.unripe_sat_min, c.unripe_val_min)
 
-    def fraction(hsv_px: np.ndarray, lo: int, hi: int, sat: int, val: int, wrap: int | None = None) -> float:
-        return np.count_nonzero(_band(hsv_px[None], lo, hi, sat, val, wrap)) / max(len(hsv_px), 1)
+    def ripe_colours(px: np.ndarray) -> bool:
+        return _fraction(px, *core) >= c.ripe_min_core_fraction
 
-    def ripe_colours(hsv_px: np.ndarray) -> bool:
-        core = fraction(
-            hsv_px, 0, c.ripe_core_hue_max, c.ripe_core_sat_min, c.ripe_core_val_min, c.ripe_core_hue_wrap_min
-        )
-        return core >= c.ripe_min_core_fraction
-
-    def unripe_colours(hsv_px: np.ndarray) -> bool:
-        sat, val = c.unripe_sat_min, c.unripe_val_min
+    def unripe_colours(px: np.ndarray) -> bool:
         return (
-            fraction(hsv_px, c.unripe_hue_min, c.unripe_yellow_hue_max, sat, val) >= c.unripe_min_yellow_fraction
-            and fraction(hsv_px, c.unripe_green_hue_min, c.unripe_hue_max, sat, val) >= c.unripe_min_green_fraction
+            _fraction(px, *yellow) >= c.unripe_min_yellow_fraction
+            and _fraction(px, *green) >= c.unripe_min_green_fraction
         )
 
     classes: tuple[tuple[Ripeness, np.ndarray, Callable[[np.ndarray], bool], float, float], ...] = (
-        ("ripe", _band(hsv, 0, c.ripe_hue_max, c.ripe_sat_min, c.ripe_val_min, c.ripe_hue_wrap_min),
-         ripe_colours, c.ripe_min_solidity, c.ripe_max_aspect),
-        ("unripe", _band(hsv, c.unripe_hue_min, c.unripe_hue_max, c.unripe_sat_min, c.unripe_val_min),
-         unripe_colours, c.unripe_min_solidity, c.unripe_max_aspect),
+        ("ripe", _band(hsv, *ripe), ripe_colours, c.ripe_min_solidity, c.ripe_max_aspect),
+        ("unripe", _band(hsv, *unripe), unripe_colours, c.unripe_min_solidity, c.unripe_max_aspect),
     )
     taken = np.zeros(hsv.shape[:2], bool)  # pixels already in an instance, so masks never overlap
     found: list[tuple[float, float, Ripeness, float, np.ndarray]] = []
     for label, band, colours_ok, min_solidity, max_aspect in classes:
         for score, roi, piece in _berries(hsv, band, colours_ok, min_solidity, max_aspect, c):
             piece &= ~taken[roi]
+            if not piece.any():
+                continue
             taken[roi] |= piece
             mask = np.zeros(taken.shape, bool)
             mask[roi] = piece
@@ -198,13 +194,21 @@ def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -
     ]
 
 
-def _band(hsv: np.ndarray, lo: int, hi: int, sat_min: int, val_min: int, wrap_min: int | None = None) -> np.ndarray:
-    """(..., ) uint8 0/255 mask of an (..., 3) HSV array: hue in [lo, hi] (or in [wrap_min, 179]
+def _band(
+    hsv: np.ndarray, lo: int, hi: int, sat_min: int, val_min: int, wrap_min: int | None = None
+) -> np.ndarray:
+    """(h, w) uint8 0/255 mask of an (h, w, 3) HSV image: hue in [lo, hi] (or in [wrap_min, 179]
     when ``wrap_min`` is given), saturation >= ``sat_min`` and value >= ``val_min``."""
     mask = cv2.inRange(hsv, (lo, sat_min, val_min), (hi, 255, 255))
     if wrap_min is not None:
         mask |= cv2.inRange(hsv, (wrap_min, sat_min, val_min), (179, 255, 255))
     return mask
+
+
+def _fraction(hsv_px: np.ndarray, *band: int | None) -> float:
+    """Fraction (0..1) of the (n, 3) HSV pixels ``hsv_px`` inside ``band`` (:func:`_band`'s
+    arguments); 0 when there are none."""
+    return np.count_nonzero(_band(hsv_px[None], *band)) / max(len(hsv_px), 1)
 
 
 def _berries(
@@ -217,7 +221,9 @@ def _berries(
 ) -> Iterator[_Piece]:
     """Yield each berry-like piece of a (h, w) uint8 0/255 colour ``band`` of ``hsv`` (h, w, 3).
 
-    ``colours_ok`` receives the (n, 3) HSV pixels of the piece that are in the band.
+    ``colours_ok`` receives the (n, 3) HSV pixels of the piece that are in the band. A piece is
+    ``(score, roi, mask)``: ``roi`` the (row, column) slices of its bounding box, ``mask`` its
+    (roi height, roi width) bool mask, ``score`` in [0, 1] the band fraction times the solidity.
     """
     image_area = band.size
     min_area, max_area = c.min_area_fraction * image_area, c.max_area_fraction * image_area
@@ -261,7 +267,8 @@ def _split(component: np.ndarray, c: ColourSegmentConfig) -> list[np.ndarray]:
     """
     padded = np.pad(component, 1).astype(np.uint8)  # so the ROI border counts as mask edge
     dist = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1]
-    n_peaks, peaks = cv2.connectedComponents((dist >= c.split_peak_ratio * dist.max()).astype(np.uint8))
+    peak_px = (dist >= c.split_peak_ratio * dist.max()).astype(np.uint8)
+    n_peaks, peaks = cv2.connectedComponents(peak_px)
     if n_peaks <= 2:  # background and one peak
         return [component]
     # Every pixel joins its nearest peak (DIST_LABEL_CCOMP numbers the peaks itself, from 1).
@@ -281,7 +288,8 @@ def _split(component: np.ndarray, c: ColourSegmentConfig) -> list[np.ndarray]:
         lo, hi = np.minimum(a, b)[on_cut], np.maximum(a, b)[on_cut]
         neck = np.minimum(dist_a, dist_b)[on_cut]
         for la, lb in np.unique(np.stack([lo, hi], axis=1), axis=0):
-            if neck[(lo == la) & (hi == lb)].max() > c.split_max_neck_ratio * min(peak_of[la], peak_of[lb]):
+            widest = neck[(lo == la) & (hi == lb)].max()
+            if widest > c.split_max_neck_ratio * min(peak_of[la], peak_of[lb]):
                 root[root == root[la]] = root[lb]
     labels = root[nearest]
     pieces = [labels == r for r in np.unique(labels[component])]
@@ -296,7 +304,8 @@ def _strip_appendages(mask: np.ndarray, ratio: float) -> np.ndarray:
     ``ratio`` times its equivalent diameter."""
     disc = _disc(ratio * np.sqrt(4.0 * np.count_nonzero(mask) / np.pi))
     pad = disc.shape[0]
-    opened = cv2.morphologyEx(np.pad(mask, pad).astype(np.uint8), cv2.MORPH_OPEN, disc)[pad:-pad, pad:-pad]
+    padded = np.pad(mask, pad).astype(np.uint8)  # so that the image border does not cut the disc
+    opened = cv2.morphologyEx(padded, cv2.MORPH_OPEN, disc)[pad:-pad, pad:-pad]
     n, labels, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
     if n <= 2:
         return opened.astype(bool)
@@ -333,7 +342,7 @@ def draw_instances(rgb: np.ndarray, instances: Sequence[Instance]) -> np.ndarray
         A new RGB image; ``rgb`` is not modified.
     """
     out = rgb.copy()
-    thickness = max(1, round(min(rgb.shape[:2]) / 480))  # 1 px at 640x480, 2 px at 1280x960
+    thickness = max(1, round(min(rgb.shape[:2]) / 480))  # 1 px at 480 rows, 2 px at 720 and more
     for inst in instances:
         colour = _LABEL_RGB.get(inst.label, (255, 220, 0))
         out[inst.mask] = (0.6 * out[inst.mask] + 0.4 * np.array(colour)).astype(np.uint8)

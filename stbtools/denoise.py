@@ -68,10 +68,9 @@ class DenoisedFrame:
     camera: Camera
     rgb: np.ndarray | None = None
 
-    def pixels(self, mask: np.ndarray | None = None) -> np.ndarray:
-        """(n,) int64 row-major indices of the kept pixels, within ``mask`` (h, w) bool if given."""
-        kept = self.depth_m > 0
-        return np.flatnonzero(kept if mask is None else kept & mask)
+    def pixels(self) -> np.ndarray:
+        """(n,) int64 row-major indices of the kept pixels."""
+        return np.flatnonzero(self.depth_m > 0)
 
     def cloud(self, pixels: np.ndarray | None = None) -> Cloud:
         """Back-project ``pixels`` (default: all kept ones) to a coloured cloud, metres."""

@@ -149,10 +149,7 @@ def extract_instances(
         if det.score < config.min_score:
             dropped.append(Dropped(det.id, det.label, f"score {det.score:.2f} below {config.min_score}"))
             continue
-        mask = _erode(det.mask, config.mask_erosion_px)
-        if config.depth_edge_m > 0:
-            mask = mask & ~_depth_edges(scene.depth_m, mask, config.depth_edge_m)
-        cloud = scene.cloud(scene.pixels(mask))
+        cloud = scene.cloud(_instance_pixels(scene.depth_m, det.mask, config))
         if len(cloud):
             cloud = cloud.select(remove_outliers(cloud.points, config))
         if len(cloud) < config.min_points:
@@ -162,27 +159,27 @@ def extract_instances(
     return Segmentation(kept, dropped)
 
 
-def _depth_edges(depth_m: np.ndarray, mask: np.ndarray, step_m: float) -> np.ndarray:
-    """(h, w) bool: pixels near ``mask`` whose 3x3 neighbourhood spans more than ``step_m`` of depth
-    (pixels without depth do not count as neighbours). Computed on the mask's bounding box only."""
-    edges = np.zeros_like(mask)
-    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+def _instance_pixels(depth_m: np.ndarray, mask: np.ndarray, config: SegmentConfig) -> np.ndarray:
+    """Row-major indices of the mask's pixels that have depth and survive the rim filters
+    (erosion, depth edges). Works on the mask's bounding box, not the whole image."""
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
     if w == 0:
-        return edges
-    y0, x0 = max(y - 1, 0), max(x - 1, 0)
-    crop = depth_m[y0 : y + h + 1, x0 : x + w + 1]
-    kernel = np.ones((3, 3), np.uint8)
-    high = cv2.dilate(crop, kernel)
-    low = cv2.erode(np.where(crop > 0, crop, np.float32(np.inf)), kernel)
-    edges[y0 : y + h + 1, x0 : x + w + 1] = (high - low) > step_m
-    return edges
-
-
-def _erode(mask: np.ndarray, pixels: int) -> np.ndarray:
-    if pixels == 0:
-        return mask
-    kernel = np.ones((2 * pixels + 1, 2 * pixels + 1), np.uint8)
-    return cv2.erode(mask.astype(np.uint8), kernel).astype(bool)
+        return np.empty(0, np.int64)
+    pad = config.mask_erosion_px + 1  # so that every mask pixel sees its whole neighbourhood
+    y0, x0 = max(y - pad, 0), max(x - pad, 0)
+    rows, cols = slice(y0, y + h + pad), slice(x0, x + w + pad)
+    crop, depth = mask[rows, cols], depth_m[rows, cols]
+    if config.mask_erosion_px:
+        size = 2 * config.mask_erosion_px + 1
+        crop = cv2.erode(crop.view(np.uint8), np.ones((size, size), np.uint8)).view(bool)
+    keep = crop & (depth > 0)
+    if config.depth_edge_m > 0:
+        # Pixels without depth are not neighbours: they would make every hole's rim an edge.
+        kernel = np.ones((3, 3), np.uint8)
+        span = cv2.dilate(depth, kernel) - cv2.erode(np.where(depth > 0, depth, np.float32(np.inf)), kernel)
+        keep &= span <= config.depth_edge_m
+    r, c = np.nonzero(keep)
+    return (r + y0) * depth_m.shape[1] + (c + x0)
 
 
 def segment_frames(
