@@ -1,0 +1,246 @@
+"""The colour segmenter on drawn scenes with known answers, and on the published real lab frames."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment_by_colour
+from stbtools.errors import InputError
+from stbtools.types import Instance
+
+# --- drawn scenes -----------------------------------------------------------------------------
+# Geometry in units of the 640x480 reference: centres (x, y) and semi-axes (a, b) in pixels there,
+# mapped to other sizes by x * w / 640, y * h / 480 and axes * sqrt(w * h / (640 * 480)).
+RIPE = [((150, 300), (13, 16)), ((250, 330), (10, 13)), ((420, 300), (16, 19))]
+# An unripe berry shades from green shoulders (top) to a yellow tip (bottom), as on the rig.
+UNRIPE = [((330, 290), (12, 15)), ((530, 340), (11, 14))]
+PANEL = ((40, 60), (75, 420))  # top-left and bottom-right corners of a long red panel
+LEMON = ((580, 200), (14, 12))  # uniformly yellow: fruit-like, but not a strawberry
+# Leaves: (centre, semi-axes, angle in degrees, HSV). Pale leaves with the unripe berries' own
+# yellow-to-green shading, but long and thin; a dark leaf; a broad leaf without any yellow.
+LEAVES = [
+    ((230, 170), (45, 9), 30, None),
+    ((390, 140), (40, 8), -40, None),
+    ((480, 200), (38, 22), 10, (55, 150, 70)),
+    ((300, 100), (25, 18), 0, (42, 160, 110)),
+]
+BACKGROUND_HSV = (15, 12, 150)  # the grey wall
+RIPE_HSV = (2, 210, 170)
+PANEL_HSV = (3, 200, 150)
+LEMON_HSV = (27, 200, 200)
+
+
+def _scale(size: tuple[int, int]) -> tuple[float, float, float]:
+    w, h = size
+    return w / 640, h / 480, np.sqrt(w * h / (640 * 480))
+
+
+def _ellipse(size, centre, axes, angle=0.0) -> np.ndarray:
+    """(h, w) bool mask of an ellipse given in reference units."""
+    sx, sy, s = _scale(size)
+    mask = np.zeros(size[::-1], np.uint8)
+    cv2.ellipse(mask, (round(centre[0] * sx), round(centre[1] * sy)),
+                (round(axes[0] * s), round(axes[1] * s)), angle, 0, 360, 1, -1)
+    return mask.astype(bool)
+
+
+def _unripe_hsv(mask: np.ndarray) -> np.ndarray:
+    """(n, 3) HSV of the pixels in ``mask``: hue 42 (green) at the top to 20 (yellow) at the bottom."""
+    rows = np.nonzero(mask)[0]
+    t = (rows - rows.min()) / max(rows.max() - rows.min(), 1)
+    hue = np.round(42 - 22 * t).astype(np.uint8)
+    return np.stack([hue, np.full_like(hue, 200), np.full_like(hue, 150)], axis=1)
+
+
+def drawn_scene(size=(640, 480), seed=0) -> tuple[np.ndarray, list[tuple[str, np.ndarray]], np.ndarray]:
+    """An RGB scene, its berries as (label, (h, w) bool mask), and the (h, w) bool mask of all the
+    things that must not be found (panel, leaves, lemon)."""
+    w, h = size
+    sx, sy, _ = _scale(size)
+    hsv = np.empty((h, w, 3), np.uint8)
+    hsv[:] = BACKGROUND_HSV
+    decoys = np.zeros((h, w), bool)
+    for centre, axes, angle, colour in LEAVES:
+        leaf = _ellipse(size, centre, axes, angle)
+        hsv[leaf] = _unripe_hsv(leaf) if colour is None else colour
+        decoys |= leaf
+    (x0, y0), (x1, y1) = PANEL
+    panel = np.zeros((h, w), bool)
+    panel[round(y0 * sy):round(y1 * sy), round(x0 * sx):round(x1 * sx)] = True
+    lemon = _ellipse(size, *LEMON)
+    hsv[panel], hsv[lemon] = PANEL_HSV, LEMON_HSV
+    decoys |= panel | lemon
+    berries = []
+    for label, layout in (("ripe", RIPE), ("unripe", UNRIPE)):
+        for centre, axes in layout:
+            mask = _ellipse(size, centre, axes)
+            hsv[mask] = RIPE_HSV if label == "ripe" else _unripe_hsv(mask)
+            berries.append((label, mask))
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).astype(np.int16)
+    rgb += np.random.default_rng(seed).normal(0, 4, rgb.shape).round().astype(np.int16)  # sensor noise
+    return np.clip(rgb, 0, 255).astype(np.uint8), berries, decoys
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return (a & b).sum() / (a | b).sum()
+
+
+@pytest.mark.parametrize("size", [(640, 480), (1280, 720)])
+def test_drawn_berries_found_once_each_with_their_label(size):
+    rgb, berries, decoys = drawn_scene(size)
+    found = segment_by_colour(rgb)
+    assert len(found) == len(berries), [(f.label, f.mask.sum()) for f in found]
+    for label, truth in berries:
+        best = max(found, key=lambda f: _iou(f.mask, truth))
+        assert best.label == label
+        assert _iou(best.mask, truth) > 0.8
+    for inst in found:  # the panel, the leaves and the lemon are not berries
+        assert (inst.mask & decoys).sum() < 0.02 * inst.mask.sum()
+
+
+def test_instances_are_numbered_left_to_right_with_disjoint_masks():
+    rgb, berries, _ = drawn_scene()
+    found = segment_by_colour(rgb)
+    assert [f.id for f in found] == list(range(1, len(berries) + 1))
+    centres_x = [np.nonzero(f.mask)[1].mean() for f in found]
+    assert centres_x == sorted(centres_x)
+    assert sum(f.mask.astype(int) for f in found).max() == 1
+    for f in found:
+        assert f.mask.shape == rgb.shape[:2] and f.mask.dtype == bool
+        assert f.class_name == f.label and 0.0 <= f.score <= 1.0
+
+
+def test_output_is_deterministic_and_input_untouched():
+    rgb, _, _ = drawn_scene(seed=3)
+    before = rgb.copy()
+    first, second = segment_by_colour(rgb), segment_by_colour(rgb)
+    np.testing.assert_array_equal(rgb, before)
+    assert [(f.id, f.label, f.score) for f in first] == [(f.id, f.label, f.score) for f in second]
+    assert all(np.array_equal(a.mask, b.mask) for a, b in zip(first, second))
+
+
+def test_a_blank_wall_has_no_berries():
+    assert segment_by_colour(np.full((480, 640, 3), 150, np.uint8)) == []
+
+
+def test_config_thresholds_are_used():
+    rgb, _, _ = drawn_scene()
+    # With the ripe band's saturation floor above every pixel, only the unripe berries remain.
+    found = segment_by_colour(rgb, ColourSegmentConfig(ripe_sat_min=255))
+    assert [f.label for f in found] == ["unripe"] * len(UNRIPE)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [np.zeros((48, 64), np.uint8), np.zeros((48, 64, 4), np.uint8), np.zeros((48, 64, 3), np.float32),
+     np.zeros((48, 64, 3), np.uint16), np.zeros((0, 64, 3), np.uint8), [[[0, 0, 0]]]],
+    ids=["grey", "rgba", "float32", "uint16", "empty", "list"],
+)
+def test_bad_images_raise_input_error(bad):
+    with pytest.raises(InputError, match=r"\(h, w, 3\) uint8"):
+        segment_by_colour(bad)
+
+
+def test_touching_berries_are_split_and_attached_trim_stripped():
+    hsv = np.empty((480, 640, 3), np.uint8)
+    hsv[:] = BACKGROUND_HSV
+    pair = _ellipse((640, 480), (200, 240), (14, 14)) | _ellipse((640, 480), (226, 240), (14, 14))
+    berry = _ellipse((640, 480), (420, 240), (14, 17))
+    hsv[pair | berry] = RIPE_HSV
+    hsv[257:262, 330:520] = RIPE_HSV  # a 5 px red trim line under the berry, touching it
+    found = segment_by_colour(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB))
+    assert len(found) == 3
+    left, right, single = found
+    assert np.nonzero(left.mask)[1].max() <= np.nonzero(right.mask)[1].min()  # cut between the two
+    assert _iou(single.mask, berry) > 0.8
+
+
+def test_overlay_tints_outlines_and_labels_each_instance():
+    grey = np.full((120, 200, 3), 128, np.uint8)
+    masks = [_ellipse((200, 120), (40, 60), (12, 15)), _ellipse((200, 120), (120, 60), (12, 15))]
+    instances = [Instance(1, "ripe", 0.9, masks[0], "ripe"), Instance(2, "unripe", 0.8, masks[1], "unripe")]
+    overlay = draw_instances(grey, instances)
+    assert overlay.shape == grey.shape and overlay.dtype == np.uint8
+    assert (grey == 128).all()  # the input is not drawn on
+    red, green = overlay[masks[0]].astype(int), overlay[masks[1]].astype(int)
+    assert np.median(red[:, 0] - red[:, 1]) > 50 and np.median(green[:, 1] - green[:, 0]) > 50
+    label_area = np.zeros(grey.shape[:2], bool)
+    label_area[:, 56:100] = True  # right of the first berry, where its "1 ripe" is written
+    assert (overlay[label_area & ~masks[0]] != 128).any()
+    np.testing.assert_array_equal(draw_instances(grey, []), grey)
+
+
+# --- the real lab frames ----------------------------------------------------------------------
+# Read by eye from every frame of seed-data/real-rgb (640x480): each clearly visible berry as
+# "r" (ripe) or "u" (unripe) and its approximate centre in pixels (x, y). The rig holds, left to
+# right, ripe 1 (pale, large calyx), ripe 2, ripe 3, the unripe berry (green shoulders, yellow and
+# orange tip) and ripe 5; the camera moves, so some overlap, blur or leave the frame.
+GOLDEN = {
+    0: "r360,377 r417,345 r476,345 u503,360 r572,372",
+    1: "r339,327 r392,297 r443,298 u468,312 r530,325",
+    2: "r358,286 r404,255 r434,261 u460,273 r507,289",  # red strip on the pillar at left
+    3: "r278,247 r313,214 r335,220 u359,230 r396,240",  # 2 and 3 overlap
+    4: "r321,310 r355,277 u386,293 r419,303",  # 3 hidden behind 2; motion blur
+    5: "r288,349 r313,318 u335,343 r364,354",  # 3 hidden behind 2; yellow toy on the bookshelf
+    6: "r368,404 r380,365 u397,393 r414,400",  # strong blur; 2 seen above 1's calyx
+    7: "",  # leaves and a ceiling light only
+    8: "r608,232",
+    9: "r531,359 r575,324 r620,325",  # dark red panel on the pillar
+    10: "r297,343 r347,316 r405,317 u428,330 r492,343",
+    11: "r322,243 r371,218 r435,221 u454,232 r522,246",
+    12: "r266,292 r316,270 r381,276 u398,290 r466,306",  # blur
+    13: "r269,254 r319,226 r398,230 u414,249 r491,263",  # 3 half behind the unripe berry; red trim
+    14: "r296,214 r333,180 r407,176 u421,197 r483,209",  # as 13, closer; wooden bookshelf
+    15: "r262,317 r283,284 r356,276 u331,308 r370,320",  # 3 peeks out behind; monitor trim
+    16: "r273,272 r317,250 r398,262 u404,285 r473,315",  # strong blur
+    17: "r340,328 r395,302 r445,303 u473,315 r536,329",
+}
+# Places where a detection is neither required nor an error: too blurred or cut to call.
+AMBIGUOUS = {
+    6: [(361, 371)],  # left of a stem, beside berry 2: the same berry or berry 3
+    8: [(635, 196)],  # a berry cut by the right image border
+}
+KNOWN_MISSES = {3: "berries 2 and 3 overlap with no neck between them and come back as one mask"}
+TOLERANCE_PX = 10.0
+
+
+def _golden(frame: int) -> list[tuple[str, float, float]]:
+    return [("ripe" if e[0] == "r" else "unripe", *map(float, e[1:].split(","))) for e in GOLDEN[frame].split()]
+
+
+def _mismatches(frame: int, found: list[Instance]) -> list[str]:
+    """What differs between the detections and the golden berries of ``frame``, as messages."""
+    centres = [np.nonzero(f.mask)[::-1] for f in found]
+    centres = [(cols.mean(), rows.mean()) for cols, rows in centres]
+    unused, problems = set(range(len(found))), []
+    for label, x, y in _golden(frame):
+        near = [i for i in unused if np.hypot(centres[i][0] - x, centres[i][1] - y) <= TOLERANCE_PX]
+        if not near:
+            problems.append(f"missed {label} berry at ({x:.0f}, {y:.0f})")
+            continue
+        i = min(near, key=lambda i: np.hypot(centres[i][0] - x, centres[i][1] - y))
+        unused.discard(i)
+        if found[i].label != label:
+            problems.append(f"{label} berry at ({x:.0f}, {y:.0f}) labelled {found[i].label}")
+    for i in sorted(unused):
+        x, y = centres[i]
+        if not any(np.hypot(x - ax, y - ay) <= TOLERANCE_PX for ax, ay in AMBIGUOUS.get(frame, [])):
+            problems.append(f"extra {found[i].label} detection at ({x:.0f}, {y:.0f})")
+    return problems
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[n])) if n in KNOWN_MISSES else n
+     for n in GOLDEN],
+)
+def test_real_frames_match_the_golden_table(frame, seed_data):
+    folder = seed_data / "real-rgb"
+    if not folder.is_dir():
+        pytest.skip(f"seed data not found at {folder}")
+    bgr = cv2.imread(str(folder / f"color_frame_{frame:04d}.png"))
+    assert bgr is not None, f"cannot read frame {frame} in {folder}"
+    found = segment_by_colour(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    assert _mismatches(frame, found) == []
