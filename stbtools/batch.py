@@ -68,8 +68,11 @@ class OutputFolder:
         if self.root.exists() and not self.root.is_dir():
             raise OutputConflictError("output exists and is not a folder", self.root)
         if overwrite and manifest_path.exists():
-            for entry in self.root.iterdir():  # only what a previous run wrote here
-                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+            for entry in self.root.iterdir():  # a manifest says a previous run wrote all of this
+                if entry.is_dir():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
         if manifest_path.exists():
             self._check_manifest(manifest_path)
         elif self.root.exists() and any(self.root.iterdir()):

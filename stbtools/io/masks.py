@@ -21,6 +21,7 @@ Every malformed input raises :class:`~stbtools.errors.InputError` naming the off
 from __future__ import annotations
 
 import json
+from abc import ABC, abstractmethod
 import os
 import re
 import struct
@@ -109,7 +110,7 @@ def _normalise_class_map(mapping: Mapping[str, str]) -> dict[str, str]:
     return out
 
 
-class MaskSource:
+class MaskSource(ABC):
     """An opened source of instance masks, made by :func:`open_masks`.
 
     Files that describe the whole source (a COCO JSON, YOLO class names) are parsed once when
@@ -137,6 +138,7 @@ class MaskSource:
         """Image file names (basenames) that a COCO file annotates; None for per-frame folders."""
         return None
 
+    @abstractmethod
     def read(self, frame_id: str, rgb_name: str, shape: tuple[int, int]) -> list[Instance]:
         """The instances of one frame.
 
@@ -159,7 +161,6 @@ class MaskSource:
         InputError
             Naming the offending file, on any malformed, mis-sized or unmapped mask.
         """
-        raise NotImplementedError
 
     def _instance(
         self, id_: int, class_name: str, score: object, mask: np.ndarray, file: Path, what: str
