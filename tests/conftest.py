@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -34,6 +35,4 @@ def synthetic_frames(tmp_path_factory) -> Path:
 @pytest.fixture
 def frames_copy(synthetic_frames, tmp_path) -> Path:
     """A private copy of the synthetic frames folder, free to break."""
-    import shutil
-
     return Path(shutil.copytree(synthetic_frames, tmp_path / "frames"))
