@@ -35,9 +35,9 @@ import argparse
 import os
 import sys
 
-# Thread limits must be set before numpy / OpenCV / Open3D are imported.
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import single_core  # noqa: E402
 
 
 def parse_args() -> argparse.Namespace:
@@ -51,8 +51,8 @@ def parse_args() -> argparse.Namespace:
 
 
 ARGS = parse_args() if __name__ == "__main__" else None
-if ARGS is not None and not ARGS.no_pin and hasattr(os, "sched_setaffinity"):
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+if ARGS is not None:
+    single_core(pin=not ARGS.no_pin)  # before numpy, OpenCV and Open3D are imported
 
 import statistics  # noqa: E402
 import time  # noqa: E402
