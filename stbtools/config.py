@@ -14,8 +14,6 @@ import textwrap
 import typing
 from typing import Any
 
-from stbtools.errors import ConfigError
-
 
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
@@ -38,27 +36,6 @@ def field_docs(cls: type) -> dict[str, str]:
 def to_dict(config: Any) -> dict:
     """A config as a JSON-ready dict."""
     return dataclasses.asdict(config)
-
-
-def from_dict(cls: type, data: dict, source: str = "config") -> Any:
-    """Build ``cls`` from ``data``, naming any unknown key or value of the wrong type."""
-    hints = typing.get_type_hints(cls)
-    values = {}
-    for key, value in data.items():
-        if key not in hints:
-            known = ", ".join(f.name for f in dataclasses.fields(cls))
-            raise ConfigError(f"{source}: unknown key '{key}' (known: {known})")
-        expected = hints[key]
-        choices = typing.get_args(expected) if typing.get_origin(expected) is typing.Literal else None
-        if choices is not None:
-            if value not in choices:
-                raise ConfigError(f"{source}: '{key}' must be one of {', '.join(map(str, choices))}, got {value!r}")
-        elif expected is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        elif not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
-            raise ConfigError(f"{source}: '{key}' must be {expected.__name__}, got {type(value).__name__} {value!r}")
-        values[key] = value
-    return cls(**values)
 
 
 def cli_options(*classes: type):

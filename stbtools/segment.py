@@ -29,7 +29,7 @@ from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame, frame_
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
-from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
+from stbtools.io.frames import CAMERA_FILE, frame_files, read_camera, read_frame
 from stbtools.io.images import write_png
 from stbtools.io.masks import MaskSource, open_masks
 from stbtools.types import Instance, Ripeness
@@ -207,7 +207,7 @@ def segment_frames(
     source = None if masks == "colour" else open_masks(masks, class_map)
     samples = frame_samples(frames_dir)
     if source is not None:
-        _check_mask_names(source, samples)
+        _check_mask_names(source, [frame_files(frames_dir, s.id)[0] for s in samples])
     settings = {"denoise": to_dict(denoise), "segment": to_dict(config),
                 "masks": "colour" if source is None else f"{source.kind}:{Path(masks).resolve()}"}  # fmt: skip
     if source is None:
@@ -221,7 +221,7 @@ def segment_frames(
         if source is None:
             detections = segment_by_colour(frame.rgb, colour)
         else:
-            detections = source.read(sample.id, sample.inputs[1].name, frame.depth.shape)
+            detections = source.read(sample.id, frame_files(frames_dir, sample.id)[0].name, frame.depth.shape)
         result = extract_instances(denoise_frame(frame, denoise), detections, config)
         written = []
         if overlay:
@@ -299,12 +299,12 @@ def cloud_files(folder: str | Path) -> list[Path]:
         raise InputError(f"cannot list the folder: {exc.strerror or exc}", folder) from None
 
 
-def _check_mask_names(source: MaskSource, samples: list[Sample]) -> None:
+def _check_mask_names(source: MaskSource, rgb_files: list[Path]) -> None:
     """A COCO file naming images the frames folder does not have was made for other frames."""
     names = source.frame_names()
     if names is None:
         return
-    missing = sorted(names - {s.inputs[1].name for s in samples})
+    missing = sorted(names - {rgb.name for rgb in rgb_files})
     if missing:
         shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
         raise InputError(f"annotates images that are not in the frames folder: {shown}", source.path)

@@ -93,8 +93,9 @@ class Cloud:
 
     def select(self, index: np.ndarray) -> Cloud:
         """The cloud restricted to ``index`` (boolean mask or integer indices)."""
-        pick = lambda a: None if a is None else a[index]  # noqa: E731
-        return Cloud(self.points[index], pick(self.colors), pick(self.normals))
+        colors = None if self.colors is None else self.colors[index]
+        normals = None if self.normals is None else self.normals[index]
+        return Cloud(self.points[index], colors, normals)
 
 
 @dataclass(frozen=True, eq=False)

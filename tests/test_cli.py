@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from stbtools.cli.main import app
+from stbtools.io.clouds import read_cloud
 
 runner = CliRunner()
 
@@ -177,3 +178,10 @@ def test_demo_runs_end_to_end(tmp_path):
     assert summary["berries_found"] == summary["berries_visible"] > 0
     assert summary["labels_correct"] == summary["berries_found"]
     assert summary["max_error_mm"] < 3.0
+
+
+def test_denoise_with_averaging_writes_fewer_points(synthetic_frames, tmp_path):
+    assert stb("denoise", synthetic_frames, tmp_path / "full").exit_code == 0
+    assert stb("denoise", synthetic_frames, tmp_path / "avg", "--average-voxel-m", "0.005").exit_code == 0
+    full, averaged = (read_cloud(tmp_path / d / "000000.ply") for d in ("full", "avg"))
+    assert 0 < len(averaged) < len(full) / 4

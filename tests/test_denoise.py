@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stbtools.denoise import DenoiseConfig, backproject, denoise_depth, denoise_frame
+from stbtools.denoise import DenoiseConfig, backproject, denoise_depth, denoise_frame, voxel_average
 from stbtools.errors import ConfigError, InputError
 from stbtools.synth.ellipsoids import berry_scene
-from stbtools.types import Camera, Frame
+from stbtools.types import Camera, Cloud, Frame
 
 CAMERA = Camera(160, 120, 150.0, 150.0, 79.5, 59.5, 1000.0)
 NO_VOXELS = DenoiseConfig(min_points_per_voxel=0)
@@ -88,3 +88,11 @@ def test_bad_inputs():
         DenoiseConfig(median_kernel_px=7)
     with pytest.raises(ConfigError, match="min_range_m < max_range_m"):
         DenoiseConfig(min_range_m=2.0, max_range_m=1.0)
+
+
+def test_averaging_downsample_replaces_each_voxel_by_its_mean():
+    points = np.array([[0.001, 0.001, 0.5], [0.003, 0.001, 0.5], [0.012, 0.0, 0.5]])
+    colors = np.array([[10, 20, 30], [30, 40, 50], [0, 0, 0]], np.uint8)
+    out = voxel_average(Cloud(points, colors), 0.01)
+    np.testing.assert_allclose(out.points, [[0.002, 0.001, 0.5], [0.012, 0.0, 0.5]])
+    np.testing.assert_array_equal(out.colors, [[20, 30, 40], [0, 0, 0]])

@@ -6,6 +6,7 @@ readers here check the file's structure first and fail with the file's name.
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import cv2
@@ -30,11 +31,18 @@ def read_image(path: str | Path, *, color: bool) -> np.ndarray:
         data = path.read_bytes()
     except OSError as exc:
         raise InputError(f"cannot read image: {exc.strerror or exc}", path) from None
-    if data.startswith(_PNG_SIGNATURE) and _PNG_END not in data[-64:]:
+    is_png = data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR"
+    if path.suffix.lower() == ".png" and not is_png:
+        raise InputError("not a PNG file", path)
+    if is_png and _PNG_END not in data[-64:]:
         raise InputError("truncated PNG (no IEND chunk)", path)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise InputError("not a readable PNG or JPEG image", path)
+    if is_png:
+        width, height = struct.unpack(">II", data[16:24])
+        if image.shape[:2] != (height, width):
+            raise InputError(f"the PNG header says {width}x{height} but it decodes to {image.shape[1]}x{image.shape[0]}", path)
     if color:
         if image.ndim == 2:
             image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)

@@ -24,7 +24,6 @@ import json
 from abc import ABC, abstractmethod
 import os
 import re
-import struct
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -56,7 +55,6 @@ _NO_MASKS = (
     "no masks found: expected a COCO .json file, YOLO-seg .txt labels, instance-id PNGs "
     "or a folder of one PNG per mask"
 )
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Normalised YOLO coordinates may overshoot [0, 1] by rounding in the writer.
 _YOLO_TOLERANCE = 1e-3
 _MASK_NAME = re.compile(
@@ -336,7 +334,7 @@ class _IdPngSource(MaskSource):
         png = self.path / f"{frame_id}.png"
         if not png.is_file():
             return []
-        ids_image = _read_png(png)
+        ids_image = read_image(png, color=False)
         _check_size(ids_image.shape, shape, png)
         ids = [int(v) for v in np.unique(ids_image) if v != 0]
         sidecar = png.with_suffix(".json")
@@ -373,7 +371,7 @@ class _MaskFolderSource(MaskSource):
         named = sorted(((f, _MASK_NAME.fullmatch(f.name)) for f in pngs), key=_mask_order)
         instances = []
         for n, (file, match) in enumerate(named, 1):
-            image = _read_png(file)
+            image = read_image(file, color=False)
             _check_size(image.shape, shape, file)
             if match:
                 class_name = match["cls"]
@@ -473,33 +471,6 @@ def _read_json(path: Path) -> object:
     except json.JSONDecodeError as err:
         message = f"invalid JSON at line {err.lineno} column {err.colno}: {err.msg}"
         raise InputError(message, path) from None
-
-
-def _read_png(path: Path) -> np.ndarray:
-    """A single-channel PNG as stored (uint8 or uint16), checking that the file is a PNG and
-    decodes to the size its header gives.
-
-    Returns
-    -------
-    ndarray
-        (h, w) array.
-    """
-    try:
-        with path.open("rb") as f:
-            header = f.read(24)
-    except OSError as err:
-        raise InputError(f"cannot read the file: {err.strerror}", path) from None
-    if len(header) < 24 or header[:8] != _PNG_SIGNATURE or header[12:16] != b"IHDR":
-        raise InputError("not a PNG file", path)
-    width, height = struct.unpack(">II", header[16:24])
-    image = read_image(path, color=False)
-    if image.shape != (height, width):
-        raise InputError(
-            f"the PNG header says {width}x{height} but it decodes to "
-            f"{image.shape[1]}x{image.shape[0]}",
-            path,
-        )
-    return image
 
 
 def _check_size(mask_shape: tuple[int, int], shape: tuple[int, int], path: Path) -> None:
