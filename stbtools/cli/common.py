@@ -12,6 +12,7 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from typer.core import TyperGroup
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeRemainingColumn
 from rich.table import Table
 from rich.text import Text
@@ -21,6 +22,16 @@ from stbtools.errors import StbError
 
 console = Console(stderr=True, highlight=False)
 out = Console(highlight=False)
+
+
+class DefaultCommandGroup(TyperGroup):
+    """A command group whose arguments go to its ``run`` command unless they name another one:
+    ``stbtools complete IN OUT`` runs, ``stbtools complete train ...`` trains."""
+
+    def parse_args(self, ctx, args):
+        if args and args[0] not in self.commands and args[0] not in ctx.help_option_names:
+            args = ["run", *args]
+        return super().parse_args(ctx, args)
 
 
 def error_line(message: str) -> None:
@@ -49,16 +60,17 @@ class _RateColumn(ProgressColumn):
 
 @contextmanager
 def batch_progress(description: str, total: int) -> Iterator[Callable[[Outcome], None]]:
-    """A rich progress bar (count, rate, time left); yields the batch's per-sample callback."""
+    """A rich progress bar (count, rate, time left); yields the per-sample callback (an Outcome,
+    or None for a step that is not a batch sample)."""
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), _RateColumn(),
                TimeRemainingColumn(), TextColumn("{task.fields[failed]}", style="red"))  # fmt: skip
     with Progress(*columns, console=console, transient=False) as progress:
         task = progress.add_task(description, total=total, failed="")
         failures = 0
 
-        def advance(outcome: Outcome) -> None:
+        def advance(outcome: Outcome | None) -> None:
             nonlocal failures
-            failures += outcome.status == "failed"
+            failures += outcome is not None and outcome.status == "failed"
             progress.update(task, advance=1, failed=f"{failures} failed" if failures else "")
 
         yield advance

@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from stbtools import __version__
+from stbtools.cli.complete import app as complete_app
 from stbtools.cli.demo import demo
 from stbtools.cli.denoise import denoise
 from stbtools.cli.segment import segment
@@ -12,7 +13,7 @@ from stbtools.cli.segment import segment
 app = typer.Typer(
     name="stbtools",
     help="Dataset tooling for robotic strawberry harvesting under occlusion: RGB-D frames to clean "
-    "per-berry point clouds.",
+    "per-berry point clouds, completed berries and evaluation.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
@@ -20,6 +21,7 @@ app = typer.Typer(
 app.command()(demo)
 app.command()(denoise)
 app.command()(segment)
+app.add_typer(complete_app, name="complete")
 
 
 def _version(value: bool) -> None:

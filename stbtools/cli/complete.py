@@ -1,0 +1,70 @@
+"""`stbtools complete INPUT OUT --method M` and `stbtools complete train DATASET... OUT`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from stbtools.cli.common import DefaultCommandGroup, batch_progress, out, reports_errors, summarise
+from stbtools.complete import METHODS
+from stbtools.complete.learned import NetConfig
+from stbtools.complete.run import INPUT_SUFFIXES, METRICS, complete_folder
+from stbtools.complete.train import TrainConfig, load_pairs, train
+from stbtools.config import cli_options
+
+app = typer.Typer(cls=DefaultCommandGroup, no_args_is_help=True, help="Complete partial berry clouds, or train the learned method.")
+
+
+@app.command("run")
+@reports_errors
+def complete(
+    input_dir: Path = typer.Argument(..., metavar="INPUT", help="Folder of partials: published-format .npz or PLY."),
+    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: <stem>.ply per sample, metrics.json."),
+    method: str = typer.Option(next(iter(METHODS)), help=f"Completion method: {', '.join(METHODS)}."),
+    gt: Path = typer.Option(None, help="Folder of ground truth <stem>.ply or .npz, for PLY partials."),
+    overwrite: bool = typer.Option(False, help="Discard results made here with another config or other inputs."),
+) -> None:
+    """Complete every partial berry cloud (the default command); score it where ground truth is known."""
+    count = sum(p.suffix.lower() in INPUT_SUFFIXES for p in input_dir.iterdir()) if input_dir.is_dir() else 0
+    with batch_progress(f"complete ({method})", count) as advance:
+        outcomes = complete_folder(input_dir, out_dir, method, gt, overwrite, advance)
+    metrics = out_dir / METRICS
+    if metrics.exists():
+        summary = json.loads(metrics.read_text())["summary"]
+        out.print(
+            f"CD-L1 mean {summary['cd_l1_mm']['mean']:.3f} mm, median {summary['cd_l1_mm']['median']:.3f} mm, "
+            f"F@1mm {summary['fscore_1mm']['mean']:.3f}, F@2mm {summary['fscore_2mm']['mean']:.3f} ({metrics})"
+        )
+    summarise(outcomes, out_dir, "completed berries")
+
+
+@app.command("train")
+@reports_errors
+@cli_options(TrainConfig, NetConfig)
+def train_command(
+    datasets: list[Path] = typer.Argument(..., metavar="DATASET... OUT", help="Folders of published-format .npz pairs, then the output folder."),
+    seed: int = typer.Option(0, help="Seed of the split, the augmentation and the initial weights."),
+    *,
+    configs: list,
+) -> None:
+    """Train the learned method on the CPU: weights of the best validation epoch, log and curve in OUT."""
+    if len(datasets) < 2:
+        raise typer.BadParameter("give at least one dataset folder and the output folder")
+    *folders, out_dir = datasets
+    config, net = configs
+    pairs = load_pairs(folders)
+    table = Table("epoch", "train CD-L1 mm", "val CD-L1 mm", "s", box=None)
+    with batch_progress("train", config.epochs) as advance:
+        def on_epoch(record: dict) -> None:
+            advance(None)
+            if record["epoch"] % max(1, config.epochs // 10) == 0:
+                table.add_row(str(record["epoch"]), f"{record['train_cd_l1_mm']:.3f}", f"{record['val_cd_l1_mm']:.3f}",
+                              f"{record['seconds']:.0f}")  # fmt: skip
+
+        log = train(pairs, out_dir, config, net, seed, on_epoch)
+    out.print(table)
+    out.print(f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm; {len(log['left_out_mislabelled'])} mislabelled pairs "
+              f"left out; weights, train-log.json and curve.png in {out_dir}")  # fmt: skip

@@ -1,0 +1,142 @@
+"""The learned completion method: a small PointNet that predicts where a berry's shape sits.
+
+Strawberries differ little in shape and much in pose, and the published ground truths are one
+template in many poses. So instead of regressing free points (PointAttN: 36.7 M parameters), the
+network predicts a rigid pose (6-D rotation, translation) of a canonical berry shape that it
+learns jointly; the completed cloud is that shape in that pose. That is about 0.2 M parameters,
+runs in a few milliseconds per berry on a CPU, and cannot produce a shape that is not a berry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stbtools.complete.geometric import check_partial, fibonacci_sphere
+from stbtools.errors import InputError
+from stbtools.io.atomic import atomic_write
+from stbtools.optional import require
+
+WEIGHTS_FORMAT = "stbtools-posenet"
+WEIGHTS_VERSION = 1
+DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "posenet.pt"
+# Partials are centred on their centroid and divided by this, so that coordinates are about unit.
+UNIT_M = 0.02
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Shape of the network; saved with the weights."""
+
+    input_points: int = 512
+    """Points fed to the encoder (the published completion input size)."""
+    shape_points: int = 1024
+    """Points of the learned canonical shape, i.e. of every completed cloud."""
+    width: int = 256
+    """Width of the global feature."""
+
+
+def resample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """(count, 3): a seeded random subset of (n, 3) points, drawn with replacement when n < count."""
+    rng = np.random.default_rng(seed)
+    index = rng.choice(len(points), count, replace=len(points) < count)
+    return points[np.sort(index)]
+
+
+def build_network(config: NetConfig):
+    """The torch module (imported here so that torch loads only for this method)."""
+    torch = require("torch", "learn")
+    nn = torch.nn
+
+    class PoseNet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            w = config.width
+            self.encoder = nn.Sequential(
+                nn.Conv1d(3, 64, 1), nn.ReLU(), nn.Conv1d(64, 128, 1), nn.ReLU(), nn.Conv1d(128, w, 1)
+            )
+            self.head = nn.Sequential(nn.Linear(w, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU(), nn.Linear(128, 9))
+            # Start from a spheroid 34 x 40 x 34 mm with its long axis along y, as berries hang.
+            unit = fibonacci_sphere(config.shape_points)
+            self.shape = nn.Parameter(torch.tensor(unit * np.array([0.85, 1.0, 0.85]), dtype=torch.float32))
+            nn.init.zeros_(self.head[-1].weight)
+            with torch.no_grad():  # identity rotation, zero offset
+                self.head[-1].bias.copy_(torch.tensor([1, 0, 0, 0, 1, 0, 0, 0, 0], dtype=torch.float32))
+
+        def forward(self, x):  # x: (b, n, 3) in units of UNIT_M about the partial's centroid
+            feature = self.encoder(x.transpose(1, 2)).max(dim=2).values
+            out = self.head(feature)
+            rotation = _rotation_6d(out[:, :6], torch)
+            return self.shape @ rotation.transpose(1, 2) + out[:, None, 6:]
+
+    return PoseNet()
+
+
+def _rotation_6d(x, torch):
+    """(b, 3, 3) rotations from the continuous 6-D representation (Zhou et al. 2019)."""
+    a = torch.nn.functional.normalize(x[:, :3], dim=1)
+    b = torch.nn.functional.normalize(x[:, 3:] - (a * x[:, 3:]).sum(1, keepdim=True) * a, dim=1)
+    return torch.stack([a, b, torch.cross(a, b, dim=1)], dim=2)
+
+
+def save_weights(path: Path, network, config: NetConfig, log: dict) -> None:
+    """Write the weights with their format, version, network shape and training record."""
+    torch = require("torch", "learn")
+    state = {k: v.detach().cpu() for k, v in network.state_dict().items()}
+    with atomic_write(path) as handle:
+        torch.save({"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "config": asdict(config),
+                    "state_dict": state, "log": log}, handle)  # fmt: skip
+
+
+def load_weights(path: str | Path = DEFAULT_WEIGHTS):
+    """(network, config) from a weights file; a corrupt file or one of another format or version
+    raises InputError naming it."""
+    torch = require("torch", "learn")
+    path = Path(path)
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise InputError("no such weights file", path) from None
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise InputError(f"not a readable weights file ({type(exc).__name__})", path) from None
+    if not isinstance(blob, dict) or blob.get("format") != WEIGHTS_FORMAT:
+        raise InputError(f"not {WEIGHTS_FORMAT} weights", path)
+    if blob.get("version") != WEIGHTS_VERSION:
+        raise InputError(f"weights of version {blob.get('version')}; this stbtools reads version {WEIGHTS_VERSION}", path)
+    config = NetConfig(**blob["config"])
+    network = build_network(config)
+    try:
+        network.load_state_dict(blob["state_dict"])
+    except (RuntimeError, KeyError) as exc:
+        raise InputError(f"weights do not fit the network: {str(exc).splitlines()[0]}", path) from None
+    network.eval()
+    return network, config
+
+
+def weights_digest(path: Path = DEFAULT_WEIGHTS) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+class Learned:
+    """Completion by the pose network; ``weights`` defaults to the shipped file."""
+
+    name = "learned"
+
+    def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, batch_size: int = 64):
+        self.network, self.config = load_weights(weights)
+        self.batch_size = batch_size
+
+    def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
+        torch = require("torch", "learn")
+        points = [check_partial(p) for p in partials]
+        centres = [p.mean(axis=0) for p in points]
+        inputs = np.stack([(resample(p, self.config.input_points) - c) / UNIT_M for p, c in zip(points, centres)])
+        out = []
+        with torch.no_grad():
+            for start in range(0, len(inputs), self.batch_size):
+                batch = torch.tensor(inputs[start : start + self.batch_size], dtype=torch.float32)
+                out.extend(self.network(batch).numpy().astype(np.float64))
+        return [shape * UNIT_M + c for shape, c in zip(out, centres)]

@@ -1,0 +1,200 @@
+"""Training the pose network on published-format completion pairs, on the CPU.
+
+The split is by berry, not by file: the published training set holds each real berry three
+times, translated, and copies of one berry on both sides of a split would flatter validation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stbtools.complete.learned import UNIT_M, NetConfig, build_network, resample, save_weights
+from stbtools.errors import ConfigError, InputError
+from stbtools.io.atomic import write_json
+from stbtools.io.clouds import read_pair
+from stbtools.metrics import nearest_distances
+from stbtools.optional import require
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training of the pose network."""
+
+    epochs: int = 400
+    """Passes over the training pairs."""
+    batch_size: int = 32
+    """Pairs per optimisation step."""
+    learning_rate: float = 1e-3
+    """Adam's initial step size; it decays to zero on a cosine."""
+    val_fraction: float = 0.15
+    """Share of berries (not files) held out for validation."""
+    rotate_deg: float = 30.0
+    """Augmentation: each pair turns rigidly by up to this angle about a random axis, degrees."""
+    jitter_m: float = 0.0005
+    """Augmentation: Gaussian noise added to the partial's points, metres."""
+    threads: int = 2
+    """CPU threads torch may use."""
+    max_label_gap_m: float = 0.004
+    """Pairs whose partial lies farther than this from its own ground truth (mean nearest
+    distance, metres) are plainly mislabelled and left out; the log names them. (The published
+    train/ holds 27 such files, 9 berries, 5 to 175 mm off; good labels are 1 to 2 mm.)"""
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or not 0 < self.val_fraction < 1:
+            raise ConfigError("epochs and batch_size must be >= 1 and val_fraction in (0, 1)")
+
+
+@dataclass(frozen=True, eq=False)
+class Pairs:
+    """Training data: stems, partials and complete clouds (lists of (n, 3) metres), berry groups."""
+
+    stems: list[str]
+    partials: list[np.ndarray]
+    completes: list[np.ndarray]
+    groups: list[str]
+
+
+def load_pairs(folders: Sequence[str | Path]) -> Pairs:
+    """Every published-format pair with ground truth in ``folders``. A berry's translated copies
+    share their rotation (their ``transform_gt`` keeps the original's), which groups them."""
+    stems, partials, completes, groups = [], [], [], []
+    for folder in map(Path, folders):
+        files = sorted(folder.glob("*.npz"))
+        if not files:
+            raise InputError("no .npz completion pairs in the folder", folder)
+        for path in files:
+            pair = read_pair(path)
+            if pair.complete is None:
+                raise InputError("pair has no ground truth ('model_pcd_transformed')", path)
+            stems.append(f"{folder.name}/{path.stem}")
+            partials.append(pair.partial)
+            completes.append(pair.complete)
+            key = np.round(pair.transform[:3, :3], 6).tobytes() if pair.transform is not None else path.name.encode()
+            groups.append(f"{folder.name}:{hashlib.sha1(key).hexdigest()[:12]}")
+    return Pairs(stems, partials, completes, groups)
+
+
+def split_by_group(groups: Sequence[str], val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded train and validation indices with every group wholly on one side."""
+    unique = sorted(set(groups))
+    rng = np.random.default_rng(seed)
+    held = set(rng.choice(unique, max(1, round(len(unique) * val_fraction)), replace=False))
+    val = np.array([i for i, g in enumerate(groups) if g in held])
+    train = np.array([i for i, g in enumerate(groups) if g not in held])
+    return train, val
+
+
+def train(
+    pairs: Pairs,
+    out_dir: str | Path,
+    config: TrainConfig = TrainConfig(),
+    net: NetConfig = NetConfig(),
+    seed: int = 0,
+    on_epoch: Callable[[dict], None] = lambda record: None,
+) -> dict:
+    """Train, keep the weights of the best validation epoch in ``out_dir/posenet.pt``, and write
+    ``out_dir/train-log.json`` (config, split, per-epoch losses) and ``curve.png``."""
+    torch = require("torch", "learn")
+    torch.manual_seed(seed)
+    torch.set_num_threads(config.threads)
+    out_dir = Path(out_dir)
+    rng = np.random.default_rng(seed)
+    gaps = [nearest_distances(p, c)[0].mean() for p, c in zip(pairs.partials, pairs.completes)]
+    mislabelled = [pairs.stems[i] for i, g in enumerate(gaps) if g > config.max_label_gap_m]
+    train_idx, val_idx = split_by_group(pairs.groups, config.val_fraction, seed)
+    train_idx = np.array([i for i in train_idx if gaps[i] <= config.max_label_gap_m])
+    val_idx = np.array([i for i in val_idx if gaps[i] <= config.max_label_gap_m])
+    network = build_network(net)
+    optimiser = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
+    steps = config.epochs * int(np.ceil(len(train_idx) / config.batch_size))
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
+    val_inputs, val_targets = _batch(pairs, val_idx, net, None, config)
+    history, best, start = [], np.inf, time.perf_counter()
+    for epoch in range(1, config.epochs + 1):
+        network.train()
+        losses = []
+        for chunk in np.array_split(rng.permutation(train_idx), int(np.ceil(len(train_idx) / config.batch_size))):
+            inputs, targets = _batch(pairs, chunk, net, rng, config)
+            loss = chamfer_l1(network(inputs), targets, torch)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            losses.append(loss.item() * len(chunk))
+        network.eval()
+        with torch.no_grad():
+            val = chamfer_l1(network(val_inputs), val_targets, torch).item() * UNIT_M * 1000
+        record = {"epoch": epoch, "train_cd_l1_mm": sum(losses) / len(train_idx) * UNIT_M * 1000,
+                  "val_cd_l1_mm": val, "seconds": time.perf_counter() - start}  # fmt: skip
+        history.append(record)
+        if val < best:
+            best = val
+            log = {"best_epoch": epoch, "best_val_cd_l1_mm": val}
+            save_weights(out_dir / "posenet.pt", network, net, log)
+        on_epoch(record)
+    log = {"config": asdict(config), "net": asdict(net), "seed": seed, "best_val_cd_l1_mm": best,
+           "train_pairs": len(train_idx), "val_pairs": len(val_idx), "left_out_mislabelled": mislabelled,
+           "val_samples": [pairs.stems[i] for i in val_idx], "history": history}  # fmt: skip
+    write_json(out_dir / "train-log.json", log)
+    _plot(history, out_dir / "curve.png")
+    return log
+
+
+def chamfer_l1(pred, target, torch):
+    """Mean CD-L1 of a batch, in the units of the inputs: (b, m, 3) against (b, k, 3)."""
+    d = torch.cdist(pred, target)
+    return (d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)).mean() / 2
+
+
+def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Generator | None, config: TrainConfig):
+    """Inputs (b, n, 3) and targets (b, k, 3), centred on each partial's centroid, in UNIT_M; with
+    ``rng`` also augmented (rigid turn, jitter, a fresh subsample)."""
+    torch = require("torch", "learn")
+    inputs, targets = [], []
+    size = min(len(pairs.completes[i]) for i in index)  # equal in published data; else subsample
+    for i in index:
+        partial, complete = pairs.partials[i], pairs.completes[i]
+        centre = partial.mean(axis=0)
+        partial, complete = partial - centre, complete - centre
+        if rng is None:
+            partial = resample(partial, net.input_points)
+        else:
+            turn = Rotation.from_rotvec(_random_axis(rng) * np.radians(config.rotate_deg) * rng.random()).as_matrix()
+            partial = resample(partial @ turn.T, net.input_points, int(rng.integers(1 << 31)))
+            partial = partial + rng.normal(0.0, config.jitter_m, partial.shape)
+            complete = complete @ turn.T
+        inputs.append(partial / UNIT_M)
+        targets.append((complete if len(complete) == size else resample(complete, size)) / UNIT_M)
+    return (torch.tensor(np.stack(inputs), dtype=torch.float32), torch.tensor(np.stack(targets), dtype=torch.float32))
+
+
+def _random_axis(rng: np.random.Generator) -> np.ndarray:
+    axis = rng.normal(size=3)
+    return axis / np.linalg.norm(axis)
+
+
+def _plot(history: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    epochs = [h["epoch"] for h in history]
+    ax.plot(epochs, [h["train_cd_l1_mm"] for h in history], label="train")
+    ax.plot(epochs, [h["val_cd_l1_mm"] for h in history], label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("CD-L1 (mm)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,83 @@
+"""Completion methods, the folder runner and its metrics, on clouds with known answers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from stbtools.cli.main import app
+from stbtools.complete import make_completer
+from stbtools.complete.geometric import fit_sphere
+from stbtools.errors import ConfigError, InputError
+from stbtools.io.clouds import CompletionPair, write_pair
+from stbtools.metrics import chamfer_l1
+from stbtools.synth.ellipsoids import Ellipsoid
+
+
+def _berry_pair(seed: int, centre=(0.01, 0.02, 0.4)) -> tuple[np.ndarray, np.ndarray]:
+    """The camera-facing half of a known spheroid (partial) and its whole surface (truth)."""
+    rng = np.random.default_rng(seed)
+    berry = Ellipsoid(np.array(centre), np.array([0.016, 0.02, 0.016]) * rng.uniform(0.9, 1.1), np.eye(3), "ripe")
+    surface = berry.surface_points(2000)
+    facing = ((surface - berry.centre_m) @ -berry.centre_m) > 0
+    return surface[facing][::2], surface
+
+
+def test_sphere_fit_recovers_a_known_sphere():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(500, 3))
+    points = 0.015 * d / np.linalg.norm(d, axis=1, keepdims=True) + [0.0, 0.01, 0.3]
+    centre, radius = fit_sphere(points)
+    np.testing.assert_allclose(centre, [0.0, 0.01, 0.3], atol=1e-9)
+    assert radius == pytest.approx(0.015, abs=1e-9)
+
+
+@pytest.mark.parametrize("method,limit_mm", [("none", 6.0), ("mirror", 2.0), ("ellipsoid", 1.0)])
+def test_methods_complete_a_known_berry(method, limit_mm):
+    partial, truth = _berry_pair(1)
+    (completed,) = make_completer(method).complete([partial])
+    error = chamfer_l1(completed, truth) * 1000
+    assert error < limit_mm
+    if method != "none":  # better than the partial itself
+        assert error < chamfer_l1(partial, truth) * 1000 / 2
+
+
+@pytest.mark.parametrize(
+    "partial,message",
+    [(np.zeros((3, 3)), "at least 10"), (np.full((50, 3), np.nan), "NaN"), (np.random.default_rng(0).normal(0, 20, (50, 3)) + 400, "millimetres")],
+)
+def test_bad_partials(partial, message):
+    with pytest.raises(InputError, match=message):
+        make_completer("ellipsoid").complete([partial])
+
+
+def test_unknown_method():
+    with pytest.raises(ConfigError, match="unknown completion method 'pointr'"):
+        make_completer("pointr")
+
+
+def test_cli_completes_a_folder_and_its_metrics_match_the_samples(tmp_path):
+    for k in range(3):
+        partial, truth = _berry_pair(k)
+        write_pair(tmp_path / "in" / f"b{k}.npz", CompletionPair(partial, truth))
+    (tmp_path / "in" / "bad.npz").write_bytes(b"not a zip")
+    result = CliRunner().invoke(app, ["complete", str(tmp_path / "in"), str(tmp_path / "out"), "--method", "ellipsoid"])
+    assert result.exit_code == 1  # one bad sample, the others done
+    assert "bad: " in result.output and "malformed .npz" in result.output
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    per = [json.loads((tmp_path / "out" / f"b{k}.metrics.json").read_text())["cd_l1_mm"] for k in range(3)]
+    assert metrics["samples"] == 3
+    assert metrics["summary"]["cd_l1_mm"]["mean"] == pytest.approx(np.mean(per))
+    assert "CD-L1" in metrics["definitions"]["cd_l1_mm"]
+    assert (tmp_path / "out" / "b0.ply").exists() and not (tmp_path / "out" / "bad.ply").exists()
+
+
+def test_published_test_pairs_baselines(seed_data, tmp_path):
+    """Golden numbers on the 67 published test pairs (partial alone: the paper's 6.43 mm)."""
+    result = CliRunner().invoke(app, ["complete", str(seed_data / "test"), str(tmp_path / "none"), "--method", "none"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "none" / "metrics.json").read_text())["summary"]
+    assert summary["cd_l1_mm"]["mean"] == pytest.approx(6.43, abs=0.01)
