@@ -8,6 +8,7 @@ from stbtools import __version__
 from stbtools.cli.complete import app as complete_app
 from stbtools.cli.demo import demo
 from stbtools.cli.denoise import denoise
+from stbtools.cli.plan import app as plan_app
 from stbtools.cli.segment import segment
 
 app = typer.Typer(
@@ -22,6 +23,7 @@ app.command()(demo)
 app.command()(denoise)
 app.command()(segment)
 app.add_typer(complete_app, name="complete")
+app.add_typer(plan_app, name="plan")
 
 
 def _version(value: bool) -> None:

@@ -1,0 +1,65 @@
+"""Planning speed per scene on one core: map, grasp, IK and path, with collision-check counts.
+
+Scenes are the dense clusters of ``stbtools.plan.evaluate.cluster_scene`` with oracle (full
+surface) clouds; the planner picks the nearest ripe berry as ``stbtools plan`` does. The issue's
+target is a median of at most 100 ms per scene; the baseline in the same run is the same planner
+with the coarse occupancy MoveIt uses for this arm (25 mm voxels), to show what the fine map costs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import single_core
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    single_core()
+    from stbtools.plan.evaluate import (
+        EvaluateConfig,
+        cluster_scene,
+        condition_scene,
+        visible_points,
+    )
+    from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
+
+    rows = {}
+    for name, config in (("stbtools 4 mm", PlanConfig()), ("baseline 25 mm", PlanConfig(voxel_size_m=0.025))):
+        times, checks, check_s, planned, steps = [], 0, 0.0, 0, {}
+        for k in range(args.scenes):
+            truth = cluster_scene(args.seed + k)
+            scene = condition_scene(truth, "oracle", visible_points(truth, 30), EvaluateConfig(), None)
+            robot = make_robot(scene, config)
+            plan_scene(scene, config, robot)  # warm-up: imports, first allocations
+            start = time.perf_counter()
+            result = plan_scene(scene, config, robot)
+            times.append(time.perf_counter() - start)
+            checks += result.checks
+            check_s += result.check_s
+            planned += result.trajectory is not None
+            for step, seconds in result.timings_s.items():
+                steps.setdefault(step, []).append(seconds)
+        rows[name] = times
+        print(f"{name}: median {statistics.median(times) * 1000:.1f} ms per scene (min {min(times) * 1000:.1f}, "
+              f"max {max(times) * 1000:.1f}), {planned}/{args.scenes} planned, {checks / args.scenes:.0f} collision "
+              f"checks per scene, {check_s / max(checks, 1) * 1e6:.1f} us per check")  # fmt: skip
+        print("   median ms per step: " + ", ".join(f"{s} {statistics.median(v) * 1000:.2f}" for s, v in steps.items()))
+    median = statistics.median(rows["stbtools 4 mm"])
+    ratio = median / statistics.median(rows["baseline 25 mm"])
+    print(f"ratio fine / coarse map: {ratio:.2f}x")
+    ok = median <= 0.100
+    print(f"target median <= 100 ms per scene on one core: {'PASS' if ok else 'FAIL'} ({median * 1000:.1f} ms)")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

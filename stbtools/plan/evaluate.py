@@ -1,0 +1,304 @@
+"""Offline grasp evaluation on scenes of known geometry: dense clusters of ellipsoid berries.
+
+Each scene folder holds ``truth.json`` (the berries as ellipsoids, camera frame, and the camera).
+One capture is ray-cast from it; a berry with at least ``min_pixels`` visible pixels is detected,
+and each detected ripe berry is one attempt target, planned from the start pose with every other
+detected berry as an obstacle, under three obstacle conditions:
+
+- ``partial``: the camera-visible points of each berry (the published "without completion" row);
+- ``completed``: completed clouds read from a folder, ``<completed>/<scene>/<id>.ply``;
+- ``oracle``: the true surfaces (every berry, detected or not).
+
+Judged against the true ellipsoids, never against the clouds the planner used: a **hit** when an
+arm cylinder or gripper box touches a non-target berry anywhere along the executed trajectory
+(sampled so that no joint moves more than ``judge_step_rad`` between samples); a **success** when
+no part of the gripper or arm touches the target before the jaws close (it would be pushed away),
+and the target's true centre lies within ``centre_tolerance_m`` of the TCP across the jaws'
+closing axis (along the approach and along the fingers' height).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stbtools.batch import OutputFolder, Sample, run_batch
+from stbtools.config import to_dict
+from stbtools.errors import InputError
+from stbtools.io.atomic import write_json
+from stbtools.io.clouds import read_cloud, write_ply
+from stbtools.optional import require
+from stbtools.plan.collision import CollisionChecker, Obstacle, densify
+from stbtools.plan.planner import PlanConfig, PlanResult, make_robot, plan_scene
+from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, Z1, check_transform
+from stbtools.plan.scene import Berry, Scene
+from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, render
+from stbtools.types import Camera, Cloud
+
+CONDITIONS = ("partial", "completed", "oracle")
+TRUTH_FILE = "truth.json"
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Parameters of the offline grasp evaluation."""
+
+    centre_tolerance_m: float = 0.01
+    """Largest distance of the target's true centre from the TCP across the closing axis, metres."""
+    judge_step_rad: float = 0.005
+    """Largest joint motion between the trajectory samples judged for contact, radians."""
+    min_pixels: int = 30
+    """Visible pixels a berry needs to count as detected."""
+    oracle_points: int = 3000
+    """Points sampled on each true surface for the oracle condition."""
+
+
+@dataclass(frozen=True, eq=False)
+class TruthScene:
+    """Ground truth: berries (ellipsoids, camera frame) with their ids, the camera and its pose."""
+
+    name: str
+    berries: list[Ellipsoid]
+    ids: list[int]
+    camera: Camera
+    camera_to_base: np.ndarray
+
+
+# --- synthetic dense clusters --------------------------------------------------------------------
+
+
+def cluster_scene(seed: int, name: str = "cluster", berries: int = 6, ripe_fraction: float = 0.6,
+                  gap_m: tuple[float, float] = (0.004, 0.02)) -> TruthScene:  # fmt: skip
+    """A dense cluster: ``berries`` ellipsoids 25 to 35 mm wide, long axis near vertical, each
+    placed next to one already there with a surface gap drawn from ``gap_m`` (metres), around a
+    point 0.35 to 0.45 m in front of the camera."""
+    rng = np.random.default_rng(seed)
+    centre = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.35, 0.45)])
+    placed: list[Ellipsoid] = []
+    while len(placed) < berries:
+        width = rng.uniform(0.025, 0.035)
+        axes = np.array([width / 2, width / 2 * rng.uniform(1.1, 1.3), width / 2 * rng.uniform(0.95, 1.05)])
+        rotation = Rotation.from_euler("xyz", rng.normal(0.0, 0.2, 3)).as_matrix()
+        kind = "ripe" if rng.random() < ripe_fraction else "unripe"
+        if not placed:
+            placed.append(Ellipsoid(centre, axes, rotation, kind))
+            continue
+        anchor = placed[rng.integers(len(placed))]
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        spacing = anchor.semi_axes_m.max() + axes.max() + rng.uniform(*gap_m)
+        candidate = Ellipsoid(anchor.centre_m + spacing * direction, axes, rotation, kind)
+        if all(np.linalg.norm(candidate.centre_m - p.centre_m) >= p.semi_axes_m.max() + axes.max() + gap_m[0]
+               for p in placed):  # fmt: skip
+            placed.append(candidate)
+    return TruthScene(name, placed, list(range(1, berries + 1)), D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
+
+
+def write_cluster_scenes(out_dir: str | Path, count: int, seed: int = 0, berries: int = 6) -> list[Path]:
+    """Write ``count`` cluster scenes, ``out_dir/<scene>/``: ``truth.json``, the partial clouds
+    ``partial/<id>.ply`` of the detected berries and ``scene.json`` listing them (the plan stage's
+    input). Scene k uses seed ``seed + k``."""
+    folders = []
+    for k in range(count):
+        truth = cluster_scene(seed + k, f"cluster_{k:03d}", berries)
+        folder = Path(out_dir) / truth.name
+        visible = visible_points(truth, EvaluateConfig().min_pixels)
+        records = []
+        for berry_id, points in visible.items():
+            write_ply(folder / "partial" / f"{berry_id:03d}.ply", Cloud(points))
+            records.append({"id": berry_id, "label": _label(truth, berry_id), "cloud": f"partial/{berry_id:03d}.ply"})
+        write_json(folder / "scene.json", {"instances": records, "camera_to_base": truth.camera_to_base.tolist()})
+        write_json(folder / TRUTH_FILE, _truth_dict(truth))
+        folders.append(folder)
+    return folders
+
+
+def _truth_dict(truth: TruthScene) -> dict:
+    return {
+        "camera": truth.camera.to_dict(), "camera_to_base": truth.camera_to_base.tolist(),
+        "berries": [{"id": i, "label": b.kind, "centre_m": b.centre_m.tolist(), "semi_axes_m": b.semi_axes_m.tolist(),
+                     "rotation": b.rotation.tolist()} for i, b in zip(truth.ids, truth.berries)],
+    }  # fmt: skip
+
+
+def read_truth(path: str | Path) -> TruthScene:
+    """Read ``truth.json`` (a scene folder or the file); problems raise :class:`InputError`."""
+    path = Path(path)
+    path = path / TRUTH_FILE if path.is_dir() else path
+    try:
+        doc = json.loads(path.read_text())
+        camera = Camera(**{k: v for k, v in doc["camera"].items() if k != "distortion"})
+        berries = [Ellipsoid(np.array(b["centre_m"], float), np.array(b["semi_axes_m"], float),
+                             np.array(b["rotation"], float), b["label"]) for b in doc["berries"]]  # fmt: skip
+        ids = [int(b["id"]) for b in doc["berries"]]
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"malformed JSON: {exc.msg} at line {exc.lineno}", path) from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"not a truth file: {exc!r}", path) from None
+    if any(b.centre_m.shape != (3,) or b.semi_axes_m.shape != (3,) or b.rotation.shape != (3, 3) for b in berries):
+        raise InputError("each berry needs a 3-vector centre_m and semi_axes_m and a 3x3 rotation", path)
+    return TruthScene(path.parent.name, berries, ids, camera, check_transform(doc.get("camera_to_base", DEFAULT_CAMERA_TO_BASE), path))
+
+
+def visible_points(truth: TruthScene, min_pixels: int) -> dict[int, np.ndarray]:
+    """The exact camera-visible surface points (n, 3) of each berry seen in at least
+    ``min_pixels`` pixels, by id (ray-cast, no sensor noise)."""
+    far = max(b.centre_m[2] for b in truth.berries) + 1.0
+    depth, index, _ = render(truth.berries, truth.camera, wall_z_m=far)
+    cam = truth.camera
+    rows, cols = np.nonzero(index >= 0)
+    z = depth[rows, cols]
+    points = np.stack([(cols - cam.cx) / cam.fx * z, (rows - cam.cy) / cam.fy * z, z], axis=1)
+    owner = index[rows, cols]
+    return {truth.ids[k]: points[owner == k] for k in range(len(truth.berries)) if np.sum(owner == k) >= min_pixels}
+
+
+def _label(truth: TruthScene, berry_id: int) -> str:
+    return truth.berries[truth.ids.index(berry_id)].kind
+
+
+# --- judging -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """``hit``: the path touched a non-target berry (``hit_ids``); ``success``: the grasp closes on
+    the true target; ``touched_target`` and ``centre_offset_m`` say why not."""
+
+    hit: bool
+    hit_ids: tuple[int, ...]
+    success: bool
+    touched_target: bool
+    centre_offset_m: float
+
+
+def judge(robot: Z1, truth: TruthScene, target_id: int, plan: PlanResult, config: EvaluateConfig) -> Judgement:
+    """Judge an executed plan against the true ellipsoids (see the module docstring)."""
+    coal = require("coal", "plan")
+    base = robot.camera_to_base
+    obstacles = []
+    for berry_id, berry in zip(truth.ids, truth.berries):
+        pose = np.eye(4)
+        pose[:3, :3] = base[:3, :3] @ berry.rotation
+        pose[:3, 3] = base[:3, :3] @ berry.centre_m + base[:3, 3]
+        obstacles.append(Obstacle(f"berry {berry_id}", coal.Ellipsoid(*berry.semi_axes_m), pose))
+    checker = CollisionChecker(robot, obstacles, self_collision=False)
+    checker.set_opening(plan.grasp.opening_m)
+    touching = set()
+    for q in densify(plan.trajectory, config.judge_step_rad):
+        touching.update(int(pair.rsplit(" ", 1)[1]) for pair in checker.collisions(q))
+    touched = target_id in touching
+    hit_ids = sorted(touching - {target_id})
+    tcp = robot.tcp_pose(plan.trajectory[-1])
+    target = truth.berries[truth.ids.index(target_id)]
+    offset = (base[:3, :3] @ target.centre_m + base[:3, 3] - tcp[:3, 3]) @ tcp[:3, :3]
+    across = float(np.hypot(offset[0], offset[2]))  # along the approach and the fingers' height
+    success = not touched and across <= config.centre_tolerance_m
+    return Judgement(bool(hit_ids), tuple(hit_ids), success, touched, across)
+
+
+# --- the experiment ------------------------------------------------------------------------------
+
+
+def condition_scene(truth: TruthScene, condition: str, visible: dict[int, np.ndarray], config: EvaluateConfig,
+                    completed_dir: Path | None) -> Scene:  # fmt: skip
+    """The planner's view of a scene under one obstacle condition (camera-frame clouds)."""
+    berries = []
+    for berry_id, berry in zip(truth.ids, truth.berries):
+        if condition == "oracle":
+            points = berry.surface_points(config.oracle_points)
+        elif berry_id not in visible:
+            continue  # not detected: the planner does not know it is there
+        elif condition == "partial":
+            points = visible[berry_id]
+        else:
+            points = read_cloud(completed_dir / truth.name / f"{berry_id:03d}.ply").points
+        berries.append(Berry(berry_id, berry.kind, points))
+    return Scene(berries, truth.camera_to_base, np.empty((0, 3)))
+
+
+def evaluate_scene(truth: TruthScene, conditions: tuple[str, ...], plan_config: PlanConfig,
+                   config: EvaluateConfig, completed_dir: Path | None = None) -> dict:  # fmt: skip
+    """Every detected ripe berry of one scene planned and judged under each condition."""
+    visible = visible_points(truth, config.min_pixels)
+    targets = [i for i in visible if _label(truth, i) == "ripe"]
+    out: dict = {"scene": truth.name, "berries": len(truth.berries), "detected": len(visible), "conditions": {}}
+    for condition in conditions:
+        scene = condition_scene(truth, condition, visible, config, completed_dir)
+        robot = make_robot(scene, plan_config)
+        attempts = []
+        for target_id in targets:
+            plan = plan_scene(scene, plan_config, robot, target_id=target_id)
+            record = {"target_id": target_id, "planned": plan.trajectory is not None, "reason": plan.reason,
+                      "plan_s": round(plan.timings_s["total"], 6), "collision_checks": plan.checks}  # fmt: skip
+            if plan.trajectory is not None:
+                verdict = judge(robot, truth, target_id, plan, config)
+                record.update(hit=verdict.hit, hit_ids=list(verdict.hit_ids), success=verdict.success,
+                              touched_target=verdict.touched_target,
+                              centre_offset_m=round(verdict.centre_offset_m, 6))  # fmt: skip
+            attempts.append(record)
+        out["conditions"][condition] = attempts
+    return out
+
+
+def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
+    """Per condition: counts and rho_a, rho_s, rho_s_over_rho_a, rho_h (design section 5)."""
+    summary = {}
+    for condition in conditions:
+        records = [a for s in scenes for a in s["conditions"].get(condition, [])]
+        detections = len(records)
+        attempts = sum(a["planned"] for a in records)
+        successes = sum(a.get("success", False) for a in records)
+        hits = sum(a.get("hit", False) for a in records)
+        summary[condition] = {
+            "detections": detections, "attempts": attempts, "successes": successes, "hits": hits,
+            "rho_a": _ratio(attempts, detections), "rho_s": _ratio(successes, detections),
+            "rho_s_over_rho_a": _ratio(successes, attempts), "rho_h": _ratio(hits, attempts),
+        }  # fmt: skip
+    return summary
+
+
+def _ratio(a: int, b: int) -> float | None:
+    return round(a / b, 6) if b else None
+
+
+def evaluate_scenes(scenes_dir: str | Path, out_dir: str | Path, plan_config: PlanConfig = PlanConfig(),
+                    config: EvaluateConfig = EvaluateConfig(), completed_dir: str | Path | None = None,
+                    overwrite: bool = False, on_outcome=lambda outcome: None) -> dict:  # fmt: skip
+    """Evaluate every ``scenes_dir/<scene>/truth.json``: ``out_dir/<scene>.json`` per scene and
+    ``out_dir/summary.json``. Without ``completed_dir`` the ``completed`` condition is skipped."""
+    scenes_dir = Path(scenes_dir)
+    truths = sorted(scenes_dir.glob(f"*/{TRUTH_FILE}"))
+    if not truths:
+        raise InputError(f"no <scene>/{TRUTH_FILE} in the folder", scenes_dir)
+    conditions = tuple(c for c in CONDITIONS if c != "completed" or completed_dir is not None)
+    completed = None if completed_dir is None else Path(completed_dir)
+    if completed is not None and not completed.is_dir():
+        raise InputError("completed-clouds folder not found", completed)
+    settings = {"plan": to_dict(plan_config), "evaluate": to_dict(config), "conditions": list(conditions),
+                "completed": None if completed is None else str(completed.resolve())}  # fmt: skip
+    output = OutputFolder(out_dir, "plan-evaluate", settings, overwrite)
+
+    def process(sample: Sample) -> list[str]:
+        result = evaluate_scene(read_truth(sample.inputs[0]), conditions, plan_config, config, completed)
+        write_json(output.root / f"{sample.id}.json", result)
+        return [f"{sample.id}.json"]
+
+    samples = [Sample(t.parent.name, (t,) + _completed_files(completed, t.parent.name)) for t in truths]
+    outcomes = run_batch(samples, process, output, on_outcome)
+    done = [json.loads((output.root / f"{o.sample}.json").read_text()) for o in outcomes if o.status != "failed"]
+    summary = {"conditions": summarise_attempts(done, conditions), "scenes": len(done),
+               "failed": [{"scene": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
+               "per_scene": done}  # fmt: skip
+    write_json(output.root / "summary.json", summary)
+    return summary
+
+
+def _completed_files(completed: Path | None, scene: str) -> tuple[Path, ...]:
+    return () if completed is None else tuple(sorted((completed / scene).glob("*.ply")))

@@ -1,0 +1,103 @@
+"""The occupancy map: obstacle points binned into cubic voxels, inflated by a safety margin.
+
+Voxel ``(i, j, k)`` covers ``[i, i+1) * voxel_size_m`` along x (and so on), in the base frame,
+so the grid is the one an octree of the same resolution uses (``coal.makeOctree``). Inflation
+marks every voxel whose centre lies within ``margin_m`` of an occupied voxel's centre.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from stbtools.errors import InputError
+from stbtools.io.clouds import write_npz
+from stbtools.optional import require
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyMap:
+    """Occupied voxels: ``voxels`` (k, 3) int64 indices, sorted; ``voxel_size_m``; ``margin_m`` the
+    inflation already applied; ``observed`` the count of voxels the points themselves fell in."""
+
+    voxels: np.ndarray
+    voxel_size_m: float
+    margin_m: float
+    observed: int
+
+    def centres(self) -> np.ndarray:
+        """(k, 3) float64 voxel centres, metres, base frame."""
+        return (self.voxels + 0.5) * self.voxel_size_m
+
+    def octree(self):
+        """The map as a coal ``OcTree`` of the same resolution (None when the map is empty)."""
+        if not len(self.voxels):
+            return None
+        coal = require("coal", "plan")
+        return coal.makeOctree(self.centres(), self.voxel_size_m)
+
+    def occupied(self, points: np.ndarray) -> np.ndarray:
+        """(n,) bool: does each of (n, 3) points fall in an occupied voxel?"""
+        if not len(self.voxels):
+            return np.zeros(len(points), bool)
+        keys = np.floor(points / self.voxel_size_m).astype(np.int64)
+        return np.isin(_encode(keys), _encode(self.voxels))
+
+    def save(self, path: str | Path) -> None:
+        """Write ``.npz``: ``voxels`` (k, 3) int64, ``voxel_size_m``, ``margin_m``, ``observed``."""
+        write_npz(path, {"voxels": self.voxels, "voxel_size_m": np.float64(self.voxel_size_m),
+                         "margin_m": np.float64(self.margin_m), "observed": np.int64(self.observed)})  # fmt: skip
+
+
+def build_occupancy(points: np.ndarray, voxel_size_m: float = 0.004, margin_m: float = 0.005) -> OccupancyMap:
+    """Voxelise (n, 3) obstacle points (base frame, metres) and inflate by ``margin_m``.
+
+    Parameters
+    ----------
+    points : (n, 3) float, metres; may be empty.
+    voxel_size_m : voxel edge, metres (2.5 to 5 mm resolves a berry; MoveIt's 25 mm does not).
+    margin_m : safety margin, metres: voxels within this distance of an occupied one are occupied.
+    """
+    if voxel_size_m <= 0 or margin_m < 0:
+        raise ValueError("voxel_size_m must be positive and margin_m non-negative")
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if not len(points):
+        return OccupancyMap(np.empty((0, 3), np.int64), voxel_size_m, margin_m, 0)
+    keys = np.floor(points / voxel_size_m).astype(np.int64)
+    keys = keys[np.unique(_encode(keys), return_index=True)[1]]  # sorted, like argwhere below
+    reach = int(np.floor(margin_m / voxel_size_m + 1e-9))
+    if reach == 0:
+        return OccupancyMap(keys, voxel_size_m, margin_m, len(keys))
+    # Dense grid over the bounding box plus the margin: a berry cluster is tens of voxels a side.
+    low = keys.min(axis=0) - reach
+    grid = np.zeros(keys.max(axis=0) - low + reach + 1, bool)
+    grid[tuple((keys - low).T)] = True
+    offsets = np.arange(-reach, reach + 1)
+    ball = (offsets[:, None, None] ** 2 + offsets[None, :, None] ** 2 + offsets[None, None, :] ** 2) <= (
+        margin_m / voxel_size_m
+    ) ** 2 + 1e-9
+    inflated = ndimage.binary_dilation(grid, structure=ball)
+    return OccupancyMap(np.argwhere(inflated) + low, voxel_size_m, margin_m, len(keys))
+
+
+def load_occupancy(path: str | Path) -> OccupancyMap:
+    """Read a map written by :meth:`OccupancyMap.save`."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            voxels = archive["voxels"].astype(np.int64).reshape(-1, 3)
+            scalars = [archive[k].item() for k in ("voxel_size_m", "margin_m", "observed")]
+            return OccupancyMap(voxels, float(scalars[0]), float(scalars[1]), int(scalars[2]))
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except (OSError, KeyError, ValueError) as exc:
+        raise InputError(f"not an occupancy map: {exc}", path) from None
+
+
+def _encode(keys: np.ndarray) -> np.ndarray:
+    """(n,) int64 codes of (n, 3) int voxel indices (each within +-2**20 voxels of the origin)."""
+    shifted = keys + (1 << 20)
+    return (shifted[:, 0] << 42) | (shifted[:, 1] << 21) | shifted[:, 2]

@@ -1,0 +1,152 @@
+"""The Unitree Z1 arm: kinematics and collision shapes from ``z1.urdf`` (loaded with pinocchio), a
+parallel gripper made of boxes, and the camera-to-base transform.
+
+Frames: the arm's base frame has z up and x forward (the URDF's ``link00``); clouds arrive in the
+camera frame (OpenCV: x right, y down, z forward) and ``camera_to_base`` maps them into it. The
+tool frame (TCP) sits between the jaws, half a finger length beyond the jaw pivot, with x the
+approach direction, y the closing direction (the jaws move along it) and z = x cross y.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from stbtools.errors import InputError
+from stbtools.optional import require
+
+URDF_PATH = Path(__file__).with_name("z1.urdf")
+JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
+PIVOT_FRAME = "jaw_pivot"
+MOUNT_X_M = 0.051  # gripper mount beyond joint6, along its x (design section 6)
+PIVOT_X_M = 0.049  # jaw pivot beyond the mount
+
+# Camera 0.30 m above the base, looking along the base's +x: camera x (right) = base -y,
+# camera y (down) = base -z, camera z (forward) = base +x.
+DEFAULT_CAMERA_TO_BASE = np.array([
+    [0.0, 0.0, 1.0, 0.0],
+    [-1.0, 0.0, 0.0, 0.0],
+    [0.0, -1.0, 0.0, 0.30],
+    [0.0, 0.0, 0.0, 1.0],
+])  # fmt: skip
+
+# A ready pose: upper arm raised, forearm and gripper level and pointing forward.
+READY_Q = (0.0, 1.0, -1.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Gripper:
+    """A parallel gripper as three boxes: a palm from the mount to the jaw pivot, and two fingers
+    beyond the pivot, ``opening_m`` apart (inner faces)."""
+
+    opening_m: float = 0.06
+    """Gap between the inner faces of the open jaws, metres."""
+    finger_length_m: float = 0.05
+    """Finger length beyond the jaw pivot, metres."""
+    finger_thickness_m: float = 0.008
+    """Finger size along the closing direction, metres."""
+    finger_height_m: float = 0.02
+    """Finger size across the closing direction (tool z), metres."""
+    palm_width_m: float = 0.065
+    """Palm size along the closing direction, metres (the wrist motor's diameter)."""
+    palm_height_m: float = 0.05
+    """Palm size along tool z, metres."""
+
+    @property
+    def tcp_x_m(self) -> float:
+        """TCP offset from the jaw pivot along tool x: the middle of the fingers, metres."""
+        return self.finger_length_m / 2
+
+    def boxes(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """(name, size (3,), centre (3,)) of each box in the jaw-pivot frame, metres."""
+        half_gap = self.opening_m / 2 + self.finger_thickness_m / 2
+        finger = np.array([self.finger_length_m, self.finger_thickness_m, self.finger_height_m])
+        return [
+            ("palm", np.array([PIVOT_X_M, self.palm_width_m, self.palm_height_m]), np.array([-PIVOT_X_M / 2, 0, 0])),
+            ("finger_left", finger, np.array([self.finger_length_m / 2, half_gap, 0.0])),
+            ("finger_right", finger, np.array([self.finger_length_m / 2, -half_gap, 0.0])),
+        ]
+
+
+class Z1:
+    """The Z1 arm with a gripper. ``q`` is always (6,) float radians, in ``JOINTS`` order.
+
+    Parameters
+    ----------
+    gripper : the gripper's shape; its boxes are added to the URDF's collision cylinders.
+    camera_to_base : (4, 4) transform mapping camera coordinates into the base frame.
+    """
+
+    def __init__(self, gripper: Gripper = Gripper(), camera_to_base: np.ndarray = DEFAULT_CAMERA_TO_BASE):
+        pin = require("pinocchio", "plan")
+        coal = require("coal", "plan")
+        self.pin = pin
+        self.gripper = gripper
+        self.camera_to_base = check_transform(camera_to_base)
+        self.model = pin.buildModelFromUrdf(str(URDF_PATH))
+        self.geometry = pin.buildGeomFromUrdf(self.model, str(URDF_PATH), pin.COLLISION)
+        pivot = self.model.getFrameId(PIVOT_FRAME)
+        frame = self.model.frames[pivot]
+        for name, size, centre in gripper.boxes():
+            placement = frame.placement * pin.SE3(np.eye(3), centre)
+            self.geometry.addGeometryObject(pin.GeometryObject(name, frame.parentJoint, pivot, placement, coal.Box(*size)))
+        tcp = pin.Frame("tcp", frame.parentJoint, pivot, frame.placement * pin.SE3(np.eye(3), np.array([gripper.tcp_x_m, 0, 0])), pin.FrameType.OP_FRAME)
+        self.tcp_frame = self.model.addFrame(tcp)
+        self.data = self.model.createData()
+        self.geometry_data = self.geometry.createData()
+        self.lower = self.model.lowerPositionLimit.copy()
+        self.upper = self.model.upperPositionLimit.copy()
+        self.shape_names = [g.name for g in self.geometry.geometryObjects]
+        self.shape_joints = np.array([g.parentJoint for g in self.geometry.geometryObjects])
+        self.shapes = [g.geometry for g in self.geometry.geometryObjects]
+
+    def finger_placements(self, opening_m: float) -> dict[str, object]:
+        """Placements (pinocchio ``SE3``, relative to joint6) of the finger boxes opened to ``opening_m``."""
+        pin = self.pin
+        frame = self.model.frames[self.model.getFrameId(PIVOT_FRAME)]
+        boxes = replace(self.gripper, opening_m=opening_m).boxes()
+        return {name: frame.placement * pin.SE3(np.eye(3), centre) for name, _, centre in boxes if name.startswith("finger")}
+
+    def within_limits(self, q: np.ndarray) -> bool:
+        return bool(np.all(q >= self.lower - 1e-9) and np.all(q <= self.upper + 1e-9))
+
+    def tcp_pose(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) TCP pose in the base frame at joint values ``q``."""
+        self.pin.framesForwardKinematics(self.model, self.data, np.asarray(q, np.float64))
+        return self.data.oMf[self.tcp_frame].homogeneous
+
+    def frame_position(self, q: np.ndarray, frame: str) -> np.ndarray:
+        """(3,) position of a URDF frame (a joint or link name) in the base frame, metres."""
+        self.pin.framesForwardKinematics(self.model, self.data, np.asarray(q, np.float64))
+        return self.data.oMf[self.model.getFrameId(frame)].translation.copy()
+
+    def tcp_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """(6, 6) TCP Jacobian in the TCP's own frame (linear rows first); call after tcp_pose(q)."""
+        return self.pin.computeFrameJacobian(self.model, self.data, np.asarray(q, np.float64), self.tcp_frame, self.pin.LOCAL)
+
+    def placements(self, q: np.ndarray) -> list:
+        """coal ``Transform3s`` of every collision shape (``self.shapes`` order) at ``q``."""
+        self.pin.updateGeometryPlacements(self.model, self.data, self.geometry, self.geometry_data, np.asarray(q, np.float64))
+        return self.geometry_data.oMg
+
+    def to_base(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) camera-frame points in the base frame."""
+        return points @ self.camera_to_base[:3, :3].T + self.camera_to_base[:3, 3]
+
+
+def check_transform(matrix, path: str | Path | None = None) -> np.ndarray:
+    """A (4, 4) rigid transform as float64, or :class:`InputError` naming ``path``."""
+    try:
+        matrix = np.asarray(matrix, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("camera_to_base is not a 4x4 array of numbers", path) from None
+    if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
+        raise InputError(f"camera_to_base must be a finite 4x4 matrix, got shape {matrix.shape}", path)
+    rotation = matrix[:3, :3]
+    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) or np.linalg.det(rotation) < 0:
+        raise InputError("camera_to_base is not a rigid transform (its rotation is not orthonormal)", path)
+    if not np.allclose(matrix[3], [0, 0, 0, 1]):
+        raise InputError("camera_to_base's last row must be 0 0 0 1", path)
+    return matrix

@@ -1,0 +1,111 @@
+"""The offline grasp evaluation (judged on true geometry) and the `plan` command group."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("coal")
+pytest.importorskip("ompl")
+
+from stbtools.cli.plan import app
+from stbtools.plan.evaluate import (
+    EvaluateConfig,
+    TruthScene,
+    cluster_scene,
+    condition_scene,
+    judge,
+    summarise_attempts,
+    visible_points,
+)
+from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
+from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
+from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
+
+runner = CliRunner()
+
+
+def _berry(centre, kind, radius=0.015):
+    return Ellipsoid(np.asarray(centre, float), np.full(3, radius), np.eye(3), kind)
+
+
+def test_partial_clouds_see_only_the_front_and_the_oracle_everything():
+    truth = TruthScene("t", [_berry((0, 0, 0.4), "ripe"), _berry((0, 0, 0.45), "unripe")], [1, 2],
+                       D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    visible = visible_points(truth, 30)
+    assert list(visible) == [1]  # the berry behind is hidden entirely: not detected
+    assert visible[1][:, 2].max() <= 0.4 + 1e-9  # only the near half of a sphere at z 0.4 is seen
+    assert np.allclose(truth.berries[0].surface_distance(visible[1]), 0, atol=5e-4)
+    config = EvaluateConfig()
+    assert [b.id for b in condition_scene(truth, "partial", visible, config, None).berries] == [1]
+    assert [b.id for b in condition_scene(truth, "oracle", visible, config, None).berries] == [1, 2]
+
+
+def test_judge_calls_a_hit_and_a_success_on_true_geometry():
+    # Plan on the oracle of a lone berry, then judge it against a truth with a berry put in the palm's way.
+    lone = TruthScene("lone", [_berry((0, 0, 0.4), "ripe")], [1], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
+    config = EvaluateConfig()
+    scene = condition_scene(lone, "oracle", visible_points(lone, 30), config, None)
+    robot = make_robot(scene, PlanConfig())
+    plan = plan_scene(scene, PlanConfig(), robot)
+    assert plan.trajectory is not None, plan.reason
+    clean = judge(robot, lone, 1, plan, config)
+    assert clean.success and not clean.hit and clean.centre_offset_m < 1e-3
+    tcp = robot.tcp_pose(plan.trajectory[-1])
+    palm = tcp[:3, 3] - 0.06 * tcp[:3, 0]  # behind the jaws, on the path in
+    palm_camera = np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(palm, 1.0)
+    crowded = TruthScene("crowded", [lone.berries[0], _berry(palm_camera[:3], "unripe", 0.01)], [1, 2],
+                         D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    verdict = judge(robot, crowded, 1, plan, config)
+    assert verdict.hit and verdict.hit_ids == (2,) and verdict.success
+    # The planner aimed 2 cm short of the true centre: not a success.
+    shifted = TruthScene("shifted", [_berry((0, 0, 0.42), "ripe")], [1], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
+    assert not judge(robot, shifted, 1, plan, config).success
+
+
+def test_rates_follow_the_design_definitions():
+    scenes = [{"conditions": {"partial": [
+        {"planned": True, "success": True, "hit": False}, {"planned": True, "success": False, "hit": True},
+        {"planned": False}, {"planned": True, "success": True, "hit": True}]}}]  # fmt: skip
+    row = summarise_attempts(scenes, ("partial",))["partial"]
+    assert (row["detections"], row["attempts"], row["successes"], row["hits"]) == (4, 3, 2, 2)
+    assert row["rho_a"] == 0.75 and row["rho_s"] == 0.5 and row["rho_s_over_rho_a"] == round(2 / 3, 6)
+    assert row["rho_h"] == round(2 / 3, 6)
+
+
+def test_clusters_are_dense_and_seeded():
+    a, b = cluster_scene(5), cluster_scene(5)
+    assert all(np.array_equal(x.centre_m, y.centre_m) for x, y in zip(a.berries, b.berries))
+    centres = np.array([x.centre_m for x in a.berries])
+    gaps = np.linalg.norm(centres[:, None] - centres[None], axis=2) + np.eye(len(centres))
+    assert gaps.min(axis=1).max() < 0.035 + 0.035 + 0.02  # every berry has a close neighbour
+
+
+def test_cli_clusters_plan_and_evaluate(tmp_path):
+    scenes = tmp_path / "scenes"
+    result = runner.invoke(app, ["clusters", str(scenes), "--count", "2", "--seed", "1"])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, [str(scenes / "cluster_000"), str(tmp_path / "plan")])  # the default command
+    assert result.exit_code == 0, result.output
+    doc = json.loads((tmp_path / "plan" / "plan.json").read_text())
+    assert doc["status"] in ("planned", "no_plan") and doc["collision_checks"] > 0
+    assert (doc["status"] == "planned") == (doc["reason"] == "") and (tmp_path / "plan" / "occupancy.npz").exists()
+    result = runner.invoke(app, ["evaluate", str(scenes), str(tmp_path / "eval")])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
+    assert set(summary["conditions"]) == {"partial", "oracle"} and summary["scenes"] == 2
+    assert summary["conditions"]["oracle"]["detections"] == summary["conditions"]["partial"]["detections"] > 0
+
+
+def test_cli_bad_scene_is_one_clear_line(tmp_path):
+    (tmp_path / "scene.json").write_text("{broken")
+    result = runner.invoke(app, [str(tmp_path / "scene.json"), str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert f"error: {tmp_path / 'scene.json'}: malformed JSON" in result.output
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    result = runner.invoke(app, [str(empty), str(tmp_path / "out2")])
+    assert result.exit_code == 2 and "no scene.json or instances.json in the folder or its subfolders" in result.output
