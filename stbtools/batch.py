@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import sys
 import time
@@ -145,8 +144,6 @@ class OutputFolder:
         # One short append per sample: O_APPEND writes of this size are not interleaved or torn.
         with open(self.root / LOG, "a") as log:
             log.write(json.dumps(entry, sort_keys=True) + "\n")
-            log.flush()
-            os.fsync(log.fileno())
 
 
 def run_batch(

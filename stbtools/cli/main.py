@@ -5,11 +5,13 @@ from __future__ import annotations
 import typer
 
 from stbtools import __version__
+from stbtools.cli.cad import app as cad_app
 from stbtools.cli.complete import app as complete_app
 from stbtools.cli.demo import demo
 from stbtools.cli.denoise import denoise
 from stbtools.cli.plan import app as plan_app
 from stbtools.cli.segment import segment
+from stbtools.cli.synth import app as synth_app
 
 app = typer.Typer(
     name="stbtools",
@@ -24,6 +26,8 @@ app.command()(denoise)
 app.command()(segment)
 app.add_typer(complete_app, name="complete")
 app.add_typer(plan_app, name="plan")
+app.add_typer(cad_app, name="cad")
+app.add_typer(synth_app, name="synth")
 
 
 def _version(value: bool) -> None:

@@ -2,6 +2,8 @@
 
 Every writer in stbtools goes through :func:`atomic_write`, which writes a temporary file in the
 destination folder and renames it into place (``os.replace`` is atomic on POSIX file systems).
+That protects against a killed run; against a power cut it would take an fsync per file, which
+costs more than writing a synthetic scene, so it is not done.
 """
 
 from __future__ import annotations
@@ -24,8 +26,6 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     try:
         with os.fdopen(fd, mode) as handle:
             yield handle
-            handle.flush()
-            os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -35,6 +35,10 @@ class SensorConfig:
     """A jump in true depth between neighbouring pixels larger than this makes a depth edge, metres."""
     grazing_hole_deg: float = 80.0
     """Surfaces seen at a larger angle of incidence read 0; 90 turns holes off."""
+    shadow_offset_m: float = 0.05
+    """Offset along +x of the second viewpoint (the right imager, with the projector between the
+    imagers on the same side), metres: surfaces it cannot see, the band beside the left edge of
+    every foreground object, read 0; 0 turns the shadow off."""
 
 
 def simulate_depth(
@@ -60,6 +64,7 @@ def simulate_depth(
     """
     z = np.where(np.isfinite(depth_m), depth_m, 0.0).astype(np.float64)
     valid = z > 0
+    shadow = projector_shadow(z, camera, config.shadow_offset_m) if config.shadow_offset_m > 0 else None
     if config.flying_pixel_fraction > 0:
         z = _flying_pixels(z, valid, rng, config)
     if config.subpixel_std_px > 0:
@@ -70,6 +75,8 @@ def simulate_depth(
     keep = valid & (z >= config.min_range_m) & (z <= config.max_range_m)
     if incidence_cos is not None and config.grazing_hole_deg < 90:
         keep &= incidence_cos > np.cos(np.radians(config.grazing_hole_deg))
+    if shadow is not None:
+        keep &= ~shadow
     units = np.rint(z / config.depth_unit_m)
     return np.where(keep, np.clip(units, 0, 65535), 0).astype(np.uint16)
 
@@ -89,3 +96,26 @@ def _flying_pixels(
     alpha = rng.random(z.shape)
     mixed = alpha * local_min + (1 - alpha) * local_max
     return np.where(fly, mixed, z)
+
+
+def projector_shadow(depth_m: np.ndarray, camera: Camera, offset_m: float) -> np.ndarray:
+    """(h, w) bool: pixels whose surface a viewpoint ``offset_m`` along +x cannot see.
+
+    Seen from there, a pixel at column u and depth z lands at u' = u - fx * offset / z; it is hidden
+    when a pixel to its right lands further left than half a pixel beyond it (a nearer surface
+    shifts more), so one pass of a running minimum from the right along each row finds the shadow
+    (rows are the epipolar lines).
+
+    Parameters
+    ----------
+    depth_m : (h, w) float, metres, 0 where nothing is hit (never hides anything).
+    """
+    valid = depth_m > 0
+    shifted = np.arange(depth_m.shape[1]) - camera.fx * offset_m / np.where(valid, depth_m, np.inf)
+    shifted = np.where(valid, shifted, np.inf)
+    right_min = np.minimum.accumulate(shifted[:, ::-1], axis=1)[:, ::-1]
+    hidden = np.empty_like(valid)
+    # The nearer pixel covers half a pixel either side of its centre.
+    hidden[:, :-1] = shifted[:, :-1] > right_min[:, 1:] - 0.5
+    hidden[:, -1] = False
+    return hidden & valid

@@ -1,0 +1,311 @@
+"""Writing synthetic datasets: ``stbtools synth scenes OUT``.
+
+Layout of ``OUT``::
+
+    frames/camera.json, frames/rgb/<frame>.png, frames/depth/<frame>.png   a frames folder
+    frames/masks/<frame>.png + .json        instance-id masks (read by `stbtools segment`)
+    coco/<frame>.json, coco.json            COCO instance masks (RLE) per scene, and merged
+    truth/<frame>.json                      per berry: pose, ripeness, visible fraction, occluders
+    pairs/<split>/<frame>_<berry>.npz       published-format completion pairs, split by scene
+    scenes/<frame>.usda                     the USD stage
+    dataset.json, manifest.json             seed, config, counts and splits; provenance
+
+Each berry's partial cloud is made the way real ones are: the simulated depth goes through the
+denoise stage and the berry's mask through the segment stage's extraction and outlier filter (the
+published defaults), then farthest-point sampling to ``points``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from stbtools.batch import OutputFolder, Outcome, Sample, run_batch
+from stbtools.cad import Mesh, ShapeRanges, read_template
+from stbtools.config import to_dict
+from stbtools.denoise import denoise_frame
+from stbtools.errors import ConfigError, InputError
+from stbtools.io.atomic import write_json
+from stbtools.io.clouds import CompletionPair, read_pair, write_pair
+from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
+from stbtools.io.masks import write_id_masks
+from stbtools.metrics import nearest_distances
+from stbtools.optional import require
+from stbtools.segment import extract_instances
+from stbtools.synth.render import Render, render
+from stbtools.synth.scene import Scene, SceneConfig, check_scene_config, sample_scene
+from stbtools.synth.sensor import SensorConfig, simulate_depth
+from stbtools.synth.usd import write_stage
+from stbtools.types import Frame, Instance
+
+SPLITS = ("train", "val", "test")
+COCO_CATEGORIES = [{"id": 1, "name": "ripe", "supercategory": "strawberry"},
+                   {"id": 2, "name": "unripe", "supercategory": "strawberry"}]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What is written per berry (defaults: the published pair format)."""
+
+    points: int = 512
+    """Points of each partial cloud (src_pcd), by farthest-point sampling."""
+    gt_points: int = 893
+    """Points of each complete ground truth (model_pcd_transformed), sampled evenly on the mesh."""
+    surface_sigmas: float = 4.0
+    """Partial points whose depth is further than this many noise sigmas (disparity noise and
+    quantisation) from the true depth of their pixel are dropped: the flying pixels of a berry's
+    rim that the segment filters leave; 0 keeps every point."""
+    min_partial_points: int = 512
+    """Berries with fewer filtered visible points get no pair (recorded in the truth file); 512,
+    as every published pair has 512 distinct points, so no partial is padded."""
+    train_fraction: float = 0.8
+    """Share of scenes whose pairs go to pairs/train."""
+    val_fraction: float = 0.1
+    """Share of scenes whose pairs go to pairs/val (the rest: pairs/test)."""
+
+    def check(self) -> None:
+        if self.points < 1 or self.gt_points < 1 or self.min_partial_points < 1:
+            raise ConfigError("--points, --gt-points and --min-partial-points must be at least 1")
+        if not (0 <= self.train_fraction and 0 <= self.val_fraction and self.train_fraction + self.val_fraction <= 1):
+            raise ConfigError("--train-fraction and --val-fraction must be >= 0 and add up to at most 1")
+
+
+def scene_seed(seed: int, index: int) -> int:
+    """The seed of scene ``index`` of a dataset: independent of the other scenes, so resumed and
+    partial runs give the same scenes."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def farthest_point_sample(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` points of (n, 3) ``points`` by farthest-point sampling from the first point
+    (Open3D's); when n < count every point is kept and the rest are seeded repeats.
+
+    Returns (count, 3) float64, metres.
+    """
+    n = len(points)
+    if n <= count:
+        return np.concatenate([points, points[rng.integers(0, n, count - n)]]) if n < count else points.copy()
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    return np.asarray(cloud.farthest_point_down_sample(count, 0).points)
+
+
+def template_points(mesh: Mesh, count: int) -> np.ndarray:
+    """(count, 3) points spread evenly over a template's surface, object coordinates: an
+    area-weighted sample (fixed seed, so a template always gives the same points) thinned by
+    farthest-point sampling."""
+    rng = np.random.default_rng(0)
+    v = mesh.vertices[mesh.faces]
+    area = np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    face = rng.choice(len(area), size=2 * count, p=area / area.sum())
+    a, b = rng.random((2, 2 * count, 1))
+    flip = a + b > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    dense = v[face, 0] + a * (v[face, 1] - v[face, 0]) + b * (v[face, 2] - v[face, 0])
+    return farthest_point_sample(dense, count, rng)
+
+
+def _coco(frame_id: str, ids: np.ndarray, labels: dict[int, str], camera) -> dict:
+    """One image's COCO record with an uncompressed RLE mask (column-major runs) per berry."""
+    annotations = []
+    for k, label in sorted(labels.items()):
+        mask = ids == k
+        flat = mask.reshape(-1, order="F").astype(np.int8)
+        change = np.flatnonzero(np.diff(flat)) + 1
+        bounds = np.concatenate([[0], change, [flat.size]])
+        counts = np.diff(bounds).tolist()
+        if flat[0]:
+            counts = [0] + counts  # COCO runs start with background
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+        annotations.append({"id": k, "image_id": 1, "category_id": 1 if label == "ripe" else 2, "iscrowd": 0,
+                            "segmentation": {"size": [camera.height, camera.width], "counts": counts},
+                            "area": int(mask.sum()), "bbox": [x, y, w, h]})  # fmt: skip
+    image = {"id": 1, "file_name": f"{frame_id}.png", "width": camera.width, "height": camera.height}
+    return {"images": [image], "annotations": annotations, "categories": COCO_CATEGORIES}
+
+
+def depth_sigma_m(z: np.ndarray, fx: float, sensor: SensorConfig) -> np.ndarray:
+    """Standard deviation of measured depth at depth ``z`` (metres): disparity noise
+    z^2 s / (f B) and uniform quantisation (step / sqrt 12) together."""
+    return np.hypot(z**2 * sensor.subpixel_std_px / (fx * sensor.baseline_m), sensor.depth_unit_m / 12**0.5)
+
+
+def on_surface(points: np.ndarray, ideal_depth_m: np.ndarray, camera, sensor: SensorConfig, sigmas: float) -> np.ndarray:
+    """(n,) bool: back-projected (n, 3) points whose depth is within ``sigmas`` noise sigmas of the
+    true depth of the pixel they came from."""
+    u = np.rint(camera.fx * points[:, 0] / points[:, 2] + camera.cx).astype(np.intp)
+    v = np.rint(camera.fy * points[:, 1] / points[:, 2] + camera.cy).astype(np.intp)
+    return np.abs(points[:, 2] - ideal_depth_m[v, u]) <= sigmas * depth_sigma_m(points[:, 2], camera.fx, sensor)
+
+
+def _silhouette(berry_mesh: Mesh, camera) -> np.ndarray:
+    """(h, w) bool: the pixels the berry would cover with nothing in front (the convex hull of its
+    projected vertices; the fruit is convex but for its dimples)."""
+    v = berry_mesh.vertices
+    uv = np.column_stack([camera.fx * v[:, 0] / v[:, 2] + camera.cx, camera.fy * v[:, 1] / v[:, 2] + camera.cy])
+    hull = cv2.convexHull(np.rint(uv * 16).astype(np.int32))
+    mask = np.zeros((camera.height, camera.width), np.uint8)
+    cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+    return mask.view(bool)
+
+
+def make_scene(
+    frame_id: str, seed: int, config: SceneConfig, shapes: ShapeRanges, sensor: SensorConfig,
+    template: Mesh | None = None,
+) -> tuple[Scene, Render, Frame]:  # fmt: skip
+    """Sample, render and sense one scene: the scene, its ideal render and the frame a D435i gives."""
+    rng = np.random.default_rng(seed)
+    scene = sample_scene(int(rng.integers(2**63)), config, shapes, template)
+    ideal = render(scene, rng)
+    depth = simulate_depth(ideal.depth_m, scene.camera, rng, sensor, incidence_cos=ideal.cosine)
+    return scene, ideal, Frame(frame_id, ideal.rgb, depth, scene.camera)
+
+
+def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, ideal: Render, frame: Frame,
+                config: DatasetConfig, sensor: SensorConfig) -> list[str]:  # fmt: skip
+    """Write every output of one scene under ``root``; returns the paths written, relative to it."""
+    rng = np.random.default_rng([seed, 1])
+    camera = scene.camera
+    visible = {b.id: b for b in scene.berries if (ideal.instance_ids == b.id).any()}
+    labels = {k: b.ripeness for k, b in visible.items()}
+    write_frame(root / "frames", frame)
+    write_id_masks(root / "frames" / "masks", frame_id, ideal.instance_ids, labels)
+    written = [f"frames/rgb/{frame_id}.png", f"frames/depth/{frame_id}.png",
+               f"frames/masks/{frame_id}.png", f"frames/masks/{frame_id}.json"]  # fmt: skip
+    detections = [Instance(k, b.ripeness, 1.0, ideal.instance_ids == k) for k, b in visible.items()]
+    extracted = {i.id: i.cloud.points for i in extract_instances(denoise_frame(frame), detections).instances}
+    records = []
+    for berry in scene.berries:
+        silhouette = _silhouette(scene.objects[berry.id - 1].mesh, camera)
+        seen = ideal.instance_ids == berry.id
+        in_front = ideal.object_index[silhouette & ~seen]
+        occluders = []
+        for index, px in zip(*np.unique(in_front[in_front >= 0], return_counts=True)):
+            obj = scene.objects[index]
+            if obj.kind != "background":
+                occluders.append({"object": int(index), "kind": obj.kind, "berry": obj.berry, "pixels": int(px)})
+        points = extracted.get(berry.id, np.zeros((0, 3)))
+        if config.surface_sigmas > 0:
+            points = points[on_surface(points, ideal.depth_m, camera, sensor, config.surface_sigmas)]
+        record = {
+            "id": berry.id, "ripeness": berry.ripeness, "colour": berry.colour, "pose": berry.pose.tolist(),
+            "shape": None if berry.shape is None else asdict(berry.shape),
+            "silhouette_pixels": int(silhouette.sum()), "visible_pixels": int(seen.sum()),
+            "visible_fraction": float(seen.sum() / max(silhouette.sum(), 1)), "points": len(points),
+            "occluders": occluders, "pair": None,
+        }  # fmt: skip
+        if len(points) >= config.min_partial_points:
+            name = f"pairs/{split}/{frame_id}_{berry.id:03d}.npz"
+            partial = farthest_point_sample(points, config.points, rng)
+            gt = template_points(berry.template, config.gt_points)
+            write_pair(root / name, CompletionPair(partial, gt @ berry.pose[:3, :3].T + berry.pose[:3, 3], berry.pose))
+            record["pair"] = name
+            written.append(name)
+        records.append(record)
+    write_json(root / "coco" / f"{frame_id}.json", _coco(frame_id, ideal.instance_ids, labels, camera))
+    write_stage(root / "scenes" / f"{frame_id}.usda", scene, frame_id)
+    write_json(root / "truth" / f"{frame_id}.json", {
+        "frame": frame_id, "seed": seed, "split": split, "camera": camera.to_dict(),
+        "world_from_camera": scene.world_from_camera.tolist(), "berries": records,
+    })  # fmt: skip
+    return written + [f"coco/{frame_id}.json", f"scenes/{frame_id}.usda", f"truth/{frame_id}.json"]
+
+
+def synth_scenes(
+    out: str | Path,
+    count: int,
+    seed: int = 0,
+    config: SceneConfig = SceneConfig(),
+    shapes: ShapeRanges = ShapeRanges(),
+    sensor: SensorConfig = SensorConfig(),
+    dataset: DatasetConfig = DatasetConfig(),
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+) -> list[Outcome]:
+    """Generate ``count`` seeded scenes into ``out`` (see the module docstring for the layout).
+
+    Every configuration problem (impossible ranges, zero berries, a camera that could be inside a
+    berry, a bad template) raises before anything is written. Resumes like every batch.
+    """
+    if count < 1:
+        raise ConfigError(f"--count must be at least 1, got {count}")
+    dataset.check()
+    require("pxr", "usd")  # the USD stages: fail before any work, not at every scene
+    template = read_template(config.template) if config.template else None
+    camera = check_scene_config(config, shapes, template)
+    settings = {"seed": seed, "count": count, "scene": to_dict(config), "shapes": to_dict(shapes),
+                "sensor": to_dict(sensor), "dataset": to_dict(dataset)}  # fmt: skip
+    output = OutputFolder(out, "synth-scenes", settings, overwrite)
+    root = output.root
+    write_camera(root / "frames" / CAMERA_FILE, camera)
+    inputs = (Path(config.template),) if config.template else ()
+    samples = [Sample(f"{k:06d}", inputs) for k in range(count)]
+    splits = np.random.default_rng([seed, 2]).random(count)
+    split_of = {s.id: SPLITS[int(u >= dataset.train_fraction) + int(u >= dataset.train_fraction + dataset.val_fraction)]
+                for s, u in zip(samples, splits)}  # fmt: skip
+
+    def process(sample: Sample) -> list[str]:
+        k_seed = scene_seed(seed, int(sample.id))
+        scene, ideal, frame = make_scene(sample.id, k_seed, config, shapes, sensor, template)
+        return write_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
+
+    outcomes = run_batch(samples, process, output, on_outcome)
+    write_summary(root, [o.sample for o in outcomes if o.status != "failed"], settings)
+    return outcomes
+
+
+def write_summary(root: Path, frames: list[str], settings: dict) -> None:
+    """Merge the per-scene COCO files into ``coco.json`` and write ``dataset.json``: seed,
+    config, counts and the pairs of each split."""
+    images, annotations = [], []
+    pairs: dict[str, list[str]] = {s: [] for s in SPLITS}
+    counts = {"scenes": len(frames), "berries": 0, "visible_berries": 0, "ripe": 0, "unripe": 0, "pairs": 0}
+    for image_id, frame_id in enumerate(frames, 1):
+        coco = json.loads((root / "coco" / f"{frame_id}.json").read_text())
+        images.append({**coco["images"][0], "id": image_id})
+        for ann in coco["annotations"]:
+            annotations.append({**ann, "id": len(annotations) + 1, "image_id": image_id})
+        truth = json.loads((root / "truth" / f"{frame_id}.json").read_text())
+        for berry in truth["berries"]:
+            counts["berries"] += 1
+            counts[berry["ripeness"]] += 1
+            counts["visible_berries"] += berry["visible_pixels"] > 0
+            if berry["pair"]:
+                pairs[truth["split"]].append(berry["pair"])
+    counts["pairs"] = sum(len(p) for p in pairs.values())
+    counts |= {f"pairs_{s}": len(p) for s, p in pairs.items()}
+    write_json(root / "coco.json", {"images": images, "annotations": annotations, "categories": COCO_CATEGORIES})
+    write_json(root / "dataset.json", {**settings, "counts": counts, "splits": pairs})
+
+
+# --- realism: statistics of partial clouds, synthetic or real ----------------------------------
+
+STAT_NAMES = {
+    "unique_points": "distinct points in src_pcd (fewer than its length when the partial was padded)",
+    "visible_fraction": "share of ground-truth points within 3 mm of the partial",
+    "extent_x_mm": "partial's extent in x, mm", "extent_y_mm": "partial's extent in y, mm",
+    "extent_z_mm": "partial's extent in z (depth), mm",
+    "cd_l1_mm": "CD-L1 of the partial against its ground truth, mm",
+    "partial_to_gt_mm": "mean distance of partial points to the ground truth, mm",
+}  # fmt: skip
+
+
+def pair_statistics(paths: list[Path]) -> dict[str, np.ndarray]:
+    """Per-pair statistics of published-format pairs (see :data:`STAT_NAMES`), each an (n,) array."""
+    rows = []
+    for path in paths:
+        pair = read_pair(path)
+        if pair.complete is None:
+            raise InputError("the pair has no 'model_pcd_transformed' to compare with", path)
+        d_partial, d_gt = nearest_distances(pair.partial, pair.complete)
+        extent = 1e3 * np.ptp(pair.partial, axis=0)
+        rows.append([len(np.unique(pair.partial, axis=0)), float(np.mean(d_gt <= 0.003)), *extent,
+                     1e3 * (d_partial.mean() + d_gt.mean()) / 2, 1e3 * d_partial.mean()])  # fmt: skip
+    table = np.array(rows, np.float64).reshape(-1, len(STAT_NAMES))
+    return {name: table[:, i] for i, name in enumerate(STAT_NAMES)}

@@ -1,0 +1,275 @@
+"""The scene sampler: strawberries hanging on stems, leaves and other berries occluding them, a
+background wall, and a D435i camera facing the plant from a pose sampled within ranges.
+
+The world frame is z up with the plant centred on the origin; everything a renderer needs is also
+given in the camera frame (OpenCV: x right, y down, z forward). A berry's ``pose`` maps its
+template (object coordinates of :mod:`stbtools.cad`: long axis +y towards the calyx) to the camera
+frame, as ``transform_gt`` does in the published pairs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from stbtools.cad import (
+    Mesh, ShapeRanges, StrawberryShape, check_ranges, cylinder_mesh, leaf_outline, sample_shape,
+    slab_mesh, strawberry_parts,
+)  # fmt: skip
+from stbtools.errors import ConfigError
+from stbtools.types import Camera
+
+# D435i colour presets (design section 6); 848x480 is the depth stream's native size.
+CAMERA_PRESETS: dict[str, Camera] = {
+    "640x480": Camera(640, 480, 612.0, 611.0, 314.0, 238.0, 1000.0),
+    "848x480": Camera(848, 480, 425.0, 425.0, 423.5, 239.5, 1000.0),
+    "1280x720": Camera(1280, 720, 918.0, 916.0, 631.0, 357.0, 1000.0),
+}
+
+# Albedo (RGB) of each material before shading.
+ALBEDO: dict[str, tuple[int, int, int]] = {
+    "red": (196, 24, 34),
+    "green": (150, 196, 92),
+    "white": (226, 222, 196),
+    "leaf": (44, 112, 42),
+    "calyx": (60, 128, 46),
+    "stem": (96, 140, 60),
+    "background": (150, 146, 138),
+}
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Ranges the scene sampler draws from; every (min, max) pair is sampled uniformly."""
+
+    camera: str = "640x480"
+    """D435i colour preset: 640x480, 848x480 or 1280x720."""
+    berries: tuple[int, int] = (3, 6)
+    """Berries per scene."""
+    unripe_fraction: float = 0.4
+    """Chance that a berry is unripe."""
+    white_fraction: float = 0.3
+    """Chance that an unripe berry is white rather than green."""
+    distance_m: tuple[float, float] = (0.26, 0.42)
+    """Camera to plant centre, metres."""
+    azimuth_deg: tuple[float, float] = (-25.0, 25.0)
+    """Camera direction about the vertical, degrees (0 = straight at the plant)."""
+    elevation_deg: tuple[float, float] = (-20.0, 25.0)
+    """Camera pitch, degrees (positive: the camera looks up at the berries)."""
+    roll_deg: tuple[float, float] = (-6.0, 6.0)
+    """Camera roll about its optical axis, degrees."""
+    spread_m: float = 0.07
+    """Berries lie within this distance of the plant centre in x and z, metres (half in y, the depth)."""
+    stem_length_m: tuple[float, float] = (0.02, 0.06)
+    """Stem from the calyx up to the truss, metres."""
+    tilt_deg: tuple[float, float] = (0.0, 35.0)
+    """Tilt of each berry's long axis from the vertical, degrees."""
+    leaves: tuple[int, int] = (3, 6)
+    """Trifoliate leaves per scene, each in front of a random berry."""
+    leaflet_length_m: tuple[float, float] = (0.03, 0.055)
+    """Length of one leaflet, metres."""
+    leaf_gap_m: tuple[float, float] = (0.015, 0.06)
+    """Distance of a leaf in front of the berry it hides, towards the camera, metres."""
+    leaf_offset: tuple[float, float] = (0.2, 1.3)
+    """Sideways offset of a leaf from the berry it hides, in leaflet lengths (small hides more)."""
+    background_m: tuple[float, float] = (0.25, 0.6)
+    """Background wall behind the plant centre, metres."""
+    calyx: bool = True
+    """Give each berry a calyx and a stem (occluders of its top)."""
+    template: str = ""
+    """Template mesh (or point set) used for every berry instead of the generator; empty: generator."""
+
+    def check(self) -> Camera:
+        """ConfigError for an impossible configuration, before any work; returns the camera."""
+        check_ranges(self)
+        if self.camera not in CAMERA_PRESETS:
+            raise ConfigError(f"--camera: unknown preset {self.camera!r} (use {', '.join(CAMERA_PRESETS)})")
+        if self.berries[0] < 1:
+            raise ConfigError(f"--berries: a scene needs at least 1 berry, got {self.berries[0]}")
+        if self.leaves[0] < 0 or self.spread_m < 0 or self.distance_m[0] <= 0:
+            raise ConfigError("--leaves, --spread-m and --distance-m must not be negative")
+        for name in ("unripe_fraction", "white_fraction"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be between 0 and 1")
+        return CAMERA_PRESETS[self.camera]
+
+
+@dataclass(frozen=True, eq=False)
+class Berry:
+    """One berry: 1-based ``id`` (its instance id), ripeness and colour, its template in object
+    coordinates (``shape`` is None for a given template), and ``pose`` (4, 4) object-to-camera."""
+
+    id: int
+    ripeness: str
+    colour: str
+    template: Mesh
+    pose: np.ndarray
+    shape: StrawberryShape | None
+
+
+@dataclass(frozen=True, eq=False)
+class SceneObject:
+    """A rendered part: ``kind`` (berry, calyx, stem, leaf, background), its mesh in the camera
+    frame, the berry it belongs to (0 for none), and its material (a key of :data:`ALBEDO`)."""
+
+    kind: str
+    mesh: Mesh
+    berry: int
+    material: str
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A sampled scene: camera intrinsics, ``world_from_camera`` (4, 4), berries and every object
+    (berries first, in id order)."""
+
+    camera: Camera
+    world_from_camera: np.ndarray
+    berries: list[Berry]
+    objects: list[SceneObject]
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def _matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rotation, translation
+    return out
+
+
+def camera_pose(rng: np.random.Generator, config: SceneConfig) -> np.ndarray:
+    """(4, 4) world-from-camera (OpenCV axes) looking at the plant centre from the sampled
+    distance, azimuth, elevation and roll."""
+    az, el, roll = (np.radians(rng.uniform(*r)) for r in (config.azimuth_deg, config.elevation_deg, config.roll_deg))
+    forward = np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    rotation = _rotation(forward, roll) @ np.column_stack([right, down, forward])
+    return _matrix(rotation, -rng.uniform(*config.distance_m) * forward)
+
+
+def sample_scene(
+    seed: int, config: SceneConfig = SceneConfig(), shapes: ShapeRanges = ShapeRanges(), template: Mesh | None = None
+) -> Scene:
+    """A seeded scene (the same seed gives the same scene).
+
+    Parameters
+    ----------
+    seed : the scene's seed.
+    config : scene ranges; ``config.check()`` is called first.
+    shapes : ranges of the generated berry shapes (unused with ``template``).
+    template : a watertight template mesh in metres for every berry (see ``cad.read_template``).
+
+    Raises
+    ------
+    ConfigError : impossible ranges, a camera that could be inside a berry, or berries that do not fit.
+    """
+    camera = check_scene_config(config, shapes, template)
+    rng = np.random.default_rng(seed)
+    world_from_camera = camera_pose(rng, config)
+    camera_from_world = np.linalg.inv(world_from_camera)
+    count = int(rng.integers(config.berries[0], config.berries[1] + 1))
+    placed: list[tuple[np.ndarray, float]] = []
+    berries, objects, extras = [], [], []
+    for k in range(1, count + 1):
+        shape = None if template is not None else sample_shape(rng, shapes)
+        mesh, calyx = (template, None) if template is not None else strawberry_parts(shape)
+        radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
+        centre = _place(rng, config, radius, placed)
+        up = _rotation(rng.normal(size=3) * [1, 1, 0] + [1e-9, 0, 0], np.radians(rng.uniform(*config.tilt_deg)))
+        axis = up @ [0.0, 0.0, 1.0]
+        # Object y (towards the calyx) to the tilted up axis, spun about it at random.
+        spin = _rotation(axis, rng.uniform(0, 2 * np.pi))
+        world_from_object = _matrix(spin @ up @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), centre)
+        ripeness = "unripe" if rng.random() < config.unripe_fraction else "ripe"
+        colour = "red" if ripeness == "ripe" else ("white" if rng.random() < config.white_fraction else "green")
+        pose = camera_from_world @ world_from_object
+        berries.append(Berry(k, ripeness, colour, mesh, pose, shape))
+        objects.append(SceneObject("berry", mesh.transformed(pose), k, colour))
+        if config.calyx:
+            top = centre + axis * mesh.vertices[:, 1].max()
+            truss = top + axis * 0.004 + np.array([*rng.normal(0, 0.01, 2), rng.uniform(*config.stem_length_m)])
+            if calyx is not None:
+                extras.append(SceneObject("calyx", calyx.transformed(pose), k, "calyx"))
+            extras.append(SceneObject("stem", cylinder_mesh(top, truss, 0.0012).transformed(camera_from_world), k, "stem"))
+    objects += extras
+    eye = world_from_camera[:3, 3]
+    for _ in range(int(rng.integers(config.leaves[0], config.leaves[1] + 1))):
+        objects.append(SceneObject("leaf", _leaf(rng, config, placed, eye).transformed(camera_from_world), 0, "leaf"))
+    wall = world_from_camera[:3, 2] * rng.uniform(*config.background_m)
+    objects.append(SceneObject("background", _wall(world_from_camera, wall).transformed(camera_from_world), 0, "background"))
+    return Scene(camera, world_from_camera, berries, objects)
+
+
+def _place(rng: np.random.Generator, config: SceneConfig, radius: float, placed: list) -> np.ndarray:
+    """A berry centre in the plant volume that does not overlap the berries placed so far."""
+    half = np.array([config.spread_m, config.spread_m / 2, config.spread_m])
+    for _ in range(200):
+        centre = rng.uniform(-half, half)
+        if all(np.linalg.norm(centre - c) > radius + r for c, r in placed):
+            placed.append((centre, radius))
+            return centre
+    raise ConfigError(
+        f"cannot place {len(placed) + 1} berries without overlap within --spread-m {config.spread_m}: "
+        "raise --spread-m or lower --berries"
+    )
+
+
+def _leaf(rng: np.random.Generator, config: SceneConfig, placed: list, eye: np.ndarray) -> Mesh:
+    """A trifoliate leaf (three serrated leaflets around a short petiole end) between the camera
+    and a random berry, its blade roughly facing the camera."""
+    centre, radius = placed[int(rng.integers(len(placed)))]
+    length = rng.uniform(*config.leaflet_length_m)
+    toward = (eye - centre) / np.linalg.norm(eye - centre)
+    side = rng.normal(size=3)
+    side -= side @ toward * toward
+    side /= np.linalg.norm(side)
+    # The leaflets spread from their base, so shifting the base sideways uncovers part of the berry.
+    base = centre + toward * (radius + rng.uniform(*config.leaf_gap_m)) + side * length * rng.uniform(*config.leaf_offset)
+    blade = slab_mesh(leaf_outline(length, 0.6 * length, teeth=10, points=40), 0.0008, bend_m=0.002)
+    parts = []
+    turn = rng.uniform(0, 2 * np.pi)
+    for a in (turn - 0.9, turn, turn + 0.9):
+        r = _rotation(np.array([0.0, 0.0, 1.0]), a)
+        parts.append(Mesh(blade.vertices @ r.T, blade.faces))
+    leaf = Mesh(np.concatenate([p.vertices for p in parts]),
+                np.concatenate([p.faces + i * len(blade.vertices) for i, p in enumerate(parts)]))  # fmt: skip
+    # Leaf z (its normal) towards the camera, tilted at random by up to ~35 degrees.
+    normal = toward + rng.normal(0, 0.35, 3)
+    normal /= np.linalg.norm(normal)
+    x = np.cross([0.0, 0.0, 1.0], normal)
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0, 0])
+    rotation = np.column_stack([x, np.cross(normal, x), normal])
+    return leaf.transformed(_matrix(rotation, base))
+
+
+def _wall(world_from_camera: np.ndarray, centre: np.ndarray) -> Mesh:
+    """A 3 m square plate facing the camera, centred at ``centre`` (world)."""
+    square = np.array([[-1.5, -1.5], [1.5, -1.5], [1.5, 1.5], [-1.5, 1.5]])
+    plate = slab_mesh(square, 0.01)
+    return plate.transformed(_matrix(world_from_camera[:3, :3], centre))
+
+
+def check_scene_config(config: SceneConfig, shapes: ShapeRanges, template: Mesh | None = None) -> Camera:
+    """ConfigError for impossible ranges, before any work (returns the camera): min above max,
+    no berries, or a camera that could sit inside a berry (the nearest camera distance must exceed
+    the plant's spread plus the largest berry's radius)."""
+    camera = config.check()
+    shapes.check()
+    if template is None:
+        largest = np.hypot(shapes.width_m[1] * shapes.aspect[1], shapes.width_m[1] * shapes.depth_ratio[1]) / 2
+    else:
+        largest = float(np.linalg.norm(template.vertices, axis=1).max())
+    reach = float(np.linalg.norm([config.spread_m, config.spread_m / 2, config.spread_m])) + largest
+    if config.distance_m[0] <= reach:
+        raise ConfigError(
+            f"--distance-m min {config.distance_m[0]} m puts the camera inside a berry: berries reach "
+            f"{reach:.3f} m from the plant centre (--spread-m {config.spread_m} plus the largest berry's radius)"
+        )
+    return camera

@@ -1,0 +1,191 @@
+"""Synthetic scenes: determinism, consistency of frames, pairs, truth and USD, and bad settings."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+from typer.testing import CliRunner
+
+from stbtools.cad import Mesh, StrawberryShape, strawberry_mesh, write_mesh
+from stbtools.cli.synth import app
+from stbtools.io.clouds import read_pair
+from stbtools.io.frames import list_frames, read_camera, read_frame
+from stbtools.io.masks import open_masks
+from stbtools.segment import segment_frames
+from stbtools.synth.dataset import template_points
+from stbtools.synth.sensor import SensorConfig, projector_shadow
+from stbtools.synth.usd import read_stage_berries
+from stbtools.types import Camera
+
+runner = CliRunner()
+TINY = ["--count", "2", "--berries", "2", "4", "--leaves", "1", "3"]
+VARIABLE = {"manifest.json", "batch-log.jsonl"}  # the command line and timings
+
+
+def synth(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def _error_lines(result) -> list[str]:
+    return [line for line in result.output.splitlines() if line.startswith("error:")]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth") / "a"
+    result = synth("scenes", out, *TINY, "--seed", "5")
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name not in VARIABLE}
+
+
+def test_same_seed_same_bytes_other_seed_other_scenes(dataset, tmp_path):
+    again = tmp_path / "b"
+    assert synth("scenes", again, *TINY, "--seed", "5").exit_code == 0
+    first, second = _files(dataset), _files(again)
+    assert first.keys() == second.keys() and all(first[k] == second[k] for k in first)
+    assert {"frames/rgb/000000.png", "scenes/000001.usda", "coco.json", "dataset.json"} <= first.keys()
+    other = tmp_path / "c"
+    assert synth("scenes", other, *TINY, "--seed", "6").exit_code == 0
+    third = _files(other)
+    assert third["frames/rgb/000000.png"] != first["frames/rgb/000000.png"]
+    assert third["truth/000001.json"] != first["truth/000001.json"]
+
+
+def test_partials_lie_on_the_posed_mesh_and_the_pose_maps_the_template(dataset):
+    sensor = SensorConfig()
+    checked = 0
+    for truth_file in sorted((dataset / "truth").glob("*.json")):
+        truth = json.loads(truth_file.read_text())
+        fx = truth["camera"]["fx"]
+        for berry in truth["berries"]:
+            if berry["pair"] is None:
+                continue
+            pair = read_pair(dataset / berry["pair"])
+            pose = np.array(berry["pose"])
+            np.testing.assert_array_equal(pair.transform, pose)
+            template = strawberry_mesh(StrawberryShape(**berry["shape"]))
+            expected = template_points(template, 893) @ pose[:3, :3].T + pose[:3, 3]
+            np.testing.assert_allclose(pair.complete, expected, rtol=0, atol=1e-15)
+            posed = template.transformed(pose)
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(posed.vertices.astype(np.float32), posed.faces.astype(np.uint32))
+            distance = scene.compute_distance(o3d.core.Tensor(pair.partial.astype(np.float32))).numpy()
+            # Depth noise sigma_z = z^2 s / (f B), and 1 mm quantisation (sigma 0.29 mm).
+            z = pair.partial[:, 2]
+            sigma = np.hypot(z**2 * sensor.subpixel_std_px / (fx * sensor.baseline_m), sensor.depth_unit_m / 12**0.5)
+            assert pair.partial.shape == (512, 3) and (distance <= 4 * sigma).all()
+            checked += 1
+    assert checked >= 3
+
+
+def test_usd_frames_and_pairs_describe_the_same_berries(dataset):
+    camera = read_camera(dataset / "frames" / "camera.json")
+    coco = open_masks(dataset / "coco.json")
+    ids = open_masks(dataset / "frames" / "masks")
+    for frame_id in list_frames(dataset / "frames"):
+        truth = json.loads((dataset / "truth" / f"{frame_id}.json").read_text())
+        world_from_camera, berries, apertures = read_stage_berries(dataset / "scenes" / f"{frame_id}.usda")
+        np.testing.assert_allclose(world_from_camera, truth["world_from_camera"], atol=1e-12)
+        assert sorted(berries) == [b["id"] for b in truth["berries"]]
+        for berry in truth["berries"]:
+            ripeness, pose = berries[berry["id"]]
+            assert ripeness == berry["ripeness"]
+            np.testing.assert_allclose(pose, berry["pose"], atol=1e-9)
+            if berry["pair"]:
+                np.testing.assert_allclose(read_pair(dataset / berry["pair"]).transform, pose, atol=1e-9)
+        # The USD camera's field of view is camera.json's.
+        fov_usd = 2 * np.arctan(apertures["horizontalAperture"] / (2 * apertures["focalLength"]))
+        assert fov_usd == pytest.approx(2 * np.arctan(camera.width / (2 * camera.fx)), abs=1e-6)  # USD stores float32
+        fov_v = 2 * np.arctan(apertures["verticalAperture"] / (2 * apertures["focalLength"]))
+        assert fov_v == pytest.approx(2 * np.arctan(camera.height / (2 * camera.fy)), abs=1e-6)
+        # COCO and instance PNGs give the same masks, and each visible berry's mask is where its pose projects.
+        frame = read_frame(dataset / "frames", frame_id)
+        from_png = {i.id: i for i in ids.read(frame_id, f"{frame_id}.png", frame.depth.shape)}
+        from_coco = coco.read(frame_id, f"{frame_id}.png", frame.depth.shape)
+        assert len(from_coco) == len(from_png)
+        for inst in from_coco:
+            match = [p for p in from_png.values() if (p.mask == inst.mask).all()]
+            assert len(match) == 1 and match[0].label == inst.label
+        visible = {b["id"]: b for b in truth["berries"] if b["visible_pixels"]}
+        assert sorted(from_png) == sorted(visible)
+        for k, inst in from_png.items():
+            assert inst.mask.sum() == visible[k]["visible_pixels"]
+            # Every mask pixel lies inside the outline of the posed template, projected with camera.json.
+            posed = strawberry_mesh(StrawberryShape(**visible[k]["shape"])).transformed(np.array(visible[k]["pose"]))
+            uv = posed.vertices[:, :2] / posed.vertices[:, 2:] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
+            hull = cv2.convexHull(uv.astype(np.float32))
+            rows, cols = np.nonzero(inst.mask)
+            inside = [cv2.pointPolygonTest(hull, (float(c), float(r)), True) for r, c in zip(rows, cols)]
+            assert min(inside) >= -1.0
+
+
+def test_segment_reads_the_frames_folder(dataset, tmp_path):
+    outcomes = segment_frames(dataset / "frames", tmp_path / "seg")
+    assert [o.status for o in outcomes] == ["done", "done"]
+    summary = json.loads((dataset / "dataset.json").read_text())
+    assert summary["seed"] == 5 and summary["counts"]["scenes"] == 2
+    assert summary["counts"]["pairs"] == sum(len(v) for v in summary["splits"].values()) >= 3
+
+
+def test_projector_shadow_has_the_width_of_the_parallax():
+    camera = Camera(200, 10, 100.0, 100.0, 99.5, 4.5)
+    depth = np.full((10, 200), 1.0)
+    depth[:, 100:150] = 0.5  # a near plate: the far wall left of it is hidden from x = +0.05 m
+    shadow = projector_shadow(depth, camera, 0.05)
+    # Parallax fx * b * (1/0.5 - 1/1.0) = 5 px: columns 95..99 of the wall are hidden.
+    assert np.flatnonzero(shadow[0]).tolist() == [95, 96, 97, 98, 99]
+    assert not shadow[:, 100:].any()
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--berries", "0", "3"], "--berries: a scene needs at least 1 berry, got 0"),
+        (["--distance-m", "0.5", "0.3"], "--distance-m: min 0.5 is above max 0.3"),
+        (["--width-m", "0.05", "0.03"], "--width-m: min 0.05 is above max 0.03"),
+        (["--distance-m", "0.05", "0.3"], "--distance-m min 0.05 m puts the camera inside a berry"),
+        (["--camera", "320x240"], "--camera: unknown preset '320x240'"),
+        (["--count", "0"], "--count must be at least 1, got 0"),
+    ],
+)
+def test_impossible_settings_fail_before_any_work(tmp_path, args, message):
+    out = tmp_path / "out"
+    result = synth("scenes", out, *args)
+    assert result.exit_code == 2
+    assert len(_error_lines(result)) == 1 and message in _error_lines(result)[0]
+    assert not out.exists()
+
+
+def test_bad_templates_fail_before_any_work(tmp_path):
+    mesh = strawberry_mesh()
+    mm = tmp_path / "mm.ply"
+    write_mesh(mm, Mesh(mesh.vertices * 1000, mesh.faces))
+    result = synth("scenes", tmp_path / "out", "--template", mm)
+    assert result.exit_code == 2 and _error_lines(result)[0].startswith(f"error: {mm}: extent ")
+    assert "looks like millimetres (pass --from-mm to convert)" in result.output
+    opened = tmp_path / "open.ply"
+    write_mesh(opened, Mesh(mesh.vertices, mesh.faces[100:]))
+    result = synth("scenes", tmp_path / "out", "--template", opened)
+    assert result.exit_code == 2 and "the mesh is not watertight" in _error_lines(result)[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_given_template_is_used_for_every_berry(tmp_path):
+    template = tmp_path / "t.ply"
+    write_mesh(template, strawberry_mesh(StrawberryShape(width_m=0.03, length_m=0.036)))
+    out = tmp_path / "out"
+    assert synth("scenes", out, "--count", "1", "--berries", "2", "2", "--template", template).exit_code == 0
+    truth = json.loads((out / "truth" / "000000.json").read_text())
+    assert [b["shape"] for b in truth["berries"]] == [None, None]
+    pair = read_pair(next((out / "pairs").rglob("*.npz")))
+    local = (pair.complete - pair.transform[:3, 3]) @ pair.transform[:3, :3]
+    np.testing.assert_allclose(np.ptp(local, axis=0)[1], 0.036, atol=0.001)
