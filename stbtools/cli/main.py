@@ -6,6 +6,7 @@ import typer
 
 from stbtools import __version__
 from stbtools.cli.cad import app as cad_app
+from stbtools.cli.capture import app as capture_app
 from stbtools.cli.complete import app as complete_app
 from stbtools.cli.demo import demo
 from stbtools.cli.denoise import denoise
@@ -24,6 +25,7 @@ app = typer.Typer(
 app.command()(demo)
 app.command()(denoise)
 app.command()(segment)
+app.add_typer(capture_app, name="capture")
 app.add_typer(complete_app, name="complete")
 app.add_typer(plan_app, name="plan")
 app.add_typer(cad_app, name="cad")

@@ -105,7 +105,7 @@ def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) 
     if not depth_path.exists():
         raise InputError("missing depth image", depth_path)
     rgb = read_image(rgb_path, color=True)
-    depth = _read_depth(depth_path)
+    depth = read_depth(depth_path)
     if rgb.shape[:2] != depth.shape:
         raise InputError(
             f"depth is {_size(depth.shape)} but the colour image {rgb_path.name} is {_size(rgb.shape)}",
@@ -121,7 +121,7 @@ def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) 
     return Frame(frame_id, rgb, depth, camera)
 
 
-def _read_depth(path: Path) -> np.ndarray:
+def read_depth(path: Path) -> np.ndarray:
     if path.suffix == ".npy":
         try:
             depth = np.load(path, allow_pickle=False)
@@ -156,11 +156,13 @@ def _size(shape: tuple[int, ...]) -> str:
 
 
 def write_frame(folder: str | Path, frame: Frame) -> None:
-    """Write one frame (colour PNG, depth as uint16 PNG or float32 .npy) into a frames folder."""
+    """Write one frame (colour PNG, depth as uint16 PNG or float32 .npy) into a frames folder.
+    Depth goes first: frames are listed by their colour images, so a run killed between the two
+    writes leaves no frame without depth."""
     folder = Path(folder)
-    write_png(folder / "rgb" / f"{frame.id}.png", frame.rgb)
     if frame.depth.dtype == np.uint16:
         write_png(folder / "depth" / f"{frame.id}.png", frame.depth)
     else:
         with atomic_write(folder / "depth" / f"{frame.id}.npy") as handle:
             np.save(handle, frame.depth.astype(np.float32))
+    write_png(folder / "rgb" / f"{frame.id}.png", frame.rgb)

@@ -1,0 +1,312 @@
+"""Capture conversion: RGB-D recordings, datasets and simulator output become a frames folder.
+
+Every source (one flat module each: ``folder``, ``tum``, ``realsense``, ``rosbag``, ``isaac``) is
+opened into a :class:`Source`: the camera, and the frames in time order, each with an id, a
+timestamp and a loader that decodes it only if it is selected. :func:`convert` selects frames
+(time range, every N-th, a limit) and writes the frames folder that ``denoise`` and ``segment``
+read::
+
+    OUT/camera.json         intrinsics and depth scale carried over from the source
+    OUT/rgb/<id>.png        colour, 8-bit RGB
+    OUT/depth/<id>.png      depth as the source stored it: uint16 in 1/depth_scale metres,
+    OUT/depth/<id>.npy      or float32 metres (simulators), bit for bit
+    OUT/clouds/<id>.ply     with ``clouds``: every valid pixel back-projected, coloured, metres
+    OUT/frames.json         ids, timestamps (s), camera-to-world poses where the source has them,
+                            notes, and whether the conversion completed
+    OUT/manifest.json       tool version, command line, config and source
+
+Each file is written atomically, so the frames written before a failure stay valid; a frame that
+cannot be decoded is recorded as failed and the others go on; a container that breaks (a truncated
+recording) stops the conversion and ``frames.json`` says after how many frames and why.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from stbtools.batch import Outcome, OutputFolder
+from stbtools.config import to_dict
+from stbtools.denoise import backproject
+from stbtools.errors import ConfigError, InputError, StbError
+from stbtools.io.atomic import write_json
+from stbtools.io.clouds import write_ply
+from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
+from stbtools.types import Camera, Cloud, Frame, depth_to_metres
+
+FRAMES_INDEX = "frames.json"
+FORMATS = ("folder", "tum", "realsense", "rosbag", "isaac")
+Format = Literal["auto", "folder", "tum", "realsense", "rosbag", "isaac"]
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    """Parameters of capture conversion."""
+
+    format: Format = "auto"
+    """Source format: folder, tum, realsense, rosbag, isaac, or auto (recognised and reported)."""
+    every_n: int = 1
+    """Keep every N-th frame of the selected time range (1 = all)."""
+    start_s: float = 0.0
+    """Skip frames earlier than this, seconds after the first frame."""
+    end_s: float = 0.0
+    """Stop after this, seconds after the first frame (0 = to the end)."""
+    max_frames: int = 0
+    """Write at most this many frames (0 = no limit)."""
+    clouds: bool = False
+    """Also write clouds/<id>.ply: every valid pixel back-projected, coloured, metres."""
+    depth_scale: float = 0.0
+    """Depth units per metre of the source's 16-bit depth (RealSense 1000, TUM 5000); 0 = the
+    source's own (camera.json, the recording, the format's convention)."""
+    intrinsics: str = ""
+    """Intrinsics when the source has none: a camera.json, a ROS camera_info YAML, a 3x3 K text
+    file, or for TUM a sequence family (fr1, fr2, fr3) with its published calibration."""
+    pair_tolerance_s: float = 0.02
+    """Colour and depth (and a pose) pair when their timestamps differ by at most this, seconds."""
+    rgb_topic: str = ""
+    """ROS bags: colour topic (blank = found automatically)."""
+    depth_topic: str = ""
+    """ROS bags: depth topic (blank = found automatically)."""
+    info_topic: str = ""
+    """ROS bags: CameraInfo topic (blank = the colour topic's camera_info, or the only one)."""
+
+    def __post_init__(self) -> None:
+        if self.format not in ("auto", *FORMATS):
+            raise ConfigError(f"format must be auto or one of {', '.join(FORMATS)}, got {self.format!r}")
+        if self.every_n < 1 or self.max_frames < 0:
+            raise ConfigError(f"every_n must be >= 1 and max_frames >= 0, got {self.every_n}, {self.max_frames}")
+        if self.start_s < 0 or self.end_s < 0 or (self.end_s and self.end_s <= self.start_s):
+            raise ConfigError(f"need 0 <= start_s < end_s (or end_s = 0), got {self.start_s}, {self.end_s}")
+        if self.depth_scale < 0 or self.pair_tolerance_s < 0:
+            raise ConfigError("depth_scale and pair_tolerance_s must be >= 0")
+
+    @property
+    def time_range(self) -> bool:
+        return self.start_s > 0 or self.end_s > 0
+
+
+@dataclass(frozen=True, eq=False)
+class CapturedFrame:
+    """A decoded frame: ``rgb`` (h, w, 3) uint8, ``depth`` (h, w) uint16 in camera units or float32
+    metres, aligned to the colour image; ``camera_to_world`` (4, 4) where the source has a pose."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    camera_to_world: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Item:
+    """One frame of a source before decoding: its id, timestamp (s, or None), a loader, and what
+    ``frames.json`` keeps about it (source files, the stamps of its colour and depth)."""
+
+    id: str
+    timestamp_s: float | None
+    load: Callable[[], CapturedFrame]
+    info: dict = field(default_factory=dict)
+
+
+@dataclass
+class Source:
+    """An opened source: its camera and its frames in time order (a list, or a stream of unknown
+    length whose ``count`` is an estimate). ``close`` releases what opening it acquired."""
+
+    format: str
+    path: Path
+    camera: Camera
+    items: Iterable[Item]
+    description: str
+    count: int | None = None
+    notes: list[str] = field(default_factory=list)
+    close: Callable[[], None] = lambda: None
+
+
+@dataclass(frozen=True)
+class Conversion:
+    """What :func:`convert` did: an outcome per selected frame, and why it stopped if it did."""
+
+    source: Source
+    outcomes: list[Outcome]
+    stopped: str | None
+
+    @property
+    def written(self) -> int:
+        return sum(o.status == "done" for o in self.outcomes)
+
+
+def _modules() -> dict:
+    from stbtools.capture import folder, isaac, realsense, rosbag, tum
+
+    # Order matters for auto: the specific layouts before the generic folder of pairs.
+    return {"realsense": realsense, "rosbag": rosbag, "tum": tum, "isaac": isaac, "folder": folder}
+
+
+def detect(path: str | Path) -> tuple[str, str]:
+    """Recognise a source: returns (format, what was recognised) or raises :class:`InputError`."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("no such file or folder", path)
+    for name, module in _modules().items():
+        description = module.detect(path)
+        if description:
+            return name, description
+    raise InputError(
+        "not a recognised capture source (a folder of colour/depth pairs, a TUM RGB-D sequence, a RealSense "
+        ".bag/.db3 recording, a ROS 1/2 bag, or Isaac Sim BasicWriter output)",
+        path,
+    )
+
+
+def open_source(path: str | Path, config: CaptureConfig = CaptureConfig()) -> Source:
+    """Open ``path`` as ``config.format`` (or the recognised format); nothing is decoded yet."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("no such file or folder", path)
+    name = detect(path)[0] if config.format == "auto" else config.format
+    source = _modules()[name].open_source(path, config)
+    if config.depth_scale and source.camera.depth_scale != config.depth_scale:
+        source.notes.append(f"depth scale {config.depth_scale:g} units/m from the option "
+                            f"(the source says {source.camera.depth_scale:g})")  # fmt: skip
+        source.camera = replace(source.camera, depth_scale=config.depth_scale)
+    if isinstance(source.items, list):
+        source.items = list(select(source.items, config, source.path))
+        source.count = len(source.items)
+    else:
+        source.items = select(source.items, config, source.path)
+        source.count = None if source.count is None else expected_count(source.count, config)
+    return source
+
+
+def select(items: Iterable[Item], config: CaptureConfig, path: Path) -> Iterator[Item]:
+    """The items in the time range [start_s, end_s] after the first frame, every N-th, at most
+    ``max_frames``."""
+    first, position, kept = None, 0, 0
+    for item in items:
+        if config.time_range:
+            if item.timestamp_s is None:
+                raise ConfigError(f"{path}: this source has no timestamps; --start-s/--end-s cannot apply")
+            first = item.timestamp_s if first is None else first
+            elapsed = item.timestamp_s - first
+            if elapsed < config.start_s:
+                continue
+            if config.end_s and elapsed > config.end_s:
+                return
+        position += 1
+        if (position - 1) % config.every_n:
+            continue
+        yield item
+        kept += 1
+        if config.max_frames and kept >= config.max_frames:
+            return
+
+
+def expected_count(count: int, config: CaptureConfig) -> int:
+    """How many of ``count`` frames the selection keeps, ignoring the time range."""
+    n = math.ceil(count / config.every_n)
+    return min(n, config.max_frames) if config.max_frames else n
+
+
+def convert(
+    source: Source,
+    out_dir: str | Path,
+    config: CaptureConfig = CaptureConfig(),
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+) -> Conversion:
+    """Write the selected frames of an opened source as a frames folder (see the module docstring).
+
+    A frame that fails to decode is recorded as failed and the others go on; an error of the
+    container itself stops the conversion (``Conversion.stopped``); either way the frames written
+    stay valid and ``frames.json`` lists them.
+    """
+    settings = to_dict(config) | {"format": source.format, "source": str(source.path.resolve())}
+    output = OutputFolder(out_dir, "capture", settings, overwrite)
+    camera = source.camera
+    write_camera(output.root / CAMERA_FILE, camera)
+    outcomes: list[Outcome] = []
+    records: list[dict] = []
+    stopped: str | None = "interrupted"
+    try:
+        try:
+            for item in source.items:
+                try:
+                    written, record = _write_frame(output.root, item, camera, config.clouds, source.path)
+                    records.append(record)
+                    outcome = Outcome(item.id, "done", written)
+                except StbError as exc:
+                    outcome = Outcome(item.id, "failed", message=str(exc))
+                outcomes.append(outcome)
+                on_outcome(outcome)
+            stopped = None
+        except StbError as exc:
+            stopped = str(exc)
+    finally:
+        source.close()
+        write_json(output.root / FRAMES_INDEX, {
+            "format": source.format, "source": str(source.path), "camera": camera.to_dict(),
+            "frames": records, "notes": source.notes, "complete": stopped is None,
+            "stopped": stopped, "failed": {o.sample: o.message for o in outcomes if o.status == "failed"},
+        })  # fmt: skip
+    return Conversion(source, outcomes, stopped)
+
+
+def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Path) -> tuple[list[str], dict]:
+    frame = item.load()
+    rgb, depth = frame.rgb, frame.depth
+    size = (camera.height, camera.width)
+    if rgb.shape[:2] != depth.shape[:2]:
+        raise InputError(
+            f"frame {item.id}: colour is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}",
+            path,
+        )
+    if rgb.shape[:2] != size:
+        raise InputError(f"frame {item.id}: images are {rgb.shape[1]}x{rgb.shape[0]}, the camera is "
+                         f"{camera.width}x{camera.height}", path)  # fmt: skip
+    if depth.dtype != np.uint16:
+        depth = depth.astype(np.float32, copy=False)
+    write_frame(root, Frame(item.id, rgb, depth, camera))
+    written = [f"rgb/{item.id}.png", f"depth/{item.id}.{'png' if depth.dtype == np.uint16 else 'npy'}"]
+    if clouds:
+        depth_m = depth_to_metres(depth, camera.depth_scale)
+        pixels = np.flatnonzero(depth_m > 0)
+        write_ply(root / "clouds" / f"{item.id}.ply", Cloud(backproject(depth_m, camera, pixels), rgb.reshape(-1, 3)[pixels]))
+        written.append(f"clouds/{item.id}.ply")
+    record = {"id": item.id, "timestamp_s": item.timestamp_s, **item.info}
+    if frame.camera_to_world is not None:
+        record["camera_to_world"] = np.asarray(frame.camera_to_world, dtype=np.float64).tolist()
+    return written, record
+
+
+def pair_by_time(a: np.ndarray, b: np.ndarray, tolerance_s: float) -> list[tuple[int, int]]:
+    """One-to-one pairs (i, j) of timestamps ``a[i]`` and ``b[j]`` (s) at most ``tolerance_s``
+    apart, closest first (as TUM's associate.py), returned in the order of ``a``."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if not len(a) or not len(b):
+        return []
+    order = np.argsort(b, kind="stable")
+    sorted_b = b[order]
+    candidates = []
+    for i, t in enumerate(a):
+        k = np.searchsorted(sorted_b, t)
+        for j in (k - 1, k, k + 1):
+            if 0 <= j < len(b) and abs(sorted_b[j] - t) <= tolerance_s:
+                candidates.append((abs(sorted_b[j] - t), i, int(order[j])))
+    used_a, used_b, pairs = set(), set(), []
+    for _, i, j in sorted(candidates):
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((i, j))
+    return sorted(pairs)
+
+
+def no_pairs_message(what: str, a: np.ndarray, b: np.ndarray, tolerance_s: float) -> str:
+    """Why nothing paired: the two time spans, so the user sees an offset or another clock."""
+    span = lambda t: f"{np.min(t):.3f}-{np.max(t):.3f} s" if len(t) else "none"
+    return (f"no {what} pair within {tolerance_s:g} s (colour {span(a)}, {len(a)} frames; depth {span(b)}, "
+            f"{len(b)} frames): another clock or offset? raise --pair-tolerance-s")  # fmt: skip

@@ -1,0 +1,201 @@
+"""Image sets through COLMAP's structure from motion, by pycolmap's API (never the ``colmap`` binary).
+
+:func:`run_sfm` extracts SIFT features, matches them (exhaustive, or sequential for video), and
+maps incrementally on the CPU, reporting each registered image; :func:`convert_model` reads an
+existing model (binary or text). Both write the same folder::
+
+    OUT/points.ply        the sparse cloud: float32 xyz (model units), uint8 rgb
+    OUT/cameras.json      per camera: COLMAP model name, width, height, params, and fx, fy, cx, cy
+    OUT/poses.json        per registered image: name, camera id, camera_to_world (4, 4; COLMAP's
+                          camera axes are OpenCV's: x right, y down, z forward)
+    OUT/summary.json      images, images registered, points, mean reprojection error (px), warnings
+    OUT/sparse/           the model in COLMAP's binary format (run_sfm also keeps database.db)
+
+SfM has no metric scale: translations are in the model's arbitrary units.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from stbtools.batch import OutputFolder
+from stbtools.config import to_dict
+from stbtools.errors import ConfigError, InputError
+from stbtools.io.atomic import write_json
+from stbtools.io.clouds import write_ply
+from stbtools.optional import require
+from stbtools.types import Cloud
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+
+@dataclass(frozen=True)
+class SfmConfig:
+    """Parameters of structure from motion (COLMAP's defaults unless noted)."""
+
+    matcher: Literal["exhaustive", "sequential"] = "exhaustive"
+    """Feature matching: exhaustive (every pair; unordered sets up to a few hundred images) or
+    sequential (each image with its next ``overlap`` neighbours; video)."""
+    overlap: int = 10
+    """Sequential matching: neighbours each image is matched with."""
+    camera_model: str = "SIMPLE_RADIAL"
+    """COLMAP camera model to estimate (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, OPENCV, ...)."""
+    single_camera: bool = True
+    """All images share one camera (one device at one zoom): fewer unknowns, steadier intrinsics."""
+    max_image_size_px: int = 3200
+    """Longer images are downscaled to this for feature extraction, pixels."""
+    max_features: int = 8192
+    """SIFT features kept per image."""
+    min_registered_share: float = 0.5
+    """A warning is written when fewer than this share of the images register."""
+    seed: int = 0
+    """Seed of COLMAP's random sampling (RANSAC), for repeatable models."""
+    threads: int = -1
+    """CPU threads (-1 = all)."""
+
+    def __post_init__(self) -> None:
+        if self.matcher not in ("exhaustive", "sequential"):
+            raise ConfigError(f"matcher must be exhaustive or sequential, got {self.matcher!r}")
+        if self.overlap < 1 or self.max_image_size_px < 16 or self.max_features < 16:
+            raise ConfigError("overlap >= 1, max_image_size_px >= 16 and max_features >= 16 are required")
+
+
+@dataclass(frozen=True)
+class ModelSummary:
+    """What a model holds: ``registered`` of ``images``, ``points`` 3D points, the mean
+    reprojection error in pixels, and warnings worth a look."""
+
+    images: int
+    registered: int
+    points: int
+    mean_reprojection_error_px: float
+    warnings: tuple[str, ...]
+
+
+def image_files(folder: Path) -> list[str]:
+    """Sorted names of the images directly in ``folder``."""
+    if not folder.is_dir():
+        raise InputError("not a folder of images", folder)
+    names = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not names:
+        raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)})", folder)
+    return names
+
+
+def run_sfm(
+    images: str | Path,
+    out_dir: str | Path,
+    config: SfmConfig = SfmConfig(),
+    overwrite: bool = False,
+    on_stage: Callable[[str], None] = lambda stage: None,
+    on_image: Callable[[], None] = lambda: None,
+) -> ModelSummary:
+    """Structure from motion on a folder of images, written to ``out_dir`` (see the module docstring).
+
+    ``on_stage`` hears "features", "matching" and "mapping" as each begins; ``on_image`` is called
+    once per image registered (twice for the initial pair).
+    """
+    pycolmap = require("pycolmap", "sfm")
+    images = Path(images)
+    names = image_files(images)
+    output = OutputFolder(out_dir, "sfm", to_dict(config) | {"images": str(images.resolve())}, overwrite)
+    work = output.root / "colmap"
+    shutil.rmtree(work, ignore_errors=True)  # a database of an interrupted run would be appended to
+    work.mkdir()
+    database = work / "database.db"
+    pycolmap.set_random_seed(config.seed)
+    device = pycolmap.Device.cpu
+    on_stage("features")
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = config.max_image_size_px
+    extraction.num_threads = config.threads
+    extraction.sift.max_num_features = config.max_features
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = config.camera_model
+    mode = pycolmap.CameraMode.SINGLE if config.single_camera else pycolmap.CameraMode.AUTO
+    try:
+        pycolmap.extract_features(database, images, names, mode, reader, extraction, device)
+        on_stage("matching")
+        if config.matcher == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = config.overlap
+            pycolmap.match_sequential(database, pairing_options=pairing, device=device)
+        else:
+            pycolmap.match_exhaustive(database, device=device)
+    except (RuntimeError, ValueError) as exc:
+        raise InputError(f"COLMAP could not process the images: {exc}", images) from None
+    on_stage("mapping")
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = config.threads
+    options.random_seed = config.seed
+    models = pycolmap.incremental_mapping(
+        database, images, work / "sparse", options,
+        initial_image_pair_callback=lambda: (on_image(), on_image()), next_image_callback=on_image,
+    )  # fmt: skip
+    if not models:
+        raise InputError(
+            f"no image registered: COLMAP found no initial pair among {len(names)} images (they need overlapping, "
+            "textured views of a static scene)",
+            images,
+        )
+    model = max(models.values(), key=lambda m: m.num_reg_images())
+    warnings = [f"{len(models)} separate models; the largest ({model.num_reg_images()} images) is written"] if len(models) > 1 else []
+    return write_model(model, output.root, len(names), config.min_registered_share, warnings)
+
+
+def convert_model(model: str | Path, out_dir: str | Path, overwrite: bool = False, min_registered_share: float = 0.5) -> ModelSummary:
+    """Read a COLMAP model folder (cameras/images/points3D as .bin or .txt) and write it as
+    :func:`run_sfm` does."""
+    pycolmap = require("pycolmap", "sfm")
+    model = Path(model)
+    kinds = [k for k in ("bin", "txt") if all((model / f"{n}.{k}").is_file() for n in ("cameras", "images", "points3D"))]
+    if not model.is_dir() or not kinds:
+        raise InputError("not a COLMAP model (expected cameras, images and points3D as .bin or .txt)", model)
+    try:
+        reconstruction = pycolmap.Reconstruction(model)
+    except (RuntimeError, ValueError) as exc:
+        raise InputError(f"unreadable COLMAP model: {exc}", model) from None
+    output = OutputFolder(out_dir, "colmap", {"model": str(model.resolve())}, overwrite)
+    return write_model(reconstruction, output.root, reconstruction.num_images(), min_registered_share, [])
+
+
+def write_model(model, root: Path, images: int, min_share: float, warnings: list[str]) -> ModelSummary:
+    """Write points.ply, cameras.json, poses.json, summary.json and sparse/ for a pycolmap model."""
+    points = [p for _, p in sorted(model.points3D.items())]  # by id: the same order whatever was read
+    xyz = np.array([p.xyz for p in points], dtype=np.float64).reshape(-1, 3)
+    colours = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
+    write_ply(root / "points.ply", Cloud(xyz, colours))
+    write_json(root / "cameras.json", {str(i): _camera_json(c) for i, c in sorted(model.cameras.items())})
+    poses = []
+    for image_id in sorted(model.reg_image_ids()):
+        image = model.image(image_id)
+        world_to_camera = np.eye(4)
+        world_to_camera[:3] = image.cam_from_world().matrix()
+        poses.append({"name": image.name, "image_id": int(image_id), "camera_id": int(image.camera_id),
+                      "camera_to_world": np.linalg.inv(world_to_camera).tolist()})  # fmt: skip
+    write_json(root / "poses.json", {"units": "model units (SfM has no metric scale)", "images": poses})
+    registered = len(poses)
+    if registered < min_share * images:
+        warnings.append(f"only {registered} of {images} images registered (below {min_share:.0%}): "
+                        "more overlap or texture, or sequential matching for video")  # fmt: skip
+    if len(xyz) < 100:
+        warnings.append(f"only {len(xyz)} 3D points: a sparse model of little use")
+    summary = ModelSummary(images, registered, len(xyz), float(model.compute_mean_reprojection_error()), tuple(warnings))
+    write_json(root / "summary.json", to_dict(summary) | {"warnings": list(summary.warnings)})
+    sparse = root / "sparse"
+    sparse.mkdir(exist_ok=True)
+    model.write_binary(sparse)
+    return summary
+
+
+def _camera_json(camera) -> dict:
+    k = camera.calibration_matrix()
+    return {"model": camera.model_name, "width": int(camera.width), "height": int(camera.height),
+            "params": [float(v) for v in camera.params],
+            "fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]), "cy": float(k[1, 2])}  # fmt: skip
