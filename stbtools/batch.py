@@ -1,26 +1,40 @@
-"""Running a stage over many samples: provenance, resume, and a per-sample error record.
+"""Running a stage over many samples: provenance, resume, a per-sample error record, and local
+worker processes or a Dask cluster.
 
 An output folder holds ``manifest.json`` (tool version, stage, command line, config) and
 ``batch-log.jsonl``, one line per finished sample with the hash of its inputs and the files it
-wrote. A sample counts as done when its line says so, its inputs hash the same and its outputs
-exist; outputs are written atomically, so "exists" means "complete". Running the same command
-again resumes; running another config, or other inputs, into the same folder is refused.
+wrote, with their sizes and sha256 hashes (what ``stbtools dataset validate`` checks). A sample counts as done when its line says so, its inputs hash the same
+and its outputs exist with the sizes recorded; outputs are written atomically, so a killed run
+leaves either a complete file or none (its temporaries are removed when the folder is opened
+again). Running the same command again resumes; running another config, or other inputs, into the
+same folder is refused.
+
+Where the samples run is an :class:`ExecutionConfig`: in this process, in ``workers`` local
+processes, or on a Dask cluster (``dask_scheduler``). Only the main process appends to the log,
+and every sample's outputs depend on that sample alone, so the outputs are the same bytes however
+the batch ran; the returned outcomes are in sample order.
 """
 
 from __future__ import annotations
 
+import contextvars
 import hashlib
 import json
+import multiprocessing
+import os
 import shutil
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from stbtools import __version__
-from stbtools.errors import InputError, OutputConflictError, StbError
+from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
 from stbtools.io.atomic import write_json
+from stbtools.optional import require
 
 MANIFEST = "manifest.json"
 LOG = "batch-log.jsonl"
@@ -36,6 +50,12 @@ def hash_files(paths: Iterable[Path]) -> str:
         except OSError as exc:
             raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
     return digest.hexdigest()
+
+
+def hash_bytes(path: Path) -> str:
+    """sha256 of one file's bytes."""
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
 @dataclass(frozen=True)
@@ -56,13 +76,44 @@ class Outcome:
     message: str = ""
 
 
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """Where the samples of a batch run (never part of a stage's config: results do not depend on it)."""
+
+    workers: int = 1
+    """Local worker processes; 1 runs every sample in this process."""
+    dask_scheduler: str = ""
+    """Address of a Dask scheduler (e.g. tcp://10.0.0.5:8786) to run the samples on instead; its
+    workers must see the inputs and the output folder at the same paths. Empty: run locally."""
+
+    def check(self) -> None:
+        if self.workers < 1:
+            raise ConfigError(f"--workers must be at least 1, got {self.workers}")
+
+
+_execution: contextvars.ContextVar[ExecutionConfig] = contextvars.ContextVar("execution", default=ExecutionConfig())
+
+
+@contextmanager
+def execution(config: ExecutionConfig) -> Iterator[ExecutionConfig]:
+    """Run every batch started inside the ``with`` block as ``config`` says (a command sets this
+    once from ``--workers`` / ``--dask-scheduler``; the stage functions need no argument for it)."""
+    config.check()
+    token = _execution.set(config)
+    try:
+        yield config
+    finally:
+        _execution.reset(token)
+
+
 class OutputFolder:
     """An output folder tied to one stage and config. Opening it creates or checks the manifest."""
 
     def __init__(self, root: str | Path, stage: str, config: dict, overwrite: bool = False):
         self.root = Path(root)
         self.stage = stage
-        self.config = config
+        # As the manifest will hold it (tuples become lists), so that a resume compares like with like.
+        self.config = json.loads(json.dumps(config))
         manifest_path = self.root / MANIFEST
         if self.root.exists() and not self.root.is_dir():
             raise OutputConflictError("output exists and is not a folder", self.root)
@@ -74,6 +125,7 @@ class OutputFolder:
                     entry.unlink()
         if manifest_path.exists():
             self._check_manifest(manifest_path)
+            _remove_temporaries(self.root)
         elif self.root.exists() and any(self.root.iterdir()):
             raise OutputConflictError(
                 "output folder is not empty and holds no stbtools manifest; choose an empty folder", self.root
@@ -104,15 +156,20 @@ class OutputFolder:
 
     def _read_log(self) -> dict[str, dict]:
         records: dict[str, dict] = {}
+        path = self.root / LOG
         try:
-            lines = (self.root / LOG).read_text().splitlines()
+            text = path.read_text()
         except FileNotFoundError:
             return records
-        for line in lines:
+        if text and not text.endswith("\n"):
+            # A line cut short by a killed run: drop it, so that the next append starts a clean line.
+            text = text[: text.rfind("\n") + 1]
+            os.truncate(path, len(text.encode()))
+        for line in text.splitlines():
             try:
                 record = json.loads(line)
             except json.JSONDecodeError:
-                continue  # a line cut short by a killed run
+                continue
             records[record["sample"]] = record
         return records
 
@@ -129,21 +186,106 @@ class OutputFolder:
             raise OutputConflictError("holds results of other inputs; use --overwrite or another folder", self.root)
 
     def is_done(self, sample: str, inputs_hash: str) -> bool:
+        """Whether ``sample`` is done with these inputs and every output it wrote is there, whole."""
         record = self.records.get(sample)
-        return (
-            record is not None
-            and record["status"] == "done"
-            and record["inputs"] == inputs_hash
-            and all((self.root / out).exists() for out in record["outputs"])
-        )
+        if record is None or record["status"] != "done" or record["inputs"] != inputs_hash:
+            return False
+        sizes = record.get("sizes", {})  # logs written before sizes were recorded: existence only
+        for out in record["outputs"]:
+            try:
+                size = (self.root / out).stat().st_size
+            except OSError:
+                return False
+            if out in sizes and sizes[out] != size:
+                return False
+        return True
 
     def record(self, sample: str, inputs_hash: str, outcome: Outcome) -> None:
         entry = {"sample": sample, "status": outcome.status, "inputs": inputs_hash,
                  "outputs": list(outcome.outputs), "message": outcome.message}  # fmt: skip
+        if outcome.status == "done":
+            # Sizes make resume's completeness check cheap; hashes let `dataset validate` find changes.
+            entry["sizes"] = {out: (self.root / out).stat().st_size for out in outcome.outputs}
+            entry["sha256"] = {out: hash_bytes(self.root / out) for out in outcome.outputs}
         self.records[sample] = entry
         # One short append per sample: O_APPEND writes of this size are not interleaved or torn.
         with open(self.root / LOG, "a") as log:
             log.write(json.dumps(entry, sort_keys=True) + "\n")
+
+
+def _remove_temporaries(root: Path) -> None:
+    """Delete what :func:`stbtools.io.atomic.atomic_write` leaves when a run is killed mid-write."""
+    for tmp in root.rglob(".*.tmp"):
+        tmp.unlink(missing_ok=True)
+
+
+# --- running samples -----------------------------------------------------------------------------
+
+
+def _run_one(process: Callable[[Sample], Sequence[str]], sample: Sample) -> tuple[str, tuple[str, ...], str]:
+    """Run one sample where it is sent; a typed error becomes a failed result (its text keeps the
+    path, which pickling the exception would lose)."""
+    start = time.perf_counter()
+    try:
+        written = tuple(process(sample))
+    except StbError as exc:
+        return "failed", (), str(exc)
+    return "done", written, f"{time.perf_counter() - start:.3f} s"
+
+
+_worker_process: Callable[[Sample], Sequence[str]] | None = None
+
+
+def _init_worker(process: Callable[[Sample], Sequence[str]]) -> None:
+    # Forked workers inherit ``process`` (a closure, which pickle cannot send) from the parent.
+    global _worker_process
+    _worker_process = process
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)  # one core per worker, not every core per worker
+
+
+def _run_in_worker(sample: Sample) -> tuple[str, tuple[str, ...], str]:
+    assert _worker_process is not None
+    return _run_one(_worker_process, sample)
+
+
+Result = tuple[str, tuple[str, ...], str]
+
+
+def _local_results(process, samples: Sequence[Sample], workers: int) -> Iterator[tuple[Sample, Result]]:
+    if workers == 1 or len(samples) < 2:
+        for sample in samples:
+            yield sample, _run_one(process, sample)
+        return
+    context = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(min(workers, len(samples)), context, _init_worker, (process,)) as pool:
+        pending = {pool.submit(_run_in_worker, s): s for s in samples}
+        try:
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    yield pending.pop(future), future.result()
+        finally:
+            for future in pending:
+                future.cancel()
+
+
+def _dask_results(process, samples: Sequence[Sample], address: str) -> Iterator[tuple[Sample, Result]]:
+    distributed = require("distributed", "dask")
+    try:
+        client = distributed.Client(address, set_as_default=False, timeout=30)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ConfigError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+    with client, client.as_current():
+        # Sent once to every worker, not once per sample: a stage's closure can hold a model.
+        [shared] = client.scatter([process], broadcast=True, hash=False)
+        futures = {client.submit(_run_one, shared, s, pure=False, key=f"stbtools-{s.id}-{os.getpid()}-{time.time_ns()}"): s
+                   for s in samples}  # fmt: skip
+        try:
+            for future in distributed.as_completed(futures):
+                yield futures[future], future.result()
+        finally:
+            client.cancel(list(futures))
 
 
 def run_batch(
@@ -151,35 +293,46 @@ def run_batch(
     process: Callable[[Sample], Sequence[str]],
     output: OutputFolder,
     on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+    execution: ExecutionConfig | None = None,
 ) -> list[Outcome]:
     """Run ``process`` on every sample not already done; it returns the output paths it wrote,
     relative to the output folder. A sample raising :class:`StbError` is recorded as failed and the
-    batch goes on."""
+    batch goes on.
+
+    ``execution`` (default: the one set by :func:`execution`, else in this process) says where the
+    samples run; ``process`` must then depend only on its sample and write only its own outputs.
+    ``on_outcome`` is called in the main process as each sample finishes; the returned outcomes are
+    in the order of ``samples``.
+    """
+    execution = execution or _execution.get()
+    execution.check()
     hashes = {}
-    outcomes: list[Outcome] = []
+    outcomes: dict[str, Outcome] = {}
     for sample in samples:
         try:
             hashes[sample.id] = hash_files(sample.inputs)
         except StbError as exc:
             hashes[sample.id] = ""
-            outcomes.append(Outcome(sample.id, "failed", message=str(exc)))
+            outcomes[sample.id] = Outcome(sample.id, "failed", message=str(exc))
     output.check_inputs([s for s in samples if hashes[s.id]], hashes)
-    failed_early = {o.sample for o in outcomes}
-    for outcome in outcomes:
+    for outcome in outcomes.values():
         on_outcome(outcome)
+    todo = []
     for sample in samples:
-        if sample.id in failed_early:
+        if sample.id in outcomes:
             continue
         if output.is_done(sample.id, hashes[sample.id]):
-            outcome = Outcome(sample.id, "skipped", tuple(output.records[sample.id]["outputs"]))
+            outcomes[sample.id] = Outcome(sample.id, "skipped", tuple(output.records[sample.id]["outputs"]))
+            on_outcome(outcomes[sample.id])
         else:
-            start = time.perf_counter()
-            try:
-                written = tuple(process(sample))
-                outcome = Outcome(sample.id, "done", written, f"{time.perf_counter() - start:.3f} s")
-            except StbError as exc:
-                outcome = Outcome(sample.id, "failed", message=str(exc))
-            output.record(sample.id, hashes[sample.id], outcome)
-        outcomes.append(outcome)
+            todo.append(sample)
+    if execution.dask_scheduler:
+        results = _dask_results(process, todo, execution.dask_scheduler)
+    else:
+        results = _local_results(process, todo, execution.workers)
+    for sample, (status, written, message) in results:
+        outcome = Outcome(sample.id, status, written, message)
+        output.record(sample.id, hashes[sample.id], outcome)
+        outcomes[sample.id] = outcome
         on_outcome(outcome)
-    return outcomes
+    return [outcomes[s.id] for s in samples]

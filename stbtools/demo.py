@@ -1,27 +1,51 @@
-"""The built-in demo: synthetic frames with known berries through denoise and segment, judged
-against the ground truth that made them."""
+"""The built-in demo, ``stbtools demo OUT``: every stage on a small synthetic dataset made from a
+shipped CAD template, and the report.
+
+Layout of ``OUT``::
+
+    results/dataset/          `synth scenes`: frames, masks, truth, pairs (all in pairs/test), USD
+    results/run/              `stbtools run` on the dataset's frames: denoise, segment, complete, plan
+    results/complete/<m>/     `complete` of every pair with each completion method m that builds here
+    results/clusters/         dense ellipsoid clusters of known geometry (`plan clusters`) ...
+    results/clusters-completed/<scene>/<id>.ply   ... their partials completed
+    results/plan-evaluate/    `plan evaluate` of the clusters: partial, completed, oracle obstacles
+    report/                   `stbtools report results report`: index.html, report.md, report.json
+    summary.json              the headline numbers
+
+``write_synthetic_frames`` (ellipsoid berries with instance masks) is the test suite's fixture maker.
+"""
 
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+import stbtools
 from stbtools.batch import Outcome
-from stbtools.denoise import denoise_frames
-from stbtools.errors import InputError
+from stbtools.complete import METHODS, make_completer
+from stbtools.complete.run import complete_folder
+from stbtools.errors import InputError, StbError
 from stbtools.io.atomic import write_json
-from stbtools.io.clouds import read_cloud
+from stbtools.io.clouds import read_cloud, write_ply
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.images import read_image
 from stbtools.io.masks import write_id_masks
-from stbtools.segment import segment_frames
+from stbtools.pipeline import default_method, run_pipeline
+from stbtools.plan.evaluate import evaluate_scenes, write_cluster_scenes
+from stbtools.report import write_report
+from stbtools.synth.dataset import DatasetConfig, synth_scenes
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, SyntheticFrame, berry_scene
-from stbtools.types import Camera
+from stbtools.synth.scene import SceneConfig
+from stbtools.types import Camera, Cloud
 
 TRUTH = "truth"
+# The CAD templates shipped beside the package (cad/README.md says how each was made).
+CAD_DIR = Path(stbtools.__file__).resolve().parents[1] / "cad"
+DEMO_TEMPLATE = "strawberry_default.ply"
 
 
 def write_synthetic_frames(folder: str | Path, count: int, seed: int, camera: Camera = D435I_COLOUR_640) -> list[SyntheticFrame]:
@@ -75,29 +99,68 @@ def evaluate_segmentation(frames_dir: str | Path, segmented_dir: str | Path) -> 
     return rows
 
 
+def available_methods() -> list[str]:
+    """The completion methods that can be built here, in :data:`METHODS` order."""
+    names = []
+    for name in METHODS:
+        try:
+            make_completer(name)
+        except (StbError, ImportError):
+            continue
+        names.append(name)
+    return names
+
+
+def complete_clusters(clusters: Path, out: Path, method: str) -> None:
+    """Complete every ``clusters/<scene>/partial/<id>.ply`` into ``out/<scene>/<id>.ply`` (the
+    layout ``plan evaluate --completed`` reads)."""
+    completer = make_completer(method)
+    for partial in sorted(clusters.glob("*/partial/*.ply")):
+        (completed,) = completer.complete([read_cloud(partial).points])
+        write_ply(out / partial.parent.parent.name / partial.name, Cloud(completed))
+
+
 def run_demo(
-    out: str | Path, seed: int = 0, frames: int = 3, on_outcome: Callable[[Outcome], None] = lambda o: None
-) -> dict:
-    """Make synthetic frames in ``out/frames``, denoise into ``out/denoised``, segment into
-    ``out/segmented``, and write the comparison with the truth to ``out/summary.json``."""
+    out: str | Path, seed: int = 0, scenes: int = 6, clusters: int = 4,
+    on_outcome: Callable[[Outcome | None], None] = lambda o: None,
+) -> dict:  # fmt: skip
+    """Make the synthetic data, run every stage and write the report into ``out`` (see the module
+    docstring); returns the summary written to ``out/summary.json``."""
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not (out / "summary.json").exists():
         raise InputError("demo output folder is not empty; choose a new folder", out)
-    write_synthetic_frames(out / "frames", frames, seed)
-    outcomes = denoise_frames(out / "frames", out / "denoised", on_outcome=on_outcome, overwrite=True)
-    outcomes += segment_frames(out / "frames", out / "segmented", on_outcome=on_outcome, overwrite=True)
-    rows = evaluate_segmentation(out / "frames", out / "segmented")
-    found = [r for r in rows if r["found"]]
+    template = CAD_DIR / DEMO_TEMPLATE
+    if not template.is_file():
+        raise InputError("the shipped CAD template is missing (a broken install?)", template)
+    results = out / "results"
+    dataset = results / "dataset"
+    outcomes = synth_scenes(dataset, scenes, seed, SceneConfig(template=str(template)),
+                            dataset=DatasetConfig(train_fraction=0.0, val_fraction=0.0), overwrite=True,
+                            on_outcome=on_outcome)  # fmt: skip
+    run = run_pipeline(dataset / "frames", results / "run", overwrite=True, on_outcome=on_outcome)
+    methods = available_methods()
+    for method in methods:
+        outcomes += complete_folder(dataset / "pairs" / "test", results / "complete" / method, method,
+                                    overwrite=True, on_outcome=on_outcome)  # fmt: skip
+    if (results / "clusters").exists():  # plan clusters refuses a non-empty folder; these are ours
+        shutil.rmtree(results / "clusters")
+    write_cluster_scenes(results / "clusters", clusters, seed)
+    complete_clusters(results / "clusters", results / "clusters-completed", default_method())
+    evaluation = evaluate_scenes(results / "clusters", results / "plan-evaluate",
+                                 completed_dir=results / "clusters-completed", overwrite=True,
+                                 on_outcome=on_outcome)  # fmt: skip
+    report = write_report(results, out / "report", overwrite=True)
     summary = {
         "seed": seed,
-        "frames": frames,
-        "berries_visible": len(rows),
-        "berries_found": len(found),
-        "labels_correct": sum(r["label_ok"] for r in found),
-        "max_error_mm": max((r["max_error_mm"] for r in found), default=None),
-        "mean_kept_fraction": float(np.mean([r["kept"] for r in found])) if found else None,
-        "failed_samples": [o.sample for o in outcomes if o.status == "failed"],
-        "berries": rows,
+        "scenes": scenes,
+        "pairs": json.loads((dataset / "dataset.json").read_text())["counts"]["pairs"],
+        "completion_cd_l1_mm": {c["method"]: c["cd_l1_mm"]["mean"] for c in report["completion"]},
+        "frames_planned": run["planned"],
+        "frames": len(run["per_frame"]),
+        "planning": evaluation["conditions"],
+        "failed_samples": [o.sample for o in outcomes if o.status == "failed"] + [f["sample"] for f in run["failed"]],
+        "missing": report["missing"],
+        "report": str((out / "report" / "index.html").resolve()),
     }
     write_json(out / "summary.json", summary)
     return summary

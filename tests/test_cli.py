@@ -172,12 +172,18 @@ def test_segment_real_scans_folder(seed_data, tmp_path):
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    result = stb("demo", tmp_path / "demo", "--frames", "2")
+    result = stb("demo", tmp_path / "demo", "--scenes", "2", "--clusters", "1")
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
-    assert summary["berries_found"] == summary["berries_visible"] > 0
-    assert summary["labels_correct"] == summary["berries_found"]
-    assert summary["max_error_mm"] < 3.0
+    assert summary["failed_samples"] == [] and summary["missing"] == []
+    assert summary["pairs"] > 0 and summary["frames_planned"] == summary["frames"] == 2
+    cd = summary["completion_cd_l1_mm"]
+    assert {"ellipsoid", "mirror", "none"} <= set(cd) and cd["ellipsoid"] < cd["none"] < 10.0
+    assert set(summary["planning"]) == {"partial", "completed", "oracle"}
+    assert summary["planning"]["oracle"]["detections"] > 0
+    report = json.loads((tmp_path / "demo" / "report" / "report.json").read_text())
+    assert {c["method"]: c["cd_l1_mm"]["mean"] for c in report["completion"]} == cd
+    assert f"report: {summary['report']}" in result.output.replace("\n", "")
 
 
 def test_denoise_with_averaging_writes_fewer_points(synthetic_frames, tmp_path):

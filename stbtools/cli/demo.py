@@ -1,4 +1,4 @@
-"""`stbtools demo OUT`: the method on built-in synthetic data, judged against its ground truth."""
+"""`stbtools demo OUT`: every stage on a small synthetic dataset, and the report."""
 
 from __future__ import annotations
 
@@ -7,32 +7,31 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from stbtools.cli.common import batch_progress, out, reports_errors
+from stbtools.cli.common import out, reports_errors
 from stbtools.demo import run_demo
 
 
 @reports_errors
 def demo(
-    out_dir: Path = typer.Argument(Path("demo-out"), metavar="OUT", help="Folder for the demo's data and results."),
-    frames: int = typer.Option(3, min=1, help="Synthetic frames to generate."),
-    seed: int = typer.Option(0, help="Seed of the synthetic scenes; the same seed gives the same bytes."),
+    out_dir: Path = typer.Argument(Path("demo-out"), metavar="OUT", help="Folder for the demo's data, results and report."),
+    scenes: int = typer.Option(6, min=1, help="Synthetic scenes to generate (from the shipped CAD template)."),
+    clusters: int = typer.Option(4, min=1, help="Dense berry clusters for the offline grasp evaluation."),
+    seed: int = typer.Option(0, help="Seed of the synthetic data; the same seed gives the same bytes."),
 ) -> None:
-    """Generate RGB-D frames of known berries, denoise and segment them, and compare with the truth."""
-    with batch_progress("denoise + segment", 2 * frames) as advance:
-        summary = run_demo(out_dir, seed, frames, advance)
-    table = Table(title="Segmented berries against the synthetic ground truth")
-    for column in ("frame", "berry", "kind", "found", "label", "points", "kept", "mean err mm", "max err mm"):
-        table.add_column(column, justify="right")
-    for r in summary["berries"]:
-        if r["found"]:
-            table.add_row(r["frame"], str(r["berry"]), r["kind"], "yes", "ok" if r["label_ok"] else "WRONG",
-                          str(r["points"]), f"{r['kept']:.0%}", f"{r['mean_error_mm']:.2f}", f"{r['max_error_mm']:.2f}")
-        else:
-            table.add_row(r["frame"], str(r["berry"]), r["kind"], "[red]no[/]", "", "", "", "", "")
+    """Make synthetic RGB-D scenes, run denoise, segment, complete and plan on them, evaluate
+    completion and grasping against the ground truth, and write the report."""
+    with out.status("demo: synthesise, denoise, segment, complete, plan, evaluate, report"):
+        summary = run_demo(out_dir, seed, scenes, clusters)
+    table = Table(title=f"Completion of {summary['pairs']} synthetic partials against their ground truth")
+    table.add_column("method")
+    table.add_column("mean CD-L1 (mm)", justify="right")
+    for method, value in summary["completion_cd_l1_mm"].items():
+        table.add_row(method, f"{value:.2f}")
     out.print(table)
-    out.print(
-        f"{summary['berries_found']} of {summary['berries_visible']} visible berries found, "
-        f"{summary['labels_correct']} labelled right; every point within {summary['max_error_mm']:.2f} mm "
-        f"of its berry's true surface."
-    )
-    out.print(f"results in {out_dir}/ (frames/, denoised/, segmented/, summary.json)")
+    for condition, row in summary["planning"].items():
+        out.print(f"grasping, {condition} obstacles: {row['successes']} of {row['detections']} ripe berries grasped, "
+                  f"{row['hits']} of {row['attempts']} paths touched another berry")  # fmt: skip
+    out.print(f"{summary['frames_planned']} of {summary['frames']} frames got a grasp trajectory (`stbtools run`).")
+    if summary["failed_samples"] or summary["missing"]:
+        out.print(f"[red]{len(summary['failed_samples'])} failed samples, {len(summary['missing'])} missing parts[/]")
+    out.print(f"report: {summary['report']}")

@@ -8,9 +8,12 @@ from stbtools import __version__
 from stbtools.cli.cad import app as cad_app
 from stbtools.cli.capture import app as capture_app
 from stbtools.cli.complete import app as complete_app
+from stbtools.cli.dataset import app as dataset_app
 from stbtools.cli.demo import demo
 from stbtools.cli.denoise import denoise
 from stbtools.cli.plan import app as plan_app
+from stbtools.cli.report import report
+from stbtools.cli.run import run
 from stbtools.cli.segment import segment
 from stbtools.cli.synth import app as synth_app
 
@@ -25,6 +28,9 @@ app = typer.Typer(
 app.command()(demo)
 app.command()(denoise)
 app.command()(segment)
+app.command()(run)
+app.command()(report)
+app.add_typer(dataset_app, name="dataset")
 app.add_typer(capture_app, name="capture")
 app.add_typer(complete_app, name="complete")
 app.add_typer(plan_app, name="plan")

@@ -1,0 +1,78 @@
+"""`stbtools dataset validate|split|stats|export`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from stbtools.cli.common import error_line, out, reports_errors
+from stbtools.dataset import export, split_pairs, stats, validate
+from stbtools.errors import InputError
+from stbtools.io.atomic import write_json
+
+app = typer.Typer(help="Dataset folders: validate against the manifest, split by berry, statistics, export.",
+                  no_args_is_help=True, add_completion=False)  # fmt: skip
+
+
+@app.command("validate")
+@reports_errors
+def validate_command(folder: Path = typer.Argument(..., help="An stbtools output folder (manifest.json + batch-log.jsonl).")) -> None:
+    """Check every file the manifest lists: present, same size and sha256, readable. Exit 1 on any problem."""
+    result = validate(folder)
+    for problem in result["problems"]:
+        error_line(f"{folder / problem['path']}: {problem['problem']}")
+    out.print(f"{result['files']} files checked, {len(result['problems'])} problems")
+    if result["problems"]:
+        raise typer.Exit(1)
+
+
+@app.command("split")
+@reports_errors
+def split_command(
+    folder: Path = typer.Argument(..., help="Folder with .npz completion pairs (searched recursively)."),
+    out_file: Path = typer.Argument(..., metavar="OUT", help="The split file to write (JSON)."),
+    val_fraction: float = typer.Option(0.1, help="Share of the berries for validation."),
+    test_fraction: float = typer.Option(0.1, help="Share of the berries for testing."),
+    seed: int = typer.Option(0, help="Seed of the split; the same seed gives the same split."),
+) -> None:
+    """Split pairs into train/val/test by berry: translated copies of one berry stay together."""
+    split = split_pairs(folder, val_fraction, test_fraction, seed)
+    write_json(out_file, split)
+    out.print(f"{split['berries']} berries: " + ", ".join(f"{s} {len(split[s])} pairs" for s in ("train", "val", "test"))
+              + f"; written {out_file}")  # fmt: skip
+
+
+@app.command("stats")
+@reports_errors
+def stats_command(folder: Path = typer.Argument(..., help="Folder with .npz completion pairs (searched recursively).")) -> None:
+    """Counts of pairs and berries, and statistics of the partial clouds (p10 / median / p90)."""
+    doc = stats(folder)
+    out.print(f"{doc['pairs']} pairs of {doc['berries']} distinct berries in {len(doc['folders'])} folder(s)")
+    table = Table()
+    for column in ("statistic", "p10", "median", "p90"):
+        table.add_column(column, justify="left" if column == "statistic" else "right")
+    for row in doc["statistics"].values():
+        table.add_row(row["meaning"], *(f"{row[k]:.3g}" for k in ("p10", "median", "p90")))
+    out.print(table)
+
+
+@app.command("export")
+@reports_errors
+def export_command(
+    folder: Path = typer.Argument(..., help="Folder with .npz completion pairs (searched recursively)."),
+    out_dir: Path = typer.Argument(..., metavar="OUT", help="Empty folder for the exported dataset."),
+    layout: str = typer.Option("npz", help="npz: published pairs per split; pcn: partial/complete PCD folders + PCN.json."),
+    split: Path = typer.Option(None, help="A split file from `dataset split`; default: a seed-0 split, 10 % val, 10 % test."),
+) -> None:
+    """Export pairs to the layouts completion-training code reads."""
+    split_doc = None
+    if split is not None:
+        try:
+            split_doc = json.loads(split.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InputError(f"not a readable split file: {exc}", split) from None
+    counts = export(folder, out_dir, layout, split_doc)
+    out.print(", ".join(f"{s} {n}" for s, n in counts.items()) + f" pairs exported ({layout}) to {out_dir}")

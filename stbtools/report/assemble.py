@@ -1,0 +1,252 @@
+"""Reading a results folder into the numbers of a report.
+
+Everything is recomputed from the per-sample files (``<sample>.metrics.json`` of the complete
+stage, ``<scene>.json`` of ``plan evaluate``, ``batch-log.jsonl`` of every stage), never copied
+from a stage's own summary, so that the report says what the files say. A part that is missing or
+unreadable is listed under ``missing`` with the reason, and the rest of the report goes on.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from stbtools import __version__
+from stbtools.batch import LOG, MANIFEST
+from stbtools.metrics import DEFINITIONS
+
+# The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
+CD_KEY = "cd_l1_mm"
+FSCORE_KEYS = ("fscore_1mm", "fscore_2mm", "fscore_5mm")
+RANKED = 3  # best and worst samples rendered per method
+
+
+class Problems:
+    """The parts of a results folder that are missing or unreadable, relative to its root."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.items: list[dict] = []
+
+    def add(self, path: Path, problem: str) -> None:
+        self.items.append({"path": _relative(path, self.root), "problem": problem})
+
+    def read_json(self, path: Path):
+        """Parsed JSON of ``path``, or None with the problem recorded."""
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            self.add(path, "missing")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            self.add(path, f"unreadable: {exc}")
+        return None
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return str(path.relative_to(root)) or "."
+    except ValueError:
+        return str(path)
+
+
+def stage_folders(root: Path, problems: Problems) -> list[tuple[Path, dict]]:
+    """Every folder under ``root`` (itself included) holding a readable stbtools manifest."""
+    folders = []
+    for manifest_path in sorted(root.rglob(MANIFEST)):
+        manifest = problems.read_json(manifest_path)
+        if isinstance(manifest, dict) and manifest.get("tool") == "stbtools":
+            folders.append((manifest_path.parent, manifest))
+        elif manifest is not None:
+            problems.add(manifest_path, "not an stbtools manifest")
+    return folders
+
+
+def batch_records(folder: Path, problems: Problems) -> list[dict]:
+    """The last record of each sample in ``folder/batch-log.jsonl``; outputs a done record lists
+    but that are not there are recorded as missing."""
+    path = folder / LOG
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        problems.add(path, "missing (the stage never finished a sample)")
+        return []
+    except (OSError, UnicodeDecodeError) as exc:
+        problems.add(path, f"unreadable: {exc}")
+        return []
+    records: dict[str, dict] = {}
+    bad = 0
+    for line in lines:
+        try:
+            record = json.loads(line)
+            records[record["sample"]] = record
+        except (json.JSONDecodeError, KeyError, TypeError):
+            bad += 1
+    if bad:
+        problems.add(path, f"{bad} unreadable line(s)")
+    for record in records.values():
+        if record.get("status") == "done":
+            for out in record.get("outputs", []):
+                if not (folder / out).exists():
+                    problems.add(folder / out, f"missing (listed as written for sample '{record['sample']}')")
+    return list(records.values())
+
+
+def statistics(values: list[float]) -> dict:
+    """mean, median and 90th percentile of ``values`` (None when there are none)."""
+    if not values:
+        return {"mean": None, "median": None, "p90": None, "n": 0}
+    array = np.asarray(values, np.float64)
+    return {"mean": float(array.mean()), "median": float(np.median(array)), "p90": float(np.percentile(array, 90)),
+            "n": len(array)}  # fmt: skip
+
+
+def completion_section(folder: Path, manifest: dict, root: Path, problems: Problems) -> dict:
+    """One completion method: per-sample scores and their statistics, best and worst samples."""
+    rows = []
+    for path in sorted(folder.glob("*.metrics.json")):
+        row = problems.read_json(path)
+        if isinstance(row, dict) and isinstance(row.get(CD_KEY), (int, float)):
+            rows.append({"sample": row.get("sample", path.name.removesuffix(".metrics.json")), **row})
+        elif row is not None:
+            problems.add(path, f"no '{CD_KEY}' in the metrics file")
+    ranked = sorted(rows, key=lambda r: (r[CD_KEY], r["sample"]))
+    config = manifest.get("config", {})
+    return {
+        "method": config.get("method", "?"),
+        "folder": _relative(folder, root),
+        "samples": len(rows),
+        CD_KEY: statistics([r[CD_KEY] for r in rows]),
+        **{key: statistics([r[key] for r in rows if key in r]) for key in FSCORE_KEYS},
+        "best": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[:RANKED]],
+        "worst": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[::-1][:RANKED]],
+        "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in FSCORE_KEYS}} for r in rows],
+    }
+
+
+def planning_section(folder: Path, manifest: dict, root: Path, problems: Problems) -> dict:
+    """``plan evaluate`` results: rho_a, rho_s, rho_s/rho_a, rho_h with counts, per condition."""
+    from stbtools.plan.evaluate import summarise_attempts  # the definition the evaluation uses
+
+    conditions = tuple(manifest.get("config", {}).get("conditions", ()))
+    scenes = []
+    for path in sorted(folder.glob("*.json")):
+        if path.name in (MANIFEST, "summary.json"):
+            continue
+        doc = problems.read_json(path)
+        if isinstance(doc, dict) and isinstance(doc.get("conditions"), dict):
+            scenes.append(doc)
+        elif doc is not None:
+            problems.add(path, "not a per-scene evaluation file")
+    return {"folder": _relative(folder, root), "scenes": len(scenes),
+            "conditions": summarise_attempts(scenes, conditions)}  # fmt: skip
+
+
+def plans_section(folder: Path, root: Path, problems: Problems) -> dict:
+    """Plans of `stbtools run` / `plan`: how many frames got a trajectory, and why the others did not."""
+    rows = []
+    for path in sorted(folder.rglob("plan.json")):
+        doc = problems.read_json(path)
+        if isinstance(doc, dict):
+            rows.append({"frame": _relative(path.parent, folder), "status": doc.get("status"),
+                         "target_id": doc.get("target_id"), "reason": doc.get("reason", "")})  # fmt: skip
+    return {"folder": _relative(folder, root), "frames": len(rows),
+            "planned": sum(r["status"] == "planned" for r in rows), "per_frame": rows}  # fmt: skip
+
+
+def dataset_section(folder: Path, root: Path, problems: Problems) -> dict | None:
+    """The counts of a synthetic dataset (``dataset.json`` of ``synth scenes``)."""
+    doc = problems.read_json(folder / "dataset.json")
+    if not isinstance(doc, dict):
+        return None
+    return {"folder": _relative(folder, root), "seed": doc.get("seed"), "counts": doc.get("counts", {})}
+
+
+def qa_section(path: Path, root: Path, problems: Problems) -> dict | None:
+    """Annotation QA flags (``qa.json`` of ``annotate check``)."""
+    doc = problems.read_json(path)
+    if not isinstance(doc, list):
+        if doc is not None:
+            problems.add(path, "not a list of QA records")
+        return None
+    flagged = [{"sample": r.get("sample"), "reasons": r.get("reasons", [])} for r in doc if r.get("flagged")]
+    return {"file": _relative(path, root), "checked": len(doc), "flagged": flagged}
+
+
+def assemble(results: str | Path) -> dict:
+    """Every section of the report of ``results`` as a JSON-ready dict (see the module docstring)."""
+    root = Path(results)
+    problems = Problems(root)
+    report: dict = {"results": str(root.resolve()), "stbtools_version": __version__, "provenance": [],
+                    "datasets": [], "completion": [], "planning": [], "plans": [], "qa": [], "failures": [],
+                    "definitions": DEFINITIONS}  # fmt: skip
+    if not root.is_dir():
+        problems.add(root, "results folder not found")
+    folders = stage_folders(root, problems) if root.is_dir() else []
+    if root.is_dir() and not folders:
+        problems.add(root, f"no {MANIFEST} anywhere: not a folder of stbtools results")
+    for folder, manifest in folders:
+        stage = manifest.get("stage", "?")
+        records = batch_records(folder, problems)
+        report["provenance"].append({
+            "folder": _relative(folder, root), "stage": stage, "version": manifest.get("version"),
+            "command": " ".join(manifest.get("command", [])), "config": manifest.get("config", {}),
+            "samples": len(records), "failed": sum(r.get("status") == "failed" for r in records),
+        })  # fmt: skip
+        report["failures"] += [{"folder": _relative(folder, root), "stage": stage, "sample": r["sample"],
+                                "message": r.get("message", "")} for r in records if r.get("status") == "failed"]  # fmt: skip
+        if stage == "complete":
+            report["completion"].append(completion_section(folder, manifest, root, problems))
+        elif stage == "plan-evaluate":
+            report["planning"].append(planning_section(folder, manifest, root, problems))
+        elif stage == "plan":
+            report["plans"].append(plans_section(folder, root, problems))
+        elif stage == "synth-scenes":
+            section = dataset_section(folder, root, problems)
+            if section:
+                report["datasets"].append(section)
+        if (folder / "qa.json").exists() or stage == "annotate-check":
+            section = qa_section(folder / "qa.json", root, problems)
+            if section:
+                report["qa"].append(section)
+    report["missing"] = problems.items
+    return report
+
+
+def compare(current: dict, baseline: dict) -> dict:
+    """Differences (current - baseline) of the completion metrics per method and of the planning
+    ratios per condition, for the methods and conditions both reports have."""
+    def by_method(report):
+        return {c["method"]: c for c in report["completion"]}
+
+    def by_condition(report):
+        return {k: v for p in report["planning"] for k, v in p["conditions"].items()}
+
+    completion = []
+    base_methods = by_method(baseline)
+    for method, row in by_method(current).items():
+        if method not in base_methods:
+            continue
+        base = base_methods[method]
+        entry = {"method": method, "samples": row["samples"], "baseline_samples": base["samples"]}
+        for key in (CD_KEY, *FSCORE_KEYS):
+            now, before = row[key]["mean"], base[key]["mean"]
+            entry[key] = {"current": now, "baseline": before,
+                          "delta": None if now is None or before is None else now - before}  # fmt: skip
+        completion.append(entry)
+    planning = []
+    base_conditions = by_condition(baseline)
+    for condition, row in by_condition(current).items():
+        if condition not in base_conditions:
+            continue
+        base = base_conditions[condition]
+        entry = {"condition": condition}
+        for key in ("rho_a", "rho_s", "rho_s_over_rho_a", "rho_h"):
+            now, before = row[key], base[key]
+            entry[key] = {"current": now, "baseline": before,
+                          "delta": None if now is None or before is None else now - before}  # fmt: skip
+        planning.append(entry)
+    only = sorted(set(by_method(current)) ^ set(base_methods))
+    return {"results": baseline["results"], "completion": completion, "planning": planning,
+            "methods_in_one_only": only}  # fmt: skip

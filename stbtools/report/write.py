@@ -1,0 +1,101 @@
+"""Writing a report: ``report.json`` (every number), ``report.md`` and ``index.html`` (Jinja2
+templates from the top-level ``templates/`` folder), and ``figures/``."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+from stbtools.errors import InputError, OutputConflictError
+from stbtools.io.atomic import write_bytes, write_json
+from stbtools.io.clouds import read_cloud, read_pair
+from stbtools.errors import StbError
+from stbtools.optional import require
+from stbtools.report.assemble import CD_KEY, FSCORE_KEYS, assemble, compare
+from stbtools.report.plots import distributions, render_sample
+
+TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
+REPORT_FILES = ("index.html", "report.md", "report.json")
+
+
+def _values(report: dict) -> dict[str, dict[str, list[float]]]:
+    return {c["method"]: {k: [r[k] for r in c["per_sample"]] for k in (CD_KEY, "fscore_2mm")} for c in report["completion"]}
+
+
+def _clouds(results: Path, section: dict, sample: str, pairs: dict[str, Path]) -> dict:
+    """Partial, completed and ground-truth clouds of one completed sample, as far as they are found."""
+    clouds = {}
+    completed = results / section["folder"] / f"{sample}.ply"
+    try:
+        clouds["completed"] = read_cloud(completed).points
+    except StbError:
+        pass
+    if sample in pairs:
+        pair = read_pair(pairs[sample])
+        clouds["partial"] = pair.partial
+        if pair.complete is not None:
+            clouds["ground truth"] = pair.complete
+    return clouds
+
+
+def _renders(results: Path, report: dict, figures: Path) -> None:
+    """Render the best and worst samples of every method into ``figures/``; adds ``render`` (a
+    path relative to the report) or ``render_missing`` (why not) to each ranked sample."""
+    pairs = {p.stem: p for p in sorted(results.rglob("*.npz"))}
+    for section in report["completion"]:
+        for rank, samples in (("best", section["best"]), ("worst", section["worst"])):
+            for entry in samples:
+                entry["render"] = entry["render_missing"] = None
+                clouds = _clouds(results, section, entry["sample"], pairs)
+                if not clouds:
+                    entry["render_missing"] = "no completed cloud or pair file found"
+                    continue
+                if "partial" not in clouds:
+                    entry["render_missing"] = f"no pair file {entry['sample']}.npz under the results (partial and ground truth not shown)"
+                name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{section['method']}_{entry['sample']}") + ".png"
+                title = f"{section['method']}, {rank}: {entry['sample']}, CD-L1 {entry[CD_KEY]:.2f} mm"
+                render_sample(figures / name, title, clouds)
+                entry["render"] = f"figures/{name}"
+
+
+def write_report(results: str | Path, out: str | Path, baseline: str | Path | None = None, overwrite: bool = False) -> dict:
+    """Assemble the report of ``results`` (compared with ``baseline`` if given) and write it to
+    ``out``; returns the dict written to ``report.json``. A results folder with missing or corrupt
+    parts still gives a report, listing them under ``missing``."""
+    results, out = Path(results), Path(out)
+    if not results.is_dir():
+        raise InputError("results folder not found", results)
+    if out.exists() and not overwrite and any((out / f).exists() for f in REPORT_FILES):
+        raise OutputConflictError("holds a report already; use --overwrite or another folder", out)
+    if out.resolve().is_relative_to(results.resolve()):
+        raise OutputConflictError("the report folder must not be inside the results folder", out)
+    jinja2 = require("jinja2", "report")
+    if not (TEMPLATES / "report.html.j2").exists():
+        raise InputError("report templates not found (the templates/ folder of stbtools)", TEMPLATES)
+    report = assemble(results)
+    report["baseline"], report["figures"] = None, {}
+    base = None
+    if baseline is not None:
+        if not Path(baseline).is_dir():
+            raise InputError("baseline results folder not found", baseline)
+        base = assemble(baseline)
+        report["baseline"] = compare(report, base)
+        report["baseline"]["missing"] = base["missing"]
+    figures = out / "figures"
+    if report["completion"]:
+        distributions(figures / "distributions.png", _values(report), _values(base) if base else None)
+        report["figures"] = {"distributions": "figures/distributions.png"}
+    _renders(results, report, figures)
+    write_json(out / "report.json", report)
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=jinja2.select_autoescape(["html"]),
+                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)  # fmt: skip
+    env.filters["mm"] = lambda v: "–" if v is None else f"{v:.2f}"
+    env.filters["pct"] = lambda v: "–" if v is None else f"{100 * v:.1f}"
+    env.filters["ratio"] = lambda v: "–" if v is None else f"{v:.2f}"
+    env.filters["signed"] = lambda v, scale=1.0: "–" if v is None else f"{scale * v:+.2f}"
+    env.filters["tojson_pretty"] = lambda v: json.dumps(v, indent=1, sort_keys=True)
+    context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY}
+    write_bytes(out / "index.html", env.get_template("report.html.j2").render(context).encode())
+    write_bytes(out / "report.md", env.get_template("report.md.j2").render(context).encode())
+    return report

@@ -1,0 +1,113 @@
+"""Batches: the same bytes in one process, two local workers and a Dask LocalCluster; resume
+after SIGKILL; torn logs and truncated outputs are redone."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from stbtools.batch import LOG, ExecutionConfig, OutputFolder, Sample, execution, run_batch
+from stbtools.demo import write_synthetic_frames
+from stbtools.denoise import denoise_frames
+from stbtools.errors import ConfigError
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.name not in (LOG, "manifest.json")}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c:
+        yield c
+
+
+def test_one_worker_two_workers_and_dask_give_the_same_bytes(frames_copy, tmp_path, cluster):
+    depth = frames_copy / "depth" / "000001.png"
+    depth.write_bytes(b"not a png")  # a bad sample: the same failure record every way
+    runs = {"serial": ExecutionConfig(), "workers": ExecutionConfig(workers=2),
+            "dask": ExecutionConfig(dask_scheduler=cluster.scheduler_address)}  # fmt: skip
+    results = {}
+    for name, config in runs.items():
+        with execution(config):
+            outcomes = denoise_frames(frames_copy, tmp_path / name)
+        results[name] = [(o.sample, o.status, o.outputs, o.message if o.status == "failed" else "") for o in outcomes]
+    assert results["serial"] == results["workers"] == results["dask"]
+    assert [r[1] for r in results["serial"]] == ["done", "failed", "done"]
+    assert str(depth) in results["serial"][1][3]
+    reference = _files(tmp_path / "serial")
+    assert sorted(reference) == ["000000.ply", "000002.ply"]
+    assert _files(tmp_path / "workers") == reference == _files(tmp_path / "dask")
+
+
+def test_workers_below_one_are_refused():
+    with pytest.raises(ConfigError, match="--workers must be at least 1, got 0"):
+        with execution(ExecutionConfig(workers=0)):
+            pass
+
+
+def _square(out: Path):
+    def process(sample: Sample) -> list[str]:
+        value = int(sample.id)
+        (out / f"{sample.id}.txt").write_text(str(value * value))
+        return [f"{sample.id}.txt"]
+
+    return process
+
+
+def test_torn_log_line_and_truncated_output_are_redone(tmp_path):
+    samples = [Sample(f"{k}", ()) for k in range(4)]
+    folder = OutputFolder(tmp_path / "out", "square", {})
+    run_batch(samples, _square(folder.root), folder)
+    log = folder.root / LOG
+    lines = log.read_text().splitlines()
+    log.write_text("\n".join(lines[:3]) + "\n" + lines[3][:20])  # the last line cut short by a kill
+    (folder.root / "1.txt").write_text("")  # an output of the wrong size
+    again = OutputFolder(tmp_path / "out", "square", {})
+    outcomes = run_batch(samples, _square(again.root), again)
+    assert [o.status for o in outcomes] == ["skipped", "done", "skipped", "done"]
+    assert (again.root / "1.txt").read_text() == "1"
+    assert all(json.loads(line) for line in log.read_text().splitlines())
+
+
+KILLED_RUN = """
+import sys
+from stbtools.batch import ExecutionConfig, execution
+from stbtools.denoise import denoise_frames
+with execution(ExecutionConfig(workers=int(sys.argv[3]))):
+    denoise_frames(sys.argv[1], sys.argv[2])
+"""
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sigkill_halfway_then_rerun_finishes_with_every_output_whole(tmp_path, workers):
+    frames = tmp_path / "frames"
+    write_synthetic_frames(frames, count=8, seed=3)
+    clean, killed = tmp_path / "clean", tmp_path / "killed"
+    denoise_frames(frames, clean)
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_RUN, str(frames), str(killed), str(workers)],
+                            start_new_session=True)  # fmt: skip
+    log = killed / LOG
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 3):
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)  # the batch and its workers, mid-run
+    proc.wait()
+    finished = len(log.read_text().splitlines())
+    assert 3 <= finished < 8, "the kill should land halfway"
+    outcomes = denoise_frames(frames, killed)
+    assert sum(o.status == "skipped" for o in outcomes) >= 3
+    assert all(o.status in ("done", "skipped") for o in outcomes)
+    assert _files(killed) == _files(clean)
+    assert not list(killed.rglob("*.tmp"))

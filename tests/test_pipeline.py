@@ -1,0 +1,78 @@
+"""`stbtools run`: one TOML config for every stage, checked key by key; the whole method on frames."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from stbtools.cli.run import run
+from stbtools.denoise import DenoiseConfig
+from stbtools.errors import ConfigError
+from stbtools.pipeline import PipelineConfig, config_toml, parse_config
+
+app = typer.Typer()
+app.command()(run)
+runner = CliRunner()
+
+
+def test_printed_config_parses_back_to_the_published_defaults():
+    text = config_toml()
+    assert parse_config(tomllib.loads(text)) == PipelineConfig()
+    assert "voxel_size_m = 0.05" in text and "min_points_per_voxel = 30" in text
+    assert "# Voxel" in text or "# voxel" in text.lower()  # every field carries its documentation
+
+
+@pytest.mark.parametrize("doc, message", [
+    ({"denoise": {"voxel_size": 0.05}}, "denoise.voxel_size: unknown key (known: median_kernel_px, "),
+    ({"denoise": {"voxel_size_m": "big"}}, "denoise.voxel_size_m: expected float, got str 'big'"),
+    ({"denoise": {"median_kernel_px": 5.5}}, "denoise.median_kernel_px: expected integer, got float 5.5"),
+    ({"plan": {"include_scene_cloud": 1}}, "plan.include_scene_cloud: expected boolean, got int 1"),
+    ({"segment": {"outlier": "median"}}, "segment.outlier: expected one of 'mad', 'statistical', 'radius', 'none'"),
+    ({"plan": {"start_q": [0, 1]}}, "plan.start_q: expected a list of 6 floats, got list [0, 1]"),
+    ({"denoising": {}}, "[denoising]: unknown table (known: run, denoise, segment, colour, plan)"),
+])  # fmt: skip
+def test_bad_config_names_the_key_and_the_expected_type(doc, message):
+    with pytest.raises(ConfigError) as info:
+        parse_config(doc)
+    assert str(info.value).startswith(message)
+
+
+def test_ints_are_accepted_as_floats():
+    assert parse_config({"denoise": {"voxel_size_m": 1}}).denoise == DenoiseConfig(voxel_size_m=1.0)
+
+
+def test_run_cli_bad_config_file_is_one_line(synthetic_frames, tmp_path):
+    config = tmp_path / "c.toml"
+    config.write_text("[segment]\nmad_factor = 'three'\n")
+    result = runner.invoke(app, [str(synthetic_frames), str(tmp_path / "out"), "--config", str(config)])
+    assert result.exit_code == 2
+    assert f"error: {config}: segment.mad_factor: expected float, got str 'three'" in result.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_run_does_every_stage_and_resumes(synthetic_frames, tmp_path):
+    config = tmp_path / "c.toml"
+    config.write_text('[run]\nmethod = "ellipsoid"\n[plan]\nseed = 3\n')
+    out = tmp_path / "out"
+    result = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config), "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["method"] == "ellipsoid" and len(summary["per_frame"]) == 3
+    for row in summary["per_frame"]:
+        instances = json.loads((out / "segmented" / row["frame"] / "instances.json").read_text())["instances"]
+        scene = json.loads((out / "completed" / row["frame"] / "scene.json").read_text())
+        assert row["berries"] == len(instances) == len(scene["instances"]) > 0
+        plan = json.loads((out / "plans" / row["frame"] / "plan.json").read_text())
+        assert row["planned"] == (plan["status"] == "planned")
+    assert sorted(p.name for p in (out / "denoised").glob("*.ply")) == ["000000.ply", "000001.ply", "000002.ply"]
+    assert 'seed = 3' in (out / "config.toml").read_text()
+    before = (out / "summary.json").read_bytes()
+    again = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config)])
+    assert again.exit_code == 0 and (out / "summary.json").read_bytes() == before
+    config.write_text('[run]\nmethod = "mirror"\n')
+    other = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config)])
+    assert other.exit_code == 2 and "holds a run made with another config" in other.output

@@ -1,0 +1,125 @@
+"""Reports: numbers recomputed from the per-sample files, missing and corrupt parts listed,
+baseline differences, and the HTML/Markdown written from the templates."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from stbtools.cli.report import report
+from stbtools.complete.run import complete_folder
+from stbtools.io.clouds import CompletionPair, write_pair
+from stbtools.plan.evaluate import evaluate_scenes, write_cluster_scenes
+from stbtools.report import write_report
+
+app = typer.Typer()
+app.command()(report)
+runner = CliRunner()
+
+
+def _sphere(n: int, rng: np.random.Generator, radius: float = 0.016) -> np.ndarray:
+    v = rng.normal(size=(n, 3))
+    return radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _results(root: Path, seed: int = 0) -> Path:
+    """Two completion methods on six sphere pairs (one pair corrupt), one planning scene, QA flags."""
+    rng = np.random.default_rng(seed)
+    pairs = root / "pairs"
+    for k in range(6):
+        centre = np.array([0.0, 0.0, 0.35 + 0.01 * k])
+        complete = _sphere(893, rng) + centre
+        partial = complete[complete[:, 2] < centre[2]][:400]
+        write_pair(pairs / f"p{k}.npz", CompletionPair(partial, complete, np.eye(4)))
+    (pairs / "p5.npz").write_bytes(b"broken")
+    for method in ("ellipsoid", "none"):
+        complete_folder(pairs, root / "complete" / method, method)
+    write_cluster_scenes(root / "clusters", 1, seed=seed, berries=4)
+    evaluate_scenes(root / "clusters", root / "plan-evaluate")
+    (root / "complete" / "ellipsoid" / "qa.json").write_text(json.dumps([
+        {"sample": "p0", "flagged": True, "reasons": ["partial is 4.0 mm from the ground truth on average"]},
+        {"sample": "p1", "flagged": False, "reasons": []}]))  # fmt: skip
+    return root
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory) -> Path:
+    return _results(tmp_path_factory.mktemp("results"))
+
+
+def test_numbers_match_the_per_sample_files(results, tmp_path):
+    doc = write_report(results, tmp_path / "rep")
+    for section in doc["completion"]:
+        rows = [json.loads(p.read_text()) for p in sorted((results / section["folder"]).glob("*.metrics.json"))]
+        cd = np.array([r["cd_l1_mm"] for r in rows])
+        assert section["samples"] == len(rows) == 5
+        assert section["cd_l1_mm"]["mean"] == pytest.approx(cd.mean(), rel=1e-12)
+        assert section["cd_l1_mm"]["median"] == pytest.approx(np.median(cd), rel=1e-12)
+        assert section["cd_l1_mm"]["p90"] == pytest.approx(np.percentile(cd, 90), rel=1e-12)
+        for t in (1, 2, 5):
+            assert section[f"fscore_{t}mm"]["mean"] == pytest.approx(np.mean([r[f"fscore_{t}mm"] for r in rows]))
+        assert section["best"][0]["cd_l1_mm"] == cd.min() and section["worst"][0]["cd_l1_mm"] == cd.max()
+        assert all(e["render"] and (tmp_path / "rep" / e["render"]).is_file() for e in section["best"])
+    methods = {c["method"]: c["cd_l1_mm"]["mean"] for c in doc["completion"]}
+    assert methods["ellipsoid"] < methods["none"]  # the fit recovers the hidden half of a sphere
+    scenes = [json.loads(p.read_text()) for p in (results / "plan-evaluate").glob("cluster_*.json")]
+    for condition, row in doc["planning"][0]["conditions"].items():
+        records = [a for s in scenes for a in s["conditions"][condition]]
+        assert row["detections"] == len(records)
+        assert row["attempts"] == sum(a["planned"] for a in records)
+        assert row["successes"] == sum(a.get("success", False) for a in records)
+    failures = {(f["stage"], f["sample"]) for f in doc["failures"]}
+    assert failures == {("complete", "p5")} and "malformed .npz" in doc["failures"][0]["message"]
+    assert doc["qa"][0]["flagged"] == [{"sample": "p0", "reasons": ["partial is 4.0 mm from the ground truth on average"]}]
+    assert doc["missing"] == []
+    html = (tmp_path / "rep" / "index.html").read_text()
+    assert f"{methods['ellipsoid']:.2f}" in html and "CD-L1 (Chamfer distance)" in html and "malformed .npz" in html
+    markdown = (tmp_path / "rep" / "report.md").read_text()
+    assert f"| ellipsoid | 5 | {methods['ellipsoid']:.2f} |" in markdown
+
+
+def test_missing_and_corrupt_parts_are_listed(results, tmp_path):
+    import shutil
+
+    broken = Path(shutil.copytree(results, tmp_path / "broken"))
+    (broken / "complete" / "none" / "p1.metrics.json").write_text("{not json")
+    (broken / "complete" / "none" / "p2.ply").unlink()
+    (broken / "plan-evaluate" / "manifest.json").write_text("")
+    doc = write_report(broken, tmp_path / "rep")
+    problems = {m["path"]: m["problem"] for m in doc["missing"]}
+    assert problems["complete/none/p1.metrics.json"].startswith("unreadable: Expecting property name")
+    assert problems["complete/none/p2.ply"] == "missing (listed as written for sample 'p2')"
+    assert problems["plan-evaluate/manifest.json"].startswith("unreadable")
+    none = next(c for c in doc["completion"] if c["method"] == "none")
+    assert none["samples"] == 4 and doc["planning"] == []
+    assert "complete/none/p2.ply" in (tmp_path / "rep" / "index.html").read_text()
+
+
+def test_baseline_shows_the_differences(results, tmp_path):
+    other = _results(tmp_path / "other", seed=1)
+    result = runner.invoke(app, [str(results), str(tmp_path / "rep"), "--baseline", str(other)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((tmp_path / "rep" / "report.json").read_text())
+    now = {c["method"]: c for c in doc["completion"]}
+    base = {c["method"]: c for c in write_report(other, tmp_path / "rep2")["completion"]}
+    for row in doc["baseline"]["completion"]:
+        m = row["method"]
+        assert row["cd_l1_mm"]["delta"] == pytest.approx(now[m]["cd_l1_mm"]["mean"] - base[m]["cd_l1_mm"]["mean"])
+    assert {r["condition"] for r in doc["baseline"]["planning"]} == {"partial", "oracle"}
+    assert "Against the baseline" in (tmp_path / "rep" / "index.html").read_text()
+
+
+def test_not_a_results_folder_is_one_line(tmp_path):
+    result = runner.invoke(app, [str(tmp_path / "nope"), str(tmp_path / "rep")])
+    assert result.exit_code == 2
+    assert f"error: {tmp_path / 'nope'}: results folder not found" in result.output
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert runner.invoke(app, [str(empty), str(tmp_path / "rep")]).exit_code == 0
+    doc = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert doc["missing"] == [{"path": ".", "problem": "no manifest.json anywhere: not a folder of stbtools results"}]
