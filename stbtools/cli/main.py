@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from stbtools import __version__
+from stbtools.cli.annotate import app as annotate_app
 from stbtools.cli.cad import app as cad_app
 from stbtools.cli.capture import app as capture_app
 from stbtools.cli.complete import app as complete_app
@@ -35,6 +36,7 @@ app.add_typer(capture_app, name="capture")
 app.add_typer(complete_app, name="complete")
 app.add_typer(plan_app, name="plan")
 app.add_typer(cad_app, name="cad")
+app.add_typer(annotate_app, name="annotate")
 app.add_typer(synth_app, name="synth")
 
 
