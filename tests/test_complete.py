@@ -81,3 +81,16 @@ def test_published_test_pairs_baselines(seed_data, tmp_path):
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "none" / "metrics.json").read_text())["summary"]
     assert summary["cd_l1_mm"]["mean"] == pytest.approx(6.43, abs=0.01)
+
+
+def test_template_method_recovers_a_posed_template():
+    from stbtools.annotate import hanging_pose, synthetic_partial
+    from stbtools.complete.template import TemplateFit
+
+    method = TemplateFit()
+    pose = hanging_pose(np.random.default_rng(4))
+    truth = method.template.points @ pose[:3, :3].T + pose[:3, 3]
+    partial = synthetic_partial(method.template, pose, 0.4, seed=4)
+    (completed,) = method.complete([partial])
+    assert chamfer_l1(completed, truth) * 1000 < 1.0  # sensor noise and the 1 mm depth bias of AlignConfig
+    assert chamfer_l1(partial, truth) * 1000 > 3.0  # the partial alone is far from it

@@ -25,12 +25,15 @@ def complete(
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: <stem>.ply per sample, metrics.json."),
     method: str = typer.Option(next(iter(METHODS)), help=f"Completion method: {', '.join(METHODS)}."),
     gt: Path = typer.Option(None, help="Folder of ground truth <stem>.ply or .npz, for PLY partials."),
+    template: Path = typer.Option(None, help="Template mesh or point set for --method template (default: cad/strawberry_default.ply)."),
+    weights: Path = typer.Option(None, help="Weights file for --method learned (default: the shipped weights)."),
     overwrite: bool = typer.Option(False, help="Discard results made here with another config or other inputs."),
 ) -> None:
     """Complete every partial berry cloud (the default command); score it where ground truth is known."""
     count = sum(p.suffix.lower() in INPUT_SUFFIXES for p in input_dir.iterdir()) if input_dir.is_dir() else 0
     with batch_progress(f"complete ({method})", count) as advance:
-        outcomes = complete_folder(input_dir, out_dir, method, gt, overwrite, advance)
+        options = {k: v for k, v in (("template", template), ("weights", weights)) if v is not None}
+        outcomes = complete_folder(input_dir, out_dir, method, gt, overwrite, advance, options)
     metrics = out_dir / METRICS
     if metrics.exists():
         summary = json.loads(metrics.read_text())["summary"]

@@ -29,6 +29,7 @@ class Completer(Protocol):
 METHODS: dict[str, tuple[str, str]] = {
     "ellipsoid": ("stbtools.complete.geometric", "EllipsoidFit"),
     "learned": ("stbtools.complete.learned", "Learned"),
+    "template": ("stbtools.complete.template", "TemplateFit"),
     "mirror": ("stbtools.complete.geometric", "Mirror"),
     "none": ("stbtools.complete.geometric", "PartialOnly"),
 }

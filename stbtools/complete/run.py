@@ -45,10 +45,12 @@ def complete_folder(
     gt_dir: str | Path | None = None,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+    options: dict | None = None,
 ) -> list[Outcome]:
     """Complete every partial in ``input_dir`` into ``out_dir/<stem>.ply``; where ground truth is
     known (in the .npz, or ``gt_dir/<stem>.ply|.npz``) score it into ``<stem>.metrics.json``, and
-    summarise all scored samples in ``out_dir/metrics.json``."""
+    summarise all scored samples in ``out_dir/metrics.json``. ``options`` go to the method
+    (``template=`` for template, ``weights=`` for learned)."""
     input_dir = Path(input_dir)
     gt_dir = None if gt_dir is None else Path(gt_dir)
     try:
@@ -57,8 +59,10 @@ def complete_folder(
         raise InputError(f"cannot list the folder: {exc.strerror or exc}", input_dir) from None
     if not files:
         raise InputError("no partials (.npz or .ply) in the folder", input_dir)
-    completer = make_completer(method)
-    output = OutputFolder(out_dir, "complete", {"method": method, "gt": str(gt_dir) if gt_dir else None}, overwrite)
+    options = options or {}
+    completer = make_completer(method, **options)
+    settings = {"method": method, "gt": str(gt_dir) if gt_dir else None, **{k: str(v) for k, v in options.items()}}
+    output = OutputFolder(out_dir, "complete", settings, overwrite)
 
     def process(sample: Sample) -> list[str]:
         partial, truth = read_partial(sample.inputs[0])
