@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from stbtools.errors import ConfigError, InputError
+from stbtools.geometry import check_berry_cloud, fibonacci_directions
 from stbtools.io.clouds import read_cloud
 
 MESH_SUFFIXES = (".obj", ".stl", ".off", ".glb", ".gltf")
@@ -323,34 +324,7 @@ def _choose_view(partial: np.ndarray, config: AlignConfig, source: str | Path | 
 # --- input checks --------------------------------------------------------------------------------
 
 
-def check_partial(partial: np.ndarray, source: str | Path | None = None) -> np.ndarray:
-    """``partial`` as (n, 3) float64 with n >= 10 finite points spread over at least 3 mm, else
-    :class:`InputError` naming ``source``."""
-    array = np.asarray(partial, dtype=np.float64)
-    if array.ndim != 2 or array.shape[1] != 3:
-        raise InputError(f"partial cloud has shape {array.shape}, expected (n, 3)", source)
-    if len(array) < 10:
-        raise InputError(f"partial cloud has {len(array)} points; at least 10 are needed to align a template", source)
-    if not np.isfinite(array).all():
-        raise InputError("partial cloud holds NaN or infinite values", source)
-    extent = float((array.max(0) - array.min(0)).max())
-    if extent < 0.003:
-        raise InputError(f"partial cloud spans only {1e3 * extent:.2g} mm; nothing to align to", source)
-    if extent > 0.2:
-        raise InputError(f"partial cloud spans {extent:.3g} m, not one berry (is it in millimetres?)", source)
-    return array
-
-
 # --- hypotheses ----------------------------------------------------------------------------------
-
-
-def fibonacci_directions(count: int, max_angle_rad: float = np.pi, offset: float = 0.5) -> np.ndarray:
-    """(count, 3) unit vectors spread evenly over the cap of ``max_angle_rad`` about +z (pi: the
-    whole sphere); ``offset`` in (0, 1) shifts the spiral (seeded grids)."""
-    i = np.arange(count) + offset
-    polar = np.arccos(1 - (1 - np.cos(max_angle_rad)) * i / count)
-    azimuth = np.pi * (1 + 5**0.5) * i
-    return np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=1)
 
 
 def _axis_rotations(config: AlignConfig, rng: np.random.Generator) -> np.ndarray:
@@ -558,7 +532,7 @@ def align_template(
         Too few points, a cloud not one berry in size, a partial behind or far from the camera
         (view 'origin'), a template in the wrong units.
     """
-    partial = check_partial(partial, source)
+    partial = check_berry_cloud(partial, source)
     template = _as_template(template)
     view = _choose_view(partial, config, source)
     start = None if init is None else _start_pose(init, config, source)

@@ -26,13 +26,13 @@ from stbtools.align import (
     Alignment,
     Template,
     align_template,
-    check_partial,
     load_template,
     make_template,
 )
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import to_dict
 from stbtools.errors import InputError
+from stbtools.geometry import check_berry_cloud
 from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import (
     CLOUD_SUFFIXES,
@@ -254,7 +254,7 @@ def check_pair(pair: CompletionPair, config: CheckConfig = CheckConfig(), templa
     """
     if pair.complete is None:
         raise InputError("no ground truth ('model_pcd_transformed') to check", source)
-    partial = check_partial(pair.partial, source)
+    partial = check_berry_cloud(pair.partial, source)
     gt = make_template(pair.complete, source=source)  # outward normals of the complete cloud
     d_partial, _ = nearest_distances(partial, gt.points)
     record = {

@@ -63,7 +63,7 @@ def test_align_writes_pose_json_and_published_npz_and_resumes(partials, template
     result = annotate("align", folder, out, "--template", template_file, "--depth-bias-m", 0)
     assert result.exit_code == 1  # one sample failed, the others were written
     assert error_lines(result) == [f"error: single: {folder / 'single.ply'}: partial cloud has 1 points; "
-                                   "at least 10 are needed to align a template"]  # fmt: skip
+                                   "at least 10 are needed"]  # fmt: skip
     for stem, pose in poses.items():
         record = json.loads((out / f"{stem}.json").read_text())
         assert {"transform", "scale", "fit_residual_m", "visible_chamfer_m", "free_space_violation",

@@ -11,8 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
 
 from stbtools.batch import LOG, ExecutionConfig, OutputFolder, Sample, execution, run_batch

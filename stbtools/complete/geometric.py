@@ -11,29 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from stbtools.errors import InputError
-
-MIN_POINTS = 10
-# Berries are 25 to 40 mm across: a partial spanning more than this is not one berry in metres.
-MAX_EXTENT_M = 0.2
-
-
-def check_partial(partial: np.ndarray) -> np.ndarray:
-    """``partial`` as (n, 3) float64 metres; raises InputError on too few, non-finite or
-    millimetre-scaled points. (No camera-side check: the published data holds translated copies
-    of berries, some behind the camera.)"""
-    points = np.asarray(partial, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"partial has shape {points.shape}, expected (n, 3)")
-    if len(points) < MIN_POINTS:
-        raise InputError(f"partial has {len(points)} points; at least {MIN_POINTS} are needed")
-    if not np.isfinite(points).all():
-        raise InputError(f"partial has {int((~np.isfinite(points).all(axis=1)).sum())} NaN or infinite points")
-    extent = float(np.ptp(points, axis=0).max())
-    if extent > MAX_EXTENT_M:
-        raise InputError(f"partial spans {extent:.3g} units: a berry is about 0.03 m (is it in millimetres?)")
-    return points
-
+from stbtools.geometry import check_berry_cloud, fibonacci_directions
 
 # Semi-axes of real fruit, metres (25 to 40 mm across); the upper bound chosen on the real
 # train/ pairs (median CD-L1 of mirror and ellipsoid), never on test/.
@@ -71,11 +49,9 @@ def view_direction(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
 
 
 def fibonacci_sphere(count: int) -> np.ndarray:
-    """(count, 3) unit vectors spread evenly over the sphere."""
-    i = np.arange(count) + 0.5
-    polar = np.arccos(1 - 2 * i / count)
-    azimuth = np.pi * (1 + 5**0.5) * i
-    return np.stack([np.sin(polar) * np.cos(azimuth), np.cos(polar), np.sin(polar) * np.sin(azimuth)], axis=1)
+    """(count, 3) unit vectors spread evenly over the sphere, the spiral's poles on y (a berry's
+    long axis)."""
+    return fibonacci_directions(count)[:, [0, 2, 1]]
 
 
 @dataclass(frozen=True)
@@ -85,7 +61,7 @@ class PartialOnly:
     name: str = "none"
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
-        return [check_partial(p).copy() for p in partials]
+        return [check_berry_cloud(p).copy() for p in partials]
 
 
 @dataclass(frozen=True)
@@ -98,7 +74,7 @@ class Mirror:
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         out = []
         for partial in partials:
-            points = check_partial(partial)
+            points = check_berry_cloud(partial)
             centre, _ = fit_sphere(points)
             view = view_direction(points, centre)
             reflected = points - 2 * ((points - centre) @ view)[:, None] * view
@@ -123,7 +99,7 @@ class EllipsoidFit:
     """Weight of the radius prior against the mean surface residual."""
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
-        return [self._fit(check_partial(p)) for p in partials]
+        return [self._fit(check_berry_cloud(p)) for p in partials]
 
     def _fit(self, points: np.ndarray) -> np.ndarray:
         centre, radius = fit_sphere(points)

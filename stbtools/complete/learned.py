@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from stbtools.complete.geometric import check_partial, fibonacci_sphere
+from stbtools.complete.geometric import fibonacci_sphere
 from stbtools.errors import InputError
+from stbtools.geometry import check_berry_cloud
 from stbtools.io.atomic import atomic_write
 from stbtools.optional import require
 
@@ -37,6 +38,9 @@ class NetConfig:
     """Points of the learned canonical shape, i.e. of every completed cloud."""
     width: int = 256
     """Width of the global feature."""
+    refine_steps: int = 2
+    """Refinement passes: each sees the partial in the berry frame of the previous estimate and
+    corrects that pose, which a single global feature cannot place to a millimetre."""
 
 
 def resample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
@@ -51,26 +55,45 @@ def build_network(config: NetConfig):
     torch = require("torch", "learn")
     nn = torch.nn
 
+    def encoder_and_head(width: int) -> tuple:
+        encoder = nn.Sequential(nn.Conv1d(3, 64, 1), nn.ReLU(), nn.Conv1d(64, 128, 1), nn.ReLU(), nn.Conv1d(128, width, 1))
+        head = nn.Sequential(nn.Linear(width, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU(), nn.Linear(128, 9))
+        nn.init.zeros_(head[-1].weight)
+        with torch.no_grad():  # identity rotation, zero offset
+            head[-1].bias.copy_(torch.tensor([1, 0, 0, 0, 1, 0, 0, 0, 0], dtype=torch.float32))
+        return encoder, head
+
     class PoseNet(nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            w = config.width
-            self.encoder = nn.Sequential(
-                nn.Conv1d(3, 64, 1), nn.ReLU(), nn.Conv1d(64, 128, 1), nn.ReLU(), nn.Conv1d(128, w, 1)
-            )
-            self.head = nn.Sequential(nn.Linear(w, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU(), nn.Linear(128, 9))
+            self.encoder, self.head = encoder_and_head(config.width)
+            refiners = [encoder_and_head(config.width) for _ in range(config.refine_steps)]
+            self.refine_encoders = nn.ModuleList([e for e, _ in refiners])
+            self.refine_heads = nn.ModuleList([h for _, h in refiners])
             # Start from a spheroid 34 x 40 x 34 mm with its long axis along y, as berries hang.
             unit = fibonacci_sphere(config.shape_points)
             self.shape = nn.Parameter(torch.tensor(unit * np.array([0.85, 1.0, 0.85]), dtype=torch.float32))
-            nn.init.zeros_(self.head[-1].weight)
-            with torch.no_grad():  # identity rotation, zero offset
-                self.head[-1].bias.copy_(torch.tensor([1, 0, 0, 0, 1, 0, 0, 0, 0], dtype=torch.float32))
 
-        def forward(self, x):  # x: (b, n, 3) in units of UNIT_M about the partial's centroid
-            feature = self.encoder(x.transpose(1, 2)).max(dim=2).values
-            out = self.head(feature)
-            rotation = _rotation_6d(out[:, :6], torch)
-            return self.shape @ rotation.transpose(1, 2) + out[:, None, 6:]
+        def poses(self, x):
+            """(rotation (b, 3, 3), offset (b, 3)) after each pass; x: (b, n, 3) in units of UNIT_M
+            about the partial's centroid."""
+            out = self.head(self.encoder(x.transpose(1, 2)).max(dim=2).values)
+            rotation, offset = _rotation_6d(out[:, :6], torch), out[:, 6:]
+            estimates = [(rotation, offset)]
+            for encoder, head in zip(self.refine_encoders, self.refine_heads):
+                local = (x - offset[:, None]) @ rotation  # the partial in the current berry frame
+                out = head(encoder(local.transpose(1, 2)).max(dim=2).values)
+                offset = offset + (rotation @ out[:, 6:, None])[..., 0]
+                rotation = rotation @ _rotation_6d(out[:, :6], torch)
+                estimates.append((rotation, offset))
+            return estimates
+
+        def shapes(self, x):
+            """The canonical shape posed by each pass: a list of (b, shape_points, 3)."""
+            return [self.shape @ r.transpose(1, 2) + t[:, None] for r, t in self.poses(x)]
+
+        def forward(self, x):
+            return self.shapes(x)[-1]
 
     return PoseNet()
 
@@ -131,7 +154,7 @@ class Learned:
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         torch = require("torch", "learn")
-        points = [check_partial(p) for p in partials]
+        points = [check_berry_cloud(p) for p in partials]
         centres = [p.mean(axis=0) for p in points]
         inputs = np.stack([(resample(p, self.config.input_points) - c) / UNIT_M for p, c in zip(points, centres)])
         out = []

@@ -15,7 +15,13 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from stbtools.complete.learned import UNIT_M, NetConfig, build_network, resample, save_weights
+from stbtools.complete.learned import (
+    UNIT_M,
+    NetConfig,
+    build_network,
+    resample,
+    save_weights,
+)
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_pair
@@ -41,6 +47,9 @@ class TrainConfig:
     """Augmentation: Gaussian noise added to the partial's points, metres."""
     threads: int = 2
     """CPU threads torch may use."""
+    loss_points: int = 384
+    """Points of the predicted shape and of the ground truth drawn afresh at each step for the
+    training loss: the full 1024 x 893 distance matrix of every pair costs 8 times as much."""
     max_label_gap_m: float = 0.004
     """Pairs whose partial lies farther than this from its own ground truth (mean nearest
     distance, metres) are plainly mislabelled and left out; the log names them. (The published
@@ -122,12 +131,14 @@ def train(
         losses = []
         for chunk in np.array_split(rng.permutation(train_idx), int(np.ceil(len(train_idx) / config.batch_size))):
             inputs, targets = _batch(pairs, chunk, net, rng, config)
-            loss = chamfer_l1(network(inputs), targets, torch)
+            subset = torch.from_numpy(rng.choice(net.shape_points, config.loss_points, replace=False))
+            # Every pass is scored, so that each one learns to correct the one before it.
+            loss = sum(chamfer_l1(shape[:, subset], targets, torch) for shape in network.shapes(inputs))
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
             schedule.step()
-            losses.append(loss.item() * len(chunk))
+            losses.append(loss.item() / (net.refine_steps + 1) * len(chunk))
         network.eval()
         with torch.no_grad():
             val = chamfer_l1(network(val_inputs), val_targets, torch).item() * UNIT_M * 1000
@@ -158,7 +169,8 @@ def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Gener
     ``rng`` also augmented (rigid turn, jitter, a fresh subsample)."""
     torch = require("torch", "learn")
     inputs, targets = [], []
-    size = min(len(pairs.completes[i]) for i in index)  # equal in published data; else subsample
+    # Validation scores whole clouds; training draws config.loss_points of each.
+    size = min(len(pairs.completes[i]) for i in index) if rng is None else config.loss_points
     for i in index:
         partial, complete = pairs.partials[i], pairs.completes[i]
         centre = partial.mean(axis=0)
@@ -171,7 +183,9 @@ def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Gener
             partial = partial + rng.normal(0.0, config.jitter_m, partial.shape)
             complete = complete @ turn.T
         inputs.append(partial / UNIT_M)
-        targets.append((complete if len(complete) == size else resample(complete, size)) / UNIT_M)
+        if len(complete) != size:
+            complete = complete[np.sort((rng or np.random.default_rng(0)).choice(len(complete), size, replace=len(complete) < size))]
+        targets.append(complete / UNIT_M)
     return (torch.tensor(np.stack(inputs), dtype=torch.float32), torch.tensor(np.stack(targets), dtype=torch.float32))
 
 
