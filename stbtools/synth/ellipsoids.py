@@ -12,6 +12,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from stbtools.geometry import fibonacci_directions
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.types import Camera, Frame
 
@@ -39,13 +40,7 @@ class Ellipsoid:
 
     def surface_points(self, count: int = 20000) -> np.ndarray:
         """(count, 3) points spread evenly in angle over the surface (a Fibonacci sphere, stretched)."""
-        i = np.arange(count) + 0.5
-        polar = np.arccos(1 - 2 * i / count)
-        azimuth = np.pi * (1 + 5**0.5) * i
-        unit = np.stack(
-            [np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=1
-        )
-        return (unit * self.semi_axes_m) @ self.rotation.T + self.centre_m
+        return (fibonacci_directions(count) * self.semi_axes_m) @ self.rotation.T + self.centre_m
 
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
         """(n,) approximate distance of (n, 3) points to the surface, metres (dense-sample KD-tree;
