@@ -94,3 +94,32 @@ def test_template_method_recovers_a_posed_template():
     (completed,) = method.complete([partial])
     assert chamfer_l1(completed, truth) * 1000 < 1.0  # sensor noise and the 1 mm depth bias of AlignConfig
     assert chamfer_l1(partial, truth) * 1000 > 3.0  # the partial alone is far from it
+
+
+def test_learned_weights_load_and_bad_weights_fail_clearly(tmp_path):
+    import torch
+
+    from stbtools.complete.learned import DEFAULT_WEIGHTS, Learned
+
+    partial, truth = _berry_pair(2)
+    (completed,) = Learned().complete([partial])
+    assert completed.shape == (1024, 3) and chamfer_l1(completed, truth) * 1000 < 3.0
+    (tmp_path / "cut.pt").write_bytes(DEFAULT_WEIGHTS.read_bytes()[:5000])
+    with pytest.raises(InputError, match="not a readable weights file") as err:
+        Learned(tmp_path / "cut.pt")
+    assert err.value.path == tmp_path / "cut.pt"
+    blob = torch.load(DEFAULT_WEIGHTS, weights_only=True)
+    torch.save({**blob, "version": 99}, tmp_path / "v99.pt")
+    with pytest.raises(InputError, match="version 99; this stbtools reads version 1"):
+        Learned(tmp_path / "v99.pt")
+
+
+def test_learned_golden_number_on_published_test_pairs(seed_data):
+    """Every 7th published test pair: a regression guard on the shipped weights."""
+    from stbtools.complete.learned import Learned
+    from stbtools.io.clouds import read_pair
+
+    pairs = [read_pair(p) for p in sorted((seed_data / "test").glob("*.npz"))[::7]]
+    completed = Learned().complete([p.partial for p in pairs])
+    mean_mm = np.mean([chamfer_l1(c, p.complete) for c, p in zip(completed, pairs)]) * 1000
+    assert mean_mm == pytest.approx(1.717, abs=0.02)  # measured 1.717 mm here (1.73 mm on all 67)

@@ -27,9 +27,9 @@ class Completer(Protocol):
 
 # name -> (module, class); imported on demand so that torch loads only for the learned method.
 METHODS: dict[str, tuple[str, str]] = {
-    "ellipsoid": ("stbtools.complete.geometric", "EllipsoidFit"),
     "learned": ("stbtools.complete.learned", "Learned"),
     "template": ("stbtools.complete.template", "TemplateFit"),
+    "ellipsoid": ("stbtools.complete.geometric", "EllipsoidFit"),
     "mirror": ("stbtools.complete.geometric", "Mirror"),
     "none": ("stbtools.complete.geometric", "PartialOnly"),
 }
