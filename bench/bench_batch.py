@@ -1,7 +1,7 @@
 """Batch scale-out: the same synthetic-scene batch with 1 and 2 local workers (target: 2 workers
 at least 1.7x faster on 2 cores), and Dask's overhead per sample on a LocalCluster.
 
-Run by hand: ``.venv/bin/python bench/bench_batch.py [--scenes 16]``. Threads are limited to one
+Run by hand: ``.venv/bin/python bench/bench_batch.py [--scenes 40]``. Threads are limited to one
 per process (``single_core(pin=False)``: the workers need both cores, each uses one).
 """
 
@@ -44,7 +44,7 @@ def per_sample_overhead(root: Path, samples: int, config: ExecutionConfig) -> fl
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--scenes", type=int, default=16)
+    parser.add_argument("--scenes", type=int, default=40, help="synthetic scenes in the batch (default 40: fewer leave the pool start-up too large a share)")
     parser.add_argument("--empty-samples", type=int, default=400)
     args = parser.parse_args()
     import distributed

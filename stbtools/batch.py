@@ -236,12 +236,19 @@ def _run_one(process: Callable[[Sample], Sequence[str]], sample: Sample) -> tupl
 _worker_process: Callable[[Sample], Sequence[str]] | None = None
 
 
-def _init_worker(process: Callable[[Sample], Sequence[str]]) -> None:
+def _init_worker(process: Callable[[Sample], Sequence[str]], counter, cpus: list[int]) -> None:
     # Forked workers inherit ``process`` (a closure, which pickle cannot send) from the parent.
     global _worker_process
     _worker_process = process
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)  # one core per worker, not every core per worker
+    with counter.get_lock():
+        rank = counter.value
+        counter.value += 1
+    if hasattr(os, "sched_setaffinity") and rank < len(cpus):
+        # Open3D's TBB pool sizes itself by the affinity: without this each worker would spread
+        # over every core and the workers would fight for them.
+        os.sched_setaffinity(0, {cpus[rank]})
 
 
 def _run_in_worker(sample: Sample) -> tuple[str, tuple[str, ...], str]:
@@ -258,7 +265,11 @@ def _local_results(process, samples: Sequence[Sample], workers: int) -> Iterator
             yield sample, _run_one(process, sample)
         return
     context = multiprocessing.get_context("fork")
-    with ProcessPoolExecutor(min(workers, len(samples)), context, _init_worker, (process,)) as pool:
+    workers = min(workers, len(samples))
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    counter = context.Value("i", 0)
+    pinned = cpus if workers <= len(cpus) else []
+    with ProcessPoolExecutor(workers, context, _init_worker, (process, counter, pinned)) as pool:
         pending = {pool.submit(_run_in_worker, s): s for s in samples}
         try:
             while pending:
