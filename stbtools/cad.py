@@ -78,7 +78,7 @@ class StrawberryShape:
     dimple_count: int = 240
     """Number of achenes (seeds) on the skin."""
     calyx: bool = False
-    """Add a calyx (sepals and a stem stub) as separate closed parts on the top."""
+    """Add a calyx (sepals and a short stem) as separate closed parts on the top."""
     sepals: int = 9
     """Number of sepals of the calyx."""
 
@@ -93,7 +93,7 @@ def _profile(shape: StrawberryShape, s: np.ndarray) -> np.ndarray:
 def strawberry_mesh(shape: StrawberryShape = StrawberryShape(), rings: int = 36, segments: int = 40) -> Mesh:
     """A watertight strawberry: a surface of revolution of the profile s^p (1-s)^q, with an
     elliptic cross-section, a leaning axis and achene dimples; with ``shape.calyx``, the sepals and
-    stem stub are added as separate closed parts.
+    short stem are added as separate closed parts.
 
     Parameters
     ----------
@@ -110,7 +110,7 @@ def strawberry_mesh(shape: StrawberryShape = StrawberryShape(), rings: int = 36,
 
 
 def strawberry_parts(shape: StrawberryShape, rings: int = 36, segments: int = 40) -> tuple[Mesh, Mesh]:
-    """The fruit and its calyx (sepals and stem stub) as two closed meshes in one frame, the
+    """The fruit and its calyx (sepals and short stem) as two closed meshes in one frame, the
     fruit's bounding box centred on the origin (see :func:`strawberry_mesh`)."""
     check_shape(shape)
     t = np.arange(1, rings + 1) / (rings + 1)
@@ -201,7 +201,7 @@ def leaf_outline(length_m: float, width_m: float, teeth: int = 0, points: int = 
 
 
 def calyx_mesh(shape: StrawberryShape) -> Mesh:
-    """Sepals spread around the calyx end of the fruit plus a stem stub, all closed, in the fruit's
+    """Sepals spread around the calyx end of the fruit plus a short stem, all closed, in the fruit's
     coordinates before centring (the calyx end at y = length / 2)."""
     top = shape.length_m / 2
     length = 0.45 * shape.width_m
