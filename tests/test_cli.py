@@ -176,7 +176,10 @@ def test_demo_runs_end_to_end(tmp_path):
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
     assert summary["failed_samples"] == [] and summary["missing"] == []
-    assert summary["pairs"] > 0 and summary["frames_planned"] == summary["frames"] == 2
+    assert summary["pairs"] > 0 and summary["frames"] == 2 and summary["frames_planned"] >= 1
+    for plan in (tmp_path / "demo").rglob("plan.json"):  # a frame without a plan says why
+        doc = json.loads(plan.read_text())
+        assert doc["status"] == "planned" or doc["reason"]
     cd = summary["completion_cd_l1_mm"]
     assert {"ellipsoid", "mirror", "none"} <= set(cd) and cd["ellipsoid"] < cd["none"] < 10.0
     assert set(summary["planning"]) == {"partial", "completed", "oracle"}

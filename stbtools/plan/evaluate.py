@@ -51,6 +51,8 @@ class EvaluateConfig:
     """Largest distance of the target's true centre from the TCP across the closing axis, metres."""
     judge_step_rad: float = 0.005
     """Largest joint motion between the trajectory samples judged for contact, radians."""
+    closing_step_m: float = 0.001
+    """Largest change of the jaw opening between the closing samples judged for contact, metres."""
     min_pixels: int = 30
     """Visible pixels a berry needs to count as detected."""
     oracle_points: int = 3000
@@ -169,13 +171,16 @@ def _label(truth: TruthScene, berry_id: int) -> str:
 @dataclass(frozen=True)
 class Judgement:
     """``hit``: the path touched a non-target berry (``hit_ids``); ``success``: the grasp closes on
-    the true target; ``touched_target`` and ``centre_offset_m`` say why not."""
+    the true target; ``touched_target`` and ``centre_offset_m`` say why not; ``hit_closing`` when
+    only the closing jaws touched a non-target berry."""
 
     hit: bool
     hit_ids: tuple[int, ...]
     success: bool
     touched_target: bool
     centre_offset_m: float
+    hit_closing: bool = False
+    """A non-target berry touched only by the closing jaws (not on the way in)."""
 
 
 def judge(robot: Z1, truth: TruthScene, target_id: int, plan: PlanResult, config: EvaluateConfig) -> Judgement:
@@ -190,17 +195,28 @@ def judge(robot: Z1, truth: TruthScene, target_id: int, plan: PlanResult, config
         obstacles.append(Obstacle(f"berry {berry_id}", coal.Ellipsoid(*berry.semi_axes_m), pose))
     checker = CollisionChecker(robot, obstacles, self_collision=False)
     checker.set_opening(plan.grasp.opening_m)
-    touching = set()
-    for q in densify(plan.trajectory, config.judge_step_rad):
-        touching.update(int(pair.rsplit(" ", 1)[1]) for pair in checker.collisions(q))
-    touched = target_id in touching
-    hit_ids = sorted(touching - {target_id})
+
+    def touching(q: np.ndarray) -> set[int]:
+        return {int(pair.rsplit(" ", 1)[1]) for pair in checker.collisions(q)}
+
+    moving = set().union(*(touching(q) for q in densify(plan.trajectory, config.judge_step_rad)))
+    touched = target_id in moving
     tcp = robot.tcp_pose(plan.trajectory[-1])
     target = truth.berries[truth.ids.index(target_id)]
     offset = (base[:3, :3] @ target.centre_m + base[:3, 3] - tcp[:3, 3]) @ tcp[:3, :3]
     across = float(np.hypot(offset[0], offset[2]))  # along the approach and the fingers' height
+    # The jaws then close until they hold the true target (its extent along the closing axis y,
+    # centred between them); the fingers sweep the gap, so a neighbour between them is squeezed.
+    shape = tcp[:3, :3].T @ base[:3, :3] @ target.rotation * target.semi_axes_m
+    held = min(2 * float(np.linalg.norm(shape[1])), plan.grasp.opening_m)
+    steps = max(int(np.ceil((plan.grasp.opening_m - held) / config.closing_step_m)), 1)
+    closing: set[int] = set()
+    for opening in np.linspace(plan.grasp.opening_m, held, steps + 1)[1:]:
+        checker.set_opening(opening)
+        closing |= touching(plan.trajectory[-1])
+    hit_ids = sorted((moving | closing) - {target_id})
     success = not touched and across <= config.centre_tolerance_m
-    return Judgement(bool(hit_ids), tuple(hit_ids), success, touched, across)
+    return Judgement(bool(hit_ids), tuple(hit_ids), success, touched, across, bool(closing - moving - {target_id}))
 
 
 # --- the experiment ------------------------------------------------------------------------------
@@ -240,7 +256,7 @@ def evaluate_scene(truth: TruthScene, conditions: tuple[str, ...], plan_config: 
             if plan.trajectory is not None:
                 verdict = judge(robot, truth, target_id, plan, config)
                 record.update(hit=verdict.hit, hit_ids=list(verdict.hit_ids), success=verdict.success,
-                              touched_target=verdict.touched_target,
+                              touched_target=verdict.touched_target, hit_closing=verdict.hit_closing,
                               centre_offset_m=round(verdict.centre_offset_m, 6))  # fmt: skip
             attempts.append(record)
         out["conditions"][condition] = attempts
