@@ -66,6 +66,28 @@ def test_judge_calls_a_hit_and_a_success_on_true_geometry():
     assert not judge(robot, shifted, 1, plan, config).success
 
 
+def test_closing_jaws_squeeze_a_neighbour_between_them():
+    # A small berry between the open fingers, beyond the target: clear on the way in, caught as they close.
+    lone = TruthScene("lone", [_berry((0, 0, 0.4), "ripe")], [1], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
+    config = EvaluateConfig()
+    scene = condition_scene(lone, "oracle", visible_points(lone, 30), config, None)
+    robot = make_robot(scene, PlanConfig())
+    plan = plan_scene(scene, PlanConfig(), robot)
+    assert plan.trajectory is not None, plan.reason
+    tcp = robot.tcp_pose(plan.trajectory[-1])
+    inside = tcp[:3, 3] + 0.022 * tcp[:3, 0] + (plan.grasp.opening_m / 2 - 0.004) * tcp[:3, 1]
+    between = (np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(inside, 1.0))[:3]
+    truth = TruthScene("between", [lone.berries[0], _berry(between, "unripe", 0.003)], [1, 2],
+                       D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    verdict = judge(robot, truth, 1, plan, config)
+    assert verdict.hit and verdict.hit_closing and verdict.hit_ids == (2,) and verdict.success
+    # The same berry just outside the closed jaws' reach (tip 25 mm beyond the TCP) is not hit.
+    beyond = (np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(inside + 0.01 * tcp[:3, 0], 1.0))[:3]
+    clear = TruthScene("beyond", [lone.berries[0], _berry(beyond, "unripe", 0.003)], [1, 2],
+                       D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    assert not judge(robot, clear, 1, plan, config).hit
+
+
 def test_rates_follow_the_design_definitions():
     scenes = [{"conditions": {"partial": [
         {"planned": True, "success": True, "hit": False}, {"planned": True, "success": False, "hit": True},

@@ -91,10 +91,14 @@ def load_pairs(folders: Sequence[str | Path]) -> Pairs:
 
 
 def split_by_group(groups: Sequence[str], val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded train and validation indices with every group wholly on one side."""
-    unique = sorted(set(groups))
+    """Seeded train and validation indices with every group wholly on one side. Each dataset
+    folder (the group's prefix) is split on its own, in the order given, so that adding a folder
+    leaves the split of the ones before it unchanged and validation numbers stay comparable."""
     rng = np.random.default_rng(seed)
-    held = set(rng.choice(unique, max(1, round(len(unique) * val_fraction)), replace=False))
+    held: set[str] = set()
+    for folder in dict.fromkeys(g.split(":", 1)[0] for g in groups):
+        unique = sorted({g for g in groups if g.split(":", 1)[0] == folder})
+        held |= set(rng.choice(unique, max(1, round(len(unique) * val_fraction)), replace=False))
     val = np.array([i for i, g in enumerate(groups) if g in held])
     train = np.array([i for i, g in enumerate(groups) if g not in held])
     return train, val

@@ -11,7 +11,8 @@ detected berry as an obstacle, under three obstacle conditions:
 
 Judged against the true ellipsoids, never against the clouds the planner used: a **hit** when an
 arm cylinder or gripper box touches a non-target berry anywhere along the executed trajectory
-(sampled so that no joint moves more than ``judge_step_rad`` between samples); a **success** when
+(sampled so that no joint moves more than ``judge_step_rad`` between samples) or while the jaws
+close on the target at the end (opening sampled every ``closing_step_m``); a **success** when
 no part of the gripper or arm touches the target before the jaws close (it would be pushed away),
 and the target's true centre lies within ``centre_tolerance_m`` of the TCP across the jaws'
 closing axis (along the approach and along the fingers' height).
