@@ -54,6 +54,10 @@ class PlanConfig:
     """Random restarts of each IK solve after the seeded start."""
     ik_time_s: float = 0.05
     """Time limit of each IK solve, seconds."""
+    ik_rotation_tol_rad: float = 0.02
+    """Orientation error an IK solution may leave, radians (about 1 degree: at the 20 mm finger
+    tips that is 0.4 mm, far below a berry's tolerance; some grasp orientations at the edge of
+    the Z1's wrist limits can only be reached to within a degree)."""
     path_time_s: float = 0.5
     """Time limit of each RRTConnect search, seconds."""
     shortcut_time_s: float = 0.02
@@ -203,7 +207,7 @@ def _approach(robot: Z1, checker: CollisionChecker, grasp: GraspCandidate, start
     collision-free and the motions between them too; or the reason there is none."""
     step = _step_rad(robot, config)
     grasp_ik = solve_ik(robot, grasp.pose, start_q, rng, config.ik_restarts, time_limit_s=config.ik_time_s,
-                        accept=checker.is_valid)  # fmt: skip
+                        rotation_tol_rad=config.ik_rotation_tol_rad, accept=checker.is_valid)  # fmt: skip
     if grasp_ik.q is None:
         return f"grasp pose: {grasp_ik.reason}"
     steps = max(int(np.ceil(config.approach_m / config.approach_step_m)), 1)
@@ -211,7 +215,8 @@ def _approach(robot: Z1, checker: CollisionChecker, grasp: GraspCandidate, start
     for s in range(1, steps + 1):  # backwards from the grasp, so each solve starts next to the last
         pose = grasp.pose.copy()
         pose[:3, 3] -= grasp.pose[:3, 0] * config.approach_m * s / steps
-        ik = solve_ik(robot, pose, path[-1], rng, restarts=0, time_limit_s=config.ik_time_s, accept=checker.is_valid)
+        ik = solve_ik(robot, pose, path[-1], rng, restarts=0, time_limit_s=config.ik_time_s,
+                      rotation_tol_rad=config.ik_rotation_tol_rad, accept=checker.is_valid)  # fmt: skip
         if ik.q is None or not checker.motion_valid(path[-1], ik.q, step):
             return "the straight approach is blocked or leaves the joint limits"
         path.append(ik.q)
