@@ -123,3 +123,14 @@ def test_learned_golden_number_on_published_test_pairs(seed_data):
     completed = Learned().complete([p.partial for p in pairs])
     mean_mm = np.mean([chamfer_l1(c, p.complete) for c, p in zip(completed, pairs)]) * 1000
     assert mean_mm == pytest.approx(1.717, abs=0.02)  # measured 1.717 mm here (1.73 mm on all 67)
+
+
+def test_split_keeps_copies_together_and_ignores_added_folders():
+    from stbtools.complete.train import split_by_group
+
+    real = [f"real:{k // 3}" for k in range(60)]  # 20 berries, three copies each
+    train, val = split_by_group(real, 0.2, seed=3)
+    held = {real[i] for i in val}
+    assert len(held) == 4 and not held & {real[i] for i in train}
+    _, val_more = split_by_group(real + [f"synth:{k}" for k in range(50)], 0.2, seed=3)
+    assert [i for i in val_more if i < 60] == list(val)  # the real split is unchanged
