@@ -74,20 +74,10 @@ def main(args: argparse.Namespace) -> int:
     config = SceneConfig(camera=args.camera)
     print(f"stbtools synth benchmark: {args.scenes} scenes {args.camera}, seed {args.seed}; Open3D {o3d.__version__}; "
           f"CPUs allowed {cpus}{' (pinned)' if not args.no_pin else ' (NOT pinned)'}")  # fmt: skip
-    fsync_s = [0.0]
-    real_fsync = os.fsync
-
-    def timed_fsync(fd: int) -> None:  # how much of a scene is io.atomic's fsync of each file
-        t = time.perf_counter()
-        real_fsync(fd)
-        fsync_s[0] += time.perf_counter() - t
-
     with tempfile.TemporaryDirectory() as tmp:
         synth_scenes(Path(tmp) / "warm", 1, args.seed + 1, config)  # imports, pymeshlab/pxr start-up
         out = Path(tmp) / "ds"
-        os.fsync = timed_fsync
         outcomes = synth_scenes(out, args.scenes, args.seed, config)
-        os.fsync = real_fsync
         scene_s = [float(o.message.split()[0]) for o in outcomes if o.status == "done"]
         build, cast = zip(*(raycast_only(args.seed, config, k) for k in range(args.scenes)))
         synthetic = pair_statistics(sorted((out / "pairs").rglob("*.npz")))
@@ -95,7 +85,6 @@ def main(args: argparse.Namespace) -> int:
     med_scene, med_build, med_cast = (1e3 * statistics.median(v) for v in (scene_s, build, cast))
     print(f"\n{'per scene, ms (median)':<40} {'ms':>8}")
     print(f"{'whole scene, every output written':<40} {med_scene:>8.1f}   ({1e3 / med_scene:.2f} scenes/s)")
-    print(f"{'  of which fsync of the files (mean)':<40} {1e3 * fsync_s[0] / args.scenes:>8.1f}")
     print(f"{'Open3D raycast: build + cast':<40} {med_build + med_cast:>8.1f}")
     print(f"{'  of which cast_rays':<40} {med_cast:>8.1f}")
     ratio_all, ratio_cast = med_scene / (med_build + med_cast), med_scene / med_cast

@@ -9,15 +9,18 @@ import cv2
 import numpy as np
 import open3d as o3d
 import pytest
+from pxr import Usd, UsdGeom
 from typer.testing import CliRunner
 
-from stbtools.cad import Mesh, StrawberryShape, strawberry_mesh, write_mesh
+from stbtools.cad import Mesh, StrawberryShape, slab_mesh, strawberry_mesh, write_mesh
 from stbtools.cli.synth import app
 from stbtools.io.clouds import read_pair
 from stbtools.io.frames import list_frames, read_camera, read_frame
 from stbtools.io.masks import open_masks
 from stbtools.segment import segment_frames
 from stbtools.synth.dataset import template_points
+from stbtools.synth.render import cast
+from stbtools.synth.scene import Scene, SceneConfig, SceneObject, sample_scene
 from stbtools.synth.sensor import SensorConfig, projector_shadow
 from stbtools.synth.usd import read_stage_berries
 from stbtools.types import Camera
@@ -102,6 +105,11 @@ def test_usd_frames_and_pairs_describe_the_same_berries(dataset):
             np.testing.assert_allclose(pose, berry["pose"], atol=1e-9)
             if berry["pair"]:
                 np.testing.assert_allclose(read_pair(dataset / berry["pair"]).transform, pose, atol=1e-9)
+        # The meshes come from the geometry sublayer: the composed points are the berry's template.
+        stage = Usd.Stage.Open(str(dataset / "scenes" / f"{frame_id}.usda"))
+        first = truth["berries"][0]
+        points = np.array(UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/Berries/berry_{first['id']:03d}")).GetPointsAttr().Get())
+        np.testing.assert_allclose(points, strawberry_mesh(StrawberryShape(**first["shape"])).vertices, atol=1e-7)
         # The USD camera's field of view is camera.json's.
         fov_usd = 2 * np.arctan(apertures["horizontalAperture"] / (2 * apertures["focalLength"]))
         assert fov_usd == pytest.approx(2 * np.arctan(camera.width / (2 * camera.fx)), abs=1e-6)  # USD stores float32
@@ -134,6 +142,29 @@ def test_segment_reads_the_frames_folder(dataset, tmp_path):
     summary = json.loads((dataset / "dataset.json").read_text())
     assert summary["seed"] == 5 and summary["counts"]["scenes"] == 2
     assert summary["counts"]["pairs"] == sum(len(v) for v in summary["splits"].values()) >= 3
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_closed_form_background_gives_the_render_of_every_ray(seed):
+    scene = sample_scene(seed, SceneConfig(camera="848x480"))
+    depth, index, cosine = cast(scene)
+    every_depth, every_index, every_cosine = cast(scene, closed_form_background=False)
+    assert (every_index == len(scene.objects) - 1).mean() > 0.5  # most of the image is the plate
+    assert np.array_equal(index, every_index)
+    assert np.abs(depth - every_depth).max() < 1e-6 and np.abs(cosine - every_cosine).max() < 1e-5
+
+
+def test_a_plate_beside_the_view_is_missed_in_closed_form():
+    plate = slab_mesh(np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]]), 0.01)
+    moved = Mesh(plate.vertices + [0.12, 0.0, 0.5], plate.faces)  # covers only the right of the image
+    berry = strawberry_mesh(StrawberryShape())
+    camera = Camera(160, 120, 100.0, 100.0, 79.5, 59.5)
+    scene = Scene(camera, np.eye(4), [], [SceneObject("leaf", Mesh(berry.vertices + [0, 0, 0.3], berry.faces), 0, "leaf"),
+                                          SceneObject("background", moved, 0, "background")])  # fmt: skip
+    depth, index, _ = cast(scene)
+    every_depth, every_index, _ = cast(scene, closed_form_background=False)
+    assert (index == -1).any() and (index == 1).any() and np.array_equal(index, every_index)
+    assert np.abs(depth - every_depth).max() < 1e-6
 
 
 def test_projector_shadow_has_the_width_of_the_parallax():

@@ -18,13 +18,18 @@ from typing import IO, Any
 
 
 @contextmanager
-def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
-    """Open a temporary file next to ``path``; on success rename it to ``path``, on error delete it."""
+def atomic_write(path: str | Path, mode: str = "wb", suffix: str = ".tmp") -> Iterator[IO[Any]]:
+    """Open a temporary file next to ``path``; on success rename it to ``path``, on error delete it.
+
+    ``suffix`` names the temporary file, for writers that pick the format by extension and write
+    to the name themselves (``handle.name``).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, mode) as handle:
+        with open(tmp, mode) as handle:  # by name, so that handle.name is the temporary path
             yield handle
         os.chmod(tmp, 0o644)  # mkstemp makes files private; outputs are for everyone to read
         os.replace(tmp, path)

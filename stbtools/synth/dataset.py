@@ -7,7 +7,7 @@ Layout of ``OUT``::
     coco/<frame>.json, coco.json            COCO instance masks (RLE) per scene, and merged
     truth/<frame>.json                      per berry: pose, ripeness, visible fraction, occluders
     pairs/<split>/<frame>_<berry>.npz       published-format completion pairs, split by scene
-    scenes/<frame>.usda                     the USD stage
+    scenes/<frame>.usda, .geometry.usdc     the USD stage and its meshes
     dataset.json, manifest.json             seed, config, counts and splits; provenance
 
 Each berry's partial cloud is made the way real ones are: the simulated depth goes through the
@@ -214,7 +214,8 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
         "frame": frame_id, "seed": seed, "split": split, "camera": camera.to_dict(),
         "world_from_camera": scene.world_from_camera.tolist(), "berries": records,
     })  # fmt: skip
-    return written + [f"coco/{frame_id}.json", f"scenes/{frame_id}.usda", f"truth/{frame_id}.json"]
+    return written + [f"coco/{frame_id}.json", f"scenes/{frame_id}.geometry.usdc", f"scenes/{frame_id}.usda",
+                      f"truth/{frame_id}.json"]  # fmt: skip
 
 
 def synth_scenes(

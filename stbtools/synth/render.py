@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from stbtools.synth.scene import ALBEDO, Scene
@@ -53,35 +54,122 @@ def raycasting_scene(scene: Scene):
     return raycaster
 
 
-def cast(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cast(scene: Scene, closed_form_background: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cast one ray per pixel: depth (h, w) float64 metres (0 = no hit), object index (h, w)
-    int32 (-1 = no hit), cosine of incidence (h, w) float64."""
+    int32 (-1 = no hit), cosine of incidence (h, w) float32.
+
+    Open3D's ``cast_rays`` costs about the same per ray whatever the ray meets, and most of the
+    image sees only the convex background plate; so only the rays inside the projected convex
+    hulls of the other objects are cast, and the rest meet the plate in closed form. The result is
+    that of casting every ray (``tests/test_synth.py`` compares the two); a scene where this does
+    not hold (a non-convex background, an object behind the camera), or
+    ``closed_form_background=False``, casts every ray.
+    """
+    camera = scene.camera
+    background = [i for i, o in enumerate(scene.objects) if o.kind == "background"]
+    region = _foreground_region(scene) if closed_form_background and len(background) == 1 else None
+    planes = _convex_planes(scene.objects[background[0]].mesh) if region is not None else None
+    units = _unit_directions(camera)  # (3, h * w)
+    if planes is None:
+        cast = np.arange(camera.height * camera.width)
+        depth = np.zeros(len(cast), np.float32)
+        index = np.full(len(cast), -1, np.int32)
+        cosine = np.zeros(len(cast), np.float32)
+    else:  # every pixel meets the plate in closed form, then the foreground region is cast over it
+        cast = np.flatnonzero(region)
+        depth, entry, hit = _convex_hits(planes, camera_rays(camera)[..., 3:].reshape(-1, 3).T)
+        depth[~hit] = 0.0
+        index = np.where(hit, np.int32(background[0]), np.int32(-1))
+        cosine = np.abs(np.take_along_axis(planes[0].astype(np.float32) @ units, entry[None], axis=0)[0])
     import open3d as o3d
 
-    rays = camera_rays(scene.camera)
-    hits = raycasting_scene(scene).cast_rays(o3d.core.Tensor(rays))
+    hits = raycasting_scene(scene).cast_rays(o3d.core.Tensor(camera_rays(camera).reshape(-1, 6)[cast]))
     t = hits["t_hit"].numpy()
-    hit = np.isfinite(t)
-    index = np.where(hit, hits["geometry_ids"].numpy().view(np.int32), -1)
-    normals = hits["primitive_normals"].numpy()
-    cosine = np.abs(np.einsum("...i,...i->...", normals, rays[..., 3:])) * _inverse_ray_length(scene.camera)
-    return np.where(hit, t, 0.0).astype(np.float64), index, np.where(hit, cosine, 1.0)
+    depth[cast] = np.where(np.isfinite(t), t, 0.0)
+    # Open3D's invalid geometry id is 0xFFFFFFFF, which read as int32 is the -1 of "no hit".
+    index[cast] = hits["geometry_ids"].numpy().view(np.int32)
+    # Open3D's normals are zero where nothing is hit: cosine 0.
+    cosine[cast] = np.abs(np.einsum("ij,ji->i", hits["primitive_normals"].numpy(), units[:, cast]))
+    shape = (camera.height, camera.width)
+    return depth.astype(np.float64).reshape(shape), index.reshape(shape), cosine.reshape(shape)
+
+
+def _foreground_region(scene: Scene) -> np.ndarray | None:
+    """(h, w) bool: the pixels inside the projected convex hull of an object other than the
+    background, grown by a pixel so that no pixel whose ray grazes an object is left out; None when
+    an object reaches behind the camera."""
+    camera = scene.camera
+    region = np.zeros((camera.height, camera.width), np.uint8)
+    for obj in scene.objects:
+        if obj.kind == "background":
+            continue
+        v = obj.mesh.vertices
+        if v[:, 2].min() <= 1e-6:
+            return None
+        uv = np.column_stack([camera.fx * v[:, 0] / v[:, 2] + camera.cx, camera.fy * v[:, 1] / v[:, 2] + camera.cy])
+        # Sub-pixel vertices (4 fractional bits); far off-image ones are clamped, which keeps the hull convex.
+        hull = cv2.convexHull(np.rint(np.clip(uv, -1e4, 1e4) * 16).astype(np.int32))
+        cv2.fillConvexPoly(region, hull, 1, lineType=cv2.LINE_8, shift=4)
+    return cv2.dilate(region, np.ones((3, 3), np.uint8)).view(bool)
+
+
+def _convex_planes(mesh) -> tuple[np.ndarray, np.ndarray] | None:
+    """The distinct face planes (unit outward normals (p, 3), offsets (p,)) of a convex mesh with
+    the camera outside it; None when the mesh is not convex or holds the camera."""
+    v = mesh.vertices[mesh.faces]
+    normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    offset = np.einsum("ij,ij->i", normal, v[:, 0])
+    planes = np.unique(np.round(np.column_stack([normal, offset]), 9), axis=0)
+    tol = 1e-7 * max(1.0, float(np.abs(mesh.vertices).max()))
+    if (mesh.vertices @ planes[:, :3].T - planes[:, 3] > tol).any() or (planes[:, 3] >= 0).all():
+        return None
+    return planes[:, :3], planes[:, 3]
+
+
+def _convex_hits(planes, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rays from the origin along (3, k) float32 ``directions`` against a convex solid whose
+    outward face normals are (p, 3) and offsets (p,): the hit's ray parameter t (k,) float32, the
+    entry face (k,) and whether the ray hits (k,).
+
+    A ray enters a convex solid through the face of largest t among those it crosses inwards, and
+    only faces whose outside holds the origin give a t > 0; the ray hits when that point lies on
+    the inner side of every face.
+    """
+    normals, offsets = (np.asarray(a, np.float32) for a in planes)
+    d = normals @ directions  # (p, k): one contiguous row per face
+    facing = np.flatnonzero(offsets < 0)
+    with np.errstate(divide="ignore"):
+        t = offsets[facing, None] / d[facing]  # > 0 exactly where the ray crosses that face inwards
+    entry = facing[t.argmax(axis=0)]
+    t_in = np.maximum(t.max(axis=0), 0)
+    hit = t_in > 0
+    for j, offset in enumerate(offsets):
+        hit &= t_in * d[j] <= offset + np.float32(1e-6) * (1 + abs(offset))
+    return t_in, entry, hit
 
 
 @functools.lru_cache(maxsize=4)
-def _inverse_ray_length(camera: Camera) -> np.ndarray:
-    rays = camera_rays(camera)
-    return 1.0 / np.linalg.norm(rays[..., 3:], axis=-1)
+def _unit_directions(camera: Camera) -> np.ndarray:
+    """(3, h * w) float32 unit ray directions, for the cosine of incidence."""
+    directions = camera_rays(camera).reshape(-1, 6)[:, 3:].T
+    return np.ascontiguousarray(directions / np.linalg.norm(directions, axis=0))
 
 
 def render(scene: Scene, rng: np.random.Generator) -> Render:
     """Render a scene: ray-cast it, then shade each pixel as albedo * (0.3 + 0.7 cos) under a
     light at the camera, with a little seeded sensor noise; nothing hit is black."""
     depth, index, cosine = cast(scene)
+    # Index -1 (no hit) takes the last entry of these tables: background, black. np.take is several
+    # times faster than fancy indexing here; the in-place float32 steps keep the shading cheap.
     berry_of = np.array([o.berry if o.kind == "berry" else 0 for o in scene.objects] + [0], np.int32)
     albedo = np.array([ALBEDO[o.material] for o in scene.objects] + [(0, 0, 0)], np.float32)
+    shade = np.take(albedo, index, axis=0, mode="wrap")
+    shade *= (np.float32(0.3) + np.float32(0.7) * cosine)[..., None]
     # Brightness noise per pixel (the colour sensor's), the same in the three channels.
-    light = (0.3 + 0.7 * cosine).astype(np.float32)[..., None]
-    noise = np.float32(2.5) * rng.standard_normal(cosine.shape, dtype=np.float32)[..., None] + np.float32(0.5)
-    rgb = np.clip(albedo[index] * light + noise, 0, 255).astype(np.uint8)  # index -1 picks black
-    return Render(depth, index, berry_of[index], cosine, rgb)
+    noise = rng.standard_normal(cosine.shape, dtype=np.float32)
+    noise *= np.float32(2.5)
+    noise += np.float32(0.5)
+    shade += noise[..., None]
+    np.clip(shade, 0, 255, out=shade)
+    return Render(depth, index, np.take(berry_of, index, mode="wrap"), cosine, shade.astype(np.uint8))

@@ -62,23 +62,27 @@ def simulate_depth(
     -------
     (h, w) uint16 depth in ``config.depth_unit_m`` units, 0 = no measurement.
     """
-    z = np.where(np.isfinite(depth_m), depth_m, 0.0).astype(np.float64)
+    # float32 throughout: its 1e-7 relative error is far below the 1 mm output step, and it halves
+    # the memory traffic of these whole-image passes.
+    z = np.where(np.isfinite(depth_m), depth_m, 0.0).astype(np.float32)
     valid = z > 0
     shadow = projector_shadow(z, camera, config.shadow_offset_m) if config.shadow_offset_m > 0 else None
     if config.flying_pixel_fraction > 0:
         z = _flying_pixels(z, valid, rng, config)
     if config.subpixel_std_px > 0:
-        fb = camera.fx * config.baseline_m
-        disparity = np.where(valid, fb / np.where(valid, z, 1.0), 0.0)
-        disparity += rng.normal(0.0, config.subpixel_std_px, z.shape)
-        z = np.where(valid & (disparity > 0), fb / np.maximum(disparity, 1e-9), 0.0)
+        fb = np.float32(camera.fx * config.baseline_m)
+        with np.errstate(divide="ignore"):
+            disparity = fb / z  # inf where nothing is hit, and fb / inf gives 0 back
+        disparity += np.float32(config.subpixel_std_px) * rng.standard_normal(z.shape, dtype=np.float32)
+        with np.errstate(divide="ignore"):
+            z = fb / disparity  # a disparity pushed below 0 gives a negative depth, out of range below
     keep = valid & (z >= config.min_range_m) & (z <= config.max_range_m)
     if incidence_cos is not None and config.grazing_hole_deg < 90:
         keep &= incidence_cos > np.cos(np.radians(config.grazing_hole_deg))
     if shadow is not None:
         keep &= ~shadow
-    units = np.rint(z / config.depth_unit_m)
-    return np.where(keep, np.clip(units, 0, 65535), 0).astype(np.uint16)
+    units = np.rint(z * np.float32(1 / config.depth_unit_m))
+    return np.where(keep, np.minimum(units, 65535), 0).astype(np.uint16)
 
 
 def _flying_pixels(
@@ -86,16 +90,15 @@ def _flying_pixels(
 ) -> np.ndarray:
     """Mix foreground and background depth on both sides of each depth edge, as stereo matching
     windows that straddle an edge do."""
-    big = np.where(valid, z, np.inf)
-    near = np.where(valid, z, 0.0)
     kernel = np.ones((3, 3), np.uint8)
-    local_min = cv2.erode(np.where(np.isfinite(big), big, 1e6).astype(np.float32), kernel)
-    local_max = cv2.dilate(near.astype(np.float32), kernel)
-    edge = valid & (local_max - local_min > config.edge_step_m)
-    fly = edge & (rng.random(z.shape) < config.flying_pixel_fraction)
-    alpha = rng.random(z.shape)
-    mixed = alpha * local_min + (1 - alpha) * local_max
-    return np.where(fly, mixed, z)
+    local_min = cv2.erode(np.where(valid, z, np.float32(1e6)), kernel)
+    local_max = cv2.dilate(z, kernel)
+    edge = np.flatnonzero(valid & (local_max - local_min > config.edge_step_m))
+    fly = edge[rng.random(edge.size) < config.flying_pixel_fraction]  # random draws for edge pixels only
+    alpha = rng.random(fly.size, dtype=np.float32)
+    mixed = z.copy()
+    mixed.flat[fly] = alpha * local_min.flat[fly] + (1 - alpha) * local_max.flat[fly]
+    return mixed
 
 
 def projector_shadow(depth_m: np.ndarray, camera: Camera, offset_m: float) -> np.ndarray:
@@ -111,8 +114,9 @@ def projector_shadow(depth_m: np.ndarray, camera: Camera, offset_m: float) -> np
     depth_m : (h, w) float, metres, 0 where nothing is hit (never hides anything).
     """
     valid = depth_m > 0
-    shifted = np.arange(depth_m.shape[1]) - camera.fx * offset_m / np.where(valid, depth_m, np.inf)
-    shifted = np.where(valid, shifted, np.inf)
+    with np.errstate(divide="ignore"):  # nothing hit: shifted to +inf, which hides nothing
+        shift = np.float32(camera.fx * offset_m) / np.where(valid, depth_m, 0).astype(np.float32)
+    shifted = np.where(valid, np.arange(depth_m.shape[1], dtype=np.float32) - shift, np.inf)
     right_min = np.minimum.accumulate(shifted[:, ::-1], axis=1)[:, ::-1]
     hidden = np.empty_like(valid)
     # The nearer pixel covers half a pixel either side of its centre.

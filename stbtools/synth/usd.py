@@ -1,5 +1,9 @@
 """USD export of a sampled scene (usd-core): one ``.usda`` stage per scene that Isaac Sim opens.
 
+The stage is readable text (prims, poses, attributes, camera) whose sublayer
+``<frame>.geometry.usdc`` holds the meshes' points and faces in USD's binary crate format: as
+text they would be most of a scene's bytes and its slowest output.
+
 Stage: metres (``metersPerUnit = 1``), z up, default prim ``/World``. Each berry is a mesh at
 ``/World/Berries/berry_<id>`` in its template coordinates with its pose as the transform, carrying
 ``stbtools:instanceId`` (the id of the instance masks) and ``stbtools:ripeness``; the other parts
@@ -14,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stbtools.io.atomic import write_bytes
+from stbtools.io.atomic import atomic_write, write_bytes
 from stbtools.optional import require
 from stbtools.synth.scene import ALBEDO, Scene
 from stbtools.types import Camera
@@ -39,11 +43,15 @@ def camera_apertures(camera: Camera) -> dict[str, float]:
 
 
 def write_stage(path: str | Path, scene: Scene, frame_id: str) -> None:
-    """Write ``scene`` as a USD text stage (atomically; the same scene gives the same bytes)."""
+    """Write ``scene`` as a USD text stage and its geometry sublayer next to it (both atomically,
+    the geometry first; the same scene gives the same bytes)."""
     require("pxr", "usd")
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
+    path = Path(path)
+    geometry_path = path.with_name(f"{path.stem}.geometry.usdc")
     stage = Usd.Stage.CreateInMemory()
+    geometry = Usd.Stage.CreateInMemory(geometry_path.name)  # its own stage: only "over" opinions
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
     world = UsdGeom.Xform.Define(stage, "/World")
@@ -51,10 +59,11 @@ def write_stage(path: str | Path, scene: Scene, frame_id: str) -> None:
     world.GetPrim().SetCustomDataByKey("stbtools:frame", frame_id)
 
     def mesh(prim_path: str, vertices: np.ndarray, faces: np.ndarray, material: str) -> UsdGeom.Mesh:
+        shape = UsdGeom.Mesh(geometry.OverridePrim(prim_path))
+        shape.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(vertices.astype(np.float32)))
+        shape.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+        shape.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1).astype(np.int32)))
         geom = UsdGeom.Mesh.Define(stage, prim_path)
-        geom.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(vertices.astype(np.float32)))
-        geom.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
-        geom.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.reshape(-1).astype(np.int32)))
         geom.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
         geom.CreateDisplayColorAttr([Gf.Vec3f(*(c / 255 for c in ALBEDO[material]))])
         return geom
@@ -83,7 +92,15 @@ def write_stage(path: str | Path, scene: Scene, frame_id: str) -> None:
     cam.GetPrim().CreateAttribute("stbtools:resolution", Sdf.ValueTypeNames.Int2).Set(
         Gf.Vec2i(scene.camera.width, scene.camera.height)
     )
-    write_bytes(path, stage.GetRootLayer().ExportToString().encode())
+    with atomic_write(geometry_path, suffix=".usdc") as handle:
+        handle.close()  # USD writes the crate file itself, by name
+        geometry.GetRootLayer().Export(handle.name)
+    # The sublayer goes on a copy of the root layer, which no stage composes (the in-memory stage
+    # could not find the file).
+    root = Sdf.Layer.CreateAnonymous(".usda")
+    root.TransferContent(stage.GetRootLayer())
+    root.subLayerPaths.append(f"./{geometry_path.name}")
+    write_bytes(path, root.ExportToString().encode())
 
 
 def _gf_matrix(matrix: np.ndarray):
