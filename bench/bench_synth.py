@@ -106,6 +106,24 @@ def main(args: argparse.Namespace) -> int:
                 overlap = float(r[0] <= s[0] <= r[2])
             line += f" {' / '.join(f'{v:.3g}' for v in r):>22}  {overlap:.0%}"
         print(line)
+    if real is not None:
+        # The real partial_to_gt includes the manual labels' placement error, which exact synthetic
+        # labels do not have: against the template fitted to each real partial instead, what is
+        # left is sensor noise and the template's shape mismatch.
+        from stbtools.align import AlignConfig, align_template, load_template
+        from stbtools.io.clouds import read_pair
+        from stbtools.metrics import nearest_distances
+
+        template = load_template(real_dir.parent / "template" / "strawberry_fruit.xyz")
+        fitted = []
+        for path in sorted(real_dir.glob("*.npz")):
+            partial = read_pair(path).partial
+            fit = align_template(partial, template, AlignConfig(depth_bias_m=0.0)).apply(template)  # the raw points
+            fitted.append(1e3 * nearest_distances(partial, fit)[0].mean())
+        r, s = np.percentile(fitted, [10, 50, 90]), np.percentile(synthetic["partial_to_gt_mm"], [10, 50, 90])
+        overlap = max(0.0, min(s[2], r[2]) - max(s[0], r[0])) / (s[2] - s[0])
+        print(f"{'partial_to_gt_mm, real against a fitted template':<48} {' / '.join(f'{v:.3g}' for v in s):>22}"
+              f" {' / '.join(f'{v:.3g}' for v in r):>22}  {overlap:.0%}")  # fmt: skip
     return 0 if ratio_all <= 3 else 1
 
 

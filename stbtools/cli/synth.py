@@ -67,7 +67,7 @@ def stats(
     synthetic: Path = typer.Argument(..., help="Folder of synthetic pairs (e.g. OUT/pairs), searched recursively."),
     real: Path = typer.Option(None, help="Folder of real pairs to compare with (e.g. seed-data/test)."),
 ) -> None:
-    """Statistics of partial clouds (points, visible fraction, extent, CD-L1 to the ground truth),
+    """Statistics of partial clouds (points, visible fraction, extent, CD-L1 to the ground truth, roughness),
     synthetic beside real: 10th, 50th and 90th percentiles."""
     columns = {"synthetic": pair_statistics(_pairs(synthetic))}
     if real is not None:

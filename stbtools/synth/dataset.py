@@ -114,9 +114,10 @@ def template_points(mesh: Mesh, count: int) -> np.ndarray:
 def _coco(frame_id: str, ids: np.ndarray, labels: dict[int, str], camera) -> dict:
     """One image's COCO record with an uncompressed RLE mask (column-major runs) per berry."""
     annotations = []
+    column_major = ids.T.ravel()  # COCO runs go down the columns; one transpose for every berry
     for k, label in sorted(labels.items()):
         mask = ids == k
-        flat = mask.reshape(-1, order="F").astype(np.int8)
+        flat = (column_major == k).view(np.int8)
         change = np.flatnonzero(np.diff(flat)) + 1
         bounds = np.concatenate([[0], change, [flat.size]])
         counts = np.diff(bounds).tolist()
@@ -294,7 +295,20 @@ STAT_NAMES = {
     "extent_z_mm": "partial's extent in z (depth), mm",
     "cd_l1_mm": "CD-L1 of the partial against its ground truth, mm",
     "partial_to_gt_mm": "mean distance of partial points to the ground truth, mm",
+    "roughness_mm": "median distance of a partial point to the plane of its 12 nearest neighbours, mm "
+                    "(sensor noise, whatever the labels)",
 }  # fmt: skip
+
+
+def roughness(points: np.ndarray, neighbours: int = 12) -> float:
+    """Median distance (metres) of each of (n, 3) ``points`` to the least-squares plane of its
+    ``neighbours`` nearest points: the cloud's noise, independent of any label or template."""
+    from scipy.spatial import cKDTree
+
+    _, index = cKDTree(points).query(points, min(neighbours, len(points)))
+    centred = points[index] - points[index].mean(axis=1, keepdims=True)
+    normal = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))[1][:, :, 0]
+    return float(np.median(np.abs(np.einsum("ni,ni->n", centred[:, 0], normal))))
 
 
 def pair_statistics(paths: list[Path]) -> dict[str, np.ndarray]:
@@ -307,6 +321,7 @@ def pair_statistics(paths: list[Path]) -> dict[str, np.ndarray]:
         d_partial, d_gt = nearest_distances(pair.partial, pair.complete)
         extent = 1e3 * np.ptp(pair.partial, axis=0)
         rows.append([len(np.unique(pair.partial, axis=0)), float(np.mean(d_gt <= 0.003)), *extent,
-                     1e3 * (d_partial.mean() + d_gt.mean()) / 2, 1e3 * d_partial.mean()])  # fmt: skip
+                     1e3 * (d_partial.mean() + d_gt.mean()) / 2, 1e3 * d_partial.mean(),
+                     1e3 * roughness(pair.partial)])  # fmt: skip
     table = np.array(rows, np.float64).reshape(-1, len(STAT_NAMES))
     return {name: table[:, i] for i, name in enumerate(STAT_NAMES)}

@@ -77,10 +77,9 @@ def cast(scene: Scene, closed_form_background: bool = True) -> tuple[np.ndarray,
         cosine = np.zeros(len(cast), np.float32)
     else:  # every pixel meets the plate in closed form, then the foreground region is cast over it
         cast = np.flatnonzero(region)
-        depth, entry, hit = _convex_hits(planes, camera_rays(camera)[..., 3:].reshape(-1, 3).T)
-        depth[~hit] = 0.0
+        distance, cosine, hit = _convex_hits(planes, units)
+        depth = np.where(hit, distance * units[2], np.float32(0))  # along the ray -> z
         index = np.where(hit, np.int32(background[0]), np.int32(-1))
-        cosine = np.abs(np.take_along_axis(planes[0].astype(np.float32) @ units, entry[None], axis=0)[0])
     import open3d as o3d
 
     hits = raycasting_scene(scene).cast_rays(o3d.core.Tensor(camera_rays(camera).reshape(-1, 6)[cast]))
@@ -127,26 +126,30 @@ def _convex_planes(mesh) -> tuple[np.ndarray, np.ndarray] | None:
     return planes[:, :3], planes[:, 3]
 
 
-def _convex_hits(planes, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rays from the origin along (3, k) float32 ``directions`` against a convex solid whose
-    outward face normals are (p, 3) and offsets (p,): the hit's ray parameter t (k,) float32, the
-    entry face (k,) and whether the ray hits (k,).
+def _convex_hits(planes, units: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rays from the origin along (3, k) float32 unit directions against a convex solid whose
+    outward face normals are (p, 3) and offsets (p,): the distance to the hit along each ray (k,),
+    the cosine of incidence there (k,) and whether the ray hits (k,).
 
-    A ray enters a convex solid through the face of largest t among those it crosses inwards, and
-    only faces whose outside holds the origin give a t > 0; the ray hits when that point lies on
-    the inner side of every face.
+    A ray enters a convex solid through the face of largest distance among those it crosses
+    inwards, and only faces whose outside holds the origin give a positive one; the ray hits when
+    that point lies on the inner side of every face.
     """
     normals, offsets = (np.asarray(a, np.float32) for a in planes)
-    d = normals @ directions  # (p, k): one contiguous row per face
+    d = normals @ units  # (p, k) cosines with the outward normals: < 0 crossing a face inwards
     facing = np.flatnonzero(offsets < 0)
     with np.errstate(divide="ignore"):
-        t = offsets[facing, None] / d[facing]  # > 0 exactly where the ray crosses that face inwards
-    entry = facing[t.argmax(axis=0)]
-    t_in = np.maximum(t.max(axis=0), 0)
-    hit = t_in > 0
+        s = offsets[facing, None] / d[facing]  # > 0 exactly where the ray crosses that face inwards
+    if len(facing) == 1:  # the usual case, a plate seen from the front: no per-ray choice of face
+        distance, cosine = s[0], -d[facing[0]]
+    else:
+        entry = s.argmax(axis=0)
+        rays = np.arange(d.shape[1])
+        distance, cosine = s[entry, rays], -d[facing[entry], rays]
+    hit = distance > 0
     for j, offset in enumerate(offsets):
-        hit &= t_in * d[j] <= offset + np.float32(1e-6) * (1 + abs(offset))
-    return t_in, entry, hit
+        hit &= distance * d[j] <= offset + np.float32(1e-6) * (1 + abs(offset))
+    return np.maximum(distance, 0), np.where(hit, cosine, 0), hit
 
 
 @functools.lru_cache(maxsize=4)
