@@ -36,7 +36,7 @@ class AlignConfig:
     """Template alignment. Defaults chosen on a validation split of the published real ``train/``
     files (see docs/annotate.md), never on ``test/``."""
 
-    axes: int = 32
+    axes: int = 24
     """Long-axis directions tried (a Fibonacci set over the cone of ``max_tilt_deg`` about ``up``),
     count."""
     up: tuple[float, float, float] = (0.0, -1.0, 0.0)
@@ -51,9 +51,9 @@ class AlignConfig:
     """Partial and template points used while refining all hypotheses, count (seeded subsample)."""
     coarse_iterations: int = 4
     """ICP iterations of every hypothesis on the subsampled points, count."""
-    refine_top: int = 3
+    refine_top: int = 8
     """Best coarse hypotheses refined on all points, count."""
-    refine_iterations: int = 10
+    refine_iterations: int = 5
     """ICP iterations of each refined hypothesis, count."""
     partial_trim: float = 0.9
     """Share of partial -> template correspondences kept (the closest), fraction; the rest are

@@ -27,6 +27,7 @@ from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import nearest_distances
 from stbtools.optional import require
+from stbtools.synth.occlude import occluded
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,12 @@ class TrainConfig:
     """Augmentation: each pair turns rigidly by up to this angle about a random axis, degrees."""
     jitter_m: float = 0.0005
     """Augmentation: Gaussian noise added to the partial's points, metres."""
+    occlude_share: float = 0.0
+    """Augmentation: share of training pairs whose partial loses a further view-consistent region
+    (an image-plane disc, as ``synth occlude`` removes), fraction."""
+    occlude_max: float = 0.4
+    """Augmentation: largest share of a partial's points such a region covers (drawn uniformly
+    from 0 to this), fraction."""
     threads: int = 2
     """CPU threads torch may use."""
     loss_points: int = 384
@@ -58,6 +65,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or not 0 < self.val_fraction < 1:
             raise ConfigError("epochs and batch_size must be >= 1 and val_fraction in (0, 1)")
+        if not (0 <= self.occlude_share <= 1 and 0 <= self.occlude_max < 1):
+            raise ConfigError("occlude_share must be in [0, 1] and occlude_max in [0, 1)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -177,6 +186,8 @@ def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Gener
     size = min(len(pairs.completes[i]) for i in index) if rng is None else config.loss_points
     for i in index:
         partial, complete = pairs.partials[i], pairs.completes[i]
+        if rng is not None and config.occlude_share > 0 and rng.random() < config.occlude_share:
+            partial = partial[occluded(partial, rng.uniform(0, config.occlude_max), rng)]
         centre = partial.mean(axis=0)
         partial, complete = partial - centre, complete - centre
         if rng is None:
