@@ -12,6 +12,8 @@ pytest.importorskip("coal")
 pytest.importorskip("ompl")
 
 from stbtools.cli.plan import app
+from stbtools.complete import make_completer
+from stbtools.errors import ConfigError
 from stbtools.plan.evaluate import (
     EvaluateConfig,
     TruthScene,
@@ -42,6 +44,34 @@ def test_partial_clouds_see_only_the_front_and_the_oracle_everything():
     config = EvaluateConfig()
     assert [b.id for b in condition_scene(truth, "partial", visible, config, None).berries] == [1]
     assert [b.id for b in condition_scene(truth, "oracle", visible, config, None).berries] == [1, 2]
+
+
+def test_sensed_partials_are_noisy_rimless_and_seeded():
+    truth = cluster_scene(3, "c3")
+    exact, sensed = visible_points(truth, 30), visible_points(truth, 30, sensed=True)
+    assert set(sensed) <= set(exact) and sensed
+    for berry_id, points in sensed.items():
+        distance = np.abs(truth.berries[truth.ids.index(berry_id)].surface_distance(points))
+        assert 0.5 * len(exact[berry_id]) < len(points) < len(exact[berry_id])  # the rim is filtered away
+        assert 1e-4 < np.median(distance) < 5e-4 and np.percentile(distance, 99) < 2e-3  # D435i noise, no outliers
+    again = visible_points(truth, 30, sensed=True)
+    assert all(np.array_equal(sensed[i], again[i]) for i in sensed)
+
+
+def test_completed_condition_completes_the_detected_partials():
+    truth = TruthScene("t", [_berry((0, 0, 0.4), "ripe"), _berry((0.04, 0, 0.4), "ripe")], [1, 2],
+                       D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    visible = visible_points(truth, 30)
+    scene = condition_scene(truth, "completed", visible, EvaluateConfig(), None, make_completer("ellipsoid"))
+    for berry, sphere in zip(scene.berries, truth.berries):
+        # The completed cloud closes the berry: its far side is there, and its centroid is the true centre.
+        assert berry.points[:, 2].max() > sphere.centre_m[2] + 0.01
+        assert np.linalg.norm(berry.points.mean(axis=0) - sphere.centre_m) < 0.002
+    # A berry the completer cannot take (a handful of points) keeps what was seen.
+    few = {1: visible[1][:5]}
+    assert np.array_equal(condition_scene(truth, "completed", few, EvaluateConfig(), None, make_completer("ellipsoid")).berries[0].points, few[1])
+    with pytest.raises(ConfigError, match="unknown completion method 'pointattn'"):
+        EvaluateConfig(completion_method="pointattn")
 
 
 def test_judge_calls_a_hit_and_a_success_on_true_geometry():
@@ -118,8 +148,9 @@ def test_cli_clusters_plan_and_evaluate(tmp_path):
     result = runner.invoke(app, ["evaluate", str(scenes), str(tmp_path / "eval")])
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
-    assert set(summary["conditions"]) == {"partial", "oracle"} and summary["scenes"] == 2
-    assert summary["conditions"]["oracle"]["detections"] == summary["conditions"]["partial"]["detections"] > 0
+    assert set(summary["conditions"]) == {"partial", "completed", "oracle"} and summary["scenes"] == 2
+    rows = summary["conditions"]
+    assert rows["oracle"]["detections"] == rows["completed"]["detections"] == rows["partial"]["detections"] > 0
 
 
 def test_cli_bad_scene_is_one_clear_line(tmp_path):

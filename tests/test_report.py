@@ -110,7 +110,7 @@ def test_baseline_shows_the_differences(results, tmp_path):
     for row in doc["baseline"]["completion"]:
         m = row["method"]
         assert row["cd_l1_mm"]["delta"] == pytest.approx(now[m]["cd_l1_mm"]["mean"] - base[m]["cd_l1_mm"]["mean"])
-    assert {r["condition"] for r in doc["baseline"]["planning"]} == {"partial", "oracle"}
+    assert {r["condition"] for r in doc["baseline"]["planning"]} == {"partial", "completed", "oracle"}
     assert "Against the baseline" in (tmp_path / "rep" / "index.html").read_text()
 
 

@@ -63,8 +63,8 @@ def plan(
 def evaluate(
     scenes: Path = typer.Argument(..., help="Folder of scenes, one <scene>/truth.json each (see `plan clusters`)."),
     out: Path = typer.Argument(..., help="Output folder: summary.json and <scene>.json."),
-    completed: Path = typer.Option(None, help="Completed clouds, <completed>/<scene>/<id>.ply; without it the "
-                                   "completed condition is skipped."),
+    completed: Path = typer.Option(None, help="Completed clouds, <completed>/<scene>/<id>.ply, for the completed "
+                                   "condition; without it the partials are completed with --completion-method."),
     overwrite: bool = typer.Option(False, help="Discard results made here with another config or other inputs."),
     *,
     configs: list,

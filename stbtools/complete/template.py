@@ -7,26 +7,40 @@ from pathlib import Path
 import numpy as np
 
 import stbtools
-from stbtools.align import AlignConfig, align_template, load_template
+from stbtools.align import AlignConfig, align_template, load_template, make_template
 
 # The procedural strawberry shipped in cad/ (see cad/README.md for the command that made it).
 DEFAULT_TEMPLATE = Path(stbtools.__file__).resolve().parents[1] / "cad" / "strawberry_default.ply"
 
 
+# The search is lighter than annotation's: completion is judged on the whole berry, where a few
+# fewer hypotheses cost little (validation split of train/: 1.95 against 1.93 mm) and it runs in
+# under 50 ms per berry on one core.
+COMPLETION_SEARCH = AlignConfig(axes=12, spins=2, refine_top=4)
+
+
 class TemplateFit:
     """Pose a template (a mesh or a point set, metres) on each partial with
-    :func:`stbtools.align.align_template` and return the template's points in that pose."""
+    :func:`stbtools.align.align_template` and return the template's points in that pose.
+
+    The pose is fitted on ``fit_points`` of the template's points, spread over it (a mesh gives
+    4096), and all of them are returned posed: the fit's cost grows with the points, the
+    completed cloud's fidelity with its density.
+    """
 
     name = "template"
 
-    def __init__(self, template: str | Path = DEFAULT_TEMPLATE, config: AlignConfig = AlignConfig(), seed: int = 0):
+    def __init__(self, template: str | Path = DEFAULT_TEMPLATE, config: AlignConfig = COMPLETION_SEARCH,
+                 seed: int = 0, fit_points: int = 768):  # fmt: skip
         self.template = load_template(template)
+        keep = np.unique(np.linspace(0, len(self.template.points) - 1, fit_points).astype(int))
+        self.fit_template = make_template(self.template.points[keep], self.template.normals[keep])
         self.config = config
         self.seed = seed
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         out = []
         for partial in partials:
-            pose = align_template(partial, self.template, self.config, self.seed).transform
+            pose = align_template(partial, self.fit_template, self.config, self.seed).transform
             out.append(self.template.points @ pose[:3, :3].T + pose[:3, 3])
         return out

@@ -6,7 +6,9 @@ and each detected ripe berry is one attempt target, planned from the start pose 
 detected berry as an obstacle, under three obstacle conditions:
 
 - ``partial``: the camera-visible points of each berry (the published "without completion" row);
-- ``completed``: completed clouds read from a folder, ``<completed>/<scene>/<id>.ply``;
+- ``completed``: each detected berry's visible points completed by the completion stage
+  (``completion_method``, the default method unless set), or clouds read from a folder,
+  ``<completed>/<scene>/<id>.ply``, when one is given;
 - ``oracle``: the true surfaces (every berry, detected or not).
 
 Judged against the true ellipsoids, never against the clouds the planner used: a **hit** when an
@@ -21,6 +23,7 @@ closing axis (along the approach and along the fingers' height).
 from __future__ import annotations
 
 import json
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,7 +32,8 @@ from scipy.spatial.transform import Rotation
 
 from stbtools.batch import OutputFolder, Sample, run_batch
 from stbtools.config import to_dict
-from stbtools.errors import InputError
+from stbtools.complete import METHODS, Completer, make_completer
+from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_cloud, write_ply
 from stbtools.optional import require
@@ -37,8 +41,11 @@ from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.planner import PlanConfig, PlanResult, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, Z1, check_transform
 from stbtools.plan.scene import Berry, Scene
+from stbtools.denoise import denoise_frame
+from stbtools.segment import extract_instances
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, render
-from stbtools.types import Camera, Cloud
+from stbtools.synth.sensor import SensorConfig, simulate_depth
+from stbtools.types import Camera, Cloud, Frame, Instance
 
 CONDITIONS = ("partial", "completed", "oracle")
 TRUTH_FILE = "truth.json"
@@ -58,6 +65,16 @@ class EvaluateConfig:
     """Visible pixels a berry needs to count as detected."""
     oracle_points: int = 3000
     """Points sampled on each true surface for the oracle condition."""
+    sensed: bool = True
+    """Partials as a real capture makes them: the D435i model, then the denoise and segment stages
+    (False: the exact ray-cast surface, no noise)."""
+    completion_method: str = next(iter(METHODS))
+    """Completion method of the completed condition (see ``stbtools complete``); a berry it cannot
+    complete (too few points) keeps its visible points."""
+
+    def __post_init__(self) -> None:
+        if self.completion_method not in METHODS:
+            raise ConfigError(f"unknown completion method '{self.completion_method}' (known: {', '.join(METHODS)})")
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,7 +126,7 @@ def write_cluster_scenes(out_dir: str | Path, count: int, seed: int = 0, berries
     for k in range(count):
         truth = cluster_scene(seed + k, f"cluster_{k:03d}", berries)
         folder = Path(out_dir) / truth.name
-        visible = visible_points(truth, EvaluateConfig().min_pixels)
+        visible = visible_points(truth, EvaluateConfig().min_pixels, EvaluateConfig().sensed)
         records = []
         for berry_id, points in visible.items():
             write_ply(folder / "partial" / f"{berry_id:03d}.ply", Cloud(points))
@@ -149,17 +166,31 @@ def read_truth(path: str | Path) -> TruthScene:
     return TruthScene(path.parent.name, berries, ids, camera, check_transform(doc.get("camera_to_base", DEFAULT_CAMERA_TO_BASE), path))
 
 
-def visible_points(truth: TruthScene, min_pixels: int) -> dict[int, np.ndarray]:
-    """The exact camera-visible surface points (n, 3) of each berry seen in at least
-    ``min_pixels`` pixels, by id (ray-cast, no sensor noise)."""
+def visible_points(truth: TruthScene, min_pixels: int, sensed: bool = False) -> dict[int, np.ndarray]:
+    """The camera-visible points (n, 3) of each berry seen in at least ``min_pixels`` pixels, by id.
+
+    Without ``sensed`` they are the exact ray-cast surface. With it the capture is made as a real
+    one is: the D435i model (disparity noise, 1 mm steps, flying pixels at edges, holes at grazing
+    angles, the projector shadow; seeded by the scene's name), then the denoise stage and the
+    segment stage's extraction under each berry's true mask (rim erosion, flying-pixel and outlier
+    filters, published defaults); a berry left with too few points is not detected.
+    """
     far = max(b.centre_m[2] for b in truth.berries) + 1.0
-    depth, index, _ = render(truth.berries, truth.camera, wall_z_m=far)
+    depth, index, cosine = render(truth.berries, truth.camera, wall_z_m=far)
+    seen = [k for k in range(len(truth.berries)) if np.sum(index == k) >= min_pixels]
     cam = truth.camera
+    if sensed:
+        rng = np.random.default_rng(zlib.crc32(truth.name.encode()))
+        raw = simulate_depth(depth, cam, rng, SensorConfig(), incidence_cos=cosine)
+        frame = Frame(truth.name, np.zeros((cam.height, cam.width, 3), np.uint8), raw, cam)
+        detections = [Instance(truth.ids[k], truth.berries[k].kind, 1.0, index == k) for k in seen]
+        found = extract_instances(denoise_frame(frame), detections).instances
+        return {i.id: i.cloud.points for i in found}
     rows, cols = np.nonzero(index >= 0)
     z = depth[rows, cols]
     points = np.stack([(cols - cam.cx) / cam.fx * z, (rows - cam.cy) / cam.fy * z, z], axis=1)
     owner = index[rows, cols]
-    return {truth.ids[k]: points[owner == k] for k in range(len(truth.berries)) if np.sum(owner == k) >= min_pixels}
+    return {truth.ids[k]: points[owner == k] for k in seen}
 
 
 def _label(truth: TruthScene, berry_id: int) -> str:
@@ -224,30 +255,38 @@ def judge(robot: Z1, truth: TruthScene, target_id: int, plan: PlanResult, config
 
 
 def condition_scene(truth: TruthScene, condition: str, visible: dict[int, np.ndarray], config: EvaluateConfig,
-                    completed_dir: Path | None) -> Scene:  # fmt: skip
+                    completed_dir: Path | None, completer: Completer | None = None) -> Scene:  # fmt: skip
     """The planner's view of a scene under one obstacle condition (camera-frame clouds)."""
-    berries = []
-    for berry_id, berry in zip(truth.ids, truth.berries):
-        if condition == "oracle":
-            points = berry.surface_points(config.oracle_points)
-        elif berry_id not in visible:
-            continue  # not detected: the planner does not know it is there
-        elif condition == "partial":
-            points = visible[berry_id]
-        else:
-            points = read_cloud(completed_dir / truth.name / f"{berry_id:03d}.ply").points
-        berries.append(Berry(berry_id, berry.kind, points))
-    return Scene(berries, truth.camera_to_base, np.empty((0, 3)))
+    known = [(i, b) for i, b in zip(truth.ids, truth.berries) if condition == "oracle" or i in visible]
+    if condition == "oracle":
+        clouds = [b.surface_points(config.oracle_points) for _, b in known]
+    elif condition == "partial":
+        clouds = [visible[i] for i, _ in known]  # the planner knows only the detected berries
+    elif completed_dir is not None:
+        clouds = [read_cloud(completed_dir / truth.name / f"{i:03d}.ply").points for i, _ in known]
+    else:
+        clouds = [_complete_one(completer, visible[i]) for i, _ in known]
+    return Scene([Berry(i, b.kind, c) for (i, b), c in zip(known, clouds)], truth.camera_to_base, np.empty((0, 3)))
+
+
+def _complete_one(completer: Completer, partial: np.ndarray) -> np.ndarray:
+    try:
+        return completer.complete([partial])[0]
+    except InputError:  # too few points, or not one berry's worth: plan around what was seen
+        return partial
 
 
 def evaluate_scene(truth: TruthScene, conditions: tuple[str, ...], plan_config: PlanConfig,
-                   config: EvaluateConfig, completed_dir: Path | None = None) -> dict:  # fmt: skip
+                   config: EvaluateConfig, completed_dir: Path | None = None,
+                   completer: Completer | None = None) -> dict:  # fmt: skip
     """Every detected ripe berry of one scene planned and judged under each condition."""
-    visible = visible_points(truth, config.min_pixels)
+    visible = visible_points(truth, config.min_pixels, config.sensed)
     targets = [i for i in visible if _label(truth, i) == "ripe"]
     out: dict = {"scene": truth.name, "berries": len(truth.berries), "detected": len(visible), "conditions": {}}
+    if "completed" in conditions and completed_dir is None and completer is None:
+        completer = make_completer(config.completion_method)
     for condition in conditions:
-        scene = condition_scene(truth, condition, visible, config, completed_dir)
+        scene = condition_scene(truth, condition, visible, config, completed_dir, completer)
         robot = make_robot(scene, plan_config)
         attempts = []
         for target_id in targets:
@@ -289,28 +328,29 @@ def evaluate_scenes(scenes_dir: str | Path, out_dir: str | Path, plan_config: Pl
                     config: EvaluateConfig = EvaluateConfig(), completed_dir: str | Path | None = None,
                     overwrite: bool = False, on_outcome=lambda outcome: None) -> dict:  # fmt: skip
     """Evaluate every ``scenes_dir/<scene>/truth.json``: ``out_dir/<scene>.json`` per scene and
-    ``out_dir/summary.json``. Without ``completed_dir`` the ``completed`` condition is skipped."""
+    ``out_dir/summary.json``. The completed condition completes the partials with
+    ``config.completion_method``, or reads ``completed_dir`` when given."""
     scenes_dir = Path(scenes_dir)
     truths = sorted(scenes_dir.glob(f"*/{TRUTH_FILE}"))
     if not truths:
         raise InputError(f"no <scene>/{TRUTH_FILE} in the folder", scenes_dir)
-    conditions = tuple(c for c in CONDITIONS if c != "completed" or completed_dir is not None)
     completed = None if completed_dir is None else Path(completed_dir)
     if completed is not None and not completed.is_dir():
         raise InputError("completed-clouds folder not found", completed)
-    settings = {"plan": to_dict(plan_config), "evaluate": to_dict(config), "conditions": list(conditions),
+    completer = make_completer(config.completion_method) if completed is None else None  # weights load once
+    settings = {"plan": to_dict(plan_config), "evaluate": to_dict(config), "conditions": list(CONDITIONS),
                 "completed": None if completed is None else str(completed.resolve())}  # fmt: skip
     output = OutputFolder(out_dir, "plan-evaluate", settings, overwrite)
 
     def process(sample: Sample) -> list[str]:
-        result = evaluate_scene(read_truth(sample.inputs[0]), conditions, plan_config, config, completed)
+        result = evaluate_scene(read_truth(sample.inputs[0]), CONDITIONS, plan_config, config, completed, completer)
         write_json(output.root / f"{sample.id}.json", result)
         return [f"{sample.id}.json"]
 
     samples = [Sample(t.parent.name, (t,) + _completed_files(completed, t.parent.name)) for t in truths]
     outcomes = run_batch(samples, process, output, on_outcome)
     done = [json.loads((output.root / f"{o.sample}.json").read_text()) for o in outcomes if o.status != "failed"]
-    summary = {"conditions": summarise_attempts(done, conditions), "scenes": len(done),
+    summary = {"conditions": summarise_attempts(done, CONDITIONS), "scenes": len(done),
                "failed": [{"scene": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
                "per_scene": done}  # fmt: skip
     write_json(output.root / "summary.json", summary)
