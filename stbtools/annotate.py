@@ -14,7 +14,7 @@ import html
 import io
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +31,7 @@ from stbtools.align import (
 )
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import to_dict
-from stbtools.errors import InputError
+from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import check_berry_cloud
 from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import (
@@ -173,6 +173,48 @@ def _init_for(init: Path | None, cloud: Path) -> Path | None:
 # --- annotate align ------------------------------------------------------------------------------
 
 
+PRIORS = ("none", "learned")
+
+
+def fit_to_complete(template: Template, complete: np.ndarray, iterations: int = 30) -> np.ndarray:
+    """(4, 4) rigid template-to-camera pose fitting ``template`` to a whole berry's cloud
+    (``complete``, (m, 3) metres): point-to-point ICP from the cloud's principal long axis in both
+    senses, 8 turns about it each, the start of least RMS error kept. A whole berry leaves no
+    ambiguity but these, unlike a partial cap."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(template.points))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(complete))
+    centre = complete.mean(axis=0)
+    axis = np.linalg.eigh((complete - centre).T @ (complete - centre))[1][:, 2]
+    best = None
+    for sense in (1.0, -1.0):
+        to_axis = Rotation.align_vectors([sense * axis], [[0.0, 1.0, 0.0]])[0]
+        for k in range(8):
+            start = np.eye(4)
+            start[:3, :3] = (Rotation.from_rotvec(axis * np.pi * k / 4) * to_axis).as_matrix()
+            start[:3, 3] = centre - start[:3, :3] @ template.points.mean(axis=0)
+            fit = reg.registration_icp(source, target, 0.01, start, reg.TransformationEstimationPointToPoint(),
+                                       reg.ICPConvergenceCriteria(max_iteration=iterations))  # fmt: skip
+            if best is None or fit.inlier_rmse < best.inlier_rmse:
+                best = fit
+    return np.asarray(best.transformation)
+
+
+def align_with_prior(partial: np.ndarray, template: Template, completer, config: AlignConfig = AlignConfig(),
+                     seed: int = 0, source: str | Path | None = None) -> Alignment:  # fmt: skip
+    """The pose the published labellers would likely give: ``completer`` (the learned completion,
+    trained on their labels) completes the partial and the template is fitted to that whole berry;
+    the pose is scored against the partial like any alignment, not refined on it (refinement
+    moves it to the geometric fit, away from the labelling habits: docs/annotate.md)."""
+    partial = check_berry_cloud(partial, source)
+    pose = fit_to_complete(template, completer.complete([partial])[0])
+    scored = align_template(partial, template, replace(config, refine_iterations=0, scale_mode="fixed"), seed,
+                            init=pose, source=source)  # fmt: skip
+    return replace(scored, method=f"learned prior ({completer.name} completion, template fitted to it)")
+
+
 def align_folder(
     input_path: str | Path,
     out: str | Path,
@@ -182,6 +224,7 @@ def align_folder(
     init: str | Path | None = None,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+    prior: str = "none",
 ) -> list[Outcome]:
     """Align the template to every partial cloud of ``input_path`` (a folder or one file).
 
@@ -189,7 +232,15 @@ def align_folder(
     ``seed``) and ``OUT/<stem>.npz`` (``src_pcd`` the partial, ``model_pcd_transformed`` the posed
     template, ``transform_gt`` the pose). ``init`` is a pose or pick file for every sample, or a
     folder of ``<stem>.json``/``<stem>.csv`` (samples without one are searched globally).
+    ``prior`` 'learned' poses samples without a starting pose by :func:`align_with_prior`.
     """
+    if prior not in PRIORS:
+        raise ConfigError(f"--prior must be one of {', '.join(PRIORS)}, got {prior!r}")
+    completer = None
+    if prior == "learned":
+        from stbtools.complete import make_completer
+
+        completer = make_completer("learned")  # the weights load once, before any sample
     template_path = Path(template_path)
     template = load_template(template_path)
     init_path = None if init is None else Path(init)
@@ -200,12 +251,16 @@ def align_folder(
     for cloud in clouds:
         start = _init_for(init_path, cloud)
         samples.append(Sample(cloud.stem, (cloud, template_path) + ((start,) if start else ())))
-    folder = OutputFolder(out, "annotate-align", {"align": _json_ready(config), "seed": seed}, overwrite)
+    settings = {"align": _json_ready(config), "seed": seed, "prior": prior}
+    folder = OutputFolder(out, "annotate-align", settings, overwrite)
 
     def process(sample: Sample) -> list[str]:
         cloud = sample.inputs[0]
         pose = read_init(sample.inputs[2], config.scale_mode != "fixed") if len(sample.inputs) > 2 else None
-        alignment = align_template(read_partial(cloud), template, config, seed, pose, source=cloud)
+        if pose is None and completer is not None:
+            alignment = align_with_prior(read_partial(cloud), template, completer, config, seed, source=cloud)
+        else:
+            alignment = align_template(read_partial(cloud), template, config, seed, pose, source=cloud)
         return write_alignment(folder.root, cloud, alignment, template, config, seed)
 
     return run_batch(samples, process, folder, on_outcome)

@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 
 from stbtools.align import Alignment
 from stbtools.annotate import (
+    fit_to_complete,
     check_folder,
     check_pair,
     hanging_pose,
@@ -21,6 +22,7 @@ from stbtools.annotate import (
     synthetic_partial,
 )
 from stbtools.cli.annotate import app
+from stbtools.metrics import chamfer_l1
 from stbtools.errors import InputError
 from stbtools.io.clouds import CompletionPair, read_pair, write_pair, write_ply
 from stbtools.types import Cloud
@@ -181,3 +183,31 @@ def test_check_on_the_published_test_labels(seed_data, tmp_path):
     assert len(stale) == 28  # the translated copies (docs/formats.md)
     flagged = {r["sample"] for r in records if r["flagged"]}
     assert stale <= flagged and len(flagged - stale) <= 2  # at most ~5 % of the 39 good labels
+
+
+def test_fit_to_complete_recovers_the_pose_of_a_whole_berry():
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.5, 2.0]).as_matrix()
+    pose[:3, 3] = [0.02, -0.01, 0.35]
+    found = fit_to_complete(TEMPLATE, TEMPLATE.points @ pose[:3, :3].T + pose[:3, 3])
+    posed = TEMPLATE.points @ found[:3, :3].T + found[:3, 3]
+    assert np.abs(posed - (TEMPLATE.points @ pose[:3, :3].T + pose[:3, 3])).max() < 1e-6
+
+
+def test_learned_prior_poses_the_published_labels_closely(seed_data, tmp_path):
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    files = sorted((seed_data / "test").glob("*.npz"))[::10]
+    for path in files:
+        (folder / path.name).write_bytes(path.read_bytes())
+    out = tmp_path / "out"
+    template = seed_data / "template" / "strawberry_fruit.xyz"
+    assert annotate("align", folder, out, "--template", template, "--prior", "learned").exit_code == 0
+    cds = []
+    for path in files:
+        record = json.loads((out / f"{path.stem}.json").read_text())
+        assert record["method"].startswith("learned prior") and record["fit_residual_m"] > 0
+        cds.append(chamfer_l1(read_pair(out / path.name).complete, read_pair(path).complete))
+    assert np.mean(cds) < 0.002  # 1.82 mm on these 7 (1.67 on all 67 test pairs; the geometric search: 2.12)
+    bad = annotate("align", folder, tmp_path / "bad", "--template", template, "--prior", "psychic")
+    assert bad.exit_code == 2 and error_lines(bad) == ["error: --prior must be one of none, learned, got 'psychic'"]

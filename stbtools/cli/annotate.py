@@ -23,6 +23,9 @@ def align(
     template: Path = typer.Option(..., help="Template: points (.xyz, .ply, ...) or a mesh (.obj, .stl, ...), metres."),
     init: Path = typer.Option(None, help="Starting pose (4x4 JSON) or picked point pairs (JSON or CSV), or a folder "
                               "of <stem>.json/.csv; the pose is then refined instead of searched."),
+    prior: str = typer.Option("none", help="'learned': pose as the published labellers would (the learned completion "
+                              "completes the partial, the template is fitted to it) instead of the geometric search; "
+                              "needs the learn extra."),
     seed: int = typer.Option(0, help="Seed of the hypothesis grid and subsamples."),
     overwrite: bool = typer.Option(False, help="Discard results made here with another config or other inputs."),
     *,
@@ -30,7 +33,7 @@ def align(
 ) -> None:
     """Align the template to every partial cloud: global axis search, trimmed ICP, scores."""
     with batch_progress("align", len(list_clouds(input))) as advance:
-        outcomes = align_folder(input, out_dir, template, configs[0], seed, init, overwrite, advance)
+        outcomes = align_folder(input, out_dir, template, configs[0], seed, init, overwrite, advance, prior)
     summarise(outcomes, out_dir, "alignments")
 
 
