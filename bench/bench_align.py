@@ -10,6 +10,8 @@ the defaults were chosen on (real files 500..1486, every 3rd, labels whose parti
 Contenders, each on the same samples in the same run:
 - stbtools ``align_template`` with the default config (``depth_bias_m=0`` on synthetic data, whose
   sensor model has no subsurface bias);
+- stbtools with the learned prior (``annotate align --prior learned``; real data only: its network
+  learned the published labels, and on the validation split it has seen most of the berries);
 - plain ICP: Open3D point-to-point ICP (30 iterations, 10 mm) from the centroid over 64 random
   orientations, best inlier RMSE (the issue's 2.08 mm baseline);
 - FPFH + RANSAC + ICP: Open3D features (voxel 1.5 mm), RANSAC on feature matches, then
@@ -42,7 +44,8 @@ from stbtools.align import (  # noqa: E402
     estimate_view_direction,
     load_template,
 )
-from stbtools.annotate import hanging_pose, synthetic_partial  # noqa: E402
+from stbtools.annotate import align_with_prior, hanging_pose, synthetic_partial  # noqa: E402
+from stbtools.complete import make_completer  # noqa: E402
 from stbtools.io.clouds import read_pair  # noqa: E402
 from stbtools.metrics import chamfer_l1, nearest_distances  # noqa: E402
 
@@ -112,14 +115,17 @@ def timed(fn, *args):
 
 
 def run_real(split: str, template, seed: int) -> dict:
-    rows = {"stbtools": [], "plain ICP": [], "FPFH+RANSAC+ICP": []}
+    rows = {"stbtools": [], "stbtools, learned prior": [], "plain ICP": [], "FPFH+RANSAC+ICP": []}
     times = {k: [] for k in rows}
     views = []
+    completer = make_completer("learned")
     for path in real_samples(split):
         pair = read_pair(path)
         alignment, dt = timed(align_template, pair.partial, template, AlignConfig(), seed)
         views.append(alignment.view)
         poses = {"stbtools": (alignment.transform, dt)}
+        prior, dt = timed(align_with_prior, pair.partial, template, completer)
+        poses["stbtools, learned prior"] = (prior.transform, dt)
         poses["plain ICP"] = timed(plain_icp, pair.partial, template.points, seed)
         poses["FPFH+RANSAC+ICP"] = timed(fpfh_ransac_icp, pair.partial, template.points, seed)
         for name, (pose, dt) in poses.items():

@@ -46,11 +46,12 @@ class TrainConfig:
     """Augmentation: each pair turns rigidly by up to this angle about a random axis, degrees."""
     jitter_m: float = 0.0005
     """Augmentation: Gaussian noise added to the partial's points, metres."""
-    occlude_share: float = 0.5
+    occlude_share: float = 0.8
     """Augmentation: share of training pairs whose partial loses a further view-consistent region
     (an image-plane disc, as ``synth occlude`` removes), fraction. It makes the network robust to
-    heavier occlusion and, on the validation berries, more accurate (1.27 to 1.23 mm)."""
-    occlude_max: float = 0.4
+    heavier occlusion and, on the validation berries, more accurate (1.27 mm without, 1.23 with
+    0.5 and 0.4, 1.21 with these defaults)."""
+    occlude_max: float = 0.5
     """Augmentation: largest share of a partial's points such a region covers (drawn uniformly
     from 0 to this), fraction."""
     threads: int = 2
