@@ -6,9 +6,8 @@ Layout of ``OUT``::
     results/dataset/          `synth scenes`: frames, masks, truth, pairs (all in pairs/test), USD
     results/run/              `stbtools run` on the dataset's frames: denoise, segment, complete, plan
     results/complete/<m>/     `complete` of every pair with each completion method m that builds here
-    results/clusters/         dense ellipsoid clusters of known geometry (`plan clusters`) ...
-    results/clusters-completed/<scene>/<id>.ply   ... their partials completed
-    results/plan-evaluate/    `plan evaluate` of the clusters: partial, completed, oracle obstacles
+    results/clusters/         dense ellipsoid clusters of known geometry (`plan clusters`)
+    results/plan-evaluate/    `plan evaluate` of the clusters: partial, completed (the default method), oracle obstacles
     report/                   `stbtools report results report`: index.html, report.md, report.json
     summary.json              the headline numbers
 
@@ -30,17 +29,17 @@ from stbtools.complete import METHODS, make_completer
 from stbtools.complete.run import complete_folder
 from stbtools.errors import InputError, StbError
 from stbtools.io.atomic import write_json
-from stbtools.io.clouds import read_cloud, write_ply
+from stbtools.io.clouds import read_cloud
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.images import read_image
 from stbtools.io.masks import write_id_masks
 from stbtools.pipeline import default_method, run_pipeline
-from stbtools.plan.evaluate import evaluate_scenes, write_cluster_scenes
+from stbtools.plan.evaluate import EvaluateConfig, evaluate_scenes, write_cluster_scenes
 from stbtools.report import write_report
 from stbtools.synth.dataset import DatasetConfig, synth_scenes
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, SyntheticFrame, berry_scene
 from stbtools.synth.scene import SceneConfig
-from stbtools.types import Camera, Cloud
+from stbtools.types import Camera
 
 TRUTH = "truth"
 # The CAD templates shipped beside the package (cad/README.md says how each was made).
@@ -111,15 +110,6 @@ def available_methods() -> list[str]:
     return names
 
 
-def complete_clusters(clusters: Path, out: Path, method: str) -> None:
-    """Complete every ``clusters/<scene>/partial/<id>.ply`` into ``out/<scene>/<id>.ply`` (the
-    layout ``plan evaluate --completed`` reads)."""
-    completer = make_completer(method)
-    for partial in sorted(clusters.glob("*/partial/*.ply")):
-        (completed,) = completer.complete([read_cloud(partial).points])
-        write_ply(out / partial.parent.parent.name / partial.name, Cloud(completed))
-
-
 def run_demo(
     out: str | Path, seed: int = 0, scenes: int = 6, clusters: int = 4,
     on_outcome: Callable[[Outcome | None], None] = lambda o: None,
@@ -145,9 +135,8 @@ def run_demo(
     if (results / "clusters").exists():  # plan clusters refuses a non-empty folder; these are ours
         shutil.rmtree(results / "clusters")
     write_cluster_scenes(results / "clusters", clusters, seed)
-    complete_clusters(results / "clusters", results / "clusters-completed", default_method())
     evaluation = evaluate_scenes(results / "clusters", results / "plan-evaluate",
-                                 completed_dir=results / "clusters-completed", overwrite=True,
+                                 config=EvaluateConfig(completion_method=default_method()), overwrite=True,
                                  on_outcome=on_outcome)  # fmt: skip
     report = write_report(results, out / "report", overwrite=True)
     summary = {
