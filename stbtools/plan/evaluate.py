@@ -31,8 +31,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from stbtools.batch import OutputFolder, Sample, run_batch
-from stbtools.config import to_dict
 from stbtools.complete import METHODS, Completer, make_completer
+from stbtools.config import to_dict
+from stbtools.denoise import denoise_frame
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_cloud, write_ply
@@ -41,7 +42,6 @@ from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.planner import PlanConfig, PlanResult, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, Z1, check_transform
 from stbtools.plan.scene import Berry, Scene
-from stbtools.denoise import denoise_frame
 from stbtools.segment import extract_instances
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, render
 from stbtools.synth.sensor import SensorConfig, simulate_depth
