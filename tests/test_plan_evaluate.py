@@ -62,26 +62,33 @@ def test_completed_condition_completes_the_detected_partials():
     truth = TruthScene("t", [_berry((0, 0, 0.4), "ripe"), _berry((0.04, 0, 0.4), "ripe")], [1, 2],
                        D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
     visible = visible_points(truth, 30)
-    scene = condition_scene(truth, "completed", visible, EvaluateConfig(), None, make_completer("ellipsoid"))
+    completer = make_completer("ellipsoid")
+    scene = condition_scene(truth, "completed", visible, EvaluateConfig(), None, completer)
     for berry, sphere in zip(scene.berries, truth.berries):
         # The completed cloud closes the berry: its far side is there, and its centroid is the true centre.
         assert berry.points[:, 2].max() > sphere.centre_m[2] + 0.01
         assert np.linalg.norm(berry.points.mean(axis=0) - sphere.centre_m) < 0.002
     # A berry the completer cannot take (a handful of points) keeps what was seen.
     few = {1: visible[1][:5]}
-    assert np.array_equal(condition_scene(truth, "completed", few, EvaluateConfig(), None, make_completer("ellipsoid")).berries[0].points, few[1])
+    assert np.array_equal(condition_scene(truth, "completed", few, EvaluateConfig(), None, completer).berries[0].points, few[1])
     with pytest.raises(ConfigError, match="unknown completion method 'pointattn'"):
         EvaluateConfig(completion_method="pointattn")
 
 
-def test_judge_calls_a_hit_and_a_success_on_true_geometry():
-    # Plan on the oracle of a lone berry, then judge it against a truth with a berry put in the palm's way.
+def _lone_berry_plan():
+    """A lone ripe berry 0.4 m ahead, planned on its oracle cloud: (truth, config, robot, plan)."""
     lone = TruthScene("lone", [_berry((0, 0, 0.4), "ripe")], [1], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
     config = EvaluateConfig()
     scene = condition_scene(lone, "oracle", visible_points(lone, 30), config, None)
     robot = make_robot(scene, PlanConfig())
     plan = plan_scene(scene, PlanConfig(), robot)
     assert plan.trajectory is not None, plan.reason
+    return lone, config, robot, plan
+
+
+def test_judge_calls_a_hit_and_a_success_on_true_geometry():
+    # Plan on the oracle of a lone berry, then judge it against a truth with a berry put in the palm's way.
+    lone, config, robot, plan = _lone_berry_plan()
     clean = judge(robot, lone, 1, plan, config)
     assert clean.success and not clean.hit and clean.centre_offset_m < 1e-3
     tcp = robot.tcp_pose(plan.trajectory[-1])
@@ -98,12 +105,7 @@ def test_judge_calls_a_hit_and_a_success_on_true_geometry():
 
 def test_closing_jaws_squeeze_a_neighbour_between_them():
     # A small berry between the open fingers, beyond the target: clear on the way in, caught as they close.
-    lone = TruthScene("lone", [_berry((0, 0, 0.4), "ripe")], [1], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
-    config = EvaluateConfig()
-    scene = condition_scene(lone, "oracle", visible_points(lone, 30), config, None)
-    robot = make_robot(scene, PlanConfig())
-    plan = plan_scene(scene, PlanConfig(), robot)
-    assert plan.trajectory is not None, plan.reason
+    lone, config, robot, plan = _lone_berry_plan()
     tcp = robot.tcp_pose(plan.trajectory[-1])
     inside = tcp[:3, 3] + 0.022 * tcp[:3, 0] + (plan.grasp.opening_m / 2 - 0.004) * tcp[:3, 1]
     between = (np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(inside, 1.0))[:3]
