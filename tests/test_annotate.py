@@ -208,6 +208,6 @@ def test_learned_prior_poses_the_published_labels_closely(seed_data, tmp_path):
         record = json.loads((out / f"{path.stem}.json").read_text())
         assert record["method"].startswith("learned prior") and record["fit_residual_m"] > 0
         cds.append(chamfer_l1(read_pair(out / path.name).complete, read_pair(path).complete))
-    assert np.mean(cds) < 0.002  # 1.82 mm on these 7 with earlier weights (1.68 on all 67 test pairs; the geometric search: 2.12)
+    assert np.mean(cds) < 0.002  # 1.80 mm on these 7 (1.67 on all 67 test pairs; the geometric search: 2.12)
     bad = annotate("align", folder, tmp_path / "bad", "--template", template, "--prior", "psychic")
     assert bad.exit_code == 2 and error_lines(bad) == ["error: --prior must be one of none, learned, got 'psychic'"]

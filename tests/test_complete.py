@@ -103,7 +103,7 @@ def test_learned_weights_load_and_bad_weights_fail_clearly(tmp_path):
 
     partial, truth = _berry_pair(2)
     (completed,) = Learned().complete([partial])
-    assert completed.shape == (1024, 3) and chamfer_l1(completed, truth) * 1000 < 3.0
+    assert completed.shape == (16384, 3) and chamfer_l1(completed, truth) * 1000 < 3.0
     (tmp_path / "cut.pt").write_bytes(DEFAULT_WEIGHTS.read_bytes()[:5000])
     with pytest.raises(InputError, match="not a readable weights file") as err:
         Learned(tmp_path / "cut.pt")
@@ -122,7 +122,7 @@ def test_learned_golden_number_on_published_test_pairs(seed_data):
     pairs = [read_pair(p) for p in sorted((seed_data / "test").glob("*.npz"))[::7]]
     completed = Learned().complete([p.partial for p in pairs])
     mean_mm = np.mean([chamfer_l1(c, p.complete) for c, p in zip(completed, pairs)]) * 1000
-    assert mean_mm == pytest.approx(1.536, abs=0.02)  # measured 1.536 mm here (1.610 mm on all 67)
+    assert mean_mm == pytest.approx(1.176, abs=0.02)  # measured 1.176 mm here (1.184 mm on all 67)
 
 
 def test_split_keeps_copies_together_and_ignores_added_folders():
@@ -134,3 +134,55 @@ def test_split_keeps_copies_together_and_ignores_added_folders():
     assert len(held) == 4 and not held & {real[i] for i in train}
     _, val_more = split_by_group(real + [f"synth:{k}" for k in range(50)], 0.2, seed=3)
     assert [i for i in val_more if i < 60] == list(val)  # the real split is unchanged
+
+
+def test_sampled_chamfer_is_the_full_one_in_expectation():
+    import torch
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    from stbtools.complete.train import sampled_chamfer_l1
+
+    rng = np.random.default_rng(0)
+    shape = torch.tensor(rng.normal(size=(300, 3)), requires_grad=True)
+    rotation = torch.tensor(Rotation.random(2, random_state=1).as_matrix())
+    offset = torch.tensor([[0.5, 0.0, 0.0], [0.0, -0.3, 0.2]])
+    targets = torch.tensor(rng.normal(size=(2, 200, 3)))
+    posed = (shape @ rotation.transpose(1, 2) + offset[:, None]).detach().numpy()
+    full = np.mean([chamfer_l1(p, t) for p, t in zip(posed, targets.numpy())])
+    trees = [cKDTree(t) for t in targets.numpy()]
+
+    def sampled(counts):
+        return sampled_chamfer_l1(shape, rotation, offset, targets, trees, counts, rng, torch)
+
+    assert sampled((1000, 1000)).item() == pytest.approx(full, rel=1e-9)
+    draws = [sampled((60, 40)) for _ in range(300)]
+    assert np.mean([d.item() for d in draws]) == pytest.approx(full, rel=0.02)
+    draws[0].backward()
+    assert shape.grad.abs().sum() > 0
+
+
+def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
+    """A few epochs of a small network on four berries saved three times each, as published."""
+    from scipy.spatial.transform import Rotation
+
+    from stbtools.complete.learned import Learned
+
+    for berry in range(4):
+        partial, truth = _berry_pair(berry)
+        turn = Rotation.random(random_state=berry).as_matrix()
+        for copy in range(3):
+            pose = np.eye(4)
+            pose[:3, :3], pose[:3, 3] = turn, [0.01 * copy, 0.0, 0.0]
+            write_pair(tmp_path / "pairs" / f"processed_dataset_{3 * berry + copy}.npz",
+                       CompletionPair(partial + pose[:3, 3], truth + pose[:3, 3], pose))  # fmt: skip
+    args = ["complete", "train", str(tmp_path / "pairs"), str(tmp_path / "w"), "--epochs", "3", "--batch-size", "4",
+            "--width", "32", "--shape-points", "256", "--threads", "1", "--val-fraction", "0.25"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    log = json.loads((tmp_path / "w" / "train-log.json").read_text())
+    assert len(log["history"]) == 3 and log["train_pairs"] == 9 and log["val_pairs"] == 3
+    assert {s.split("_")[-1] for s in log["val_samples"]} in ({"0", "1", "2"}, {"3", "4", "5"}, {"6", "7", "8"}, {"9", "10", "11"})
+    (completed,) = Learned(tmp_path / "w" / "posenet.pt").complete([_berry_pair(9)[0]])
+    assert completed.shape == (256, 3) and np.isfinite(completed).all()
+    assert (tmp_path / "w" / "curve.png").stat().st_size > 0

@@ -13,8 +13,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from stbtools import metrics
 from stbtools.complete.learned import (
     UNIT_M,
     NetConfig,
@@ -25,7 +27,6 @@ from stbtools.complete.learned import (
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_pair
-from stbtools.metrics import nearest_distances
 from stbtools.optional import require
 from stbtools.synth.occlude import occluded
 
@@ -49,7 +50,8 @@ class TrainConfig:
     occlude_share: float = 0.8
     """Augmentation: share of training pairs whose partial loses a further view-consistent region
     (an image-plane disc, as ``synth occlude`` removes), fraction. It makes the network robust to
-    heavier occlusion and, on the validation berries, more accurate (1.27 mm without, 1.23 with
+    heavier occlusion and, on the validation berries, more accurate (1024-point shape, 200 epochs:
+    1.27 mm without, 1.23 with
     0.5 and 0.4, 1.21 with these defaults)."""
     occlude_max: float = 0.5
     """Augmentation: largest share of a partial's points such a region covers (drawn uniformly
@@ -57,8 +59,10 @@ class TrainConfig:
     threads: int = 2
     """CPU threads torch may use."""
     loss_points: int = 384
-    """Points of the predicted shape and of the ground truth drawn afresh at each step for the
-    training loss: the full 1024 x 893 distance matrix of every pair costs 8 times as much."""
+    """Points of each ground truth, and as many per 1024 points of the predicted shape, drawn
+    afresh at each step for the training loss. Each is matched to its nearest neighbour in the
+    whole other cloud, so that the loss is an unbiased estimate of the whole clouds' CD-L1 (and
+    rewards a dense shape) without the cost of the full distance matrix of every pair."""
     max_label_gap_m: float = 0.004
     """Pairs whose partial lies farther than this from its own ground truth (mean nearest
     distance, metres) are plainly mislabelled and left out; the log names them. (The published
@@ -130,7 +134,7 @@ def train(
     torch.set_num_threads(config.threads)
     out_dir = Path(out_dir)
     rng = np.random.default_rng(seed)
-    gaps = [nearest_distances(p, c)[0].mean() for p, c in zip(pairs.partials, pairs.completes)]
+    gaps = [metrics.nearest_distances(p, c)[0].mean() for p, c in zip(pairs.partials, pairs.completes)]
     mislabelled = [pairs.stems[i] for i, g in enumerate(gaps) if g > config.max_label_gap_m]
     train_idx, val_idx = split_by_group(pairs.groups, config.val_fraction, seed)
     train_idx = np.array([i for i in train_idx if gaps[i] <= config.max_label_gap_m])
@@ -140,15 +144,17 @@ def train(
     steps = config.epochs * int(np.ceil(len(train_idx) / config.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
     val_inputs, val_targets = _batch(pairs, val_idx, net, None, config)
+    counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
     history, best, start = [], np.inf, time.perf_counter()
     for epoch in range(1, config.epochs + 1):
         network.train()
         losses = []
         for chunk in np.array_split(rng.permutation(train_idx), int(np.ceil(len(train_idx) / config.batch_size))):
             inputs, targets = _batch(pairs, chunk, net, rng, config)
-            subset = torch.from_numpy(rng.choice(net.shape_points, config.loss_points, replace=False))
+            trees = [cKDTree(t) for t in targets.numpy()]
             # Every pass is scored, so that each one learns to correct the one before it.
-            loss = sum(chamfer_l1(shape[:, subset], targets, torch) for shape in network.shapes(inputs))
+            loss = sum(sampled_chamfer_l1(network.shape, rotation, offset, targets, trees, counts, rng, torch)
+                       for rotation, offset in network.poses(inputs))  # fmt: skip
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -156,7 +162,7 @@ def train(
             losses.append(loss.item() / (net.refine_steps + 1) * len(chunk))
         network.eval()
         with torch.no_grad():
-            val = chamfer_l1(network(val_inputs), val_targets, torch).item() * UNIT_M * 1000
+            val = _mean_chamfer_l1(network, val_inputs, val_targets) * UNIT_M * 1000
         record = {"epoch": epoch, "train_cd_l1_mm": sum(losses) / len(train_idx) * UNIT_M * 1000,
                   "val_cd_l1_mm": val, "seconds": time.perf_counter() - start}  # fmt: skip
         history.append(record)
@@ -173,10 +179,34 @@ def train(
     return log
 
 
-def chamfer_l1(pred, target, torch):
-    """Mean CD-L1 of a batch, in the units of the inputs: (b, m, 3) against (b, k, 3)."""
-    d = torch.cdist(pred, target)
-    return (d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)).mean() / 2
+def sampled_chamfer_l1(shape, rotation, offset, targets, target_trees, counts: tuple[int, int],
+                       rng: np.random.Generator, torch):  # fmt: skip
+    """An unbiased estimate of the mean CD-L1 between ``shape`` (m, 3) posed by ``rotation``
+    (b, 3, 3) and ``offset`` (b, 3) and ``targets`` (b, k, 3): ``counts`` points of the shape and
+    of each target, each matched to its nearest neighbour in the whole other cloud. KD-trees find
+    the matches, without gradient (one tree of the canonical shape serves the whole batch: the
+    targets are brought into its frame); the distances to them carry the gradient, as the
+    minimum of the full distance matrices would, at a fraction of their cost."""
+    posed = shape @ rotation.transpose(1, 2) + offset[:, None]
+
+    def distances(points, cloud, nearest):
+        matched = torch.gather(cloud, 1, torch.from_numpy(nearest)[..., None].expand(-1, -1, 3))
+        return (points - matched).norm(dim=2).mean(dim=1)
+
+    points = posed[:, rng.choice(len(shape), min(counts[0], len(shape)), replace=False)]
+    found = points.detach().numpy()
+    to_target = distances(points, targets, np.stack([t.query(f)[1] for t, f in zip(target_trees, found)]))
+    truths = targets[:, rng.choice(targets.shape[1], min(counts[1], targets.shape[1]), replace=False)]
+    local = ((truths - offset[:, None]) @ rotation).detach().numpy()
+    nearest = cKDTree(shape.detach().numpy()).query(local.reshape(-1, 3))[1].reshape(local.shape[:2])
+    return (to_target + distances(truths, posed, nearest)).mean() / 2
+
+
+def _mean_chamfer_l1(network, inputs, targets) -> float:
+    """Mean CD-L1 (:func:`stbtools.metrics.chamfer_l1`, the judged one) of the network's
+    completions of a batch, in the units of the inputs."""
+    completed, truths = network(inputs).numpy().astype(np.float64), targets.numpy().astype(np.float64)
+    return float(np.mean([metrics.chamfer_l1(c, t) for c, t in zip(completed, truths)]))
 
 
 def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Generator | None, config: TrainConfig):
@@ -184,8 +214,8 @@ def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Gener
     ``rng`` also augmented (rigid turn, jitter, a fresh subsample)."""
     torch = require("torch", "learn")
     inputs, targets = [], []
-    # Validation scores whole clouds; training draws config.loss_points of each.
-    size = min(len(pairs.completes[i]) for i in index) if rng is None else config.loss_points
+    # Targets are stacked, so every one is drawn to the size of the smallest (published: all 893).
+    size = min(len(c) for c in pairs.completes)
     for i in index:
         partial, complete = pairs.partials[i], pairs.completes[i]
         if rng is not None and config.occlude_share > 0 and rng.random() < config.occlude_share:
