@@ -51,8 +51,7 @@ class TrainConfig:
     """Augmentation: share of training pairs whose partial loses a further view-consistent region
     (an image-plane disc, as ``synth occlude`` removes), fraction. It makes the network robust to
     heavier occlusion and, on the validation berries, more accurate (1024-point shape, 200 epochs:
-    1.27 mm without, 1.23 with
-    0.5 and 0.4, 1.21 with these defaults)."""
+    1.27 mm without, 1.23 with 0.5 and 0.4, 1.21 with these defaults)."""
     occlude_max: float = 0.5
     """Augmentation: largest share of a partial's points such a region covers (drawn uniformly
     from 0 to this), fraction."""
