@@ -150,10 +150,10 @@ def test_sampled_chamfer_is_the_full_one_in_expectation():
     targets = torch.tensor(rng.normal(size=(2, 200, 3)))
     posed = (shape @ rotation.transpose(1, 2) + offset[:, None]).detach().numpy()
     full = np.mean([chamfer_l1(p, t) for p, t in zip(posed, targets.numpy())])
-    trees = [cKDTree(t) for t in targets.numpy()]
+    trees, shape_tree = [cKDTree(t) for t in targets.numpy()], cKDTree(shape.detach().numpy())
 
     def sampled(counts):
-        return sampled_chamfer_l1(shape, rotation, offset, targets, trees, counts, rng, torch)
+        return sampled_chamfer_l1(shape, shape_tree, rotation, offset, targets, trees, counts, rng, torch)
 
     assert sampled((1000, 1000)).item() == pytest.approx(full, rel=1e-9)
     draws = [sampled((60, 40)) for _ in range(300)]

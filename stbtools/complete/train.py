@@ -150,9 +150,9 @@ def train(
         losses = []
         for chunk in np.array_split(rng.permutation(train_idx), int(np.ceil(len(train_idx) / config.batch_size))):
             inputs, targets = _batch(pairs, chunk, net, rng, config)
-            trees = [cKDTree(t) for t in targets.numpy()]
+            trees, shape_tree = [cKDTree(t) for t in targets.numpy()], cKDTree(network.shape.detach().numpy())
             # Every pass is scored, so that each one learns to correct the one before it.
-            loss = sum(sampled_chamfer_l1(network.shape, rotation, offset, targets, trees, counts, rng, torch)
+            loss = sum(sampled_chamfer_l1(network.shape, shape_tree, rotation, offset, targets, trees, counts, rng, torch)
                        for rotation, offset in network.poses(inputs))  # fmt: skip
             optimiser.zero_grad()
             loss.backward()
@@ -178,14 +178,15 @@ def train(
     return log
 
 
-def sampled_chamfer_l1(shape, rotation, offset, targets, target_trees, counts: tuple[int, int],
+def sampled_chamfer_l1(shape, shape_tree, rotation, offset, targets, target_trees, counts: tuple[int, int],
                        rng: np.random.Generator, torch):  # fmt: skip
     """An unbiased estimate of the mean CD-L1 between ``shape`` (m, 3) posed by ``rotation``
     (b, 3, 3) and ``offset`` (b, 3) and ``targets`` (b, k, 3): ``counts`` points of the shape and
     of each target, each matched to its nearest neighbour in the whole other cloud. KD-trees find
-    the matches, without gradient (one tree of the canonical shape serves the whole batch: the
-    targets are brought into its frame); the distances to them carry the gradient, as the
-    minimum of the full distance matrices would, at a fraction of their cost."""
+    the matches, without gradient (``shape_tree``, of the canonical shape, serves the whole batch
+    and every pass: the targets are brought into its frame; ``target_trees`` one per target); the
+    distances to them carry the gradient, as the minimum of the full distance matrices would, at
+    a fraction of their cost."""
     posed = shape @ rotation.transpose(1, 2) + offset[:, None]
 
     def distances(points, cloud, nearest):
@@ -197,7 +198,7 @@ def sampled_chamfer_l1(shape, rotation, offset, targets, target_trees, counts: t
     to_target = distances(points, targets, np.stack([t.query(f)[1] for t, f in zip(target_trees, found)]))
     truths = targets[:, rng.choice(targets.shape[1], min(counts[1], targets.shape[1]), replace=False)]
     local = ((truths - offset[:, None]) @ rotation).detach().numpy()
-    nearest = cKDTree(shape.detach().numpy()).query(local.reshape(-1, 3))[1].reshape(local.shape[:2])
+    nearest = shape_tree.query(local.reshape(-1, 3))[1].reshape(local.shape[:2])
     return (to_target + distances(truths, posed, nearest)).mean() / 2
 
 
