@@ -5,7 +5,7 @@ measured together in one run; and robustness to extra occlusion (``synth occlude
 
 Targets (issue 6): the default method's mean CD-L1 at most 1.0 mm (published: PointAttN 1.10 mm,
 DeepSDF-based 2.42, CoRe 2.67, partial alone 6.43); template at most 50 ms per berry on one core;
-learned at most 20 ms per berry in batches (the published PointAttN: about 0.77 s per berry here);
+learned (the complete command's default of 4 views) at most 20 ms per berry in batches (the published PointAttN: about 0.77 s per berry here);
 mean CD-L1 growing by at most 30 percent at coverages 0.1 to 0.4.
 """
 
@@ -36,6 +36,7 @@ if ARGS is not None:
 import numpy as np  # noqa: E402
 
 from stbtools.complete import METHODS, make_completer  # noqa: E402
+from stbtools.complete.learned import COMMAND_VIEWS  # noqa: E402
 from stbtools.io.clouds import read_pair  # noqa: E402
 from stbtools.metrics import chamfer_l1  # noqa: E402
 from stbtools.synth.occlude import occluded  # noqa: E402
@@ -60,19 +61,20 @@ def main() -> None:
 
         torch.set_num_threads(len(os.sched_getaffinity(0)))
     print(f"completion benchmark: {len(pairs)} pairs from {ARGS.data}, CPUs {sorted(os.sched_getaffinity(0))}")
-    methods = {name: make_completer(name) for name in METHODS}
+    # The complete command's default: the learned method with COMMAND_VIEWS views.
+    default = f"learned x{COMMAND_VIEWS}"
+    methods = {default: make_completer("learned", views=COMMAND_VIEWS)} | {name: make_completer(name) for name in METHODS}
     methods["learned"].complete(partials[:2])  # warm up torch
     rows = {}
     for name, method in methods.items():
         rows[name] = score(method, partials, truths)
     batch_one = make_completer("learned", batch_size=1)
     _, learned_single = score(batch_one, partials, truths)
-    print(f"\n{'method':<12}{'mean CD-L1 mm':>15}{'ms per berry':>15}")
+    print(f"\n{'method':<18}{'mean CD-L1 mm':>15}{'ms per berry':>15}")
     for name, (cd, ms) in sorted(rows.items(), key=lambda r: r[1][0]):
-        print(f"{name:<12}{cd:>15.3f}{ms:>15.2f}")
-    print(f"{'learned, batch 1':<12}{'':>15}{learned_single:>15.2f}")
+        print(f"{name:<18}{cd:>15.3f}{ms:>15.2f}")
+    print(f"{'learned, batch 1':<18}{'':>15}{learned_single:>15.2f}")
     coverages = [float(c) for c in ARGS.coverages.split(",")]
-    default = next(iter(METHODS))
     print(f"\nextra occlusion, method {default}: mean CD-L1 mm (growth)")
     base = rows[default][0]
     worst = 0.0
@@ -88,7 +90,7 @@ def main() -> None:
     verdict = lambda ok: "PASS" if ok else "FAIL"  # noqa: E731
     print(f"  default ({default}) mean CD-L1 <= 1.0 mm: {base:.3f}  {verdict(base <= 1.0)}")
     print(f"  template <= 50 ms per berry: {rows['template'][1]:.1f}  {verdict(rows['template'][1] <= 50)}")
-    print(f"  learned <= 20 ms per berry in batches: {rows['learned'][1]:.2f}  {verdict(rows['learned'][1] <= 20)}")
+    print(f"  {default} <= 20 ms per berry in batches: {rows[default][1]:.2f}  {verdict(rows[default][1] <= 20)}")
     print(f"  growth under extra occlusion <= 30 %: {worst * 100:.0f} %  {verdict(worst <= 0.3)}")
 
 

@@ -10,7 +10,7 @@ from rich.table import Table
 
 from stbtools.cli.common import DefaultCommandGroup, batch_progress, out, reports_errors, summarise
 from stbtools.complete import METHODS
-from stbtools.complete.learned import NetConfig
+from stbtools.complete.learned import COMMAND_VIEWS, NetConfig
 from stbtools.complete.run import INPUT_SUFFIXES, METRICS, complete_folder
 from stbtools.complete.train import TrainConfig, load_pairs, train
 from stbtools.config import cli_options
@@ -27,12 +27,16 @@ def complete(
     gt: Path = typer.Option(None, help="Folder of ground truth <stem>.ply or .npz, for PLY partials."),
     template: Path = typer.Option(None, help="Template mesh or point set for --method template (default: cad/strawberry_default.ply)."),
     weights: Path = typer.Option(None, help="Weights file for --method learned (default: the shipped weights)."),
+    views: int = typer.Option(COMMAND_VIEWS, min=1, help="For --method learned: union of the completions of this many seeded views of "
+                              "each partial (more accurate, that many times the points and time; 1: one view, 16,384 points)."),
     overwrite: bool = typer.Option(False, help="Discard results made here with another config or other inputs."),
 ) -> None:
     """Complete every partial berry cloud (the default command); score it where ground truth is known."""
     count = sum(p.suffix.lower() in INPUT_SUFFIXES for p in input_dir.iterdir()) if input_dir.is_dir() else 0
     with batch_progress(f"complete ({method})", count) as advance:
         options = {k: v for k, v in (("template", template), ("weights", weights)) if v is not None}
+        if method == "learned":
+            options["views"] = views
         outcomes = complete_folder(input_dir, out_dir, method, gt, overwrite, advance, options)
     metrics = out_dir / METRICS
     if metrics.exists():

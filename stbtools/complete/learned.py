@@ -10,16 +10,19 @@ runs in a few milliseconds per berry on a CPU, and cannot produce a shape that i
 from __future__ import annotations
 
 import hashlib
+import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from stbtools.complete.geometric import fibonacci_sphere
-from stbtools.errors import InputError
+from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import check_berry_cloud
 from stbtools.io.atomic import atomic_write
 from stbtools.optional import require
+from stbtools.synth.occlude import occluded
 
 WEIGHTS_FORMAT = "stbtools-posenet"
 WEIGHTS_VERSION = 1
@@ -50,6 +53,12 @@ def resample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     index = rng.choice(len(points), count, replace=len(points) < count)
     return points[np.sort(index)]
+
+
+def random_turn(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    """(3, 3): a rotation by a uniform angle of up to ``max_deg`` about a uniformly random axis."""
+    axis = rng.normal(size=3)
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(max_deg) * rng.random()).as_matrix()
 
 
 def build_network(config: NetConfig):
@@ -145,25 +154,51 @@ def weights_digest(path: Path = DEFAULT_WEIGHTS) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
+# Views after the first: turned by up to this much and cut by a view-consistent region of this
+# share of the points, as in training. Chosen on the validation split's real berries (4 views of
+# a prototype: turns alone 0.920 mm, cuts alone 0.923, both 0.920; as built here 0.916; one view
+# 0.979). Most of the gain is density: the 4 views subsampled to 32,768 points gave 0.958.
+VIEW_TURN_DEG = 10.0
+VIEW_OCCLUSION = 0.2
+# Views of the `complete` command by default: its most accurate setting within the issue's 20 ms
+# per berry (one core: 12.7 ms; 2 views 5.3 ms, 3 views 8.6 ms). Library callers get one view.
+COMMAND_VIEWS = 4
+
+
 class Learned:
     """Completion by the pose network; ``weights`` defaults to the shipped file. Partials go
     through it ``batch_size`` at a time: with 16,384-point shapes, batches of 8 run fastest on one
-    core (3.8 ms per berry, against 4.2 one at a time and 5.9 in batches of 64)."""
+    core (3.8 ms per berry, against 4.2 one at a time and 5.9 in batches of 64).
+
+    ``views`` > 1 returns the union of the completions of the partial and of ``views`` - 1 seeded
+    variants of it (turned, part cut away): a denser cloud that hedges the pose, more accurate by
+    CD-L1 and ``views`` times the points and the time. Each variant is seeded by the partial's
+    own points, so a berry's completion does not depend on the others in the call."""
 
     name = "learned"
 
-    def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, batch_size: int = 8):
+    def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, batch_size: int = 8, views: int = 1):
+        if views < 1:
+            raise ConfigError(f"views must be >= 1, got {views}")
         self.network, self.config = load_weights(weights)
-        self.batch_size = batch_size
+        self.batch_size, self.views = batch_size, views
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         torch = require("torch", "learn")
-        points = [check_berry_cloud(p) for p in partials]
-        centres = [p.mean(axis=0) for p in points]
-        inputs = np.stack([(resample(p, self.config.input_points) - c) / UNIT_M for p, c in zip(points, centres)])
+        inputs, frames = [], []  # frames: (turn, centre) that bring each output back to the camera
+        for points in map(check_berry_cloud, partials):
+            rng = np.random.default_rng(zlib.crc32(points.tobytes()))
+            for view in range(self.views):
+                turn, part = np.eye(3), points
+                if view:
+                    turn, part = random_turn(rng, VIEW_TURN_DEG), points[occluded(points, VIEW_OCCLUSION, rng)]
+                centre = part.mean(axis=0)
+                inputs.append((resample(part, self.config.input_points) - centre) @ turn.T / UNIT_M)
+                frames.append((turn, centre))
         out = []
         with torch.no_grad():
             for start in range(0, len(inputs), self.batch_size):
-                batch = torch.tensor(inputs[start : start + self.batch_size], dtype=torch.float32)
+                batch = torch.tensor(np.stack(inputs[start : start + self.batch_size]), dtype=torch.float32)
                 out.extend(self.network(batch).numpy().astype(np.float64))
-        return [shape * UNIT_M + c for shape, c in zip(out, centres)]
+        clouds = [shape * UNIT_M @ turn + centre for shape, (turn, centre) in zip(out, frames)]
+        return [np.concatenate(clouds[i : i + self.views]) for i in range(0, len(clouds), self.views)]

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from stbtools import metrics
 from stbtools.complete.learned import (
     UNIT_M,
     NetConfig,
     build_network,
+    random_turn,
     resample,
     save_weights,
 )
@@ -225,7 +225,7 @@ def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Gener
         if rng is None:
             partial = resample(partial, net.input_points)
         else:
-            turn = Rotation.from_rotvec(_random_axis(rng) * np.radians(config.rotate_deg) * rng.random()).as_matrix()
+            turn = random_turn(rng, config.rotate_deg)
             partial = resample(partial @ turn.T, net.input_points, int(rng.integers(1 << 31)))
             partial = partial + rng.normal(0.0, config.jitter_m, partial.shape)
             complete = complete @ turn.T
@@ -234,11 +234,6 @@ def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Gener
             complete = complete[np.sort((rng or np.random.default_rng(0)).choice(len(complete), size, replace=len(complete) < size))]
         targets.append(complete / UNIT_M)
     return (torch.tensor(np.stack(inputs), dtype=torch.float32), torch.tensor(np.stack(targets), dtype=torch.float32))
-
-
-def _random_axis(rng: np.random.Generator) -> np.ndarray:
-    axis = rng.normal(size=3)
-    return axis / np.linalg.norm(axis)
 
 
 def _plot(history: list[dict], path: Path) -> None:
