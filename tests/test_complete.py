@@ -84,6 +84,8 @@ def test_cli_default_is_the_learned_union_of_views_and_views_must_be_positive(tm
         args = ["complete", str(tmp_path / "in"), str(tmp_path / f"out{views}")] + (["--views", "1"] if views == 1 else [])
         assert CliRunner().invoke(app, args).exit_code == 0
         assert read_cloud(tmp_path / f"out{views}" / "b.ply").points.shape == (points, 3)
+    result = CliRunner().invoke(app, ["complete", str(tmp_path / "in"), str(tmp_path / "out1")])  # 1 view there
+    assert result.exit_code != 0 and "views '1' -> '4'" in result.output
     result = CliRunner().invoke(app, ["complete", str(tmp_path / "in"), str(tmp_path / "out0"), "--views", "0"])
     assert result.exit_code == 2 and "--views" in result.output
 
