@@ -168,7 +168,8 @@ COMMAND_VIEWS = 4
 class Learned:
     """Completion by the pose network; ``weights`` defaults to the shipped file. Partials go
     through it ``batch_size`` at a time: with 16,384-point shapes, batches of 8 run fastest on one
-    core (3.8 ms per berry, against 4.2 one at a time and 5.9 in batches of 64).
+    core (2.7 to 3.8 ms per berry in runs on this shared machine, against 4.2 one at a time and 5.9
+    in batches of 64).
 
     ``views`` > 1 returns the union of the completions of the partial and of ``views`` - 1 seeded
     variants of it (turned, part cut away): a denser cloud that hedges the pose, more accurate by
