@@ -144,6 +144,7 @@ def run_demo(
         "scenes": scenes,
         "pairs": json.loads((dataset / "dataset.json").read_text())["counts"]["pairs"],
         "completion_cd_l1_mm": {c["method"]: c["cd_l1_mm"]["mean"] for c in report["completion"]},
+        "completion_cd_l1_fps_mm": {c["method"]: c["cd_l1_fps_mm"]["mean"] for c in report["completion"]},
         "frames_planned": run["planned"],
         "frames": len(run["per_frame"]),
         "planning": evaluation["conditions"],

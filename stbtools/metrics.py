@@ -4,6 +4,13 @@ Inputs are (n, 3) point arrays in metres. The functions return metres (``chamfer
 metres (``chamfer_l2``) or fractions (``fscore``); ``score_completion`` converts to millimetres for
 reports and says so in its field names. The published fruit-completion results (e.g. 1.10 mm for
 PointAttN) are CD-L1: the mean of the two directed mean nearest-neighbour distances.
+
+CD-L1 depends on the predicted cloud's size: the ground truth's distance to the prediction falls
+as the prediction gets denser, with no floor other than the labels' own error (the learned method's
+completions of the published test pairs: 1.18 mm at 16,384 points, 1.09 mm as the union of four at
+65,536). So the published evaluation first reduces every completion to the ground truth's 893
+points by farthest-point sampling, and ``score_completion`` reports that number too
+(``cd_l1_fps_mm``); compare methods and papers by it, or at equal point counts.
 """
 
 from __future__ import annotations
@@ -18,6 +25,9 @@ from stbtools.errors import InputError
 DEFINITIONS: dict[str, str] = {
     "cd_l1_mm": "CD-L1 (Chamfer distance): the mean of the two directed mean nearest-neighbour "
     "Euclidean distances, (mean_pred min_gt |p - g| + mean_gt min_pred |p - g|) / 2, in millimetres.",
+    "cd_l1_fps_mm": "CD-L1 after the predicted cloud, where it has more points than the ground truth, "
+    "is reduced to as many by farthest-point sampling from its first point: the published evaluation "
+    "(PointAttN for strawberries, 1.10 mm), which compares clouds of equal size, in millimetres.",
     "cd_l2_mm2": "CD-L2: the sum of the two directed mean squared nearest-neighbour Euclidean "
     "distances, mean_pred min_gt |p - g|^2 + mean_gt min_pred |p - g|^2, in square millimetres.",
     "precision": "Precision at threshold d: the fraction of predicted points whose nearest "
@@ -120,6 +130,19 @@ def chamfer_l2(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(da**2) + np.mean(db**2))
 
 
+def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:
+    """(min(n, count), 3): ``count`` of the (n, 3) ``points`` chosen by farthest-point sampling from
+    the first point, each next one the farthest from those chosen (Open3D's, deterministic); all
+    of them, in their order, when there are no more than ``count``."""
+    points = _points(points, "cloud")
+    if len(points) <= count:
+        return points
+    import open3d as o3d  # here, so that the metrics load without it
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return np.asarray(cloud.farthest_point_down_sample(int(count)).points)
+
+
 def _threshold(threshold_m: float) -> float:
     value = float(threshold_m)
     if not (np.isfinite(value) and value > 0.0):
@@ -168,6 +191,7 @@ class CompletionScores:
     """
 
     cd_l1_mm: float
+    cd_l1_fps_mm: float
     cd_l2_mm2: float
     thresholds_mm: tuple[float, ...]
     precision: tuple[float, ...]
@@ -186,7 +210,7 @@ class CompletionScores:
     def as_dict(self) -> dict[str, float | int]:
         """Flat record for metrics files: ``cd_l1_mm``, ``cd_l2_mm2``, ``fscore_1mm``,
         ``precision_1mm``, ``recall_1mm``, ... and the point counts."""
-        out: dict[str, float | int] = {"cd_l1_mm": self.cd_l1_mm, "cd_l2_mm2": self.cd_l2_mm2}
+        out: dict[str, float | int] = {"cd_l1_mm": self.cd_l1_mm, "cd_l1_fps_mm": self.cd_l1_fps_mm, "cd_l2_mm2": self.cd_l2_mm2}
         for t, p, r, f in zip(self.thresholds_mm, self.precision, self.recall, self.fscore):
             out[f"fscore_{t:g}mm"] = f
             out[f"precision_{t:g}mm"] = p
@@ -199,7 +223,8 @@ class CompletionScores:
 def score_completion(
     pred: np.ndarray, gt: np.ndarray, thresholds_m: tuple[float, ...] = (0.001, 0.002, 0.005)
 ) -> CompletionScores:
-    """CD-L1, CD-L2 and precision / recall / F-score at each threshold, from one nearest-distance pass.
+    """CD-L1 (also at the ground truth's size, ``cd_l1_fps_mm``), CD-L2 and precision / recall /
+    F-score at each threshold.
 
     Parameters
     ----------
@@ -220,8 +245,10 @@ def score_completion(
     gt = _points(gt, "ground-truth cloud")
     d_pred, d_gt = _nearest(pred, gt)
     prf = [_prf(d_pred, d_gt, t) for t in thresholds]
+    cd_l1 = float((d_pred.mean() + d_gt.mean()) / 2.0)
     return CompletionScores(
-        cd_l1_mm=1e3 * float((d_pred.mean() + d_gt.mean()) / 2.0),
+        cd_l1_mm=1e3 * cd_l1,
+        cd_l1_fps_mm=1e3 * (chamfer_l1(farthest_point_sample(pred, len(gt)), gt) if len(pred) > len(gt) else cd_l1),
         cd_l2_mm2=1e6 * float(np.mean(d_pred**2) + np.mean(d_gt**2)),
         # Rounded so that 0.001 m reads 1 mm, not 1.0000000000000002.
         thresholds_mm=tuple(round(1e3 * t, 9) for t in thresholds),

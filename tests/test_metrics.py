@@ -12,6 +12,7 @@ from stbtools.metrics import (
     CompletionScores,
     chamfer_l1,
     chamfer_l2,
+    farthest_point_sample,
     fscore,
     nearest_distances,
     score_completion,
@@ -100,11 +101,41 @@ def test_scores_record_and_definitions():
     for t_mm, f in zip(s.thresholds_mm, s.fscore):
         assert f == pytest.approx(fscore(a, b, t_mm * MM), abs=1e-15)
     record = s.as_dict()
-    assert {"cd_l1_mm", "cd_l2_mm2", "fscore_1mm", "precision_2mm", "recall_5mm", "n_pred", "n_gt"} <= set(record)
+    assert {"cd_l1_mm", "cd_l1_fps_mm", "cd_l2_mm2", "fscore_1mm", "precision_2mm", "recall_5mm", "n_pred", "n_gt"} <= set(record)
     assert (record["n_pred"], record["n_gt"]) == (200, 300)
-    assert {"cd_l1_mm", "cd_l2_mm2", "precision", "recall", "fscore"} == set(DEFINITIONS)
+    assert s.cd_l1_fps_mm == s.cd_l1_mm  # no more predicted points than ground truth: nothing to reduce
+    assert {"cd_l1_mm", "cd_l1_fps_mm", "cd_l2_mm2", "precision", "recall", "fscore"} == set(DEFINITIONS)
     with pytest.raises(KeyError):
         s.fscore_at(3.0)
+
+
+def test_farthest_point_sample_matches_the_plain_algorithm():
+    points = np.random.default_rng(3).normal(size=(500, 3))
+    chosen, distance = [0], np.linalg.norm(points - points[0], axis=1)
+    while len(chosen) < 40:  # each next point: the farthest from those chosen, from the first point
+        chosen.append(int(np.argmax(distance)))
+        distance = np.minimum(distance, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    sample = farthest_point_sample(points, 40)
+    assert sorted(map(tuple, sample)) == sorted(map(tuple, points[chosen]))
+    assert np.array_equal(farthest_point_sample(points[:30], 40), points[:30])
+
+
+def test_cd_at_the_ground_truths_size_does_not_reward_more_points():
+    """The exact surface of a 17 mm sphere against 893 points of it: plain CD-L1 falls with the
+    prediction's density alone (measured 0.76 mm at 893 points, 0.43 at 65,536), the published
+    protocol's stays where the equal-size comparison puts it (0.75 to 0.80)."""
+    from scipy.spatial.transform import Rotation
+
+    from stbtools.complete.geometric import fibonacci_sphere
+
+    gt = fibonacci_sphere(893) * 0.017
+    turn = Rotation.from_rotvec([0.3, 0.2, 0.1]).as_matrix()  # so that no point coincides with the truth's
+    scores = [score_completion(fibonacci_sphere(n) * 0.017 @ turn.T, gt) for n in (893, 16384, 65536)]
+    assert scores[0].cd_l1_fps_mm == scores[0].cd_l1_mm == pytest.approx(0.76, abs=0.01)
+    assert scores[2].cd_l1_mm < 0.6 * scores[0].cd_l1_mm
+    assert all(s.cd_l1_fps_mm == pytest.approx(0.77, abs=0.04) for s in scores)
+    twice = np.concatenate([gt, gt + 1e-6])  # every point twice: sampling keeps one of each
+    assert score_completion(twice, gt).cd_l1_fps_mm == pytest.approx(0.0, abs=1e-3)
 
 
 @pytest.mark.parametrize(

@@ -25,8 +25,9 @@ def demo(
     table = Table(title=f"Completion of {summary['pairs']} synthetic partials against their ground truth")
     table.add_column("method")
     table.add_column("mean CD-L1 (mm)", justify="right")
+    table.add_column("at the ground truth's size", justify="right")
     for method, value in summary["completion_cd_l1_mm"].items():
-        table.add_row(method, f"{value:.2f}")
+        table.add_row(method, f"{value:.2f}", f"{summary['completion_cd_l1_fps_mm'][method]:.2f}")
     out.print(table)
     for condition, row in summary["planning"].items():
         out.print(f"grasping, {condition} obstacles: {row['successes']} of {row['detections']} ripe berries grasped, "

@@ -19,6 +19,7 @@ from stbtools.metrics import DEFINITIONS
 
 # The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
 CD_KEY = "cd_l1_mm"
+FPS_KEY = "cd_l1_fps_mm"  # CD-L1 at the ground truth's size: comparable across methods and with papers
 FSCORE_KEYS = ("fscore_1mm", "fscore_2mm", "fscore_5mm")
 RANKED = 3  # best and worst samples rendered per method
 
@@ -118,7 +119,7 @@ def completion_section(folder: Path, manifest: dict, root: Path, problems: Probl
         "folder": _relative(folder, root),
         "samples": len(rows),
         CD_KEY: statistics([r[CD_KEY] for r in rows]),
-        **{key: statistics([r[key] for r in rows if key in r]) for key in FSCORE_KEYS},
+        **{key: statistics([r[key] for r in rows if key in r]) for key in (FPS_KEY, *FSCORE_KEYS)},
         "best": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[:RANKED]],
         "worst": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[::-1][:RANKED]],
         "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in FSCORE_KEYS}} for r in rows],

@@ -12,7 +12,7 @@ from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import read_cloud, read_pair
 from stbtools.errors import StbError
 from stbtools.optional import require
-from stbtools.report.assemble import CD_KEY, FSCORE_KEYS, assemble, compare
+from stbtools.report.assemble import CD_KEY, FPS_KEY, FSCORE_KEYS, assemble, compare
 from stbtools.report.plots import distributions, render_sample
 
 TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
@@ -95,7 +95,7 @@ def write_report(results: str | Path, out: str | Path, baseline: str | Path | No
     env.filters["ratio"] = lambda v: "–" if v is None else f"{v:.2f}"
     env.filters["signed"] = lambda v, scale=1.0: "–" if v is None else f"{scale * v:+.2f}"
     env.filters["tojson_pretty"] = lambda v: json.dumps(v, indent=1, sort_keys=True)
-    context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY}
+    context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY, "fps_key": FPS_KEY}
     write_bytes(out / "index.html", env.get_template("report.html.j2").render(context).encode())
     write_bytes(out / "report.md", env.get_template("report.md.j2").render(context).encode())
     return report
