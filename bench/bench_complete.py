@@ -5,8 +5,12 @@ measured together in one run; and robustness to extra occlusion (``synth occlude
 
 Targets (issue 6): the default method's mean CD-L1 at most 1.0 mm (published: PointAttN 1.10 mm,
 DeepSDF-based 2.42, CoRe 2.67, partial alone 6.43); template at most 50 ms per berry on one core;
-learned (the complete command's default of 4 views) at most 20 ms per berry in batches (the published PointAttN: about 0.77 s per berry here);
+learned at most 20 ms per berry in batches (the published PointAttN: about 0.77 s per berry here);
 mean CD-L1 growing by at most 30 percent at coverages 0.1 to 0.4.
+
+CD-L1 falls as a completion gets denser, so each method's points per berry are printed, and CD-L1
+also at the ground truth's size (farthest-point sampled to its 893 points): the published PointAttN
+evaluation's protocol, the one its 1.10 mm compares with.
 """
 
 from __future__ import annotations
@@ -36,18 +40,22 @@ if ARGS is not None:
 import numpy as np  # noqa: E402
 
 from stbtools.complete import METHODS, make_completer  # noqa: E402
-from stbtools.complete.learned import COMMAND_VIEWS  # noqa: E402
 from stbtools.io.clouds import read_pair  # noqa: E402
-from stbtools.metrics import chamfer_l1  # noqa: E402
+from stbtools.metrics import chamfer_l1, score_completion  # noqa: E402
 from stbtools.synth.occlude import occluded  # noqa: E402
 
 
-def score(method, partials, truths) -> tuple[float, float]:
-    """(mean CD-L1 mm, ms per berry) of one call on all partials."""
+def score(method, partials, truths, published: bool = False) -> tuple[float, ...]:
+    """(mean CD-L1 mm, ms per berry) of one call on all partials; with ``published`` also the mean
+    CD-L1 at the ground truth's size (mm) and the mean points per completion."""
     start = time.perf_counter()
     completed = method.complete(partials)
-    seconds = time.perf_counter() - start
-    return float(np.mean([chamfer_l1(c, t) for c, t in zip(completed, truths)]) * 1000), seconds / len(partials) * 1000
+    ms = (time.perf_counter() - start) / len(partials) * 1000
+    if not published:
+        return float(np.mean([chamfer_l1(c, t) for c, t in zip(completed, truths)]) * 1000), ms
+    scores = [score_completion(c, t) for c, t in zip(completed, truths)]
+    return (float(np.mean([s.cd_l1_mm for s in scores])), ms, float(np.mean([s.cd_l1_fps_mm for s in scores])),
+            float(np.mean([len(c) for c in completed])))  # fmt: skip
 
 
 def main() -> None:
@@ -61,19 +69,16 @@ def main() -> None:
 
         torch.set_num_threads(len(os.sched_getaffinity(0)))
     print(f"completion benchmark: {len(pairs)} pairs from {ARGS.data}, CPUs {sorted(os.sched_getaffinity(0))}")
-    # The complete command's default: the learned method with COMMAND_VIEWS views.
-    default = f"learned x{COMMAND_VIEWS}"
-    methods = {default: make_completer("learned", views=COMMAND_VIEWS)} | {name: make_completer(name) for name in METHODS}
+    default = next(iter(METHODS))  # the complete command's default
+    methods = {name: make_completer(name) for name in METHODS}
     methods["learned"].complete(partials[:2])  # warm up torch
-    rows = {}
-    for name, method in methods.items():
-        rows[name] = score(method, partials, truths)
+    rows = {name: score(method, partials, truths, published=True) for name, method in methods.items()}
     batch_one = make_completer("learned", batch_size=1)
     _, learned_single = score(batch_one, partials, truths)
-    print(f"\n{'method':<18}{'mean CD-L1 mm':>15}{'ms per berry':>15}")
-    for name, (cd, ms) in sorted(rows.items(), key=lambda r: r[1][0]):
-        print(f"{name:<18}{cd:>15.3f}{ms:>15.2f}")
-    print(f"{'learned, batch 1':<18}{'':>15}{learned_single:>15.2f}")
+    print(f"\n{'method':<18}{'mean CD-L1 mm':>15}{'at GT size':>15}{'points':>9}{'ms per berry':>15}")
+    for name, (cd, ms, cd_published, points) in sorted(rows.items(), key=lambda r: r[1][0]):
+        print(f"{name:<18}{cd:>15.3f}{cd_published:>15.3f}{points:>9.0f}{ms:>15.2f}")
+    print(f"{'learned, batch 1':<18}{'':>39}{learned_single:>15.2f}")
     coverages = [float(c) for c in ARGS.coverages.split(",")]
     print(f"\nextra occlusion, method {default}: mean CD-L1 mm (growth)")
     base = rows[default][0]
@@ -89,6 +94,7 @@ def main() -> None:
     print("\ntargets")
     verdict = lambda ok: "PASS" if ok else "FAIL"  # noqa: E731
     print(f"  default ({default}) mean CD-L1 <= 1.0 mm: {base:.3f}  {verdict(base <= 1.0)}")
+    print(f"  (at the ground truth's size, the published protocol: {rows[default][2]:.3f} mm; PointAttN 1.10)")
     print(f"  template <= 50 ms per berry: {rows['template'][1]:.1f}  {verdict(rows['template'][1] <= 50)}")
     print(f"  {default} <= 20 ms per berry in batches: {rows[default][1]:.2f}  {verdict(rows[default][1] <= 20)}")
     print(f"  growth under extra occlusion <= 30 %: {worst * 100:.0f} %  {verdict(worst <= 0.3)}")

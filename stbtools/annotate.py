@@ -210,8 +210,8 @@ def align_with_prior(partial: np.ndarray, template: Template, completer, config:
     moves it to the geometric fit, away from the labelling habits: docs/annotate.md)."""
     partial = check_berry_cloud(partial, source)
     completed = completer.complete([partial])[0]
-    # 1024 of the learned method's 16384 points pose the template better (published test
-    # labels: 1.67 mm, against 1.78 on all of them) in 60 % of the time.
+    # At most 1024 of the completion's points: a denser completion poses the template no better
+    # (16,384-point shape, published test labels: 1.67 mm on 1024 of them, 1.78 on all) and slower.
     pose = fit_to_complete(template, completed[:: max(1, len(completed) // 1024)])
     scored = align_template(partial, template, replace(config, refine_iterations=0, scale_mode="fixed"), seed,
                             init=pose, source=source)  # fmt: skip

@@ -75,19 +75,17 @@ def test_cli_completes_a_folder_and_its_metrics_match_the_samples(tmp_path):
     assert (tmp_path / "out" / "b0.ply").exists() and not (tmp_path / "out" / "bad.ply").exists()
 
 
-def test_cli_default_is_the_learned_union_of_views_and_views_must_be_positive(tmp_path):
+def test_cli_default_is_the_learned_method_and_a_folder_keeps_its_settings(tmp_path):
     from stbtools.io.clouds import read_cloud
 
     partial, truth = _berry_pair(5)
     write_pair(tmp_path / "in" / "b.npz", CompletionPair(partial, truth))
-    for views, points in ((4, 4 * 16384), (1, 16384)):
-        args = ["complete", str(tmp_path / "in"), str(tmp_path / f"out{views}")] + (["--views", "1"] if views == 1 else [])
-        assert CliRunner().invoke(app, args).exit_code == 0
-        assert read_cloud(tmp_path / f"out{views}" / "b.ply").points.shape == (points, 3)
-    result = CliRunner().invoke(app, ["complete", str(tmp_path / "in"), str(tmp_path / "out1")])  # 1 view there
-    assert result.exit_code != 0 and "views '1' -> '4'" in result.output
-    result = CliRunner().invoke(app, ["complete", str(tmp_path / "in"), str(tmp_path / "out0"), "--views", "0"])
-    assert result.exit_code == 2 and "--views" in result.output
+    assert CliRunner().invoke(app, ["complete", str(tmp_path / "in"), str(tmp_path / "out")]).exit_code == 0
+    assert read_cloud(tmp_path / "out" / "b.ply").points.shape == (893, 3)  # the learned shape's points
+    result = CliRunner().invoke(app, ["complete", str(tmp_path / "in"), str(tmp_path / "out"), "--method", "mirror"])
+    assert result.exit_code != 0 and "'learned' -> 'mirror'" in result.output
+    args = ["complete", str(tmp_path / "in"), str(tmp_path / "out"), "--method", "mirror", "--overwrite"]
+    assert CliRunner().invoke(app, args).exit_code == 0
 
 
 def test_published_test_pairs_baselines(seed_data, tmp_path):
@@ -118,7 +116,7 @@ def test_learned_weights_load_and_bad_weights_fail_clearly(tmp_path):
 
     partial, truth = _berry_pair(2)
     (completed,) = Learned().complete([partial])
-    assert completed.shape == (16384, 3) and chamfer_l1(completed, truth) * 1000 < 3.0
+    assert completed.shape == (893, 3) and chamfer_l1(completed, truth) * 1000 < 3.0
     (tmp_path / "cut.pt").write_bytes(DEFAULT_WEIGHTS.read_bytes()[:5000])
     with pytest.raises(InputError, match="not a readable weights file") as err:
         Learned(tmp_path / "cut.pt")
@@ -129,33 +127,15 @@ def test_learned_weights_load_and_bad_weights_fail_clearly(tmp_path):
         Learned(tmp_path / "v99.pt")
 
 
-def test_learned_views_are_a_seeded_union_independent_of_the_other_berries():
-    from stbtools.complete.learned import Learned
-
-    (a, truth_a), (b, _) = _berry_pair(3), _berry_pair(4)
-    single = Learned().complete([a])[0]
-    four = Learned(views=4)
-    union_ab, union_b = four.complete([a, b]), four.complete([b])
-    # Equal to float32 rounding (torch's batched products round differently in other batch sizes).
-    same = lambda x, y: np.allclose(x, y, rtol=0, atol=1e-7)  # noqa: E731
-    assert union_ab[0].shape == (4 * 16384, 3) and same(union_ab[0][:16384], single)
-    assert same(union_ab[1], union_b[0]) and np.array_equal(four.complete([a, b])[0], union_ab[0])
-    assert not np.array_equal(union_ab[0][16384:32768], single)  # the other views are turned and cut
-    assert chamfer_l1(union_ab[0], truth_a) * 1000 < 3.0
-    with pytest.raises(ConfigError, match="views must be >= 1"):
-        Learned(views=0)
-
-
 def test_learned_golden_number_on_published_test_pairs(seed_data):
     """Every 7th published test pair: a regression guard on the shipped weights."""
     from stbtools.complete.learned import Learned
     from stbtools.io.clouds import read_pair
 
     pairs = [read_pair(p) for p in sorted((seed_data / "test").glob("*.npz"))[::7]]
-    for views, golden in ((1, 1.176), (4, 1.106)):  # measured here (on all 67: 1.184, 1.092)
-        completed = Learned(views=views).complete([p.partial for p in pairs])
-        mean_mm = np.mean([chamfer_l1(c, p.complete) for c, p in zip(completed, pairs)]) * 1000
-        assert mean_mm == pytest.approx(golden, abs=0.02)
+    completed = Learned().complete([p.partial for p in pairs])
+    mean_mm = np.mean([chamfer_l1(c, p.complete) for c, p in zip(completed, pairs)]) * 1000
+    assert mean_mm == pytest.approx(1.571, abs=0.02)  # measured here (on all 67: 1.592)
 
 
 def test_split_keeps_copies_together_and_ignores_added_folders():

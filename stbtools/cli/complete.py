@@ -6,11 +6,10 @@ import json
 from pathlib import Path
 
 import typer
-from rich.table import Table
 
-from stbtools.cli.common import DefaultCommandGroup, batch_progress, out, reports_errors, summarise
+from stbtools.cli.common import DefaultCommandGroup, batch_progress, console, out, reports_errors, summarise
 from stbtools.complete import METHODS
-from stbtools.complete.learned import COMMAND_VIEWS, NetConfig
+from stbtools.complete.learned import NetConfig
 from stbtools.complete.run import INPUT_SUFFIXES, METRICS, complete_folder
 from stbtools.complete.train import TrainConfig, load_pairs, train
 from stbtools.config import cli_options
@@ -27,22 +26,19 @@ def complete(
     gt: Path = typer.Option(None, help="Folder of ground truth <stem>.ply or .npz, for PLY partials."),
     template: Path = typer.Option(None, help="Template mesh or point set for --method template (default: cad/strawberry_default.ply)."),
     weights: Path = typer.Option(None, help="Weights file for --method learned (default: the shipped weights)."),
-    views: int = typer.Option(COMMAND_VIEWS, min=1, help="For --method learned: union of the completions of this many seeded views of "
-                              "each partial (more accurate, that many times the points and time; 1: one view, 16,384 points)."),
     overwrite: bool = typer.Option(False, help="Discard results made here with another config or other inputs."),
 ) -> None:
     """Complete every partial berry cloud (the default command); score it where ground truth is known."""
     count = sum(p.suffix.lower() in INPUT_SUFFIXES for p in input_dir.iterdir()) if input_dir.is_dir() else 0
     with batch_progress(f"complete ({method})", count) as advance:
         options = {k: v for k, v in (("template", template), ("weights", weights)) if v is not None}
-        if method == "learned":
-            options["views"] = views
         outcomes = complete_folder(input_dir, out_dir, method, gt, overwrite, advance, options)
     metrics = out_dir / METRICS
     if metrics.exists():
         summary = json.loads(metrics.read_text())["summary"]
         out.print(
-            f"CD-L1 mean {summary['cd_l1_mm']['mean']:.3f} mm, median {summary['cd_l1_mm']['median']:.3f} mm, "
+            f"CD-L1 mean {summary['cd_l1_mm']['mean']:.3f} mm, median {summary['cd_l1_mm']['median']:.3f} mm; "
+            f"at the ground truth's size (as published) {summary['cd_l1_fps_mm']['mean']:.3f} mm; "
             f"F@1mm {summary['fscore_1mm']['mean']:.3f}, F@2mm {summary['fscore_2mm']['mean']:.3f} ({metrics})"
         )
     summarise(outcomes, out_dir, "completed berries")
@@ -63,15 +59,13 @@ def train_command(
     *folders, out_dir = datasets
     config, net = configs
     pairs = load_pairs(folders)
-    table = Table("epoch", "train CD-L1 mm", "val CD-L1 mm", "s", box=None)
     with batch_progress("train", config.epochs) as advance:
         def on_epoch(record: dict) -> None:
             advance(None)
-            if record["epoch"] % max(1, config.epochs // 10) == 0:
-                table.add_row(str(record["epoch"]), f"{record['train_cd_l1_mm']:.3f}", f"{record['val_cd_l1_mm']:.3f}",
-                              f"{record['seconds']:.0f}")  # fmt: skip
+            if record["epoch"] % max(1, config.epochs // 10) == 0:  # printed as it goes, so that a log file shows progress
+                console.print(f"epoch {record['epoch']}: train CD-L1 {record['train_cd_l1_mm']:.3f} mm, "
+                              f"validation {record['val_cd_l1_mm']:.3f} mm, {record['seconds']:.0f} s")  # fmt: skip
 
         log = train(pairs, out_dir, config, net, seed, on_epoch)
-    out.print(table)
     out.print(f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm; {len(log['left_out_mislabelled'])} mislabelled pairs "
               f"left out; weights, train-log.json and curve.png in {out_dir}")  # fmt: skip

@@ -3,26 +3,23 @@
 Strawberries differ little in shape and much in pose, and the published ground truths are one
 template in many poses. So instead of regressing free points (PointAttN: 36.7 M parameters), the
 network predicts a rigid pose (6-D rotation, translation) of a canonical berry shape that it
-learns jointly; the completed cloud is that shape in that pose. That is about 0.2 M parameters,
+learns jointly; the completed cloud is that shape in that pose. That is about 0.7 M parameters,
 runs in a few milliseconds per berry on a CPU, and cannot produce a shape that is not a berry.
 """
 
 from __future__ import annotations
 
 import hashlib
-import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from stbtools.complete.geometric import fibonacci_sphere
-from stbtools.errors import ConfigError, InputError
+from stbtools.errors import InputError
 from stbtools.geometry import check_berry_cloud
 from stbtools.io.atomic import atomic_write
 from stbtools.optional import require
-from stbtools.synth.occlude import occluded
 
 WEIGHTS_FORMAT = "stbtools-posenet"
 WEIGHTS_VERSION = 1
@@ -37,15 +34,18 @@ class NetConfig:
 
     input_points: int = 512
     """Points fed to the encoder (the published completion input size)."""
-    shape_points: int = 16384
-    """Points of the learned canonical shape, i.e. of every completed cloud. Dense, because the
-    ground truth's distance to the completion falls with the completion's density (validation
-    split, 400 epochs: 1024 points 1.17 mm, 4096 1.03, 16384 0.91)."""
+    shape_points: int = 893
+    """Points of the learned canonical shape, i.e. of every completed cloud: the published ground
+    truth's size, at which completions are compared (CD-L1 falls with a cloud's density alone:
+    docs/complete.md). Each size's shape is best at that size: on the validation split, at 893
+    points, a shape of 893 scores 1.18 mm (two refinement passes), one of 16,384 sampled down to
+    893 1.52 (0.91 whole)."""
     width: int = 256
     """Width of the global feature."""
-    refine_steps: int = 2
+    refine_steps: int = 4
     """Refinement passes: each sees the partial in the berry frame of the previous estimate and
-    corrects that pose, which a single global feature cannot place to a millimetre."""
+    corrects that pose, which a single global feature cannot place to a millimetre (validation
+    split, 893 points, 400 epochs: 2 passes 1.18 mm, 4 passes 1.10)."""
 
 
 def resample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
@@ -53,12 +53,6 @@ def resample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     index = rng.choice(len(points), count, replace=len(points) < count)
     return points[np.sort(index)]
-
-
-def random_turn(rng: np.random.Generator, max_deg: float) -> np.ndarray:
-    """(3, 3): a rotation by a uniform angle of up to ``max_deg`` about a uniformly random axis."""
-    axis = rng.normal(size=3)
-    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(max_deg) * rng.random()).as_matrix()
 
 
 def build_network(config: NetConfig):
@@ -99,12 +93,9 @@ def build_network(config: NetConfig):
                 estimates.append((rotation, offset))
             return estimates
 
-        def shapes(self, x):
-            """The canonical shape posed by each pass: a list of (b, shape_points, 3)."""
-            return [self.shape @ r.transpose(1, 2) + t[:, None] for r, t in self.poses(x)]
-
         def forward(self, x):
-            return self.shapes(x)[-1]
+            rotation, offset = self.poses(x)[-1]  # only the last pass's pose is the completion
+            return self.shape @ rotation.transpose(1, 2) + offset[:, None]
 
     return PoseNet()
 
@@ -154,52 +145,25 @@ def weights_digest(path: Path = DEFAULT_WEIGHTS) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-# Views after the first: turned by up to this much and cut by a view-consistent region of this
-# share of the points, as in training. Chosen on the validation split's real berries (4 views of
-# a prototype: turns alone 0.920 mm, cuts alone 0.923, both 0.920; as built here 0.916; one view
-# 0.979). Most of the gain is density: the 4 views subsampled to 32,768 points gave 0.958.
-VIEW_TURN_DEG = 10.0
-VIEW_OCCLUSION = 0.2
-# Views of the `complete` command by default: its most accurate setting within the issue's 20 ms
-# per berry (one core: 12.7 ms; 2 views 5.3 ms, 3 views 8.6 ms). Library callers get one view.
-COMMAND_VIEWS = 4
-
-
 class Learned:
     """Completion by the pose network; ``weights`` defaults to the shipped file. Partials go
-    through it ``batch_size`` at a time: with 16,384-point shapes, batches of 8 run fastest on one
-    core (2.7 to 3.8 ms per berry in runs on this shared machine, against 4.2 one at a time and 5.9
-    in batches of 64).
-
-    ``views`` > 1 returns the union of the completions of the partial and of ``views`` - 1 seeded
-    variants of it (turned, part cut away): a denser cloud that hedges the pose, more accurate by
-    CD-L1 and ``views`` times the points and the time. Each variant is seeded by the partial's
-    own points, so a berry's completion does not depend on the others in the call."""
+    through it ``batch_size`` at a time: batches of 8 run fastest on one core (4.0 to 4.4 ms per
+    berry in runs on this shared machine, against 5.2 one at a time and 6.1 in batches of 64)."""
 
     name = "learned"
 
-    def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, batch_size: int = 8, views: int = 1):
-        if views < 1:
-            raise ConfigError(f"views must be >= 1, got {views}")
+    def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, batch_size: int = 8):
         self.network, self.config = load_weights(weights)
-        self.batch_size, self.views = batch_size, views
+        self.batch_size = batch_size
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         torch = require("torch", "learn")
-        inputs, frames = [], []  # frames: (turn, centre) that bring each output back to the camera
-        for points in map(check_berry_cloud, partials):
-            rng = np.random.default_rng(zlib.crc32(points.tobytes()))
-            for view in range(self.views):
-                turn, part = np.eye(3), points
-                if view:
-                    turn, part = random_turn(rng, VIEW_TURN_DEG), points[occluded(points, VIEW_OCCLUSION, rng)]
-                centre = part.mean(axis=0)
-                inputs.append((resample(part, self.config.input_points) - centre) @ turn.T / UNIT_M)
-                frames.append((turn, centre))
+        points = [check_berry_cloud(p) for p in partials]
+        centres = [p.mean(axis=0) for p in points]
+        inputs = np.stack([(resample(p, self.config.input_points) - c) / UNIT_M for p, c in zip(points, centres)])
         out = []
         with torch.no_grad():
             for start in range(0, len(inputs), self.batch_size):
-                batch = torch.tensor(np.stack(inputs[start : start + self.batch_size]), dtype=torch.float32)
+                batch = torch.tensor(inputs[start : start + self.batch_size], dtype=torch.float32)
                 out.extend(self.network(batch).numpy().astype(np.float64))
-        clouds = [shape * UNIT_M @ turn + centre for shape, (turn, centre) in zip(out, frames)]
-        return [np.concatenate(clouds[i : i + self.views]) for i in range(0, len(clouds), self.views)]
+        return [shape * UNIT_M + c for shape, c in zip(out, centres)]

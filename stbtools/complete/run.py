@@ -50,7 +50,7 @@ def complete_folder(
     """Complete every partial in ``input_dir`` into ``out_dir/<stem>.ply``; where ground truth is
     known (in the .npz, or ``gt_dir/<stem>.ply|.npz``) score it into ``<stem>.metrics.json``, and
     summarise all scored samples in ``out_dir/metrics.json``. ``options`` go to the method
-    (``template=`` for template, ``weights=`` and ``views=`` for learned); they are part of the
+    (``template=`` for template, ``weights=`` for learned); they are part of the
     settings that decide whether earlier results in ``out_dir`` can be kept."""
     input_dir = Path(input_dir)
     gt_dir = None if gt_dir is None else Path(gt_dir)

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from stbtools import metrics
 from stbtools.complete.learned import (
     UNIT_M,
     NetConfig,
     build_network,
-    random_turn,
     resample,
     save_weights,
 )
@@ -102,6 +102,12 @@ def load_pairs(folders: Sequence[str | Path]) -> Pairs:
             key = np.round(pair.transform[:3, :3], 6).tobytes() if pair.transform is not None else path.name.encode()
             groups.append(f"{folder.name}:{hashlib.sha1(key).hexdigest()[:12]}")
     return Pairs(stems, partials, completes, groups)
+
+
+def random_turn(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    """(3, 3): a rotation by a uniform angle of up to ``max_deg`` about a uniformly random axis."""
+    axis = rng.normal(size=3)
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(max_deg) * rng.random()).as_matrix()
 
 
 def split_by_group(groups: Sequence[str], val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
