@@ -1,4 +1,5 @@
-"""Small geometry shared by the stages: point spirals and the checks every berry cloud passes."""
+"""Small geometry shared by the stages: point spirals, farthest-point sampling and the checks every
+berry cloud passes."""
 
 from __future__ import annotations
 
@@ -20,6 +21,19 @@ def fibonacci_directions(count: int, max_angle_rad: float = np.pi, offset: float
     polar = np.arccos(1 - (1 - np.cos(max_angle_rad)) * i / count)
     azimuth = np.pi * (1 + 5**0.5) * i
     return np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=1)
+
+
+def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:
+    """(min(n, count), 3) float64: ``count`` of the (n, 3) ``points`` by farthest-point sampling
+    from the first point, each next one the farthest from those chosen (Open3D's, deterministic,
+    as the published code's); all of them, in their order, when there are no more than ``count``."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) <= count:
+        return points
+    import open3d as o3d  # here, so that modules using this load without it
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return np.asarray(cloud.farthest_point_down_sample(int(count), 0).points)
 
 
 def check_berry_cloud(partial: np.ndarray, source: str | Path | None = None) -> np.ndarray:

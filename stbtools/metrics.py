@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from stbtools.errors import InputError
+from stbtools.geometry import farthest_point_sample
 
 DEFINITIONS: dict[str, str] = {
     "cd_l1_mm": "CD-L1 (Chamfer distance): the mean of the two directed mean nearest-neighbour "
@@ -128,19 +129,6 @@ def chamfer_l2(a: np.ndarray, b: np.ndarray) -> float:
     """
     da, db = nearest_distances(a, b)
     return float(np.mean(da**2) + np.mean(db**2))
-
-
-def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:
-    """(min(n, count), 3): ``count`` of the (n, 3) ``points`` chosen by farthest-point sampling from
-    the first point, each next one the farthest from those chosen (Open3D's, deterministic); all
-    of them, in their order, when there are no more than ``count``."""
-    points = _points(points, "cloud")
-    if len(points) <= count:
-        return points
-    import open3d as o3d  # here, so that the metrics load without it
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    return np.asarray(cloud.farthest_point_down_sample(int(count)).points)
 
 
 def _threshold(threshold_m: float) -> float:

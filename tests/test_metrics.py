@@ -7,12 +7,12 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from stbtools.errors import InputError
+from stbtools.geometry import farthest_point_sample
 from stbtools.metrics import (
     DEFINITIONS,
     CompletionScores,
     chamfer_l1,
     chamfer_l2,
-    farthest_point_sample,
     fscore,
     nearest_distances,
     score_completion,

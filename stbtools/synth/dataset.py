@@ -30,6 +30,7 @@ from stbtools.cad import Mesh, ShapeRanges, read_template
 from stbtools.config import to_dict
 from stbtools.denoise import denoise_frame
 from stbtools.errors import ConfigError, InputError
+from stbtools.geometry import farthest_point_sample
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import CompletionPair, read_pair, write_pair
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
@@ -81,19 +82,13 @@ def scene_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
 
-def farthest_point_sample(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` points of (n, 3) ``points`` by farthest-point sampling from the first point
-    (Open3D's); when n < count every point is kept and the rest are seeded repeats.
-
-    Returns (count, 3) float64, metres.
-    """
+def sample_to_count(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) of the (n, 3) ``points``: farthest-point sampled when n > count, all of them and
+    seeded repeats when n < count (published partials always have 512)."""
     n = len(points)
-    if n <= count:
-        return np.concatenate([points, points[rng.integers(0, n, count - n)]]) if n < count else points.copy()
-    import open3d as o3d
-
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    return np.asarray(cloud.farthest_point_down_sample(count, 0).points)
+    if n < count:
+        return np.concatenate([points, points[rng.integers(0, n, count - n)]])
+    return farthest_point_sample(points, count).copy()
 
 
 def template_points(mesh: Mesh, count: int) -> np.ndarray:
@@ -108,7 +103,7 @@ def template_points(mesh: Mesh, count: int) -> np.ndarray:
     flip = a + b > 1
     a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
     dense = v[face, 0] + a * (v[face, 1] - v[face, 0]) + b * (v[face, 2] - v[face, 0])
-    return farthest_point_sample(dense, count, rng)
+    return sample_to_count(dense, count, rng)
 
 
 def _coco(frame_id: str, ids: np.ndarray, labels: dict[int, str], camera) -> dict:
@@ -203,7 +198,7 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
         }  # fmt: skip
         if len(points) >= config.min_partial_points:
             name = f"pairs/{split}/{frame_id}_{berry.id:03d}.npz"
-            partial = farthest_point_sample(points, config.points, rng)
+            partial = sample_to_count(points, config.points, rng)
             gt = template_points(berry.template, config.gt_points)
             write_pair(root / name, CompletionPair(partial, gt @ berry.pose[:3, :3].T + berry.pose[:3, 3], berry.pose))
             record["pair"] = name
