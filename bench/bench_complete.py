@@ -41,18 +41,16 @@ import numpy as np  # noqa: E402
 
 from stbtools.complete import METHODS, make_completer  # noqa: E402
 from stbtools.io.clouds import read_pair  # noqa: E402
-from stbtools.metrics import chamfer_l1, score_completion  # noqa: E402
+from stbtools.metrics import score_completion  # noqa: E402
 from stbtools.synth.occlude import occluded  # noqa: E402
 
 
-def score(method, partials, truths, published: bool = False) -> tuple[float, ...]:
-    """(mean CD-L1 mm, ms per berry) of one call on all partials; with ``published`` also the mean
-    CD-L1 at the ground truth's size (mm) and the mean points per completion."""
+def score(method, partials, truths) -> tuple[float, float, float, float]:
+    """(mean CD-L1 mm, ms per berry, mean CD-L1 at the ground truth's size mm, mean points per
+    completion) of one call on all partials."""
     start = time.perf_counter()
     completed = method.complete(partials)
     ms = (time.perf_counter() - start) / len(partials) * 1000
-    if not published:
-        return float(np.mean([chamfer_l1(c, t) for c, t in zip(completed, truths)]) * 1000), ms
     scores = [score_completion(c, t) for c, t in zip(completed, truths)]
     return (float(np.mean([s.cd_l1_mm for s in scores])), ms, float(np.mean([s.cd_l1_fps_mm for s in scores])),
             float(np.mean([len(c) for c in completed])))  # fmt: skip
@@ -72,9 +70,9 @@ def main() -> None:
     default = next(iter(METHODS))  # the complete command's default
     methods = {name: make_completer(name) for name in METHODS}
     methods["learned"].complete(partials[:2])  # warm up torch
-    rows = {name: score(method, partials, truths, published=True) for name, method in methods.items()}
+    rows = {name: score(method, partials, truths) for name, method in methods.items()}
     batch_one = make_completer("learned", batch_size=1)
-    _, learned_single = score(batch_one, partials, truths)
+    learned_single = score(batch_one, partials, truths)[1]
     print(f"\n{'method':<18}{'mean CD-L1 mm':>15}{'at GT size':>15}{'points':>9}{'ms per berry':>15}")
     for name, (cd, ms, cd_published, points) in sorted(rows.items(), key=lambda r: r[1][0]):
         print(f"{name:<18}{cd:>15.3f}{cd_published:>15.3f}{points:>9.0f}{ms:>15.2f}")
@@ -88,7 +86,7 @@ def main() -> None:
         for k, p in enumerate(partials):
             keep = occluded(p, coverage, np.random.default_rng([k, int(coverage * 100)]))
             cut.append(p[keep])
-        cd, _ = score(methods[default], cut, truths)
+        cd = score(methods[default], cut, truths)[0]
         worst = max(worst, cd / base - 1)
         print(f"  coverage {coverage:.1f}: {cd:.3f} ({(cd / base - 1) * 100:+.0f} %)")
     print("\ntargets")
