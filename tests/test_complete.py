@@ -88,6 +88,15 @@ def test_cli_default_is_the_learned_method_and_a_folder_keeps_its_settings(tmp_p
     assert CliRunner().invoke(app, args).exit_code == 0
 
 
+def test_metrics_summary_keeps_samples_scored_by_an_earlier_release(tmp_path):
+    from stbtools.complete.run import summarise_metrics
+
+    (tmp_path / "a.metrics.json").write_text(json.dumps({"sample": "a", "cd_l1_mm": 1.0, "cd_l1_fps_mm": 1.5, "n_pred": 9}))
+    (tmp_path / "b.metrics.json").write_text(json.dumps({"sample": "b", "cd_l1_mm": 3.0, "n_pred": 9}))  # no cd_l1_fps_mm
+    summary = summarise_metrics(tmp_path, "mirror")["summary"]
+    assert set(summary) == {"cd_l1_mm"} and summary["cd_l1_mm"]["mean"] == 2.0
+
+
 def test_published_test_pairs_baselines(seed_data, tmp_path):
     """Golden numbers on the 67 published test pairs (partial alone: the paper's 6.43 mm)."""
     result = CliRunner().invoke(app, ["complete", str(seed_data / "test"), str(tmp_path / "none"), "--method", "none"])

@@ -36,10 +36,11 @@ def complete(
     metrics = out_dir / METRICS
     if metrics.exists():
         summary = json.loads(metrics.read_text())["summary"]
+        published = summary.get("cd_l1_fps_mm")  # absent where samples kept from an earlier release lack it
         out.print(
             f"CD-L1 mean {summary['cd_l1_mm']['mean']:.3f} mm, median {summary['cd_l1_mm']['median']:.3f} mm; "
-            f"at the ground truth's size (as published) {summary['cd_l1_fps_mm']['mean']:.3f} mm; "
-            f"F@1mm {summary['fscore_1mm']['mean']:.3f}, F@2mm {summary['fscore_2mm']['mean']:.3f} ({metrics})"
+            + (f"at the ground truth's size (as published) {published['mean']:.3f} mm; " if published else "")
+            + f"F@1mm {summary['fscore_1mm']['mean']:.3f}, F@2mm {summary['fscore_2mm']['mean']:.3f} ({metrics})"
         )
     summarise(outcomes, out_dir, "completed berries")
 

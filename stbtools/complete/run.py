@@ -92,7 +92,8 @@ def summarise_metrics(out_dir: Path, method: str) -> dict | None:
     rows = [json.loads(p.read_text()) for p in sorted(out_dir.glob("*.metrics.json"))]
     if not rows:
         return None
-    keys = [k for k in rows[0] if k != "sample" and not k.startswith("n_")]
+    # Only metrics every sample has: samples kept from an earlier release may lack newer ones.
+    keys = [k for k in rows[0] if k != "sample" and not k.startswith("n_") and all(k in r for r in rows)]
     summary = {k: {"mean": float(np.mean([r[k] for r in rows])), "median": float(np.median([r[k] for r in rows])),
                    "p90": float(np.percentile([r[k] for r in rows], 90))} for k in keys}  # fmt: skip
     report = {"method": method, "samples": len(rows), "summary": summary, "definitions": DEFINITIONS, "per_sample": rows}
