@@ -184,22 +184,29 @@ def test_sampled_chamfer_is_the_full_one_in_expectation():
     assert shape.grad.abs().sum() > 0
 
 
-def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
-    """A few epochs of a small network on four berries saved three times each, as published."""
+def _write_copied_berries(folder, berries) -> None:
+    """Published-format pairs: each berry saved three times, translated, as published."""
     from scipy.spatial.transform import Rotation
 
-    from stbtools.complete.learned import Learned
-
-    for berry in range(4):
+    for berry in berries:
         partial, truth = _berry_pair(berry)
         turn = Rotation.random(random_state=berry).as_matrix()
         for copy in range(3):
             pose = np.eye(4)
             pose[:3, :3], pose[:3, 3] = turn, [0.01 * copy, 0.0, 0.0]
-            write_pair(tmp_path / "pairs" / f"processed_dataset_{3 * berry + copy}.npz",
+            write_pair(folder / f"processed_dataset_{3 * berry + copy}.npz",
                        CompletionPair(partial + pose[:3, 3], truth + pose[:3, 3], pose))  # fmt: skip
-    args = ["complete", "train", str(tmp_path / "pairs"), str(tmp_path / "w"), "--epochs", "3", "--batch-size", "4",
-            "--width", "32", "--shape-points", "256", "--threads", "1", "--val-fraction", "0.25"]  # fmt: skip
+
+
+SMALL_TRAINING = ["--epochs", "3", "--batch-size", "4", "--width", "32", "--shape-points", "256", "--threads", "1"]
+
+
+def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
+    """A few epochs of a small network on four berries saved three times each, as published."""
+    from stbtools.complete.learned import Learned
+
+    _write_copied_berries(tmp_path / "pairs", range(4))
+    args = ["complete", "train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val-fraction", "0.25"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     log = json.loads((tmp_path / "w" / "train-log.json").read_text())
@@ -208,3 +215,16 @@ def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
     (completed,) = Learned(tmp_path / "w" / "posenet.pt").complete([_berry_pair(9)[0]])
     assert completed.shape == (256, 3) and np.isfinite(completed).all()
     assert (tmp_path / "w" / "curve.png").stat().st_size > 0
+
+
+def test_cli_trains_on_every_pair_and_validates_on_a_given_folder(tmp_path):
+    _write_copied_berries(tmp_path / "pairs", range(3))
+    _write_copied_berries(tmp_path / "held", [7])
+    args = ["complete", "train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val", str(tmp_path / "held")]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    log = json.loads((tmp_path / "w" / "train-log.json").read_text())
+    assert log["train_pairs"] == 9 and log["val_pairs"] == 3
+    assert log["val_samples"] == [f"held/processed_dataset_{i}" for i in (21, 22, 23)]
+    missing = CliRunner().invoke(app, [*args[:-1], str(tmp_path / "nowhere")])
+    assert missing.exit_code != 0 and "nowhere" in missing.output

@@ -51,6 +51,8 @@ def complete(
 def train_command(
     datasets: list[Path] = typer.Argument(..., metavar="DATASET... OUT", help="Folders of published-format .npz pairs, then the output folder."),
     seed: int = typer.Option(0, help="Seed of the split, the augmentation and the initial weights."),
+    val: Path = typer.Option(None, help="Folder of pairs to validate on, all of them, while all of DATASET trains "
+                             "(default: a split of DATASET by berry). Choosing on the pairs you report flatters them."),
     *,
     configs: list,
 ) -> None:
@@ -59,7 +61,7 @@ def train_command(
         raise typer.BadParameter("give at least one dataset folder and the output folder")
     *folders, out_dir = datasets
     config, net = configs
-    pairs = load_pairs(folders)
+    pairs, validation = load_pairs(folders), load_pairs([val]) if val else None
     with batch_progress("train", config.epochs) as advance:
         def on_epoch(record: dict) -> None:
             advance(None)
@@ -67,6 +69,6 @@ def train_command(
                 console.print(f"epoch {record['epoch']}: train CD-L1 {record['train_cd_l1_mm']:.3f} mm, "
                               f"validation {record['val_cd_l1_mm']:.3f} mm, {record['seconds']:.0f} s")  # fmt: skip
 
-        log = train(pairs, out_dir, config, net, seed, on_epoch)
+        log = train(pairs, out_dir, config, net, seed, on_epoch, validation)
     out.print(f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm; {len(log['left_out_mislabelled'])} mislabelled pairs "
               f"left out; weights, train-log.json and curve.png in {out_dir}")  # fmt: skip

@@ -131,9 +131,14 @@ def train(
     net: NetConfig = NetConfig(),
     seed: int = 0,
     on_epoch: Callable[[dict], None] = lambda record: None,
+    val_pairs: Pairs | None = None,
 ) -> dict:
     """Train, keep the weights of the best validation epoch in ``out_dir/posenet.pt``, and write
-    ``out_dir/train-log.json`` (config, split, per-epoch losses) and ``curve.png``."""
+    ``out_dir/train-log.json`` (config, split, per-epoch losses) and ``curve.png``.
+
+    Validation is on a split of ``pairs`` by berry, or, given ``val_pairs``, on all of those pairs (none
+    left out) while every pair of ``pairs`` trains. Choosing the epoch on the pairs that are then
+    reported flatters them: the published PointAttN training does so with its test pairs."""
     torch = require("torch", "learn")
     torch.manual_seed(seed)
     torch.set_num_threads(config.threads)
@@ -141,14 +146,18 @@ def train(
     rng = np.random.default_rng(seed)
     gaps = [metrics.nearest_distances(p, c)[0].mean() for p, c in zip(pairs.partials, pairs.completes)]
     mislabelled = [pairs.stems[i] for i, g in enumerate(gaps) if g > config.max_label_gap_m]
-    train_idx, val_idx = split_by_group(pairs.groups, config.val_fraction, seed)
+    if val_pairs is None:
+        train_idx, val_idx = split_by_group(pairs.groups, config.val_fraction, seed)
+        val_idx = np.array([i for i in val_idx if gaps[i] <= config.max_label_gap_m])
+        val_pairs = pairs
+    else:
+        train_idx, val_idx = np.arange(len(pairs.stems)), np.arange(len(val_pairs.stems))
     train_idx = np.array([i for i in train_idx if gaps[i] <= config.max_label_gap_m])
-    val_idx = np.array([i for i in val_idx if gaps[i] <= config.max_label_gap_m])
     network = build_network(net)
     optimiser = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
     steps = config.epochs * int(np.ceil(len(train_idx) / config.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
-    val_inputs, val_targets = _batch(pairs, val_idx, net, None, config)
+    val_inputs, val_targets = _batch(val_pairs, val_idx, net, None, config)
     counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
     history, best, start = [], np.inf, time.perf_counter()
     for epoch in range(1, config.epochs + 1):
@@ -178,7 +187,7 @@ def train(
         on_epoch(record)
     log = {"config": asdict(config), "net": asdict(net), "seed": seed, "best_val_cd_l1_mm": best,
            "train_pairs": len(train_idx), "val_pairs": len(val_idx), "left_out_mislabelled": mislabelled,
-           "val_samples": [pairs.stems[i] for i in val_idx], "history": history}  # fmt: skip
+           "val_samples": [val_pairs.stems[i] for i in val_idx], "history": history}  # fmt: skip
     write_json(out_dir / "train-log.json", log)
     _plot(history, out_dir / "curve.png")
     return log
