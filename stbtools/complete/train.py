@@ -40,7 +40,9 @@ class TrainConfig:
     batch_size: int = 32
     """Pairs per optimisation step."""
     learning_rate: float = 1e-3
-    """Adam's initial step size; it decays to zero on a cosine."""
+    """AdamW's initial step size; it decays to zero on a cosine."""
+    weight_decay: float = 0.0
+    """AdamW's decoupled weight decay (0: plain Adam)."""
     val_fraction: float = 0.15
     """Share of berries (not files) held out for validation."""
     rotate_deg: float = 30.0
@@ -154,7 +156,7 @@ def train(
         train_idx, val_idx = np.arange(len(pairs.stems)), np.arange(len(val_pairs.stems))
     train_idx = np.array([i for i in train_idx if gaps[i] <= config.max_label_gap_m])
     network = build_network(net)
-    optimiser = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
+    optimiser = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps = config.epochs * int(np.ceil(len(train_idx) / config.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
     val_inputs, val_targets = _batch(val_pairs, val_idx, net, None, config)
