@@ -228,3 +228,15 @@ def test_cli_trains_on_every_pair_and_validates_on_a_given_folder(tmp_path):
     assert log["val_samples"] == [f"held/processed_dataset_{i}" for i in (21, 22, 23)]
     missing = CliRunner().invoke(app, [*args[:-1], str(tmp_path / "nowhere")])
     assert missing.exit_code != 0 and "nowhere" in missing.output
+
+
+def test_pairs_of_folders_with_one_name_keep_apart(tmp_path):
+    from stbtools.complete.train import load_pairs
+
+    _write_copied_berries(tmp_path / "a" / "train", [0])
+    _write_copied_berries(tmp_path / "b" / "train", [1])
+    alone = load_pairs([tmp_path / "a" / "train"])
+    both = load_pairs([tmp_path / "a" / "train", tmp_path / "b" / "train"])
+    assert alone.stems[0] == "train/processed_dataset_0"
+    assert both.stems[:3] == [f"a/train/processed_dataset_{i}" for i in range(3)]
+    assert len(set(both.stems)) == 6 and len({g.split(":")[0] for g in both.groups}) == 2

@@ -90,7 +90,8 @@ def load_pairs(folders: Sequence[str | Path]) -> Pairs:
     """Every published-format pair with ground truth in ``folders``. A berry's translated copies
     share their rotation (their ``transform_gt`` keeps the original's), which groups them."""
     stems, partials, completes, groups = [], [], [], []
-    for folder in map(Path, folders):
+    folders = [Path(f) for f in folders]
+    for folder, label in zip(folders, folder_labels(folders)):
         files = sorted(folder.glob("*.npz"))
         if not files:
             raise InputError("no .npz completion pairs in the folder", folder)
@@ -98,12 +99,26 @@ def load_pairs(folders: Sequence[str | Path]) -> Pairs:
             pair = read_pair(path)
             if pair.complete is None:
                 raise InputError("pair has no ground truth ('model_pcd_transformed')", path)
-            stems.append(f"{folder.name}/{path.stem}")
+            stems.append(f"{label}/{path.stem}")
             partials.append(pair.partial)
             completes.append(pair.complete)
             key = np.round(pair.transform[:3, :3], 6).tobytes() if pair.transform is not None else path.name.encode()
-            groups.append(f"{folder.name}:{hashlib.sha1(key).hexdigest()[:12]}")
+            groups.append(f"{label}:{hashlib.sha1(key).hexdigest()[:12]}")
     return Pairs(stems, partials, completes, groups)
+
+
+def folder_labels(folders: Sequence[Path]) -> list[str]:
+    """Each folder's name, with as many of its parents as it takes to tell folders of one name
+    apart (``data/pairs/train`` and ``seed-data/train``: ``pairs/train``, ``seed-data/train``),
+    so that their stems and berry groups never merge."""
+    paths = [f.resolve() for f in folders]
+    labels = []
+    for path in paths:
+        depth = 1
+        while depth < len(path.parts) and any(o != path and o.parts[-depth:] == path.parts[-depth:] for o in paths):
+            depth += 1
+        labels.append("/".join(path.parts[-depth:]))
+    return labels
 
 
 def random_turn(rng: np.random.Generator, max_deg: float) -> np.ndarray:
