@@ -42,7 +42,8 @@ class TrainConfig:
     learning_rate: float = 1e-3
     """AdamW's initial step size; it decays to zero on a cosine."""
     weight_decay: float = 0.0
-    """AdamW's decoupled weight decay (0: plain Adam)."""
+    """AdamW's decoupled weight decay (0: plain Adam's updates). On the published pairs 0.05 did
+    no better than none (validation 1.119 mm against 1.102): for data of your own."""
     val_fraction: float = 0.15
     """Share of berries (not files) held out for validation."""
     rotate_deg: float = 30.0
