@@ -240,3 +240,19 @@ def test_pairs_of_folders_with_one_name_keep_apart(tmp_path):
     assert alone.stems[0] == "train/processed_dataset_0"
     assert both.stems[:3] == [f"a/train/processed_dataset_{i}" for i in range(3)]
     assert len(set(both.stems)) == 6 and len({g.split(":")[0] for g in both.groups}) == 2
+
+
+def test_weight_decay_reaches_the_optimiser(tmp_path):
+    import torch
+
+    from stbtools.complete.learned import NetConfig
+    from stbtools.complete.train import TrainConfig, load_pairs, train
+
+    _write_copied_berries(tmp_path / "pairs", range(3))
+    pairs, net = load_pairs([tmp_path / "pairs"]), NetConfig(width=32, shape_points=256)
+    shapes = []
+    for decay in (0.0, 0.5):
+        config = TrainConfig(epochs=2, batch_size=4, threads=1, val_fraction=0.34, weight_decay=decay)
+        train(pairs, tmp_path / str(decay), config, net)
+        shapes.append(torch.load(tmp_path / str(decay) / "posenet.pt", weights_only=True)["state_dict"]["shape"])
+    assert not torch.equal(*shapes)
