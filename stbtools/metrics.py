@@ -6,9 +6,8 @@ reports and says so in its field names. The published fruit-completion results (
 PointAttN) are CD-L1: the mean of the two directed mean nearest-neighbour distances.
 
 CD-L1 depends on the predicted cloud's size: the ground truth's distance to the prediction falls
-as the prediction gets denser, with no floor other than the labels' own error (the learned method's
-completions of the published test pairs: 1.18 mm at 16,384 points, 1.09 mm as the union of four at
-65,536). So the published evaluation first reduces every completion to the ground truth's 893
+as the prediction gets denser, with no floor other than the labels' own error (the exact surface of
+a sphere against 893 of its points: 0.76 mm given as 893 points, 0.43 mm as 65,536; tests/test_metrics.py). So the published evaluation first reduces every completion to the ground truth's 893
 points by farthest-point sampling, and ``score_completion`` reports that number too
 (``cd_l1_fps_mm``); compare methods and papers by it, or at equal point counts.
 """
