@@ -64,6 +64,7 @@ def test_numbers_match_the_per_sample_files(results, tmp_path):
         for t in (1, 2, 5):
             assert section[f"fscore_{t}mm"]["mean"] == pytest.approx(np.mean([r[f"fscore_{t}mm"] for r in rows]))
         assert section["best"][0]["cd_l1_mm"] == cd.min() and section["worst"][0]["cd_l1_mm"] == cd.max()
+        assert [r["cd_l1_fps_mm"] for r in section["per_sample"]] == [r["cd_l1_fps_mm"] for r in rows]
         assert all(e["render"] and (tmp_path / "rep" / e["render"]).is_file() for e in section["best"])
     methods = {c["method"]: c["cd_l1_mm"]["mean"] for c in doc["completion"]}
     assert methods["ellipsoid"] < methods["none"]  # the fit recovers the hidden half of a sphere
@@ -109,7 +110,8 @@ def test_baseline_shows_the_differences(results, tmp_path):
     base = {c["method"]: c for c in write_report(other, tmp_path / "rep2")["completion"]}
     for row in doc["baseline"]["completion"]:
         m = row["method"]
-        assert row["cd_l1_mm"]["delta"] == pytest.approx(now[m]["cd_l1_mm"]["mean"] - base[m]["cd_l1_mm"]["mean"])
+        for key in ("cd_l1_mm", "cd_l1_fps_mm"):
+            assert row[key]["delta"] == pytest.approx(now[m][key]["mean"] - base[m][key]["mean"])
     assert {r["condition"] for r in doc["baseline"]["planning"]} == {"partial", "completed", "oracle"}
     assert "Against the baseline" in (tmp_path / "rep" / "index.html").read_text()
 

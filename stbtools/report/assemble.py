@@ -122,7 +122,8 @@ def completion_section(folder: Path, manifest: dict, root: Path, problems: Probl
         **{key: statistics([r[key] for r in rows if key in r]) for key in (FPS_KEY, *FSCORE_KEYS)},
         "best": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[:RANKED]],
         "worst": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[::-1][:RANKED]],
-        "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in FSCORE_KEYS}} for r in rows],
+        "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in (FPS_KEY, *FSCORE_KEYS)}}
+                       for r in rows],
     }
 
 
@@ -231,7 +232,7 @@ def compare(current: dict, baseline: dict) -> dict:
             continue
         base = base_methods[method]
         entry = {"method": method, "samples": row["samples"], "baseline_samples": base["samples"]}
-        for key in (CD_KEY, *FSCORE_KEYS):
+        for key in (CD_KEY, FPS_KEY, *FSCORE_KEYS):
             now, before = row[key]["mean"], base[key]["mean"]
             entry[key] = {"current": now, "baseline": before,
                           "delta": None if now is None or before is None else now - before}  # fmt: skip
