@@ -256,3 +256,20 @@ def test_weight_decay_reaches_the_optimiser(tmp_path):
         train(pairs, tmp_path / str(decay), config, net)
         shapes.append(torch.load(tmp_path / str(decay) / "posenet.pt", weights_only=True)["state_dict"]["shape"])
     assert not torch.equal(*shapes)
+
+
+def test_cli_trains_on_every_berry_without_validation_and_keeps_the_last_epoch(tmp_path):
+    import torch
+
+    _write_copied_berries(tmp_path / "pairs", range(3))
+    args = ["complete", "train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val-fraction", "0"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "no validation: weights of the last epoch (3)" in " ".join(result.output.split())
+    log = json.loads((tmp_path / "w" / "train-log.json").read_text())
+    assert log["train_pairs"] == 9 and log["val_pairs"] == 0 and log["val_samples"] == []
+    assert log["kept_epoch"] == 3 and log["best_val_cd_l1_mm"] is None
+    assert all(h["val_cd_l1_mm"] is None for h in log["history"])
+    assert torch.load(tmp_path / "w" / "posenet.pt", weights_only=True)["log"]["best_epoch"] == 3
+    bad = CliRunner().invoke(app, [*args[:-1], "1"])
+    assert bad.exit_code != 0 and "val_fraction" in bad.output

@@ -66,9 +66,12 @@ def train_command(
         def on_epoch(record: dict) -> None:
             advance(None)
             if record["epoch"] % max(1, config.epochs // 10) == 0:  # printed as it goes, so that a log file shows progress
-                console.print(f"epoch {record['epoch']}: train CD-L1 {record['train_cd_l1_mm']:.3f} mm, "
-                              f"validation {record['val_cd_l1_mm']:.3f} mm, {record['seconds']:.0f} s")  # fmt: skip
+                val = "" if record["val_cd_l1_mm"] is None else f"validation {record['val_cd_l1_mm']:.3f} mm, "
+                console.print(f"epoch {record['epoch']}: train CD-L1 {record['train_cd_l1_mm']:.3f} mm, {val}"
+                              f"{record['seconds']:.0f} s")  # fmt: skip
 
         log = train(pairs, out_dir, config, net, seed, on_epoch, validation)
-    out.print(f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm; {len(log['left_out_mislabelled'])} mislabelled pairs "
-              f"left out; weights, train-log.json and curve.png in {out_dir}")  # fmt: skip
+    kept = (f"no validation: weights of the last epoch ({log['kept_epoch']})" if log["best_val_cd_l1_mm"] is None else
+            f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm (epoch {log['kept_epoch']})")  # fmt: skip
+    out.print(f"{kept}; {len(log['left_out_mislabelled'])} mislabelled pairs left out; weights, train-log.json and "
+              f"curve.png in {out_dir}")  # fmt: skip

@@ -45,7 +45,9 @@ class TrainConfig:
     """AdamW's decoupled weight decay (0: plain Adam's updates). On the published pairs 0.05 did
     no better than none (validation 1.119 mm against 1.102): for data of your own."""
     val_fraction: float = 0.15
-    """Share of berries (not files) held out for validation."""
+    """Share of berries (not files) held out for validation. 0: every berry trains and the last
+    epoch's weights are kept (on the published pairs the last epoch scored within 0.5 percent of
+    the best one: 1.108 mm against 1.102)."""
     rotate_deg: float = 30.0
     """Augmentation: each pair turns rigidly by up to this angle about a random axis, degrees."""
     jitter_m: float = 0.0005
@@ -71,8 +73,8 @@ class TrainConfig:
     train/ holds 27 such files, 9 berries, 5 to 175 mm off; good labels are 1 to 2 mm.)"""
 
     def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1 or not 0 < self.val_fraction < 1:
-            raise ConfigError("epochs and batch_size must be >= 1 and val_fraction in (0, 1)")
+        if self.epochs < 1 or self.batch_size < 1 or not 0 <= self.val_fraction < 1:
+            raise ConfigError("epochs and batch_size must be >= 1 and val_fraction in [0, 1)")
         if not (0 <= self.occlude_share <= 1 and 0 <= self.occlude_max < 1):
             raise ConfigError("occlude_share must be in [0, 1] and occlude_max in [0, 1)")
 
@@ -156,7 +158,9 @@ def train(
 
     Validation is on a split of ``pairs`` by berry, or, given ``val_pairs``, on all of those pairs (none
     left out) while every pair of ``pairs`` trains. Choosing the epoch on the pairs that are then
-    reported flatters them: the published PointAttN training does so with its test pairs."""
+    reported flatters them: the published PointAttN training does so with its test pairs. With
+    ``config.val_fraction`` 0 and no ``val_pairs`` there is no validation: every pair trains and
+    the last epoch is kept."""
     torch = require("torch", "learn")
     torch.manual_seed(seed)
     torch.set_num_threads(config.threads)
@@ -164,7 +168,9 @@ def train(
     rng = np.random.default_rng(seed)
     gaps = [metrics.nearest_distances(p, c)[0].mean() for p, c in zip(pairs.partials, pairs.completes)]
     mislabelled = [pairs.stems[i] for i, g in enumerate(gaps) if g > config.max_label_gap_m]
-    if val_pairs is None:
+    if val_pairs is None and config.val_fraction == 0:
+        train_idx, val_idx, val_pairs = np.arange(len(pairs.stems)), np.array([], int), pairs
+    elif val_pairs is None:
         train_idx, val_idx = split_by_group(pairs.groups, config.val_fraction, seed)
         val_idx = np.array([i for i in val_idx if gaps[i] <= config.max_label_gap_m])
         val_pairs = pairs
@@ -175,7 +181,7 @@ def train(
     optimiser = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps = config.epochs * int(np.ceil(len(train_idx) / config.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
-    val_inputs, val_targets = _batch(val_pairs, val_idx, net, None, config)
+    val_inputs, val_targets = _batch(val_pairs, val_idx, net, None, config) if len(val_idx) else (None, None)
     counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
     history, best, start = [], np.inf, time.perf_counter()
     for epoch in range(1, config.epochs + 1):
@@ -194,16 +200,15 @@ def train(
             losses.append(loss.item() / (net.refine_steps + 1) * len(chunk))
         network.eval()
         with torch.no_grad():
-            val = _mean_chamfer_l1(network, val_inputs, val_targets) * UNIT_M * 1000
+            val = None if val_inputs is None else _mean_chamfer_l1(network, val_inputs, val_targets) * UNIT_M * 1000
         record = {"epoch": epoch, "train_cd_l1_mm": sum(losses) / len(train_idx) * UNIT_M * 1000,
                   "val_cd_l1_mm": val, "seconds": time.perf_counter() - start}  # fmt: skip
         history.append(record)
-        if val < best:
-            best = val
-            log = {"best_epoch": epoch, "best_val_cd_l1_mm": val}
-            save_weights(out_dir / "posenet.pt", network, net, log)
+        if epoch == config.epochs if val is None else val < best:
+            best, kept = val, epoch
+            save_weights(out_dir / "posenet.pt", network, net, {"best_epoch": kept, "best_val_cd_l1_mm": val})
         on_epoch(record)
-    log = {"config": asdict(config), "net": asdict(net), "seed": seed, "best_val_cd_l1_mm": best,
+    log = {"config": asdict(config), "net": asdict(net), "seed": seed, "kept_epoch": kept, "best_val_cd_l1_mm": best,
            "train_pairs": len(train_idx), "val_pairs": len(val_idx), "left_out_mislabelled": mislabelled,
            "val_samples": [val_pairs.stems[i] for i in val_idx], "history": history}  # fmt: skip
     write_json(out_dir / "train-log.json", log)
@@ -278,7 +283,8 @@ def _plot(history: list[dict], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     epochs = [h["epoch"] for h in history]
     ax.plot(epochs, [h["train_cd_l1_mm"] for h in history], label="train")
-    ax.plot(epochs, [h["val_cd_l1_mm"] for h in history], label="validation")
+    if history[0]["val_cd_l1_mm"] is not None:
+        ax.plot(epochs, [h["val_cd_l1_mm"] for h in history], label="validation")
     ax.set_xlabel("epoch")
     ax.set_ylabel("CD-L1 (mm)")
     ax.set_yscale("log")
