@@ -183,7 +183,7 @@ def train(
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
     val_inputs, val_targets = _batch(val_pairs, val_idx, net, None, config) if len(val_idx) else (None, None)
     counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
-    history, best, start = [], np.inf, time.perf_counter()
+    history, best, kept, start = [], np.inf, None, time.perf_counter()
     for epoch in range(1, config.epochs + 1):
         network.train()
         losses = []
