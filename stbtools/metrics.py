@@ -7,8 +7,9 @@ PointAttN) are CD-L1: the mean of the two directed mean nearest-neighbour distan
 
 CD-L1 depends on the predicted cloud's size: the ground truth's distance to the prediction falls
 as the prediction gets denser, with no floor other than the labels' own error (the exact surface of
-a sphere against 893 of its points: 0.76 mm given as 893 points, 0.43 mm as 65,536; tests/test_metrics.py). So the published evaluation first reduces every completion to the ground truth's 893
-points by farthest-point sampling, and ``score_completion`` reports that number too
+a sphere against 893 of its points: 0.76 mm given as 893 points, 0.43 mm as 65,536;
+tests/test_metrics.py). So the published evaluation first reduces every completion to the ground
+truth's 893 points by farthest-point sampling, and ``score_completion`` reports that number too
 (``cd_l1_fps_mm``); compare methods and papers by it, or at equal point counts.
 """
 

@@ -204,7 +204,8 @@ def train(
         record = {"epoch": epoch, "train_cd_l1_mm": sum(losses) / len(train_idx) * UNIT_M * 1000,
                   "val_cd_l1_mm": val, "seconds": time.perf_counter() - start}  # fmt: skip
         history.append(record)
-        if epoch == config.epochs if val is None else val < best:
+        keep = epoch == config.epochs if val is None else val < best  # without validation: the last epoch
+        if keep:
             best, kept = val, epoch
             save_weights(out_dir / "posenet.pt", network, net, {"best_epoch": kept, "best_val_cd_l1_mm": val})
         on_epoch(record)

@@ -21,6 +21,7 @@ from stbtools.metrics import DEFINITIONS
 CD_KEY = "cd_l1_mm"
 FPS_KEY = "cd_l1_fps_mm"  # CD-L1 at the ground truth's size: comparable across methods and with papers
 FSCORE_KEYS = ("fscore_1mm", "fscore_2mm", "fscore_5mm")
+SCORE_KEYS = (FPS_KEY, *FSCORE_KEYS)  # reported beside CD-L1 for every sample and method
 RANKED = 3  # best and worst samples rendered per method
 
 
@@ -119,11 +120,10 @@ def completion_section(folder: Path, manifest: dict, root: Path, problems: Probl
         "folder": _relative(folder, root),
         "samples": len(rows),
         CD_KEY: statistics([r[CD_KEY] for r in rows]),
-        **{key: statistics([r[key] for r in rows if key in r]) for key in (FPS_KEY, *FSCORE_KEYS)},
+        **{key: statistics([r[key] for r in rows if key in r]) for key in SCORE_KEYS},
         "best": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[:RANKED]],
         "worst": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[::-1][:RANKED]],
-        "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in (FPS_KEY, *FSCORE_KEYS)}}
-                       for r in rows],
+        "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in SCORE_KEYS}} for r in rows],
     }
 
 
@@ -232,7 +232,7 @@ def compare(current: dict, baseline: dict) -> dict:
             continue
         base = base_methods[method]
         entry = {"method": method, "samples": row["samples"], "baseline_samples": base["samples"]}
-        for key in (CD_KEY, FPS_KEY, *FSCORE_KEYS):
+        for key in (CD_KEY, *SCORE_KEYS):
             now, before = row[key]["mean"], base[key]["mean"]
             entry[key] = {"current": now, "baseline": before,
                           "delta": None if now is None or before is None else now - before}  # fmt: skip
