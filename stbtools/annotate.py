@@ -255,7 +255,8 @@ def align_folder(
         start = _init_for(init_path, cloud)
         samples.append(Sample(cloud.stem, (cloud, template_path) + ((start,) if start else ())))
     settings = {"align": _json_ready(config), "seed": seed, "prior": prior}
-    folder = OutputFolder(out, "annotate-align", settings, overwrite)
+    sources = [Path(input_path), template_path, *([init_path] if init_path else [])]
+    folder = OutputFolder(out, "annotate-align", settings, overwrite, inputs=sources)
 
     def process(sample: Sample) -> list[str]:
         cloud = sample.inputs[0]
@@ -392,7 +393,8 @@ def check_folder(
         raise InputError("holds no .npz completion pairs to check", input_path)
     extra = () if template_path is None else (Path(template_path),)
     samples = [Sample(p.stem, (p, *extra)) for p in pairs]
-    folder = OutputFolder(out, "annotate-check", {"check": _json_ready(config)}, overwrite)
+    folder = OutputFolder(out, "annotate-check", {"check": _json_ready(config)}, overwrite,
+                          inputs=(Path(input_path), *extra), summaries=("qa.json", "qa.html"))  # fmt: skip
 
     def process(sample: Sample) -> list[str]:
         path = sample.inputs[0]

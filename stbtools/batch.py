@@ -22,7 +22,7 @@ import hashlib
 import json
 import multiprocessing
 import os
-import shutil
+import traceback
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -34,19 +34,25 @@ from pathlib import Path
 from stbtools import __version__
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
 from stbtools.io.atomic import write_json
+from stbtools.io.paths import leaves_folder, name_problem
 from stbtools.optional import require
 
 MANIFEST = "manifest.json"
 LOG = "batch-log.jsonl"
+DEBUG_ENV = "STBTOOLS_DEBUG"  # set by the CLI's --debug; inherited by worker processes
 
 
 def hash_files(paths: Iterable[Path]) -> str:
     """sha256 over the names and bytes of ``paths``, in order."""
     digest = hashlib.sha256()
     for path in paths:
-        digest.update(path.name.encode() + b"\0")
+        digest.update(os.fsencode(path.name) + b"\0")
         try:
-            digest.update(path.read_bytes())
+            if not path.is_file():  # a FIFO or a device would block or never end
+                raise InputError("no such file" if not path.exists() else "not a regular file", path)
+            with open(path, "rb") as handle:
+                while chunk := handle.read(1 << 20):
+                    digest.update(chunk)
         except OSError as exc:
             raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
     return digest.hexdigest()
@@ -107,52 +113,90 @@ def execution(config: ExecutionConfig) -> Iterator[ExecutionConfig]:
 
 
 class OutputFolder:
-    """An output folder tied to one stage and config. Opening it creates or checks the manifest."""
+    """An output folder tied to one stage and config. Opening it creates or checks the manifest.
 
-    def __init__(self, root: str | Path, stage: str, config: dict, overwrite: bool = False):
+    ``inputs`` are the stage's sources (files or folders): a folder that is one of them, or holds
+    one, is refused, so that nothing a stage reads can be replaced or deleted by it. With
+    ``overwrite`` the results of an earlier run of the same stage are deleted first: the files its
+    log lists, its ``summaries`` (files written beside the samples, e.g. ``metrics.json``), the log
+    and the manifest; nothing else is touched, and a folder of another stage is refused.
+    """
+
+    def __init__(self, root: str | Path, stage: str, config: dict, overwrite: bool = False,
+                 inputs: Iterable[str | Path] = (), summaries: Iterable[str] = ()):  # fmt: skip
         self.root = Path(root)
         self.stage = stage
         # As the manifest will hold it (tuples become lists), so that a resume compares like with like.
         self.config = json.loads(json.dumps(config))
+        self.summaries = tuple(summaries)
         manifest_path = self.root / MANIFEST
         if self.root.exists() and not self.root.is_dir():
             raise OutputConflictError("output exists and is not a folder", self.root)
-        if overwrite and manifest_path.exists():
-            for entry in self.root.iterdir():  # a manifest says a previous run wrote all of this
-                if entry.is_dir():
-                    shutil.rmtree(entry)
-                else:
-                    entry.unlink()
+        refuse_inputs_inside(self.root, inputs)
+        try:
+            holds_files = self.root.is_dir() and any(self.root.iterdir())
+        except OSError as exc:
+            raise OutputConflictError(f"cannot read the output folder: {exc.strerror or exc}", self.root) from None
         if manifest_path.exists():
-            self._check_manifest(manifest_path)
-            _remove_temporaries(self.root)
-        elif self.root.exists() and any(self.root.iterdir()):
+            self._check_stage(manifest_path)
+            if overwrite:
+                self._clear()
+            else:
+                self._check_config(manifest_path)
+                _remove_temporaries(self.root)
+        elif holds_files:
             raise OutputConflictError(
                 "output folder is not empty and holds no stbtools manifest; choose an empty folder", self.root
             )
-        else:
-            write_json(manifest_path, {
-                "tool": "stbtools", "version": __version__, "stage": stage, "config": config,
-                "command": [Path(sys.argv[0]).name, *sys.argv[1:]],
-            })  # fmt: skip
+        if not manifest_path.exists():
+            try:
+                write_json(manifest_path, {
+                    "tool": "stbtools", "version": __version__, "stage": stage, "config": config,
+                    "command": [Path(sys.argv[0]).name, *sys.argv[1:]],
+                })  # fmt: skip
+            except OSError as exc:
+                raise OutputConflictError(f"cannot write to the output folder: {exc.strerror or exc}", self.root) from None
         self.records = self._read_log()
 
-    def _check_manifest(self, path: Path) -> None:
+    def _manifest(self, path: Path) -> dict:
         try:
             manifest = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise OutputConflictError(f"unreadable manifest ({exc}); use --overwrite to start again", path) from None
-        if manifest.get("stage") != self.stage:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise OutputConflictError(f"unreadable manifest ({exc}); remove the folder or choose another", path) from None
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("config", {}), dict):
+            raise OutputConflictError("not an stbtools manifest; remove the folder or choose another", path)
+        return manifest
+
+    def _check_stage(self, path: Path) -> None:
+        stage = self._manifest(path).get("stage")
+        if stage != self.stage:
             raise OutputConflictError(
-                f"holds results of stage '{manifest.get('stage')}', not '{self.stage}'; use another folder", self.root
-            )
-        old = manifest.get("config", {})
+                f"holds results of stage '{stage}', not '{self.stage}' (even --overwrite replaces only this "
+                "stage's results); use another folder", self.root,
+            )  # fmt: skip
+
+    def _check_config(self, path: Path) -> None:
+        old = self._manifest(path).get("config", {})
         changed = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in self.config.items() if old.get(k) != v]
         if changed:
             raise OutputConflictError(
                 f"holds results made with another config ({'; '.join(changed)}); use --overwrite or another folder",
                 self.root,
             )
+
+    def _clear(self) -> None:
+        """Delete what an earlier run of this stage wrote here (see the class docstring), and the
+        folders that this leaves empty."""
+        written = {out for record in self._read_log().values() for out in record.get("outputs", ())}
+        written |= {*self.summaries, LOG, MANIFEST}
+        for name in sorted(written):
+            path = self.root / name
+            if not leaves_folder(name) and path.is_file():
+                path.unlink()
+        _remove_temporaries(self.root)
+        for folder in sorted((p for p in self.root.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
+            if not any(folder.iterdir()):
+                folder.rmdir()
 
     def _read_log(self) -> dict[str, dict]:
         records: dict[str, dict] = {}
@@ -170,7 +214,8 @@ class OutputFolder:
                 record = json.loads(line)
             except json.JSONDecodeError:
                 continue
-            records[record["sample"]] = record
+            if _well_formed(record):
+                records[record["sample"]] = record
         return records
 
     def check_inputs(self, samples: Sequence[Sample], hashes: dict[str, str]) -> None:
@@ -201,6 +246,9 @@ class OutputFolder:
         return True
 
     def record(self, sample: str, inputs_hash: str, outcome: Outcome) -> None:
+        for out in outcome.outputs:
+            if leaves_folder(out):
+                raise InputError(f"sample '{sample}' wrote {out!r}, outside the output folder", self.root)
         entry = {"sample": sample, "status": outcome.status, "inputs": inputs_hash,
                  "outputs": list(outcome.outputs), "message": outcome.message}  # fmt: skip
         if outcome.status == "done":
@@ -213,6 +261,24 @@ class OutputFolder:
             log.write(json.dumps(entry, sort_keys=True) + "\n")
 
 
+def _well_formed(record: object) -> bool:
+    """Whether a log line is a record this module wrote (a hand-edited or foreign line is ignored)."""
+    return (isinstance(record, dict) and isinstance(record.get("sample"), str)
+            and isinstance(record.get("status"), str) and isinstance(record.get("inputs"), str)
+            and isinstance(record.get("outputs", []), list) and all(isinstance(o, str) for o in record.get("outputs", []))
+            and isinstance(record.get("sizes", {}), dict))  # fmt: skip
+
+
+def refuse_inputs_inside(root: Path, inputs: Iterable[str | Path]) -> None:
+    """:class:`OutputConflictError` when the output folder ``root`` is one of ``inputs`` or holds one."""
+    out = root.resolve()
+    for source in inputs:
+        path = Path(source).resolve()
+        if path == out or path.is_relative_to(out):
+            what = "is the input" if path == out else f"holds the input {source}"
+            raise OutputConflictError(f"the output folder {what}; choose another folder", root)
+
+
 def _remove_temporaries(root: Path) -> None:
     """Delete what :func:`stbtools.io.atomic.atomic_write` leaves when a run is killed mid-write."""
     for tmp in root.rglob(".*.tmp"):
@@ -223,13 +289,19 @@ def _remove_temporaries(root: Path) -> None:
 
 
 def _run_one(process: Callable[[Sample], Sequence[str]], sample: Sample) -> tuple[str, tuple[str, ...], str]:
-    """Run one sample where it is sent; a typed error becomes a failed result (its text keeps the
-    path, which pickling the exception would lose)."""
+    """Run one sample where it is sent. A typed error becomes a failed result (its text keeps the
+    path, which pickling the exception would lose); so does any other exception, with its type:
+    one bad sample never ends the batch. ``STBTOOLS_DEBUG`` prints the traceback too."""
     start = time.perf_counter()
     try:
         written = tuple(process(sample))
     except StbError as exc:
         return "failed", (), str(exc)
+    except Exception as exc:  # noqa: BLE001 - the batch goes on; the failure names the type
+        if os.environ.get(DEBUG_ENV):
+            traceback.print_exc()
+        text = " ".join(str(exc).split())[:300]
+        return "failed", (), f"unexpected {type(exc).__name__}" + (f": {text}" if text else "")
     return "done", written, f"{time.perf_counter() - start:.3f} s"
 
 
@@ -317,10 +389,18 @@ def run_batch(
     """
     execution = execution or _execution.get()
     execution.check()
+    first: dict[str, Sample] = {}
+    for sample in samples:
+        if sample.id in first:
+            named = " and ".join(str(s.inputs[0]) if s.inputs else s.id for s in (first[sample.id], sample))
+            raise InputError(f"two inputs make the sample '{sample.id}': {named}; rename one or move it elsewhere")
+        first[sample.id] = sample
     hashes = {}
     outcomes: dict[str, Outcome] = {}
     for sample in samples:
         try:
+            if (problem := name_problem(sample.id)) is not None:
+                raise InputError(f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None)
             hashes[sample.id] = hash_files(sample.inputs)
         except StbError as exc:
             hashes[sample.id] = ""

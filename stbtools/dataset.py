@@ -19,6 +19,7 @@ from stbtools.batch import LOG, MANIFEST, hash_bytes
 from stbtools.complete.train import load_pairs, split_by_group
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import write_bytes, write_json
+from stbtools.io.paths import check_name, referenced
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
 
@@ -168,10 +169,11 @@ def export(folder: str | Path, out: str | Path, layout: str = "npz", split: dict
     for name in SPLITS:
         ids[name] = []
         for rel in split.get(name, []):
-            pair = read_pair(folder / rel)
+            path = referenced(folder, rel, f"split entry of {name}", base=folder)
+            pair = read_pair(path)
             if pair.complete is None:
-                raise InputError("pair has no ground truth ('model_pcd_transformed') to export", folder / rel)
-            model = rel.removesuffix(".npz").replace("/", "__")
+                raise InputError("pair has no ground truth ('model_pcd_transformed') to export", path)
+            model = check_name(rel.removesuffix(".npz").replace("/", "__"), path)
             ids[name].append(model)
             if layout == "npz":
                 write_pair(out / name / f"{model}.npz", CompletionPair(pair.partial, pair.complete, pair.transform))

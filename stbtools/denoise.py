@@ -200,7 +200,7 @@ def denoise_frames(
     """
     frames_dir = Path(frames_dir)
     camera = read_camera(frames_dir / CAMERA_FILE)
-    output = OutputFolder(out_dir, "denoise", to_dict(config), overwrite)
+    output = OutputFolder(out_dir, "denoise", to_dict(config), overwrite, inputs=(frames_dir,))
 
     def process(sample: Sample) -> list[str]:
         scene = denoise_frame(read_frame(frames_dir, sample.id, camera), config)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import tomllib
 import typing
 from collections.abc import Callable
@@ -33,9 +32,9 @@ from stbtools.config import field_docs, to_dict
 from stbtools.denoise import DenoiseConfig, denoise_frames
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import write_bytes, write_json
-from stbtools.io.clouds import read_cloud, write_ply
+from stbtools.io.clouds import write_ply
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
-from stbtools.plan.scene import read_scene
+from stbtools.plan.scene import read_scene, scene_sources
 from stbtools.segment import SegmentConfig, segment_frames
 from stbtools.types import Cloud
 
@@ -185,28 +184,28 @@ def default_method() -> str:
 
 def complete_segmented(segmented: Path, out: Path, method: str, overwrite: bool = False,
                        on_outcome: Callable[[Outcome], None] = lambda o: None) -> list[Outcome]:  # fmt: skip
-    """Complete every berry of a segment output folder: ``out/<frame>/<berry>.ply`` and
-    ``out/<frame>/scene.json`` (partial and completed cloud of each berry, the plan stage's input)."""
+    """Complete every berry of a segment output folder into ``out/<frame>/``: per berry its partial
+    (``<berry>.partial.ply``) and completed cloud (``<berry>.ply``), and ``scene.json`` listing
+    both (the plan stage's input; the folder is self-contained). A frame without berries gets a
+    scene.json listing none."""
     index_files = sorted(segmented.glob("*/instances.json"))
     completer = make_completer(method)
-    output = OutputFolder(out, "complete-frames", {"method": method}, overwrite)
+    output = OutputFolder(out, "complete-frames", {"method": method}, overwrite, inputs=(segmented,))
 
     def process(sample: Sample) -> list[str]:
-        index = json.loads(sample.inputs[0].read_text())
-        frame = sample.id
+        scene = read_scene(sample.inputs[0])
+        completed = completer.complete([b.points for b in scene.berries]) if scene.berries else []
         records, written = [], []
-        partials = [read_cloud(sample.inputs[0].parent / i["file"]).points for i in index["instances"]]
-        completed = completer.complete(partials) if partials else []
-        for inst, cloud in zip(index["instances"], completed):
-            write_ply(output.root / frame / inst["file"], Cloud(cloud))
-            written.append(f"{frame}/{inst['file']}")
-            partial = os.path.relpath(sample.inputs[0].parent / inst["file"], output.root / frame)
-            records.append({"id": inst["id"], "label": inst["label"], "cloud": partial, "completed": inst["file"]})
-        write_json(output.root / frame / "scene.json", {"instances": records})
-        return [*written, f"{frame}/scene.json"]
+        for berry, cloud in zip(scene.berries, completed):
+            name = f"{berry.id:03d}_{berry.label}"
+            write_ply(output.root / sample.id / f"{name}.partial.ply", Cloud(berry.points))
+            write_ply(output.root / sample.id / f"{name}.ply", Cloud(cloud))
+            written += [f"{sample.id}/{name}.partial.ply", f"{sample.id}/{name}.ply"]
+            records.append({"id": berry.id, "label": berry.label, "cloud": f"{name}.partial.ply", "completed": f"{name}.ply"})
+        write_json(output.root / sample.id / "scene.json", {"instances": records})
+        return [*written, f"{sample.id}/scene.json"]
 
-    samples = [Sample(f.parent.name, (f, *(f.parent / i["file"] for i in json.loads(f.read_text())["instances"])))
-               for f in index_files]  # fmt: skip
+    samples = [Sample(f.parent.name, (f, *scene_sources(f))) for f in index_files]
     return run_batch(samples, process, output, on_outcome)
 
 
@@ -214,7 +213,7 @@ def plan_frames(completed: Path, out: Path, config: PlanConfig = PlanConfig(), o
                 on_outcome: Callable[[Outcome], None] = lambda o: None) -> list[Outcome]:  # fmt: skip
     """Plan a grasp for every ``completed/<frame>/scene.json``: ``out/<frame>/plan.json`` and
     ``occupancy.npz`` (a frame without a ripe berry gets a plan.json saying so)."""
-    output = OutputFolder(out, "plan", {"plan": to_dict(config)}, overwrite)
+    output = OutputFolder(out, "plan", {"plan": to_dict(config)}, overwrite, inputs=(completed,))
 
     def process(sample: Sample) -> list[str]:
         scene = read_scene(sample.inputs[0])

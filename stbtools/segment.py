@@ -214,7 +214,8 @@ def segment_frames(
         settings["colour"] = to_dict(colour)
     else:
         samples = [replace(s, inputs=s.inputs + _mask_files(Path(masks), s.id)) for s in samples]
-    output = OutputFolder(out_dir, "segment", settings, overwrite)
+    sources = (frames_dir,) if source is None else (frames_dir, Path(masks))
+    output = OutputFolder(out_dir, "segment", settings, overwrite, inputs=sources)
 
     def process(sample: Sample) -> list[str]:
         frame = read_frame(frames_dir, sample.id, camera)
@@ -274,7 +275,7 @@ def segment_clouds(
     if not files:
         raise InputError(f"no point clouds ({', '.join(CLOUD_SUFFIXES)}) in the folder", clouds_dir)
     settings = {"denoise": to_dict(denoise), "segment": to_dict(config), "label": label, "input": "clouds"}
-    output = OutputFolder(out_dir, "segment", settings, overwrite)
+    output = OutputFolder(out_dir, "segment", settings, overwrite, inputs=(clouds_dir,))
 
     def process(sample: Sample) -> list[str]:
         cloud = read_cloud(sample.inputs[0])

@@ -115,7 +115,9 @@ def test_scene_files_and_segment_output_are_read(tmp_path):
     ("text", "message"),
     [
         ("{not json", "malformed JSON"),
-        ('{"instances": []}', "the scene lists no instances"),
+        ('{"instances": [{"id": 1, "label": "ripe", "cloud": "../a.ply"}]}', "points outside its folder"),
+        ('{"instances": [{"id": 1, "label": "ripe", "cloud": "/etc/passwd"}]}', "points outside its folder"),
+        ('{"instances": [{"id": 1, "label": "ripe", "cloud": 7}]}', "must be a non-empty string"),
         ('[1, 2]', "not a scene"),
         ('{"instances": [{"id": 1, "cloud": "a.ply"}]}', "instance 0 has no label"),
         ('{"instances": [{"id": 1, "label": "green", "cloud": "a.ply"}]}', "instance 0 has label 'green'"),
@@ -129,3 +131,25 @@ def test_bad_scene_files_fail_with_the_file_named(tmp_path, text, message):
     with pytest.raises(InputError, match=message) as error:
         read_scene(tmp_path / "scene.json")
     assert str(tmp_path) in str(error.value)
+
+
+def test_a_scene_without_berries_is_valid_and_gets_a_plan_saying_so(tmp_path):
+    (tmp_path / "scene.json").write_text('{"instances": []}')
+    scene = read_scene(tmp_path)
+    assert scene.berries == []
+    result = plan_scene(scene)
+    assert result.trajectory is None and result.target_id is None
+    assert result.reason == "no ripe berry in the scene"
+    assert result.to_dict(make_robot(scene, PlanConfig()))["status"] == "no_plan"
+
+
+def test_a_cloud_outside_the_scene_folder_is_read_only_when_allowed(tmp_path):
+    from stbtools.io.paths import outside_reads
+
+    write_ply(tmp_path / "a.ply", Cloud(_sphere_points((0, 0, 0.4))))
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "scene" / "scene.json").write_text('{"instances": [{"id": 1, "label": "ripe", "cloud": "../a.ply"}]}')
+    with pytest.raises(InputError, match="pass --allow-outside"):
+        read_scene(tmp_path / "scene")
+    with outside_reads(True):
+        assert len(read_scene(tmp_path / "scene").berries[0].points) == 600

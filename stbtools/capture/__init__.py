@@ -36,6 +36,7 @@ from stbtools.denoise import backproject
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import write_ply
+from stbtools.io.paths import check_name
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.types import Camera, Cloud, Frame, depth_to_metres
 
@@ -225,7 +226,8 @@ def convert(
     stay valid and ``frames.json`` lists them.
     """
     settings = to_dict(config) | {"format": source.format, "source": str(source.path.resolve())}
-    output = OutputFolder(out_dir, "capture", settings, overwrite)
+    output = OutputFolder(out_dir, "capture", settings, overwrite, inputs=(source.path,),
+                          summaries=(CAMERA_FILE, FRAMES_INDEX))  # fmt: skip
     camera = source.camera
     write_camera(output.root / CAMERA_FILE, camera)
     outcomes: list[Outcome] = []
@@ -256,6 +258,7 @@ def convert(
 
 
 def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Path) -> tuple[list[str], dict]:
+    check_name(item.id, path)
     frame = item.load()
     rgb, depth = frame.rgb, frame.depth
     size = (camera.height, camera.width)

@@ -88,6 +88,9 @@ def image_files(folder: Path) -> list[str]:
     return names
 
 
+MODEL_FILES = ("points.ply", "cameras.json", "poses.json", "summary.json")  # sparse/ and colmap/ are rewritten whole
+
+
 def run_sfm(
     images: str | Path,
     out_dir: str | Path,
@@ -104,7 +107,8 @@ def run_sfm(
     pycolmap = require("pycolmap", "sfm")
     images = Path(images)
     names = image_files(images)
-    output = OutputFolder(out_dir, "sfm", to_dict(config) | {"images": str(images.resolve())}, overwrite)
+    output = OutputFolder(out_dir, "sfm", to_dict(config) | {"images": str(images.resolve())}, overwrite,
+                          inputs=(images,), summaries=MODEL_FILES)  # fmt: skip
     work = output.root / "colmap"
     shutil.rmtree(work, ignore_errors=True)  # a database of an interrupted run would be appended to
     work.mkdir()
@@ -161,7 +165,7 @@ def convert_model(model: str | Path, out_dir: str | Path, overwrite: bool = Fals
         reconstruction = pycolmap.Reconstruction(model)
     except (RuntimeError, ValueError) as exc:
         raise InputError(f"unreadable COLMAP model: {exc}", model) from None
-    output = OutputFolder(out_dir, "colmap", {"model": str(model.resolve())}, overwrite)
+    output = OutputFolder(out_dir, "colmap", {"model": str(model.resolve())}, overwrite, inputs=(model,), summaries=MODEL_FILES)
     return write_model(reconstruction, output.root, reconstruction.num_images(), min_registered_share, [])
 
 

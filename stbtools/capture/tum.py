@@ -32,6 +32,7 @@ from stbtools.capture.folder import read_intrinsics
 from stbtools.errors import InputError
 from stbtools.io.frames import read_depth
 from stbtools.io.images import read_image
+from stbtools.io.paths import referenced
 from stbtools.types import Camera
 
 TUM_DEPTH_SCALE = 5000.0
@@ -56,7 +57,8 @@ def read_list(path: Path, columns: int) -> tuple[np.ndarray, list[list[str]]]:
     if not path.is_file():
         raise InputError("missing TUM list file", path)
     stamps, rows = [], []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    # Only the stamps and file names must be text; a comment in another encoding is no fault.
+    for number, line in enumerate(path.read_bytes().decode("utf-8", errors="replace").splitlines(), start=1):
         words = line.split()
         if not words or words[0].startswith("#"):
             continue
@@ -64,6 +66,8 @@ def read_list(path: Path, columns: int) -> tuple[np.ndarray, list[list[str]]]:
             if len(words) < columns:
                 raise ValueError(f"expected {columns} columns, got {len(words)}")
             stamps.append(float(words[0]))
+            if not np.isfinite(stamps[-1]):
+                raise ValueError(f"timestamp {words[0]!r} is not a finite number")
         except ValueError as exc:
             raise InputError(f"line {number}: {exc}", path) from None
         rows.append(words[1:columns])
@@ -81,15 +85,16 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     poses = _poses(path / "groundtruth.txt", rgb_t, config.pair_tolerance_s, notes)
     items = []
     for i, j in pairs:
-        rgb, depth = path / rgb_rows[i][0], path / depth_rows[j][0]
+        rgb, depth = (path / "rgb.txt", rgb_rows[i][0]), (path / "depth.txt", depth_rows[j][0])
         info = {"rgb_timestamp_s": float(rgb_t[i]), "depth_timestamp_s": float(depth_t[j]),
                 "rgb_file": rgb_rows[i][0], "depth_file": depth_rows[j][0]}  # fmt: skip
         items.append(Item(f"{i:06d}", float(rgb_t[i]), _loader(rgb, depth, poses.get(i)), info))
     return Source("tum", path, camera, items, detect(path) or "", len(items), notes)
 
 
-def _loader(rgb: Path, depth: Path, pose: np.ndarray | None):
-    return lambda: CapturedFrame(read_image(rgb, color=True), read_depth(depth), pose)
+def _loader(rgb: tuple[Path, str], depth: tuple[Path, str], pose: np.ndarray | None):
+    """Each image as its list file names it (a path leaving the sequence is refused per frame)."""
+    return lambda: CapturedFrame(read_image(referenced(*rgb, "image"), color=True), read_depth(referenced(*depth, "image")), pose)
 
 
 def _camera(path: Path, config: CaptureConfig, notes: list[str]) -> Camera:
@@ -116,6 +121,12 @@ def _poses(path: Path, rgb_t: np.ndarray, tolerance_s: float, notes: list[str]) 
         values = np.array(rows, dtype=np.float64)
     except ValueError as exc:
         raise InputError(f"ground truth must be numbers: {exc}", path) from None
+    if not np.isfinite(values).all():
+        raise InputError("ground truth holds NaN or infinite values", path)
+    norms = np.linalg.norm(values[:, 3:7], axis=1)
+    if len(values) and norms.min() < 1e-6:
+        line = int(np.argmin(norms))
+        raise InputError(f"ground-truth pose at {stamps[line]:.6f} s has a zero quaternion (not a rotation)", path)
     poses = {}
     for i, j in pair_by_time(rgb_t, stamps, tolerance_s):
         pose = np.eye(4)

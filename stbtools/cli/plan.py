@@ -37,7 +37,7 @@ def plan(
     files = _scene_files(scene)
     single = len(files) == 1 and (scene.is_file() or scene_file(scene) == files[0])
     scenes = {f: read_scene(f) for f in files} if single else {}  # a bad single file fails here, with its name
-    output = OutputFolder(out, "plan", {"plan": to_dict(config)}, overwrite)
+    output = OutputFolder(out, "plan", {"plan": to_dict(config)}, overwrite, inputs=(scene,))
 
     def process(sample: Sample) -> list[str]:
         parsed = scenes.get(sample.inputs[0]) or read_scene(sample.inputs[0])

@@ -63,7 +63,8 @@ def complete_folder(
     options = options or {}
     completer = make_completer(method, **options)
     settings = {"method": method, "gt": str(gt_dir) if gt_dir else None, **{k: str(v) for k, v in options.items()}}
-    output = OutputFolder(out_dir, "complete", settings, overwrite)
+    sources = [input_dir, *([gt_dir] if gt_dir else []), *(Path(v) for v in options.values())]
+    output = OutputFolder(out_dir, "complete", settings, overwrite, inputs=sources, summaries=(METRICS,))
 
     def process(sample: Sample) -> list[str]:
         partial, truth = read_partial(sample.inputs[0])

@@ -340,7 +340,8 @@ def evaluate_scenes(scenes_dir: str | Path, out_dir: str | Path, plan_config: Pl
     completer = make_completer(config.completion_method) if completed is None else None  # weights load once
     settings = {"plan": to_dict(plan_config), "evaluate": to_dict(config), "conditions": list(CONDITIONS),
                 "completed": None if completed is None else str(completed.resolve())}  # fmt: skip
-    output = OutputFolder(out_dir, "plan-evaluate", settings, overwrite)
+    sources = (scenes_dir,) if completed is None else (scenes_dir, completed)
+    output = OutputFolder(out_dir, "plan-evaluate", settings, overwrite, inputs=sources, summaries=("summary.json",))
 
     def process(sample: Sample) -> list[str]:
         result = evaluate_scene(read_truth(sample.inputs[0]), CONDITIONS, plan_config, config, completed, completer)

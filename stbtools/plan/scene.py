@@ -21,6 +21,7 @@ import numpy as np
 
 from stbtools.errors import InputError
 from stbtools.io.clouds import read_cloud
+from stbtools.io.paths import referenced
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, check_transform
 from stbtools.types import RIPENESS
 
@@ -72,8 +73,6 @@ def read_scene(path: str | Path) -> Scene:
         raise InputError(f"malformed JSON: {exc.msg} at line {exc.lineno}", path) from None
     if not isinstance(doc, dict) or not isinstance(doc.get("instances"), list):
         raise InputError("not a scene: expected an object with an 'instances' list", path)
-    if not doc["instances"]:
-        raise InputError("the scene lists no instances", path)
     berries, seen = [], set()
     for n, item in enumerate(doc["instances"]):
         berries.append(_berry(item, n, path))
@@ -83,8 +82,20 @@ def read_scene(path: str | Path) -> Scene:
     transform = check_transform(doc["camera_to_base"], path) if "camera_to_base" in doc else DEFAULT_CAMERA_TO_BASE
     rest = np.empty((0, 3))
     if doc.get("scene_cloud"):
-        rest = read_cloud(path.parent / doc["scene_cloud"]).points
+        rest = read_cloud(referenced(path, doc["scene_cloud"], "scene_cloud")).points
     return Scene(berries, transform, rest, path)
+
+
+def scene_sources(path: Path) -> tuple[Path, ...]:
+    """The cloud files a scene file lists, as far as it can be read (hashed with it for resume;
+    a broken file is reported when it is read as a scene)."""
+    try:
+        doc = json.loads(path.read_text())
+        items = [i for i in doc["instances"] if isinstance(i, dict)]
+        names = [i.get("completed") or i.get("cloud") or i.get("file") for i in items]
+        return tuple(referenced(path, name) for name in names)
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError, KeyError, TypeError, InputError):
+        return ()
 
 
 def _berry(item, n: int, path: Path) -> Berry:
@@ -99,7 +110,8 @@ def _berry(item, n: int, path: Path) -> Berry:
         raise InputError(f"instance {n} has label {item['label']!r}; expected one of {', '.join(RIPENESS)}", path)
     if not isinstance(item["id"], int) or isinstance(item["id"], bool):
         raise InputError(f"instance {n} has id {item['id']!r}; expected an integer", path)
-    points = read_cloud(path.parent / cloud).points
+    cloud_path = referenced(path, cloud, f"instance {item['id']}'s cloud")
+    points = read_cloud(cloud_path).points
     if not len(points):
-        raise InputError(f"instance {item['id']}'s cloud is empty", path.parent / cloud)
+        raise InputError(f"instance {item['id']}'s cloud is empty", cloud_path)
     return Berry(item["id"], item["label"], points)

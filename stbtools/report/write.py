@@ -59,6 +59,26 @@ def _renders(results: Path, report: dict, figures: Path) -> None:
                 entry["render"] = f"figures/{name}"
 
 
+def _markdown_text(value):
+    """Text from the results as Markdown shows it literally: HTML and table syntax defused."""
+    if not isinstance(value, str):
+        return value
+    return value.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace("|", "\\|")
+
+
+def _environment(jinja2, markdown: bool):
+    """The Jinja environment of the HTML page (everything escaped) or of the Markdown report."""
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=not markdown,
+                             finalize=_markdown_text if markdown else None,
+                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)  # fmt: skip
+    env.filters["mm"] = lambda v: "–" if v is None else f"{v:.2f}"
+    env.filters["pct"] = lambda v: "–" if v is None else f"{100 * v:.1f}"
+    env.filters["ratio"] = lambda v: "–" if v is None else f"{v:.2f}"
+    env.filters["signed"] = lambda v, scale=1.0: "–" if v is None else f"{scale * v:+.2f}"
+    env.filters["tojson_pretty"] = lambda v: json.dumps(v, indent=1, sort_keys=True)
+    return env
+
+
 def write_report(results: str | Path, out: str | Path, baseline: str | Path | None = None, overwrite: bool = False) -> dict:
     """Assemble the report of ``results`` (compared with ``baseline`` if given) and write it to
     ``out``; returns the dict written to ``report.json``. A results folder with missing or corrupt
@@ -88,14 +108,7 @@ def write_report(results: str | Path, out: str | Path, baseline: str | Path | No
         report["figures"] = {"distributions": "figures/distributions.png"}
     _renders(results, report, figures)
     write_json(out / "report.json", report)
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=jinja2.select_autoescape(["html"]),
-                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)  # fmt: skip
-    env.filters["mm"] = lambda v: "–" if v is None else f"{v:.2f}"
-    env.filters["pct"] = lambda v: "–" if v is None else f"{100 * v:.1f}"
-    env.filters["ratio"] = lambda v: "–" if v is None else f"{v:.2f}"
-    env.filters["signed"] = lambda v, scale=1.0: "–" if v is None else f"{scale * v:+.2f}"
-    env.filters["tojson_pretty"] = lambda v: json.dumps(v, indent=1, sort_keys=True)
     context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY, "fps_key": FPS_KEY}
-    write_bytes(out / "index.html", env.get_template("report.html.j2").render(context).encode())
-    write_bytes(out / "report.md", env.get_template("report.md.j2").render(context).encode())
+    write_bytes(out / "index.html", _environment(jinja2, markdown=False).get_template("report.html.j2").render(context).encode())
+    write_bytes(out / "report.md", _environment(jinja2, markdown=True).get_template("report.md.j2").render(context).encode())
     return report

@@ -214,6 +214,9 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
                       f"truth/{frame_id}.json"]  # fmt: skip
 
 
+SUMMARY_FILES = ("coco.json", "dataset.json", "frames/camera.json")  # written beside the scenes
+
+
 def synth_scenes(
     out: str | Path,
     count: int,
@@ -238,7 +241,8 @@ def synth_scenes(
     camera = check_scene_config(config, shapes, template)
     settings = {"seed": seed, "count": count, "scene": to_dict(config), "shapes": to_dict(shapes),
                 "sensor": to_dict(sensor), "dataset": to_dict(dataset)}  # fmt: skip
-    output = OutputFolder(out, "synth-scenes", settings, overwrite)
+    output = OutputFolder(out, "synth-scenes", settings, overwrite, inputs=[Path(config.template)] if config.template else [],
+                          summaries=SUMMARY_FILES)  # fmt: skip
     root = output.root
     write_camera(root / "frames" / CAMERA_FILE, camera)
     inputs = (Path(config.template),) if config.template else ()

@@ -109,7 +109,8 @@ def occlude_files(
     a file gives the same result alone or in a folder, and a resumed run the same bytes.
     """
     files = input_files(Path(input_path))
-    output = OutputFolder(out, "synth-occlude", {"seed": seed, "coverages": list(coverages)}, overwrite)
+    output = OutputFolder(out, "synth-occlude", {"seed": seed, "coverages": list(coverages)}, overwrite,
+                          inputs=(Path(input_path),))  # fmt: skip
 
     def process(sample: Sample) -> list[str]:
         src = sample.inputs[0]

@@ -1,0 +1,90 @@
+"""Names and paths that come from inputs: which names may name an output, and where a path found
+inside a file may point.
+
+Two rules (docs/formats.md, "Paths"):
+
+- every output path is built from a checked name and stays inside the output folder: a sample
+  named ``..``, ``.``, ``.hidden``, ``a/b`` or one too long for a file system is refused;
+- a path read from a file (``scene.json`` clouds, ``instances.json`` files, TUM lists, split
+  files) is relative to that file's folder and must stay inside it; an absolute path or one that
+  climbs out with ``..`` is refused unless reading outside is allowed (``--allow-outside``).
+"""
+
+from __future__ import annotations
+
+import contextvars
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from stbtools.errors import InputError
+
+# A name component must fit every common file system (255 bytes) with room for suffixes
+# (".metrics.json", ".partial.ply") and the writers' temporary names.
+MAX_NAME_BYTES = 200
+
+_outside_allowed: contextvars.ContextVar[bool] = contextvars.ContextVar("outside_allowed", default=False)
+
+
+def name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name an output file or folder, or None when it can."""
+    if not name:
+        return "an empty name"
+    if name in (".", ".."):
+        return f"{name!r} names a folder, not a sample"
+    if name.startswith("."):
+        return "a hidden name (it starts with '.'), which stbtools keeps for its temporary files"
+    if any(c in name for c in "/\\") or any(ord(c) < 32 for c in name):
+        return "a name holding a path separator or a control character"
+    try:
+        size = len(name.encode("utf-8"))
+    except UnicodeEncodeError:
+        return "a name that is not valid UTF-8"
+    if size > MAX_NAME_BYTES:
+        return f"a name of {size} bytes (at most {MAX_NAME_BYTES})"
+    return None
+
+
+def check_name(name: str, source: str | Path | None = None) -> str:
+    """``name`` if it can name an output, else :class:`InputError` naming ``source``."""
+    problem = name_problem(name)
+    if problem is not None:
+        raise InputError(f"{ascii(name)} cannot name an output: {problem}", source)
+    return name
+
+
+def leaves_folder(relative: str | Path) -> bool:
+    """Whether a relative path would leave its folder: absolute, or climbing out with ``..``."""
+    text = os.fspath(relative)
+    return os.path.isabs(text) or os.path.normpath(text).split(os.sep)[0] == ".."
+
+
+def inside(root: Path, relative: str | Path) -> Path:
+    """``root / relative``, refused with :class:`InputError` when it would leave ``root``."""
+    if leaves_folder(relative):
+        raise InputError(f"{ascii(os.fspath(relative))} would be written outside the output folder", root)
+    return root / relative
+
+
+@contextmanager
+def outside_reads(allowed: bool) -> Iterator[None]:
+    """Allow (or not) the paths found inside files to leave their folder, inside the ``with``
+    block (the CLI's ``--allow-outside``)."""
+    token = _outside_allowed.set(allowed)
+    try:
+        yield
+    finally:
+        _outside_allowed.reset(token)
+
+
+def referenced(source: Path, reference: object, what: str = "path", base: Path | None = None) -> Path:
+    """The file that ``reference``, a path written in the file ``source``, names, relative to
+    ``base`` (default: ``source``'s folder). :class:`InputError` naming ``source`` when it is not
+    a string, or leaves ``base`` (absolute, or climbing out with ``..``) while reading outside is
+    not allowed."""
+    if not isinstance(reference, str) or not reference:
+        raise InputError(f"{what} must be a non-empty string, got {reference!r}"[:200], source)
+    if leaves_folder(reference) and not _outside_allowed.get():
+        raise InputError(f"{what} {reference!r} points outside its folder (pass --allow-outside to read it)", source)
+    return (source.parent if base is None else base) / reference
