@@ -24,8 +24,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from stbtools.data import template_path
 from stbtools.errors import ConfigError, InputError
-from stbtools.geometry import check_berry_cloud, fibonacci_directions
+from stbtools.geometry import PLAUSIBLE_EXTENT_M, check_berry_cloud, fibonacci_directions, transform_points
 from stbtools.io.clouds import read_cloud
 
 MESH_SUFFIXES = (".obj", ".stl", ".off", ".glb", ".gltf")
@@ -168,7 +169,7 @@ class Alignment:
     def apply(self, template: Template | np.ndarray) -> np.ndarray:
         """(m, 3) template points moved into the camera frame, metres."""
         points = template.points if isinstance(template, Template) else np.asarray(template, dtype=np.float64)
-        return points @ self.transform[:3, :3].T + self.transform[:3, 3]
+        return transform_points(self.transform, points)
 
     def as_dict(self) -> dict:
         """JSON-ready record (metres, radians)."""
@@ -201,11 +202,11 @@ def make_template(points: np.ndarray, normals: np.ndarray | None = None, source:
     if points.ndim != 2 or points.shape[1] != 3 or len(points) < 20:
         raise InputError(f"a template needs at least 20 points (n, 3), got shape {points.shape}", source)
     extent = float((points.max(0) - points.min(0)).max())
-    if extent > 0.2:
+    if extent > PLAUSIBLE_EXTENT_M[1]:
         raise InputError(
             f"template extent {extent:.3g} m is not a strawberry's (25-45 mm): is it in millimetres? "
             "templates must be in metres", source)  # fmt: skip
-    if extent < 0.005:
+    if extent < PLAUSIBLE_EXTENT_M[0]:
         raise InputError(f"template extent {1e3 * extent:.3g} mm is too small for a strawberry; templates are metres", source)
     if normals is None:
         _, idx = cKDTree(points).query(points, k=12)
@@ -220,8 +221,9 @@ def make_template(points: np.ndarray, normals: np.ndarray | None = None, source:
 
 def load_template(path: str | Path) -> Template:
     """Read a template: a point file (.xyz, .ply, .pcd, .npz; PLY normals are used) or a mesh
-    (.obj, .stl, .off, .glb, or a PLY with faces; 4096 points sampled evenly, face normals)."""
-    path = Path(path)
+    (.obj, .stl, .off, .glb, or a PLY with faces; 4096 points sampled evenly, face normals), or a
+    shipped template by name (:data:`stbtools.data.CAD_TEMPLATES`)."""
+    path = template_path(path)
     if path.suffix.lower() in MESH_SUFFIXES or (path.suffix.lower() == ".ply" and _ply_has_faces(path)):
         import trimesh
 

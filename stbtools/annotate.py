@@ -32,7 +32,7 @@ from stbtools.align import (
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import to_dict
 from stbtools.errors import ConfigError, InputError
-from stbtools.geometry import check_berry_cloud
+from stbtools.geometry import check_berry_cloud, pose_from_pairs, transform_points
 from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import (
     CLOUD_SUFFIXES,
@@ -69,42 +69,6 @@ def read_partial(path: Path) -> np.ndarray:
 
 
 # --- starting poses ------------------------------------------------------------------------------
-
-
-def pose_from_pairs(template_points: np.ndarray, partial_points: np.ndarray, with_scale: bool = False,
-                    source: str | Path | None = None) -> np.ndarray:  # fmt: skip
-    """(4, 4) template-to-camera pose that best maps picked template points onto picked partial
-    points (Kabsch; Umeyama's scale with ``with_scale``).
-
-    Parameters
-    ----------
-    template_points, partial_points : (k, 3) float, metres, k >= 3, row i picked as a pair.
-
-    Raises
-    ------
-    InputError
-        Fewer than 3 pairs, or points (on either side) all on one line, which leaves the rotation
-        about that line undetermined.
-    """
-    a = np.asarray(template_points, dtype=np.float64)
-    b = np.asarray(partial_points, dtype=np.float64)
-    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
-        raise InputError(f"picked pairs need two (k, 3) point lists of equal length, got {a.shape} and {b.shape}", source)
-    if len(a) < 3:
-        raise InputError(f"{len(a)} picked pair(s): at least 3 are needed for a pose", source)
-    for name, points in (("template", a), ("partial", b)):
-        spread = np.linalg.svd(points - points.mean(0), compute_uv=False)
-        if spread[1] < 1e-3:  # second singular value: distance (metres) of the points from one line
-            raise InputError(f"the picked {name} points are (nearly) collinear: pick three or more points not on one line", source)
-    ca, cb = a.mean(0), b.mean(0)
-    u, sv, vt = np.linalg.svd((b - cb).T @ (a - ca))
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    rotation = u @ d @ vt
-    scale = float(np.trace(np.diag(sv) @ d) / ((a - ca) ** 2).sum()) if with_scale else 1.0
-    pose = np.eye(4)
-    pose[:3, :3] = scale * rotation
-    pose[:3, 3] = cb - scale * rotation @ ca
-    return pose
 
 
 def read_init(path: str | Path, with_scale: bool = False) -> np.ndarray:
@@ -338,7 +302,7 @@ def check_pair(pair: CompletionPair, config: CheckConfig = CheckConfig(), templa
         reasons.append(f"{100 * record['free_space_violation']:.0f} % of the ground truth's camera-facing side "
                        "lies in front of observed points")  # fmt: skip
     if template is not None and pair.transform is not None:
-        moved = template.points @ pair.transform[:3, :3].T + pair.transform[:3, 3]
+        moved = transform_points(pair.transform, template.points)
         if len(moved) == len(gt.points):
             error = float(np.linalg.norm(moved - gt.points, axis=1).mean())
         else:
@@ -491,9 +455,8 @@ def synthetic_partial(
     u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
     tri = triangles[pick]
     surface = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
-    cam = surface @ pose[:3, :3].T + pose[:3, 3]
-    col = np.rint(camera.fx * cam[:, 0] / cam[:, 2] + camera.cx).astype(int)
-    row = np.rint(camera.fy * cam[:, 1] / cam[:, 2] + camera.cy).astype(int)
+    cam = transform_points(pose, surface)
+    col, row = np.rint(camera.project(cam)).astype(int).T
     inside = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height) & (cam[:, 2] > 0)
     wall = float(cam[:, 2].max() + 0.3)
     depth = np.full((camera.height, camera.width), wall)
@@ -513,9 +476,7 @@ def synthetic_partial(
     depth = np.where(hidden, float(cam[:, 2].min()) - 0.03, depth)
     berry &= ~hidden
     raw = simulate_depth(depth, camera, rng, sensor).astype(np.float64) * sensor.depth_unit_m
-    rows, cols = np.nonzero(berry & (raw > 0))
-    z = raw[rows, cols]
-    cloud = np.stack([(cols - camera.cx) * z / camera.fx, (rows - camera.cy) * z / camera.fy, z], axis=1)
+    cloud = camera.backproject(raw, np.flatnonzero(berry & (raw > 0)))
     cloud = cloud[remove_outliers(cloud)]  # the published per-instance filter (median + 3 MAD)
     if len(cloud) > points:
         cloud = cloud[np.sort(rng.choice(len(cloud), points, replace=False))]

@@ -14,16 +14,15 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from stbtools.data import template_path
 from stbtools.errors import ConfigError, InputError
+from stbtools.geometry import PLAUSIBLE_EXTENT_M, transform_points
 from stbtools.io.atomic import write_bytes
 from stbtools.io.clouds import read_cloud
 from stbtools.optional import require
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
 POINT_SUFFIXES = (".xyz", ".pcd", ".npz")
-# A strawberry template measures 15 to 80 mm (fruit, or fruit with calyx); anything 200x larger
-# than that in "metres" is a millimetre file.
-PLAUSIBLE_EXTENT_M = (0.005, 0.2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,7 +39,7 @@ class Mesh:
 
     def transformed(self, matrix: np.ndarray) -> Mesh:
         """The mesh moved by a (4, 4) rigid transform."""
-        return Mesh(self.vertices @ matrix[:3, :3].T + matrix[:3, 3], self.faces)
+        return Mesh(transform_points(matrix, self.vertices), self.faces)
 
     def extent_m(self) -> np.ndarray:
         """(3,) bounding-box size, metres."""
@@ -344,7 +343,7 @@ def read_template(path: str | Path, from_mm: bool = False, poisson_depth: int = 
 
     Parameters
     ----------
-    path : the template file.
+    path : the template file, or a shipped template's name (:data:`stbtools.data.CAD_TEMPLATES`).
     from_mm : the file is in millimetres: convert to metres.
     poisson_depth : octree depth of the reconstruction of point sets (6 gives ~1.5 mm detail on a berry).
 
@@ -353,10 +352,8 @@ def read_template(path: str | Path, from_mm: bool = False, poisson_depth: int = 
     InputError naming the file: unreadable, empty, not watertight after repair, or of an
     implausible size (with a hint when it looks like millimetres).
     """
-    path = Path(path)
+    path = template_path(path)
     suffix = path.suffix.lower()
-    if not path.is_file():
-        raise InputError("no such file", path)
     if suffix not in MESH_SUFFIXES + POINT_SUFFIXES:
         raise InputError(f"unknown template format (meshes: {', '.join(MESH_SUFFIXES)}; point sets: "
                          f"{', '.join(POINT_SUFFIXES)})", path)  # fmt: skip

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-import stbtools
 from stbtools.batch import Outcome
 from stbtools.complete import METHODS, make_completer
 from stbtools.complete.run import complete_folder
+from stbtools.data import template_path
 from stbtools.errors import InputError, StbError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_cloud
@@ -42,9 +42,6 @@ from stbtools.synth.scene import SceneConfig
 from stbtools.types import Camera
 
 TRUTH = "truth"
-# The CAD templates shipped beside the package (cad/README.md says how each was made).
-CAD_DIR = Path(stbtools.__file__).resolve().parents[1] / "cad"
-DEMO_TEMPLATE = "strawberry_default.ply"
 
 
 def write_synthetic_frames(folder: str | Path, count: int, seed: int, camera: Camera = D435I_COLOUR_640) -> list[SyntheticFrame]:
@@ -119,9 +116,7 @@ def run_demo(
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not (out / "summary.json").exists():
         raise InputError("demo output folder is not empty; choose a new folder", out)
-    template = CAD_DIR / DEMO_TEMPLATE
-    if not template.is_file():
-        raise InputError("the shipped CAD template is missing (a broken install?)", template)
+    template = template_path("default")
     results = out / "results"
     dataset = results / "dataset"
     outcomes = synth_scenes(dataset, scenes, seed, SceneConfig(template=str(template)),

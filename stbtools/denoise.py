@@ -75,7 +75,7 @@ class DenoisedFrame:
     def cloud(self, pixels: np.ndarray | None = None) -> Cloud:
         """Back-project ``pixels`` (default: all kept ones) to a coloured cloud, metres."""
         pixels = self.pixels() if pixels is None else pixels
-        points = backproject(self.depth_m, self.camera, pixels)
+        points = self.camera.backproject(self.depth_m, pixels)
         colors = None if self.rgb is None else self.rgb.reshape(-1, 3)[pixels]
         return Cloud(points, colors)
 
@@ -147,13 +147,6 @@ def _dense_voxels(z: np.ndarray, valid: np.ndarray, camera: Camera, voxel_size_m
     dense = np.zeros_like(valid)
     dense[valid] = counts[inverse.ravel()] >= min_points
     return dense
-
-
-def backproject(depth_m: np.ndarray, camera: Camera, pixels: np.ndarray) -> np.ndarray:
-    """(n, 3) float64 points, metres, of the row-major ``pixels`` of a metric depth image."""
-    z = depth_m.ravel()[pixels].astype(np.float64)
-    v, u = np.divmod(pixels, camera.width)
-    return np.stack([(u - camera.cx) * (z / camera.fx), (v - camera.cy) * (z / camera.fy), z], axis=1)
 
 
 def voxel_average(cloud: Cloud, voxel_size_m: float) -> Cloud:

@@ -10,8 +10,53 @@ import numpy as np
 from stbtools.errors import InputError
 
 MIN_BERRY_POINTS = 10
-# A berry is 25 to 40 mm across: a cloud spanning more is not one berry in metres.
-MAX_BERRY_EXTENT_M = 0.2
+# A strawberry is 25 to 40 mm across (up to 80 mm with its calyx and stem): a whole berry or a
+# template outside these bounds, metres, is not one berry in metres (200 times larger: millimetres).
+PLAUSIBLE_EXTENT_M = (0.005, 0.2)
+# The visible cap of a far or heavily occluded berry can span a few millimetres only.
+MIN_PARTIAL_EXTENT_M = 0.003
+
+
+def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(n, 3) float64: (n, 3) ``points`` moved by the (4, 4) (or (3, 4)) transform ``matrix``."""
+    matrix = np.asarray(matrix, np.float64)
+    return np.asarray(points, np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def pose_from_pairs(template_points: np.ndarray, partial_points: np.ndarray, with_scale: bool = False,
+                    source: str | Path | None = None) -> np.ndarray:  # fmt: skip
+    """(4, 4) template-to-camera pose that best maps picked template points onto picked partial
+    points (Kabsch; Umeyama's scale with ``with_scale``).
+
+    Parameters
+    ----------
+    template_points, partial_points : (k, 3) float, metres, k >= 3, row i picked as a pair.
+
+    Raises
+    ------
+    InputError
+        Fewer than 3 pairs, or points (on either side) all on one line, which leaves the rotation
+        about that line undetermined.
+    """
+    a = np.asarray(template_points, dtype=np.float64)
+    b = np.asarray(partial_points, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
+        raise InputError(f"picked pairs need two (k, 3) point lists of equal length, got {a.shape} and {b.shape}", source)
+    if len(a) < 3:
+        raise InputError(f"{len(a)} picked pair(s): at least 3 are needed for a pose", source)
+    for name, points in (("template", a), ("partial", b)):
+        spread = np.linalg.svd(points - points.mean(0), compute_uv=False)
+        if spread[1] < 1e-3:  # second singular value: distance (metres) of the points from one line
+            raise InputError(f"the picked {name} points are (nearly) collinear: pick three or more points not on one line", source)
+    ca, cb = a.mean(0), b.mean(0)
+    u, sv, vt = np.linalg.svd((b - cb).T @ (a - ca))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rotation = u @ d @ vt
+    scale = float(np.trace(np.diag(sv) @ d) / ((a - ca) ** 2).sum()) if with_scale else 1.0
+    pose = np.eye(4)
+    pose[:3, :3] = scale * rotation
+    pose[:3, 3] = cb - scale * rotation @ ca
+    return pose
 
 
 def fibonacci_directions(count: int, max_angle_rad: float = np.pi, offset: float = 0.5) -> np.ndarray:
@@ -49,8 +94,8 @@ def check_berry_cloud(partial: np.ndarray, source: str | Path | None = None) -> 
     if bad:
         raise InputError(f"partial cloud has {bad} NaN or infinite points", source)
     extent = float((array.max(0) - array.min(0)).max())
-    if extent < 0.003:
+    if extent < MIN_PARTIAL_EXTENT_M:
         raise InputError(f"partial cloud spans only {1e3 * extent:.2g} mm; nothing to fit", source)
-    if extent > MAX_BERRY_EXTENT_M:
+    if extent > PLAUSIBLE_EXTENT_M[1]:
         raise InputError(f"partial cloud spans {extent:.3g} m, not one berry (is it in millimetres?)", source)
     return array

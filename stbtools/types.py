@@ -38,6 +38,21 @@ class Camera:
         """(3, 3) float64 intrinsic matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """(n, 2) float64 pixel coordinates (column u, row v) of (n, 3) camera-frame points, metres
+        (z > 0; pixel centres at whole numbers)."""
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        return np.column_stack([self.fx * points[:, 0] / points[:, 2] + self.cx,
+                                self.fy * points[:, 1] / points[:, 2] + self.cy])  # fmt: skip
+
+    def backproject(self, depth_m: np.ndarray, pixels: np.ndarray | None = None) -> np.ndarray:
+        """(n, 3) float64 camera-frame points, metres, of the row-major ``pixels`` (default: every
+        pixel with depth) of a (height, width) depth image in metres."""
+        pixels = np.flatnonzero(depth_m > 0) if pixels is None else np.asarray(pixels)
+        z = np.asarray(depth_m).ravel()[pixels].astype(np.float64)
+        v, u = np.divmod(pixels, self.width)
+        return np.stack([(u - self.cx) * (z / self.fx), (v - self.cy) * (z / self.fy), z], axis=1)
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["distortion"] = list(self.distortion)

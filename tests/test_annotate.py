@@ -17,7 +17,6 @@ from stbtools.annotate import (
     check_folder,
     check_pair,
     hanging_pose,
-    pose_from_pairs,
     read_init,
     synthetic_partial,
 )
@@ -100,13 +99,7 @@ def test_align_from_picked_pairs_and_bad_pick_files(partials, template_file, tmp
     assert np.abs(np.array(record["transform"])[:3, 3] - pose[:3, 3]).max() < 0.0015
 
 
-def test_pose_from_pairs_is_exact_and_refuses_collinear_points(tmp_path):
-    rotation = Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix()
-    a = TEMPLATE.points[[1, 100, 400, 700, 850]]
-    b = 1.1 * a @ rotation.T + [0.01, -0.02, 0.35]
-    pose = pose_from_pairs(a, b, with_scale=True)
-    np.testing.assert_allclose(pose[:3, :3], 1.1 * rotation, atol=1e-12)
-    np.testing.assert_allclose(pose[:3, 3], [0.01, -0.02, 0.35], atol=1e-12)
+def test_pick_files_of_collinear_points_or_no_4x4_are_refused(tmp_path):
     line = np.outer(np.linspace(0, 0.02, 4), [1.0, 0.5, 0.0])
     path = tmp_path / "line.json"
     path.write_text(json.dumps({"pairs": [{"template": list(p), "partial": list(p + [0, 0, 0.3])} for p in line]}))

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from stbtools.capture import CaptureConfig, convert, detect, open_source
 from stbtools.cli.capture import app
-from stbtools.denoise import backproject, denoise_frames
+from stbtools.denoise import denoise_frames
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import read_cloud
 from stbtools.io.frames import list_frames, read_camera, read_frame
@@ -114,7 +114,7 @@ def test_clouds_are_the_back_projected_pixels(synthetic_frames, tmp_path):
     frame = read_frame(tmp_path / "out", "000000")
     cloud = read_cloud(tmp_path / "out" / "clouds" / "000000.ply")
     pixels = np.flatnonzero(frame.depth > 0)
-    expected = backproject(frame.depth_m(), frame.camera, pixels)
+    expected = frame.camera.backproject(frame.depth_m(), pixels)
     np.testing.assert_allclose(cloud.points, expected, atol=1e-6)  # PLY stores float32
     np.testing.assert_array_equal(cloud.colors, frame.rgb.reshape(-1, 3)[pixels])
     assert list_frames(tmp_path / "out") == ["000000"]

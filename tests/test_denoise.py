@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stbtools.denoise import DenoiseConfig, backproject, denoise_depth, denoise_frame, voxel_average
+from stbtools.denoise import DenoiseConfig, denoise_depth, denoise_frame, voxel_average
 from stbtools.errors import ConfigError, InputError
 from stbtools.synth.ellipsoids import berry_scene
 from stbtools.types import Camera, Cloud, Frame
@@ -18,7 +18,7 @@ def test_plane_back_projects_exactly():
     depth = np.full((120, 160), 500, np.uint16)
     z = denoise_depth(depth, CAMERA, NO_VOXELS)
     pixels = np.flatnonzero(z)
-    points = backproject(z, CAMERA, pixels)
+    points = CAMERA.backproject(z, pixels)
     assert len(points) == 160 * 120
     np.testing.assert_allclose(points[:, 2], 0.5)
     v, u = np.divmod(pixels, 160)
@@ -50,7 +50,7 @@ def test_density_filter_matches_a_brute_force_count():
     config = DenoiseConfig()
     unfiltered = denoise_depth(scene.frame.depth, scene.frame.camera, DenoiseConfig(min_points_per_voxel=0))
     pixels = np.flatnonzero(unfiltered)
-    points = backproject(unfiltered, scene.frame.camera, pixels)
+    points = scene.frame.camera.backproject(unfiltered, pixels)
     keys = np.floor((points - points.min(axis=0)) / config.voxel_size_m).astype(int)
     _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     expected = np.zeros(unfiltered.size, bool)

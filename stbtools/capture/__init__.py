@@ -32,7 +32,6 @@ import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder
 from stbtools.config import to_dict
-from stbtools.denoise import backproject
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import write_ply
@@ -277,7 +276,7 @@ def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Pat
     if clouds:
         depth_m = depth_to_metres(depth, camera.depth_scale)
         pixels = np.flatnonzero(depth_m > 0)
-        write_ply(root / "clouds" / f"{item.id}.ply", Cloud(backproject(depth_m, camera, pixels), rgb.reshape(-1, 3)[pixels]))
+        write_ply(root / "clouds" / f"{item.id}.ply", Cloud(camera.backproject(depth_m, pixels), rgb.reshape(-1, 3)[pixels]))
         written.append(f"clouds/{item.id}.ply")
     record = {"id": item.id, "timestamp_s": item.timestamp_s, **item.info}
     if frame.camera_to_world is not None:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from stbtools.complete.geometric import fibonacci_sphere
+from stbtools.data import data_path
 from stbtools.errors import InputError
 from stbtools.geometry import check_berry_cloud
 from stbtools.io.atomic import atomic_write
@@ -23,7 +24,7 @@ from stbtools.optional import require
 
 WEIGHTS_FORMAT = "stbtools-posenet"
 WEIGHTS_VERSION = 1
-DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "posenet.pt"
+DEFAULT_WEIGHTS = data_path("weights", "posenet.pt")
 # Partials are centred on their centroid and divided by this, so that coordinates are about unit.
 UNIT_M = 0.02
 

@@ -6,11 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
-import stbtools
 from stbtools.align import AlignConfig, align_template, load_template, make_template
+from stbtools.data import template_path
+from stbtools.geometry import transform_points
 
-# The procedural strawberry shipped in cad/ (see cad/README.md for the command that made it).
-DEFAULT_TEMPLATE = Path(stbtools.__file__).resolve().parents[1] / "cad" / "strawberry_default.ply"
+# The procedural strawberry shipped in stbtools/data/cad/ (its README gives the command that made it).
+DEFAULT_TEMPLATE = template_path("default")
 
 
 # The search is lighter than annotation's: completion is judged on the whole berry, where a few
@@ -42,5 +43,5 @@ class TemplateFit:
         out = []
         for partial in partials:
             pose = align_template(partial, self.fit_template, self.config, self.seed).transform
-            out.append(self.template.points @ pose[:3, :3].T + pose[:3, 3])
+            out.append(transform_points(pose, self.template.points))
         return out

@@ -186,10 +186,9 @@ def visible_points(truth: TruthScene, min_pixels: int, sensed: bool = False) -> 
         detections = [Instance(truth.ids[k], truth.berries[k].kind, 1.0, index == k) for k in seen]
         found = extract_instances(denoise_frame(frame), detections).instances
         return {i.id: i.cloud.points for i in found}
-    rows, cols = np.nonzero(index >= 0)
-    z = depth[rows, cols]
-    points = np.stack([(cols - cam.cx) / cam.fx * z, (rows - cam.cy) / cam.fy * z, z], axis=1)
-    owner = index[rows, cols]
+    pixels = np.flatnonzero(index >= 0)
+    points = cam.backproject(depth, pixels)
+    owner = index.ravel()[pixels]
     return {truth.ids[k]: points[owner == k] for k in seen}
 
 

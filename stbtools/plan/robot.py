@@ -14,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
+from stbtools.data import data_path
 from stbtools.errors import InputError
+from stbtools.geometry import transform_points
 from stbtools.optional import require
 
-URDF_PATH = Path(__file__).with_name("z1.urdf")
+URDF_PATH = data_path("z1.urdf")
 JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 PIVOT_FRAME = "jaw_pivot"
 MOUNT_X_M = 0.051  # gripper mount beyond joint6, along its x (design section 6)
@@ -133,7 +135,7 @@ class Z1:
 
     def to_base(self, points: np.ndarray) -> np.ndarray:
         """(n, 3) camera-frame points in the base frame."""
-        return points @ self.camera_to_base[:3, :3].T + self.camera_to_base[:3, 3]
+        return transform_points(self.camera_to_base, points)
 
 
 def check_transform(matrix, path: str | Path | None = None) -> np.ndarray:

@@ -1,5 +1,5 @@
 """Writing a report: ``report.json`` (every number), ``report.md`` and ``index.html`` (Jinja2
-templates from the top-level ``templates/`` folder), and ``figures/``."""
+templates shipped in ``stbtools/data/templates/``), and ``figures/``."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import json
 import re
 from pathlib import Path
 
+from stbtools.data import data_path
 from stbtools.errors import InputError, OutputConflictError
 from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import read_cloud, read_pair
@@ -15,7 +16,7 @@ from stbtools.optional import require
 from stbtools.report.assemble import CD_KEY, FPS_KEY, FSCORE_KEYS, assemble, compare
 from stbtools.report.plots import distributions, render_sample
 
-TEMPLATES = Path(__file__).resolve().parents[2] / "templates"
+TEMPLATES = data_path("templates")
 REPORT_FILES = ("index.html", "report.md", "report.json")
 
 
@@ -91,8 +92,6 @@ def write_report(results: str | Path, out: str | Path, baseline: str | Path | No
     if out.resolve().is_relative_to(results.resolve()):
         raise OutputConflictError("the report folder must not be inside the results folder", out)
     jinja2 = require("jinja2", "report")
-    if not (TEMPLATES / "report.html.j2").exists():
-        raise InputError("report templates not found (the templates/ folder of stbtools)", TEMPLATES)
     report = assemble(results)
     report["baseline"], report["figures"] = None, {}
     base = None

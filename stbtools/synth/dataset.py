@@ -30,7 +30,7 @@ from stbtools.cad import Mesh, ShapeRanges, read_template
 from stbtools.config import to_dict
 from stbtools.denoise import denoise_frame
 from stbtools.errors import ConfigError, InputError
-from stbtools.geometry import farthest_point_sample
+from stbtools.geometry import farthest_point_sample, transform_points
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import CompletionPair, read_pair, write_pair
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
@@ -135,8 +135,7 @@ def depth_sigma_m(z: np.ndarray, fx: float, sensor: SensorConfig) -> np.ndarray:
 def on_surface(points: np.ndarray, ideal_depth_m: np.ndarray, camera, sensor: SensorConfig, sigmas: float) -> np.ndarray:
     """(n,) bool: back-projected (n, 3) points whose depth is within ``sigmas`` noise sigmas of the
     true depth of the pixel they came from."""
-    u = np.rint(camera.fx * points[:, 0] / points[:, 2] + camera.cx).astype(np.intp)
-    v = np.rint(camera.fy * points[:, 1] / points[:, 2] + camera.cy).astype(np.intp)
+    u, v = np.rint(camera.project(points)).astype(np.intp).T
     return np.abs(points[:, 2] - ideal_depth_m[v, u]) <= sigmas * depth_sigma_m(points[:, 2], camera.fx, sensor)
 
 
@@ -144,8 +143,7 @@ def _silhouette(berry_mesh: Mesh, camera) -> np.ndarray:
     """(h, w) bool: the pixels the berry would cover with nothing in front (the convex hull of its
     projected vertices; the fruit is convex but for its dimples)."""
     v = berry_mesh.vertices
-    uv = np.column_stack([camera.fx * v[:, 0] / v[:, 2] + camera.cx, camera.fy * v[:, 1] / v[:, 2] + camera.cy])
-    hull = cv2.convexHull(np.rint(uv * 16).astype(np.int32))
+    hull = cv2.convexHull(np.rint(camera.project(berry_mesh.vertices) * 16).astype(np.int32))
     mask = np.zeros((camera.height, camera.width), np.uint8)
     cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
     return mask.view(bool)
@@ -200,7 +198,7 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
             name = f"pairs/{split}/{frame_id}_{berry.id:03d}.npz"
             partial = sample_to_count(points, config.points, rng)
             gt = template_points(berry.template, config.gt_points)
-            write_pair(root / name, CompletionPair(partial, gt @ berry.pose[:3, :3].T + berry.pose[:3, 3], berry.pose))
+            write_pair(root / name, CompletionPair(partial, transform_points(berry.pose, gt), berry.pose))
             record["pair"] = name
             written.append(name)
         records.append(record)

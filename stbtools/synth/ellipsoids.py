@@ -105,7 +105,7 @@ def _screen_box(body: Ellipsoid, camera: Camera) -> tuple[slice, slice]:
     radius = float(body.semi_axes_m.max())
     near = max(cz - radius, 1e-3)
     half_u, half_v = camera.fx * radius / near, camera.fy * radius / near
-    u0, v0 = camera.fx * cx / cz + camera.cx, camera.fy * cy / cz + camera.cy
+    u0, v0 = camera.project(body.centre_m)[0]
     cols = slice(int(np.clip(u0 - half_u - 2, 0, camera.width)), int(np.clip(u0 + half_u + 3, 0, camera.width)))
     rows = slice(int(np.clip(v0 - half_v - 2, 0, camera.height)), int(np.clip(v0 + half_v + 3, 0, camera.height)))
     return rows, cols

@@ -105,7 +105,7 @@ def _foreground_region(scene: Scene) -> np.ndarray | None:
         v = obj.mesh.vertices
         if v[:, 2].min() <= 1e-6:
             return None
-        uv = np.column_stack([camera.fx * v[:, 0] / v[:, 2] + camera.cx, camera.fy * v[:, 1] / v[:, 2] + camera.cy])
+        uv = camera.project(v)
         # Sub-pixel vertices (4 fractional bits); far off-image ones are clamped, which keeps the hull convex.
         hull = cv2.convexHull(np.rint(np.clip(uv, -1e4, 1e4) * 16).astype(np.int32))
         cv2.fillConvexPoly(region, hull, 1, lineType=cv2.LINE_8, shift=4)

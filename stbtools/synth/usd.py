@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stbtools.geometry import transform_points
 from stbtools.io.atomic import atomic_write, write_bytes
 from stbtools.optional import require
 from stbtools.synth.scene import ALBEDO, Scene
@@ -79,7 +80,7 @@ def write_stage(path: str | Path, scene: Scene, frame_id: str) -> None:
     UsdGeom.Scope.Define(stage, "/World/Plant")
     world_from_camera = scene.world_from_camera
     for i, obj in enumerate(o for o in scene.objects if o.kind != "berry"):
-        world_vertices = obj.mesh.vertices @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
+        world_vertices = transform_points(world_from_camera, obj.mesh.vertices)
         geom = mesh(f"/World/Plant/{obj.kind}_{i:03d}", world_vertices, obj.mesh.faces, obj.material)
         if obj.berry:
             geom.GetPrim().CreateAttribute("stbtools:berry", Sdf.ValueTypeNames.Int).Set(obj.berry)
