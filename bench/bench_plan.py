@@ -1,6 +1,6 @@
 """Planning speed per scene on one core: map, grasp, IK and path, with collision-check counts.
 
-Scenes are the dense clusters of ``stbtools.plan.evaluate.cluster_scene`` with oracle (full
+Scenes are the dense clusters of ``stbtools.synth.ellipsoid_scenes.cluster_scene`` with oracle (full
 surface) clouds; the planner picks the nearest ripe berry as ``stbtools plan`` does. The issue's
 target is a median of at most 100 ms per scene; the baseline in the same run is the same planner
 with the coarse occupancy MoveIt uses for this arm (25 mm voxels), to show what the fine map costs.
@@ -24,12 +24,8 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     single_core()
-    from stbtools.plan.evaluate import (
-        EvaluateConfig,
-        cluster_scene,
-        condition_scene,
-        visible_points,
-    )
+    from stbtools.plan.evaluate import EvaluateConfig, condition_scene
+    from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
     from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 
     rows = {}

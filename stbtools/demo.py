@@ -11,7 +11,6 @@ Layout of ``OUT``::
     report/                   `stbtools report results report`: index.html, report.md, report.json
     summary.json              the headline numbers
 
-``write_synthetic_frames`` (ellipsoid berries with instance masks) is the test suite's fixture maker.
 """
 
 from __future__ import annotations
@@ -28,67 +27,38 @@ from stbtools.complete import METHODS, make_completer
 from stbtools.complete.run import complete_folder
 from stbtools.data import template_path
 from stbtools.errors import InputError, StbError
-from stbtools.io.atomic import write_json
-from stbtools.io.clouds import read_cloud
-from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
+from stbtools.io.atomic import read_json, write_json
 from stbtools.io.images import read_image
-from stbtools.io.masks import write_id_masks
+from stbtools.io.scene import INSTANCES_FILE, read_scene
+from stbtools.io.truth import read_truth
 from stbtools.pipeline import default_method, run_pipeline
-from stbtools.plan.evaluate import EvaluateConfig, evaluate_scenes, write_cluster_scenes
+from stbtools.plan.evaluate import EvaluateConfig, evaluate_scenes
 from stbtools.report import write_report
+from stbtools.synth.ellipsoid_scenes import TRUTH_FOLDER, write_cluster_scenes
 from stbtools.synth.dataset import DatasetConfig, synth_scenes
-from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, SyntheticFrame, berry_scene
 from stbtools.synth.scene import SceneConfig
-from stbtools.types import Camera
-
-TRUTH = "truth"
-
-
-def write_synthetic_frames(folder: str | Path, count: int, seed: int, camera: Camera = D435I_COLOUR_640) -> list[SyntheticFrame]:
-    """Write ``count`` seeded scenes as a frames folder, with their instance masks (``masks/``,
-    instance-id PNGs as a detector would give) and their berries (``truth/<frame>.json``)."""
-    folder = Path(folder)
-    write_camera(folder / CAMERA_FILE, camera)
-    scenes = []
-    for k in range(count):
-        scene = berry_scene(seed * 1000 + k, camera, frame_id=f"{k:06d}")
-        write_frame(folder, scene.frame)
-        labels = {i + 1: b.kind for i, b in enumerate(scene.berries) if (scene.instance_ids == i + 1).any()}
-        write_id_masks(folder / "masks", scene.frame.id, scene.instance_ids, labels)
-        write_json(folder / TRUTH / f"{scene.frame.id}.json", {"berries": [_berry_json(b) for b in scene.berries]})
-        scenes.append(scene)
-    return scenes
-
-
-def _berry_json(berry: Ellipsoid) -> dict:
-    return {"kind": berry.kind, "centre_m": berry.centre_m.tolist(), "semi_axes_m": berry.semi_axes_m.tolist(),
-            "rotation": berry.rotation.tolist()}  # fmt: skip
 
 
 def evaluate_segmentation(frames_dir: str | Path, segmented_dir: str | Path) -> list[dict]:
-    """Judge segment output against the truth of synthetic frames: per berry, whether it was
-    found with the right label, the share of its visible pixels kept as points, and how far its
-    points lie from the true surface (mm)."""
+    """Judge segment output against the truth of synthetic frames (:func:`write_frames`): per
+    berry, whether it was found with the right label, the share of its visible pixels kept as
+    points, and how far its points lie from the true surface (mm)."""
     frames_dir, segmented_dir = Path(frames_dir), Path(segmented_dir)
     rows = []
-    for truth_file in sorted((frames_dir / TRUTH).glob("*.json")):
+    for truth_file in sorted((frames_dir / TRUTH_FOLDER).glob("*.json")):
         frame_id = truth_file.stem
-        berries = json.loads(truth_file.read_text())["berries"]
+        truth = read_truth(truth_file, frame_id)
         ids = read_image(frames_dir / "masks" / f"{frame_id}.png", color=False)
-        index_file = segmented_dir / frame_id / "instances.json"
-        if not index_file.exists():
-            raise InputError("missing segment output", index_file)
-        found = {i["id"]: i for i in json.loads(index_file.read_text())["instances"]}
-        for k, b in enumerate(berries, start=1):
+        found = {b.id: b for b in read_scene(segmented_dir / frame_id / INSTANCES_FILE).berries}
+        for k, berry in zip(truth.ids, truth.berries):
             visible = int((ids == k).sum())
             if visible == 0:
                 continue
-            row = {"frame": frame_id, "berry": k, "kind": b["kind"], "visible_px": visible, "found": k in found}
+            row = {"frame": frame_id, "berry": k, "label": berry.kind, "visible_px": visible, "found": k in found}
             if k in found:
-                berry = Ellipsoid(*(np.array(b[f]) for f in ("centre_m", "semi_axes_m", "rotation")), b["kind"])
-                points = read_cloud(segmented_dir / frame_id / found[k]["file"]).points
+                points = found[k].points
                 error_mm = berry.surface_distance(points) * 1000
-                row |= {"label_ok": found[k]["label"] == b["kind"], "points": len(points),
+                row |= {"label_ok": found[k].label == berry.kind, "points": len(points),
                         "kept": len(points) / visible, "max_error_mm": float(error_mm.max()),
                         "mean_error_mm": float(error_mm.mean())}  # fmt: skip
             rows.append(row)

@@ -99,3 +99,39 @@ def check_berry_cloud(partial: np.ndarray, source: str | Path | None = None) -> 
     if extent > PLAUSIBLE_EXTENT_M[1]:
         raise InputError(f"partial cloud spans {extent:.3g} m, not one berry (is it in millimetres?)", source)
     return array
+
+
+def _numbers(matrix: object, shape: tuple[int, int], what: str, path: str | Path | None) -> np.ndarray:
+    try:
+        array = np.asarray(matrix, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"{what} is not a {shape[0]}x{shape[1]} array of numbers", path) from None
+    if array.shape != shape:
+        raise InputError(f"{what} must be a {shape[0]}x{shape[1]} matrix, got shape {array.shape}", path)
+    if not np.isfinite(array).all():
+        raise InputError(f"{what} holds NaN or infinite values", path)
+    return array
+
+
+def check_rotation(matrix: object, what: str = "rotation", path: str | Path | None = None) -> np.ndarray:
+    """``matrix`` as a (3, 3) float64 rotation (orthonormal, determinant +1), or
+    :class:`InputError` naming ``what`` and ``path``."""
+    rotation = _numbers(matrix, (3, 3), what, path)
+    if not _is_rotation(rotation):
+        raise InputError(f"{what} is not a rotation (not orthonormal with determinant 1)", path)
+    return rotation
+
+
+def _is_rotation(matrix: np.ndarray) -> bool:
+    return bool(np.allclose(matrix @ matrix.T, np.eye(3), atol=1e-6) and np.linalg.det(matrix) > 0)
+
+
+def check_rigid(matrix: object, what: str = "transform", path: str | Path | None = None) -> np.ndarray:
+    """``matrix`` as a (4, 4) float64 rigid transform (a rotation and a translation, metres), or
+    :class:`InputError` naming ``what`` and ``path``."""
+    array = _numbers(matrix, (4, 4), what, path)
+    if not _is_rotation(array[:3, :3]):
+        raise InputError(f"{what} is not a rigid transform (its rotation is not orthonormal with determinant 1)", path)
+    if not np.allclose(array[3], [0, 0, 0, 1]):
+        raise InputError(f"{what}'s last row must be 0 0 0 1", path)
+    return array

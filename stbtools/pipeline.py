@@ -34,7 +34,7 @@ from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import write_ply
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
-from stbtools.plan.scene import read_scene, scene_sources
+from stbtools.io.scene import read_scene, scene_sources
 from stbtools.segment import SegmentConfig, segment_frames
 from stbtools.types import Cloud
 

@@ -27,7 +27,7 @@ from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment
 from stbtools.config import to_dict
 from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame, frame_samples
 from stbtools.errors import ConfigError, InputError
-from stbtools.io.atomic import write_json
+from stbtools.io.scene import write_instances
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
 from stbtools.io.frames import CAMERA_FILE, frame_files, read_camera, read_frame
 from stbtools.io.images import write_png
@@ -245,13 +245,10 @@ def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[
         records.append({
             "id": inst.id, "label": inst.label, "score": round(float(inst.score), 6),
             "class_name": inst.class_name, "points": len(inst.cloud),
-            "centroid_m": [round(float(c), 6) for c in inst.cloud.points.mean(axis=0)], "file": name,
+            "centroid_m": [round(float(c), 6) for c in inst.cloud.points.mean(axis=0)], "cloud": name,
         })  # fmt: skip
-    write_json(folder / "instances.json", {
-        "frame": frame_id, "instances": records,
-        "dropped": [{"id": d.id, "label": d.label, "reason": d.reason} for d in result.dropped],
-    })  # fmt: skip
-    return [*written, f"{frame_id}/instances.json"]
+    dropped = [{"id": d.id, "label": d.label, "reason": d.reason} for d in result.dropped]
+    return [*written, f"{frame_id}/{write_instances(folder, frame_id, records, dropped)}"]
 
 
 def segment_clouds(

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from stbtools.demo import write_synthetic_frames
+from stbtools.synth.ellipsoid_scenes import write_frames
 
 
 def seed_data_dir() -> Path:
@@ -28,7 +28,7 @@ def seed_data() -> Path:
 def synthetic_frames(tmp_path_factory) -> Path:
     """A frames folder of three seeded 640x480 scenes with masks/ and truth/ (do not modify)."""
     folder = tmp_path_factory.mktemp("frames")
-    write_synthetic_frames(folder, count=3, seed=7)
+    write_frames(folder, count=3, seed=7)
     return folder
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from stbtools.batch import LOG, ExecutionConfig, OutputFolder, Sample, execution, run_batch
-from stbtools.demo import write_synthetic_frames
+from stbtools.synth.ellipsoid_scenes import write_frames
 from stbtools.denoise import denoise_frames
 from stbtools.errors import ConfigError
 
@@ -91,7 +91,7 @@ with execution(ExecutionConfig(workers=int(sys.argv[3]))):
 @pytest.mark.parametrize("workers", [1, 2])
 def test_sigkill_halfway_then_rerun_finishes_with_every_output_whole(tmp_path, workers):
     frames = tmp_path / "frames"
-    write_synthetic_frames(frames, count=8, seed=3)
+    write_frames(frames, count=8, seed=3)
     clean, killed = tmp_path / "clean", tmp_path / "killed"
     denoise_frames(frames, clean)
     proc = subprocess.Popen([sys.executable, "-c", KILLED_RUN, str(frames), str(killed), str(workers)],

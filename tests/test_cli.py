@@ -83,8 +83,8 @@ def test_segment_uses_the_frames_masks_and_writes_instances(synthetic_frames, tm
     truth = json.loads((synthetic_frames / "truth" / "000000.json").read_text())["berries"]
     assert index["frame"] == "000000" and index["instances"]
     for inst in index["instances"]:
-        assert inst["label"] == truth[inst["id"] - 1]["kind"]
-        assert (out / "000000" / inst["file"]).exists()
+        assert inst["label"] == truth[inst["id"] - 1]["label"]
+        assert (out / "000000" / inst["cloud"]).exists()
         centre = np.array(truth[inst["id"] - 1]["centre_m"])
         assert np.linalg.norm(np.array(inst["centroid_m"]) - centre) < 0.02  # the visible side's centroid
     assert (out / "000000" / "overlay.png").exists()

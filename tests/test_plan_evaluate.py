@@ -14,15 +14,9 @@ pytest.importorskip("ompl")
 from stbtools.cli.plan import app
 from stbtools.complete import make_completer
 from stbtools.errors import ConfigError
-from stbtools.plan.evaluate import (
-    EvaluateConfig,
-    TruthScene,
-    cluster_scene,
-    condition_scene,
-    judge,
-    summarise_attempts,
-    visible_points,
-)
+from stbtools.io.truth import TruthScene
+from stbtools.plan.evaluate import EvaluateConfig, condition_scene, judge, summarise_attempts
+from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid

@@ -16,7 +16,7 @@ from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.occupancy import build_occupancy, load_occupancy
 from stbtools.plan.planner import PlanConfig, _rrt_connect, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, READY_Q, Z1
-from stbtools.plan.scene import Berry, Scene, read_scene
+from stbtools.io.scene import Berry, Scene, read_scene
 from stbtools.plan.target import select_target
 from stbtools.segment import Segmentation, write_segmentation
 from stbtools.synth.ellipsoids import Ellipsoid
@@ -105,7 +105,7 @@ def test_scene_files_and_segment_output_are_read(tmp_path):
     write_ply(tmp_path / "a.ply", Cloud(_sphere_points((0, 0, 0.4))))
     (tmp_path / "scene.json").write_text(json.dumps({"instances": [{"id": 4, "label": "ripe", "cloud": "a.ply"}]}))
     scene = read_scene(tmp_path)
-    assert [b.id for b in scene.berries] == [4] and np.array_equal(scene.camera_to_base, DEFAULT_CAMERA_TO_BASE)
+    assert [b.id for b in scene.berries] == [4] and scene.camera_to_base is None
     seg = Segmentation([Instance(2, "unripe", 0.9, None, cloud=Cloud(_sphere_points((0, 0, 0.4))))], [])
     write_segmentation(tmp_path / "seg", "000001", seg)
     assert read_scene(tmp_path / "seg" / "000001").berries[0].label == "unripe"

@@ -12,7 +12,8 @@ pytest.importorskip("pinocchio")
 from stbtools.errors import InputError
 from stbtools.plan.collision import CollisionChecker, Obstacle
 from stbtools.plan.ik import solve_ik
-from stbtools.plan.robot import READY_Q, Z1, Gripper, check_transform
+from stbtools.geometry import check_rigid
+from stbtools.plan.robot import READY_Q, Z1, Gripper
 
 H = np.pi / 2
 # Joint origins (design section 6): joint1 z 0.0585, joint2 z 0.045, joint3 x -0.35,
@@ -106,6 +107,6 @@ def test_finger_opening_changes_what_collides(robot):
 
 def test_camera_to_base_must_be_rigid():
     with pytest.raises(InputError, match="rigid"):
-        check_transform(np.diag([2.0, 1.0, 1.0, 1.0]), "scene.json")
+        check_rigid(np.diag([2.0, 1.0, 1.0, 1.0]), "camera_to_base", "scene.json")
     with pytest.raises(InputError, match="4x4"):
-        check_transform(np.eye(3), "scene.json")
+        check_rigid(np.eye(3), "camera_to_base", "scene.json")

@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 from stbtools.cli.report import report
 from stbtools.complete.run import complete_folder
 from stbtools.io.clouds import CompletionPair, write_pair
-from stbtools.plan.evaluate import evaluate_scenes, write_cluster_scenes
+from stbtools.plan.evaluate import evaluate_scenes
+from stbtools.synth.ellipsoid_scenes import write_cluster_scenes
 from stbtools.report import write_report
 
 app = typer.Typer()

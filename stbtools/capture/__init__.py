@@ -36,7 +36,7 @@ from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import write_ply
 from stbtools.io.paths import check_name
-from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
+from stbtools.io.frames import CAMERA_FILE, check_camera, write_camera, write_frame
 from stbtools.types import Camera, Cloud, Frame, depth_to_metres
 
 FRAMES_INDEX = "frames.json"
@@ -169,6 +169,7 @@ def open_source(path: str | Path, config: CaptureConfig = CaptureConfig()) -> So
         raise InputError("no such file or folder", path)
     name = detect(path)[0] if config.format == "auto" else config.format
     source = _modules()[name].open_source(path, config)
+    check_camera(source.camera, source.path)  # before any frame is written
     if config.depth_scale and source.camera.depth_scale != config.depth_scale:
         source.notes.append(f"depth scale {config.depth_scale:g} units/m from the option "
                             f"(the source says {source.camera.depth_scale:g})")  # fmt: skip

@@ -21,7 +21,7 @@ import numpy as np
 
 from stbtools.capture import CaptureConfig, CapturedFrame, Item, Source
 from stbtools.errors import InputError
-from stbtools.io.frames import check_float_depth
+from stbtools.io.frames import check_camera, check_float_depth
 from stbtools.io.images import read_image
 from stbtools.types import Camera
 
@@ -106,8 +106,13 @@ def read_camera_params(path: Path) -> tuple[Camera, np.ndarray, float]:
     model = str(params.get("cameraModel", "pinhole")).lower()
     if model not in ("pinhole", "") or abs(projection[2, 3] + 1) > 1e-9:
         raise InputError(f"only pinhole cameras are converted (cameraModel {model!r})", path)
+    if not np.isfinite(projection).all() or not np.isfinite(view).all() or not np.isfinite(metres_per_unit):
+        raise InputError("cameraProjection, cameraViewTransform and metersPerSceneUnit must be finite", path)
     camera = Camera(width, height, projection[0, 0] * width / 2, projection[1, 1] * height / 2,
                     (1 - projection[2, 0]) * width / 2 - 0.5, (1 + projection[2, 1]) * height / 2 - 0.5, 1000.0)  # fmt: skip
+    check_camera(camera, path)
+    if metres_per_unit <= 0:
+        raise InputError(f"metersPerSceneUnit must be positive, got {metres_per_unit}", path)
     try:
         camera_to_world = np.linalg.inv(view.T) @ _USD_TO_OPENCV
     except np.linalg.LinAlgError:

@@ -12,9 +12,10 @@ from stbtools.cli.common import out as stdout
 from stbtools.config import cli_options, to_dict
 from stbtools.errors import InputError
 from stbtools.io.atomic import write_json
-from stbtools.plan.evaluate import EvaluateConfig, evaluate_scenes, write_cluster_scenes
+from stbtools.plan.evaluate import EvaluateConfig, evaluate_scenes
+from stbtools.synth.ellipsoid_scenes import write_cluster_scenes
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
-from stbtools.plan.scene import SCENE_FILES, read_scene, scene_file
+from stbtools.io.scene import SCENE_FILES, read_scene, scene_file
 
 
 app = typer.Typer(cls=DefaultCommandGroup, no_args_is_help=True, add_completion=False,

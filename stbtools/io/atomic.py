@@ -1,4 +1,5 @@
-"""Atomic file writes: a killed run never leaves a half-written output.
+"""Atomic file writes (a killed run never leaves a half-written output), and the strict JSON
+reader every format of the project's own uses.
 
 Every writer in stbtools goes through :func:`atomic_write`, which writes a temporary file in the
 destination folder and renames it into place (``os.replace`` is atomic on POSIX file systems).
@@ -10,11 +11,14 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
+
+from stbtools.errors import InputError
 
 
 @contextmanager
@@ -46,3 +50,38 @@ def write_bytes(path: str | Path, data: bytes) -> None:
 def write_json(path: str | Path, obj: Any) -> None:
     """Write ``obj`` as indented JSON with sorted keys, so equal content gives equal bytes."""
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+# Larger JSON is no file of this project's (a scene, a manifest, a COCO file of a few thousand frames).
+MAX_JSON_BYTES = 1 << 30
+
+
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def read_json(path: str | Path) -> Any:
+    """The parsed JSON of ``path``; :class:`InputError` naming it for anything else: a missing
+    file, a folder, FIFO or device (never read, so never blocks), one over 1 GiB, bytes that are
+    not UTF-8, malformed or too deeply nested JSON, and NaN or Infinity (not JSON numbers)."""
+    path = Path(path)
+    try:
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise InputError("not a regular file", path)
+        if info.st_size > MAX_JSON_BYTES:
+            raise InputError(f"a JSON file of {info.st_size} bytes is larger than any this reads", path)
+        text = path.read_bytes().decode("utf-8")
+        return json.loads(text, parse_constant=_refuse_constant)
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path) from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"malformed JSON: {exc.msg} at line {exc.lineno}", path) from None
+    except ValueError as exc:
+        raise InputError(f"malformed JSON: {exc}", path) from None
+    except RecursionError:
+        raise InputError("malformed JSON: nested too deeply", path) from None

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from stbtools.errors import InputError
-from stbtools.io.atomic import atomic_write, write_json
+from stbtools.io.atomic import atomic_write, read_json, write_json
 from stbtools.io.images import read_image, write_png
 from stbtools.types import Camera, Frame
 
@@ -29,41 +29,71 @@ MAX_PLAUSIBLE_DEPTH_M = 50.0
 def read_camera(path: str | Path) -> Camera:
     """Read and validate ``camera.json``."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError("missing camera intrinsics file", path) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"malformed JSON: {exc}", path) from None
+    if not path.exists():
+        raise InputError("missing camera intrinsics file", path)
+    return parse_camera(read_json(path), path)
+
+
+# Larger images are no camera's; the bound keeps a corrupt size from allocating terabytes.
+MAX_IMAGE_SIDE_PX = 20000
+
+
+def parse_camera(data: object, path: str | Path | None = None) -> Camera:
+    """A :class:`Camera` from its JSON form (``width, height, fx, fy, cx, cy`` and optional
+    ``depth_scale``, ``model``, ``distortion``), every value checked: sizes whole and positive, focal
+    lengths and the depth scale positive, everything finite. :class:`InputError` naming ``path``."""
     if not isinstance(data, dict):
         raise InputError("expected a JSON object with width, height, fx, fy, cx, cy", path)
     missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in data]
     if missing:
         raise InputError(f"missing intrinsics: {', '.join(missing)}", path)
     try:
+        distortion = data.get("distortion", ())
+        if not isinstance(distortion, (list, tuple)):
+            raise ValueError(f"distortion must be a list, got {distortion!r}")
         camera = Camera(
             width=_int(data["width"]),
             height=_int(data["height"]),
-            fx=float(data["fx"]),
-            fy=float(data["fy"]),
-            cx=float(data["cx"]),
-            cy=float(data["cy"]),
-            depth_scale=float(data.get("depth_scale", 1000.0)),
+            fx=_float(data["fx"]),
+            fy=_float(data["fy"]),
+            cx=_float(data["cx"]),
+            cy=_float(data["cy"]),
+            depth_scale=_float(data.get("depth_scale", 1000.0)),
             model=str(data.get("model", "pinhole")),
-            distortion=tuple(float(d) for d in data.get("distortion", ())),
+            distortion=tuple(_float(d) for d in distortion),
         )
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise InputError(f"intrinsics must be numbers: {exc}", path) from None
-    values = (camera.width, camera.height, camera.fx, camera.fy, camera.depth_scale)
-    if min(values) <= 0 or not all(np.isfinite(values)):
-        raise InputError("width, height, fx, fy and depth_scale must be positive", path)
+    return check_camera(camera, path)
+
+
+def check_camera(camera: Camera, path: str | Path | None = None) -> Camera:
+    """``camera`` if its intrinsics are plausible (sizes 1 to 20000 pixels; focal lengths and depth
+    scale positive; everything finite), else :class:`InputError` naming the value and ``path``.
+    Every capture source checks its camera before any frame is written."""
+    for name in ("fx", "fy", "cx", "cy", "depth_scale", *(() if not camera.distortion else ("distortion",))):
+        values = np.atleast_1d(getattr(camera, name))
+        if not np.isfinite(values).all() or np.abs(values).max(initial=0) > 1e9:
+            raise InputError(f"{name} must be a finite number of sensible size, got {getattr(camera, name)}", path)
+    for name in ("width", "height"):
+        if not 0 < getattr(camera, name) <= MAX_IMAGE_SIDE_PX:
+            raise InputError(f"{name} must be 1 to {MAX_IMAGE_SIDE_PX} pixels, got {getattr(camera, name)}", path)
+    for name in ("fx", "fy", "depth_scale"):
+        if getattr(camera, name) <= 0:
+            raise InputError(f"{name} must be positive, got {getattr(camera, name)}", path)
     return camera
 
 
+def _float(value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{value!r} is not a number")
+    return float(value)
+
+
 def _int(value: object) -> int:
-    if isinstance(value, bool) or not float(value).is_integer():  # type: ignore[arg-type]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
         raise ValueError(f"{value!r} is not a whole number")
-    return int(float(value))  # type: ignore[arg-type]
+    return int(value)
 
 
 def write_camera(path: str | Path, camera: Camera) -> None:

@@ -22,33 +22,26 @@ closing axis (along the approach and along the fingers' height).
 
 from __future__ import annotations
 
-import json
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from stbtools.batch import OutputFolder, Sample, run_batch
 from stbtools.complete import METHODS, Completer, make_completer
 from stbtools.config import to_dict
-from stbtools.denoise import denoise_frame
 from stbtools.errors import ConfigError, InputError
-from stbtools.io.atomic import write_json
-from stbtools.io.clouds import read_cloud, write_ply
+from stbtools.io.atomic import read_json, write_json
+from stbtools.io.clouds import read_cloud
 from stbtools.optional import require
 from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.planner import PlanConfig, PlanResult, make_robot, plan_scene
-from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, Z1, check_transform
-from stbtools.plan.scene import Berry, Scene
-from stbtools.segment import extract_instances
-from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, render
-from stbtools.synth.sensor import SensorConfig, simulate_depth
-from stbtools.types import Camera, Cloud, Frame, Instance
+from stbtools.io.scene import Berry, Scene
+from stbtools.io.truth import TRUTH_FILE, TruthScene, read_truth
+from stbtools.plan.robot import Z1
+from stbtools.synth.ellipsoid_scenes import MIN_PIXELS, visible_points
 
 CONDITIONS = ("partial", "completed", "oracle")
-TRUTH_FILE = "truth.json"
 
 
 @dataclass(frozen=True)
@@ -61,7 +54,7 @@ class EvaluateConfig:
     """Largest joint motion between the trajectory samples judged for contact, radians."""
     closing_step_m: float = 0.001
     """Largest change of the jaw opening between the closing samples judged for contact, metres."""
-    min_pixels: int = 30
+    min_pixels: int = MIN_PIXELS
     """Visible pixels a berry needs to count as detected."""
     oracle_points: int = 3000
     """Points sampled on each true surface for the oracle condition."""
@@ -75,121 +68,6 @@ class EvaluateConfig:
     def __post_init__(self) -> None:
         if self.completion_method not in METHODS:
             raise ConfigError(f"unknown completion method '{self.completion_method}' (known: {', '.join(METHODS)})")
-
-
-@dataclass(frozen=True, eq=False)
-class TruthScene:
-    """Ground truth: berries (ellipsoids, camera frame) with their ids, the camera and its pose."""
-
-    name: str
-    berries: list[Ellipsoid]
-    ids: list[int]
-    camera: Camera
-    camera_to_base: np.ndarray
-
-
-# --- synthetic dense clusters --------------------------------------------------------------------
-
-
-def cluster_scene(seed: int, name: str = "cluster", berries: int = 6, ripe_fraction: float = 0.6,
-                  gap_m: tuple[float, float] = (0.004, 0.02)) -> TruthScene:  # fmt: skip
-    """A dense cluster: ``berries`` ellipsoids 25 to 35 mm wide, long axis near vertical, each
-    placed next to one already there with a surface gap drawn from ``gap_m`` (metres), around a
-    point 0.35 to 0.45 m in front of the camera."""
-    rng = np.random.default_rng(seed)
-    centre = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.35, 0.45)])
-    placed: list[Ellipsoid] = []
-    while len(placed) < berries:
-        width = rng.uniform(0.025, 0.035)
-        axes = np.array([width / 2, width / 2 * rng.uniform(1.1, 1.3), width / 2 * rng.uniform(0.95, 1.05)])
-        rotation = Rotation.from_euler("xyz", rng.normal(0.0, 0.2, 3)).as_matrix()
-        kind = "ripe" if rng.random() < ripe_fraction else "unripe"
-        if not placed:
-            placed.append(Ellipsoid(centre, axes, rotation, kind))
-            continue
-        anchor = placed[rng.integers(len(placed))]
-        direction = rng.normal(size=3)
-        direction /= np.linalg.norm(direction)
-        spacing = anchor.semi_axes_m.max() + axes.max() + rng.uniform(*gap_m)
-        candidate = Ellipsoid(anchor.centre_m + spacing * direction, axes, rotation, kind)
-        if all(np.linalg.norm(candidate.centre_m - p.centre_m) >= p.semi_axes_m.max() + axes.max() + gap_m[0]
-               for p in placed):  # fmt: skip
-            placed.append(candidate)
-    return TruthScene(name, placed, list(range(1, berries + 1)), D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
-
-
-def write_cluster_scenes(out_dir: str | Path, count: int, seed: int = 0, berries: int = 6) -> list[Path]:
-    """Write ``count`` cluster scenes, ``out_dir/<scene>/``: ``truth.json``, the partial clouds
-    ``partial/<id>.ply`` of the detected berries and ``scene.json`` listing them (the plan stage's
-    input). Scene k uses seed ``seed + k``."""
-    folders = []
-    for k in range(count):
-        truth = cluster_scene(seed + k, f"cluster_{k:03d}", berries)
-        folder = Path(out_dir) / truth.name
-        visible = visible_points(truth, EvaluateConfig().min_pixels, EvaluateConfig().sensed)
-        records = []
-        for berry_id, points in visible.items():
-            write_ply(folder / "partial" / f"{berry_id:03d}.ply", Cloud(points))
-            records.append({"id": berry_id, "label": _label(truth, berry_id), "cloud": f"partial/{berry_id:03d}.ply"})
-        write_json(folder / "scene.json", {"instances": records, "camera_to_base": truth.camera_to_base.tolist()})
-        write_json(folder / TRUTH_FILE, _truth_dict(truth))
-        folders.append(folder)
-    return folders
-
-
-def _truth_dict(truth: TruthScene) -> dict:
-    return {
-        "camera": truth.camera.to_dict(), "camera_to_base": truth.camera_to_base.tolist(),
-        "berries": [{"id": i, "label": b.kind, "centre_m": b.centre_m.tolist(), "semi_axes_m": b.semi_axes_m.tolist(),
-                     "rotation": b.rotation.tolist()} for i, b in zip(truth.ids, truth.berries)],
-    }  # fmt: skip
-
-
-def read_truth(path: str | Path) -> TruthScene:
-    """Read ``truth.json`` (a scene folder or the file); problems raise :class:`InputError`."""
-    path = Path(path)
-    path = path / TRUTH_FILE if path.is_dir() else path
-    try:
-        doc = json.loads(path.read_text())
-        camera = Camera(**{k: v for k, v in doc["camera"].items() if k != "distortion"})
-        berries = [Ellipsoid(np.array(b["centre_m"], float), np.array(b["semi_axes_m"], float),
-                             np.array(b["rotation"], float), b["label"]) for b in doc["berries"]]  # fmt: skip
-        ids = [int(b["id"]) for b in doc["berries"]]
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except json.JSONDecodeError as exc:
-        raise InputError(f"malformed JSON: {exc.msg} at line {exc.lineno}", path) from None
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"not a truth file: {exc!r}", path) from None
-    if any(b.centre_m.shape != (3,) or b.semi_axes_m.shape != (3,) or b.rotation.shape != (3, 3) for b in berries):
-        raise InputError("each berry needs a 3-vector centre_m and semi_axes_m and a 3x3 rotation", path)
-    return TruthScene(path.parent.name, berries, ids, camera, check_transform(doc.get("camera_to_base", DEFAULT_CAMERA_TO_BASE), path))
-
-
-def visible_points(truth: TruthScene, min_pixels: int, sensed: bool = False) -> dict[int, np.ndarray]:
-    """The camera-visible points (n, 3) of each berry seen in at least ``min_pixels`` pixels, by id.
-
-    Without ``sensed`` they are the exact ray-cast surface. With it the capture is made as a real
-    one is: the D435i model (disparity noise, 1 mm steps, flying pixels at edges, holes at grazing
-    angles, the projector shadow; seeded by the scene's name), then the denoise stage and the
-    segment stage's extraction under each berry's true mask (rim erosion, flying-pixel and outlier
-    filters, published defaults); a berry left with too few points is not detected.
-    """
-    far = max(b.centre_m[2] for b in truth.berries) + 1.0
-    depth, index, cosine = render(truth.berries, truth.camera, wall_z_m=far)
-    seen = [k for k in range(len(truth.berries)) if np.sum(index == k) >= min_pixels]
-    cam = truth.camera
-    if sensed:
-        rng = np.random.default_rng(zlib.crc32(truth.name.encode()))
-        raw = simulate_depth(depth, cam, rng, SensorConfig(), incidence_cos=cosine)
-        frame = Frame(truth.name, np.zeros((cam.height, cam.width, 3), np.uint8), raw, cam)
-        detections = [Instance(truth.ids[k], truth.berries[k].kind, 1.0, index == k) for k in seen]
-        found = extract_instances(denoise_frame(frame), detections).instances
-        return {i.id: i.cloud.points for i in found}
-    pixels = np.flatnonzero(index >= 0)
-    points = cam.backproject(depth, pixels)
-    owner = index.ravel()[pixels]
-    return {truth.ids[k]: points[owner == k] for k in seen}
 
 
 def _label(truth: TruthScene, berry_id: int) -> str:
@@ -349,7 +227,7 @@ def evaluate_scenes(scenes_dir: str | Path, out_dir: str | Path, plan_config: Pl
 
     samples = [Sample(t.parent.name, (t,) + _completed_files(completed, t.parent.name)) for t in truths]
     outcomes = run_batch(samples, process, output, on_outcome)
-    done = [json.loads((output.root / f"{o.sample}.json").read_text()) for o in outcomes if o.status != "failed"]
+    done = [read_json(output.root / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
     summary = {"conditions": summarise_attempts(done, CONDITIONS), "scenes": len(done),
                "failed": [{"scene": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
                "per_scene": done}  # fmt: skip

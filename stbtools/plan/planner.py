@@ -21,8 +21,8 @@ from stbtools.plan.collision import CollisionChecker, Obstacle
 from stbtools.plan.grasp import GraspCandidate, grasp_candidates
 from stbtools.plan.ik import solve_ik
 from stbtools.plan.occupancy import OccupancyMap, build_occupancy
-from stbtools.plan.robot import JOINTS, READY_Q, Z1, Gripper
-from stbtools.plan.scene import Scene
+from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, JOINTS, READY_Q, Z1, Gripper
+from stbtools.io.scene import Scene
 from stbtools.plan.target import select_target
 
 
@@ -125,8 +125,10 @@ class PlanResult:
 
 
 def make_robot(scene: Scene, config: PlanConfig) -> Z1:
-    """The Z1 of a scene: its camera-to-base transform and the configured gripper."""
-    return Z1(Gripper(opening_m=config.max_opening_m, finger_length_m=config.finger_length_m), scene.camera_to_base)
+    """The Z1 of a scene: its camera-to-base transform (the default mount when it gives none) and the
+    configured gripper."""
+    mount = DEFAULT_CAMERA_TO_BASE if scene.camera_to_base is None else scene.camera_to_base
+    return Z1(Gripper(opening_m=config.max_opening_m, finger_length_m=config.finger_length_m), mount)
 
 
 def plan_scene(scene: Scene, config: PlanConfig = PlanConfig(), robot: Z1 | None = None,

@@ -16,7 +16,7 @@ import numpy as np
 
 from stbtools.data import data_path
 from stbtools.errors import InputError
-from stbtools.geometry import transform_points
+from stbtools.geometry import check_rigid, transform_points
 from stbtools.optional import require
 
 URDF_PATH = data_path("z1.urdf")
@@ -86,7 +86,7 @@ class Z1:
         coal = require("coal", "plan")
         self.pin = pin
         self.gripper = gripper
-        self.camera_to_base = check_transform(camera_to_base)
+        self.camera_to_base = check_rigid(camera_to_base, "camera_to_base")
         self.model = pin.buildModelFromUrdf(str(URDF_PATH))
         self.geometry = pin.buildGeomFromUrdf(self.model, str(URDF_PATH), pin.COLLISION)
         pivot = self.model.getFrameId(PIVOT_FRAME)
@@ -138,17 +138,3 @@ class Z1:
         return transform_points(self.camera_to_base, points)
 
 
-def check_transform(matrix, path: str | Path | None = None) -> np.ndarray:
-    """A (4, 4) rigid transform as float64, or :class:`InputError` naming ``path``."""
-    try:
-        matrix = np.asarray(matrix, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError("camera_to_base is not a 4x4 array of numbers", path) from None
-    if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
-        raise InputError(f"camera_to_base must be a finite 4x4 matrix, got shape {matrix.shape}", path)
-    rotation = matrix[:3, :3]
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) or np.linalg.det(rotation) < 0:
-        raise InputError("camera_to_base is not a rigid transform (its rotation is not orthonormal)", path)
-    if not np.allclose(matrix[3], [0, 0, 0, 1]):
-        raise InputError("camera_to_base's last row must be 0 0 0 1", path)
-    return matrix

@@ -158,3 +158,4 @@ def berry_scene(
     raw = simulate_depth(depth, camera, rng, sensor, incidence_cos=cosine)
     ids = np.where((index >= 0) & (index < len(fruit)), index + 1, 0).astype(np.int32)
     return SyntheticFrame(Frame(frame_id, rgb, raw, camera), ids, fruit, foliage, depth)
+

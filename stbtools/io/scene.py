@@ -1,0 +1,136 @@
+"""Berries with their clouds, one file per frame: the segment stage's ``instances.json`` and the
+plan stage's ``scene.json`` (docs/formats.md).
+
+Both are ``{"instances": [...]}``, each instance ``{"id": 1, "label": "ripe", "cloud": "001_ripe.ply"}``
+with optional ``completed`` (the completed cloud, which the planner uses when present), and in
+``instances.json`` the detector's ``score`` and ``class_name``, the ``points`` and ``centroid_m``,
+and the instances the stage ``dropped`` with the reason. ``scene.json`` may add ``camera_to_base``
+(4x4, metres) and ``scene_cloud`` (the rest of the scene: leaves, stems, supports). Cloud paths are
+relative to the file's folder and stay inside it (:func:`stbtools.io.paths.referenced`). Files
+written before this vocabulary name the cloud ``file``; they are still read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stbtools.errors import InputError
+from stbtools.geometry import check_rigid
+from stbtools.io.atomic import read_json, write_json
+from stbtools.io.clouds import read_cloud
+from stbtools.io.paths import referenced
+from stbtools.types import RIPENESS
+
+SCENE_FILES = ("scene.json", "instances.json")
+INSTANCES_FILE = "instances.json"
+
+
+@dataclass(frozen=True, eq=False)
+class Berry:
+    """One berry: ``points`` (n, 3) float64 metres, camera frame (the completed cloud when the
+    file gives one, else the partial)."""
+
+    id: int
+    label: str
+    points: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Berries, the camera-to-base transform (4, 4; None when the file gives none), and the other
+    obstacle points (m, 3), camera frame, maybe empty; ``path`` is the file they were read from."""
+
+    berries: list[Berry]
+    camera_to_base: np.ndarray | None
+    rest: np.ndarray
+    path: Path | None = None
+
+
+def scene_file(path: str | Path) -> Path:
+    """The scene file a path names: the file itself, or ``scene.json``/``instances.json`` in it."""
+    path = Path(path)
+    if path.is_dir():
+        for name in SCENE_FILES:
+            if (path / name).is_file():
+                return path / name
+        raise InputError(f"no {' or '.join(SCENE_FILES)} in the folder", path)
+    if not path.exists():
+        raise InputError("no such file", path)
+    return path
+
+
+def _cloud_name(item: dict) -> object:
+    return item.get("completed") or item.get("cloud") or item.get("file")
+
+
+def read_scene(path: str | Path) -> Scene:
+    """Read a scene or instances file, or a folder holding one; every problem is an
+    :class:`InputError` naming the file. A file listing no instances is a valid empty scene."""
+    path = scene_file(path)
+    doc = read_json(path)
+    if not isinstance(doc, dict) or not isinstance(doc.get("instances"), list):
+        raise InputError("not a scene: expected an object with an 'instances' list", path)
+    berries, seen = [], set()
+    for n, item in enumerate(doc["instances"]):
+        berries.append(_berry(item, n, path))
+        if berries[-1].id in seen:
+            raise InputError(f"instance id {berries[-1].id} appears twice", path)
+        seen.add(berries[-1].id)
+    transform = check_rigid(doc["camera_to_base"], "camera_to_base", path) if "camera_to_base" in doc else None
+    rest = np.empty((0, 3))
+    if doc.get("scene_cloud"):
+        rest = read_cloud(referenced(path, doc["scene_cloud"], "scene_cloud")).points
+    return Scene(berries, transform, rest, path)
+
+
+def _berry(item: object, n: int, path: Path) -> Berry:
+    if not isinstance(item, dict):
+        raise InputError(f"instance {n} is not an object", path)
+    missing = [k for k in ("id", "label") if k not in item]
+    cloud = _cloud_name(item)
+    if missing or not cloud:
+        missing += [] if cloud else ["cloud"]
+        raise InputError(f"instance {n} has no {', '.join(missing)}", path)
+    if item["label"] not in RIPENESS:
+        raise InputError(f"instance {n} has label {item['label']!r}; expected one of {', '.join(RIPENESS)}", path)
+    if not isinstance(item["id"], int) or isinstance(item["id"], bool) or not 0 <= item["id"] < 2**31:
+        raise InputError(f"instance {n} has id {item['id']!r}; expected a whole number from 0 to 2^31", path)
+    cloud_path = referenced(path, cloud, f"instance {item['id']}'s cloud")
+    points = read_cloud(cloud_path).points
+    if not len(points):
+        raise InputError(f"instance {item['id']}'s cloud is empty", cloud_path)
+    return Berry(item["id"], item["label"], points)
+
+
+def scene_sources(path: Path) -> tuple[Path, ...]:
+    """The cloud files a scene file lists, as far as it can be read (hashed with it for resume;
+    a broken file is reported when it is read as a scene)."""
+    try:
+        doc = read_json(path)
+        names = [_cloud_name(i) for i in doc["instances"] if isinstance(i, dict)]
+        return tuple(referenced(path, name) for name in names)
+    except (InputError, KeyError, TypeError):
+        return ()
+
+
+def write_instances(folder: Path, frame_id: str, instances: list[dict], dropped: list[dict]) -> str:
+    """Write ``folder/instances.json`` (the segment stage's record of one frame: ``instances`` as
+    described in the module docstring, ``dropped`` with ``id``, ``label``, ``reason``); returns
+    its name. Written after the clouds it lists, so its presence means the frame is complete."""
+    write_json(folder / INSTANCES_FILE, {"frame": frame_id, "instances": instances, "dropped": dropped})
+    return INSTANCES_FILE
+
+
+def write_scene(path: Path, instances: list[dict], camera_to_base: np.ndarray | None = None,
+                scene_cloud: str | None = None) -> None:  # fmt: skip
+    """Write a ``scene.json``: ``instances`` as described in the module docstring, and optionally
+    the camera-to-base transform and the scene cloud's file name."""
+    doc: dict = {"instances": instances}
+    if camera_to_base is not None:
+        doc["camera_to_base"] = np.asarray(camera_to_base, np.float64).tolist()
+    if scene_cloud is not None:
+        doc["scene_cloud"] = scene_cloud
+    write_json(path, doc)

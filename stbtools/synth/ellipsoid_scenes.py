@@ -1,0 +1,121 @@
+"""Scenes of ellipsoid berries, whose truth is exact: dense clusters (``stbtools synth clusters``),
+frames folders of hanging berries behind leaves (:func:`write_frames`, the tests' fixtures), and
+what a camera sees of such a scene (:func:`visible_points`), exactly or through the D435i model
+and the denoise and segment stages."""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from stbtools.denoise import denoise_frame
+from stbtools.io.clouds import write_ply
+from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
+from stbtools.io.masks import write_id_masks
+from stbtools.io.scene import write_scene
+from stbtools.io.truth import TRUTH_FILE, TruthScene, write_truth
+from stbtools.segment import extract_instances
+from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, SyntheticFrame, berry_scene, render
+from stbtools.synth.sensor import SensorConfig, simulate_depth
+from stbtools.types import Camera, Cloud, Frame, Instance
+
+# Visible pixels a berry needs to count as detected (of a 640x480 frame: a berry 0.4 m away covers
+# about 1,700).
+MIN_PIXELS = 30
+
+
+def cluster_scene(seed: int, name: str = "cluster", berries: int = 6, ripe_fraction: float = 0.6,
+                  gap_m: tuple[float, float] = (0.004, 0.02)) -> TruthScene:  # fmt: skip
+    """A dense cluster: ``berries`` ellipsoids 25 to 35 mm wide, long axis near vertical, each
+    placed next to one already there with a surface gap drawn from ``gap_m`` (metres), around a
+    point 0.35 to 0.45 m in front of the camera."""
+    rng = np.random.default_rng(seed)
+    centre = np.array([rng.uniform(-0.04, 0.04), rng.uniform(-0.03, 0.03), rng.uniform(0.35, 0.45)])
+    placed: list[Ellipsoid] = []
+    while len(placed) < berries:
+        width = rng.uniform(0.025, 0.035)
+        axes = np.array([width / 2, width / 2 * rng.uniform(1.1, 1.3), width / 2 * rng.uniform(0.95, 1.05)])
+        rotation = Rotation.from_euler("xyz", rng.normal(0.0, 0.2, 3)).as_matrix()
+        kind = "ripe" if rng.random() < ripe_fraction else "unripe"
+        if not placed:
+            placed.append(Ellipsoid(centre, axes, rotation, kind))
+            continue
+        anchor = placed[rng.integers(len(placed))]
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        spacing = anchor.semi_axes_m.max() + axes.max() + rng.uniform(*gap_m)
+        candidate = Ellipsoid(anchor.centre_m + spacing * direction, axes, rotation, kind)
+        if all(np.linalg.norm(candidate.centre_m - p.centre_m) >= p.semi_axes_m.max() + axes.max() + gap_m[0]
+               for p in placed):  # fmt: skip
+            placed.append(candidate)
+    return TruthScene(name, placed, list(range(1, berries + 1)), D435I_COLOUR_640)
+
+
+def write_cluster_scenes(out_dir: str | Path, count: int, seed: int = 0, berries: int = 6,
+                         min_pixels: int = MIN_PIXELS) -> list[Path]:  # fmt: skip
+    """Write ``count`` cluster scenes, ``out_dir/<scene>/``: ``truth.json``, the sensed partial
+    clouds ``partial/<id>.ply`` of the berries seen in at least ``min_pixels`` pixels and
+    ``scene.json`` listing them (the plan stage's input). Scene k uses seed ``seed + k``."""
+    folders = []
+    for k in range(count):
+        truth = cluster_scene(seed + k, f"cluster_{k:03d}", berries)
+        folder = Path(out_dir) / truth.name
+        records = []
+        for berry_id, points in visible_points(truth, min_pixels, sensed=True).items():
+            write_ply(folder / "partial" / f"{berry_id:03d}.ply", Cloud(points))
+            label = truth.berries[truth.ids.index(berry_id)].kind
+            records.append({"id": berry_id, "label": label, "cloud": f"partial/{berry_id:03d}.ply"})
+        write_scene(folder / "scene.json", records)
+        write_truth(folder / TRUTH_FILE, truth)
+        folders.append(folder)
+    return folders
+
+
+def visible_points(truth: TruthScene, min_pixels: int, sensed: bool = False) -> dict[int, np.ndarray]:
+    """The camera-visible points (n, 3) of each berry seen in at least ``min_pixels`` pixels, by id.
+
+    Without ``sensed`` they are the exact ray-cast surface. With it the capture is made as a real
+    one is: the D435i model (disparity noise, 1 mm steps, flying pixels at edges, holes at grazing
+    angles, the projector shadow; seeded by the scene's name), then the denoise stage and the
+    segment stage's extraction under each berry's true mask (rim erosion, flying-pixel and outlier
+    filters, published defaults); a berry left with too few points is not detected.
+    """
+    cam = truth.camera or D435I_COLOUR_640
+    far = max(b.centre_m[2] for b in truth.berries) + 1.0
+    depth, index, cosine = render(truth.berries, cam, wall_z_m=far)
+    seen = [k for k in range(len(truth.berries)) if np.sum(index == k) >= min_pixels]
+    if sensed:
+        rng = np.random.default_rng(zlib.crc32(truth.name.encode()))
+        raw = simulate_depth(depth, cam, rng, SensorConfig(), incidence_cos=cosine)
+        frame = Frame(truth.name, np.zeros((cam.height, cam.width, 3), np.uint8), raw, cam)
+        detections = [Instance(truth.ids[k], truth.berries[k].kind, 1.0, index == k) for k in seen]
+        found = extract_instances(denoise_frame(frame), detections).instances
+        return {i.id: i.cloud.points for i in found}
+    pixels = np.flatnonzero(index >= 0)
+    points = cam.backproject(depth, pixels)
+    owner = index.ravel()[pixels]
+    return {truth.ids[k]: points[owner == k] for k in seen}
+
+
+TRUTH_FOLDER = "truth"
+
+
+def write_frames(folder: str | Path, count: int, seed: int, camera: Camera = D435I_COLOUR_640) -> list[SyntheticFrame]:
+    """Write ``count`` seeded :func:`berry_scene` frames as a frames folder, with their instance
+    masks (``masks/``, instance-id PNGs as a detector would give) and their berries
+    (``truth/<frame>.json``, :func:`stbtools.io.truth.write_truth`): the fixtures of the tests."""
+    folder = Path(folder)
+    write_camera(folder / CAMERA_FILE, camera)
+    scenes = []
+    for k in range(count):
+        scene = berry_scene(seed * 1000 + k, camera, frame_id=f"{k:06d}")
+        write_frame(folder, scene.frame)
+        ids = list(range(1, len(scene.berries) + 1))
+        labels = {i: b.kind for i, b in zip(ids, scene.berries) if (scene.instance_ids == i).any()}
+        write_id_masks(folder / "masks", scene.frame.id, scene.instance_ids, labels)
+        write_truth(folder / TRUTH_FOLDER / f"{scene.frame.id}.json", TruthScene(scene.frame.id, scene.berries, ids, camera))
+        scenes.append(scene)
+    return scenes
