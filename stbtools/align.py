@@ -18,18 +18,19 @@ Everything is numpy and scipy (cKDTree); poses are 4x4 template-to-camera matric
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, Literal
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from stbtools.config import FRACTION, SIGNED, Range, check_config
 from stbtools.data import template_path
 from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import PLAUSIBLE_EXTENT_M, check_berry_cloud, fibonacci_directions, transform_points
 from stbtools.io.clouds import read_cloud
-
-MESH_SUFFIXES = (".obj", ".stl", ".off", ".glb", ".gltf")
+from stbtools.io.meshes import is_mesh, read_mesh, sample_surface
 
 
 @dataclass(frozen=True)
@@ -37,35 +38,35 @@ class AlignConfig:
     """Template alignment. Defaults chosen on a validation split of the published real ``train/``
     files (see docs/annotate.md), never on ``test/``."""
 
-    axes: int = 24
+    axes: Annotated[int, Range(1, 4096)] = 24
     """Long-axis directions tried (a Fibonacci set over the cone of ``max_tilt_deg`` about ``up``),
     count."""
-    up: tuple[float, float, float] = (0.0, -1.0, 0.0)
+    up: Annotated[tuple[float, float, float], SIGNED] = (0.0, -1.0, 0.0)
     """Direction in the camera frame that the template's +y (calyx end) is expected near: berries
     hang from their stems, and camera -y is up for a level camera; unit-free direction."""
     max_tilt_deg: float = 60.0
     """Largest angle between the long axis and ``up`` searched, degrees (180 searches every
     direction)."""
-    spins: int = 3
+    spins: Annotated[int, Range(1, 360)] = 3
     """Rotations about each long axis tried, count (evenly spaced over 360 degrees)."""
-    coarse_points: int = 96
+    coarse_points: Annotated[int, Range(1, 100_000)] = 96
     """Partial and template points used while refining all hypotheses, count (seeded subsample)."""
-    coarse_iterations: int = 4
+    coarse_iterations: Annotated[int, Range(0, 1000)] = 4
     """ICP iterations of every hypothesis on the subsampled points, count."""
-    refine_top: int = 8
+    refine_top: Annotated[int, Range(1, 4096)] = 8
     """Best coarse hypotheses refined on all points, count."""
-    refine_iterations: int = 5
+    refine_iterations: Annotated[int, Range(0, 1000)] = 5
     """ICP iterations of each refined hypothesis, count."""
-    partial_trim: float = 0.9
+    partial_trim: Annotated[float, Range(0, 1, open_low=True)] = 0.9
     """Share of partial -> template correspondences kept (the closest), fraction; the rest are
     treated as outliers (stem, leaf, flying pixels)."""
-    template_trim: float = 0.7
+    template_trim: Annotated[float, Range(0, 1, open_low=True)] = 0.7
     """Share of the template's camera-facing points -> partial correspondences kept, fraction; the
     rest may be occluded."""
-    template_weight: float = 0.5
+    template_weight: Annotated[float, FRACTION] = 0.5
     """Share of the ICP objective given to template -> partial matches (the rest to partial ->
     template), fraction."""
-    visible_cos_min: float = 0.2
+    visible_cos_min: Annotated[float, Range(-1, 1)] = 0.2
     """A template point counts as camera-facing when the cosine between its normal and the
     direction to the camera exceeds this (grazing points read as holes on a D435i), unitless."""
     free_space_margin_m: float = 0.002
@@ -82,17 +83,17 @@ class AlignConfig:
     tilt_weight_m: float = 0.0
     """Score added per radian between the long axis and ``up`` (a soft hanging-berry prior),
     metres of Chamfer."""
-    depth_bias_m: float = 0.001
+    depth_bias_m: Annotated[float, SIGNED] = 0.001
     """Observed points are taken to lie this far behind the fruit's surface along their rays and
     are moved forward by it before fitting (light entering a translucent berry reads deep on an
     active-stereo sensor), metres."""
-    scale_mode: str = "fixed"
+    scale_mode: Literal["fixed", "free", "bounded"] = "fixed"
     """'fixed' (template size as given; the published labels have no scale), 'free', or 'bounded'."""
     scale_min: float = 0.85
     """Smallest scale with scale_mode 'bounded', unitless."""
     scale_max: float = 1.15
     """Largest scale with scale_mode 'bounded', unitless."""
-    view: str = "auto"
+    view: Literal["origin", "estimate", "auto"] = "auto"
     """Where the camera is: 'origin' (camera frame; a partial behind or far from the camera is
     refused), 'estimate' (view direction from the partial's shape, for clouds not in their camera's
     frame, such as translated copies), or 'auto' (origin unless the partial clearly does not face
@@ -104,25 +105,18 @@ class AlignConfig:
     """Farthest plausible partial centroid from the camera (the D435i's range), metres."""
     min_range_m: float = 0.05
     """Nearest plausible partial centroid from the camera, metres."""
-    ambiguity_tolerance: float = 0.1
+    ambiguity_tolerance: Annotated[float, FRACTION] = 0.1
     """Refined hypotheses whose score is within this fraction of the best count as near-best for
     the ambiguity, fraction."""
 
     def __post_init__(self) -> None:
-        if self.scale_mode not in ("fixed", "free", "bounded"):
-            raise ConfigError(f"scale_mode must be 'fixed', 'free' or 'bounded', got {self.scale_mode!r}")
-        if self.view not in ("origin", "estimate", "auto"):
-            raise ConfigError(f"view must be 'origin', 'estimate' or 'auto', got {self.view!r}")
+        check_config(self)
         if not 0 < self.scale_min <= 1 <= self.scale_max:
             raise ConfigError("scale bounds must satisfy 0 < scale_min <= 1 <= scale_max")
-        for name in ("partial_trim", "template_trim"):
-            if not 0 < getattr(self, name) <= 1:
-                raise ConfigError(f"{name} must be in (0, 1], got {getattr(self, name)}")
-        if not (len(self.up) == 3 and np.linalg.norm(self.up) > 0):
+        if np.linalg.norm(self.up) == 0:
             raise ConfigError(f"up must be a non-zero 3-vector, got {self.up!r}")
-        for name in ("axes", "spins", "coarse_points", "refine_top"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.min_range_m >= self.max_range_m:
+            raise ConfigError(f"need min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,29 +218,13 @@ def load_template(path: str | Path) -> Template:
     (.obj, .stl, .off, .glb, or a PLY with faces; 4096 points sampled evenly, face normals), or a
     shipped template by name (:data:`stbtools.data.CAD_TEMPLATES`)."""
     path = template_path(path)
-    if path.suffix.lower() in MESH_SUFFIXES or (path.suffix.lower() == ".ply" and _ply_has_faces(path)):
-        import trimesh
-
-        try:
-            mesh = trimesh.load(path, force="mesh")
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot read mesh: {exc}", path) from None
-        if len(mesh.faces) == 0:
+    if is_mesh(path):
+        mesh = read_mesh(path)
+        if mesh is None:
             raise InputError("mesh has no faces", path)
-        points, faces = trimesh.sample.sample_surface_even(mesh, 4096, seed=0)
-        return make_template(points, mesh.face_normals[faces], path)
+        return make_template(*sample_surface(mesh, 4096, seed=0), path)
     cloud = read_cloud(path)
     return make_template(cloud.points, cloud.normals, path)
-
-
-def _ply_has_faces(path: Path) -> bool:
-    try:
-        head = path.open("rb").read(4096)
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
-    header = head.split(b"end_header")[0]
-    return any(line.split()[:2] == [b"element", b"face"] and int(line.split()[2]) > 0 for line in header.splitlines()
-               if len(line.split()) >= 3)  # fmt: skip
 
 
 # --- the view ------------------------------------------------------------------------------------

@@ -18,10 +18,17 @@ the batch ran; the returned outcomes are in sample order.
 from __future__ import annotations
 
 import contextvars
+import ctypes
+import datetime
+import functools
 import hashlib
 import json
+import logging
 import multiprocessing
 import os
+import re
+import signal
+import subprocess
 import traceback
 import sys
 import time
@@ -29,9 +36,12 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
+from typing import Annotated
 
 from stbtools import __version__
+from stbtools.config import Range, check_config
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
 from stbtools.io.atomic import write_json
 from stbtools.io.paths import leaves_folder, name_problem
@@ -86,26 +96,39 @@ class Outcome:
 class ExecutionConfig:
     """Where the samples of a batch run (never part of a stage's config: results do not depend on it)."""
 
-    workers: int = 1
+    workers: Annotated[int, Range(1, 1024)] = 1
     """Local worker processes; 1 runs every sample in this process."""
     dask_scheduler: str = ""
     """Address of a Dask scheduler (e.g. tcp://10.0.0.5:8786) to run the samples on instead; its
     workers must see the inputs and the output folder at the same paths. Empty: run locally."""
+    threads: Annotated[int, Range(1, 1024)] = 1
+    """CPU threads of torch per worker (the learned completion). With 1, the default, results
+    are the same bytes however the batch runs; more threads can change the last bits."""
 
-    def check(self) -> None:
-        if self.workers < 1:
-            raise ConfigError(f"--workers must be at least 1, got {self.workers}")
+    def __post_init__(self) -> None:
+        check_config(self)
+        if self.dask_scheduler and not _DASK_ADDRESS.fullmatch(self.dask_scheduler):
+            raise ConfigError(f"--dask-scheduler {self.dask_scheduler!r} is not a scheduler address like "
+                              "tcp://10.0.0.5:8786")  # fmt: skip
 
 
+_DASK_ADDRESS = re.compile(r"(?:(?:tcp|tls|ws|wss|ucx|inproc)://)?[A-Za-z0-9._\-\[\]:]+:\d{1,5}/?")
 _execution: contextvars.ContextVar[ExecutionConfig] = contextvars.ContextVar("execution", default=ExecutionConfig())
+
+
+def torch_threads() -> int:
+    """The torch threads of the current execution (see :func:`execution`)."""
+    return _execution.get().threads
 
 
 @contextmanager
 def execution(config: ExecutionConfig) -> Iterator[ExecutionConfig]:
     """Run every batch started inside the ``with`` block as ``config`` says (a command sets this
-    once from ``--workers`` / ``--dask-scheduler``; the stage functions need no argument for it)."""
-    config.check()
+    once from ``--workers``, ``--dask-scheduler`` and ``--threads``; the stage functions need no
+    argument for it)."""
     token = _execution.set(config)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(config.threads)
     try:
         yield config
     finally:
@@ -148,15 +171,24 @@ class OutputFolder:
             raise OutputConflictError(
                 "output folder is not empty and holds no stbtools manifest; choose an empty folder", self.root
             )
-        if not manifest_path.exists():
-            try:
-                write_json(manifest_path, {
-                    "tool": "stbtools", "version": __version__, "stage": stage, "config": config,
-                    "command": [Path(sys.argv[0]).name, *sys.argv[1:]],
-                })  # fmt: skip
-            except OSError as exc:
-                raise OutputConflictError(f"cannot write to the output folder: {exc.strerror or exc}", self.root) from None
+        run = {"started": _now(), "ended": None, "command": [Path(sys.argv[0]).name, *sys.argv[1:]], **provenance()}
+        if manifest_path.exists():
+            self.manifest = self._manifest(manifest_path)
+            self.manifest["runs"] = [*self.manifest.get("runs", []), run][-20:]  # the latest runs; a resumed batch has several
+        else:
+            self.manifest = {"tool": "stbtools", "version": __version__, "stage": stage, "config": self.config,
+                             "command": run["command"], "runs": [run]}  # fmt: skip
+        try:
+            write_json(manifest_path, self.manifest)
+        except OSError as exc:
+            raise OutputConflictError(f"cannot write to the output folder: {exc.strerror or exc}", self.root) from None
         self.records = self._read_log()
+
+    def close(self) -> None:
+        """Record the end of this run in the manifest (run times are kept out of every output that
+        is compared byte for byte)."""
+        self.manifest["runs"][-1]["ended"] = _now()
+        write_json(self.root / MANIFEST, self.manifest)
 
     def _manifest(self, path: Path) -> dict:
         try:
@@ -261,6 +293,39 @@ class OutputFolder:
             log.write(json.dumps(entry, sort_keys=True) + "\n")
 
 
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+# The packages whose versions can change a result; recorded in every manifest.
+KEY_PACKAGES = ("numpy", "scipy", "open3d", "opencv-contrib-python-headless", "torch", "trimesh", "pymeshlab",
+                "pin", "ompl", "coal", "pycolmap", "usd-core")  # fmt: skip
+
+
+@functools.cache
+def provenance() -> dict:
+    """What made a result: the stbtools version, the git commit when running from a checkout
+    (with ``dirty`` when it has uncommitted changes), and the versions of :data:`KEY_PACKAGES`."""
+    versions = {}
+    for name in KEY_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    info: dict = {"version": __version__, "packages": versions}
+    checkout = Path(__file__).resolve().parents[1]
+    if (checkout / ".git").exists():
+        try:
+            git = ["git", "-C", str(checkout)]
+            commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True)
+            status = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                    text=True, timeout=5, check=True)  # fmt: skip
+            info["git"] = {"commit": commit.stdout.strip(), "dirty": bool(status.stdout.strip())}
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return info
+
+
 def _well_formed(record: object) -> bool:
     """Whether a log line is a record this module wrote (a hand-edited or foreign line is ignored)."""
     return (isinstance(record, dict) and isinstance(record.get("sample"), str)
@@ -308,12 +373,13 @@ def _run_one(process: Callable[[Sample], Sequence[str]], sample: Sample) -> tupl
 _worker_process: Callable[[Sample], Sequence[str]] | None = None
 
 
-def _init_worker(process: Callable[[Sample], Sequence[str]], counter, cpus: list[int]) -> None:
+def _init_worker(process: Callable[[Sample], Sequence[str]], counter, cpus: list[int], threads: int, parent: int) -> None:
     # Forked workers inherit ``process`` (a closure, which pickle cannot send) from the parent.
     global _worker_process
     _worker_process = process
+    _die_with(parent)
     if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)  # one core per worker, not every core per worker
+        sys.modules["torch"].set_num_threads(threads)  # a core per worker, not every core per worker
     with counter.get_lock():
         rank = counter.value
         counter.value += 1
@@ -321,6 +387,17 @@ def _init_worker(process: Callable[[Sample], Sequence[str]], counter, cpus: list
         # Open3D's TBB pool sizes itself by the affinity: without this each worker would spread
         # over every core and the workers would fight for them.
         os.sched_setaffinity(0, {cpus[rank]})
+
+
+def _die_with(parent: int) -> None:
+    """End this worker when its parent ends, even by SIGKILL (Linux's PR_SET_PDEATHSIG)."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            return
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
 
 
 def _run_in_worker(sample: Sample) -> tuple[str, tuple[str, ...], str]:
@@ -341,7 +418,8 @@ def _local_results(process, samples: Sequence[Sample], workers: int) -> Iterator
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     counter = context.Value("i", 0)
     pinned = cpus if workers <= len(cpus) else []
-    with ProcessPoolExecutor(workers, context, _init_worker, (process, counter, pinned)) as pool:
+    threads = _execution.get().threads
+    with ProcessPoolExecutor(workers, context, _init_worker, (process, counter, pinned, threads, os.getpid())) as pool:
         pending = {pool.submit(_run_in_worker, s): s for s in samples}
         try:
             while pending:
@@ -353,17 +431,29 @@ def _local_results(process, samples: Sequence[Sample], workers: int) -> Iterator
                 future.cancel()
 
 
+def _run_remote(process: Callable[[Sample], Sequence[str]], sample: Sample, threads: int) -> Result:
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
+    return _run_one(process, sample)
+
+
 def _dask_results(process, samples: Sequence[Sample], address: str) -> Iterator[tuple[Sample, Result]]:
     distributed = require("distributed", "dask")
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)  # an unreachable scheduler is one line from us, not a log dump
     try:
-        client = distributed.Client(address, set_as_default=False, timeout=30)
+        client = distributed.Client(address, set_as_default=False, timeout=10)
     except (OSError, TimeoutError, ValueError) as exc:
-        raise ConfigError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+        raise ConfigError(f"cannot reach the Dask scheduler at {address}: {' '.join(str(exc).split())[:200]}") from None
+    finally:
+        quiet.setLevel(level)
+    threads = _execution.get().threads
     with client, client.as_current():
         # Sent once to every worker, not once per sample: a stage's closure can hold a model.
         [shared] = client.scatter([process], broadcast=True, hash=False)
-        futures = {client.submit(_run_one, shared, s, pure=False, key=f"stbtools-{s.id}-{os.getpid()}-{time.time_ns()}"): s
-                   for s in samples}  # fmt: skip
+        futures = {client.submit(_run_remote, shared, s, threads, pure=False,
+                                 key=f"stbtools-{s.id}-{os.getpid()}-{time.time_ns()}"): s for s in samples}  # fmt: skip
         try:
             for future in distributed.as_completed(futures):
                 yield futures[future], future.result()
@@ -375,7 +465,7 @@ def run_batch(
     samples: Sequence[Sample],
     process: Callable[[Sample], Sequence[str]],
     output: OutputFolder,
-    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+    on_outcome: Callable[[Outcome], None] | None = None,
     execution: ExecutionConfig | None = None,
 ) -> list[Outcome]:
     """Run ``process`` on every sample not already done; it returns the output paths it wrote,
@@ -384,11 +474,14 @@ def run_batch(
 
     ``execution`` (default: the one set by :func:`execution`, else in this process) says where the
     samples run; ``process`` must then depend only on its sample and write only its own outputs.
-    ``on_outcome`` is called in the main process as each sample finishes; the returned outcomes are
-    in the order of ``samples``.
+    ``on_outcome`` is called in the main process as each sample finishes (when it has an
+    ``expect(n)`` method, that hears the number of samples first: a progress bar's total); the
+    returned outcomes are in the order of ``samples``.
     """
+    report = on_outcome or (lambda outcome: None)
+    if hasattr(report, "expect"):
+        report.expect(len(samples))
     execution = execution or _execution.get()
-    execution.check()
     first: dict[str, Sample] = {}
     for sample in samples:
         if sample.id in first:
@@ -407,14 +500,14 @@ def run_batch(
             outcomes[sample.id] = Outcome(sample.id, "failed", message=str(exc))
     output.check_inputs([s for s in samples if hashes[s.id]], hashes)
     for outcome in outcomes.values():
-        on_outcome(outcome)
+        report(outcome)
     todo = []
     for sample in samples:
         if sample.id in outcomes:
             continue
         if output.is_done(sample.id, hashes[sample.id]):
             outcomes[sample.id] = Outcome(sample.id, "skipped", tuple(output.records[sample.id]["outputs"]))
-            on_outcome(outcomes[sample.id])
+            report(outcomes[sample.id])
         else:
             todo.append(sample)
     if execution.dask_scheduler:
@@ -425,5 +518,6 @@ def run_batch(
         outcome = Outcome(sample.id, status, written, message)
         output.record(sample.id, hashes[sample.id], outcome)
         outcomes[sample.id] = outcome
-        on_outcome(outcome)
+        report(outcome)
+    output.close()
     return [outcomes[s.id] for s in samples]

@@ -9,41 +9,21 @@ Meshes are plain arrays in a :class:`Mesh`; trimesh and pymeshlab objects stay i
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Annotated
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from stbtools.config import POSITIVE, Range, check_config
 from stbtools.data import template_path
 from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import PLAUSIBLE_EXTENT_M, transform_points
-from stbtools.io.atomic import write_bytes
+from stbtools.io.meshes import MESH_SUFFIXES, POINT_SUFFIXES, read_mesh
 from stbtools.io.clouds import read_cloud
+from stbtools.types import Mesh
 from stbtools.optional import require
 
-MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
-POINT_SUFFIXES = (".xyz", ".pcd", ".npz")
-
-
-@dataclass(frozen=True, eq=False)
-class Mesh:
-    """A triangle mesh: ``vertices`` (n, 3) float64 metres, ``faces`` (m, 3) int64 vertex indices,
-    counter-clockwise seen from outside."""
-
-    vertices: np.ndarray
-    faces: np.ndarray
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "vertices", np.asarray(self.vertices, np.float64).reshape(-1, 3))
-        object.__setattr__(self, "faces", np.asarray(self.faces, np.int64).reshape(-1, 3))
-
-    def transformed(self, matrix: np.ndarray) -> Mesh:
-        """The mesh moved by a (4, 4) rigid transform."""
-        return Mesh(transform_points(matrix, self.vertices), self.faces)
-
-    def extent_m(self) -> np.ndarray:
-        """(3,) bounding-box size, metres."""
-        return np.ptp(self.vertices, axis=0) if len(self.vertices) else np.zeros(3)
 
 
 def concatenate(meshes: list[Mesh]) -> Mesh:
@@ -70,16 +50,28 @@ class StrawberryShape:
     """Profile exponent at the tip: 0.5 blunt and round, 1 conical, above 1 pointed."""
     shoulder_exponent: float = 0.35
     """Profile exponent at the calyx end: small gives broad flat shoulders, 0.5 rounded ones."""
-    lean: float = 0.0
+    lean: Annotated[float, Range(-0.5, 0.5)] = 0.0
     """Sideways (x) offset of the tip as a share of the length: a crooked, asymmetric fruit."""
     dimple_depth_m: float = 0.0003
     """Depth of the achene dimples, metres; 0 for a smooth skin."""
-    dimple_count: int = 240
+    dimple_count: Annotated[int, Range(0, 100_000)] = 240
     """Number of achenes (seeds) on the skin."""
     calyx: bool = False
     """Add a calyx (sepals and a short stem) as separate closed parts on the top."""
-    sepals: int = 9
+    sepals: Annotated[int, Range(3, 64)] = 9
     """Number of sepals of the calyx."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+        if not (0.005 <= self.width_m <= 0.1 and 0.005 <= self.length_m <= 0.15):
+            raise ConfigError(
+                f"strawberry {1e3 * self.width_m:.1f} x {1e3 * self.length_m:.1f} mm: width and length must be "
+                "5 to 100 mm and 5 to 150 mm (sizes are metres)"
+            )
+        if self.tip_exponent <= 0 or self.shoulder_exponent <= 0 or self.depth_ratio <= 0:
+            raise ConfigError("strawberry tip and shoulder exponents and depth ratio must be positive")
+        if self.dimple_depth_m < 0 or self.dimple_depth_m > 0.1 * self.width_m:
+            raise ConfigError(f"dimple depth {self.dimple_depth_m} m must be between 0 and a tenth of the width")
 
 
 def _profile(shape: StrawberryShape, s: np.ndarray) -> np.ndarray:
@@ -111,7 +103,6 @@ def strawberry_mesh(shape: StrawberryShape = StrawberryShape(), rings: int = 36,
 def strawberry_parts(shape: StrawberryShape, rings: int = 36, segments: int = 40) -> tuple[Mesh, Mesh]:
     """The fruit and its calyx (sepals and short stem) as two closed meshes in one frame, the
     fruit's bounding box centred on the origin (see :func:`strawberry_mesh`)."""
-    check_shape(shape)
     t = np.arange(1, rings + 1) / (rings + 1)
     s = (1 - np.cos(np.pi * t)) / 2  # rings crowd towards the poles, where the curvature is
     phi = 2 * np.pi * np.arange(segments) / segments
@@ -242,26 +233,24 @@ def cylinder_mesh(start: np.ndarray, end: np.ndarray, radius_m: float, segments:
 class ShapeRanges:
     """Ranges of seeded shape variation (each a (min, max) pair), typical of real fruit."""
 
-    width_m: tuple[float, float] = (0.025, 0.040)
+    width_m: Annotated[tuple[float, float], POSITIVE] = (0.025, 0.040)
     """Largest diameter, metres (real fruit: 25 to 40 mm across)."""
-    aspect: tuple[float, float] = (1.0, 1.35)
+    aspect: Annotated[tuple[float, float], POSITIVE] = (1.0, 1.35)
     """Length over width."""
-    depth_ratio: tuple[float, float] = (0.95, 1.12)
+    depth_ratio: Annotated[tuple[float, float], POSITIVE] = (0.95, 1.12)
     """Cross-section diameter in z over x."""
-    tip_exponent: tuple[float, float] = (0.6, 1.0)
+    tip_exponent: Annotated[tuple[float, float], POSITIVE] = (0.6, 1.0)
     """Tip profile exponent (blunt to conical)."""
-    shoulder_exponent: tuple[float, float] = (0.25, 0.5)
+    shoulder_exponent: Annotated[tuple[float, float], POSITIVE] = (0.25, 0.5)
     """Shoulder profile exponent (flat to rounded)."""
-    lean: tuple[float, float] = (-0.08, 0.08)
+    lean: Annotated[tuple[float, float], Range(-0.5, 0.5)] = (-0.08, 0.08)
     """Sideways tip offset as a share of the length."""
     dimple_depth_m: tuple[float, float] = (0.0002, 0.0005)
     """Achene dimple depth, metres."""
 
-    def check(self) -> None:
-        """ConfigError naming the first range whose min exceeds its max or that is out of bounds."""
+    def __post_init__(self) -> None:
+        check_config(self)
         check_ranges(self)
-        if self.width_m[0] <= 0 or self.aspect[0] <= 0 or self.tip_exponent[0] <= 0 or self.shoulder_exponent[0] <= 0:
-            raise ConfigError("shape ranges: width, aspect and exponents must be positive")
 
 
 def check_ranges(config: object) -> None:
@@ -280,19 +269,6 @@ def sample_shape(rng: np.random.Generator, ranges: ShapeRanges = ShapeRanges(), 
         tip_exponent=u(ranges.tip_exponent), shoulder_exponent=u(ranges.shoulder_exponent),
         lean=u(ranges.lean), dimple_depth_m=u(ranges.dimple_depth_m), calyx=calyx,
     )  # fmt: skip
-
-
-def check_shape(shape: StrawberryShape) -> None:
-    """ConfigError for a shape that cannot make a fruit-sized closed mesh."""
-    if not (0.005 <= shape.width_m <= 0.1 and 0.005 <= shape.length_m <= 0.15):
-        raise ConfigError(
-            f"strawberry {1e3 * shape.width_m:.1f} x {1e3 * shape.length_m:.1f} mm: width and length must be "
-            "5 to 100 mm and 5 to 150 mm (sizes are metres)"
-        )
-    if shape.tip_exponent <= 0 or shape.shoulder_exponent <= 0 or shape.depth_ratio <= 0:
-        raise ConfigError("strawberry tip and shoulder exponents and depth ratio must be positive")
-    if shape.dimple_depth_m < 0 or shape.dimple_depth_m > 0.1 * shape.width_m:
-        raise ConfigError(f"dimple depth {shape.dimple_depth_m} m must be between 0 and a tenth of the width")
 
 
 # --- import, checks and repair -------------------------------------------------------------------
@@ -357,8 +333,8 @@ def read_template(path: str | Path, from_mm: bool = False, poisson_depth: int = 
     if suffix not in MESH_SUFFIXES + POINT_SUFFIXES:
         raise InputError(f"unknown template format (meshes: {', '.join(MESH_SUFFIXES)}; point sets: "
                          f"{', '.join(POINT_SUFFIXES)})", path)  # fmt: skip
-    mesh = _load_mesh(path) if suffix in MESH_SUFFIXES else None
-    if mesh is None or len(mesh.faces) == 0:
+    mesh = read_mesh(path) if suffix in MESH_SUFFIXES else None
+    if mesh is None:
         points = read_cloud(path).points if suffix != ".glb" else np.zeros((0, 3))
         if len(points) < 20:
             raise InputError(f"the template is empty: {len(points)} points and no triangles", path)
@@ -369,17 +345,6 @@ def read_template(path: str | Path, from_mm: bool = False, poisson_depth: int = 
         mesh = repair_mesh(Mesh(mesh.vertices * scale, mesh.faces))
     check_mesh(mesh, path)
     return mesh
-
-
-def _load_mesh(path: Path) -> Mesh | None:
-    trimesh = require("trimesh", "mesh")
-    try:
-        loaded = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for malformed files
-        raise InputError(f"cannot read the mesh: {exc}", path) from None
-    if not hasattr(loaded, "faces"):
-        return None  # a PLY of points only
-    return Mesh(np.asarray(loaded.vertices), np.asarray(loaded.faces))
 
 
 def repair_mesh(mesh: Mesh) -> Mesh:
@@ -424,15 +389,3 @@ def mesh_from_points(points: np.ndarray, poisson_depth: int = 6) -> Mesh:
     ms.meshing_close_holes(maxholesize=100)
     out = ms.current_mesh()
     return repair_mesh(Mesh(out.vertex_matrix(), out.face_matrix()))
-
-
-def write_mesh(path: str | Path, mesh: Mesh) -> None:
-    """Write a mesh by suffix (.ply binary, .obj, .stl), atomically; the same mesh gives the same bytes."""
-    trimesh = require("trimesh", "mesh")
-    path = Path(path)
-    kind = path.suffix.lower().lstrip(".")
-    if kind not in ("ply", "obj", "stl"):
-        raise InputError("write meshes as .ply, .obj or .stl", path)
-    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-    data = tm.export(file_type=kind, **({"include_normals": False} if kind == "obj" else {}))
-    write_bytes(path, data if isinstance(data, bytes) else data.encode())

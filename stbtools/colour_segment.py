@@ -24,14 +24,20 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
+from typing import Annotated
 
 import cv2
 import numpy as np
 
-from stbtools.errors import InputError
+from stbtools.config import FRACTION, Range, check_config
+from stbtools.errors import ConfigError, InputError
 from stbtools.types import Instance, Ripeness
 
 _REFERENCE_AREA_PX = 640 * 480
+
+
+HUE = Range(0, 179)  # OpenCV's 8-bit hue: degrees / 2
+BYTE = Range(0, 255)
 
 
 @dataclass(frozen=True)
@@ -43,82 +49,87 @@ class ColourSegmentConfig:
     """
 
     # --- ripe band: hue in [0, ripe_hue_max] or [ripe_hue_wrap_min, 179] ---
-    ripe_hue_max: int = 14
+    ripe_hue_max: Annotated[int, HUE] = 14
     """Upper hue of the ripe band (H units). Reaches into orange for pale or unevenly lit ripe
     berries; the unripe band starts above it."""
-    ripe_hue_wrap_min: int = 165
+    ripe_hue_wrap_min: Annotated[int, HUE] = 165
     """Lower hue of the ripe band's part below 180 (H units): magenta-red."""
-    ripe_sat_min: int = 90
+    ripe_sat_min: Annotated[int, BYTE] = 90
     """Minimum saturation of a ripe pixel (S units). Below it: wall, calyx, flowers, highlights."""
-    ripe_val_min: int = 50
+    ripe_val_min: Annotated[int, BYTE] = 50
     """Minimum value of a ripe pixel (V units). Below it: the dark box and shadows."""
-    ripe_core_hue_max: int = 8
+    ripe_core_hue_max: Annotated[int, HUE] = 8
     """Deep-red core: hue in [0, ripe_core_hue_max] or [ripe_core_hue_wrap_min, 179] (H units)."""
-    ripe_core_hue_wrap_min: int = 172
+    ripe_core_hue_wrap_min: Annotated[int, HUE] = 172
     """Lower hue of the core's part below 180 (H units)."""
-    ripe_core_sat_min: int = 120
+    ripe_core_sat_min: Annotated[int, BYTE] = 120
     """Minimum saturation of a core pixel (S units)."""
-    ripe_core_val_min: int = 65
+    ripe_core_val_min: Annotated[int, BYTE] = 65
     """Minimum value of a core pixel (V units). Lit fruit is brighter than the dark red panel."""
-    ripe_min_core_fraction: float = 0.15
+    ripe_min_core_fraction: Annotated[float, FRACTION] = 0.15
     """Minimum fraction (0..1) of a ripe piece's band pixels that are core. Rejects orange-brown
     wood and the dark red panel, whose hues are in the ripe band but hardly ever in the core."""
 
     # --- unripe band: hue in [unripe_hue_min, unripe_hue_max] ---
-    unripe_hue_min: int = 15
+    unripe_hue_min: Annotated[int, HUE] = 15
     """Lower hue of the unripe band (H units): ``ripe_hue_max`` + 1, so the bands are disjoint.
     An unripe berry's small orange tip falls below it and is left out of its mask."""
-    unripe_hue_max: int = 46
+    unripe_hue_max: Annotated[int, HUE] = 46
     """Upper hue of the unripe band (H units). Bluer greens are only leaves, stems and wires."""
-    unripe_sat_min: int = 130
+    unripe_sat_min: Annotated[int, BYTE] = 130
     """Minimum saturation of an unripe pixel (S units). Unripe fruit is more saturated than the
     pale calyx and most lit leaves."""
-    unripe_val_min: int = 55
+    unripe_val_min: Annotated[int, BYTE] = 55
     """Minimum value of an unripe pixel (V units). Below it: the dark olive box, shaded leaves."""
-    unripe_yellow_hue_max: int = 30
+    unripe_yellow_hue_max: Annotated[int, HUE] = 30
     """Hues in [unripe_hue_min, unripe_yellow_hue_max] are the yellow part of the band (H units)."""
-    unripe_green_hue_min: int = 34
+    unripe_green_hue_min: Annotated[int, HUE] = 34
     """Hues in [unripe_green_hue_min, unripe_hue_max] are the green part of the band (H units)."""
-    unripe_min_yellow_fraction: float = 0.1
+    unripe_min_yellow_fraction: Annotated[float, FRACTION] = 0.1
     """Minimum fraction (0..1) of an unripe piece's band pixels that are yellow. Rejects leaves."""
-    unripe_min_green_fraction: float = 0.1
+    unripe_min_green_fraction: Annotated[float, FRACTION] = 0.1
     """Minimum fraction (0..1) of an unripe piece's band pixels that are green. Rejects uniformly
     yellow objects (a lemon-yellow toy on the bookshelf)."""
 
     # --- clean-up and splitting ---
-    open_kernel_px: int = 3
+    open_kernel_px: Annotated[int, Range(0, 99)] = 3
     """Diameter of the elliptical opening kernel (pixels at 640x480)."""
-    close_kernel_px: int = 5
+    close_kernel_px: Annotated[int, Range(0, 99)] = 5
     """Diameter of the elliptical closing kernel (pixels at 640x480)."""
-    split_peak_ratio: float = 0.65
+    split_peak_ratio: Annotated[float, FRACTION] = 0.65
     """Distance-to-edge peaks are where it is at least this fraction (0..1) of the candidate's
     maximum; several separate peaks suggest touching berries."""
-    split_max_neck_ratio: float = 0.75
+    split_max_neck_ratio: Annotated[float, FRACTION] = 0.75
     """Two peaks stay one berry when the distance-to-edge on the cut between them exceeds this
     fraction (0..1) of the lower peak: a wide neck is a notch in one berry, not two berries."""
-    split_min_share: float = 0.35
+    split_min_share: Annotated[float, FRACTION] = 0.35
     """No split unless every piece has at least this fraction (0..1) of the candidate's area: the
     small side lobes of a berry notched by its calyx are not berries."""
-    appendage_ratio: float = 0.2
+    appendage_ratio: Annotated[float, FRACTION] = 0.2
     """Each piece is opened with a disc of this fraction (0..1) of its equivalent diameter, which
     strips attached stems and red trim lines without eroding the berry."""
 
     # --- berry-likeness ---
-    min_area_fraction: float = 4.0e-4
+    min_area_fraction: Annotated[float, FRACTION] = 4.0e-4
     """Smallest piece, as a fraction of the image area (123 px, 12 px across, at 640x480)."""
-    max_area_fraction: float = 1.2e-2
+    max_area_fraction: Annotated[float, FRACTION] = 1.2e-2
     """Largest piece, as a fraction of the image area (3690 px at 640x480). Rejects panels."""
-    ripe_min_solidity: float = 0.55
+    ripe_min_solidity: Annotated[float, FRACTION] = 0.55
     """Minimum area / convex-hull area (0..1) of a ripe piece. Low, so that berries crossed by a
     stem or half hidden behind another berry pass; nothing else red is lobed."""
     ripe_max_aspect: float = 2.6
     """Maximum long / short side of a ripe piece's minimum-area rectangle. Rejects the red panel,
     strips and trim, keeps the crescent left visible of a half-hidden berry."""
-    unripe_min_solidity: float = 0.6
+    unripe_min_solidity: Annotated[float, FRACTION] = 0.6
     """Minimum area / convex-hull area (0..1) of an unripe piece. Rejects lobed leaf clusters."""
     unripe_max_aspect: float = 2.2
     """Maximum long / short side of an unripe piece's minimum-area rectangle. Rejects single
     leaves, stems and the spread calyx of a berry behind another."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+        if self.min_area_fraction > self.max_area_fraction:
+            raise ConfigError(f"min_area_fraction {self.min_area_fraction} exceeds max_area_fraction {self.max_area_fraction}")
 
 
 _DEFAULT = ColourSegmentConfig()

@@ -11,14 +11,18 @@ they always land in the same split.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from stbtools.batch import LOG, MANIFEST, hash_bytes
+from stbtools.batch import LOG, MANIFEST, Outcome, OutputFolder, Sample, hash_bytes, run_batch
+from stbtools.config import check_config, to_dict
 from stbtools.complete.train import load_pairs, split_by_group
 from stbtools.errors import ConfigError, InputError, StbError
-from stbtools.io.atomic import write_bytes, write_json
+from stbtools.io.atomic import read_json, write_bytes, write_json
 from stbtools.io.paths import check_name, referenced
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
@@ -114,6 +118,12 @@ def split_pairs(folder: str | Path, val_fraction: float = 0.1, test_fraction: fl
             **{s: sorted(files[i] for i in names[s]) for s in SPLITS}}  # fmt: skip
 
 
+def pair_files(folder: str | Path) -> list[Path]:
+    """Every completion pair under ``folder`` (searched recursively), in the order of
+    ``load_pairs(pair_folders(folder))``."""
+    return [Path(folder) / rel for rel in _pair_files(Path(folder))]
+
+
 def _pair_files(folder: Path) -> list[str]:
     """Pair paths relative to ``folder``, in the order of ``load_pairs(pair_folders(folder))``."""
     return [str((f / p).relative_to(folder)) for f in pair_folders(folder)
@@ -147,40 +157,91 @@ def write_pcd(path: Path, points: np.ndarray) -> None:
     write_bytes(path, header.encode("ascii") + points.tobytes())
 
 
-def export(folder: str | Path, out: str | Path, layout: str = "npz", split: dict | None = None) -> dict:
-    """Export the pairs under ``folder`` by split (``split`` as :func:`split_pairs` returns; by
-    default a seed-0 split) to ``out``:
+@dataclass(frozen=True)
+class ExportConfig:
+    """The `dataset export` stage: the layout written, and which split each pair goes to."""
+
+    layout: Literal["npz", "pcn"] = "npz"
+    """npz: published pairs per split (PointAttN-style code); pcn: partial/complete PCD folders
+    and PCN.json (the PCN / PoinTr layout)."""
+    split: str = ""
+    """A split file from `dataset split`; empty: the folder's own train/, val/ and test/
+    subfolders where it has them (the published data's), else a seed-0 split by berry, 10 % val
+    and 10 % test."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+def folder_split(folder: Path) -> dict | None:
+    """The split a folder's own ``train/``, ``val/`` and ``test/`` subfolders make (paths relative
+    to it), or None when it has none of them."""
+    found = {name: sorted(f"{name}/{p.name}" for p in (folder / name).glob("*.npz")) for name in SPLITS}
+    return found if any(found.values()) else None
+
+
+def read_split(path: Path) -> dict:
+    """A split file: ``{"train": [...], "val": [...], "test": [...]}`` of pair paths (strings)."""
+    doc = read_json(path)
+    if not isinstance(doc, dict) or not any(name in doc for name in SPLITS):
+        raise InputError("not a split file: expected 'train', 'val' and 'test' lists of pair paths", path)
+    for name in SPLITS:
+        if not isinstance(doc.get(name, []), list) or not all(isinstance(r, str) for r in doc.get(name, [])):
+            raise InputError(f"'{name}' must be a list of pair paths (strings)", path)
+    return doc
+
+
+def export_folder(
+    src: str | Path,
+    out: str | Path,
+    config: ExportConfig = ExportConfig(),
+    *,
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Export the pairs under ``src`` by split (see :class:`ExportConfig`) to ``out``:
 
     - ``npz``: ``out/<split>/<name>.npz``, the published pair format (``src_pcd``,
       ``model_pcd_transformed``, ``transform_gt``), for PointAttN-style training code;
     - ``pcn``: ``out/<split>/partial/strawberry/<name>/00.pcd`` and
-      ``out/<split>/complete/strawberry/<name>.pcd`` with ``out/PCN.json`` (the PCN / PoinTr layout).
+      ``out/<split>/complete/strawberry/<name>.pcd`` with ``out/PCN.json``.
 
-    Names join the pair's folder and stem with ``__`` so that equal stems in two folders stay apart.
-    Returns the number of pairs per split.
+    A pair keeps its file's stem as its name; only when two pairs of one split share a stem are
+    their folders joined in with ``__``. ``out/split.json`` records the split used.
     """
-    folder, out = Path(folder), Path(out)
-    if layout not in ("npz", "pcn"):
-        raise ConfigError(f"unknown export layout '{layout}' (known: npz, pcn)")
-    if out.exists() and any(out.iterdir()):
-        raise InputError("export folder is not empty; choose an empty folder", out)
-    split = split or split_pairs(folder)
-    ids: dict[str, list[str]] = {}
-    for name in SPLITS:
-        ids[name] = []
-        for rel in split.get(name, []):
-            path = referenced(folder, rel, f"split entry of {name}", base=folder)
-            pair = read_pair(path)
-            if pair.complete is None:
-                raise InputError("pair has no ground truth ('model_pcd_transformed') to export", path)
-            model = check_name(rel.removesuffix(".npz").replace("/", "__"), path)
-            ids[name].append(model)
-            if layout == "npz":
-                write_pair(out / name / f"{model}.npz", CompletionPair(pair.partial, pair.complete, pair.transform))
-            else:
-                write_pcd(out / name / "partial" / PCN_CATEGORY / model / "00.pcd", pair.partial)
-                write_pcd(out / name / "complete" / PCN_CATEGORY / f"{model}.pcd", pair.complete)
-    if layout == "pcn":
-        write_json(out / "PCN.json", [{"taxonomy_id": PCN_CATEGORY, "taxonomy_name": PCN_CATEGORY, **ids}])
-    write_json(out / SPLIT_FILE, split)
-    return {name: len(v) for name, v in ids.items()}
+    src = Path(src)
+    split = read_split(Path(config.split)) if config.split else folder_split(src) or split_pairs(src)
+    entries = [(name, rel) for name in SPLITS for rel in split.get(name, [])]
+    stems = [(name, Path(rel).stem) for name, rel in entries]
+    models = {}
+    for (name, rel), key in zip(entries, stems):
+        models[(name, rel)] = Path(rel).stem if stems.count(key) == 1 else rel.removesuffix(".npz").replace("/", "__")
+    sources = [src, *([Path(config.split)] if config.split else [])]
+    output = OutputFolder(out, "dataset-export", to_dict(config), overwrite, inputs=sources, summaries=(SPLIT_FILE, "PCN.json"))
+
+    def process(sample: Sample) -> list[str]:
+        name, model = where[sample.id]
+        pair = read_pair(sample.inputs[0])
+        if pair.complete is None:
+            raise InputError("pair has no ground truth ('model_pcd_transformed') to export", sample.inputs[0])
+        if config.layout == "npz":
+            write_pair(output.root / name / f"{model}.npz", CompletionPair(pair.partial, pair.complete, pair.transform))
+            return [f"{name}/{model}.npz"]
+        partial, complete = f"{name}/partial/{PCN_CATEGORY}/{model}/00.pcd", f"{name}/complete/{PCN_CATEGORY}/{model}.pcd"
+        write_pcd(output.root / partial, pair.partial)
+        write_pcd(output.root / complete, pair.complete)
+        return [partial, complete]
+
+    samples, where = [], {}
+    for (name, rel), model in models.items():
+        path = referenced(src, rel, f"split entry of {name}", base=src)
+        sample = Sample(f"{name}-{check_name(model, path)}", (path,))  # one log line per split and name
+        where[sample.id] = (name, model)
+        samples.append(sample)
+    outcomes = run_batch(samples, process, output, on_outcome)
+    done = [where[o.sample] for o in outcomes if o.status != "failed"]
+    if config.layout == "pcn":
+        ids = {name: [model for split_name, model in done if split_name == name] for name in SPLITS}
+        write_json(output.root / "PCN.json", [{"taxonomy_id": PCN_CATEGORY, "taxonomy_name": PCN_CATEGORY, **ids}])
+    write_json(output.root / SPLIT_FILE, split)
+    return outcomes

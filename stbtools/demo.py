@@ -15,27 +15,27 @@ Layout of ``OUT``::
 
 from __future__ import annotations
 
-import json
-import shutil
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
 from stbtools.batch import Outcome
-from stbtools.complete import METHODS, make_completer
+from stbtools.complete import CompleteConfig, available_methods
 from stbtools.complete.run import complete_folder
-from stbtools.data import template_path
-from stbtools.errors import InputError, StbError
+from stbtools.config import Range, check_config
+from stbtools.errors import InputError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.images import read_image
 from stbtools.io.scene import INSTANCES_FILE, read_scene
 from stbtools.io.truth import read_truth
-from stbtools.pipeline import default_method, run_pipeline
-from stbtools.plan.evaluate import EvaluateConfig, evaluate_scenes
+from stbtools.pipeline import PipelineConfig, run_folder
+from stbtools.plan.evaluate import EvaluateConfig, evaluate_folder
 from stbtools.report import write_report
-from stbtools.synth.ellipsoid_scenes import TRUTH_FOLDER, write_cluster_scenes
-from stbtools.synth.dataset import DatasetConfig, synth_scenes
+from stbtools.synth.dataset import DatasetConfig, SynthConfig, synthesize_folder
+from stbtools.synth.ellipsoid_scenes import TRUTH_FOLDER, ClustersConfig, clusters_folder
 from stbtools.synth.scene import SceneConfig
 
 
@@ -65,55 +65,68 @@ def evaluate_segmentation(frames_dir: str | Path, segmented_dir: str | Path) -> 
     return rows
 
 
-def available_methods() -> list[str]:
-    """The completion methods that can be built here, in :data:`METHODS` order."""
-    names = []
-    for name in METHODS:
-        try:
-            make_completer(name)
-        except (StbError, ImportError):
-            continue
-        names.append(name)
-    return names
+@dataclass(frozen=True)
+class DemoConfig:
+    """The built-in demo: how much synthetic data, and its seed."""
+
+    scenes: Annotated[int, Range(1, 1000)] = 6
+    """Synthetic scenes to generate (from the shipped CAD template)."""
+    clusters: Annotated[int, Range(1, 1000)] = 4
+    """Dense berry clusters for the offline grasp evaluation."""
+    seed: int = 0
+    """Seed of the synthetic data; the same seed gives the same bytes."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
 
 
 def run_demo(
-    out: str | Path, seed: int = 0, scenes: int = 6, clusters: int = 4,
-    on_outcome: Callable[[Outcome | None], None] = lambda o: None,
-) -> dict:  # fmt: skip
+    out: str | Path,
+    config: DemoConfig = DemoConfig(),
+    *,
+    on_step: Callable[[str, int], None] = lambda step, total: None,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> dict:
     """Make the synthetic data, run every stage and write the report into ``out`` (see the module
-    docstring); returns the summary written to ``out/summary.json``."""
+    docstring); returns the summary written to ``out/summary.json``. ``on_step`` hears each step
+    and how many samples it has, ``on_outcome`` each sample as it finishes."""
     out = Path(out)
     if out.exists() and any(out.iterdir()) and not (out / "summary.json").exists():
         raise InputError("demo output folder is not empty; choose a new folder", out)
-    template = template_path("default")
     results = out / "results"
     dataset = results / "dataset"
-    outcomes = synth_scenes(dataset, scenes, seed, SceneConfig(template=str(template)),
-                            dataset=DatasetConfig(train_fraction=0.0, val_fraction=0.0), overwrite=True,
-                            on_outcome=on_outcome)  # fmt: skip
-    run = run_pipeline(dataset / "frames", results / "run", overwrite=True, on_outcome=on_outcome)
+    stages = dict(overwrite=True, on_outcome=on_outcome)
+    on_step("synthesise scenes", config.scenes)
+    synth = SynthConfig(count=config.scenes, seed=config.seed, scene=SceneConfig(template="default"),
+                        dataset=DatasetConfig(train_fraction=0.0, val_fraction=0.0))  # fmt: skip
+    outcomes = synthesize_folder(dataset, synth, **stages)
     methods = available_methods()
-    for method in methods:
-        outcomes += complete_folder(dataset / "pairs" / "test", results / "complete" / method, method,
-                                    overwrite=True, on_outcome=on_outcome)  # fmt: skip
-    if (results / "clusters").exists():  # plan clusters refuses a non-empty folder; these are ours
-        shutil.rmtree(results / "clusters")
-    write_cluster_scenes(results / "clusters", clusters, seed)
-    evaluation = evaluate_scenes(results / "clusters", results / "plan-evaluate",
-                                 config=EvaluateConfig(completion_method=default_method()), overwrite=True,
-                                 on_outcome=on_outcome)  # fmt: skip
+    method = methods[0]  # the most accurate that builds here
+    on_step("run: denoise, segment, complete, plan", 4 * config.scenes)
+    outcomes += run_folder(dataset / "frames", results / "run", PipelineConfig(complete=CompleteConfig(method)), **stages)  # type: ignore[arg-type]
+    pairs = read_json(dataset / "dataset.json")["counts"]["pairs"]
+    for name in methods:
+        on_step(f"complete ({name})", pairs)
+        outcomes += complete_folder(dataset / "pairs" / "test", results / "complete" / name, CompleteConfig(name), **stages)  # type: ignore[arg-type]
+    on_step("dense clusters", config.clusters)
+    outcomes += clusters_folder(results / "clusters", ClustersConfig(count=config.clusters, seed=config.seed), **stages)
+    on_step("grasp evaluation", config.clusters)
+    outcomes += evaluate_folder(results / "clusters", results / "plan-evaluate", EvaluateConfig(completion_method=method), **stages)  # type: ignore[arg-type]
+    on_step("report", 1)
     report = write_report(results, out / "report", overwrite=True)
+    if on_outcome:
+        on_outcome(Outcome("report", "done"))
+    run = read_json(results / "run" / "summary.json")
     summary = {
-        "seed": seed,
-        "scenes": scenes,
-        "pairs": json.loads((dataset / "dataset.json").read_text())["counts"]["pairs"],
+        "seed": config.seed,
+        "scenes": config.scenes,
+        "pairs": pairs,
         "completion_cd_l1_mm": {c["method"]: c["cd_l1_mm"]["mean"] for c in report["completion"]},
         "completion_cd_l1_fps_mm": {c["method"]: c["cd_l1_fps_mm"]["mean"] for c in report["completion"]},
         "frames_planned": run["planned"],
         "frames": len(run["per_frame"]),
-        "planning": evaluation["conditions"],
-        "failed_samples": [o.sample for o in outcomes if o.status == "failed"] + [f["sample"] for f in run["failed"]],
+        "planning": read_json(results / "plan-evaluate" / "summary.json")["conditions"],
+        "failed_samples": [o.sample for o in outcomes if o.status == "failed"],
         "missing": report["missing"],
         "report": str((out / "report" / "index.html").resolve()),
     }

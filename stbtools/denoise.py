@@ -13,16 +13,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Annotated
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
-from stbtools.config import to_dict
+from stbtools.config import POSITIVE, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import write_ply
-from stbtools.io.frames import CAMERA_FILE, frame_files, list_frames, read_camera, read_frame
+from stbtools.io.frames import CAMERA_FILE, frame_samples, read_camera, read_frame
 from stbtools.types import Camera, Cloud, Frame
 
 # Above this many voxels a dense count grid would cost more than sorting the keys.
@@ -39,7 +40,7 @@ class DenoiseConfig:
     """Nearest depth kept, metres (a D435i measures nothing nearer than about 0.17 m)."""
     max_range_m: float = 2.0
     """Farthest depth kept, metres."""
-    voxel_size_m: float = 0.05
+    voxel_size_m: Annotated[float, POSITIVE] = 0.05
     """Voxel side v_s of the density filter, metres."""
     min_points_per_voxel: int = 30
     """Points in voxels holding fewer points than this are dropped; 0 turns the filter off."""
@@ -48,12 +49,11 @@ class DenoiseConfig:
     the published method; segmentation always uses the full-resolution points)."""
 
     def __post_init__(self) -> None:
+        check_config(self)
         if self.median_kernel_px not in (0, 1, 3, 5):
             raise ConfigError(f"median_kernel_px must be 0, 1, 3 or 5, got {self.median_kernel_px}")
-        if not 0 <= self.min_range_m < self.max_range_m:
-            raise ConfigError(f"need 0 <= min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
-        if self.voxel_size_m <= 0 or self.min_points_per_voxel < 0 or self.average_voxel_m < 0:
-            raise ConfigError("voxel_size_m must be positive; min_points_per_voxel and average_voxel_m >= 0")
+        if self.min_range_m >= self.max_range_m:
+            raise ConfigError(f"need min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,32 +175,28 @@ def denoise_frame(frame: Frame, config: DenoiseConfig = DenoiseConfig()) -> Deno
     return DenoisedFrame(depth_m, frame.camera, frame.rgb)
 
 
-def frame_samples(frames_dir: Path) -> list[Sample]:
-    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth."""
-    return [Sample(i, (frames_dir / CAMERA_FILE, *frame_files(frames_dir, i))) for i in list_frames(frames_dir)]
-
-
-def denoise_frames(
-    frames_dir: str | Path,
-    out_dir: str | Path,
+def denoise_folder(
+    src: str | Path,
+    out: str | Path,
     config: DenoiseConfig = DenoiseConfig(),
+    *,
     overwrite: bool = False,
-    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+    on_outcome: Callable[[Outcome], None] | None = None,
 ) -> list[Outcome]:
-    """Denoise every frame of a frames folder into ``out_dir/<frame>.ply`` (coloured scene clouds).
+    """Denoise every frame of a frames folder into ``out/<frame>.ply`` (coloured scene clouds).
 
     Resumes an interrupted run; a bad frame is recorded as failed and the others go on.
     """
-    frames_dir = Path(frames_dir)
-    camera = read_camera(frames_dir / CAMERA_FILE)
-    output = OutputFolder(out_dir, "denoise", to_dict(config), overwrite, inputs=(frames_dir,))
+    src = Path(src)
+    camera = read_camera(src / CAMERA_FILE)
+    output = OutputFolder(out, "denoise", to_dict(config), overwrite, inputs=(src,))
 
     def process(sample: Sample) -> list[str]:
-        scene = denoise_frame(read_frame(frames_dir, sample.id, camera), config)
+        scene = denoise_frame(read_frame(src, sample.id, camera), config)
         cloud = scene.cloud()
         if config.average_voxel_m > 0:
             cloud = voxel_average(cloud, config.average_voxel_m)
         write_ply(output.root / f"{sample.id}.ply", cloud)
         return [f"{sample.id}.ply"]
 
-    return run_batch(frame_samples(frames_dir), process, output, on_outcome)
+    return run_batch(frame_samples(src), process, output, on_outcome)

@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import cv2
 import numpy as np
@@ -24,14 +24,15 @@ from scipy.spatial import cKDTree
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment_by_colour
-from stbtools.config import to_dict
-from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame, frame_samples
+from stbtools.config import FRACTION, POSITIVE, Range, check_config, to_dict
+from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.scene import write_instances
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
-from stbtools.io.frames import CAMERA_FILE, frame_files, read_camera, read_frame
+from stbtools.io.frames import CAMERA_FILE, frame_files, frame_samples, read_camera, read_frame
+from stbtools.io.paths import input_files
 from stbtools.io.images import write_png
-from stbtools.io.masks import MaskSource, open_masks
+from stbtools.io.masks import MaskSource, open_masks, parse_class_map
 from stbtools.types import Instance, Ripeness
 
 OutlierMethod = Literal["mad", "statistical", "radius", "none"]
@@ -39,40 +40,53 @@ OutlierMethod = Literal["mad", "statistical", "radius", "none"]
 
 @dataclass(frozen=True)
 class SegmentConfig:
-    """Parameters of the segment stage; the defaults are the published method's values."""
+    """The segment stage (which includes denoising); the defaults are the published method's values."""
 
+    masks: str = "auto"
+    """Instance masks: a detector's COCO .json, or a folder of YOLO-seg labels, instance-id PNGs or
+    one PNG per mask; "colour" for the built-in colour segmenter; "auto": FRAMES/masks if there is
+    one, else the colour segmenter (the summary says which was used)."""
+    class_map: str = ""
+    """Detector class names to ripeness, e.g. "red=ripe,0=unripe" (added to the usual names)."""
+    overlay: bool = False
+    """Also write <frame>/overlay.png: the masks drawn over the frame."""
+    label: Ripeness = "ripe"
+    """Scene clouds only (no image, so no colour to tell ripeness by): the label of every berry."""
     outlier: OutlierMethod = "mad"
     """Per-instance outlier filter: mad (published), statistical, radius or none."""
     mad_factor: float = 3.0
     """mad: keep distances to the centroid up to median + mad_factor * MAD."""
-    statistical_neighbours: int = 20
+    statistical_neighbours: Annotated[int, Range(1, 1000)] = 20
     """statistical: neighbours k whose mean distance is compared."""
     statistical_std_ratio: float = 2.0
     """statistical: keep mean distances up to mean + ratio * std."""
-    radius_m: float = 0.004
+    radius_m: Annotated[float, POSITIVE] = 0.004
     """radius: neighbourhood radius, metres."""
-    radius_min_neighbours: int = 8
+    radius_min_neighbours: Annotated[int, Range(0, 100_000)] = 8
     """radius: neighbours a point needs within radius_m to be kept."""
-    mask_erosion_px: int = 1
+    mask_erosion_px: Annotated[int, Range(0, 50)] = 1
     """Pixels eroded off each mask's border before extraction: a mask's rim is where flying
     pixels (depth mixed with the background) live; 0 keeps masks as given."""
     depth_edge_m: float = 0.01
     """Mask pixels whose 3x3 neighbourhood in the denoised depth spans more than this, metres, are
     dropped: stereo matching leaves flying pixels on both sides of every depth edge, also where a
     mask meets a nearer leaf or berry inside its outline; 0 turns it off."""
-    min_score: float = 0.5
+    min_score: Annotated[float, FRACTION] = 0.5
     """Detections scoring below this are dropped (the published YOLO confidence)."""
-    min_points: int = 30
+    min_points: Annotated[int, Range(1, None)] = 30
     """Instances left with fewer points are dropped, with the reason recorded."""
-    cluster_link_m: float = 0.003
+    cluster_link_m: Annotated[float, Range(0, 0.05, open_low=True)] = 0.003
     """Clouds without masks: points closer than this, metres, belong to one berry (about 3 pixel
     spacings of a D435i at 0.6 m, and less than the gap between neighbouring berries)."""
 
+    denoise: DenoiseConfig = DenoiseConfig()
+    """The denoise stage's parameters, applied to each frame first."""
+    colour: ColourSegmentConfig = ColourSegmentConfig()
+    """The colour segmenter's thresholds (used when masks are "colour", or "auto" finds none)."""
+
     def __post_init__(self) -> None:
-        if self.outlier not in ("mad", "statistical", "radius", "none"):
-            raise ConfigError(f"outlier must be mad, statistical, radius or none, got {self.outlier!r}")
-        if self.mask_erosion_px < 0 or self.min_points < 1 or not 0 <= self.min_score <= 1:
-            raise ConfigError("mask_erosion_px >= 0, min_points >= 1 and 0 <= min_score <= 1 are required")
+        check_config(self)
+        parse_class_map(self.class_map)  # a malformed map fails here, before any work
 
 
 @dataclass(frozen=True)
@@ -182,50 +196,44 @@ def _instance_pixels(depth_m: np.ndarray, mask: np.ndarray, config: SegmentConfi
     return (r + y0) * depth_m.shape[1] + (c + x0)
 
 
-def segment_frames(
-    frames_dir: str | Path,
-    out_dir: str | Path,
-    denoise: DenoiseConfig = DenoiseConfig(),
+def segment_folder(
+    src: str | Path,
+    out: str | Path,
     config: SegmentConfig = SegmentConfig(),
-    masks: str | Path | None = None,
-    class_map: dict[str, str] | None = None,
-    colour: ColourSegmentConfig = ColourSegmentConfig(),
-    overlay: bool = False,
+    *,
     overwrite: bool = False,
-    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+    on_outcome: Callable[[Outcome], None] | None = None,
 ) -> list[Outcome]:
-    """Segment every frame of a frames folder into ``out_dir/<frame>/``: one PLY per berry and
-    ``instances.json`` (written last, so its presence means the frame is complete).
-
-    ``masks`` is a detector's output (see :func:`stbtools.io.masks.open_masks`), ``"colour"`` for
-    the built-in colour segmenter, or None: ``frames_dir/masks`` if it exists, else colour.
-    """
-    frames_dir = Path(frames_dir)
-    camera = read_camera(frames_dir / CAMERA_FILE)
-    if masks is None:
-        masks = frames_dir / "masks" if (frames_dir / "masks").exists() else "colour"
-    source = None if masks == "colour" else open_masks(masks, class_map)
-    samples = frame_samples(frames_dir)
+    """Segment every frame of a frames folder, or every masked scene cloud of a folder of clouds
+    (:func:`split_clusters`: clouds carry no masks), into ``out/<frame>/``: one PLY per berry and
+    ``instances.json`` (written last, so its presence means the frame is complete). Frames use
+    ``config.masks`` (see :class:`SegmentConfig`); a frame without berries gets an
+    ``instances.json`` listing none. Resumes like every batch."""
+    src = Path(src)
+    if src.is_file() or (src.is_dir() and not (src / CAMERA_FILE).exists() and not (src / "rgb").is_dir()):
+        return _segment_clouds(src, Path(out), config, overwrite, on_outcome)
+    camera = read_camera(src / CAMERA_FILE)
+    masks = config.masks
+    if masks == "auto":
+        masks = str(src / "masks") if (src / "masks").exists() else "colour"
+    source = None if masks == "colour" else open_masks(masks, parse_class_map(config.class_map))
+    samples = frame_samples(src)
     if source is not None:
-        _check_mask_names(source, [frame_files(frames_dir, s.id)[0] for s in samples])
-    settings = {"denoise": to_dict(denoise), "segment": to_dict(config),
-                "masks": "colour" if source is None else f"{source.kind}:{Path(masks).resolve()}"}  # fmt: skip
-    if source is None:
-        settings["colour"] = to_dict(colour)
-    else:
+        _check_mask_names(source, [frame_files(src, s.id)[0] for s in samples])
         samples = [replace(s, inputs=s.inputs + _mask_files(Path(masks), s.id)) for s in samples]
-    sources = (frames_dir,) if source is None else (frames_dir, Path(masks))
-    output = OutputFolder(out_dir, "segment", settings, overwrite, inputs=sources)
+    used = "colour" if source is None else f"{source.kind}:{Path(masks).resolve()}"
+    settings = to_dict(replace(config, masks=used))
+    output = OutputFolder(out, "segment", settings, overwrite, inputs=(src,) if source is None else (src, Path(masks)))
 
     def process(sample: Sample) -> list[str]:
-        frame = read_frame(frames_dir, sample.id, camera)
+        frame = read_frame(src, sample.id, camera)
         if source is None:
-            detections = segment_by_colour(frame.rgb, colour)
+            detections = segment_by_colour(frame.rgb, config.colour)
         else:
-            detections = source.read(sample.id, frame_files(frames_dir, sample.id)[0].name, frame.depth.shape)
-        result = extract_instances(denoise_frame(frame, denoise), detections, config)
+            detections = source.read(sample.id, frame_files(src, sample.id)[0].name, frame.depth.shape)
+        result = extract_instances(denoise_frame(frame, config.denoise), detections, config)
         written = []
-        if overlay:
+        if config.overlay:
             write_png(output.root / sample.id / "overlay.png", draw_instances(frame.rgb, detections))
             written.append(f"{sample.id}/overlay.png")
         return written + write_segmentation(output.root, sample.id, result)
@@ -251,50 +259,25 @@ def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[
     return [*written, f"{frame_id}/{write_instances(folder, frame_id, records, dropped)}"]
 
 
-def segment_clouds(
-    clouds_dir: str | Path,
-    out_dir: str | Path,
-    denoise: DenoiseConfig = DenoiseConfig(),
-    config: SegmentConfig = SegmentConfig(),
-    label: Ripeness = "ripe",
-    overwrite: bool = False,
-    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
-) -> list[Outcome]:
-    """Segment masked scene clouds (one file per frame, all berries of the frame, no per-berry
-    masks) into berries with :func:`split_clusters`; same output as :func:`segment_frames`.
-
-    Points outside the denoise range (e.g. the zero-depth points at the origin that a mask
-    extraction leaves) are dropped first. Clouds without colour carry no ripeness: ``label`` is
-    given to every berry.
-    """
-    clouds_dir = Path(clouds_dir)
-    files = cloud_files(clouds_dir)
-    if not files:
-        raise InputError(f"no point clouds ({', '.join(CLOUD_SUFFIXES)}) in the folder", clouds_dir)
-    settings = {"denoise": to_dict(denoise), "segment": to_dict(config), "label": label, "input": "clouds"}
-    output = OutputFolder(out_dir, "segment", settings, overwrite, inputs=(clouds_dir,))
+def _segment_clouds(src: Path, out: Path, config: SegmentConfig, overwrite: bool,
+                    on_outcome: Callable[[Outcome], None] | None) -> list[Outcome]:  # fmt: skip
+    """Masked scene clouds (one file per frame, all berries of the frame) into berries. Points
+    outside the denoise range (e.g. the zero-depth points at the origin that a mask extraction
+    leaves) are dropped first; every berry gets ``config.label``."""
+    files = input_files(src, CLOUD_SUFFIXES, "point clouds or frames (camera.json, rgb/, depth/)")
+    settings = to_dict(replace(config, masks="clouds"))
+    output = OutputFolder(out, "segment", settings, overwrite, inputs=(src,))
 
     def process(sample: Sample) -> list[str]:
         cloud = read_cloud(sample.inputs[0])
         z = cloud.points[:, 2]
-        cloud = cloud.select((z >= denoise.min_range_m) & (z <= denoise.max_range_m))
+        cloud = cloud.select((z >= config.denoise.min_range_m) & (z <= config.denoise.max_range_m))
         clusters = split_clusters(cloud.points, config)
-        instances = [Instance(k, label, 1.0, None, cloud=cloud.select(index))
+        instances = [Instance(k, config.label, 1.0, None, cloud=cloud.select(index))
                      for k, index in enumerate(clusters, start=1)]  # fmt: skip
         return write_segmentation(output.root, sample.id, Segmentation(instances, []))
 
     return run_batch([Sample(p.stem, (p,)) for p in files], process, output, on_outcome)
-
-
-def cloud_files(folder: str | Path) -> list[Path]:
-    """The point-cloud files directly in ``folder``, sorted (an empty list if it holds none)."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        return []
-    try:
-        return sorted(p for p in folder.iterdir() if p.suffix.lower() in CLOUD_SUFFIXES)
-    except OSError as exc:
-        raise InputError(f"cannot list the folder: {exc.strerror or exc}", folder) from None
 
 
 def _check_mask_names(source: MaskSource, rgb_files: list[Path]) -> None:

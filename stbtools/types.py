@@ -11,6 +11,8 @@ from typing import Literal
 
 import numpy as np
 
+from stbtools.geometry import transform_points
+
 Ripeness = Literal["ripe", "unripe"]
 RIPENESS: tuple[str, ...] = ("ripe", "unripe")
 
@@ -125,3 +127,24 @@ class Instance:
     mask: np.ndarray | None
     class_name: str = ""
     cloud: Cloud | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """A triangle mesh: ``vertices`` (n, 3) float64 metres, ``faces`` (m, 3) int64 vertex indices,
+    counter-clockwise seen from outside."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "vertices", np.asarray(self.vertices, np.float64).reshape(-1, 3))
+        object.__setattr__(self, "faces", np.asarray(self.faces, np.int64).reshape(-1, 3))
+
+    def transformed(self, matrix: np.ndarray) -> Mesh:
+        """The mesh moved by a (4, 4) rigid transform."""
+        return Mesh(transform_points(matrix, self.vertices), self.faces)
+
+    def extent_m(self) -> np.ndarray:
+        """(3,) bounding-box size, metres."""
+        return np.ptp(self.vertices, axis=0) if len(self.vertices) else np.zeros(3)

@@ -14,7 +14,7 @@ from stbtools.align import (
     load_template,
     make_template,
 )
-from stbtools.annotate import hanging_pose, synthetic_partial
+from stbtools.synth.partials import hanging_pose, synthetic_partial
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import chamfer_l1

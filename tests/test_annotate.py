@@ -12,14 +12,9 @@ from test_align import TEMPLATE, pose_errors
 from typer.testing import CliRunner
 
 from stbtools.align import Alignment
-from stbtools.annotate import (
-    fit_to_complete,
-    check_folder,
-    check_pair,
-    hanging_pose,
-    read_init,
-    synthetic_partial,
-)
+from stbtools.annotate import CheckConfig, check_folder, check_pair, fit_to_complete
+from stbtools.io.poses import read_pose
+from stbtools.synth.partials import hanging_pose, synthetic_partial
 from stbtools.cli.annotate import app
 from stbtools.metrics import chamfer_l1
 from stbtools.errors import InputError
@@ -78,7 +73,7 @@ def test_align_writes_pose_json_and_published_npz_and_resumes(partials, template
         assert centre_m < 0.0015 and np.degrees(axis_rad) < 6
     before = (out / "berry0.npz").read_bytes()
     again = annotate("align", folder, out, "--template", template_file, "--depth-bias-m", 0)
-    assert "2 (resumed)" in again.output and (out / "berry0.npz").read_bytes() == before
+    assert "2 already done (resumed)" in again.output and (out / "berry0.npz").read_bytes() == before
 
 
 def test_align_from_picked_pairs_and_bad_pick_files(partials, template_file, tmp_path):
@@ -104,10 +99,10 @@ def test_pick_files_of_collinear_points_or_no_4x4_are_refused(tmp_path):
     path = tmp_path / "line.json"
     path.write_text(json.dumps({"pairs": [{"template": list(p), "partial": list(p + [0, 0, 0.3])} for p in line]}))
     with pytest.raises(InputError, match=f"^{path}: the picked template points are \\(nearly\\) collinear"):
-        read_init(path)
+        read_pose(path)
     path.write_text(json.dumps({"transform": np.eye(3).tolist()}))
     with pytest.raises(InputError, match="expected a 4x4 'transform'"):
-        read_init(path)
+        read_pose(path)
 
 
 def test_a_template_in_millimetres_stops_the_command_with_one_line(partials, tmp_path):
@@ -150,7 +145,7 @@ def test_check_flags_the_corrupted_labels_only_and_writes_a_review_sheet(tmp_pat
     assert result.exit_code == 0, result.output
     records = {r["sample"]: r for r in json.loads((out / "qa.json").read_text())}
     assert {s for s, r in records.items() if r["flagged"]} == {s for s, k in kinds.items() if k != "good"}
-    assert "flagged 3 of 8 labels" in result.output
+    assert "3 of 8 flagged" in result.output
     assert any("in front of observed points" in reason for reason in records["s7"]["reasons"])
     page = (out / "qa.html").read_text()
     for sample in ("s5", "s6", "s7"):
@@ -171,7 +166,8 @@ def test_check_finds_a_stale_transform_with_the_template():
 
 def test_check_on_the_published_test_labels(seed_data, tmp_path):
     template = seed_data / "template" / "strawberry_fruit.xyz"
-    _, records = check_folder(seed_data / "test", tmp_path / "qa", template_path=template)
+    check_folder(seed_data / "test", tmp_path / "qa", CheckConfig(template=str(template)))
+    records = json.loads((tmp_path / "qa" / "qa.json").read_text())
     stale = {r["sample"] for r in records if r["transform_error_m"] > 0.001}
     assert len(stale) == 28  # the translated copies (docs/formats.md)
     flagged = {r["sample"] for r in records if r["flagged"]}
@@ -203,4 +199,4 @@ def test_learned_prior_poses_the_published_labels_closely(seed_data, tmp_path):
         cds.append(chamfer_l1(read_pair(out / path.name).complete, read_pair(path).complete))
     assert np.mean(cds) < 0.002  # 1.80 mm on these 7 (1.67 on all 67 test pairs; the geometric search: 2.12)
     bad = annotate("align", folder, tmp_path / "bad", "--template", template, "--prior", "psychic")
-    assert bad.exit_code == 2 and error_lines(bad) == ["error: --prior must be one of none, learned, got 'psychic'"]
+    assert bad.exit_code == 2 and "'psychic' is not one of 'none', 'learned'" in bad.output

@@ -15,7 +15,7 @@ import pytest
 
 from stbtools.batch import LOG, ExecutionConfig, OutputFolder, Sample, execution, run_batch
 from stbtools.synth.ellipsoid_scenes import write_frames
-from stbtools.denoise import denoise_frames
+from stbtools.denoise import denoise_folder
 from stbtools.errors import ConfigError
 
 
@@ -39,7 +39,7 @@ def test_one_worker_two_workers_and_dask_give_the_same_bytes(frames_copy, tmp_pa
     results = {}
     for name, config in runs.items():
         with execution(config):
-            outcomes = denoise_frames(frames_copy, tmp_path / name)
+            outcomes = denoise_folder(frames_copy, tmp_path / name)
         results[name] = [(o.sample, o.status, o.outputs, o.message if o.status == "failed" else "") for o in outcomes]
     assert results["serial"] == results["workers"] == results["dask"]
     assert [r[1] for r in results["serial"]] == ["done", "failed", "done"]
@@ -50,9 +50,10 @@ def test_one_worker_two_workers_and_dask_give_the_same_bytes(frames_copy, tmp_pa
 
 
 def test_workers_below_one_are_refused():
-    with pytest.raises(ConfigError, match="--workers must be at least 1, got 0"):
-        with execution(ExecutionConfig(workers=0)):
-            pass
+    with pytest.raises(ConfigError, match="workers must be >= 1, got 0"):
+        ExecutionConfig(workers=0)
+    with pytest.raises(ConfigError, match="is not a scheduler address"):
+        ExecutionConfig(dask_scheduler="not a url")
 
 
 def _square(out: Path):
@@ -82,9 +83,9 @@ def test_torn_log_line_and_truncated_output_are_redone(tmp_path):
 KILLED_RUN = """
 import sys
 from stbtools.batch import ExecutionConfig, execution
-from stbtools.denoise import denoise_frames
+from stbtools.denoise import denoise_folder
 with execution(ExecutionConfig(workers=int(sys.argv[3]))):
-    denoise_frames(sys.argv[1], sys.argv[2])
+    denoise_folder(sys.argv[1], sys.argv[2])
 """
 
 
@@ -93,7 +94,7 @@ def test_sigkill_halfway_then_rerun_finishes_with_every_output_whole(tmp_path, w
     frames = tmp_path / "frames"
     write_frames(frames, count=8, seed=3)
     clean, killed = tmp_path / "clean", tmp_path / "killed"
-    denoise_frames(frames, clean)
+    denoise_folder(frames, clean)
     proc = subprocess.Popen([sys.executable, "-c", KILLED_RUN, str(frames), str(killed), str(workers)],
                             start_new_session=True)  # fmt: skip
     log = killed / LOG
@@ -104,7 +105,7 @@ def test_sigkill_halfway_then_rerun_finishes_with_every_output_whole(tmp_path, w
     proc.wait()
     finished = len(log.read_text().splitlines())
     assert 3 <= finished < 8, "the kill should land halfway"
-    outcomes = denoise_frames(frames, killed)
+    outcomes = denoise_folder(frames, killed)
     assert sum(o.status == "skipped" for o in outcomes) >= 3
     assert all(o.status in ("done", "skipped") for o in outcomes)
     assert _files(killed) == _files(clean)

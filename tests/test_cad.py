@@ -9,9 +9,10 @@ from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
 from stbtools.cad import (
-    Mesh, ShapeRanges, StrawberryShape, check_mesh, read_template, sample_shape, strawberry_mesh, strawberry_parts,
-    write_mesh,
+    ShapeRanges, StrawberryShape, check_mesh, read_template, sample_shape, strawberry_mesh, strawberry_parts,
 )  # fmt: skip
+from stbtools.io.meshes import write_mesh
+from stbtools.types import Mesh
 from stbtools.cli.cad import app
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import write_ply

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from stbtools.capture.colmap import SfmConfig, convert_model, run_sfm
+from stbtools.capture.colmap import ModelSummary, SfmConfig, colmap_folder, sfm_folder
 from stbtools.cli.capture import app
 from stbtools.errors import InputError
 from stbtools.io.clouds import read_cloud
@@ -98,7 +98,9 @@ def solved(scene, tmp_path_factory):
     images, _ = scene
     out = tmp_path_factory.mktemp("sfm") / "out"
     registered = []
-    summary = run_sfm(images, out, SfmConfig(camera_model="SIMPLE_PINHOLE", threads=2), on_image=lambda: registered.append(1))
+    sfm_folder(images, out, SfmConfig(camera_model="SIMPLE_PINHOLE", threads=2), on_outcome=registered.append)
+    doc = json.loads((out / "summary.json").read_text())
+    summary = ModelSummary(doc["images"], doc["registered"], doc["points"], doc["mean_reprojection_error_px"], tuple(doc["warnings"]))
     return out, summary, len(registered)
 
 
@@ -157,4 +159,4 @@ def test_images_where_nothing_registers(tmp_path):
 
 def test_not_a_model(tmp_path):
     with pytest.raises(InputError, match="not a COLMAP model"):
-        convert_model(tmp_path, tmp_path / "out")
+        colmap_folder(tmp_path, tmp_path / "out")

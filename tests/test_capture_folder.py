@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from stbtools.capture import CaptureConfig, convert, detect, open_source
+from stbtools.capture import CaptureConfig, capture_folder, detect, open_source
 from stbtools.cli.capture import app
-from stbtools.denoise import denoise_frames
+from stbtools.denoise import denoise_folder
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import read_cloud
 from stbtools.io.frames import list_frames, read_camera, read_frame
-from stbtools.segment import segment_frames
+from stbtools.segment import segment_folder
 
 runner = CliRunner()
 
@@ -50,8 +50,8 @@ def flat_folder(root: Path, n: int = 4, size=(40, 30)) -> tuple[Path, list[np.nd
 
 def test_frames_folder_round_trip_is_bit_exact(synthetic_frames, tmp_path):
     assert detect(synthetic_frames) == ("folder", "a folder of 3 colour/depth pairs")
-    result = convert(open_source(synthetic_frames), tmp_path / "out")
-    assert result.written == 3 and result.stopped is None
+    outcomes = capture_folder(synthetic_frames, tmp_path / "out")
+    assert [o.status for o in outcomes] == ["done"] * 3
     out = tmp_path / "out"
     assert read_camera(out / "camera.json") == read_camera(synthetic_frames / "camera.json")
     for frame_id in list_frames(synthetic_frames):
@@ -64,11 +64,11 @@ def test_frames_folder_round_trip_is_bit_exact(synthetic_frames, tmp_path):
 
 
 def test_converted_frames_feed_denoise_and_segment_unchanged(synthetic_frames, tmp_path):
-    convert(open_source(synthetic_frames), tmp_path / "frames")
+    capture_folder(synthetic_frames, tmp_path / "frames")
     shutil.copytree(synthetic_frames / "masks", tmp_path / "frames" / "masks")
     for frames, name in ((synthetic_frames, "a"), (tmp_path / "frames", "b")):
-        assert all(o.status == "done" for o in denoise_frames(frames, tmp_path / f"den-{name}"))
-        assert all(o.status == "done" for o in segment_frames(frames, tmp_path / f"seg-{name}"))
+        assert all(o.status == "done" for o in denoise_folder(frames, tmp_path / f"den-{name}"))
+        assert all(o.status == "done" for o in segment_folder(frames, tmp_path / f"seg-{name}"))
     for path in (tmp_path / "den-a").glob("*.ply"):
         assert path.read_bytes() == (tmp_path / "den-b" / path.name).read_bytes()
     for path in (tmp_path / "seg-a").rglob("*.ply"):
@@ -80,7 +80,7 @@ def test_flat_folder_with_float_depth_and_k_text(tmp_path):
     source = open_source(src, CaptureConfig(every_n=2))
     assert source.camera.K.tolist() == [[30.5, 0, 19.5], [0, 31.25, 14.5], [0, 0, 1]]
     assert (source.camera.width, source.camera.height) == (40, 30)
-    convert(source, tmp_path / "out", CaptureConfig(every_n=2))
+    capture_folder(src, tmp_path / "out", CaptureConfig(every_n=2))
     assert list_frames(tmp_path / "out") == ["0000", "0002"]
     back = np.load(tmp_path / "out" / "depth" / "0002.npy")
     assert back.dtype == np.float32 and np.array_equal(back, depths[2], equal_nan=True)
@@ -103,14 +103,14 @@ def test_camera_info_yaml_and_depth_scale_option(tmp_path):
     cam = source.camera
     assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.depth_scale) == (612.25, 611.5, 9.5, 7.5, 4000.0)
     assert cam.model == "plumb_bob" and cam.distortion == (0.125, -0.25, 0.0, 0.0, 0.0)
-    convert(source, tmp_path / "out", CaptureConfig(depth_scale=4000))
+    capture_folder(src, tmp_path / "out", CaptureConfig(depth_scale=4000))
     np.testing.assert_array_equal(read_frame(tmp_path / "out", "a").depth, depth)
     assert read_camera(tmp_path / "out" / "camera.json") == cam
 
 
 def test_clouds_are_the_back_projected_pixels(synthetic_frames, tmp_path):
     config = CaptureConfig(clouds=True, max_frames=1)
-    convert(open_source(synthetic_frames, config), tmp_path / "out", config)
+    capture_folder(synthetic_frames, tmp_path / "out", config)
     frame = read_frame(tmp_path / "out", "000000")
     cloud = read_cloud(tmp_path / "out" / "clouds" / "000000.ply")
     pixels = np.flatnonzero(frame.depth > 0)
@@ -128,8 +128,8 @@ def test_a_time_range_needs_timestamps(synthetic_frames):
 def test_cli_says_what_it_recognised_and_summarises(synthetic_frames, tmp_path):
     result = cli("convert", synthetic_frames, tmp_path / "out", "--max-frames", "2")
     assert result.exit_code == 0, result.output
-    assert f"{synthetic_frames}: a folder of 3 colour/depth pairs -> format folder" in result.output
-    assert "2 frames" in result.output and list_frames(tmp_path / "out") == ["000000", "000001"]
+    assert f"{synthetic_frames}: a folder of 3 colour/depth pairs, format folder" in result.output
+    assert "frames: 2 done" in result.output and list_frames(tmp_path / "out") == ["000000", "000001"]
 
 
 def test_missing_intrinsics(synthetic_frames, tmp_path):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stbtools.capture import convert, detect, open_source
+from stbtools.capture import capture_folder, detect, open_source
 from stbtools.errors import InputError
 from stbtools.io.frames import read_camera, read_frame
 
@@ -65,7 +65,7 @@ def test_basic_writer_round_trip(tmp_path):
     cam = source.camera
     assert (cam.width, cam.height) == (W, H)
     np.testing.assert_allclose([cam.fx, cam.fy, cam.cx, cam.cy], [FX, FY, CX, CY], rtol=0, atol=1e-12)
-    convert(source, tmp_path / "out")
+    capture_folder(src, tmp_path / "out")
     assert read_camera(tmp_path / "out" / "camera.json") == cam
     index = json.loads((tmp_path / "out" / "frames.json").read_text())
     assert [f["id"] for f in index["frames"]] == ["0000", "0001", "0002"]
@@ -80,7 +80,7 @@ def test_intrinsics_and_pose_agree_with_the_usd_projection(tmp_path):
     """Project world points the way USD does (row vectors through view then projection, NDC to
     pixel edges) and with the converted K and pose (OpenCV): the pixels must agree."""
     src, _ = basic_writer_output(tmp_path / "rp", n=2)
-    convert(open_source(src), tmp_path / "out")
+    capture_folder(src, tmp_path / "out")
     params = json.loads((src / "camera_params_0001.json").read_text())
     view = np.array(params["cameraViewTransform"]).reshape(4, 4)
     projection = np.array(params["cameraProjection"]).reshape(4, 4)
@@ -99,7 +99,7 @@ def test_intrinsics_and_pose_agree_with_the_usd_projection(tmp_path):
 
 def test_scene_units_become_metres(tmp_path):
     src, frames = basic_writer_output(tmp_path / "rp", n=1, metres_per_unit=0.01)
-    convert(open_source(src), tmp_path / "out")
+    capture_folder(src, tmp_path / "out")
     back = read_frame(tmp_path / "out", "0000")
     np.testing.assert_array_equal(back.depth, frames[0][1] * np.float32(0.01))
     pose = json.loads((tmp_path / "out" / "frames.json").read_text())["frames"][0]["camera_to_world"]

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from stbtools.capture import CaptureConfig, convert, detect, open_source
+from stbtools.capture import CaptureConfig, capture_folder, detect, open_source
 from stbtools.cli.capture import app
 from stbtools.io.frames import list_frames, read_camera, read_frame
 
@@ -98,8 +98,8 @@ def test_recording_round_trip_is_exact(recording, tmp_path):
     assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy) == (W, H, 50.0, 51.0, 31.5, 23.5)
     assert camera.depth_scale == 1000.0
     assert "depth already registered to colour: kept as recorded" in source.notes
-    result = convert(source, tmp_path / "out", CaptureConfig())
-    assert result.written == 5 and result.stopped is None
+    outcomes = capture_folder(path, tmp_path / "out", CaptureConfig())
+    assert [o.status for o in outcomes] == ["done"] * 5
     assert read_camera(tmp_path / "out" / "camera.json") == camera
     for k, (rgb, depth) in enumerate(frames):
         back = read_frame(tmp_path / "out", f"{k:06d}")
@@ -113,7 +113,7 @@ def test_recording_round_trip_is_exact(recording, tmp_path):
 def test_every_nth_and_limit(recording, tmp_path):
     path, _ = recording
     config = CaptureConfig(every_n=2, max_frames=2)
-    convert(open_source(path, config), tmp_path / "out", config)
+    capture_folder(path, tmp_path / "out", config)
     assert list_frames(tmp_path / "out") == ["000000", "000002"]
 
 
@@ -122,7 +122,7 @@ def test_depth_of_another_size_is_aligned_to_colour(tmp_path):
     record(path, frames=2, depth_size=(W // 2, H // 2), depth_value=800)
     source = open_source(path)
     assert "depth aligned to colour" in source.notes
-    convert(source, tmp_path / "out")
+    capture_folder(path, tmp_path / "out")
     depth = read_frame(tmp_path / "out", "000000").depth
     assert depth.shape == (H, W)
     # a plane at 0.8 m stays at 0.8 m wherever the aligned depth has a value
@@ -155,7 +155,7 @@ def test_corrupt_message_stops_with_the_frames_written_valid(tmp_path):
     index = json.loads((out / "frames.json").read_text())
     written = len(index["frames"])
     assert written <= 6 and index["complete"] is False
-    assert lines == [f"error: {path}: stopped after writing {written} frames: {path}: playback ended after 6 of the "
+    assert lines == [f"error: {path.name}: stopped after {written} frames: {path}: playback ended after 6 of the "
                      "12 colour frames recorded: librealsense could not read the rest (a corrupt recording) "
                      "(the frames written are complete; frames.json lists them)"]  # fmt: skip
     for record_ in index["frames"]:

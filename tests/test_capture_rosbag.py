@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from stbtools.capture import CaptureConfig, convert, detect, open_source
+from stbtools.capture import CaptureConfig, capture_folder, detect, open_source
 from stbtools.cli.capture import app
 from stbtools.io.frames import read_camera, read_frame
 
@@ -110,8 +110,8 @@ def test_ros2_bag_of_raw_images_round_trip(tmp_path):
     assert (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.depth_scale) == (W, H, 40.5, 41.0, 15.5, 11.5, 1000.0)
     assert cam.distortion == (0.1, -0.05, 0.0, 0.0, 0.0) and cam.model == "plumb_bob"
     assert source.notes[0] == "colour topic /camera/color/image_raw, depth topic /camera/aligned_depth_to_color/image_raw"
-    result = convert(source, tmp_path / "out")
-    assert result.written == 4
+    outcomes = capture_folder(bag, tmp_path / "out")
+    assert [o.status for o in outcomes] == ["done"] * 4
     assert read_camera(tmp_path / "out" / "camera.json") == cam
     index = json.loads((tmp_path / "out" / "frames.json").read_text())
     for k, (rgb, depth) in enumerate(frames):
@@ -128,7 +128,7 @@ def test_ros1_bag_of_compressed_images_and_compressed_depth(tmp_path):
     bag = write_ros1(tmp_path / "x.bag", entries)
     assert detect(bag) == ("rosbag", "a ROS 1 bag")
     config = CaptureConfig(every_n=2)
-    convert(open_source(bag, config), tmp_path / "out", config)
+    capture_folder(bag, tmp_path / "out", config)
     for k in (0, 2):
         back = read_frame(tmp_path / "out", f"{k:06d}")
         np.testing.assert_array_equal(back.depth, frames[k][1])

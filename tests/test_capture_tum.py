@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from stbtools.capture import CaptureConfig, convert, detect, open_source
+from stbtools.capture import CaptureConfig, capture_folder, detect, open_source
 from stbtools.cli.capture import app
 from stbtools.errors import InputError
 from stbtools.io.frames import list_frames, read_camera, read_frame
@@ -53,7 +53,7 @@ def test_tum_round_trip_with_poses_and_timestamps(tmp_path):
     assert source.camera.K.tolist() == [[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]]
     assert source.camera.depth_scale == 5000.0
     assert any("documented default" in n and "--intrinsics fr1" in n for n in source.notes)
-    convert(source, tmp_path / "out")
+    capture_folder(seq, tmp_path / "out")
     out = tmp_path / "out"
     assert read_camera(out / "camera.json").depth_scale == 5000.0
     index = json.loads((out / "frames.json").read_text())
@@ -79,7 +79,7 @@ def test_tum_family_calibration_and_time_range(tmp_path):
     source = open_source(seq, config)
     assert (source.camera.fx, source.camera.fy, source.camera.cx, source.camera.cy) == (517.3, 516.5, 318.6, 255.3)
     assert source.camera.distortion == (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
-    convert(source, tmp_path / "out", config)
+    capture_folder(seq, tmp_path / "out", config)
     assert list_frames(tmp_path / "out") == ["000002", "000003", "000004"]  # 0.067, 0.1 and 0.133 s in
 
 

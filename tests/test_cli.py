@@ -45,7 +45,7 @@ def test_denoise_writes_one_cloud_per_frame_and_resumes(synthetic_frames, tmp_pa
     assert manifest["stage"] == "denoise" and manifest["config"]["voxel_size_m"] == 0.05
     before = (out / "000001.ply").read_bytes()
     again = stb("denoise", synthetic_frames, out)
-    assert again.exit_code == 0 and "3 (resumed)" in again.output
+    assert again.exit_code == 0 and "3 already done (resumed)" in again.output
     assert (out / "000001.ply").read_bytes() == before
 
 

@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from stbtools.cli.main import app
-from stbtools.complete import make_completer
+from stbtools.complete import CompleteConfig, make_completer
 from stbtools.complete.geometric import fit_sphere
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import CompletionPair, write_pair
@@ -38,7 +38,7 @@ def test_sphere_fit_recovers_a_known_sphere():
 @pytest.mark.parametrize("method,limit_mm", [("none", 6.0), ("mirror", 2.0), ("ellipsoid", 1.0)])
 def test_methods_complete_a_known_berry(method, limit_mm):
     partial, truth = _berry_pair(1)
-    (completed,) = make_completer(method).complete([partial])
+    (completed,) = make_completer(CompleteConfig(method)).complete([partial])
     error = chamfer_l1(completed, truth) * 1000
     assert error < limit_mm
     if method != "none":  # better than the partial itself
@@ -51,12 +51,16 @@ def test_methods_complete_a_known_berry(method, limit_mm):
 )
 def test_bad_partials(partial, message):
     with pytest.raises(InputError, match=message):
-        make_completer("ellipsoid").complete([partial])
+        make_completer(CompleteConfig("ellipsoid")).complete([partial])
 
 
-def test_unknown_method():
-    with pytest.raises(ConfigError, match="unknown completion method 'pointr'"):
-        make_completer("pointr")
+def test_unknown_method_and_options_of_another_method_are_refused():
+    with pytest.raises(ConfigError, match="method must be one of 'learned', 'template'"):
+        CompleteConfig("pointr")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="--template is an option of --method template, not of --method learned"):
+        CompleteConfig("learned", template="default")
+    with pytest.raises(ConfigError, match="--weights is an option of --method learned, not of --method mirror"):
+        CompleteConfig("mirror", weights="w.pt")
 
 
 def test_cli_completes_a_folder_and_its_metrics_match_the_samples(tmp_path):
@@ -93,7 +97,7 @@ def test_metrics_summary_keeps_samples_scored_by_an_earlier_release(tmp_path):
 
     (tmp_path / "a.metrics.json").write_text(json.dumps({"sample": "a", "cd_l1_mm": 1.0, "cd_l1_fps_mm": 1.5, "n_pred": 9}))
     (tmp_path / "b.metrics.json").write_text(json.dumps({"sample": "b", "cd_l1_mm": 3.0, "n_pred": 9}))  # no cd_l1_fps_mm
-    summary = summarise_metrics(tmp_path, "mirror")["summary"]
+    summary = summarise_metrics(tmp_path, "mirror", ["a", "b"])["summary"]
     assert set(summary) == {"cd_l1_mm"} and summary["cd_l1_mm"]["mean"] == 2.0
 
 
@@ -106,7 +110,7 @@ def test_published_test_pairs_baselines(seed_data, tmp_path):
 
 
 def test_template_method_recovers_a_posed_template():
-    from stbtools.annotate import hanging_pose, synthetic_partial
+    from stbtools.synth.partials import hanging_pose, synthetic_partial
     from stbtools.complete.template import TemplateFit
 
     method = TemplateFit()
@@ -206,7 +210,7 @@ def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
     from stbtools.complete.learned import Learned
 
     _write_copied_berries(tmp_path / "pairs", range(4))
-    args = ["complete", "train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val-fraction", "0.25"]
+    args = ["train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val-fraction", "0.25"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     log = json.loads((tmp_path / "w" / "train-log.json").read_text())
@@ -220,7 +224,7 @@ def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
 def test_cli_trains_on_every_pair_and_validates_on_a_given_folder(tmp_path):
     _write_copied_berries(tmp_path / "pairs", range(3))
     _write_copied_berries(tmp_path / "held", [7])
-    args = ["complete", "train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val", str(tmp_path / "held")]
+    args = ["train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val", str(tmp_path / "held")]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     log = json.loads((tmp_path / "w" / "train-log.json").read_text())
@@ -262,7 +266,7 @@ def test_cli_trains_on_every_berry_without_validation_and_keeps_the_last_epoch(t
     import torch
 
     _write_copied_berries(tmp_path / "pairs", range(3))
-    args = ["complete", "train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val-fraction", "0"]
+    args = ["train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val-fraction", "0"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "no validation: weights of the last epoch (3)" in " ".join(result.output.split())

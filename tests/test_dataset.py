@@ -12,7 +12,8 @@ from typer.testing import CliRunner
 
 from stbtools.cli.dataset import app
 from stbtools.complete.run import complete_folder
-from stbtools.dataset import export, split_pairs, stats
+from stbtools.complete import CompleteConfig
+from stbtools.dataset import ExportConfig, export_folder, split_pairs, stats
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 
 runner = CliRunner()
@@ -57,23 +58,39 @@ def test_stats_counts_pairs_and_berries(pairs):
 
 def test_export_npz_and_pcn_round_trip(pairs, tmp_path):
     split = split_pairs(pairs, 0.2, 0.2, seed=0)
-    assert export(pairs, tmp_path / "npz", "npz", split) == {s: len(split[s]) for s in ("train", "val", "test")}
-    name = split["test"][0]
-    exported = read_pair(tmp_path / "npz" / "test" / (name.replace("/", "__")))
+    split_file = tmp_path / "split.json"
+    split_file.write_text(json.dumps(split))
+    outcomes = export_folder(pairs, tmp_path / "npz", ExportConfig("npz", str(split_file)))
+    assert [o.status for o in outcomes] == ["done"] * 30
+    name = split["test"][0]  # train/processed_dataset_<n>.npz: the stem is unique, so it is the name
+    exported = read_pair(tmp_path / "npz" / "test" / Path(name).name)
     original = read_pair(pairs / name)
     assert np.array_equal(exported.partial, original.partial) and np.array_equal(exported.transform, original.transform)
-    export(pairs, tmp_path / "pcn", "pcn", split)
-    model = name.removesuffix(".npz").replace("/", "__")
+    export_folder(pairs, tmp_path / "pcn", ExportConfig("pcn", str(split_file)))
+    model = Path(name).stem
     partial = read_cloud(tmp_path / "pcn" / "test" / "partial" / "strawberry" / model / "00.pcd").points
     complete = read_cloud(tmp_path / "pcn" / "test" / "complete" / "strawberry" / f"{model}.pcd").points
     assert np.allclose(partial, original.partial, atol=1e-7) and np.allclose(complete, original.complete, atol=1e-7)
     taxonomy = json.loads((tmp_path / "pcn" / "PCN.json").read_text())
-    assert taxonomy[0]["test"] == [n.removesuffix(".npz").replace("/", "__") for n in split["test"]]
+    assert taxonomy[0]["test"] == [Path(n).stem for n in split["test"]]
+    assert runner.invoke(app, ["validate", str(tmp_path / "npz")]).exit_code == 0  # logged like every stage
+
+
+def test_export_keeps_a_folders_own_split_and_names(tmp_path):
+    source = tmp_path / "published"
+    for split, stems in (("train", ["processed_dataset_757", "processed_dataset_8"]), ("test", ["processed_dataset_757"])):
+        for stem in stems:
+            complete = np.random.default_rng(len(stem)).normal(size=(50, 3)) * 0.01 + [0, 0, 0.4]
+            write_pair(source / split / f"{stem}.npz", CompletionPair(complete[:20], complete, np.eye(4)))
+    export_folder(source, tmp_path / "out")
+    assert sorted(str(p.relative_to(tmp_path / "out")) for p in (tmp_path / "out").rglob("*.npz")) == [
+        "test/processed_dataset_757.npz", "train/processed_dataset_757.npz", "train/processed_dataset_8.npz"]
+    assert json.loads((tmp_path / "out" / "split.json").read_text())["test"] == ["test/processed_dataset_757.npz"]
 
 
 def test_validate_finds_missing_corrupt_and_changed_files(pairs, tmp_path):
     out = tmp_path / "done"
-    complete_folder(pairs / "train", out, "none")
+    complete_folder(pairs / "train", out, CompleteConfig("none"))
     ok = runner.invoke(app, ["validate", str(out)])
     assert ok.exit_code == 0 and "60 files checked, 0 problems" in ok.output
     (out / "processed_dataset_0.ply").unlink()

@@ -9,14 +9,17 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from stbtools.cli.run import run
+from stbtools.cli.run import app
+from stbtools.config import from_mapping
 from stbtools.denoise import DenoiseConfig
 from stbtools.errors import ConfigError
-from stbtools.pipeline import PipelineConfig, config_toml, parse_config
+from stbtools.pipeline import PipelineConfig, config_toml
 
-app = typer.Typer()
-app.command()(run)
 runner = CliRunner()
+
+
+def parse_config(doc: dict) -> PipelineConfig:
+    return from_mapping(PipelineConfig, doc)
 
 
 def test_printed_config_parses_back_to_the_published_defaults():
@@ -27,13 +30,15 @@ def test_printed_config_parses_back_to_the_published_defaults():
 
 
 @pytest.mark.parametrize("doc, message", [
-    ({"denoise": {"voxel_size": 0.05}}, "denoise.voxel_size: unknown key (known: median_kernel_px, "),
-    ({"denoise": {"voxel_size_m": "big"}}, "denoise.voxel_size_m: expected float, got str 'big'"),
-    ({"denoise": {"median_kernel_px": 5.5}}, "denoise.median_kernel_px: expected integer, got float 5.5"),
+    ({"segment": {"denoise": {"voxel_size": 0.05}}}, "segment.denoise.voxel_size: unknown key (known: median_kernel_px, "),
+    ({"segment": {"denoise": {"voxel_size_m": "big"}}}, "segment.denoise.voxel_size_m: expected float, got str 'big'"),
+    ({"segment": {"denoise": {"median_kernel_px": 5.5}}}, "segment.denoise.median_kernel_px: expected integer, got float 5.5"),
+    ({"segment": {"denoise": {"voxel_size_m": -1}}}, "[segment.denoise]: voxel_size_m must be > 0, got -1"),
     ({"plan": {"include_scene_cloud": 1}}, "plan.include_scene_cloud: expected boolean, got int 1"),
     ({"segment": {"outlier": "median"}}, "segment.outlier: expected one of 'mad', 'statistical', 'radius', 'none'"),
     ({"plan": {"start_q": [0, 1]}}, "plan.start_q: expected a list of 6 floats, got list [0, 1]"),
-    ({"denoising": {}}, "[denoising]: unknown table (known: run, denoise, segment, colour, plan)"),
+    ({"denoising": {}}, "denoising: unknown key (known: segment, complete, plan)"),
+    ({"complete": {"method": "pointr"}}, "complete.method: expected one of 'learned', 'template'"),
 ])  # fmt: skip
 def test_bad_config_names_the_key_and_the_expected_type(doc, message):
     with pytest.raises(ConfigError) as info:
@@ -42,7 +47,7 @@ def test_bad_config_names_the_key_and_the_expected_type(doc, message):
 
 
 def test_ints_are_accepted_as_floats():
-    assert parse_config({"denoise": {"voxel_size_m": 1}}).denoise == DenoiseConfig(voxel_size_m=1.0)
+    assert parse_config({"segment": {"denoise": {"voxel_size_m": 1}}}).segment.denoise == DenoiseConfig(voxel_size_m=1.0)
 
 
 def test_run_cli_bad_config_file_is_one_line(synthetic_frames, tmp_path):
@@ -56,7 +61,7 @@ def test_run_cli_bad_config_file_is_one_line(synthetic_frames, tmp_path):
 
 def test_run_does_every_stage_and_resumes(synthetic_frames, tmp_path):
     config = tmp_path / "c.toml"
-    config.write_text('[run]\nmethod = "ellipsoid"\n[plan]\nseed = 3\n')
+    config.write_text('[complete]\nmethod = "ellipsoid"\n[plan]\nseed = 3\n')
     out = tmp_path / "out"
     result = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config), "--workers", "2"])
     assert result.exit_code == 0, result.output
@@ -73,6 +78,6 @@ def test_run_does_every_stage_and_resumes(synthetic_frames, tmp_path):
     before = (out / "summary.json").read_bytes()
     again = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config)])
     assert again.exit_code == 0 and (out / "summary.json").read_bytes() == before
-    config.write_text('[run]\nmethod = "mirror"\n')
+    config.write_text('[complete]\nmethod = "mirror"\n')
     other = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config)])
     assert other.exit_code == 2 and "holds a run made with another config" in other.output

@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 pytest.importorskip("coal")
 pytest.importorskip("ompl")
 
-from stbtools.cli.plan import app
-from stbtools.complete import make_completer
+from stbtools.cli.main import app
+from stbtools.complete import CompleteConfig, make_completer
 from stbtools.errors import ConfigError
 from stbtools.io.truth import TruthScene
 from stbtools.plan.evaluate import EvaluateConfig, condition_scene, judge, summarise_attempts
@@ -56,7 +56,7 @@ def test_completed_condition_completes_the_detected_partials():
     truth = TruthScene("t", [_berry((0, 0, 0.4), "ripe"), _berry((0.04, 0, 0.4), "ripe")], [1, 2],
                        D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
     visible = visible_points(truth, 30)
-    completer = make_completer("ellipsoid")
+    completer = make_completer(CompleteConfig("ellipsoid"))
     scene = condition_scene(truth, "completed", visible, EvaluateConfig(), None, completer)
     for berry, sphere in zip(scene.berries, truth.berries):
         # The completed cloud closes the berry: its far side is there, and its centroid is the true centre.
@@ -65,7 +65,7 @@ def test_completed_condition_completes_the_detected_partials():
     # A berry the completer cannot take (a handful of points) keeps what was seen.
     few = {1: visible[1][:5]}
     assert np.array_equal(condition_scene(truth, "completed", few, EvaluateConfig(), None, completer).berries[0].points, few[1])
-    with pytest.raises(ConfigError, match="unknown completion method 'pointattn'"):
+    with pytest.raises(ConfigError, match="completion_method must be one of 'learned'"):
         EvaluateConfig(completion_method="pointattn")
 
 
@@ -134,9 +134,9 @@ def test_clusters_are_dense_and_seeded():
 
 def test_cli_clusters_plan_and_evaluate(tmp_path):
     scenes = tmp_path / "scenes"
-    result = runner.invoke(app, ["clusters", str(scenes), "--count", "2", "--seed", "1"])
+    result = runner.invoke(app, ["synth", "clusters", str(scenes), "--count", "2", "--seed", "1"])
     assert result.exit_code == 0, result.output
-    result = runner.invoke(app, [str(scenes / "cluster_000"), str(tmp_path / "plan")])  # the default command
+    result = runner.invoke(app, ["plan", str(scenes / "cluster_000"), str(tmp_path / "plan")])
     assert result.exit_code == 0, result.output
     doc = json.loads((tmp_path / "plan" / "plan.json").read_text())
     assert doc["status"] in ("planned", "no_plan") and doc["collision_checks"] > 0
@@ -151,10 +151,10 @@ def test_cli_clusters_plan_and_evaluate(tmp_path):
 
 def test_cli_bad_scene_is_one_clear_line(tmp_path):
     (tmp_path / "scene.json").write_text("{broken")
-    result = runner.invoke(app, [str(tmp_path / "scene.json"), str(tmp_path / "out")])
+    result = runner.invoke(app, ["plan", str(tmp_path / "scene.json"), str(tmp_path / "out")])
     assert result.exit_code == 2
     assert f"error: {tmp_path / 'scene.json'}: malformed JSON" in result.output
     empty = tmp_path / "empty"
     empty.mkdir()
-    result = runner.invoke(app, [str(empty), str(tmp_path / "out2")])
+    result = runner.invoke(app, ["plan", str(empty), str(tmp_path / "out2")])
     assert result.exit_code == 2 and "no scene.json or instances.json in the folder or its subfolders" in result.output

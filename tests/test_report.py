@@ -11,15 +11,14 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from stbtools.cli.report import report
+from stbtools.cli.report import app
+from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
 from stbtools.io.clouds import CompletionPair, write_pair
-from stbtools.plan.evaluate import evaluate_scenes
-from stbtools.synth.ellipsoid_scenes import write_cluster_scenes
+from stbtools.plan.evaluate import evaluate_folder
+from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 from stbtools.report import write_report
 
-app = typer.Typer()
-app.command()(report)
 runner = CliRunner()
 
 
@@ -39,9 +38,9 @@ def _results(root: Path, seed: int = 0) -> Path:
         write_pair(pairs / f"p{k}.npz", CompletionPair(partial, complete, np.eye(4)))
     (pairs / "p5.npz").write_bytes(b"broken")
     for method in ("ellipsoid", "none"):
-        complete_folder(pairs, root / "complete" / method, method)
-    write_cluster_scenes(root / "clusters", 1, seed=seed, berries=4)
-    evaluate_scenes(root / "clusters", root / "plan-evaluate")
+        complete_folder(pairs, root / "complete" / method, CompleteConfig(method))
+    clusters_folder(root / "clusters", ClustersConfig(count=1, seed=seed, berries=4))
+    evaluate_folder(root / "clusters", root / "plan-evaluate")
     (root / "complete" / "ellipsoid" / "qa.json").write_text(json.dumps([
         {"sample": "p0", "flagged": True, "reasons": ["partial is 4.0 mm from the ground truth on average"]},
         {"sample": "p1", "flagged": False, "reasons": []}]))  # fmt: skip

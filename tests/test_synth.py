@@ -12,12 +12,14 @@ import pytest
 from pxr import Usd, UsdGeom
 from typer.testing import CliRunner
 
-from stbtools.cad import Mesh, StrawberryShape, slab_mesh, strawberry_mesh, write_mesh
+from stbtools.cad import StrawberryShape, slab_mesh, strawberry_mesh
+from stbtools.io.meshes import write_mesh
+from stbtools.types import Mesh
 from stbtools.cli.synth import app
 from stbtools.io.clouds import read_pair
 from stbtools.io.frames import list_frames, read_camera, read_frame
 from stbtools.io.masks import open_masks
-from stbtools.segment import segment_frames
+from stbtools.segment import segment_folder
 from stbtools.synth.dataset import template_points
 from stbtools.synth.render import cast
 from stbtools.synth.scene import Scene, SceneConfig, SceneObject, sample_scene
@@ -100,8 +102,8 @@ def test_usd_frames_and_pairs_describe_the_same_berries(dataset):
         np.testing.assert_allclose(world_from_camera, truth["world_from_camera"], atol=1e-12)
         assert sorted(berries) == [b["id"] for b in truth["berries"]]
         for berry in truth["berries"]:
-            ripeness, pose = berries[berry["id"]]
-            assert ripeness == berry["ripeness"]
+            label, pose = berries[berry["id"]]
+            assert label == berry["label"]
             np.testing.assert_allclose(pose, berry["pose"], atol=1e-9)
             if berry["pair"]:
                 np.testing.assert_allclose(read_pair(dataset / berry["pair"]).transform, pose, atol=1e-9)
@@ -137,7 +139,7 @@ def test_usd_frames_and_pairs_describe_the_same_berries(dataset):
 
 
 def test_segment_reads_the_frames_folder(dataset, tmp_path):
-    outcomes = segment_frames(dataset / "frames", tmp_path / "seg")
+    outcomes = segment_folder(dataset / "frames", tmp_path / "seg")
     assert [o.status for o in outcomes] == ["done", "done"]
     summary = json.loads((dataset / "dataset.json").read_text())
     assert summary["seed"] == 5 and summary["counts"]["scenes"] == 2
@@ -180,19 +182,19 @@ def test_projector_shadow_has_the_width_of_the_parallax():
 @pytest.mark.parametrize(
     "args,message",
     [
-        (["--berries", "0", "3"], "--berries: a scene needs at least 1 berry, got 0"),
+        (["--berries", "0", "3"], "berries must be >= 1, got 0"),
         (["--distance-m", "0.5", "0.3"], "--distance-m: min 0.5 is above max 0.3"),
         (["--width-m", "0.05", "0.03"], "--width-m: min 0.05 is above max 0.03"),
         (["--distance-m", "0.05", "0.3"], "--distance-m min 0.05 m puts the camera inside a berry"),
-        (["--camera", "320x240"], "--camera: unknown preset '320x240'"),
-        (["--count", "0"], "--count must be at least 1, got 0"),
+        (["--camera", "320x240"], "'320x240' is not one of '640x480', '848x480', '1280x720'"),
+        (["--count", "0"], "count must be >= 1, got 0"),
     ],
 )
 def test_impossible_settings_fail_before_any_work(tmp_path, args, message):
     out = tmp_path / "out"
     result = synth("scenes", out, *args)
     assert result.exit_code == 2
-    assert len(_error_lines(result)) == 1 and message in _error_lines(result)[0]
+    assert message in result.output and len(_error_lines(result)) <= 1  # ours, or the parser's "Error: ..."
     assert not out.exists()
 
 

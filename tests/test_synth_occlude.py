@@ -60,7 +60,7 @@ def test_cli_occludes_pairs_and_plys_keeping_the_ground_truth(tmp_path):
 def test_bad_coverage_is_one_line(tmp_path, coverage):
     write_ply(tmp_path / "b.ply", Cloud(_hemisphere()))
     result = runner.invoke(app, ["occlude", str(tmp_path / "b.ply"), str(tmp_path / "out"), "--coverage", coverage])
-    assert result.exit_code == 2 and "error: --coverage" in result.output
+    assert result.exit_code == 2 and "error: coverage" in result.output
     assert not (tmp_path / "out").exists()
 
 

@@ -30,10 +30,10 @@ from typing import Literal
 
 import numpy as np
 
-from stbtools.batch import Outcome, OutputFolder
+from stbtools.batch import Outcome, OutputFolder, hash_files
 from stbtools.config import to_dict
 from stbtools.errors import ConfigError, InputError, StbError
-from stbtools.io.atomic import write_json
+from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import write_ply
 from stbtools.io.paths import check_name
 from stbtools.io.frames import CAMERA_FILE, check_camera, write_camera, write_frame
@@ -102,13 +102,16 @@ class CapturedFrame:
 
 @dataclass(frozen=True)
 class Item:
-    """One frame of a source before decoding: its id, timestamp (s, or None), a loader, and what
-    ``frames.json`` keeps about it (source files, the stamps of its colour and depth)."""
+    """One frame of a source before decoding: its id, timestamp (s, or None), a loader, what
+    ``frames.json`` keeps about it (source files, the stamps of its colour and depth), and the
+    files it is read from (hashed for resume; none for a frame inside a recording, whose
+    container stands for it)."""
 
     id: str
     timestamp_s: float | None
     load: Callable[[], CapturedFrame]
     info: dict = field(default_factory=dict)
+    inputs: tuple[Path, ...] = ()
 
 
 @dataclass
@@ -124,19 +127,6 @@ class Source:
     count: int | None = None
     notes: list[str] = field(default_factory=list)
     close: Callable[[], None] = lambda: None
-
-
-@dataclass(frozen=True)
-class Conversion:
-    """What :func:`convert` did: an outcome per selected frame, and why it stopped if it did."""
-
-    source: Source
-    outcomes: list[Outcome]
-    stopped: str | None
-
-    @property
-    def written(self) -> int:
-        return sum(o.status == "done" for o in self.outcomes)
 
 
 def _modules() -> dict:
@@ -175,6 +165,8 @@ def open_source(path: str | Path, config: CaptureConfig = CaptureConfig()) -> So
                             f"(the source says {source.camera.depth_scale:g})")  # fmt: skip
         source.camera = replace(source.camera, depth_scale=config.depth_scale)
     if isinstance(source.items, list):
+        if all(item.timestamp_s is not None for item in source.items):  # list files need not be in time order
+            source.items.sort(key=lambda item: item.timestamp_s)
         source.items = list(select(source.items, config, source.path))
         source.count = len(source.items)
     else:
@@ -212,49 +204,94 @@ def expected_count(count: int, config: CaptureConfig) -> int:
     return min(n, config.max_frames) if config.max_frames else n
 
 
-def convert(
-    source: Source,
-    out_dir: str | Path,
+def capture_folder(
+    src: str | Path,
+    out: str | Path,
     config: CaptureConfig = CaptureConfig(),
+    *,
     overwrite: bool = False,
-    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
-) -> Conversion:
-    """Write the selected frames of an opened source as a frames folder (see the module docstring).
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Write the selected frames of a capture source as a frames folder (see the module docstring).
 
-    A frame that fails to decode is recorded as failed and the others go on; an error of the
-    container itself stops the conversion (``Conversion.stopped``); either way the frames written
-    stay valid and ``frames.json`` lists them.
+    Frame by frame through the batch log, as every stage: a rerun skips the frames already written
+    from the same inputs (a frame's own files, or for a recording the container's size and
+    modification time), and ``stbtools dataset validate`` checks the result. A frame that fails to
+    decode is recorded as failed and the others go on; an error of the container itself (a
+    truncated recording) ends the conversion with a last failed outcome, named after the recording, saying after
+    how many frames; either way the frames written stay valid and ``frames.json`` lists them.
     """
+    source = open_source(src, config)
     settings = to_dict(config) | {"format": source.format, "source": str(source.path.resolve())}
-    output = OutputFolder(out_dir, "capture", settings, overwrite, inputs=(source.path,),
+    output = OutputFolder(out, "capture", settings, overwrite, inputs=(source.path,),
                           summaries=(CAMERA_FILE, FRAMES_INDEX))  # fmt: skip
     camera = source.camera
     write_camera(output.root / CAMERA_FILE, camera)
+    earlier = _earlier_records(output.root / FRAMES_INDEX)
+    container = _fingerprint(source.path) if source.path.is_file() else ""
     outcomes: list[Outcome] = []
     records: list[dict] = []
     stopped: str | None = "interrupted"
+
+    def report(outcome: Outcome) -> None:
+        outcomes.append(outcome)
+        if on_outcome:
+            on_outcome(outcome)
+
+    if source.count is not None and hasattr(on_outcome, "expect"):
+        on_outcome.expect(source.count)  # a progress bar's total
+
     try:
         try:
             for item in source.items:
                 try:
+                    inputs = hash_files(item.inputs) if item.inputs else container
+                    if output.is_done(item.id, inputs) and item.id in earlier:
+                        records.append(earlier[item.id])
+                        report(Outcome(item.id, "skipped", tuple(output.records[item.id]["outputs"])))
+                        continue
                     written, record = _write_frame(output.root, item, camera, config.clouds, source.path)
+                    outcome = Outcome(item.id, "done", tuple(written))
                     records.append(record)
-                    outcome = Outcome(item.id, "done", written)
                 except StbError as exc:
                     outcome = Outcome(item.id, "failed", message=str(exc))
-                outcomes.append(outcome)
-                on_outcome(outcome)
+                    inputs = ""
+                output.record(item.id, inputs, outcome)
+                report(outcome)
             stopped = None
         except StbError as exc:
             stopped = str(exc)
     finally:
         source.close()
+        output.close()
         write_json(output.root / FRAMES_INDEX, {
-            "format": source.format, "source": str(source.path), "camera": camera.to_dict(),
-            "frames": records, "notes": source.notes, "complete": stopped is None,
+            "format": source.format, "source": str(source.path), "description": source.description,
+            "camera": camera.to_dict(), "frames": records, "notes": source.notes, "complete": stopped is None,
             "stopped": stopped, "failed": {o.sample: o.message for o in outcomes if o.status == "failed"},
         })  # fmt: skip
-    return Conversion(source, outcomes, stopped)
+    if stopped is not None:
+        written = sum(o.status != "failed" for o in outcomes)
+        report(Outcome(source.path.name, "failed", message=f"stopped after {written} frames: {stopped} "
+                       f"(the frames written are complete; {FRAMES_INDEX} lists them)"))  # fmt: skip
+    if not outcomes:
+        raise InputError("no frame is in the selected range (--start-s, --end-s, --every-n, --max-frames)", source.path)
+    return outcomes
+
+
+def _fingerprint(path: Path) -> str:
+    """A recording's identity for resume: its size and modification time (hashing a recording of
+    many gigabytes at every rerun would cost more than the conversion)."""
+    info = path.stat()
+    return f"{path.name}:{info.st_size}:{info.st_mtime_ns}"
+
+
+def _earlier_records(path: Path) -> dict[str, dict]:
+    """The frame records of an earlier run's ``frames.json`` by id (resumed frames keep theirs)."""
+    try:
+        frames = read_json(path).get("frames", []) if path.exists() else []
+    except (StbError, AttributeError):
+        return {}
+    return {r["id"]: r for r in frames if isinstance(r, dict) and isinstance(r.get("id"), str)}
 
 
 def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Path) -> tuple[list[str], dict]:

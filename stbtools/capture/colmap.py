@@ -20,13 +20,13 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 
-from stbtools.batch import OutputFolder
-from stbtools.config import to_dict
-from stbtools.errors import ConfigError, InputError
+from stbtools.batch import Outcome, OutputFolder
+from stbtools.config import FRACTION, Range, check_config, to_dict
+from stbtools.errors import InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import write_ply
 from stbtools.optional import require
@@ -42,28 +42,36 @@ class SfmConfig:
     matcher: Literal["exhaustive", "sequential"] = "exhaustive"
     """Feature matching: exhaustive (every pair; unordered sets up to a few hundred images) or
     sequential (each image with its next ``overlap`` neighbours; video)."""
-    overlap: int = 10
+    overlap: Annotated[int, Range(1, 10_000)] = 10
     """Sequential matching: neighbours each image is matched with."""
     camera_model: str = "SIMPLE_RADIAL"
     """COLMAP camera model to estimate (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, OPENCV, ...)."""
     single_camera: bool = True
     """All images share one camera (one device at one zoom): fewer unknowns, steadier intrinsics."""
-    max_image_size_px: int = 3200
+    max_image_size_px: Annotated[int, Range(16, 100_000)] = 3200
     """Longer images are downscaled to this for feature extraction, pixels."""
-    max_features: int = 8192
+    max_features: Annotated[int, Range(16, 1_000_000)] = 8192
     """SIFT features kept per image."""
-    min_registered_share: float = 0.5
+    min_registered_share: Annotated[float, FRACTION] = 0.5
     """A warning is written when fewer than this share of the images register."""
     seed: int = 0
     """Seed of COLMAP's random sampling (RANSAC), for repeatable models."""
-    threads: int = -1
+    threads: Annotated[int, Range(-1, 1024)] = -1
     """CPU threads (-1 = all)."""
 
     def __post_init__(self) -> None:
-        if self.matcher not in ("exhaustive", "sequential"):
-            raise ConfigError(f"matcher must be exhaustive or sequential, got {self.matcher!r}")
-        if self.overlap < 1 or self.max_image_size_px < 16 or self.max_features < 16:
-            raise ConfigError("overlap >= 1, max_image_size_px >= 16 and max_features >= 16 are required")
+        check_config(self)
+
+
+@dataclass(frozen=True)
+class ColmapConfig:
+    """Conversion of an existing COLMAP model."""
+
+    min_registered_share: Annotated[float, FRACTION] = 0.5
+    """A warning is written when fewer than this share of the model's images are registered."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
 
 
 @dataclass(frozen=True)
@@ -91,24 +99,24 @@ def image_files(folder: Path) -> list[str]:
 MODEL_FILES = ("points.ply", "cameras.json", "poses.json", "summary.json")  # sparse/ and colmap/ are rewritten whole
 
 
-def run_sfm(
-    images: str | Path,
-    out_dir: str | Path,
+def sfm_folder(
+    src: str | Path,
+    out: str | Path,
     config: SfmConfig = SfmConfig(),
+    *,
     overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] | None = None,
     on_stage: Callable[[str], None] = lambda stage: None,
-    on_image: Callable[[], None] = lambda: None,
-) -> ModelSummary:
-    """Structure from motion on a folder of images, written to ``out_dir`` (see the module docstring).
-
-    ``on_stage`` hears "features", "matching" and "mapping" as each begins; ``on_image`` is called
-    once per image registered (twice for the initial pair).
-    """
+) -> list[Outcome]:
+    """Structure from motion on a folder of images, written to ``out`` (see the module docstring):
+    one outcome, the model. ``on_stage`` hears "features", "matching" and "mapping" as each
+    begins; ``on_outcome`` hears each image as it registers (twice for the initial pair)."""
     pycolmap = require("pycolmap", "sfm")
-    images = Path(images)
+    images = Path(src)
     names = image_files(images)
-    output = OutputFolder(out_dir, "sfm", to_dict(config) | {"images": str(images.resolve())}, overwrite,
+    output = OutputFolder(out, "sfm", to_dict(config) | {"images": str(images.resolve())}, overwrite,
                           inputs=(images,), summaries=MODEL_FILES)  # fmt: skip
+    registered = (lambda: on_outcome(Outcome("image", "done"))) if on_outcome else (lambda: None)
     work = output.root / "colmap"
     shutil.rmtree(work, ignore_errors=True)  # a database of an interrupted run would be appended to
     work.mkdir()
@@ -140,7 +148,7 @@ def run_sfm(
     options.random_seed = config.seed
     models = pycolmap.incremental_mapping(
         database, images, work / "sparse", options,
-        initial_image_pair_callback=lambda: (on_image(), on_image()), next_image_callback=on_image,
+        initial_image_pair_callback=lambda: (registered(), registered()), next_image_callback=registered,
     )  # fmt: skip
     if not models:
         raise InputError(
@@ -150,14 +158,22 @@ def run_sfm(
         )
     model = max(models.values(), key=lambda m: m.num_reg_images())
     warnings = [f"{len(models)} separate models; the largest ({model.num_reg_images()} images) is written"] if len(models) > 1 else []
-    return write_model(model, output.root, len(names), config.min_registered_share, warnings)
+    summary = write_model(model, output.root, len(names), config.min_registered_share, warnings)
+    return [Outcome("model", "done", MODEL_FILES, _describe(summary))]
 
 
-def convert_model(model: str | Path, out_dir: str | Path, overwrite: bool = False, min_registered_share: float = 0.5) -> ModelSummary:
+def colmap_folder(
+    src: str | Path,
+    out: str | Path,
+    config: ColmapConfig = ColmapConfig(),
+    *,
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
     """Read a COLMAP model folder (cameras/images/points3D as .bin or .txt) and write it as
-    :func:`run_sfm` does."""
+    :func:`sfm_folder` does: one outcome, the model."""
     pycolmap = require("pycolmap", "sfm")
-    model = Path(model)
+    model = Path(src)
     kinds = [k for k in ("bin", "txt") if all((model / f"{n}.{k}").is_file() for n in ("cameras", "images", "points3D"))]
     if not model.is_dir() or not kinds:
         raise InputError("not a COLMAP model (expected cameras, images and points3D as .bin or .txt)", model)
@@ -165,8 +181,18 @@ def convert_model(model: str | Path, out_dir: str | Path, overwrite: bool = Fals
         reconstruction = pycolmap.Reconstruction(model)
     except (RuntimeError, ValueError) as exc:
         raise InputError(f"unreadable COLMAP model: {exc}", model) from None
-    output = OutputFolder(out_dir, "colmap", {"model": str(model.resolve())}, overwrite, inputs=(model,), summaries=MODEL_FILES)
-    return write_model(reconstruction, output.root, reconstruction.num_images(), min_registered_share, [])
+    output = OutputFolder(out, "colmap", to_dict(config) | {"model": str(model.resolve())}, overwrite, inputs=(model,),
+                          summaries=MODEL_FILES)  # fmt: skip
+    summary = write_model(reconstruction, output.root, reconstruction.num_images(), config.min_registered_share, [])
+    outcome = Outcome("model", "done", MODEL_FILES, _describe(summary))
+    if on_outcome:
+        on_outcome(outcome)
+    return [outcome]
+
+
+def _describe(summary: ModelSummary) -> str:
+    return (f"registered {summary.registered} of {summary.images} images, {summary.points} points, mean reprojection "
+            f"error {summary.mean_reprojection_error_px:.3f} px" + "".join(f"; {w}" for w in summary.warnings))  # fmt: skip
 
 
 def write_model(model, root: Path, images: int, min_share: float, warnings: list[str]) -> ModelSummary:

@@ -83,7 +83,7 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     camera, note = read_intrinsics(intrinsics, lambda: read_image(first_colour, color=True).shape[1::-1])
     if note and not config.depth_scale and any(depth.suffix.lower() == ".png" for _, depth in pairs.values()):
         notes.append(note)
-    items = [Item(key, None, _loader(rgb, depth), {"rgb_file": rgb.name, "depth_file": depth.name})
+    items = [Item(key, None, _loader(rgb, depth), {"rgb_file": rgb.name, "depth_file": depth.name}, (rgb, depth))
              for key, (rgb, depth) in pairs.items()]  # fmt: skip
     return Source("folder", path, camera, items, f"a folder of {len(items)} colour/depth pairs", len(items),
                   notes + [f"intrinsics from {intrinsics}"])  # fmt: skip

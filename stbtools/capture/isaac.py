@@ -64,7 +64,8 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
         raise InputError("missing intrinsics: no camera_params (enable camera_params in the BasicWriter)", first_params)
     camera, _, _ = read_camera_params(first_params)
     notes.append(f"intrinsics from {first_params.name}; depth is distance_to_image_plane in metres (float32)")
-    items = [Item(n, None, _loader(folder, n, camera), {"rgb_file": f"rgb_{n}.png"}) for n in with_depth]
+    items = [Item(n, None, _loader(folder, n, camera), {"rgb_file": f"rgb_{n}.png"},
+                  (folder / f"rgb_{n}.png", folder / DEPTH.format(n), folder / PARAMS.format(n))) for n in with_depth]  # fmt: skip
     return Source("isaac", folder, camera, items, detect(path) or "", len(items), notes)
 
 

@@ -88,8 +88,19 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
         rgb, depth = (path / "rgb.txt", rgb_rows[i][0]), (path / "depth.txt", depth_rows[j][0])
         info = {"rgb_timestamp_s": float(rgb_t[i]), "depth_timestamp_s": float(depth_t[j]),
                 "rgb_file": rgb_rows[i][0], "depth_file": depth_rows[j][0]}  # fmt: skip
-        items.append(Item(f"{i:06d}", float(rgb_t[i]), _loader(rgb, depth, poses.get(i)), info))
+        items.append(Item(f"{i:06d}", float(rgb_t[i]), _loader(rgb, depth, poses.get(i)), info, _files(rgb, depth)))
     return Source("tum", path, camera, items, detect(path) or "", len(items), notes)
+
+
+def _files(*listed: tuple[Path, str]) -> tuple[Path, ...]:
+    """The image files of one frame that may be read (a path refused here fails when loaded)."""
+    files = []
+    for list_file, name in listed:
+        try:
+            files.append(referenced(list_file, name, "image"))
+        except InputError:
+            pass
+    return tuple(files)
 
 
 def _loader(rgb: tuple[Path, str], depth: tuple[Path, str], pose: np.ndarray | None):

@@ -9,12 +9,13 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from stbtools.cad import ShapeRanges, StrawberryShape, check_mesh, read_template, sample_shape, strawberry_mesh, write_mesh
-from stbtools.cli.common import out, reports_errors
+from stbtools.cad import ShapeRanges, StrawberryShape, check_mesh, read_template, sample_shape, strawberry_mesh
+from stbtools.io.meshes import write_mesh
+from stbtools.cli.common import out, reports_errors, typer_app
 from stbtools.config import cli_options
 from stbtools.errors import OutputConflictError
 
-app = typer.Typer(help="Strawberry CAD templates: generate, import (points or meshes) and check.", no_args_is_help=True)
+app = typer_app("Strawberry CAD templates: generate, import (points or meshes) and check.")
 
 
 def _refuse_overwrite(path: Path, overwrite: bool) -> None:
@@ -63,7 +64,7 @@ def _option(name: str, value: object) -> str:
 @app.command("import")
 @reports_errors
 def import_(
-    source: Path = typer.Argument(..., metavar="INPUT", help="Point set (.xyz, .pcd, .npz, .ply without faces) or mesh (.ply, .obj, .stl, .glb, .off)."),
+    source: Path = typer.Argument(..., metavar="INPUT", help="Point set (.xyz, .pcd, .npz, .ply without faces) or mesh (.ply, .obj, .stl, .glb, .off), or a shipped template's name."),
     path: Path = typer.Argument(..., metavar="OUT", help="Watertight mesh to write (.ply, .obj or .stl), metres."),
     from_mm: bool = typer.Option(False, "--from-mm", help="INPUT is in millimetres: convert it to metres."),
     poisson_depth: int = typer.Option(6, min=3, max=10, help="Octree depth of the surface reconstruction of point sets."),
@@ -79,7 +80,7 @@ def import_(
 @app.command()
 @reports_errors
 def check(
-    source: Path = typer.Argument(..., metavar="INPUT", help="Template mesh or point set."),
+    source: Path = typer.Argument(..., metavar="INPUT", help="Template mesh or point set, or a shipped template's name (default, calyx, seed1, seed2, long_lean)."),
     from_mm: bool = typer.Option(False, "--from-mm", help="INPUT is in millimetres."),
 ) -> None:
     """Check a template: readable, watertight after repair, the size of a strawberry in metres."""

@@ -1,37 +1,53 @@
-"""What every command shares: error reporting, batch progress and the closing summary.
+"""What every command shares: error reporting, the options of every batch, progress and the
+closing summary.
 
-Typed errors from the library become one red line and exit status 2 here, and only here.
+Typed errors from the library become one red line and exit status 2 here, and only here; a sample
+that failed makes the exit status 1; an unexpected exception is one line too (``--debug`` shows its
+traceback) and exit status 3.
 """
 
 from __future__ import annotations
 
 import functools
+import os
+import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.console import Console
-from typer.core import TyperGroup
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeRemainingColumn
-from rich.table import Table
 from rich.text import Text
 
-from stbtools.batch import Outcome
+from stbtools.batch import DEBUG_ENV, ExecutionConfig, Outcome, execution
 from stbtools.errors import StbError
+from stbtools.io.paths import outside_reads
 
 console = Console(stderr=True, highlight=False)
 out = Console(highlight=False)
+SETTINGS = {"help_option_names": ["-h", "--help"]}
 
 
-class DefaultCommandGroup(TyperGroup):
-    """A command group whose arguments go to its ``run`` command unless they name another one:
-    ``stbtools complete IN OUT`` runs, ``stbtools complete train ...`` trains."""
+def typer_app(help: str, **kwargs: Any) -> typer.Typer:
+    """A command group as every group of stbtools is made: -h, help text shown as written (no rich
+    markup, so that "[segment]" stays), no shell-completion commands, no pretty tracebacks."""
+    return typer.Typer(help=help, no_args_is_help=True, rich_markup_mode=None, add_completion=False,
+                       pretty_exceptions_enable=False, context_settings=SETTINGS, **kwargs)  # fmt: skip
 
-    def parse_args(self, ctx, args):
-        if args and args[0] not in self.commands and args[0] not in ctx.help_option_names:
-            args = ["run", *args]
-        return super().parse_args(ctx, args)
+
+@dataclass(frozen=True)
+class OutputOptions:
+    """How a command treats its output folder and the paths written inside its inputs."""
+
+    overwrite: bool = False
+    """Replace this stage's earlier results in OUT (made with another config or other inputs);
+    nothing else in OUT is touched, and a folder of another stage is refused."""
+    allow_outside: bool = False
+    """Read the paths written inside input files (scene.json clouds, TUM lists, split files) even
+    where they point outside their folder."""
 
 
 def error_line(message: str) -> None:
@@ -40,7 +56,8 @@ def error_line(message: str) -> None:
 
 
 def reports_errors(fn: Callable) -> Callable:
-    """Turn a typed stbtools error into one line on stderr and a non-zero exit status."""
+    """Turn a typed stbtools error into one line on stderr and exit status 2; Ctrl-C into one line
+    and 130; anything else into one line and 3 (with the traceback under ``--debug``)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -49,6 +66,17 @@ def reports_errors(fn: Callable) -> Callable:
         except StbError as exc:
             error_line(str(exc))
             raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:
+            error_line("interrupted; what was written is complete, and the same command resumes")
+            raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort, SystemExit):
+            raise
+        except Exception as exc:  # noqa: BLE001 - the one place an unforeseen error becomes a line
+            if os.environ.get(DEBUG_ENV):
+                traceback.print_exc()
+            text = " ".join(str(exc).split())[:300]
+            error_line(f"unexpected {type(exc).__name__}{': ' + text if text else ''} (--debug shows the traceback)")
+            raise typer.Exit(3) from None
 
     return wrapper
 
@@ -58,35 +86,55 @@ class _RateColumn(ProgressColumn):
         return Text(f"{task.speed:.1f}/s" if task.speed else "", style="cyan")
 
 
+class _Advance:
+    """The per-sample callback of a progress bar: each outcome advances it; ``expect`` (called by
+    a batch with its number of samples) grows its total, so that chained stages add up."""
+
+    def __init__(self, progress: Progress, task: Any) -> None:
+        self.progress, self.task, self.failures, self.expected = progress, task, 0, 0
+
+    def expect(self, count: int) -> None:
+        self.expected += count
+        self.progress.update(self.task, total=self.expected)
+
+    def step(self, description: str, total: int) -> None:
+        """Start a new bar (a multi-step command's next step)."""
+        self.task = self.progress.add_task(description, total=total or None, failed="")
+        self.failures, self.expected = 0, 0
+
+    def __call__(self, outcome: Outcome) -> None:
+        self.failures += outcome.status == "failed"
+        self.progress.update(self.task, advance=1, failed=f"{self.failures} failed" if self.failures else "")
+
+
 @contextmanager
-def batch_progress(description: str, total: int) -> Iterator[Callable[[Outcome], None]]:
-    """A rich progress bar (count, rate, time left); yields the per-sample callback (an Outcome,
-    or None for a step that is not a batch sample)."""
+def batch_progress(description: str | None) -> Iterator[_Advance]:
+    """A rich progress bar (count, rate, time left); yields the per-sample callback. With no
+    description, bars start with the callback's ``step``."""
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), _RateColumn(),
                TimeRemainingColumn(), TextColumn("{task.fields[failed]}", style="red"))  # fmt: skip
     with Progress(*columns, console=console, transient=False) as progress:
-        task = progress.add_task(description, total=total, failed="")
-        failures = 0
-
-        def advance(outcome: Outcome | None) -> None:
-            nonlocal failures
-            failures += outcome is not None and outcome.status == "failed"
-            progress.update(task, advance=1, failed=f"{failures} failed" if failures else "")
-
-        yield advance
+        yield _Advance(progress, None if description is None else progress.add_task(description, total=None, failed=""))
 
 
-def summarise(outcomes: Sequence[Outcome], out_dir: Path, what: str) -> None:
-    """Print done/skipped/failed counts and each failure's one-line reason; exit 1 if any failed."""
+def run_stage(description: str, runner: Callable[..., list[Outcome]], src: Path | None, out_dir: Path, config: Any,
+              run: ExecutionConfig, options: OutputOptions) -> list[Outcome]:  # fmt: skip
+    """Run one stage's folder runner as every command does: its execution settings, the path
+    rule, a progress bar."""
+    with execution(run), outside_reads(options.allow_outside), batch_progress(description) as advance:
+        args = (out_dir,) if src is None else (src, out_dir)
+        return runner(*args, config, overwrite=options.overwrite, on_outcome=advance)
+
+
+def summarise(outcomes: Sequence[Outcome], out_dir: Path, what: str, lines: Sequence[str] = ()) -> None:
+    """Print what happened (done, resumed and failed counts, then ``lines``: the stage's own
+    summary) and each failure's one-line reason; exit 1 if any failed."""
     counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "skipped", "failed")}
-    table = Table(show_header=False, box=None, pad_edge=False)
-    table.add_row("written", f"{counts['done']} {what}")
-    if counts["skipped"]:
-        table.add_row("already done", f"{counts['skipped']} (resumed)")
-    if counts["failed"]:
-        table.add_row("failed", Text(str(counts["failed"]), style="red"))
-    table.add_row("output", str(out_dir))
-    out.print(table)
+    out.print(f"{what}: {counts['done']} done" + (f", {counts['skipped']} already done (resumed)" if counts["skipped"] else "")
+              + (f", [red]{counts['failed']} failed[/]" if counts["failed"] else ""), soft_wrap=True)  # fmt: skip
+    for line in lines:
+        out.print(Text(f"  {line}"), soft_wrap=True)
+    out.print(Text(f"output: {out_dir}"), soft_wrap=True)
     for outcome in outcomes:
         if outcome.status == "failed":
             error_line(f"{outcome.sample}: {outcome.message}")

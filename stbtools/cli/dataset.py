@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
 from rich.table import Table
 
-from stbtools.cli.common import error_line, out, reports_errors
-from stbtools.dataset import export, split_pairs, stats, validate
-from stbtools.errors import InputError
-from stbtools.io.atomic import write_json
+from stbtools.batch import ExecutionConfig
+from stbtools.cli.common import OutputOptions, error_line, out, reports_errors, run_stage, summarise, typer_app
+from stbtools.config import cli_options
+from stbtools.dataset import SPLIT_FILE, SPLITS, ExportConfig, export_folder, split_pairs, stats, validate
+from stbtools.io.atomic import read_json, write_json
 
-app = typer.Typer(help="Dataset folders: validate against the manifest, split by berry, statistics, export.",
-                  no_args_is_help=True, add_completion=False)  # fmt: skip
+app = typer_app("Dataset folders: validate against the manifest, split by berry, statistics, export.")
 
 
 @app.command("validate")
@@ -61,18 +60,15 @@ def stats_command(folder: Path = typer.Argument(..., help="Folder with .npz comp
 
 @app.command("export")
 @reports_errors
+@cli_options(ExportConfig, ExecutionConfig, OutputOptions)
 def export_command(
     folder: Path = typer.Argument(..., help="Folder with .npz completion pairs (searched recursively)."),
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Empty folder for the exported dataset."),
-    layout: str = typer.Option("npz", help="npz: published pairs per split; pcn: partial/complete PCD folders + PCN.json."),
-    split: Path = typer.Option(None, help="A split file from `dataset split`; default: a seed-0 split, 10 % val, 10 % test."),
+    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder for the exported dataset."),
+    *,
+    configs: list,
 ) -> None:
     """Export pairs to the layouts completion-training code reads."""
-    split_doc = None
-    if split is not None:
-        try:
-            split_doc = json.loads(split.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise InputError(f"not a readable split file: {exc}", split) from None
-    counts = export(folder, out_dir, layout, split_doc)
-    out.print(", ".join(f"{s} {n}" for s, n in counts.items()) + f" pairs exported ({layout}) to {out_dir}")
+    config, run, options = configs
+    outcomes = run_stage("export", export_folder, folder, out_dir, config, run, options)
+    split = read_json(out_dir / SPLIT_FILE)
+    summarise(outcomes, out_dir, "pairs", [", ".join(f"{s} {len(split.get(s, []))}" for s in SPLITS) + f" ({config.layout})"])

@@ -6,10 +6,13 @@ from pathlib import Path
 
 import typer
 
-from stbtools.cli.common import out, reports_errors
+from stbtools.cli.common import error_line, out, reports_errors, typer_app
 from stbtools.report import write_report
 
+app = typer_app("HTML, Markdown and JSON reports of a results folder.")
 
+
+@app.command()
 @reports_errors
 def report(
     results: Path = typer.Argument(..., help="A folder of stbtools results (searched for every manifest.json)."),
@@ -24,5 +27,5 @@ def report(
         out.print(f"{c['method']}: {c['samples']} samples, mean CD-L1 "
                   + (f"{c['cd_l1_mm']['mean']:.2f} mm" if c["samples"] else "-"))  # fmt: skip
     if doc["missing"]:
-        out.print(f"[red]{len(doc['missing'])} missing or unreadable parts[/] (listed in the report)")
+        error_line(f"{len(doc['missing'])} missing or unreadable parts (listed in the report)")
     out.print(f"report: {(out_dir / 'index.html').resolve()}")

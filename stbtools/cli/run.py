@@ -6,11 +6,13 @@ from pathlib import Path
 
 import typer
 
-from stbtools.batch import ExecutionConfig, execution
-from stbtools.cli.common import batch_progress, out, reports_errors
+from stbtools.batch import ExecutionConfig
+from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
-from stbtools.io.frames import list_frames
-from stbtools.pipeline import config_toml, read_config, run_pipeline
+from stbtools.io.atomic import read_json
+from stbtools.pipeline import SUMMARY, config_toml, read_config, run_folder
+
+app = typer_app("The whole method on captured frames.")
 
 
 def _print_config(value: bool) -> None:
@@ -19,27 +21,26 @@ def _print_config(value: bool) -> None:
         raise typer.Exit()
 
 
+@app.command()
 @reports_errors
-@cli_options(ExecutionConfig)
+@cli_options(ExecutionConfig, OutputOptions)
 def run(
     frames: Path = typer.Argument(..., help="A frames folder (camera.json, rgb/, depth/, optional masks/)."),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: denoised/, segmented/, completed/, plans/, summary.json."),
-    config: Path = typer.Option(None, "--config", help="TOML file with [run], [denoise], [segment], [colour] and "
-                                "[plan] tables; missing keys take the published defaults (see --print-config)."),
+    config: Path = typer.Option(None, "--config", help="TOML file with [segment] (and [segment.denoise], "
+                                "[segment.colour]), [complete] and [plan] tables; missing keys take the published "
+                                "defaults (see --print-config)."),
     print_config: bool = typer.Option(False, "--print-config", callback=_print_config, is_eager=True,
                                       help="Print the default config, every field documented, and exit."),
-    overwrite: bool = typer.Option(False, help="Discard results made here with another config or other inputs."),
     *,
     configs: list,
 ) -> None:
     """The whole method on captured frames: denoise, segment, complete every berry, plan a grasp."""
-    pipeline_config = read_config(config)
-    count = len(list_frames(frames))
-    with execution(configs[0]), batch_progress("run", 4 * count) as advance:
-        summary = run_pipeline(frames, out_dir, pipeline_config, overwrite, advance)
-    out.print(f"{len(summary['per_frame'])} frames, {summary['planned']} with a grasp trajectory "
-              f"(completion: {summary['method']}); results in {out_dir}/")  # fmt: skip
-    for failure in summary["failed"]:
-        out.print(f"[red]failed[/]: {failure['sample']}: {failure['message']}")
-    if summary["failed"]:
-        raise typer.Exit(1)
+    execution, options = configs
+    pipeline = read_config(config)
+    outcomes = run_stage("run", run_folder, frames, out_dir, pipeline, execution, options)
+    summary = read_json(out_dir / SUMMARY)
+    summarise(outcomes, out_dir, "samples", [
+        f"{len(summary['per_frame'])} frames, {summary['planned']} with a grasp trajectory",
+        f"masks: {summary['masks']}; completion: {summary['method']}",
+    ])  # fmt: skip

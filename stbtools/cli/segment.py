@@ -6,45 +6,40 @@ from pathlib import Path
 
 import typer
 
-from stbtools.cli.common import batch_progress, reports_errors, summarise
-from stbtools.colour_segment import ColourSegmentConfig
+from stbtools.batch import ExecutionConfig
+from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
-from stbtools.denoise import DenoiseConfig
-from stbtools.io.frames import CAMERA_FILE, list_frames
-from stbtools.io.masks import parse_class_map
-from stbtools.segment import SegmentConfig, cloud_files, segment_clouds, segment_frames
-from stbtools.types import Ripeness
+from stbtools.io.atomic import read_json
+from stbtools.segment import SegmentConfig, segment_folder
+
+app = typer_app("Per-berry clouds from masks and denoised depth.")
 
 
+@app.command()
 @reports_errors
-@cli_options(DenoiseConfig, SegmentConfig, ColourSegmentConfig)
+@cli_options(SegmentConfig, ExecutionConfig, OutputOptions)
 def segment(
-    frames: Path = typer.Argument(
-        ..., help="Frames folder (camera.json, rgb/, depth/, optional masks/), or a folder of masked scene clouds."
-    ),
+    frames: Path = typer.Argument(..., help="Frames folder (camera.json, rgb/, depth/, optional masks/), or a folder of masked scene clouds."),
     out: Path = typer.Argument(..., help="Output folder: <frame>/instances.json and one PLY per berry."),
-    masks: str = typer.Option(
-        "auto",
-        help="Detector masks: a COCO .json, or a folder of YOLO-seg labels, instance-id PNGs or one PNG "
-        "per mask; 'colour' for the built-in colour segmenter; 'auto': FRAMES/masks if present, else colour.",
-    ),
-    class_map: str = typer.Option("", help="Class names to ripeness, e.g. 'red=ripe,0=unripe' (adds to the defaults)."),
-    overlay: bool = typer.Option(False, help="Also write <frame>/overlay.png: the masks drawn over the frame."),
-    label: Ripeness = typer.Option("ripe", help="Cloud input only: the ripeness given to every berry (clouds carry none)."),
-    overwrite: bool = typer.Option(False, help="Discard results made here with another config or other inputs."),
     *,
     configs: list,
 ) -> None:
     """Cut each berry's points out of the denoised frame with its mask, then remove outliers."""
-    denoise, config, colour = configs
-    clouds = cloud_files(frames) if not (frames / CAMERA_FILE).exists() else []
-    if clouds:
-        with batch_progress("segment clouds", len(clouds)) as advance:
-            outcomes = segment_clouds(frames, out, denoise, config, label, overwrite, advance)
-        return summarise(outcomes, out, "clouds segmented")
-    with batch_progress("segment", len(list_frames(frames))) as advance:
-        outcomes = segment_frames(
-            frames, out, denoise, config, None if masks == "auto" else masks,
-            parse_class_map(class_map), colour, overlay, overwrite, advance,
-        )  # fmt: skip
-    summarise(outcomes, out, "frames segmented")
+    config, run, options = configs
+    outcomes = run_stage("segment", segment_folder, frames, out, config, run, options)
+    summarise(outcomes, out, "frames", berry_lines(out, outcomes))
+
+
+def berry_lines(out: Path, outcomes) -> list[str]:
+    """What the frames hold: berries kept by label, berries dropped, and the mask source."""
+    kept = {"ripe": 0, "unripe": 0}
+    dropped = 0
+    for outcome in outcomes:
+        if outcome.status != "failed":
+            index = read_json(out / outcome.sample / "instances.json")
+            for instance in index["instances"]:
+                kept[instance["label"]] = kept.get(instance["label"], 0) + 1
+            dropped += len(index["dropped"])
+    masks = read_json(out / "manifest.json")["config"]["masks"]
+    return [f"{kept['ripe']} ripe and {kept['unripe']} unripe berries kept, {dropped} detections dropped "
+            f"(instances.json says why)", f"masks: {masks}"]  # fmt: skip

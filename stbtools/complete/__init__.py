@@ -8,11 +8,15 @@ origin), to a complete one, (m, 3) float64 metres. ``make_completer(name)`` buil
 from __future__ import annotations
 
 import importlib
-from typing import Protocol
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Protocol
 
 import numpy as np
 
-from stbtools.errors import ConfigError
+from stbtools.config import check_config
+from stbtools.errors import ConfigError, StbError
 
 
 class Completer(Protocol):
@@ -25,6 +29,7 @@ class Completer(Protocol):
         ...
 
 
+Method = Literal["learned", "template", "ellipsoid", "mirror", "none"]
 # name -> (module, class); imported on demand so that torch loads only for the learned method.
 METHODS: dict[str, tuple[str, str]] = {
     "learned": ("stbtools.complete.learned", "Learned"),
@@ -33,11 +38,58 @@ METHODS: dict[str, tuple[str, str]] = {
     "mirror": ("stbtools.complete.geometric", "Mirror"),
     "none": ("stbtools.complete.geometric", "PartialOnly"),
 }
+assert tuple(METHODS) == typing.get_args(Method)
+# The option each method takes besides its name (none for the geometric ones).
+METHOD_OPTIONS = {"learned": "weights", "template": "template"}
 
 
-def make_completer(name: str, **options) -> Completer:
-    """The completion method ``name`` (see ``METHODS``), built with its options."""
-    if name not in METHODS:
-        raise ConfigError(f"unknown completion method '{name}' (known: {', '.join(METHODS)})")
-    module, cls = METHODS[name]
-    return getattr(importlib.import_module(module), cls)(**options)
+@dataclass(frozen=True)
+class CompleteConfig:
+    """The complete stage: the method and what it is built from."""
+
+    method: Method = "learned"
+    """Completion method: learned (the default), template, ellipsoid, mirror, or none (the
+    partial itself, the floor every method is judged against)."""
+    template: str = ""
+    """Template of --method template: a shipped one by name (default, calyx, seed1, seed2,
+    long_lean) or a mesh or point file in metres; empty: default."""
+    weights: str = ""
+    """Weights file of --method learned (made by `stbtools train`); empty: the shipped weights."""
+    gt: str = ""
+    """Folder of ground truth for partials that carry none (PLY): <stem>.ply or .npz, to score
+    the completions; empty: score only the published-format pairs that carry their own."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+        for method, option in (("template", "template"), ("learned", "weights")):
+            if getattr(self, option) and self.method != method:
+                raise ConfigError(f"--{option} is an option of --method {method}, not of --method {self.method}")
+
+    def options(self) -> dict[str, str]:
+        """The keyword arguments of the method's class (its file, when one is given)."""
+        option = METHOD_OPTIONS.get(self.method)
+        return {option: getattr(self, option)} if option and getattr(self, option) else {}
+
+    def sources(self) -> list[Path]:
+        """The files and folders the completion reads besides its partials (for provenance and
+        the output folder's input check)."""
+        return [Path(v) for v in (*self.options().values(), self.gt) if v]
+
+
+def make_completer(config: CompleteConfig) -> Completer:
+    """The completion method of ``config``, built (weights and templates load here, once)."""
+    module, cls = METHODS[config.method]
+    return getattr(importlib.import_module(module), cls)(**config.options())
+
+
+def available_methods() -> list[str]:
+    """The methods that can be built here (the learned one needs torch and its weights), in
+    :data:`METHODS` order: the first is the most accurate available."""
+    names = []
+    for name in METHODS:
+        try:
+            make_completer(CompleteConfig(name))  # type: ignore[arg-type]
+        except (StbError, ImportError):
+            continue
+        names.append(name)
+    return names

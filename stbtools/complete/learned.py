@@ -12,10 +12,13 @@ from __future__ import annotations
 import hashlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
+from stbtools.batch import torch_threads
 from stbtools.complete.geometric import fibonacci_sphere
+from stbtools.config import Range, check_config
 from stbtools.data import data_path
 from stbtools.errors import InputError
 from stbtools.geometry import check_berry_cloud
@@ -33,20 +36,19 @@ UNIT_M = 0.02
 class NetConfig:
     """Shape of the network; saved with the weights."""
 
-    input_points: int = 512
+    input_points: Annotated[int, Range(1, 100_000)] = 512
     """Points fed to the encoder (the published completion input size)."""
-    shape_points: int = 893
+    shape_points: Annotated[int, Range(1, 1_000_000)] = 893
     """Points of the learned canonical shape, i.e. of every completed cloud: the published ground
-    truth's size, at which completions are compared (CD-L1 falls with a cloud's density alone:
-    docs/complete.md). Each size's shape is best at that size: on the validation split, at 893
-    points, a shape of 893 scores 1.18 mm (two refinement passes), one of 16,384 sampled down to
-    893 1.52 (0.91 whole)."""
-    width: int = 256
+    truth's size, at which completions are compared (docs/complete.md)."""
+    width: Annotated[int, Range(1, 100_000)] = 256
     """Width of the global feature."""
-    refine_steps: int = 4
+    refine_steps: Annotated[int, Range(0, 100)] = 4
     """Refinement passes: each sees the partial in the berry frame of the previous estimate and
-    corrects that pose, which a single global feature cannot place to a millimetre (validation
-    split, 893 points, 400 epochs: 2 passes 1.18 mm, 4 passes 1.10)."""
+    corrects that pose, which a single global feature cannot place to a millimetre."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
 
 
 def resample(points: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
@@ -121,6 +123,7 @@ def load_weights(path: str | Path = DEFAULT_WEIGHTS):
     """(network, config) from a weights file; a corrupt file or one of another format or version
     raises InputError naming it."""
     torch = require("torch", "learn")
+    torch.set_num_threads(torch_threads())  # one per worker unless told otherwise: see ExecutionConfig
     path = Path(path)
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
@@ -143,7 +146,8 @@ def load_weights(path: str | Path = DEFAULT_WEIGHTS):
 
 
 def weights_digest(path: Path = DEFAULT_WEIGHTS) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    """sha256 of a weights file (recorded in every completion's manifest)."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 class Learned:
@@ -155,6 +159,7 @@ class Learned:
 
     def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, batch_size: int = 8):
         self.network, self.config = load_weights(weights)
+        self.weights_sha256 = weights_digest(Path(weights))
         self.batch_size = batch_size
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:

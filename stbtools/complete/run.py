@@ -1,77 +1,65 @@
-"""Completing a folder of partials: one PLY per sample, and metrics where ground truth exists."""
+"""The complete stage's folder runner, for the two kinds of input a user has:
+
+- a folder of partial clouds (published-format ``.npz`` pairs, PLY, PCD, XYZ): ``OUT/<stem>.ply``
+  per partial, ``OUT/<stem>.metrics.json`` where the ground truth is known (in the pair, or in
+  ``config.gt``), and ``OUT/metrics.json`` summarising the samples of this run's inputs;
+- a segment output folder (``<frame>/instances.json``): ``OUT/<frame>/<berry>.partial.ply`` and
+  ``<berry>.ply`` per berry and ``OUT/<frame>/scene.json`` listing both, the plan stage's input
+  (self-contained: it points to nothing outside its folder). A frame without berries gets a
+  scene listing none.
+"""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
-from stbtools.complete import METHODS, make_completer
+from stbtools.complete import CompleteConfig, make_completer
+from stbtools.config import to_dict
 from stbtools.errors import InputError
-from stbtools.io.atomic import write_json
-from stbtools.io.clouds import read_cloud, read_pair, write_ply
+from stbtools.io.atomic import read_json, write_json
+from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, read_partial, write_ply
+from stbtools.io.paths import input_files
+from stbtools.io.scene import INSTANCES_FILE, read_scene, scene_sources, write_scene
 from stbtools.metrics import DEFINITIONS, score_completion
 from stbtools.types import Cloud
 
-INPUT_SUFFIXES = (".npz", ".ply")
 METRICS = "metrics.json"
+FRAMES_INPUT = "segmented frames"  # the manifest's "input" of a completion of segment output
 
 
-def read_partial(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """The partial of a published-format .npz (with its ground truth) or of a PLY (without)."""
-    if path.suffix == ".npz":
-        pair = read_pair(path)
-        return pair.partial, pair.complete
-    return read_cloud(path).points, None
-
-
-def _ground_truth(gt_dir: Path | None, stem: str) -> np.ndarray | None:
-    if gt_dir is None:
-        return None
-    for suffix in (".npz", ".ply"):
-        path = gt_dir / f"{stem}{suffix}"
-        if path.exists():
-            return read_pair(path).complete if suffix == ".npz" else read_cloud(path).points
-    return None
+def segmented_frames(src: Path) -> list[Path]:
+    """The ``<frame>/instances.json`` files of a segment output folder (none for other folders)."""
+    return sorted(src.glob(f"*/{INSTANCES_FILE}")) if src.is_dir() else []
 
 
 def complete_folder(
-    input_dir: str | Path,
-    out_dir: str | Path,
-    method: str = next(iter(METHODS)),
-    gt_dir: str | Path | None = None,
+    src: str | Path,
+    out: str | Path,
+    config: CompleteConfig = CompleteConfig(),
+    *,
     overwrite: bool = False,
-    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
-    options: dict | None = None,
+    on_outcome: Callable[[Outcome], None] | None = None,
 ) -> list[Outcome]:
-    """Complete every partial in ``input_dir`` into ``out_dir/<stem>.ply``; where ground truth is
-    known (in the .npz, or ``gt_dir/<stem>.ply|.npz``) score it into ``<stem>.metrics.json``, and
-    summarise all scored samples in ``out_dir/metrics.json``. ``options`` go to the method
-    (``template=`` for template, ``weights=`` for learned); they are part of the
-    settings that decide whether earlier results in ``out_dir`` can be kept."""
-    input_dir = Path(input_dir)
-    gt_dir = None if gt_dir is None else Path(gt_dir)
-    try:
-        files = sorted(p for p in input_dir.iterdir() if p.suffix.lower() in INPUT_SUFFIXES)
-    except OSError as exc:
-        raise InputError(f"cannot list the folder: {exc.strerror or exc}", input_dir) from None
-    if not files:
-        raise InputError("no partials (.npz or .ply) in the folder", input_dir)
-    options = options or {}
-    completer = make_completer(method, **options)
-    settings = {"method": method, "gt": str(gt_dir) if gt_dir else None, **{k: str(v) for k, v in options.items()}}
-    sources = [input_dir, *([gt_dir] if gt_dir else []), *(Path(v) for v in options.values())]
-    output = OutputFolder(out_dir, "complete", settings, overwrite, inputs=sources, summaries=(METRICS,))
+    """Complete every partial of ``src`` into ``out`` (see the module docstring for both layouts).
+    Resumes like every batch; a bad partial is recorded as failed and the others go on."""
+    src = Path(src)
+    frames = segmented_frames(src)
+    completer = make_completer(config)  # weights and templates load once, before any sample
+    settings = to_dict(config) | {"input": FRAMES_INPUT if frames else "partials"}
+    if config.method == "learned":
+        settings["weights_sha256"] = getattr(completer, "weights_sha256")
+    output = OutputFolder(out, "complete", settings, overwrite, inputs=[src, *config.sources()], summaries=(METRICS,))
+    gt_dir = Path(config.gt) if config.gt else None
 
-    def process(sample: Sample) -> list[str]:
-        partial, truth = read_partial(sample.inputs[0])
-        if truth is None:
-            truth = _ground_truth(gt_dir, sample.id)
+    def complete_partial(sample: Sample) -> list[str]:
+        pair = read_partial(sample.inputs[0])
+        truth = pair.complete if pair.complete is not None else _ground_truth(gt_dir, sample.id)
         try:
-            (completed,) = completer.complete([partial])
+            (completed,) = completer.complete([pair.partial])
         except InputError as exc:
             raise InputError(exc.message, sample.inputs[0]) from None
         write_ply(output.root / f"{sample.id}.ply", Cloud(completed))
@@ -82,15 +70,42 @@ def complete_folder(
             written.append(f"{sample.id}.metrics.json")
         return written
 
-    samples = [Sample(p.stem, (p,)) for p in files]
-    outcomes = run_batch(samples, process, output, on_outcome)
-    summarise_metrics(output.root, method)
+    def complete_frame(sample: Sample) -> list[str]:
+        scene = read_scene(sample.inputs[0])
+        completed = completer.complete([b.points for b in scene.berries]) if scene.berries else []
+        records, written = [], []
+        for berry, cloud in zip(scene.berries, completed):
+            name = f"{berry.id:03d}_{berry.label}"
+            write_ply(output.root / sample.id / f"{name}.partial.ply", Cloud(berry.points))
+            write_ply(output.root / sample.id / f"{name}.ply", Cloud(cloud))
+            written += [f"{sample.id}/{name}.partial.ply", f"{sample.id}/{name}.ply"]
+            records.append({"id": berry.id, "label": berry.label, "cloud": f"{name}.partial.ply", "completed": f"{name}.ply"})
+        write_scene(output.root / sample.id / "scene.json", records)
+        return [*written, f"{sample.id}/scene.json"]
+
+    if frames:
+        samples = [Sample(f.parent.name, (f, *scene_sources(f))) for f in frames]
+        return run_batch(samples, complete_frame, output, on_outcome)
+    samples = [Sample(p.stem, (p,)) for p in input_files(src, CLOUD_SUFFIXES, "partial clouds")]
+    outcomes = run_batch(samples, complete_partial, output, on_outcome)
+    summarise_metrics(output.root, config.method, [o.sample for o in outcomes if o.status != "failed"])
     return outcomes
 
 
-def summarise_metrics(out_dir: Path, method: str) -> dict | None:
-    """Gather the per-sample metrics files into ``metrics.json`` (mean, median, p90 of each)."""
-    rows = [json.loads(p.read_text()) for p in sorted(out_dir.glob("*.metrics.json"))]
+def _ground_truth(gt_dir: Path | None, stem: str) -> np.ndarray | None:
+    if gt_dir is None:
+        return None
+    for suffix in (".npz", ".ply"):
+        path = gt_dir / f"{stem}{suffix}"
+        if path.exists():
+            return read_partial(path).complete if suffix == ".npz" else read_cloud(path).points
+    return None
+
+
+def summarise_metrics(out_dir: Path, method: str, samples: list[str]) -> dict | None:
+    """Gather the metrics files of ``samples`` (this run's inputs, not whatever an earlier run
+    left) into ``metrics.json``: mean, median and p90 of each metric."""
+    rows = [read_json(path) for s in samples if (path := out_dir / f"{s}.metrics.json").is_file()]
     if not rows:
         return None
     # Only metrics every sample has: samples kept from an earlier release may lack newer ones.

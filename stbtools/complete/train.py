@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -24,6 +25,7 @@ from stbtools.complete.learned import (
     resample,
     save_weights,
 )
+from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_pair
@@ -35,48 +37,41 @@ from stbtools.synth.occlude import occluded
 class TrainConfig:
     """Training of the pose network."""
 
-    epochs: int = 400
+    epochs: Annotated[int, Range(1, 100_000)] = 400
     """Passes over the training pairs."""
-    batch_size: int = 32
+    batch_size: Annotated[int, Range(1, 100_000)] = 32
     """Pairs per optimisation step."""
-    learning_rate: float = 1e-3
+    learning_rate: Annotated[float, POSITIVE] = 1e-3
     """AdamW's initial step size; it decays to zero on a cosine."""
     weight_decay: float = 0.0
-    """AdamW's decoupled weight decay (0: plain Adam's updates). On the published pairs 0.05 did
-    no better than none (validation 1.119 mm against 1.102): for data of your own."""
-    val_fraction: float = 0.15
+    """AdamW's decoupled weight decay (0: plain Adam's updates)."""
+    val_fraction: Annotated[float, Range(0, 1, open_high=True)] = 0.15
     """Share of berries (not files) held out for validation. 0: every berry trains and the last
-    epoch's weights are kept (on the published pairs the last epoch scored within 0.5 percent of
-    the best one: 1.108 mm against 1.102)."""
-    rotate_deg: float = 30.0
+    epoch's weights are kept (docs/complete.md: for a final model once a recipe is chosen)."""
+    rotate_deg: Annotated[float, Range(0, 180)] = 30.0
     """Augmentation: each pair turns rigidly by up to this angle about a random axis, degrees."""
     jitter_m: float = 0.0005
     """Augmentation: Gaussian noise added to the partial's points, metres."""
-    occlude_share: float = 0.8
+    occlude_share: Annotated[float, FRACTION] = 0.8
     """Augmentation: share of training pairs whose partial loses a further view-consistent region
-    (an image-plane disc, as ``synth occlude`` removes), fraction. It makes the network robust to
-    heavier occlusion and, on the validation berries, more accurate (1024-point shape, 200 epochs:
-    1.27 mm without, 1.23 with 0.5 and 0.4, 1.21 with these defaults)."""
-    occlude_max: float = 0.5
+    (an image-plane disc, as ``synth occlude`` removes), fraction; it makes the network robust to
+    heavier occlusion (docs/complete.md)."""
+    occlude_max: Annotated[float, Range(0, 1, open_high=True)] = 0.5
     """Augmentation: largest share of a partial's points such a region covers (drawn uniformly
     from 0 to this), fraction."""
-    threads: int = 2
+    threads: Annotated[int, Range(1, 1024)] = 2
     """CPU threads torch may use."""
-    loss_points: int = 384
+    loss_points: Annotated[int, Range(1, 1_000_000)] = 384
     """Points of each ground truth, and as many per 1024 points of the predicted shape, drawn
     afresh at each step for the training loss. Each is matched to its nearest neighbour in the
     whole other cloud, so that the loss is an unbiased estimate of the whole clouds' CD-L1 (and
     rewards a dense shape) without the cost of the full distance matrix of every pair."""
     max_label_gap_m: float = 0.004
     """Pairs whose partial lies farther than this from its own ground truth (mean nearest
-    distance, metres) are plainly mislabelled and left out; the log names them. (The published
-    train/ holds 27 such files, 9 berries, 5 to 175 mm off; good labels are 1 to 2 mm.)"""
+    distance, metres) are plainly mislabelled and left out; the log names them."""
 
     def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1 or not 0 <= self.val_fraction < 1:
-            raise ConfigError("epochs and batch_size must be >= 1 and val_fraction in [0, 1)")
-        if not (0 <= self.occlude_share <= 1 and 0 <= self.occlude_max < 1):
-            raise ConfigError("occlude_share must be in [0, 1] and occlude_max in [0, 1)")
+        check_config(self)
 
 
 @dataclass(frozen=True, eq=False)

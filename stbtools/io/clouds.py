@@ -296,3 +296,12 @@ def write_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
             buffer = io.BytesIO()
             np.lib.format.write_array(buffer, np.ascontiguousarray(array), allow_pickle=False)
             archive.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), buffer.getvalue())
+
+
+def read_partial(path: str | Path) -> CompletionPair:
+    """A partial berry cloud from any cloud file: a published-format ``.npz`` pair with its ground
+    truth and pose, or the points of a PLY, PCD or XYZ file (no truth)."""
+    path = Path(path)
+    if path.suffix.lower() == ".npz":
+        return read_pair(path)
+    return CompletionPair(read_cloud(path).points)

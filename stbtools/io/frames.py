@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stbtools.batch import Sample
 from stbtools.errors import InputError
 from stbtools.io.atomic import atomic_write, read_json, write_json
 from stbtools.io.images import read_image, write_png
@@ -29,6 +30,8 @@ MAX_PLAUSIBLE_DEPTH_M = 50.0
 def read_camera(path: str | Path) -> Camera:
     """Read and validate ``camera.json``."""
     path = Path(path)
+    if not path.parent.is_dir():
+        raise InputError("not a frames folder (no such directory)", path.parent)
     if not path.exists():
         raise InputError("missing camera intrinsics file", path)
     return parse_camera(read_json(path), path)
@@ -125,6 +128,11 @@ def frame_files(folder: str | Path, frame_id: str) -> tuple[Path, Path]:
     if not depth.exists() and (folder / "depth" / f"{frame_id}.npy").exists():
         depth = folder / "depth" / f"{frame_id}.npy"
     return rgb, depth
+
+
+def frame_samples(folder: Path) -> list[Sample]:
+    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth."""
+    return [Sample(i, (folder / CAMERA_FILE, *frame_files(folder, i))) for i in list_frames(folder)]
 
 
 def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) -> Frame:

@@ -27,6 +27,27 @@ MAX_NAME_BYTES = 200
 _outside_allowed: contextvars.ContextVar[bool] = contextvars.ContextVar("outside_allowed", default=False)
 
 
+def input_files(path: str | Path, suffixes: tuple[str, ...], what: str) -> list[Path]:
+    """The input files ``path`` names: the file itself, or the regular files directly in the
+    folder whose suffix is one of ``suffixes`` (matched case-insensitively), sorted by name.
+    :class:`InputError` when there is no such file or folder, it cannot be listed, or it holds no
+    ``what`` (e.g. "partial clouds")."""
+    path = Path(path)
+    if path.is_file():
+        if path.suffix.lower() not in suffixes:
+            raise InputError(f"not one of the {what} read here ({', '.join(suffixes)})", path)
+        return [path]
+    if not path.is_dir():
+        raise InputError("no such file or folder", path)
+    try:
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in suffixes and p.is_file())
+    except OSError as exc:
+        raise InputError(f"cannot list the folder: {exc.strerror or exc}", path) from None
+    if not files:
+        raise InputError(f"holds no {what} ({', '.join(suffixes)})", path)
+    return files
+
+
 def name_problem(name: str) -> str | None:
     """Why ``name`` cannot name an output file or folder, or None when it can."""
     if not name:

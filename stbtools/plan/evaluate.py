@@ -22,15 +22,17 @@ closing axis (along the approach and along the fingers' height).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
-from stbtools.batch import OutputFolder, Sample, run_batch
-from stbtools.complete import METHODS, Completer, make_completer
-from stbtools.config import to_dict
-from stbtools.errors import ConfigError, InputError
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.complete import CompleteConfig, Completer, Method, make_completer
+from stbtools.config import POSITIVE, Range, check_config, to_dict
+from stbtools.errors import InputError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import read_cloud
 from stbtools.optional import require
@@ -42,32 +44,37 @@ from stbtools.plan.robot import Z1
 from stbtools.synth.ellipsoid_scenes import MIN_PIXELS, visible_points
 
 CONDITIONS = ("partial", "completed", "oracle")
+SUMMARY = "summary.json"
 
 
 @dataclass(frozen=True)
 class EvaluateConfig:
     """Parameters of the offline grasp evaluation."""
 
-    centre_tolerance_m: float = 0.01
+    centre_tolerance_m: Annotated[float, POSITIVE] = 0.01
     """Largest distance of the target's true centre from the TCP across the closing axis, metres."""
-    judge_step_rad: float = 0.005
+    judge_step_rad: Annotated[float, Range(0, 0.5, open_low=True)] = 0.005
     """Largest joint motion between the trajectory samples judged for contact, radians."""
-    closing_step_m: float = 0.001
+    closing_step_m: Annotated[float, Range(0, 0.05, open_low=True)] = 0.001
     """Largest change of the jaw opening between the closing samples judged for contact, metres."""
     min_pixels: int = MIN_PIXELS
     """Visible pixels a berry needs to count as detected."""
-    oracle_points: int = 3000
+    oracle_points: Annotated[int, Range(10, 1_000_000)] = 3000
     """Points sampled on each true surface for the oracle condition."""
     sensed: bool = True
     """Partials as a real capture makes them: the D435i model, then the denoise and segment stages
     (False: the exact ray-cast surface, no noise)."""
-    completion_method: str = next(iter(METHODS))
+    completion_method: Method = "learned"
     """Completion method of the completed condition (see ``stbtools complete``); a berry it cannot
     complete (too few points) keeps its visible points."""
+    completed: str = ""
+    """Folder of completed clouds, <completed>/<scene>/<id>.ply, for the completed condition
+    instead of completing the partials with completion_method; empty: complete them."""
+    plan: PlanConfig = PlanConfig()
+    """The planner's parameters, the same in every condition."""
 
     def __post_init__(self) -> None:
-        if self.completion_method not in METHODS:
-            raise ConfigError(f"unknown completion method '{self.completion_method}' (known: {', '.join(METHODS)})")
+        check_config(self)
 
 
 def _label(truth: TruthScene, berry_id: int) -> str:
@@ -153,15 +160,15 @@ def _complete_one(completer: Completer, partial: np.ndarray) -> np.ndarray:
         return partial
 
 
-def evaluate_scene(truth: TruthScene, conditions: tuple[str, ...], plan_config: PlanConfig,
-                   config: EvaluateConfig, completed_dir: Path | None = None,
-                   completer: Completer | None = None) -> dict:  # fmt: skip
+def evaluate_scene(truth: TruthScene, config: EvaluateConfig = EvaluateConfig(), conditions: tuple[str, ...] = CONDITIONS,
+                   completed_dir: Path | None = None, completer: Completer | None = None) -> dict:  # fmt: skip
     """Every detected ripe berry of one scene planned and judged under each condition."""
+    plan_config = config.plan
     visible = visible_points(truth, config.min_pixels, config.sensed)
     targets = [i for i in visible if _label(truth, i) == "ripe"]
     out: dict = {"scene": truth.name, "berries": len(truth.berries), "detected": len(visible), "conditions": {}}
     if "completed" in conditions and completed_dir is None and completer is None:
-        completer = make_completer(config.completion_method)
+        completer = make_completer(CompleteConfig(config.completion_method))
     for condition in conditions:
         scene = condition_scene(truth, condition, visible, config, completed_dir, completer)
         robot = make_robot(scene, plan_config)
@@ -201,38 +208,42 @@ def _ratio(a: int, b: int) -> float | None:
     return round(a / b, 6) if b else None
 
 
-def evaluate_scenes(scenes_dir: str | Path, out_dir: str | Path, plan_config: PlanConfig = PlanConfig(),
-                    config: EvaluateConfig = EvaluateConfig(), completed_dir: str | Path | None = None,
-                    overwrite: bool = False, on_outcome=lambda outcome: None) -> dict:  # fmt: skip
-    """Evaluate every ``scenes_dir/<scene>/truth.json``: ``out_dir/<scene>.json`` per scene and
-    ``out_dir/summary.json``. The completed condition completes the partials with
-    ``config.completion_method``, or reads ``completed_dir`` when given."""
-    scenes_dir = Path(scenes_dir)
-    truths = sorted(scenes_dir.glob(f"*/{TRUTH_FILE}"))
+def evaluate_folder(
+    src: str | Path,
+    out: str | Path,
+    config: EvaluateConfig = EvaluateConfig(),
+    *,
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Evaluate every ``src/<scene>/truth.json``: ``out/<scene>.json`` per scene and
+    ``out/summary.json`` (:func:`summarise_attempts` per condition, over this run's scenes). The
+    completed condition completes the partials with ``config.completion_method``, or reads
+    ``config.completed`` when given."""
+    src = Path(src)
+    truths = sorted(src.glob(f"*/{TRUTH_FILE}"))
     if not truths:
-        raise InputError(f"no <scene>/{TRUTH_FILE} in the folder", scenes_dir)
-    completed = None if completed_dir is None else Path(completed_dir)
+        raise InputError(f"no <scene>/{TRUTH_FILE} in the folder", src)
+    completed = Path(config.completed) if config.completed else None
     if completed is not None and not completed.is_dir():
         raise InputError("completed-clouds folder not found", completed)
-    completer = make_completer(config.completion_method) if completed is None else None  # weights load once
-    settings = {"plan": to_dict(plan_config), "evaluate": to_dict(config), "conditions": list(CONDITIONS),
-                "completed": None if completed is None else str(completed.resolve())}  # fmt: skip
-    sources = (scenes_dir,) if completed is None else (scenes_dir, completed)
-    output = OutputFolder(out_dir, "plan-evaluate", settings, overwrite, inputs=sources, summaries=("summary.json",))
+    # The weights load once, before any scene.
+    completer = make_completer(CompleteConfig(config.completion_method)) if completed is None else None
+    settings = to_dict(config) | {"conditions": list(CONDITIONS)}
+    sources = (src,) if completed is None else (src, completed)
+    output = OutputFolder(out, "plan-evaluate", settings, overwrite, inputs=sources, summaries=(SUMMARY,))
 
     def process(sample: Sample) -> list[str]:
-        result = evaluate_scene(read_truth(sample.inputs[0]), CONDITIONS, plan_config, config, completed, completer)
+        result = evaluate_scene(read_truth(sample.inputs[0]), config, CONDITIONS, completed, completer)
         write_json(output.root / f"{sample.id}.json", result)
         return [f"{sample.id}.json"]
 
     samples = [Sample(t.parent.name, (t,) + _completed_files(completed, t.parent.name)) for t in truths]
     outcomes = run_batch(samples, process, output, on_outcome)
     done = [read_json(output.root / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
-    summary = {"conditions": summarise_attempts(done, CONDITIONS), "scenes": len(done),
-               "failed": [{"scene": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
-               "per_scene": done}  # fmt: skip
-    write_json(output.root / "summary.json", summary)
-    return summary
+    write_json(output.root / SUMMARY, {"conditions": summarise_attempts(done, CONDITIONS), "scenes": len(done),
+                                       "per_scene": done})  # fmt: skip
+    return outcomes
 
 
 def _completed_files(completed: Path | None, scene: str) -> tuple[Path, ...]:

@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 
-from stbtools.errors import ConfigError
+from stbtools.config import POSITIVE, SIGNED, Range, check_config
 from stbtools.optional import require
 from stbtools.plan.collision import CollisionChecker, Obstacle
 from stbtools.plan.grasp import GraspCandidate, grasp_candidates
@@ -30,13 +31,13 @@ from stbtools.plan.target import select_target
 class PlanConfig:
     """Parameters of the plan stage."""
 
-    voxel_size_m: float = 0.004
+    voxel_size_m: Annotated[float, Range(0.0025, 0.05)] = 0.004
     """Occupancy voxel edge, metres (2.5 to 5 mm resolves a berry)."""
     margin_m: float = 0.005
     """Safety margin the occupancy map is inflated by, metres."""
     include_scene_cloud: bool = True
     """Also make the scene's other points (its scene_cloud, if any) obstacles."""
-    max_opening_m: float = 0.065
+    max_opening_m: Annotated[float, POSITIVE] = 0.065
     """Widest jaw opening of the gripper, metres."""
     finger_length_m: float = 0.05
     """Finger length beyond the jaw pivot, metres."""
@@ -44,39 +45,34 @@ class PlanConfig:
     """Gap left between each open jaw and the berry, metres."""
     approach_m: float = 0.07
     """Length of the straight approach from the pre-grasp to the grasp, metres."""
-    approach_step_m: float = 0.005
+    approach_step_m: Annotated[float, POSITIVE] = 0.005
     """TCP step of the approach's IK and collision checks, metres."""
-    max_approach_deg: float = 60.0
+    max_approach_deg: Annotated[float, Range(0, 180)] = 60.0
     """Largest angle between the approach direction and the camera's view ray, degrees."""
-    grasp_tries: int = 8
+    grasp_tries: Annotated[int, Range(1, 1000)] = 8
     """Best-ranked grasp candidates tried before giving up."""
-    ik_restarts: int = 8
+    ik_restarts: Annotated[int, Range(0, 1000)] = 8
     """Random restarts of each IK solve after the seeded start."""
-    ik_time_s: float = 0.05
+    ik_time_s: Annotated[float, POSITIVE] = 0.05
     """Time limit of each IK solve, seconds."""
     ik_rotation_tol_rad: float = 0.02
     """Orientation error an IK solution may leave, radians (about 1 degree: at the 20 mm finger
     tips that is 0.4 mm, far below a berry's tolerance; some grasp orientations at the edge of
     the Z1's wrist limits can only be reached to within a degree)."""
-    path_time_s: float = 0.5
+    path_time_s: Annotated[float, POSITIVE] = 0.5
     """Time limit of each RRTConnect search, seconds."""
     shortcut_time_s: float = 0.02
     """Time limit of the path shortcutting, seconds."""
-    resolution: float = 0.002
+    resolution: Annotated[float, Range(0, 0.1, open_low=True, open_high=True)] = 0.002
     """Collision-check spacing along motions, as a fraction of the joint space's extent (9.6 rad:
     0.002 is 0.019 rad, under 15 mm at the TCP)."""
-    start_q: tuple[float, float, float, float, float, float] = READY_Q
+    start_q: Annotated[tuple[float, float, float, float, float, float], SIGNED] = READY_Q
     """Start joint values, radians (default: a ready pose, gripper level and forward)."""
     seed: int = 0
     """Seed of the IK restarts and of OMPL's sampler."""
 
     def __post_init__(self) -> None:
-        if not 0.0025 <= self.voxel_size_m <= 0.05 or self.margin_m < 0:
-            raise ConfigError("voxel_size_m must be in [0.0025, 0.05] m and margin_m >= 0")
-        if not 0 < self.resolution < 0.1 or self.approach_step_m <= 0 or self.grasp_tries < 1:
-            raise ConfigError("resolution must be in (0, 0.1), approach_step_m > 0 and grasp_tries >= 1")
-        if min(self.path_time_s, self.ik_time_s) <= 0 or self.shortcut_time_s < 0:
-            raise ConfigError("path_time_s and ik_time_s must be positive, shortcut_time_s >= 0")
+        check_config(self)
 
 
 @dataclass(frozen=True, eq=False)

@@ -15,6 +15,7 @@ import numpy as np
 
 from stbtools import __version__
 from stbtools.batch import LOG, MANIFEST
+from stbtools.complete.run import FRAMES_INPUT
 from stbtools.metrics import DEFINITIONS
 
 # The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
@@ -198,7 +199,7 @@ def assemble(results: str | Path) -> dict:
         })  # fmt: skip
         report["failures"] += [{"folder": _relative(folder, root), "stage": stage, "sample": r["sample"],
                                 "message": r.get("message", "")} for r in records if r.get("status") == "failed"]  # fmt: skip
-        if stage == "complete":
+        if stage == "complete" and manifest.get("config", {}).get("input") != FRAMES_INPUT:  # frames carry no truth
             report["completion"].append(completion_section(folder, manifest, root, problems))
         elif stage == "plan-evaluate":
             report["planning"].append(planning_section(folder, manifest, root, problems))

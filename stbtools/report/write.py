@@ -67,8 +67,10 @@ def _markdown_text(value):
     return value.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace("|", "\\|")
 
 
-def _environment(jinja2, markdown: bool):
-    """The Jinja environment of the HTML page (everything escaped) or of the Markdown report."""
+def environment(markdown: bool = False):
+    """The Jinja environment of the shipped templates (``stbtools/data/templates``): for HTML pages
+    everything the results hold is escaped; for Markdown, HTML and table syntax are defused."""
+    jinja2 = require("jinja2", "report")
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=not markdown,
                              finalize=_markdown_text if markdown else None,
                              undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)  # fmt: skip
@@ -77,6 +79,7 @@ def _environment(jinja2, markdown: bool):
     env.filters["ratio"] = lambda v: "–" if v is None else f"{v:.2f}"
     env.filters["signed"] = lambda v, scale=1.0: "–" if v is None else f"{scale * v:+.2f}"
     env.filters["tojson_pretty"] = lambda v: json.dumps(v, indent=1, sort_keys=True)
+    env.filters["scaled"] = lambda v, factor: "–" if v is None else f"{factor * v:.2f}"
     return env
 
 
@@ -91,7 +94,7 @@ def write_report(results: str | Path, out: str | Path, baseline: str | Path | No
         raise OutputConflictError("holds a report already; use --overwrite or another folder", out)
     if out.resolve().is_relative_to(results.resolve()):
         raise OutputConflictError("the report folder must not be inside the results folder", out)
-    jinja2 = require("jinja2", "report")
+    require("jinja2", "report")  # before any work
     report = assemble(results)
     report["baseline"], report["figures"] = None, {}
     base = None
@@ -108,6 +111,6 @@ def write_report(results: str | Path, out: str | Path, baseline: str | Path | No
     _renders(results, report, figures)
     write_json(out / "report.json", report)
     context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY, "fps_key": FPS_KEY}
-    write_bytes(out / "index.html", _environment(jinja2, markdown=False).get_template("report.html.j2").render(context).encode())
-    write_bytes(out / "report.md", _environment(jinja2, markdown=True).get_template("report.md.j2").render(context).encode())
+    write_bytes(out / "index.html", environment(markdown=False).get_template("report.html.j2").render(context).encode())
+    write_bytes(out / "report.md", environment(markdown=True).get_template("report.md.j2").render(context).encode())
     return report

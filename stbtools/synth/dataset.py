@@ -5,7 +5,7 @@ Layout of ``OUT``::
     frames/camera.json, frames/rgb/<frame>.png, frames/depth/<frame>.png   a frames folder
     frames/masks/<frame>.png + .json        instance-id masks (read by `stbtools segment`)
     coco/<frame>.json, coco.json            COCO instance masks (RLE) per scene, and merged
-    truth/<frame>.json                      per berry: pose, ripeness, visible fraction, occluders
+    truth/<frame>.json                      per berry: label, pose, visible fraction, occluders
     pairs/<split>/<frame>_<berry>.npz       published-format completion pairs, split by scene
     scenes/<frame>.usda, .geometry.usdc     the USD stage and its meshes
     dataset.json, manifest.json             seed, config, counts and splits; provenance
@@ -20,21 +20,24 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Annotated
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from stbtools.batch import OutputFolder, Outcome, Sample, run_batch
-from stbtools.cad import Mesh, ShapeRanges, read_template
-from stbtools.config import to_dict
+from stbtools.cad import ShapeRanges, read_template
+from stbtools.config import FRACTION, Range, check_config, to_dict
+from stbtools.data import template_path
 from stbtools.denoise import denoise_frame
 from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import farthest_point_sample, transform_points
-from stbtools.io.atomic import write_json
+from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import CompletionPair, read_pair, write_pair
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.masks import write_id_masks
+from stbtools.io.truth import read_scene_truth, write_scene_truth
 from stbtools.metrics import nearest_distances
 from stbtools.optional import require
 from stbtools.segment import extract_instances
@@ -42,7 +45,7 @@ from stbtools.synth.render import Render, render
 from stbtools.synth.scene import Scene, SceneConfig, check_scene_config, sample_scene
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.synth.usd import write_stage
-from stbtools.types import Frame, Instance
+from stbtools.types import Frame, Instance, Mesh
 
 SPLITS = ("train", "val", "test")
 COCO_CATEGORIES = [{"id": 1, "name": "ripe", "supercategory": "strawberry"},
@@ -53,27 +56,26 @@ COCO_CATEGORIES = [{"id": 1, "name": "ripe", "supercategory": "strawberry"},
 class DatasetConfig:
     """What is written per berry (defaults: the published pair format)."""
 
-    points: int = 512
+    points: Annotated[int, Range(1, 1_000_000)] = 512
     """Points of each partial cloud (src_pcd), by farthest-point sampling."""
-    gt_points: int = 893
+    gt_points: Annotated[int, Range(1, 1_000_000)] = 893
     """Points of each complete ground truth (model_pcd_transformed), sampled evenly on the mesh."""
     surface_sigmas: float = 4.0
     """Partial points whose depth is further than this many noise sigmas (disparity noise and
     quantisation) from the true depth of their pixel are dropped: the flying pixels of a berry's
     rim that the segment filters leave; 0 keeps every point."""
-    min_partial_points: int = 512
+    min_partial_points: Annotated[int, Range(1, None)] = 512
     """Berries with fewer filtered visible points get no pair (recorded in the truth file); 512,
     as every published pair has 512 distinct points, so no partial is padded."""
-    train_fraction: float = 0.8
+    train_fraction: Annotated[float, FRACTION] = 0.8
     """Share of scenes whose pairs go to pairs/train."""
-    val_fraction: float = 0.1
+    val_fraction: Annotated[float, FRACTION] = 0.1
     """Share of scenes whose pairs go to pairs/val (the rest: pairs/test)."""
 
-    def check(self) -> None:
-        if self.points < 1 or self.gt_points < 1 or self.min_partial_points < 1:
-            raise ConfigError("--points, --gt-points and --min-partial-points must be at least 1")
-        if not (0 <= self.train_fraction and 0 <= self.val_fraction and self.train_fraction + self.val_fraction <= 1):
-            raise ConfigError("--train-fraction and --val-fraction must be >= 0 and add up to at most 1")
+    def __post_init__(self) -> None:
+        check_config(self)
+        if self.train_fraction + self.val_fraction > 1:
+            raise ConfigError("train_fraction and val_fraction must add up to at most 1")
 
 
 def scene_seed(seed: int, index: int) -> int:
@@ -167,12 +169,12 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
     rng = np.random.default_rng([seed, 1])
     camera = scene.camera
     visible = {b.id: b for b in scene.berries if (ideal.instance_ids == b.id).any()}
-    labels = {k: b.ripeness for k, b in visible.items()}
+    labels = {k: b.label for k, b in visible.items()}
     write_frame(root / "frames", frame)
     write_id_masks(root / "frames" / "masks", frame_id, ideal.instance_ids, labels)
     written = [f"frames/rgb/{frame_id}.png", f"frames/depth/{frame_id}.png",
                f"frames/masks/{frame_id}.png", f"frames/masks/{frame_id}.json"]  # fmt: skip
-    detections = [Instance(k, b.ripeness, 1.0, ideal.instance_ids == k) for k, b in visible.items()]
+    detections = [Instance(k, b.label, 1.0, ideal.instance_ids == k) for k, b in visible.items()]
     extracted = {i.id: i.cloud.points for i in extract_instances(denoise_frame(frame), detections).instances}
     records = []
     for berry in scene.berries:
@@ -188,7 +190,7 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
         if config.surface_sigmas > 0:
             points = points[on_surface(points, ideal.depth_m, camera, sensor, config.surface_sigmas)]
         record = {
-            "id": berry.id, "ripeness": berry.ripeness, "colour": berry.colour, "pose": berry.pose.tolist(),
+            "id": berry.id, "label": berry.label, "colour": berry.colour, "pose": berry.pose.tolist(),
             "shape": None if berry.shape is None else asdict(berry.shape),
             "silhouette_pixels": int(silhouette.sum()), "visible_pixels": int(seen.sum()),
             "visible_fraction": float(seen.sum() / max(silhouette.sum(), 1)), "points": len(points),
@@ -204,7 +206,7 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
         records.append(record)
     write_json(root / "coco" / f"{frame_id}.json", _coco(frame_id, ideal.instance_ids, labels, camera))
     write_stage(root / "scenes" / f"{frame_id}.usda", scene, frame_id)
-    write_json(root / "truth" / f"{frame_id}.json", {
+    write_scene_truth(root / "truth" / f"{frame_id}.json", {
         "frame": frame_id, "seed": seed, "split": split, "camera": camera.to_dict(),
         "world_from_camera": scene.world_from_camera.tolist(), "berries": records,
     })  # fmt: skip
@@ -215,47 +217,71 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
 SUMMARY_FILES = ("coco.json", "dataset.json", "frames/camera.json")  # written beside the scenes
 
 
-def synth_scenes(
-    out: str | Path,
-    count: int,
-    seed: int = 0,
-    config: SceneConfig = SceneConfig(),
-    shapes: ShapeRanges = ShapeRanges(),
-    sensor: SensorConfig = SensorConfig(),
-    dataset: DatasetConfig = DatasetConfig(),
-    overwrite: bool = False,
-    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
-) -> list[Outcome]:
-    """Generate ``count`` seeded scenes into ``out`` (see the module docstring for the layout).
+@dataclass(frozen=True)
+class SynthConfig:
+    """The `synth scenes` stage: how many scenes, their seed, and how each is made and written."""
 
-    Every configuration problem (impossible ranges, zero berries, a camera that could be inside a
-    berry, a bad template) raises before anything is written. Resumes like every batch.
+    count: Annotated[int, Range(1, 1_000_000)] = 10
+    """Scenes to generate."""
+    seed: int = 0
+    """Dataset seed; the same seed gives the same bytes, and scene k the same scene in any run."""
+    scene: SceneConfig = SceneConfig()
+    """Layout of berries, leaves and stems, and the camera."""
+    shapes: ShapeRanges = ShapeRanges()
+    """Ranges of the procedural berries' shapes."""
+    sensor: SensorConfig = SensorConfig()
+    """The simulated D435i."""
+    dataset: DatasetConfig = DatasetConfig()
+    """What is written per berry, and the split of the scenes."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+def split_scenes(count: int, seed: int, config: DatasetConfig) -> list[str]:
+    """The split of each of ``count`` scenes: exactly round(train_fraction * count) train scenes
+    and round(val_fraction * count) val scenes, the rest test, placed by a seeded shuffle (so that
+    every split the fractions ask for is there, however few the scenes)."""
+    train = round(config.train_fraction * count)
+    val = min(round(config.val_fraction * count), count - train)
+    order = np.random.default_rng([seed, 2]).permutation(count)
+    split = np.array(["test"] * count, dtype=object)
+    split[order[:train]] = "train"
+    split[order[train : train + val]] = "val"
+    return list(split)
+
+
+def synthesize_folder(
+    out: str | Path,
+    config: SynthConfig = SynthConfig(),
+    *,
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Generate ``config.count`` seeded scenes into ``out`` (see the module docstring for the layout).
+
+    Every configuration problem (impossible ranges, a camera that could be inside a berry, a bad
+    template) raises before anything is written. Resumes like every batch.
     """
-    if count < 1:
-        raise ConfigError(f"--count must be at least 1, got {count}")
-    dataset.check()
     require("pxr", "usd")  # the USD stages: fail before any work, not at every scene
-    template = read_template(config.template) if config.template else None
-    camera = check_scene_config(config, shapes, template)
-    settings = {"seed": seed, "count": count, "scene": to_dict(config), "shapes": to_dict(shapes),
-                "sensor": to_dict(sensor), "dataset": to_dict(dataset)}  # fmt: skip
-    output = OutputFolder(out, "synth-scenes", settings, overwrite, inputs=[Path(config.template)] if config.template else [],
-                          summaries=SUMMARY_FILES)  # fmt: skip
+    scene_config, sensor, dataset = config.scene, config.sensor, config.dataset
+    template_file = template_path(scene_config.template) if scene_config.template else None
+    template = read_template(template_file) if template_file else None
+    camera = check_scene_config(scene_config, config.shapes, template)
+    inputs = (template_file,) if template_file else ()
+    output = OutputFolder(out, "synth-scenes", to_dict(config), overwrite, inputs=inputs, summaries=SUMMARY_FILES)
     root = output.root
     write_camera(root / "frames" / CAMERA_FILE, camera)
-    inputs = (Path(config.template),) if config.template else ()
-    samples = [Sample(f"{k:06d}", inputs) for k in range(count)]
-    splits = np.random.default_rng([seed, 2]).random(count)
-    split_of = {s.id: SPLITS[int(u >= dataset.train_fraction) + int(u >= dataset.train_fraction + dataset.val_fraction)]
-                for s, u in zip(samples, splits)}  # fmt: skip
+    samples = [Sample(f"{k:06d}", inputs) for k in range(config.count)]
+    split_of = dict(zip((s.id for s in samples), split_scenes(config.count, config.seed, dataset)))
 
     def process(sample: Sample) -> list[str]:
-        k_seed = scene_seed(seed, int(sample.id))
-        scene, ideal, frame = make_scene(sample.id, k_seed, config, shapes, sensor, template)
+        k_seed = scene_seed(config.seed, int(sample.id))
+        scene, ideal, frame = make_scene(sample.id, k_seed, scene_config, config.shapes, sensor, template)
         return write_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
 
     outcomes = run_batch(samples, process, output, on_outcome)
-    write_summary(root, [o.sample for o in outcomes if o.status != "failed"], settings)
+    write_summary(root, [o.sample for o in outcomes if o.status != "failed"], to_dict(config))
     return outcomes
 
 
@@ -266,14 +292,14 @@ def write_summary(root: Path, frames: list[str], settings: dict) -> None:
     pairs: dict[str, list[str]] = {s: [] for s in SPLITS}
     counts = {"scenes": len(frames), "berries": 0, "visible_berries": 0, "ripe": 0, "unripe": 0, "pairs": 0}
     for image_id, frame_id in enumerate(frames, 1):
-        coco = json.loads((root / "coco" / f"{frame_id}.json").read_text())
+        coco = read_json(root / "coco" / f"{frame_id}.json")
         images.append({**coco["images"][0], "id": image_id})
         for ann in coco["annotations"]:
             annotations.append({**ann, "id": len(annotations) + 1, "image_id": image_id})
-        truth = json.loads((root / "truth" / f"{frame_id}.json").read_text())
+        truth = read_scene_truth(root / "truth" / f"{frame_id}.json")
         for berry in truth["berries"]:
             counts["berries"] += 1
-            counts[berry["ripeness"]] += 1
+            counts[berry["label"]] += 1
             counts["visible_berries"] += berry["visible_pixels"] > 0
             if berry["pair"]:
                 pairs[truth["split"]].append(berry["pair"])

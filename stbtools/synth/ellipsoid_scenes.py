@@ -6,11 +6,16 @@ and the denoise and segment stages."""
 from __future__ import annotations
 
 import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.config import Range, check_config, to_dict
 from stbtools.denoise import denoise_frame
 from stbtools.io.clouds import write_ply
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
@@ -54,24 +59,51 @@ def cluster_scene(seed: int, name: str = "cluster", berries: int = 6, ripe_fract
     return TruthScene(name, placed, list(range(1, berries + 1)), D435I_COLOUR_640)
 
 
-def write_cluster_scenes(out_dir: str | Path, count: int, seed: int = 0, berries: int = 6,
-                         min_pixels: int = MIN_PIXELS) -> list[Path]:  # fmt: skip
-    """Write ``count`` cluster scenes, ``out_dir/<scene>/``: ``truth.json``, the sensed partial
+@dataclass(frozen=True)
+class ClustersConfig:
+    """The `synth clusters` stage: dense clusters of ellipsoid berries with exact truth."""
+
+    count: Annotated[int, Range(1, 1_000_000)] = 20
+    """Scenes to write."""
+    berries: Annotated[int, Range(1, 100)] = 6
+    """Berries per cluster."""
+    seed: int = 0
+    """Seed of the first scene; scene k uses seed + k."""
+    min_pixels: int = MIN_PIXELS
+    """Visible pixels a berry needs to be detected (and get a partial cloud)."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+def clusters_folder(
+    out: str | Path,
+    config: ClustersConfig = ClustersConfig(),
+    *,
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Write ``config.count`` cluster scenes, ``out/<scene>/``: ``truth.json``, the sensed partial
     clouds ``partial/<id>.ply`` of the berries seen in at least ``min_pixels`` pixels and
-    ``scene.json`` listing them (the plan stage's input). Scene k uses seed ``seed + k``."""
-    folders = []
-    for k in range(count):
-        truth = cluster_scene(seed + k, f"cluster_{k:03d}", berries)
-        folder = Path(out_dir) / truth.name
-        records = []
-        for berry_id, points in visible_points(truth, min_pixels, sensed=True).items():
-            write_ply(folder / "partial" / f"{berry_id:03d}.ply", Cloud(points))
+    ``scene.json`` listing them (the plan stage's input). Resumes like every batch."""
+    output = OutputFolder(out, "synth-clusters", to_dict(config), overwrite)
+    index = {f"cluster_{k:03d}": k for k in range(config.count)}
+
+    def process(sample: Sample) -> list[str]:
+        truth = cluster_scene(config.seed + index[sample.id], sample.id, config.berries)
+        folder = output.root / sample.id
+        records, written = [], []
+        for berry_id, points in visible_points(truth, config.min_pixels, sensed=True).items():
+            name = f"partial/{berry_id:03d}.ply"
+            write_ply(folder / name, Cloud(points))
             label = truth.berries[truth.ids.index(berry_id)].kind
-            records.append({"id": berry_id, "label": label, "cloud": f"partial/{berry_id:03d}.ply"})
+            records.append({"id": berry_id, "label": label, "cloud": name})
+            written.append(f"{sample.id}/{name}")
         write_scene(folder / "scene.json", records)
         write_truth(folder / TRUTH_FILE, truth)
-        folders.append(folder)
-    return folders
+        return [*written, f"{sample.id}/scene.json", f"{sample.id}/{TRUTH_FILE}"]
+
+    return run_batch([Sample(name, ()) for name in index], process, output, on_outcome)
 
 
 def visible_points(truth: TruthScene, min_pixels: int, sensed: bool = False) -> dict[int, np.ndarray]:

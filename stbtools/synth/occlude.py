@@ -10,13 +10,17 @@ truth (``model_pcd_transformed``, ``transform_gt`` and every other array) is cop
 from __future__ import annotations
 
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
 from stbtools.batch import OutputFolder, Outcome, Sample, run_batch
+from stbtools.config import Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
+from stbtools.io.paths import input_files
 from stbtools.io.clouds import read_cloud, write_npz, write_ply
 
 SUFFIXES = (".npz", ".ply")
@@ -49,28 +53,20 @@ def occluded(points: np.ndarray, coverage: float, rng: np.random.Generator) -> n
     return keep
 
 
-def parse_coverages(text: str) -> tuple[float, ...]:
-    """``"0.1,0.2"`` -> (0.1, 0.2); ConfigError unless each share is in [0, 1)."""
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise ConfigError(f"--coverage: expected comma-separated shares like 0.1,0.2, got {text!r}") from None
-    if not values or any(not 0 <= v < 1 for v in values):
-        raise ConfigError(f"--coverage: each share must be at least 0 and below 1, got {text!r}")
-    return values
+@dataclass(frozen=True)
+class OccludeConfig:
+    """The `synth occlude` stage: how much of each partial to hide, and the occluders' seed."""
 
+    coverage: Annotated[tuple[float, ...], Range(0, 1, open_high=True)] = (0.1, 0.2, 0.3, 0.4)
+    """Shares of each partial's points to hide, comma-separated; one output folder each
+    (coverage_<share>/)."""
+    seed: int = 0
+    """Seed of the occluders."""
 
-def input_files(path: Path) -> list[Path]:
-    """The .npz and .ply files at ``path`` (a file or a folder), sorted."""
-    if path.is_file():
-        files = [path] if path.suffix.lower() in SUFFIXES else []
-    elif path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in SUFFIXES)
-    else:
-        raise InputError("no such file or folder", path)
-    if not files:
-        raise InputError("no partial clouds (.npz pairs or .ply) to occlude", path)
-    return files
+    def __post_init__(self) -> None:
+        check_config(self)
+        if not self.coverage:
+            raise ConfigError("coverage: give at least one share")
 
 
 def _occlude_file(src: Path, dst: Path, coverage: float, rng: np.random.Generator) -> None:
@@ -95,30 +91,30 @@ def _occlude_file(src: Path, dst: Path, coverage: float, rng: np.random.Generato
     write_npz(dst, arrays)
 
 
-def occlude_files(
-    input_path: str | Path,
+def occlude_folder(
+    src: str | Path,
     out: str | Path,
-    coverages: Sequence[float],
-    seed: int = 0,
+    config: OccludeConfig = OccludeConfig(),
+    *,
     overwrite: bool = False,
-    on_outcome: Callable[[Outcome], None] = lambda outcome: None,
+    on_outcome: Callable[[Outcome], None] | None = None,
 ) -> list[Outcome]:
-    """Write ``out/coverage_<share>/<file>`` for each input file and coverage.
+    """Write ``out/coverage_<share>/<file>`` for each partial of ``src`` (a file or a folder of
+    published-format ``.npz`` pairs and ``.ply`` partials) and each coverage.
 
     The disc of each (file, coverage) is seeded from the seed, the file name and the coverage, so
     a file gives the same result alone or in a folder, and a resumed run the same bytes.
     """
-    files = input_files(Path(input_path))
-    output = OutputFolder(out, "synth-occlude", {"seed": seed, "coverages": list(coverages)}, overwrite,
-                          inputs=(Path(input_path),))  # fmt: skip
+    files = input_files(src, SUFFIXES, "partial clouds (.npz pairs or .ply) to occlude")
+    output = OutputFolder(out, "synth-occlude", to_dict(config), overwrite, inputs=(Path(src),))
 
     def process(sample: Sample) -> list[str]:
-        src = sample.inputs[0]
+        source = sample.inputs[0]
         written = []
-        for coverage in coverages:
-            rng = np.random.default_rng([seed, zlib.crc32(src.name.encode()), int(round(coverage * 1e6))])
-            name = f"coverage_{coverage:.2f}/{src.name}"
-            _occlude_file(src, output.root / name, coverage, rng)
+        for coverage in config.coverage:
+            rng = np.random.default_rng([config.seed, zlib.crc32(source.name.encode()), int(round(coverage * 1e6))])
+            name = f"coverage_{coverage:.2f}/{source.name}"
+            _occlude_file(source, output.root / name, coverage, rng)
             written.append(name)
         return written
 

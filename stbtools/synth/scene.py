@@ -10,15 +10,16 @@ frame, as ``transform_gt`` does in the published pairs.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated, Literal
 
 import numpy as np
 
 from stbtools.cad import (
-    Mesh, ShapeRanges, StrawberryShape, check_ranges, cylinder_mesh, leaf_outline, sample_shape,
-    slab_mesh, strawberry_parts,
+    ShapeRanges, StrawberryShape, check_ranges, cylinder_mesh, leaf_outline, sample_shape, slab_mesh, strawberry_parts,
 )  # fmt: skip
+from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import ConfigError
-from stbtools.types import Camera
+from stbtools.types import Camera, Mesh
 
 # D435i colour presets (design section 6); 848x480 is the depth stream's native size.
 CAMERA_PRESETS: dict[str, Camera] = {
@@ -43,29 +44,29 @@ ALBEDO: dict[str, tuple[int, int, int]] = {
 class SceneConfig:
     """Ranges the scene sampler draws from; every (min, max) pair is sampled uniformly."""
 
-    camera: str = "640x480"
+    camera: Literal["640x480", "848x480", "1280x720"] = "640x480"
     """D435i colour preset: 640x480, 848x480 or 1280x720."""
-    berries: tuple[int, int] = (3, 6)
+    berries: Annotated[tuple[int, int], Range(1, 1000)] = (3, 6)
     """Berries per scene."""
-    unripe_fraction: float = 0.4
+    unripe_fraction: Annotated[float, FRACTION] = 0.4
     """Chance that a berry is unripe."""
-    white_fraction: float = 0.3
+    white_fraction: Annotated[float, FRACTION] = 0.3
     """Chance that an unripe berry is white rather than green."""
-    distance_m: tuple[float, float] = (0.26, 0.42)
+    distance_m: Annotated[tuple[float, float], POSITIVE] = (0.26, 0.42)
     """Camera to plant centre, metres."""
-    azimuth_deg: tuple[float, float] = (-25.0, 25.0)
+    azimuth_deg: Annotated[tuple[float, float], Range(-180, 180)] = (-25.0, 25.0)
     """Camera direction about the vertical, degrees (0 = straight at the plant)."""
-    elevation_deg: tuple[float, float] = (-20.0, 25.0)
+    elevation_deg: Annotated[tuple[float, float], Range(-89, 89)] = (-20.0, 25.0)
     """Camera pitch, degrees (positive: the camera looks up at the berries)."""
-    roll_deg: tuple[float, float] = (-6.0, 6.0)
+    roll_deg: Annotated[tuple[float, float], Range(-180, 180)] = (-6.0, 6.0)
     """Camera roll about its optical axis, degrees."""
     spread_m: float = 0.07
     """Berries lie within this distance of the plant centre in x and z, metres (half in y, the depth)."""
     stem_length_m: tuple[float, float] = (0.02, 0.06)
     """Stem from the calyx up to the truss, metres."""
-    tilt_deg: tuple[float, float] = (0.0, 35.0)
+    tilt_deg: Annotated[tuple[float, float], Range(0, 180)] = (0.0, 35.0)
     """Tilt of each berry's long axis from the vertical, degrees."""
-    leaves: tuple[int, int] = (3, 6)
+    leaves: Annotated[tuple[int, int], Range(0, 1000)] = (3, 6)
     """Trifoliate leaves per scene, each in front of a random berry."""
     leaflet_length_m: tuple[float, float] = (0.03, 0.055)
     """Length of one leaflet, metres."""
@@ -80,28 +81,18 @@ class SceneConfig:
     template: str = ""
     """Template mesh (or point set) used for every berry instead of the generator; empty: generator."""
 
-    def check(self) -> Camera:
-        """ConfigError for an impossible configuration, before any work; returns the camera."""
+    def __post_init__(self) -> None:
+        check_config(self)
         check_ranges(self)
-        if self.camera not in CAMERA_PRESETS:
-            raise ConfigError(f"--camera: unknown preset {self.camera!r} (use {', '.join(CAMERA_PRESETS)})")
-        if self.berries[0] < 1:
-            raise ConfigError(f"--berries: a scene needs at least 1 berry, got {self.berries[0]}")
-        if self.leaves[0] < 0 or self.spread_m < 0 or self.distance_m[0] <= 0:
-            raise ConfigError("--leaves, --spread-m and --distance-m must not be negative")
-        for name in ("unripe_fraction", "white_fraction"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be between 0 and 1")
-        return CAMERA_PRESETS[self.camera]
 
 
 @dataclass(frozen=True, eq=False)
 class Berry:
-    """One berry: 1-based ``id`` (its instance id), ripeness and colour, its template in object
+    """One berry: 1-based ``id`` (its instance id), ``label`` (ripeness) and colour, its template in object
     coordinates (``shape`` is None for a given template), and ``pose`` (4, 4) object-to-camera."""
 
     id: int
-    ripeness: str
+    label: str
     colour: str
     template: Mesh
     pose: np.ndarray
@@ -162,7 +153,7 @@ def sample_scene(
     Parameters
     ----------
     seed : the scene's seed.
-    config : scene ranges; ``config.check()`` is called first.
+    config : scene ranges.
     shapes : ranges of the generated berry shapes (unused with ``template``).
     template : a watertight template mesh in metres for every berry (see ``cad.read_template``).
 
@@ -187,10 +178,10 @@ def sample_scene(
         # Object y (towards the calyx) to the tilted up axis, spun about it at random.
         spin = _rotation(axis, rng.uniform(0, 2 * np.pi))
         world_from_object = _matrix(spin @ up @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), centre)
-        ripeness = "unripe" if rng.random() < config.unripe_fraction else "ripe"
-        colour = "red" if ripeness == "ripe" else ("white" if rng.random() < config.white_fraction else "green")
+        label = "unripe" if rng.random() < config.unripe_fraction else "ripe"
+        colour = "red" if label == "ripe" else ("white" if rng.random() < config.white_fraction else "green")
         pose = camera_from_world @ world_from_object
-        berries.append(Berry(k, ripeness, colour, mesh, pose, shape))
+        berries.append(Berry(k, label, colour, mesh, pose, shape))
         objects.append(SceneObject("berry", mesh.transformed(pose), k, colour))
         if config.calyx:
             top = centre + axis * mesh.vertices[:, 1].max()
@@ -260,8 +251,7 @@ def check_scene_config(config: SceneConfig, shapes: ShapeRanges, template: Mesh 
     """ConfigError for impossible ranges, before any work (returns the camera): min above max,
     no berries, or a camera that could sit inside a berry (the nearest camera distance must exceed
     the plant's spread plus the largest berry's radius)."""
-    camera = config.check()
-    shapes.check()
+    camera = CAMERA_PRESETS[config.camera]
     if template is None:
         largest = np.hypot(shapes.width_m[1] * shapes.aspect[1], shapes.width_m[1] * shapes.depth_ratio[1]) / 2
     else:

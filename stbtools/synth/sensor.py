@@ -8,10 +8,13 @@ back, which gives sigma_z = z^2 s / (f B). Each artefact can be switched off.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import cv2
 import numpy as np
 
+from stbtools.config import FRACTION, POSITIVE, Range, check_config
+from stbtools.errors import ConfigError
 from stbtools.types import Camera
 
 
@@ -19,26 +22,31 @@ from stbtools.types import Camera
 class SensorConfig:
     """D435i depth artefacts (defaults: the values of real units, design section 6)."""
 
-    baseline_m: float = 0.05
+    baseline_m: Annotated[float, POSITIVE] = 0.05
     """Stereo baseline B, metres."""
     subpixel_std_px: float = 0.08
     """Disparity noise s (standard deviation), pixels; 0 turns noise off."""
-    depth_unit_m: float = 0.001
+    depth_unit_m: Annotated[float, POSITIVE] = 0.001
     """Quantisation step of the output depth, metres (RealSense 1 mm)."""
     min_range_m: float = 0.17
     """Nearer surfaces read 0 (no measurement)."""
     max_range_m: float = 3.0
     """Farther surfaces read 0."""
-    flying_pixel_fraction: float = 0.5
+    flying_pixel_fraction: Annotated[float, FRACTION] = 0.5
     """Share of pixels on a depth edge that take a depth between the two sides; 0 turns them off."""
     edge_step_m: float = 0.02
     """A jump in true depth between neighbouring pixels larger than this makes a depth edge, metres."""
-    grazing_hole_deg: float = 80.0
+    grazing_hole_deg: Annotated[float, Range(0, 90)] = 80.0
     """Surfaces seen at a larger angle of incidence read 0; 90 turns holes off."""
     shadow_offset_m: float = 0.05
     """Offset along +x of the second viewpoint (the right imager, with the projector between the
     imagers on the same side), metres: surfaces it cannot see, the band beside the left edge of
     every foreground object, read 0; 0 turns the shadow off."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+        if self.min_range_m >= self.max_range_m:
+            raise ConfigError(f"need min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
 
 
 def simulate_depth(

@@ -6,7 +6,7 @@ text they would be most of a scene's bytes and its slowest output.
 
 Stage: metres (``metersPerUnit = 1``), z up, default prim ``/World``. Each berry is a mesh at
 ``/World/Berries/berry_<id>`` in its template coordinates with its pose as the transform, carrying
-``stbtools:instanceId`` (the id of the instance masks) and ``stbtools:ripeness``; the other parts
+``stbtools:instanceId`` (the id of the instance masks) and ``stbtools:label`` (ripeness); the other parts
 (calyces, stems, leaves, background) are meshes under ``/World/Plant`` in world coordinates; the
 camera ``/World/Camera`` has the intrinsics of ``camera.json``: USD cameras look along -z with
 +y up, so its transform is the OpenCV camera's with y and z flipped.
@@ -75,7 +75,7 @@ def write_stage(path: str | Path, scene: Scene, frame_id: str) -> None:
         geom.AddTransformOp().Set(_gf_matrix(scene.world_from_camera @ berry.pose))
         prim = geom.GetPrim()
         prim.CreateAttribute("stbtools:instanceId", Sdf.ValueTypeNames.Int).Set(berry.id)
-        prim.CreateAttribute("stbtools:ripeness", Sdf.ValueTypeNames.String).Set(berry.ripeness)
+        prim.CreateAttribute("stbtools:label", Sdf.ValueTypeNames.String).Set(berry.label)
         prim.CreateAttribute("stbtools:colour", Sdf.ValueTypeNames.String).Set(berry.colour)
     UsdGeom.Scope.Define(stage, "/World/Plant")
     world_from_camera = scene.world_from_camera
@@ -117,7 +117,7 @@ def read_stage_berries(path: str | Path) -> tuple[np.ndarray, dict[int, tuple[st
     Returns
     -------
     world_from_camera : (4, 4) OpenCV camera pose in the world.
-    berries : instance id -> (ripeness, (4, 4) object-to-camera pose).
+    berries : instance id -> (label, (4, 4) object-to-camera pose).
     camera : the camera's aperture attributes (see :func:`camera_apertures`).
     """
     require("pxr", "usd")
@@ -132,6 +132,6 @@ def read_stage_berries(path: str | Path) -> tuple[np.ndarray, dict[int, tuple[st
     for prim in stage.GetPrimAtPath("/World/Berries").GetChildren():
         world_from_object = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())).T
         berries[prim.GetAttribute("stbtools:instanceId").Get()] = (
-            prim.GetAttribute("stbtools:ripeness").Get(), camera_from_world @ world_from_object)
+            prim.GetAttribute("stbtools:label").Get(), camera_from_world @ world_from_object)
     attrs = {name: float(cam.GetPrim().GetAttribute(name).Get()) for name in camera_apertures(Camera(1, 1, 1, 1, 0, 0))}
     return world_from_camera, berries, attrs

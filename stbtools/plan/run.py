@@ -1,0 +1,70 @@
+"""The plan stage's folder runner: a grasp plan for every scene of a folder.
+
+``src`` is a scene file (``scene.json``, or a segment stage's ``instances.json``), a folder holding
+one, or a folder of frames each holding one (the output of ``segment`` or ``complete``). One scene
+gives ``OUT/plan.json`` and ``OUT/occupancy.npz``; several give ``OUT/<frame>/plan.json`` and
+``OUT/<frame>/occupancy.npz``. ``OUT/summary.json`` lists every frame's status, target and reason.
+A scene without a ripe berry gets a plan saying so.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.config import to_dict
+from stbtools.errors import InputError
+from stbtools.io.atomic import read_json, write_json
+from stbtools.io.scene import SCENE_FILES, read_scene, scene_file, scene_sources
+from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
+
+SUMMARY = "summary.json"
+
+
+def scene_files(path: Path) -> tuple[list[Path], bool]:
+    """The scene files ``path`` names, and whether it names a single scene (a file, or a folder
+    holding one) rather than a folder of frames."""
+    if not path.is_dir() or any((path / name).is_file() for name in SCENE_FILES):
+        return [scene_file(path)], True
+    found = [next(sub / n for n in SCENE_FILES if (sub / n).is_file())
+             for sub in sorted(path.iterdir()) if sub.is_dir() and any((sub / n).is_file() for n in SCENE_FILES)]  # fmt: skip
+    if not found:
+        raise InputError(f"no {' or '.join(SCENE_FILES)} in the folder or its subfolders", path)
+    return found, False
+
+
+def plan_folder(
+    src: str | Path,
+    out: str | Path,
+    config: PlanConfig = PlanConfig(),
+    *,
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Plan a grasp of the nearest ripe berry of every scene of ``src`` (see the module docstring)."""
+    src = Path(src)
+    files, single = scene_files(src)
+    if single:
+        read_scene(files[0])  # a bad single file fails here, with its name, before any output
+    output = OutputFolder(out, "plan", to_dict(config), overwrite, inputs=(src,), summaries=(SUMMARY,))
+
+    def process(sample: Sample) -> list[str]:
+        scene = read_scene(sample.inputs[0])
+        prefix = "" if single else f"{sample.id}/"
+        result = plan_scene(scene, config)
+        result.occupancy.save(output.root / f"{prefix}occupancy.npz")
+        doc = result.to_dict(make_robot(scene, config)) | {"scene": str(sample.inputs[0]), "occupancy_file": "occupancy.npz"}
+        write_json(output.root / f"{prefix}plan.json", doc)
+        return [f"{prefix}occupancy.npz", f"{prefix}plan.json"]
+
+    samples = [Sample(f.parent.name, (f, *scene_sources(f))) for f in files]
+    outcomes = run_batch(samples, process, output, on_outcome)
+    rows = []
+    for outcome in outcomes:
+        if outcome.status != "failed":
+            plan = read_json(output.root / ("" if single else outcome.sample) / "plan.json")
+            rows.append({"frame": outcome.sample, "status": plan["status"], "target_id": plan["target_id"],
+                         "waypoints": len(plan.get("trajectory_rad", [])), "reason": plan["reason"]})  # fmt: skip
+    write_json(output.root / SUMMARY, {"planned": sum(r["status"] == "planned" for r in rows), "per_frame": rows})
+    return outcomes

@@ -1,0 +1,93 @@
+"""Synthetic partial clouds of a template at a known pose, as a simulated D435i sees them behind a
+leaf: the known-answer fixtures of the aligner, the annotation stage and the template completion."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
+
+from stbtools.align import Template
+from stbtools.geometry import transform_points
+from stbtools.segment import remove_outliers
+from stbtools.synth.ellipsoids import D435I_COLOUR_640
+from stbtools.synth.sensor import SensorConfig, simulate_depth
+from stbtools.types import Camera
+
+def synthetic_partial(
+    template: Template,
+    pose: np.ndarray,
+    visible_fraction: float,
+    seed: int,
+    camera: Camera = D435I_COLOUR_640,
+    points: int = 512,
+    sensor: SensorConfig = SensorConfig(),
+) -> np.ndarray:
+    """A partial cloud of the template seen by a simulated D435i, for checking the aligner.
+
+    The template's convex hull is sampled densely and z-buffered into the camera image at ``pose``;
+    a leaf (a half-plane 30 mm in front, at a seeded angle) hides the berry until only
+    ``visible_fraction`` of its whole surface is seen (about half is, unoccluded); :func:`stbtools.synth.sensor.simulate_depth` adds disparity noise,
+    quantisation, flying pixels at the leaf's edge and holes; the berry's pixels are back-projected
+    filtered as the published clouds were (median + 3 MAD of the distance to the centroid) and
+    ``points`` of them kept (seeded).
+
+    Parameters
+    ----------
+    template : the shape, metres.
+    pose : (4, 4) template-to-camera transform (the known answer).
+    visible_fraction : share of the template's whole surface left visible, in (0, 1]; values above
+        what one view sees leave the berry unoccluded.
+    seed : the only source of randomness.
+
+    Returns
+    -------
+    (k, 3) float64 metres, camera frame, k <= ``points``.
+    """
+    rng = np.random.default_rng(seed)
+    hull = ConvexHull(template.points)
+    triangles = template.points[hull.simplices]
+    area = np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
+    pick = rng.choice(len(triangles), 60000, p=area / area.sum())
+    u, v = rng.random((2, len(pick)))
+    flip = u + v > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    tri = triangles[pick]
+    surface = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
+    cam = transform_points(pose, surface)
+    col, row = np.rint(camera.project(cam)).astype(int).T
+    inside = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height) & (cam[:, 2] > 0)
+    wall = float(cam[:, 2].max() + 0.3)
+    depth = np.full((camera.height, camera.width), wall)
+    np.minimum.at(depth, (row[inside], col[inside]), cam[inside, 2])
+    berry = depth < wall
+    # Surface samples that win the z-buffer are the visible ones; an unoccluded view sees about
+    # half of the surface, so a leaf edge across the image hides what is beyond a seeded line
+    # until ``visible_fraction`` of the whole surface remains.
+    seen = inside.copy()
+    seen[inside] = cam[inside, 2] <= depth[row[inside], col[inside]] + 5e-4
+    angle = rng.uniform(0, 2 * np.pi)
+    direction = np.array([np.cos(angle), np.sin(angle)])
+    keep = min(1.0, max(visible_fraction, 1e-3) / max(seen.mean(), 1e-9))
+    cut = np.quantile(np.c_[col[seen], row[seen]] @ direction, keep) if keep < 1 else np.inf
+    yy, xx = np.mgrid[: camera.height, : camera.width]
+    hidden = xx * direction[0] + yy * direction[1] > cut
+    depth = np.where(hidden, float(cam[:, 2].min()) - 0.03, depth)
+    berry &= ~hidden
+    raw = simulate_depth(depth, camera, rng, sensor).astype(np.float64) * sensor.depth_unit_m
+    cloud = camera.backproject(raw, np.flatnonzero(berry & (raw > 0)))
+    cloud = cloud[remove_outliers(cloud)]  # the published per-instance filter (median + 3 MAD)
+    if len(cloud) > points:
+        cloud = cloud[np.sort(rng.choice(len(cloud), points, replace=False))]
+    return cloud
+
+
+def hanging_pose(rng: np.random.Generator, tilt_rad: float = 0.25) -> np.ndarray:
+    """(4, 4) template-to-camera pose of a hanging berry: calyx end (template +y) up (camera -y),
+    tilted by normal(0, ``tilt_rad``) Euler angles as :func:`stbtools.synth.ellipsoids.berry_scene`
+    tilts its berries, 0.30 to 0.45 m in front of the camera."""
+    rotation = Rotation.from_euler("xyz", rng.normal(0, tilt_rad, 3)) * Rotation.from_rotvec([np.pi, 0, 0])
+    pose = np.eye(4)
+    pose[:3, :3] = rotation.as_matrix()
+    pose[:3, 3] = [rng.uniform(-0.05, 0.05), rng.uniform(-0.04, 0.04), rng.uniform(0.30, 0.45)]
+    return pose
