@@ -48,13 +48,16 @@ def truncate(path: Path) -> Path:
     return path
 
 
-def coco_rle_string(mask: np.ndarray) -> str:
-    """Encode a mask as cocoapi's ``rleToString`` does, independently of the reader under test."""
+def rle_counts(mask: np.ndarray) -> list[int]:
+    """Uncompressed COCO counts of a mask: column-major runs, starting with a run of zeros."""
     flat = mask.flatten(order="F")
     edges = np.flatnonzero(flat[1:] != flat[:-1]) + 1
     counts = np.diff(np.concatenate([[0], edges, [flat.size]])).tolist()
-    if flat[0]:
-        counts.insert(0, 0)  # runs start with zeros, so an "on" first pixel needs an empty run
+    return [0, *counts] if flat[0] else counts  # an "on" first pixel needs an empty first run
+
+
+def rle_string(counts: list[int]) -> str:
+    """Compress counts as cocoapi's ``rleToString`` does, independently of the reader under test."""
     chars = []
     for i, run in enumerate(counts):
         x = run - counts[i - 2] if i > 2 else run
@@ -65,6 +68,10 @@ def coco_rle_string(mask: np.ndarray) -> str:
             more = x != -1 if c & 0x10 else x != 0
             chars.append(chr(48 + (c | 0x20 if more else c)))
     return "".join(chars)
+
+
+def coco_rle_string(mask: np.ndarray) -> str:
+    return rle_string(rle_counts(mask))
 
 
 def read_f1(path: Path, shape: tuple[int, int] = SHAPE, **options) -> list:
@@ -453,3 +460,93 @@ def test_mask_folder_truncated_png(tmp_path):
     mask = disc((20, 20), 8).astype(np.uint8) * 255
     path = truncate(write_png(tmp_path / "f1" / "0_ripe.png", mask))
     assert_input_error(lambda: read_f1(tmp_path), path, "truncated")
+
+
+# --- polygon rasterisation ----------------------------------------------------------------
+
+
+def reference_fill(polygons: list[np.ndarray], shape: tuple[int, int] = SHAPE) -> np.ndarray:
+    """The rule of the module docstring written out directly, independently of the reader: a
+    pixel centre is in a polygon when an odd number of its edges, each half-open in y
+    [y_min, y_max), cross the horizontal line through it at or left of it (a cross-product sign
+    test, not an intersection); the polygons are united. One pass over the pixels per edge."""
+    ys, xs = np.mgrid[: shape[0], : shape[1]] + 0.5
+    union = np.zeros(shape, dtype=bool)
+    for polygon in polygons:
+        inside = np.zeros(shape, dtype=bool)
+        for (x0, y0), (x1, y1) in zip(polygon, np.roll(polygon, -1, axis=0), strict=True):
+            if y0 > y1:
+                x0, y0, x1, y1 = x1, y1, x0, y0
+            crosses = (ys >= y0) & (ys < y1)
+            at_or_left = (x1 - x0) * (ys - y0) <= (xs - x0) * (y1 - y0)
+            inside ^= crosses & at_or_left
+        union |= inside
+    return union
+
+
+def random_polygon(rng: np.random.Generator, kind: str) -> np.ndarray:
+    """(k, 2) vertices (x, y) of one random polygon of ``kind`` over the SHAPE image."""
+    height, width = SHAPE
+    k = int(rng.integers(3, 16))
+    centre = rng.uniform((-8, -8), (width + 8, height + 8))  # some partly or wholly off-image
+    radius = {"tiny": rng.uniform(0.05, 1.5), "berry": rng.uniform(2, 20)}.get(kind, 25.0)
+    if kind == "grid":  # vertices on pixel corners and centres: crossings exactly on centres
+        return rng.integers(-8, 2 * width + 8, (k, 2)) / 2.0
+    angles = rng.uniform(0, 2 * np.pi, k)
+    if kind != "tangled":  # star-shaped, concave where the radii vary; tangled ones cross themselves
+        angles.sort()
+    points = centre + rng.uniform(0.2, 1.0, (k, 1)) * radius * np.stack([np.cos(angles), np.sin(angles)], 1)
+    if kind == "touching":  # visits one vertex twice: two lobes touching in a point
+        points = np.concatenate([points, points[:1], points[1:] + rng.uniform(-9, 9, 2)])
+    return points
+
+
+POLYGON_KINDS = ("berry", "tiny", "tangled", "touching", "grid")
+
+
+@pytest.mark.parametrize("kind", POLYGON_KINDS)
+def test_polygon_fill_matches_the_pixel_centre_rule(kind):
+    """80 seeded random polygons of each kind, and 80 unions of one to three of any kind, are
+    rasterised exactly as the reference says: not one pixel differs."""
+    from stbtools.io.masks import _fill_polygons
+
+    rng = np.random.default_rng(POLYGON_KINDS.index(kind))
+    for _ in range(80):
+        polygons = [random_polygon(rng, kind)]
+        if rng.random() < 0.5:  # multi-polygon segmentations: a union, overlaps included
+            kinds = rng.choice(POLYGON_KINDS, size=rng.integers(1, 3))
+            polygons += [random_polygon(rng, str(k)) for k in kinds]
+        np.testing.assert_array_equal(_fill_polygons(polygons, SHAPE), reference_fill(polygons))
+
+
+def test_polygons_sharing_edges_share_no_pixel():
+    """The top-left rule: a fan of triangles tiling a convex polygon covers each of its pixels
+    once, even where a pixel centre lies on a shared edge."""
+    from stbtools.io.masks import _fill_polygons
+
+    rng = np.random.default_rng(5)
+    tested = 0
+    while tested < 60:
+        angles = np.sort(rng.uniform(0, 2 * np.pi, int(rng.integers(3, 12))))
+        outline = rng.uniform(-5, 60, 2) + rng.uniform(1, 20) * np.stack([np.cos(angles), np.sin(angles)], 1)
+        if tested % 2:  # on the half-pixel grid: many centres exactly on the shared edges
+            outline = np.round(outline * 2) / 2
+        centre = np.round(outline.mean(axis=0) * 2) / 2 if tested % 2 else outline.mean(axis=0)
+        fan = [np.stack([centre, a, b]) for a, b in zip(outline, np.roll(outline, -1, axis=0), strict=True)]
+        turns = [(b - a)[0] * (c - a)[1] - (b - a)[1] * (c - a)[0] for a, b, c in fan]
+        if min(turns) <= 0:  # rounding made a triangle flat or flipped: not a tiling
+            continue
+        tested += 1
+        count = sum(_fill_polygons([t], SHAPE).astype(int) for t in fan)
+        assert count.max() <= 1
+        np.testing.assert_array_equal(count == 1, _fill_polygons([outline], SHAPE))
+
+
+def test_coco_polygons_through_the_reader_match_the_rule(tmp_path):
+    rng = np.random.default_rng(9)
+    polygons = [[random_polygon(rng, "berry") for _ in range(2)] for _ in range(20)]
+    polygons = [p for p in polygons if reference_fill(p).any()]  # an empty mask is an error
+    segs = [[p.ravel().tolist() for p in polys] for polys in polygons]
+    instances = read_f1(coco_file(tmp_path, segs))
+    for instance, polys in zip(instances, polygons, strict=True):
+        np.testing.assert_array_equal(instance.mask, reference_fill(polys))

@@ -15,15 +15,32 @@ Four layouts are recognised by :func:`open_masks`:
     A folder of ``<frame_id>/`` folders holding one binary PNG per instance, named
     ``<index>_<class>[_<score>].png``.
 
-Every malformed input raises :class:`~stbtools.errors.InputError` naming the offending file.
+Polygons (COCO and YOLO-seg) are rasterised by one rule: pixel (col, row) covers
+[col, col + 1] x [row, row + 1] and is in the mask when its centre (col + 0.5, row + 0.5) is inside
+the polygon by the even-odd rule. A centre exactly on the outline is inside on a left or top edge
+and outside on a right or bottom edge (the top-left rule of GPU rasterisers), so the square
+[10, 20] x [30, 40] covers exactly 10 x 10 pixels and polygons sharing an edge share no pixel. The
+polygons of one segmentation are united. Detectors' own tools rasterise differently:
+``cv2.fillPoly`` (YOLO) rounds vertices to whole rows and also fills every pixel the outline
+touches, and pycocotools samples a 5x upsampled outline, so their masks may differ from these by
+pixels along the rim.
+
+Every malformed input raises :class:`~stbtools.errors.InputError` naming the offending file,
+never anything else: a declared size is checked against the frame before anything is allocated,
+every number is checked to be finite, integral where it must be, and in range, and a frame may not
+hold more instances than fit in 1 GiB of masks. Only regular files are read, so a FIFO or a device
+in the input is refused rather than waited on.
 """
 
 from __future__ import annotations
 
 import json
-from abc import ABC, abstractmethod
 import os
 import re
+import stat
+import struct
+import sys
+from abc import ABC, abstractmethod
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
@@ -57,9 +74,20 @@ _NO_MASKS = (
 )
 # Normalised YOLO coordinates may overshoot [0, 1] by rounding in the writer.
 _YOLO_TOLERANCE = 1e-3
+# Every instance carries a full-frame bool mask: a frame with more than this many bytes of them
+# (1165 instances of a 1280x720 frame) is a broken or hostile file, not a plant.
+_MASK_BUDGET = 2**30
+# A 16-bit PNG holds instance ids up to this.
+_MAX_ID = 65535
+# ASCII only: str.isdigit(), int() and float() also accept other scripts' digits, JSON does not,
+# and without re.ASCII a case-blind [A-Za-z] also matches the Kelvin sign and the long s.
 _MASK_NAME = re.compile(
-    r"(?P<index>\d+)_(?P<cls>[A-Za-z0-9-]+)(?:_(?P<score>\d+(?:\.\d+)?))?\.png", re.IGNORECASE
+    r"(?P<index>[0-9]+)_(?P<cls>[A-Za-z0-9-]+)(?:_(?P<score>[0-9]+(?:\.[0-9]+)?))?\.png",
+    re.IGNORECASE | re.ASCII,
 )
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_INDEX = re.compile(r"[0-9]{1,18}")  # fits int64
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _YOLO_NAME_FILES = ("classes.txt", "data.yaml", "dataset.yaml")
 
 
@@ -170,13 +198,14 @@ class MaskSource(ABC):
         label = self._labels.get(class_name.strip().lower())
         if label is None:
             known = ", ".join(sorted(self._labels))
+            # repr() keeps a name with newlines or control characters on one line.
             raise InputError(
-                f"{what}: class '{class_name}' is not in the class map (known: {known}); "
-                f"map it with --class-map '{class_name}=ripe' (or =unripe)",
+                f"{what}: class {class_name!r} is not in the class map (known: {known}); "
+                f"map it with --class-map {class_name + '=ripe'!r} (or =unripe)",
                 file,
             )
         if not (_is_number(score) and 0.0 <= score <= 1.0):
-            raise InputError(f"{what}: score {score!r} is not a number in [0, 1]", file)
+            raise InputError(f"{what}: score {_show(score)} is not a number in [0, 1]", file)
         return Instance(id=id_, label=label, score=float(score), mask=mask, class_name=class_name)
 
 
@@ -193,36 +222,46 @@ class _CocoSource(MaskSource):
                 path,
             )
         self._require(data, ("images", "annotations", "categories"), "the COCO file")
-        self._images: dict[object, dict] = {}
+        self._images: dict[int, dict] = {}
         self._by_name: dict[str, list[dict]] = {}
         for i, image in enumerate(self._list(data, "images")):
-            self._require(image, ("id", "file_name", "width", "height"), f"images[{i}]")
+            what = f"images[{i}]"
+            self._require(image, ("id", "file_name", "width", "height"), what)
+            self._check_id(image, "id", what)
             if image["id"] in self._images:
-                raise InputError(f"images[{i}]: image id {image['id']!r} is used twice", path)
+                raise InputError(f"{what}: image id {_show(image['id'])} is used twice", path)
             sizes_ok = all(_is_int(image[k]) and image[k] > 0 for k in ("width", "height"))
             if not isinstance(image["file_name"], str) or not sizes_ok:
                 raise InputError(
-                    f"images[{i}]: needs a string file_name and positive integer width and height",
+                    f"{what}: needs a string file_name and positive integer width and height",
                     path,
                 )
             self._images[image["id"]] = image
             self._by_name.setdefault(_basename(image["file_name"]), []).append(image)
-        self._categories: dict[object, str] = {}
+        self._categories: dict[int, str] = {}
         for i, category in enumerate(self._list(data, "categories")):
-            self._require(category, ("id", "name"), f"categories[{i}]")
+            what = f"categories[{i}]"
+            self._require(category, ("id", "name"), what)
+            self._check_id(category, "id", what)
+            if category["id"] in self._categories:
+                raise InputError(f"{what}: category id {_show(category['id'])} is used twice", path)
             if not isinstance(category["name"], str):
-                raise InputError(f"categories[{i}]: the name must be a string", path)
+                raise InputError(f"{what}: the name must be a string", path)
             self._categories[category["id"]] = category["name"]
-        self._annotations: dict[object, list[tuple[str, dict]]] = {}
+        self._annotations: dict[int, list[tuple[str, dict]]] = {}
         for i, ann in enumerate(self._list(data, "annotations")):
-            has_id = isinstance(ann, dict) and "id" in ann
-            what = f"annotation {ann['id']}" if has_id else f"annotations[{i}]"
+            what = f"annotations[{i}]"
+            if isinstance(ann, dict) and "id" in ann:
+                self._check_id(ann, "id", what)
+                what = f"annotation {_show(ann['id'])}"
             self._require(ann, ("image_id", "category_id", "segmentation"), what)
+            for key in ("image_id", "category_id"):
+                self._check_id(ann, key, what)
             if ann["image_id"] not in self._images:
-                raise InputError(f"{what}: image_id {ann['image_id']!r} is not in 'images'", path)
+                raise InputError(f"{what}: image_id {_show(ann['image_id'])} is not in 'images'", path)
             if ann["category_id"] not in self._categories:
                 raise InputError(
-                    f"{what}: category_id {ann['category_id']!r} is not in 'categories'", path
+                    f"{what}: category_id {_show(ann['category_id'])} is not in 'categories'", path
                 )
             self._annotations.setdefault(ann["image_id"], []).append((what, ann))
 
@@ -232,6 +271,11 @@ class _CocoSource(MaskSource):
         missing = [k for k in keys if k not in obj]
         if missing:
             raise InputError(f"{what} has no '{missing[0]}'", self.path)
+
+    def _check_id(self, obj: dict, key: str, what: str) -> None:
+        # Ids are dict keys here: a list would not hash, and 1.0 or true would alias 1.
+        if not _is_int(obj[key]):
+            raise InputError(f"{what}: '{key}' must be an integer, got {_show(obj[key])}", self.path)
 
     def _list(self, data: dict, key: str) -> list:
         if not isinstance(data[key], list):
@@ -247,23 +291,25 @@ class _CocoSource(MaskSource):
         if not matches:
             return []
         if len(matches) > 1:
-            ids = ", ".join(repr(m["id"]) for m in matches)
+            ids = ", ".join(_show(m["id"]) for m in matches)
             raise InputError(
-                f"images {ids} all have the file name '{name}': cannot tell which is this frame",
+                f"images {ids} all have the file name {name!r}: cannot tell which is this frame",
                 self.path,
             )
         image = matches[0]
         height, width = shape
         if (image["height"], image["width"]) != (height, width):
             raise InputError(
-                f"image '{image['file_name']}' is {image['width']}x{image['height']} in the COCO file "
-                f"but the frame is {width}x{height}",
+                f"image {image['file_name']!r} is {image['width']}x{image['height']} in the COCO "
+                f"file but the frame is {width}x{height}",
                 self.path,
             )
+        annotations = self._annotations.get(image["id"], [])
+        _check_count(len(annotations), shape, self.path)
         instances = []
-        for what, ann in self._annotations.get(image["id"], []):
+        for what, ann in annotations:
             try:
-                mask = _coco_mask(ann["segmentation"], (height, width))
+                mask = _coco_mask(ann["segmentation"], shape)
             except ValueError as err:
                 raise InputError(f"{what}: {err}", self.path) from None
             class_name, score = self._categories[ann["category_id"]], ann.get("score", 1.0)
@@ -282,24 +328,28 @@ class _YoloSource(MaskSource):
 
     def read(self, frame_id: str, rgb_name: str, shape: tuple[int, int]) -> list[Instance]:
         txt = self.path / f"{frame_id}.txt"
-        if not txt.is_file():
+        if not _is_regular(txt):
             return []
         height, width = shape
+        # Split on newlines only, so that line numbers are an editor's (splitlines() also breaks
+        # at form feeds and U+2028).
+        lines = [(n, line.split()) for n, line in enumerate(_read_text(txt).split("\n"), 1)]
+        lines = [(n, tokens) for n, tokens in lines if tokens]
+        _check_count(len(lines), shape, txt)
         instances = []
-        for lineno, line in enumerate(_read_text(txt).splitlines(), 1):
-            tokens = line.split()
-            if not tokens:
-                continue
+        for lineno, tokens in lines:
             what = f"line {lineno}"
-            try:
-                values = [float(t) for t in tokens]
-            except ValueError:
-                raise InputError(f"{what}: expected numbers, got '{line.strip()}'", txt) from None
+            if not all(_NUMBER.fullmatch(t) for t in tokens):
+                raise InputError(f"{what}: expected numbers, got {_show(' '.join(tokens))}", txt)
+            values = np.array(tokens, dtype=np.float64)
             cls = values[0]
-            if not (cls.is_integer() and cls >= 0):
+            if not (cls.is_integer() and 0 <= cls < 2**31):
                 raise InputError(
-                    f"{what}: the class index {tokens[0]} is not a non-negative integer", txt
+                    f"{what}: the class index {_show(tokens[0])} is not a non-negative integer "
+                    "below 2^31",
+                    txt,
                 )
+            index = int(cls)
             # class + x/y pairs is an odd count; an even count carries a trailing confidence.
             coords, score = (values[1:-1], values[-1]) if len(values) % 2 == 0 else (values[1:], 1.0)
             if len(coords) < 6:
@@ -308,10 +358,9 @@ class _YoloSource(MaskSource):
                     "(is this a box label rather than YOLO-seg?)",
                     txt,
                 )
-            points = np.asarray(coords).reshape(-1, 2)
+            points = coords.reshape(-1, 2)
             if not np.all((points >= -_YOLO_TOLERANCE) & (points <= 1 + _YOLO_TOLERANCE)):
                 raise InputError(f"{what}: coordinates must be normalised to [0, 1]", txt)
-            index = int(cls)
             if self._names is None:
                 class_name = str(index)
             elif index in self._names:
@@ -322,8 +371,13 @@ class _YoloSource(MaskSource):
                     f"({len(self._names)} names)",
                     txt,
                 )
-            mask = _fill_polygons([np.clip(points, 0.0, 1.0) * (width, height)], shape)
-            instances.append(self._instance(len(instances) + 1, class_name, score, mask, txt, what))
+            try:
+                mask = _fill_polygons([np.clip(points, 0.0, 1.0) * (width, height)], shape)
+            except ValueError as err:
+                raise InputError(f"{what}: {err}", txt) from None
+            instances.append(
+                self._instance(len(instances) + 1, class_name, float(score), mask, txt, what)
+            )
         return instances
 
 
@@ -332,13 +386,13 @@ class _IdPngSource(MaskSource):
 
     def read(self, frame_id: str, rgb_name: str, shape: tuple[int, int]) -> list[Instance]:
         png = self.path / f"{frame_id}.png"
-        if not png.is_file():
+        if not _is_regular(png):
             return []
-        ids_image = read_image(png, color=False)
-        _check_size(ids_image.shape, shape, png)
+        ids_image = _read_mask_png(png, shape)
         ids = [int(v) for v in np.unique(ids_image) if v != 0]
+        _check_count(len(ids), shape, png)
         sidecar = png.with_suffix(".json")
-        if not sidecar.is_file():
+        if not _is_regular(sidecar):
             return [
                 self._instance(i, self._default_class, 1.0, ids_image == i, png, f"instance {i}")
                 for i in ids
@@ -367,12 +421,12 @@ class _MaskFolderSource(MaskSource):
         folder = self.path / frame_id
         if not folder.is_dir():
             return []
-        pngs = [f for f in _list_dir(folder) if f.suffix.lower() == ".png"]
+        pngs = [f for f in _list_dir(folder) if f.suffix.lower() == ".png" and _is_regular(f)]
+        _check_count(len(pngs), shape, folder)
         named = sorted(((f, _MASK_NAME.fullmatch(f.name)) for f in pngs), key=_mask_order)
         instances = []
         for n, (file, match) in enumerate(named, 1):
-            image = read_image(file, color=False)
-            _check_size(image.shape, shape, file)
+            image = _read_mask_png(file, shape)
             if match:
                 class_name = match["cls"]
                 score = float(match["score"]) if match["score"] else 1.0
@@ -418,12 +472,12 @@ def open_masks(
     """
     path = Path(path)
     labels = {**DEFAULT_CLASS_MAP, **_normalise_class_map(class_map or {})}
-    if path.is_file():
+    if not path.is_dir():
+        if not _is_regular(path):
+            raise InputError("no such file or folder", path)
         if path.suffix.lower() == ".json":
             return _CocoSource(path, labels, default_class)
         raise InputError(_NO_MASKS, path)
-    if not path.is_dir():
-        raise InputError("no such file or folder", path)
     entries = _list_dir(path)
     suffixes = {e.suffix.lower() for e in entries if e.is_file() and e.name.lower() != "classes.txt"}
     if ".txt" in suffixes:
@@ -449,6 +503,51 @@ def _is_number(value: object) -> bool:
     return _is_int(value) or isinstance(value, float)
 
 
+def _show(value: object) -> str:
+    """A short one-line rendering of an untrusted value for an error message: repr() cut to 40
+    characters, of a scalar or a small flat list or dict; only the size of a bigger or nested one,
+    whose repr may be huge or recurse too deeply."""
+    if isinstance(value, (list, dict)):
+        items = list(value.values() if isinstance(value, dict) else value)
+        if len(items) > 4 or any(isinstance(v, (list, dict)) for v in items):
+            kind = "a JSON array" if isinstance(value, list) else "a JSON object"
+            return f"{kind} of {len(items)} item{'' if len(items) == 1 else 's'}"
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _is_regular(path: Path) -> bool:
+    """Whether a regular file is at ``path`` (links followed); False when nothing is there.
+
+    Raises
+    ------
+    InputError
+        When something else is there (a folder, FIFO, device or socket): reading a FIFO or a
+        device would block or never end.
+    """
+    try:
+        mode = path.stat().st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return False
+    except OSError as err:
+        raise InputError(f"cannot read: {err.strerror}", path) from None
+    if not stat.S_ISREG(mode):
+        raise InputError("not a regular file (a folder, FIFO or device)", path)
+    return True
+
+
+def _check_count(count: int, shape: tuple[int, int], path: Path) -> None:
+    """Refuse more instances in one frame than fit in :data:`_MASK_BUDGET` bytes of masks, before
+    any is decoded."""
+    limit = _MASK_BUDGET // (shape[0] * shape[1])
+    if count > limit:
+        raise InputError(
+            f"{count} instances in one frame: at most {limit} masks of {shape[1]}x{shape[0]} "
+            f"pixels fit in {_MASK_BUDGET / 2**30:g} GiB",
+            path,
+        )
+
+
 def _list_dir(folder: Path) -> list[Path]:
     try:
         return list(folder.iterdir())
@@ -466,11 +565,36 @@ def _read_text(path: Path) -> str:
 
 
 def _read_json(path: Path) -> object:
+    """The parsed JSON file. NaN and Infinity (which Python's json accepts) load as floats, and
+    every field is checked for them where it is used."""
+    text = _read_text(path)
     try:
-        return json.loads(_read_text(path))
+        return json.loads(text)
     except json.JSONDecodeError as err:
         message = f"invalid JSON at line {err.lineno} column {err.colno}: {err.msg}"
         raise InputError(message, path) from None
+    except RecursionError:
+        raise InputError("invalid JSON: nested too deeply", path) from None
+    except ValueError:  # int() refuses integers longer than Python's limit
+        limit = sys.get_int_max_str_digits()
+        raise InputError(f"invalid JSON: an integer has more than {limit} digits", path) from None
+
+
+def _read_mask_png(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """A single-channel mask PNG of the frame's (height, width) ``shape``, as stored (uint8 or
+    uint16). The header's size is checked before decoding, so that a PNG declaring a huge image
+    is refused without allocating it."""
+    try:
+        with path.open("rb") as file:
+            head = file.read(24)
+    except OSError as err:
+        raise InputError(f"cannot read image: {err.strerror}", path) from None
+    # A file that is not a PNG is left to read_image, which says so.
+    if len(head) == 24 and head.startswith(_PNG_SIGNATURE) and head[12:16] == b"IHDR":
+        width, height = struct.unpack(">II", head[16:24])
+        _check_size((height, width), shape, path)
+    # read_image checks that the image decodes to the size its header says.
+    return read_image(path, color=False)
 
 
 def _check_size(mask_shape: tuple[int, int], shape: tuple[int, int], path: Path) -> None:
@@ -484,14 +608,16 @@ def _read_sidecar(path: Path) -> dict[int, tuple[str, object]]:
     """Instance id -> (class name, score) from an id PNG's JSON sidecar.
 
     Accepts ``{"1": "ripe"}`` and ``{"1": {"class": "ripe", "score": 0.9}}``; scores default to 1.
+    Keys are plain decimal ids from 1 to 65535, as :func:`write_id_masks` writes them.
     """
     data = _read_json(path)
     if not isinstance(data, dict):
         raise InputError('expected a JSON object of instance id -> class, e.g. {"1": "ripe"}', path)
     classes: dict[int, tuple[str, object]] = {}
     for key, value in data.items():
-        if not key.strip().isdigit() or int(key) == 0:
-            raise InputError(f"key '{key}' is not a positive instance id", path)
+        # Only the canonical spelling, so that "7" and "07" cannot both name instance 7.
+        if not (re.fullmatch(r"[1-9][0-9]{0,4}", key) and int(key) <= _MAX_ID):
+            raise InputError(f"key {_show(key)} is not an instance id from 1 to {_MAX_ID}", path)
         if isinstance(value, dict):
             if not isinstance(value.get("class"), str):
                 raise InputError(f"instance {key} has no string 'class'", path)
@@ -508,7 +634,7 @@ def _find_yolo_names(folder: Path) -> tuple[Path | None, dict[int, str] | None]:
     for directory in (folder, folder.parent):
         for name in _YOLO_NAME_FILES:
             file = directory / name
-            if file.is_file():
+            if _is_regular(file):
                 text = _read_text(file)
                 parse = _classes_txt if name == "classes.txt" else _yaml_names
                 return file, parse(text, file)
@@ -543,16 +669,16 @@ def _yaml_names(text: str, path: Path) -> dict[int, str]:
                 block.append(line.strip())
         items = [(None, b[1:]) if b.startswith("-") else _key_value(b) for b in block]
     else:
-        raise InputError(f"cannot parse names: '{inline}'", path)
+        raise InputError(f"cannot parse names: {_show(inline)}", path)
     names: dict[int, str] = {}
     for position, (key, value) in enumerate(items):
         value = _unquote(value)
         if key is None:
             names[position] = value
-        elif _unquote(key).isdigit():
+        elif _INDEX.fullmatch(_unquote(key)):
             names[int(_unquote(key))] = value
         else:
-            raise InputError(f"names: '{key.strip()}' is not a class index", path)
+            raise InputError(f"names: {_show(key.strip())} is not a class index", path)
         if not value:
             raise InputError(f"names: class {key if key is not None else position} has no name", path)
     if not names:
@@ -577,10 +703,11 @@ def _unquote(text: str) -> str:
 
 
 def _fill_polygons(polygons: list[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
-    """Rasterise the union of polygons: a pixel is in when its centre is inside (even-odd rule).
+    """Rasterise the union of polygons by the pixel-centre rule of the module docstring.
 
-    This is the rule pycocotools approximates; cv2.fillPoly also fills every pixel the outline
-    touches, which grows a 12-pixel-radius disc by about a tenth in area.
+    Each edge is intersected with the centre line ``y = row + 0.5`` of every image row it
+    crosses; a polygon's crossings on a row, sorted, pair up into runs of inside centres. The work
+    is proportional to the crossings and to the polygons' bounding box, not to the image.
 
     Parameters
     ----------
@@ -593,27 +720,66 @@ def _fill_polygons(polygons: list[np.ndarray], shape: tuple[int, int]) -> np.nda
     -------
     ndarray
         (height, width) bool mask.
+
+    Raises
+    ------
+    ValueError
+        If a coordinate is not finite or lies more than one image size outside the image, or the
+        edges cross more rows than the image has pixels (no outline of a berry does).
     """
     height, width = shape
-    centres = np.arange(height) + 0.5
+    start = np.concatenate(polygons)
+    if not np.isfinite(start).all():
+        raise ValueError("polygon coordinates must be finite numbers")
+    # Points a little outside the image are common (annotation tools, rounding); points a whole
+    # image away are no berry's outline, and near 1e308 the differences below overflow to inf.
+    if not ((start >= (-width, -height)) & (start <= (2 * width, 2 * height))).all():
+        raise ValueError(
+            f"polygon coordinates lie more than one image size outside the {width}x{height} image"
+        )
     mask = np.zeros(shape, dtype=bool)
-    for polygon in polygons:
-        start, end = polygon, np.roll(polygon, -1, axis=0)
-        # Edges crossing each row's centre line, half-open in y so a shared vertex counts once.
-        below = centres[:, None] >= start[:, 1], centres[:, None] >= end[:, 1]
-        rows, edges = np.nonzero(below[0] != below[1])
-        t = (centres[rows] - start[edges, 1]) / (end[edges, 1] - start[edges, 1])
-        x = start[edges, 0] + t * (end[edges, 0] - start[edges, 0])
-        # Each crossing toggles inside/outside from the first pixel whose centre lies right of it.
-        toggles = np.zeros((height, width + 1), dtype=np.int32)
-        np.add.at(toggles, (rows, np.clip(np.ceil(x - 0.5), 0, width).astype(np.intp)), 1)
-        mask |= np.cumsum(toggles[:, :width], axis=1) % 2 == 1
+    end = np.concatenate([np.roll(p, -1, axis=0) for p in polygons])
+    polygon = np.repeat(np.arange(len(polygons)), [len(p) for p in polygons])
+    # Each edge from its upper to its lower end, so that an edge shared by two polygons gives
+    # both the very same crossings and a centre on it goes to exactly one of them.
+    upward = start[:, 1] > end[:, 1]
+    start, end = np.where(upward[:, None], end, start), np.where(upward[:, None], start, end)
+    # Rows whose centre line each edge crosses, half-open in y so that a vertex shared by two
+    # edges counts once and horizontal edges never; only rows inside the image.
+    first = np.clip(np.ceil(start[:, 1] - 0.5), 0, height).astype(np.intp)
+    count = np.clip(np.ceil(end[:, 1] - 0.5), 0, height).astype(np.intp) - first
+    total = int(count.sum())
+    if total > height * width:
+        raise ValueError(
+            f"the polygons cross the pixel rows {total} times, more than the image has pixels"
+        )
+    edge = np.repeat(np.arange(len(count)), count)
+    row = first[edge] + np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+    (x0, y0), (x1, y1) = start[edge].T, end[edge].T
+    # Multiplying before dividing makes a crossing that lies exactly on a pixel centre (as with
+    # integer or half-integer vertices) come out exact, so the top-left rule holds there.
+    x = x0 + (row + 0.5 - y0) * (x1 - x0) / (y1 - y0)
+    order = np.lexsort((x, row, polygon[edge]))
+    # The first pixel whose centre is at or right of each crossing.
+    col = np.clip(np.ceil(x[order] - 0.5), 0, width).astype(np.intp)
+    row, begin, stop = row[order][0::2], col[0::2], col[1::2]
+    keep = begin < stop
+    row, begin, stop = row[keep], begin[keep], stop[keep]
+    if not row.size:
+        return mask
+    # Runs of different polygons may overlap: +1 where a run begins, -1 where it stops, and a
+    # pixel is in when its row's running sum is positive.
+    top, left = row.min(), begin.min()
+    delta = np.zeros((row.max() + 1 - top, stop.max() + 1 - left), dtype=np.int32)
+    np.add.at(delta, (row - top, begin - left), 1)
+    np.add.at(delta, (row - top, stop - left), -1)
+    mask[top : row.max() + 1, left : stop.max()] = np.cumsum(delta[:, :-1], axis=1) > 0
     return mask
 
 
 def _coco_mask(segmentation: object, shape: tuple[int, int]) -> np.ndarray:
     """Decode a COCO segmentation (polygons, uncompressed or compressed RLE) into a (h, w) bool
-    mask; raises ValueError describing what is malformed."""
+    mask; raises ValueError describing what is malformed, before allocating anything."""
     if isinstance(segmentation, list):
         if not segmentation:
             raise ValueError("the segmentation is an empty polygon list")
@@ -623,67 +789,129 @@ def _coco_mask(segmentation: object, shape: tuple[int, int]) -> np.ndarray:
                 raise ValueError("a polygon must be a flat list of numbers [x1, y1, x2, y2, ...]")
             if len(polygon) < 6 or len(polygon) % 2:
                 raise ValueError(f"a polygon needs at least 3 x, y pairs, got {len(polygon)} numbers")
-            polygons.append(np.asarray(polygon, dtype=np.float64).reshape(-1, 2))
+            try:
+                polygons.append(np.array(polygon, dtype=np.float64).reshape(-1, 2))
+            except OverflowError:  # an integer beyond float range
+                raise ValueError(
+                    "polygon coordinates lie more than one image size outside the image"
+                ) from None
         return _fill_polygons(polygons, shape)
     if not isinstance(segmentation, dict) or not {"counts", "size"} <= segmentation.keys():
         raise ValueError(
             "the segmentation must be a list of polygons or an RLE object with 'counts' and 'size'"
         )
-    if segmentation["size"] != list(shape):
-        raise ValueError(
-            f"the RLE size {segmentation['size']!r} is not the image's [height, width] {list(shape)}"
-        )
+    size = segmentation["size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(_is_int(v) for v in size)):
+        raise ValueError(f"the RLE size {_show(size)} is not a list [height, width] of integers")
+    if size != list(shape):
+        raise ValueError(f"the RLE size {size} is not the image's [height, width] {list(shape)}")
     counts = segmentation["counts"]
     if isinstance(counts, str):
-        counts = _rle_string_counts(counts)
-    elif not isinstance(counts, list) or not all(_is_int(c) for c in counts):
+        runs = _rle_string_counts(counts, shape[0] * shape[1])
+    elif isinstance(counts, list):
+        runs = _rle_list_counts(counts, shape[0] * shape[1])
+    else:
         raise ValueError("RLE counts must be a list of integers or a compressed string")
-    return _rle_decode(counts, shape)
+    return _rle_decode(runs, shape)
 
 
-def _rle_string_counts(text: str) -> list[int]:
-    """Run lengths from a COCO compressed RLE string (cocoapi ``rleFrString``).
+def _rle_list_counts(counts: list, pixels: int) -> np.ndarray:
+    """Uncompressed RLE counts as (n,) int64 run lengths, each checked to be in [0, pixels]."""
+    # type(), not isinstance(): JSON true and false are bools, a subclass of int.
+    if not set(map(type, counts)) <= {int}:
+        raise ValueError("RLE counts must be a list of integers or a compressed string")
+    if len(counts) > pixels + 1:
+        raise ValueError(f"RLE counts hold {len(counts)} runs, more than the image has pixels")
+    try:
+        runs = np.array(counts, dtype=np.int64)
+    except OverflowError:  # beyond int64, which numpy refuses
+        runs = None
+    if runs is None or (runs.size and (runs.min() < 0 or runs.max() > pixels)):
+        value = next(c for c in counts if not 0 <= c <= pixels)
+        raise ValueError(f"RLE count {_show(value)} is not a run length from 0 to {pixels}")
+    return runs
+
+
+def _rle_string_counts(text: str, pixels: int) -> np.ndarray:
+    """Run lengths from a COCO compressed RLE string (cocoapi ``rleFrString``), decoded with
+    numpy and checked against an image of ``pixels`` pixels.
 
     Each run is a signed integer in little-endian groups of 5 bits, one character per group
     (``chr(48 + bits)``, bit 0x20 = more groups follow, bit 0x10 of the last group = sign); from
     the fourth run on, the value is stored as the difference to the run two before.
+
+    Returns
+    -------
+    ndarray
+        (n,) int64 run lengths, each in [0, pixels].
     """
-    counts: list[int] = []
-    value, shift = 0, 0
-    for char in text:
-        group = ord(char) - 48
-        if not 0 <= group < 64:
-            raise ValueError(f"invalid character {char!r} in compressed RLE counts")
-        value |= (group & 0x1F) << shift
-        shift += 5
-        if group & 0x20:
-            continue
-        if group & 0x10:
-            value |= -1 << shift
-        if len(counts) > 2:
-            value += counts[-2]
-        if value < 0:
-            raise ValueError("compressed RLE counts decode to a negative run length")
-        counts.append(value)
-        value, shift = 0, 0
-    if shift:
+    # Enough groups for any value in [-pixels, pixels]; more would only encode overflow.
+    max_groups = (pixels.bit_length() + 5) // 5
+    if len(text) > max_groups * (pixels + 1):
+        raise ValueError("compressed RLE counts are longer than any mask of this size")
+    if not text:
+        return np.zeros(0, dtype=np.int64)
+    # One 4-byte code point per character; unsigned, so that characters below '0' wrap past 63.
+    codes = np.frombuffer(text.encode("utf-32-le", "surrogatepass"), dtype="<u4") - np.uint32(48)
+    bad = codes >= 64
+    if bad.any():
+        raise ValueError(f"invalid character {text[int(np.argmax(bad))]!r} in compressed RLE counts")
+    groups = codes.astype(np.int64)
+    ends = np.flatnonzero(groups & 0x20 == 0)  # a group without the continuation bit ends its run
+    if ends.size == 0 or ends[-1] != groups.size - 1:
         raise ValueError("compressed RLE counts are truncated")
-    return counts
+    lengths = np.diff(ends, prepend=-1)
+    if lengths.max() > max_groups:
+        raise ValueError("compressed RLE counts decode to a run longer than the image")
+    begins = ends + 1 - lengths
+    shifts = 5 * (np.arange(groups.size) - np.repeat(begins, lengths))
+    # The groups of a run are disjoint bit fields, so their sum is the value; the last group's
+    # bit 0x10 (= 2**4) is the sign: subtract 2**(5 * groups) when it is set.
+    values = np.add.reduceat((groups & 0x1F) << shifts, begins)
+    values -= (groups[ends] & 0x10) << (5 * lengths - 4)
+    if len(values) > pixels + 1 or values.min() < -pixels or values.max() > pixels:
+        raise ValueError("compressed RLE counts decode to a run longer than the image")
+    # Undo the differences: runs 1, 3, 5... and runs 2, 4, 6... are each a running sum. Values
+    # within +-pixels and at most pixels + 1 of them keep the sums far inside int64.
+    runs = values.copy()
+    runs[1::2] = np.cumsum(values[1::2])
+    runs[2::2] = np.cumsum(values[2::2])
+    if runs.min() < 0:
+        raise ValueError("compressed RLE counts decode to a negative run length")
+    if runs.max() > pixels:
+        raise ValueError("compressed RLE counts decode to a run longer than the image")
+    return runs
 
 
-def _rle_decode(counts: list[int], shape: tuple[int, int]) -> np.ndarray:
+def _rle_decode(runs: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Expand COCO run lengths (alternating 0 and 1 runs, starting with 0, column-major) into a
-    (h, w) bool mask; raises ValueError unless the runs are non-negative and cover h * w pixels."""
-    runs = np.asarray(counts, dtype=np.int64)
-    if (runs < 0).any():
-        raise ValueError("RLE counts must not be negative")
-    if runs.sum() != shape[0] * shape[1]:
-        raise ValueError(
-            f"RLE counts cover {int(runs.sum())} pixels, "
-            f"not {shape[0]}x{shape[1]} = {shape[0] * shape[1]}"
-        )
-    flat = np.repeat(np.arange(len(runs)) % 2 == 1, runs)
-    return flat.reshape(shape, order="F")
+    (h, w) bool mask, C-contiguous like every mask here.
+
+    Parameters
+    ----------
+    runs : ndarray
+        (n,) int64 run lengths, each in [0, h * w].
+    shape : tuple of int
+        (height, width).
+
+    Raises
+    ------
+    ValueError
+        Unless the runs cover exactly h * w pixels (checked before anything is allocated).
+    """
+    height, width = shape
+    ends = np.cumsum(runs)  # at most (h * w + 1) * h * w: no overflow
+    covered = int(ends[-1]) if ends.size else 0
+    if covered != height * width:
+        raise ValueError(f"RLE counts cover {covered} pixels, not {height}x{width} = {height * width}")
+    on = runs[1::2]
+    begins = ends[0::2][: on.size]  # an "on" run begins where the run of zeros before it ends
+    # Column-major index of every "on" pixel: its run's begin plus its place in the run.
+    index = np.arange(int(on.sum())) + np.repeat(begins - (np.cumsum(on) - on), on)
+    column, row = np.divmod(index, height)
+    mask = np.zeros(shape, dtype=bool)
+    mask.ravel()[row * width + column] = True
+    return mask
 
 
 def write_id_masks(folder: str | Path, frame_id: str, ids: np.ndarray, classes: Mapping[int, str]) -> None:
