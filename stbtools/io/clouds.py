@@ -2,20 +2,31 @@
 completion-pair ``.npz`` format (read and write).
 
 Readers fail loudly: a truncated, malformed or non-finite file raises :class:`InputError` naming the
-file, where Open3D's reader would only warn and return an empty cloud.
+file, where Open3D's reader would only warn and return an empty cloud. Every size a header declares
+is checked against the bytes the file holds before anything is allocated for it, and ``.npz``
+members are parsed here rather than by ``numpy.load``, which allocates a member's declared shape
+before reading it and falls back to pickle for anything that is not a zip.
 """
 
 from __future__ import annotations
 
+import ast
 import io
+import math
+import warnings
 import zipfile
+import zlib
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO, NamedTuple
 
 import numpy as np
 
 from stbtools.errors import InputError
 from stbtools.io.atomic import atomic_write
+from stbtools.io.images import read_regular_file
 from stbtools.types import Cloud
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".npz")
@@ -26,107 +37,224 @@ _PLY_TYPES = {
     "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
 }  # fmt: skip
+_PLY_FORMATS = {"ascii": "<", "binary_little_endian": "<", "binary_big_endian": ">"}
+
+# What parsers and numpy raise on a malformed file besides OSError and ValueError (which covers
+# UnicodeDecodeError): left uncaught, EOFError or RecursionError would stop a whole batch.
+_MALFORMED = (
+    OSError, ValueError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error,
+    RuntimeError,  # NotImplementedError (deflate64), RecursionError, encrypted zip members
+    ArithmeticError,  # OverflowError
+    MemoryError,
+)  # fmt: skip
+# Exceptions whose own text says too little.
+_REASONS = {EOFError: "the data ends early", RecursionError: "nested too deeply", MemoryError: "too large to read"}
 
 
 def read_cloud(path: str | Path) -> Cloud:
-    """Read a point cloud by suffix (.ply, .pcd, .xyz, .npz). Points must be finite."""
+    """Read a point cloud by suffix (.ply, .pcd, .xyz, .npz, in any case). Points must be finite."""
     path = Path(path)
-    readers = {".ply": _read_ply, ".pcd": _read_pcd, ".xyz": _read_xyz, ".npz": _read_npz}
-    reader = readers.get(path.suffix.lower())
+    suffix = path.suffix.lower()
+    reader = _READERS.get(suffix)
     if reader is None:
-        raise InputError(f"unknown point-cloud format (expected one of {', '.join(readers)})", path)
-    try:
+        named = _shown(path.suffix) if path.suffix else "(no suffix)"
+        raise InputError(f"unknown point-cloud format {named} (known: {', '.join(CLOUD_SUFFIXES)})", path)
+    with _reading(path, suffix):
         cloud = reader(path)
-    except InputError:
-        raise
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except (OSError, ValueError, KeyError, IndexError, zipfile.BadZipFile) as exc:
-        raise InputError(f"malformed {path.suffix[1:].upper()} file: {exc}", path) from None
     bad = ~np.isfinite(cloud.points).all(axis=1)
     if bad.any():
         raise InputError(f"{int(bad.sum())} of {len(cloud)} points are NaN or infinite", path)
     return cloud
 
 
+@contextmanager
+def _reading(path: Path, kind: str) -> Iterator[None]:
+    """The one boundary of every reader here: whatever a malformed file makes a parser raise
+    becomes an :class:`InputError` naming the file."""
+    try:
+        yield
+    except _MALFORMED as exc:
+        reason = next((text for cls, text in _REASONS.items() if isinstance(exc, cls)), None)
+        reason = reason or (str(exc).splitlines() or [type(exc).__name__])[0]
+        raise InputError(f"malformed {kind}: {_cut(reason, 200)}", path) from None
+
+
+def _shown(text: str) -> str:
+    """``text`` from a file, quoted for a one-line message and cut short."""
+    return _cut(repr(text))
+
+
+def _cut(text: str, limit: int = 60) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _count(word: str) -> int | None:
+    """A non-negative decimal count, or None (``int`` would also take '-5', '+5' and '1_0')."""
+    return int(word) if word.isascii() and word.isdigit() else None
+
+
+def _header_lines(data: bytes) -> Iterator[tuple[int, str, int]]:
+    """(line number, text, offset just past the line) for each header line; latin-1 never fails to
+    decode, so a comment in any encoding passes while a keyword in one does not match."""
+    offset, number = 0, 0
+    while (newline := data.find(b"\n", offset)) >= 0:
+        number += 1
+        yield number, data[offset:newline].decode("latin-1"), newline + 1
+        offset = newline + 1
+
+
 # --- PLY -----------------------------------------------------------------------------------------
 
 
+@dataclass
+class _Element:
+    name: str
+    count: int
+    props: list[tuple[str, str | None]]  # (name, numpy type), None for a list property
+
+
 def _read_ply(path: Path) -> Cloud:
-    data = path.read_bytes()
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise InputError("not a PLY file (no 'ply' magic or no end_header)", path)
-    body_start = data.index(b"\n", end) + 1
-    header = data[:end].decode("ascii", errors="replace").splitlines()
-    fmt, elements = None, []  # elements: [name, count, [(prop, dtype)]]
-    for line in header[1:]:
-        words = line.split()
-        if not words or words[0] in ("comment", "obj_info"):
-            continue
-        if words[0] == "format":
-            fmt = words[1]
-        elif words[0] == "element":
-            elements.append([words[1], int(words[2]), []])
-        elif words[0] == "property":
-            if not elements:
-                raise InputError("property before any element", path)
-            if words[1] == "list":
-                elements[-1][2].append((words[-1], None))
-            else:
-                elements[-1][2].append((words[-1], _PLY_TYPES[words[1]]))
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise InputError(f"unsupported PLY format {fmt!r}", path)
-    names = [e[0] for e in elements]
-    if "vertex" not in names:
+    data = read_regular_file(path)
+    fmt, elements, body_start = _ply_header(data, path)
+    by_name = {e.name: e for e in elements}
+    vertex = by_name.get("vertex")
+    if vertex is None:
         raise InputError("PLY has no vertex element", path)
+    before = elements[: elements.index(vertex)]
     # Elements before the vertices would have to be skipped; in practice vertices come first.
-    for name, count, props in elements[: names.index("vertex")]:
-        if count and any(t is None for _, t in props):
-            raise InputError(f"PLY element {name!r} with list properties precedes the vertices", path)
-    _, count, props = elements[names.index("vertex")]
-    if any(t is None for _, t in props):
+    for element in before:
+        if element.count and any(t is None for _, t in element.props):
+            raise InputError(f"PLY element {_shown(element.name)} with list properties precedes the vertices", path)
+    if any(t is None for _, t in vertex.props):
         raise InputError("PLY vertex element has list properties", path)
-    order = "<" if fmt == "binary_little_endian" else ">"
-    dtype = np.dtype([(p, order + t) for p, t in props])
-    skip = sum(c * np.dtype([(p, order + t) for p, t in pr]).itemsize for _, c, pr in
-               elements[: names.index("vertex")])  # fmt: skip
+    if not {"x", "y", "z"} <= {p for p, _ in vertex.props}:
+        raise InputError("PLY vertex element has no x, y, z properties", path)
+    order = _PLY_FORMATS[fmt]
+    dtype = np.dtype([(p, order + t) for p, t in vertex.props])
     if fmt == "ascii":
         lines = data[body_start:].decode("ascii").split("\n")
-        first = sum(c for _, c, _ in elements[: names.index("vertex")])
-        rows = [ln.split() for ln in lines[first : first + count]]
-        if len(rows) < count or any(len(r) < len(props) for r in rows):
-            raise InputError(f"truncated PLY: fewer than the {count} vertices the header promises", path)
-        table = np.array(rows, dtype=np.float64)
-        vertices = np.empty(count, dtype=dtype)
-        for i, (p, _) in enumerate(props):
-            vertices[p] = table[:, i]
+        first = sum(e.count for e in before)
+        rows = [ln.split() for ln in lines[first : first + vertex.count]]
+        if len(rows) < vertex.count:
+            raise InputError(f"truncated PLY: fewer than the {vertex.count} vertices the header promises", path)
+        wrong = next((i for i, r in enumerate(rows) if len(r) != len(dtype)), None)
+        if wrong is not None:
+            raise InputError(
+                f"PLY vertex {wrong} has {len(rows[wrong])} values, the header declares {len(dtype)}", path
+            )
+        vertices = _from_text(np.array(rows, dtype=np.float64).reshape(-1, len(dtype)), dtype, path)
     else:
-        needed = body_start + skip + count * dtype.itemsize
+        skip = sum(e.count * np.dtype([(p, order + t) for p, t in e.props]).itemsize for e in before if e.count)
+        needed = body_start + skip + vertex.count * dtype.itemsize
         if len(data) < needed:
             raise InputError(
                 f"truncated PLY: {len(data)} bytes, the header promises at least {needed}", path
             )
-        vertices = np.frombuffer(data, dtype=dtype, count=count, offset=body_start + skip)
+        vertices = np.frombuffer(data, dtype=dtype, count=vertex.count, offset=body_start + skip)
     return _cloud_from_fields(vertices, path)
+
+
+def _ply_header(data: bytes, path: Path) -> tuple[str, list[_Element], int]:
+    """The format, the elements and the offset of the body, read line by line up to the line that
+    is exactly ``end_header`` (a comment may mention it)."""
+    lines = _header_lines(data)
+    if next(lines, (0, ""))[1].strip() != "ply":
+        raise InputError("not a PLY file (no 'ply' magic)", path)
+    fmt, elements = None, []
+    for number, line, end in lines:
+        words = line.split()
+
+        def fault(problem: str) -> InputError:
+            return InputError(f"PLY header line {number} {_shown(line)}: {problem}", path)
+
+        keyword = words[0] if words else ""
+        if keyword in ("", "comment", "obj_info"):
+            continue
+        if keyword == "end_header" and len(words) == 1:
+            break
+        if keyword == "format":
+            if len(words) != 3 or words[1] not in _PLY_FORMATS:
+                raise fault(f"expected 'format {'|'.join(_PLY_FORMATS)} 1.0'")
+            if fmt is not None:
+                raise fault("a second format line")
+            fmt = words[1]
+        elif keyword == "element":
+            count = _count(words[2]) if len(words) == 3 else None
+            if count is None:
+                raise fault("expected 'element NAME COUNT' with a non-negative integer COUNT")
+            if any(e.name == words[1] for e in elements):
+                raise fault(f"a second element {_shown(words[1])}")
+            elements.append(_Element(words[1], count, []))
+        elif keyword == "property":
+            if not elements:
+                raise fault("a property before any element")
+            is_list = words[1:2] == ["list"]
+            if len(words) != (5 if is_list else 3):
+                raise fault("expected 'property TYPE NAME' or 'property list COUNT_TYPE TYPE NAME'")
+            if is_list and _PLY_TYPES.get(words[2], "f")[0] not in "iu":  # unknown counts as not integer
+                raise fault(f"a list's count type must be an integer type, not {_shown(words[2])}")
+            kind = words[3] if is_list else words[1]
+            if kind not in _PLY_TYPES:
+                raise fault(f"unknown property type {_shown(kind)} (known: {', '.join(_PLY_TYPES)})")
+            if any(p == words[-1] for p, _ in elements[-1].props):
+                raise fault(f"a second property {_shown(words[-1])}")
+            elements[-1].props.append((words[-1], None if is_list else _PLY_TYPES[kind]))
+        else:
+            raise fault("unknown header keyword")
+    else:
+        raise InputError("not a PLY file (no end_header line)", path)
+    if fmt is None:
+        raise InputError("PLY header has no format line", path)
+    return fmt, elements, end
+
+
+def _from_text(table: np.ndarray, dtype: np.dtype, path: Path) -> np.ndarray:
+    """The rows of a float64 text table as a structured array of ``dtype``, one column per scalar
+    (a field of count c takes c columns); a value that an integer field cannot hold is refused
+    rather than wrapped."""
+    out = np.empty(len(table), dtype=dtype)
+    column = 0
+    for name in dtype.names:
+        field = dtype[name]
+        width = math.prod(field.shape)
+        values = table[:, column : column + width].reshape((len(table), *field.shape))
+        if field.base.kind in "iu":
+            limits = np.iinfo(field.base)
+            if not ((values >= limits.min) & (values <= limits.max)).all():
+                raise InputError(f"field {_shown(name)} holds values that a {field.base} cannot hold", path)
+        with np.errstate(over="ignore"):  # too large for float32 becomes inf, refused with the NaNs
+            out[name] = values
+        column += width
+    return out
+
+
+def _columns(vertices: np.ndarray, names: tuple[str, ...], path: Path) -> np.ndarray | None:
+    """The named fields side by side as an (n, len(names)) array, or None when one is missing."""
+    fields = vertices.dtype.names or ()
+    if not all(k in fields for k in names):
+        return None
+    wide = next((k for k in names if vertices.dtype[k].shape), None)
+    if wide is not None:
+        raise InputError(f"field {wide!r} holds several values per point, expected one", path)
+    return np.stack([vertices[k] for k in names], axis=1)
 
 
 def _cloud_from_fields(vertices: np.ndarray, path: Path) -> Cloud:
     """Build a Cloud from a structured array with x, y, z and optional colour and normal fields."""
-    fields = vertices.dtype.names or ()
-    if not all(k in fields for k in "xyz"):
+    points = _columns(vertices, ("x", "y", "z"), path)
+    if points is None:
         raise InputError("cloud has no x, y, z fields", path)
-    points = np.stack([vertices[k].astype(np.float64) for k in "xyz"], axis=1)
-    colors = normals = None
+    colors = None
     for names in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
-        if all(k in fields for k in names):
-            channels = np.stack([vertices[k] for k in names], axis=1)
-            # Colours stored as floats are in [0, 1].
-            colors = channels if channels.dtype.kind in "ui" else np.clip(channels * 255 + 0.5, 0, 255)
+        colors = _columns(vertices, names, path)
+        if colors is not None:
+            if colors.dtype.kind == "f":  # colours stored as floats are in [0, 1]
+                if not np.isfinite(colors).all():
+                    raise InputError("colours hold NaN or infinite values", path)
+                colors = np.clip(colors, 0, 1) * 255 + 0.5
             break
-    if all(k in fields for k in ("nx", "ny", "nz")):
-        normals = np.stack([vertices[k].astype(np.float64) for k in ("nx", "ny", "nz")], axis=1)
-    return Cloud(points, colors, normals)
+    normals = _columns(vertices, ("nx", "ny", "nz"), path)
+    return Cloud(points.astype(np.float64), colors, None if normals is None else normals.astype(np.float64))
 
 
 def write_ply(path: str | Path, cloud: Cloud) -> None:
@@ -154,79 +282,234 @@ def write_ply(path: str | Path, cloud: Cloud) -> None:
         handle.write(table.tobytes())
 
 
-# --- PCD, XYZ, NPZ -------------------------------------------------------------------------------
+# --- PCD, XYZ ------------------------------------------------------------------------------------
+
+_PCD_SIZES = {"F": (4, 8), "I": (1, 2, 4, 8), "U": (1, 2, 4, 8)}
+_PCD_KEYWORDS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
+
+
+class _PcdHeader(NamedTuple):
+    fields: list[str]
+    sizes: list[int]
+    types: list[str]
+    counts: list[int]
+    points: int
+    data: str
+    offset: int  # of the data
 
 
 def _read_pcd(path: Path) -> Cloud:
-    data = path.read_bytes()
-    header: dict[str, list[str]] = {}
-    offset = 0
-    while "DATA" not in header:
-        newline = data.find(b"\n", offset)
-        if newline < 0:
-            raise InputError("PCD header has no DATA line", path)
-        words = data[offset:newline].decode("ascii", errors="replace").split()
-        offset = newline + 1
-        if words and not words[0].startswith("#"):
-            header[words[0].upper()] = words[1:]
-    names = header["FIELDS"]
-    sizes = [int(s) for s in header["SIZE"]]
-    kinds = header["TYPE"]
-    counts = [int(c) for c in header.get("COUNT", ["1"] * len(names))]
-    points = int(header["POINTS"][0]) if "POINTS" in header else int(header["WIDTH"][0]) * int(
-        header.get("HEIGHT", ["1"])[0]
-    )
+    data = read_regular_file(path)
+    header = _pcd_header(data, path)
     dtype = np.dtype(
         [(n, f"<{k.lower()}{s}", (c,)) if c > 1 else (n, f"<{k.lower()}{s}")
-         for n, s, k, c in zip(names, sizes, kinds, counts)]
+         for n, s, k, c in zip(header.fields, header.sizes, header.types, header.counts)]
     )  # fmt: skip
-    mode = header["DATA"][0]
-    if mode == "ascii":
-        table = np.loadtxt(io.BytesIO(data[offset:]), ndmin=2)
+    points, offset = header.points, header.offset
+    if header.data == "ascii":
+        # Each point takes a line: a count the file cannot hold is refused before parsing.
+        if data.count(b"\n", offset) + 1 < points:
+            raise InputError(f"truncated PCD: fewer lines than the {points} points the header promises", path)
+        table = _text_table(io.BytesIO(data[offset:]))
         if len(table) < points:
             raise InputError(f"truncated PCD: {len(table)} of {points} points", path)
-        vertices = np.empty(points, dtype=dtype)
-        column = 0
-        for n, c in zip(names, counts):
-            vertices[n] = table[:points, column] if c == 1 else table[:points, column : column + c]
-            column += c
-    elif mode == "binary":
+        if points and table.shape[1] != sum(header.counts):
+            raise InputError(f"PCD rows hold {table.shape[1]} values, the header declares {sum(header.counts)}", path)
+        vertices = _from_text(table[:points], dtype, path)
+    elif header.data == "binary":
         if len(data) - offset < points * dtype.itemsize:
             raise InputError(f"truncated PCD: the header promises {points} points", path)
         vertices = np.frombuffer(data, dtype=dtype, count=points, offset=offset)
     else:
-        raise InputError(f"unsupported PCD DATA mode {mode!r} (ascii and binary are read)", path)
+        raise InputError(f"unsupported PCD DATA mode {_shown(header.data)} (ascii and binary are read)", path)
     cloud = _cloud_from_fields(vertices, path)
-    packed = next((n for n in ("rgb", "rgba") if n in names), None)
+    packed = next((n for n in ("rgb", "rgba") if n in header.fields), None)
     if packed is not None:  # PCL packs colour into the bits of one float
+        if vertices.dtype[packed] not in (np.dtype("<f4"), np.dtype("<u4"), np.dtype("<i4")):
+            raise InputError(f"PCD field {packed!r} must be one 4-byte value (packed colour)", path)
         bits = np.ascontiguousarray(vertices[packed]).view(np.uint32)
         colors = np.stack([(bits >> 16) & 255, (bits >> 8) & 255, bits & 255], axis=1)
         cloud = Cloud(cloud.points, colors, cloud.normals)
-    if all(k in names for k in ("normal_x", "normal_y", "normal_z")):
-        normals = np.stack([vertices[k] for k in ("normal_x", "normal_y", "normal_z")], axis=1)
+    normals = _columns(vertices, ("normal_x", "normal_y", "normal_z"), path)
+    if normals is not None:
         cloud = Cloud(cloud.points, cloud.colors, normals)
     return cloud
 
 
+def _pcd_header(data: bytes, path: Path) -> _PcdHeader:
+    """The header up to its DATA line, its fields checked against each other: FIELDS, SIZE, TYPE and
+    COUNT list one value per field, and POINTS (else WIDTH x HEIGHT) counts the points."""
+    lines: dict[str, tuple[int, list[str]]] = {}  # keyword: (line number, values)
+    for number, line, offset in _header_lines(data):
+        words = line.split()
+        if not words or words[0].startswith("#"):
+            continue
+        keyword = words[0].upper()
+        if keyword not in _PCD_KEYWORDS or keyword in lines:
+            problem = "unknown header keyword" if keyword not in _PCD_KEYWORDS else f"a second {keyword} line"
+            raise InputError(f"PCD header line {number} {_shown(line)}: {problem}", path)
+        lines[keyword] = (number, words[1:])
+        if keyword == "DATA":
+            break
+    else:
+        raise InputError("PCD header has no DATA line", path)
+
+    def fault(keyword: str, problem: str) -> InputError:
+        number, values = lines[keyword]
+        return InputError(f"PCD header line {number} {_shown(' '.join([keyword, *values]))}: {problem}", path)
+
+    missing = [k for k in ("FIELDS", "SIZE", "TYPE") if not lines.get(k, (0, []))[1]]
+    if missing:
+        raise InputError(f"PCD header has no {', '.join(missing)} line", path)
+    fields = lines["FIELDS"][1]
+    if len(set(fields)) < len(fields):
+        raise fault("FIELDS", "a field name appears twice")
+    values = {"COUNT": ["1"] * len(fields)} | {k: v for k, (_, v) in lines.items()}
+    for keyword in ("SIZE", "TYPE", "COUNT"):
+        if len(values[keyword]) != len(fields):
+            raise fault(keyword, f"{len(values[keyword])} values for the {len(fields)} FIELDS")
+    sizes, counts = ([_count(v) for v in values[k]] for k in ("SIZE", "COUNT"))
+    for keyword, numbers in (("SIZE", sizes), ("COUNT", counts)):
+        if None in numbers or 0 in numbers:
+            raise fault(keyword, "expected positive integers")
+    types = [t.upper() for t in values["TYPE"]]
+    for name, kind, size in zip(fields, types, sizes):
+        if kind not in _PCD_SIZES:
+            raise fault("TYPE", f"field {_shown(name)} has TYPE {_shown(kind)}; the types are F, I and U")
+        if size not in _PCD_SIZES[kind]:
+            raise fault(
+                "SIZE", f"field {_shown(name)} of TYPE {kind} has SIZE {size}; F takes 4 or 8, I and U 1, 2, 4 or 8"
+            )
+    keys = ["POINTS"] if "POINTS" in lines else [k for k in ("WIDTH", "HEIGHT") if k in lines]
+    if not keys:
+        raise InputError("PCD header has neither POINTS nor WIDTH", path)
+    for keyword in keys:
+        if len(values[keyword]) != 1 or _count(values[keyword][0]) is None:
+            raise fault(keyword, "expected one non-negative integer")
+    if len(values["DATA"]) != 1:
+        raise fault("DATA", "expected 'DATA ascii' or 'DATA binary'")
+    points = math.prod(int(values[k][0]) for k in keys)
+    return _PcdHeader(fields, sizes, types, counts, points, values["DATA"][0], offset)
+
+
 def _read_xyz(path: Path) -> Cloud:
-    table = np.loadtxt(path, ndmin=2, comments="#")
+    table = _text_table(io.StringIO(read_regular_file(path).decode("utf-8")), comments="#")
+    if not len(table):
+        return Cloud(np.empty((0, 3)))
     if table.shape[1] < 3:
         raise InputError(f"expected at least 3 columns (x y z), got {table.shape[1]}", path)
     return Cloud(table[:, :3])
 
 
+def _text_table(stream: IO, **options) -> np.ndarray:
+    """``numpy.loadtxt(stream, ndmin=2)``, where text without rows is an empty table, not a warning."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "loadtxt: input contained no data", UserWarning)
+        return np.loadtxt(stream, ndmin=2, **options)
+
+
+# --- NPZ -----------------------------------------------------------------------------------------
+
+# The .npy type strings of numbers (numpy writes dtype.str): anything else, objects above all, is
+# refused before a byte of data is read.
+_NPY_NUMBERS = frozenset(np.dtype(c).newbyteorder(o).str for c in "?bBhHiIlLqQefdg" for o in "<>")
+_NPY_HEADER_LIMIT = 10000  # numpy's own bound on the header text it evaluates
+
+
+class _Npz:
+    """The arrays of an ``.npz`` archive (a zip of ``.npy`` members, as ``numpy.savez`` writes it),
+    each read only when asked for, after its declared shape has been checked against its size."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        data = read_regular_file(path)
+        if data.startswith(b"\x93NUMPY"):
+            raise self.fault("a plain .npy array, not an .npz (zip) archive")
+        if not data.startswith((b"PK\x03\x04", b"PK\x05\x06")):  # a member first, or an empty zip
+            raise self.fault("an empty file, not an .npz (zip) archive" if not data else "not an .npz (zip) archive")
+        self._zip = zipfile.ZipFile(io.BytesIO(data))
+        self.members = {name.removesuffix(".npy"): name for name in self._zip.namelist()}
+
+    def fault(self, problem: str) -> InputError:
+        return InputError(f"malformed .npz: {problem}", self.path)
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.members
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        info = self._zip.getinfo(self.members[key])
+        if info.flag_bits & 1:
+            raise self.fault(f"{key!r} is encrypted")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise self.fault(f"{key!r} uses zip compression method {info.compress_type}; numpy stores or deflates")
+        with self._zip.open(info) as member:
+            dtype, shape, fortran, start = _npy_header(member, lambda problem: self.fault(f"{key!r}: {problem}"))
+            count = math.prod(shape)
+            held = max(info.file_size - start, 0)
+            if count * dtype.itemsize > held:
+                raise self.fault(
+                    f"{key!r} declares shape {_cut(str(shape))} of {dtype} ({count * dtype.itemsize} bytes)"
+                    f" but holds {held} bytes"
+                )
+            payload = member.read()  # grows with the data actually there, however large file_size claims
+        if len(payload) < count * dtype.itemsize:
+            raise self.fault(f"{key!r} is truncated: {len(payload)} of {count * dtype.itemsize} bytes")
+        array = np.frombuffer(payload, dtype, count=count)
+        return array.reshape(shape[::-1]).T if fortran else array.reshape(shape)
+
+
+def _npy_header(member: IO[bytes], fault: Callable[[str], InputError]) -> tuple[np.dtype, tuple[int, ...], bool, int]:
+    """dtype, shape, Fortran order and data offset from a ``.npy`` header: magic, version, length and
+    a Python dict literal, evaluated here with ``ast.literal_eval`` (which never runs code)."""
+    magic = member.read(8)
+    if len(magic) < 8 or magic[:6] != b"\x93NUMPY" or magic[6] not in (1, 2, 3):
+        raise fault("not a .npy array (no magic of .npy version 1, 2 or 3)")
+    width = 2 if magic[6] == 1 else 4
+    length = int.from_bytes(member.read(width), "little")
+    if length > _NPY_HEADER_LIMIT:
+        raise fault(f"a header of {length} bytes (numpy reads at most {_NPY_HEADER_LIMIT})")
+    text = member.read(length)
+    try:
+        header = ast.literal_eval(text.decode("utf-8" if magic[6] == 3 else "latin-1"))
+    except (ValueError, SyntaxError, RecursionError, MemoryError):
+        header = None
+    if len(text) < length or not isinstance(header, dict) or set(header) != {"descr", "fortran_order", "shape"}:
+        raise fault("the header is not a dict literal of descr, fortran_order and shape")
+    descr, shape, fortran = header["descr"], header["shape"], header["fortran_order"]
+    if not isinstance(shape, tuple) or not all(type(n) is int and n >= 0 for n in shape):
+        raise fault(f"the shape {_cut(str(shape))} is not a tuple of non-negative integers")
+    if not isinstance(fortran, bool):
+        raise fault("fortran_order is neither True nor False")
+    if not isinstance(descr, str) or descr not in _NPY_NUMBERS:
+        raise fault(f"holds values of type {_shown(str(descr))}; only numbers are read (never pickled objects)")
+    return np.dtype(descr), shape, fortran, 8 + width + length
+
+
 def _read_npz(path: Path) -> Cloud:
-    with np.load(path, allow_pickle=False) as archive:
-        for key in ("points", "xyz", "src_pcd"):
-            if key in archive:
-                return Cloud(_points_array(archive[key], key, path))
-        raise InputError(f"no point array (expected 'points' or 'src_pcd'; has {sorted(archive)})", path)
+    archive = _Npz(path)
+    key = next((k for k in ("points", "xyz", "src_pcd") if k in archive), None)
+    if key is None:
+        has = _cut(str(sorted(archive.members)))
+        raise InputError(f"no point array (expected 'points' or 'src_pcd'; has {has})", path)
+    return Cloud(_points_array(archive[key], key, path))
 
 
 def _points_array(array: np.ndarray, key: str, path: Path) -> np.ndarray:
     if array.ndim != 2 or array.shape[1] != 3:
         raise InputError(f"'{key}' has shape {array.shape}, expected (n, 3)", path)
-    return array.astype(np.float64)
+    return _float64(array)
+
+
+def _float64(array: np.ndarray) -> np.ndarray:
+    """``array`` as float64, where a long double too large for it becomes inf (then refused with
+    the NaNs) rather than a warning."""
+    with np.errstate(over="ignore"):
+        return array.astype(np.float64)
+
+
+_READERS: dict[str, Callable[[Path], Cloud]] = {
+    ".ply": _read_ply, ".pcd": _read_pcd, ".xyz": _read_xyz, ".npz": _read_npz,
+}  # fmt: skip
 
 
 # --- the published completion-pair format --------------------------------------------------------
@@ -251,21 +534,17 @@ def read_pair(path: str | Path) -> CompletionPair:
     A (3, 4) ``transform_gt`` (the simulated files) is completed to (4, 4).
     """
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            if "src_pcd" not in archive:
-                raise InputError(f"not a completion pair: no 'src_pcd' (has {sorted(archive)})", path)
-            partial = _points_array(archive["src_pcd"], "src_pcd", path)
-            complete = transform = None
-            if "model_pcd_transformed" in archive:
-                complete = _points_array(archive["model_pcd_transformed"], "model_pcd_transformed", path)
-            if "transform_gt" in archive:
-                transform = _as_4x4(archive["transform_gt"], path)
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise InputError(f"malformed .npz: {exc}", path) from None
-    for name, array in (("src_pcd", partial), ("model_pcd_transformed", complete)):
+    with _reading(path, ".npz"):
+        archive = _Npz(path)
+        if "src_pcd" not in archive:
+            raise InputError(f"not a completion pair: no 'src_pcd' (has {_cut(str(sorted(archive.members)))})", path)
+        partial = _points_array(archive["src_pcd"], "src_pcd", path)
+        complete = transform = None
+        if "model_pcd_transformed" in archive:
+            complete = _points_array(archive["model_pcd_transformed"], "model_pcd_transformed", path)
+        if "transform_gt" in archive:
+            transform = _as_4x4(archive["transform_gt"], path)
+    for name, array in (("src_pcd", partial), ("model_pcd_transformed", complete), ("transform_gt", transform)):
         if array is not None and not np.isfinite(array).all():
             raise InputError(f"'{name}' holds NaN or infinite values", path)
     return CompletionPair(partial, complete, transform)
@@ -275,7 +554,7 @@ def _as_4x4(matrix: np.ndarray, path: Path) -> np.ndarray:
     if matrix.shape not in ((4, 4), (3, 4)):
         raise InputError(f"'transform_gt' has shape {matrix.shape}, expected (4, 4) or (3, 4)", path)
     out = np.eye(4)
-    out[:3] = matrix[:3]
+    out[:3] = _float64(matrix[:3])
     return out
 
 

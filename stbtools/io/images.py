@@ -1,12 +1,15 @@
 """Strict image reading and atomic image writing.
 
-OpenCV decodes a truncated PNG without complaint (or returns ``None`` with only a log line), so
-readers here check the file's structure first and fail with the file's name.
+OpenCV decodes a truncated PNG or JPEG without complaint (or returns ``None`` with only a log line),
+and allocates whatever size a header claims, so readers here check the file's structure first and
+fail with the file's name. Only PNG and JPEG are handed to OpenCV.
 """
 
 from __future__ import annotations
 
+import stat
 import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -16,7 +19,25 @@ from stbtools.errors import InputError
 from stbtools.io.atomic import write_bytes
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_END = b"IEND\xaeB`\x82"
+_JPEG_SIGNATURE = b"\xff\xd8\xff"
+# PNG colour type: (samples per pixel, the bit depths it allows).
+_PNG_COLOUR_TYPES = {0: (1, (1, 2, 4, 8, 16)), 2: (3, (8, 16)), 3: (1, (1, 2, 4, 8)), 4: (2, (8, 16)), 6: (4, (8, 16))}
+_DEFLATE_MAX_RATIO = 1032  # no deflate stream inflates to more than this many times its size
+_MAX_PIXELS = 1 << 30  # OpenCV's CV_IO_MAX_IMAGE_PIXELS: it refuses larger images with an error
+
+
+def read_regular_file(path: str | Path) -> bytes:
+    """The bytes of ``path``, which must be a regular file: reading a FIFO or a device would block
+    or never end, so those are refused from ``stat`` alone."""
+    path = Path(path)
+    try:
+        if not stat.S_ISREG(path.stat().st_mode):
+            raise InputError("not a regular file (a folder, FIFO or device)", path)
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
 
 
 def read_image(path: str | Path, *, color: bool) -> np.ndarray:
@@ -27,22 +48,25 @@ def read_image(path: str | Path, *, color: bool) -> np.ndarray:
     corrupt, or has the wrong number of channels.
     """
     path = Path(path)
+    data = read_regular_file(path)
+    size = None
+    if data.startswith(_PNG_SIGNATURE):
+        size = _png_size(data, path)
+    elif data.startswith(_JPEG_SIGNATURE) and path.suffix.lower() != ".png":
+        if not _jpeg_complete(data):
+            raise InputError("truncated JPEG (no end-of-image marker after its first scan)", path)
+    else:
+        raise InputError("not a PNG file" if path.suffix.lower() == ".png" else "not a PNG or JPEG image", path)
     try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(f"cannot read image: {exc.strerror or exc}", path) from None
-    is_png = data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR"
-    if path.suffix.lower() == ".png" and not is_png:
-        raise InputError("not a PNG file", path)
-    if is_png and _PNG_END not in data[-64:]:
-        raise InputError("truncated PNG (no IEND chunk)", path)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        image = None
     if image is None:
         raise InputError("not a readable PNG or JPEG image", path)
-    if is_png:
-        width, height = struct.unpack(">II", data[16:24])
-        if image.shape[:2] != (height, width):
-            raise InputError(f"the PNG header says {width}x{height} but it decodes to {image.shape[1]}x{image.shape[0]}", path)
+    if size is not None and image.shape[:2] != size[::-1]:
+        raise InputError(
+            f"the PNG header says {size[0]}x{size[1]} but it decodes to {image.shape[1]}x{image.shape[0]}", path
+        )
     if color:
         if image.ndim == 2:
             image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
@@ -54,6 +78,58 @@ def read_image(path: str | Path, *, color: bool) -> np.ndarray:
     if image.ndim != 2:
         raise InputError(f"expected a single-channel image, got {image.shape[2]} channels", path)
     return image
+
+
+def _png_size(data: bytes, path: Path) -> tuple[int, int]:
+    """(width, height) of a PNG whose chunks all lie inside the file, pass their CRC and end with
+    IEND. A CRC failure is refused here rather than by libpng, which prints it; a header claiming
+    more pixels than the image data can inflate to is refused before OpenCV allocates them."""
+    view = memoryview(data)
+    offset, header, image_data = len(_PNG_SIGNATURE), None, 0
+    while True:
+        # Too few bytes left for a chunk's length and type counts as a chunk running past the end.
+        length, kind = struct.unpack_from(">I4s", data, offset) if offset + 8 <= len(data) else (len(data), b"")
+        end = offset + 12 + length
+        if end > len(data):
+            raise InputError("truncated PNG (no IEND chunk)", path)
+        if zlib.crc32(view[offset + 4 : end - 4]) != int.from_bytes(view[end - 4 : end], "big"):
+            raise InputError(f"corrupt PNG: chunk {kind!r} at byte {offset} fails its CRC check", path)
+        if header is None:
+            if kind != b"IHDR" or end - offset != 25:
+                raise InputError("not a PNG file (it does not start with an IHDR chunk)", path)
+            header = struct.unpack_from(">IIBB", data, offset + 8)
+        if kind == b"IDAT":
+            image_data += end - offset - 12
+        elif kind == b"IEND":
+            break
+        offset = end
+    width, height, depth, colour = header
+    samples, depths = _PNG_COLOUR_TYPES.get(colour, (0, ()))
+    if depth not in depths:
+        raise InputError(f"the PNG header's bit depth {depth} and colour type {colour} do not go together", path)
+    if not 0 < width < 1 << 31 or not 0 < height < 1 << 31 or width * height > _MAX_PIXELS:
+        raise InputError(f"the PNG header claims {width}x{height} pixels (OpenCV decodes 1 to 2^30)", path)
+    raw = height * (1 + (width * samples * depth + 7) // 8)  # filtered scanlines, without interlacing
+    if raw > _DEFLATE_MAX_RATIO * image_data:
+        raise InputError(
+            f"the PNG header claims {width}x{height} pixels, more than its {image_data} bytes of image data hold", path
+        )
+    return width, height
+
+
+def _jpeg_complete(data: bytes) -> bool:
+    """Whether a JPEG ends its image: the marker segments are walked to the first scan (skipping an
+    EXIF thumbnail with its own markers), after which only the end-of-image marker can hold FF D9,
+    for the coded data stuffs every FF with 00."""
+    offset = 2  # past the start-of-image marker
+    while offset + 4 <= len(data) and data[offset] == 0xFF:
+        if data[offset + 1] == 0xDA:  # start of scan
+            return data.rfind(b"\xff\xd9") > offset
+        if data[offset + 1] == 0xFF:  # a fill byte before a marker
+            offset += 1
+        else:
+            offset += 2 + int.from_bytes(data[offset + 2 : offset + 4], "big")
+    return False
 
 
 def write_png(path: str | Path, image: np.ndarray) -> None:
