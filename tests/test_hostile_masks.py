@@ -377,7 +377,7 @@ PALETTE = png_chunk(b"PLTE", bytes(6))  # two black entries, for a palette PNG
         (lambda p: png_file(p, 64, 48, gray_rows(64, 48, 2), colour=4), "expected a single-channel image"),
         (lambda p: png_file(p, 64, 48, gray_rows(64, 48), colour=3, extra=PALETTE), "single-channel image"),
         (lambda p: png_file(p, 64, 48, b"\x00" * 10), "not a readable PNG"),
-        (lambda p: p.write_bytes(b"\x89PNG\r\n\x1a\n"), "not a PNG"),
+        (lambda p: p.write_bytes(b"\x89PNG\r\n\x1a\n"), "truncated PNG"),
         (lambda p: p.mkdir(), "not a regular file"),
         (lambda p: fifo(p), "not a regular file"),
     ],
