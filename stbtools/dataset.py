@@ -23,6 +23,7 @@ from stbtools.config import check_config, to_dict
 from stbtools.complete.train import load_pairs, split_by_group
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import read_json, write_bytes, write_json
+from stbtools.io.images import decode_image
 from stbtools.io.paths import check_name, referenced
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
@@ -40,16 +41,13 @@ def _parse_check(path: Path) -> str | None:
     suffix = path.suffix.lower()
     try:
         if suffix == ".json":
-            json.loads(path.read_text())
+            read_json(path)
         elif suffix == ".npz" and path.name != "occupancy.npz":
             read_pair(path)
         elif suffix in (".ply", ".pcd", ".xyz"):
             read_cloud(path)
         elif suffix == ".png":
-            import cv2
-
-            if cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is None:
-                return "not a readable PNG"
+            decode_image(path)
     except StbError as exc:
         return exc.message
     except (OSError, UnicodeDecodeError, ValueError) as exc:

@@ -21,6 +21,7 @@ import numpy as np
 
 from stbtools.capture import CaptureConfig, CapturedFrame, Item, Source
 from stbtools.errors import InputError
+from stbtools.io.clouds import read_npy
 from stbtools.io.frames import check_camera, check_float_depth
 from stbtools.io.images import read_image
 from stbtools.types import Camera
@@ -76,10 +77,7 @@ def _loader(folder: Path, number: str, camera: Camera):
         if own != camera:
             raise InputError(f"intrinsics differ from the first frame's ({own} vs {camera})", params)
         depth_path = folder / DEPTH.format(number)
-        try:
-            depth = np.load(depth_path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputError(f"not a readable .npy array: {exc}", depth_path) from None
+        depth = read_npy(depth_path)
         if depth.ndim != 2 or depth.dtype.kind != "f":
             raise InputError(f"expected (h, w) float depth, got {depth.dtype} {depth.shape}", depth_path)
         depth = depth.astype(np.float32, copy=False)

@@ -52,6 +52,20 @@ def write_json(path: str | Path, obj: Any) -> None:
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def read_regular_file(path: str | Path) -> bytes:
+    """The bytes of ``path``, which must be a regular file: reading a FIFO or a device would block
+    or never end, so those are refused from ``stat`` alone."""
+    path = Path(path)
+    try:
+        if not stat.S_ISREG(path.stat().st_mode):
+            raise InputError("not a regular file (a folder, FIFO or device)", path)
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise InputError("no such file", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+
+
 # Larger JSON is no file of this project's (a scene, a manifest, a COCO file of a few thousand frames).
 MAX_JSON_BYTES = 1 << 30
 
@@ -66,17 +80,9 @@ def read_json(path: str | Path) -> Any:
     not UTF-8, malformed or too deeply nested JSON, and NaN or Infinity (not JSON numbers)."""
     path = Path(path)
     try:
-        info = path.stat()
-        if not stat.S_ISREG(info.st_mode):
-            raise InputError("not a regular file", path)
-        if info.st_size > MAX_JSON_BYTES:
-            raise InputError(f"a JSON file of {info.st_size} bytes is larger than any this reads", path)
-        text = path.read_bytes().decode("utf-8")
-        return json.loads(text, parse_constant=_refuse_constant)
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+        if path.is_file() and path.stat().st_size > MAX_JSON_BYTES:
+            raise InputError(f"a JSON file of {path.stat().st_size} bytes is larger than any this reads", path)
+        return json.loads(read_regular_file(path).decode("utf-8"), parse_constant=_refuse_constant)
     except UnicodeDecodeError:
         raise InputError("not UTF-8 text", path) from None
     except json.JSONDecodeError as exc:

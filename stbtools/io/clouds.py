@@ -26,7 +26,7 @@ import numpy as np
 
 from stbtools.errors import InputError
 from stbtools.io.atomic import atomic_write
-from stbtools.io.images import read_regular_file
+from stbtools.io.atomic import read_regular_file
 from stbtools.types import Cloud
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".npz")
@@ -483,6 +483,34 @@ def _npy_header(member: IO[bytes], fault: Callable[[str], InputError]) -> tuple[
     if not isinstance(descr, str) or descr not in _NPY_NUMBERS:
         raise fault(f"holds values of type {_shown(str(descr))}; only numbers are read (never pickled objects)")
     return np.dtype(descr), shape, fortran, 8 + width + length
+
+
+def read_npz(path: str | Path) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` archive, each checked before it is read (numbers only, never
+    pickled objects; a declared shape that the data cannot hold is refused before allocating).
+    :class:`InputError` naming the file for anything else."""
+    path = Path(path)
+    with _reading(path, ".npz"):
+        archive = _Npz(path)
+        return {key: archive[key] for key in archive.members}
+
+
+def read_npy(path: str | Path) -> np.ndarray:
+    """The array of a ``.npy`` file, checked as each member of :func:`read_npz` is."""
+    path = Path(path)
+
+    def fault(problem: str) -> InputError:
+        return InputError(f"malformed .npy: {problem}", path)
+
+    with _reading(path, ".npy"):
+        data = read_regular_file(path)
+        member = io.BytesIO(data)
+        dtype, shape, fortran, start = _npy_header(member, fault)
+        count = math.prod(shape)
+        if count * dtype.itemsize > len(data) - start:
+            raise fault(f"declares shape {_cut(str(shape))} of {dtype} but holds {len(data) - start} bytes")
+        array = np.frombuffer(data, dtype, count=count, offset=start)
+        return array.reshape(shape[::-1]).T if fortran else array.reshape(shape)
 
 
 def _read_npz(path: Path) -> Cloud:

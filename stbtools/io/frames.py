@@ -18,6 +18,7 @@ import numpy as np
 from stbtools.batch import Sample
 from stbtools.errors import InputError
 from stbtools.io.atomic import atomic_write, read_json, write_json
+from stbtools.io.clouds import read_npy
 from stbtools.io.images import read_image, write_png
 from stbtools.types import Camera, Frame
 
@@ -160,11 +161,8 @@ def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) 
 
 
 def read_depth(path: Path) -> np.ndarray:
-    if path.suffix == ".npy":
-        try:
-            depth = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputError(f"not a readable .npy array: {exc}", path) from None
+    if path.suffix.lower() == ".npy":
+        depth = read_npy(path)
         if depth.ndim != 2 or depth.dtype.kind not in "fu":
             raise InputError(f"expected a (h, w) float depth array, got {depth.dtype} {depth.shape}", path)
         if depth.dtype == np.uint16:

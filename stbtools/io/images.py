@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from stbtools.errors import InputError
-from stbtools.io.atomic import write_bytes
+from stbtools.io.atomic import read_regular_file, write_bytes
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _JPEG_SIGNATURE = b"\xff\xd8\xff"
@@ -26,20 +26,6 @@ _DEFLATE_MAX_RATIO = 1032  # no deflate stream inflates to more than this many t
 _MAX_PIXELS = 1 << 30  # OpenCV's CV_IO_MAX_IMAGE_PIXELS: it refuses larger images with an error
 
 
-def read_regular_file(path: str | Path) -> bytes:
-    """The bytes of ``path``, which must be a regular file: reading a FIFO or a device would block
-    or never end, so those are refused from ``stat`` alone."""
-    path = Path(path)
-    try:
-        if not stat.S_ISREG(path.stat().st_mode):
-            raise InputError("not a regular file (a folder, FIFO or device)", path)
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
-
-
 def read_image(path: str | Path, *, color: bool) -> np.ndarray:
     """Read a PNG or JPEG.
 
@@ -47,6 +33,24 @@ def read_image(path: str | Path, *, color: bool) -> np.ndarray:
     (uint8 or uint16). Raises :class:`InputError` naming the file when it is missing, truncated,
     corrupt, or has the wrong number of channels.
     """
+    path = Path(path)
+    image = decode_image(path)
+    if color:
+        if image.ndim == 2:
+            image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        elif image.shape[2] == 4:
+            image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+        if image.dtype != np.uint8:
+            raise InputError(f"colour image must be 8-bit, got {image.dtype}", path)
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    if image.ndim != 2:
+        raise InputError(f"expected a single-channel image, got {image.shape[2]} channels", path)
+    return image
+
+
+def decode_image(path: str | Path) -> np.ndarray:
+    """A PNG or JPEG as OpenCV decodes it (any channels, BGR order), after the checks that keep a
+    truncated, corrupt or oversized file from reaching the decoder."""
     path = Path(path)
     data = read_regular_file(path)
     size = None
@@ -67,16 +71,6 @@ def read_image(path: str | Path, *, color: bool) -> np.ndarray:
         raise InputError(
             f"the PNG header says {size[0]}x{size[1]} but it decodes to {image.shape[1]}x{image.shape[0]}", path
         )
-    if color:
-        if image.ndim == 2:
-            image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-        elif image.shape[2] == 4:
-            image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
-        if image.dtype != np.uint8:
-            raise InputError(f"colour image must be 8-bit, got {image.dtype}", path)
-        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-    if image.ndim != 2:
-        raise InputError(f"expected a single-channel image, got {image.shape[2]} channels", path)
     return image
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from stbtools.errors import InputError
-from stbtools.io.clouds import write_npz
+from stbtools.io.clouds import read_npz, write_npz
 from stbtools.optional import require
 
 
@@ -86,15 +86,13 @@ def build_occupancy(points: np.ndarray, voxel_size_m: float = 0.004, margin_m: f
 def load_occupancy(path: str | Path) -> OccupancyMap:
     """Read a map written by :meth:`OccupancyMap.save`."""
     path = Path(path)
+    archive = read_npz(path)
     try:
-        with np.load(path, allow_pickle=False) as archive:
-            voxels = archive["voxels"].astype(np.int64).reshape(-1, 3)
-            scalars = [archive[k].item() for k in ("voxel_size_m", "margin_m", "observed")]
-            return OccupancyMap(voxels, float(scalars[0]), float(scalars[1]), int(scalars[2]))
-    except FileNotFoundError:
-        raise InputError("no such file", path) from None
-    except (OSError, KeyError, ValueError) as exc:
+        voxels = archive["voxels"].astype(np.int64).reshape(-1, 3)
+        scalars = [archive[k].item() for k in ("voxel_size_m", "margin_m", "observed")]
+    except (KeyError, ValueError) as exc:
         raise InputError(f"not an occupancy map: {exc}", path) from None
+    return OccupancyMap(voxels, float(scalars[0]), float(scalars[1]), int(scalars[2]))
 
 
 def _encode(keys: np.ndarray) -> np.ndarray:

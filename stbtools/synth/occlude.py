@@ -21,7 +21,7 @@ from stbtools.batch import OutputFolder, Outcome, Sample, run_batch
 from stbtools.config import Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.paths import input_files
-from stbtools.io.clouds import read_cloud, write_npz, write_ply
+from stbtools.io.clouds import read_cloud, read_npz, write_npz, write_ply
 
 SUFFIXES = (".npz", ".ply")
 
@@ -74,11 +74,7 @@ def _occlude_file(src: Path, dst: Path, coverage: float, rng: np.random.Generato
         cloud = read_cloud(src)
         write_ply(dst, cloud.select(occluded(cloud.points, coverage, rng)))
         return
-    try:
-        with np.load(src, allow_pickle=False) as archive:
-            arrays = {k: archive[k] for k in archive.files}
-    except (OSError, ValueError) as exc:
-        raise InputError(f"malformed .npz: {exc}", src) from None
+    arrays = read_npz(src)
     partial = arrays.get("src_pcd")
     if partial is None or partial.ndim != 2 or partial.shape[1] != 3:
         raise InputError("not a completion pair: no (n, 3) 'src_pcd'", src)
