@@ -27,27 +27,27 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import single_core  # noqa: E402
+from common import single_core
 
 single_core()
 
-import argparse  # noqa: E402
-import time  # noqa: E402
+import argparse
+import time
 
-import numpy as np  # noqa: E402
-import open3d as o3d  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
 
-from stbtools.align import (  # noqa: E402
+from stbtools.align import (
     AlignConfig,
     align_template,
     estimate_view_direction,
     load_template,
 )
-from stbtools.annotate import align_with_prior, hanging_pose, synthetic_partial  # noqa: E402
-from stbtools.complete import make_completer  # noqa: E402
-from stbtools.io.clouds import read_pair  # noqa: E402
-from stbtools.metrics import chamfer_l1, nearest_distances  # noqa: E402
+from stbtools.annotate import align_with_prior, hanging_pose, synthetic_partial
+from stbtools.complete import make_completer
+from stbtools.io.clouds import read_pair
+from stbtools.metrics import chamfer_l1, nearest_distances
 
 SEED_DATA = Path(__file__).resolve().parents[2] / "shared" / "seed-data"
 reg = o3d.pipelines.registration
@@ -65,9 +65,14 @@ def plain_icp(partial: np.ndarray, template: np.ndarray, seed: int) -> np.ndarra
         start = np.eye(4)
         start[:3, :3] = rotation
         start[:3, 3] = partial.mean(0) - rotation @ template.mean(0)
-        result = reg.registration_icp(source, target, 0.01, np.linalg.inv(start),
-                                      reg.TransformationEstimationPointToPoint(),
-                                      reg.ICPConvergenceCriteria(max_iteration=30))  # fmt: skip
+        result = reg.registration_icp(
+            source,
+            target,
+            0.01,
+            np.linalg.inv(start),
+            reg.TransformationEstimationPointToPoint(),
+            reg.ICPConvergenceCriteria(max_iteration=30),
+        )
         if best is None or result.inlier_rmse < best[0]:
             best = (result.inlier_rmse, result.transformation)
     return np.linalg.inv(best[1])
@@ -89,10 +94,20 @@ def fpfh_ransac_icp(partial: np.ndarray, template: np.ndarray, seed: int, voxel:
         clouds.append((cloud, feature))
     (src, src_f), (dst, dst_f) = clouds
     coarse = reg.registration_ransac_based_on_feature_matching(
-        src, dst, src_f, dst_f, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+        src,
+        dst,
+        src_f,
+        dst_f,
+        True,
+        1.5 * voxel,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-        reg.RANSACConvergenceCriteria(100000, 0.999))  # fmt: skip
-    fine = reg.registration_icp(src, dst, 1.5 * voxel, coarse.transformation, reg.TransformationEstimationPointToPlane())
+        reg.RANSACConvergenceCriteria(100000, 0.999),
+    )
+    fine = reg.registration_icp(
+        src, dst, 1.5 * voxel, coarse.transformation, reg.TransformationEstimationPointToPlane()
+    )
     return fine.transformation
 
 
@@ -132,14 +147,18 @@ def run_real(split: str, template, seed: int) -> dict:
             rows[name].append(1e3 * chamfer_l1(_apply(pose, template.points), pair.complete))
             times[name].append(dt)
     views = np.array(views)
-    print(f"\nreal ({split}, {len(views)} pairs; {int((views == 'origin').sum())} seen from the origin, "
-          f"{int((views != 'origin').sum())} translated copies on an estimated view)")  # fmt: skip
+    print(
+        f"\nreal ({split}, {len(views)} pairs; {int((views == 'origin').sum())} seen from the origin, "
+        f"{int((views != 'origin').sum())} translated copies on an estimated view)"
+    )
     print(f"{'method':18s} {'CD-L1 mean mm':>14s} {'median':>7s} {'origin':>7s} {'copies':>7s} {'ms/sample':>10s}")
     for name, cds in rows.items():
         cds = np.array(cds)
-        print(f"{name:18s} {cds.mean():14.3f} {np.median(cds):7.3f} {cds[views == 'origin'].mean():7.3f} "
-              f"{cds[views != 'origin'].mean() if (views != 'origin').any() else float('nan'):7.3f} "
-              f"{1e3 * np.median(times[name]):10.1f}")  # fmt: skip
+        print(
+            f"{name:18s} {cds.mean():14.3f} {np.median(cds):7.3f} {cds[views == 'origin'].mean():7.3f} "
+            f"{cds[views != 'origin'].mean() if (views != 'origin').any() else float('nan'):7.3f} "
+            f"{1e3 * np.median(times[name]):10.1f}"
+        )
     return {name: (float(np.mean(c)), float(np.median(times[name]))) for name, c in rows.items()}
 
 
@@ -153,21 +172,31 @@ def run_synthetic(count: int, template, seed: int) -> dict:
         pose = hanging_pose(rng)
         partial = synthetic_partial(template, pose, rng.uniform(0.2, 0.6), seed=seed * 1000 + k)
         alignment, dt = timed(align_template, partial, template, config, seed)
-        found = {"stbtools": (alignment.transform, dt),
-                 "FPFH+RANSAC+ICP": timed(fpfh_ransac_icp, partial, template.points, seed)}  # fmt: skip
+        found = {
+            "stbtools": (alignment.transform, dt),
+            "FPFH+RANSAC+ICP": timed(fpfh_ransac_icp, partial, template.points, seed),
+        }
         for name, (transform, dt) in found.items():
             axis = transform[:3, 1] / np.linalg.norm(transform[:3, 1])
-            errors[name].append((1e3 * np.linalg.norm(_apply(transform, centre) - _apply(pose, centre)),
-                                 np.degrees(np.arccos(np.clip(axis @ pose[:3, 1], -1, 1)))))  # fmt: skip
+            errors[name].append(
+                (
+                    1e3 * np.linalg.norm(_apply(transform, centre) - _apply(pose, centre)),
+                    np.degrees(np.arccos(np.clip(axis @ pose[:3, 1], -1, 1))),
+                )
+            )
             times[name].append(dt)
     print(f"\nsynthetic ({count} partials, D435i noise, 20-60 % of the surface visible)")
-    print(f"{'method':18s} {'centre median mm':>17s} {'p90':>6s} {'axis <= 5 deg':>14s} {'axis median':>12s} {'ms/sample':>10s}")
+    print(
+        f"{'method':18s} {'centre median mm':>17s} {'p90':>6s} {'axis <= 5 deg':>14s} {'axis median':>12s} {'ms/sample':>10s}"
+    )
     out = {}
     for name, e in errors.items():
         e = np.array(e)
         share = float(np.mean(e[:, 1] <= 5))
-        print(f"{name:18s} {np.median(e[:, 0]):17.2f} {np.percentile(e[:, 0], 90):6.2f} {100 * share:13.1f}% "
-              f"{np.median(e[:, 1]):12.1f} {1e3 * np.median(times[name]):10.1f}")  # fmt: skip
+        print(
+            f"{name:18s} {np.median(e[:, 0]):17.2f} {np.percentile(e[:, 0], 90):6.2f} {100 * share:13.1f}% "
+            f"{np.median(e[:, 1]):12.1f} {1e3 * np.median(times[name]):10.1f}"
+        )
         out[name] = (float(np.median(e[:, 0])), share, float(np.median(times[name])))
     return out
 
@@ -183,11 +212,15 @@ def main() -> int:
     if args.split != "none":
         real = run_real(args.split, template, args.seed)
         ours, icp, fpfh = real["stbtools"], real["plain ICP"], real["FPFH+RANSAC+ICP"]
-        print(f"ratio CD-L1 stbtools / plain ICP {ours[0] / icp[0]:.2f}, / FPFH+RANSAC+ICP {ours[0] / fpfh[0]:.2f}; "
-              f"time FPFH+RANSAC+ICP / stbtools {fpfh[1] / ours[1]:.2f}x, plain ICP / stbtools {icp[1] / ours[1]:.2f}x")  # fmt: skip
+        print(
+            f"ratio CD-L1 stbtools / plain ICP {ours[0] / icp[0]:.2f}, / FPFH+RANSAC+ICP {ours[0] / fpfh[0]:.2f}; "
+            f"time FPFH+RANSAC+ICP / stbtools {fpfh[1] / ours[1]:.2f}x, plain ICP / stbtools {icp[1] / ours[1]:.2f}x"
+        )
         if args.split == "test":
             verdicts.append(("real mean CD-L1 <= 1.2 mm", ours[0] <= 1.2))
-        verdicts.append(("real: <= 100 ms per sample, as accurate as FPFH+RANSAC+ICP", ours[1] <= 0.1 and ours[0] <= fpfh[0]))
+        verdicts.append(
+            ("real: <= 100 ms per sample, as accurate as FPFH+RANSAC+ICP", ours[1] <= 0.1 and ours[0] <= fpfh[0])
+        )
     if args.synthetic:
         synth = run_synthetic(args.synthetic, template, args.seed)
         ours, fpfh = synth["stbtools"], synth["FPFH+RANSAC+ICP"]

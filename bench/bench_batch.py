@@ -14,12 +14,12 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import single_core  # noqa: E402
+from common import single_core
 
 single_core(pin=False)
 
-from stbtools.batch import ExecutionConfig, OutputFolder, Sample, execution, run_batch  # noqa: E402
-from stbtools.synth.dataset import synth_scenes  # noqa: E402
+from stbtools.batch import ExecutionConfig, OutputFolder, Sample, execution, run_batch
+from stbtools.synth.dataset import synth_scenes
 
 
 def timed_synth(root: Path, name: str, scenes: int, config: ExecutionConfig) -> float:
@@ -44,7 +44,12 @@ def per_sample_overhead(root: Path, samples: int, config: ExecutionConfig) -> fl
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--scenes", type=int, default=40, help="synthetic scenes in the batch (default 40: fewer leave the pool start-up too large a share)")
+    parser.add_argument(
+        "--scenes",
+        type=int,
+        default=40,
+        help="synthetic scenes in the batch (default 40: fewer leave the pool start-up too large a share)",
+    )
     parser.add_argument("--empty-samples", type=int, default=400)
     args = parser.parse_args()
     import distributed
@@ -54,22 +59,32 @@ def main() -> None:
         timed_synth(root, "warm", 2, ExecutionConfig())  # imports and caches outside the timings
         one = timed_synth(root, "one", args.scenes, ExecutionConfig(workers=1))
         two = timed_synth(root, "two", args.scenes, ExecutionConfig(workers=2))
-        identical = all(a.read_bytes() == (root / "two" / a.relative_to(root / "one")).read_bytes()
-                        for a in (root / "one").rglob("*") if a.is_file() and a.suffix != ".jsonl"
-                        and a.name != "manifest.json")  # fmt: skip
-        print(f"synth scenes x{args.scenes}: 1 worker {one:.2f} s, 2 workers {two:.2f} s: "
-              f"speed-up {one / two:.2f}x (target >= 1.7x); identical outputs: {identical}")  # fmt: skip
-        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        identical = all(
+            a.read_bytes() == (root / "two" / a.relative_to(root / "one")).read_bytes()
+            for a in (root / "one").rglob("*")
+            if a.is_file() and a.suffix != ".jsonl" and a.name != "manifest.json"
+        )
+        print(
+            f"synth scenes x{args.scenes}: 1 worker {one:.2f} s, 2 workers {two:.2f} s: "
+            f"speed-up {one / two:.2f}x (target >= 1.7x); identical outputs: {identical}"
+        )
+        with distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as cluster:
             dask = ExecutionConfig(dask_scheduler=cluster.scheduler_address)
             timed_synth(root, "dask-warm", 2, dask)
             on_dask = timed_synth(root, "dask", args.scenes, dask)
             serial = per_sample_overhead(root, args.empty_samples, ExecutionConfig())
             local = per_sample_overhead(root, args.empty_samples, ExecutionConfig(workers=2))
             remote = per_sample_overhead(root, args.empty_samples, dask)
-        print(f"synth scenes x{args.scenes} on a 2-worker Dask LocalCluster: {on_dask:.2f} s "
-              f"({one / on_dask:.2f}x of 1 worker)")  # fmt: skip
-        print(f"overhead per empty sample: in-process {1e3 * serial:.2f} ms, 2 local workers {1e3 * local:.2f} ms, "
-              f"Dask {1e3 * remote:.2f} ms (Dask minus in-process: {1e3 * (remote - serial):.2f} ms)")  # fmt: skip
+        print(
+            f"synth scenes x{args.scenes} on a 2-worker Dask LocalCluster: {on_dask:.2f} s "
+            f"({one / on_dask:.2f}x of 1 worker)"
+        )
+        print(
+            f"overhead per empty sample: in-process {1e3 * serial:.2f} ms, 2 local workers {1e3 * local:.2f} ms, "
+            f"Dask {1e3 * remote:.2f} ms (Dask minus in-process: {1e3 * (remote - serial):.2f} ms)"
+        )
 
 
 if __name__ == "__main__":

@@ -76,7 +76,10 @@ def record(path: Path, frames: list) -> None:
     intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = 640, 480, CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy
     intr.model, intr.coeffs = rs.distortion.none, [0.0] * 5
     profiles = []
-    for sensor, kind, uid, bpp, fmt in ((sensors[0], rs.stream.depth, 0, 2, rs.format.z16), (sensors[1], rs.stream.color, 1, 3, rs.format.rgb8)):
+    for sensor, kind, uid, bpp, fmt in (
+        (sensors[0], rs.stream.depth, 0, 2, rs.format.z16),
+        (sensors[1], rs.stream.color, 1, 3, rs.format.rgb8),
+    ):
         stream = rs.video_stream()
         stream.type, stream.index, stream.uid, stream.width, stream.height = kind, 0, uid, 640, 480
         stream.fps, stream.bpp, stream.fmt, stream.intrinsics = 30, bpp, fmt, intr
@@ -131,7 +134,9 @@ def main() -> int:
                     shutil.rmtree(out / sub)
             shutil.rmtree(work / f"base-{r}")
         base = statistics.median(times["baseline"])
-        print(f"{ARGS.frames} frames 640x480, {ARGS.rounds} rounds, {'pinned to one core' if not ARGS.no_pin else 'not pinned'}")
+        print(
+            f"{ARGS.frames} frames 640x480, {ARGS.rounds} rounds, {'pinned to one core' if not ARGS.no_pin else 'not pinned'}"
+        )
         print(f"{'':<28} {'median s':>9} {'ms/frame':>9} {'ratio':>7}")
         print(f"{'OpenCV decode + re-encode':<28} {base:>9.2f} {1000 * base / ARGS.frames:>9.1f} {1.0:>7.2f}")
         ok = True
@@ -139,8 +144,10 @@ def main() -> int:
             t = statistics.median(times[name])
             ratio = t / base
             ok &= ratio <= TARGET
-            print(f"{'convert ' + name:<28} {t:>9.2f} {1000 * t / ARGS.frames:>9.1f} {ratio:>7.2f}  "
-                  f"{'PASS' if ratio <= TARGET else 'FAIL'} (target <= {TARGET}x)")  # fmt: skip
+            print(
+                f"{'convert ' + name:<28} {t:>9.2f} {1000 * t / ARGS.frames:>9.1f} {ratio:>7.2f}  "
+                f"{'PASS' if ratio <= TARGET else 'FAIL'} (target <= {TARGET}x)"
+            )
         return 0 if ok else 1
     finally:
         shutil.rmtree(work, ignore_errors=True)

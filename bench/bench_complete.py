@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import single_core  # noqa: E402
+from common import single_core
 
 
 def parse_args() -> argparse.Namespace:
@@ -37,12 +37,12 @@ ARGS = parse_args() if __name__ == "__main__" else None
 if ARGS is not None:
     single_core(pin=not ARGS.no_pin)  # before numpy and torch are imported
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from stbtools.complete import METHODS, make_completer  # noqa: E402
-from stbtools.io.clouds import read_pair  # noqa: E402
-from stbtools.metrics import score_completion  # noqa: E402
-from stbtools.synth.occlude import occluded  # noqa: E402
+from stbtools.complete import METHODS, make_completer
+from stbtools.io.clouds import read_pair
+from stbtools.metrics import score_completion
+from stbtools.synth.occlude import occluded
 
 
 def score(method, partials, truths) -> tuple[float, float, float, float]:
@@ -52,8 +52,12 @@ def score(method, partials, truths) -> tuple[float, float, float, float]:
     completed = method.complete(partials)
     ms = (time.perf_counter() - start) / len(partials) * 1000
     scores = [score_completion(c, t) for c, t in zip(completed, truths)]
-    return (float(np.mean([s.cd_l1_mm for s in scores])), ms, float(np.mean([s.cd_l1_fps_mm for s in scores])),
-            float(np.mean([len(c) for c in completed])))  # fmt: skip
+    return (
+        float(np.mean([s.cd_l1_mm for s in scores])),
+        ms,
+        float(np.mean([s.cd_l1_fps_mm for s in scores])),
+        float(np.mean([len(c) for c in completed])),
+    )
 
 
 def main() -> None:

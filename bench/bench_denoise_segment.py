@@ -35,18 +35,24 @@ import argparse
 import os
 import sys
 
-
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import single_core  # noqa: E402
+from common import single_core
 
 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--repeats", type=int, default=30, help="timed runs of the stbtools chain (default 30)")
     p.add_argument("--baseline-repeats", type=int, default=5, help="timed runs of the Open3D chain (default 5)")
-    p.add_argument("--warmup", type=int, default=3, help="untimed runs of the stbtools chain first (default 3; the baseline gets 1)")
+    p.add_argument(
+        "--warmup",
+        type=int,
+        default=3,
+        help="untimed runs of the stbtools chain first (default 3; the baseline gets 1)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic scene (default 0)")
-    p.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU (Open3D then uses every core)")
+    p.add_argument(
+        "--no-pin", action="store_true", help="do not pin the process to one CPU (Open3D then uses every core)"
+    )
     return p.parse_args()
 
 
@@ -54,19 +60,19 @@ ARGS = parse_args() if __name__ == "__main__" else None
 if ARGS is not None:
     single_core(pin=not ARGS.no_pin)  # before numpy, OpenCV and Open3D are imported
 
-import statistics  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass, field, replace  # noqa: E402
+import statistics
+import time
+from dataclasses import dataclass, field, replace
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import open3d as o3d  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
+import cv2
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
 
-from stbtools.denoise import DenoiseConfig, denoise_depth, denoise_frame  # noqa: E402
-from stbtools.segment import SegmentConfig, extract_instances  # noqa: E402
-from stbtools.synth.ellipsoids import D435I_COLOUR_1280, Ellipsoid, berry_scene  # noqa: E402
-from stbtools.types import Frame, Instance  # noqa: E402
+from stbtools.denoise import DenoiseConfig, denoise_depth, denoise_frame
+from stbtools.segment import SegmentConfig, extract_instances
+from stbtools.synth.ellipsoids import D435I_COLOUR_1280, Ellipsoid, berry_scene
+from stbtools.types import Frame, Instance
 
 cv2.setNumThreads(1)
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # (0.20 has no "set_verbose_level")
@@ -100,10 +106,12 @@ def baseline_chain(frame: Frame, detections: list[Instance], times: dict[str, fl
     t0 = time.perf_counter()
     depth = cv2.medianBlur(frame.depth, dn.median_kernel_px)
     rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-        o3d.geometry.Image(frame.rgb), o3d.geometry.Image(depth),
-        depth_scale=cam.depth_scale, depth_trunc=dn.max_range_m,
+        o3d.geometry.Image(frame.rgb),
+        o3d.geometry.Image(depth),
+        depth_scale=cam.depth_scale,
+        depth_trunc=dn.max_range_m,
         convert_rgb_to_intensity=False,  # the default (True) would turn the colours to grey
-    )  # fmt: skip
+    )
     intrinsic = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
     pcd = o3d.geometry.PointCloud.create_from_rgbd_image(rgbd, intrinsic)
     # create_from_rgbd_image emits the pixels with depth > 0 in row-major order (verified by
@@ -140,8 +148,12 @@ def baseline_chain(frame: Frame, detections: list[Instance], times: dict[str, fl
         clouds.append(berry)
     t4 = time.perf_counter()
     if times is not None:
-        for name, seconds in (("o3d: median + rgbd + cloud", t1 - t0), ("o3d: voxel density filter", t2 - t1),
-                              ("o3d: statistical outliers", t3 - t2), ("o3d: masks + MAD", t4 - t3)):  # fmt: skip
+        for name, seconds in (
+            ("o3d: median + rgbd + cloud", t1 - t0),
+            ("o3d: voxel density filter", t2 - t1),
+            ("o3d: statistical outliers", t3 - t2),
+            ("o3d: masks + MAD", t4 - t3),
+        ):
             times[name] = times.get(name, 0.0) + seconds
     return clouds
 
@@ -152,10 +164,15 @@ def check_pixel_order(frame: Frame) -> None:
     cam = frame.camera
     depth = cv2.medianBlur(frame.depth, 5)
     rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-        o3d.geometry.Image(frame.rgb), o3d.geometry.Image(depth), depth_scale=cam.depth_scale,
-        depth_trunc=2.0, convert_rgb_to_intensity=False)  # fmt: skip
+        o3d.geometry.Image(frame.rgb),
+        o3d.geometry.Image(depth),
+        depth_scale=cam.depth_scale,
+        depth_trunc=2.0,
+        convert_rgb_to_intensity=False,
+    )
     pcd = o3d.geometry.PointCloud.create_from_rgbd_image(
-        rgbd, o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy))
+        rgbd, o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    )
     z_img = np.asarray(rgbd.depth).ravel()
     pixel = np.flatnonzero(z_img > 0)
     v, u = np.divmod(pixel, cam.width)
@@ -167,9 +184,13 @@ def check_pixel_order(frame: Frame) -> None:
     err = np.abs(points - expected).max()
     colour_err = np.abs(colours * 255.0 - frame.rgb.reshape(-1, 3)[pixel]).max()
     if err > 1e-9 or colour_err > 1e-6:
-        raise AssertionError(f"create_from_rgbd_image is not in row-major pixel order (max error {err} m, colour {colour_err})")
-    print(f"pixel order: create_from_rgbd_image gives the {len(pixel)} valid pixels in row-major order "
-          f"(max point error {err:.1e} m, colour error {colour_err:.1e})")  # fmt: skip
+        raise AssertionError(
+            f"create_from_rgbd_image is not in row-major pixel order (max error {err} m, colour {colour_err})"
+        )
+    print(
+        f"pixel order: create_from_rgbd_image gives the {len(pixel)} valid pixels in row-major order "
+        f"(max point error {err:.1e} m, colour error {colour_err:.1e})"
+    )
 
 
 def check_voxel_filters(frame: Frame) -> None:
@@ -178,18 +199,25 @@ def check_voxel_filters(frame: Frame) -> None:
     cam, dn = frame.camera, DenoiseConfig()
     depth = cv2.medianBlur(frame.depth, 5)
     rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-        o3d.geometry.Image(frame.rgb), o3d.geometry.Image(depth), depth_scale=cam.depth_scale,
-        depth_trunc=dn.max_range_m, convert_rgb_to_intensity=False)  # fmt: skip
+        o3d.geometry.Image(frame.rgb),
+        o3d.geometry.Image(depth),
+        depth_scale=cam.depth_scale,
+        depth_trunc=dn.max_range_m,
+        convert_rgb_to_intensity=False,
+    )
     pcd = o3d.geometry.PointCloud.create_from_rgbd_image(
-        rgbd, o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy))
+        rgbd, o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    )
     pixel = np.flatnonzero(np.asarray(rgbd.depth).ravel() > 0)
     _, _, members = pcd.voxel_down_sample_and_trace(dn.voxel_size_m, pcd.get_min_bound(), pcd.get_max_bound(), False)
     theirs = np.zeros_like(ours)
     for m in members:
         if len(m) >= dn.min_points_per_voxel:
             theirs[pixel[np.asarray(m)]] = True
-    print(f"voxel filter: {len(pixel)} valid pixels, {len(members)} occupied voxels; kept {ours.sum()} (stbtools) "
-          f"vs {theirs.sum()} (Open3D trace), {np.count_nonzero(ours != theirs)} pixels differ")  # fmt: skip
+    print(
+        f"voxel filter: {len(pixel)} valid pixels, {len(members)} occupied voxels; kept {ours.sum()} (stbtools) "
+        f"vs {theirs.sum()} (Open3D trace), {np.count_nonzero(ours != theirs)} pixels differ"
+    )
 
 
 # --------------------------------------------------------------------------- agreement
@@ -203,7 +231,9 @@ class Agreement:
     mean_nn_mm: float  # symmetric mean nearest-neighbour distance
     ours_matched: float  # fraction of our points within MATCH_M of a baseline point
     theirs_matched: float  # and the other way round
-    identical: float  # fraction of our points within 1 um of a baseline point: the same pixel (neighbours are >= 0.3 mm apart)
+    identical: (
+        float  # fraction of our points within 1 um of a baseline point: the same pixel (neighbours are >= 0.3 mm apart)
+    )
     ours_rms_mm: float  # RMS distance of our points to the true berry surface
     theirs_rms_mm: float  # and of the baseline's
 
@@ -225,20 +255,30 @@ def compare(k: int, ours: np.ndarray, theirs: np.ndarray, truth: Ellipsoid) -> A
     d_theirs = cKDTree(ours).query(theirs)[0]
     rms = lambda points: 1000.0 * float(np.sqrt(np.mean(truth.surface_distance(points) ** 2)))  # noqa: E731
     return Agreement(
-        k, len(ours), len(theirs), 500.0 * (d_ours.mean() + d_theirs.mean()),
-        float(np.mean(d_ours <= MATCH_M)), float(np.mean(d_theirs <= MATCH_M)), float(np.mean(d_ours <= 1e-6)),
-        rms(ours), rms(theirs),
-    )  # fmt: skip
+        k,
+        len(ours),
+        len(theirs),
+        500.0 * (d_ours.mean() + d_theirs.mean()),
+        float(np.mean(d_ours <= MATCH_M)),
+        float(np.mean(d_theirs <= MATCH_M)),
+        float(np.mean(d_ours <= 1e-6)),
+        rms(ours),
+        rms(theirs),
+    )
 
 
 def print_agreement(title: str, rows: list[Agreement], both_ways: bool) -> None:
     print(f"\n{title}")
-    print(f"  {'berry':>5} {'stbtools':>9} {'Open3D':>7} {'count':>7} {'mean NN':>8} {'ours<=1mm':>10} {'o3d<=1mm':>9} "
-          f"{'same px':>8} {'truth RMS ours/o3d':>19}  ok")  # fmt: skip
+    print(
+        f"  {'berry':>5} {'stbtools':>9} {'Open3D':>7} {'count':>7} {'mean NN':>8} {'ours<=1mm':>10} {'o3d<=1mm':>9} "
+        f"{'same px':>8} {'truth RMS ours/o3d':>19}  ok"
+    )
     for a in rows:
-        print(f"  {a.id:>5} {a.ours:>9} {a.theirs:>7} {a.count_diff:>+7.1%} {a.mean_nn_mm:>6.3f}mm "
-              f"{a.ours_matched:>10.1%} {a.theirs_matched:>9.1%} {a.identical:>8.1%} "
-              f"{a.ours_rms_mm:>9.2f} /{a.theirs_rms_mm:>5.2f}mm  {'yes' if a.ok(both_ways) else 'NO'}")  # fmt: skip
+        print(
+            f"  {a.id:>5} {a.ours:>9} {a.theirs:>7} {a.count_diff:>+7.1%} {a.mean_nn_mm:>6.3f}mm "
+            f"{a.ours_matched:>10.1%} {a.theirs_matched:>9.1%} {a.identical:>8.1%} "
+            f"{a.ours_rms_mm:>9.2f} /{a.theirs_rms_mm:>5.2f}mm  {'yes' if a.ok(both_ways) else 'NO'}"
+        )
 
 
 # --------------------------------------------------------------------------- timing
@@ -309,14 +349,18 @@ def time_baseline(frame: Frame, detections: list[Instance], repeats: int) -> tup
 
 def main(args: argparse.Namespace) -> int:
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    print(f"stbtools denoise + segment benchmark: seed {args.seed}, {args.repeats} runs (stbtools), "
-          f"{args.baseline_repeats} runs (Open3D {o3d.__version__}); CPUs allowed {cpus} of {os.cpu_count()}"
-          f"{' (pinned)' if not args.no_pin else ' (NOT pinned)'}")  # fmt: skip
+    print(
+        f"stbtools denoise + segment benchmark: seed {args.seed}, {args.repeats} runs (stbtools), "
+        f"{args.baseline_repeats} runs (Open3D {o3d.__version__}); CPUs allowed {cpus} of {os.cpu_count()}"
+        f"{' (pinned)' if not args.no_pin else ' (NOT pinned)'}"
+    )
     synthetic = berry_scene(args.seed, D435I_COLOUR_1280, berries=5)
     frame = synthetic.frame
     detections = [Instance(k, b.kind, 1.0, synthetic.instance_ids == k) for k, b in enumerate(synthetic.berries, 1)]
-    print(f"frame {frame.camera.width}x{frame.camera.height}, {len(detections)} berries, "
-          f"mask pixels {[int(d.mask.sum()) for d in detections]}")  # fmt: skip
+    print(
+        f"frame {frame.camera.width}x{frame.camera.height}, {len(detections)} berries, "
+        f"mask pixels {[int(d.mask.sum()) for d in detections]}"
+    )
     check_pixel_order(frame)
     check_voxel_filters(frame)
 
@@ -340,38 +384,57 @@ def main(args: argparse.Namespace) -> int:
     # column (distance to the true ellipsoid) says whether what the filters removed was bad.
     baseline = baseline_chain(frame, detections)
     problems = []
-    for name, seg_config, both_ways in (("like for like", LIKE_FOR_LIKE, True), ("stbtools default", SegmentConfig(), False)):
+    for name, seg_config, both_ways in (
+        ("like for like", LIKE_FOR_LIKE, True),
+        ("stbtools default", SegmentConfig(), False),
+    ):
         seg = extract_instances(denoise_frame(frame), detections, seg_config)
         ours = {inst.id: inst.cloud.points for inst in seg.instances}
-        rows = [compare(d.id, ours.get(d.id, np.zeros((0, 3))), base, truth)
-                for d, base, truth in zip(detections, baseline, synthetic.berries)]  # fmt: skip
+        rows = [
+            compare(d.id, ours.get(d.id, np.zeros((0, 3))), base, truth)
+            for d, base, truth in zip(detections, baseline, synthetic.berries)
+        ]
         print_agreement(f"agreement per berry, {name} ({describe(seg_config)}) vs Open3D chain:", rows, both_ways)
         bad = [a.id for a in rows if not a.ok(both_ways)]
         if bad:
-            problems.append(f"{name}: berries {bad} disagree (count within {MAX_COUNT_DIFF:.0%}, >= {MIN_MATCHED:.0%} "
-                            f"of points within {MATCH_M * 1000:.0f} mm{' both ways' if both_ways else ''})")  # fmt: skip
+            problems.append(
+                f"{name}: berries {bad} disagree (count within {MAX_COUNT_DIFF:.0%}, >= {MIN_MATCHED:.0%} "
+                f"of points within {MATCH_M * 1000:.0f} mm{' both ways' if both_ways else ''})"
+            )
 
     # ---- timing
     print("\ntiming ...", flush=True)
-    ours_total, ours_denoise, ours_segment = time_stbtools(frame, detections, SegmentConfig(), args.repeats, args.warmup)
+    ours_total, ours_denoise, ours_segment = time_stbtools(
+        frame, detections, SegmentConfig(), args.repeats, args.warmup
+    )
     ours0_total, _, _ = time_stbtools(frame, detections, LIKE_FOR_LIKE, args.repeats, 1)
     base_total, base_parts = time_baseline(frame, detections, args.baseline_repeats)
 
     ratio = base_total.median_ms / ours_total.median_ms
     print(f"\n{'ms per frame (wall)':<38} {'median':>9} {'min':>9} {'cpu med':>9} {'cores':>6}")
-    for name, t in (("stbtools (denoise + segment)", ours_total), ("  denoise_frame", ours_denoise),
-                    ("  extract_instances (5 berries)", ours_segment), ("stbtools, like for like", ours0_total),
-                    ("Open3D chain", base_total)):  # fmt: skip
+    for name, t in (
+        ("stbtools (denoise + segment)", ours_total),
+        ("  denoise_frame", ours_denoise),
+        ("  extract_instances (5 berries)", ours_segment),
+        ("stbtools, like for like", ours0_total),
+        ("Open3D chain", base_total),
+    ):
         print(f"{name:<38} {t.median_ms:>9.2f} {t.min_ms:>9.2f} {t.cpu_median_ms:>9.2f} {t.cores:>6.2f}")
     for name, ms in base_parts.items():
         print(f"  {name:<36} {ms:>9.2f} {'(mean)':>9}")
-    print(f"ratio Open3D / stbtools (medians)      {ratio:>9.1f}x   (min / min {base_total.min_ms / ours_total.min_ms:.1f}x)")
+    print(
+        f"ratio Open3D / stbtools (medians)      {ratio:>9.1f}x   (min / min {base_total.min_ms / ours_total.min_ms:.1f}x)"
+    )
 
     print("\ntargets")
     ratio_ok = ratio >= TARGET_RATIO
     ms_ok = ours_total.median_ms < TARGET_MS
-    print(f"  at least {TARGET_RATIO:.0f}x faster than the Open3D chain: {ratio:.1f}x  {'PASS' if ratio_ok else 'FAIL'}")
-    print(f"  under {TARGET_MS:.0f} ms per frame on one core:      {ours_total.median_ms:.1f} ms  {'PASS' if ms_ok else 'FAIL'}")
+    print(
+        f"  at least {TARGET_RATIO:.0f}x faster than the Open3D chain: {ratio:.1f}x  {'PASS' if ratio_ok else 'FAIL'}"
+    )
+    print(
+        f"  under {TARGET_MS:.0f} ms per frame on one core:      {ours_total.median_ms:.1f} ms  {'PASS' if ms_ok else 'FAIL'}"
+    )
     if args.no_pin:
         print("  (not pinned: the Open3D chain may have used several cores, the targets are for one)")
     print(f"  chains agree: {'PASS' if not problems else 'FAIL'}")

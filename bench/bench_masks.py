@@ -34,7 +34,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import single_core  # noqa: E402
+from common import single_core
 
 
 def parse_args() -> argparse.Namespace:
@@ -50,14 +50,14 @@ ARGS = parse_args() if __name__ == "__main__" else None
 if ARGS is not None:
     single_core(pin=not ARGS.no_pin)  # before numpy and OpenCV are imported
 
-import statistics  # noqa: E402
-import time  # noqa: E402
+import statistics
+import time
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
-import stbtools.io.masks  # noqa: E402
-from stbtools.io.masks import _coco_mask  # noqa: E402
+import stbtools.io.masks
+from stbtools.io.masks import _coco_mask
 
 SHAPE = (720, 1280)
 BERRIES = 5
@@ -106,13 +106,9 @@ def _baseline_coco_mask(segmentation: object, shape: tuple[int, int]) -> np.ndar
             polygons.append(np.asarray(polygon, dtype=np.float64).reshape(-1, 2))
         return _fill_polygons(polygons, shape)
     if not isinstance(segmentation, dict) or not {"counts", "size"} <= segmentation.keys():
-        raise ValueError(
-            "the segmentation must be a list of polygons or an RLE object with 'counts' and 'size'"
-        )
+        raise ValueError("the segmentation must be a list of polygons or an RLE object with 'counts' and 'size'")
     if segmentation["size"] != list(shape):
-        raise ValueError(
-            f"the RLE size {segmentation['size']!r} is not the image's [height, width] {list(shape)}"
-        )
+        raise ValueError(f"the RLE size {segmentation['size']!r} is not the image's [height, width] {list(shape)}")
     counts = segmentation["counts"]
     if isinstance(counts, str):
         counts = _rle_string_counts(counts)
@@ -151,8 +147,7 @@ def _rle_decode(counts: list[int], shape: tuple[int, int]) -> np.ndarray:
         raise ValueError("RLE counts must not be negative")
     if runs.sum() != shape[0] * shape[1]:
         raise ValueError(
-            f"RLE counts cover {int(runs.sum())} pixels, "
-            f"not {shape[0]}x{shape[1]} = {shape[0] * shape[1]}"
+            f"RLE counts cover {int(runs.sum())} pixels, not {shape[0]}x{shape[1]} = {shape[0] * shape[1]}"
         )
     flat = np.repeat(np.arange(len(runs)) % 2 == 1, runs)
     return flat.reshape(shape, order="F")
@@ -199,10 +194,12 @@ def fill_poly(segmentation: list[list[float]], shape: tuple[int, int]) -> np.nda
 
 def main(args: argparse.Namespace) -> int:
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    print(f"stbtools mask decoding benchmark: {args.frames} frames of {SHAPE[1]}x{SHAPE[0]}, "
-          f"{BERRIES} berries each, seed {args.seed}, {args.repeats} rounds; numpy {np.__version__}, "
-          f"OpenCV {cv2.__version__}; CPUs allowed {cpus} of {os.cpu_count()}"
-          f"{' (pinned)' if not args.no_pin else ' (NOT pinned)'}")  # fmt: skip
+    print(
+        f"stbtools mask decoding benchmark: {args.frames} frames of {SHAPE[1]}x{SHAPE[0]}, "
+        f"{BERRIES} berries each, seed {args.seed}, {args.repeats} rounds; numpy {np.__version__}, "
+        f"OpenCV {cv2.__version__}; CPUs allowed {cpus} of {os.cpu_count()}"
+        f"{' (pinned)' if not args.no_pin else ' (NOT pinned)'}"
+    )
     # An editable install imports another checkout's stbtools unless PYTHONPATH says otherwise.
     print(f"now = {stbtools.io.masks.__file__}")
     rng = np.random.default_rng(args.seed)
@@ -221,23 +218,29 @@ def main(args: argparse.Namespace) -> int:
         "compressed RLE": ([{"counts": s, "size": list(SHAPE)} for _, s in encoded], masks),
         "compressed RLE, speckle": ([{"counts": rle(m)[1], "size": list(SHAPE)} for m in speckles], speckles),
     }
-    print(f"berries: {np.mean([m.sum() for m in masks]):.0f} pixels, "
-          f"{np.mean([len(c) for c, _ in encoded]):.0f} runs, "
-          f"{np.mean([len(s) for _, s in encoded]):.0f} RLE characters on average; "
-          f"speckle: {BERRIES} random 256x256 patches of half the pixels, "
-          f"{np.mean([len(rle(m)[0]) for m in speckles]):.0f} runs each")
+    print(
+        f"berries: {np.mean([m.sum() for m in masks]):.0f} pixels, "
+        f"{np.mean([len(c) for c, _ in encoded]):.0f} runs, "
+        f"{np.mean([len(s) for _, s in encoded]):.0f} RLE characters on average; "
+        f"speckle: {BERRIES} random 256x256 patches of half the pixels, "
+        f"{np.mean([len(rle(m)[0]) for m in speckles]):.0f} runs each"
+    )
 
     agree = True
     for kind, (segs, truth) in kinds.items():
         differing = sum(int((_baseline_coco_mask(s, SHAPE) != _coco_mask(s, SHAPE)).sum()) for s in segs)
         exact = all(np.array_equal(_coco_mask(s, SHAPE), m) for s, m in zip(segs, truth, strict=True))
         agree &= differing == 0 and exact
-        print(f"  {kind}: {differing} pixels differ between before and now; "
-              f"{'the same' if exact else 'NOT the same'} masks as encoded")
+        print(
+            f"  {kind}: {differing} pixels differ between before and now; "
+            f"{'the same' if exact else 'NOT the same'} masks as encoded"
+        )
     extra = sum(int((fill_poly(p, SHAPE) & ~m).sum()) for p, m in zip(polygons, masks, strict=True))
     missing = sum(int((~fill_poly(p, SHAPE) & m).sum()) for p, m in zip(polygons, masks, strict=True))
-    print(f"  cv2.fillPoly: {extra / len(masks):.1f} pixels more and {missing / len(masks):.1f} fewer "
-          f"per berry ({100 * (extra - missing) / sum(int(m.sum()) for m in masks):+.1f} % of the area)")
+    print(
+        f"  cv2.fillPoly: {extra / len(masks):.1f} pixels more and {missing / len(masks):.1f} fewer "
+        f"per berry ({100 * (extra - missing) / sum(int(m.sum()) for m in masks):+.1f} % of the area)"
+    )
 
     contenders = {
         (kind, name): (segs, f)
@@ -260,16 +263,20 @@ def main(args: argparse.Namespace) -> int:
                 cv2.boundingRect(f(s, SHAPE).view(np.uint8))
             used[key].append((time.perf_counter() - start) / len(segs))
 
-    print(f"\n{'us per mask (wall)':<31} {'decode: median':>15} {'min':>7} {'before/this':>12}"
-          f" {'+ boundingRect':>15} {'before/this':>12}")  # fmt: skip
+    print(
+        f"\n{'us per mask (wall)':<31} {'decode: median':>15} {'min':>7} {'before/this':>12}"
+        f" {'+ boundingRect':>15} {'before/this':>12}"
+    )
     for kind in kinds:
         for name in ("before", "now", "cv2.fillPoly"):
             if (kind, name) not in decode:
                 continue
             d, u = statistics.median(decode[(kind, name)]), statistics.median(used[(kind, name)])
             d0, u0 = statistics.median(decode[(kind, "before")]), statistics.median(used[(kind, "before")])
-            print(f"{kind + ', ' + name:<31} {1e6 * d:>15.1f} {1e6 * min(decode[(kind, name)]):>7.1f} "
-                  f"{d0 / d:>11.1f}x {1e6 * u:>15.1f} {u0 / u:>11.1f}x")  # fmt: skip
+            print(
+                f"{kind + ', ' + name:<31} {1e6 * d:>15.1f} {1e6 * min(decode[(kind, name)]):>7.1f} "
+                f"{d0 / d:>11.1f}x {1e6 * u:>15.1f} {u0 / u:>11.1f}x"
+            )
     print(f"\nmasks agree: {'PASS' if agree else 'FAIL'}")
     return 0 if agree else 1
 

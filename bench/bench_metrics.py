@@ -28,9 +28,8 @@ import argparse
 import os
 import sys
 
-
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import single_core  # noqa: E402
+from common import single_core
 
 
 def parse_args() -> argparse.Namespace:
@@ -46,14 +45,14 @@ ARGS = parse_args() if __name__ == "__main__" else None
 if ARGS is not None:
     single_core(pin=not ARGS.no_pin)  # before numpy, OpenCV and Open3D are imported
 
-import statistics  # noqa: E402
-import time  # noqa: E402
+import statistics
+import time
 
-import numpy as np  # noqa: E402
-import open3d as o3d  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
 
-from stbtools.metrics import nearest_distances  # noqa: E402
+from stbtools.metrics import nearest_distances
 
 RADIUS_M = 0.020
 
@@ -65,9 +64,11 @@ def sphere(rng: np.random.Generator, n: int, radius_m: float, centre_m: tuple[fl
 
 def main(args: argparse.Namespace) -> int:
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    print(f"stbtools metrics benchmark: {args.points} vs {args.points} points, seed {args.seed}, "
-          f"{args.repeats} rounds; Open3D {o3d.__version__}; CPUs allowed {cpus} of {os.cpu_count()}"
-          f"{' (pinned)' if not args.no_pin else ' (NOT pinned)'}")  # fmt: skip
+    print(
+        f"stbtools metrics benchmark: {args.points} vs {args.points} points, seed {args.seed}, "
+        f"{args.repeats} rounds; Open3D {o3d.__version__}; CPUs allowed {cpus} of {os.cpu_count()}"
+        f"{' (pinned)' if not args.no_pin else ' (NOT pinned)'}"
+    )
     rng = np.random.default_rng(args.seed)
     a = sphere(rng, args.points, RADIUS_M, (0.0, 0.0, 0.0))
     b = sphere(rng, args.points, RADIUS_M + 0.0005, (0.0005, 0.0, 0.0))
@@ -77,9 +78,11 @@ def main(args: argparse.Namespace) -> int:
     contenders = {
         "stbtools nearest_distances": lambda: nearest_distances(a, b),
         "Open3D compute_point_cloud_distance": lambda: (
-            np.asarray(pa.compute_point_cloud_distance(pb)), np.asarray(pb.compute_point_cloud_distance(pa))),
+            np.asarray(pa.compute_point_cloud_distance(pb)),
+            np.asarray(pb.compute_point_cloud_distance(pa)),
+        ),
         "cKDTree defaults": lambda: (cKDTree(b).query(a, workers=1)[0], cKDTree(a).query(b, workers=1)[0]),
-    }  # fmt: skip
+    }
 
     results = {name: f() for name, f in contenders.items()}  # also the warm-up
     ref = results["cKDTree defaults"]
@@ -98,15 +101,19 @@ def main(args: argparse.Namespace) -> int:
     med = {name: 1000.0 * statistics.median(w) for name, w in wall.items()}
     print(f"\n{'ms, both directions (wall)':<38} {'median':>8} {'min':>8} {'cores':>6} {'/ stbtools':>11}")
     for name in contenders:
-        print(f"{name:<38} {med[name]:>8.2f} {1000 * min(wall[name]):>8.2f} "
-              f"{sum(cpu[name]) / sum(wall[name]):>6.2f} {med[name] / med['stbtools nearest_distances']:>10.2f}x")  # fmt: skip
+        print(
+            f"{name:<38} {med[name]:>8.2f} {1000 * min(wall[name]):>8.2f} "
+            f"{sum(cpu[name]) / sum(wall[name]):>6.2f} {med[name] / med['stbtools nearest_distances']:>10.2f}x"
+        )
 
     ours, theirs = med["stbtools nearest_distances"], med["Open3D compute_point_cloud_distance"]
     speed_ok = ours <= theirs
     agree = max(errors.values()) <= 1e-12
     print("\ntargets")
-    print(f"  no slower than Open3D: {ours:.2f} ms vs {theirs:.2f} ms "
-          f"(Open3D / stbtools {theirs / ours:.2f}x)  {'PASS' if speed_ok else 'FAIL'}")  # fmt: skip
+    print(
+        f"  no slower than Open3D: {ours:.2f} ms vs {theirs:.2f} ms "
+        f"(Open3D / stbtools {theirs / ours:.2f}x)  {'PASS' if speed_ok else 'FAIL'}"
+    )
     print(f"  results agree to 1e-12 m: {'PASS' if agree else 'FAIL'}")
     if args.no_pin:
         print("  (not pinned: Open3D may have used several cores, the target is for one)")

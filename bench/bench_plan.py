@@ -25,8 +25,8 @@ def main() -> int:
     args = parser.parse_args()
     single_core()
     from stbtools.plan.evaluate import EvaluateConfig, condition_scene
-    from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
     from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
+    from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
 
     rows = {}
     for name, config in (("stbtools 4 mm", PlanConfig()), ("baseline 25 mm", PlanConfig(voxel_size_m=0.025))):
@@ -45,9 +45,11 @@ def main() -> int:
             for step, seconds in result.timings_s.items():
                 steps.setdefault(step, []).append(seconds)
         rows[name] = times
-        print(f"{name}: median {statistics.median(times) * 1000:.1f} ms per scene (min {min(times) * 1000:.1f}, "
-              f"max {max(times) * 1000:.1f}), {planned}/{args.scenes} planned, {checks / args.scenes:.0f} collision "
-              f"checks per scene, {check_s / max(checks, 1) * 1e6:.1f} us per check")  # fmt: skip
+        print(
+            f"{name}: median {statistics.median(times) * 1000:.1f} ms per scene (min {min(times) * 1000:.1f}, "
+            f"max {max(times) * 1000:.1f}), {planned}/{args.scenes} planned, {checks / args.scenes:.0f} collision "
+            f"checks per scene, {check_s / max(checks, 1) * 1e6:.1f} us per check"
+        )
         print("   median ms per step: " + ", ".join(f"{s} {statistics.median(v) * 1000:.2f}" for s, v in steps.items()))
     median = statistics.median(rows["stbtools 4 mm"])
     ratio = median / statistics.median(rows["baseline 25 mm"])

@@ -23,7 +23,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import single_core  # noqa: E402
+from common import single_core
 
 
 def parse_args() -> argparse.Namespace:
@@ -41,17 +41,17 @@ ARGS = parse_args() if __name__ == "__main__" else None
 if ARGS is not None:
     single_core(pin=not ARGS.no_pin)  # before numpy, OpenCV and Open3D are imported
 
-import statistics  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import statistics
+import tempfile
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
-import open3d as o3d  # noqa: E402
+import numpy as np
+import open3d as o3d
 
-from stbtools.synth.dataset import STAT_NAMES, pair_statistics, scene_seed, synth_scenes  # noqa: E402
-from stbtools.synth.render import camera_rays  # noqa: E402
-from stbtools.synth.scene import SceneConfig, sample_scene  # noqa: E402
+from stbtools.synth.dataset import STAT_NAMES, pair_statistics, scene_seed, synth_scenes
+from stbtools.synth.render import camera_rays
+from stbtools.synth.scene import SceneConfig, sample_scene
 
 
 def raycast_only(seed: int, config: SceneConfig, scene_index: int) -> tuple[float, float]:
@@ -72,8 +72,10 @@ def raycast_only(seed: int, config: SceneConfig, scene_index: int) -> tuple[floa
 def main(args: argparse.Namespace) -> int:
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     config = SceneConfig(camera=args.camera)
-    print(f"stbtools synth benchmark: {args.scenes} scenes {args.camera}, seed {args.seed}; Open3D {o3d.__version__}; "
-          f"CPUs allowed {cpus}{' (pinned)' if not args.no_pin else ' (NOT pinned)'}")  # fmt: skip
+    print(
+        f"stbtools synth benchmark: {args.scenes} scenes {args.camera}, seed {args.seed}; Open3D {o3d.__version__}; "
+        f"CPUs allowed {cpus}{' (pinned)' if not args.no_pin else ' (NOT pinned)'}"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         synth_scenes(Path(tmp) / "warm", 1, args.seed + 1, config)  # imports, pymeshlab/pxr start-up
         out = Path(tmp) / "ds"
@@ -81,17 +83,25 @@ def main(args: argparse.Namespace) -> int:
         scene_s = [float(o.message.split()[0]) for o in outcomes if o.status == "done"]
         build, cast = zip(*(raycast_only(args.seed, config, k) for k in range(args.scenes)))
         synthetic = pair_statistics(sorted((out / "pairs").rglob("*.npz")))
-        points = [b["points"] for f in (out / "truth").glob("*.json") for b in __import__("json").loads(f.read_text())["berries"]]
+        points = [
+            b["points"]
+            for f in (out / "truth").glob("*.json")
+            for b in __import__("json").loads(f.read_text())["berries"]
+        ]
     med_scene, med_build, med_cast = (1e3 * statistics.median(v) for v in (scene_s, build, cast))
     print(f"\n{'per scene, ms (median)':<40} {'ms':>8}")
     print(f"{'whole scene, every output written':<40} {med_scene:>8.1f}   ({1e3 / med_scene:.2f} scenes/s)")
     print(f"{'Open3D raycast: build + cast':<40} {med_build + med_cast:>8.1f}")
     print(f"{'  of which cast_rays':<40} {med_cast:>8.1f}")
     ratio_all, ratio_cast = med_scene / (med_build + med_cast), med_scene / med_cast
-    print(f"\nratio scene / (build + cast) {ratio_all:.2f}x, scene / cast_rays alone {ratio_cast:.2f}x; "
-          f"target <= 3x on build + cast: {'PASS' if ratio_all <= 3 else 'FAIL'}")
+    print(
+        f"\nratio scene / (build + cast) {ratio_all:.2f}x, scene / cast_rays alone {ratio_cast:.2f}x; "
+        f"target <= 3x on build + cast: {'PASS' if ratio_all <= 3 else 'FAIL'}"
+    )
 
-    print(f"\nrealism: filtered visible points per berry p10/p50/p90 {np.percentile(points, [10, 50, 90]).round(0).tolist()}")
+    print(
+        f"\nrealism: filtered visible points per berry p10/p50/p90 {np.percentile(points, [10, 50, 90]).round(0).tolist()}"
+    )
     real_dir = Path(args.real)
     real = pair_statistics(sorted(real_dir.glob("*.npz"))) if real_dir.is_dir() else None
     print(f"{'statistic (p10 / p50 / p90)':<48} {'synthetic':>22} {'real' if real else '':>22}  overlap")
@@ -122,8 +132,10 @@ def main(args: argparse.Namespace) -> int:
             fitted.append(1e3 * nearest_distances(partial, fit)[0].mean())
         r, s = np.percentile(fitted, [10, 50, 90]), np.percentile(synthetic["partial_to_gt_mm"], [10, 50, 90])
         overlap = max(0.0, min(s[2], r[2]) - max(s[0], r[0])) / (s[2] - s[0])
-        print(f"{'partial_to_gt_mm, real against a fitted template':<48} {' / '.join(f'{v:.3g}' for v in s):>22}"
-              f" {' / '.join(f'{v:.3g}' for v in r):>22}  {overlap:.0%}")  # fmt: skip
+        print(
+            f"{'partial_to_gt_mm, real against a fitted template':<48} {' / '.join(f'{v:.3g}' for v in s):>22}"
+            f" {' / '.join(f'{v:.3g}' for v in r):>22}  {overlap:.0%}"
+        )
     return 0 if ratio_all <= 3 else 1
 
 

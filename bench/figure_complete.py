@@ -16,12 +16,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from stbtools.complete import METHODS, make_completer  # noqa: E402
-from stbtools.io.clouds import read_pair  # noqa: E402
-from stbtools.metrics import chamfer_l1  # noqa: E402
+from stbtools.complete import METHODS, make_completer
+from stbtools.io.clouds import read_pair
+from stbtools.metrics import chamfer_l1
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,7 +36,9 @@ def main() -> None:
     partials = [p.partial for p in pairs]
     completed = {name: make_completer(name).complete(partials) for name in METHODS}
     default = next(iter(METHODS))
-    scores = {name: [1e3 * chamfer_l1(c, p.complete) for c, p in zip(clouds, pairs)] for name, clouds in completed.items()}
+    scores = {
+        name: [1e3 * chamfer_l1(c, p.complete) for c, p in zip(clouds, pairs)] for name, clouds in completed.items()
+    }
     order = np.argsort(scores[default])
     rows = [order[0], order[len(order) // 2], order[-1]]
     figure, axes = plt.subplots(len(rows), len(METHODS), figsize=(2.2 * len(METHODS), 2.3 * len(rows)), dpi=110)
@@ -44,8 +46,11 @@ def main() -> None:
         centre = pairs[k].complete.mean(axis=0)
         for c, name in enumerate(METHODS):
             ax = axes[r, c]
-            for cloud, colour, size in ((pairs[k].complete, "0.6", 2), (completed[name][k], "#ff7f0e", 2),
-                                        (pairs[k].partial, "#1f77b4", 3)):  # fmt: skip
+            for cloud, colour, size in (
+                (pairs[k].complete, "0.6", 2),
+                (completed[name][k], "#ff7f0e", 2),
+                (pairs[k].partial, "#1f77b4", 3),
+            ):
                 points = 1e3 * (cloud - centre)
                 ax.scatter(points[:, 0], points[:, 2], s=size, c=colour, linewidths=0, alpha=0.6)
             ax.set_aspect("equal")

@@ -18,8 +18,8 @@ Everything is numpy and scipy (cKDTree); poses are 4x4 template-to-camera matric
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Literal
 from pathlib import Path
+from typing import Annotated, Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -168,10 +168,15 @@ class Alignment:
     def as_dict(self) -> dict:
         """JSON-ready record (metres, radians)."""
         return {
-            "transform": self.transform.tolist(), "scale": self.scale, "fit_residual_m": self.fit_residual_m,
-            "visible_chamfer_m": self.visible_chamfer_m, "free_space_violation": self.free_space_violation,
-            "ambiguity_rad": self.ambiguity_rad, "view": self.view, "method": self.method,
-        }  # fmt: skip
+            "transform": self.transform.tolist(),
+            "scale": self.scale,
+            "fit_residual_m": self.fit_residual_m,
+            "visible_chamfer_m": self.visible_chamfer_m,
+            "free_space_violation": self.free_space_violation,
+            "ambiguity_rad": self.ambiguity_rad,
+            "view": self.view,
+            "method": self.method,
+        }
 
 
 # --- templates -----------------------------------------------------------------------------------
@@ -199,9 +204,13 @@ def make_template(points: np.ndarray, normals: np.ndarray | None = None, source:
     if extent > PLAUSIBLE_EXTENT_M[1]:
         raise InputError(
             f"template extent {extent:.3g} m is not a strawberry's (25-45 mm): is it in millimetres? "
-            "templates must be in metres", source)  # fmt: skip
+            "templates must be in metres",
+            source,
+        )
     if extent < PLAUSIBLE_EXTENT_M[0]:
-        raise InputError(f"template extent {1e3 * extent:.3g} mm is too small for a strawberry; templates are metres", source)
+        raise InputError(
+            f"template extent {1e3 * extent:.3g} mm is too small for a strawberry; templates are metres", source
+        )
     if normals is None:
         _, idx = cKDTree(points).query(points, k=12)
         local = points[idx] - points[idx].mean(axis=1, keepdims=True)
@@ -289,7 +298,9 @@ def _choose_view(partial: np.ndarray, config: AlignConfig, source: str | Path | 
         where = "behind the camera (z <= 0)" if centroid[2] <= 0 else f"{distance:.3g} m from the camera"
         raise InputError(
             f"partial centroid is {where}, outside {config.min_range_m:g}-{config.max_range_m:g} m in front of it: "
-            "not a cloud in its camera's frame (use view 'estimate' for translated copies)", source)  # fmt: skip
+            "not a cloud in its camera's frame (use view 'estimate' for translated copies)",
+            source,
+        )
     if config.view == "estimate":
         return _make_view(estimate_view_direction(partial), False, distance)
     to_origin = -centroid / max(distance, 1e-12)
@@ -322,7 +333,11 @@ def _axis_rotations(config: AlignConfig, rng: np.random.Generator) -> np.ndarray
     for d in dirs:
         cross = np.cross(y, d)
         angle = np.arctan2(np.linalg.norm(cross), y @ d)
-        rotvec = cross / np.linalg.norm(cross) * angle if np.linalg.norm(cross) > 1e-9 else np.array([np.pi * (y @ d < 0), 0, 0])
+        rotvec = (
+            cross / np.linalg.norm(cross) * angle
+            if np.linalg.norm(cross) > 1e-9
+            else np.array([np.pi * (y @ d < 0), 0, 0])
+        )
         align = Rotation.from_rotvec(rotvec)
         for k in range(spins):
             spin = Rotation.from_rotvec(d * (2 * np.pi * k / spins + rng.uniform(0, 2 * np.pi / spins)))
@@ -330,8 +345,9 @@ def _axis_rotations(config: AlignConfig, rng: np.random.Generator) -> np.ndarray
     return np.array(rotations)
 
 
-def _start_translations(rotations: np.ndarray, template: Template, partial: np.ndarray, view: _View,
-                        config: AlignConfig) -> np.ndarray:  # fmt: skip
+def _start_translations(
+    rotations: np.ndarray, template: Template, partial: np.ndarray, view: _View, config: AlignConfig
+) -> np.ndarray:
     """(h, 3) translations putting each rotated template's camera-facing side's centroid on the
     partial's centroid."""
     facing = np.einsum("hij,mj,i->hm", rotations, template.normals, view.to_camera) > config.visible_cos_min
@@ -412,7 +428,8 @@ def _correspondences(state: _State, template: Template, tpl_idx: np.ndarray, sce
     covered_flat = np.isfinite(d_lat)
     # free space: a facing template point well in front of the observed point on (nearly) its ray
     ahead_flat = (d_lat <= config.ray_radius_m) & (
-        depth < scene.depth[np.minimum(ray, len(partial) - 1)] - config.free_space_margin_m)  # fmt: skip
+        depth < scene.depth[np.minimum(ray, len(partial) - 1)] - config.free_space_margin_m
+    )
     ahead = np.zeros(facing.shape, bool)
     ahead[facing > 0] = ahead_flat
     free = ahead.sum(1) / np.maximum((facing > 0).sum(1), 1)
@@ -429,15 +446,17 @@ def _correspondences(state: _State, template: Template, tpl_idx: np.ndarray, sce
     p = np.concatenate([np.broadcast_to(partial, (h, *partial.shape)), partial[i]], 1)
     count_pt = np.maximum(keep_pt.sum(1, keepdims=True), 1)
     count_tp = np.maximum(keep_tp.sum(1, keepdims=True), 1)
-    w = np.concatenate([keep_pt * (1 - config.template_weight) / count_pt,
-                        keep_tp * config.template_weight / count_tp], 1)  # fmt: skip
+    w = np.concatenate(
+        [keep_pt * (1 - config.template_weight) / count_pt, keep_tp * config.template_weight / count_tp], 1
+    )
     mean_pt = np.where(keep_pt, d_pt, 0).sum(1) / count_pt[:, 0]
     mean_tp = np.where(keep_tp.any(1), np.where(keep_tp, d_tp, 0).sum(1) / count_tp[:, 0], np.inf)
     return x, n, p, w, mean_pt, mean_tp, keep_pt, free
 
 
-def _icp(state: _State, template: Template, tpl_idx: np.ndarray, scene: _Scene, config: AlignConfig,
-         iterations: int) -> _State:  # fmt: skip
+def _icp(
+    state: _State, template: Template, tpl_idx: np.ndarray, scene: _Scene, config: AlignConfig, iterations: int
+) -> _State:
     """Trimmed two-way point-to-plane ICP of every hypothesis at once (Gauss-Newton steps on
     rotation, translation and, unless fixed, scale about each hypothesis' centre)."""
     free_scale = config.scale_mode != "fixed"
@@ -528,9 +547,18 @@ def align_template(
     transform[:3, :3] = state.R[top] * state.s[top]
     transform[:3, 3] = state.t[top]
     method = ("initial pose" if init is not None else f"axis search {config.axes}x{config.spins}") + (
-        " + trimmed two-way point-to-plane ICP")  # fmt: skip
-    return Alignment(transform, float(state.s[top]), float(scores["fit"][top]), float(scores["chamfer"][top]),
-                     float(scores["free"][top]), ambiguity, "origin" if view.origin else "estimated", method)  # fmt: skip
+        " + trimmed two-way point-to-plane ICP"
+    )
+    return Alignment(
+        transform,
+        float(state.s[top]),
+        float(scores["fit"][top]),
+        float(scores["chamfer"][top]),
+        float(scores["free"][top]),
+        ambiguity,
+        "origin" if view.origin else "estimated",
+        method,
+    )
 
 
 def _start_pose(init: np.ndarray, config: AlignConfig, source: str | Path | None) -> _State:
@@ -545,8 +573,9 @@ def _start_pose(init: np.ndarray, config: AlignConfig, source: str | Path | None
     return _State(rotation[None], init[None, :3, 3].copy(), np.array([scale if config.scale_mode != "fixed" else 1.0]))
 
 
-def _search(partial: np.ndarray, template: Template, view: _View, config: AlignConfig, seed: int,
-            start: _State | None) -> tuple[_View, _State, dict]:  # fmt: skip
+def _search(
+    partial: np.ndarray, template: Template, view: _View, config: AlignConfig, seed: int, start: _State | None
+) -> tuple[_View, _State, dict]:
     """Hypotheses (or the starting pose), coarse ICP of all, fine ICP of the best; their scores."""
     partial = partial - config.depth_bias_m * view.rays(partial)
     rng = np.random.default_rng(seed)

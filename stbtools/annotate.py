@@ -76,15 +76,27 @@ def fit_to_complete(template: Template, complete: np.ndarray, iterations: int = 
             start = np.eye(4)
             start[:3, :3] = (Rotation.from_rotvec(axis * np.pi * k / 4) * to_axis).as_matrix()
             start[:3, 3] = centre - start[:3, :3] @ template.points.mean(axis=0)
-            fit = reg.registration_icp(source, target, 0.01, start, reg.TransformationEstimationPointToPoint(),
-                                       reg.ICPConvergenceCriteria(max_iteration=iterations))  # fmt: skip
+            fit = reg.registration_icp(
+                source,
+                target,
+                0.01,
+                start,
+                reg.TransformationEstimationPointToPoint(),
+                reg.ICPConvergenceCriteria(max_iteration=iterations),
+            )
             if best is None or fit.inlier_rmse < best.inlier_rmse:
                 best = fit
     return np.asarray(best.transformation)
 
 
-def align_with_prior(partial: np.ndarray, template: Template, completer, config: AlignConfig = AlignConfig(),
-                     seed: int = 0, source: str | Path | None = None) -> Alignment:  # fmt: skip
+def align_with_prior(
+    partial: np.ndarray,
+    template: Template,
+    completer,
+    config: AlignConfig = AlignConfig(),
+    seed: int = 0,
+    source: str | Path | None = None,
+) -> Alignment:
     """The pose the published labellers would likely give: ``completer`` (the learned completion,
     trained on their labels) completes the partial and the template is fitted to that whole berry;
     the pose is scored against the partial like any alignment, not refined on it (refinement
@@ -94,8 +106,9 @@ def align_with_prior(partial: np.ndarray, template: Template, completer, config:
     # At most 1024 of the completion's points: a denser completion poses the template no better
     # (16,384-point shape, published test labels: 1.67 mm on 1024 of them, 1.78 on all) and slower.
     pose = fit_to_complete(template, completed[:: max(1, len(completed) // 1024)])
-    scored = align_template(partial, template, replace(config, refine_iterations=0, scale_mode="fixed"), seed,
-                            init=pose, source=source)  # fmt: skip
+    scored = align_template(
+        partial, template, replace(config, refine_iterations=0, scale_mode="fixed"), seed, init=pose, source=source
+    )
     return replace(scored, method=f"learned prior ({completer.name} completion, template fitted to it)")
 
 
@@ -145,13 +158,22 @@ def align_folder(
     return run_batch(samples, process, folder, on_outcome)
 
 
-def write_alignment(root: Path, cloud: Path, partial: np.ndarray, alignment: Alignment, template: Template,
-                    config: AnnotateConfig) -> list[str]:  # fmt: skip
+def write_alignment(
+    root: Path, cloud: Path, partial: np.ndarray, alignment: Alignment, template: Template, config: AnnotateConfig
+) -> list[str]:
     """Write ``<stem>.npz`` then ``<stem>.json`` into ``root``; returns their names."""
     stem = cloud.stem
     write_pair(root / f"{stem}.npz", CompletionPair(partial, alignment.apply(template), alignment.transform))
-    write_json(root / f"{stem}.json", {"sample": stem, "input": cloud.name, **alignment.as_dict(),
-                                       "config": to_dict(config.align), "seed": config.seed})  # fmt: skip
+    write_json(
+        root / f"{stem}.json",
+        {
+            "sample": stem,
+            "input": cloud.name,
+            **alignment.as_dict(),
+            "config": to_dict(config.align),
+            "seed": config.seed,
+        },
+    )
     return [f"{stem}.npz", f"{stem}.json"]
 
 
@@ -184,8 +206,12 @@ class CheckConfig:
         check_config(self)
 
 
-def check_pair(pair: CompletionPair, config: CheckConfig = CheckConfig(), template: Template | None = None,
-               source: str | Path | None = None) -> dict:  # fmt: skip
+def check_pair(
+    pair: CompletionPair,
+    config: CheckConfig = CheckConfig(),
+    template: Template | None = None,
+    source: str | Path | None = None,
+) -> dict:
     """Review one label: distances, free-space violation, transform consistency, flag and reasons.
 
     Returns a JSON-ready dict: ``flagged``, ``reasons`` (list of str), ``partial_to_gt_mean_m``,
@@ -210,14 +236,20 @@ def check_pair(pair: CompletionPair, config: CheckConfig = CheckConfig(), templa
     record["view"] = identity.view
     reasons = []
     if record["partial_to_gt_mean_m"] > config.max_partial_distance_m:
-        reasons.append(f"partial is {1e3 * record['partial_to_gt_mean_m']:.1f} mm from the ground truth on average "
-                       f"(limit {1e3 * config.max_partial_distance_m:g} mm)")  # fmt: skip
+        reasons.append(
+            f"partial is {1e3 * record['partial_to_gt_mean_m']:.1f} mm from the ground truth on average "
+            f"(limit {1e3 * config.max_partial_distance_m:g} mm)"
+        )
     if record["near_fraction"] < config.min_near_fraction:
-        reasons.append(f"only {100 * record['near_fraction']:.0f} % of the partial lies within "
-                       f"{1e3 * config.near_m:g} mm of the ground truth")  # fmt: skip
+        reasons.append(
+            f"only {100 * record['near_fraction']:.0f} % of the partial lies within "
+            f"{1e3 * config.near_m:g} mm of the ground truth"
+        )
     if record["free_space_violation"] > config.max_free_space_violation:
-        reasons.append(f"{100 * record['free_space_violation']:.0f} % of the ground truth's camera-facing side "
-                       "lies in front of observed points")  # fmt: skip
+        reasons.append(
+            f"{100 * record['free_space_violation']:.0f} % of the ground truth's camera-facing side "
+            "lies in front of observed points"
+        )
     if template is not None and pair.transform is not None:
         moved = transform_points(pair.transform, template.points)
         if len(moved) == len(gt.points):
@@ -251,8 +283,9 @@ def check_folder(
     pairs = input_files(src, (".npz",), "completion pairs (.npz) to check")
     extra = () if template_file is None else (template_file,)
     samples = [Sample(p.stem, (p, *extra)) for p in pairs]
-    folder = OutputFolder(out, "annotate-check", to_dict(config), overwrite, inputs=(Path(src), *extra),
-                          summaries=QA_FILES)  # fmt: skip
+    folder = OutputFolder(
+        out, "annotate-check", to_dict(config), overwrite, inputs=(Path(src), *extra), summaries=QA_FILES
+    )
     page = environment(markdown=False).get_template("review.html.j2")  # before any work: jinja2 is installed
 
     def process(sample: Sample) -> list[str]:
@@ -261,8 +294,11 @@ def check_folder(
         record = {"sample": sample.id, "input": path.name, **check_pair(pair, config, template, path)}
         written = []
         if record["flagged"]:
-            render_sample(folder.root / "renders" / f"{sample.id}.png", sample.id,
-                          {"partial": pair.partial, "ground truth": pair.complete})  # fmt: skip
+            render_sample(
+                folder.root / "renders" / f"{sample.id}.png",
+                sample.id,
+                {"partial": pair.partial, "ground truth": pair.complete},
+            )
             written.append(f"renders/{sample.id}.png")
         write_json(folder.root / "qa" / f"{sample.id}.json", record)
         return [*written, f"qa/{sample.id}.json"]
@@ -271,13 +307,19 @@ def check_folder(
     records = []
     for outcome in outcomes:
         if outcome.status == "failed":
-            records.append({"sample": outcome.sample, "flagged": True, "reasons": [f"could not be checked: {outcome.message}"]})
+            records.append(
+                {"sample": outcome.sample, "flagged": True, "reasons": [f"could not be checked: {outcome.message}"]}
+            )
         else:
             record = read_json(folder.root / "qa" / f"{outcome.sample}.json")
             records.append(record | ({"render": f"renders/{outcome.sample}.png"} if record["flagged"] else {}))
     write_json(folder.root / "qa.json", records)
-    limits = {"distance_mm": f"{1e3 * config.max_partial_distance_m:g}", "near_pct": f"{100 * config.min_near_fraction:g}",
-              "near_mm": f"{1e3 * config.near_m:g}", "free_space_pct": f"{100 * config.max_free_space_violation:g}"}  # fmt: skip
+    limits = {
+        "distance_mm": f"{1e3 * config.max_partial_distance_m:g}",
+        "near_pct": f"{100 * config.min_near_fraction:g}",
+        "near_mm": f"{1e3 * config.near_m:g}",
+        "free_space_pct": f"{100 * config.max_free_space_violation:g}",
+    }
     sheet = page.render(records=records, flagged=[r for r in records if r["flagged"]], limits=limits)
     write_bytes(folder.root / "qa.html", sheet.encode())
     return outcomes

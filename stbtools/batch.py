@@ -29,9 +29,9 @@ import os
 import re
 import signal
 import subprocess
-import traceback
 import sys
 import time
+import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
@@ -108,12 +108,14 @@ class ExecutionConfig:
     def __post_init__(self) -> None:
         check_config(self)
         if self.dask_scheduler and not _DASK_ADDRESS.fullmatch(self.dask_scheduler):
-            raise ConfigError(f"--dask-scheduler {self.dask_scheduler!r} is not a scheduler address like "
-                              "tcp://10.0.0.5:8786")  # fmt: skip
+            raise ConfigError(
+                f"--dask-scheduler {self.dask_scheduler!r} is not a scheduler address like tcp://10.0.0.5:8786"
+            )
 
 
 _DASK_ADDRESS = re.compile(r"(?:(?:tcp|tls|ws|wss|ucx|inproc)://)?[A-Za-z0-9._\-\[\]:]+:\d{1,5}/?")
-_execution: contextvars.ContextVar[ExecutionConfig] = contextvars.ContextVar("execution", default=ExecutionConfig())
+# A frozen dataclass: the shared default cannot be changed.
+_execution: contextvars.ContextVar[ExecutionConfig] = contextvars.ContextVar("execution", default=ExecutionConfig())  # noqa: B039
 
 
 def torch_threads() -> int:
@@ -145,8 +147,15 @@ class OutputFolder:
     and the manifest; nothing else is touched, and a folder of another stage is refused.
     """
 
-    def __init__(self, root: str | Path, stage: str, config: dict, overwrite: bool = False,
-                 inputs: Iterable[str | Path] = (), summaries: Iterable[str] = ()):  # fmt: skip
+    def __init__(
+        self,
+        root: str | Path,
+        stage: str,
+        config: dict,
+        overwrite: bool = False,
+        inputs: Iterable[str | Path] = (),
+        summaries: Iterable[str] = (),
+    ):
         self.root = Path(root)
         self.stage = stage
         # As the manifest will hold it (tuples become lists), so that a resume compares like with like.
@@ -174,10 +183,18 @@ class OutputFolder:
         run = {"started": _now(), "ended": None, "command": [Path(sys.argv[0]).name, *sys.argv[1:]], **provenance()}
         if manifest_path.exists():
             self.manifest = self._manifest(manifest_path)
-            self.manifest["runs"] = [*self.manifest.get("runs", []), run][-20:]  # the latest runs; a resumed batch has several
+            self.manifest["runs"] = [*self.manifest.get("runs", []), run][
+                -20:
+            ]  # the latest runs; a resumed batch has several
         else:
-            self.manifest = {"tool": "stbtools", "version": __version__, "stage": stage, "config": self.config,
-                             "command": run["command"], "runs": [run]}  # fmt: skip
+            self.manifest = {
+                "tool": "stbtools",
+                "version": __version__,
+                "stage": stage,
+                "config": self.config,
+                "command": run["command"],
+                "runs": [run],
+            }
         try:
             write_json(manifest_path, self.manifest)
         except OSError as exc:
@@ -194,7 +211,9 @@ class OutputFolder:
         try:
             manifest = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise OutputConflictError(f"unreadable manifest ({exc}); remove the folder or choose another", path) from None
+            raise OutputConflictError(
+                f"unreadable manifest ({exc}); remove the folder or choose another", path
+            ) from None
         if not isinstance(manifest, dict) or not isinstance(manifest.get("config", {}), dict):
             raise OutputConflictError("not an stbtools manifest; remove the folder or choose another", path)
         return manifest
@@ -204,8 +223,9 @@ class OutputFolder:
         if stage != self.stage:
             raise OutputConflictError(
                 f"holds results of stage '{stage}', not '{self.stage}' (even --overwrite replaces only this "
-                "stage's results); use another folder", self.root,
-            )  # fmt: skip
+                "stage's results); use another folder",
+                self.root,
+            )
 
     def _check_config(self, path: Path) -> None:
         old = self._manifest(path).get("config", {})
@@ -281,8 +301,13 @@ class OutputFolder:
         for out in outcome.outputs:
             if leaves_folder(out):
                 raise InputError(f"sample '{sample}' wrote {out!r}, outside the output folder", self.root)
-        entry = {"sample": sample, "status": outcome.status, "inputs": inputs_hash,
-                 "outputs": list(outcome.outputs), "message": outcome.message}  # fmt: skip
+        entry = {
+            "sample": sample,
+            "status": outcome.status,
+            "inputs": inputs_hash,
+            "outputs": list(outcome.outputs),
+            "message": outcome.message,
+        }
         if outcome.status == "done":
             # Sizes make resume's completeness check cheap; hashes let `dataset validate` find changes.
             entry["sizes"] = {out: (self.root / out).stat().st_size for out in outcome.outputs}
@@ -294,12 +319,24 @@ class OutputFolder:
 
 
 def _now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
 # The packages whose versions can change a result; recorded in every manifest.
-KEY_PACKAGES = ("numpy", "scipy", "open3d", "opencv-contrib-python-headless", "torch", "trimesh", "pymeshlab",
-                "pin", "ompl", "coal", "pycolmap", "usd-core")  # fmt: skip
+KEY_PACKAGES = (
+    "numpy",
+    "scipy",
+    "open3d",
+    "opencv-contrib-python-headless",
+    "torch",
+    "trimesh",
+    "pymeshlab",
+    "pin",
+    "ompl",
+    "coal",
+    "pycolmap",
+    "usd-core",
+)
 
 
 @functools.cache
@@ -318,8 +355,13 @@ def provenance() -> dict:
         try:
             git = ["git", "-C", str(checkout)]
             commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True)
-            status = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                                    text=True, timeout=5, check=True)  # fmt: skip
+            status = subprocess.run(
+                [*git, "status", "--porcelain", "--untracked-files=no"],
+                capture_output=True,
+                text=True,
+                timeout=5,
+                check=True,
+            )
             info["git"] = {"commit": commit.stdout.strip(), "dirty": bool(status.stdout.strip())}
         except (OSError, subprocess.SubprocessError):
             pass
@@ -328,10 +370,15 @@ def provenance() -> dict:
 
 def _well_formed(record: object) -> bool:
     """Whether a log line is a record this module wrote (a hand-edited or foreign line is ignored)."""
-    return (isinstance(record, dict) and isinstance(record.get("sample"), str)
-            and isinstance(record.get("status"), str) and isinstance(record.get("inputs"), str)
-            and isinstance(record.get("outputs", []), list) and all(isinstance(o, str) for o in record.get("outputs", []))
-            and isinstance(record.get("sizes", {}), dict))  # fmt: skip
+    return (
+        isinstance(record, dict)
+        and isinstance(record.get("sample"), str)
+        and isinstance(record.get("status"), str)
+        and isinstance(record.get("inputs"), str)
+        and isinstance(record.get("outputs", []), list)
+        and all(isinstance(o, str) for o in record.get("outputs", []))
+        and isinstance(record.get("sizes", {}), dict)
+    )
 
 
 def refuse_inputs_inside(root: Path, inputs: Iterable[str | Path]) -> None:
@@ -373,7 +420,9 @@ def _run_one(process: Callable[[Sample], Sequence[str]], sample: Sample) -> tupl
 _worker_process: Callable[[Sample], Sequence[str]] | None = None
 
 
-def _init_worker(process: Callable[[Sample], Sequence[str]], counter, cpus: list[int], threads: int, parent: int) -> None:
+def _init_worker(
+    process: Callable[[Sample], Sequence[str]], counter, cpus: list[int], threads: int, parent: int
+) -> None:
     # Forked workers inherit ``process`` (a closure, which pickle cannot send) from the parent.
     global _worker_process
     _worker_process = process
@@ -452,8 +501,12 @@ def _dask_results(process, samples: Sequence[Sample], address: str) -> Iterator[
     with client, client.as_current():
         # Sent once to every worker, not once per sample: a stage's closure can hold a model.
         [shared] = client.scatter([process], broadcast=True, hash=False)
-        futures = {client.submit(_run_remote, shared, s, threads, pure=False,
-                                 key=f"stbtools-{s.id}-{os.getpid()}-{time.time_ns()}"): s for s in samples}  # fmt: skip
+        futures = {
+            client.submit(
+                _run_remote, shared, s, threads, pure=False, key=f"stbtools-{s.id}-{os.getpid()}-{time.time_ns()}"
+            ): s
+            for s in samples
+        }
         try:
             for future in distributed.as_completed(futures):
                 yield futures[future], future.result()
@@ -493,7 +546,9 @@ def run_batch(
     for sample in samples:
         try:
             if (problem := name_problem(sample.id)) is not None:
-                raise InputError(f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None)
+                raise InputError(
+                    f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None
+                )
             hashes[sample.id] = hash_files(sample.inputs)
         except StbError as exc:
             hashes[sample.id] = ""

@@ -9,8 +9,8 @@ Meshes are plain arrays in a :class:`Mesh`; trimesh and pymeshlab objects stay i
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Annotated
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -18,19 +18,19 @@ from scipy.spatial import cKDTree
 from stbtools.config import POSITIVE, Range, check_config
 from stbtools.data import template_path
 from stbtools.errors import ConfigError, InputError
-from stbtools.geometry import PLAUSIBLE_EXTENT_M, transform_points
-from stbtools.io.meshes import MESH_SUFFIXES, POINT_SUFFIXES, read_mesh
+from stbtools.geometry import PLAUSIBLE_EXTENT_M
 from stbtools.io.clouds import read_cloud
-from stbtools.types import Mesh
+from stbtools.io.meshes import MESH_SUFFIXES, POINT_SUFFIXES, read_mesh
 from stbtools.optional import require
-
+from stbtools.types import Mesh
 
 
 def concatenate(meshes: list[Mesh]) -> Mesh:
     """One mesh holding every part (each part stays its own closed component)."""
     offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
-    return Mesh(np.concatenate([m.vertices for m in meshes]),
-                np.concatenate([m.faces + o for m, o in zip(meshes, offsets)]))  # fmt: skip
+    return Mesh(
+        np.concatenate([m.vertices for m in meshes]), np.concatenate([m.faces + o for m, o in zip(meshes, offsets)])
+    )
 
 
 # --- the procedural fruit ------------------------------------------------------------------------
@@ -170,11 +170,14 @@ def slab_mesh(outline: np.ndarray, thickness_m: float, bend_m: float = 0.0) -> M
     bottom = np.column_stack([ring, sag - thickness_m / 2])
     i = np.arange(k)
     j = (i + 1) % k
-    faces = np.concatenate([
-        np.stack([np.full(k, k), i, j], 1),  # top, counter-clockwise seen from +z
-        np.stack([np.full(k, 2 * k + 1), j + k + 1, i + k + 1], 1),  # bottom, seen from -z
-        np.stack([i, i + k + 1, j], 1), np.stack([j, i + k + 1, j + k + 1], 1),  # side wall
-    ])  # fmt: skip
+    faces = np.concatenate(
+        [
+            np.stack([np.full(k, k), i, j], 1),  # top, counter-clockwise seen from +z
+            np.stack([np.full(k, 2 * k + 1), j + k + 1, i + k + 1], 1),  # bottom, seen from -z
+            np.stack([i, i + k + 1, j], 1),
+            np.stack([j, i + k + 1, j + k + 1], 1),  # side wall
+        ]
+    )
     return Mesh(np.vstack([top, bottom]), faces)
 
 
@@ -222,10 +225,14 @@ def cylinder_mesh(start: np.ndarray, end: np.ndarray, radius_m: float, segments:
     i = np.arange(segments)
     j = (i + 1) % segments
     n = segments
-    faces = np.concatenate([
-        np.stack([i, j, j + n], 1), np.stack([i, j + n, i + n], 1),
-        np.stack([np.full(n, 2 * n), j, i], 1), np.stack([np.full(n, 2 * n + 1), i + n, j + n], 1),
-    ])  # fmt: skip
+    faces = np.concatenate(
+        [
+            np.stack([i, j, j + n], 1),
+            np.stack([i, j + n, i + n], 1),
+            np.stack([np.full(n, 2 * n), j, i], 1),
+            np.stack([np.full(n, 2 * n + 1), i + n, j + n], 1),
+        ]
+    )
     return Mesh(vertices, faces)
 
 
@@ -265,10 +272,15 @@ def sample_shape(rng: np.random.Generator, ranges: ShapeRanges = ShapeRanges(), 
     u = lambda r: float(rng.uniform(*r))  # noqa: E731
     width = u(ranges.width_m)
     return StrawberryShape(
-        length_m=width * u(ranges.aspect), width_m=width, depth_ratio=u(ranges.depth_ratio),
-        tip_exponent=u(ranges.tip_exponent), shoulder_exponent=u(ranges.shoulder_exponent),
-        lean=u(ranges.lean), dimple_depth_m=u(ranges.dimple_depth_m), calyx=calyx,
-    )  # fmt: skip
+        length_m=width * u(ranges.aspect),
+        width_m=width,
+        depth_ratio=u(ranges.depth_ratio),
+        tip_exponent=u(ranges.tip_exponent),
+        shoulder_exponent=u(ranges.shoulder_exponent),
+        lean=u(ranges.lean),
+        dimple_depth_m=u(ranges.dimple_depth_m),
+        calyx=calyx,
+    )
 
 
 # --- import, checks and repair -------------------------------------------------------------------
@@ -303,8 +315,11 @@ def unit_scale(extent_m: np.ndarray, path: str | Path | None, from_mm: bool) -> 
         return scale
     shown = " x ".join(f"{e:.4g}" for e in extent_m)
     if not from_mm and low * 1000 <= size <= high * 1000:
-        raise InputError(f"extent {shown} is far too large for a strawberry in metres: it looks like "
-                         "millimetres (pass --from-mm to convert)", path)  # fmt: skip
+        raise InputError(
+            f"extent {shown} is far too large for a strawberry in metres: it looks like "
+            "millimetres (pass --from-mm to convert)",
+            path,
+        )
     unit = "mm" if from_mm else "m"
     raise InputError(f"extent {shown} {unit} is not the size of a strawberry (5 to 200 mm)", path)
 
@@ -331,8 +346,10 @@ def read_template(path: str | Path, from_mm: bool = False, poisson_depth: int = 
     path = template_path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES + POINT_SUFFIXES:
-        raise InputError(f"unknown template format (meshes: {', '.join(MESH_SUFFIXES)}; point sets: "
-                         f"{', '.join(POINT_SUFFIXES)})", path)  # fmt: skip
+        raise InputError(
+            f"unknown template format (meshes: {', '.join(MESH_SUFFIXES)}; point sets: {', '.join(POINT_SUFFIXES)})",
+            path,
+        )
     mesh = read_mesh(path) if suffix in MESH_SUFFIXES else None
     if mesh is None:
         points = read_cloud(path).points if suffix != ".glb" else np.zeros((0, 3))
@@ -382,9 +399,14 @@ def mesh_from_points(points: np.ndarray, poisson_depth: int = 6) -> Mesh:
     outward = np.sign(np.einsum("ij,ij->i", normals, points - points.mean(0)))[:, None]
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=points, v_normals_matrix=normals * np.where(outward == 0, 1, outward)))
     ms.generate_surface_reconstruction_screened_poisson(depth=poisson_depth, preclean=True)
-    for step in ("meshing_remove_duplicate_vertices", "meshing_remove_duplicate_faces", "meshing_remove_null_faces",
-                 "meshing_repair_non_manifold_edges", "meshing_repair_non_manifold_vertices",
-                 "meshing_remove_unreferenced_vertices"):  # fmt: skip
+    for step in (
+        "meshing_remove_duplicate_vertices",
+        "meshing_remove_duplicate_faces",
+        "meshing_remove_null_faces",
+        "meshing_repair_non_manifold_edges",
+        "meshing_repair_non_manifold_vertices",
+        "meshing_remove_unreferenced_vertices",
+    ):
         getattr(ms, step)()
     ms.meshing_close_holes(maxholesize=100)
     out = ms.current_mesh()

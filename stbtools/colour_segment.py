@@ -129,7 +129,9 @@ class ColourSegmentConfig:
     def __post_init__(self) -> None:
         check_config(self)
         if self.min_area_fraction > self.max_area_fraction:
-            raise ConfigError(f"min_area_fraction {self.min_area_fraction} exceeds max_area_fraction {self.max_area_fraction}")
+            raise ConfigError(
+                f"min_area_fraction {self.min_area_fraction} exceeds max_area_fraction {self.max_area_fraction}"
+            )
 
 
 _DEFAULT = ColourSegmentConfig()
@@ -205,9 +207,7 @@ def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -
     ]
 
 
-def _band(
-    hsv: np.ndarray, lo: int, hi: int, sat_min: int, val_min: int, wrap_min: int | None = None
-) -> np.ndarray:
+def _band(hsv: np.ndarray, lo: int, hi: int, sat_min: int, val_min: int, wrap_min: int | None = None) -> np.ndarray:
     """(h, w) uint8 0/255 mask of an (h, w, 3) HSV image: hue in [lo, hi] (or in [wrap_min, 179]
     when ``wrap_min`` is given), saturation >= ``sat_min`` and value >= ``val_min``."""
     mask = cv2.inRange(hsv, (lo, sat_min, val_min), (hi, 255, 255))
@@ -361,6 +361,14 @@ def draw_instances(rgb: np.ndarray, instances: Sequence[Instance]) -> np.ndarray
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(out, contours, -1, colour, thickness)
         x, y, w, _ = cv2.boundingRect(mask)
-        cv2.putText(out, f"{inst.id} {inst.label}", (x + w + 2, y + 10 * thickness),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.4 * thickness, colour, thickness, cv2.LINE_AA)
+        cv2.putText(
+            out,
+            f"{inst.id} {inst.label}",
+            (x + w + 2, y + 10 * thickness),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4 * thickness,
+            colour,
+            thickness,
+            cv2.LINE_AA,
+        )
     return out

@@ -110,7 +110,11 @@ def _problem(value: Any, hint: Any, limits: Range | None) -> str | None:
     if hint is str:
         return None if isinstance(value, str) else f"must be text, got {value!r}"
     if hint in (int, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or (hint is int and not isinstance(value, int)):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, (int, float))
+            or (hint is int and not isinstance(value, int))
+        ):
             return f"must be {'a whole number' if hint is int else 'a number'}, got {value!r}"
         if not math.isfinite(value):
             return f"must be a finite number, got {value!r}"
@@ -183,7 +187,9 @@ def cli_options(*classes: type):
                 listed.add(field.name)
                 hint, default = str, ",".join(map(str, default)) if default is not ... else ...
             option = typer.Option(default, help=field_docs(owner).get(field.name, ""), rich_help_panel=owner.__name__)
-            params.append(inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=hint))
+            params.append(
+                inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=hint)
+            )
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
@@ -237,7 +243,9 @@ def from_mapping(cls: type, table: Any, path: Path | None = None, name: str = ""
         if key not in hints:
             raise ConfigError(f"{where}: unknown key (known: {', '.join(hints)})", path)
         hint = hints[key]
-        values[key] = from_mapping(hint, value, path, where) if is_config(hint) else _from_toml(value, hint, where, path)
+        values[key] = (
+            from_mapping(hint, value, path, where) if is_config(hint) else _from_toml(value, hint, where, path)
+        )
     try:
         return cls(**values)
     except ConfigError as exc:

@@ -19,13 +19,13 @@ from typing import Literal
 import numpy as np
 
 from stbtools.batch import LOG, MANIFEST, Outcome, OutputFolder, Sample, hash_bytes, run_batch
-from stbtools.config import check_config, to_dict
 from stbtools.complete.train import load_pairs, split_by_group
+from stbtools.config import check_config, to_dict
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import read_json, write_bytes, write_json
+from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 from stbtools.io.images import decode_image
 from stbtools.io.paths import check_name, referenced
-from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
 
 SPLITS = ("train", "val", "test")
@@ -111,9 +111,12 @@ def split_pairs(folder: str | Path, val_fraction: float = 0.1, test_fraction: fl
     rest, test = split_by_group(pairs.groups, test_fraction, seed)
     train, val = split_by_group([pairs.groups[i] for i in rest], val_fraction / (1 - test_fraction), seed + 1)
     names = {"train": rest[train], "val": rest[val], "test": test}
-    return {"seed": seed, "fractions": {"val": val_fraction, "test": test_fraction},
-            "berries": len(set(pairs.groups)),
-            **{s: sorted(files[i] for i in names[s]) for s in SPLITS}}  # fmt: skip
+    return {
+        "seed": seed,
+        "fractions": {"val": val_fraction, "test": test_fraction},
+        "berries": len(set(pairs.groups)),
+        **{s: sorted(files[i] for i in names[s]) for s in SPLITS},
+    }
 
 
 def pair_files(folder: str | Path) -> list[Path]:
@@ -124,8 +127,9 @@ def pair_files(folder: str | Path) -> list[Path]:
 
 def _pair_files(folder: Path) -> list[str]:
     """Pair paths relative to ``folder``, in the order of ``load_pairs(pair_folders(folder))``."""
-    return [str((f / p).relative_to(folder)) for f in pair_folders(folder)
-            for p in sorted(x.name for x in f.glob("*.npz"))]  # fmt: skip
+    return [
+        str((f / p).relative_to(folder)) for f in pair_folders(folder) for p in sorted(x.name for x in f.glob("*.npz"))
+    ]
 
 
 def stats(folder: str | Path) -> dict:
@@ -136,12 +140,20 @@ def stats(folder: str | Path) -> dict:
     pairs = load_pairs(folders)
     table = pair_statistics([folder / f for f in _pair_files(folder)])
     return {
-        "pairs": len(pairs.stems), "berries": len(set(pairs.groups)),
+        "pairs": len(pairs.stems),
+        "berries": len(set(pairs.groups)),
         "folders": {str(f.relative_to(folder)) or ".": len(list(f.glob("*.npz"))) for f in folders},
         "partial_points": {"min": min(map(len, pairs.partials)), "max": max(map(len, pairs.partials))},
-        "statistics": {k: {"p10": float(np.percentile(v, 10)), "median": float(np.median(v)),
-                           "p90": float(np.percentile(v, 90)), "meaning": STAT_NAMES[k]} for k, v in table.items()},
-    }  # fmt: skip
+        "statistics": {
+            k: {
+                "p10": float(np.percentile(v, 10)),
+                "median": float(np.median(v)),
+                "p90": float(np.percentile(v, 90)),
+                "meaning": STAT_NAMES[k],
+            }
+            for k, v in table.items()
+        },
+    }
 
 
 # --- export --------------------------------------------------------------------------------------
@@ -150,8 +162,10 @@ def stats(folder: str | Path) -> dict:
 def write_pcd(path: Path, points: np.ndarray) -> None:
     """A binary PCD v0.7 file of (n, 3) points, float32 x y z (what PCN-style loaders read)."""
     points = np.ascontiguousarray(points, dtype="<f4")
-    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
-              f"COUNT 1 1 1\nWIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(points)}\nDATA binary\n")  # fmt: skip
+    header = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
+        f"COUNT 1 1 1\nWIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(points)}\nDATA binary\n"
+    )
     write_bytes(path, header.encode("ascii") + points.tobytes())
 
 
@@ -215,7 +229,9 @@ def export_folder(
     for (name, rel), key in zip(entries, stems):
         models[(name, rel)] = Path(rel).stem if stems.count(key) == 1 else rel.removesuffix(".npz").replace("/", "__")
     sources = [src, *([Path(config.split)] if config.split else [])]
-    output = OutputFolder(out, "dataset-export", to_dict(config), overwrite, inputs=sources, summaries=(SPLIT_FILE, "PCN.json"))
+    output = OutputFolder(
+        out, "dataset-export", to_dict(config), overwrite, inputs=sources, summaries=(SPLIT_FILE, "PCN.json")
+    )
 
     def process(sample: Sample) -> list[str]:
         name, model = where[sample.id]
@@ -225,7 +241,10 @@ def export_folder(
         if config.layout == "npz":
             write_pair(output.root / name / f"{model}.npz", CompletionPair(pair.partial, pair.complete, pair.transform))
             return [f"{name}/{model}.npz"]
-        partial, complete = f"{name}/partial/{PCN_CATEGORY}/{model}/00.pcd", f"{name}/complete/{PCN_CATEGORY}/{model}.pcd"
+        partial, complete = (
+            f"{name}/partial/{PCN_CATEGORY}/{model}/00.pcd",
+            f"{name}/complete/{PCN_CATEGORY}/{model}.pcd",
+        )
         write_pcd(output.root / partial, pair.partial)
         write_pcd(output.root / complete, pair.complete)
         return [partial, complete]

@@ -20,8 +20,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
-
 from stbtools.batch import Outcome
 from stbtools.complete import CompleteConfig, available_methods
 from stbtools.complete.run import complete_folder
@@ -58,9 +56,13 @@ def evaluate_segmentation(frames_dir: str | Path, segmented_dir: str | Path) -> 
             if k in found:
                 points = found[k].points
                 error_mm = berry.surface_distance(points) * 1000
-                row |= {"label_ok": found[k].label == berry.kind, "points": len(points),
-                        "kept": len(points) / visible, "max_error_mm": float(error_mm.max()),
-                        "mean_error_mm": float(error_mm.mean())}  # fmt: skip
+                row |= {
+                    "label_ok": found[k].label == berry.kind,
+                    "points": len(points),
+                    "kept": len(points) / visible,
+                    "max_error_mm": float(error_mm.max()),
+                    "mean_error_mm": float(error_mm.mean()),
+                }
             rows.append(row)
     return rows
 
@@ -97,21 +99,31 @@ def run_demo(
     dataset = results / "dataset"
     stages = dict(overwrite=True, on_outcome=on_outcome)
     on_step("synthesise scenes", config.scenes)
-    synth = SynthConfig(count=config.scenes, seed=config.seed, scene=SceneConfig(template="default"),
-                        dataset=DatasetConfig(train_fraction=0.0, val_fraction=0.0))  # fmt: skip
+    synth = SynthConfig(
+        count=config.scenes,
+        seed=config.seed,
+        scene=SceneConfig(template="default"),
+        dataset=DatasetConfig(train_fraction=0.0, val_fraction=0.0),
+    )
     outcomes = synthesize_folder(dataset, synth, **stages)
     methods = available_methods()
     method = methods[0]  # the most accurate that builds here
     on_step("run: denoise, segment, complete, plan", 4 * config.scenes)
-    outcomes += run_folder(dataset / "frames", results / "run", PipelineConfig(complete=CompleteConfig(method)), **stages)  # type: ignore[arg-type]
+    outcomes += run_folder(
+        dataset / "frames", results / "run", PipelineConfig(complete=CompleteConfig(method)), **stages
+    )  # type: ignore[arg-type]
     pairs = read_json(dataset / "dataset.json")["counts"]["pairs"]
     for name in methods:
         on_step(f"complete ({name})", pairs)
-        outcomes += complete_folder(dataset / "pairs" / "test", results / "complete" / name, CompleteConfig(name), **stages)  # type: ignore[arg-type]
+        outcomes += complete_folder(
+            dataset / "pairs" / "test", results / "complete" / name, CompleteConfig(name), **stages
+        )  # type: ignore[arg-type]
     on_step("dense clusters", config.clusters)
     outcomes += clusters_folder(results / "clusters", ClustersConfig(count=config.clusters, seed=config.seed), **stages)
     on_step("grasp evaluation", config.clusters)
-    outcomes += evaluate_folder(results / "clusters", results / "plan-evaluate", EvaluateConfig(completion_method=method), **stages)  # type: ignore[arg-type]
+    outcomes += evaluate_folder(
+        results / "clusters", results / "plan-evaluate", EvaluateConfig(completion_method=method), **stages
+    )  # type: ignore[arg-type]
     on_step("report", 1)
     report = write_report(results, out / "report", overwrite=True)
     if on_outcome:

@@ -39,8 +39,6 @@ class MissingDependencyError(StbError):
     """An optional dependency is not installed; the message names the extra to install."""
 
     def __init__(self, module: str, extra: str):
-        super().__init__(
-            f"this needs the optional package '{module}': pip install 'stbtools[{extra}]'"
-        )
+        super().__init__(f"this needs the optional package '{module}': pip install 'stbtools[{extra}]'")
         self.module = module
         self.extra = extra

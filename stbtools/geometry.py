@@ -23,8 +23,9 @@ def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.asarray(points, np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
 
 
-def pose_from_pairs(template_points: np.ndarray, partial_points: np.ndarray, with_scale: bool = False,
-                    source: str | Path | None = None) -> np.ndarray:  # fmt: skip
+def pose_from_pairs(
+    template_points: np.ndarray, partial_points: np.ndarray, with_scale: bool = False, source: str | Path | None = None
+) -> np.ndarray:
     """(4, 4) template-to-camera pose that best maps picked template points onto picked partial
     points (Kabsch; Umeyama's scale with ``with_scale``).
 
@@ -41,13 +42,17 @@ def pose_from_pairs(template_points: np.ndarray, partial_points: np.ndarray, wit
     a = np.asarray(template_points, dtype=np.float64)
     b = np.asarray(partial_points, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
-        raise InputError(f"picked pairs need two (k, 3) point lists of equal length, got {a.shape} and {b.shape}", source)
+        raise InputError(
+            f"picked pairs need two (k, 3) point lists of equal length, got {a.shape} and {b.shape}", source
+        )
     if len(a) < 3:
         raise InputError(f"{len(a)} picked pair(s): at least 3 are needed for a pose", source)
     for name, points in (("template", a), ("partial", b)):
         spread = np.linalg.svd(points - points.mean(0), compute_uv=False)
         if spread[1] < 1e-3:  # second singular value: distance (metres) of the points from one line
-            raise InputError(f"the picked {name} points are (nearly) collinear: pick three or more points not on one line", source)
+            raise InputError(
+                f"the picked {name} points are (nearly) collinear: pick three or more points not on one line", source
+            )
     ca, cb = a.mean(0), b.mean(0)
     u, sv, vt = np.linalg.svd((b - cb).T @ (a - ca))
     d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])

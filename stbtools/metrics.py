@@ -198,7 +198,11 @@ class CompletionScores:
     def as_dict(self) -> dict[str, float | int]:
         """Flat record for metrics files: ``cd_l1_mm``, ``cd_l2_mm2``, ``fscore_1mm``,
         ``precision_1mm``, ``recall_1mm``, ... and the point counts."""
-        out: dict[str, float | int] = {"cd_l1_mm": self.cd_l1_mm, "cd_l1_fps_mm": self.cd_l1_fps_mm, "cd_l2_mm2": self.cd_l2_mm2}
+        out: dict[str, float | int] = {
+            "cd_l1_mm": self.cd_l1_mm,
+            "cd_l1_fps_mm": self.cd_l1_fps_mm,
+            "cd_l2_mm2": self.cd_l2_mm2,
+        }
         for t, p, r, f in zip(self.thresholds_mm, self.precision, self.recall, self.fscore):
             out[f"fscore_{t:g}mm"] = f
             out[f"precision_{t:g}mm"] = p

@@ -112,12 +112,25 @@ def run_folder(
     rows = []
     for plan in read_json(out / "plans" / "summary.json")["per_frame"]:
         scene = read_json(out / "completed" / plan["frame"] / "scene.json")
-        rows.append({"frame": plan["frame"], "berries": len(scene["instances"]),
-                     "ripe": sum(i["label"] == "ripe" for i in scene["instances"]), "target_id": plan["target_id"],
-                     "planned": plan["status"] == "planned", "reason": plan["reason"]})  # fmt: skip
-    write_json(out / SUMMARY, {
-        "frames": str(src.resolve()), "masks": segmented, "method": config.complete.method,
-        "planned": sum(r["planned"] for r in rows), "per_frame": rows,
-        "failed": [{"sample": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
-    })  # fmt: skip
+        rows.append(
+            {
+                "frame": plan["frame"],
+                "berries": len(scene["instances"]),
+                "ripe": sum(i["label"] == "ripe" for i in scene["instances"]),
+                "target_id": plan["target_id"],
+                "planned": plan["status"] == "planned",
+                "reason": plan["reason"],
+            }
+        )
+    write_json(
+        out / SUMMARY,
+        {
+            "frames": str(src.resolve()),
+            "masks": segmented,
+            "method": config.complete.method,
+            "planned": sum(r["planned"] for r in rows),
+            "per_frame": rows,
+            "failed": [{"sample": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
+        },
+    )
     return outcomes

@@ -26,13 +26,13 @@ from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment_by_colour
 from stbtools.config import FRACTION, POSITIVE, Range, check_config, to_dict
 from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame
-from stbtools.errors import ConfigError, InputError
-from stbtools.io.scene import write_instances
+from stbtools.errors import InputError
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
 from stbtools.io.frames import CAMERA_FILE, frame_files, frame_samples, read_camera, read_frame
-from stbtools.io.paths import input_files
 from stbtools.io.images import write_png
 from stbtools.io.masks import MaskSource, open_masks, parse_class_map
+from stbtools.io.paths import input_files
+from stbtools.io.scene import write_instances
 from stbtools.types import Instance, Ripeness
 
 OutlierMethod = Literal["mad", "statistical", "radius", "none"]
@@ -159,7 +159,9 @@ def extract_instances(
     kept, dropped = [], []
     for det in detections:
         if det.mask.shape != (h, w):
-            raise InputError(f"mask of instance {det.id} is {det.mask.shape[1]}x{det.mask.shape[0]}, the frame is {w}x{h}")
+            raise InputError(
+                f"mask of instance {det.id} is {det.mask.shape[1]}x{det.mask.shape[0]}, the frame is {w}x{h}"
+            )
         if det.score < config.min_score:
             dropped.append(Dropped(det.id, det.label, f"score {det.score:.2f} below {config.min_score}"))
             continue
@@ -167,7 +169,9 @@ def extract_instances(
         if len(cloud):
             cloud = cloud.select(remove_outliers(cloud.points, config))
         if len(cloud) < config.min_points:
-            dropped.append(Dropped(det.id, det.label, f"{len(cloud)} points after filtering, fewer than {config.min_points}"))
+            dropped.append(
+                Dropped(det.id, det.label, f"{len(cloud)} points after filtering, fewer than {config.min_points}")
+            )
             continue
         kept.append(replace(det, cloud=cloud))
     return Segmentation(kept, dropped)
@@ -250,17 +254,24 @@ def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[
         name = f"{inst.id:03d}_{inst.label}.ply"
         write_ply(folder / name, inst.cloud)
         written.append(f"{frame_id}/{name}")
-        records.append({
-            "id": inst.id, "label": inst.label, "score": round(float(inst.score), 6),
-            "class_name": inst.class_name, "points": len(inst.cloud),
-            "centroid_m": [round(float(c), 6) for c in inst.cloud.points.mean(axis=0)], "cloud": name,
-        })  # fmt: skip
+        records.append(
+            {
+                "id": inst.id,
+                "label": inst.label,
+                "score": round(float(inst.score), 6),
+                "class_name": inst.class_name,
+                "points": len(inst.cloud),
+                "centroid_m": [round(float(c), 6) for c in inst.cloud.points.mean(axis=0)],
+                "cloud": name,
+            }
+        )
     dropped = [{"id": d.id, "label": d.label, "reason": d.reason} for d in result.dropped]
     return [*written, f"{frame_id}/{write_instances(folder, frame_id, records, dropped)}"]
 
 
-def _segment_clouds(src: Path, out: Path, config: SegmentConfig, overwrite: bool,
-                    on_outcome: Callable[[Outcome], None] | None) -> list[Outcome]:  # fmt: skip
+def _segment_clouds(
+    src: Path, out: Path, config: SegmentConfig, overwrite: bool, on_outcome: Callable[[Outcome], None] | None
+) -> list[Outcome]:
     """Masked scene clouds (one file per frame, all berries of the frame) into berries. Points
     outside the denoise range (e.g. the zero-depth points at the origin that a mask extraction
     leaves) are dropped first; every berry gets ``config.label``."""
@@ -273,8 +284,9 @@ def _segment_clouds(src: Path, out: Path, config: SegmentConfig, overwrite: bool
         z = cloud.points[:, 2]
         cloud = cloud.select((z >= config.denoise.min_range_m) & (z <= config.denoise.max_range_m))
         clusters = split_clusters(cloud.points, config)
-        instances = [Instance(k, config.label, 1.0, None, cloud=cloud.select(index))
-                     for k, index in enumerate(clusters, start=1)]  # fmt: skip
+        instances = [
+            Instance(k, config.label, 1.0, None, cloud=cloud.select(index)) for k, index in enumerate(clusters, start=1)
+        ]
         return write_segmentation(output.root, sample.id, Segmentation(instances, []))
 
     return run_batch([Sample(p.stem, (p,)) for p in files], process, output, on_outcome)

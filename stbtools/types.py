@@ -44,8 +44,9 @@ class Camera:
         """(n, 2) float64 pixel coordinates (column u, row v) of (n, 3) camera-frame points, metres
         (z > 0; pixel centres at whole numbers)."""
         points = np.asarray(points, np.float64).reshape(-1, 3)
-        return np.column_stack([self.fx * points[:, 0] / points[:, 2] + self.cx,
-                                self.fy * points[:, 1] / points[:, 2] + self.cy])  # fmt: skip
+        return np.column_stack(
+            [self.fx * points[:, 0] / points[:, 2] + self.cx, self.fy * points[:, 1] / points[:, 2] + self.cy]
+        )
 
     def backproject(self, depth_m: np.ndarray, pixels: np.ndarray | None = None) -> np.ndarray:
         """(n, 3) float64 camera-frame points, metres, of the row-major ``pixels`` (default: every

@@ -14,10 +14,10 @@ from stbtools.align import (
     load_template,
     make_template,
 )
-from stbtools.synth.partials import hanging_pose, synthetic_partial
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import chamfer_l1
+from stbtools.synth.partials import hanging_pose, synthetic_partial
 
 # The synthetic sensor has no subsurface bias, so it is not corrected for (see docs/annotate.md).
 SYNTH = AlignConfig(depth_bias_m=0.0)

@@ -13,12 +13,12 @@ from typer.testing import CliRunner
 
 from stbtools.align import Alignment
 from stbtools.annotate import CheckConfig, check_folder, check_pair, fit_to_complete
-from stbtools.io.poses import read_pose
-from stbtools.synth.partials import hanging_pose, synthetic_partial
 from stbtools.cli.annotate import app
-from stbtools.metrics import chamfer_l1
 from stbtools.errors import InputError
 from stbtools.io.clouds import CompletionPair, read_pair, write_pair, write_ply
+from stbtools.io.poses import read_pose
+from stbtools.metrics import chamfer_l1
+from stbtools.synth.partials import hanging_pose, synthetic_partial
 from stbtools.types import Cloud
 
 runner = CliRunner()
@@ -58,12 +58,23 @@ def test_align_writes_pose_json_and_published_npz_and_resumes(partials, template
     out = tmp_path / "out"
     result = annotate("align", folder, out, "--template", template_file, "--depth-bias-m", 0)
     assert result.exit_code == 1  # one sample failed, the others were written
-    assert error_lines(result) == [f"error: single: {folder / 'single.ply'}: partial cloud has 1 points; "
-                                   "at least 10 are needed"]  # fmt: skip
+    assert error_lines(result) == [
+        f"error: single: {folder / 'single.ply'}: partial cloud has 1 points; at least 10 are needed"
+    ]
     for stem, pose in poses.items():
         record = json.loads((out / f"{stem}.json").read_text())
-        assert {"transform", "scale", "fit_residual_m", "visible_chamfer_m", "free_space_violation",
-                "ambiguity_rad", "method", "config", "seed", "view"} <= set(record)  # fmt: skip
+        assert {
+            "transform",
+            "scale",
+            "fit_residual_m",
+            "visible_chamfer_m",
+            "free_space_violation",
+            "ambiguity_rad",
+            "method",
+            "config",
+            "seed",
+            "view",
+        } <= set(record)
         pair = read_pair(out / f"{stem}.npz")
         np.testing.assert_allclose(pair.transform, record["transform"])
         np.testing.assert_allclose(pair.complete, TEMPLATE.points @ pair.transform[:3, :3].T + pair.transform[:3, 3])
@@ -88,7 +99,9 @@ def test_align_from_picked_pairs_and_bad_pick_files(partials, template_file, tmp
     out = tmp_path / "out"
     result = annotate("align", folder, out, "--template", template_file, "--init", picks, "--depth-bias-m", 0)
     assert result.exit_code == 1
-    assert error_lines(result) == [f"error: berry1: {picks / 'berry1.json'}: 2 picked pair(s): at least 3 are needed for a pose"]
+    assert error_lines(result) == [
+        f"error: berry1: {picks / 'berry1.json'}: 2 picked pair(s): at least 3 are needed for a pose"
+    ]
     record = json.loads((out / "berry0.json").read_text())
     assert record["method"].startswith("initial pose")
     assert np.abs(np.array(record["transform"])[:3, 3] - pose[:3, 3]).max() < 0.0015
@@ -111,8 +124,10 @@ def test_a_template_in_millimetres_stops_the_command_with_one_line(partials, tmp
     np.savetxt(path, TEMPLATE.points * 1000)
     result = annotate("align", folder, tmp_path / "out", "--template", path)
     assert result.exit_code == 2
-    assert error_lines(result) == [f"error: {path}: template extent 42 m is not a strawberry's (25-45 mm): "
-                                   "is it in millimetres? templates must be in metres"]  # fmt: skip
+    assert error_lines(result) == [
+        f"error: {path}: template extent 42 m is not a strawberry's (25-45 mm): "
+        "is it in millimetres? templates must be in metres"
+    ]
 
 
 def labelled_pairs(folder):
@@ -160,7 +175,9 @@ def test_check_finds_a_stale_transform_with_the_template():
     stale = pose.copy()
     stale[:3, 3] += [0.2, -0.1, 0.3]  # the published translated copies keep the original's translation
     record = check_pair(CompletionPair(partial, complete, stale), template=TEMPLATE)
-    assert record["flagged"] and record["reasons"] == ["transform_gt puts the template 374.2 mm from the stored ground truth (stale)"]
+    assert record["flagged"] and record["reasons"] == [
+        "transform_gt puts the template 374.2 mm from the stored ground truth (stale)"
+    ]
     assert not check_pair(CompletionPair(partial, complete, pose), template=TEMPLATE)["flagged"]
 
 

@@ -14,14 +14,17 @@ from pathlib import Path
 import pytest
 
 from stbtools.batch import LOG, ExecutionConfig, OutputFolder, Sample, execution, run_batch
-from stbtools.synth.ellipsoid_scenes import write_frames
 from stbtools.denoise import denoise_folder
 from stbtools.errors import ConfigError
+from stbtools.synth.ellipsoid_scenes import write_frames
 
 
 def _files(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
-            if p.is_file() and p.name not in (LOG, "manifest.json")}  # fmt: skip
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name not in (LOG, "manifest.json")
+    }
 
 
 @pytest.fixture(scope="module")
@@ -34,8 +37,11 @@ def cluster():
 def test_one_worker_two_workers_and_dask_give_the_same_bytes(frames_copy, tmp_path, cluster):
     depth = frames_copy / "depth" / "000001.png"
     depth.write_bytes(b"not a png")  # a bad sample: the same failure record every way
-    runs = {"serial": ExecutionConfig(), "workers": ExecutionConfig(workers=2),
-            "dask": ExecutionConfig(dask_scheduler=cluster.scheduler_address)}  # fmt: skip
+    runs = {
+        "serial": ExecutionConfig(),
+        "workers": ExecutionConfig(workers=2),
+        "dask": ExecutionConfig(dask_scheduler=cluster.scheduler_address),
+    }
     results = {}
     for name, config in runs.items():
         with execution(config):
@@ -95,8 +101,9 @@ def test_sigkill_halfway_then_rerun_finishes_with_every_output_whole(tmp_path, w
     write_frames(frames, count=8, seed=3)
     clean, killed = tmp_path / "clean", tmp_path / "killed"
     denoise_folder(frames, clean)
-    proc = subprocess.Popen([sys.executable, "-c", KILLED_RUN, str(frames), str(killed), str(workers)],
-                            start_new_session=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLED_RUN, str(frames), str(killed), str(workers)], start_new_session=True
+    )
     log = killed / LOG
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 3):

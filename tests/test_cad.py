@@ -9,14 +9,19 @@ from scipy.spatial import cKDTree
 from typer.testing import CliRunner
 
 from stbtools.cad import (
-    ShapeRanges, StrawberryShape, check_mesh, read_template, sample_shape, strawberry_mesh, strawberry_parts,
-)  # fmt: skip
-from stbtools.io.meshes import write_mesh
-from stbtools.types import Mesh
+    ShapeRanges,
+    StrawberryShape,
+    check_mesh,
+    read_template,
+    sample_shape,
+    strawberry_mesh,
+    strawberry_parts,
+)
 from stbtools.cli.cad import app
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import write_ply
-from stbtools.types import Cloud
+from stbtools.io.meshes import write_mesh
+from stbtools.types import Cloud, Mesh
 
 runner = CliRunner()
 
@@ -89,8 +94,11 @@ def test_millimetre_templates_are_detected_and_converted(tmp_path):
     mesh = strawberry_mesh()
     path = tmp_path / "mm.ply"
     write_mesh(path, Mesh(mesh.vertices * 1000, mesh.faces))
-    with pytest.raises(InputError, match=r"extent 33\.\d+ x 40 x 36\.\d+ is far too large .* looks like millimetres "
-                                         r"\(pass --from-mm to convert\)"):  # fmt: skip
+    with pytest.raises(
+        InputError,
+        match=r"extent 33\.\d+ x 40 x 36\.\d+ is far too large .* looks like millimetres "
+        r"\(pass --from-mm to convert\)",
+    ):
         read_template(path)
     converted = read_template(path, from_mm=True)
     np.testing.assert_allclose(converted.extent_m(), mesh.extent_m(), atol=1e-6)
@@ -103,7 +111,9 @@ def test_open_and_empty_meshes_are_refused(tmp_path):
     keep[400:480] = False
     open_path = tmp_path / "open.obj"
     write_mesh(open_path, Mesh(mesh.vertices, mesh.faces[keep]))
-    with pytest.raises(InputError, match=r"open.obj: the mesh is not watertight \(\d+ edges belong to only one triangle\)"):
+    with pytest.raises(
+        InputError, match=r"open.obj: the mesh is not watertight \(\d+ edges belong to only one triangle\)"
+    ):
         read_template(open_path)
     empty = tmp_path / "empty.ply"
     write_ply(empty, Cloud(np.zeros((0, 3))))

@@ -100,7 +100,9 @@ def solved(scene, tmp_path_factory):
     registered = []
     sfm_folder(images, out, SfmConfig(camera_model="SIMPLE_PINHOLE", threads=2), on_outcome=registered.append)
     doc = json.loads((out / "summary.json").read_text())
-    summary = ModelSummary(doc["images"], doc["registered"], doc["points"], doc["mean_reprojection_error_px"], tuple(doc["warnings"]))
+    summary = ModelSummary(
+        doc["images"], doc["registered"], doc["points"], doc["mean_reprojection_error_px"], tuple(doc["warnings"])
+    )
     return out, summary, len(registered)
 
 
@@ -141,7 +143,9 @@ def test_colmap_model_conversion_matches(solved, tmp_path, kind):
     assert [p["name"] for p in ours] == [p["name"] for p in theirs]
     for a, b in zip(ours, theirs):  # text stores 17 significant digits: equal to 1e-12
         np.testing.assert_allclose(a["camera_to_world"], b["camera_to_world"], atol=1e-12)
-    np.testing.assert_allclose(read_cloud(tmp_path / "conv" / "points.ply").points, read_cloud(out / "points.ply").points)
+    np.testing.assert_allclose(
+        read_cloud(tmp_path / "conv" / "points.ply").points, read_cloud(out / "points.ply").points
+    )
 
 
 def test_images_where_nothing_registers(tmp_path):
@@ -151,7 +155,7 @@ def test_images_where_nothing_registers(tmp_path):
         cv2.imwrite(str(images / f"{k}.png"), np.full((120, 160, 3), 90 + k, np.uint8))
     result = CliRunner().invoke(app, ["sfm", str(images), str(tmp_path / "out")])
     assert result.exit_code == 2
-    assert [l for l in result.output.splitlines() if l.startswith("error:")] == [
+    assert [line for line in result.output.splitlines() if line.startswith("error:")] == [
         f"error: {images}: no image registered: COLMAP found no initial pair among 3 images (they need "
         "overlapping, textured views of a static scene)"
     ]

@@ -137,8 +137,9 @@ def test_missing_intrinsics(synthetic_frames, tmp_path):
     (src / "camera.json").unlink()
     result = cli("convert", src, tmp_path / "out")
     assert result.exit_code == 2
-    assert error_lines(result) == [f"error: {src}: missing intrinsics: no camera.json, camera_info.yaml or K.txt "
-                                   "here; give --intrinsics FILE"]  # fmt: skip
+    assert error_lines(result) == [
+        f"error: {src}: missing intrinsics: no camera.json, camera_info.yaml or K.txt here; give --intrinsics FILE"
+    ]
 
 
 def test_colour_and_depth_of_different_sizes_fail_that_frame_only(synthetic_frames, tmp_path):
@@ -165,9 +166,11 @@ def test_corrupt_png_is_named(synthetic_frames, tmp_path):
 
 @pytest.mark.parametrize(
     "content,message",
-    [("1 2 3\n4 5 6\n", "expected 9 numbers (a 3x3 K matrix), got 6"),
-     ("1 0 2\n0 1 2\n1 0 1\n", "not a camera matrix (last row must be 0 0 1, focal lengths positive)")],
-)  # fmt: skip
+    [
+        ("1 2 3\n4 5 6\n", "expected 9 numbers (a 3x3 K matrix), got 6"),
+        ("1 0 2\n0 1 2\n1 0 1\n", "not a camera matrix (last row must be 0 0 1, focal lengths positive)"),
+    ],
+)
 def test_bad_k_file(tmp_path, content, message):
     src, _, _ = flat_folder(tmp_path / "src", n=1)
     (src / "K.txt").write_text(content)
@@ -179,4 +182,6 @@ def test_bad_k_file(tmp_path, content, message):
 def test_unrecognised_source(tmp_path):
     (tmp_path / "notes.txt").write_text("x")
     result = cli("convert", tmp_path, tmp_path / "out")
-    assert result.exit_code == 2 and error_lines(result)[0].startswith(f"error: {tmp_path}: not a recognised capture source")
+    assert result.exit_code == 2 and error_lines(result)[0].startswith(
+        f"error: {tmp_path}: not a recognised capture source"
+    )

@@ -28,19 +28,28 @@ def camera_to_world(k: int) -> np.ndarray:
 def camera_params(pose_cv: np.ndarray, metres_per_unit: float = 1.0) -> dict:
     """camera_params as the BasicWriter writes them: USD row-vector matrices, flattened row-major."""
     near, far = 0.01, 100.0
-    projection = np.array([
-        [2 * FX / W, 0, 0, 0],
-        [0, 2 * FY / H, 0, 0],
-        [1 - 2 * (CX + 0.5) / W, 2 * (CY + 0.5) / H - 1, near / (far - near), -1],
-        [0, 0, near * far / (far - near), 0],
-    ])  # fmt: skip
+    projection = np.array(
+        [
+            [2 * FX / W, 0, 0, 0],
+            [0, 2 * FY / H, 0, 0],
+            [1 - 2 * (CX + 0.5) / W, 2 * (CY + 0.5) / H - 1, near / (far - near), -1],
+            [0, 0, near * far / (far - near), 0],
+        ]
+    )
     pose_units = pose_cv.copy()
     pose_units[:3, 3] /= metres_per_unit
     world_to_usd_camera = np.diag([1.0, -1, -1, 1]) @ np.linalg.inv(pose_units)
-    return {"cameraAperture": [20.955, 13.97], "cameraApertureOffset": [0.0, 0.0], "cameraFocalLength": 24.0,
-            "cameraModel": "pinhole", "cameraNearFar": [near, far], "cameraProjection": projection.ravel().tolist(),
-            "cameraViewTransform": world_to_usd_camera.T.ravel().tolist(), "metersPerSceneUnit": metres_per_unit,
-            "renderProductResolution": [W, H]}  # fmt: skip
+    return {
+        "cameraAperture": [20.955, 13.97],
+        "cameraApertureOffset": [0.0, 0.0],
+        "cameraFocalLength": 24.0,
+        "cameraModel": "pinhole",
+        "cameraNearFar": [near, far],
+        "cameraProjection": projection.ravel().tolist(),
+        "cameraViewTransform": world_to_usd_camera.T.ravel().tolist(),
+        "metersPerSceneUnit": metres_per_unit,
+        "renderProductResolution": [W, H],
+    }
 
 
 def basic_writer_output(root: Path, n: int = 3, metres_per_unit: float = 1.0) -> tuple[Path, list]:
@@ -53,7 +62,9 @@ def basic_writer_output(root: Path, n: int = 3, metres_per_unit: float = 1.0) ->
         depth[:2] = np.inf  # nothing hit
         cv2.imwrite(str(root / f"rgb_{k:04d}.png"), cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
         np.save(root / f"distance_to_image_plane_{k:04d}.npy", depth)
-        (root / f"camera_params_{k:04d}.json").write_text(json.dumps(camera_params(camera_to_world(k), metres_per_unit)))
+        (root / f"camera_params_{k:04d}.json").write_text(
+            json.dumps(camera_params(camera_to_world(k), metres_per_unit))
+        )
         frames.append((rgba[..., :3], depth))
     return root, frames
 
@@ -111,5 +122,7 @@ def test_missing_camera_params(tmp_path):
     (src / "camera_params_0000.json").unlink()
     with pytest.raises(InputError) as caught:
         open_source(src)
-    assert str(caught.value) == (f"{src / 'camera_params_0000.json'}: missing intrinsics: no camera_params "
-                                 "(enable camera_params in the BasicWriter)")  # fmt: skip
+    assert str(caught.value) == (
+        f"{src / 'camera_params_0000.json'}: missing intrinsics: no camera_params "
+        "(enable camera_params in the BasicWriter)"
+    )

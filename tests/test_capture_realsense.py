@@ -38,9 +38,17 @@ def record(path: Path, frames: int = 5, depth_size: tuple[int, int] = (W, H), de
     s = dw / W
     profiles = []
     for sensor, kind, uid, size, bpp, fmt, intr in (
-        (depth_sensor, rs.stream.depth, 0, depth_size, 2, rs.format.z16, intrinsics(dw, dh, 50 * s, 51 * s, (31.5 + 0.5) * s - 0.5, (23.5 + 0.5) * s - 0.5)),
+        (
+            depth_sensor,
+            rs.stream.depth,
+            0,
+            depth_size,
+            2,
+            rs.format.z16,
+            intrinsics(dw, dh, 50 * s, 51 * s, (31.5 + 0.5) * s - 0.5, (23.5 + 0.5) * s - 0.5),
+        ),
         (colour_sensor, rs.stream.color, 1, (W, H), 3, rs.format.rgb8, intrinsics(W, H, 50.0, 51.0, 31.5, 23.5)),
-    ):  # fmt: skip
+    ):
         stream = rs.video_stream()
         stream.type, stream.index, stream.uid, stream.width, stream.height = kind, 0, uid, size[0], size[1]
         stream.fps, stream.bpp, stream.fmt, stream.intrinsics = 30, bpp, fmt, intr
@@ -57,9 +65,16 @@ def record(path: Path, frames: int = 5, depth_size: tuple[int, int] = (W, H), de
     rng = np.random.default_rng(11)
     written = []
     for k in range(frames):
-        depth = rng.integers(300, 2000, (dh, dw), dtype=np.uint16) if depth_value is None else np.full((dh, dw), depth_value, np.uint16)
+        depth = (
+            rng.integers(300, 2000, (dh, dw), dtype=np.uint16)
+            if depth_value is None
+            else np.full((dh, dw), depth_value, np.uint16)
+        )
         rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-        for sensor, profile, image, bpp, width in ((depth_sensor, profiles[0], depth, 2, dw), (colour_sensor, profiles[1], rgb, 3, W)):
+        for sensor, profile, image, bpp, width in (
+            (depth_sensor, profiles[0], depth, 2, dw),
+            (colour_sensor, profiles[1], rgb, 3, W),
+        ):
             frame = rs.software_video_frame()
             frame.pixels, frame.stride, frame.bpp = image, width * bpp, bpp
             frame.timestamp, frame.domain, frame.frame_number = k * 1000 / 30, rs.timestamp_domain.hardware_clock, k
@@ -135,10 +150,12 @@ def test_truncated_recording(recording, tmp_path):
     broken.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     result = CliRunner().invoke(app, ["convert", str(broken), str(tmp_path / "out")])
     assert result.exit_code == 2
-    lines = [l for l in result.output.splitlines() if l.startswith("error:")]
-    assert lines == [f"error: {broken}: cannot play the recording: Failed to open .db3 file '{broken}': Failed to "
-                     "setup storage. Error: Error when processing SQL statement. SQLite error (11): database "
-                     "disk image is malformed"]  # fmt: skip
+    lines = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert lines == [
+        f"error: {broken}: cannot play the recording: Failed to open .db3 file '{broken}': Failed to "
+        "setup storage. Error: Error when processing SQL statement. SQLite error (11): database "
+        "disk image is malformed"
+    ]
 
 
 def test_corrupt_message_stops_with_the_frames_written_valid(tmp_path):
@@ -151,12 +168,14 @@ def test_corrupt_message_stops_with_the_frames_written_valid(tmp_path):
     out = tmp_path / "out"
     result = CliRunner().invoke(app, ["convert", str(path), str(out)])
     assert result.exit_code == 1
-    lines = [l for l in result.output.splitlines() if l.startswith("error:")]
+    lines = [line for line in result.output.splitlines() if line.startswith("error:")]
     index = json.loads((out / "frames.json").read_text())
     written = len(index["frames"])
     assert written <= 6 and index["complete"] is False
-    assert lines == [f"error: {path.name}: stopped after {written} frames: {path}: playback ended after 6 of the "
-                     "12 colour frames recorded: librealsense could not read the rest (a corrupt recording) "
-                     "(the frames written are complete; frames.json lists them)"]  # fmt: skip
+    assert lines == [
+        f"error: {path.name}: stopped after {written} frames: {path}: playback ended after 6 of the "
+        "12 colour frames recorded: librealsense could not read the rest (a corrupt recording) "
+        "(the frames written are complete; frames.json lists them)"
+    ]
     for record_ in index["frames"]:
         read_frame(out, record_["id"])

@@ -51,30 +51,70 @@ def messages(store, n: int = 4, depth_offset_ns: int = 3_000_000, compressed: bo
         frames.append((rgb, depth))
 
         def header(t, frame_id):
-            return make(store, "std_msgs/msg/Header", stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9), frame_id=frame_id)
+            return make(
+                store,
+                "std_msgs/msg/Header",
+                stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9),
+                frame_id=frame_id,
+            )
 
         if compressed:
             png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1]
-            colour = T["sensor_msgs/msg/CompressedImage"](header=header(t_c, "color"), format="rgb8; png compressed bgr8", data=png)
+            colour = T["sensor_msgs/msg/CompressedImage"](
+                header=header(t_c, "color"), format="rgb8; png compressed bgr8", data=png
+            )
             # compressed_depth_image_transport's layout: ConfigHeader (int32 format, 2 float32) + PNG
             payload = struct.pack("<iff", 0, 0.0, 0.0) + cv2.imencode(".png", depth)[1].tobytes()
-            depth_msg = T["sensor_msgs/msg/CompressedImage"](header=header(t_d, "depth"), format="16UC1; compressedDepth png",
-                                                             data=np.frombuffer(payload, np.uint8))  # fmt: skip
-            out += [("/camera/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage", t_c, colour),
-                    ("/camera/aligned_depth_to_color/image_raw/compressedDepth", "sensor_msgs/msg/CompressedImage", t_d, depth_msg)]  # fmt: skip
+            depth_msg = T["sensor_msgs/msg/CompressedImage"](
+                header=header(t_d, "depth"), format="16UC1; compressedDepth png", data=np.frombuffer(payload, np.uint8)
+            )
+            out += [
+                ("/camera/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage", t_c, colour),
+                (
+                    "/camera/aligned_depth_to_color/image_raw/compressedDepth",
+                    "sensor_msgs/msg/CompressedImage",
+                    t_d,
+                    depth_msg,
+                ),
+            ]
         else:
-            colour = T["sensor_msgs/msg/Image"](header=header(t_c, "color"), height=H, width=W, encoding="rgb8",
-                                                is_bigendian=0, step=W * 3, data=rgb.ravel())  # fmt: skip
-            depth_msg = T["sensor_msgs/msg/Image"](header=header(t_d, "depth"), height=H, width=W, encoding="16UC1",
-                                                   is_bigendian=0, step=W * 2, data=depth.view(np.uint8).ravel())  # fmt: skip
-            out += [("/camera/color/image_raw", "sensor_msgs/msg/Image", t_c, colour),
-                    ("/camera/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", t_d, depth_msg)]  # fmt: skip
+            colour = T["sensor_msgs/msg/Image"](
+                header=header(t_c, "color"),
+                height=H,
+                width=W,
+                encoding="rgb8",
+                is_bigendian=0,
+                step=W * 3,
+                data=rgb.ravel(),
+            )
+            depth_msg = T["sensor_msgs/msg/Image"](
+                header=header(t_d, "depth"),
+                height=H,
+                width=W,
+                encoding="16UC1",
+                is_bigendian=0,
+                step=W * 2,
+                data=depth.view(np.uint8).ravel(),
+            )
+            out += [
+                ("/camera/color/image_raw", "sensor_msgs/msg/Image", t_c, colour),
+                ("/camera/aligned_depth_to_color/image_raw", "sensor_msgs/msg/Image", t_d, depth_msg),
+            ]
         info = make(
-            store, "sensor_msgs/msg/CameraInfo", header=header(t_c, "color"), height=H, width=W, distortion_model="plumb_bob",
-            d=np.array([0.1, -0.05, 0.0, 0.0, 0.0]), k=np.array(K), r=np.eye(3).ravel(),
-            p=np.zeros(12), binning_x=0, binning_y=0,
+            store,
+            "sensor_msgs/msg/CameraInfo",
+            header=header(t_c, "color"),
+            height=H,
+            width=W,
+            distortion_model="plumb_bob",
+            d=np.array([0.1, -0.05, 0.0, 0.0, 0.0]),
+            k=np.array(K),
+            r=np.eye(3).ravel(),
+            p=np.zeros(12),
+            binning_x=0,
+            binning_y=0,
             roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
-        )  # fmt: skip
+        )
         out.append(("/camera/color/camera_info", "sensor_msgs/msg/CameraInfo", t_c, info))
     return sorted(out, key=lambda m: m[2]), frames
 
@@ -107,9 +147,19 @@ def test_ros2_bag_of_raw_images_round_trip(tmp_path):
     assert detect(bag) == ("rosbag", "a ROS 2 bag")
     source = open_source(bag)
     cam = source.camera
-    assert (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.depth_scale) == (W, H, 40.5, 41.0, 15.5, 11.5, 1000.0)
+    assert (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.depth_scale) == (
+        W,
+        H,
+        40.5,
+        41.0,
+        15.5,
+        11.5,
+        1000.0,
+    )
     assert cam.distortion == (0.1, -0.05, 0.0, 0.0, 0.0) and cam.model == "plumb_bob"
-    assert source.notes[0] == "colour topic /camera/color/image_raw, depth topic /camera/aligned_depth_to_color/image_raw"
+    assert (
+        source.notes[0] == "colour topic /camera/color/image_raw, depth topic /camera/aligned_depth_to_color/image_raw"
+    )
     outcomes = capture_folder(bag, tmp_path / "out")
     assert [o.status for o in outcomes] == ["done"] * 4
     assert read_camera(tmp_path / "out" / "camera.json") == cam
@@ -142,7 +192,7 @@ def test_bag_without_image_topics(tmp_path):
     bag = write_ros2(tmp_path / "bag", [e for e in entries if e[1] == "sensor_msgs/msg/CameraInfo"])
     result = CliRunner().invoke(app, ["convert", str(bag), str(tmp_path / "out")])
     assert result.exit_code == 2
-    assert [l for l in result.output.splitlines() if l.startswith("error:")] == [
+    assert [line for line in result.output.splitlines() if line.startswith("error:")] == [
         f"error: {bag}: no image topics (sensor_msgs/Image or CompressedImage); topics: "
         "/camera/color/camera_info (sensor_msgs/msg/CameraInfo)"
     ]
@@ -153,10 +203,12 @@ def test_timestamps_that_never_pair(tmp_path):
     bag = write_ros2(tmp_path / "bag", entries)
     result = CliRunner().invoke(app, ["convert", str(bag), str(tmp_path / "out")])
     assert result.exit_code == 2
-    line = next(l for l in result.output.splitlines() if l.startswith("error:"))
-    assert line.startswith(f"error: {bag}: /camera/color/image_raw and /camera/aligned_depth_to_color/image_raw: "
-                           "no colour/depth pair within 0.02 s (colour 1700000000.000-1700000000.100 s, 4 frames; "
-                           "depth 1700000002.000-1700000002.100 s, 4 frames)")  # fmt: skip
+    line = next(line for line in result.output.splitlines() if line.startswith("error:"))
+    assert line.startswith(
+        f"error: {bag}: /camera/color/image_raw and /camera/aligned_depth_to_color/image_raw: "
+        "no colour/depth pair within 0.02 s (colour 1700000000.000-1700000000.100 s, 4 frames; "
+        "depth 1700000002.000-1700000002.100 s, 4 frames)"
+    )
 
 
 def test_missing_camera_info(tmp_path):
@@ -164,7 +216,7 @@ def test_missing_camera_info(tmp_path):
     bag = write_ros2(tmp_path / "bag", [e for e in entries if e[1] != "sensor_msgs/msg/CameraInfo"])
     result = CliRunner().invoke(app, ["convert", str(bag), str(tmp_path / "out")])
     assert result.exit_code == 2
-    assert [l for l in result.output.splitlines() if l.startswith("error:")] == [
+    assert [line for line in result.output.splitlines() if line.startswith("error:")] == [
         f"error: {bag}: missing intrinsics: no CameraInfo topic, or give --intrinsics FILE"
     ]
     (tmp_path / "K.txt").write_text("40 0 16\n0 40 12\n0 0 1\n")
@@ -178,5 +230,5 @@ def test_corrupt_bag(tmp_path):
     bag.write_bytes(bag.read_bytes()[:300])
     result = CliRunner().invoke(app, ["convert", str(bag), str(tmp_path / "out"), "--format", "rosbag"])
     assert result.exit_code == 2
-    line = next(l for l in result.output.splitlines() if l.startswith("error:"))
+    line = next(line for line in result.output.splitlines() if line.startswith("error:"))
     assert line.startswith(f"error: {bag}: cannot read the bag: ")

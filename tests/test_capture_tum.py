@@ -41,7 +41,10 @@ def tum_sequence(root: Path, n: int = 6, depth_offset_s: float = 0.011, name: st
     truth = ["# ground truth trajectory", "# timestamp tx ty tz qx qy qz qw"]
     for k in range(int(n / 30 * 100) + 5):
         q = Rotation.from_rotvec([0.0, 0.01 * k, 0.002 * k]).as_quat()
-        truth.append(f"{T0 + k / 100 - 0.001:.4f} {1.0 + 0.01 * k:.4f} {0.5:.4f} {-0.002 * k:.4f} " + " ".join(f"{v:.4f}" for v in q))
+        truth.append(
+            f"{T0 + k / 100 - 0.001:.4f} {1.0 + 0.01 * k:.4f} {0.5:.4f} {-0.002 * k:.4f} "
+            + " ".join(f"{v:.4f}" for v in q)
+        )
     (seq / "groundtruth.txt").write_text("\n".join(truth) + "\n")
     return seq, depths
 
@@ -58,8 +61,11 @@ def test_tum_round_trip_with_poses_and_timestamps(tmp_path):
     assert read_camera(out / "camera.json").depth_scale == 5000.0
     index = json.loads((out / "frames.json").read_text())
     assert len(index["frames"]) == 6 and index["complete"]
-    truth = {float(l.split()[0]): [float(v) for v in l.split()[1:]]
-             for l in (seq / "groundtruth.txt").read_text().splitlines() if not l.startswith("#")}  # fmt: skip
+    truth = {
+        float(line.split()[0]): [float(v) for v in line.split()[1:]]
+        for line in (seq / "groundtruth.txt").read_text().splitlines()
+        if not line.startswith("#")
+    }
     for k, record in enumerate(index["frames"]):
         assert record["id"] == f"{k:06d}"
         assert record["timestamp_s"] == float(f"{T0 + k / 30:.6f}")
@@ -87,7 +93,7 @@ def test_timestamps_that_never_pair(tmp_path):
     seq, _ = tum_sequence(tmp_path, depth_offset_s=5.0)
     result = CliRunner().invoke(app, ["convert", str(seq), str(tmp_path / "out")])
     assert result.exit_code == 2
-    line = next(l for l in result.output.splitlines() if l.startswith("error:"))
+    line = next(line for line in result.output.splitlines() if line.startswith("error:"))
     assert line.startswith(f"error: {seq / 'depth.txt'}: no colour/depth pair within 0.02 s (colour 1305031102.175-")
     assert "another clock or offset? raise --pair-tolerance-s" in line
     assert not (tmp_path / "out").exists()

@@ -61,8 +61,10 @@ def test_another_config_into_the_same_folder_is_refused(synthetic_frames, tmp_pa
     assert stb("denoise", synthetic_frames, out).exit_code == 0
     result = stb("denoise", synthetic_frames, out, "--voxel-size-m", "0.02")
     assert result.exit_code == 2
-    assert _error_lines(result) == [f"error: {out}: holds results made with another config "
-                                    "(voxel_size_m 0.05 -> 0.02); use --overwrite or another folder"]  # fmt: skip
+    assert _error_lines(result) == [
+        f"error: {out}: holds results made with another config "
+        "(voxel_size_m 0.05 -> 0.02); use --overwrite or another folder"
+    ]
     assert stb("denoise", synthetic_frames, out, "--voxel-size-m", "0.02", "--overwrite").exit_code == 0
 
 
@@ -127,8 +129,9 @@ def test_mask_of_the_wrong_size_fails_that_frame(frames_copy, tmp_path):
     (frames_copy / "masks" / "000002.json").write_text('{"1": "ripe"}')
     result = stb("segment", frames_copy, tmp_path / "seg")
     assert result.exit_code == 1
-    assert _error_lines(result) == [f"error: 000002: {frames_copy / 'masks' / '000002.png'}: "
-                                    "mask is 100x100 but the frame is 640x480"]  # fmt: skip
+    assert _error_lines(result) == [
+        f"error: 000002: {frames_copy / 'masks' / '000002.png'}: mask is 100x100 but the frame is 640x480"
+    ]
 
 
 def test_empty_mask_fails_that_frame(frames_copy, tmp_path):
@@ -139,12 +142,25 @@ def test_empty_mask_fails_that_frame(frames_copy, tmp_path):
 
 def test_coco_file_naming_an_image_that_is_not_there(synthetic_frames, tmp_path):
     coco = tmp_path / "dets.json"
-    coco.write_text(json.dumps({
-        "images": [{"id": 1, "file_name": "000000.png", "width": 640, "height": 480},
-                   {"id": 2, "file_name": "elsewhere.png", "width": 640, "height": 480}],
-        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "segmentation": [[100, 100, 140, 100, 140, 140, 100, 140]]}],
-        "categories": [{"id": 1, "name": "ripe"}],
-    }))  # fmt: skip
+    coco.write_text(
+        json.dumps(
+            {
+                "images": [
+                    {"id": 1, "file_name": "000000.png", "width": 640, "height": 480},
+                    {"id": 2, "file_name": "elsewhere.png", "width": 640, "height": 480},
+                ],
+                "annotations": [
+                    {
+                        "id": 1,
+                        "image_id": 1,
+                        "category_id": 1,
+                        "segmentation": [[100, 100, 140, 100, 140, 140, 100, 140]],
+                    }
+                ],
+                "categories": [{"id": 1, "name": "ripe"}],
+            }
+        )
+    )
     result = stb("segment", synthetic_frames, tmp_path / "seg", "--masks", coco)
     assert result.exit_code == 2
     assert _error_lines(result) == [f"error: {coco}: annotates images that are not in the frames folder: elsewhere.png"]

@@ -35,7 +35,9 @@ def test_ply_written_by_us_is_read_by_open3d(cloud, tmp_path):
     np.testing.assert_allclose(np.asarray(theirs.colors) * 255, cloud.colors, atol=0.5)
 
 
-@pytest.mark.parametrize("suffix,ascii_", [(".ply", True), (".ply", False), (".pcd", True), (".pcd", False), (".xyz", True)])
+@pytest.mark.parametrize(
+    "suffix,ascii_", [(".ply", True), (".ply", False), (".pcd", True), (".pcd", False), (".xyz", True)]
+)
 def test_files_written_by_open3d_read_back(cloud, tmp_path, suffix, ascii_):
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
     if suffix != ".xyz":

@@ -41,8 +41,16 @@ def _ellipse(size, centre, axes, angle=0.0) -> np.ndarray:
     """(h, w) bool mask of an ellipse given in reference units."""
     sx, sy, s = _scale(size)
     mask = np.zeros(size[::-1], np.uint8)
-    cv2.ellipse(mask, (round(centre[0] * sx), round(centre[1] * sy)),
-                (round(axes[0] * s), round(axes[1] * s)), angle, 0, 360, 1, -1)
+    cv2.ellipse(
+        mask,
+        (round(centre[0] * sx), round(centre[1] * sy)),
+        (round(axes[0] * s), round(axes[1] * s)),
+        angle,
+        0,
+        360,
+        1,
+        -1,
+    )
     return mask.astype(bool)
 
 
@@ -68,7 +76,7 @@ def drawn_scene(size=(640, 480), seed=0) -> tuple[np.ndarray, list[tuple[str, np
         decoys |= leaf
     (x0, y0), (x1, y1) = PANEL
     panel = np.zeros((h, w), bool)
-    panel[round(y0 * sy):round(y1 * sy), round(x0 * sx):round(x1 * sx)] = True
+    panel[round(y0 * sy) : round(y1 * sy), round(x0 * sx) : round(x1 * sx)] = True
     lemon = _ellipse(size, *LEMON)
     hsv[panel], hsv[lemon] = PANEL_HSV, LEMON_HSV
     decoys |= panel | lemon
@@ -134,8 +142,14 @@ def test_config_thresholds_are_used():
 
 @pytest.mark.parametrize(
     "bad",
-    [np.zeros((48, 64), np.uint8), np.zeros((48, 64, 4), np.uint8), np.zeros((48, 64, 3), np.float32),
-     np.zeros((48, 64, 3), np.uint16), np.zeros((0, 64, 3), np.uint8), [[[0, 0, 0]]]],
+    [
+        np.zeros((48, 64), np.uint8),
+        np.zeros((48, 64, 4), np.uint8),
+        np.zeros((48, 64, 3), np.float32),
+        np.zeros((48, 64, 3), np.uint16),
+        np.zeros((0, 64, 3), np.uint8),
+        [[[0, 0, 0]]],
+    ],
     ids=["grey", "rgba", "float32", "uint16", "empty", "list"],
 )
 def test_bad_images_raise_input_error(bad):
@@ -233,8 +247,10 @@ def _mismatches(frame: int, found: list[Instance]) -> list[str]:
 
 @pytest.mark.parametrize(
     "frame",
-    [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[n])) if n in KNOWN_MISSES else n
-     for n in GOLDEN],
+    [
+        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_MISSES[n])) if n in KNOWN_MISSES else n
+        for n in GOLDEN
+    ],
 )
 def test_real_frames_match_the_golden_table(frame, seed_data):
     folder = seed_data / "real-rgb"

@@ -47,7 +47,11 @@ def test_methods_complete_a_known_berry(method, limit_mm):
 
 @pytest.mark.parametrize(
     "partial,message",
-    [(np.zeros((3, 3)), "at least 10"), (np.full((50, 3), np.nan), "NaN"), (np.random.default_rng(0).normal(0, 20, (50, 3)) + 400, "millimetres")],
+    [
+        (np.zeros((3, 3)), "at least 10"),
+        (np.full((50, 3), np.nan), "NaN"),
+        (np.random.default_rng(0).normal(0, 20, (50, 3)) + 400, "millimetres"),
+    ],
 )
 def test_bad_partials(partial, message):
     with pytest.raises(InputError, match=message):
@@ -95,8 +99,12 @@ def test_cli_default_is_the_learned_method_and_a_folder_keeps_its_settings(tmp_p
 def test_metrics_summary_keeps_samples_scored_by_an_earlier_release(tmp_path):
     from stbtools.complete.run import summarise_metrics
 
-    (tmp_path / "a.metrics.json").write_text(json.dumps({"sample": "a", "cd_l1_mm": 1.0, "cd_l1_fps_mm": 1.5, "n_pred": 9}))
-    (tmp_path / "b.metrics.json").write_text(json.dumps({"sample": "b", "cd_l1_mm": 3.0, "n_pred": 9}))  # no cd_l1_fps_mm
+    (tmp_path / "a.metrics.json").write_text(
+        json.dumps({"sample": "a", "cd_l1_mm": 1.0, "cd_l1_fps_mm": 1.5, "n_pred": 9})
+    )
+    (tmp_path / "b.metrics.json").write_text(
+        json.dumps({"sample": "b", "cd_l1_mm": 3.0, "n_pred": 9})
+    )  # no cd_l1_fps_mm
     summary = summarise_metrics(tmp_path, "mirror", ["a", "b"])["summary"]
     assert set(summary) == {"cd_l1_mm"} and summary["cd_l1_mm"]["mean"] == 2.0
 
@@ -110,8 +118,8 @@ def test_published_test_pairs_baselines(seed_data, tmp_path):
 
 
 def test_template_method_recovers_a_posed_template():
-    from stbtools.synth.partials import hanging_pose, synthetic_partial
     from stbtools.complete.template import TemplateFit
+    from stbtools.synth.partials import hanging_pose, synthetic_partial
 
     method = TemplateFit()
     pose = hanging_pose(np.random.default_rng(4))
@@ -198,8 +206,10 @@ def _write_copied_berries(folder, berries) -> None:
         for copy in range(3):
             pose = np.eye(4)
             pose[:3, :3], pose[:3, 3] = turn, [0.01 * copy, 0.0, 0.0]
-            write_pair(folder / f"processed_dataset_{3 * berry + copy}.npz",
-                       CompletionPair(partial + pose[:3, 3], truth + pose[:3, 3], pose))  # fmt: skip
+            write_pair(
+                folder / f"processed_dataset_{3 * berry + copy}.npz",
+                CompletionPair(partial + pose[:3, 3], truth + pose[:3, 3], pose),
+            )
 
 
 SMALL_TRAINING = ["--epochs", "3", "--batch-size", "4", "--width", "32", "--shape-points", "256", "--threads", "1"]
@@ -215,7 +225,12 @@ def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
     assert result.exit_code == 0, result.output
     log = json.loads((tmp_path / "w" / "train-log.json").read_text())
     assert len(log["history"]) == 3 and log["train_pairs"] == 9 and log["val_pairs"] == 3
-    assert {s.split("_")[-1] for s in log["val_samples"]} in ({"0", "1", "2"}, {"3", "4", "5"}, {"6", "7", "8"}, {"9", "10", "11"})
+    assert {s.split("_")[-1] for s in log["val_samples"]} in (
+        {"0", "1", "2"},
+        {"3", "4", "5"},
+        {"6", "7", "8"},
+        {"9", "10", "11"},
+    )
     (completed,) = Learned(tmp_path / "w" / "posenet.pt").complete([_berry_pair(9)[0]])
     assert completed.shape == (256, 3) and np.isfinite(completed).all()
     assert (tmp_path / "w" / "curve.png").stat().st_size > 0

@@ -11,8 +11,8 @@ from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from stbtools.cli.dataset import app
-from stbtools.complete.run import complete_folder
 from stbtools.complete import CompleteConfig
+from stbtools.complete.run import complete_folder
 from stbtools.dataset import ExportConfig, export_folder, split_pairs, stats
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 
@@ -31,8 +31,9 @@ def pairs(tmp_path_factory) -> Path:
             pose = np.eye(4)
             pose[:3, :3], pose[:3, 3] = rotation, [0.01 * copy, 0.0, 0.4]
             complete = shape @ rotation.T + pose[:3, 3]
-            write_pair(folder / f"processed_dataset_{berry * 3 + copy}.npz",
-                       CompletionPair(complete[:512], complete, pose))  # fmt: skip
+            write_pair(
+                folder / f"processed_dataset_{berry * 3 + copy}.npz", CompletionPair(complete[:512], complete, pose)
+            )
     return folder.parent
 
 
@@ -78,13 +79,19 @@ def test_export_npz_and_pcn_round_trip(pairs, tmp_path):
 
 def test_export_keeps_a_folders_own_split_and_names(tmp_path):
     source = tmp_path / "published"
-    for split, stems in (("train", ["processed_dataset_757", "processed_dataset_8"]), ("test", ["processed_dataset_757"])):
+    for split, stems in (
+        ("train", ["processed_dataset_757", "processed_dataset_8"]),
+        ("test", ["processed_dataset_757"]),
+    ):
         for stem in stems:
             complete = np.random.default_rng(len(stem)).normal(size=(50, 3)) * 0.01 + [0, 0, 0.4]
             write_pair(source / split / f"{stem}.npz", CompletionPair(complete[:20], complete, np.eye(4)))
     export_folder(source, tmp_path / "out")
     assert sorted(str(p.relative_to(tmp_path / "out")) for p in (tmp_path / "out").rglob("*.npz")) == [
-        "test/processed_dataset_757.npz", "train/processed_dataset_757.npz", "train/processed_dataset_8.npz"]
+        "test/processed_dataset_757.npz",
+        "train/processed_dataset_757.npz",
+        "train/processed_dataset_8.npz",
+    ]
     assert json.loads((tmp_path / "out" / "split.json").read_text())["test"] == ["test/processed_dataset_757.npz"]
 
 
@@ -109,8 +116,20 @@ def test_validate_finds_missing_corrupt_and_changed_files(pairs, tmp_path):
 
 
 def test_cli_split_and_bad_folder(pairs, tmp_path):
-    result = runner.invoke(app, ["split", str(pairs), str(tmp_path / "split.json"), "--seed", "4",
-                                 "--val-fraction", "0.2", "--test-fraction", "0.2"])  # fmt: skip
+    result = runner.invoke(
+        app,
+        [
+            "split",
+            str(pairs),
+            str(tmp_path / "split.json"),
+            "--seed",
+            "4",
+            "--val-fraction",
+            "0.2",
+            "--test-fraction",
+            "0.2",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert json.loads((tmp_path / "split.json").read_text()) == split_pairs(pairs, 0.2, 0.2, seed=4)
     bad = runner.invoke(app, ["validate", str(tmp_path)])

@@ -48,13 +48,16 @@ def test_pose_from_pairs_is_exact_with_scale_and_refuses_collinear_points():
         pose_from_pairs(line, line + [0, 0, 0.3])
 
 
-@pytest.mark.parametrize(("points", "message"), [
-    (np.zeros((5, 3)), "at least 10 are needed"),
-    (np.zeros((20, 2)), "expected \\(n, 3\\)"),
-    (np.full((20, 3), np.nan), "NaN or infinite"),
-    (np.linspace(0, 1e-3, 60).reshape(20, 3), "spans only"),
-    (np.linspace(0, 30, 60).reshape(20, 3), "is it in millimetres"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("points", "message"),
+    [
+        (np.zeros((5, 3)), "at least 10 are needed"),
+        (np.zeros((20, 2)), "expected \\(n, 3\\)"),
+        (np.full((20, 3), np.nan), "NaN or infinite"),
+        (np.linspace(0, 1e-3, 60).reshape(20, 3), "spans only"),
+        (np.linspace(0, 30, 60).reshape(20, 3), "is it in millimetres"),
+    ],
+)
 def test_berry_clouds_out_of_bounds_are_refused(points, message):
     with pytest.raises(InputError, match=message):
         check_berry_cloud(points, "x.ply")

@@ -20,7 +20,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_masks import (
-    SHAPE, coco_file, coco_rle_string, disc, disc_polygon, rle_counts, rle_string, write_json, write_png,
+    SHAPE,
+    coco_file,
+    coco_rle_string,
+    disc,
+    disc_polygon,
+    rle_counts,
+    rle_string,
+    write_json,
+    write_png,
 )
 
 from stbtools.errors import InputError
@@ -100,8 +108,10 @@ ZIGZAG = [v for i in range(1000) for v in (i * 0.5, -10, i * 0.5 + 0.25, 490)]  
     ("segmentation", "fragment"),
     [
         # Their int64 sum wraps round to 640 * 480: numpy's repeat then wrote far past the mask.
-        ({"counts": [2**62, 2**62, 2**62, 2**62 + 307200], "size": [480, 640]},
-         "RLE count 4611686018427387904 is not a run length from 0 to 307200"),
+        (
+            {"counts": [2**62, 2**62, 2**62, 2**62 + 307200], "size": [480, 640]},
+            "RLE count 4611686018427387904 is not a run length from 0 to 307200",
+        ),
         ({"counts": [2**64, 307200], "size": [480, 640]}, "RLE count 18446744073709551616"),
         ({"counts": [10**30, 307200], "size": [480, 640]}, "RLE count 1000000000000000000000000000000"),
         ({"counts": [1e20], "size": [480, 640]}, "RLE counts must be a list of integers"),
@@ -124,8 +134,10 @@ ZIGZAG = [v for i in range(1000) for v in (i * 0.5, -10, i * 0.5 + 0.25, 490)]  
         # that takes run 3 past the image.
         ({"counts": "ooo?", "size": [480, 640]}, "decode to a run longer than the image"),
         ({"counts": rle_string([0, 300000, 0, 600000]), "size": [480, 640]}, "a run longer than the image"),
-        ({"counts": rle_string([0, 300000, 7200]) + "0" * 307200, "size": [480, 640]},
-         "a run longer than the image"),  # more runs than pixels
+        (
+            {"counts": rle_string([0, 300000, 7200]) + "0" * 307200, "size": [480, 640]},
+            "a run longer than the image",
+        ),  # more runs than pixels
         ({"counts": "\u00e9", "size": [480, 640]}, "invalid character '\u00e9'"),
         ({"counts": "\ud800", "size": [480, 640]}, "invalid character '\\ud800'"),
         ({"counts": "X", "size": [480, 640]}, "truncated"),
@@ -167,12 +179,21 @@ def test_the_overflowing_rle_no_longer_crashes_stbtools_segment(synthetic_frames
 
     from stbtools.cli.main import app
 
-    coco = write_json(tmp_path / "coco.json", {
-        "images": [{"id": 1, "file_name": "000000.png", "width": 640, "height": 480}],
-        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "segmentation": {
-            "counts": [2**62, 2**62, 2**62, 2**62 + 307200], "size": [480, 640]}}],
-        "categories": [{"id": 1, "name": "ripe"}],
-    })  # fmt: skip
+    coco = write_json(
+        tmp_path / "coco.json",
+        {
+            "images": [{"id": 1, "file_name": "000000.png", "width": 640, "height": 480}],
+            "annotations": [
+                {
+                    "id": 1,
+                    "image_id": 1,
+                    "category_id": 1,
+                    "segmentation": {"counts": [2**62, 2**62, 2**62, 2**62 + 307200], "size": [480, 640]},
+                }
+            ],
+            "categories": [{"id": 1, "name": "ripe"}],
+        },
+    )
     args = ["segment", str(synthetic_frames), str(tmp_path / "seg"), "--masks", str(coco)]
     result = within(lambda: CliRunner().invoke(app, args))
     assert result.exit_code in (1, 2), result.output
@@ -216,8 +237,7 @@ def test_coco_ids_must_be_integers(tmp_path, where, fragment, value):
 @pytest.mark.parametrize(
     ("where", "value", "fragment"),
     [
-        (("images", 0, "width"), 10**12,
-         "'frames/f1.png' is 1000000000000x48 in the COCO file but the frame is 64x48"),
+        (("images", 0, "width"), 10**12, "'frames/f1.png' is 1000000000000x48 in the COCO file but the frame is 64x48"),
         (("images", 0, "height"), 1.5, "positive integer width and height"),
         (("images", 0, "height"), True, "positive integer width and height"),
         (("images", 0, "width"), -64, "positive integer width and height"),
@@ -252,8 +272,10 @@ def test_coco_hostile_fields(tmp_path, where, value, fragment):
         (b"\xfe\xff\x00{", "the file is not UTF-8 text"),
         (b"[" * 100_000 + b"]" * 100_000, "invalid JSON: nested too deeply"),
         (b'{"images": [' * 50_000, "nested too deeply"),
-        (b'{"images": [], "annotations": [], "categories": [], "x": ' + b"7" * 5000 + b"}",
-         "invalid JSON: an integer has more than 4300 digits"),
+        (
+            b'{"images": [], "annotations": [], "categories": [], "x": ' + b"7" * 5000 + b"}",
+            "invalid JSON: an integer has more than 4300 digits",
+        ),
         (b"\xef\xbb\xbf{}", "invalid JSON at line 1 column 1"),
         (b"", "invalid JSON at line 1 column 1"),
         (b"12", "the COCO file is not a JSON object"),
@@ -571,17 +593,31 @@ JSON_VALUES = st.recursive(
     max_leaves=24,
 )
 COCO_FIELDS = [
-    (), ("images",), ("annotations",), ("categories",),
-    ("images", 0), ("images", 0, "id"), ("images", 0, "file_name"),
-    ("images", 0, "width"), ("images", 0, "height"),
-    ("categories", 0), ("categories", 0, "id"), ("categories", 0, "name"),
-    ("annotations", 0), ("annotations", 0, "id"), ("annotations", 0, "image_id"),
+    (),
+    ("images",),
+    ("annotations",),
+    ("categories",),
+    ("images", 0),
+    ("images", 0, "id"),
+    ("images", 0, "file_name"),
+    ("images", 0, "width"),
+    ("images", 0, "height"),
+    ("categories", 0),
+    ("categories", 0, "id"),
+    ("categories", 0, "name"),
+    ("annotations", 0),
+    ("annotations", 0, "id"),
+    ("annotations", 0, "image_id"),
     ("annotations", 0, "category_id"),
-    ("annotations", 0, "score"), ("annotations", 0, "segmentation"), ("annotations", 0, "segmentation", 0),
+    ("annotations", 0, "score"),
+    ("annotations", 0, "segmentation"),
+    ("annotations", 0, "segmentation", 0),
     ("annotations", 0, "segmentation", 0, 3),
-    ("annotations", 1, "segmentation"), ("annotations", 1, "segmentation", "counts"),
-    ("annotations", 1, "segmentation", "size"), ("annotations", 1, "segmentation", "size", 1),
-]  # fmt: skip
+    ("annotations", 1, "segmentation"),
+    ("annotations", 1, "segmentation", "counts"),
+    ("annotations", 1, "segmentation", "size"),
+    ("annotations", 1, "segmentation", "size", 1),
+]
 
 
 @PROPERTY
@@ -599,9 +635,7 @@ def test_random_json_in_every_coco_field(where, value):
 
 
 @PROPERTY
-@given(
-    key=st.sampled_from(["7", "300", "x"]), value=JSON_VALUES, keys=st.lists(st.text(max_size=6), max_size=3)
-)
+@given(key=st.sampled_from(["7", "300", "x"]), value=JSON_VALUES, keys=st.lists(st.text(max_size=6), max_size=3))
 def test_random_json_in_the_sidecar(key, value, keys):
     """A random value for an instance (or a bad key), and random extra keys."""
     with tempfile.TemporaryDirectory() as folder:
@@ -627,10 +661,12 @@ def test_random_yolo_lines(lines):
 
 
 @PROPERTY
-@given(counts=st.one_of(
-    st.lists(st.integers(min_value=-(2**64), max_value=2**64) | st.integers(0, 3072), max_size=8),
-    st.text(alphabet=st.characters(min_codepoint=40, max_codepoint=120), max_size=16),
-))  # fmt: skip
+@given(
+    counts=st.one_of(
+        st.lists(st.integers(min_value=-(2**64), max_value=2**64) | st.integers(0, 3072), max_size=8),
+        st.text(alphabet=st.characters(min_codepoint=40, max_codepoint=120), max_size=16),
+    )
+)
 def test_random_rle_counts(counts):
     try:
         mask = within(lambda: _coco_mask({"counts": counts, "size": list(SHAPE)}, SHAPE))
@@ -647,4 +683,3 @@ def test_compressed_rle_round_trips(height, width, seed, density):
     np.testing.assert_array_equal(_coco_mask(segmentation, (height, width)), mask)
     runs = {"counts": rle_counts(mask), "size": [height, width]}
     np.testing.assert_array_equal(_coco_mask(runs, (height, width)), mask)
-

@@ -134,9 +134,7 @@ def test_bad_class_map_value_is_rejected(tmp_path):
 # --- COCO ---------------------------------------------------------------------------------
 
 
-def coco_file(
-    tmp_path: Path, segmentations: list, shape: tuple[int, int] = SHAPE, **extra
-) -> Path:
+def coco_file(tmp_path: Path, segmentations: list, shape: tuple[int, int] = SHAPE, **extra) -> Path:
     """A COCO file annotating 'frames/f1.png' of ``shape`` with one annotation per segmentation,
     all of category 'Ripe Strawberry ', and an unannotated 'f2.png'."""
     annotations = [

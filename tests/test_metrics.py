@@ -101,7 +101,16 @@ def test_scores_record_and_definitions():
     for t_mm, f in zip(s.thresholds_mm, s.fscore):
         assert f == pytest.approx(fscore(a, b, t_mm * MM), abs=1e-15)
     record = s.as_dict()
-    assert {"cd_l1_mm", "cd_l1_fps_mm", "cd_l2_mm2", "fscore_1mm", "precision_2mm", "recall_5mm", "n_pred", "n_gt"} <= set(record)
+    assert {
+        "cd_l1_mm",
+        "cd_l1_fps_mm",
+        "cd_l2_mm2",
+        "fscore_1mm",
+        "precision_2mm",
+        "recall_5mm",
+        "n_pred",
+        "n_gt",
+    } <= set(record)
     assert (record["n_pred"], record["n_gt"]) == (200, 300)
     assert s.cd_l1_fps_mm == s.cd_l1_mm  # no more predicted points than ground truth: nothing to reduce
     assert {"cd_l1_mm", "cd_l1_fps_mm", "cd_l2_mm2", "precision", "recall", "fscore"} == set(DEFINITIONS)
@@ -144,7 +153,10 @@ def test_cd_at_the_ground_truths_size_does_not_reward_more_points():
         (np.zeros((0, 3)), "predicted cloud has no points"),
         (np.zeros((4, 2)), r"predicted cloud has shape \(4, 2\), expected \(n, 3\)"),
         (np.zeros(3), r"predicted cloud has shape \(3,\)"),
-        (np.array([[np.nan, 0, 0], [0, np.inf, 0], [0, 0, 0], [np.nan] * 3]), "predicted cloud has 3 NaN or infinite points"),
+        (
+            np.array([[np.nan, 0, 0], [0, np.inf, 0], [0, 0, 0], [np.nan] * 3]),
+            "predicted cloud has 3 NaN or infinite points",
+        ),
         ([["a", "b", "c"]], "predicted cloud is not a numeric array"),
     ],
 )

@@ -6,7 +6,6 @@ import json
 import tomllib
 
 import pytest
-import typer
 from typer.testing import CliRunner
 
 from stbtools.cli.run import app
@@ -29,17 +28,29 @@ def test_printed_config_parses_back_to_the_published_defaults():
     assert "# Voxel" in text or "# voxel" in text.lower()  # every field carries its documentation
 
 
-@pytest.mark.parametrize("doc, message", [
-    ({"segment": {"denoise": {"voxel_size": 0.05}}}, "segment.denoise.voxel_size: unknown key (known: median_kernel_px, "),
-    ({"segment": {"denoise": {"voxel_size_m": "big"}}}, "segment.denoise.voxel_size_m: expected float, got str 'big'"),
-    ({"segment": {"denoise": {"median_kernel_px": 5.5}}}, "segment.denoise.median_kernel_px: expected integer, got float 5.5"),
-    ({"segment": {"denoise": {"voxel_size_m": -1}}}, "[segment.denoise]: voxel_size_m must be > 0, got -1"),
-    ({"plan": {"include_scene_cloud": 1}}, "plan.include_scene_cloud: expected boolean, got int 1"),
-    ({"segment": {"outlier": "median"}}, "segment.outlier: expected one of 'mad', 'statistical', 'radius', 'none'"),
-    ({"plan": {"start_q": [0, 1]}}, "plan.start_q: expected a list of 6 floats, got list [0, 1]"),
-    ({"denoising": {}}, "denoising: unknown key (known: segment, complete, plan)"),
-    ({"complete": {"method": "pointr"}}, "complete.method: expected one of 'learned', 'template'"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "doc, message",
+    [
+        (
+            {"segment": {"denoise": {"voxel_size": 0.05}}},
+            "segment.denoise.voxel_size: unknown key (known: median_kernel_px, ",
+        ),
+        (
+            {"segment": {"denoise": {"voxel_size_m": "big"}}},
+            "segment.denoise.voxel_size_m: expected float, got str 'big'",
+        ),
+        (
+            {"segment": {"denoise": {"median_kernel_px": 5.5}}},
+            "segment.denoise.median_kernel_px: expected integer, got float 5.5",
+        ),
+        ({"segment": {"denoise": {"voxel_size_m": -1}}}, "[segment.denoise]: voxel_size_m must be > 0, got -1"),
+        ({"plan": {"include_scene_cloud": 1}}, "plan.include_scene_cloud: expected boolean, got int 1"),
+        ({"segment": {"outlier": "median"}}, "segment.outlier: expected one of 'mad', 'statistical', 'radius', 'none'"),
+        ({"plan": {"start_q": [0, 1]}}, "plan.start_q: expected a list of 6 floats, got list [0, 1]"),
+        ({"denoising": {}}, "denoising: unknown key (known: segment, complete, plan)"),
+        ({"complete": {"method": "pointr"}}, "complete.method: expected one of 'learned', 'template'"),
+    ],
+)
 def test_bad_config_names_the_key_and_the_expected_type(doc, message):
     with pytest.raises(ConfigError) as info:
         parse_config(doc)
@@ -47,7 +58,9 @@ def test_bad_config_names_the_key_and_the_expected_type(doc, message):
 
 
 def test_ints_are_accepted_as_floats():
-    assert parse_config({"segment": {"denoise": {"voxel_size_m": 1}}}).segment.denoise == DenoiseConfig(voxel_size_m=1.0)
+    assert parse_config({"segment": {"denoise": {"voxel_size_m": 1}}}).segment.denoise == DenoiseConfig(
+        voxel_size_m=1.0
+    )
 
 
 def test_run_cli_bad_config_file_is_one_line(synthetic_frames, tmp_path):
@@ -74,7 +87,7 @@ def test_run_does_every_stage_and_resumes(synthetic_frames, tmp_path):
         plan = json.loads((out / "plans" / row["frame"] / "plan.json").read_text())
         assert row["planned"] == (plan["status"] == "planned")
     assert sorted(p.name for p in (out / "denoised").glob("*.ply")) == ["000000.ply", "000001.ply", "000002.ply"]
-    assert 'seed = 3' in (out / "config.toml").read_text()
+    assert "seed = 3" in (out / "config.toml").read_text()
     before = (out / "summary.json").read_bytes()
     again = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config)])
     assert again.exit_code == 0 and (out / "summary.json").read_bytes() == before

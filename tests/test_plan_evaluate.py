@@ -16,9 +16,9 @@ from stbtools.complete import CompleteConfig, make_completer
 from stbtools.errors import ConfigError
 from stbtools.io.truth import TruthScene
 from stbtools.plan.evaluate import EvaluateConfig, condition_scene, judge, summarise_attempts
-from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
+from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
 
 runner = CliRunner()
@@ -29,8 +29,13 @@ def _berry(centre, kind, radius=0.015):
 
 
 def test_partial_clouds_see_only_the_front_and_the_oracle_everything():
-    truth = TruthScene("t", [_berry((0, 0, 0.4), "ripe"), _berry((0, 0, 0.45), "unripe")], [1, 2],
-                       D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    truth = TruthScene(
+        "t",
+        [_berry((0, 0, 0.4), "ripe"), _berry((0, 0, 0.45), "unripe")],
+        [1, 2],
+        D435I_COLOUR_640,
+        DEFAULT_CAMERA_TO_BASE,
+    )
     visible = visible_points(truth, 30)
     assert list(visible) == [1]  # the berry behind is hidden entirely: not detected
     assert visible[1][:, 2].max() <= 0.4 + 1e-9  # only the near half of a sphere at z 0.4 is seen
@@ -53,8 +58,13 @@ def test_sensed_partials_are_noisy_rimless_and_seeded():
 
 
 def test_completed_condition_completes_the_detected_partials():
-    truth = TruthScene("t", [_berry((0, 0, 0.4), "ripe"), _berry((0.04, 0, 0.4), "ripe")], [1, 2],
-                       D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    truth = TruthScene(
+        "t",
+        [_berry((0, 0, 0.4), "ripe"), _berry((0.04, 0, 0.4), "ripe")],
+        [1, 2],
+        D435I_COLOUR_640,
+        DEFAULT_CAMERA_TO_BASE,
+    )
     visible = visible_points(truth, 30)
     completer = make_completer(CompleteConfig("ellipsoid"))
     scene = condition_scene(truth, "completed", visible, EvaluateConfig(), None, completer)
@@ -64,7 +74,9 @@ def test_completed_condition_completes_the_detected_partials():
         assert np.linalg.norm(berry.points.mean(axis=0) - sphere.centre_m) < 0.002
     # A berry the completer cannot take (a handful of points) keeps what was seen.
     few = {1: visible[1][:5]}
-    assert np.array_equal(condition_scene(truth, "completed", few, EvaluateConfig(), None, completer).berries[0].points, few[1])
+    assert np.array_equal(
+        condition_scene(truth, "completed", few, EvaluateConfig(), None, completer).berries[0].points, few[1]
+    )
     with pytest.raises(ConfigError, match="completion_method must be one of 'learned'"):
         EvaluateConfig(completion_method="pointattn")
 
@@ -88,8 +100,13 @@ def test_judge_calls_a_hit_and_a_success_on_true_geometry():
     tcp = robot.tcp_pose(plan.trajectory[-1])
     palm = tcp[:3, 3] - 0.06 * tcp[:3, 0]  # behind the jaws, on the path in
     palm_camera = np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(palm, 1.0)
-    crowded = TruthScene("crowded", [lone.berries[0], _berry(palm_camera[:3], "unripe", 0.01)], [1, 2],
-                         D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    crowded = TruthScene(
+        "crowded",
+        [lone.berries[0], _berry(palm_camera[:3], "unripe", 0.01)],
+        [1, 2],
+        D435I_COLOUR_640,
+        DEFAULT_CAMERA_TO_BASE,
+    )
     verdict = judge(robot, crowded, 1, plan, config)
     assert verdict.hit and verdict.hit_ids == (2,) and verdict.success
     # The planner aimed 2 cm short of the true centre: not a success.
@@ -103,21 +120,32 @@ def test_closing_jaws_squeeze_a_neighbour_between_them():
     tcp = robot.tcp_pose(plan.trajectory[-1])
     inside = tcp[:3, 3] + 0.022 * tcp[:3, 0] + (plan.grasp.opening_m / 2 - 0.004) * tcp[:3, 1]
     between = (np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(inside, 1.0))[:3]
-    truth = TruthScene("between", [lone.berries[0], _berry(between, "unripe", 0.003)], [1, 2],
-                       D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    truth = TruthScene(
+        "between", [lone.berries[0], _berry(between, "unripe", 0.003)], [1, 2], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE
+    )
     verdict = judge(robot, truth, 1, plan, config)
     assert verdict.hit and verdict.hit_closing and verdict.hit_ids == (2,) and verdict.success
     # The same berry just outside the closed jaws' reach (tip 25 mm beyond the TCP) is not hit.
     beyond = (np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(inside + 0.01 * tcp[:3, 0], 1.0))[:3]
-    clear = TruthScene("beyond", [lone.berries[0], _berry(beyond, "unripe", 0.003)], [1, 2],
-                       D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)  # fmt: skip
+    clear = TruthScene(
+        "beyond", [lone.berries[0], _berry(beyond, "unripe", 0.003)], [1, 2], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE
+    )
     assert not judge(robot, clear, 1, plan, config).hit
 
 
 def test_rates_follow_the_design_definitions():
-    scenes = [{"conditions": {"partial": [
-        {"planned": True, "success": True, "hit": False}, {"planned": True, "success": False, "hit": True},
-        {"planned": False}, {"planned": True, "success": True, "hit": True}]}}]  # fmt: skip
+    scenes = [
+        {
+            "conditions": {
+                "partial": [
+                    {"planned": True, "success": True, "hit": False},
+                    {"planned": True, "success": False, "hit": True},
+                    {"planned": False},
+                    {"planned": True, "success": True, "hit": True},
+                ]
+            }
+        }
+    ]
     row = summarise_attempts(scenes, ("partial",))["partial"]
     assert (row["detections"], row["attempts"], row["successes"], row["hits"]) == (4, 3, 2, 2)
     assert row["rho_a"] == 0.75 and row["rho_s"] == 0.5 and row["rho_s_over_rho_a"] == round(2 / 3, 6)

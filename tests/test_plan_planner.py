@@ -12,11 +12,11 @@ pytest.importorskip("ompl")
 
 from stbtools.errors import InputError
 from stbtools.io.clouds import write_ply
+from stbtools.io.scene import Berry, Scene, read_scene
 from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.occupancy import build_occupancy, load_occupancy
 from stbtools.plan.planner import PlanConfig, _rrt_connect, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, READY_Q, Z1
-from stbtools.io.scene import Berry, Scene, read_scene
 from stbtools.plan.target import select_target
 from stbtools.segment import Segmentation, write_segmentation
 from stbtools.synth.ellipsoids import Ellipsoid
@@ -28,8 +28,11 @@ def _sphere_points(centre, radius=0.015, count=600) -> np.ndarray:
 
 
 def _scene(berries) -> Scene:
-    return Scene([Berry(i + 1, label, _sphere_points(c)) for i, (c, label) in enumerate(berries)],
-                 DEFAULT_CAMERA_TO_BASE, np.empty((0, 3)))  # fmt: skip
+    return Scene(
+        [Berry(i + 1, label, _sphere_points(c)) for i, (c, label) in enumerate(berries)],
+        DEFAULT_CAMERA_TO_BASE,
+        np.empty((0, 3)),
+    )
 
 
 def test_nearest_ripe_is_chosen_and_unripe_never():
@@ -90,10 +93,22 @@ def test_plan_reaches_the_target_and_is_deterministic():
     ("berries", "config", "reason"),
     [
         ([((0, 0, 0.4), "unripe")], PlanConfig(), "no ripe berry in the scene"),
-        ([((0, 0, 2.0), "ripe")], PlanConfig(grasp_tries=2), "berry 1: no grasp of 2 tried can be reached: grasp pose: no joint values"),
+        (
+            [((0, 0, 2.0), "ripe")],
+            PlanConfig(grasp_tries=2),
+            "berry 1: no grasp of 2 tried can be reached: grasp pose: no joint values",
+        ),
         # An unripe berry where the gripper's palm starts.
-        ([((0, 0.0, 0.4), "ripe"), ((0.0, -0.155, 0.228), "unripe")], PlanConfig(), "the start configuration is in collision"),
-        ([((0, 0, 0.4), "ripe")], PlanConfig(start_q=(3.0, 1.0, -1.0, 0, 0, 0)), "the start configuration is outside the joint limits"),
+        (
+            [((0, 0.0, 0.4), "ripe"), ((0.0, -0.155, 0.228), "unripe")],
+            PlanConfig(),
+            "the start configuration is in collision",
+        ),
+        (
+            [((0, 0, 0.4), "ripe")],
+            PlanConfig(start_q=(3.0, 1.0, -1.0, 0, 0, 0)),
+            "the start configuration is outside the joint limits",
+        ),
     ],
 )
 def test_no_plan_says_why(berries, config, reason):
@@ -118,7 +133,7 @@ def test_scene_files_and_segment_output_are_read(tmp_path):
         ('{"instances": [{"id": 1, "label": "ripe", "cloud": "../a.ply"}]}', "points outside its folder"),
         ('{"instances": [{"id": 1, "label": "ripe", "cloud": "/etc/passwd"}]}', "points outside its folder"),
         ('{"instances": [{"id": 1, "label": "ripe", "cloud": 7}]}', "must be a non-empty string"),
-        ('[1, 2]', "not a scene"),
+        ("[1, 2]", "not a scene"),
         ('{"instances": [{"id": 1, "cloud": "a.ply"}]}', "instance 0 has no label"),
         ('{"instances": [{"id": 1, "label": "green", "cloud": "a.ply"}]}', "instance 0 has label 'green'"),
         ('{"instances": [{"id": 1, "label": "ripe", "cloud": "missing.ply"}]}', "no such file"),

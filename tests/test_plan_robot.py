@@ -10,9 +10,9 @@ coal = pytest.importorskip("coal")
 pytest.importorskip("pinocchio")
 
 from stbtools.errors import InputError
+from stbtools.geometry import check_rigid
 from stbtools.plan.collision import CollisionChecker, Obstacle
 from stbtools.plan.ik import solve_ik
-from stbtools.geometry import check_rigid
 from stbtools.plan.robot import READY_Q, Z1, Gripper
 
 H = np.pi / 2

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import typer
 from typer.testing import CliRunner
 
 from stbtools.cli.report import app
@@ -16,8 +15,8 @@ from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
 from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.plan.evaluate import evaluate_folder
-from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 from stbtools.report import write_report
+from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 
 runner = CliRunner()
 
@@ -41,9 +40,14 @@ def _results(root: Path, seed: int = 0) -> Path:
         complete_folder(pairs, root / "complete" / method, CompleteConfig(method))
     clusters_folder(root / "clusters", ClustersConfig(count=1, seed=seed, berries=4))
     evaluate_folder(root / "clusters", root / "plan-evaluate")
-    (root / "complete" / "ellipsoid" / "qa.json").write_text(json.dumps([
-        {"sample": "p0", "flagged": True, "reasons": ["partial is 4.0 mm from the ground truth on average"]},
-        {"sample": "p1", "flagged": False, "reasons": []}]))  # fmt: skip
+    (root / "complete" / "ellipsoid" / "qa.json").write_text(
+        json.dumps(
+            [
+                {"sample": "p0", "flagged": True, "reasons": ["partial is 4.0 mm from the ground truth on average"]},
+                {"sample": "p1", "flagged": False, "reasons": []},
+            ]
+        )
+    )
     return root
 
 
@@ -76,7 +80,9 @@ def test_numbers_match_the_per_sample_files(results, tmp_path):
         assert row["successes"] == sum(a.get("success", False) for a in records)
     failures = {(f["stage"], f["sample"]) for f in doc["failures"]}
     assert failures == {("complete", "p5")} and "malformed .npz" in doc["failures"][0]["message"]
-    assert doc["qa"][0]["flagged"] == [{"sample": "p0", "reasons": ["partial is 4.0 mm from the ground truth on average"]}]
+    assert doc["qa"][0]["flagged"] == [
+        {"sample": "p0", "reasons": ["partial is 4.0 mm from the ground truth on average"]}
+    ]
     assert doc["missing"] == []
     html = (tmp_path / "rep" / "index.html").read_text()
     assert f"{methods['ellipsoid']:.2f}" in html and "CD-L1 (Chamfer distance)" in html and "malformed .npz" in html

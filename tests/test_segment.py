@@ -14,8 +14,11 @@ from stbtools.types import Instance
 
 
 def _truth_detections(scene) -> list[Instance]:
-    return [Instance(k, b.kind, 0.9, scene.instance_ids == k) for k, b in enumerate(scene.berries, 1)
-            if (scene.instance_ids == k).any()]  # fmt: skip
+    return [
+        Instance(k, b.kind, 0.9, scene.instance_ids == k)
+        for k, b in enumerate(scene.berries, 1)
+        if (scene.instance_ids == k).any()
+    ]
 
 
 @pytest.mark.parametrize("camera,seeds", [(D435I_COLOUR_640, range(11, 17)), (D435I_COLOUR_1280, range(17, 19))])
@@ -47,8 +50,12 @@ def test_each_instance_holds_only_its_own_berry(camera, seeds):
 def test_without_the_filter_flying_pixels_stay():
     """The same scenes through no filter and no erosion do hold far points: the test above can fail."""
     scene = berry_scene(11)
-    raw = extract_instances(denoise_frame(scene.frame), _truth_detections(scene), SegmentConfig(outlier="none", mask_erosion_px=0, depth_edge_m=0))
-    worst = max((scene.berries[i.id - 1].surface_distance(i.cloud.points).max() for i in raw.instances))
+    raw = extract_instances(
+        denoise_frame(scene.frame),
+        _truth_detections(scene),
+        SegmentConfig(outlier="none", mask_erosion_px=0, depth_edge_m=0),
+    )
+    worst = max(scene.berries[i.id - 1].surface_distance(i.cloud.points).max() for i in raw.instances)
     assert worst > 0.005
 
 

@@ -13,19 +13,18 @@ from pxr import Usd, UsdGeom
 from typer.testing import CliRunner
 
 from stbtools.cad import StrawberryShape, slab_mesh, strawberry_mesh
-from stbtools.io.meshes import write_mesh
-from stbtools.types import Mesh
 from stbtools.cli.synth import app
 from stbtools.io.clouds import read_pair
 from stbtools.io.frames import list_frames, read_camera, read_frame
 from stbtools.io.masks import open_masks
+from stbtools.io.meshes import write_mesh
 from stbtools.segment import segment_folder
 from stbtools.synth.dataset import template_points
 from stbtools.synth.render import cast
 from stbtools.synth.scene import Scene, SceneConfig, SceneObject, sample_scene
 from stbtools.synth.sensor import SensorConfig, projector_shadow
 from stbtools.synth.usd import read_stage_berries
-from stbtools.types import Camera
+from stbtools.types import Camera, Mesh
 
 runner = CliRunner()
 TINY = ["--count", "2", "--berries", "2", "4", "--leaves", "1", "3"]
@@ -49,7 +48,11 @@ def dataset(tmp_path_factory) -> Path:
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name not in VARIABLE}
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name not in VARIABLE
+    }
 
 
 def test_same_seed_same_bytes_other_seed_other_scenes(dataset, tmp_path):
@@ -110,7 +113,9 @@ def test_usd_frames_and_pairs_describe_the_same_berries(dataset):
         # The meshes come from the geometry sublayer: the composed points are the berry's template.
         stage = Usd.Stage.Open(str(dataset / "scenes" / f"{frame_id}.usda"))
         first = truth["berries"][0]
-        points = np.array(UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/Berries/berry_{first['id']:03d}")).GetPointsAttr().Get())
+        points = np.array(
+            UsdGeom.Mesh(stage.GetPrimAtPath(f"/World/Berries/berry_{first['id']:03d}")).GetPointsAttr().Get()
+        )
         np.testing.assert_allclose(points, strawberry_mesh(StrawberryShape(**first["shape"])).vertices, atol=1e-7)
         # The USD camera's field of view is camera.json's.
         fov_usd = 2 * np.arctan(apertures["horizontalAperture"] / (2 * apertures["focalLength"]))
@@ -161,8 +166,15 @@ def test_a_plate_beside_the_view_is_missed_in_closed_form():
     moved = Mesh(plate.vertices + [0.12, 0.0, 0.5], plate.faces)  # covers only the right of the image
     berry = strawberry_mesh(StrawberryShape())
     camera = Camera(160, 120, 100.0, 100.0, 79.5, 59.5)
-    scene = Scene(camera, np.eye(4), [], [SceneObject("leaf", Mesh(berry.vertices + [0, 0, 0.3], berry.faces), 0, "leaf"),
-                                          SceneObject("background", moved, 0, "background")])  # fmt: skip
+    scene = Scene(
+        camera,
+        np.eye(4),
+        [],
+        [
+            SceneObject("leaf", Mesh(berry.vertices + [0, 0, 0.3], berry.faces), 0, "leaf"),
+            SceneObject("background", moved, 0, "background"),
+        ],
+    )
     depth, index, _ = cast(scene)
     every_depth, every_index, _ = cast(scene, closed_form_background=False)
     assert (index == -1).any() and (index == 1).any() and np.array_equal(index, every_index)

@@ -35,8 +35,8 @@ from stbtools.config import to_dict
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import write_ply
-from stbtools.io.paths import check_name
 from stbtools.io.frames import CAMERA_FILE, check_camera, write_camera, write_frame
+from stbtools.io.paths import check_name
 from stbtools.types import Camera, Cloud, Frame, depth_to_metres
 
 FRAMES_INDEX = "frames.json"
@@ -161,8 +161,10 @@ def open_source(path: str | Path, config: CaptureConfig = CaptureConfig()) -> So
     source = _modules()[name].open_source(path, config)
     check_camera(source.camera, source.path)  # before any frame is written
     if config.depth_scale and source.camera.depth_scale != config.depth_scale:
-        source.notes.append(f"depth scale {config.depth_scale:g} units/m from the option "
-                            f"(the source says {source.camera.depth_scale:g})")  # fmt: skip
+        source.notes.append(
+            f"depth scale {config.depth_scale:g} units/m from the option "
+            f"(the source says {source.camera.depth_scale:g})"
+        )
         source.camera = replace(source.camera, depth_scale=config.depth_scale)
     if isinstance(source.items, list):
         if all(item.timestamp_s is not None for item in source.items):  # list files need not be in time order
@@ -223,8 +225,9 @@ def capture_folder(
     """
     source = open_source(src, config)
     settings = to_dict(config) | {"format": source.format, "source": str(source.path.resolve())}
-    output = OutputFolder(out, "capture", settings, overwrite, inputs=(source.path,),
-                          summaries=(CAMERA_FILE, FRAMES_INDEX))  # fmt: skip
+    output = OutputFolder(
+        out, "capture", settings, overwrite, inputs=(source.path,), summaries=(CAMERA_FILE, FRAMES_INDEX)
+    )
     camera = source.camera
     write_camera(output.root / CAMERA_FILE, camera)
     earlier = _earlier_records(output.root / FRAMES_INDEX)
@@ -264,15 +267,30 @@ def capture_folder(
     finally:
         source.close()
         output.close()
-        write_json(output.root / FRAMES_INDEX, {
-            "format": source.format, "source": str(source.path), "description": source.description,
-            "camera": camera.to_dict(), "frames": records, "notes": source.notes, "complete": stopped is None,
-            "stopped": stopped, "failed": {o.sample: o.message for o in outcomes if o.status == "failed"},
-        })  # fmt: skip
+        write_json(
+            output.root / FRAMES_INDEX,
+            {
+                "format": source.format,
+                "source": str(source.path),
+                "description": source.description,
+                "camera": camera.to_dict(),
+                "frames": records,
+                "notes": source.notes,
+                "complete": stopped is None,
+                "stopped": stopped,
+                "failed": {o.sample: o.message for o in outcomes if o.status == "failed"},
+            },
+        )
     if stopped is not None:
         written = sum(o.status != "failed" for o in outcomes)
-        report(Outcome(source.path.name, "failed", message=f"stopped after {written} frames: {stopped} "
-                       f"(the frames written are complete; {FRAMES_INDEX} lists them)"))  # fmt: skip
+        report(
+            Outcome(
+                source.path.name,
+                "failed",
+                message=f"stopped after {written} frames: {stopped} "
+                f"(the frames written are complete; {FRAMES_INDEX} lists them)",
+            )
+        )
     if not outcomes:
         raise InputError("no frame is in the selected range (--start-s, --end-s, --every-n, --max-frames)", source.path)
     return outcomes
@@ -305,8 +323,10 @@ def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Pat
             path,
         )
     if rgb.shape[:2] != size:
-        raise InputError(f"frame {item.id}: images are {rgb.shape[1]}x{rgb.shape[0]}, the camera is "
-                         f"{camera.width}x{camera.height}", path)  # fmt: skip
+        raise InputError(
+            f"frame {item.id}: images are {rgb.shape[1]}x{rgb.shape[0]}, the camera is {camera.width}x{camera.height}",
+            path,
+        )
     if depth.dtype != np.uint16:
         depth = depth.astype(np.float32, copy=False)
     write_frame(root, Frame(item.id, rgb, depth, camera))
@@ -314,7 +334,9 @@ def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Pat
     if clouds:
         depth_m = depth_to_metres(depth, camera.depth_scale)
         pixels = np.flatnonzero(depth_m > 0)
-        write_ply(root / "clouds" / f"{item.id}.ply", Cloud(camera.backproject(depth_m, pixels), rgb.reshape(-1, 3)[pixels]))
+        write_ply(
+            root / "clouds" / f"{item.id}.ply", Cloud(camera.backproject(depth_m, pixels), rgb.reshape(-1, 3)[pixels])
+        )
         written.append(f"clouds/{item.id}.ply")
     record = {"id": item.id, "timestamp_s": item.timestamp_s, **item.info}
     if frame.camera_to_world is not None:
@@ -347,6 +369,11 @@ def pair_by_time(a: np.ndarray, b: np.ndarray, tolerance_s: float) -> list[tuple
 
 def no_pairs_message(what: str, a: np.ndarray, b: np.ndarray, tolerance_s: float) -> str:
     """Why nothing paired: the two time spans, so the user sees an offset or another clock."""
-    span = lambda t: f"{np.min(t):.3f}-{np.max(t):.3f} s" if len(t) else "none"
-    return (f"no {what} pair within {tolerance_s:g} s (colour {span(a)}, {len(a)} frames; depth {span(b)}, "
-            f"{len(b)} frames): another clock or offset? raise --pair-tolerance-s")  # fmt: skip
+
+    def span(t: np.ndarray) -> str:
+        return f"{np.min(t):.3f}-{np.max(t):.3f} s" if len(t) else "none"
+
+    return (
+        f"no {what} pair within {tolerance_s:g} s (colour {span(a)}, {len(a)} frames; depth {span(b)}, "
+        f"{len(b)} frames): another clock or offset? raise --pair-tolerance-s"
+    )

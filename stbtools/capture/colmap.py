@@ -114,8 +114,14 @@ def sfm_folder(
     pycolmap = require("pycolmap", "sfm")
     images = Path(src)
     names = image_files(images)
-    output = OutputFolder(out, "sfm", to_dict(config) | {"images": str(images.resolve())}, overwrite,
-                          inputs=(images,), summaries=MODEL_FILES)  # fmt: skip
+    output = OutputFolder(
+        out,
+        "sfm",
+        to_dict(config) | {"images": str(images.resolve())},
+        overwrite,
+        inputs=(images,),
+        summaries=MODEL_FILES,
+    )
     registered = (lambda: on_outcome(Outcome("image", "done"))) if on_outcome else (lambda: None)
     work = output.root / "colmap"
     shutil.rmtree(work, ignore_errors=True)  # a database of an interrupted run would be appended to
@@ -147,9 +153,13 @@ def sfm_folder(
     options.num_threads = config.threads
     options.random_seed = config.seed
     models = pycolmap.incremental_mapping(
-        database, images, work / "sparse", options,
-        initial_image_pair_callback=lambda: (registered(), registered()), next_image_callback=registered,
-    )  # fmt: skip
+        database,
+        images,
+        work / "sparse",
+        options,
+        initial_image_pair_callback=lambda: (registered(), registered()),
+        next_image_callback=registered,
+    )
     if not models:
         raise InputError(
             f"no image registered: COLMAP found no initial pair among {len(names)} images (they need overlapping, "
@@ -157,7 +167,11 @@ def sfm_folder(
             images,
         )
     model = max(models.values(), key=lambda m: m.num_reg_images())
-    warnings = [f"{len(models)} separate models; the largest ({model.num_reg_images()} images) is written"] if len(models) > 1 else []
+    warnings = (
+        [f"{len(models)} separate models; the largest ({model.num_reg_images()} images) is written"]
+        if len(models) > 1
+        else []
+    )
     summary = write_model(model, output.root, len(names), config.min_registered_share, warnings)
     return [Outcome("model", "done", MODEL_FILES, _describe(summary))]
 
@@ -174,15 +188,23 @@ def colmap_folder(
     :func:`sfm_folder` does: one outcome, the model."""
     pycolmap = require("pycolmap", "sfm")
     model = Path(src)
-    kinds = [k for k in ("bin", "txt") if all((model / f"{n}.{k}").is_file() for n in ("cameras", "images", "points3D"))]
+    kinds = [
+        k for k in ("bin", "txt") if all((model / f"{n}.{k}").is_file() for n in ("cameras", "images", "points3D"))
+    ]
     if not model.is_dir() or not kinds:
         raise InputError("not a COLMAP model (expected cameras, images and points3D as .bin or .txt)", model)
     try:
         reconstruction = pycolmap.Reconstruction(model)
     except (RuntimeError, ValueError) as exc:
         raise InputError(f"unreadable COLMAP model: {exc}", model) from None
-    output = OutputFolder(out, "colmap", to_dict(config) | {"model": str(model.resolve())}, overwrite, inputs=(model,),
-                          summaries=MODEL_FILES)  # fmt: skip
+    output = OutputFolder(
+        out,
+        "colmap",
+        to_dict(config) | {"model": str(model.resolve())},
+        overwrite,
+        inputs=(model,),
+        summaries=MODEL_FILES,
+    )
     summary = write_model(reconstruction, output.root, reconstruction.num_images(), config.min_registered_share, [])
     outcome = Outcome("model", "done", MODEL_FILES, _describe(summary))
     if on_outcome:
@@ -191,8 +213,10 @@ def colmap_folder(
 
 
 def _describe(summary: ModelSummary) -> str:
-    return (f"registered {summary.registered} of {summary.images} images, {summary.points} points, mean reprojection "
-            f"error {summary.mean_reprojection_error_px:.3f} px" + "".join(f"; {w}" for w in summary.warnings))  # fmt: skip
+    return (
+        f"registered {summary.registered} of {summary.images} images, {summary.points} points, mean reprojection "
+        f"error {summary.mean_reprojection_error_px:.3f} px" + "".join(f"; {w}" for w in summary.warnings)
+    )
 
 
 def write_model(model, root: Path, images: int, min_share: float, warnings: list[str]) -> ModelSummary:
@@ -207,16 +231,26 @@ def write_model(model, root: Path, images: int, min_share: float, warnings: list
         image = model.image(image_id)
         world_to_camera = np.eye(4)
         world_to_camera[:3] = image.cam_from_world().matrix()
-        poses.append({"name": image.name, "image_id": int(image_id), "camera_id": int(image.camera_id),
-                      "camera_to_world": np.linalg.inv(world_to_camera).tolist()})  # fmt: skip
+        poses.append(
+            {
+                "name": image.name,
+                "image_id": int(image_id),
+                "camera_id": int(image.camera_id),
+                "camera_to_world": np.linalg.inv(world_to_camera).tolist(),
+            }
+        )
     write_json(root / "poses.json", {"units": "model units (SfM has no metric scale)", "images": poses})
     registered = len(poses)
     if registered < min_share * images:
-        warnings.append(f"only {registered} of {images} images registered (below {min_share:.0%}): "
-                        "more overlap or texture, or sequential matching for video")  # fmt: skip
+        warnings.append(
+            f"only {registered} of {images} images registered (below {min_share:.0%}): "
+            "more overlap or texture, or sequential matching for video"
+        )
     if len(xyz) < 100:
         warnings.append(f"only {len(xyz)} 3D points: a sparse model of little use")
-    summary = ModelSummary(images, registered, len(xyz), float(model.compute_mean_reprojection_error()), tuple(warnings))
+    summary = ModelSummary(
+        images, registered, len(xyz), float(model.compute_mean_reprojection_error()), tuple(warnings)
+    )
     write_json(root / "summary.json", to_dict(summary) | {"warnings": list(summary.warnings)})
     sparse = root / "sparse"
     sparse.mkdir(exist_ok=True)
@@ -226,6 +260,13 @@ def write_model(model, root: Path, images: int, min_share: float, warnings: list
 
 def _camera_json(camera) -> dict:
     k = camera.calibration_matrix()
-    return {"model": camera.model_name, "width": int(camera.width), "height": int(camera.height),
-            "params": [float(v) for v in camera.params],
-            "fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]), "cy": float(k[1, 2])}  # fmt: skip
+    return {
+        "model": camera.model_name,
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "params": [float(v) for v in camera.params],
+        "fx": float(k[0, 0]),
+        "fy": float(k[1, 1]),
+        "cx": float(k[0, 2]),
+        "cy": float(k[1, 2]),
+    }

@@ -57,8 +57,10 @@ def find_pairs(folder: Path) -> tuple[dict[str, tuple[Path, Path]], list[str]]:
     depth_by = {pair_key(p.stem): p for p in sorted(depth, key=lambda p: (p.stem, p.suffix != ".png"))}
     keys = sorted(colour_by.keys() & depth_by.keys())
     notes = []
-    for what, names in (("colour images without depth", colour_by.keys() - depth_by.keys()),
-                        ("depth images without colour", depth_by.keys() - colour_by.keys())):  # fmt: skip
+    for what, names in (
+        ("colour images without depth", colour_by.keys() - depth_by.keys()),
+        ("depth images without colour", depth_by.keys() - colour_by.keys()),
+    ):
         if names:
             notes.append(f"skipped {len(names)} {what} (e.g. {sorted(names)[0]})")
     return {k: (colour_by[k], depth_by[k]) for k in keys}, notes
@@ -76,17 +78,29 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
         raise InputError("a folder of colour/depth pairs must be a folder", path)
     pairs, notes = find_pairs(path)
     if not pairs:
-        raise InputError("no colour/depth pairs (expected rgb/ and depth/ with the same names, or "
-                         "<name>_depth.png beside <name>.png)", path)  # fmt: skip
+        raise InputError(
+            "no colour/depth pairs (expected rgb/ and depth/ with the same names, or "
+            "<name>_depth.png beside <name>.png)",
+            path,
+        )
     first_colour = next(iter(pairs.values()))[0]
     intrinsics = find_intrinsics(path, config.intrinsics)
     camera, note = read_intrinsics(intrinsics, lambda: read_image(first_colour, color=True).shape[1::-1])
     if note and not config.depth_scale and any(depth.suffix.lower() == ".png" for _, depth in pairs.values()):
         notes.append(note)
-    items = [Item(key, None, _loader(rgb, depth), {"rgb_file": rgb.name, "depth_file": depth.name}, (rgb, depth))
-             for key, (rgb, depth) in pairs.items()]  # fmt: skip
-    return Source("folder", path, camera, items, f"a folder of {len(items)} colour/depth pairs", len(items),
-                  notes + [f"intrinsics from {intrinsics}"])  # fmt: skip
+    items = [
+        Item(key, None, _loader(rgb, depth), {"rgb_file": rgb.name, "depth_file": depth.name}, (rgb, depth))
+        for key, (rgb, depth) in pairs.items()
+    ]
+    return Source(
+        "folder",
+        path,
+        camera,
+        items,
+        f"a folder of {len(items)} colour/depth pairs",
+        len(items),
+        notes + [f"intrinsics from {intrinsics}"],
+    )
 
 
 def _loader(rgb: Path, depth: Path):
@@ -102,8 +116,9 @@ def find_intrinsics(folder: Path, option: str) -> Path:
         return path
     found = next((folder / name for name in INTRINSICS_FILES if (folder / name).is_file()), None)
     if found is None:
-        raise InputError("missing intrinsics: no camera.json, camera_info.yaml or K.txt here; give "
-                         "--intrinsics FILE", folder)  # fmt: skip
+        raise InputError(
+            "missing intrinsics: no camera.json, camera_info.yaml or K.txt here; give --intrinsics FILE", folder
+        )
     return found
 
 
@@ -133,7 +148,9 @@ def read_intrinsics(path: Path, image_size: Callable[[], tuple[int, int]]) -> tu
     if not np.allclose(k[2], [0, 0, 1]) or k[0, 0] <= 0 or k[1, 1] <= 0:
         raise InputError("not a camera matrix (last row must be 0 0 1, focal lengths positive)", path)
     width, height = image_size()
-    return Camera(width, height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), DEFAULT_DEPTH_SCALE), default_note
+    return Camera(
+        width, height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), DEFAULT_DEPTH_SCALE
+    ), default_note
 
 
 def _read_camera_info_yaml(path: Path) -> Camera:
@@ -144,8 +161,9 @@ def _read_camera_info_yaml(path: Path) -> Camera:
         raise InputError(f"cannot read: {exc}", path) from None
     # OpenCV parses YAML with its directive line; ROS files have none. PyYAML is not a dependency.
     try:
-        storage = cv2.FileStorage("%YAML:1.0\n" + text.removeprefix("%YAML:1.0\n"),
-                                  cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)  # fmt: skip
+        storage = cv2.FileStorage(
+            "%YAML:1.0\n" + text.removeprefix("%YAML:1.0\n"), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY
+        )
     except cv2.error as exc:
         raise InputError(f"malformed YAML: {exc.err}", path) from None
 
@@ -162,5 +180,14 @@ def _read_camera_info_yaml(path: Path) -> Camera:
         raise InputError("not a ROS camera_info YAML (needs image_width, image_height and a 3x3 camera_matrix)", path)
     model = storage.getNode("distortion_model").string() or "pinhole"
     distortion = tuple(numbers("distortion_coefficients"))
-    return Camera(int(width), int(height), k[0], k[4], k[2], k[5], DEFAULT_DEPTH_SCALE,
-                  "pinhole" if not any(distortion) else model, distortion if any(distortion) else ())  # fmt: skip
+    return Camera(
+        int(width),
+        int(height),
+        k[0],
+        k[4],
+        k[2],
+        k[5],
+        DEFAULT_DEPTH_SCALE,
+        "pinhole" if not any(distortion) else model,
+        distortion if any(distortion) else (),
+    )

@@ -47,7 +47,9 @@ def detect(path: Path) -> str | None:
     products = _render_products(path)
     if not products:
         return None
-    return f"Isaac Sim BasicWriter output ({sum(map(len, products.values()))} frames, {len(products)} render product(s))"
+    return (
+        f"Isaac Sim BasicWriter output ({sum(map(len, products.values()))} frames, {len(products)} render product(s))"
+    )
 
 
 def open_source(path: Path, config: CaptureConfig) -> Source:
@@ -59,14 +61,26 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
         raise InputError(f"several render products ({names}); convert one folder at a time", path)
     folder, numbers = next(iter(products.items()))
     with_depth = [n for n in numbers if (folder / DEPTH.format(n)).is_file()]
-    notes = [f"{len(numbers) - len(with_depth)} rgb images without distance_to_image_plane skipped"] if len(with_depth) < len(numbers) else []
+    notes = (
+        [f"{len(numbers) - len(with_depth)} rgb images without distance_to_image_plane skipped"]
+        if len(with_depth) < len(numbers)
+        else []
+    )
     first_params = folder / PARAMS.format(with_depth[0])
     if not first_params.is_file():
         raise InputError("missing intrinsics: no camera_params (enable camera_params in the BasicWriter)", first_params)
     camera, _, _ = read_camera_params(first_params)
     notes.append(f"intrinsics from {first_params.name}; depth is distance_to_image_plane in metres (float32)")
-    items = [Item(n, None, _loader(folder, n, camera), {"rgb_file": f"rgb_{n}.png"},
-                  (folder / f"rgb_{n}.png", folder / DEPTH.format(n), folder / PARAMS.format(n))) for n in with_depth]  # fmt: skip
+    items = [
+        Item(
+            n,
+            None,
+            _loader(folder, n, camera),
+            {"rgb_file": f"rgb_{n}.png"},
+            (folder / f"rgb_{n}.png", folder / DEPTH.format(n), folder / PARAMS.format(n)),
+        )
+        for n in with_depth
+    ]
     return Source("isaac", folder, camera, items, detect(path) or "", len(items), notes)
 
 
@@ -84,7 +98,9 @@ def _loader(folder: Path, number: str, camera: Camera):
         if metres_per_unit != 1.0:
             depth = depth * np.float32(metres_per_unit)
         # inf (nothing hit) is a hole, as NaN is; only the finite values are checked.
-        return CapturedFrame(read_image(folder / f"rgb_{number}.png", color=True), check_float_depth(depth, depth_path), pose)
+        return CapturedFrame(
+            read_image(folder / f"rgb_{number}.png", color=True), check_float_depth(depth, depth_path), pose
+        )
 
     return load
 
@@ -107,8 +123,15 @@ def read_camera_params(path: Path) -> tuple[Camera, np.ndarray, float]:
         raise InputError(f"only pinhole cameras are converted (cameraModel {model!r})", path)
     if not np.isfinite(projection).all() or not np.isfinite(view).all() or not np.isfinite(metres_per_unit):
         raise InputError("cameraProjection, cameraViewTransform and metersPerSceneUnit must be finite", path)
-    camera = Camera(width, height, projection[0, 0] * width / 2, projection[1, 1] * height / 2,
-                    (1 - projection[2, 0]) * width / 2 - 0.5, (1 + projection[2, 1]) * height / 2 - 0.5, 1000.0)  # fmt: skip
+    camera = Camera(
+        width,
+        height,
+        projection[0, 0] * width / 2,
+        projection[1, 1] * height / 2,
+        (1 - projection[2, 0]) * width / 2 - 0.5,
+        (1 + projection[2, 1]) * height / 2 - 0.5,
+        1000.0,
+    )
     check_camera(camera, path)
     if metres_per_unit <= 0:
         raise InputError(f"metersPerSceneUnit must be positive, got {metres_per_unit}", path)

@@ -41,7 +41,7 @@ def recording_topics(path: Path) -> list[str] | None:
 
         with Reader(path) as reader:
             return [c.topic for c in reader.connections]
-    except Exception:  # any failure to list means "not readable as a bag"; playback reports the cause
+    except Exception:  # noqa: BLE001 - any failure to list means "not readable as a bag"; playback reports the cause
         return None
 
 
@@ -51,8 +51,10 @@ def colour_messages(path: Path) -> int | None:
         return None
     try:
         with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as db:
-            query = ("SELECT COUNT(*) FROM messages JOIN topics ON topics.id = messages.topic_id "
-                     "WHERE topics.name LIKE '/device_%/sensor_%/Color_%/image/data%'")  # fmt: skip
+            query = (
+                "SELECT COUNT(*) FROM messages JOIN topics ON topics.id = messages.topic_id "
+                "WHERE topics.name LIKE '/device_%/sensor_%/Color_%/image/data%'"
+            )
             return db.execute(query).fetchone()[0] or None
     except sqlite3.Error:
         return None
@@ -95,9 +97,11 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     units = depth_sensor.as_depth_sensor().get_depth_scale()
     camera = _camera(colour.get_intrinsics(), units)
     aligner = None if _registered(colour, depth) else _Aligner(depth, colour, units)
-    notes = [f"colour {camera.width}x{camera.height} {str(colour.format()).split('.')[-1]}, depth "
-             f"{depth.width()}x{depth.height()}, depth units {_shortest(units):g} m",
-             "depth already registered to colour: kept as recorded" if aligner is None else "depth aligned to colour"]  # fmt: skip
+    notes = [
+        f"colour {camera.width}x{camera.height} {str(colour.format()).split('.')[-1]}, depth "
+        f"{depth.width()}x{depth.height()}, depth units {_shortest(units):g} m",
+        "depth already registered to colour: kept as recorded" if aligner is None else "depth aligned to colour",
+    ]
     recorded = colour_messages(path)
     count = recorded or max(1, round(playback.get_duration().total_seconds() * (colour.fps() or 30)))
     player = _Player(rs, playback, [(colour_sensor, colour), (depth_sensor, depth)])
@@ -116,8 +120,10 @@ class _Player:
         self.paused = False
         self.finished = threading.Event()
         self.sensors = []
-        playback.set_status_changed_callback(lambda status: status == rs.playback_status.stopped and self.finished.set())
-        for sensor, profile in streams:
+        playback.set_status_changed_callback(
+            lambda status: status == rs.playback_status.stopped and self.finished.set()
+        )
+        for sensor, _ in streams:
             if sensor not in self.sensors:
                 sensor.open([p for s, p in streams if s == sensor])
                 self.sensors.append(sensor)
@@ -129,8 +135,15 @@ class _Player:
 
     def _receive(self, frame) -> None:
         # Copy now: the buffer goes back to librealsense when the callback returns.
-        self.frames.put((frame.get_profile().stream_type(), frame.get_timestamp() / 1000.0, frame.get_frame_number(),
-                         np.asanyarray(frame.get_data()).copy(), frame.get_profile().format()))  # fmt: skip
+        self.frames.put(
+            (
+                frame.get_profile().stream_type(),
+                frame.get_timestamp() / 1000.0,
+                frame.get_frame_number(),
+                np.asanyarray(frame.get_data()).copy(),
+                frame.get_profile().format(),
+            )
+        )
 
     def __iter__(self):
         while True:
@@ -181,13 +194,21 @@ def _pairs(rs, player: _Player, aligner, tolerance_s: float, path: Path, recorde
         yield Item(f"{index:06d}", colour[0], lambda frame=frame: frame, info)
         index += 1
     if recorded is not None and colour_frames < recorded:
-        raise InputError(f"playback ended after {colour_frames} of the {recorded} colour frames recorded: "
-                         "librealsense could not read the rest (a corrupt recording)", path)
+        raise InputError(
+            f"playback ended after {colour_frames} of the {recorded} colour frames recorded: "
+            "librealsense could not read the rest (a corrupt recording)",
+            path,
+        )
 
 
 def _rgb(rs, data: np.ndarray, kind, path: Path) -> np.ndarray:
-    conversions = {rs.format.rgb8: None, rs.format.bgr8: cv2.COLOR_BGR2RGB, rs.format.rgba8: cv2.COLOR_RGBA2RGB,
-                   rs.format.bgra8: cv2.COLOR_BGRA2RGB, rs.format.yuyv: cv2.COLOR_YUV2RGB_YUYV}  # fmt: skip
+    conversions = {
+        rs.format.rgb8: None,
+        rs.format.bgr8: cv2.COLOR_BGR2RGB,
+        rs.format.rgba8: cv2.COLOR_RGBA2RGB,
+        rs.format.bgra8: cv2.COLOR_BGRA2RGB,
+        rs.format.yuyv: cv2.COLOR_YUV2RGB_YUYV,
+    }
     if kind not in conversions:
         raise InputError(f"colour format {kind} is not supported (rgb8, bgr8, rgba8, bgra8, yuyv are)", path)
     return data if conversions[kind] is None else cv2.cvtColor(data, conversions[kind])
@@ -201,9 +222,17 @@ def _shortest(value: float) -> float:
 def _camera(intrinsics, depth_units_m: float) -> Camera:
     distortion = tuple(float(c) for c in intrinsics.coeffs)
     model = str(intrinsics.model).split(".")[-1]
-    return Camera(intrinsics.width, intrinsics.height, intrinsics.fx, intrinsics.fy, intrinsics.ppx, intrinsics.ppy,
-                  1.0 / _shortest(depth_units_m), "pinhole" if not any(distortion) else model,
-                  distortion if any(distortion) else ())  # fmt: skip
+    return Camera(
+        intrinsics.width,
+        intrinsics.height,
+        intrinsics.fx,
+        intrinsics.fy,
+        intrinsics.ppx,
+        intrinsics.ppy,
+        1.0 / _shortest(depth_units_m),
+        "pinhole" if not any(distortion) else model,
+        distortion if any(distortion) else (),
+    )
 
 
 def _registered(colour, depth) -> bool:
@@ -238,8 +267,12 @@ class _Aligner:
         for offset in (-0.5, 0.5):
             rays = np.stack([(u + offset - d.ppx) / d.fx, (v + offset - d.ppy) / d.fy, np.ones_like(z)])
             points = self.rotation @ (rays * z) + self.translation[:, None]
-            corners.append((np.rint(points[0] / points[2] * c.fx + c.ppx).astype(np.int64),
-                            np.rint(points[1] / points[2] * c.fy + c.ppy).astype(np.int64)))  # fmt: skip
+            corners.append(
+                (
+                    np.rint(points[0] / points[2] * c.fx + c.ppx).astype(np.int64),
+                    np.rint(points[1] / points[2] * c.fy + c.ppy).astype(np.int64),
+                )
+            )
         (x0, y0), (x1, y1) = corners
         out = np.full(c.width * c.height, np.iinfo(np.uint16).max, np.uint16)
         for dy in range(int((y1 - y0).max(initial=0)) + 1):

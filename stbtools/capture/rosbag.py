@@ -38,10 +38,16 @@ CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 REP118_DEPTH_SCALE = 1000.0
 # encoding -> (numpy dtype, channels, conversion to RGB or None)
 ENCODINGS = {
-    "rgb8": ("u1", 3, None), "bgr8": ("u1", 3, cv2.COLOR_BGR2RGB), "rgba8": ("u1", 4, cv2.COLOR_RGBA2RGB),
-    "bgra8": ("u1", 4, cv2.COLOR_BGRA2RGB), "mono8": ("u1", 1, cv2.COLOR_GRAY2RGB), "8uc3": ("u1", 3, cv2.COLOR_BGR2RGB),
-    "16uc1": ("u2", 1, None), "mono16": ("u2", 1, None), "32fc1": ("f4", 1, None),
-}  # fmt: skip
+    "rgb8": ("u1", 3, None),
+    "bgr8": ("u1", 3, cv2.COLOR_BGR2RGB),
+    "rgba8": ("u1", 4, cv2.COLOR_RGBA2RGB),
+    "bgra8": ("u1", 4, cv2.COLOR_BGRA2RGB),
+    "mono8": ("u1", 1, cv2.COLOR_GRAY2RGB),
+    "8uc3": ("u1", 3, cv2.COLOR_BGR2RGB),
+    "16uc1": ("u2", 1, None),
+    "mono16": ("u2", 1, None),
+    "32fc1": ("f4", 1, None),
+}
 DEPTH_ENCODINGS = ("16uc1", "mono16", "32fc1")
 _PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -61,7 +67,7 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     reader = AnyReader([path])
     try:
         reader.open()
-    except Exception as exc:  # rosbags raises its own error classes per format, all meaning "unreadable"
+    except Exception as exc:  # noqa: BLE001 - rosbags raises its own error classes per format, all meaning "unreadable"
         raise InputError(f"cannot read the bag: {exc}", path) from None
     try:
         return _open(reader, path, config)
@@ -80,17 +86,31 @@ def _open(reader, path: Path, config: CaptureConfig) -> Source:
         if option and option not in topics:
             raise InputError(f"no topic {option!r} in the bag (topics: {', '.join(sorted(topics))})", path)
     kinds = {t: _kind(reader, c) for t, c in images.items()}
-    rgb_topic = config.rgb_topic or _choose([t for t, k in kinds.items() if k == "colour"], "colour", ("color", "rgb"), path)
-    depth_topic = config.depth_topic or _choose([t for t, k in kinds.items() if k == "depth"], "depth", ("aligned", "depth"), path)
+    rgb_topic = config.rgb_topic or _choose(
+        [t for t, k in kinds.items() if k == "colour"], "colour", ("color", "rgb"), path
+    )
+    depth_topic = config.depth_topic or _choose(
+        [t for t, k in kinds.items() if k == "depth"], "depth", ("aligned", "depth"), path
+    )
     notes = [f"colour topic {rgb_topic}, depth topic {depth_topic}"]
     camera = _camera(reader, topics, rgb_topic, config, path, notes)
     colour_t, depth_t, clock = _stamps(reader, topics[rgb_topic]), _stamps(reader, topics[depth_topic]), "header stamps"
     if not colour_t.any() and not depth_t.any():  # drivers that never fill the header
-        colour_t, depth_t, clock = _stamps(reader, topics[rgb_topic], True), _stamps(reader, topics[depth_topic], True), "bag times"
+        colour_t, depth_t, clock = (
+            _stamps(reader, topics[rgb_topic], True),
+            _stamps(reader, topics[depth_topic], True),
+            "bag times",
+        )
     pairs = pair_by_time(colour_t, depth_t, config.pair_tolerance_s)
     if not pairs:
-        raise InputError(f"{rgb_topic} and {depth_topic}: " + no_pairs_message("colour/depth", colour_t, depth_t, config.pair_tolerance_s), path)
-    notes.append(f"{len(pairs)} colour/depth pairs by {clock} of {len(colour_t)} colour and {len(depth_t)} depth messages")
+        raise InputError(
+            f"{rgb_topic} and {depth_topic}: "
+            + no_pairs_message("colour/depth", colour_t, depth_t, config.pair_tolerance_s),
+            path,
+        )
+    notes.append(
+        f"{len(pairs)} colour/depth pairs by {clock} of {len(colour_t)} colour and {len(depth_t)} depth messages"
+    )
     items = _frames(reader, topics[rgb_topic], topics[depth_topic], pairs, colour_t, depth_t, path)
     return Source("rosbag", path, camera, items, detect(path) or "", len(pairs), notes, reader.close)
 
@@ -112,13 +132,18 @@ def _choose(candidates: list[str], what: str, preferred: tuple[str, ...], path: 
     if len(candidates) == 1:
         return candidates[0]
     if not candidates:
-        raise InputError(f"no {what} image topic found; name one with --{'rgb' if what == 'colour' else 'depth'}-topic", path)
+        raise InputError(
+            f"no {what} image topic found; name one with --{'rgb' if what == 'colour' else 'depth'}-topic", path
+        )
     for word in preferred:
         named = [t for t in candidates if word in t.lower()]
         if len(named) == 1:
             return named[0]
-    raise InputError(f"several {what} topics ({', '.join(sorted(candidates))}); choose one with "
-                     f"--{'rgb' if what == 'colour' else 'depth'}-topic", path)  # fmt: skip
+    raise InputError(
+        f"several {what} topics ({', '.join(sorted(candidates))}); choose one with "
+        f"--{'rgb' if what == 'colour' else 'depth'}-topic",
+        path,
+    )
 
 
 def _camera(reader, topics: dict, rgb_topic: str, config: CaptureConfig, path: Path, notes: list[str]) -> Camera:
@@ -132,7 +157,9 @@ def _camera(reader, topics: dict, rgb_topic: str, config: CaptureConfig, path: P
         if config.intrinsics:
             notes.append(f"intrinsics from {config.intrinsics}")
             return read_intrinsics(Path(config.intrinsics), lambda: _size(reader, topics[rgb_topic]))[0]
-        found = f"CameraInfo topics: {', '.join(infos)}; choose one with --info-topic" if infos else "no CameraInfo topic"
+        found = (
+            f"CameraInfo topics: {', '.join(infos)}; choose one with --info-topic" if infos else "no CameraInfo topic"
+        )
         raise InputError(f"missing intrinsics: {found}, or give --intrinsics FILE", path)
     info = next((m for _, m in _messages(reader, topics[info_topic])), None)
     if info is None:
@@ -140,11 +167,21 @@ def _camera(reader, topics: dict, rgb_topic: str, config: CaptureConfig, path: P
     k = np.asarray(_field(info, "k"), dtype=np.float64)
     distortion = tuple(float(d) for d in _field(info, "d"))
     if k.size != 9 or k[0] <= 0 or k[4] <= 0 or info.width <= 0 or info.height <= 0:
-        raise InputError(f"missing intrinsics: {info_topic} has no calibration (K {k.tolist()}, {info.width}x{info.height})", path)
+        raise InputError(
+            f"missing intrinsics: {info_topic} has no calibration (K {k.tolist()}, {info.width}x{info.height})", path
+        )
     notes.append(f"intrinsics from {info_topic}")
-    return Camera(int(info.width), int(info.height), k[0], k[4], k[2], k[5], REP118_DEPTH_SCALE,
-                  info.distortion_model or "pinhole" if any(distortion) else "pinhole",
-                  distortion if any(distortion) else ())  # fmt: skip
+    return Camera(
+        int(info.width),
+        int(info.height),
+        k[0],
+        k[4],
+        k[2],
+        k[5],
+        REP118_DEPTH_SCALE,
+        info.distortion_model or "pinhole" if any(distortion) else "pinhole",
+        distortion if any(distortion) else (),
+    )
 
 
 def _size(reader, connection) -> tuple[int, int]:

@@ -38,17 +38,23 @@ from stbtools.types import Camera
 TUM_DEPTH_SCALE = 5000.0
 # vision.in.tum.de/data/datasets/rgbd-dataset/file_formats (calibration of the colour cameras).
 FAMILIES: dict[str, Camera] = {
-    "fr1": Camera(640, 480, 517.3, 516.5, 318.6, 255.3, TUM_DEPTH_SCALE, "plumb_bob", (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
-    "fr2": Camera(640, 480, 520.9, 521.0, 325.1, 249.7, TUM_DEPTH_SCALE, "plumb_bob", (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
+    "fr1": Camera(
+        640, 480, 517.3, 516.5, 318.6, 255.3, TUM_DEPTH_SCALE, "plumb_bob", (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+    ),
+    "fr2": Camera(
+        640, 480, 520.9, 521.0, 325.1, 249.7, TUM_DEPTH_SCALE, "plumb_bob", (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)
+    ),
     "fr3": Camera(640, 480, 535.4, 539.2, 320.1, 247.6, TUM_DEPTH_SCALE),
-}  # fmt: skip
+}
 DEFAULT = Camera(640, 480, 525.0, 525.0, 319.5, 239.5, TUM_DEPTH_SCALE)
 _FAMILY = re.compile(r"(?i)^(?:fr|freiburg)([123])$")
 
 
 def detect(path: Path) -> str | None:
     if path.is_dir() and (path / "rgb.txt").is_file() and (path / "depth.txt").is_file():
-        return "a TUM RGB-D sequence (rgb.txt, depth.txt" + (", groundtruth.txt)" if (path / "groundtruth.txt").is_file() else ")")
+        return "a TUM RGB-D sequence (rgb.txt, depth.txt" + (
+            ", groundtruth.txt)" if (path / "groundtruth.txt").is_file() else ")"
+        )
     return None
 
 
@@ -86,8 +92,12 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     items = []
     for i, j in pairs:
         rgb, depth = (path / "rgb.txt", rgb_rows[i][0]), (path / "depth.txt", depth_rows[j][0])
-        info = {"rgb_timestamp_s": float(rgb_t[i]), "depth_timestamp_s": float(depth_t[j]),
-                "rgb_file": rgb_rows[i][0], "depth_file": depth_rows[j][0]}  # fmt: skip
+        info = {
+            "rgb_timestamp_s": float(rgb_t[i]),
+            "depth_timestamp_s": float(depth_t[j]),
+            "rgb_file": rgb_rows[i][0],
+            "depth_file": depth_rows[j][0],
+        }
         items.append(Item(f"{i:06d}", float(rgb_t[i]), _loader(rgb, depth, poses.get(i)), info, _files(rgb, depth)))
     return Source("tum", path, camera, items, detect(path) or "", len(items), notes)
 
@@ -105,7 +115,9 @@ def _files(*listed: tuple[Path, str]) -> tuple[Path, ...]:
 
 def _loader(rgb: tuple[Path, str], depth: tuple[Path, str], pose: np.ndarray | None):
     """Each image as its list file names it (a path leaving the sequence is refused per frame)."""
-    return lambda: CapturedFrame(read_image(referenced(*rgb, "image"), color=True), read_depth(referenced(*depth, "image")), pose)
+    return lambda: CapturedFrame(
+        read_image(referenced(*rgb, "image"), color=True), read_depth(referenced(*depth, "image")), pose
+    )
 
 
 def _camera(path: Path, config: CaptureConfig, notes: list[str]) -> Camera:

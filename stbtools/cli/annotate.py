@@ -20,7 +20,9 @@ app = typer_app("Label partial berry clouds with the CAD template, and review la
 @reports_errors
 @cli_options(AnnotateConfig, ExecutionConfig, OutputOptions)
 def align(
-    input: Path = typer.Argument(..., metavar="INPUT", help="A partial cloud, or a folder of them (PLY, PCD, XYZ, or published .npz)."),
+    input: Path = typer.Argument(
+        ..., metavar="INPUT", help="A partial cloud, or a folder of them (PLY, PCD, XYZ, or published .npz)."
+    ),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: <stem>.json and <stem>.npz per sample."),
     *,
     configs: list,
@@ -31,8 +33,14 @@ def align(
     records = [read_json(out_dir / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
     ambiguous = sum(r["ambiguity_rad"] > math.radians(20) for r in records)
     chamfer = sorted(r["visible_chamfer_m"] for r in records if "visible_chamfer_m" in r)
-    lines = [f"visible-side Chamfer median {1e3 * chamfer[len(chamfer) // 2]:.2f} mm, worst {1e3 * chamfer[-1]:.2f} mm"] if chamfer else []
-    lines.append(f"{ambiguous} of {len(records)} poses ambiguous (near-best axes more than 20 degrees apart): review them")
+    lines = (
+        [f"visible-side Chamfer median {1e3 * chamfer[len(chamfer) // 2]:.2f} mm, worst {1e3 * chamfer[-1]:.2f} mm"]
+        if chamfer
+        else []
+    )
+    lines.append(
+        f"{ambiguous} of {len(records)} poses ambiguous (near-best axes more than 20 degrees apart): review them"
+    )
     summarise(outcomes, out_dir, "partials", lines)
 
 
@@ -40,7 +48,9 @@ def align(
 @reports_errors
 @cli_options(CheckConfig, ExecutionConfig, OutputOptions)
 def check(
-    input: Path = typer.Argument(..., metavar="INPUT", help="A folder of .npz pairs (published, or `annotate align` output)."),
+    input: Path = typer.Argument(
+        ..., metavar="INPUT", help="A folder of .npz pairs (published, or `annotate align` output)."
+    ),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: qa.json, qa.html, renders/."),
     *,
     configs: list,

@@ -10,10 +10,10 @@ import typer
 from rich.table import Table
 
 from stbtools.cad import ShapeRanges, StrawberryShape, check_mesh, read_template, sample_shape, strawberry_mesh
-from stbtools.io.meshes import write_mesh
 from stbtools.cli.common import out, reports_errors, typer_app
 from stbtools.config import cli_options
 from stbtools.errors import OutputConflictError
+from stbtools.io.meshes import write_mesh
 
 app = typer_app("Strawberry CAD templates: generate, import (points or meshes) and check.")
 
@@ -36,7 +36,9 @@ def _describe(mesh, title: str) -> None:
 @cli_options(StrawberryShape)
 def generate(
     path: Path = typer.Argument(..., metavar="OUT", help="Mesh file to write (.ply, .obj or .stl)."),
-    random: bool = typer.Option(False, help="Draw the shape from the default ranges with --seed instead of the options."),
+    random: bool = typer.Option(
+        False, help="Draw the shape from the default ranges with --seed instead of the options."
+    ),
     seed: int = typer.Option(0, help="Seed of --random."),
     overwrite: bool = typer.Option(False, help="Replace OUT if it exists."),
     *,
@@ -64,10 +66,16 @@ def _option(name: str, value: object) -> str:
 @app.command("import")
 @reports_errors
 def import_(
-    source: Path = typer.Argument(..., metavar="INPUT", help="Point set (.xyz, .pcd, .npz, .ply without faces) or mesh (.ply, .obj, .stl, .glb, .off), or a shipped template's name."),
+    source: Path = typer.Argument(
+        ...,
+        metavar="INPUT",
+        help="Point set (.xyz, .pcd, .npz, .ply without faces) or mesh (.ply, .obj, .stl, .glb, .off), or a shipped template's name.",
+    ),
     path: Path = typer.Argument(..., metavar="OUT", help="Watertight mesh to write (.ply, .obj or .stl), metres."),
     from_mm: bool = typer.Option(False, "--from-mm", help="INPUT is in millimetres: convert it to metres."),
-    poisson_depth: int = typer.Option(6, min=3, max=10, help="Octree depth of the surface reconstruction of point sets."),
+    poisson_depth: int = typer.Option(
+        6, min=3, max=10, help="Octree depth of the surface reconstruction of point sets."
+    ),
     overwrite: bool = typer.Option(False, help="Replace OUT if it exists."),
 ) -> None:
     """Make a watertight template mesh from a point set (pymeshlab) or repair a mesh (trimesh)."""
@@ -80,9 +88,12 @@ def import_(
 @app.command()
 @reports_errors
 def check(
-    source: Path = typer.Argument(..., metavar="INPUT", help="Template mesh or point set, or a shipped template's name (default, calyx, seed1, seed2, long_lean)."),
+    source: Path = typer.Argument(
+        ...,
+        metavar="INPUT",
+        help="Template mesh or point set, or a shipped template's name (default, calyx, seed1, seed2, long_lean).",
+    ),
     from_mm: bool = typer.Option(False, "--from-mm", help="INPUT is in millimetres."),
 ) -> None:
     """Check a template: readable, watertight after repair, the size of a strawberry in metres."""
     _describe(read_template(source, from_mm), f"{source}: OK")
-

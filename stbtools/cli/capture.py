@@ -14,15 +14,21 @@ from stbtools.config import cli_options
 from stbtools.io.atomic import read_json
 from stbtools.io.paths import outside_reads
 
-app = typer_app("Capture conversion: RGB-D recordings, TUM, ROS bags, Isaac Sim output and image sets to frames folders.")
+app = typer_app(
+    "Capture conversion: RGB-D recordings, TUM, ROS bags, Isaac Sim output and image sets to frames folders."
+)
 
 
 @app.command()
 @reports_errors
 @cli_options(CaptureConfig, ExecutionConfig, OutputOptions)
 def convert(
-    src: Path = typer.Argument(..., help="Source: a folder of pairs, a TUM sequence, a .bag/.db3 recording, a ROS bag, Isaac Sim output."),
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output frames folder (camera.json, rgb/, depth/, frames.json)."),
+    src: Path = typer.Argument(
+        ..., help="Source: a folder of pairs, a TUM sequence, a .bag/.db3 recording, a ROS bag, Isaac Sim output."
+    ),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT", help="Output frames folder (camera.json, rgb/, depth/, frames.json)."
+    ),
     *,
     configs: list,
 ) -> None:
@@ -30,7 +36,9 @@ def convert(
     config, run, options = configs
     outcomes = run_stage("convert", capture_folder, src, out_dir, config, run, options)
     index = read_json(out_dir / FRAMES_INDEX)
-    summarise(outcomes, out_dir, "frames", [f"{src}: {index['description']}, format {index['format']}", *index["notes"]])
+    summarise(
+        outcomes, out_dir, "frames", [f"{src}: {index['description']}, format {index['format']}", *index["notes"]]
+    )
 
 
 @app.command()
@@ -38,15 +46,23 @@ def convert(
 @cli_options(SfmConfig, OutputOptions)
 def sfm(
     images: Path = typer.Argument(..., help="Folder of overlapping images of a static scene."),
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output: points.ply, cameras.json, poses.json, summary.json, sparse/."),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT", help="Output: points.ply, cameras.json, poses.json, summary.json, sparse/."
+    ),
     *,
     configs: list,
 ) -> None:
     """Structure from motion with pycolmap: features, matching, incremental mapping (CPU)."""
     config, options = configs
     with outside_reads(options.allow_outside), batch_progress("register images") as advance:
-        outcomes = sfm_folder(images, out_dir, config, overwrite=options.overwrite, on_outcome=advance,
-                              on_stage=lambda stage: console.print(f"  {stage} ..."))  # fmt: skip
+        outcomes = sfm_folder(
+            images,
+            out_dir,
+            config,
+            overwrite=options.overwrite,
+            on_outcome=advance,
+            on_stage=lambda stage: console.print(f"  {stage} ..."),
+        )
     summarise(outcomes, out_dir, "models", [o.message for o in outcomes])
 
 
@@ -55,7 +71,9 @@ def sfm(
 @cli_options(ColmapConfig, ExecutionConfig, OutputOptions)
 def colmap(
     model: Path = typer.Argument(..., help="COLMAP model folder: cameras, images, points3D as .bin or .txt."),
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output: points.ply, cameras.json, poses.json, summary.json, sparse/."),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT", help="Output: points.ply, cameras.json, poses.json, summary.json, sparse/."
+    ),
     *,
     configs: list,
 ) -> None:

@@ -34,8 +34,15 @@ SETTINGS = {"help_option_names": ["-h", "--help"]}
 def typer_app(help: str, **kwargs: Any) -> typer.Typer:
     """A command group as every group of stbtools is made: -h, help text shown as written (no rich
     markup, so that "[segment]" stays), no shell-completion commands, no pretty tracebacks."""
-    return typer.Typer(help=help, no_args_is_help=True, rich_markup_mode=None, add_completion=False,
-                       pretty_exceptions_enable=False, context_settings=SETTINGS, **kwargs)  # fmt: skip
+    return typer.Typer(
+        help=help,
+        no_args_is_help=True,
+        rich_markup_mode=None,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+        context_settings=SETTINGS,
+        **kwargs,
+    )
 
 
 @dataclass(frozen=True)
@@ -111,14 +118,27 @@ class _Advance:
 def batch_progress(description: str | None) -> Iterator[_Advance]:
     """A rich progress bar (count, rate, time left); yields the per-sample callback. With no
     description, bars start with the callback's ``step``."""
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), _RateColumn(),
-               TimeRemainingColumn(), TextColumn("{task.fields[failed]}", style="red"))  # fmt: skip
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        _RateColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[failed]}", style="red"),
+    )
     with Progress(*columns, console=console, transient=False) as progress:
         yield _Advance(progress, None if description is None else progress.add_task(description, total=None, failed=""))
 
 
-def run_stage(description: str, runner: Callable[..., list[Outcome]], src: Path | None, out_dir: Path, config: Any,
-              run: ExecutionConfig, options: OutputOptions) -> list[Outcome]:  # fmt: skip
+def run_stage(
+    description: str,
+    runner: Callable[..., list[Outcome]],
+    src: Path | None,
+    out_dir: Path,
+    config: Any,
+    run: ExecutionConfig,
+    options: OutputOptions,
+) -> list[Outcome]:
     """Run one stage's folder runner as every command does: its execution settings, the path
     rule, a progress bar."""
     with execution(run), outside_reads(options.allow_outside), batch_progress(description) as advance:
@@ -130,8 +150,12 @@ def summarise(outcomes: Sequence[Outcome], out_dir: Path, what: str, lines: Sequ
     """Print what happened (done, resumed and failed counts, then ``lines``: the stage's own
     summary) and each failure's one-line reason; exit 1 if any failed."""
     counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "skipped", "failed")}
-    out.print(f"{what}: {counts['done']} done" + (f", {counts['skipped']} already done (resumed)" if counts["skipped"] else "")
-              + (f", [red]{counts['failed']} failed[/]" if counts["failed"] else ""), soft_wrap=True)  # fmt: skip
+    out.print(
+        f"{what}: {counts['done']} done"
+        + (f", {counts['skipped']} already done (resumed)" if counts["skipped"] else "")
+        + (f", [red]{counts['failed']} failed[/]" if counts["failed"] else ""),
+        soft_wrap=True,
+    )
     for line in lines:
         out.print(Text(f"  {line}"), soft_wrap=True)
     out.print(Text(f"output: {out_dir}"), soft_wrap=True)

@@ -20,10 +20,18 @@ app = typer_app("Complete partial berry clouds.")
 @reports_errors
 @cli_options(CompleteConfig, ExecutionConfig, OutputOptions)
 def complete(
-    input_dir: Path = typer.Argument(..., metavar="INPUT", help="Partial clouds (published-format .npz pairs, PLY, "
-                                     "PCD, XYZ), one file or a folder of them, or a segment output folder."),
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: <stem>.ply per partial and metrics.json, "
-                                   "or <frame>/scene.json per frame of a segment output."),
+    input_dir: Path = typer.Argument(
+        ...,
+        metavar="INPUT",
+        help="Partial clouds (published-format .npz pairs, PLY, "
+        "PCD, XYZ), one file or a folder of them, or a segment output folder.",
+    ),
+    out_dir: Path = typer.Argument(
+        ...,
+        metavar="OUT",
+        help="Output folder: <stem>.ply per partial and metrics.json, "
+        "or <frame>/scene.json per frame of a segment output.",
+    ),
     *,
     configs: list,
 ) -> None:
@@ -34,8 +42,12 @@ def complete(
     if (out_dir / METRICS).exists() and any(o.status != "failed" for o in outcomes):
         summary = read_json(out_dir / METRICS)["summary"]
         sized = summary.get("cd_l1_fps_mm")  # absent where samples kept from an earlier release lack it
-        lines.append(f"CD-L1 mean {summary['cd_l1_mm']['mean']:.3f} mm, median {summary['cd_l1_mm']['median']:.3f} mm"
-                     + (f"; at the ground truth's size (as published) {sized['mean']:.3f} mm" if sized else ""))  # fmt: skip
-        lines.append(f"F-score at 1 mm {summary['fscore_1mm']['mean']:.3f}, at 2 mm {summary['fscore_2mm']['mean']:.3f} "
-                     f"({out_dir / METRICS})")  # fmt: skip
+        lines.append(
+            f"CD-L1 mean {summary['cd_l1_mm']['mean']:.3f} mm, median {summary['cd_l1_mm']['median']:.3f} mm"
+            + (f"; at the ground truth's size (as published) {sized['mean']:.3f} mm" if sized else "")
+        )
+        lines.append(
+            f"F-score at 1 mm {summary['fscore_1mm']['mean']:.3f}, at 2 mm {summary['fscore_2mm']['mean']:.3f} "
+            f"({out_dir / METRICS})"
+        )
     summarise(outcomes, out_dir, "partials", lines)

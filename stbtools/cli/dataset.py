@@ -18,7 +18,9 @@ app = typer_app("Dataset folders: validate against the manifest, split by berry,
 
 @app.command("validate")
 @reports_errors
-def validate_command(folder: Path = typer.Argument(..., help="An stbtools output folder (manifest.json + batch-log.jsonl).")) -> None:
+def validate_command(
+    folder: Path = typer.Argument(..., help="An stbtools output folder (manifest.json + batch-log.jsonl)."),
+) -> None:
     """Check every file the manifest lists: present, same size and sha256, readable. Exit 1 on any problem."""
     result = validate(folder)
     for problem in result["problems"]:
@@ -40,13 +42,18 @@ def split_command(
     """Split pairs into train/val/test by berry: translated copies of one berry stay together."""
     split = split_pairs(folder, val_fraction, test_fraction, seed)
     write_json(out_file, split)
-    out.print(f"{split['berries']} berries: " + ", ".join(f"{s} {len(split[s])} pairs" for s in ("train", "val", "test"))
-              + f"; written {out_file}")  # fmt: skip
+    out.print(
+        f"{split['berries']} berries: "
+        + ", ".join(f"{s} {len(split[s])} pairs" for s in ("train", "val", "test"))
+        + f"; written {out_file}"
+    )
 
 
 @app.command("stats")
 @reports_errors
-def stats_command(folder: Path = typer.Argument(..., help="Folder with .npz completion pairs (searched recursively).")) -> None:
+def stats_command(
+    folder: Path = typer.Argument(..., help="Folder with .npz completion pairs (searched recursively)."),
+) -> None:
     """Counts of pairs and berries, and statistics of the partial clouds (p10 / median / p90)."""
     doc = stats(folder)
     out.print(f"{doc['pairs']} pairs of {doc['berries']} distinct berries in {len(doc['folders'])} folder(s)")
@@ -71,4 +78,6 @@ def export_command(
     config, run, options = configs
     outcomes = run_stage("export", export_folder, folder, out_dir, config, run, options)
     split = read_json(out_dir / SPLIT_FILE)
-    summarise(outcomes, out_dir, "pairs", [", ".join(f"{s} {len(split.get(s, []))}" for s in SPLITS) + f" ({config.layout})"])
+    summarise(
+        outcomes, out_dir, "pairs", [", ".join(f"{s} {len(split.get(s, []))}" for s in SPLITS) + f" ({config.layout})"]
+    )

@@ -19,7 +19,9 @@ app = typer_app("Run every stage on built-in synthetic data.")
 @reports_errors
 @cli_options(DemoConfig)
 def demo(
-    out_dir: Path = typer.Argument(Path("demo-out"), metavar="OUT", help="Folder for the demo's data, results and report."),
+    out_dir: Path = typer.Argument(
+        Path("demo-out"), metavar="OUT", help="Folder for the demo's data, results and report."
+    ),
     *,
     configs: list,
 ) -> None:
@@ -36,8 +38,10 @@ def demo(
     out.print(table)
     for condition in CONDITIONS:
         row = summary["planning"][condition]
-        out.print(f"grasping, {condition} obstacles: {row['successes']} of {row['detections']} ripe berries grasped, "
-                  f"{row['hits']} of {row['attempts']} paths touched another berry")  # fmt: skip
+        out.print(
+            f"grasping, {condition} obstacles: {row['successes']} of {row['detections']} ripe berries grasped, "
+            f"{row['hits']} of {row['attempts']} paths touched another berry"
+        )
     out.print(f"{summary['frames_planned']} of {summary['frames']} frames got a grasp trajectory (`stbtools run`).")
     if summary["failed_samples"] or summary["missing"]:
         error_line(f"{len(summary['failed_samples'])} failed samples, {len(summary['missing'])} missing parts")

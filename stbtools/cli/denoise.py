@@ -6,8 +6,8 @@ from pathlib import Path
 
 import typer
 
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.batch import ExecutionConfig
+from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
 from stbtools.denoise import DenoiseConfig, denoise_folder
 

@@ -32,6 +32,8 @@ def evaluate(
     conditions = read_json(out / SUMMARY)["conditions"]
     for condition in CONDITIONS:
         row = conditions[condition]
-        lines.append(f"{condition}: {row['detections']} detections, {row['attempts']} attempts, {row['successes']} "
-                     f"successes, {row['hits']} hits; rho_a {row['rho_a']}, rho_s {row['rho_s']}, rho_h {row['rho_h']}")  # fmt: skip
+        lines.append(
+            f"{condition}: {row['detections']} detections, {row['attempts']} attempts, {row['successes']} "
+            f"successes, {row['hits']} hits; rho_a {row['rho_a']}, rho_s {row['rho_s']}, rho_h {row['rho_h']}"
+        )
     summarise(outcomes, out, "scenes", lines)

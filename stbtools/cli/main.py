@@ -21,7 +21,10 @@ from stbtools.cli.common import SETTINGS
 # name -> (module, one-line help), in the order of the pipeline.
 COMMANDS = {
     "demo": ("stbtools.cli.demo", "Run every stage on built-in synthetic data and write a report."),
-    "capture": ("stbtools.cli.capture", "Captures (folders, TUM, RealSense, ROS bags, Isaac Sim, image sets) to frames folders."),
+    "capture": (
+        "stbtools.cli.capture",
+        "Captures (folders, TUM, RealSense, ROS bags, Isaac Sim, image sets) to frames folders.",
+    ),
     "denoise": ("stbtools.cli.denoise", "Depth frames to clean scene clouds (median blur, voxel density filter)."),
     "segment": ("stbtools.cli.segment", "Per-berry clouds from masks (or colour) and denoised depth."),
     "annotate": ("stbtools.cli.annotate", "Label partial clouds with the CAD template, and review labels."),
@@ -56,10 +59,17 @@ class LazyGroup(TyperGroup):
             formatter.write_dl([(name, text) for name, (_, text) in COMMANDS.items()])
 
 
-app = typer.Typer(cls=LazyGroup, name="stbtools", no_args_is_help=True, rich_markup_mode=None, add_completion=False,
-                  pretty_exceptions_enable=False, context_settings=SETTINGS,
-                  help="Dataset tooling for robotic strawberry harvesting under occlusion: RGB-D frames to clean "
-                  "per-berry point clouds, completed berries, grasp plans and evaluation reports.")  # fmt: skip
+app = typer.Typer(
+    cls=LazyGroup,
+    name="stbtools",
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings=SETTINGS,
+    help="Dataset tooling for robotic strawberry harvesting under occlusion: RGB-D frames to clean "
+    "per-berry point clouds, completed berries, grasp plans and evaluation reports.",
+)
 
 
 def _version(value: bool) -> None:
@@ -71,7 +81,9 @@ def _version(value: bool) -> None:
 @app.callback()
 def main(
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
-    debug: bool = typer.Option(False, "--debug", help="Show the traceback of an unexpected error (e.g. to report a bug)."),
+    debug: bool = typer.Option(
+        False, "--debug", help="Show the traceback of an unexpected error (e.g. to report a bug)."
+    ),
 ) -> None:
     """Dataset tooling for robotic strawberry harvesting under occlusion."""
     if debug:

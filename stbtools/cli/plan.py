@@ -20,9 +20,14 @@ app = typer_app("Grasp plans for the Unitree Z1.")
 @reports_errors
 @cli_options(PlanConfig, ExecutionConfig, OutputOptions)
 def plan(
-    scene: Path = typer.Argument(..., help="A scene.json or instances.json, a folder holding one, or a folder of "
-                                 "frames each holding one (segment or complete output)."),
-    out: Path = typer.Argument(..., help="Output folder: plan.json and occupancy.npz (per frame for a folder of frames)."),
+    scene: Path = typer.Argument(
+        ...,
+        help="A scene.json or instances.json, a folder holding one, or a folder of "
+        "frames each holding one (segment or complete output).",
+    ),
+    out: Path = typer.Argument(
+        ..., help="Output folder: plan.json and occupancy.npz (per frame for a folder of frames)."
+    ),
     *,
     configs: list,
 ) -> None:
@@ -30,6 +35,12 @@ def plan(
     config, run, options = configs
     outcomes = run_stage("plan", plan_folder, scene, out, config, run, options)
     rows = read_json(out / SUMMARY)["per_frame"]
-    lines = [f"{r['frame']}: target {r['target_id']}, {r['waypoints']} waypoints" if r["status"] == "planned"
-             else f"{r['frame']}: no plan: {r['reason']}" for r in rows]  # fmt: skip
-    summarise(outcomes, out, "scenes", [f"{sum(r['status'] == 'planned' for r in rows)} of {len(rows)} planned", *lines[:20]])
+    lines = [
+        f"{r['frame']}: target {r['target_id']}, {r['waypoints']} waypoints"
+        if r["status"] == "planned"
+        else f"{r['frame']}: no plan: {r['reason']}"
+        for r in rows
+    ]
+    summarise(
+        outcomes, out, "scenes", [f"{sum(r['status'] == 'planned' for r in rows)} of {len(rows)} planned", *lines[:20]]
+    )

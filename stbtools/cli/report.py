@@ -16,7 +16,9 @@ app = typer_app("HTML, Markdown and JSON reports of a results folder.")
 @reports_errors
 def report(
     results: Path = typer.Argument(..., help="A folder of stbtools results (searched for every manifest.json)."),
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Report folder: index.html, report.md, report.json, figures/."),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT", help="Report folder: index.html, report.md, report.json, figures/."
+    ),
     baseline: Path = typer.Option(None, help="Another results folder to compare with, side by side."),
     overwrite: bool = typer.Option(False, help="Replace a report already in OUT."),
 ) -> None:
@@ -24,8 +26,10 @@ def report(
     renders of the best and worst samples, QA flags, planning per condition and failures."""
     doc = write_report(results, out_dir, baseline, overwrite)
     for c in doc["completion"]:
-        out.print(f"{c['method']}: {c['samples']} samples, mean CD-L1 "
-                  + (f"{c['cd_l1_mm']['mean']:.2f} mm" if c["samples"] else "-"))  # fmt: skip
+        out.print(
+            f"{c['method']}: {c['samples']} samples, mean CD-L1 "
+            + (f"{c['cd_l1_mm']['mean']:.2f} mm" if c["samples"] else "-")
+        )
     if doc["missing"]:
         error_line(f"{len(doc['missing'])} missing or unreadable parts (listed in the report)")
     out.print(f"report: {(out_dir / 'index.html').resolve()}")

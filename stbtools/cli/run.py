@@ -26,12 +26,23 @@ def _print_config(value: bool) -> None:
 @cli_options(ExecutionConfig, OutputOptions)
 def run(
     frames: Path = typer.Argument(..., help="A frames folder (camera.json, rgb/, depth/, optional masks/)."),
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: denoised/, segmented/, completed/, plans/, summary.json."),
-    config: Path = typer.Option(None, "--config", help="TOML file with [segment] (and [segment.denoise], "
-                                "[segment.colour]), [complete] and [plan] tables; missing keys take the published "
-                                "defaults (see --print-config)."),
-    print_config: bool = typer.Option(False, "--print-config", callback=_print_config, is_eager=True,
-                                      help="Print the default config, every field documented, and exit."),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT", help="Output folder: denoised/, segmented/, completed/, plans/, summary.json."
+    ),
+    config: Path = typer.Option(
+        None,
+        "--config",
+        help="TOML file with [segment] (and [segment.denoise], "
+        "[segment.colour]), [complete] and [plan] tables; missing keys take the published "
+        "defaults (see --print-config).",
+    ),
+    print_config: bool = typer.Option(
+        False,
+        "--print-config",
+        callback=_print_config,
+        is_eager=True,
+        help="Print the default config, every field documented, and exit.",
+    ),
     *,
     configs: list,
 ) -> None:
@@ -40,7 +51,12 @@ def run(
     pipeline = read_config(config)
     outcomes = run_stage("run", run_folder, frames, out_dir, pipeline, execution, options)
     summary = read_json(out_dir / SUMMARY)
-    summarise(outcomes, out_dir, "samples", [
-        f"{len(summary['per_frame'])} frames, {summary['planned']} with a grasp trajectory",
-        f"masks: {summary['masks']}; completion: {summary['method']}",
-    ])  # fmt: skip
+    summarise(
+        outcomes,
+        out_dir,
+        "samples",
+        [
+            f"{len(summary['per_frame'])} frames, {summary['planned']} with a grasp trajectory",
+            f"masks: {summary['masks']}; completion: {summary['method']}",
+        ],
+    )

@@ -19,7 +19,9 @@ app = typer_app("Per-berry clouds from masks and denoised depth.")
 @reports_errors
 @cli_options(SegmentConfig, ExecutionConfig, OutputOptions)
 def segment(
-    frames: Path = typer.Argument(..., help="Frames folder (camera.json, rgb/, depth/, optional masks/), or a folder of masked scene clouds."),
+    frames: Path = typer.Argument(
+        ..., help="Frames folder (camera.json, rgb/, depth/, optional masks/), or a folder of masked scene clouds."
+    ),
     out: Path = typer.Argument(..., help="Output folder: <frame>/instances.json and one PLY per berry."),
     *,
     configs: list,
@@ -41,5 +43,8 @@ def berry_lines(out: Path, outcomes) -> list[str]:
                 kept[instance["label"]] = kept.get(instance["label"], 0) + 1
             dropped += len(index["dropped"])
     masks = read_json(out / "manifest.json")["config"]["masks"]
-    return [f"{kept['ripe']} ripe and {kept['unripe']} unripe berries kept, {dropped} detections dropped "
-            f"(instances.json says why)", f"masks: {masks}"]  # fmt: skip
+    return [
+        f"{kept['ripe']} ripe and {kept['unripe']} unripe berries kept, {dropped} detections dropped "
+        f"(instances.json says why)",
+        f"masks: {masks}",
+    ]

@@ -11,11 +11,11 @@ from rich.table import Table
 from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, out, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
+from stbtools.dataset import pair_files
 from stbtools.io.atomic import read_json
 from stbtools.synth.dataset import STAT_NAMES, SynthConfig, pair_statistics, synthesize_folder
 from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 from stbtools.synth.occlude import OccludeConfig, occlude_folder
-from stbtools.dataset import pair_files
 
 app = typer_app("Synthetic RGB-D scenes of strawberry plants seen by a simulated D435i.")
 
@@ -24,7 +24,9 @@ app = typer_app("Synthetic RGB-D scenes of strawberry plants seen by a simulated
 @reports_errors
 @cli_options(SynthConfig, ExecutionConfig, OutputOptions)
 def scenes(
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder (frames/, pairs/, scenes/, truth/, coco.json, dataset.json)."),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT", help="Output folder (frames/, pairs/, scenes/, truth/, coco.json, dataset.json)."
+    ),
     *,
     configs: list,
 ) -> None:
@@ -32,17 +34,24 @@ def scenes(
     config, run, options = configs
     outcomes = run_stage("synth scenes", synthesize_folder, None, out_dir, config, run, options)
     counts = read_json(out_dir / "dataset.json")["counts"]
-    summarise(outcomes, out_dir, "scenes", [
-        f"{counts['berries']} berries ({counts['ripe']} ripe, {counts['unripe']} unripe), {counts['visible_berries']} visible",
-        f"{counts['pairs']} pairs: {counts['pairs_train']} train, {counts['pairs_val']} val, {counts['pairs_test']} test",
-    ])  # fmt: skip
+    summarise(
+        outcomes,
+        out_dir,
+        "scenes",
+        [
+            f"{counts['berries']} berries ({counts['ripe']} ripe, {counts['unripe']} unripe), {counts['visible_berries']} visible",
+            f"{counts['pairs']} pairs: {counts['pairs_train']} train, {counts['pairs_val']} val, {counts['pairs_test']} test",
+        ],
+    )
 
 
 @app.command()
 @reports_errors
 @cli_options(ClustersConfig, ExecutionConfig, OutputOptions)
 def clusters(
-    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: <scene>/truth.json, scene.json and partial/<id>.ply."),
+    out_dir: Path = typer.Argument(
+        ..., metavar="OUT", help="Output folder: <scene>/truth.json, scene.json and partial/<id>.ply."
+    ),
     *,
     configs: list,
 ) -> None:
@@ -56,7 +65,9 @@ def clusters(
 @reports_errors
 @cli_options(OccludeConfig, ExecutionConfig, OutputOptions)
 def occlude(
-    source: Path = typer.Argument(..., metavar="INPUT", help="A published-format .npz pair or .ply partial, or a folder of them."),
+    source: Path = typer.Argument(
+        ..., metavar="INPUT", help="A published-format .npz pair or .ply partial, or a folder of them."
+    ),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: coverage_<share>/<file> per coverage."),
     *,
     configs: list,
@@ -83,5 +94,7 @@ def stats(
     for name, values in columns.items():
         table.add_column(f"{name} ({len(next(iter(values.values())))} pairs)", justify="right")
     for key, text in STAT_NAMES.items():
-        table.add_row(text, *(" / ".join(f"{v:.3g}" for v in np.percentile(s[key], [10, 50, 90])) for s in columns.values()))
+        table.add_row(
+            text, *(" / ".join(f"{v:.3g}" for v in np.percentile(s[key], [10, 50, 90])) for s in columns.values())
+        )
     out.print(table)

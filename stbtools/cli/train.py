@@ -19,10 +19,15 @@ app = typer_app("Train the learned completion method.")
 @reports_errors
 @cli_options(TrainConfig, NetConfig)
 def train_command(
-    datasets: list[Path] = typer.Argument(..., metavar="DATASET... OUT", help="Folders of published-format .npz pairs, then the output folder."),
+    datasets: list[Path] = typer.Argument(
+        ..., metavar="DATASET... OUT", help="Folders of published-format .npz pairs, then the output folder."
+    ),
     seed: int = typer.Option(0, help="Seed of the split, the augmentation and the initial weights."),
-    val: Path = typer.Option(None, help="Folder of pairs to validate on, all of them, while all of DATASET trains "
-                             "(default: a split of DATASET by berry)."),
+    val: Path = typer.Option(
+        None,
+        help="Folder of pairs to validate on, all of them, while all of DATASET trains "
+        "(default: a split of DATASET by berry).",
+    ),
     *,
     configs: list,
 ) -> None:
@@ -37,13 +42,22 @@ def train_command(
 
         def on_epoch(record: dict) -> None:
             advance.progress.update(advance.task, advance=1)
-            if record["epoch"] % max(1, config.epochs // 10) == 0:  # printed as it goes, so that a log file shows progress
+            if (
+                record["epoch"] % max(1, config.epochs // 10) == 0
+            ):  # printed as it goes, so that a log file shows progress
                 val = "" if record["val_cd_l1_mm"] is None else f"validation {record['val_cd_l1_mm']:.3f} mm, "
-                console.print(f"epoch {record['epoch']}: train CD-L1 {record['train_cd_l1_mm']:.3f} mm, {val}"
-                              f"{record['seconds']:.0f} s")  # fmt: skip
+                console.print(
+                    f"epoch {record['epoch']}: train CD-L1 {record['train_cd_l1_mm']:.3f} mm, {val}"
+                    f"{record['seconds']:.0f} s"
+                )
 
         log = train(pairs, out_dir, config, net, seed, on_epoch, validation)
-    kept = (f"no validation: weights of the last epoch ({log['kept_epoch']})" if log["best_val_cd_l1_mm"] is None else
-            f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm (epoch {log['kept_epoch']})")  # fmt: skip
-    out.print(f"{kept}; {len(log['left_out_mislabelled'])} mislabelled pairs left out; weights, train-log.json and "
-              f"curve.png in {out_dir}")  # fmt: skip
+    kept = (
+        f"no validation: weights of the last epoch ({log['kept_epoch']})"
+        if log["best_val_cd_l1_mm"] is None
+        else f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm (epoch {log['kept_epoch']})"
+    )
+    out.print(
+        f"{kept}; {len(log['left_out_mislabelled'])} mislabelled pairs left out; weights, train-log.json and "
+        f"curve.png in {out_dir}"
+    )

@@ -126,4 +126,3 @@ class EllipsoidFit:
         e2 = np.cross(axis, e1)
         unit = fibonacci_sphere(self.samples)
         return c + (unit[:, [0]] * a) * e1 + (unit[:, [1]] * b) * axis + (unit[:, [2]] * a) * e2
-

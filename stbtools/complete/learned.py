@@ -64,7 +64,9 @@ def build_network(config: NetConfig):
     nn = torch.nn
 
     def encoder_and_head(width: int) -> tuple:
-        encoder = nn.Sequential(nn.Conv1d(3, 64, 1), nn.ReLU(), nn.Conv1d(64, 128, 1), nn.ReLU(), nn.Conv1d(128, width, 1))
+        encoder = nn.Sequential(
+            nn.Conv1d(3, 64, 1), nn.ReLU(), nn.Conv1d(64, 128, 1), nn.ReLU(), nn.Conv1d(128, width, 1)
+        )
         head = nn.Sequential(nn.Linear(width, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU(), nn.Linear(128, 9))
         nn.init.zeros_(head[-1].weight)
         with torch.no_grad():  # identity rotation, zero offset
@@ -115,8 +117,16 @@ def save_weights(path: Path, network, config: NetConfig, log: dict) -> None:
     torch = require("torch", "learn")
     state = {k: v.detach().cpu() for k, v in network.state_dict().items()}
     with atomic_write(path) as handle:
-        torch.save({"format": WEIGHTS_FORMAT, "version": WEIGHTS_VERSION, "config": asdict(config),
-                    "state_dict": state, "log": log}, handle)  # fmt: skip
+        torch.save(
+            {
+                "format": WEIGHTS_FORMAT,
+                "version": WEIGHTS_VERSION,
+                "config": asdict(config),
+                "state_dict": state,
+                "log": log,
+            },
+            handle,
+        )
 
 
 def load_weights(path: str | Path = DEFAULT_WEIGHTS):
@@ -129,12 +139,14 @@ def load_weights(path: str | Path = DEFAULT_WEIGHTS):
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise InputError("no such weights file", path) from None
-    except Exception as exc:  # torch raises many types for a damaged file
+    except Exception as exc:  # noqa: BLE001 - torch raises many types for a damaged file
         raise InputError(f"not a readable weights file ({type(exc).__name__})", path) from None
     if not isinstance(blob, dict) or blob.get("format") != WEIGHTS_FORMAT:
         raise InputError(f"not {WEIGHTS_FORMAT} weights", path)
     if blob.get("version") != WEIGHTS_VERSION:
-        raise InputError(f"weights of version {blob.get('version')}; this stbtools reads version {WEIGHTS_VERSION}", path)
+        raise InputError(
+            f"weights of version {blob.get('version')}; this stbtools reads version {WEIGHTS_VERSION}", path
+        )
     config = NetConfig(**blob["config"])
     network = build_network(config)
     try:

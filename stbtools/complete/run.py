@@ -51,7 +51,7 @@ def complete_folder(
     completer = make_completer(config)  # weights and templates load once, before any sample
     settings = to_dict(config) | {"input": FRAMES_INPUT if frames else "partials"}
     if config.method == "learned":
-        settings["weights_sha256"] = getattr(completer, "weights_sha256")
+        settings["weights_sha256"] = completer.weights_sha256
     output = OutputFolder(out, "complete", settings, overwrite, inputs=[src, *config.sources()], summaries=(METRICS,))
     gt_dir = Path(config.gt) if config.gt else None
 
@@ -79,7 +79,9 @@ def complete_folder(
             write_ply(output.root / sample.id / f"{name}.partial.ply", Cloud(berry.points))
             write_ply(output.root / sample.id / f"{name}.ply", Cloud(cloud))
             written += [f"{sample.id}/{name}.partial.ply", f"{sample.id}/{name}.ply"]
-            records.append({"id": berry.id, "label": berry.label, "cloud": f"{name}.partial.ply", "completed": f"{name}.ply"})
+            records.append(
+                {"id": berry.id, "label": berry.label, "cloud": f"{name}.partial.ply", "completed": f"{name}.ply"}
+            )
         write_scene(output.root / sample.id / "scene.json", records)
         return [*written, f"{sample.id}/scene.json"]
 
@@ -110,8 +112,20 @@ def summarise_metrics(out_dir: Path, method: str, samples: list[str]) -> dict | 
         return None
     # Only metrics every sample has: samples kept from an earlier release may lack newer ones.
     keys = [k for k in rows[0] if k != "sample" and not k.startswith("n_") and all(k in r for r in rows)]
-    summary = {k: {"mean": float(np.mean([r[k] for r in rows])), "median": float(np.median([r[k] for r in rows])),
-                   "p90": float(np.percentile([r[k] for r in rows], 90))} for k in keys}  # fmt: skip
-    report = {"method": method, "samples": len(rows), "summary": summary, "definitions": DEFINITIONS, "per_sample": rows}
+    summary = {
+        k: {
+            "mean": float(np.mean([r[k] for r in rows])),
+            "median": float(np.median([r[k] for r in rows])),
+            "p90": float(np.percentile([r[k] for r in rows], 90)),
+        }
+        for k in keys
+    }
+    report = {
+        "method": method,
+        "samples": len(rows),
+        "summary": summary,
+        "definitions": DEFINITIONS,
+        "per_sample": rows,
+    }
     write_json(out_dir / METRICS, report)
     return report

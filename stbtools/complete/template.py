@@ -31,8 +31,13 @@ class TemplateFit:
 
     name = "template"
 
-    def __init__(self, template: str | Path = DEFAULT_TEMPLATE, config: AlignConfig = COMPLETION_SEARCH,
-                 seed: int = 0, fit_points: int = 768):  # fmt: skip
+    def __init__(
+        self,
+        template: str | Path = DEFAULT_TEMPLATE,
+        config: AlignConfig = COMPLETION_SEARCH,
+        seed: int = 0,
+        fit_points: int = 768,
+    ):
         self.template = load_template(template)
         keep = np.unique(np.linspace(0, len(self.template.points) - 1, fit_points).astype(int))
         self.fit_template = make_template(self.template.points[keep], self.template.normals[keep])

@@ -26,7 +26,7 @@ from stbtools.complete.learned import (
     save_weights,
 )
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
-from stbtools.errors import ConfigError, InputError
+from stbtools.errors import InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_pair
 from stbtools.optional import require
@@ -186,8 +186,10 @@ def train(
             inputs, targets = _batch(pairs, chunk, net, rng, config)
             trees, shape_tree = [cKDTree(t) for t in targets.numpy()], cKDTree(network.shape.detach().numpy())
             # Every pass is scored, so that each one learns to correct the one before it.
-            loss = sum(sampled_chamfer_l1(network.shape, shape_tree, rotation, offset, targets, trees, counts, rng, torch)
-                       for rotation, offset in network.poses(inputs))  # fmt: skip
+            loss = sum(
+                sampled_chamfer_l1(network.shape, shape_tree, rotation, offset, targets, trees, counts, rng, torch)
+                for rotation, offset in network.poses(inputs)
+            )
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -196,24 +198,38 @@ def train(
         network.eval()
         with torch.no_grad():
             val = None if val_inputs is None else _mean_chamfer_l1(network, val_inputs, val_targets) * UNIT_M * 1000
-        record = {"epoch": epoch, "train_cd_l1_mm": sum(losses) / len(train_idx) * UNIT_M * 1000,
-                  "val_cd_l1_mm": val, "seconds": time.perf_counter() - start}  # fmt: skip
+        record = {
+            "epoch": epoch,
+            "train_cd_l1_mm": sum(losses) / len(train_idx) * UNIT_M * 1000,
+            "val_cd_l1_mm": val,
+            "seconds": time.perf_counter() - start,
+        }
         history.append(record)
         keep = epoch == config.epochs if val is None else val < best  # without validation: the last epoch
         if keep:
             best, kept = val, epoch
             save_weights(out_dir / "posenet.pt", network, net, {"best_epoch": kept, "best_val_cd_l1_mm": val})
         on_epoch(record)
-    log = {"config": asdict(config), "net": asdict(net), "seed": seed, "kept_epoch": kept, "best_val_cd_l1_mm": best,
-           "train_pairs": len(train_idx), "val_pairs": len(val_idx), "left_out_mislabelled": mislabelled,
-           "val_samples": [val_pairs.stems[i] for i in val_idx], "history": history}  # fmt: skip
+    log = {
+        "config": asdict(config),
+        "net": asdict(net),
+        "seed": seed,
+        "kept_epoch": kept,
+        "best_val_cd_l1_mm": best,
+        "train_pairs": len(train_idx),
+        "val_pairs": len(val_idx),
+        "left_out_mislabelled": mislabelled,
+        "val_samples": [val_pairs.stems[i] for i in val_idx],
+        "history": history,
+    }
     write_json(out_dir / "train-log.json", log)
     _plot(history, out_dir / "curve.png")
     return log
 
 
-def sampled_chamfer_l1(shape, shape_tree, rotation, offset, targets, target_trees, counts: tuple[int, int],
-                       rng: np.random.Generator, torch):  # fmt: skip
+def sampled_chamfer_l1(
+    shape, shape_tree, rotation, offset, targets, target_trees, counts: tuple[int, int], rng: np.random.Generator, torch
+):
     """An unbiased estimate of the mean CD-L1 between ``shape`` (m, 3) posed by ``rotation``
     (b, 3, 3) and ``offset`` (b, 3) and ``targets`` (b, k, 3): ``counts`` points of the shape and
     of each target, each matched to its nearest neighbour in the whole other cloud. KD-trees find
@@ -265,7 +281,9 @@ def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Gener
             complete = complete @ turn.T
         inputs.append(partial / UNIT_M)
         if len(complete) != size:
-            complete = complete[np.sort((rng or np.random.default_rng(0)).choice(len(complete), size, replace=len(complete) < size))]
+            complete = complete[
+                np.sort((rng or np.random.default_rng(0)).choice(len(complete), size, replace=len(complete) < size))
+            ]
         targets.append(complete / UNIT_M)
     return (torch.tensor(np.stack(inputs), dtype=torch.float32), torch.tensor(np.stack(targets), dtype=torch.float32))
 

@@ -25,28 +25,44 @@ from typing import IO, NamedTuple
 import numpy as np
 
 from stbtools.errors import InputError
-from stbtools.io.atomic import atomic_write
-from stbtools.io.atomic import read_regular_file
+from stbtools.io.atomic import atomic_write, read_regular_file
 from stbtools.types import Cloud
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".npz")
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}  # fmt: skip
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+}
 _PLY_FORMATS = {"ascii": "<", "binary_little_endian": "<", "binary_big_endian": ">"}
 
 # What parsers and numpy raise on a malformed file besides OSError and ValueError (which covers
 # UnicodeDecodeError): left uncaught, EOFError or RecursionError would stop a whole batch.
 _MALFORMED = (
-    OSError, ValueError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error,
+    OSError,
+    ValueError,
+    EOFError,
+    zipfile.BadZipFile,
+    zipfile.LargeZipFile,
+    zlib.error,
     RuntimeError,  # NotImplementedError (deflate64), RecursionError, encrypted zip members
     ArithmeticError,  # OverflowError
     MemoryError,
-)  # fmt: skip
+)
 # Exceptions whose own text says too little.
 _REASONS = {EOFError: "the data ends early", RecursionError: "nested too deeply", MemoryError: "too large to read"}
 
@@ -147,9 +163,7 @@ def _read_ply(path: Path) -> Cloud:
         skip = sum(e.count * np.dtype([(p, order + t) for p, t in e.props]).itemsize for e in before if e.count)
         needed = body_start + skip + vertex.count * dtype.itemsize
         if len(data) < needed:
-            raise InputError(
-                f"truncated PLY: {len(data)} bytes, the header promises at least {needed}", path
-            )
+            raise InputError(f"truncated PLY: {len(data)} bytes, the header promises at least {needed}", path)
         vertices = np.frombuffer(data, dtype=dtype, count=vertex.count, offset=body_start + skip)
     return _cloud_from_fields(vertices, path)
 
@@ -161,10 +175,10 @@ def _ply_header(data: bytes, path: Path) -> tuple[str, list[_Element], int]:
     if next(lines, (0, ""))[1].strip() != "ply":
         raise InputError("not a PLY file (no 'ply' magic)", path)
     fmt, elements = None, []
-    for number, line, end in lines:
+    for number, line, end in lines:  # noqa: B007 - ``end`` after the loop is where the body starts
         words = line.split()
 
-        def fault(problem: str) -> InputError:
+        def fault(problem: str, number: int = number, line: str = line) -> InputError:
             return InputError(f"PLY header line {number} {_shown(line)}: {problem}", path)
 
         keyword = words[0] if words else ""
@@ -302,9 +316,11 @@ def _read_pcd(path: Path) -> Cloud:
     data = read_regular_file(path)
     header = _pcd_header(data, path)
     dtype = np.dtype(
-        [(n, f"<{k.lower()}{s}", (c,)) if c > 1 else (n, f"<{k.lower()}{s}")
-         for n, s, k, c in zip(header.fields, header.sizes, header.types, header.counts)]
-    )  # fmt: skip
+        [
+            (n, f"<{k.lower()}{s}", (c,)) if c > 1 else (n, f"<{k.lower()}{s}")
+            for n, s, k, c in zip(header.fields, header.sizes, header.types, header.counts)
+        ]
+    )
     points, offset = header.points, header.offset
     if header.data == "ascii":
         # Each point takes a line: a count the file cannot hold is refused before parsing.
@@ -340,7 +356,7 @@ def _pcd_header(data: bytes, path: Path) -> _PcdHeader:
     """The header up to its DATA line, its fields checked against each other: FIELDS, SIZE, TYPE and
     COUNT list one value per field, and POINTS (else WIDTH x HEIGHT) counts the points."""
     lines: dict[str, tuple[int, list[str]]] = {}  # keyword: (line number, values)
-    for number, line, offset in _header_lines(data):
+    for number, line, offset in _header_lines(data):  # noqa: B007 - ``offset`` after the loop starts the body
         words = line.split()
         if not words or words[0].startswith("#"):
             continue
@@ -536,8 +552,11 @@ def _float64(array: np.ndarray) -> np.ndarray:
 
 
 _READERS: dict[str, Callable[[Path], Cloud]] = {
-    ".ply": _read_ply, ".pcd": _read_pcd, ".xyz": _read_xyz, ".npz": _read_npz,
-}  # fmt: skip
+    ".ply": _read_ply,
+    ".pcd": _read_pcd,
+    ".xyz": _read_xyz,
+    ".npz": _read_npz,
+}
 
 
 # --- the published completion-pair format --------------------------------------------------------

@@ -7,7 +7,6 @@ fail with the file's name. Only PNG and JPEG are handed to OpenCV.
 
 from __future__ import annotations
 
-import stat
 import struct
 import zlib
 from pathlib import Path

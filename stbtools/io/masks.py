@@ -69,8 +69,7 @@ DEFAULT_CLASS_MAP: dict[str, str] = {
 }
 
 _NO_MASKS = (
-    "no masks found: expected a COCO .json file, YOLO-seg .txt labels, instance-id PNGs "
-    "or a folder of one PNG per mask"
+    "no masks found: expected a COCO .json file, YOLO-seg .txt labels, instance-id PNGs or a folder of one PNG per mask"
 )
 # Normalised YOLO coordinates may overshoot [0, 1] by rounding in the writer.
 _YOLO_TOLERANCE = 1e-3
@@ -116,9 +115,7 @@ def parse_class_map(text: str) -> dict[str, str]:
     for entry in text.split(","):
         parts = entry.split("=")
         if len(parts) != 2 or not parts[0].strip():
-            raise InputError(
-                f"bad class map entry '{entry.strip()}': expected NAME=ripe or NAME=unripe"
-            )
+            raise InputError(f"bad class map entry '{entry.strip()}': expected NAME=ripe or NAME=unripe")
         entries[parts[0]] = parts[1]
     return _normalise_class_map(entries)
 
@@ -129,9 +126,7 @@ def _normalise_class_map(mapping: Mapping[str, str]) -> dict[str, str]:
     for name, ripeness in mapping.items():
         value = str(ripeness).strip().lower()
         if value not in RIPENESS:
-            raise InputError(
-                f"class '{name}' maps to '{ripeness}': the ripeness must be ripe or unripe"
-            )
+            raise InputError(f"class '{name}' maps to '{ripeness}': the ripeness must be ripe or unripe")
         out[str(name).strip().lower()] = value
     return out
 
@@ -188,9 +183,7 @@ class MaskSource(ABC):
             Naming the offending file, on any malformed, mis-sized or unmapped mask.
         """
 
-    def _instance(
-        self, id_: int, class_name: str, score: object, mask: np.ndarray, file: Path, what: str
-    ) -> Instance:
+    def _instance(self, id_: int, class_name: str, score: object, mask: np.ndarray, file: Path, what: str) -> Instance:
         """An Instance from a decoded (h, w) bool mask, checking it is non-empty, its class is
         mapped and its score is in [0, 1]; errors name ``file`` and ``what`` (the instance)."""
         if not mask.any():
@@ -260,9 +253,7 @@ class _CocoSource(MaskSource):
             if ann["image_id"] not in self._images:
                 raise InputError(f"{what}: image_id {_show(ann['image_id'])} is not in 'images'", path)
             if ann["category_id"] not in self._categories:
-                raise InputError(
-                    f"{what}: category_id {_show(ann['category_id'])} is not in 'categories'", path
-                )
+                raise InputError(f"{what}: category_id {_show(ann['category_id'])} is not in 'categories'", path)
             self._annotations.setdefault(ann["image_id"], []).append((what, ann))
 
     def _require(self, obj: object, keys: Iterable[str], what: str) -> None:
@@ -313,9 +304,7 @@ class _CocoSource(MaskSource):
             except ValueError as err:
                 raise InputError(f"{what}: {err}", self.path) from None
             class_name, score = self._categories[ann["category_id"]], ann.get("score", 1.0)
-            instances.append(
-                self._instance(len(instances) + 1, class_name, score, mask, self.path, what)
-            )
+            instances.append(self._instance(len(instances) + 1, class_name, score, mask, self.path, what))
         return instances
 
 
@@ -345,8 +334,7 @@ class _YoloSource(MaskSource):
             cls = values[0]
             if not (cls.is_integer() and 0 <= cls < 2**31):
                 raise InputError(
-                    f"{what}: the class index {_show(tokens[0])} is not a non-negative integer "
-                    "below 2^31",
+                    f"{what}: the class index {_show(tokens[0])} is not a non-negative integer below 2^31",
                     txt,
                 )
             index = int(cls)
@@ -367,17 +355,14 @@ class _YoloSource(MaskSource):
                 class_name = self._names[index]
             else:
                 raise InputError(
-                    f"{what}: class index {index} is not in {self._names_file} "
-                    f"({len(self._names)} names)",
+                    f"{what}: class index {index} is not in {self._names_file} ({len(self._names)} names)",
                     txt,
                 )
             try:
                 mask = _fill_polygons([np.clip(points, 0.0, 1.0) * (width, height)], shape)
             except ValueError as err:
                 raise InputError(f"{what}: {err}", txt) from None
-            instances.append(
-                self._instance(len(instances) + 1, class_name, float(score), mask, txt, what)
-            )
+            instances.append(self._instance(len(instances) + 1, class_name, float(score), mask, txt, what))
         return instances
 
 
@@ -393,10 +378,7 @@ class _IdPngSource(MaskSource):
         _check_count(len(ids), shape, png)
         sidecar = png.with_suffix(".json")
         if not _is_regular(sidecar):
-            return [
-                self._instance(i, self._default_class, 1.0, ids_image == i, png, f"instance {i}")
-                for i in ids
-            ]
+            return [self._instance(i, self._default_class, 1.0, ids_image == i, png, f"instance {i}") for i in ids]
         classes = _read_sidecar(sidecar)
         unused = sorted(set(classes) - set(ids))
         if unused:
@@ -406,12 +388,8 @@ class _IdPngSource(MaskSource):
             )
         unlisted = [i for i in ids if i not in classes]
         if unlisted:
-            raise InputError(
-                f"instance {unlisted[0]} of {png.name} has no class in the sidecar", sidecar
-            )
-        return [
-            self._instance(i, *classes[i], ids_image == i, sidecar, f"instance {i}") for i in ids
-        ]
+            raise InputError(f"instance {unlisted[0]} of {png.name} has no class in the sidecar", sidecar)
+        return [self._instance(i, *classes[i], ids_image == i, sidecar, f"instance {i}") for i in ids]
 
 
 class _MaskFolderSource(MaskSource):
@@ -432,9 +410,7 @@ class _MaskFolderSource(MaskSource):
                 score = float(match["score"]) if match["score"] else 1.0
             else:
                 class_name, score = self._default_class, 1.0
-            instances.append(
-                self._instance(n, class_name, score, image != 0, file, f"mask {file.name}")
-            )
+            instances.append(self._instance(n, class_name, score, image != 0, file, f"mask {file.name}"))
         return instances
 
 
@@ -599,9 +575,7 @@ def _read_mask_png(path: Path, shape: tuple[int, int]) -> np.ndarray:
 
 def _check_size(mask_shape: tuple[int, int], shape: tuple[int, int], path: Path) -> None:
     if tuple(mask_shape) != tuple(shape):
-        raise InputError(
-            f"mask is {mask_shape[1]}x{mask_shape[0]} but the frame is {shape[1]}x{shape[0]}", path
-        )
+        raise InputError(f"mask is {mask_shape[1]}x{mask_shape[0]} but the frame is {shape[1]}x{shape[0]}", path)
 
 
 def _read_sidecar(path: Path) -> dict[int, tuple[str, object]]:
@@ -734,9 +708,7 @@ def _fill_polygons(polygons: list[np.ndarray], shape: tuple[int, int]) -> np.nda
     # Points a little outside the image are common (annotation tools, rounding); points a whole
     # image away are no berry's outline, and near 1e308 the differences below overflow to inf.
     if not ((start >= (-width, -height)) & (start <= (2 * width, 2 * height))).all():
-        raise ValueError(
-            f"polygon coordinates lie more than one image size outside the {width}x{height} image"
-        )
+        raise ValueError(f"polygon coordinates lie more than one image size outside the {width}x{height} image")
     mask = np.zeros(shape, dtype=bool)
     end = np.concatenate([np.roll(p, -1, axis=0) for p in polygons])
     polygon = np.repeat(np.arange(len(polygons)), [len(p) for p in polygons])
@@ -750,9 +722,7 @@ def _fill_polygons(polygons: list[np.ndarray], shape: tuple[int, int]) -> np.nda
     count = np.clip(np.ceil(end[:, 1] - 0.5), 0, height).astype(np.intp) - first
     total = int(count.sum())
     if total > height * width:
-        raise ValueError(
-            f"the polygons cross the pixel rows {total} times, more than the image has pixels"
-        )
+        raise ValueError(f"the polygons cross the pixel rows {total} times, more than the image has pixels")
     edge = np.repeat(np.arange(len(count)), count)
     row = first[edge] + np.arange(total) - np.repeat(np.cumsum(count) - count, count)
     (x0, y0), (x1, y1) = start[edge].T, end[edge].T
@@ -792,14 +762,10 @@ def _coco_mask(segmentation: object, shape: tuple[int, int]) -> np.ndarray:
             try:
                 polygons.append(np.array(polygon, dtype=np.float64).reshape(-1, 2))
             except OverflowError:  # an integer beyond float range
-                raise ValueError(
-                    "polygon coordinates lie more than one image size outside the image"
-                ) from None
+                raise ValueError("polygon coordinates lie more than one image size outside the image") from None
         return _fill_polygons(polygons, shape)
     if not isinstance(segmentation, dict) or not {"counts", "size"} <= segmentation.keys():
-        raise ValueError(
-            "the segmentation must be a list of polygons or an RLE object with 'counts' and 'size'"
-        )
+        raise ValueError("the segmentation must be a list of polygons or an RLE object with 'counts' and 'size'")
     size = segmentation["size"]
     if not (isinstance(size, list) and len(size) == 2 and all(_is_int(v) for v in size)):
         raise ValueError(f"the RLE size {_show(size)} is not a list [height, width] of integers")

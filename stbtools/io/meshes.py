@@ -37,7 +37,9 @@ def _ply_faces(path: Path) -> int:
             try:
                 return int(words[2])
             except ValueError:
-                raise InputError(f"PLY header line {line.decode('ascii', 'replace')!r}: the face count is no number", path) from None
+                raise InputError(
+                    f"PLY header line {line.decode('ascii', 'replace')!r}: the face count is no number", path
+                ) from None
     return 0
 
 
@@ -51,7 +53,9 @@ def read_mesh(path: str | Path) -> Mesh | None:
     try:
         loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types for malformed files
-        raise InputError(f"cannot read the mesh: {' '.join(str(exc).split())[:200] or type(exc).__name__}", path) from None
+        raise InputError(
+            f"cannot read the mesh: {' '.join(str(exc).split())[:200] or type(exc).__name__}", path
+        ) from None
     if not hasattr(loaded, "faces") or len(loaded.faces) == 0:
         return None
     vertices, faces = np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)

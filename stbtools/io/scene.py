@@ -124,8 +124,9 @@ def write_instances(folder: Path, frame_id: str, instances: list[dict], dropped:
     return INSTANCES_FILE
 
 
-def write_scene(path: Path, instances: list[dict], camera_to_base: np.ndarray | None = None,
-                scene_cloud: str | None = None) -> None:  # fmt: skip
+def write_scene(
+    path: Path, instances: list[dict], camera_to_base: np.ndarray | None = None, scene_cloud: str | None = None
+) -> None:
     """Write a ``scene.json``: ``instances`` as described in the module docstring, and optionally
     the camera-to-base transform and the scene cloud's file name."""
     doc: dict = {"instances": instances}

@@ -41,9 +41,18 @@ class TruthScene:
 
 def write_truth(path: Path, truth: TruthScene) -> None:
     """Write an ellipsoid scene's ``truth.json``."""
-    doc: dict = {"berries": [{"id": i, "label": b.kind, "centre_m": b.centre_m.tolist(),
-                              "semi_axes_m": b.semi_axes_m.tolist(), "rotation": b.rotation.tolist()}
-                             for i, b in zip(truth.ids, truth.berries)]}  # fmt: skip
+    doc: dict = {
+        "berries": [
+            {
+                "id": i,
+                "label": b.kind,
+                "centre_m": b.centre_m.tolist(),
+                "semi_axes_m": b.semi_axes_m.tolist(),
+                "rotation": b.rotation.tolist(),
+            }
+            for i, b in zip(truth.ids, truth.berries)
+        ]
+    }
     if truth.camera is not None:
         doc["camera"] = truth.camera.to_dict()
     if truth.camera_to_base is not None:

@@ -50,8 +50,12 @@ class CollisionChecker:
         joints = robot.shape_joints
         pairs = [(i, arm + k) for i in range(arm) for k in range(len(obstacles))]
         if self_collision:
-            pairs += [(i, j) for i in range(arm) for j in range(i + 1, arm)
-                      if abs(int(joints[i]) - int(joints[j])) >= _MIN_CHAIN_GAP]  # fmt: skip
+            pairs += [
+                (i, j)
+                for i in range(arm)
+                for j in range(i + 1, arm)
+                if abs(int(joints[i]) - int(joints[j])) >= _MIN_CHAIN_GAP
+            ]
         for i, j in pairs:
             self.geometry.addCollisionPair(pin.CollisionPair(i, j))
         self.pairs = pairs
@@ -68,9 +72,14 @@ class CollisionChecker:
 
     def collisions(self, q: np.ndarray) -> list[str]:
         """Names of every colliding pair at ``q`` ('shape vs obstacle' or 'shape vs shape')."""
-        self.pin.computeCollisions(self.robot.model, self.data, self.geometry, self.geometry_data, np.asarray(q, np.float64), False)
-        return [f"{self.names[i]} vs {self.names[j]}" for (i, j), result in
-                zip(self.pairs, self.geometry_data.collisionResults) if result.isCollision()]  # fmt: skip
+        self.pin.computeCollisions(
+            self.robot.model, self.data, self.geometry, self.geometry_data, np.asarray(q, np.float64), False
+        )
+        return [
+            f"{self.names[i]} vs {self.names[j]}"
+            for (i, j), result in zip(self.pairs, self.geometry_data.collisionResults)
+            if result.isCollision()
+        ]
 
     def is_valid(self, q: np.ndarray) -> bool:
         """True when ``q`` is within the joint limits and collision-free; counted and timed."""

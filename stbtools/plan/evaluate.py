@@ -35,11 +35,11 @@ from stbtools.config import POSITIVE, Range, check_config, to_dict
 from stbtools.errors import InputError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import read_cloud
+from stbtools.io.scene import Berry, Scene
+from stbtools.io.truth import TRUTH_FILE, TruthScene, read_truth
 from stbtools.optional import require
 from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.planner import PlanConfig, PlanResult, make_robot, plan_scene
-from stbtools.io.scene import Berry, Scene
-from stbtools.io.truth import TRUTH_FILE, TruthScene, read_truth
 from stbtools.plan.robot import Z1
 from stbtools.synth.ellipsoid_scenes import MIN_PIXELS, visible_points
 
@@ -138,8 +138,14 @@ def judge(robot: Z1, truth: TruthScene, target_id: int, plan: PlanResult, config
 # --- the experiment ------------------------------------------------------------------------------
 
 
-def condition_scene(truth: TruthScene, condition: str, visible: dict[int, np.ndarray], config: EvaluateConfig,
-                    completed_dir: Path | None, completer: Completer | None = None) -> Scene:  # fmt: skip
+def condition_scene(
+    truth: TruthScene,
+    condition: str,
+    visible: dict[int, np.ndarray],
+    config: EvaluateConfig,
+    completed_dir: Path | None,
+    completer: Completer | None = None,
+) -> Scene:
     """The planner's view of a scene under one obstacle condition (camera-frame clouds)."""
     known = [(i, b) for i, b in zip(truth.ids, truth.berries) if condition == "oracle" or i in visible]
     if condition == "oracle":
@@ -160,8 +166,13 @@ def _complete_one(completer: Completer, partial: np.ndarray) -> np.ndarray:
         return partial
 
 
-def evaluate_scene(truth: TruthScene, config: EvaluateConfig = EvaluateConfig(), conditions: tuple[str, ...] = CONDITIONS,
-                   completed_dir: Path | None = None, completer: Completer | None = None) -> dict:  # fmt: skip
+def evaluate_scene(
+    truth: TruthScene,
+    config: EvaluateConfig = EvaluateConfig(),
+    conditions: tuple[str, ...] = CONDITIONS,
+    completed_dir: Path | None = None,
+    completer: Completer | None = None,
+) -> dict:
     """Every detected ripe berry of one scene planned and judged under each condition."""
     plan_config = config.plan
     visible = visible_points(truth, config.min_pixels, config.sensed)
@@ -175,13 +186,23 @@ def evaluate_scene(truth: TruthScene, config: EvaluateConfig = EvaluateConfig(),
         attempts = []
         for target_id in targets:
             plan = plan_scene(scene, plan_config, robot, target_id=target_id)
-            record = {"target_id": target_id, "planned": plan.trajectory is not None, "reason": plan.reason,
-                      "plan_s": round(plan.timings_s["total"], 6), "collision_checks": plan.checks}  # fmt: skip
+            record = {
+                "target_id": target_id,
+                "planned": plan.trajectory is not None,
+                "reason": plan.reason,
+                "plan_s": round(plan.timings_s["total"], 6),
+                "collision_checks": plan.checks,
+            }
             if plan.trajectory is not None:
                 verdict = judge(robot, truth, target_id, plan, config)
-                record.update(hit=verdict.hit, hit_ids=list(verdict.hit_ids), success=verdict.success,
-                              touched_target=verdict.touched_target, hit_closing=verdict.hit_closing,
-                              centre_offset_m=round(verdict.centre_offset_m, 6))  # fmt: skip
+                record.update(
+                    hit=verdict.hit,
+                    hit_ids=list(verdict.hit_ids),
+                    success=verdict.success,
+                    touched_target=verdict.touched_target,
+                    hit_closing=verdict.hit_closing,
+                    centre_offset_m=round(verdict.centre_offset_m, 6),
+                )
             attempts.append(record)
         out["conditions"][condition] = attempts
     return out
@@ -197,10 +218,15 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
         successes = sum(a.get("success", False) for a in records)
         hits = sum(a.get("hit", False) for a in records)
         summary[condition] = {
-            "detections": detections, "attempts": attempts, "successes": successes, "hits": hits,
-            "rho_a": _ratio(attempts, detections), "rho_s": _ratio(successes, detections),
-            "rho_s_over_rho_a": _ratio(successes, attempts), "rho_h": _ratio(hits, attempts),
-        }  # fmt: skip
+            "detections": detections,
+            "attempts": attempts,
+            "successes": successes,
+            "hits": hits,
+            "rho_a": _ratio(attempts, detections),
+            "rho_s": _ratio(successes, detections),
+            "rho_s_over_rho_a": _ratio(successes, attempts),
+            "rho_h": _ratio(hits, attempts),
+        }
     return summary
 
 
@@ -241,8 +267,10 @@ def evaluate_folder(
     samples = [Sample(t.parent.name, (t,) + _completed_files(completed, t.parent.name)) for t in truths]
     outcomes = run_batch(samples, process, output, on_outcome)
     done = [read_json(output.root / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
-    write_json(output.root / SUMMARY, {"conditions": summarise_attempts(done, CONDITIONS), "scenes": len(done),
-                                       "per_scene": done})  # fmt: skip
+    write_json(
+        output.root / SUMMARY,
+        {"conditions": summarise_attempts(done, CONDITIONS), "scenes": len(done), "per_scene": done},
+    )
     return outcomes
 
 

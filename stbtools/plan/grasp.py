@@ -88,7 +88,9 @@ def grasp_candidates(
     return sorted(candidates, key=lambda c: -c.score)
 
 
-def _corridor_clearance(points: np.ndarray, pose: np.ndarray, gripper: Gripper, opening_m: float, approach_m: float) -> float:
+def _corridor_clearance(
+    points: np.ndarray, pose: np.ndarray, gripper: Gripper, opening_m: float, approach_m: float
+) -> float:
     """Distance, metres, from (m, 3) points to the box the open gripper sweeps on its straight
     approach to ``pose`` (negative: a point inside, by its depth; +inf with no points)."""
     if not len(points):

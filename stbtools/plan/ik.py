@@ -50,7 +50,11 @@ def solve_ik(
     best = (np.inf, np.inf)
     rejected = 0
     for attempt in range(restarts + 1):
-        q = np.clip(np.asarray(seed_q, np.float64), robot.lower, robot.upper) if attempt == 0 else rng.uniform(robot.lower, robot.upper)
+        q = (
+            np.clip(np.asarray(seed_q, np.float64), robot.lower, robot.upper)
+            if attempt == 0
+            else rng.uniform(robot.lower, robot.upper)
+        )
         for _ in range(iterations):
             pose = robot.tcp_pose(q)
             error = pin.log6(pin.SE3(pose[:3, :3], pose[:3, 3]).actInv(goal)).vector
@@ -71,7 +75,10 @@ def solve_ik(
             rejected += 1
         if time.perf_counter() > deadline:
             break
-    reason = (f"{rejected} solutions found, every one in collision" if rejected else
-              f"no joint values within the limits reach the pose (closest {best[0] * 1000:.1f} mm, "
-              f"{np.degrees(best[1]):.1f} deg)")  # fmt: skip
+    reason = (
+        f"{rejected} solutions found, every one in collision"
+        if rejected
+        else f"no joint values within the limits reach the pose (closest {best[0] * 1000:.1f} mm, "
+        f"{np.degrees(best[1]):.1f} deg)"
+    )
     return IkResult(None, best[0], best[1], attempt + 1, reason)

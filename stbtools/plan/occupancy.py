@@ -48,8 +48,15 @@ class OccupancyMap:
 
     def save(self, path: str | Path) -> None:
         """Write ``.npz``: ``voxels`` (k, 3) int64, ``voxel_size_m``, ``margin_m``, ``observed``."""
-        write_npz(path, {"voxels": self.voxels, "voxel_size_m": np.float64(self.voxel_size_m),
-                         "margin_m": np.float64(self.margin_m), "observed": np.int64(self.observed)})  # fmt: skip
+        write_npz(
+            path,
+            {
+                "voxels": self.voxels,
+                "voxel_size_m": np.float64(self.voxel_size_m),
+                "margin_m": np.float64(self.margin_m),
+                "observed": np.int64(self.observed),
+            },
+        )
 
 
 def build_occupancy(points: np.ndarray, voxel_size_m: float = 0.004, margin_m: float = 0.005) -> OccupancyMap:

@@ -17,13 +17,13 @@ from typing import Annotated
 import numpy as np
 
 from stbtools.config import POSITIVE, SIGNED, Range, check_config
+from stbtools.io.scene import Scene
 from stbtools.optional import require
 from stbtools.plan.collision import CollisionChecker, Obstacle
 from stbtools.plan.grasp import GraspCandidate, grasp_candidates
 from stbtools.plan.ik import solve_ik
 from stbtools.plan.occupancy import OccupancyMap, build_occupancy
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, JOINTS, READY_Q, Z1, Gripper
-from stbtools.io.scene import Scene
 from stbtools.plan.target import select_target
 
 
@@ -104,16 +104,22 @@ class PlanResult:
             "collision_checks": self.checks,
             "collision_check_s": round(self.check_s, 6),
             "grasp_candidates_tried": self.candidates_tried,
-            "occupancy": {"voxels": len(self.occupancy.voxels), "observed_voxels": self.occupancy.observed,
-                          "voxel_size_m": self.occupancy.voxel_size_m, "margin_m": self.occupancy.margin_m},
+            "occupancy": {
+                "voxels": len(self.occupancy.voxels),
+                "observed_voxels": self.occupancy.observed,
+                "voxel_size_m": self.occupancy.voxel_size_m,
+                "margin_m": self.occupancy.margin_m,
+            },
             "joints": list(JOINTS),
-        }  # fmt: skip
+        }
         if self.grasp is not None:
             doc["grasp"] = {
-                "pose_base": _rounded(self.grasp.pose), "pose_camera": _rounded(base_to_camera @ self.grasp.pose),
-                "opening_m": round(self.grasp.opening_m, 6), "berry_width_m": round(self.grasp.width_m, 6),
+                "pose_base": _rounded(self.grasp.pose),
+                "pose_camera": _rounded(base_to_camera @ self.grasp.pose),
+                "opening_m": round(self.grasp.opening_m, 6),
+                "berry_width_m": round(self.grasp.width_m, 6),
                 "clearance_m": round(min(self.grasp.clearance_m, 1.0), 6),
-            }  # fmt: skip
+            }
         if self.trajectory is not None:
             doc["trajectory_rad"] = _rounded(self.trajectory)
             doc["pregrasp_index"] = self.pregrasp_index
@@ -127,8 +133,9 @@ def make_robot(scene: Scene, config: PlanConfig) -> Z1:
     return Z1(Gripper(opening_m=config.max_opening_m, finger_length_m=config.finger_length_m), mount)
 
 
-def plan_scene(scene: Scene, config: PlanConfig = PlanConfig(), robot: Z1 | None = None,
-               target_id: int | None = None) -> PlanResult:  # fmt: skip
+def plan_scene(
+    scene: Scene, config: PlanConfig = PlanConfig(), robot: Z1 | None = None, target_id: int | None = None
+) -> PlanResult:
     """Plan a grasp of the scene's nearest ripe berry (or of berry ``target_id``); see the module
     docstring for the steps. ``robot`` defaults to :func:`make_robot` of the scene."""
     robot = robot or make_robot(scene, config)
@@ -152,15 +159,28 @@ def plan_scene(scene: Scene, config: PlanConfig = PlanConfig(), robot: Z1 | None
     others = [c for k, c in enumerate(clouds) if k != chosen]
     if config.include_scene_cloud and len(scene.rest):
         others.append(robot.to_base(scene.rest))
-    occupancy = build_occupancy(np.concatenate(others) if others else np.empty((0, 3)), config.voxel_size_m, config.margin_m)
+    occupancy = build_occupancy(
+        np.concatenate(others) if others else np.empty((0, 3)), config.voxel_size_m, config.margin_m
+    )
     octree = occupancy.octree()
     checker = CollisionChecker(robot, [Obstacle("occupancy", octree, np.eye(4))] if octree is not None else [])
     lap("occupancy")
 
     def result(reason: str, target_id=None, grasp=None, trajectory=None, pregrasp=0, tried=0) -> PlanResult:
         timings["total"] = sum(timings.values())
-        return PlanResult(target_id, chosen, grasp, trajectory, pregrasp, reason, occupancy, dict(timings),
-                          checker.checks, checker.seconds, tried)  # fmt: skip
+        return PlanResult(
+            target_id,
+            chosen,
+            grasp,
+            trajectory,
+            pregrasp,
+            reason,
+            occupancy,
+            dict(timings),
+            checker.checks,
+            checker.seconds,
+            tried,
+        )
 
     if chosen is None:
         return result("no ripe berry in the scene")
@@ -173,12 +193,24 @@ def plan_scene(scene: Scene, config: PlanConfig = PlanConfig(), robot: Z1 | None
         return result(f"the start configuration is in collision ({'; '.join(hits)})", target_id)
     camera = robot.camera_to_base[:3, 3]
     # The observed voxels' centres stand for the obstacle points: a tenth as many, same geometry.
-    obstacle_points = build_occupancy(np.concatenate(others), config.voxel_size_m, 0.0).centres() if others else np.empty((0, 3))
-    candidates = grasp_candidates(clouds[chosen], obstacle_points, camera, robot.gripper, config.max_opening_m,
-                                  config.jaw_clearance_m, config.approach_m, config.max_approach_deg)  # fmt: skip
+    obstacle_points = (
+        build_occupancy(np.concatenate(others), config.voxel_size_m, 0.0).centres() if others else np.empty((0, 3))
+    )
+    candidates = grasp_candidates(
+        clouds[chosen],
+        obstacle_points,
+        camera,
+        robot.gripper,
+        config.max_opening_m,
+        config.jaw_clearance_m,
+        config.approach_m,
+        config.max_approach_deg,
+    )
     lap("grasp")
     if not candidates:
-        return result(f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", target_id)
+        return result(
+            f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", target_id
+        )
     rng = np.random.default_rng(config.seed)
     reasons = []
     for tried, grasp in enumerate(candidates[: config.grasp_tries], start=1):
@@ -195,17 +227,32 @@ def plan_scene(scene: Scene, config: PlanConfig = PlanConfig(), robot: Z1 | None
             continue
         trajectory = np.concatenate([path, approach[1:]])
         return result("", target_id, grasp, trajectory, len(path) - 1, tried)
-    return result(f"berry {target_id}: no grasp of {tried} tried can be reached: {_most_common(reasons)}",
-                  target_id, tried=tried)  # fmt: skip
+    return result(
+        f"berry {target_id}: no grasp of {tried} tried can be reached: {_most_common(reasons)}", target_id, tried=tried
+    )
 
 
-def _approach(robot: Z1, checker: CollisionChecker, grasp: GraspCandidate, start_q: np.ndarray,
-              rng: np.random.Generator, config: PlanConfig) -> np.ndarray | str:  # fmt: skip
+def _approach(
+    robot: Z1,
+    checker: CollisionChecker,
+    grasp: GraspCandidate,
+    start_q: np.ndarray,
+    rng: np.random.Generator,
+    config: PlanConfig,
+) -> np.ndarray | str:
     """(k, 6) joint values along the straight approach, pre-grasp first and grasp last, each
     collision-free and the motions between them too; or the reason there is none."""
     step = _step_rad(robot, config)
-    grasp_ik = solve_ik(robot, grasp.pose, start_q, rng, config.ik_restarts, time_limit_s=config.ik_time_s,
-                        rotation_tol_rad=config.ik_rotation_tol_rad, accept=checker.is_valid)  # fmt: skip
+    grasp_ik = solve_ik(
+        robot,
+        grasp.pose,
+        start_q,
+        rng,
+        config.ik_restarts,
+        time_limit_s=config.ik_time_s,
+        rotation_tol_rad=config.ik_rotation_tol_rad,
+        accept=checker.is_valid,
+    )
     if grasp_ik.q is None:
         return f"grasp pose: {grasp_ik.reason}"
     steps = max(int(np.ceil(config.approach_m / config.approach_step_m)), 1)
@@ -213,8 +260,16 @@ def _approach(robot: Z1, checker: CollisionChecker, grasp: GraspCandidate, start
     for s in range(1, steps + 1):  # backwards from the grasp, so each solve starts next to the last
         pose = grasp.pose.copy()
         pose[:3, 3] -= grasp.pose[:3, 0] * config.approach_m * s / steps
-        ik = solve_ik(robot, pose, path[-1], rng, restarts=0, time_limit_s=config.ik_time_s,
-                      rotation_tol_rad=config.ik_rotation_tol_rad, accept=checker.is_valid)  # fmt: skip
+        ik = solve_ik(
+            robot,
+            pose,
+            path[-1],
+            rng,
+            restarts=0,
+            time_limit_s=config.ik_time_s,
+            rotation_tol_rad=config.ik_rotation_tol_rad,
+            accept=checker.is_valid,
+        )
         if ik.q is None or not checker.motion_valid(path[-1], ik.q, step):
             return "the straight approach is blocked or leaves the joint limits"
         path.append(ik.q)
@@ -225,8 +280,9 @@ def _step_rad(robot: Z1, config: PlanConfig) -> float:
     return config.resolution * float(np.linalg.norm(robot.upper - robot.lower))
 
 
-def _rrt_connect(robot: Z1, checker: CollisionChecker, start: np.ndarray, goal: np.ndarray,
-                 config: PlanConfig) -> np.ndarray | None:  # fmt: skip
+def _rrt_connect(
+    robot: Z1, checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, config: PlanConfig
+) -> np.ndarray | None:
     """(m, 6) collision-free joint path start -> goal from OMPL's RRTConnect, shortcut; None when
     none is found within the time limit. A direct, collision-free motion is taken as it is."""
     if checker.motion_valid(start, goal, _step_rad(robot, config)):
@@ -269,5 +325,3 @@ def _most_common(reasons: list[str]) -> str:
 
 def _rounded(array: np.ndarray) -> list:
     return np.round(np.asarray(array, np.float64), 6).tolist()
-
-

@@ -10,12 +10,10 @@ approach direction, y the closing direction (the jaws move along it) and z = x c
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 
 from stbtools.data import data_path
-from stbtools.errors import InputError
 from stbtools.geometry import check_rigid, transform_points
 from stbtools.optional import require
 
@@ -27,12 +25,14 @@ PIVOT_X_M = 0.049  # jaw pivot beyond the mount
 
 # Camera 0.30 m above the base, looking along the base's +x: camera x (right) = base -y,
 # camera y (down) = base -z, camera z (forward) = base +x.
-DEFAULT_CAMERA_TO_BASE = np.array([
-    [0.0, 0.0, 1.0, 0.0],
-    [-1.0, 0.0, 0.0, 0.0],
-    [0.0, -1.0, 0.0, 0.30],
-    [0.0, 0.0, 0.0, 1.0],
-])  # fmt: skip
+DEFAULT_CAMERA_TO_BASE = np.array(
+    [
+        [0.0, 0.0, 1.0, 0.0],
+        [-1.0, 0.0, 0.0, 0.0],
+        [0.0, -1.0, 0.0, 0.30],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 
 # A ready pose: upper arm raised, forearm and gripper level and pointing forward.
 READY_Q = (0.0, 1.0, -1.0, 0.0, 0.0, 0.0)
@@ -93,8 +93,16 @@ class Z1:
         frame = self.model.frames[pivot]
         for name, size, centre in gripper.boxes():
             placement = frame.placement * pin.SE3(np.eye(3), centre)
-            self.geometry.addGeometryObject(pin.GeometryObject(name, frame.parentJoint, pivot, placement, coal.Box(*size)))
-        tcp = pin.Frame("tcp", frame.parentJoint, pivot, frame.placement * pin.SE3(np.eye(3), np.array([gripper.tcp_x_m, 0, 0])), pin.FrameType.OP_FRAME)
+            self.geometry.addGeometryObject(
+                pin.GeometryObject(name, frame.parentJoint, pivot, placement, coal.Box(*size))
+            )
+        tcp = pin.Frame(
+            "tcp",
+            frame.parentJoint,
+            pivot,
+            frame.placement * pin.SE3(np.eye(3), np.array([gripper.tcp_x_m, 0, 0])),
+            pin.FrameType.OP_FRAME,
+        )
         self.tcp_frame = self.model.addFrame(tcp)
         self.data = self.model.createData()
         self.geometry_data = self.geometry.createData()
@@ -109,7 +117,9 @@ class Z1:
         pin = self.pin
         frame = self.model.frames[self.model.getFrameId(PIVOT_FRAME)]
         boxes = replace(self.gripper, opening_m=opening_m).boxes()
-        return {name: frame.placement * pin.SE3(np.eye(3), centre) for name, _, centre in boxes if name.startswith("finger")}
+        return {
+            name: frame.placement * pin.SE3(np.eye(3), centre) for name, _, centre in boxes if name.startswith("finger")
+        }
 
     def within_limits(self, q: np.ndarray) -> bool:
         return bool(np.all(q >= self.lower - 1e-9) and np.all(q <= self.upper + 1e-9))
@@ -126,15 +136,17 @@ class Z1:
 
     def tcp_jacobian(self, q: np.ndarray) -> np.ndarray:
         """(6, 6) TCP Jacobian in the TCP's own frame (linear rows first); call after tcp_pose(q)."""
-        return self.pin.computeFrameJacobian(self.model, self.data, np.asarray(q, np.float64), self.tcp_frame, self.pin.LOCAL)
+        return self.pin.computeFrameJacobian(
+            self.model, self.data, np.asarray(q, np.float64), self.tcp_frame, self.pin.LOCAL
+        )
 
     def placements(self, q: np.ndarray) -> list:
         """coal ``Transform3s`` of every collision shape (``self.shapes`` order) at ``q``."""
-        self.pin.updateGeometryPlacements(self.model, self.data, self.geometry, self.geometry_data, np.asarray(q, np.float64))
+        self.pin.updateGeometryPlacements(
+            self.model, self.data, self.geometry, self.geometry_data, np.asarray(q, np.float64)
+        )
         return self.geometry_data.oMg
 
     def to_base(self, points: np.ndarray) -> np.ndarray:
         """(n, 3) camera-frame points in the base frame."""
         return transform_points(self.camera_to_base, points)
-
-

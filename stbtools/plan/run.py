@@ -27,8 +27,11 @@ def scene_files(path: Path) -> tuple[list[Path], bool]:
     holding one) rather than a folder of frames."""
     if not path.is_dir() or any((path / name).is_file() for name in SCENE_FILES):
         return [scene_file(path)], True
-    found = [next(sub / n for n in SCENE_FILES if (sub / n).is_file())
-             for sub in sorted(path.iterdir()) if sub.is_dir() and any((sub / n).is_file() for n in SCENE_FILES)]  # fmt: skip
+    found = [
+        next(sub / n for n in SCENE_FILES if (sub / n).is_file())
+        for sub in sorted(path.iterdir())
+        if sub.is_dir() and any((sub / n).is_file() for n in SCENE_FILES)
+    ]
     if not found:
         raise InputError(f"no {' or '.join(SCENE_FILES)} in the folder or its subfolders", path)
     return found, False
@@ -54,7 +57,10 @@ def plan_folder(
         prefix = "" if single else f"{sample.id}/"
         result = plan_scene(scene, config)
         result.occupancy.save(output.root / f"{prefix}occupancy.npz")
-        doc = result.to_dict(make_robot(scene, config)) | {"scene": str(sample.inputs[0]), "occupancy_file": "occupancy.npz"}
+        doc = result.to_dict(make_robot(scene, config)) | {
+            "scene": str(sample.inputs[0]),
+            "occupancy_file": "occupancy.npz",
+        }
         write_json(output.root / f"{prefix}plan.json", doc)
         return [f"{prefix}occupancy.npz", f"{prefix}plan.json"]
 
@@ -64,7 +70,14 @@ def plan_folder(
     for outcome in outcomes:
         if outcome.status != "failed":
             plan = read_json(output.root / ("" if single else outcome.sample) / "plan.json")
-            rows.append({"frame": outcome.sample, "status": plan["status"], "target_id": plan["target_id"],
-                         "waypoints": len(plan.get("trajectory_rad", [])), "reason": plan["reason"]})  # fmt: skip
+            rows.append(
+                {
+                    "frame": outcome.sample,
+                    "status": plan["status"],
+                    "target_id": plan["target_id"],
+                    "waypoints": len(plan.get("trajectory_rad", [])),
+                    "reason": plan["reason"],
+                }
+            )
     write_json(output.root / SUMMARY, {"planned": sum(r["status"] == "planned" for r in rows), "per_frame": rows})
     return outcomes

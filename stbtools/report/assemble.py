@@ -101,8 +101,12 @@ def statistics(values: list[float]) -> dict:
     if not values:
         return {"mean": None, "median": None, "p90": None, "n": 0}
     array = np.asarray(values, np.float64)
-    return {"mean": float(array.mean()), "median": float(np.median(array)), "p90": float(np.percentile(array, 90)),
-            "n": len(array)}  # fmt: skip
+    return {
+        "mean": float(array.mean()),
+        "median": float(np.median(array)),
+        "p90": float(np.percentile(array, 90)),
+        "n": len(array),
+    }
 
 
 def completion_section(folder: Path, manifest: dict, root: Path, problems: Problems) -> dict:
@@ -142,8 +146,11 @@ def planning_section(folder: Path, manifest: dict, root: Path, problems: Problem
             scenes.append(doc)
         elif doc is not None:
             problems.add(path, "not a per-scene evaluation file")
-    return {"folder": _relative(folder, root), "scenes": len(scenes),
-            "conditions": summarise_attempts(scenes, conditions)}  # fmt: skip
+    return {
+        "folder": _relative(folder, root),
+        "scenes": len(scenes),
+        "conditions": summarise_attempts(scenes, conditions),
+    }
 
 
 def plans_section(folder: Path, root: Path, problems: Problems) -> dict:
@@ -152,10 +159,20 @@ def plans_section(folder: Path, root: Path, problems: Problems) -> dict:
     for path in sorted(folder.rglob("plan.json")):
         doc = problems.read_json(path)
         if isinstance(doc, dict):
-            rows.append({"frame": _relative(path.parent, folder), "status": doc.get("status"),
-                         "target_id": doc.get("target_id"), "reason": doc.get("reason", "")})  # fmt: skip
-    return {"folder": _relative(folder, root), "frames": len(rows),
-            "planned": sum(r["status"] == "planned" for r in rows), "per_frame": rows}  # fmt: skip
+            rows.append(
+                {
+                    "frame": _relative(path.parent, folder),
+                    "status": doc.get("status"),
+                    "target_id": doc.get("target_id"),
+                    "reason": doc.get("reason", ""),
+                }
+            )
+    return {
+        "folder": _relative(folder, root),
+        "frames": len(rows),
+        "planned": sum(r["status"] == "planned" for r in rows),
+        "per_frame": rows,
+    }
 
 
 def dataset_section(folder: Path, root: Path, problems: Problems) -> dict | None:
@@ -181,9 +198,18 @@ def assemble(results: str | Path) -> dict:
     """Every section of the report of ``results`` as a JSON-ready dict (see the module docstring)."""
     root = Path(results)
     problems = Problems(root)
-    report: dict = {"results": str(root.resolve()), "stbtools_version": __version__, "provenance": [],
-                    "datasets": [], "completion": [], "planning": [], "plans": [], "qa": [], "failures": [],
-                    "definitions": DEFINITIONS}  # fmt: skip
+    report: dict = {
+        "results": str(root.resolve()),
+        "stbtools_version": __version__,
+        "provenance": [],
+        "datasets": [],
+        "completion": [],
+        "planning": [],
+        "plans": [],
+        "qa": [],
+        "failures": [],
+        "definitions": DEFINITIONS,
+    }
     if not root.is_dir():
         problems.add(root, "results folder not found")
     folders = stage_folders(root, problems) if root.is_dir() else []
@@ -192,13 +218,22 @@ def assemble(results: str | Path) -> dict:
     for folder, manifest in folders:
         stage = manifest.get("stage", "?")
         records = batch_records(folder, problems)
-        report["provenance"].append({
-            "folder": _relative(folder, root), "stage": stage, "version": manifest.get("version"),
-            "command": " ".join(manifest.get("command", [])), "config": manifest.get("config", {}),
-            "samples": len(records), "failed": sum(r.get("status") == "failed" for r in records),
-        })  # fmt: skip
-        report["failures"] += [{"folder": _relative(folder, root), "stage": stage, "sample": r["sample"],
-                                "message": r.get("message", "")} for r in records if r.get("status") == "failed"]  # fmt: skip
+        report["provenance"].append(
+            {
+                "folder": _relative(folder, root),
+                "stage": stage,
+                "version": manifest.get("version"),
+                "command": " ".join(manifest.get("command", [])),
+                "config": manifest.get("config", {}),
+                "samples": len(records),
+                "failed": sum(r.get("status") == "failed" for r in records),
+            }
+        )
+        report["failures"] += [
+            {"folder": _relative(folder, root), "stage": stage, "sample": r["sample"], "message": r.get("message", "")}
+            for r in records
+            if r.get("status") == "failed"
+        ]
         if stage == "complete" and manifest.get("config", {}).get("input") != FRAMES_INPUT:  # frames carry no truth
             report["completion"].append(completion_section(folder, manifest, root, problems))
         elif stage == "plan-evaluate":
@@ -220,6 +255,7 @@ def assemble(results: str | Path) -> dict:
 def compare(current: dict, baseline: dict) -> dict:
     """Differences (current - baseline) of the completion metrics per method and of the planning
     ratios per condition, for the methods and conditions both reports have."""
+
     def by_method(report):
         return {c["method"]: c for c in report["completion"]}
 
@@ -235,8 +271,11 @@ def compare(current: dict, baseline: dict) -> dict:
         entry = {"method": method, "samples": row["samples"], "baseline_samples": base["samples"]}
         for key in (CD_KEY, *SCORE_KEYS):
             now, before = row[key]["mean"], base[key]["mean"]
-            entry[key] = {"current": now, "baseline": before,
-                          "delta": None if now is None or before is None else now - before}  # fmt: skip
+            entry[key] = {
+                "current": now,
+                "baseline": before,
+                "delta": None if now is None or before is None else now - before,
+            }
         completion.append(entry)
     planning = []
     base_conditions = by_condition(baseline)
@@ -247,9 +286,11 @@ def compare(current: dict, baseline: dict) -> dict:
         entry = {"condition": condition}
         for key in ("rho_a", "rho_s", "rho_s_over_rho_a", "rho_h"):
             now, before = row[key], base[key]
-            entry[key] = {"current": now, "baseline": before,
-                          "delta": None if now is None or before is None else now - before}  # fmt: skip
+            entry[key] = {
+                "current": now,
+                "baseline": before,
+                "delta": None if now is None or before is None else now - before,
+            }
         planning.append(entry)
     only = sorted(set(by_method(current)) ^ set(base_methods))
-    return {"results": baseline["results"], "completion": completion, "planning": planning,
-            "methods_in_one_only": only}  # fmt: skip
+    return {"results": baseline["results"], "completion": completion, "planning": planning, "methods_in_one_only": only}

@@ -34,7 +34,9 @@ def _save(figure, path: Path) -> None:
     write_bytes(path, buffer.getvalue())
 
 
-def distributions(path: Path, methods: dict[str, dict[str, list[float]]], baseline: dict[str, dict[str, list[float]]] | None = None) -> None:
+def distributions(
+    path: Path, methods: dict[str, dict[str, list[float]]], baseline: dict[str, dict[str, list[float]]] | None = None
+) -> None:
     """CDFs of CD-L1 (mm) and of the F-score at 2 mm (%) per method; a baseline's dashed.
 
     ``methods`` maps a method to ``{"cd_l1_mm": [...], "fscore_2mm": [...]}``, one value per sample.
@@ -47,8 +49,14 @@ def distributions(path: Path, methods: dict[str, dict[str, list[float]]], baseli
             for colour, (method, values) in zip(_cycle(), sorted(runs.items())):
                 data = np.sort(np.asarray([v for v in values.get(key, []) if v is not None], np.float64)) * scale
                 if len(data):
-                    ax.step(data, np.arange(1, len(data) + 1) / len(data), style, where="post", color=colour,
-                            label=f"{method}{suffix} (n={len(data)})")  # fmt: skip
+                    ax.step(
+                        data,
+                        np.arange(1, len(data) + 1) / len(data),
+                        style,
+                        where="post",
+                        color=colour,
+                        label=f"{method}{suffix} (n={len(data)})",
+                    )
         ax.set_xlabel(label)
         ax.set_ylabel("share of samples at or below")
         ax.set_ylim(0, 1.02)
@@ -71,8 +79,15 @@ def render_sample(path: Path, title: str, clouds: dict[str, np.ndarray]) -> None
         ax = figure.add_subplot(1, 2, k + 1)
         for cloud_name in order:
             points = 1e3 * (clouds[cloud_name] - centre)
-            ax.scatter(points[:, u], points[:, v], s=3 if cloud_name == "partial" else 2, c=COLOURS[cloud_name],
-                       alpha={"partial": 0.9, "completed": 0.35, "ground truth": 0.5}[cloud_name], label=cloud_name, linewidths=0)  # fmt: skip
+            ax.scatter(
+                points[:, u],
+                points[:, v],
+                s=3 if cloud_name == "partial" else 2,
+                c=COLOURS[cloud_name],
+                alpha={"partial": 0.9, "completed": 0.35, "ground truth": 0.5}[cloud_name],
+                label=cloud_name,
+                linewidths=0,
+            )
         ax.set_aspect("equal")
         ax.invert_yaxis()
         ax.set_title(name, fontsize=9)

@@ -8,10 +8,9 @@ import re
 from pathlib import Path
 
 from stbtools.data import data_path
-from stbtools.errors import InputError, OutputConflictError
+from stbtools.errors import InputError, OutputConflictError, StbError
 from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import read_cloud, read_pair
-from stbtools.errors import StbError
 from stbtools.optional import require
 from stbtools.report.assemble import CD_KEY, FPS_KEY, FSCORE_KEYS, assemble, compare
 from stbtools.report.plots import distributions, render_sample
@@ -21,7 +20,9 @@ REPORT_FILES = ("index.html", "report.md", "report.json")
 
 
 def _values(report: dict) -> dict[str, dict[str, list[float]]]:
-    return {c["method"]: {k: [r[k] for r in c["per_sample"]] for k in (CD_KEY, "fscore_2mm")} for c in report["completion"]}
+    return {
+        c["method"]: {k: [r[k] for r in c["per_sample"]] for k in (CD_KEY, "fscore_2mm")} for c in report["completion"]
+    }
 
 
 def _clouds(results: Path, section: dict, sample: str, pairs: dict[str, Path]) -> dict:
@@ -53,7 +54,9 @@ def _renders(results: Path, report: dict, figures: Path) -> None:
                     entry["render_missing"] = "no completed cloud or pair file found"
                     continue
                 if "partial" not in clouds:
-                    entry["render_missing"] = f"no pair file {entry['sample']}.npz under the results (partial and ground truth not shown)"
+                    entry["render_missing"] = (
+                        f"no pair file {entry['sample']}.npz under the results (partial and ground truth not shown)"
+                    )
                 name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{section['method']}_{entry['sample']}") + ".png"
                 title = f"{section['method']}, {rank}: {entry['sample']}, CD-L1 {entry[CD_KEY]:.2f} mm"
                 render_sample(figures / name, title, clouds)
@@ -71,9 +74,14 @@ def environment(markdown: bool = False):
     """The Jinja environment of the shipped templates (``stbtools/data/templates``): for HTML pages
     everything the results hold is escaped; for Markdown, HTML and table syntax are defused."""
     jinja2 = require("jinja2", "report")
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=not markdown,
-                             finalize=_markdown_text if markdown else None,
-                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)  # fmt: skip
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(TEMPLATES),
+        autoescape=not markdown,
+        finalize=_markdown_text if markdown else None,
+        undefined=jinja2.StrictUndefined,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
     env.filters["mm"] = lambda v: "–" if v is None else f"{v:.2f}"
     env.filters["pct"] = lambda v: "–" if v is None else f"{100 * v:.1f}"
     env.filters["ratio"] = lambda v: "–" if v is None else f"{v:.2f}"
@@ -83,7 +91,9 @@ def environment(markdown: bool = False):
     return env
 
 
-def write_report(results: str | Path, out: str | Path, baseline: str | Path | None = None, overwrite: bool = False) -> dict:
+def write_report(
+    results: str | Path, out: str | Path, baseline: str | Path | None = None, overwrite: bool = False
+) -> dict:
     """Assemble the report of ``results`` (compared with ``baseline`` if given) and write it to
     ``out``; returns the dict written to ``report.json``. A results folder with missing or corrupt
     parts still gives a report, listing them under ``missing``."""

@@ -17,16 +17,15 @@ published defaults), then farthest-point sampling to ``points``.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Annotated
 from pathlib import Path
+from typing import Annotated
 
 import cv2
 import numpy as np
 
-from stbtools.batch import OutputFolder, Outcome, Sample, run_batch
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.cad import ShapeRanges, read_template
 from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.data import template_path
@@ -48,8 +47,10 @@ from stbtools.synth.usd import write_stage
 from stbtools.types import Frame, Instance, Mesh
 
 SPLITS = ("train", "val", "test")
-COCO_CATEGORIES = [{"id": 1, "name": "ripe", "supercategory": "strawberry"},
-                   {"id": 2, "name": "unripe", "supercategory": "strawberry"}]  # fmt: skip
+COCO_CATEGORIES = [
+    {"id": 1, "name": "ripe", "supercategory": "strawberry"},
+    {"id": 2, "name": "unripe", "supercategory": "strawberry"},
+]
 
 
 @dataclass(frozen=True)
@@ -121,9 +122,17 @@ def _coco(frame_id: str, ids: np.ndarray, labels: dict[int, str], camera) -> dic
         if flat[0]:
             counts = [0] + counts  # COCO runs start with background
         x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
-        annotations.append({"id": k, "image_id": 1, "category_id": 1 if label == "ripe" else 2, "iscrowd": 0,
-                            "segmentation": {"size": [camera.height, camera.width], "counts": counts},
-                            "area": int(mask.sum()), "bbox": [x, y, w, h]})  # fmt: skip
+        annotations.append(
+            {
+                "id": k,
+                "image_id": 1,
+                "category_id": 1 if label == "ripe" else 2,
+                "iscrowd": 0,
+                "segmentation": {"size": [camera.height, camera.width], "counts": counts},
+                "area": int(mask.sum()),
+                "bbox": [x, y, w, h],
+            }
+        )
     image = {"id": 1, "file_name": f"{frame_id}.png", "width": camera.width, "height": camera.height}
     return {"images": [image], "annotations": annotations, "categories": COCO_CATEGORIES}
 
@@ -134,7 +143,9 @@ def depth_sigma_m(z: np.ndarray, fx: float, sensor: SensorConfig) -> np.ndarray:
     return np.hypot(z**2 * sensor.subpixel_std_px / (fx * sensor.baseline_m), sensor.depth_unit_m / 12**0.5)
 
 
-def on_surface(points: np.ndarray, ideal_depth_m: np.ndarray, camera, sensor: SensorConfig, sigmas: float) -> np.ndarray:
+def on_surface(
+    points: np.ndarray, ideal_depth_m: np.ndarray, camera, sensor: SensorConfig, sigmas: float
+) -> np.ndarray:
     """(n,) bool: back-projected (n, 3) points whose depth is within ``sigmas`` noise sigmas of the
     true depth of the pixel they came from."""
     u, v = np.rint(camera.project(points)).astype(np.intp).T
@@ -144,7 +155,6 @@ def on_surface(points: np.ndarray, ideal_depth_m: np.ndarray, camera, sensor: Se
 def _silhouette(berry_mesh: Mesh, camera) -> np.ndarray:
     """(h, w) bool: the pixels the berry would cover with nothing in front (the convex hull of its
     projected vertices; the fruit is convex but for its dimples)."""
-    v = berry_mesh.vertices
     hull = cv2.convexHull(np.rint(camera.project(berry_mesh.vertices) * 16).astype(np.int32))
     mask = np.zeros((camera.height, camera.width), np.uint8)
     cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
@@ -152,9 +162,13 @@ def _silhouette(berry_mesh: Mesh, camera) -> np.ndarray:
 
 
 def make_scene(
-    frame_id: str, seed: int, config: SceneConfig, shapes: ShapeRanges, sensor: SensorConfig,
+    frame_id: str,
+    seed: int,
+    config: SceneConfig,
+    shapes: ShapeRanges,
+    sensor: SensorConfig,
     template: Mesh | None = None,
-) -> tuple[Scene, Render, Frame]:  # fmt: skip
+) -> tuple[Scene, Render, Frame]:
     """Sample, render and sense one scene: the scene, its ideal render and the frame a D435i gives."""
     rng = np.random.default_rng(seed)
     scene = sample_scene(int(rng.integers(2**63)), config, shapes, template)
@@ -163,8 +177,17 @@ def make_scene(
     return scene, ideal, Frame(frame_id, ideal.rgb, depth, scene.camera)
 
 
-def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, ideal: Render, frame: Frame,
-                config: DatasetConfig, sensor: SensorConfig) -> list[str]:  # fmt: skip
+def write_scene(
+    root: Path,
+    frame_id: str,
+    seed: int,
+    split: str,
+    scene: Scene,
+    ideal: Render,
+    frame: Frame,
+    config: DatasetConfig,
+    sensor: SensorConfig,
+) -> list[str]:
     """Write every output of one scene under ``root``; returns the paths written, relative to it."""
     rng = np.random.default_rng([seed, 1])
     camera = scene.camera
@@ -172,8 +195,12 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
     labels = {k: b.label for k, b in visible.items()}
     write_frame(root / "frames", frame)
     write_id_masks(root / "frames" / "masks", frame_id, ideal.instance_ids, labels)
-    written = [f"frames/rgb/{frame_id}.png", f"frames/depth/{frame_id}.png",
-               f"frames/masks/{frame_id}.png", f"frames/masks/{frame_id}.json"]  # fmt: skip
+    written = [
+        f"frames/rgb/{frame_id}.png",
+        f"frames/depth/{frame_id}.png",
+        f"frames/masks/{frame_id}.png",
+        f"frames/masks/{frame_id}.json",
+    ]
     detections = [Instance(k, b.label, 1.0, ideal.instance_ids == k) for k, b in visible.items()]
     extracted = {i.id: i.cloud.points for i in extract_instances(denoise_frame(frame), detections).instances}
     records = []
@@ -190,12 +217,18 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
         if config.surface_sigmas > 0:
             points = points[on_surface(points, ideal.depth_m, camera, sensor, config.surface_sigmas)]
         record = {
-            "id": berry.id, "label": berry.label, "colour": berry.colour, "pose": berry.pose.tolist(),
+            "id": berry.id,
+            "label": berry.label,
+            "colour": berry.colour,
+            "pose": berry.pose.tolist(),
             "shape": None if berry.shape is None else asdict(berry.shape),
-            "silhouette_pixels": int(silhouette.sum()), "visible_pixels": int(seen.sum()),
-            "visible_fraction": float(seen.sum() / max(silhouette.sum(), 1)), "points": len(points),
-            "occluders": occluders, "pair": None,
-        }  # fmt: skip
+            "silhouette_pixels": int(silhouette.sum()),
+            "visible_pixels": int(seen.sum()),
+            "visible_fraction": float(seen.sum() / max(silhouette.sum(), 1)),
+            "points": len(points),
+            "occluders": occluders,
+            "pair": None,
+        }
         if len(points) >= config.min_partial_points:
             name = f"pairs/{split}/{frame_id}_{berry.id:03d}.npz"
             partial = sample_to_count(points, config.points, rng)
@@ -206,12 +239,23 @@ def write_scene(root: Path, frame_id: str, seed: int, split: str, scene: Scene, 
         records.append(record)
     write_json(root / "coco" / f"{frame_id}.json", _coco(frame_id, ideal.instance_ids, labels, camera))
     write_stage(root / "scenes" / f"{frame_id}.usda", scene, frame_id)
-    write_scene_truth(root / "truth" / f"{frame_id}.json", {
-        "frame": frame_id, "seed": seed, "split": split, "camera": camera.to_dict(),
-        "world_from_camera": scene.world_from_camera.tolist(), "berries": records,
-    })  # fmt: skip
-    return written + [f"coco/{frame_id}.json", f"scenes/{frame_id}.geometry.usdc", f"scenes/{frame_id}.usda",
-                      f"truth/{frame_id}.json"]  # fmt: skip
+    write_scene_truth(
+        root / "truth" / f"{frame_id}.json",
+        {
+            "frame": frame_id,
+            "seed": seed,
+            "split": split,
+            "camera": camera.to_dict(),
+            "world_from_camera": scene.world_from_camera.tolist(),
+            "berries": records,
+        },
+    )
+    return written + [
+        f"coco/{frame_id}.json",
+        f"scenes/{frame_id}.geometry.usdc",
+        f"scenes/{frame_id}.usda",
+        f"truth/{frame_id}.json",
+    ]
 
 
 SUMMARY_FILES = ("coco.json", "dataset.json", "frames/camera.json")  # written beside the scenes
@@ -314,13 +358,14 @@ def write_summary(root: Path, frames: list[str], settings: dict) -> None:
 STAT_NAMES = {
     "unique_points": "distinct points in src_pcd (fewer than its length when the partial was padded)",
     "visible_fraction": "share of ground-truth points within 3 mm of the partial",
-    "extent_x_mm": "partial's extent in x, mm", "extent_y_mm": "partial's extent in y, mm",
+    "extent_x_mm": "partial's extent in x, mm",
+    "extent_y_mm": "partial's extent in y, mm",
     "extent_z_mm": "partial's extent in z (depth), mm",
     "cd_l1_mm": "CD-L1 of the partial against its ground truth, mm",
     "partial_to_gt_mm": "mean distance of partial points to the ground truth, mm",
     "roughness_mm": "median distance of a partial point to the plane of its 12 nearest neighbours, mm "
-                    "(sensor noise, whatever the labels)",
-}  # fmt: skip
+    "(sensor noise, whatever the labels)",
+}
 
 
 def roughness(points: np.ndarray, neighbours: int = 12) -> float:
@@ -343,8 +388,15 @@ def pair_statistics(paths: list[Path]) -> dict[str, np.ndarray]:
             raise InputError("the pair has no 'model_pcd_transformed' to compare with", path)
         d_partial, d_gt = nearest_distances(pair.partial, pair.complete)
         extent = 1e3 * np.ptp(pair.partial, axis=0)
-        rows.append([len(np.unique(pair.partial, axis=0)), float(np.mean(d_gt <= 0.003)), *extent,
-                     1e3 * (d_partial.mean() + d_gt.mean()) / 2, 1e3 * d_partial.mean(),
-                     1e3 * roughness(pair.partial)])  # fmt: skip
+        rows.append(
+            [
+                len(np.unique(pair.partial, axis=0)),
+                float(np.mean(d_gt <= 0.003)),
+                *extent,
+                1e3 * (d_partial.mean() + d_gt.mean()) / 2,
+                1e3 * d_partial.mean(),
+                1e3 * roughness(pair.partial),
+            ]
+        )
     table = np.array(rows, np.float64).reshape(-1, len(STAT_NAMES))
     return {name: table[:, i] for i, name in enumerate(STAT_NAMES)}

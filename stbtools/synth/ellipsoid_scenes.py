@@ -32,8 +32,13 @@ from stbtools.types import Camera, Cloud, Frame, Instance
 MIN_PIXELS = 30
 
 
-def cluster_scene(seed: int, name: str = "cluster", berries: int = 6, ripe_fraction: float = 0.6,
-                  gap_m: tuple[float, float] = (0.004, 0.02)) -> TruthScene:  # fmt: skip
+def cluster_scene(
+    seed: int,
+    name: str = "cluster",
+    berries: int = 6,
+    ripe_fraction: float = 0.6,
+    gap_m: tuple[float, float] = (0.004, 0.02),
+) -> TruthScene:
     """A dense cluster: ``berries`` ellipsoids 25 to 35 mm wide, long axis near vertical, each
     placed next to one already there with a surface gap drawn from ``gap_m`` (metres), around a
     point 0.35 to 0.45 m in front of the camera."""
@@ -53,8 +58,10 @@ def cluster_scene(seed: int, name: str = "cluster", berries: int = 6, ripe_fract
         direction /= np.linalg.norm(direction)
         spacing = anchor.semi_axes_m.max() + axes.max() + rng.uniform(*gap_m)
         candidate = Ellipsoid(anchor.centre_m + spacing * direction, axes, rotation, kind)
-        if all(np.linalg.norm(candidate.centre_m - p.centre_m) >= p.semi_axes_m.max() + axes.max() + gap_m[0]
-               for p in placed):  # fmt: skip
+        if all(
+            np.linalg.norm(candidate.centre_m - p.centre_m) >= p.semi_axes_m.max() + axes.max() + gap_m[0]
+            for p in placed
+        ):
             placed.append(candidate)
     return TruthScene(name, placed, list(range(1, berries + 1)), D435I_COLOUR_640)
 
@@ -148,6 +155,8 @@ def write_frames(folder: str | Path, count: int, seed: int, camera: Camera = D43
         ids = list(range(1, len(scene.berries) + 1))
         labels = {i: b.kind for i, b in zip(ids, scene.berries) if (scene.instance_ids == i).any()}
         write_id_masks(folder / "masks", scene.frame.id, scene.instance_ids, labels)
-        write_truth(folder / TRUTH_FOLDER / f"{scene.frame.id}.json", TruthScene(scene.frame.id, scene.berries, ids, camera))
+        write_truth(
+            folder / TRUTH_FOLDER / f"{scene.frame.id}.json", TruthScene(scene.frame.id, scene.berries, ids, camera)
+        )
         scenes.append(scene)
     return scenes

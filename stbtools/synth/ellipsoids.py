@@ -60,9 +60,7 @@ class SyntheticFrame:
     true_depth_m: np.ndarray | None = None
 
 
-def render(
-    bodies: list[Ellipsoid], camera: Camera, wall_z_m: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render(bodies: list[Ellipsoid], camera: Camera, wall_z_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast ellipsoids in front of a fronto-parallel wall.
 
     Returns depth (h, w) float64 metres, body index (h, w) int32 (-1 = wall) and the cosine of the
@@ -90,9 +88,7 @@ def render(
             continue
         p = np.where(nearer, t, 1.0)[..., None] * d
         normal = (p - body.centre_m) @ (A.T @ A)  # gradient of the implicit function
-        cos = np.abs(np.einsum("...i,...i", normal, d)) / (
-            np.linalg.norm(normal, axis=-1) * np.linalg.norm(d, axis=-1)
-        )
+        cos = np.abs(np.einsum("...i,...i", normal, d)) / (np.linalg.norm(normal, axis=-1) * np.linalg.norm(d, axis=-1))
         depth[rows, cols] = np.where(nearer, t, depth[rows, cols])
         index[rows, cols] = np.where(nearer, k, index[rows, cols])
         cosine[rows, cols] = np.where(nearer, cos, cosine[rows, cols])
@@ -150,7 +146,9 @@ def berry_scene(
         offset = 0.022 * offset / np.linalg.norm(offset)  # cover part of the berry, not all of it
         centre = berry.centre_m + np.array([offset[0], offset[1], -rng.uniform(0.03, 0.06)])
         axes = np.array([rng.uniform(0.014, 0.02), rng.uniform(0.009, 0.013), 0.0015])
-        rotation = Rotation.from_euler("xyz", [rng.normal(0, 0.3), rng.normal(0, 0.3), rng.uniform(0, np.pi)]).as_matrix()
+        rotation = Rotation.from_euler(
+            "xyz", [rng.normal(0, 0.3), rng.normal(0, 0.3), rng.uniform(0, np.pi)]
+        ).as_matrix()
         foliage.append(Ellipsoid(centre, axes, rotation, "leaf"))
     bodies = fruit + foliage
     depth, index, cosine = render(bodies, camera, wall_z_m=max(f.centre_m[2] for f in fruit) + 0.30)
@@ -158,4 +156,3 @@ def berry_scene(
     raw = simulate_depth(depth, camera, rng, sensor, incidence_cos=cosine)
     ids = np.where((index >= 0) & (index < len(fruit)), index + 1, 0).astype(np.int32)
     return SyntheticFrame(Frame(frame_id, rgb, raw, camera), ids, fruit, foliage, depth)
-

@@ -17,11 +17,11 @@ from typing import Annotated
 
 import numpy as np
 
-from stbtools.batch import OutputFolder, Outcome, Sample, run_batch
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
-from stbtools.io.paths import input_files
 from stbtools.io.clouds import read_cloud, read_npz, write_npz, write_ply
+from stbtools.io.paths import input_files
 
 SUFFIXES = (".npz", ".ply")
 

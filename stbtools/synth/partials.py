@@ -14,6 +14,7 @@ from stbtools.synth.ellipsoids import D435I_COLOUR_640
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.types import Camera
 
+
 def synthetic_partial(
     template: Template,
     pose: np.ndarray,

@@ -15,8 +15,15 @@ from typing import Annotated, Literal
 import numpy as np
 
 from stbtools.cad import (
-    ShapeRanges, StrawberryShape, check_ranges, cylinder_mesh, leaf_outline, sample_shape, slab_mesh, strawberry_parts,
-)  # fmt: skip
+    ShapeRanges,
+    StrawberryShape,
+    check_ranges,
+    cylinder_mesh,
+    leaf_outline,
+    sample_shape,
+    slab_mesh,
+    strawberry_parts,
+)
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import ConfigError
 from stbtools.types import Camera, Mesh
@@ -188,13 +195,17 @@ def sample_scene(
             truss = top + axis * 0.004 + np.array([*rng.normal(0, 0.01, 2), rng.uniform(*config.stem_length_m)])
             if calyx is not None:
                 extras.append(SceneObject("calyx", calyx.transformed(pose), k, "calyx"))
-            extras.append(SceneObject("stem", cylinder_mesh(top, truss, 0.0012).transformed(camera_from_world), k, "stem"))
+            extras.append(
+                SceneObject("stem", cylinder_mesh(top, truss, 0.0012).transformed(camera_from_world), k, "stem")
+            )
     objects += extras
     eye = world_from_camera[:3, 3]
     for _ in range(int(rng.integers(config.leaves[0], config.leaves[1] + 1))):
         objects.append(SceneObject("leaf", _leaf(rng, config, placed, eye).transformed(camera_from_world), 0, "leaf"))
     wall = world_from_camera[:3, 2] * rng.uniform(*config.background_m)
-    objects.append(SceneObject("background", _wall(world_from_camera, wall).transformed(camera_from_world), 0, "background"))
+    objects.append(
+        SceneObject("background", _wall(world_from_camera, wall).transformed(camera_from_world), 0, "background")
+    )
     return Scene(camera, world_from_camera, berries, objects)
 
 
@@ -222,15 +233,19 @@ def _leaf(rng: np.random.Generator, config: SceneConfig, placed: list, eye: np.n
     side -= side @ toward * toward
     side /= np.linalg.norm(side)
     # The leaflets spread from their base, so shifting the base sideways uncovers part of the berry.
-    base = centre + toward * (radius + rng.uniform(*config.leaf_gap_m)) + side * length * rng.uniform(*config.leaf_offset)
+    base = (
+        centre + toward * (radius + rng.uniform(*config.leaf_gap_m)) + side * length * rng.uniform(*config.leaf_offset)
+    )
     blade = slab_mesh(leaf_outline(length, 0.6 * length, teeth=10, points=40), 0.0008, bend_m=0.002)
     parts = []
     turn = rng.uniform(0, 2 * np.pi)
     for a in (turn - 0.9, turn, turn + 0.9):
         r = _rotation(np.array([0.0, 0.0, 1.0]), a)
         parts.append(Mesh(blade.vertices @ r.T, blade.faces))
-    leaf = Mesh(np.concatenate([p.vertices for p in parts]),
-                np.concatenate([p.faces + i * len(blade.vertices) for i, p in enumerate(parts)]))  # fmt: skip
+    leaf = Mesh(
+        np.concatenate([p.vertices for p in parts]),
+        np.concatenate([p.faces + i * len(blade.vertices) for i, p in enumerate(parts)]),
+    )
     # Leaf z (its normal) towards the camera, tilted at random by up to ~35 degrees.
     normal = toward + rng.normal(0, 0.35, 3)
     normal /= np.linalg.norm(normal)

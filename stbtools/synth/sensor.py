@@ -93,9 +93,7 @@ def simulate_depth(
     return np.where(keep, np.minimum(units, 65535), 0).astype(np.uint16)
 
 
-def _flying_pixels(
-    z: np.ndarray, valid: np.ndarray, rng: np.random.Generator, config: SensorConfig
-) -> np.ndarray:
+def _flying_pixels(z: np.ndarray, valid: np.ndarray, rng: np.random.Generator, config: SensorConfig) -> np.ndarray:
     """Mix foreground and background depth on both sides of each depth edge, as stereo matching
     windows that straddle an edge do."""
     kernel = np.ones((3, 3), np.uint8)

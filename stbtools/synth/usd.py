@@ -37,10 +37,12 @@ def camera_apertures(camera: Camera) -> dict[str, float]:
     focal = camera.fx * h_ap / camera.width
     v_ap = focal * camera.height / camera.fy
     return {
-        "focalLength": focal, "horizontalAperture": h_ap, "verticalAperture": v_ap,
+        "focalLength": focal,
+        "horizontalAperture": h_ap,
+        "verticalAperture": v_ap,
         "horizontalApertureOffset": (camera.width / 2 - camera.cx - 0.5) * h_ap / camera.width,
         "verticalApertureOffset": (camera.cy + 0.5 - camera.height / 2) * v_ap / camera.height,
-    }  # fmt: skip
+    }
 
 
 def write_stage(path: str | Path, scene: Scene, frame_id: str) -> None:
@@ -132,6 +134,8 @@ def read_stage_berries(path: str | Path) -> tuple[np.ndarray, dict[int, tuple[st
     for prim in stage.GetPrimAtPath("/World/Berries").GetChildren():
         world_from_object = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())).T
         berries[prim.GetAttribute("stbtools:instanceId").Get()] = (
-            prim.GetAttribute("stbtools:label").Get(), camera_from_world @ world_from_object)
+            prim.GetAttribute("stbtools:label").Get(),
+            camera_from_world @ world_from_object,
+        )
     attrs = {name: float(cam.GetPrim().GetAttribute(name).Get()) for name in camera_apertures(Camera(1, 1, 1, 1, 0, 0))}
     return world_from_camera, berries, attrs
