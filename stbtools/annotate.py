@@ -182,9 +182,8 @@ def write_alignment(
 
 @dataclass(frozen=True)
 class CheckConfig:
-    """Label review thresholds. Defaults from the published real ``train/`` labels, whose good
-    labels have a partial-to-ground-truth mean distance of 1.2 to 2.8 mm and whose plainly wrong
-    ones 4.6 mm and more."""
+    """The `annotate check` stage: label review thresholds (defaults set on the published real
+    labels: docs/annotate.md)."""
 
     max_partial_distance_m: float = 0.0035
     """Flag when the partial's mean distance to its ground truth exceeds this, metres."""

@@ -42,7 +42,8 @@ BYTE = Range(0, 255)
 
 @dataclass(frozen=True)
 class ColourSegmentConfig:
-    """Thresholds of :func:`segment_by_colour`; defaults are tuned on the lab rig's real frames.
+    """Thresholds of :func:`segment_by_colour`; the defaults were tuned on real frames of a lab rig
+    (docs/denoise-segment.md).
 
     Hues are OpenCV 8-bit hue (0..179, degrees / 2); saturations and values are 0..255; kernel
     sizes are pixels at 640x480 (scaled with the image); areas are fractions of the image area.
@@ -65,10 +66,10 @@ class ColourSegmentConfig:
     ripe_core_sat_min: Annotated[int, BYTE] = 120
     """Minimum saturation of a core pixel (S units)."""
     ripe_core_val_min: Annotated[int, BYTE] = 65
-    """Minimum value of a core pixel (V units). Lit fruit is brighter than the dark red panel."""
+    """Minimum value of a core pixel (V units): lit fruit is brighter than dark red surroundings."""
     ripe_min_core_fraction: Annotated[float, FRACTION] = 0.15
-    """Minimum fraction (0..1) of a ripe piece's band pixels that are core. Rejects orange-brown
-    wood and the dark red panel, whose hues are in the ripe band but hardly ever in the core."""
+    """Minimum fraction (0..1) of a ripe piece's band pixels that are core: rejects brown and dark
+    red surfaces, whose hues are in the ripe band but hardly ever in the core."""
 
     # --- unripe band: hue in [unripe_hue_min, unripe_hue_max] ---
     unripe_hue_min: Annotated[int, HUE] = 15
@@ -88,8 +89,8 @@ class ColourSegmentConfig:
     unripe_min_yellow_fraction: Annotated[float, FRACTION] = 0.1
     """Minimum fraction (0..1) of an unripe piece's band pixels that are yellow. Rejects leaves."""
     unripe_min_green_fraction: Annotated[float, FRACTION] = 0.1
-    """Minimum fraction (0..1) of an unripe piece's band pixels that are green. Rejects uniformly
-    yellow objects (a lemon-yellow toy on the bookshelf)."""
+    """Minimum fraction (0..1) of an unripe piece's band pixels that are green: rejects uniformly
+    yellow objects."""
 
     # --- clean-up and splitting ---
     open_kernel_px: Annotated[int, Range(0, 99)] = 3
@@ -113,13 +114,13 @@ class ColourSegmentConfig:
     min_area_fraction: Annotated[float, FRACTION] = 4.0e-4
     """Smallest piece, as a fraction of the image area (123 px, 12 px across, at 640x480)."""
     max_area_fraction: Annotated[float, FRACTION] = 1.2e-2
-    """Largest piece, as a fraction of the image area (3690 px at 640x480). Rejects panels."""
+    """Largest piece, as a fraction of the image area: rejects large red or green surfaces."""
     ripe_min_solidity: Annotated[float, FRACTION] = 0.55
     """Minimum area / convex-hull area (0..1) of a ripe piece. Low, so that berries crossed by a
     stem or half hidden behind another berry pass; nothing else red is lobed."""
     ripe_max_aspect: float = 2.6
-    """Maximum long / short side of a ripe piece's minimum-area rectangle. Rejects the red panel,
-    strips and trim, keeps the crescent left visible of a half-hidden berry."""
+    """Maximum long / short side of a ripe piece's minimum-area rectangle: rejects strips, keeps
+    the crescent left visible of a half-hidden berry."""
     unripe_min_solidity: Annotated[float, FRACTION] = 0.6
     """Minimum area / convex-hull area (0..1) of an unripe piece. Rejects lobed leaf clusters."""
     unripe_max_aspect: float = 2.2

@@ -56,16 +56,15 @@ class PlanConfig:
     ik_time_s: Annotated[float, POSITIVE] = 0.05
     """Time limit of each IK solve, seconds."""
     ik_rotation_tol_rad: float = 0.02
-    """Orientation error an IK solution may leave, radians (about 1 degree: at the 20 mm finger
-    tips that is 0.4 mm, far below a berry's tolerance; some grasp orientations at the edge of
-    the Z1's wrist limits can only be reached to within a degree)."""
+    """Orientation error an IK solution may leave, radians (0.02 is about 1 degree, 0.4 mm at the
+    finger tips)."""
     path_time_s: Annotated[float, POSITIVE] = 0.5
     """Time limit of each RRTConnect search, seconds."""
     shortcut_time_s: float = 0.02
     """Time limit of the path shortcutting, seconds."""
     resolution: Annotated[float, Range(0, 0.1, open_low=True, open_high=True)] = 0.002
-    """Collision-check spacing along motions, as a fraction of the joint space's extent (9.6 rad:
-    0.002 is 0.019 rad, under 15 mm at the TCP)."""
+    """Collision-check spacing along motions, as a fraction of the joint space's extent (0.002 is
+    0.019 rad)."""
     start_q: Annotated[tuple[float, float, float, float, float, float], SIGNED] = READY_Q
     """Start joint values, radians (default: a ready pose, gripper level and forward)."""
     seed: int = 0
