@@ -181,6 +181,7 @@ def test_check_finds_a_stale_transform_with_the_template():
     assert not check_pair(CompletionPair(partial, complete, pose), template=TEMPLATE)["flagged"]
 
 
+@pytest.mark.slow
 def test_check_on_the_published_test_labels(seed_data, tmp_path):
     template = seed_data / "template" / "strawberry_fruit.xyz"
     check_folder(seed_data / "test", tmp_path / "qa", CheckConfig(template=str(template)))
@@ -200,6 +201,7 @@ def test_fit_to_complete_recovers_the_pose_of_a_whole_berry():
     assert np.abs(posed - (TEMPLATE.points @ pose[:3, :3].T + pose[:3, 3])).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_learned_prior_poses_the_published_labels_closely(seed_data, tmp_path):
     folder = tmp_path / "pairs"
     folder.mkdir()

@@ -95,6 +95,7 @@ with execution(ExecutionConfig(workers=int(sys.argv[3]))):
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_sigkill_halfway_then_rerun_finishes_with_every_output_whole(tmp_path, workers):
     frames = tmp_path / "frames"

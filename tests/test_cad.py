@@ -82,6 +82,7 @@ def test_point_set_becomes_a_watertight_mesh(tmp_path):
     np.testing.assert_allclose(mesh.extent_m(), truth.extent_m(), atol=0.0015)
 
 
+@pytest.mark.slow
 def test_published_template_points(seed_data):
     mesh = read_template(seed_data / "template" / "strawberry_fruit.xyz")
     np.testing.assert_allclose(mesh.extent_m(), [0.0338, 0.0417, 0.0370], atol=0.001)

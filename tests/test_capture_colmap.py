@@ -110,6 +110,7 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
 
 
+@pytest.mark.slow
 def test_sfm_recovers_the_relative_poses(scene, solved):
     _, truth = scene
     out, summary, calls = solved
@@ -128,6 +129,7 @@ def test_sfm_recovers_the_relative_poses(scene, solved):
     assert len(read_cloud(out / "points.ply")) == summary.points
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["binary", "text"])
 def test_colmap_model_conversion_matches(solved, tmp_path, kind):
     out, summary, _ = solved

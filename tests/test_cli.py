@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -187,6 +189,7 @@ def test_segment_real_scans_folder(seed_data, tmp_path):
     assert len(index["instances"]) >= 4
 
 
+@pytest.mark.slow
 def test_demo_runs_end_to_end(tmp_path):
     result = stb("demo", tmp_path / "demo", "--scenes", "2", "--clusters", "1")
     assert result.exit_code == 0, result.output
@@ -211,3 +214,59 @@ def test_denoise_with_averaging_writes_fewer_points(synthetic_frames, tmp_path):
     assert stb("denoise", synthetic_frames, tmp_path / "avg", "--average-voxel-m", "0.005").exit_code == 0
     full, averaged = (read_cloud(tmp_path / d / "000000.ply") for d in ("full", "avg"))
     assert 0 < len(averaged) < len(full) / 4
+
+
+# --- no traps: paths are never commands, help is plain and quick ------------------------------------
+
+
+def test_a_folder_named_like_a_command_is_a_path(tmp_path, monkeypatch):
+    from stbtools.io.clouds import CompletionPair, write_pair
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(893, 3))
+    complete = 0.016 * v / np.linalg.norm(v, axis=1, keepdims=True) + [0.0, 0.0, 0.4]
+    write_pair(tmp_path / "train" / "a.npz", CompletionPair(complete[complete[:, 2] < 0.4], complete, np.eye(4)))
+    (tmp_path / "clusters").mkdir()
+    (tmp_path / "clusters" / "scene.json").write_text('{"instances": []}')
+    monkeypatch.chdir(tmp_path)
+    completed = stb("complete", "train", "out", "--method", "none")  # completes the folder ./train
+    assert completed.exit_code == 0, completed.output
+    assert (tmp_path / "out" / "a.ply").exists() and not (tmp_path / "out" / "posenet.pt").exists()
+    planned = stb("plan", "clusters", "planned")  # plans the folder ./clusters
+    assert planned.exit_code == 0, planned.output
+    assert json.loads((tmp_path / "planned" / "plan.json").read_text())["status"] == "no_plan"
+    assert sorted(p.name for p in (tmp_path / "clusters").iterdir()) == ["scene.json"]  # no scenes were made
+
+
+def test_help_is_plain_text_with_choices_and_a_short_flag():
+    run_help = stb("run", "-h")
+    assert run_help.exit_code == 0 and "[segment]" in run_help.output and "[complete]" in run_help.output
+    complete_help = " ".join(stb("complete", "--help").output.split())
+    assert "--method <learned|template|ellipsoid|mirror|none>" in complete_help
+    assert "<fixed|free|bounded>" in " ".join(stb("annotate", "align", "-h").output.split())
+    assert "<npz|pcn>" in stb("dataset", "export", "-h").output
+
+
+def test_the_command_loads_no_heavy_module_for_its_help():
+    code = (
+        "import sys, stbtools.cli.main; print(sorted({'scipy', 'open3d', 'torch', 'cv2', 'numpy'} & set(sys.modules)))"
+    )
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert loaded == "[]"
+    version = subprocess.run(
+        [sys.executable, "-m", "stbtools", "--version"], capture_output=True, text=True, check=True
+    )
+    assert version.stdout.startswith("stbtools ")
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--mad-factor", "nan"], "mad_factor must be a finite number, got nan"),
+    (["--mask-erosion-px", "100000"], "mask_erosion_px must be <= 50, got 100000"),
+    (["--voxel-size-m", "-1"], "voxel_size_m must be > 0, got -1"),
+    (["--class-map", "red"], "class map"),
+    (["--workers", "0"], "workers must be >= 1, got 0"),
+])  # fmt: skip
+def test_bad_settings_fail_before_any_work(synthetic_frames, tmp_path, args, message):
+    result = stb("segment", synthetic_frames, tmp_path / "out", *args)
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert not (tmp_path / "out").exists()

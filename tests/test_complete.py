@@ -215,6 +215,7 @@ def _write_copied_berries(folder, berries) -> None:
 SMALL_TRAINING = ["--epochs", "3", "--batch-size", "4", "--width", "32", "--shape-points", "256", "--threads", "1"]
 
 
+@pytest.mark.slow
 def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
     """A few epochs of a small network on four berries saved three times each, as published."""
     from stbtools.complete.learned import Learned

@@ -72,6 +72,7 @@ def test_run_cli_bad_config_file_is_one_line(synthetic_frames, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_run_does_every_stage_and_resumes(synthetic_frames, tmp_path):
     config = tmp_path / "c.toml"
     config.write_text('[complete]\nmethod = "ellipsoid"\n[plan]\nseed = 3\n')

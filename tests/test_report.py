@@ -56,6 +56,7 @@ def results(tmp_path_factory) -> Path:
     return _results(tmp_path_factory.mktemp("results"))
 
 
+@pytest.mark.slow
 def test_numbers_match_the_per_sample_files(results, tmp_path):
     doc = write_report(results, tmp_path / "rep")
     for section in doc["completion"]:
@@ -107,6 +108,7 @@ def test_missing_and_corrupt_parts_are_listed(results, tmp_path):
     assert "complete/none/p2.ply" in (tmp_path / "rep" / "index.html").read_text()
 
 
+@pytest.mark.slow
 def test_baseline_shows_the_differences(results, tmp_path):
     other = _results(tmp_path / "other", seed=1)
     result = runner.invoke(app, [str(results), str(tmp_path / "rep"), "--baseline", str(other)])
