@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -69,23 +69,24 @@ def fit_to_complete(template: Template, complete: np.ndarray, iterations: int = 
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(complete))
     centre = complete.mean(axis=0)
     axis = np.linalg.eigh((complete - centre).T @ (complete - centre))[1][:, 2]
-    best = None
+    fits = []
     for sense in (1.0, -1.0):
         to_axis = Rotation.align_vectors([sense * axis], [[0.0, 1.0, 0.0]])[0]
         for k in range(8):
             start = np.eye(4)
             start[:3, :3] = (Rotation.from_rotvec(axis * np.pi * k / 4) * to_axis).as_matrix()
             start[:3, 3] = centre - start[:3, :3] @ template.points.mean(axis=0)
-            fit = reg.registration_icp(
-                source,
-                target,
-                0.01,
-                start,
-                reg.TransformationEstimationPointToPoint(),
-                reg.ICPConvergenceCriteria(max_iteration=iterations),
+            fits.append(
+                reg.registration_icp(
+                    source,
+                    target,
+                    0.01,
+                    start,
+                    reg.TransformationEstimationPointToPoint(),
+                    reg.ICPConvergenceCriteria(max_iteration=iterations),
+                )
             )
-            if best is None or fit.inlier_rmse < best.inlier_rmse:
-                best = fit
+    best = min(fits, key=lambda fit: fit.inlier_rmse)  # min keeps the first of equal errors
     return np.asarray(best.transformation)
 
 
@@ -222,7 +223,7 @@ def check_pair(
     partial = check_berry_cloud(pair.partial, source)
     gt = make_template(pair.complete, source=source)  # outward normals of the complete cloud
     d_partial, _ = nearest_distances(partial, gt.points)
-    record = {
+    record: dict[str, Any] = {
         "partial_to_gt_mean_m": float(d_partial.mean()),
         "partial_to_gt_p90_m": float(np.percentile(d_partial, 90)),
         "near_fraction": float(np.mean(d_partial <= config.near_m)),
@@ -292,7 +293,7 @@ def check_folder(
         pair = read_partial(path)
         record = {"sample": sample.id, "input": path.name, **check_pair(pair, config, template, path)}
         written = []
-        if record["flagged"]:
+        if record["flagged"] and pair.complete is not None:  # check_pair refused a pair without it
             render_sample(
                 folder.root / "renders" / f"{sample.id}.png",
                 sample.id,

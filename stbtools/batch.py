@@ -301,7 +301,7 @@ class OutputFolder:
         for out in outcome.outputs:
             if leaves_folder(out):
                 raise InputError(f"sample '{sample}' wrote {out!r}, outside the output folder", self.root)
-        entry = {
+        entry: dict[str, object] = {
             "sample": sample,
             "status": outcome.status,
             "inputs": inputs_hash,

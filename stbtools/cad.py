@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -23,6 +23,9 @@ from stbtools.io.clouds import read_cloud
 from stbtools.io.meshes import MESH_SUFFIXES, POINT_SUFFIXES, read_mesh
 from stbtools.optional import require
 from stbtools.types import Mesh
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 def concatenate(meshes: list[Mesh]) -> Mesh:
@@ -260,7 +263,7 @@ class ShapeRanges:
         check_ranges(self)
 
 
-def check_ranges(config: object) -> None:
+def check_ranges(config: DataclassInstance) -> None:
     """ConfigError for the first (min, max) field of a config dataclass with min > max."""
     for name, value in asdict(config).items():
         if isinstance(value, (tuple, list)) and len(value) == 2 and value[0] > value[1]:

@@ -211,13 +211,13 @@ def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -
 def _band(hsv: np.ndarray, lo: int, hi: int, sat_min: int, val_min: int, wrap_min: int | None = None) -> np.ndarray:
     """(h, w) uint8 0/255 mask of an (h, w, 3) HSV image: hue in [lo, hi] (or in [wrap_min, 179]
     when ``wrap_min`` is given), saturation >= ``sat_min`` and value >= ``val_min``."""
-    mask = cv2.inRange(hsv, (lo, sat_min, val_min), (hi, 255, 255))
+    mask: np.ndarray = cv2.inRange(hsv, (lo, sat_min, val_min), (hi, 255, 255))  # not cv2's MatLike, for |=
     if wrap_min is not None:
         mask |= cv2.inRange(hsv, (wrap_min, sat_min, val_min), (179, 255, 255))
     return mask
 
 
-def _fraction(hsv_px: np.ndarray, *band: int | None) -> float:
+def _fraction(hsv_px: np.ndarray, *band: int) -> float:
     """Fraction (0..1) of the (n, 3) HSV pixels ``hsv_px`` inside ``band`` (:func:`_band`'s
     arguments); 0 when there are none."""
     return np.count_nonzero(_band(hsv_px[None], *band)) / max(len(hsv_px), 1)
@@ -352,10 +352,17 @@ def draw_instances(rgb: np.ndarray, instances: Sequence[Instance]) -> np.ndarray
     -------
     (h, w, 3) uint8
         A new RGB image; ``rgb`` is not modified.
+
+    Raises
+    ------
+    InputError
+        If an instance has no mask (a berry found in a cloud).
     """
     out = rgb.copy()
     thickness = max(1, round(min(rgb.shape[:2]) / 480))  # 1 px at 480 rows, 2 px at 720 and more
     for inst in instances:
+        if inst.mask is None:
+            raise InputError(f"instance {inst.id} has no mask to draw")
         colour = _LABEL_RGB.get(inst.label, (255, 220, 0))
         out[inst.mask] = (0.6 * out[inst.mask] + 0.4 * np.array(colour)).astype(np.uint8)
         mask = inst.mask.astype(np.uint8)

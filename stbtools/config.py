@@ -59,7 +59,7 @@ FRACTION = Range(0, 1)
 def field_docs(cls: type) -> dict[str, str]:
     """The docstring written under each field of a dataclass, by field name."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body  # type: ignore[attr-defined]
+    body = tree.body[0].body  # type: ignore[attr-defined]  # a class's source parses to one ClassDef
     docs = {}
     for node, following in zip(body, body[1:]):
         if (
@@ -126,8 +126,9 @@ def _problem(value: Any, hint: Any, limits: Range | None) -> str | None:
 
 def check_config(config: Any) -> None:
     """Check every field of a config dataclass against its annotation (see the module docstring)."""
+    cls: type = type(config)  # not type[Any], which mypy does not take as hashable for the cache
     for field in dataclasses.fields(config):
-        hint, limits = _split(_hints(type(config))[field.name])
+        hint, limits = _split(_hints(cls)[field.name])
         if (why := _problem(getattr(config, field.name), hint, limits)) is not None:
             raise ConfigError(f"{field.name} {why}")
 
@@ -198,6 +199,7 @@ def cli_options(*classes: type):
             configs = [_build(cls, kwargs) for cls in classes]
             return fn(*args, configs=configs, **kwargs)
 
+        # typer reads the options from __signature__, which typeshed's functions do not declare.
         wrapper.__signature__ = signature.replace(parameters=params)  # type: ignore[attr-defined]
         return wrapper
 
@@ -265,8 +267,9 @@ def _toml_value(value: Any) -> str:
 def to_toml(config: Any, name: str = "") -> str:
     """TOML text of ``config``: every field with its documentation as a comment, a table for each
     config inside it."""
-    cls = type(config)
-    lines, tables = [f"# {cls.__doc__.splitlines()[0]}"] if name else [], []
+    cls: type = type(config)  # see check_config
+    # A dataclass always has a __doc__ (one is generated when none is written); __doc__ is typed Optional.
+    lines, tables = [f"# {(cls.__doc__ or cls.__name__).splitlines()[0]}"] if name else [], []
     if name:
         lines.append(f"[{name}]")
     docs = field_docs(cls)

@@ -97,7 +97,6 @@ def run_demo(
         raise InputError("demo output folder is not empty; choose a new folder", out)
     results = out / "results"
     dataset = results / "dataset"
-    stages = dict(overwrite=True, on_outcome=on_outcome)
     on_step("synthesise scenes", config.scenes)
     synth = SynthConfig(
         count=config.scenes,
@@ -105,25 +104,42 @@ def run_demo(
         scene=SceneConfig(template="default"),
         dataset=DatasetConfig(train_fraction=0.0, val_fraction=0.0),
     )
-    outcomes = synthesize_folder(dataset, synth, **stages)
+    outcomes = synthesize_folder(dataset, synth, overwrite=True, on_outcome=on_outcome)
     methods = available_methods()
     method = methods[0]  # the most accurate that builds here
     on_step("run: denoise, segment, complete, plan", 4 * config.scenes)
     outcomes += run_folder(
-        dataset / "frames", results / "run", PipelineConfig(complete=CompleteConfig(method)), **stages
-    )  # type: ignore[arg-type]
+        dataset / "frames",
+        results / "run",
+        PipelineConfig(complete=CompleteConfig(method)),
+        overwrite=True,
+        on_outcome=on_outcome,
+    )
     pairs = read_json(dataset / "dataset.json")["counts"]["pairs"]
     for name in methods:
         on_step(f"complete ({name})", pairs)
         outcomes += complete_folder(
-            dataset / "pairs" / "test", results / "complete" / name, CompleteConfig(name), **stages
-        )  # type: ignore[arg-type]
+            dataset / "pairs" / "test",
+            results / "complete" / name,
+            CompleteConfig(name),
+            overwrite=True,
+            on_outcome=on_outcome,
+        )
     on_step("dense clusters", config.clusters)
-    outcomes += clusters_folder(results / "clusters", ClustersConfig(count=config.clusters, seed=config.seed), **stages)
+    outcomes += clusters_folder(
+        results / "clusters",
+        ClustersConfig(count=config.clusters, seed=config.seed),
+        overwrite=True,
+        on_outcome=on_outcome,
+    )
     on_step("grasp evaluation", config.clusters)
     outcomes += evaluate_folder(
-        results / "clusters", results / "plan-evaluate", EvaluateConfig(completion_method=method), **stages
-    )  # type: ignore[arg-type]
+        results / "clusters",
+        results / "plan-evaluate",
+        EvaluateConfig(completion_method=method),
+        overwrite=True,
+        on_outcome=on_outcome,
+    )
     on_step("report", 1)
     report = write_report(results, out / "report", overwrite=True)
     if on_outcome:

@@ -103,11 +103,12 @@ def run_folder(
     if (out / CONFIG_FILE).exists() and not overwrite and (out / CONFIG_FILE).read_text() != text:
         raise ConfigError("holds a run made with another config; use --overwrite or another folder", out)
     write_bytes(out / CONFIG_FILE, text.encode())
-    stages = dict(overwrite=overwrite, on_outcome=on_outcome)
-    outcomes = denoise_folder(src, out / "denoised", config.segment.denoise, **stages)
-    outcomes += segment_folder(src, out / "segmented", config.segment, **stages)
-    outcomes += complete_folder(out / "segmented", out / "completed", config.complete, **stages)
-    outcomes += plan_folder(out / "completed", out / "plans", config.plan, **stages)
+    outcomes = denoise_folder(src, out / "denoised", config.segment.denoise, overwrite=overwrite, on_outcome=on_outcome)
+    outcomes += segment_folder(src, out / "segmented", config.segment, overwrite=overwrite, on_outcome=on_outcome)
+    outcomes += complete_folder(
+        out / "segmented", out / "completed", config.complete, overwrite=overwrite, on_outcome=on_outcome
+    )
+    outcomes += plan_folder(out / "completed", out / "plans", config.plan, overwrite=overwrite, on_outcome=on_outcome)
     segmented = read_json(out / "segmented" / "manifest.json")["config"]["masks"]
     rows = []
     for plan in read_json(out / "plans" / "summary.json")["per_frame"]:

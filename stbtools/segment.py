@@ -33,7 +33,7 @@ from stbtools.io.images import write_png
 from stbtools.io.masks import MaskSource, open_masks, parse_class_map
 from stbtools.io.paths import input_files
 from stbtools.io.scene import write_instances
-from stbtools.types import Instance, Ripeness
+from stbtools.types import Cloud, Instance, Ripeness
 
 OutlierMethod = Literal["mad", "statistical", "radius", "none"]
 
@@ -158,6 +158,8 @@ def extract_instances(
     h, w = scene.depth_m.shape
     kept, dropped = [], []
     for det in detections:
+        if det.mask is None:
+            raise InputError(f"instance {det.id} has no mask")
         if det.mask.shape != (h, w):
             raise InputError(
                 f"mask of instance {det.id} is {det.mask.shape[1]}x{det.mask.shape[0]}, the frame is {w}x{h}"
@@ -175,6 +177,14 @@ def extract_instances(
             continue
         kept.append(replace(det, cloud=cloud))
     return Segmentation(kept, dropped)
+
+
+def kept_cloud(inst: Instance) -> Cloud:
+    """The cloud of an instance kept by :func:`extract_instances`; InputError for a detection
+    whose points were never extracted."""
+    if inst.cloud is None:
+        raise InputError(f"instance {inst.id} has no cloud: its points were never extracted")
+    return inst.cloud
 
 
 def _instance_pixels(depth_m: np.ndarray, mask: np.ndarray, config: SegmentConfig) -> np.ndarray:
@@ -251,8 +261,9 @@ def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[
     folder = root / frame_id
     records, written = [], []
     for inst in result.instances:
+        cloud = kept_cloud(inst)
         name = f"{inst.id:03d}_{inst.label}.ply"
-        write_ply(folder / name, inst.cloud)
+        write_ply(folder / name, cloud)
         written.append(f"{frame_id}/{name}")
         records.append(
             {
@@ -260,8 +271,8 @@ def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[
                 "label": inst.label,
                 "score": round(float(inst.score), 6),
                 "class_name": inst.class_name,
-                "points": len(inst.cloud),
-                "centroid_m": [round(float(c), 6) for c in inst.cloud.points.mean(axis=0)],
+                "points": len(cloud),
+                "centroid_m": [round(float(c), 6) for c in cloud.points.mean(axis=0)],
                 "cloud": name,
             }
         )

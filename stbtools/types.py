@@ -11,10 +11,18 @@ from typing import Literal
 
 import numpy as np
 
+from stbtools.errors import InputError
 from stbtools.geometry import transform_points
 
 Ripeness = Literal["ripe", "unripe"]
-RIPENESS: tuple[str, ...] = ("ripe", "unripe")
+RIPENESS: tuple[Ripeness, ...] = ("ripe", "unripe")  # ``x in RIPENESS`` narrows x to Ripeness
+
+
+def as_ripeness(kind: str) -> Ripeness:
+    """``kind`` (an ellipsoid's, which may also be 'leaf') as a ripeness, else an InputError."""
+    if kind not in RIPENESS:
+        raise InputError(f"{kind!r} is not a ripeness (ripe or unripe)")
+    return kind
 
 
 @dataclass(frozen=True)

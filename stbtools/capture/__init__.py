@@ -241,7 +241,7 @@ def capture_folder(
         if on_outcome:
             on_outcome(outcome)
 
-    if source.count is not None and hasattr(on_outcome, "expect"):
+    if source.count is not None and on_outcome is not None and hasattr(on_outcome, "expect"):
         on_outcome.expect(source.count)  # a progress bar's total
 
     try:
@@ -282,12 +282,12 @@ def capture_folder(
             },
         )
     if stopped is not None:
-        written = sum(o.status != "failed" for o in outcomes)
+        frames = sum(o.status != "failed" for o in outcomes)
         report(
             Outcome(
                 source.path.name,
                 "failed",
-                message=f"stopped after {written} frames: {stopped} "
+                message=f"stopped after {frames} frames: {stopped} "
                 f"(the frames written are complete; {FRAMES_INDEX} lists them)",
             )
         )

@@ -13,8 +13,9 @@ from __future__ import annotations
 import queue
 import sqlite3
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -85,7 +86,7 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     # Set before any sensor starts: rs.pipeline starts playing in real time first, and drops
     # the first frames of a recording now and then (measured: 1 or 2 of 40 in 3 of 10 runs).
     playback.set_real_time(False)
-    profiles = {}
+    profiles: dict[Any, tuple[Any, Any]] = {}  # stream type -> (sensor, video stream profile)
     for sensor in device.query_sensors():
         for profile in sensor.get_stream_profiles():
             if profile.is_video_stream_profile() and profile.stream_type() in (rs.stream.color, rs.stream.depth):
@@ -119,10 +120,13 @@ class _Player:
         self.playback = playback
         self.paused = False
         self.finished = threading.Event()
-        self.sensors = []
-        playback.set_status_changed_callback(
-            lambda status: status == rs.playback_status.stopped and self.finished.set()
-        )
+        self.sensors: list[Any] = []
+
+        def on_status(status) -> None:
+            if status == rs.playback_status.stopped:
+                self.finished.set()
+
+        playback.set_status_changed_callback(on_status)
         for sensor, _ in streams:
             if sensor not in self.sensors:
                 sensor.open([p for s, p in streams if s == sensor])
@@ -191,7 +195,7 @@ def _pairs(rs, player: _Player, aligner, tolerance_s: float, path: Path, recorde
         z = depth[2] if aligner is None else aligner(depth[2])
         info = {"colour_frame_number": colour[1], "depth_frame_number": depth[1], "depth_timestamp_s": depth[0]}
         frame = CapturedFrame(rgb, z)
-        yield Item(f"{index:06d}", colour[0], lambda frame=frame: frame, info)
+        yield Item(f"{index:06d}", colour[0], _loaded(frame), info)
         index += 1
     if recorded is not None and colour_frames < recorded:
         raise InputError(
@@ -199,6 +203,11 @@ def _pairs(rs, player: _Player, aligner, tolerance_s: float, path: Path, recorde
             "librealsense could not read the rest (a corrupt recording)",
             path,
         )
+
+
+def _loaded(frame: CapturedFrame) -> Callable[[], CapturedFrame]:
+    """The loader of a frame decoded already (copied out of librealsense's buffers as it arrived)."""
+    return lambda: frame
 
 
 def _rgb(rs, data: np.ndarray, kind, path: Path) -> np.ndarray:
@@ -211,7 +220,8 @@ def _rgb(rs, data: np.ndarray, kind, path: Path) -> np.ndarray:
     }
     if kind not in conversions:
         raise InputError(f"colour format {kind} is not supported (rgb8, bgr8, rgba8, bgra8, yuyv are)", path)
-    return data if conversions[kind] is None else cv2.cvtColor(data, conversions[kind])
+    code = conversions[kind]
+    return data if code is None else cv2.cvtColor(data, code)
 
 
 def _shortest(value: float) -> float:

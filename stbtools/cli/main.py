@@ -9,14 +9,19 @@ from __future__ import annotations
 
 import importlib
 import os
+from typing import TYPE_CHECKING
 
-import click
 import typer
 from typer.core import TyperGroup
 
 from stbtools import __version__
 from stbtools.batch import DEBUG_ENV
 from stbtools.cli.common import SETTINGS
+
+if TYPE_CHECKING:
+    # typer vendors click as typer._click and TyperGroup's methods take its types; click itself is
+    # not a dependency (annotations are never evaluated, so this import is for mypy alone).
+    from typer import _click as click
 
 # name -> (module, one-line help), in the order of the pipeline.
 COMMANDS = {

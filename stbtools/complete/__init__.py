@@ -20,7 +20,8 @@ from stbtools.errors import ConfigError, StbError
 
 
 class Completer(Protocol):
-    """What every completion method provides."""
+    """What every completion method provides. One built from a weights file also has
+    ``weights_sha256``, the file's digest, recorded with its output."""
 
     name: str
 
@@ -31,7 +32,7 @@ class Completer(Protocol):
 
 Method = Literal["learned", "template", "ellipsoid", "mirror", "none"]
 # name -> (module, class); imported on demand so that torch loads only for the learned method.
-METHODS: dict[str, tuple[str, str]] = {
+METHODS: dict[Method, tuple[str, str]] = {
     "learned": ("stbtools.complete.learned", "Learned"),
     "template": ("stbtools.complete.template", "TemplateFit"),
     "ellipsoid": ("stbtools.complete.geometric", "EllipsoidFit"),
@@ -82,13 +83,13 @@ def make_completer(config: CompleteConfig) -> Completer:
     return getattr(importlib.import_module(module), cls)(**config.options())
 
 
-def available_methods() -> list[str]:
+def available_methods() -> list[Method]:
     """The methods that can be built here (the learned one needs torch and its weights), in
     :data:`METHODS` order: the first is the most accurate available."""
     names = []
     for name in METHODS:
         try:
-            make_completer(CompleteConfig(name))  # type: ignore[arg-type]
+            make_completer(CompleteConfig(name))
         except (StbError, ImportError):
             continue
         names.append(name)

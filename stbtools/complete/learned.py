@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 
@@ -73,7 +73,10 @@ def build_network(config: NetConfig):
             head[-1].bias.copy_(torch.tensor([1, 0, 0, 0, 1, 0, 0, 0, 0], dtype=torch.float32))
         return encoder, head
 
-    class PoseNet(nn.Module):
+    # torch is imported at run time, so mypy cannot resolve nn.Module as a base class.
+    module: Any = nn.Module
+
+    class PoseNet(module):
         def __init__(self) -> None:
             super().__init__()
             self.encoder, self.head = encoder_and_head(config.width)

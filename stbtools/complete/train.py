@@ -88,8 +88,8 @@ def load_pairs(folders: Sequence[str | Path]) -> Pairs:
     """Every published-format pair with ground truth in ``folders``. A berry's translated copies
     share their rotation (their ``transform_gt`` keeps the original's), which groups them."""
     stems, partials, completes, groups = [], [], [], []
-    folders = [Path(f) for f in folders]
-    for folder, label in zip(folders, folder_labels(folders)):
+    paths = [Path(f) for f in folders]
+    for folder, label in zip(paths, folder_labels(paths)):
         files = sorted(folder.glob("*.npz"))
         if not files:
             raise InputError("no .npz completion pairs in the folder", folder)
@@ -178,7 +178,8 @@ def train(
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
     val_inputs, val_targets = _batch(val_pairs, val_idx, net, None, config) if len(val_idx) else (None, None)
     counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
-    history, best, kept, start = [], np.inf, None, time.perf_counter()
+    history, kept, start = [], None, time.perf_counter()
+    best: float | None = np.inf  # None without validation
     for epoch in range(1, config.epochs + 1):
         network.train()
         losses = []
@@ -205,7 +206,8 @@ def train(
             "seconds": time.perf_counter() - start,
         }
         history.append(record)
-        keep = epoch == config.epochs if val is None else val < best  # without validation: the last epoch
+        # Without validation: the last epoch (best is None only then).
+        keep = epoch == config.epochs if val is None else best is not None and val < best
         if keep:
             best, kept = val, epoch
             save_weights(out_dir / "posenet.pt", network, net, {"best_epoch": kept, "best_val_cd_l1_mm": val})

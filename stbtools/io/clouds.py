@@ -16,7 +16,7 @@ import math
 import warnings
 import zipfile
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,6 +128,12 @@ class _Element:
     count: int
     props: list[tuple[str, str | None]]  # (name, numpy type), None for a list property
 
+    def record_dtype(self, order: str) -> np.dtype | None:
+        """The structured dtype of one of its records in byte ``order``; None when a property is a
+        list (records then differ in size)."""
+        types = [(p, order + t) for p, t in self.props if t is not None]
+        return np.dtype(types) if len(types) == len(self.props) else None
+
 
 def _read_ply(path: Path) -> Cloud:
     data = read_regular_file(path)
@@ -137,30 +143,33 @@ def _read_ply(path: Path) -> Cloud:
     if vertex is None:
         raise InputError("PLY has no vertex element", path)
     before = elements[: elements.index(vertex)]
+    order = _PLY_FORMATS[fmt]
     # Elements before the vertices would have to be skipped; in practice vertices come first.
+    skip = 0  # bytes
     for element in before:
-        if element.count and any(t is None for _, t in element.props):
+        if not element.count:
+            continue
+        record = element.record_dtype(order)
+        if record is None:
             raise InputError(f"PLY element {_shown(element.name)} with list properties precedes the vertices", path)
-    if any(t is None for _, t in vertex.props):
+        skip += element.count * record.itemsize
+    dtype = vertex.record_dtype(order)
+    if dtype is None:
         raise InputError("PLY vertex element has list properties", path)
     if not {"x", "y", "z"} <= {p for p, _ in vertex.props}:
         raise InputError("PLY vertex element has no x, y, z properties", path)
-    order = _PLY_FORMATS[fmt]
-    dtype = np.dtype([(p, order + t) for p, t in vertex.props])
+    width = len(vertex.props)  # values per vertex: every property is a scalar
     if fmt == "ascii":
         lines = data[body_start:].decode("ascii").split("\n")
         first = sum(e.count for e in before)
         rows = [ln.split() for ln in lines[first : first + vertex.count]]
         if len(rows) < vertex.count:
             raise InputError(f"truncated PLY: fewer than the {vertex.count} vertices the header promises", path)
-        wrong = next((i for i, r in enumerate(rows) if len(r) != len(dtype)), None)
+        wrong = next((i for i, r in enumerate(rows) if len(r) != width), None)
         if wrong is not None:
-            raise InputError(
-                f"PLY vertex {wrong} has {len(rows[wrong])} values, the header declares {len(dtype)}", path
-            )
-        vertices = _from_text(np.array(rows, dtype=np.float64).reshape(-1, len(dtype)), dtype, path)
+            raise InputError(f"PLY vertex {wrong} has {len(rows[wrong])} values, the header declares {width}", path)
+        vertices = _from_text(np.array(rows, dtype=np.float64).reshape(-1, width), dtype, path)
     else:
-        skip = sum(e.count * np.dtype([(p, order + t) for p, t in e.props]).itemsize for e in before if e.count)
         needed = body_start + skip + vertex.count * dtype.itemsize
         if len(data) < needed:
             raise InputError(f"truncated PLY: {len(data)} bytes, the header promises at least {needed}", path)
@@ -174,7 +183,8 @@ def _ply_header(data: bytes, path: Path) -> tuple[str, list[_Element], int]:
     lines = _header_lines(data)
     if next(lines, (0, ""))[1].strip() != "ply":
         raise InputError("not a PLY file (no 'ply' magic)", path)
-    fmt, elements = None, []
+    fmt: str | None = None
+    elements: list[_Element] = []
     for number, line, end in lines:  # noqa: B007 - ``end`` after the loop is where the body starts
         words = line.split()
 
@@ -228,7 +238,7 @@ def _from_text(table: np.ndarray, dtype: np.dtype, path: Path) -> np.ndarray:
     rather than wrapped."""
     out = np.empty(len(table), dtype=dtype)
     column = 0
-    for name in dtype.names:
+    for name in dtype.names or ():  # both callers build a structured dtype
         field = dtype[name]
         width = math.prod(field.shape)
         values = table[:, column : column + width].reshape((len(table), *field.shape))
@@ -384,10 +394,14 @@ def _pcd_header(data: bytes, path: Path) -> _PcdHeader:
     for keyword in ("SIZE", "TYPE", "COUNT"):
         if len(values[keyword]) != len(fields):
             raise fault(keyword, f"{len(values[keyword])} values for the {len(fields)} FIELDS")
-    sizes, counts = ([_count(v) for v in values[k]] for k in ("SIZE", "COUNT"))
-    for keyword, numbers in (("SIZE", sizes), ("COUNT", counts)):
-        if None in numbers or 0 in numbers:
+
+    def positive(keyword: str) -> list[int]:
+        numbers = [n for n in (_count(v) for v in values[keyword]) if n]
+        if len(numbers) < len(values[keyword]):  # a None or a 0 was left out
             raise fault(keyword, "expected positive integers")
+        return numbers
+
+    sizes, counts = positive("SIZE"), positive("COUNT")
     types = [t.upper() for t in values["TYPE"]]
     for name, kind, size in zip(fields, types, sizes):
         if kind not in _PCD_SIZES:
@@ -428,7 +442,7 @@ def _text_table(stream: IO, **options) -> np.ndarray:
 
 # The .npy type strings of numbers (numpy writes dtype.str): anything else, objects above all, is
 # refused before a byte of data is read.
-_NPY_NUMBERS = frozenset(np.dtype(c).newbyteorder(o).str for c in "?bBhHiIlLqQefdg" for o in "<>")
+_NPY_NUMBERS = frozenset(np.dtype(o + c).str for c in "?bBhHiIlLqQefdg" for o in "<>")
 _NPY_HEADER_LIMIT = 10000  # numpy's own bound on the header text it evaluates
 
 
@@ -615,7 +629,7 @@ def write_pair(path: str | Path, pair: CompletionPair) -> None:
     write_npz(path, {k: np.asarray(v, dtype=np.float64) for k, v in arrays.items()})
 
 
-def write_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+def write_npz(path: str | Path, arrays: Mapping[str, np.ndarray | np.generic]) -> None:
     """``numpy.savez`` with fixed zip timestamps, so that the same arrays give the same bytes."""
     with atomic_write(path) as handle, zipfile.ZipFile(handle, "w", zipfile.ZIP_STORED) as archive:
         for name, array in arrays.items():

@@ -43,17 +43,18 @@ import sys
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import TypeGuard
 
 import numpy as np
 
 from stbtools.errors import InputError
 from stbtools.io.atomic import write_json
 from stbtools.io.images import read_image, write_png
-from stbtools.types import RIPENESS, Instance
+from stbtools.types import RIPENESS, Instance, Ripeness
 
 __all__ = ["DEFAULT_CLASS_MAP", "MaskSource", "open_masks", "parse_class_map", "write_id_masks"]
 
-DEFAULT_CLASS_MAP: dict[str, str] = {
+DEFAULT_CLASS_MAP: dict[str, Ripeness] = {
     "ripe": "ripe",
     "unripe": "unripe",
     "red": "ripe",
@@ -90,7 +91,7 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _YOLO_NAME_FILES = ("classes.txt", "data.yaml", "dataset.yaml")
 
 
-def parse_class_map(text: str) -> dict[str, str]:
+def parse_class_map(text: str) -> dict[str, Ripeness]:
     """Parse a command-line class map.
 
     Parameters
@@ -100,7 +101,7 @@ def parse_class_map(text: str) -> dict[str, str]:
 
     Returns
     -------
-    dict[str, str]
+    dict[str, Ripeness]
         Lower-cased, stripped class name -> ``"ripe"`` or ``"unripe"``.
 
     Raises
@@ -111,7 +112,7 @@ def parse_class_map(text: str) -> dict[str, str]:
     """
     entries: dict[str, str] = {}
     if not text.strip():
-        return entries
+        return {}
     for entry in text.split(","):
         parts = entry.split("=")
         if len(parts) != 2 or not parts[0].strip():
@@ -120,9 +121,9 @@ def parse_class_map(text: str) -> dict[str, str]:
     return _normalise_class_map(entries)
 
 
-def _normalise_class_map(mapping: Mapping[str, str]) -> dict[str, str]:
+def _normalise_class_map(mapping: Mapping[str, str]) -> dict[str, Ripeness]:
     """Lower-case and strip names and ripeness values, rejecting ripeness other than ripe/unripe."""
-    out: dict[str, str] = {}
+    out: dict[str, Ripeness] = {}
     for name, ripeness in mapping.items():
         value = str(ripeness).strip().lower()
         if value not in RIPENESS:
@@ -147,7 +148,7 @@ class MaskSource(ABC):
 
     kind: str = ""
 
-    def __init__(self, path: Path, labels: dict[str, str], default_class: str):
+    def __init__(self, path: Path, labels: dict[str, Ripeness], default_class: str):
         self.path = path
         self._labels = labels
         self._default_class = default_class
@@ -205,7 +206,7 @@ class MaskSource(ABC):
 class _CocoSource(MaskSource):
     kind = "coco"
 
-    def __init__(self, path: Path, labels: dict[str, str], default_class: str):
+    def __init__(self, path: Path, labels: dict[str, Ripeness], default_class: str):
         super().__init__(path, labels, default_class)
         data = _read_json(path)
         if isinstance(data, list):
@@ -214,7 +215,7 @@ class _CocoSource(MaskSource):
                 "expected a COCO object with 'images', 'annotations' and 'categories'",
                 path,
             )
-        self._require(data, ("images", "annotations", "categories"), "the COCO file")
+        data = self._require(data, ("images", "annotations", "categories"), "the COCO file")
         self._images: dict[int, dict] = {}
         self._by_name: dict[str, list[dict]] = {}
         for i, image in enumerate(self._list(data, "images")):
@@ -256,12 +257,14 @@ class _CocoSource(MaskSource):
                 raise InputError(f"{what}: category_id {_show(ann['category_id'])} is not in 'categories'", path)
             self._annotations.setdefault(ann["image_id"], []).append((what, ann))
 
-    def _require(self, obj: object, keys: Iterable[str], what: str) -> None:
+    def _require(self, obj: object, keys: Iterable[str], what: str) -> dict:
+        """``obj``, checked to be a JSON object with ``keys``."""
         if not isinstance(obj, dict):
             raise InputError(f"{what} is not a JSON object", self.path)
         missing = [k for k in keys if k not in obj]
         if missing:
             raise InputError(f"{what} has no '{missing[0]}'", self.path)
+        return obj
 
     def _check_id(self, obj: dict, key: str, what: str) -> None:
         # Ids are dict keys here: a list would not hash, and 1.0 or true would alias 1.
@@ -297,7 +300,7 @@ class _CocoSource(MaskSource):
             )
         annotations = self._annotations.get(image["id"], [])
         _check_count(len(annotations), shape, self.path)
-        instances = []
+        instances: list[Instance] = []
         for what, ann in annotations:
             try:
                 mask = _coco_mask(ann["segmentation"], shape)
@@ -311,7 +314,7 @@ class _CocoSource(MaskSource):
 class _YoloSource(MaskSource):
     kind = "yolo"
 
-    def __init__(self, path: Path, labels: dict[str, str], default_class: str):
+    def __init__(self, path: Path, labels: dict[str, Ripeness], default_class: str):
         super().__init__(path, labels, default_class)
         self._names_file, self._names = _find_yolo_names(path)
 
@@ -325,7 +328,7 @@ class _YoloSource(MaskSource):
         lines = [(n, line.split()) for n, line in enumerate(_read_text(txt).split("\n"), 1)]
         lines = [(n, tokens) for n, tokens in lines if tokens]
         _check_count(len(lines), shape, txt)
-        instances = []
+        instances: list[Instance] = []
         for lineno, tokens in lines:
             what = f"line {lineno}"
             if not all(_NUMBER.fullmatch(t) for t in tokens):
@@ -470,12 +473,12 @@ def _basename(name: str) -> str:
     return os.path.basename(name.replace("\\", "/"))
 
 
-def _is_int(value: object) -> bool:
+def _is_int(value: object) -> TypeGuard[int]:
     # JSON true/false load as bool, a subclass of int.
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-def _is_number(value: object) -> bool:
+def _is_number(value: object) -> TypeGuard[int | float]:
     return _is_int(value) or isinstance(value, float)
 
 
@@ -630,6 +633,7 @@ def _yaml_names(text: str, path: Path) -> dict[int, str]:
     if start is None:
         raise InputError("no top-level 'names:' entry", path)
     inline = lines[start].split(":", 1)[1].strip()
+    items: list[tuple[str | None, str]]  # (index, name); no index in a list
     if inline.startswith("[") and inline.endswith("]"):
         items = [(None, v) for v in _split_flow(inline[1:-1])]
     elif inline.startswith("{") and inline.endswith("}"):

@@ -32,7 +32,7 @@ import numpy as np
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.complete import CompleteConfig, Completer, Method, make_completer
 from stbtools.config import POSITIVE, Range, check_config, to_dict
-from stbtools.errors import InputError
+from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import read_cloud
 from stbtools.io.scene import Berry, Scene
@@ -101,6 +101,9 @@ class Judgement:
 
 def judge(robot: Z1, truth: TruthScene, target_id: int, plan: PlanResult, config: EvaluateConfig) -> Judgement:
     """Judge an executed plan against the true ellipsoids (see the module docstring)."""
+    grasp, trajectory = plan.grasp, plan.trajectory
+    if grasp is None or trajectory is None:
+        raise InputError(f"no plan to judge for berry {target_id}: {plan.reason}")
     coal = require("coal", "plan")
     base = robot.camera_to_base
     obstacles = []
@@ -110,26 +113,26 @@ def judge(robot: Z1, truth: TruthScene, target_id: int, plan: PlanResult, config
         pose[:3, 3] = base[:3, :3] @ berry.centre_m + base[:3, 3]
         obstacles.append(Obstacle(f"berry {berry_id}", coal.Ellipsoid(*berry.semi_axes_m), pose))
     checker = CollisionChecker(robot, obstacles, self_collision=False)
-    checker.set_opening(plan.grasp.opening_m)
+    checker.set_opening(grasp.opening_m)
 
     def touching(q: np.ndarray) -> set[int]:
         return {int(pair.rsplit(" ", 1)[1]) for pair in checker.collisions(q)}
 
-    moving = set().union(*(touching(q) for q in densify(plan.trajectory, config.judge_step_rad)))
+    moving = set().union(*(touching(q) for q in densify(trajectory, config.judge_step_rad)))
     touched = target_id in moving
-    tcp = robot.tcp_pose(plan.trajectory[-1])
+    tcp = robot.tcp_pose(trajectory[-1])
     target = truth.berries[truth.ids.index(target_id)]
     offset = (base[:3, :3] @ target.centre_m + base[:3, 3] - tcp[:3, 3]) @ tcp[:3, :3]
     across = float(np.hypot(offset[0], offset[2]))  # along the approach and the fingers' height
     # The jaws then close until they hold the true target (its extent along the closing axis y,
     # centred between them); the fingers sweep the gap, so a neighbour between them is squeezed.
     shape = tcp[:3, :3].T @ base[:3, :3] @ target.rotation * target.semi_axes_m
-    held = min(2 * float(np.linalg.norm(shape[1])), plan.grasp.opening_m)
-    steps = max(int(np.ceil((plan.grasp.opening_m - held) / config.closing_step_m)), 1)
+    held = min(2 * float(np.linalg.norm(shape[1])), grasp.opening_m)
+    steps = max(int(np.ceil((grasp.opening_m - held) / config.closing_step_m)), 1)
     closing: set[int] = set()
-    for opening in np.linspace(plan.grasp.opening_m, held, steps + 1)[1:]:
+    for opening in np.linspace(grasp.opening_m, held, steps + 1)[1:]:
         checker.set_opening(opening)
-        closing |= touching(plan.trajectory[-1])
+        closing |= touching(trajectory[-1])
     hit_ids = sorted((moving | closing) - {target_id})
     success = not touched and across <= config.centre_tolerance_m
     return Judgement(bool(hit_ids), tuple(hit_ids), success, touched, across, bool(closing - moving - {target_id}))
@@ -154,8 +157,10 @@ def condition_scene(
         clouds = [visible[i] for i, _ in known]  # the planner knows only the detected berries
     elif completed_dir is not None:
         clouds = [read_cloud(completed_dir / truth.name / f"{i:03d}.ply").points for i, _ in known]
-    else:
+    elif completer is not None:
         clouds = [_complete_one(completer, visible[i]) for i, _ in known]
+    else:
+        raise ConfigError(f"condition {condition!r} needs a completer or a folder of completions")
     return Scene([Berry(i, b.kind, c) for (i, b), c in zip(known, clouds)], truth.camera_to_base, np.empty((0, 3)))
 
 

@@ -95,7 +95,7 @@ class PlanResult:
     def to_dict(self, robot: Z1) -> dict:
         """The JSON record written as ``plan.json`` (poses as 4x4 row-major lists)."""
         base_to_camera = np.linalg.inv(robot.camera_to_base)
-        doc = {
+        doc: dict[str, object] = {
             "status": "planned" if self.trajectory is not None else "no_plan",
             "reason": self.reason,
             "target_id": self.target_id,

@@ -17,7 +17,7 @@ published defaults), then farthest-point sampling to ``points``.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated
@@ -39,7 +39,7 @@ from stbtools.io.masks import write_id_masks
 from stbtools.io.truth import read_scene_truth, write_scene_truth
 from stbtools.metrics import nearest_distances
 from stbtools.optional import require
-from stbtools.segment import extract_instances
+from stbtools.segment import extract_instances, kept_cloud
 from stbtools.synth.render import Render, render
 from stbtools.synth.scene import Scene, SceneConfig, check_scene_config, sample_scene
 from stbtools.synth.sensor import SensorConfig, simulate_depth
@@ -109,7 +109,7 @@ def template_points(mesh: Mesh, count: int) -> np.ndarray:
     return sample_to_count(dense, count, rng)
 
 
-def _coco(frame_id: str, ids: np.ndarray, labels: dict[int, str], camera) -> dict:
+def _coco(frame_id: str, ids: np.ndarray, labels: Mapping[int, str], camera) -> dict:
     """One image's COCO record with an uncompressed RLE mask (column-major runs) per berry."""
     annotations = []
     column_major = ids.T.ravel()  # COCO runs go down the columns; one transpose for every berry
@@ -202,7 +202,7 @@ def write_scene(
         f"frames/masks/{frame_id}.json",
     ]
     detections = [Instance(k, b.label, 1.0, ideal.instance_ids == k) for k, b in visible.items()]
-    extracted = {i.id: i.cloud.points for i in extract_instances(denoise_frame(frame), detections).instances}
+    extracted = {i.id: kept_cloud(i).points for i in extract_instances(denoise_frame(frame), detections).instances}
     records = []
     for berry in scene.berries:
         silhouette = _silhouette(scene.objects[berry.id - 1].mesh, camera)
@@ -332,7 +332,8 @@ def synthesize_folder(
 def write_summary(root: Path, frames: list[str], settings: dict) -> None:
     """Merge the per-scene COCO files into ``coco.json`` and write ``dataset.json``: seed,
     config, counts and the pairs of each split."""
-    images, annotations = [], []
+    images: list[dict] = []
+    annotations: list[dict] = []
     pairs: dict[str, list[str]] = {s: [] for s in SPLITS}
     counts = {"scenes": len(frames), "berries": 0, "visible_berries": 0, "ripe": 0, "unripe": 0, "pairs": 0}
     for image_id, frame_id in enumerate(frames, 1):

@@ -22,10 +22,10 @@ from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.masks import write_id_masks
 from stbtools.io.scene import write_scene
 from stbtools.io.truth import TRUTH_FILE, TruthScene, write_truth
-from stbtools.segment import extract_instances
+from stbtools.segment import extract_instances, kept_cloud
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, SyntheticFrame, berry_scene, render
 from stbtools.synth.sensor import SensorConfig, simulate_depth
-from stbtools.types import Camera, Cloud, Frame, Instance
+from stbtools.types import Camera, Cloud, Frame, Instance, as_ripeness
 
 # Visible pixels a berry needs to count as detected (of a 640x480 frame: a berry 0.4 m away covers
 # about 1,700).
@@ -130,9 +130,9 @@ def visible_points(truth: TruthScene, min_pixels: int, sensed: bool = False) -> 
         rng = np.random.default_rng(zlib.crc32(truth.name.encode()))
         raw = simulate_depth(depth, cam, rng, SensorConfig(), incidence_cos=cosine)
         frame = Frame(truth.name, np.zeros((cam.height, cam.width, 3), np.uint8), raw, cam)
-        detections = [Instance(truth.ids[k], truth.berries[k].kind, 1.0, index == k) for k in seen]
+        detections = [Instance(truth.ids[k], as_ripeness(truth.berries[k].kind), 1.0, index == k) for k in seen]
         found = extract_instances(denoise_frame(frame), detections).instances
-        return {i.id: i.cloud.points for i in found}
+        return {i.id: kept_cloud(i).points for i in found}
     pixels = np.flatnonzero(index >= 0)
     points = cam.backproject(depth, pixels)
     owner = index.ravel()[pixels]

@@ -49,8 +49,9 @@ def raycasting_scene(scene: Scene):
     import open3d as o3d
 
     raycaster = o3d.t.geometry.RaycastingScene()
+    tensor = o3d.core.Tensor.from_numpy
     for obj in scene.objects:
-        raycaster.add_triangles(obj.mesh.vertices.astype(np.float32), obj.mesh.faces.astype(np.uint32))
+        raycaster.add_triangles(tensor(obj.mesh.vertices.astype(np.float32)), tensor(obj.mesh.faces.astype(np.uint32)))
     return raycaster
 
 
@@ -70,7 +71,7 @@ def cast(scene: Scene, closed_form_background: bool = True) -> tuple[np.ndarray,
     region = _foreground_region(scene) if closed_form_background and len(background) == 1 else None
     planes = _convex_planes(scene.objects[background[0]].mesh) if region is not None else None
     units = _unit_directions(camera)  # (3, h * w)
-    if planes is None:
+    if region is None or planes is None:  # planes is None whenever region is
         cast = np.arange(camera.height * camera.width)
         depth = np.zeros(len(cast), np.float32)
         index = np.full(len(cast), -1, np.int32)
@@ -82,7 +83,8 @@ def cast(scene: Scene, closed_form_background: bool = True) -> tuple[np.ndarray,
         index = np.where(hit, np.int32(background[0]), np.int32(-1))
     import open3d as o3d
 
-    hits = raycasting_scene(scene).cast_rays(o3d.core.Tensor(camera_rays(camera).reshape(-1, 6)[cast]))
+    rays = o3d.core.Tensor.from_numpy(camera_rays(camera).reshape(-1, 6)[cast])
+    hits = raycasting_scene(scene).cast_rays(rays)
     t = hits["t_hit"].numpy()
     depth[cast] = np.where(np.isfinite(t), t, 0.0)
     # Open3D's invalid geometry id is 0xFFFFFFFF, which read as int32 is the -1 of "no hit".

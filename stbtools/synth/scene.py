@@ -26,7 +26,7 @@ from stbtools.cad import (
 )
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import ConfigError
-from stbtools.types import Camera, Mesh
+from stbtools.types import Camera, Mesh, Ripeness
 
 # D435i colour presets (design section 6); 848x480 is the depth stream's native size.
 CAMERA_PRESETS: dict[str, Camera] = {
@@ -99,7 +99,7 @@ class Berry:
     coordinates (``shape`` is None for a given template), and ``pose`` (4, 4) object-to-camera."""
 
     id: int
-    label: str
+    label: Ripeness
     colour: str
     template: Mesh
     pose: np.ndarray
@@ -176,8 +176,13 @@ def sample_scene(
     placed: list[tuple[np.ndarray, float]] = []
     berries, objects, extras = [], [], []
     for k in range(1, count + 1):
-        shape = None if template is not None else sample_shape(rng, shapes)
-        mesh, calyx = (template, None) if template is not None else strawberry_parts(shape)
+        shape: StrawberryShape | None
+        calyx: Mesh | None
+        if template is None:
+            shape = sample_shape(rng, shapes)
+            mesh, calyx = strawberry_parts(shape)
+        else:
+            shape, mesh, calyx = None, template, None
         radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
         centre = _place(rng, config, radius, placed)
         up = _rotation(rng.normal(size=3) * [1, 1, 0] + [1e-9, 0, 0], np.radians(rng.uniform(*config.tilt_deg)))
@@ -185,7 +190,7 @@ def sample_scene(
         # Object y (towards the calyx) to the tilted up axis, spun about it at random.
         spin = _rotation(axis, rng.uniform(0, 2 * np.pi))
         world_from_object = _matrix(spin @ up @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), centre)
-        label = "unripe" if rng.random() < config.unripe_fraction else "ripe"
+        label: Ripeness = "unripe" if rng.random() < config.unripe_fraction else "ripe"
         colour = "red" if label == "ripe" else ("white" if rng.random() < config.white_fraction else "green")
         pose = camera_from_world @ world_from_object
         berries.append(Berry(k, label, colour, mesh, pose, shape))
