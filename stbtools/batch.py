@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextvars
 import ctypes
 import datetime
+import fcntl
 import functools
 import hashlib
 import json
@@ -165,47 +166,60 @@ class OutputFolder:
         if self.root.exists() and not self.root.is_dir():
             raise OutputConflictError("output exists and is not a folder", self.root)
         refuse_inputs_inside(self.root, inputs)
+        self._lock = _FolderLock(self.root)
         try:
-            holds_files = self.root.is_dir() and any(self.root.iterdir())
-        except OSError as exc:
-            raise OutputConflictError(f"cannot read the output folder: {exc.strerror or exc}", self.root) from None
-        if manifest_path.exists():
-            self._check_stage(manifest_path)
-            if overwrite:
-                self._clear()
+            try:
+                holds_files = any(self.root.iterdir())
+            except OSError as exc:
+                raise OutputConflictError(f"cannot read the output folder: {exc.strerror or exc}", self.root) from None
+            if manifest_path.exists():
+                self._check_stage(manifest_path)
+                if overwrite:
+                    self._clear()
+                else:
+                    self._check_config(manifest_path)
+                    _remove_temporaries(self.root)
+            elif holds_files:
+                raise OutputConflictError(
+                    "output folder is not empty and holds no stbtools manifest; choose an empty folder", self.root
+                )
+            run = {"started": _now(), "ended": None, "command": [Path(sys.argv[0]).name, *sys.argv[1:]], **provenance()}
+            if manifest_path.exists():
+                self.manifest = self._manifest(manifest_path)
+                self.manifest["runs"] = [*self.manifest.get("runs", []), run][
+                    -20:
+                ]  # the latest runs; a resumed batch has several
             else:
-                self._check_config(manifest_path)
-                _remove_temporaries(self.root)
-        elif holds_files:
-            raise OutputConflictError(
-                "output folder is not empty and holds no stbtools manifest; choose an empty folder", self.root
-            )
-        run = {"started": _now(), "ended": None, "command": [Path(sys.argv[0]).name, *sys.argv[1:]], **provenance()}
-        if manifest_path.exists():
-            self.manifest = self._manifest(manifest_path)
-            self.manifest["runs"] = [*self.manifest.get("runs", []), run][
-                -20:
-            ]  # the latest runs; a resumed batch has several
-        else:
-            self.manifest = {
-                "tool": "stbtools",
-                "version": __version__,
-                "stage": stage,
-                "config": self.config,
-                "command": run["command"],
-                "runs": [run],
-            }
-        try:
-            write_json(manifest_path, self.manifest)
-        except OSError as exc:
-            raise OutputConflictError(f"cannot write to the output folder: {exc.strerror or exc}", self.root) from None
+                self.manifest = {
+                    "tool": "stbtools",
+                    "version": __version__,
+                    "stage": stage,
+                    "config": self.config,
+                    "command": run["command"],
+                    "runs": [run],
+                }
+            try:
+                write_json(manifest_path, self.manifest)
+            except OSError as exc:
+                raise OutputConflictError(
+                    f"cannot write to the output folder: {exc.strerror or exc}", self.root
+                ) from None
+        except BaseException:
+            self._lock.close()  # a refused folder is not kept locked
+            raise
         self.records = self._read_log()
+
+    def __getstate__(self) -> dict:
+        # Sent to Dask workers with a stage's closure: the lock stays with the process that holds it.
+        return {k: v for k, v in self.__dict__.items() if k != "_lock"}
 
     def close(self) -> None:
         """Record the end of this run in the manifest (run times are kept out of every output that
-        is compared byte for byte)."""
+        is compared byte for byte) and let other processes write here again."""
         self.manifest["runs"][-1]["ended"] = _now()
         write_json(self.root / MANIFEST, self.manifest)
+        if hasattr(self, "_lock"):
+            self._lock.close()
 
     def _manifest(self, path: Path) -> dict:
         try:
@@ -391,6 +405,34 @@ def refuse_inputs_inside(root: Path, inputs: Iterable[str | Path]) -> None:
             raise OutputConflictError(f"the output folder {what}; choose another folder", root)
 
 
+class _FolderLock:
+    """An OS lock on a folder itself (flock on its descriptor: no file is left in it), refusing a
+    second stbtools process that would write there. The kernel releases it when the process ends,
+    however it ends; forked workers drop their inherited copy (:func:`_init_worker`)."""
+
+    held: set[int] = set()
+
+    def __init__(self, root: Path):
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            self.fd = os.open(root, os.O_RDONLY)
+        except OSError as exc:
+            raise OutputConflictError(f"cannot write to the output folder: {exc.strerror or exc}", root) from None
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self.fd)
+            raise OutputConflictError(
+                "another stbtools process is writing into this folder; wait for it or choose another", root
+            ) from None
+        _FolderLock.held.add(self.fd)
+
+    def close(self) -> None:
+        if self.fd in _FolderLock.held:
+            _FolderLock.held.discard(self.fd)
+            os.close(self.fd)
+
+
 def _remove_temporaries(root: Path) -> None:
     """Delete what :func:`stbtools.io.atomic.atomic_write` leaves when a run is killed mid-write."""
     for tmp in root.rglob(".*.tmp"):
@@ -427,6 +469,9 @@ def _init_worker(
     global _worker_process
     _worker_process = process
     _die_with(parent)
+    for fd in list(_FolderLock.held):  # the parent's folder locks are the parent's alone
+        os.close(fd)
+    _FolderLock.held.clear()
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)  # a core per worker, not every core per worker
     with counter.get_lock():
@@ -565,14 +610,16 @@ def run_batch(
             report(outcomes[sample.id])
         else:
             todo.append(sample)
-    if execution.dask_scheduler:
-        results = _dask_results(process, todo, execution.dask_scheduler)
-    else:
-        results = _local_results(process, todo, execution.workers)
-    for sample, (status, written, message) in results:
-        outcome = Outcome(sample.id, status, written, message)
-        output.record(sample.id, hashes[sample.id], outcome)
-        outcomes[sample.id] = outcome
-        report(outcome)
-    output.close()
+    try:
+        if execution.dask_scheduler:
+            results = _dask_results(process, todo, execution.dask_scheduler)
+        else:
+            results = _local_results(process, todo, execution.workers)
+        for sample, (status, written, message) in results:
+            outcome = Outcome(sample.id, status, written, message)
+            output.record(sample.id, hashes[sample.id], outcome)
+            outcomes[sample.id] = outcome
+            report(outcome)
+    finally:
+        output.close()
     return [outcomes[s.id] for s in samples]

@@ -25,7 +25,7 @@ from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import read_json, write_bytes, write_json
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 from stbtools.io.images import decode_image
-from stbtools.io.paths import check_name, referenced
+from stbtools.io.paths import check_name, leaves_folder, referenced
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
 
 SPLITS = ("train", "val", "test")
@@ -63,21 +63,34 @@ def validate(folder: str | Path) -> dict:
     if not (folder / MANIFEST).is_file() or not (folder / LOG).is_file():
         raise InputError(f"no {MANIFEST} and {LOG}: not an stbtools dataset folder", folder)
     problems, files = [], 0
-    for number, line in enumerate((folder / LOG).read_text().splitlines(), 1):
+    try:
+        lines = (folder / LOG).read_bytes().decode("utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"unreadable batch log: {exc}", folder / LOG) from None
+    for number, line in enumerate(lines, 1):
         try:
             record = json.loads(line)
-        except json.JSONDecodeError:
+        except (json.JSONDecodeError, RecursionError):
             problems.append({"path": LOG, "problem": f"line {number} is not JSON (a killed run?)"})
+            continue
+        outputs = record.get("outputs") if isinstance(record, dict) else None
+        if not isinstance(outputs, list) or not all(isinstance(o, str) for o in outputs):
+            problems.append({"path": LOG, "problem": f"line {number} is not a batch record (no list of outputs)"})
             continue
         if record.get("status") != "done":
             continue
-        for out in record["outputs"]:
+        sizes = record.get("sizes") if isinstance(record.get("sizes"), dict) else {}
+        digests = record.get("sha256") if isinstance(record.get("sha256"), dict) else {}
+        for out in outputs:
+            if leaves_folder(out):
+                problems.append({"path": LOG, "problem": f"line {number} lists {out!r}, outside the folder"})
+                continue
             files += 1
             path = folder / out
             if not path.is_file():
                 problems.append({"path": out, "problem": "missing"})
                 continue
-            size, digest = record.get("sizes", {}).get(out), record.get("sha256", {}).get(out)
+            size, digest = sizes.get(out), digests.get(out)
             if size is not None and path.stat().st_size != size:
                 problems.append({"path": out, "problem": f"size {path.stat().st_size} bytes, manifest says {size}"})
             elif digest is not None and hash_bytes(path) != digest:

@@ -90,6 +90,8 @@ def run_folder(
     src, out = Path(src), Path(out)
     if not src.is_dir():
         raise InputError("frames folder not found", src)
+    if out.exists() and not out.is_dir():
+        raise InputError("output exists and is not a folder", out)
     if out.exists() and any(out.iterdir()) and not (out / CONFIG_FILE).exists():
         raise InputError("output folder is not empty and is no `stbtools run` output; choose another", out)
     if config.segment.masks not in ("auto", "colour"):  # a bad mask source fails before any stage runs

@@ -36,6 +36,9 @@ from stbtools.io.scene import write_instances
 from stbtools.types import Cloud, Instance, Ripeness
 
 OutlierMethod = Literal["mad", "statistical", "radius", "none"]
+# Bounds of cloud clustering (split_clusters): points, and neighbour pairs (16 bytes each).
+MAX_CLUSTER_POINTS = 5_000_000
+MAX_CLUSTER_LINKS = 100_000_000
 
 
 @dataclass(frozen=True)
@@ -131,7 +134,15 @@ def split_clusters(points: np.ndarray, config: SegmentConfig = SegmentConfig()) 
     least ``config.min_points`` points, after the outlier filter, is one berry. Returns the index
     arrays into (n, 3) ``points``, largest cluster first.
     """
-    pairs = cKDTree(points).query_pairs(config.cluster_link_m, output_type="ndarray")
+    if len(points) > MAX_CLUSTER_POINTS:
+        raise InputError(f"a scene cloud of {len(points)} points is more than the {MAX_CLUSTER_POINTS} split into "
+                         "berries here (a D435i frame has at most 1,000,000): thin it first")  # fmt: skip
+    tree = cKDTree(points)
+    links = int(tree.query_ball_point(points, config.cluster_link_m, return_length=True).sum())
+    if links > MAX_CLUSTER_LINKS:  # the pairs below would take more memory than the machine may have
+        raise InputError(f"the scene cloud is too dense to split: {links} neighbour pairs within cluster_link_m "
+                         f"{config.cluster_link_m} m (at most {MAX_CLUSTER_LINKS}); lower cluster_link_m or thin it")  # fmt: skip
+    pairs = tree.query_pairs(config.cluster_link_m, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
     _, labels = connected_components(graph, directed=False)
     clusters = []

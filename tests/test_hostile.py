@@ -139,3 +139,157 @@ def test_a_hostile_sample_name_is_escaped_in_the_report(tmp_path):
     assert hostile not in page and hostile not in markdown
     assert "&lt;img src=x onerror=alert(1)&gt;" in page
     assert "&lt;img src=x onerror=alert(1)&gt;" in markdown
+
+
+# --- hangs, crashes and numbers that would poison a result ------------------------------------------
+
+
+def test_a_crafted_recording_that_hangs_librealsense_is_one_line(tmp_path, monkeypatch):
+    pytest.importorskip("pyrealsense2")
+    rosbag2 = pytest.importorskip("rosbags.rosbag2")
+    from rosbags.typesys import Stores, get_typestore
+
+    import stbtools.capture.realsense as realsense
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    text = store.types["std_msgs/msg/String"]
+    with rosbag2.Writer(tmp_path / "crafted", version=8) as writer:  # the topics of a recording, nothing else
+        for stamp, topic in enumerate(("/file_version", "/device_0/sensor_1/Color_0/image/data"), 1):
+            connection = writer.add_connection(topic, text.__msgtype__, typestore=store)
+            writer.write(connection, stamp, store.serialize_cdr(text(data="5"), text.__msgtype__))
+    monkeypatch.setattr(realsense, "PROBE_TIMEOUT_S", 3)
+    result = stb("capture", "convert", tmp_path / "crafted" / "crafted.db3", tmp_path / "out")
+    assert result.exit_code == 2
+    assert "librealsense did not open the recording within 3 s" in result.output
+
+
+def test_a_bad_dask_address_fails_at_once(synthetic_frames, tmp_path):
+    result = stb("denoise", synthetic_frames, tmp_path / "out", "--dask-scheduler", "not a url")
+    assert result.exit_code == 2 and "is not a scheduler address" in result.output
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("cx", float("nan"), "NaN is not a JSON number"),
+    ("cx", 1e300, "cx must be a finite number of sensible size"),
+    ("fx", -612.0, "fx must be positive"),
+    ("width", 640.5, "is not a whole number"),
+])  # fmt: skip
+def test_bad_intrinsics_are_refused_before_any_frame_is_written(frames_copy, tmp_path, key, value, message):
+    camera = json.loads((frames_copy / "camera.json").read_text())
+    camera[key] = value
+    (frames_copy / "camera.json").write_text(json.dumps(camera))
+    result = stb("denoise", frames_copy, tmp_path / "out")
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_zero_quaternion_in_tum_ground_truth_is_one_line(tmp_path):
+    from test_capture_tum import tum_sequence
+
+    seq, _ = tum_sequence(tmp_path)
+    lines = (seq / "groundtruth.txt").read_text().splitlines()
+    words = lines[3].split()
+    lines[3] = " ".join(words[:4] + ["0", "0", "0", "0"])
+    (seq / "groundtruth.txt").write_text("\n".join(lines) + "\n")
+    result = stb("capture", "convert", seq, tmp_path / "out")
+    assert result.exit_code == 2 and "has a zero quaternion (not a rotation)" in result.output
+
+
+def test_tum_lists_out_of_order_are_read_in_time_order(tmp_path):
+    from test_capture_tum import tum_sequence
+
+    seq, _ = tum_sequence(tmp_path)
+    head, *entries = (seq / "rgb.txt").read_text().splitlines()[1:]
+    (seq / "rgb.txt").write_text("\n".join([head, *entries[::-1]]) + "\n")
+    result = stb("capture", "convert", seq, tmp_path / "out", "--start-s", "0.05")
+    assert result.exit_code == 0, result.output
+    assert len(json.loads((tmp_path / "out" / "frames.json").read_text())["frames"]) == 4
+
+
+def test_a_scene_cloud_too_large_to_cluster_is_one_line(tmp_path, monkeypatch):
+    import stbtools.segment as segment
+    from stbtools.io.clouds import write_ply
+    from stbtools.types import Cloud
+
+    write_ply(tmp_path / "clouds" / "s.ply", Cloud(np.random.default_rng(0).normal(size=(500, 3)) * 0.01 + [0, 0, 0.4]))
+    monkeypatch.setattr(segment, "MAX_CLUSTER_POINTS", 100)
+    result = stb("segment", tmp_path / "clouds", tmp_path / "out")
+    assert result.exit_code == 1 and "a scene cloud of 500 points is more than the 100" in result.output
+
+
+@pytest.mark.parametrize("name", [".x.tmp", "a" * 300])
+def test_names_that_cannot_name_an_output_fail_alone(tmp_path, name):
+    pairs = _pairs(tmp_path / "pairs", ["good"])
+    shutil.copy(pairs / "good.npz", pairs / f"{name[:250]}.npz")
+    result = stb("complete", pairs, tmp_path / "out", "--method", "none")
+    assert result.exit_code == 1 and "cannot name an output" in result.output
+    assert (tmp_path / "out" / "good.ply").exists() and not list((tmp_path / "out").glob(".x*"))
+
+
+def test_an_empty_ground_truth_is_named_and_leaves_nothing(tmp_path):
+    pairs = _pairs(tmp_path / "pairs", ["good"])
+    write_pair(pairs / "empty.npz", CompletionPair(np.random.default_rng(0).normal(size=(50, 3)) * 0.01 + [0, 0, 0.4],
+                                                   np.zeros((0, 3)), np.eye(4)))  # fmt: skip
+    result = stb("complete", pairs, tmp_path / "out", "--method", "none")
+    assert result.exit_code == 1 and f"{pairs / 'empty.npz'}: the ground truth holds no points" in result.output
+    assert not (tmp_path / "out" / "empty.ply").exists()
+
+
+def test_a_frame_without_berries_is_an_empty_valid_result(frames_copy, tmp_path):
+    import cv2
+
+    ids = cv2.imread(str(frames_copy / "masks" / "000001.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(frames_copy / "masks" / "000001.png"), np.zeros_like(ids))
+    (frames_copy / "masks" / "000001.json").unlink(missing_ok=True)
+    result = stb("run", frames_copy, tmp_path / "run", "--config", _config(tmp_path, 'method = "none"'))
+    assert result.exit_code == 0, result.output
+    plan = json.loads((tmp_path / "run" / "plans" / "000001" / "plan.json").read_text())
+    assert plan["status"] == "no_plan" and plan["reason"] == "no ripe berry in the scene"
+
+
+def _config(tmp_path: Path, line: str) -> Path:
+    path = tmp_path / "run.toml"
+    path.write_text(f"[complete]\n{line}\n")
+    return path
+
+
+def test_workers_die_with_their_parent(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = f"""
+import os, time
+from stbtools.batch import ExecutionConfig, OutputFolder, Sample, execution, run_batch
+def process(sample):
+    open(os.path.join({str(tmp_path)!r}, f"worker-{{os.getpid()}}"), "w").close()
+    time.sleep(60)
+    return []
+with execution(ExecutionConfig(workers=2)):
+    run_batch([Sample(str(k), ()) for k in range(4)], process, OutputFolder({str(tmp_path / "out")!r}, "sleep", {{}}))
+"""
+    parent = subprocess.Popen([sys.executable, "-c", script])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and len(list(tmp_path.glob("worker-*"))) < 2:
+        time.sleep(0.05)
+    workers = [int(p.name.split("-")[1]) for p in tmp_path.glob("worker-*")]
+    assert len(workers) == 2
+    parent.send_signal(signal.SIGKILL)  # the parent alone
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(pid) for pid in workers):
+        time.sleep(0.05)
+    assert not any(_alive(pid) for pid in workers)
+
+
+def _alive(pid: int) -> bool:
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    status = open(f"/proc/{pid}/status").read() if os.path.exists(f"/proc/{pid}/status") else ""
+    return "zombie" not in status

@@ -100,7 +100,7 @@ def test_missing_and_corrupt_parts_are_listed(results, tmp_path):
     (broken / "plan-evaluate" / "manifest.json").write_text("")
     doc = write_report(broken, tmp_path / "rep")
     problems = {m["path"]: m["problem"] for m in doc["missing"]}
-    assert problems["complete/none/p1.metrics.json"].startswith("unreadable: Expecting property name")
+    assert problems["complete/none/p1.metrics.json"].startswith("unreadable: malformed JSON: Expecting property name")
     assert problems["complete/none/p2.ply"] == "missing (listed as written for sample 'p2')"
     assert problems["plan-evaluate/manifest.json"].startswith("unreadable")
     none = next(c for c in doc["completion"] if c["method"] == "none")
@@ -130,6 +130,7 @@ def test_not_a_results_folder_is_one_line(tmp_path):
     assert f"error: {tmp_path / 'nope'}: results folder not found" in result.output
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert runner.invoke(app, [str(empty), str(tmp_path / "rep")]).exit_code == 0
-    doc = json.loads((tmp_path / "rep" / "report.json").read_text())
-    assert doc["missing"] == [{"path": ".", "problem": "no manifest.json anywhere: not a folder of stbtools results"}]
+    result = runner.invoke(app, [str(empty), str(tmp_path / "rep")])
+    assert result.exit_code == 2  # an empty report of nothing would pass for a result
+    assert f"error: {empty}: no manifest.json anywhere below: not a folder of stbtools results" in result.output
+    assert not (tmp_path / "rep").exists()

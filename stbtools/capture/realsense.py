@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import queue
 import sqlite3
+import subprocess
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -22,6 +24,7 @@ import numpy as np
 
 from stbtools.capture import CaptureConfig, CapturedFrame, Item, Source
 from stbtools.errors import InputError
+from stbtools.geometry import check_rotation
 from stbtools.optional import require
 from stbtools.types import Camera
 
@@ -78,6 +81,7 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     rs = require("pyrealsense2", "realsense")
     if not path.is_file():
         raise InputError("a RealSense recording must be a .bag or .db3 file", path)
+    _probe(path)
     try:
         device = rs.context().load_device(str(path))
     except RuntimeError as exc:
@@ -97,7 +101,7 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     (colour_sensor, colour), (depth_sensor, depth) = profiles[rs.stream.color], profiles[rs.stream.depth]
     units = depth_sensor.as_depth_sensor().get_depth_scale()
     camera = _camera(colour.get_intrinsics(), units)
-    aligner = None if _registered(colour, depth) else _Aligner(depth, colour, units)
+    aligner = None if _registered(colour, depth) else _Aligner(depth, colour, units, path)
     notes = [
         f"colour {camera.width}x{camera.height} {str(colour.format()).split('.')[-1]}, depth "
         f"{depth.width()}x{depth.height()}, depth units {_shortest(units):g} m",
@@ -108,6 +112,25 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     player = _Player(rs, playback, [(colour_sensor, colour), (depth_sensor, depth)])
     items = _pairs(rs, player, aligner, config.pair_tolerance_s, path, recorded)
     return Source("realsense", path, camera, items, detect(path) or "", count, notes, player.stop)
+
+
+# librealsense hangs, deaf to signals, on some malformed recordings (topics that look right around
+# messages that are not): each recording is opened first in a child process that can be killed.
+PROBE_TIMEOUT_S = 30
+_PROBE = "import sys, pyrealsense2 as rs; [s.get_stream_profiles() for s in rs.context().load_device(sys.argv[1]).query_sensors()]"
+
+
+def _probe(path: Path) -> None:
+    """:class:`InputError` when librealsense cannot open ``path`` within ``PROBE_TIMEOUT_S``."""
+    try:
+        result = subprocess.run([sys.executable, "-c", _PROBE, str(path)], capture_output=True, text=True,
+                                timeout=PROBE_TIMEOUT_S)  # fmt: skip
+    except subprocess.TimeoutExpired:
+        raise InputError(f"librealsense did not open the recording within {PROBE_TIMEOUT_S} s (a malformed recording?)",
+                         path) from None  # fmt: skip
+    if result.returncode != 0:
+        last = (result.stderr.strip().splitlines() or ["librealsense failed"])[-1]
+        raise InputError(f"cannot play the recording: {last.removeprefix('RuntimeError: ')}", path)
 
 
 class _Player:
@@ -261,12 +284,15 @@ class _Aligner:
     (its corners +-0.5 px) is projected into the colour image and filled with its depth value,
     the nearest winning. Pinhole projection (the recording's distortion is not applied)."""
 
-    def __init__(self, depth, colour, depth_units_m: float):
+    def __init__(self, depth, colour, depth_units_m: float, path: Path):
         self.d, self.c = depth.get_intrinsics(), colour.get_intrinsics()
         self.units = depth_units_m
         extrinsics = depth.get_extrinsics_to(colour)
-        self.rotation = np.reshape(extrinsics.rotation, (3, 3)).T  # librealsense stores it column-major
-        self.translation = np.asarray(extrinsics.translation)  # metres
+        # librealsense stores the rotation column-major; a recording's may be anything at all.
+        self.rotation = check_rotation(np.reshape(extrinsics.rotation, (3, 3)).T, "the depth-to-colour rotation", path)
+        self.translation = np.asarray(extrinsics.translation, np.float64)  # metres
+        if not np.isfinite(self.translation).all():
+            raise InputError("the depth-to-colour translation holds NaN or infinite values", path)
 
     def __call__(self, depth: np.ndarray) -> np.ndarray:
         d, c = self.d, self.c

@@ -73,6 +73,10 @@ def reports_errors(fn: Callable) -> Callable:
         except StbError as exc:
             error_line(str(exc))
             raise typer.Exit(exc.exit_code) from None
+        except OSError as exc:  # the file system refused: a full disk, a read-only folder, a name too long
+            where = f"{exc.filename}: " if exc.filename else ""
+            error_line(f"{where}{exc.strerror or exc}")
+            raise typer.Exit(2) from None
         except KeyboardInterrupt:
             error_line("interrupted; what was written is complete, and the same command resumes")
             raise typer.Exit(130) from None

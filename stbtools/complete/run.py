@@ -58,6 +58,8 @@ def complete_folder(
     def complete_partial(sample: Sample) -> list[str]:
         pair = read_partial(sample.inputs[0])
         truth = pair.complete if pair.complete is not None else _ground_truth(gt_dir, sample.id)
+        if truth is not None and len(truth) == 0:  # checked before anything is written
+            raise InputError("the ground truth holds no points", sample.inputs[0])
         try:
             (completed,) = completer.complete([pair.partial])
         except InputError as exc:

@@ -40,7 +40,8 @@ def input_files(path: str | Path, suffixes: tuple[str, ...], what: str) -> list[
     if not path.is_dir():
         raise InputError("no such file or folder", path)
     try:
-        files = sorted(p for p in path.iterdir() if p.suffix.lower() in suffixes and p.is_file())
+        # A FIFO or device with an input's name is listed, to fail as its sample ("not a regular file").
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in suffixes and not p.is_dir())
     except OSError as exc:
         raise InputError(f"cannot list the folder: {exc.strerror or exc}", path) from None
     if not files:

@@ -9,13 +9,17 @@ unreadable is listed under ``missing`` with the reason, and the rest of the repo
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from stbtools import __version__
 from stbtools.batch import LOG, MANIFEST
 from stbtools.complete.run import FRAMES_INPUT
+from stbtools.errors import InputError
+from stbtools.io.atomic import read_json
 from stbtools.metrics import DEFINITIONS
 
 # The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
@@ -38,13 +42,37 @@ class Problems:
 
     def read_json(self, path: Path):
         """Parsed JSON of ``path``, or None with the problem recorded."""
-        try:
-            return json.loads(path.read_text())
-        except FileNotFoundError:
+        if not path.exists():
             self.add(path, "missing")
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            self.add(path, f"unreadable: {exc}")
+            return None
+        try:
+            return read_json(path)
+        except InputError as exc:
+            self.add(path, f"unreadable: {exc.message}")
         return None
+
+
+def _number(value: object) -> float | None:
+    """A finite number as a float, else None (a hand-edited or foreign file holds anything)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return None
+    return float(value)
+
+
+def _text(value: object, default: str = "") -> str:
+    return value if isinstance(value, str) else default
+
+
+def _manifest_view(manifest: dict) -> dict:
+    """The fields of a manifest the report shows, each of the type it must be."""
+    command = manifest.get("command")
+    config = manifest.get("config")
+    return {
+        "stage": _text(manifest.get("stage"), "?"),
+        "version": _text(manifest.get("version")) or None,
+        "command": " ".join(map(str, command)) if isinstance(command, list) else _text(command),
+        "config": config if isinstance(config, dict) else {},
+    }
 
 
 def _relative(path: Path, root: Path) -> str:
@@ -83,9 +111,14 @@ def batch_records(folder: Path, problems: Problems) -> list[dict]:
     for line in lines:
         try:
             record = json.loads(line)
-            records[record["sample"]] = record
-        except (json.JSONDecodeError, KeyError, TypeError):
+        except (json.JSONDecodeError, RecursionError):
+            record = None
+        outputs = record.get("outputs", []) if isinstance(record, dict) else None
+        if not isinstance(record, dict) or not isinstance(record.get("sample"), str) or not isinstance(outputs, list):
             bad += 1
+            continue
+        records[record["sample"]] = record | {"outputs": [o for o in outputs if isinstance(o, str)],
+                                              "message": _text(record.get("message"))}  # fmt: skip
     if bad:
         problems.add(path, f"{bad} unreadable line(s)")
     for record in records.values():
@@ -111,21 +144,21 @@ def statistics(values: list[float]) -> dict:
 
 def completion_section(folder: Path, manifest: dict, root: Path, problems: Problems) -> dict:
     """One completion method: per-sample scores and their statistics, best and worst samples."""
-    rows = []
+    rows: list[dict[str, Any]] = []
     for path in sorted(folder.glob("*.metrics.json")):
         row = problems.read_json(path)
-        if isinstance(row, dict) and isinstance(row.get(CD_KEY), (int, float)):
-            rows.append({"sample": row.get("sample", path.name.removesuffix(".metrics.json")), **row})
+        if isinstance(row, dict) and _number(row.get(CD_KEY)) is not None:
+            scores = {key: _number(row.get(key)) for key in (CD_KEY, *SCORE_KEYS)}
+            rows.append({"sample": _text(row.get("sample")) or path.name.removesuffix(".metrics.json"), **scores})
         elif row is not None:
             problems.add(path, f"no '{CD_KEY}' in the metrics file")
     ranked = sorted(rows, key=lambda r: (r[CD_KEY], r["sample"]))
-    config = manifest.get("config", {})
     return {
-        "method": config.get("method", "?"),
+        "method": _text(_manifest_view(manifest)["config"].get("method"), "?"),
         "folder": _relative(folder, root),
         "samples": len(rows),
         CD_KEY: statistics([r[CD_KEY] for r in rows]),
-        **{key: statistics([r[key] for r in rows if key in r]) for key in SCORE_KEYS},
+        **{key: statistics([r[key] for r in rows if r[key] is not None]) for key in SCORE_KEYS},
         "best": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[:RANKED]],
         "worst": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[::-1][:RANKED]],
         "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in SCORE_KEYS}} for r in rows],
@@ -136,14 +169,16 @@ def planning_section(folder: Path, manifest: dict, root: Path, problems: Problem
     """``plan evaluate`` results: rho_a, rho_s, rho_s/rho_a, rho_h with counts, per condition."""
     from stbtools.plan.evaluate import summarise_attempts  # the definition the evaluation uses
 
-    conditions = tuple(manifest.get("config", {}).get("conditions", ()))
+    listed = _manifest_view(manifest)["config"].get("conditions")
+    conditions = tuple(c for c in listed if isinstance(c, str)) if isinstance(listed, list) else ()
     scenes = []
     for path in sorted(folder.glob("*.json")):
         if path.name in (MANIFEST, "summary.json"):
             continue
         doc = problems.read_json(path)
         if isinstance(doc, dict) and isinstance(doc.get("conditions"), dict):
-            scenes.append(doc)
+            scenes.append({"conditions": {name: [_attempt(a) for a in attempts if isinstance(a, dict)]
+                                          for name, attempts in doc["conditions"].items() if isinstance(attempts, list)}})  # fmt: skip
         elif doc is not None:
             problems.add(path, "not a per-scene evaluation file")
     return {
@@ -151,6 +186,11 @@ def planning_section(folder: Path, manifest: dict, root: Path, problems: Problem
         "scenes": len(scenes),
         "conditions": summarise_attempts(scenes, conditions),
     }
+
+
+def _attempt(record: dict) -> dict:
+    """An attempt's verdicts as booleans (anything but true is false)."""
+    return {key: record.get(key) is True for key in ("planned", "success", "hit")}
 
 
 def plans_section(folder: Path, root: Path, problems: Problems) -> dict:
@@ -162,9 +202,9 @@ def plans_section(folder: Path, root: Path, problems: Problems) -> dict:
             rows.append(
                 {
                     "frame": _relative(path.parent, folder),
-                    "status": doc.get("status"),
-                    "target_id": doc.get("target_id"),
-                    "reason": doc.get("reason", ""),
+                    "status": _text(doc.get("status"), "?"),
+                    "target_id": doc.get("target_id") if isinstance(doc.get("target_id"), int) else None,
+                    "reason": _text(doc.get("reason")),
                 }
             )
     return {
@@ -180,7 +220,10 @@ def dataset_section(folder: Path, root: Path, problems: Problems) -> dict | None
     doc = problems.read_json(folder / "dataset.json")
     if not isinstance(doc, dict):
         return None
-    return {"folder": _relative(folder, root), "seed": doc.get("seed"), "counts": doc.get("counts", {})}
+    counts = doc.get("counts")
+    counts = {k: v for k, v in counts.items() if _number(v) is not None} if isinstance(counts, dict) else {}
+    return {"folder": _relative(folder, root), "seed": doc.get("seed") if isinstance(doc.get("seed"), int) else None,
+            "counts": counts}  # fmt: skip
 
 
 def qa_section(path: Path, root: Path, problems: Problems) -> dict | None:
@@ -190,8 +233,13 @@ def qa_section(path: Path, root: Path, problems: Problems) -> dict | None:
         if doc is not None:
             problems.add(path, "not a list of QA records")
         return None
-    flagged = [{"sample": r.get("sample"), "reasons": r.get("reasons", [])} for r in doc if r.get("flagged")]
-    return {"file": _relative(path, root), "checked": len(doc), "flagged": flagged}
+    records = [r for r in doc if isinstance(r, dict)]
+    if len(records) < len(doc):
+        problems.add(path, f"{len(doc) - len(records)} QA record(s) are not objects")
+    flagged = [{"sample": _text(r.get("sample"), "?"),
+                "reasons": [str(x) for x in r.get("reasons", [])] if isinstance(r.get("reasons"), list) else []}
+               for r in records if r.get("flagged") is True]  # fmt: skip
+    return {"file": _relative(path, root), "checked": len(records), "flagged": flagged}
 
 
 def assemble(results: str | Path) -> dict:
@@ -216,25 +264,19 @@ def assemble(results: str | Path) -> dict:
     if root.is_dir() and not folders:
         problems.add(root, f"no {MANIFEST} anywhere: not a folder of stbtools results")
     for folder, manifest in folders:
-        stage = manifest.get("stage", "?")
+        view = _manifest_view(manifest)
+        stage = view["stage"]
         records = batch_records(folder, problems)
         report["provenance"].append(
-            {
-                "folder": _relative(folder, root),
-                "stage": stage,
-                "version": manifest.get("version"),
-                "command": " ".join(manifest.get("command", [])),
-                "config": manifest.get("config", {}),
-                "samples": len(records),
-                "failed": sum(r.get("status") == "failed" for r in records),
-            }
-        )
+            {"folder": _relative(folder, root), **view, "samples": len(records),
+             "failed": sum(r.get("status") == "failed" for r in records)}
+        )  # fmt: skip
         report["failures"] += [
-            {"folder": _relative(folder, root), "stage": stage, "sample": r["sample"], "message": r.get("message", "")}
+            {"folder": _relative(folder, root), "stage": stage, "sample": r["sample"], "message": r["message"]}
             for r in records
             if r.get("status") == "failed"
         ]
-        if stage == "complete" and manifest.get("config", {}).get("input") != FRAMES_INPUT:  # frames carry no truth
+        if stage == "complete" and view["config"].get("input") != FRAMES_INPUT:  # frames carry no truth
             report["completion"].append(completion_section(folder, manifest, root, problems))
         elif stage == "plan-evaluate":
             report["planning"].append(planning_section(folder, manifest, root, problems))

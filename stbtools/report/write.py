@@ -7,6 +7,7 @@ import json
 import re
 from pathlib import Path
 
+from stbtools.batch import MANIFEST
 from stbtools.data import data_path
 from stbtools.errors import InputError, OutputConflictError, StbError
 from stbtools.io.atomic import write_bytes, write_json
@@ -34,7 +35,10 @@ def _clouds(results: Path, section: dict, sample: str, pairs: dict[str, Path]) -
     except StbError:
         pass
     if sample in pairs:
-        pair = read_pair(pairs[sample])
+        try:
+            pair = read_pair(pairs[sample])
+        except StbError:  # the render goes without it; the file's fault is the completion stage's to report
+            return clouds
         clouds["partial"] = pair.partial
         if pair.complete is not None:
             clouds["ground truth"] = pair.complete
@@ -100,12 +104,16 @@ def write_report(
     results, out = Path(results), Path(out)
     if not results.is_dir():
         raise InputError("results folder not found", results)
+    if out.exists() and not out.is_dir():
+        raise OutputConflictError("output exists and is not a folder", out)
     if out.exists() and not overwrite and any((out / f).exists() for f in REPORT_FILES):
         raise OutputConflictError("holds a report already; use --overwrite or another folder", out)
     if out.resolve().is_relative_to(results.resolve()):
         raise OutputConflictError("the report folder must not be inside the results folder", out)
     require("jinja2", "report")  # before any work
     report = assemble(results)
+    if not report["provenance"]:
+        raise InputError(f"no {MANIFEST} anywhere below: not a folder of stbtools results", results)
     report["baseline"], report["figures"] = None, {}
     base = None
     if baseline is not None:
