@@ -193,6 +193,8 @@ class ExportConfig:
     """A split file from `dataset split`; empty: the folder's own train/, val/ and test/
     subfolders where it has them (the published data's), else a seed-0 split by berry, 10 % val
     and 10 % test."""
+    resplit: bool = False
+    """Split by berry even where the folder has train/, val/ and test/ subfolders of its own."""
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -235,7 +237,8 @@ def export_folder(
     their folders joined in with ``__``. ``out/split.json`` records the split used.
     """
     src = Path(src)
-    split = read_split(Path(config.split)) if config.split else folder_split(src) or split_pairs(src)
+    own = None if config.resplit else folder_split(src)
+    split = read_split(Path(config.split)) if config.split else own or split_pairs(src)
     entries = [(name, rel) for name in SPLITS for rel in split.get(name, [])]
     stems = [(name, Path(rel).stem) for name, rel in entries]
     models = {}

@@ -9,7 +9,7 @@ import typer
 
 from stbtools.annotate import AnnotateConfig, CheckConfig, align_folder, check_folder
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
+from stbtools.cli.common import JSON_OPTION, OutputOptions, print_json, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
 from stbtools.io.atomic import read_json
 
@@ -52,6 +52,8 @@ def check(
         ..., metavar="INPUT", help="A folder of .npz pairs (published, or `annotate align` output)."
     ),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: qa.json, qa.html, renders/."),
+    as_json: bool = JSON_OPTION,
+    fail_on_flag: bool = typer.Option(False, "--fail-on-flag", help="Exit with status 1 when any label is flagged."),
     *,
     configs: list,
 ) -> None:
@@ -59,5 +61,10 @@ def check(
     config, run, options = configs
     outcomes = run_stage("check", check_folder, input, out_dir, config, run, options)
     records = read_json(out_dir / "qa.json")
-    flagged = sum(r["flagged"] for r in records)
-    summarise(outcomes, out_dir, "labels", [f"{flagged} of {len(records)} flagged; review sheet {out_dir / 'qa.html'}"])
+    flagged = [r["sample"] for r in records if r["flagged"]]
+    if as_json:
+        print_json({"checked": len(records), "flagged": flagged, "records": records})
+    lines = [f"{len(flagged)} of {len(records)} flagged; review sheet {out_dir / 'qa.html'}"]
+    summarise(outcomes, out_dir, "labels", lines, quiet=as_json)
+    if fail_on_flag and flagged:
+        raise typer.Exit(1)

@@ -9,6 +9,7 @@ traceback) and exit status 3.
 from __future__ import annotations
 
 import functools
+import json
 import os
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -55,6 +56,14 @@ class OutputOptions:
     allow_outside: bool = False
     """Read the paths written inside input files (scene.json clouds, TUM lists, split files) even
     where they point outside their folder."""
+
+
+JSON_OPTION = typer.Option(False, "--json", help="Print the result as JSON on stdout (messages go to stderr).")
+
+
+def print_json(doc: object) -> None:
+    """Machine output: one JSON document on stdout."""
+    print(json.dumps(doc, indent=2, sort_keys=True))
 
 
 def error_line(message: str) -> None:
@@ -150,19 +159,22 @@ def run_stage(
         return runner(*args, config, overwrite=options.overwrite, on_outcome=advance)
 
 
-def summarise(outcomes: Sequence[Outcome], out_dir: Path, what: str, lines: Sequence[str] = ()) -> None:
+def summarise(outcomes: Sequence[Outcome], out_dir: Path, what: str, lines: Sequence[str] = (), *,
+              quiet: bool = False) -> None:  # fmt: skip
     """Print what happened (done, resumed and failed counts, then ``lines``: the stage's own
-    summary) and each failure's one-line reason; exit 1 if any failed."""
+    summary; on stderr when ``quiet``, for a command whose stdout is JSON) and each failure's
+    one-line reason; exit 1 if any failed."""
+    shown = console if quiet else out
     counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "skipped", "failed")}
-    out.print(
+    shown.print(
         f"{what}: {counts['done']} done"
         + (f", {counts['skipped']} already done (resumed)" if counts["skipped"] else "")
         + (f", [red]{counts['failed']} failed[/]" if counts["failed"] else ""),
         soft_wrap=True,
     )
     for line in lines:
-        out.print(Text(f"  {line}"), soft_wrap=True)
-    out.print(Text(f"output: {out_dir}"), soft_wrap=True)
+        shown.print(Text(f"  {line}"), soft_wrap=True)
+    shown.print(Text(f"output: {out_dir}"), soft_wrap=True)
     for outcome in outcomes:
         if outcome.status == "failed":
             error_line(f"{outcome.sample}: {outcome.message}")

@@ -8,7 +8,17 @@ import typer
 from rich.table import Table
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, error_line, out, reports_errors, run_stage, summarise, typer_app
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    error_line,
+    out,
+    print_json,
+    reports_errors,
+    run_stage,
+    summarise,
+    typer_app,
+)
 from stbtools.config import cli_options
 from stbtools.dataset import SPLIT_FILE, SPLITS, ExportConfig, export_folder, split_pairs, stats, validate
 from stbtools.io.atomic import read_json, write_json
@@ -20,12 +30,16 @@ app = typer_app("Dataset folders: validate against the manifest, split by berry,
 @reports_errors
 def validate_command(
     folder: Path = typer.Argument(..., help="An stbtools output folder (manifest.json + batch-log.jsonl)."),
+    as_json: bool = JSON_OPTION,
 ) -> None:
     """Check every file the manifest lists: present, same size and sha256, readable. Exit 1 on any problem."""
     result = validate(folder)
     for problem in result["problems"]:
         error_line(f"{folder / problem['path']}: {problem['problem']}")
-    out.print(f"{result['files']} files checked, {len(result['problems'])} problems")
+    if as_json:
+        print_json(result)
+    else:
+        out.print(f"{result['files']} files checked, {len(result['problems'])} problems")
     if result["problems"]:
         raise typer.Exit(1)
 
@@ -38,10 +52,13 @@ def split_command(
     val_fraction: float = typer.Option(0.1, help="Share of the berries for validation."),
     test_fraction: float = typer.Option(0.1, help="Share of the berries for testing."),
     seed: int = typer.Option(0, help="Seed of the split; the same seed gives the same split."),
+    as_json: bool = JSON_OPTION,
 ) -> None:
     """Split pairs into train/val/test by berry: translated copies of one berry stay together."""
     split = split_pairs(folder, val_fraction, test_fraction, seed)
     write_json(out_file, split)
+    if as_json:
+        return print_json(split)
     out.print(
         f"{split['berries']} berries: "
         + ", ".join(f"{s} {len(split[s])} pairs" for s in ("train", "val", "test"))
@@ -53,9 +70,12 @@ def split_command(
 @reports_errors
 def stats_command(
     folder: Path = typer.Argument(..., help="Folder with .npz completion pairs (searched recursively)."),
+    as_json: bool = JSON_OPTION,
 ) -> None:
     """Counts of pairs and berries, and statistics of the partial clouds (p10 / median / p90)."""
     doc = stats(folder)
+    if as_json:
+        return print_json(doc)
     out.print(f"{doc['pairs']} pairs of {doc['berries']} distinct berries in {len(doc['folders'])} folder(s)")
     table = Table()
     for column in ("statistic", "p10", "median", "p90"):

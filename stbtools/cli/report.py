@@ -30,6 +30,10 @@ def report(
             f"{c['method']}: {c['samples']} samples, mean CD-L1 "
             + (f"{c['cd_l1_mm']['mean']:.2f} mm" if c["samples"] else "-")
         )
+    for c in (doc["baseline"] or {}).get("completion", []):
+        if c["left_out"]:
+            error_line(f"{c['method']}: compared on the {c['shared_samples']} samples both folders have; "
+                       f"{c['left_out']} in one only were left out")  # fmt: skip
     if doc["missing"]:
         error_line(f"{len(doc['missing'])} missing or unreadable parts (listed in the report)")
     out.print(f"report: {(out_dir / 'index.html').resolve()}")

@@ -134,8 +134,8 @@ def split_by_group(groups: Sequence[str], val_fraction: float, seed: int) -> tup
     for folder in dict.fromkeys(g.split(":", 1)[0] for g in groups):
         unique = sorted({g for g in groups if g.split(":", 1)[0] == folder})
         held |= set(rng.choice(unique, max(1, round(len(unique) * val_fraction)), replace=False))
-    val = np.array([i for i, g in enumerate(groups) if g in held])
-    train = np.array([i for i, g in enumerate(groups) if g not in held])
+    val = np.array([i for i, g in enumerate(groups) if g in held], dtype=np.intp)
+    train = np.array([i for i, g in enumerate(groups) if g not in held], dtype=np.intp)
     return train, val
 
 

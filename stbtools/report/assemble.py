@@ -295,7 +295,8 @@ def assemble(results: str | Path) -> dict:
 
 
 def compare(current: dict, baseline: dict) -> dict:
-    """Differences (current - baseline) of the completion metrics per method and of the planning
+    """Differences (current - baseline) of the completion metrics per method, over the samples
+    both have (``shared_samples``; ``left_out`` counts those only one has), and of the planning
     ratios per condition, for the methods and conditions both reports have."""
 
     def by_method(report):
@@ -310,9 +311,17 @@ def compare(current: dict, baseline: dict) -> dict:
         if method not in base_methods:
             continue
         base = base_methods[method]
-        entry = {"method": method, "samples": row["samples"], "baseline_samples": base["samples"]}
+        # Means over the samples both have: a method scored on other samples is no comparison.
+        now_rows = {r["sample"]: r for r in row["per_sample"]}
+        base_rows = {r["sample"]: r for r in base["per_sample"]}
+        shared = sorted(now_rows.keys() & base_rows.keys())
+        entry = {"method": method, "samples": row["samples"], "baseline_samples": base["samples"],
+                 "shared_samples": len(shared), "left_out": len(now_rows.keys() ^ base_rows.keys())}  # fmt: skip
         for key in (CD_KEY, *SCORE_KEYS):
-            now, before = row[key]["mean"], base[key]["mean"]
+            pairs = [(now_rows[s].get(key), base_rows[s].get(key)) for s in shared]
+            pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
+            now = float(np.mean([a for a, _ in pairs])) if pairs else None
+            before = float(np.mean([b for _, b in pairs])) if pairs else None
             entry[key] = {
                 "current": now,
                 "baseline": before,

@@ -283,15 +283,28 @@ class SynthConfig:
 
 
 def split_scenes(count: int, seed: int, config: DatasetConfig) -> list[str]:
-    """The split of each of ``count`` scenes: exactly round(train_fraction * count) train scenes
-    and round(val_fraction * count) val scenes, the rest test, placed by a seeded shuffle (so that
-    every split the fractions ask for is there, however few the scenes)."""
-    train = round(config.train_fraction * count)
-    val = min(round(config.val_fraction * count), count - train)
+    """The split of each of ``count`` scenes, placed by a seeded shuffle: as near the fractions as
+    whole scenes allow (largest remainder), and every split whose fraction is above 0 gets at least
+    one scene when there are scenes enough for each, so that no split asked for is empty."""
+    fractions = {"train": config.train_fraction, "val": config.val_fraction,
+                 "test": max(0.0, 1.0 - config.train_fraction - config.val_fraction)}  # fmt: skip
+    ideal = {name: count * share for name, share in fractions.items()}
+    counts = {name: int(value) for name, value in ideal.items()}
+    by_remainder = sorted(SPLITS, key=lambda n: (-(ideal[n] - counts[n]), SPLITS.index(n)))
+    for name in by_remainder[: count - sum(counts.values())]:
+        counts[name] += 1
+    wanted = [name for name in SPLITS if fractions[name] > 0]
+    if count >= len(wanted):
+        for name in wanted:
+            if counts[name] == 0:
+                counts[max(SPLITS, key=lambda n: counts[n])] -= 1
+                counts[name] = 1
     order = np.random.default_rng([seed, 2]).permutation(count)
-    split = np.array(["test"] * count, dtype=object)
-    split[order[:train]] = "train"
-    split[order[train : train + val]] = "val"
+    split = np.empty(count, dtype=object)
+    start = 0
+    for name in SPLITS:
+        split[order[start : start + counts[name]]] = name
+        start += counts[name]
     return list(split)
 
 
