@@ -4,7 +4,8 @@ review existing labels (`annotate check`).
 Both run through :func:`stbtools.batch.run_batch` (manifest, resume, per-sample error record).
 ``align`` writes ``OUT/<stem>.json`` (pose, scores, method, config) and ``OUT/<stem>.npz`` in the
 published completion-pair format; ``check`` writes ``OUT/qa/<stem>.json`` per sample, then
-``OUT/qa.json`` (every sample) and ``OUT/qa.html`` (a review sheet, renders in ``OUT/renders/``).
+``OUT/qa.json`` (every sample), ``OUT/qa.html`` (a static review sheet, renders in
+``OUT/renders/``) and ``OUT/review.html`` (the interactive review page: :mod:`stbtools.review`).
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ from stbtools.io.clouds import CLOUD_SUFFIXES, CompletionPair, read_partial, wri
 from stbtools.io.paths import input_files
 from stbtools.io.poses import pose_file, read_pose
 from stbtools.metrics import nearest_distances
+from stbtools.review import REVIEW_PAGE, refit, write_review_page
 
-QA_FILES = ("qa.json", "qa.html")
+QA_FILES = ("qa.json", "qa.html", REVIEW_PAGE)
 
 
 # --- annotate align ------------------------------------------------------------------------------
@@ -292,6 +294,11 @@ def check_folder(
         path = sample.inputs[0]
         pair = read_partial(path)
         record = {"sample": sample.id, "input": path.name, **check_pair(pair, config, template, path)}
+        if pair.complete is not None:  # the pose the review page offers beside the label's
+            fitted = refit(pair, path)
+            record["fitted_transform"] = np.round(fitted, 9).tolist()
+            centre = pair.complete.mean(axis=0)  # how far the fit moves the berry's centre
+            record["fitted_shift_mm"] = 1e3 * float(np.linalg.norm(transform_points(fitted, centre[None])[0] - centre))
         written = []
         if record["flagged"] and pair.complete is not None:  # check_pair refused a pair without it
             render_sample(
@@ -322,4 +329,6 @@ def check_folder(
     }
     sheet = page.render(records=records, flagged=[r for r in records if r["flagged"]], limits=limits)
     write_bytes(folder.root / "qa.html", sheet.encode())
+    done = {s.id: read_partial(s.inputs[0]) for s, o in zip(samples, outcomes) if o.status != "failed"}
+    write_review_page(folder.root / REVIEW_PAGE, records, done)
     return outcomes

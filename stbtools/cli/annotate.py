@@ -12,6 +12,7 @@ from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import JSON_OPTION, OutputOptions, print_json, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
 from stbtools.io.atomic import read_json
+from stbtools.review import ApplyConfig, apply_folder
 
 app = typer_app("Label partial berry clouds with the CAD template, and review labels.")
 
@@ -68,3 +69,23 @@ def check(
     summarise(outcomes, out_dir, "labels", lines, quiet=as_json)
     if fail_on_flag and flagged:
         raise typer.Exit(1)
+
+
+@app.command()
+@reports_errors
+@cli_options(ApplyConfig, ExecutionConfig, OutputOptions)
+def apply(
+    input: Path = typer.Argument(..., metavar="INPUT", help="The folder of .npz pairs that was checked."),
+    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: the corrected pairs and changes.json."),
+    *,
+    configs: list,
+) -> None:
+    """Write the pairs as the review page's decisions say: accepted as they are, fitted at the fitted
+    pose, rejected left out; changes.json logs what changed."""
+    config, run, options = configs
+    outcomes = run_stage("apply", apply_folder, input, out_dir, config, run, options)
+    changes = read_json(out_dir / "changes.json")["samples"]
+    counts = {d: sum(c["decision"] == d for c in changes) for d in ("accept", "fitted", "reject")}
+    undecided = sum(not c["decided"] for c in changes)
+    summarise(outcomes, out_dir, "pairs", [f"{counts['accept']} accepted, {counts['fitted']} moved to the fitted pose, "
+                                           f"{counts['reject']} rejected ({undecided} without a decision: {config.undecided})"])  # fmt: skip

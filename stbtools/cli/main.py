@@ -41,6 +41,7 @@ COMMANDS = {
     "synth": ("stbtools.cli.synth", "Synthetic scenes seen by a simulated D435i, clusters, extra occlusion."),
     "cad": ("stbtools.cli.cad", "Strawberry CAD templates: generate, import, check."),
     "dataset": ("stbtools.cli.dataset", "Dataset folders: validate, split by berry, statistics, export."),
+    "view": ("stbtools.cli.view", "Pictures of partials, completions and their truth, errors coloured."),
     "report": ("stbtools.cli.report", "HTML, Markdown and JSON reports of a results folder."),
 }
 

@@ -8,27 +8,32 @@ from __future__ import annotations
 
 import io
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from stbtools.io.atomic import write_bytes
 from stbtools.optional import require
 
-COLOURS = {"partial": "#1f77b4", "completed": "#ff7f0e", "ground truth": "#333333"}
-# Two views of a berry in the camera frame (x right, y down, z forward): what the camera sees,
-# and from the side, where a completion's back half shows.
-VIEWS = (("camera view (x right, y down)", 0, 1), ("side view (z right, y down)", 2, 1))
+# The partial in red, which the completion's error colour map (viridis) never uses.
+COLOURS = {"partial": "#d62728", "completed": "#ff7f0e", "ground truth": "#9a9a9a"}
+# Three views of a berry in the camera frame (x right, y down, z forward): what the camera sees,
+# from the side, where a completion's back half shows, and from above.
+VIEWS = (("camera (x right, y down)", 0, 1), ("side (z right, y down)", 2, 1), ("above (x right, z down)", 0, 2))
+# Completed points farther than this from the truth take the colour bar's top colour, mm.
+ERROR_RANGE_MM = 5.0
 
 
-def _figure(width_in: float, height_in: float):
+def _figure(width_in: float, height_in: float, layout: Literal["constrained"] | None = None):
     require("matplotlib", "report")
     from matplotlib.figure import Figure
 
-    return Figure(figsize=(width_in, height_in), dpi=100)
+    return Figure(figsize=(width_in, height_in), dpi=100, layout=layout)
 
 
-def _save(figure, path: Path) -> None:
-    figure.tight_layout()
+def _save(figure, path: Path, tight: bool = True) -> None:
+    if tight:  # a colour bar spanning the axes is laid out by the figure itself
+        figure.tight_layout()
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", metadata={"Software": None})
     write_bytes(path, buffer.getvalue())
@@ -69,31 +74,42 @@ def _cycle() -> list[str]:
     return ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
 
 
-def render_sample(path: Path, title: str, clouds: dict[str, np.ndarray]) -> None:
-    """Two views of one sample, its clouds overlaid (``partial``, ``completed``, ``ground truth``:
-    (n, 3) metres, camera frame), centred on the ground truth (or the completion), in mm."""
-    figure = _figure(7.2, 3.4)
+def render_sample(path: Path, title: str, clouds: dict[str, np.ndarray], size: float = 1.0) -> None:
+    """Three views of one sample, its clouds overlaid (``partial``, ``completed``, ``ground truth``:
+    (n, 3) metres, camera frame), centred on the ground truth (or the completion), in mm. With a
+    ground truth, each completed point is coloured by its distance to it (colour bar in mm);
+    ``size`` scales the picture."""
+    from scipy.spatial import cKDTree
+
+    figure = _figure(12.0 * size, 4.2 * size, layout="constrained")
     centre = clouds.get("ground truth", clouds.get("completed", next(iter(clouds.values())))).mean(axis=0)
-    order = [name for name in ("ground truth", "completed", "partial") if name in clouds]
+    error = None
+    if "completed" in clouds and "ground truth" in clouds:
+        error = 1e3 * cKDTree(clouds["ground truth"]).query(clouds["completed"])[0]
+    shown = None
     for k, (name, u, v) in enumerate(VIEWS):
-        ax = figure.add_subplot(1, 2, k + 1)
-        for cloud_name in order:
+        ax = figure.add_subplot(1, 3, k + 1)
+        for cloud_name in ("ground truth", "completed", "partial"):
+            if cloud_name not in clouds:
+                continue
             points = 1e3 * (clouds[cloud_name] - centre)
-            ax.scatter(
-                points[:, u],
-                points[:, v],
-                s=3 if cloud_name == "partial" else 2,
-                c=COLOURS[cloud_name],
-                alpha={"partial": 0.9, "completed": 0.35, "ground truth": 0.5}[cloud_name],
-                label=cloud_name,
-                linewidths=0,
-            )
+            if cloud_name == "completed" and error is not None:
+                shown = ax.scatter(points[:, u], points[:, v], s=5 * size, c=error, cmap="viridis", vmin=0.0,
+                                   vmax=ERROR_RANGE_MM, linewidths=0, label="completed")  # fmt: skip
+                continue
+            style = {"partial": (7, 1.0), "completed": (5, 0.6), "ground truth": (3, 0.35)}[cloud_name]
+            ax.scatter(points[:, u], points[:, v], s=style[0] * size, c=COLOURS[cloud_name], alpha=style[1],
+                       linewidths=0, label=cloud_name)  # fmt: skip
         ax.set_aspect("equal")
         ax.invert_yaxis()
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel("mm", fontsize=8)
-        ax.tick_params(labelsize=7)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("mm", fontsize=9)
+        ax.tick_params(labelsize=8)
+        ax.grid(alpha=0.2)
         if k == 0:
-            ax.legend(fontsize=7, loc="upper right", markerscale=3)
-    figure.suptitle(title, fontsize=10)
-    _save(figure, path)
+            ax.legend(fontsize=8, loc="upper right", markerscale=2)
+    if shown is not None:
+        bar = figure.colorbar(shown, ax=figure.axes, shrink=0.9, pad=0.01)
+        bar.set_label("completed point to ground truth (mm)", fontsize=9)
+    figure.suptitle(title, fontsize=11)
+    _save(figure, path, tight=False)
