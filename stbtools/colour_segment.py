@@ -15,6 +15,18 @@ The method is simple and fast (about 10 ms for a 1280x720 frame):
    dark red panel do not); an unripe berry shades from yellow at the tip to green at the
    shoulders, which neither a uniformly green leaf nor a uniformly yellow object does.
 
+With an aligned depth image (RGB-D frames), depth adds what colour cannot know:
+
+5. Each piece's size limits follow its distance, pi (f r / z)^2 for berry radii r at its median
+   depth z, instead of fixed fractions of the image, so a near berry is not "too large" and a far
+   one not "too small". Colour bands are cut behind depth edges, which parts a berry from the
+   wall or the leaf behind it.
+6. Every piece must bulge like fruit: its points lie off their best plane by 6 % of its radius or
+   more (a berry's visible cap about 20 %) once the sensor's own noise (estimated from the frame) is taken out. With that, an
+   unripe piece needs no yellow-to-green shading, a crescent a leaf leaves of a berry may be
+   longer, and pale (white) unripe berries are found in a band of their own. Pieces mostly
+   without depth (the projector's shadow, too near) fall back to the colour-only rules.
+
 Hue, saturation and value are OpenCV's 8-bit ranges: H 0..179 (degrees / 2), S and V 0..255.
 Lengths are pixels of a 640x480 reference image, scaled with the square root of the image area;
 areas are fractions of the image area, so 640x480 and 1280x720 input behave alike.
@@ -29,9 +41,9 @@ from typing import Annotated
 import cv2
 import numpy as np
 
-from stbtools.config import FRACTION, Range, check_config
+from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import ConfigError, InputError
-from stbtools.types import Instance, Ripeness
+from stbtools.types import Camera, Instance, Ripeness
 
 _REFERENCE_AREA_PX = 640 * 480
 
@@ -127,21 +139,125 @@ class ColourSegmentConfig:
     """Maximum long / short side of an unripe piece's minimum-area rectangle. Rejects single
     leaves, stems and the spread calyx of a berry behind another."""
 
+    # --- with depth (frames with an aligned depth image) ---
+    berry_radius_m: Annotated[tuple[float, float], POSITIVE] = (0.008, 0.025)
+    """Half the width of the smallest and largest whole berry, metres. With depth, a piece at
+    median depth z may cover at most pi (f r_max / z)^2 pixels (twice that before touching berries
+    are split): the area limits follow the distance and the fractions below are not used."""
+    min_visible_fraction: Annotated[float, FRACTION] = 0.1
+    """With depth, the smallest piece is this fraction (0..1) of the smallest whole berry's area
+    at the piece's depth: a berry mostly hidden behind a leaf still counts."""
+    depth_edge_m: Annotated[float, POSITIVE] = 0.01
+    """With depth, neighbouring pixels whose depths differ by more than this (metres) lie on
+    different objects: colour bands are cut there, so a berry parts from the wall or leaf behind
+    it even where their colours agree."""
+    min_relief: Annotated[float, FRACTION] = 0.06
+    """With depth, a piece must bulge like fruit: the RMS distance of its points from their best
+    plane, less the sensor's noise, is at least this fraction (0..1) of its radius in metres. A
+    visible berry cap scores about 0.2 (a hemisphere 0.24); leaves, walls and labels, flat, score
+    near 0. With that evidence an unripe piece
+    needs no yellow-to-green shading, and pale (white) berries are found in their own band."""
+    max_aspect_with_relief: float = 4.0
+    """With depth, the largest long / short side of a piece that bulges like fruit: the crescent
+    a leaf leaves of a berry behind it is longer than colour alone may safely accept."""
+    white_sat_max: Annotated[int, BYTE] = 70
+    """With depth, pale unripe (white) berries: saturation at most this (S units)..."""
+    white_val_min: Annotated[int, BYTE] = 90
+    """...and value at least this (V units); the depth edges and the relief tell them from the
+    grey wall and the calyx."""
+
     def __post_init__(self) -> None:
         check_config(self)
         if self.min_area_fraction > self.max_area_fraction:
             raise ConfigError(
                 f"min_area_fraction {self.min_area_fraction} exceeds max_area_fraction {self.max_area_fraction}"
             )
+        if self.berry_radius_m[0] > self.berry_radius_m[1]:
+            raise ConfigError(f"berry_radius_m {self.berry_radius_m}: the smallest exceeds the largest")
 
 
 _DEFAULT = ColourSegmentConfig()
 
 _Piece = tuple[float, tuple[slice, slice], np.ndarray]  # (score, roi, mask within the roi)
+_Roi = tuple[slice, slice]
+_MIN_PIECE_PX = 16  # below this no shape measure means anything
 
 
-def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -> list[Instance]:
-    """Segment strawberries from an RGB image by colour and shape.
+@dataclass(frozen=True)
+class _Class:
+    """One colour class: its band mask and the rules a piece of it must pass."""
+
+    label: Ripeness
+    band: np.ndarray  # (h, w) uint8 0/255
+    colours_ok: Callable[[np.ndarray], bool] | None  # on the piece's in-band HSV pixels; None:
+    # colour alone is no evidence, so the class exists only where there is depth
+    colours_ok_with_relief: Callable[[np.ndarray], bool]  # the same where depth shows a bulge
+    min_solidity: float
+    max_aspect: float
+
+
+class _Depth:
+    """A frame's depth as the segmenter uses it: area limits from the distance, and relief."""
+
+    def __init__(self, depth_m: np.ndarray, camera: Camera, config: ColourSegmentConfig) -> None:
+        self.depth_m, self.camera, self.config = depth_m, camera, config
+        # A pixel with a much nearer pixel within two lies behind an edge: cutting there parts the
+        # background from the object in front and leaves the front object whole (its thin
+        # visible crescents included). Pixels without depth are nobody's neighbours.
+        kernel = np.ones((3, 3), np.uint8)
+        nearest = cv2.erode(np.where(depth_m > 0, depth_m, np.float32(np.inf)), kernel, iterations=1)
+        self.edges = (depth_m > 0) & (depth_m - nearest > config.depth_edge_m)
+        # Stereo noise grows as z^2: sigma_z = k z^2. Each pixel's depth less the mean of its
+        # eight measured neighbours is noise (a fruit surface hardly bends within 3x3 pixels)
+        # with 9/8 of its variance; k comes from the whole frame, the 5 % largest (edges, rims)
+        # left out, so a thin piece made mostly of rim is not mistaken for noise.
+        valid = (depth_m > 0).astype(np.float32)
+        ring = np.ones((3, 3), np.float32)
+        ring[1, 1] = 0
+        count = cv2.filter2D(valid, -1, ring, borderType=cv2.BORDER_CONSTANT)
+        mean = cv2.filter2D(depth_m * valid, -1, ring, borderType=cv2.BORDER_CONSTANT) / np.maximum(count, 1)
+        inner = (count == 8) & (valid > 0) & ~self.edges
+        ratio = np.abs(depth_m - mean)[inner] / depth_m[inner] ** 2
+        ratio = np.partition(ratio, int(0.95 * len(ratio)))[: int(0.95 * len(ratio))] if len(ratio) else ratio
+        self.noise_per_z2 = float(np.sqrt(np.mean(ratio**2) * 8 / 9)) if len(ratio) else 0.0
+        self.focal_px = float(np.sqrt(camera.fx * camera.fy))
+
+    def _depths(self, roi: _Roi, mask: np.ndarray) -> np.ndarray | None:
+        """Depths of the piece's pixels; None when too few have depth (the fallback applies).
+        A quarter is enough: the projector's shadow often blanks much of a berry behind a leaf."""
+        z = self.depth_m[roi][mask]
+        z = z[z > 0]
+        return z if len(z) >= _MIN_PIECE_PX and 4 * len(z) >= np.count_nonzero(mask) else None
+
+    def area_limits(self, roi: _Roi, mask: np.ndarray) -> tuple[float, float] | None:
+        """Smallest and largest pixel area of a berry at the piece's median depth, or None."""
+        if (z := self._depths(roi, mask)) is None:
+            return None
+        r_min, r_max = self.config.berry_radius_m
+        whole = np.pi * (self.focal_px / float(np.median(z))) ** 2
+        return self.config.min_visible_fraction * whole * r_min**2, whole * r_max**2
+
+    def relief(self, roi: _Roi, mask: np.ndarray) -> float | None:
+        """RMS distance of the piece's points from their best plane over its radius (both
+        metres), or None without depth."""
+        if (z := self._depths(roi, mask)) is None or len(z) < 3:
+            return None
+        rows, cols = np.nonzero(mask & (self.depth_m[roi] > 0))
+        pixels = (rows + roi[0].start) * self.depth_m.shape[1] + cols + roi[1].start
+        points = self.camera.backproject(self.depth_m, pixels)
+        smallest = np.linalg.eigvalsh(np.cov(points, rowvar=False))[0]
+        smallest -= (self.noise_per_z2 * float(np.median(z)) ** 2) ** 2  # the plane's residual holds the noise too
+        radius_m = np.sqrt(np.count_nonzero(mask) / np.pi) * float(np.median(z)) / self.focal_px
+        return float(np.sqrt(max(smallest, 0.0)) / radius_m)
+
+
+def segment_by_colour(
+    rgb: np.ndarray,
+    config: ColourSegmentConfig = _DEFAULT,
+    depth_m: np.ndarray | None = None,
+    camera: Camera | None = None,
+) -> list[Instance]:
+    """Segment strawberries from an RGB image by colour and shape, and by depth where it exists.
 
     Parameters
     ----------
@@ -149,6 +265,13 @@ def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -
         Image in RGB channel order (not OpenCV's BGR).
     config : ColourSegmentConfig
         Thresholds; see the class for units.
+    depth_m : (h, w) float32, optional
+        Depth aligned to ``rgb``, metres, 0 where there is none. With it (and ``camera``), size
+        limits follow each piece's distance, colour bands are cut at depth edges, every piece
+        must bulge like fruit, and pale (white) unripe berries are found too; pieces mostly
+        without depth fall back to the pixel-area fractions and colour rules.
+    camera : Camera, optional
+        Intrinsics of ``rgb``; needed with ``depth_m``.
 
     Returns
     -------
@@ -161,12 +284,19 @@ def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -
     Raises
     ------
     InputError
-        If ``rgb`` is not an (h, w, 3) uint8 array.
+        If ``rgb`` is not an (h, w, 3) uint8 array, or ``depth_m`` is not (h, w) with a camera.
     """
     is_image = isinstance(rgb, np.ndarray) and rgb.ndim == 3 and rgb.shape[2] == 3 and rgb.size > 0
     if not (is_image and rgb.dtype == np.uint8):
         shape, dtype = getattr(rgb, "shape", None), getattr(rgb, "dtype", type(rgb).__name__)
         raise InputError(f"expected a non-empty (h, w, 3) uint8 RGB image, got shape {shape}, dtype {dtype}")
+    depth = None
+    if depth_m is not None:
+        if camera is None or np.shape(depth_m) != rgb.shape[:2]:
+            raise InputError(
+                f"depth of shape {np.shape(depth_m)} needs a camera and the colour image's shape {rgb.shape[:2]}"
+            )
+        depth = _Depth(np.nan_to_num(np.asarray(depth_m, np.float32), nan=0.0, posinf=0.0, neginf=0.0), camera, config)
     c = config
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     # Bands as _band arguments: (hue lo, hue hi, saturation min, value min[, wrap hue min]).
@@ -185,22 +315,31 @@ def segment_by_colour(rgb: np.ndarray, config: ColourSegmentConfig = _DEFAULT) -
             and _fraction(px, *green) >= c.unripe_min_green_fraction
         )
 
-    classes: tuple[tuple[Ripeness, np.ndarray, Callable[[np.ndarray], bool], float, float], ...] = (
-        ("ripe", _band(hsv, *ripe), ripe_colours, c.ripe_min_solidity, c.ripe_max_aspect),
-        ("unripe", _band(hsv, *unripe), unripe_colours, c.unripe_min_solidity, c.unripe_max_aspect),
-    )
+    def anything(px: np.ndarray) -> bool:
+        return True
+
+    classes = [
+        _Class("ripe", _band(hsv, *ripe), ripe_colours, ripe_colours, c.ripe_min_solidity, c.ripe_max_aspect),
+        _Class("unripe", _band(hsv, *unripe), unripe_colours, anything, c.unripe_min_solidity, c.unripe_max_aspect),
+    ]
+    if depth is not None:  # pale berries look like the wall and the calyx in colour alone
+        white = cv2.inRange(hsv, (0, 0, c.white_val_min), (179, c.white_sat_max, 255))
+        classes.append(_Class("unripe", white, None, anything, c.unripe_min_solidity, c.unripe_max_aspect))
     taken = np.zeros(hsv.shape[:2], bool)  # pixels already in an instance, so masks never overlap
     found: list[tuple[float, float, Ripeness, float, np.ndarray]] = []
-    for label, band, colours_ok, min_solidity, max_aspect in classes:
-        for score, roi, piece in _berries(hsv, band, colours_ok, min_solidity, max_aspect, c):
+    for cls in classes:
+        for score, roi, piece in _berries(hsv, cls, depth, c):
             piece &= ~taken[roi]
             if not piece.any():
                 continue
-            taken[roi] |= piece
             mask = np.zeros(taken.shape, bool)
             mask[roi] = piece
+            if depth is not None:  # give the piece back the rim of its colour that the depth cut took
+                grown = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+                mask |= grown & depth.edges & (cls.band > 0) & ~taken
+            taken |= mask
             rows, cols = np.nonzero(piece)
-            found.append((roi[1].start + cols.mean(), roi[0].start + rows.mean(), label, score, mask))
+            found.append((roi[1].start + cols.mean(), roi[0].start + rows.mean(), cls.label, score, mask))
     found.sort(key=lambda f: (f[0], f[1]))
     return [
         Instance(id=i, label=label, score=score, mask=mask, class_name=label)
@@ -223,47 +362,76 @@ def _fraction(hsv_px: np.ndarray, *band: int) -> float:
     return np.count_nonzero(_band(hsv_px[None], *band)) / max(len(hsv_px), 1)
 
 
-def _berries(
-    hsv: np.ndarray,
-    band: np.ndarray,
-    colours_ok: Callable[[np.ndarray], bool],
-    min_solidity: float,
-    max_aspect: float,
-    c: ColourSegmentConfig,
-) -> Iterator[_Piece]:
-    """Yield each berry-like piece of a (h, w) uint8 0/255 colour ``band`` of ``hsv`` (h, w, 3).
+def _berries(hsv: np.ndarray, cls: _Class, depth: _Depth | None, c: ColourSegmentConfig) -> Iterator[_Piece]:
+    """Yield each berry-like piece of the class's colour band in ``hsv`` (h, w, 3).
 
-    ``colours_ok`` receives the (n, 3) HSV pixels of the piece that are in the band. A piece is
-    ``(score, roi, mask)``: ``roi`` the (row, column) slices of its bounding box, ``mask`` its
-    (roi height, roi width) bool mask, ``score`` in [0, 1] the band fraction times the solidity.
+    A piece is ``(score, roi, mask)``: ``roi`` the (row, column) slices of its bounding box,
+    ``mask`` its (roi height, roi width) bool mask, ``score`` in [0, 1] the band fraction times
+    the solidity.
     """
-    image_area = band.size
-    min_area, max_area = c.min_area_fraction * image_area, c.max_area_fraction * image_area
+    image_area = cls.band.size
+    fallback = (c.min_area_fraction * image_area, c.max_area_fraction * image_area)
     scale = np.sqrt(image_area / _REFERENCE_AREA_PX)
-    mask = band
+    mask = cls.band
     for op, size_px in ((cv2.MORPH_OPEN, c.open_kernel_px), (cv2.MORPH_CLOSE, c.close_kernel_px)):
         mask = cv2.morphologyEx(mask, op, _disc(size_px * scale))
-    # Outer contours, filled: components with their holes (seeds, highlights) closed.
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    for contour in contours:
-        # Two touching berries may exceed max_area together; anything larger is never fruit.
-        if not min_area <= cv2.contourArea(contour) <= 2 * max_area:
+    if depth is not None:
+        mask = np.where(depth.edges | ((depth.depth_m <= 0) & (cls.colours_ok is None)), np.uint8(0), mask)
+
+    def limits(roi: _Roi, piece: np.ndarray) -> tuple[float, float]:
+        return (depth.area_limits(roi, piece) if depth is not None else None) or fallback
+
+    for roi, component in _components(mask):
+        # Two touching berries may exceed the largest berry together; anything larger is never fruit.
+        min_area, max_area = limits(roi, component)
+        if not min_area <= np.count_nonzero(component) <= 2 * max_area:
             continue
-        x, y, w, h = cv2.boundingRect(contour)
-        roi = (slice(y, y + h), slice(x, x + w))
-        component = np.zeros((h, w), np.uint8)
-        cv2.drawContours(component, [contour], -1, 1, thickness=cv2.FILLED, offset=(-x, -y))
-        for part in _split(component.astype(bool), c):
+        for part in _split(component, c):
             piece = _strip_appendages(part, c.appendage_ratio)
             area = np.count_nonzero(piece)
-            if not min_area <= area <= max_area:
+            min_area, max_area = limits(roi, piece)
+            if not (max(min_area, _MIN_PIECE_PX) <= area <= max_area):
+                continue
+            relief = depth.relief(roi, piece) if depth is not None else None
+            if relief is not None and relief < c.min_relief:
                 continue
             solidity, aspect = _shape(piece)
-            if solidity < min_solidity or aspect > max_aspect:
+            max_aspect = cls.max_aspect if relief is None else max(cls.max_aspect, c.max_aspect_with_relief)
+            if solidity < cls.min_solidity or aspect > max_aspect:
                 continue
-            in_band = piece & (band[roi] > 0)
-            if colours_ok(hsv[roi][in_band]):
+            in_band = piece & (cls.band[roi] > 0)
+            colours_ok = cls.colours_ok if relief is None else cls.colours_ok_with_relief
+            if colours_ok is not None and colours_ok(hsv[roi][in_band]):
                 yield min(1.0, np.count_nonzero(in_band) / area * solidity), roi, piece
+
+
+def _components(mask: np.ndarray) -> Iterator[tuple[_Roi, np.ndarray]]:
+    """Each component of a (h, w) uint8 0/255 mask as (roi, (roi h, roi w) bool mask), its holes
+    (seeds, highlights) filled, except a hole with another component inside: the berry that a
+    pale wall or a leaf surrounds stays out of it."""
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_TREE, cv2.CHAIN_APPROX_SIMPLE)
+    if hierarchy is None:
+        return
+    nxt, child, parent = hierarchy[0][:, 0], hierarchy[0][:, 2], hierarchy[0][:, 3]
+
+    def nesting(i: int) -> int:
+        level = 0
+        while parent[i] >= 0:
+            i, level = int(parent[i]), level + 1
+        return level
+
+    for i in range(len(contours)):
+        if nesting(i) % 2 or cv2.contourArea(contours[i]) < _MIN_PIECE_PX:  # odd levels are holes
+            continue
+        x, y, w, h = cv2.boundingRect(contours[i])
+        component = np.zeros((h, w), np.uint8)
+        cv2.drawContours(component, contours, i, 1, thickness=cv2.FILLED, offset=(-x, -y))
+        hole = child[i]
+        while hole >= 0:
+            if child[hole] >= 0:
+                cv2.drawContours(component, contours, hole, 0, thickness=cv2.FILLED, offset=(-x, -y))
+            hole = nxt[hole]
+        yield (slice(y, y + h), slice(x, x + w)), component.astype(bool)
 
 
 def _disc(diameter_px: float) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 
 from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment_by_colour
 from stbtools.errors import InputError
-from stbtools.types import Instance
+from stbtools.types import Camera, Instance
 
 # --- drawn scenes -----------------------------------------------------------------------------
 # Geometry in units of the 640x480 reference: centres (x, y) and semi-axes (a, b) in pixels there,
@@ -169,6 +169,125 @@ def test_touching_berries_are_split_and_attached_trim_stripped():
     left, right, single = found
     assert np.nonzero(left.mask)[1].max() <= np.nonzero(right.mask)[1].min()  # cut between the two
     assert _iou(single.mask, berry) > 0.8
+
+
+# --- with depth -------------------------------------------------------------------------------
+CAMERA = Camera(640, 480, 612.0, 611.0, 320.0, 240.0, 1000.0)
+WALL_M = 0.6
+
+
+def _depth_scene(berries, wall_m=WALL_M, seed=0):
+    """RGB and float32 depth of discs in front of a grey wall: berries given as (centre px, centre
+    depth m, radius m, HSV, "sphere" or "flat"); a sphere bulges towards the camera, a flat disc
+    is a card at the centre depth. Depth noise grows as z^2, as a stereo sensor's does."""
+    hsv = np.empty((480, 640, 3), np.uint8)
+    hsv[:] = BACKGROUND_HSV
+    depth = np.full((480, 640), wall_m, np.float64)
+    rows, cols = np.mgrid[:480, :640]
+    masks = []
+    for (u, v), z, radius_m, colour, form in berries:
+        r_px = CAMERA.fx * radius_m / z
+        rho2 = ((cols - u) ** 2 + (rows - v) ** 2) / r_px**2
+        mask = rho2 <= 1
+        surface = z - radius_m * np.sqrt(np.clip(1 - rho2, 0, 1)) if form == "sphere" else np.full_like(depth, z)
+        depth[mask] = np.minimum(depth[mask], surface[mask])
+        hsv[mask] = colour
+        masks.append(mask)
+    rng = np.random.default_rng(seed)
+    depth += rng.normal(0, 1, depth.shape) * 0.0016 * depth**2  # 0.08 px disparity noise, 50 mm baseline
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    return rgb, np.round(depth, 3).astype(np.float32), masks  # 1 mm steps, as 16-bit depth
+
+
+PALE_HSV = (25, 30, 220)
+GREEN_HSV = (43, 135, 180)  # one uniform green, no yellow tip: colour alone takes it for a leaf
+
+
+def test_with_depth_size_limits_follow_the_distance():
+    # A 44 mm berry at 0.2 m covers 3.8 % of the image, three times the colour-only limit; a 24 mm
+    # one at 0.55 m covers 0.2 %. Both are berry-sized at their depths.
+    near, far = ((200, 240), 0.2, 0.022, RIPE_HSV, "sphere"), ((480, 240), 0.55, 0.012, RIPE_HSV, "sphere")
+    rgb, depth, (near_mask, far_mask) = _depth_scene([near, far])
+    assert near_mask.mean() > 3 * ColourSegmentConfig().max_area_fraction
+    alone = segment_by_colour(rgb)
+    assert [_iou(f.mask, far_mask) > 0.8 for f in alone] == [True]  # the near berry is "too large"
+    found = segment_by_colour(rgb, depth_m=depth, camera=CAMERA)
+    assert len(found) == 2 and all(f.label == "ripe" for f in found)
+    assert _iou(found[0].mask, near_mask) > 0.9 and _iou(found[1].mask, far_mask) > 0.8
+    # A red disc far too large for a berry at its depth is refused with depth as without.
+    rgb, depth, _ = _depth_scene([((320, 240), 0.5, 0.06, RIPE_HSV, "sphere")])
+    assert segment_by_colour(rgb, depth_m=depth, camera=CAMERA) == []
+
+
+def test_with_depth_flat_things_are_not_berries_and_bulging_ones_are():
+    layout = [
+        ((120, 240), 0.35, 0.016, GREEN_HSV, "sphere"),
+        ((280, 240), 0.35, 0.016, GREEN_HSV, "flat"),  # a round leaf, or a printed berry
+        ((440, 240), 0.35, 0.016, PALE_HSV, "sphere"),  # a white (unripe) berry
+        ((560, 240), 0.35, 0.016, PALE_HSV, "flat"),  # a pale card
+        ((320, 100), 0.35, 0.016, RIPE_HSV, "flat"),
+    ]
+    rgb, depth, masks = _depth_scene(layout)
+    # To colour alone uniform green and pale are no berries, and a red card is one.
+    assert [_iou(f.mask, masks[4]) > 0.8 for f in segment_by_colour(rgb)] == [True]
+    found = segment_by_colour(rgb, depth_m=depth, camera=CAMERA)
+    assert [f.label for f in found] == ["unripe", "unripe"]
+    assert _iou(found[0].mask, masks[0]) > 0.85 and _iou(found[1].mask, masks[2]) > 0.85
+
+
+def test_with_depth_a_berry_parts_from_a_wall_of_its_colour():
+    # A pale berry on a pale wall: colour has no edge between them, depth does.
+    hsv_wall = (25, 25, 200)
+    berry = ((320, 240), 0.3, 0.016, PALE_HSV, "sphere")
+    rgb, depth, (mask,) = _depth_scene([berry], wall_m=0.34)
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    hsv[~mask] = hsv_wall
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    (found,) = segment_by_colour(rgb, depth_m=depth, camera=CAMERA)
+    assert _iou(found.mask, mask) > 0.85
+
+
+def test_with_depth_a_piece_without_depth_falls_back_to_colour_alone():
+    rgb, berries, _ = drawn_scene()
+    no_depth = np.zeros(rgb.shape[:2], np.float32)
+    alone, fallback = segment_by_colour(rgb), segment_by_colour(rgb, depth_m=no_depth, camera=CAMERA)
+    assert [(f.label, f.mask.sum()) for f in fallback] == [(f.label, f.mask.sum()) for f in alone]
+
+
+@pytest.mark.parametrize(
+    "depth, camera",
+    [(np.zeros((48, 64), np.float32), CAMERA), (np.zeros((480, 640), np.float32), None)],
+    ids=["wrong-shape", "no-camera"],
+)
+def test_depth_needs_the_image_shape_and_a_camera(depth, camera):
+    rgb, _, _ = drawn_scene()
+    with pytest.raises(InputError, match="depth of shape"):
+        segment_by_colour(rgb, depth_m=depth, camera=camera)
+
+
+@pytest.mark.slow
+def test_recall_on_synthetic_frames_with_depth():
+    """Frames of `synth scenes` (default settings, four seeds): berries with at least 200 visible
+    pixels, found with IoU >= 0.5 and the right label. Measured: ripe 40 of 46 with depth (29
+    colour alone), unripe 30 of 32 (0: uniform greens and white berries); bench/bench_colour_segment.py
+    gives 20 seeds."""
+    from stbtools.cad import ShapeRanges
+    from stbtools.synth.dataset import make_scene, scene_seed
+    from stbtools.synth.scene import SceneConfig
+    from stbtools.synth.sensor import SensorConfig
+
+    found, total = {"ripe": 0, "unripe": 0}, {"ripe": 0, "unripe": 0}
+    for seed in range(4):
+        for k in range(5):
+            scene, ideal, frame = make_scene(f"{k}", scene_seed(seed, k), SceneConfig(), ShapeRanges(), SensorConfig())
+            instances = segment_by_colour(frame.rgb, depth_m=frame.depth_m(), camera=frame.camera)
+            for berry in scene.berries:
+                truth = ideal.instance_ids == berry.id
+                if truth.sum() >= 200:
+                    total[berry.label] += 1
+                    found[berry.label] += any(i.label == berry.label and _iou(i.mask, truth) >= 0.5 for i in instances)
+    assert total == {"ripe": 46, "unripe": 32}
+    assert found["ripe"] >= 39 and found["unripe"] >= 28, found
 
 
 def test_overlay_tints_outlines_and_labels_each_instance():
