@@ -147,7 +147,7 @@ class ColourSegmentConfig:
     min_visible_fraction: Annotated[float, FRACTION] = 0.1
     """With depth, the smallest piece is this fraction (0..1) of the smallest whole berry's area
     at the piece's depth: a berry mostly hidden behind a leaf still counts."""
-    depth_edge_m: Annotated[float, POSITIVE] = 0.01
+    edge_step_m: Annotated[float, POSITIVE] = 0.01
     """With depth, neighbouring pixels whose depths differ by more than this (metres) lie on
     different objects: colour bands are cut there, so a berry parts from the wall or leaf behind
     it even where their colours agree."""
@@ -206,7 +206,7 @@ class _Depth:
         # visible crescents included). Pixels without depth are nobody's neighbours.
         kernel = np.ones((3, 3), np.uint8)
         nearest = cv2.erode(np.where(depth_m > 0, depth_m, np.float32(np.inf)), kernel, iterations=1)
-        self.edges = (depth_m > 0) & (depth_m - nearest > config.depth_edge_m)
+        self.edges = (depth_m > 0) & (depth_m - nearest > config.edge_step_m)
         # Stereo noise grows as z^2: sigma_z = k z^2. Each pixel's depth less the mean of its
         # eight measured neighbours is noise (a fruit surface hardly bends within 3x3 pixels)
         # with 9/8 of its variance; k comes from the whole frame, the 5 % largest (edges, rims)

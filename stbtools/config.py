@@ -165,16 +165,18 @@ def _comma_separated(name: str, text: str) -> tuple[float, ...]:
         raise ConfigError(f"{name}: expected comma-separated numbers like 0.1,0.2, got {text!r}") from None
 
 
-def cli_options(*classes: type):
+def cli_options(*classes: type, arguments: tuple[str, ...] = ()):
     """Decorate a typer command so that every field of each config class (and of the configs
     inside it) becomes an option (``voxel_size_m`` -> ``--voxel-size-m``, help from the field's
-    docstring, choices from a ``Literal``; a field without a default is a required option); the
+    docstring, choices from a ``Literal``; a field without a default is a required option), or,
+    for the fields named in ``arguments``, a positional argument before the command's own; the
     command receives the built configs as ``configs``, checked before the command's body runs."""
     import typer
 
     def decorate(fn):
         signature = inspect.signature(fn)
         params = [p for p in signature.parameters.values() if p.name != "configs"]
+        first = []
         leaves = [leaf for cls in classes for leaf in _leaves(cls)]
         names = [f.name for _, f in leaves] + [p.name for p in params]
         clashes = sorted({n for n in names if names.count(n) > 1})
@@ -187,10 +189,20 @@ def cli_options(*classes: type):
             if typing.get_args(hint)[1:] == (Ellipsis,):
                 listed.add(field.name)
                 hint, default = str, ",".join(map(str, default)) if default is not ... else ...
-            option = typer.Option(default, help=field_docs(owner).get(field.name, ""), rich_help_panel=owner.__name__)
+            doc = field_docs(owner).get(field.name, "")
+            if field.name in arguments:
+                argument = typer.Argument(default, help=doc, metavar=field.name.upper())
+                first.append(
+                    inspect.Parameter(
+                        field.name, inspect.Parameter.POSITIONAL_OR_KEYWORD, default=argument, annotation=hint
+                    )
+                )
+                continue
+            option = typer.Option(default, help=doc, rich_help_panel=owner.__name__)
             params.append(
                 inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=hint)
             )
+        params = sorted(first, key=lambda p: arguments.index(p.name)) + params
 
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):

@@ -57,7 +57,7 @@ def write_review_page(path: Path, records: list[dict], pairs: dict[str, Completi
     from stbtools.report.write import environment
 
     samples = []
-    for record in records:
+    for record in sorted(records, key=lambda r: not r.get("flagged")):  # flagged first, as on qa.html
         pair = pairs.get(record["sample"])
         entry = {key: record.get(key) for key in ("sample", "flagged", "reasons", "partial_to_gt_mean_m",
                                                   "near_fraction", "free_space_violation", "fitted_shift_mm")}  # fmt: skip

@@ -238,6 +238,23 @@ def test_a_folder_named_like_a_command_is_a_path(tmp_path, monkeypatch):
     assert sorted(p.name for p in (tmp_path / "clusters").iterdir()) == ["scene.json"]  # no scenes were made
 
 
+def test_every_command_and_subcommand_has_help():
+    """Building a command's options fails on a clash (two nested configs with one field name);
+    this finds it for every command, not only for those other tests happen to run."""
+    import importlib
+
+    import typer
+
+    from stbtools.cli.main import COMMANDS
+
+    for name, (module, _) in COMMANDS.items():
+        commands = typer.main.get_command(importlib.import_module(module).app)
+        subcommands = getattr(commands, "commands", {})
+        for args in [[name]] + [[name, sub] for sub in subcommands]:
+            result = stb(*args, "-h")
+            assert result.exit_code == 0 and "Usage:" in result.output, (args, result.output, result.exception)
+
+
 def test_help_is_plain_text_with_choices_and_a_short_flag():
     run_help = stb("run", "-h")
     assert run_help.exit_code == 0 and "[segment]" in run_help.output and "[complete]" in run_help.output

@@ -74,7 +74,7 @@ def test_a_reviewer_decides_in_the_browser_and_apply_writes_the_decisions(checke
         browser.close()
     decisions = read_decisions(tmp_path / "decisions.json")
     assert {s: d["decision"] for s, d in decisions.items()} == wanted
-    result = stb("annotate", "apply", labels, tmp_path / "fixed", "--decisions", tmp_path / "decisions.json")
+    result = stb("annotate", "apply", tmp_path / "decisions.json", labels, tmp_path / "fixed")
     assert result.exit_code == 0, result.output
     assert "6 accepted, 1 moved to the fitted pose, 1 rejected (5 without a decision: keep)" in result.output
     assert not (tmp_path / "fixed" / f"{samples[0]}.npz").exists()

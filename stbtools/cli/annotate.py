@@ -65,7 +65,10 @@ def check(
     flagged = [r["sample"] for r in records if r["flagged"]]
     if as_json:
         print_json({"checked": len(records), "flagged": flagged, "records": records})
-    lines = [f"{len(flagged)} of {len(records)} flagged; review sheet {out_dir / 'qa.html'}"]
+    lines = [
+        f"{len(flagged)} of {len(records)} flagged; review sheet {out_dir / 'qa.html'}",
+        f"decide in {out_dir / 'review.html'}, export, then: stbtools annotate apply DECISIONS {input} OUT",
+    ]
     summarise(outcomes, out_dir, "labels", lines, quiet=as_json)
     if fail_on_flag and flagged:
         raise typer.Exit(1)
@@ -73,7 +76,7 @@ def check(
 
 @app.command()
 @reports_errors
-@cli_options(ApplyConfig, ExecutionConfig, OutputOptions)
+@cli_options(ApplyConfig, ExecutionConfig, OutputOptions, arguments=("decisions",))
 def apply(
     input: Path = typer.Argument(..., metavar="INPUT", help="The folder of .npz pairs that was checked."),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: the corrected pairs and changes.json."),
