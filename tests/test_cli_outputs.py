@@ -81,6 +81,16 @@ def test_annotate_check_json_and_fail_on_flag(tmp_path):
     assert json.loads(result.stdout)["flagged"] == ["off"]
     gated = stb("annotate", "check", pairs, tmp_path / "qa", "--fail-on-flag")
     assert gated.exit_code == 1 and "1 of 2 flagged" in gated.stdout
+    assert f"next: decide in {tmp_path / 'qa' / 'review.html'}" in " ".join(gated.stdout.split())
+
+
+def test_a_summary_ends_with_where_to_look_next(tmp_path):
+    pairs = _pairs(tmp_path / "pairs", ["a", "b"])
+    completed = stb("complete", pairs, tmp_path / "done", "--method", "none")
+    assert completed.exit_code == 0, completed.output
+    assert "next: stbtools view INPUT PICTURES --completed" in " ".join(completed.stdout.split())
+    exported = stb("dataset", "export", pairs, tmp_path / "exported")
+    assert exported.stdout.rstrip().splitlines()[-1].startswith("next: train on")
 
 
 def test_a_baseline_is_compared_on_the_samples_both_have(tmp_path):

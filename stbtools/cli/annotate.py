@@ -42,7 +42,9 @@ def align(
     lines.append(
         f"{ambiguous} of {len(records)} poses ambiguous (near-best axes more than 20 degrees apart): review them"
     )
-    summarise(outcomes, out_dir, "partials", lines)
+    summarise(
+        outcomes, out_dir, "partials", lines, next_step=f"stbtools annotate check {out_dir} QA to review the labels"
+    )
 
 
 @app.command()
@@ -67,9 +69,9 @@ def check(
         print_json({"checked": len(records), "flagged": flagged, "records": records})
     lines = [
         f"{len(flagged)} of {len(records)} flagged; review sheet {out_dir / 'qa.html'}",
-        f"decide in {out_dir / 'review.html'}, export, then: stbtools annotate apply DECISIONS {input} OUT",
     ]
-    summarise(outcomes, out_dir, "labels", lines, quiet=as_json)
+    next_step = f"decide in {out_dir / 'review.html'}, export, then stbtools annotate apply DECISIONS {input} OUT"
+    summarise(outcomes, out_dir, "labels", lines, next_step=next_step, quiet=as_json)
     if fail_on_flag and flagged:
         raise typer.Exit(1)
 
@@ -90,5 +92,8 @@ def apply(
     changes = read_json(out_dir / "changes.json")["samples"]
     counts = {d: sum(c["decision"] == d for c in changes) for d in ("accept", "fitted", "reject")}
     undecided = sum(not c["decided"] for c in changes)
-    summarise(outcomes, out_dir, "pairs", [f"{counts['accept']} accepted, {counts['fitted']} moved to the fitted pose, "
-                                           f"{counts['reject']} rejected ({undecided} without a decision: {config.undecided})"])  # fmt: skip
+    line = (
+        f"{counts['accept']} accepted, {counts['fitted']} moved to the fitted pose, "
+        f"{counts['reject']} rejected ({undecided} without a decision: {config.undecided})"
+    )
+    summarise(outcomes, out_dir, "pairs", [line], next_step=f"stbtools annotate check {out_dir} QA to check them again")

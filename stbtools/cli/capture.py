@@ -37,7 +37,11 @@ def convert(
     outcomes = run_stage("convert", capture_folder, src, out_dir, config, run, options)
     index = read_json(out_dir / FRAMES_INDEX)
     summarise(
-        outcomes, out_dir, "frames", [f"{src}: {index['description']}, format {index['format']}", *index["notes"]]
+        outcomes,
+        out_dir,
+        "frames",
+        [f"{src}: {index['description']}, format {index['format']}", *index["notes"]],
+        next_step=f"stbtools run {out_dir} RESULTS (every stage), or stbtools segment {out_dir} OUT",
     )
 
 
@@ -63,7 +67,7 @@ def sfm(
             on_outcome=advance,
             on_stage=lambda stage: console.print(f"  {stage} ..."),
         )
-    summarise(outcomes, out_dir, "models", [o.message for o in outcomes])
+    summarise(outcomes, out_dir, "models", [o.message for o in outcomes], next_step=f"open {out_dir}/points.ply")
 
 
 @app.command()
@@ -80,4 +84,4 @@ def colmap(
     """Convert an existing COLMAP model (binary or text) to a sparse cloud, cameras and poses."""
     config, run, options = configs
     outcomes = run_stage("convert model", colmap_folder, model, out_dir, config, run, options)
-    summarise(outcomes, out_dir, "models", [o.message for o in outcomes])
+    summarise(outcomes, out_dir, "models", [o.message for o in outcomes], next_step=f"open {out_dir}/points.ply")

@@ -159,11 +159,18 @@ def run_stage(
         return runner(*args, config, overwrite=options.overwrite, on_outcome=advance)
 
 
-def summarise(outcomes: Sequence[Outcome], out_dir: Path, what: str, lines: Sequence[str] = (), *,
-              quiet: bool = False) -> None:  # fmt: skip
+def summarise(
+    outcomes: Sequence[Outcome],
+    out_dir: Path,
+    what: str,
+    lines: Sequence[str] = (),
+    *,
+    next_step: str = "",
+    quiet: bool = False,
+) -> None:
     """Print what happened (done, resumed and failed counts, then ``lines``: the stage's own
-    summary; on stderr when ``quiet``, for a command whose stdout is JSON) and each failure's
-    one-line reason; exit 1 if any failed."""
+    summary; on stderr when ``quiet``, for a command whose stdout is JSON), where to look next,
+    and each failure's one-line reason; exit 1 if any failed."""
     shown = console if quiet else out
     counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "skipped", "failed")}
     shown.print(
@@ -175,6 +182,8 @@ def summarise(outcomes: Sequence[Outcome], out_dir: Path, what: str, lines: Sequ
     for line in lines:
         shown.print(Text(f"  {line}"), soft_wrap=True)
     shown.print(Text(f"output: {out_dir}"), soft_wrap=True)
+    if next_step:
+        shown.print(Text(f"next: {next_step}"), soft_wrap=True)
     for outcome in outcomes:
         if outcome.status == "failed":
             error_line(f"{outcome.sample}: {outcome.message}")

@@ -50,4 +50,10 @@ def complete(
             f"F-score at 1 mm {summary['fscore_1mm']['mean']:.3f}, at 2 mm {summary['fscore_2mm']['mean']:.3f} "
             f"({out_dir / METRICS})"
         )
-    summarise(outcomes, out_dir, "partials", lines)
+    summarise(
+        outcomes,
+        out_dir,
+        "partials",
+        lines,
+        next_step=f"stbtools view INPUT PICTURES --completed {out_dir} to see the errors, stbtools report RESULTS REPORT to compare methods",
+    )

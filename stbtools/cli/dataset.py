@@ -99,5 +99,9 @@ def export_command(
     outcomes = run_stage("export", export_folder, folder, out_dir, config, run, options)
     split = read_json(out_dir / SPLIT_FILE)
     summarise(
-        outcomes, out_dir, "pairs", [", ".join(f"{s} {len(split.get(s, []))}" for s in SPLITS) + f" ({config.layout})"]
+        outcomes,
+        out_dir,
+        "pairs",
+        [", ".join(f"{s} {len(split.get(s, []))}" for s in SPLITS) + f" ({config.layout})"],
+        next_step=f"train on {out_dir}; stbtools dataset stats {folder} for what is in it",
     )

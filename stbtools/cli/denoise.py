@@ -26,4 +26,9 @@ def denoise(
     """Median-blur depth, back-project it with the intrinsics and drop points in sparse voxels."""
     config, run, options = configs
     outcomes = run_stage("denoise", denoise_folder, frames, out, config, run, options)
-    summarise(outcomes, out, "frames")
+    summarise(
+        outcomes,
+        out,
+        "frames",
+        next_step=f"open {out}/<frame>.ply, or stbtools segment FRAMES OUT for per-berry clouds",
+    )

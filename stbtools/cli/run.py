@@ -59,4 +59,5 @@ def run(
             f"{len(summary['per_frame'])} frames, {summary['planned']} with a grasp trajectory",
             f"masks: {summary['masks']}; completion: {summary['method']}",
         ],
+        next_step=f"stbtools report {out_dir} REPORT, or stbtools view on {out_dir}/<frame>/ to see the berries",
     )

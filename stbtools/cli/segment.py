@@ -29,7 +29,13 @@ def segment(
     """Cut each berry's points out of the denoised frame with its mask, then remove outliers."""
     config, run, options = configs
     outcomes = run_stage("segment", segment_folder, frames, out, config, run, options)
-    summarise(outcomes, out, "frames", berry_lines(out, outcomes))
+    summarise(
+        outcomes,
+        out,
+        "frames",
+        berry_lines(out, outcomes),
+        next_step=f"stbtools complete {out} COMPLETED (berries completed beside each frame), or stbtools run for every stage",
+    )
 
 
 def berry_lines(out: Path, outcomes) -> list[str]:
