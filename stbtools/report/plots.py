@@ -81,14 +81,14 @@ def render_sample(path: Path, title: str, clouds: dict[str, np.ndarray], size: f
     ``size`` scales the picture."""
     from scipy.spatial import cKDTree
 
-    figure = _figure(12.0 * size, 4.2 * size, layout="constrained")
+    figure = _figure(12.0 * size, 4.2 * size)  # axes placed by hand: a layout engine costs 0.5 s
     centre = clouds.get("ground truth", clouds.get("completed", next(iter(clouds.values())))).mean(axis=0)
     error = None
     if "completed" in clouds and "ground truth" in clouds:
         error = 1e3 * cKDTree(clouds["ground truth"]).query(clouds["completed"])[0]
     shown = None
     for k, (name, u, v) in enumerate(VIEWS):
-        ax = figure.add_subplot(1, 3, k + 1)
+        ax = figure.add_axes((0.045 + 0.31 * k, 0.12, 0.27, 0.76))
         for cloud_name in ("ground truth", "completed", "partial"):
             if cloud_name not in clouds:
                 continue
@@ -100,7 +100,7 @@ def render_sample(path: Path, title: str, clouds: dict[str, np.ndarray], size: f
             style = {"partial": (7, 1.0), "completed": (5, 0.6), "ground truth": (3, 0.35)}[cloud_name]
             ax.scatter(points[:, u], points[:, v], s=style[0] * size, c=COLOURS[cloud_name], alpha=style[1],
                        linewidths=0, label=cloud_name)  # fmt: skip
-        ax.set_aspect("equal")
+        ax.set_aspect("equal", adjustable="datalim")
         ax.invert_yaxis()
         ax.set_title(name, fontsize=10)
         ax.set_xlabel("mm", fontsize=9)
@@ -109,7 +109,7 @@ def render_sample(path: Path, title: str, clouds: dict[str, np.ndarray], size: f
         if k == 0:
             ax.legend(fontsize=8, loc="upper right", markerscale=2)
     if shown is not None:
-        bar = figure.colorbar(shown, ax=figure.axes, shrink=0.9, pad=0.01)
+        bar = figure.colorbar(shown, cax=figure.add_axes((0.955, 0.14, 0.012, 0.72)))
         bar.set_label("completed point to ground truth (mm)", fontsize=9)
     figure.suptitle(title, fontsize=11)
     _save(figure, path, tight=False)
