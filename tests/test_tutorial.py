@@ -26,7 +26,9 @@ def tutorial_commands() -> list[list[str]]:
 
 
 def test_the_tutorial_has_every_step():
-    verbs = {" ".join(args[:2]) if args[0] in ("synth", "dataset", "annotate") else args[0] for args in tutorial_commands()}
+    verbs = {
+        " ".join(args[:2]) if args[0] in ("synth", "dataset", "annotate") else args[0] for args in tutorial_commands()
+    }
     for step in ("demo", "synth scenes", "run", "segment", "complete", "view", "evaluate", "report",
                  "annotate align", "annotate check", "annotate apply"):  # fmt: skip
         assert step in verbs, step
