@@ -15,8 +15,9 @@ from stbtools.io.clouds import write_ply
 from stbtools.io.scene import Berry, Scene, read_scene
 from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.occupancy import build_occupancy, load_occupancy
-from stbtools.plan.planner import PlanConfig, _rrt_connect, make_robot, plan_scene
+from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, READY_Q, Z1
+from stbtools.plan.rrt import rrt_connect, shortcut
 from stbtools.plan.target import select_target
 from stbtools.segment import Segmentation, write_segmentation
 from stbtools.synth.ellipsoids import Ellipsoid
@@ -59,21 +60,35 @@ def test_occupancy_inflates_by_the_margin_and_round_trips(tmp_path):
         load_occupancy(tmp_path / "nothing" / "map.npz")
 
 
-def test_a_path_through_an_obstacle_is_refused_and_one_around_it_found():
+def test_a_path_through_an_obstacle_is_refused_and_one_around_it_found_the_same_every_time():
     robot = Z1()
     qa, qb = np.array([-1.0, 1.0, -1.0, 0, 0, 0]), np.array([1.0, 1.0, -1.0, 0, 0, 0])
     wall = np.eye(4)
     wall[:3, 3] = robot.tcp_pose(np.array(READY_Q))[:3, 3]  # on the arc the TCP sweeps from qa to qb
     checker = CollisionChecker(robot, [Obstacle("wall", coal.Box(0.08, 0.08, 0.08), wall)])
-    config = PlanConfig(path_time_s=5.0)
-    step = config.resolution * float(np.linalg.norm(robot.upper - robot.lower))
+    step = PlanConfig().resolution * float(np.linalg.norm(robot.upper - robot.lower))
     assert checker.is_valid(qa) and checker.is_valid(qb)
     assert not checker.motion_valid(qa, qb, step)
-    path = _rrt_connect(robot, checker, qa, qb, config)
+
+    def search(seed):
+        rng = np.random.default_rng(seed)
+        return rrt_connect(qa, qb, robot.lower, robot.upper, checker.is_valid,
+                           lambda a, b: checker.motion_valid(a, b, step), rng, 3000)  # fmt: skip
+
+    path = search(0)
     assert path is not None and len(path) > 2
     assert np.allclose(path[0], qa) and np.allclose(path[-1], qb)
     fresh = CollisionChecker(robot, [Obstacle("wall", coal.Box(0.08, 0.08, 0.08), wall)])
     assert all(fresh.is_valid(q) for q in densify(path, step / 2))
+    # Seeded per call: the same seed gives the same path whatever was searched before.
+    search(1)
+    assert np.array_equal(search(0), path)
+    short = shortcut(path, lambda a, b: checker.motion_valid(a, b, step))
+    assert 2 < len(short) <= len(path) and np.array_equal(short[0], qa) and np.array_equal(short[-1], qb)
+    assert all(fresh.is_valid(q) for q in densify(short, step / 2))
+    # A budget too small to get round the wall finds nothing, and says so by returning None.
+    assert rrt_connect(qa, qb, robot.lower, robot.upper, checker.is_valid,
+                       lambda a, b: checker.motion_valid(a, b, step), np.random.default_rng(0), 1) is None  # fmt: skip
 
 
 def test_plan_reaches_the_target_and_is_deterministic():

@@ -7,7 +7,9 @@ metres; ``camera_to_base`` is optional (the default mount).
 
 ``truth/<frame>.json`` of ``synth scenes`` (CAD berries with leaves and stems): per berry its
 ``label``, ``pose`` (template-to-camera, 4x4), ``shape``, visibility and occluders, and the pair
-file made from it, with the frame's ``split``, ``camera`` and ``world_from_camera``.
+file made from it, with the frame's ``split``, ``camera`` and ``world_from_camera``, and where the
+arm stands: ``camera_to_base`` and its ``supports`` (:func:`read_synth_truth` reads what the grasp
+evaluation needs, checked).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from stbtools.geometry import check_rigid, check_rotation
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.frames import parse_camera
 from stbtools.synth.ellipsoids import Ellipsoid
+from stbtools.synth.scene import Support
 from stbtools.types import RIPENESS, Camera
 
 TRUTH_FILE = "truth.json"
@@ -100,3 +103,51 @@ def read_scene_truth(path: Path) -> dict:
     if not isinstance(doc, dict) or not isinstance(doc.get("berries"), list) or not isinstance(doc.get("split"), str):
         raise InputError("not a scene truth file: expected 'berries' and 'split'", path)
     return doc
+
+
+@dataclass(frozen=True, eq=False)
+class SynthTruth:
+    """What the grasp evaluation reads of a ``synth scenes`` truth file: the camera, where the arm
+    stands (``camera_to_base`` (4, 4) and its ``supports``), and per berry id its label and its
+    (4, 4) template-to-camera ``pose`` (its translation is the fruit's centre)."""
+
+    frame: str
+    camera: Camera
+    camera_to_base: np.ndarray
+    supports: tuple[Support, ...]
+    labels: dict[int, str]
+    poses: dict[int, np.ndarray]
+
+
+def read_synth_truth(path: str | Path) -> SynthTruth:
+    """Read and check ``truth/<frame>.json`` of ``synth scenes`` for the grasp evaluation; every
+    problem (no arm mount, a non-rigid ``camera_to_base`` or pose, NaN, a bad label or support) is an
+    :class:`InputError` naming the file."""
+    path = Path(path)
+    doc = read_scene_truth(path)
+    if "camera" not in doc:
+        raise InputError("the truth file has no camera", path)
+    camera = parse_camera(doc["camera"], path)
+    if "camera_to_base" not in doc:
+        raise InputError("the truth file has no camera_to_base: it places no arm (made by an older synth scenes?)", path)
+    mount = check_rigid(doc["camera_to_base"], "camera_to_base", path)
+    supports = []
+    for n, item in enumerate(doc.get("supports", [])):
+        try:
+            normal = np.array(item["normal"], np.float64)
+            offset = float(item["offset"])
+            name = str(item["name"])
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"support {n} needs a name, a normal (3 numbers) and an offset", path) from None
+        if normal.shape != (3,) or not np.isfinite(np.r_[normal, offset]).all() or abs(np.linalg.norm(normal) - 1) > 1e-6:
+            raise InputError(f"support {n} needs a finite unit normal and a finite offset", path)
+        supports.append(Support(name, (float(normal[0]), float(normal[1]), float(normal[2])), offset))
+    labels, poses = {}, {}
+    for n, item in enumerate(doc["berries"]):
+        if not isinstance(item, dict) or item.get("label") not in RIPENESS:
+            raise InputError(f"berry {n} needs a label, one of {', '.join(RIPENESS)}", path)
+        if not isinstance(item.get("id"), int) or isinstance(item["id"], bool) or item["id"] in labels:
+            raise InputError(f"berry {n} needs a whole-number id of its own, got {item.get('id')!r}", path)
+        poses[item["id"]] = check_rigid(item.get("pose"), f"berry {item['id']}'s pose", path)
+        labels[item["id"]] = item["label"]
+    return SynthTruth(str(doc.get("frame", path.stem)), camera, mount, tuple(supports), labels, poses)

@@ -12,7 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stbtools.optional import require
 from stbtools.plan.robot import Z1
+from stbtools.types import Mesh
 
 # Shapes on joints closer than this in the chain touch by construction (a motor sits on its link).
 _MIN_CHAIN_GAP = 2
@@ -20,11 +22,13 @@ _MIN_CHAIN_GAP = 2
 
 @dataclass(frozen=True, eq=False)
 class Obstacle:
-    """A fixed obstacle: a coal collision geometry and its (4, 4) pose in the base frame."""
+    """A fixed obstacle: a coal collision geometry and its (4, 4) pose in the base frame;
+    ``support`` for what the arm stands on (never checked against the base link resting on it)."""
 
     name: str
     geometry: object
     pose: np.ndarray
+    support: bool = False
 
 
 class CollisionChecker:
@@ -48,7 +52,12 @@ class CollisionChecker:
             pose = pin.SE3(np.asarray(ob.pose[:3, :3], np.float64), np.asarray(ob.pose[:3, 3], np.float64))
             self.geometry.addGeometryObject(pin.GeometryObject(ob.name, 0, 0, pose, ob.geometry))
         joints = robot.shape_joints
-        pairs = [(i, arm + k) for i in range(arm) for k in range(len(obstacles))]
+        pairs = [
+            (i, arm + k)
+            for i in range(arm)
+            for k, ob in enumerate(obstacles)
+            if not (ob.support and joints[i] == 0)
+        ]
         if self_collision:
             pairs += [
                 (i, j)
@@ -110,3 +119,14 @@ def densify(path: np.ndarray, step_rad: float) -> np.ndarray:
     between rows; the waypoints are kept."""
     pieces = [interpolate(a, b, step_rad)[:-1] for a, b in zip(path[:-1], path[1:])]
     return np.concatenate([*pieces, path[-1:]]) if pieces else path.copy()
+
+
+def mesh_shape(mesh: Mesh):
+    """A coal BVH (OBBRSS) of a triangle mesh, exact to its triangles, in the mesh's own frame."""
+    coal = require("coal", "plan")
+    model = coal.BVHModelOBBRSS()
+    model.beginModel(len(mesh.faces), len(mesh.vertices))
+    model.addVertices(np.ascontiguousarray(mesh.vertices, np.float64))
+    model.addTriangles(np.ascontiguousarray(mesh.faces, np.int64))
+    model.endModel()
+    return model

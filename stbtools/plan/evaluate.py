@@ -1,29 +1,32 @@
-"""Offline grasp evaluation on scenes of known geometry: dense clusters of ellipsoid berries.
+"""Offline grasp evaluation on scenes of known geometry: ``synth scenes`` output (CAD berries with
+calyx and stem, leaves, the arm's mount and supports) or ellipsoid clusters (``synth clusters``).
 
-Each scene folder holds ``truth.json`` (the berries as ellipsoids, camera frame, and the camera).
-One capture is ray-cast from it; a berry with at least ``min_pixels`` visible pixels is detected,
-and each detected ripe berry is one attempt target, planned from the start pose with every other
-detected berry as an obstacle, under three obstacle conditions:
+Each scene's world is read as written (:mod:`stbtools.plan.world`) and its one view sensed as a
+real capture is; a detected ripe berry is one detection. Before any planner runs, a long search on
+the true geometry says whether the berry is **reachable** at all (:mod:`stbtools.plan.reach`).
+Then each detection is planned from the start pose, every other detected berry and the sensed
+scene cloud (leaves, stems) as obstacles, under each condition of :data:`CONDITIONS`:
 
-- ``partial``: the camera-visible points of each berry (the published "without completion" row);
-- ``completed``: each detected berry's visible points completed by the completion stage
-  (``completion_method``, the default method unless set), or clouds read from a folder,
-  ``<completed>/<scene>/<id>.ply``, when one is given;
-- ``oracle``: the true surfaces (every berry, detected or not).
+- ``partial``: every detected berry's visible points; the grasp centres on the visible cap's
+  centroid (the published "without completion" row);
+- ``partial_centred``: the same clouds, the grasp centred one estimated radius behind the cap's
+  centroid along the view ray (a fair centre without completion);
+- ``completed``: every detected berry's visible points completed by the completion stage
+  (``completion_method``), or the clouds of ``<completed>/<scene>/<id>.ply`` when given;
+- ``oracle``: the true surfaces of every berry, detected or not.
 
-Judged against the true ellipsoids, never against the clouds the planner used: a **hit** when an
-arm cylinder or gripper box touches a non-target berry anywhere along the executed trajectory
-(sampled so that no joint moves more than ``judge_step_rad`` between samples) or while the jaws
-close on the target at the end (opening sampled every ``closing_step_m``); a **success** when
-no part of the gripper or arm touches the target before the jaws close (it would be pushed away),
-and the target's true centre lies within ``centre_tolerance_m`` of the TCP across the jaws'
-closing axis (along the approach and along the fingers' height).
+Every plan is judged on the true geometry (:mod:`stbtools.plan.judge`) and written with its
+trajectory, grasp and obstacles to ``OUT/<scene>/<condition>/<target>/plan.json`` and
+``obstacles.npz``, so that :func:`~stbtools.plan.judge.rejudge_folder` can judge it again. The
+planner runs with budgets and no wall-clock limits: the same scenes and seed give the same
+trajectories, verdicts and counts however many workers run them (only the timings differ).
 """
 
 from __future__ import annotations
 
+import statistics
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -34,134 +37,84 @@ from stbtools.complete import CompleteConfig, Completer, Method, make_completer
 from stbtools.config import POSITIVE, Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import read_json, write_json
-from stbtools.io.clouds import read_cloud
+from stbtools.io.clouds import read_cloud, write_npz
 from stbtools.io.scene import Berry, Scene
-from stbtools.io.truth import TRUTH_FILE, TruthScene, read_truth
-from stbtools.optional import require
-from stbtools.plan.collision import CollisionChecker, Obstacle, densify
+from stbtools.plan.judge import JUDGED_CAUSES, PLAN_FILE, JudgeConfig, judge_plan
 from stbtools.plan.planner import PlanConfig, PlanResult, make_robot, plan_scene
-from stbtools.plan.robot import Z1
-from stbtools.synth.ellipsoid_scenes import MIN_PIXELS, visible_points
+from stbtools.plan.reach import ReachConfig, reachable
+from stbtools.plan.world import Capture, SceneSource, World, find_scenes, load_world, sense
+from stbtools.synth.ellipsoid_scenes import MIN_PIXELS
 
-CONDITIONS = ("partial", "completed", "oracle")
+# A condition is a name here, its berry clouds in `condition_scene` and its planner settings in
+# `condition_plan`: a new one (say, completion with per-point uncertainty) is added in those three places.
+CONDITIONS = ("partial", "partial_centred", "completed", "oracle")
 SUMMARY = "summary.json"
+OBSTACLES_FILE = "obstacles.npz"
+# Every way a detection can end without a success, in the order the planner and the judge reach them.
+CAUSES = ("no_grasp", "start_invalid", "unreachable", "no_ik", "no_path", *JUDGED_CAUSES)
 
 
 @dataclass(frozen=True)
 class EvaluateConfig:
     """Parameters of the offline grasp evaluation."""
 
-    centre_tolerance_m: Annotated[float, POSITIVE] = 0.01
-    """Largest distance of the target's true centre from the TCP across the closing axis, metres."""
-    judge_step_rad: Annotated[float, Range(0, 0.5, open_low=True)] = 0.005
-    """Largest joint motion between the trajectory samples judged for contact, radians."""
-    closing_step_m: Annotated[float, Range(0, 0.05, open_low=True)] = 0.001
-    """Largest change of the jaw opening between the closing samples judged for contact, metres."""
+    judge: JudgeConfig = JudgeConfig()
+    """How an executed plan is judged on the true geometry."""
     min_pixels: int = MIN_PIXELS
     """Visible pixels a berry needs to count as detected."""
     oracle_points: Annotated[int, Range(10, 1_000_000)] = 3000
     """Points sampled on each true surface for the oracle condition."""
     sensed: bool = True
     """Partials as a real capture makes them: the D435i model, then the denoise and segment stages
-    (False: the exact ray-cast surface, no noise)."""
+    (False: the exact ray-cast surface, no noise; clusters only)."""
+    scene_crop_m: Annotated[float, POSITIVE] = 0.12
+    """The sensed scene cloud (leaves, stems) is kept within this distance of a detected berry, metres."""
     completion_method: Method = "learned"
     """Completion method of the completed condition (see ``stbtools complete``); a berry it cannot
     complete (too few points) keeps its visible points."""
     completed: str = ""
     """Folder of completed clouds, <completed>/<scene>/<id>.ply, for the completed condition
     instead of completing the partials with completion_method; empty: complete them."""
+    reach: ReachConfig = ReachConfig()
+    """The budget of the reachability search on the true geometry."""
     plan: PlanConfig = PlanConfig()
-    """The planner's parameters, the same in every condition."""
+    """The planner's parameters, the same in every condition (but where its grasp centres)."""
 
     def __post_init__(self) -> None:
         check_config(self)
+        if not self.plan.repeatable:
+            raise ConfigError(
+                "the evaluation plans without wall-clock limits, so that it is repeatable: leave "
+                "--ik-time-s and --path-time-s at 0 (the restarts and --path-iterations bound the searches)"
+            )
 
 
-def _label(truth: TruthScene, berry_id: int) -> str:
-    return truth.berries[truth.ids.index(berry_id)].kind
-
-
-# --- judging -------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Judgement:
-    """``hit``: the path touched a non-target berry (``hit_ids``); ``success``: the grasp closes on
-    the true target; ``touched_target`` and ``centre_offset_m`` say why not; ``hit_closing`` when
-    only the closing jaws touched a non-target berry."""
-
-    hit: bool
-    hit_ids: tuple[int, ...]
-    success: bool
-    touched_target: bool
-    centre_offset_m: float
-    hit_closing: bool = False
-    """A non-target berry touched only by the closing jaws (not on the way in)."""
-
-
-def judge(robot: Z1, truth: TruthScene, target_id: int, plan: PlanResult, config: EvaluateConfig) -> Judgement:
-    """Judge an executed plan against the true ellipsoids (see the module docstring)."""
-    grasp, trajectory = plan.grasp, plan.trajectory
-    if grasp is None or trajectory is None:
-        raise InputError(f"no plan to judge for berry {target_id}: {plan.reason}")
-    coal = require("coal", "plan")
-    base = robot.camera_to_base
-    obstacles = []
-    for berry_id, berry in zip(truth.ids, truth.berries):
-        pose = np.eye(4)
-        pose[:3, :3] = base[:3, :3] @ berry.rotation
-        pose[:3, 3] = base[:3, :3] @ berry.centre_m + base[:3, 3]
-        obstacles.append(Obstacle(f"berry {berry_id}", coal.Ellipsoid(*berry.semi_axes_m), pose))
-    checker = CollisionChecker(robot, obstacles, self_collision=False)
-    checker.set_opening(grasp.opening_m)
-
-    def touching(q: np.ndarray) -> set[int]:
-        return {int(pair.rsplit(" ", 1)[1]) for pair in checker.collisions(q)}
-
-    moving = set().union(*(touching(q) for q in densify(trajectory, config.judge_step_rad)))
-    touched = target_id in moving
-    tcp = robot.tcp_pose(trajectory[-1])
-    target = truth.berries[truth.ids.index(target_id)]
-    offset = (base[:3, :3] @ target.centre_m + base[:3, 3] - tcp[:3, 3]) @ tcp[:3, :3]
-    across = float(np.hypot(offset[0], offset[2]))  # along the approach and the fingers' height
-    # The jaws then close until they hold the true target (its extent along the closing axis y,
-    # centred between them); the fingers sweep the gap, so a neighbour between them is squeezed.
-    shape = tcp[:3, :3].T @ base[:3, :3] @ target.rotation * target.semi_axes_m
-    held = min(2 * float(np.linalg.norm(shape[1])), grasp.opening_m)
-    steps = max(int(np.ceil((grasp.opening_m - held) / config.closing_step_m)), 1)
-    closing: set[int] = set()
-    for opening in np.linspace(grasp.opening_m, held, steps + 1)[1:]:
-        checker.set_opening(opening)
-        closing |= touching(trajectory[-1])
-    hit_ids = sorted((moving | closing) - {target_id})
-    success = not touched and across <= config.centre_tolerance_m
-    return Judgement(bool(hit_ids), tuple(hit_ids), success, touched, across, bool(closing - moving - {target_id}))
-
-
-# --- the experiment ------------------------------------------------------------------------------
+def condition_plan(condition: str, plan: PlanConfig) -> PlanConfig:
+    """The planner's settings under a condition: the partial_centred grasp centres behind the cap."""
+    return replace(plan, centre="cap") if condition == "partial_centred" else plan
 
 
 def condition_scene(
-    truth: TruthScene,
+    world: World,
+    capture: Capture,
     condition: str,
-    visible: dict[int, np.ndarray],
-    config: EvaluateConfig,
-    completed_dir: Path | None,
+    completed_dir: Path | None = None,
     completer: Completer | None = None,
 ) -> Scene:
-    """The planner's view of a scene under one obstacle condition (camera-frame clouds)."""
-    known = [(i, b) for i, b in zip(truth.ids, truth.berries) if condition == "oracle" or i in visible]
+    """The planner's view of a scene under one condition: berry clouds and the sensed scene cloud
+    (camera frame), and the arm's mount."""
     if condition == "oracle":
-        clouds = [b.surface_points(config.oracle_points) for _, b in known]
-    elif condition == "partial":
-        clouds = [visible[i] for i, _ in known]  # the planner knows only the detected berries
+        berries = [Berry(i, world.labels[i], world.fruit[i]) for i in world.labels]
+    elif condition in ("partial", "partial_centred"):
+        berries = [Berry(i, world.labels[i], v) for i, v in capture.visible.items()]
     elif completed_dir is not None:
-        clouds = [read_cloud(completed_dir / truth.name / f"{i:03d}.ply").points for i, _ in known]
-    elif completer is not None:
-        clouds = [_complete_one(completer, visible[i]) for i, _ in known]
+        clouds = {i: read_cloud(completed_dir / world.name / f"{i:03d}.ply").points for i in capture.visible}
+        berries = [Berry(i, world.labels[i], c) for i, c in clouds.items()]
+    elif completer is not None and condition == "completed":
+        berries = [Berry(i, world.labels[i], _complete_one(completer, v)) for i, v in capture.visible.items()]
     else:
         raise ConfigError(f"condition {condition!r} needs a completer or a folder of completions")
-    return Scene([Berry(i, b.kind, c) for (i, b), c in zip(known, clouds)], truth.camera_to_base, np.empty((0, 3)))
+    return Scene(berries, world.camera_to_base, capture.rest)
 
 
 def _complete_one(completer: Completer, partial: np.ndarray) -> np.ndarray:
@@ -172,71 +125,157 @@ def _complete_one(completer: Completer, partial: np.ndarray) -> np.ndarray:
 
 
 def evaluate_scene(
-    truth: TruthScene,
+    source: SceneSource,
     config: EvaluateConfig = EvaluateConfig(),
-    conditions: tuple[str, ...] = CONDITIONS,
     completed_dir: Path | None = None,
     completer: Completer | None = None,
-) -> dict:
-    """Every detected ripe berry of one scene planned and judged under each condition."""
-    plan_config = config.plan
-    visible = visible_points(truth, config.min_pixels, config.sensed)
-    targets = [i for i in visible if _label(truth, i) == "ripe"]
-    out: dict = {"scene": truth.name, "berries": len(truth.berries), "detected": len(visible), "conditions": {}}
+    out: Path | None = None,
+    conditions: tuple[str, ...] = CONDITIONS,
+) -> tuple[dict, list[str]]:
+    """Every detection of one scene checked for reachability, planned and judged under each
+    condition; returns the scene's record and the files written under ``out`` (each attempt's
+    ``<scene>/<condition>/<target>/plan.json`` and ``obstacles.npz``, relative to ``out``; none
+    when ``out`` is None)."""
+    world = load_world(source, config.oracle_points)
+    capture = sense(source, world, config.min_pixels, config.sensed, config.scene_crop_m)
+    targets = sorted(i for i in capture.visible if world.labels[i] == "ripe")
+    reach = {t: reachable(world, t, config.plan, config.reach) for t in targets}
+    record: dict = {
+        "scene": source.name,
+        "berries": len(world.labels),
+        "detected": len(capture.visible),
+        "scene_cloud_points": len(capture.rest),
+        "reachable": {str(t): {"reachable": r.reachable, "reason": r.reason, "grasps_tried": r.tried} for t, r in reach.items()},
+        "conditions": {},
+    }
     if "completed" in conditions and completed_dir is None and completer is None:
         completer = make_completer(CompleteConfig(config.completion_method))
+    written: list[str] = []
     for condition in conditions:
-        scene = condition_scene(truth, condition, visible, config, completed_dir, completer)
+        scene = condition_scene(world, capture, condition, completed_dir, completer)
+        plan_config = condition_plan(condition, config.plan)
         robot = make_robot(scene, plan_config)
         attempts = []
         for target_id in targets:
-            plan = plan_scene(scene, plan_config, robot, target_id=target_id)
-            record = {
+            plan = plan_scene(scene, plan_config, robot, target_id, world.supports)
+            doc = plan.to_dict(robot) | {"scene": source.name, "condition": condition}
+            attempt = {
                 "target_id": target_id,
+                "reachable": reach[target_id].reachable,
                 "planned": plan.trajectory is not None,
                 "reason": plan.reason,
-                "plan_s": round(plan.timings_s["total"], 6),
+                "cause": plan.cause,
+                "scene_cloud_pushed": bool(plan.obstacles and plan.obstacles.scene_pushed),
                 "collision_checks": plan.checks,
+                "plan_s": round(plan.timings_s["total"], 6),
             }
             if plan.trajectory is not None:
-                verdict = judge(robot, truth, target_id, plan, config)
-                record.update(
-                    hit=verdict.hit,
-                    hit_ids=list(verdict.hit_ids),
-                    success=verdict.success,
-                    touched_target=verdict.touched_target,
-                    hit_closing=verdict.hit_closing,
-                    centre_offset_m=round(verdict.centre_offset_m, 6),
-                )
-            attempts.append(record)
-        out["conditions"][condition] = attempts
-    return out
+                verdict = judge_plan(doc, world, config.judge)
+                attempt.update(verdict.record())
+                doc["verdict"] = verdict.record()
+            if out is not None:
+                written += _write_attempt(out, f"{source.name}/{condition}/{target_id:03d}", doc, plan, scene)
+            attempts.append(attempt)
+        record["conditions"][condition] = attempts
+    return record, written
+
+
+def _write_attempt(out: Path, folder: str, doc: dict, plan: PlanResult, scene: Scene) -> list[str]:
+    """Write one attempt's plan.json and obstacles.npz (the observed voxels of its maps, int16
+    voxel indices: the maps are these inflated by the margin)."""
+    voxels = plan.obstacles
+    assert voxels is not None  # every plan with a target records its maps
+    doc = doc | {
+        "obstacles": {
+            "file": OBSTACLES_FILE,
+            "berry_ids": [b.id for b in scene.berries if b.id != plan.target_id],
+            "target_voxels": len(voxels.target),
+            "berry_voxels": len(voxels.berries),
+            "scene_voxels": len(voxels.scene),
+        }
+    }
+    write_npz(
+        out / folder / OBSTACLES_FILE,
+        {
+            "target": voxels.target.astype(np.int16),
+            "berries": voxels.berries.astype(np.int16),
+            "scene": voxels.scene.astype(np.int16),
+            "attached": voxels.attached.astype(np.int16),
+            "voxel_size_m": np.float64(voxels.voxel_size_m),
+            "margin_m": np.float64(voxels.margin_m),
+        },
+    )
+    write_json(out / folder / PLAN_FILE, doc)
+    return [f"{folder}/{OBSTACLES_FILE}", f"{folder}/{PLAN_FILE}"]
 
 
 def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
-    """Per condition: counts and rho_a, rho_s, rho_s_over_rho_a, rho_h (design section 5)."""
+    """Per condition: counts, rho_a, rho_s, rho_s_over_rho_a, rho_h (design section 5), the
+    reachable detections and the successes among them, contacts with leaves and stems and with
+    supports, every failure by cause (:data:`CAUSES`), and planning times (ms per attempt)."""
     summary = {}
     for condition in conditions:
         records = [a for s in scenes for a in s["conditions"].get(condition, [])]
         detections = len(records)
-        attempts = sum(a["planned"] for a in records)
+        attempts = sum(a.get("planned", False) for a in records)
         successes = sum(a.get("success", False) for a in records)
         hits = sum(a.get("hit", False) for a in records)
+        reach = [a for a in records if a.get("reachable") is True]
+        failures = {cause: 0 for cause in CAUSES}
+        for a in records:
+            if not a.get("success", False):
+                cause = a.get("cause") or "unknown"
+                failures[cause] = failures.get(cause, 0) + 1
+        times = [1000 * a["plan_s"] for a in records if isinstance(a.get("plan_s"), (int, float))]
         summary[condition] = {
             "detections": detections,
+            "reachable": len(reach),
             "attempts": attempts,
             "successes": successes,
+            "successes_of_reachable": sum(a.get("success", False) for a in reach),
             "hits": hits,
+            "leaf_stem_contacts": sum(a.get("plant_contact", False) for a in records),
+            "support_contacts": sum(bool(a.get("supports")) for a in records),
+            "scene_cloud_pushed": sum(a.get("scene_cloud_pushed", False) for a in records),
             "rho_a": _ratio(attempts, detections),
             "rho_s": _ratio(successes, detections),
             "rho_s_over_rho_a": _ratio(successes, attempts),
             "rho_h": _ratio(hits, attempts),
+            "reachable_fraction": _ratio(len(reach), detections),
+            "success_of_reachable": _ratio(sum(a.get("success", False) for a in reach), len(reach)),
+            "failures": failures,
+            "plan_ms_median": round(statistics.median(times), 3) if times else None,
+            "plan_s_total": round(sum(times) / 1000, 3),
         }
     return summary
 
 
+def compare_conditions(summary: dict) -> dict:
+    """The issue's comparisons where the conditions are there: completed's hit rate over each
+    partial variant's, and its success rate against the better partial variant's."""
+    if not {"partial", "partial_centred", "completed"} <= set(summary):
+        return {}
+    partials = {name: summary[name] for name in ("partial", "partial_centred")}
+    better = max(partials, key=lambda n: (partials[n]["rho_s"] or 0.0, n == "partial_centred"))
+    completed = summary["completed"]
+    return {
+        "better_partial": better,
+        "completed_rho_s": completed["rho_s"],
+        "better_partial_rho_s": partials[better]["rho_s"],
+        "completed_succeeds_at_least_as_often": (completed["rho_s"] or 0.0) >= (partials[better]["rho_s"] or 0.0),
+        **{
+            f"hit_rate_ratio_completed_over_{name}": _ratio_of(completed["rho_h"], row["rho_h"])
+            for name, row in partials.items()
+        },
+    }
+
+
 def _ratio(a: int, b: int) -> float | None:
     return round(a / b, 6) if b else None
+
+
+def _ratio_of(a: float | None, b: float | None) -> float | None:
+    return None if a is None or not b else round(a / b, 6)
 
 
 def evaluate_folder(
@@ -247,34 +286,42 @@ def evaluate_folder(
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
 ) -> list[Outcome]:
-    """Evaluate every ``src/<scene>/truth.json``: ``out/<scene>.json`` per scene and
-    ``out/summary.json`` (:func:`summarise_attempts` per condition, over this run's scenes). The
-    completed condition completes the partials with ``config.completion_method``, or reads
-    ``config.completed`` when given."""
+    """Evaluate every scene of ``src`` (a ``synth scenes`` output or a folder of cluster scenes):
+    ``out/<scene>.json`` per scene (every attempt's record), its attempts' plans under
+    ``out/<scene>/``, and ``out/summary.json`` (:func:`summarise_attempts` per condition over this
+    run's scenes, :func:`compare_conditions`, the scenes that failed and why). A bad scene (missing
+    truth, a broken stage, NaN, a non-rigid transform, no ripe berry) is recorded as failed, with
+    one line naming its file, and the batch goes on."""
     src = Path(src)
-    truths = sorted(src.glob(f"*/{TRUTH_FILE}"))
-    if not truths:
-        raise InputError(f"no <scene>/{TRUTH_FILE} in the folder", src)
+    sources = find_scenes(src)
     completed = Path(config.completed) if config.completed else None
     if completed is not None and not completed.is_dir():
         raise InputError("completed-clouds folder not found", completed)
     # The weights load once, before any scene.
     completer = make_completer(CompleteConfig(config.completion_method)) if completed is None else None
     settings = to_dict(config) | {"conditions": list(CONDITIONS)}
-    sources = (src,) if completed is None else (src, completed)
-    output = OutputFolder(out, "plan-evaluate", settings, overwrite, inputs=sources, summaries=(SUMMARY,))
+    inputs = (src,) if completed is None else (src, completed)
+    output = OutputFolder(out, "plan-evaluate", settings, overwrite, inputs=inputs, summaries=(SUMMARY,))
+    by_name = {s.name: s for s in sources}
 
     def process(sample: Sample) -> list[str]:
-        result = evaluate_scene(read_truth(sample.inputs[0]), config, CONDITIONS, completed, completer)
-        write_json(output.root / f"{sample.id}.json", result)
-        return [f"{sample.id}.json"]
+        record, written = evaluate_scene(by_name[sample.id], config, completed, completer, output.root)
+        write_json(output.root / f"{sample.id}.json", record)
+        return [*written, f"{sample.id}.json"]
 
-    samples = [Sample(t.parent.name, (t,) + _completed_files(completed, t.parent.name)) for t in truths]
+    samples = [Sample(s.name, s.files + _completed_files(completed, s.name)) for s in sources]
     outcomes = run_batch(samples, process, output, on_outcome)
     done = [read_json(output.root / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
+    conditions = summarise_attempts(done, CONDITIONS)
     write_json(
         output.root / SUMMARY,
-        {"conditions": summarise_attempts(done, CONDITIONS), "scenes": len(done), "per_scene": done},
+        {
+            "conditions": conditions,
+            "comparison": compare_conditions(conditions),
+            "scenes": len(done),
+            "failed": [{"scene": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
+            "per_scene": done,
+        },
     )
     return outcomes
 

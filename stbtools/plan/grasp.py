@@ -1,7 +1,7 @@
 """Grasp candidates from a target berry's cloud, ranked.
 
-A candidate places the TCP at the cloud's centroid. It approaches along a direction x from the
-camera's side (within ``max_approach_deg`` of the view ray through the centroid, since that is the
+A candidate places the TCP at the berry's centre (the cloud's centroid unless a centre is given).
+It approaches along a direction x from the camera's side (within ``max_approach_deg`` of the view ray through the centroid, since that is the
 side that was seen and the side the arm comes from), and closes the jaws along y perpendicular to
 the berry's principal (long) axis, across its width; a second roll closes along the long axis. The
 jaw opening is the berry's extent along y plus a clearance on each side; a candidate whose opening
@@ -31,6 +31,9 @@ class GraspCandidate:
     width_m: float
     clearance_m: float
     score: float
+    seed_q: np.ndarray | None = None
+    """Joint values known to put the TCP at this grasp's position with this approach (an IK
+    start close to a solution), or None."""
 
 
 def grasp_candidates(
@@ -43,6 +46,8 @@ def grasp_candidates(
     approach_m: float = 0.07,
     max_approach_deg: float = 60.0,
     directions: int = 96,
+    centre: np.ndarray | None = None,
+    reached: list[tuple[np.ndarray, np.ndarray]] = (),  # type: ignore[assignment]
 ) -> list[GraspCandidate]:
     """Ranked grasp candidates for a berry.
 
@@ -57,14 +62,20 @@ def grasp_candidates(
     approach_m : length of the straight approach before the grasp, metres (the corridor's length).
     max_approach_deg : largest angle between the approach and the camera's view ray, degrees.
     directions : approach directions tried over the whole sphere (those facing away are dropped).
+    centre : (3,) float, where the TCP grasps, metres, base frame (default: the cloud's centroid).
+    reached : (approach direction (3,), joint values (6,)) pairs the arm is known to reach the
+        centre with: tried besides the even directions, ranked a little higher (the arm gets there),
+        their joint values the IK's start.
     """
-    centre = target.mean(axis=0)
-    centred = target - centre
+    centroid = target.mean(axis=0)
+    centre = centroid if centre is None else np.asarray(centre, np.float64)
+    centred = target - centroid
     long_axis = np.linalg.eigh(centred.T @ centred)[1][:, -1]
     view = centre - camera_position
     view /= np.linalg.norm(view)
     candidates = []
-    for x in _sphere(directions):
+    known = [(x, None) for x in _sphere(directions)] + [(x / np.linalg.norm(x), q) for x, q in reached]
+    for x, seed_q in known:
         facing = float(x @ view)
         if facing < np.cos(np.radians(max_approach_deg)):
             continue
@@ -75,16 +86,18 @@ def grasp_candidates(
         for roll, y in enumerate((across, np.cross(x, across))):
             extent = centred @ y
             width = float(extent.max() - extent.min())
-            opening = width + 2 * jaw_clearance_m
+            # The jaws open symmetrically about the TCP: wide enough for the side farther from it.
+            opening = 2 * (float(np.abs((target - centre) @ y).max()) + jaw_clearance_m)
             if opening > max_opening_m:
                 continue
             pose = np.eye(4)
             pose[:3, :3] = np.stack([x, y, np.cross(x, y)], axis=1)
             pose[:3, 3] = centre
             clearance = _corridor_clearance(obstacles, pose, gripper, opening, approach_m)
-            # Clearance counts up to 2 cm (beyond that a neighbour is no concern); then straightness.
-            score = min(clearance, 0.02) + 0.002 * facing - 0.001 * roll
-            candidates.append(GraspCandidate(pose, opening, width, clearance, score))
+            # Clearance counts up to 2 cm (beyond that a neighbour is no concern); then a direction
+            # the arm is known to reach, then straightness.
+            score = min(clearance, 0.02) + 0.004 * (seed_q is not None) + 0.002 * facing - 0.001 * roll
+            candidates.append(GraspCandidate(pose, opening, width, clearance, score, seed_q))
     return sorted(candidates, key=lambda c: -c.score)
 
 

@@ -70,14 +70,24 @@ def build_occupancy(points: np.ndarray, voxel_size_m: float = 0.004, margin_m: f
     """
     if voxel_size_m <= 0 or margin_m < 0:
         raise ValueError("voxel_size_m must be positive and margin_m non-negative")
+    return inflate(voxel_keys(points, voxel_size_m), voxel_size_m, margin_m)
+
+
+def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """(k, 3) int64 indices of the voxels (n, 3) points fall in, unique and sorted."""
     points = np.asarray(points, np.float64).reshape(-1, 3)
-    if not len(points):
-        return OccupancyMap(np.empty((0, 3), np.int64), voxel_size_m, margin_m, 0)
     keys = np.floor(points / voxel_size_m).astype(np.int64)
-    keys = keys[np.unique(_encode(keys), return_index=True)[1]]  # sorted, like argwhere below
+    return keys[np.unique(_encode(keys), return_index=True)[1]]  # sorted, like argwhere below
+
+
+def inflate(keys: np.ndarray, voxel_size_m: float, margin_m: float) -> OccupancyMap:
+    """The map of occupied voxels ``keys`` (k, 3) (unique; any order) inflated by ``margin_m``."""
+    keys = np.asarray(keys, np.int64).reshape(-1, 3)
+    if not len(keys):
+        return OccupancyMap(np.empty((0, 3), np.int64), voxel_size_m, margin_m, 0)
     reach = int(np.floor(margin_m / voxel_size_m + 1e-9))
     if reach == 0:
-        return OccupancyMap(keys, voxel_size_m, margin_m, len(keys))
+        return OccupancyMap(keys[np.argsort(_encode(keys))], voxel_size_m, margin_m, len(keys))
     # Dense grid over the bounding box plus the margin: a berry cluster is tens of voxels a side.
     low = keys.min(axis=0) - reach
     grid = np.zeros(keys.max(axis=0) - low + reach + 1, bool)

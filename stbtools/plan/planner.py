@@ -1,20 +1,35 @@
 """The plan stage: target, occupancy map, grasp, IK and a collision-free Z1 trajectory for one scene.
 
-Steps (each timed): pick the ripe berry nearest the TCP (:mod:`target`); voxelise every other
-berry (ripe or not, and optionally the rest of the scene) into an inflated occupancy map
-(:mod:`occupancy`); rank grasp candidates (:mod:`grasp`); for each in turn solve collision-free IK
-for the grasp and a pre-grasp ``approach_m`` behind it (:mod:`ik`, :mod:`collision`), check the
-straight approach between them, and plan start -> pre-grasp with OMPL's RRTConnect, then shortcut
-it. Every search has a time limit. When no plan exists, the result says why.
+Steps (each timed): pick the ripe berry nearest the TCP (:mod:`target`) and estimate its centre;
+voxelise every berry and the rest of the scene (leaves, stems: its scene cloud) into inflated
+occupancy maps (:mod:`occupancy`); rank grasp candidates (:mod:`grasp`); for each in turn solve
+collision-free IK for the grasp and a pre-grasp ``approach_m`` behind it (:mod:`ik`,
+:mod:`collision`), check the straight approach between them, and plan start -> pre-grasp with
+RRT-Connect (:mod:`rrt`), then shortcut it.
+
+The target is an obstacle like any other on the way to the pre-grasp (transit); only the straight
+approach and the closing jaws use the map without it. Every plan also keeps out of the supports:
+the arm's own base plane and what the scene adds (the ground). When no plan keeps clear of the
+scene cloud, and ``push_scene`` is set, the search runs again with the scene cloud left out of the
+map (leaves and stems may be pushed aside; berries never).
+
+Searches are bounded by budgets (IK restarts, RRT samples) and seeded per call: the same scene and
+config give the same trajectory in any process. ``ik_time_s`` and ``path_time_s`` add wall-clock
+limits for live use (0 turns them off). When no plan exists, the result says why, and ``cause``
+names the furthest step any grasp candidate reached: ``unreachable`` (no candidate pose within
+the arm's reach), ``no_ik`` (reachable, but every IK solution collides), ``no_path`` (a
+collision-free grasp, but no collision-free approach or path to it), or ``no_grasp``,
+``start_invalid``, ``no_target``.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-from typing import Annotated
+from dataclasses import dataclass, field, replace
+from typing import Annotated, Literal
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from stbtools.config import POSITIVE, SIGNED, Range, check_config
 from stbtools.io.scene import Scene
@@ -22,9 +37,16 @@ from stbtools.optional import require
 from stbtools.plan.collision import CollisionChecker, Obstacle
 from stbtools.plan.grasp import GraspCandidate, grasp_candidates
 from stbtools.plan.ik import solve_ik
-from stbtools.plan.occupancy import OccupancyMap, build_occupancy
+from stbtools.plan.occupancy import OccupancyMap, inflate, voxel_keys
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, JOINTS, READY_Q, Z1, Gripper
+from stbtools.plan.rrt import rrt_connect, shortcut
 from stbtools.plan.target import select_target
+from stbtools.synth.scene import Support
+
+# The plane the arm is mounted on: always a support, whatever the scene says.
+BASE_PLANE = Support("base plane", (0.0, 0.0, 1.0), 0.0)
+# Failure causes in the order a grasp candidate gets through the planner's steps.
+SEARCH_CAUSES = ("unreachable", "no_ik", "no_path")
 
 
 @dataclass(frozen=True)
@@ -34,9 +56,15 @@ class PlanConfig:
     voxel_size_m: Annotated[float, Range(0.0025, 0.05)] = 0.004
     """Occupancy voxel edge, metres (2.5 to 5 mm resolves a berry)."""
     margin_m: float = 0.005
-    """Safety margin the occupancy map is inflated by, metres."""
+    """Safety margin the occupancy map (and every support) is inflated by, metres."""
     include_scene_cloud: bool = True
-    """Also make the scene's other points (its scene_cloud, if any) obstacles."""
+    """Also make the scene's other points (its scene_cloud, if any: leaves, stems) obstacles."""
+    push_scene: bool = True
+    """When no plan keeps clear of the scene cloud, plan again with it left out of the map
+    (leaves and stems may be pushed aside; berries never), but for its points attached to a berry."""
+    attached_m: float = 0.008
+    """Scene points this close to another berry's cloud are part of that berry (its calyx) and stay
+    obstacles when the scene cloud is pushed, metres."""
     max_opening_m: Annotated[float, POSITIVE] = 0.065
     """Widest jaw opening of the gripper, metres."""
     finger_length_m: float = 0.05
@@ -49,36 +77,90 @@ class PlanConfig:
     """TCP step of the approach's IK and collision checks, metres."""
     max_approach_deg: Annotated[float, Range(0, 180)] = 60.0
     """Largest angle between the approach direction and the camera's view ray, degrees."""
+    centre: Literal["centroid", "cap"] = "centroid"
+    """Where the grasp centres on the target: its cloud's centroid (a whole berry: completed or
+    true), or cap_depth estimated radii behind the centroid along the view ray (a visible cap)."""
+    cap_depth: Annotated[float, Range(0, 3)] = 1.0
+    """With centre 'cap': how many estimated berry radii the centre lies behind the visible cap's
+    centroid (the radius: half the cap's narrower extent across the view ray, 12.5 to 20 mm)."""
     grasp_tries: Annotated[int, Range(1, 1000)] = 8
     """Best-ranked grasp candidates tried before giving up."""
+    reach_samples: Annotated[int, Range(0, 10_000)] = 24
+    """Position-only IK solves from seeded random starts that put the TCP at the target's centre:
+    the approach directions the arm can take there join the grasp candidates."""
     ik_restarts: Annotated[int, Range(0, 1000)] = 8
     """Random restarts of each IK solve after the seeded start."""
-    ik_time_s: Annotated[float, POSITIVE] = 0.05
-    """Time limit of each IK solve, seconds."""
+    ik_time_s: float = 0.0
+    """Wall-clock limit of each IK solve for live use, seconds; 0: none (the restarts alone bound it,
+    so the same inputs give the same plan)."""
     ik_rotation_tol_rad: float = 0.02
     """Orientation error an IK solution may leave, radians (0.02 is about 1 degree, 0.4 mm at the
     finger tips)."""
-    path_time_s: Annotated[float, POSITIVE] = 0.5
-    """Time limit of each RRTConnect search, seconds."""
-    shortcut_time_s: float = 0.02
-    """Time limit of the path shortcutting, seconds."""
+    path_iterations: Annotated[int, Range(1, 10_000_000)] = 1500
+    """Samples of each RRT-Connect search to the pre-grasp (its budget)."""
+    path_time_s: float = 0.0
+    """Wall-clock limit of each path search for live use, seconds; 0: none (path_iterations alone
+    bound it, so the same inputs give the same plan)."""
     resolution: Annotated[float, Range(0, 0.1, open_low=True, open_high=True)] = 0.002
     """Collision-check spacing along motions, as a fraction of the joint space's extent (0.002 is
     0.019 rad)."""
     start_q: Annotated[tuple[float, float, float, float, float, float], SIGNED] = READY_Q
     """Start joint values, radians (default: a ready pose, gripper level and forward)."""
     seed: int = 0
-    """Seed of the IK restarts and of OMPL's sampler."""
+    """Seed of the IK restarts and of the path search (each plan is seeded afresh from it)."""
 
     def __post_init__(self) -> None:
         check_config(self)
+
+    @property
+    def repeatable(self) -> bool:
+        """True when no wall-clock limit can end a search: the same inputs give the same plan."""
+        return self.ik_time_s == 0 and self.path_time_s == 0
+
+
+@dataclass(frozen=True, eq=False)
+class ObstacleVoxels:
+    """The observed voxels (before inflation) the plan's maps were made of, each (k, 3) int64:
+    the ``target``'s, the ``berries``' (every other berry) and the ``scene`` cloud's, ``attached``
+    the scene voxels next to another berry (its calyx); with the voxel size and margin of the maps
+    and the supports kept out of. The transit map is all of them inflated, the approach map all but
+    the target; with ``scene_pushed`` both hold only the attached part of the scene cloud."""
+
+    target: np.ndarray
+    berries: np.ndarray
+    scene: np.ndarray
+    attached: np.ndarray
+    voxel_size_m: float
+    margin_m: float
+    supports: tuple[Support, ...]
+    scene_pushed: bool = False
+
+    def transit(self) -> OccupancyMap:
+        """The map on the way to the pre-grasp: every obstacle and the target, inflated."""
+        return inflate(self._keys(True), self.voxel_size_m, self.margin_m)
+
+    def approach(self) -> OccupancyMap:
+        """The map of the straight approach and the closing jaws: the same without the target."""
+        return inflate(self._keys(False), self.voxel_size_m, self.margin_m)
+
+    def approach_points(self) -> np.ndarray:
+        """(k, 3) centres of the approach map's observed voxels, metres: its obstacle points, a
+        tenth as many as the clouds, same geometry."""
+        return (self._keys(False) + 0.5) * self.voxel_size_m
+
+    def _keys(self, with_target: bool) -> np.ndarray:
+        groups = [self.berries, self.attached if self.scene_pushed else self.scene] + ([self.target] if with_target else [])
+        keys = np.concatenate(groups)
+        return keys[np.unique(keys, axis=0, return_index=True)[1]] if len(keys) else keys
 
 
 @dataclass(frozen=True, eq=False)
 class PlanResult:
     """One scene's plan. ``trajectory`` (k, 6) radians: start ... pre-grasp (row ``pregrasp_index``)
-    ... grasp, or None with ``reason`` saying why; ``grasp`` the chosen candidate (base frame);
-    ``timings_s`` per step; ``checks`` and ``check_s`` the collision checks made and their time."""
+    ... grasp, or None with ``reason`` saying why and ``cause`` its kind (module docstring);
+    ``grasp`` the chosen candidate (base frame); ``centre`` (3,) the target centre it aimed at
+    (base frame); ``obstacles`` the voxels of its maps; ``timings_s`` per step; ``checks`` and
+    ``check_s`` the collision checks made and their time."""
 
     target_id: int | None
     target_index: int | None
@@ -91,6 +173,9 @@ class PlanResult:
     checks: int = 0
     check_s: float = 0.0
     candidates_tried: int = 0
+    cause: str = ""
+    centre: np.ndarray | None = None
+    obstacles: ObstacleVoxels | None = None
 
     def to_dict(self, robot: Z1) -> dict:
         """The JSON record written as ``plan.json`` (poses as 4x4 row-major lists)."""
@@ -98,6 +183,7 @@ class PlanResult:
         doc: dict[str, object] = {
             "status": "planned" if self.trajectory is not None else "no_plan",
             "reason": self.reason,
+            "cause": self.cause,
             "target_id": self.target_id,
             "timings_s": {k: round(v, 6) for k, v in self.timings_s.items()},
             "collision_checks": self.checks,
@@ -109,8 +195,16 @@ class PlanResult:
                 "voxel_size_m": self.occupancy.voxel_size_m,
                 "margin_m": self.occupancy.margin_m,
             },
+            "camera_to_base": _rounded(robot.camera_to_base, 12),
+            "opening_max_m": robot.gripper.opening_m,
+            "finger_length_m": robot.gripper.finger_length_m,
             "joints": list(JOINTS),
         }
+        if self.obstacles is not None:
+            doc["supports"] = [{"name": s.name, "normal": list(s.normal), "offset": s.offset} for s in self.obstacles.supports]
+            doc["scene_cloud_pushed"] = self.obstacles.scene_pushed
+        if self.centre is not None:
+            doc["target_centre_base"] = _rounded(self.centre)
         if self.grasp is not None:
             doc["grasp"] = {
                 "pose_base": _rounded(self.grasp.pose),
@@ -120,7 +214,7 @@ class PlanResult:
                 "clearance_m": round(min(self.grasp.clearance_m, 1.0), 6),
             }
         if self.trajectory is not None:
-            doc["trajectory_rad"] = _rounded(self.trajectory)
+            doc["trajectory_rad"] = _rounded(self.trajectory, 12)
             doc["pregrasp_index"] = self.pregrasp_index
         return doc
 
@@ -132,12 +226,33 @@ def make_robot(scene: Scene, config: PlanConfig) -> Z1:
     return Z1(Gripper(opening_m=config.max_opening_m, finger_length_m=config.finger_length_m), mount)
 
 
+def estimate_centre(cloud: np.ndarray, camera: np.ndarray, config: PlanConfig) -> np.ndarray:
+    """(3,) the target's centre from its (n, 3) cloud (base frame) as ``config.centre`` says: the
+    centroid, or ``cap_depth`` radii behind it along the view ray from ``camera`` (3,)."""
+    centroid = cloud.mean(axis=0)
+    if config.centre == "centroid":
+        return centroid
+    view = centroid - camera
+    view /= np.linalg.norm(view)
+    across = (cloud - centroid) - np.outer((cloud - centroid) @ view, view)
+    axes = np.linalg.eigh(across.T @ across)[1][:, 1:]  # the two directions across the view ray
+    extents = np.ptp(np.percentile(across @ axes, [2, 98], axis=0), axis=0)
+    radius = float(np.clip(extents.min() / 2, 0.0125, 0.02))
+    return centroid + config.cap_depth * radius * view
+
+
 def plan_scene(
-    scene: Scene, config: PlanConfig = PlanConfig(), robot: Z1 | None = None, target_id: int | None = None
+    scene: Scene,
+    config: PlanConfig = PlanConfig(),
+    robot: Z1 | None = None,
+    target_id: int | None = None,
+    supports: tuple[Support, ...] = (BASE_PLANE,),
 ) -> PlanResult:
-    """Plan a grasp of the scene's nearest ripe berry (or of berry ``target_id``); see the module
+    """Plan a grasp of the scene's nearest ripe berry (or of berry ``target_id``), keeping out of
+    ``supports`` (base-frame half-spaces; the arm's base plane is always one); see the module
     docstring for the steps. ``robot`` defaults to :func:`make_robot` of the scene."""
     robot = robot or make_robot(scene, config)
+    supports = (BASE_PLANE, *(s for s in supports if s != BASE_PLANE))
     timings: dict[str, float] = {}
     clock = time.perf_counter()
 
@@ -149,98 +264,168 @@ def plan_scene(
 
     start_q = np.asarray(config.start_q, np.float64)
     clouds = [robot.to_base(b.points) for b in scene.berries]
-    centroids = np.array([c.mean(axis=0) for c in clouds])
     if target_id is None:
+        centroids = np.array([c.mean(axis=0) for c in clouds]).reshape(-1, 3)
         chosen = select_target([b.label for b in scene.berries], centroids, robot.tcp_pose(start_q)[:3, 3])
     else:
         chosen = next(k for k, b in enumerate(scene.berries) if b.id == target_id)
     lap("target")
+    size = config.voxel_size_m
+    rest = robot.to_base(scene.rest) if config.include_scene_cloud and len(scene.rest) else np.empty((0, 3))
     others = [c for k, c in enumerate(clouds) if k != chosen]
-    if config.include_scene_cloud and len(scene.rest):
-        others.append(robot.to_base(scene.rest))
-    occupancy = build_occupancy(
-        np.concatenate(others) if others else np.empty((0, 3)), config.voxel_size_m, config.margin_m
+    berry_keys = voxel_keys(np.concatenate(others) if others else np.empty((0, 3)), size)
+    scene_keys = voxel_keys(rest, size)
+    near = (
+        cKDTree(berry_keys).query(scene_keys, distance_upper_bound=config.attached_m / size + 1)[0]
+        <= config.attached_m / size
+        if len(berry_keys) and len(scene_keys)
+        else np.zeros(len(scene_keys), bool)
     )
-    octree = occupancy.octree()
-    checker = CollisionChecker(robot, [Obstacle("occupancy", octree, np.eye(4))] if octree is not None else [])
-    lap("occupancy")
+    voxels = ObstacleVoxels(
+        voxel_keys(clouds[chosen], size) if chosen is not None else np.empty((0, 3), np.int64),
+        berry_keys,
+        scene_keys,
+        scene_keys[near],
+        size,
+        config.margin_m,
+        supports,
+    )
+    fences = [
+        Obstacle(f"support {s.name}", require("coal", "plan").Halfspace(np.array(s.normal), s.offset + config.margin_m),
+                 np.eye(4), support=True)
+        for s in supports
+    ]  # fmt: skip
+    checks = [0, 0.0]
 
-    def result(reason: str, target_id=None, grasp=None, trajectory=None, pregrasp=0, tried=0) -> PlanResult:
+    def result(reason: str, cause: str, target_id=None, grasp=None, trajectory=None, pregrasp=0, tried=0,
+               centre=None, used=voxels) -> PlanResult:  # fmt: skip
         timings["total"] = sum(timings.values())
-        return PlanResult(
-            target_id,
-            chosen,
-            grasp,
-            trajectory,
-            pregrasp,
-            reason,
-            occupancy,
-            dict(timings),
-            checker.checks,
-            checker.seconds,
-            tried,
-        )
+        return PlanResult(target_id, chosen, grasp, trajectory, pregrasp, reason, used.transit(), dict(timings),
+                          int(checks[0]), float(checks[1]), tried, cause, centre, used)  # fmt: skip
 
     if chosen is None:
-        return result("no ripe berry in the scene")
+        return result("no ripe berry in the scene", "no_target")
     target_id = scene.berries[chosen].id
     if not robot.within_limits(start_q):
-        return result("the start configuration is outside the joint limits", target_id)
-    checker.set_opening(config.max_opening_m)
-    hits = checker.collisions(start_q)
-    if hits:
-        return result(f"the start configuration is in collision ({'; '.join(hits)})", target_id)
+        return result("the start configuration is outside the joint limits", "start_invalid", target_id)
     camera = robot.camera_to_base[:3, 3]
-    # The observed voxels' centres stand for the obstacle points: a tenth as many, same geometry.
-    obstacle_points = (
-        build_occupancy(np.concatenate(others), config.voxel_size_m, 0.0).centres() if others else np.empty((0, 3))
-    )
+    centre = estimate_centre(clouds[chosen], camera, config)
+    tiers = [voxels] + ([_pushed(voxels)] if config.push_scene and len(voxels.scene) else [])
+    failures: list[tuple[int, str]] = []
+    tried = 0
+    for used in tiers:
+        transit = CollisionChecker(robot, _map_obstacles(used.transit()) + fences)
+        approach = CollisionChecker(robot, _map_obstacles(used.approach()) + fences)
+        lap("occupancy")
+        found = _plan_tier(robot, config, transit, approach, used, clouds[chosen], centre, camera, start_q, lap, target_id)
+        for checker in (transit, approach):
+            checks[0] += checker.checks
+            checks[1] += checker.seconds
+        tried += found.tried
+        if found.trajectory is not None:
+            return result("", "", target_id, found.grasp, found.trajectory, found.pregrasp, tried, centre, used)
+        failures.append((found.rank, found.reason))
+        if found.rank < 0:  # the start or the target itself is the problem: pushing leaves does not help
+            break
+    rank, reason = max(failures, key=lambda f: f[0])
+    cause = {-2: "start_invalid", -1: "no_grasp"}.get(rank) or SEARCH_CAUSES[rank]
+    return result(reason, cause, target_id, tried=tried, centre=centre)
+
+
+def _pushed(voxels: ObstacleVoxels) -> ObstacleVoxels:
+    return replace(voxels, scene_pushed=True)
+
+
+def _map_obstacles(occupancy: OccupancyMap) -> list[Obstacle]:
+    octree = occupancy.octree()
+    return [Obstacle("occupancy", octree, np.eye(4))] if octree is not None else []
+
+
+@dataclass(frozen=True, eq=False)
+class _Found:
+    """What one search tier found: a trajectory, or the furthest step reached (``rank``: an index
+    of SEARCH_CAUSES, -1 no grasp candidate, -2 an invalid start) and why."""
+
+    rank: int
+    reason: str
+    tried: int
+    grasp: GraspCandidate | None = None
+    trajectory: np.ndarray | None = None
+    pregrasp: int = 0
+
+
+def _plan_tier(
+    robot: Z1,
+    config: PlanConfig,
+    transit: CollisionChecker,
+    approach: CollisionChecker,
+    voxels: ObstacleVoxels,
+    target: np.ndarray,
+    centre: np.ndarray,
+    camera: np.ndarray,
+    start_q: np.ndarray,
+    lap,
+    target_id: int,
+) -> _Found:
+    """Grasp candidates, IK, approach and path with one pair of maps (transit, approach)."""
+    transit.set_opening(config.max_opening_m)
+    hits = transit.collisions(start_q)
+    if hits:
+        return _Found(-2, f"the start configuration is in collision ({'; '.join(hits)})", 0)
+    rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
+    reached = [(robot.tcp_pose(q)[:3, 0].copy(), q) for q in _reaching(robot, centre, start_q, rng, config.reach_samples)]
     candidates = grasp_candidates(
-        clouds[chosen],
-        obstacle_points,
+        target,
+        voxels.approach_points(),
         camera,
         robot.gripper,
         config.max_opening_m,
         config.jaw_clearance_m,
         config.approach_m,
         config.max_approach_deg,
+        centre=centre,
+        reached=reached,
     )
     lap("grasp")
     if not candidates:
-        return result(
-            f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", target_id
-        )
-    rng = np.random.default_rng(config.seed)
-    reasons = []
+        return _Found(-1, f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", 0)
+    step = _step_rad(robot, config)
+    best, reasons = 0, []
+    tried = 0
     for tried, grasp in enumerate(candidates[: config.grasp_tries], start=1):
-        checker.set_opening(grasp.opening_m)
-        approach = _approach(robot, checker, grasp, start_q, rng, config)
+        for checker in (transit, approach):
+            checker.set_opening(grasp.opening_m)
+        line = straight_approach(robot, approach, grasp, start_q if grasp.seed_q is None else grasp.seed_q, rng, config)
         lap("ik")
-        if isinstance(approach, str):
-            reasons.append(approach)
+        if isinstance(line, tuple):
+            best = max(best, line[0])
+            reasons.append(line[1])
             continue
-        path = _rrt_connect(robot, checker, start_q, approach[0], config)
+        best = max(best, 2)
+        if not transit.is_valid(line[0]):
+            reasons.append("the pre-grasp is in collision with the target's map")
+            continue
+        path = joint_path(robot, transit, start_q, line[0], rng, config, step)
         lap("path")
         if path is None:
-            reasons.append(f"no collision-free path to the pre-grasp within {config.path_time_s} s")
+            reasons.append(f"no collision-free path to the pre-grasp within {config.path_iterations} samples")
             continue
-        trajectory = np.concatenate([path, approach[1:]])
-        return result("", target_id, grasp, trajectory, len(path) - 1, tried)
-    return result(
-        f"berry {target_id}: no grasp of {tried} tried can be reached: {_most_common(reasons)}", target_id, tried=tried
-    )
+        return _Found(2, "", tried, grasp, np.concatenate([path, line[1:]]), len(path) - 1)
+    return _Found(best, f"berry {target_id}: no grasp of {tried} tried can be reached: {_most_common(reasons)}", tried)
 
 
-def _approach(
+def straight_approach(
     robot: Z1,
     checker: CollisionChecker,
     grasp: GraspCandidate,
     start_q: np.ndarray,
     rng: np.random.Generator,
     config: PlanConfig,
-) -> np.ndarray | str:
-    """(k, 6) joint values along the straight approach, pre-grasp first and grasp last, each
-    collision-free and the motions between them too; or the reason there is none."""
+) -> np.ndarray | tuple[int, str]:
+    """(k, 6) joint values along the straight approach to ``grasp``, pre-grasp first and grasp last,
+    each valid for ``checker`` and the motions between them too (IK from ``start_q``, then
+    ``config.ik_restarts`` random starts); or (rank, reason) when there is none (rank: the index in
+    SEARCH_CAUSES of how far it got)."""
     step = _step_rad(robot, config)
     grasp_ik = solve_ik(
         robot,
@@ -253,7 +438,7 @@ def _approach(
         accept=checker.is_valid,
     )
     if grasp_ik.q is None:
-        return f"grasp pose: {grasp_ik.reason}"
+        return (1 if grasp_ik.rejected else 0), f"grasp pose: {grasp_ik.reason}"
     steps = max(int(np.ceil(config.approach_m / config.approach_step_m)), 1)
     path = [grasp_ik.q]
     for s in range(1, steps + 1):  # backwards from the grasp, so each solve starts next to the last
@@ -270,57 +455,62 @@ def _approach(
             accept=checker.is_valid,
         )
         if ik.q is None or not checker.motion_valid(path[-1], ik.q, step):
-            return "the straight approach is blocked or leaves the joint limits"
+            return 2, "the straight approach is blocked or leaves the joint limits"
         path.append(ik.q)
     return np.array(path[::-1])
+
+
+def _reaching(robot: Z1, point: np.ndarray, start_q: np.ndarray, rng: np.random.Generator, count: int) -> list[np.ndarray]:
+    """Joint values putting the TCP at ``point`` (orientation free), from ``start_q`` and then
+    ``count - 1`` random starts; the starts that do not converge give none."""
+    starts = [start_q] + [rng.uniform(robot.lower, robot.upper) for _ in range(count - 1)] if count else []
+    return [q for q in (position_ik(robot, point, s) for s in starts) if q is not None]
+
+
+def position_ik(robot: Z1, point: np.ndarray, q: np.ndarray, iterations: int = 40, tol_m: float = 5e-4) -> np.ndarray | None:
+    """Joint values within the limits putting the TCP at ``point`` (3,), its orientation free
+    (damped least squares on the position rows from ``q``), or None when they do not converge."""
+    pin, model, data, frame = robot.pin, robot.model, robot.data, robot.tcp_frame
+    q = np.clip(np.asarray(q, np.float64), robot.lower, robot.upper)
+    for _ in range(iterations):
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacement(model, data, frame)
+        error = point - data.oMf[frame].translation
+        if np.linalg.norm(error) < tol_m:
+            return q
+        jacobian = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+        q = np.clip(q + jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + 1e-4 * np.eye(3), error), robot.lower, robot.upper)
+    return None
 
 
 def _step_rad(robot: Z1, config: PlanConfig) -> float:
     return config.resolution * float(np.linalg.norm(robot.upper - robot.lower))
 
 
-def _rrt_connect(
-    robot: Z1, checker: CollisionChecker, start: np.ndarray, goal: np.ndarray, config: PlanConfig
+def joint_path(
+    robot: Z1,
+    checker: CollisionChecker,
+    start: np.ndarray,
+    goal: np.ndarray,
+    rng: np.random.Generator,
+    config: PlanConfig,
+    step: float,
 ) -> np.ndarray | None:
-    """(m, 6) collision-free joint path start -> goal from OMPL's RRTConnect, shortcut; None when
-    none is found within the time limit. A direct, collision-free motion is taken as it is."""
-    if checker.motion_valid(start, goal, _step_rad(robot, config)):
+    """(m, 6) collision-free joint path start -> goal: the direct motion when it is free, else
+    RRT-Connect's path, shortcut; None when the budget finds none."""
+    def motion(a: np.ndarray, b: np.ndarray) -> bool:
+        return checker.motion_valid(a, b, step)
+
+    if motion(start, goal):
         return np.stack([start, goal])
-    ob = require("ompl.base", "plan")
-    og = require("ompl.geometric", "plan")
-    ou = require("ompl.util", "plan")
-    ou.setLogLevel(ou.LOG_NONE)
-    ou.RNG.setSeed(config.seed)
-    space = ob.RealVectorStateSpace(len(JOINTS))
-    bounds = ob.RealVectorBounds(len(JOINTS))
-    for j in range(len(JOINTS)):
-        bounds.setLow(j, float(robot.lower[j]))
-        bounds.setHigh(j, float(robot.upper[j]))
-    space.setBounds(bounds)
-    setup = og.SimpleSetup(space)
-    setup.setStateValidityChecker(lambda state: checker.is_valid(np.array([state[j] for j in range(6)])))
-    info = setup.getSpaceInformation()
-    info.setStateValidityCheckingResolution(config.resolution)
-    states = []
-    for q in (start, goal):
-        state = space.allocState()
-        for j in range(6):
-            state[j] = float(q[j])
-        states.append(state)
-    setup.setStartAndGoalStates(states[0], states[1])
-    setup.setPlanner(og.RRTConnect(info))
-    solved = setup.solve(config.path_time_s)
-    if not solved or str(solved) != "Exact solution":
-        return None
-    if config.shortcut_time_s > 0:
-        setup.simplifySolution(config.shortcut_time_s)
-    path = setup.getSolutionPath()
-    return np.array([[path.getState(i)[j] for j in range(6)] for i in range(path.getStateCount())])
+    path = rrt_connect(start, goal, robot.lower, robot.upper, checker.is_valid, motion, rng,
+                       config.path_iterations, time_limit_s=config.path_time_s)  # fmt: skip
+    return None if path is None else shortcut(path, motion)
 
 
 def _most_common(reasons: list[str]) -> str:
     return max(sorted(set(reasons)), key=reasons.count)
 
 
-def _rounded(array: np.ndarray) -> list:
-    return np.round(np.asarray(array, np.float64), 6).tolist()
+def _rounded(array: np.ndarray, decimals: int = 6) -> list:
+    return np.round(np.asarray(array, np.float64), decimals).tolist()

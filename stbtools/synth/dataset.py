@@ -247,6 +247,7 @@ def write_scene(
             "split": split,
             "camera": camera.to_dict(),
             "world_from_camera": scene.world_from_camera.tolist(),
+            **mount_record(scene),
             "berries": records,
         },
     )
@@ -256,6 +257,17 @@ def write_scene(
         f"scenes/{frame_id}.usda",
         f"truth/{frame_id}.json",
     ]
+
+
+def mount_record(scene: Scene) -> dict:
+    """The truth file's record of where the arm stands: ``camera_to_base`` (4x4) and ``supports``
+    (each ``name``, ``normal`` and ``offset`` in the base frame; see :class:`~stbtools.synth.scene.Support`)."""
+    if scene.camera_to_base is None:
+        return {}
+    return {
+        "camera_to_base": scene.camera_to_base.tolist(),
+        "supports": [{"name": p.name, "normal": list(p.normal), "offset": p.offset} for p in scene.supports],
+    }
 
 
 SUMMARY_FILES = ("coco.json", "dataset.json", "frames/camera.json")  # written beside the scenes

@@ -1,10 +1,19 @@
 """The scene sampler: strawberries hanging on stems, leaves and other berries occluding them, a
 background wall, and a D435i camera facing the plant from a pose sampled within ranges.
 
+Two layouts: ``plant`` scatters berries through the plant's volume; ``cluster`` packs them into a
+dense truss, each berry a few millimetres (``cluster_gap_m``, exact mesh-to-mesh distance) from one
+placed before it, as a grower's rows are.
+
 The world frame is z up with the plant centred on the origin; everything a renderer needs is also
 given in the camera frame (OpenCV: x right, y down, z forward). A berry's ``pose`` maps its
 template (object coordinates of :mod:`stbtools.cad`: long axis +y towards the calyx) to the camera
 frame, as ``transform_gt`` does in the published pairs.
+
+The scene also defines where a Unitree Z1 stands to harvest it: its base (z up, x along the
+camera's horizontal view direction) ``base_below_m`` under and ``base_behind_m`` behind the camera,
+which rides on the same platform (``camera_to_base``), and the solid supports the arm must not
+enter: the base plane it is mounted on and the ground, half-spaces known to the robot, not rendered.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ from stbtools.cad import (
 )
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import ConfigError
+from stbtools.optional import require
 from stbtools.types import Camera, Mesh, Ripeness
 
 # D435i colour presets (design section 6); 848x480 is the depth stream's native size.
@@ -53,6 +63,11 @@ class SceneConfig:
 
     camera: Literal["640x480", "848x480", "1280x720"] = "640x480"
     """D435i colour preset: 640x480, 848x480 or 1280x720."""
+    layout: Literal["plant", "cluster"] = "plant"
+    """plant: berries anywhere in the plant's volume (spread_m); cluster: a dense truss, each berry
+    cluster_gap_m from one placed before it."""
+    cluster_gap_m: Annotated[tuple[float, float], POSITIVE] = (0.002, 0.012)
+    """Surface gap (mesh to mesh) of each cluster berry to the berry it is placed beside, metres."""
     berries: Annotated[tuple[int, int], Range(1, 1000)] = (3, 6)
     """Berries per scene."""
     unripe_fraction: Annotated[float, FRACTION] = 0.4
@@ -87,10 +102,18 @@ class SceneConfig:
     """Give each berry a calyx and a stem (occluders of its top)."""
     template: str = ""
     """Template mesh (or point set) used for every berry instead of the generator; empty: generator."""
+    base_below_m: float = 0.3
+    """Height of the camera above the arm's base plane, metres."""
+    base_behind_m: float = 0.2
+    """Distance of the arm's base behind the camera, along its horizontal view direction, metres."""
+    ground_m: Annotated[tuple[float, float], POSITIVE] = (0.15, 0.35)
+    """Ground below the plant centre, metres (never above the base plane: the arm stands on it or higher)."""
 
     def __post_init__(self) -> None:
         check_config(self)
         check_ranges(self)
+        if self.cluster_gap_m[0] <= 0:
+            raise ConfigError("--cluster-gap-m must be above 0: berries may not touch")
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,15 +140,32 @@ class SceneObject:
     material: str
 
 
+@dataclass(frozen=True)
+class Support:
+    """A solid half-space the arm must not enter: points x (base frame) with ``normal`` . x <
+    ``offset`` are inside; ``normal`` (3,) is a unit vector pointing out of the solid (up)."""
+
+    name: str
+    normal: tuple[float, float, float]
+    offset: float
+
+    def depth(self, points: np.ndarray) -> np.ndarray:
+        """(n,) how far each of (n, 3) base-frame points lies inside the solid, metres (<= 0: outside)."""
+        return self.offset - np.asarray(points, np.float64) @ np.asarray(self.normal)
+
+
 @dataclass(frozen=True, eq=False)
 class Scene:
     """A sampled scene: camera intrinsics, ``world_from_camera`` (4, 4), berries and every object
-    (berries first, in id order)."""
+    (berries first, in id order); where the arm stands (``camera_to_base`` (4, 4), None for none)
+    and the ``supports`` it must stay out of (base frame)."""
 
     camera: Camera
     world_from_camera: np.ndarray
     berries: list[Berry]
     objects: list[SceneObject]
+    camera_to_base: np.ndarray | None = None
+    supports: tuple[Support, ...] = ()
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -174,6 +214,7 @@ def sample_scene(
     camera_from_world = np.linalg.inv(world_from_camera)
     count = int(rng.integers(config.berries[0], config.berries[1] + 1))
     placed: list[tuple[np.ndarray, float]] = []
+    cluster: list[tuple[Mesh, object, np.ndarray]] = []  # each cluster berry's mesh, coal shape, world_from_object
     berries, objects, extras = [], [], []
     for k in range(1, count + 1):
         shape: StrawberryShape | None
@@ -184,12 +225,17 @@ def sample_scene(
         else:
             shape, mesh, calyx = None, template, None
         radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
-        centre = _place(rng, config, radius, placed)
+        if config.layout == "plant":
+            centre = _place(rng, config, radius, placed)
         up = _rotation(rng.normal(size=3) * [1, 1, 0] + [1e-9, 0, 0], np.radians(rng.uniform(*config.tilt_deg)))
         axis = up @ [0.0, 0.0, 1.0]
         # Object y (towards the calyx) to the tilted up axis, spun about it at random.
         spin = _rotation(axis, rng.uniform(0, 2 * np.pi))
-        world_from_object = _matrix(spin @ up @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), centre)
+        rotation = spin @ up @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+        if config.layout == "cluster":
+            centre = _place_in_cluster(rng, config, mesh, rotation, cluster)
+            placed.append((centre, radius))
+        world_from_object = _matrix(rotation, centre)
         label: Ripeness = "unripe" if rng.random() < config.unripe_fraction else "ripe"
         colour = "red" if label == "ripe" else ("white" if rng.random() < config.white_fraction else "green")
         pose = camera_from_world @ world_from_object
@@ -211,7 +257,65 @@ def sample_scene(
     objects.append(
         SceneObject("background", _wall(world_from_camera, wall).transformed(camera_from_world), 0, "background")
     )
-    return Scene(camera, world_from_camera, berries, objects)
+    world_from_base = _base_pose(world_from_camera, config)
+    ground = min(-rng.uniform(*config.ground_m), float(world_from_base[2, 3]))
+    supports = (
+        Support("base plane", (0.0, 0.0, 1.0), 0.0),
+        Support("ground", (0.0, 0.0, 1.0), ground - float(world_from_base[2, 3])),
+    )
+    return Scene(camera, world_from_camera, berries, objects, np.linalg.inv(world_from_base) @ world_from_camera, supports)
+
+
+def _base_pose(world_from_camera: np.ndarray, config: SceneConfig) -> np.ndarray:
+    """(4, 4) world-from-base of the arm: level (z up), x along the camera's horizontal view
+    direction, ``base_below_m`` under and ``base_behind_m`` behind the camera."""
+    forward = world_from_camera[:3, 2] * [1.0, 1.0, 0.0]
+    forward /= np.linalg.norm(forward)
+    rotation = np.column_stack([forward, np.cross([0.0, 0.0, 1.0], forward), [0.0, 0.0, 1.0]])
+    origin = world_from_camera[:3, 3] - config.base_behind_m * forward - [0.0, 0.0, config.base_below_m]
+    return _matrix(rotation, origin)
+
+
+def _place_in_cluster(
+    rng: np.random.Generator, config: SceneConfig, mesh: Mesh, rotation: np.ndarray, cluster: list
+) -> np.ndarray:
+    """A berry centre beside a random berry of the cluster, its surface ``cluster_gap_m`` from that
+    berry's (exact mesh distance, coal), at least the smallest gap from every other, and within
+    ``spread_m`` of the plant centre; appends it to ``cluster``."""
+    from stbtools.plan.collision import mesh_shape  # coal, the plan extra, only for this layout
+
+    coal = require("coal", "plan")
+    shape = mesh_shape(mesh)
+    if not cluster:
+        centre = rng.uniform(-0.02, 0.02, 3) * [1.0, 0.5, 1.0]
+        cluster.append((mesh, shape, _matrix(rotation, centre)))
+        return centre
+    for _ in range(200):
+        anchor_mesh, anchor, anchor_pose = cluster[int(rng.integers(len(cluster)))]
+        direction = rng.normal(size=3) * [1.0, 0.6, 1.0]  # flatter in depth: a truss hangs in a layer
+        direction /= np.linalg.norm(direction)
+        gap = rng.uniform(*config.cluster_gap_m)
+        # Slide along the direction until the surfaces are ``gap`` apart (the distance is close to
+        # linear in the offset once the meshes are apart, so a few secant steps converge).
+        spacing = float(np.linalg.norm(anchor_mesh.vertices, axis=1).max() + np.linalg.norm(mesh.vertices, axis=1).max())
+        for _ in range(6):
+            pose = _matrix(rotation, anchor_pose[:3, 3] + spacing * direction)
+            distance = _distance(coal, anchor, anchor_pose, shape, pose)
+            if abs(distance - gap) < 2e-4:
+                break
+            spacing += gap - distance
+        if abs(distance - gap) > 1e-3 or np.linalg.norm(pose[:3, 3]) > config.spread_m:
+            continue
+        if all(_distance(coal, other, other_pose, shape, pose) >= config.cluster_gap_m[0] for _, other, other_pose in cluster):
+            cluster.append((mesh, shape, pose))
+            return pose[:3, 3]
+    raise ConfigError(f"cannot place {len(cluster) + 1} berries in a cluster: lower --berries or widen --cluster-gap-m")
+
+
+def _distance(coal, a, pose_a: np.ndarray, b, pose_b: np.ndarray) -> float:
+    result = coal.DistanceResult()
+    transform = [coal.Transform3s(p[:3, :3].copy(), p[:3, 3].copy()) for p in (pose_a, pose_b)]
+    return float(coal.distance(a, transform[0], b, transform[1], coal.DistanceRequest(), result))
 
 
 def _place(rng: np.random.Generator, config: SceneConfig, radius: float, placed: list) -> np.ndarray:

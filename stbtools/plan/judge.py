@@ -1,0 +1,189 @@
+"""Judging an executed grasp plan against the true geometry of its world (never against the clouds
+the planner used), and re-judging a folder of written plans.
+
+The arm's cylinders and the gripper's boxes are checked against every body of the :class:`World`
+along the trajectory, sampled so that no joint moves more than ``judge_step_rad`` between samples,
+and then while the jaws close at the grasp pose, from the approach opening down to the true
+target's extent along the closing axis, every ``closing_step_m`` (the fingers sweep the gap
+between them, so a neighbour caught there is squeezed):
+
+- a **hit**: a non-target berry (its fruit or calyx) touched on the way in or while closing;
+- a **plant contact**: a leaf or a stem touched (they may be pushed aside; counted apart);
+- a **support contact**: the background wall, the base plane or the ground touched;
+- a **success**: nothing touches the target before the jaws close (transit: start to pre-grasp;
+  approach: the straight line to the grasp), no support is touched, and the target's true centre
+  lies within ``centre_tolerance_m`` of the TCP across the closing axis.
+
+A planned attempt that is no success fails for one ``cause``: ``target_touched_transit``,
+``target_touched_approach``, ``support_contact`` or ``off_centre`` (checked in that order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+
+from stbtools.config import POSITIVE, Range, check_config
+from stbtools.errors import InputError
+from stbtools.io.atomic import read_json
+from stbtools.plan.collision import CollisionChecker, Obstacle, densify
+from stbtools.plan.robot import Z1, Gripper
+from stbtools.plan.world import BERRY_KINDS, PLANT_KINDS, World, find_scenes, load_world
+
+PLAN_FILE = "plan.json"
+JUDGED_CAUSES = ("target_touched_transit", "target_touched_approach", "support_contact", "off_centre")
+
+
+@dataclass(frozen=True)
+class JudgeConfig:
+    """How an executed plan is judged on the true geometry."""
+
+    centre_tolerance_m: Annotated[float, POSITIVE] = 0.01
+    """Largest distance of the target's true centre from the TCP across the closing axis, metres."""
+    judge_step_rad: Annotated[float, Range(0, 0.5, open_low=True)] = 0.005
+    """Largest joint motion between the trajectory samples judged for contact, radians."""
+    closing_step_m: Annotated[float, Range(0, 0.05, open_low=True)] = 0.001
+    """Largest change of the jaw opening between the closing samples judged for contact, metres."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """The verdict on one executed plan (see the module docstring). ``hit_ids`` the non-target
+    berries touched, ``hit_closing`` when only the closing jaws touched them; ``plant_parts`` the
+    leaves and stems touched (names of the world's bodies), ``supports`` the rigid bodies touched;
+    ``touched_target`` '' or where the target was touched ('transit', 'approach');
+    ``centre_offset_m`` the true centre's distance from the TCP across the closing axis; ``cause``
+    why a plan that is no success failed ('' for a success)."""
+
+    hit: bool
+    hit_ids: tuple[int, ...]
+    hit_parts: tuple[str, ...]
+    hit_closing: bool
+    plant_contact: bool
+    plant_parts: tuple[str, ...]
+    supports: tuple[str, ...]
+    touched_target: str
+    centre_offset_m: float
+    success: bool
+    cause: str
+
+    def record(self) -> dict:
+        """The verdict as JSON-ready fields (lists for tuples, the offset rounded to a micrometre)."""
+        doc = asdict(self)
+        doc.update(hit_ids=list(self.hit_ids), hit_parts=list(self.hit_parts), plant_parts=list(self.plant_parts),
+                   supports=list(self.supports))  # fmt: skip
+        doc["centre_offset_m"] = round(self.centre_offset_m, 6)
+        return doc
+
+
+def judge_plan(plan: dict, world: World, config: JudgeConfig = JudgeConfig()) -> Judgement:
+    """Judge one plan record (a ``plan.json`` as :meth:`PlanResult.to_dict` writes it, with its
+    trajectory) against ``world``; InputError for a record without a trajectory or one made for
+    another arm mount."""
+    try:
+        trajectory = np.asarray(plan["trajectory_rad"], np.float64)
+        pregrasp = int(plan["pregrasp_index"])
+        opening = float(plan["grasp"]["opening_m"])
+        target_id = int(plan["target_id"])
+        mount = np.asarray(plan["camera_to_base"], np.float64)
+        gripper = Gripper(opening_m=float(plan["opening_max_m"]), finger_length_m=float(plan["finger_length_m"]))
+    except (KeyError, TypeError, ValueError):
+        raise InputError("not a planned attempt: needs trajectory_rad, pregrasp_index, grasp, target_id, camera_to_base") from None
+    if trajectory.ndim != 2 or trajectory.shape[1] != 6 or not 0 <= pregrasp < len(trajectory) or not np.isfinite(trajectory).all():
+        raise InputError(f"trajectory_rad must be (k, 6) finite joint values with pregrasp_index inside, got {trajectory.shape}")
+    if mount.shape != (4, 4) or not np.allclose(mount, world.camera_to_base, atol=1e-9):
+        raise InputError("the plan was made for another camera_to_base than the world's")
+    if target_id not in world.labels:
+        raise InputError(f"target {target_id} is not a berry of the world")
+    robot = Z1(gripper, world.camera_to_base)
+    checker = CollisionChecker(
+        robot, [Obstacle(b.name, b.geometry, b.pose, b.kind == "support") for b in world.bodies], self_collision=False
+    )
+    kinds = {b.name: (b.kind, b.berry) for b in world.bodies}
+
+    def touching(q: np.ndarray) -> set[str]:
+        return {pair.split(" vs ", 1)[1] for pair in checker.collisions(q)}
+
+    checker.set_opening(opening)
+    transit = set().union(*(touching(q) for q in densify(trajectory[: pregrasp + 1], config.judge_step_rad)))
+    approach = set().union(*(touching(q) for q in densify(trajectory[pregrasp:], config.judge_step_rad)))
+    tcp = robot.tcp_pose(trajectory[-1])
+    offset = (world.centre_base(target_id) - tcp[:3, 3]) @ tcp[:3, :3]
+    across = float(np.hypot(offset[0], offset[2]))  # along the approach and the fingers' height
+    # The jaws then close until they hold the true target (its extent along the closing axis y,
+    # centred between them); the fingers sweep the gap, so a neighbour between them is squeezed.
+    fruit = robot.to_base(world.fruit[target_id]) - tcp[:3, 3]
+    held = min(float(np.ptp(fruit @ tcp[:3, 1])), opening)
+    steps = max(int(np.ceil((opening - held) / config.closing_step_m)), 1)
+    closing: set[str] = set()
+    for width in np.linspace(opening, held, steps + 1)[1:]:
+        checker.set_opening(width)
+        closing |= touching(trajectory[-1])
+
+    def berries(names: set[str]) -> set[int]:
+        return {kinds[n][1] for n in names if kinds[n][0] in BERRY_KINDS and kinds[n][1] != target_id}
+
+    def target(names: set[str]) -> bool:
+        return any(kinds[n][0] in BERRY_KINDS and kinds[n][1] == target_id for n in names)
+
+    moving = transit | approach
+    hit_ids = tuple(sorted(berries(moving | closing)))
+    hit_parts = tuple(sorted(n for n in moving | closing if kinds[n][0] in BERRY_KINDS and kinds[n][1] != target_id))
+    plants = tuple(sorted(n for n in moving | closing if kinds[n][0] in PLANT_KINDS))
+    rigid = tuple(sorted(n for n in moving | closing if kinds[n][0] not in BERRY_KINDS + PLANT_KINDS))
+    touched = "transit" if target(transit) else "approach" if target(approach) else ""
+    success = not touched and not rigid and across <= config.centre_tolerance_m
+    cause = "" if success else f"target_touched_{touched}" if touched else "support_contact" if rigid else "off_centre"
+    return Judgement(
+        bool(hit_ids),
+        hit_ids,
+        hit_parts,
+        bool(berries(closing) - berries(moving)),
+        bool(plants),
+        plants,
+        rigid,
+        touched,
+        across,
+        success,
+        cause,
+    )
+
+
+def plan_files(folder: str | Path) -> list[Path]:
+    """Every ``<scene>/<condition>/<target>/plan.json`` of an evaluation's output folder, sorted."""
+    return sorted(Path(folder).glob(f"*/*/*/{PLAN_FILE}"))
+
+
+def rejudge_folder(
+    folder: str | Path, scenes: str | Path, config: JudgeConfig = JudgeConfig(), oracle_points: int = 3000
+) -> dict[tuple[str, str, int], Judgement]:
+    """Judge again every plan an evaluation wrote (``folder/<scene>/<condition>/<target>/plan.json``)
+    against the truth of ``scenes`` (the folder the evaluation read), with nothing but the plan
+    files and the truth: the verdict of each (scene, condition, target) that has a trajectory.
+
+    Used to check an evaluation: its per-scene records must hold the same verdicts
+    (``tests/test_plan_evaluate.py`` does so).
+    """
+    sources = {s.name: s for s in find_scenes(Path(scenes))}
+    worlds: dict[str, World] = {}
+    verdicts = {}
+    for path in plan_files(folder):
+        scene, condition = path.parent.parent.parent.name, path.parent.parent.name
+        plan = read_json(path)
+        if not isinstance(plan, dict) or plan.get("status") != "planned":
+            continue
+        if scene not in sources:
+            raise InputError(f"no scene {scene!r} in {scenes}", path)
+        if scene not in worlds:
+            worlds[scene] = load_world(sources[scene], oracle_points)
+        try:
+            verdicts[(scene, condition, int(plan["target_id"]))] = judge_plan(plan, worlds[scene], config)
+        except InputError as exc:
+            raise InputError(exc.message, path) from None
+    return verdicts

@@ -1,0 +1,232 @@
+"""The world a grasp is judged in, and what the camera sensed of it, for every kind of scene of known
+geometry the evaluation reads.
+
+A :class:`World` is the truth in the arm's base frame: every body as a coal geometry (berries,
+their calyces and stems, leaves, the background wall, the supports) with its kind and the berry it
+belongs to, each berry's label, true centre and surface. A :class:`Capture` is one sensed view: the
+visible points of each detected berry and the rest of the scene cloud (leaves, stems), camera
+frame. Two sources:
+
+- ``synth scenes`` output (CAD berries with calyx and stem, leaves, a background; the arm's mount
+  and supports): the world from ``truth/<frame>.json`` and the USD stage ``scenes/<frame>.usda`` as
+  written, the capture from the frames folder's depth image and instance masks through the denoise
+  and segment stages;
+- the ellipsoid clusters of ``synth clusters`` (``<scene>/truth.json``): ellipsoids and the default
+  mount, the capture ray-cast and passed through the D435i model (:func:`visible_points`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stbtools.denoise import denoise_frame
+from stbtools.errors import InputError
+from stbtools.geometry import transform_points
+from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
+from stbtools.io.masks import open_masks
+from stbtools.io.truth import TRUTH_FILE, read_synth_truth, read_truth
+from stbtools.optional import require
+from stbtools.plan.collision import mesh_shape
+from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
+from stbtools.segment import extract_instances, kept_cloud
+from stbtools.synth.dataset import template_points
+from stbtools.synth.ellipsoid_scenes import visible_points
+from stbtools.synth.ellipsoids import D435I_COLOUR_640
+from stbtools.synth.scene import Support
+from stbtools.synth.usd import read_stage_parts
+from stbtools.types import Camera
+
+# Kinds of bodies, by what touching one means: a berry (its fruit or calyx) must not be pushed,
+# leaves and stems may be, and the background and the supports are rigid.
+BERRY_KINDS = ("berry", "calyx")
+PLANT_KINDS = ("leaf", "stem")
+RIGID_KINDS = ("background", "support")
+
+
+@dataclass(frozen=True, eq=False)
+class Body:
+    """One solid of the world: ``name`` (unique, e.g. 'berry 3', 'leaf 12'), ``kind`` (berry,
+    calyx, stem, leaf, background or support), the ``berry`` it belongs to (0 for none), a coal
+    ``geometry`` and its (4, 4) ``pose`` in the base frame."""
+
+    name: str
+    kind: str
+    berry: int
+    geometry: object
+    pose: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class World:
+    """A scene's truth in the base frame (see the module docstring). ``labels`` and ``centres``
+    ((3,), camera frame) by berry id; ``fruit`` the points of each berry's true surface (camera
+    frame), dense enough for extents and the oracle condition."""
+
+    name: str
+    camera: Camera
+    camera_to_base: np.ndarray
+    labels: dict[int, str]
+    centres: dict[int, np.ndarray]
+    fruit: dict[int, np.ndarray]
+    bodies: tuple[Body, ...]
+    supports: tuple[Support, ...]
+
+    def ripe(self) -> list[int]:
+        return [i for i, label in self.labels.items() if label == "ripe"]
+
+    def centre_base(self, berry: int) -> np.ndarray:
+        """(3,) berry ``berry``'s true centre in the base frame."""
+        return transform_points(self.camera_to_base, self.centres[berry][None])[0]
+
+
+@dataclass(frozen=True, eq=False)
+class Capture:
+    """One sensed view: ``visible`` (n, 3) points of each detected berry by id, and ``rest`` (m, 3)
+    the other points near the berries (leaves, stems, calyces), camera frame, metres."""
+
+    visible: dict[int, np.ndarray]
+    rest: np.ndarray
+
+
+@dataclass(frozen=True)
+class SceneSource:
+    """Where one scene's files are: ``name``, ``kind`` ('synth' or 'clusters') and every input
+    file (the truth first), hashed for resume."""
+
+    name: str
+    kind: str
+    files: tuple[Path, ...]
+
+
+def find_scenes(src: Path) -> list[SceneSource]:
+    """The scenes of a folder: a ``synth scenes`` output (``truth/<frame>.json``, one scene per
+    truth file) or a folder of cluster scenes (``<scene>/truth.json``); InputError when it holds
+    neither."""
+    if (src / "truth").is_dir() and (src / "scenes").is_dir():
+        frames = src / "frames"
+        # A frame with a stage but no truth (or the reverse) is a scene too: it fails, naming the missing file.
+        names = sorted({t.stem for t in (src / "truth").glob("*.json")} | {t.stem for t in (src / "scenes").glob("*.usda")})
+        return [
+            SceneSource(
+                name,
+                "synth",
+                (
+                    src / "truth" / f"{name}.json",
+                    src / "scenes" / f"{name}.usda",
+                    src / "scenes" / f"{name}.geometry.usdc",
+                    frames / CAMERA_FILE,
+                    frames / "depth" / f"{name}.png",
+                    frames / "masks" / f"{name}.png",
+                    frames / "masks" / f"{name}.json",
+                ),
+            )
+            for name in names
+        ]
+    folders = sorted(p.parent for p in [*src.glob(f"*/{TRUTH_FILE}"), *src.glob("*/scene.json")])
+    if not folders:
+        raise InputError(
+            f"neither a synth scenes output (truth/, scenes/, frames/) nor a folder of <scene>/{TRUTH_FILE}", src
+        )
+    return [SceneSource(f.name, "clusters", (f / TRUTH_FILE,)) for f in sorted(set(folders))]
+
+
+def load_world(source: SceneSource, oracle_points: int = 3000) -> World:
+    """The :class:`World` of a scene; every problem (a missing or broken file, NaN, a non-rigid
+    transform, a stage that disagrees with its truth) is an :class:`InputError` naming the file."""
+    return _synth_world(source, oracle_points) if source.kind == "synth" else _cluster_world(source, oracle_points)
+
+
+def sense(source: SceneSource, world: World, min_pixels: int, sensed: bool = True, crop_m: float = 0.12) -> Capture:
+    """What the camera saw of a scene (see the module docstring): a berry with at least
+    ``min_pixels`` mask pixels whose cloud survives the segment stage's filters is detected; the
+    scene cloud keeps the points within ``crop_m`` of a detected berry's centroid (the arm's
+    surroundings at the plant, not the far background)."""
+    if source.kind == "clusters":
+        return Capture(visible_points(read_truth(source.files[0]), min_pixels, sensed), np.empty((0, 3)))
+    if not sensed:
+        raise InputError("synth scenes are evaluated on their sensed frames only (the exact surface is not kept)")
+    frames = source.files[3].parent
+    frame = read_frame(frames, source.name, read_camera(source.files[3]))
+    if (frame.camera.width, frame.camera.height) != (world.camera.width, world.camera.height):
+        raise InputError("the frame's camera differs from the truth file's", source.files[3])
+    masks = open_masks(frames / "masks").read(source.name, f"{source.name}.png", frame.depth.shape)
+    detections = [m for m in masks if m.mask is not None and m.mask.sum() >= min_pixels and m.id in world.labels]
+    denoised = denoise_frame(frame)
+    visible = {i.id: kept_cloud(i).points for i in extract_instances(denoised, detections).instances}
+    berry_pixels = np.zeros(frame.depth.shape, bool)
+    for m in masks:
+        if m.mask is not None:
+            berry_pixels |= m.mask
+    pixels = denoised.pixels()
+    rest = denoised.cloud(pixels[~berry_pixels.ravel()[pixels]]).points
+    if visible and len(rest):
+        centroids = np.array([v.mean(axis=0) for v in visible.values()])
+        rest = rest[cKDTree(centroids).query(rest, distance_upper_bound=crop_m)[0] <= crop_m]
+    else:
+        rest = np.empty((0, 3))
+    return Capture(visible, rest)
+
+
+def _synth_world(source: SceneSource, oracle_points: int) -> World:
+    truth_path, stage_path = source.files[0], source.files[1]
+    truth = read_synth_truth(truth_path)
+    parts, stage_mount, stage_supports = read_stage_parts(stage_path)
+    if stage_mount is None or not np.allclose(stage_mount, truth.camera_to_base, atol=1e-6):
+        raise InputError("the stage's arm mount (/World/Robot) differs from camera_to_base in the truth file", stage_path)
+    berries = {p.berry: p for p in parts if p.kind == "berry"}
+    if set(berries) != set(truth.labels):
+        raise InputError(
+            f"the stage's berries {sorted(berries)} are not the truth file's {sorted(truth.labels)}", stage_path
+        )
+    if not truth.labels:
+        raise InputError("the truth file lists no berry", truth_path)
+    if not any(label == "ripe" for label in truth.labels.values()):
+        raise InputError("no ripe berry in the scene: nothing to grasp", truth_path)
+    coal = require("coal", "plan")
+    mount = truth.camera_to_base
+    bodies, counts = [], {}
+    for part in parts:
+        counts[part.kind] = counts.get(part.kind, 0) + 1
+        name = f"{part.kind} {part.berry or counts[part.kind]}"
+        kind = part.kind if part.kind in BERRY_KINDS + PLANT_KINDS + RIGID_KINDS else "background"
+        bodies.append(Body(name, kind, part.berry, mesh_shape(part.mesh.transformed(mount)), np.eye(4)))
+    bodies += _support_bodies(coal, truth.supports)
+    centres = {i: truth.poses[i][:3, 3].copy() for i in truth.labels}
+    fruit = {i: template_points(berries[i].mesh, oracle_points) for i in truth.labels}
+    return World(source.name, truth.camera, mount, dict(truth.labels), centres, fruit, tuple(bodies), truth.supports)
+
+
+def _cluster_world(source: SceneSource, oracle_points: int) -> World:
+    truth = read_truth(source.files[0])
+    if not truth.berries:
+        raise InputError("the truth file lists no berry", source.files[0])
+    if not any(b.kind == "ripe" for b in truth.berries):
+        raise InputError("no ripe berry in the scene: nothing to grasp", source.files[0])
+    coal = require("coal", "plan")
+    mount = DEFAULT_CAMERA_TO_BASE if truth.camera_to_base is None else truth.camera_to_base
+    bodies = []
+    for berry_id, berry in zip(truth.ids, truth.berries):
+        pose = np.eye(4)
+        pose[:3, :3] = mount[:3, :3] @ berry.rotation
+        pose[:3, 3] = transform_points(mount, berry.centre_m[None])[0]
+        bodies.append(Body(f"berry {berry_id}", "berry", berry_id, coal.Ellipsoid(*berry.semi_axes_m), pose))
+    supports = (Support("base plane", (0.0, 0.0, 1.0), 0.0),)
+    bodies += _support_bodies(coal, supports)
+    return World(
+        truth.name,
+        truth.camera or D435I_COLOUR_640,
+        mount,
+        {i: b.kind for i, b in zip(truth.ids, truth.berries)},
+        {i: b.centre_m.copy() for i, b in zip(truth.ids, truth.berries)},
+        {i: b.surface_points(oracle_points) for i, b in zip(truth.ids, truth.berries)},
+        tuple(bodies),
+        supports,
+    )
+
+
+def _support_bodies(coal, supports: tuple[Support, ...]) -> list[Body]:
+    return [Body(f"support {s.name}", "support", 0, coal.Halfspace(np.array(s.normal), s.offset), np.eye(4)) for s in supports]
