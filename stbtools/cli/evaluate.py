@@ -10,7 +10,7 @@ from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
 from stbtools.io.atomic import read_json
-from stbtools.plan.evaluate import CONDITIONS, SUMMARY, EvaluateConfig, evaluate_folder
+from stbtools.plan.evaluate import SUMMARY, EvaluateConfig, evaluate_folder
 
 app = typer_app("Offline grasp evaluation.")
 
@@ -19,21 +19,24 @@ app = typer_app("Offline grasp evaluation.")
 @reports_errors
 @cli_options(EvaluateConfig, ExecutionConfig, OutputOptions)
 def evaluate(
-    scenes: Path = typer.Argument(..., help="Folder of scenes, one <scene>/truth.json each (see `synth clusters`)."),
-    out: Path = typer.Argument(..., help="Output folder: summary.json and <scene>.json."),
+    scenes: Path = typer.Argument(
+        ..., help="A `synth scenes` output (truth/, scenes/, frames/) or a folder of <scene>/truth.json (`synth clusters`)."
+    ),
+    out: Path = typer.Argument(..., help="Output folder: summary.json, <scene>.json and <scene>/<condition>/<target>/plan.json."),
     *,
     configs: list,
 ) -> None:
-    """Plan every detected ripe berry under the partial, completed and oracle obstacle conditions and
-    judge each attempt against the true geometry: rho_a, rho_s, rho_s/rho_a, rho_h."""
+    """Check every detected ripe berry for reachability on the true geometry, plan it under the
+    partial, partial_centred, completed and oracle obstacle conditions and judge each attempt against
+    the true geometry: rho_a, rho_s, rho_s/rho_a, rho_h, leaf and stem contacts, failures by cause."""
     config, run, options = configs
     outcomes = run_stage("evaluate", evaluate_folder, scenes, out, config, run, options)
     lines = []
-    conditions = read_json(out / SUMMARY)["conditions"]
-    for condition in CONDITIONS:
-        row = conditions[condition]
+    for condition, row in read_json(out / SUMMARY)["conditions"].items():
+        causes = ", ".join(f"{k} {v}" for k, v in row["failures"].items() if v)
         lines.append(
-            f"{condition}: {row['detections']} detections, {row['attempts']} attempts, {row['successes']} "
-            f"successes, {row['hits']} hits; rho_a {row['rho_a']}, rho_s {row['rho_s']}, rho_h {row['rho_h']}"
+            f"{condition}: {row['detections']} detections ({row['reachable']} reachable), {row['attempts']} attempts, "
+            f"{row['successes']} successes, {row['hits']} berry hits, {row['leaf_stem_contacts']} leaf/stem contacts; "
+            f"rho_a {row['rho_a']}, rho_s {row['rho_s']}, rho_h {row['rho_h']}; failures: {causes or 'none'}"
         )
     summarise(outcomes, out, "scenes", lines)

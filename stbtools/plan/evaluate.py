@@ -58,6 +58,9 @@ CAUSES = ("no_grasp", "start_invalid", "unreachable", "no_ik", "no_path", *JUDGE
 class EvaluateConfig:
     """Parameters of the offline grasp evaluation."""
 
+    conditions: str = ",".join(CONDITIONS)
+    """Obstacle conditions to plan under, comma-separated (any of partial, partial_centred,
+    completed, oracle)."""
     judge: JudgeConfig = JudgeConfig()
     """How an executed plan is judged on the true geometry."""
     min_pixels: int = MIN_PIXELS
@@ -80,8 +83,17 @@ class EvaluateConfig:
     plan: PlanConfig = PlanConfig()
     """The planner's parameters, the same in every condition (but where its grasp centres)."""
 
+    @property
+    def condition_names(self) -> tuple[str, ...]:
+        return tuple(c.strip() for c in self.conditions.split(",") if c.strip())
+
     def __post_init__(self) -> None:
         check_config(self)
+        unknown = [c for c in self.condition_names if c not in CONDITIONS]
+        if unknown:
+            raise ConfigError(f"unknown condition {unknown[0]!r} (known: {', '.join(CONDITIONS)})")
+        if not self.condition_names:
+            raise ConfigError("no condition to evaluate")
         if not self.plan.repeatable:
             raise ConfigError(
                 "the evaluation plans without wall-clock limits, so that it is repeatable: leave "
@@ -245,7 +257,7 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
             "success_of_reachable": _ratio(sum(a.get("success", False) for a in reach), len(reach)),
             "failures": failures,
             "plan_ms_median": round(statistics.median(times), 3) if times else None,
-            "plan_s_total": round(sum(times) / 1000, 3),
+            "plan_total_s": round(sum(times) / 1000, 3),
         }
     return summary
 
@@ -298,21 +310,22 @@ def evaluate_folder(
     if completed is not None and not completed.is_dir():
         raise InputError("completed-clouds folder not found", completed)
     # The weights load once, before any scene.
-    completer = make_completer(CompleteConfig(config.completion_method)) if completed is None else None
-    settings = to_dict(config) | {"conditions": list(CONDITIONS)}
+    wanted = completed is None and "completed" in config.condition_names
+    completer = make_completer(CompleteConfig(config.completion_method)) if wanted else None
+    settings = to_dict(config)
     inputs = (src,) if completed is None else (src, completed)
     output = OutputFolder(out, "plan-evaluate", settings, overwrite, inputs=inputs, summaries=(SUMMARY,))
     by_name = {s.name: s for s in sources}
 
     def process(sample: Sample) -> list[str]:
-        record, written = evaluate_scene(by_name[sample.id], config, completed, completer, output.root)
+        record, written = evaluate_scene(by_name[sample.id], config, completed, completer, output.root, config.condition_names)
         write_json(output.root / f"{sample.id}.json", record)
         return [*written, f"{sample.id}.json"]
 
     samples = [Sample(s.name, s.files + _completed_files(completed, s.name)) for s in sources]
     outcomes = run_batch(samples, process, output, on_outcome)
     done = [read_json(output.root / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
-    conditions = summarise_attempts(done, CONDITIONS)
+    conditions = summarise_attempts(done, config.condition_names)
     write_json(
         output.root / SUMMARY,
         {

@@ -1,13 +1,15 @@
 """Grasp candidates from a target berry's cloud, ranked.
 
 A candidate places the TCP at the berry's centre (the cloud's centroid unless a centre is given).
-It approaches along a direction x from the camera's side (within ``max_approach_deg`` of the view ray through the centroid, since that is the
-side that was seen and the side the arm comes from), and closes the jaws along y perpendicular to
-the berry's principal (long) axis, across its width; a second roll closes along the long axis. The
-jaw opening is the berry's extent along y plus a clearance on each side; a candidate whose opening
-exceeds the gripper's is dropped. Candidates are ranked by the clearance of the gripper's approach
-corridor from the obstacle points (the open side, away from neighbours), then by how straight they
-come from the camera.
+It approaches along a direction x from the camera's side (within ``max_approach_deg`` of the view
+ray, since that is the side that was seen and the side the arm comes from): evenly spread
+directions and the directions the arm is known to reach the centre with. The jaws close along y,
+``rolls`` directions about x from across the berry's principal (long) axis to along it. The jaw
+opening is twice the berry's farthest extent from the TCP along y plus a clearance on each side; a
+candidate whose opening exceeds the gripper's is dropped. Candidates are ranked by the clearance of
+the gripper's approach corridor from the obstacle points (the open side, away from neighbours),
+then by whether the arm is known to reach them, how straight they come from the camera, and how
+squarely the jaws close across the long axis.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ def grasp_candidates(
     directions: int = 96,
     centre: np.ndarray | None = None,
     reached: list[tuple[np.ndarray, np.ndarray]] = (),  # type: ignore[assignment]
+    rolls: int = 4,
 ) -> list[GraspCandidate]:
     """Ranked grasp candidates for a berry.
 
@@ -63,9 +66,11 @@ def grasp_candidates(
     max_approach_deg : largest angle between the approach and the camera's view ray, degrees.
     directions : approach directions tried over the whole sphere (those facing away are dropped).
     centre : (3,) float, where the TCP grasps, metres, base frame (default: the cloud's centroid).
-    reached : (approach direction (3,), joint values (6,)) pairs the arm is known to reach the
-        centre with: tried besides the even directions, ranked a little higher (the arm gets there),
-        their joint values the IK's start.
+    reached : (TCP rotation (3, 3), joint values (6,)) pairs the arm is known to reach the centre
+        with: their approach directions are tried besides the even ones, ranked a little higher
+        (the arm gets there), with their own closing direction too and their joint values as the
+        IK's start.
+    rolls : closing directions tried per approach, evenly over 180 degrees from across the long axis.
     """
     centroid = target.mean(axis=0)
     centre = centroid if centre is None else np.asarray(centre, np.float64)
@@ -74,8 +79,8 @@ def grasp_candidates(
     view = centre - camera_position
     view /= np.linalg.norm(view)
     candidates = []
-    known = [(x, None) for x in _sphere(directions)] + [(x / np.linalg.norm(x), q) for x, q in reached]
-    for x, seed_q in known:
+    known = [(x, None, None) for x in _sphere(directions)] + [(r[:, 0], r[:, 1], q) for r, q in reached]
+    for x, own, seed_q in known:
         facing = float(x @ view)
         if facing < np.cos(np.radians(max_approach_deg)):
             continue
@@ -83,7 +88,8 @@ def grasp_candidates(
         if np.linalg.norm(across) < 1e-3:  # approaching along the long axis: any closing direction
             across = np.cross(x, [1.0, 0.0, 0.0] if abs(x[0]) < 0.9 else [0.0, 1.0, 0.0])
         across /= np.linalg.norm(across)
-        for roll, y in enumerate((across, np.cross(x, across))):
+        closings = [np.cos(a) * across + np.sin(a) * np.cross(x, across) for a in np.pi * np.arange(rolls) / rolls]
+        for y in closings + ([] if own is None else [own]):
             extent = centred @ y
             width = float(extent.max() - extent.min())
             # The jaws open symmetrically about the TCP: wide enough for the side farther from it.
@@ -95,8 +101,13 @@ def grasp_candidates(
             pose[:3, 3] = centre
             clearance = _corridor_clearance(obstacles, pose, gripper, opening, approach_m)
             # Clearance counts up to 2 cm (beyond that a neighbour is no concern); then a direction
-            # the arm is known to reach, then straightness.
-            score = min(clearance, 0.02) + 0.004 * (seed_q is not None) + 0.002 * facing - 0.001 * roll
+            # the arm is known to reach, then straightness, then jaws closing across the long axis.
+            score = (
+                min(clearance, 0.02)
+                + 0.004 * (seed_q is not None)
+                + 0.002 * facing
+                - 0.001 * (1 - abs(float(y @ across)))
+            )
             candidates.append(GraspCandidate(pose, opening, width, clearance, score, seed_q))
     return sorted(candidates, key=lambda c: -c.score)
 

@@ -85,7 +85,7 @@ class PlanConfig:
     centroid (the radius: half the cap's narrower extent across the view ray, 12.5 to 20 mm)."""
     grasp_tries: Annotated[int, Range(1, 1000)] = 8
     """Best-ranked grasp candidates tried before giving up."""
-    reach_samples: Annotated[int, Range(0, 10_000)] = 24
+    orientation_samples: Annotated[int, Range(0, 10_000)] = 24
     """Position-only IK solves from seeded random starts that put the TCP at the target's centre:
     the approach directions the arm can take there join the grasp candidates."""
     ik_restarts: Annotated[int, Range(0, 1000)] = 8
@@ -373,7 +373,7 @@ def _plan_tier(
     if hits:
         return _Found(-2, f"the start configuration is in collision ({'; '.join(hits)})", 0)
     rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
-    reached = [(robot.tcp_pose(q)[:3, 0].copy(), q) for q in _reaching(robot, centre, start_q, rng, config.reach_samples)]
+    reached = [(robot.tcp_pose(q)[:3, :3].copy(), q) for q in _reaching(robot, centre, start_q, rng, config.orientation_samples)]
     candidates = grasp_candidates(
         target,
         voxels.approach_points(),

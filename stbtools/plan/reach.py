@@ -59,6 +59,8 @@ class Reach:
     reason: str
     tried: int
     checks: int
+    grasp_q: tuple[float, ...] | None = None
+    """The joint values of the grasp found (radians), or None."""
 
 
 def reachable(world: World, target_id: int, plan: PlanConfig = PlanConfig(), config: ReachConfig = ReachConfig()) -> Reach:
@@ -82,8 +84,8 @@ def reachable(world: World, target_id: int, plan: PlanConfig = PlanConfig(), con
     fruit = robot.to_base(world.fruit[target_id]) - centre
     shoulder = robot.frame_position(start, "joint2")
 
-    def verdict(ok: bool, reason: str, tried: int) -> Reach:
-        return Reach(ok, reason, tried, transit.checks + final.checks)
+    def verdict(ok: bool, reason: str, tried: int, q: np.ndarray | None = None) -> Reach:
+        return Reach(ok, reason, tried, transit.checks + final.checks, None if q is None else tuple(map(float, q)))
 
     transit.set_opening(plan.max_opening_m)
     if not transit.is_valid(start):
@@ -121,7 +123,7 @@ def reachable(world: World, target_id: int, plan: PlanConfig = PlanConfig(), con
         if joint_path(robot, transit, start, line[0], rng, line_config, step) is None:
             stopped.append(f"no path to the pre-grasp within {config.reach_path_iterations} samples")
             continue
-        return verdict(True, "", tried)
+        return verdict(True, "", tried, line[-1])
     common = max(sorted(set(stopped)), key=stopped.count)
     return verdict(False, f"{common} ({stopped.count(common)} of {config.reach_samples} grasps)", config.reach_samples)
 

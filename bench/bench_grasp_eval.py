@@ -1,0 +1,122 @@
+"""Grasp evaluation in the synthetic world: ``synth scenes`` of the dense cluster layout with leaves,
+then ``plan evaluate`` under every condition, judged on the true meshes.
+
+Prints, per condition, detections, reachable (a long search on the true geometry, independent of
+the planner), attempts, successes, berry hits, leaf or stem contacts, rho_a, rho_s, rho_h, the
+failures by cause and the median planning time per attempt (each worker pinned to one core); then
+the issue's comparisons (completed against the partial variants, oracle successes against the
+reachable detections) with PASS/FAIL. ``--rerun N`` evaluates the first N scenes again with one
+worker and compares every output file with the first run's: byte for byte, or equal but for the
+timing fields (keys ending in ``_s``). Exit status 1 if a target is missed or a rerun differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+ROW = ("detections", "reachable", "attempts", "successes", "hits", "leaf_stem_contacts", "rho_a", "rho_s", "rho_h",
+       "success_of_reachable", "plan_ms_median", "plan_total_s")  # fmt: skip
+
+
+def _strip(doc):
+    if isinstance(doc, dict):
+        return {k: _strip(v) for k, v in doc.items() if not (k.endswith("_s") or k in ("timings_s", "plan_ms_median"))}
+    return [_strip(v) for v in doc] if isinstance(doc, list) else doc
+
+
+def compare(a: Path, b: Path, scenes: list[str]) -> tuple[int, int, list[str]]:
+    """(byte-identical files, files equal but for timings, files that differ) of the scenes' outputs."""
+    same = timing = 0
+    differ = []
+    for scene in scenes:
+        for path in [a / f"{scene}.json", *sorted((a / scene).rglob("*"))]:
+            if not path.is_file():
+                continue
+            other = b / path.relative_to(a)
+            x, y = path.read_bytes(), other.read_bytes() if other.exists() else b""
+            if x == y:
+                same += 1
+            elif path.suffix == ".json" and y and _strip(json.loads(x)) == _strip(json.loads(y)):
+                timing += 1
+            else:
+                differ.append(str(path.relative_to(a)))
+    return same, timing, differ
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--rerun", type=int, default=0, help="re-evaluate the first N scenes with one worker and compare")
+    parser.add_argument("--out", type=Path, default=Path("/tmp/bench-grasp-eval"))
+    parser.add_argument("--berries", type=int, nargs=2, default=(6, 8))
+    parser.add_argument("--gap-m", type=float, nargs=2, default=(0.002, 0.012))
+    args = parser.parse_args()
+    from stbtools.batch import ExecutionConfig, execution
+    from stbtools.plan.evaluate import EvaluateConfig, evaluate_folder
+    from stbtools.synth.dataset import SynthConfig, synthesize_folder
+    from stbtools.synth.scene import SceneConfig
+
+    scenes, out = args.out / "scenes", args.out / "eval"
+    synth = SynthConfig(count=args.scenes, seed=args.seed,
+                        scene=SceneConfig(layout="cluster", berries=tuple(args.berries), cluster_gap_m=tuple(args.gap_m)))  # fmt: skip
+    start = time.perf_counter()
+    with execution(ExecutionConfig(workers=args.workers)):
+        synthesize_folder(scenes, synth)
+        print(f"synth scenes: {args.scenes} scenes in {time.perf_counter() - start:.0f} s")
+        start = time.perf_counter()
+        outcomes = evaluate_folder(scenes, out, EvaluateConfig())
+    print(f"evaluate: {sum(o.status != 'failed' for o in outcomes)} scenes in {time.perf_counter() - start:.0f} s "
+          f"with {args.workers} workers; failed: {[(o.sample, o.message) for o in outcomes if o.status == 'failed']}")  # fmt: skip
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary["conditions"]
+    print("| condition | " + " | ".join(ROW) + " |")
+    print("|---" * (len(ROW) + 1) + "|")
+    for name, row in rows.items():
+        print(f"| {name} | " + " | ".join(str(row[k]) for k in ROW) + " |")
+    print("failures by cause:")
+    for name, row in rows.items():
+        print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in row["failures"].items() if v))
+    comparison = summary["comparison"]
+    print("comparison:", json.dumps(comparison))
+    checks = {
+        "completed hits at most a third as often as partial": (comparison.get("hit_rate_ratio_completed_over_partial") or 0) <= 1 / 3,
+        "completed succeeds at least as often as the better partial variant": comparison.get("completed_succeeds_at_least_as_often"),
+        "oracle succeeds on >= 85 % of the reachable": (rows["oracle"]["success_of_reachable"] or 0) >= 0.85,
+        "median planning time per attempt <= 100 ms": all((r["plan_ms_median"] or 0) <= 100 for r in rows.values()),
+    }  # fmt: skip
+    for text, ok in checks.items():
+        print(f"{'PASS' if ok else 'FAIL'}: {text}")
+    ok = all(checks.values())
+    if args.rerun:
+        names = sorted(p.stem for p in (scenes / "truth").glob("*.json"))[: args.rerun]
+        subset = args.out / "rerun-scenes"
+        shutil.rmtree(subset, ignore_errors=True)
+        for folder in ("truth", "scenes", "frames/depth", "frames/masks", "frames/rgb"):
+            (subset / folder).mkdir(parents=True, exist_ok=True)
+        shutil.copy(scenes / "frames" / "camera.json", subset / "frames" / "camera.json")
+        for name in names:
+            for file in [*scenes.glob(f"truth/{name}.json"), *scenes.glob(f"scenes/{name}.*"), *scenes.glob(f"frames/*/{name}.*")]:
+                shutil.copy(file, subset / file.relative_to(scenes))
+        again = args.out / "rerun"
+        shutil.rmtree(again, ignore_errors=True)
+        with execution(ExecutionConfig(workers=1)):
+            evaluate_folder(subset, again, replace(EvaluateConfig()))
+        same, timing, differ = compare(out, again, names)
+        print(f"rerun of {len(names)} scenes with 1 worker: {same} files byte-identical, {timing} equal but for "
+              f"timing fields, {len(differ)} differ {differ[:5]}")  # fmt: skip
+        ok &= not differ
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
