@@ -56,7 +56,9 @@ def main() -> int:
     parser.add_argument("--scenes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--rerun", type=int, default=0, help="re-evaluate the first N scenes with one worker and compare")
+    parser.add_argument(
+        "--rerun", type=int, default=0, help="re-evaluate the first N scenes with one worker and compare"
+    )
     parser.add_argument("--out", type=Path, default=Path("/tmp/bench-grasp-eval"))
     parser.add_argument("--berries", type=int, nargs=2, default=(6, 8))
     parser.add_argument("--gap-m", type=float, nargs=2, default=(0.002, 0.012))
@@ -105,7 +107,11 @@ def main() -> int:
             (subset / folder).mkdir(parents=True, exist_ok=True)
         shutil.copy(scenes / "frames" / "camera.json", subset / "frames" / "camera.json")
         for name in names:
-            for file in [*scenes.glob(f"truth/{name}.json"), *scenes.glob(f"scenes/{name}.*"), *scenes.glob(f"frames/*/{name}.*")]:
+            for file in [
+                *scenes.glob(f"truth/{name}.json"),
+                *scenes.glob(f"scenes/{name}.*"),
+                *scenes.glob(f"frames/*/{name}.*"),
+            ]:
                 shutil.copy(file, subset / file.relative_to(scenes))
         again = args.out / "rerun"
         shutil.rmtree(again, ignore_errors=True)

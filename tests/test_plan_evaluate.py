@@ -15,9 +15,11 @@ from stbtools.cli.main import app
 from stbtools.complete import CompleteConfig, make_completer
 from stbtools.errors import ConfigError
 from stbtools.io.truth import TruthScene
-from stbtools.plan.evaluate import EvaluateConfig, condition_scene, judge, summarise_attempts
+from stbtools.plan.evaluate import CONDITIONS, EvaluateConfig, condition_scene, summarise_attempts
+from stbtools.plan.judge import judge_plan
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
+from stbtools.plan.world import Capture, cluster_world
 from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
 
@@ -40,9 +42,10 @@ def test_partial_clouds_see_only_the_front_and_the_oracle_everything():
     assert list(visible) == [1]  # the berry behind is hidden entirely: not detected
     assert visible[1][:, 2].max() <= 0.4 + 1e-9  # only the near half of a sphere at z 0.4 is seen
     assert np.allclose(truth.berries[0].surface_distance(visible[1]), 0, atol=5e-4)
-    config = EvaluateConfig()
-    assert [b.id for b in condition_scene(truth, "partial", visible, config, None).berries] == [1]
-    assert [b.id for b in condition_scene(truth, "oracle", visible, config, None).berries] == [1, 2]
+    world, capture = cluster_world(truth), Capture(visible, np.empty((0, 3)))
+    assert [b.id for b in condition_scene(world, capture, "partial").berries] == [1]
+    assert [b.id for b in condition_scene(world, capture, "partial_centred").berries] == [1]
+    assert [b.id for b in condition_scene(world, capture, "oracle").berries] == [1, 2]
 
 
 def test_sensed_partials_are_noisy_rimless_and_seeded():
@@ -67,7 +70,8 @@ def test_completed_condition_completes_the_detected_partials():
     )
     visible = visible_points(truth, 30)
     completer = make_completer(CompleteConfig("ellipsoid"))
-    scene = condition_scene(truth, "completed", visible, EvaluateConfig(), None, completer)
+    world = cluster_world(truth)
+    scene = condition_scene(world, Capture(visible, np.empty((0, 3))), "completed", None, completer)
     for berry, sphere in zip(scene.berries, truth.berries):
         # The completed cloud closes the berry: its far side is there, and its centroid is the true centre.
         assert berry.points[:, 2].max() > sphere.centre_m[2] + 0.01
@@ -75,27 +79,30 @@ def test_completed_condition_completes_the_detected_partials():
     # A berry the completer cannot take (a handful of points) keeps what was seen.
     few = {1: visible[1][:5]}
     assert np.array_equal(
-        condition_scene(truth, "completed", few, EvaluateConfig(), None, completer).berries[0].points, few[1]
+        condition_scene(world, Capture(few, np.empty((0, 3))), "completed", None, completer).berries[0].points, few[1]
     )
     with pytest.raises(ConfigError, match="completion_method must be one of 'learned'"):
         EvaluateConfig(completion_method="pointattn")
 
 
 def _lone_berry_plan():
-    """A lone ripe berry 0.4 m ahead, planned on its oracle cloud: (truth, config, robot, plan)."""
+    """A lone ripe berry 0.4 m ahead, planned on its oracle cloud: (truth, robot, plan, its plan.json record)."""
     lone = TruthScene("lone", [_berry((0, 0, 0.4), "ripe")], [1], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
-    config = EvaluateConfig()
-    scene = condition_scene(lone, "oracle", visible_points(lone, 30), config, None)
+    scene = condition_scene(cluster_world(lone), Capture(visible_points(lone, 30), np.empty((0, 3))), "oracle")
     robot = make_robot(scene, PlanConfig())
     plan = plan_scene(scene, PlanConfig(), robot)
     assert plan.trajectory is not None, plan.reason
-    return lone, config, robot, plan
+    return lone, robot, plan, plan.to_dict(robot)
+
+
+def judge(truth, doc):
+    return judge_plan(doc, cluster_world(truth))
 
 
 def test_judge_calls_a_hit_and_a_success_on_true_geometry():
     # Plan on the oracle of a lone berry, then judge it against a truth with a berry put in the palm's way.
-    lone, config, robot, plan = _lone_berry_plan()
-    clean = judge(robot, lone, 1, plan, config)
+    lone, robot, plan, doc = _lone_berry_plan()
+    clean = judge(lone, doc)
     assert clean.success and not clean.hit and clean.centre_offset_m < 1e-3
     tcp = robot.tcp_pose(plan.trajectory[-1])
     palm = tcp[:3, 3] - 0.06 * tcp[:3, 0]  # behind the jaws, on the path in
@@ -107,30 +114,30 @@ def test_judge_calls_a_hit_and_a_success_on_true_geometry():
         D435I_COLOUR_640,
         DEFAULT_CAMERA_TO_BASE,
     )
-    verdict = judge(robot, crowded, 1, plan, config)
+    verdict = judge(crowded, doc)
     assert verdict.hit and verdict.hit_ids == (2,) and verdict.success
     # The planner aimed 2 cm short of the true centre: not a success.
     shifted = TruthScene("shifted", [_berry((0, 0, 0.42), "ripe")], [1], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
-    assert not judge(robot, shifted, 1, plan, config).success
+    assert not judge(shifted, doc).success and judge(shifted, doc).cause == "off_centre"
 
 
 def test_closing_jaws_squeeze_a_neighbour_between_them():
     # A small berry between the open fingers, beyond the target: clear on the way in, caught as they close.
-    lone, config, robot, plan = _lone_berry_plan()
+    lone, robot, plan, doc = _lone_berry_plan()
     tcp = robot.tcp_pose(plan.trajectory[-1])
     inside = tcp[:3, 3] + 0.022 * tcp[:3, 0] + (plan.grasp.opening_m / 2 - 0.004) * tcp[:3, 1]
     between = (np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(inside, 1.0))[:3]
     truth = TruthScene(
         "between", [lone.berries[0], _berry(between, "unripe", 0.003)], [1, 2], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE
     )
-    verdict = judge(robot, truth, 1, plan, config)
+    verdict = judge(truth, doc)
     assert verdict.hit and verdict.hit_closing and verdict.hit_ids == (2,) and verdict.success
     # The same berry just outside the closed jaws' reach (tip 25 mm beyond the TCP) is not hit.
     beyond = (np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(inside + 0.01 * tcp[:3, 0], 1.0))[:3]
     clear = TruthScene(
         "beyond", [lone.berries[0], _berry(beyond, "unripe", 0.003)], [1, 2], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE
     )
-    assert not judge(robot, clear, 1, plan, config).hit
+    assert not judge(clear, doc).hit
 
 
 def test_rates_follow_the_design_definitions():
@@ -148,6 +155,7 @@ def test_rates_follow_the_design_definitions():
     ]
     row = summarise_attempts(scenes, ("partial",))["partial"]
     assert (row["detections"], row["attempts"], row["successes"], row["hits"]) == (4, 3, 2, 2)
+    assert row["failures"]["unknown"] == 2 and row["reachable"] == 0  # records without a cause or reach
     assert row["rho_a"] == 0.75 and row["rho_s"] == 0.5 and row["rho_s_over_rho_a"] == round(2 / 3, 6)
     assert row["rho_h"] == round(2 / 3, 6)
 
@@ -169,10 +177,10 @@ def test_cli_clusters_plan_and_evaluate(tmp_path):
     doc = json.loads((tmp_path / "plan" / "plan.json").read_text())
     assert doc["status"] in ("planned", "no_plan") and doc["collision_checks"] > 0
     assert (doc["status"] == "planned") == (doc["reason"] == "") and (tmp_path / "plan" / "occupancy.npz").exists()
-    result = runner.invoke(app, ["evaluate", str(scenes), str(tmp_path / "eval")])
+    result = runner.invoke(app, ["evaluate", str(scenes), str(tmp_path / "eval"), "--reach-samples", "50"])
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "eval" / "summary.json").read_text())
-    assert set(summary["conditions"]) == {"partial", "completed", "oracle"} and summary["scenes"] == 2
+    assert set(summary["conditions"]) == set(CONDITIONS) and summary["scenes"] == 2
     rows = summary["conditions"]
     assert rows["oracle"]["detections"] == rows["completed"]["detections"] == rows["partial"]["detections"] > 0
 

@@ -32,7 +32,21 @@ from stbtools.synth.scene import SceneConfig, Support, sample_scene
 from stbtools.synth.usd import read_stage_parts
 
 runner = CliRunner()
-SMALL = ["--layout", "cluster", "--berries", "3", "4", "--leaves", "1", "2", "--distance-m", "0.3", "0.34", "--unripe-fraction", "0.3"]
+SMALL = [
+    "--layout",
+    "cluster",
+    "--berries",
+    "3",
+    "4",
+    "--leaves",
+    "1",
+    "2",
+    "--distance-m",
+    "0.3",
+    "0.34",
+    "--unripe-fraction",
+    "0.3",
+]
 FAST = EvaluateConfig(
     conditions="partial,completed,oracle",
     completion_method="ellipsoid",
@@ -117,7 +131,9 @@ def test_judge_tells_berries_from_leaves_and_supports():
     assert wall.supports == ("background 1",) and not wall.success and wall.cause == "support_contact"
     # A trajectory that puts a finger 52 mm below the base plane touches it; the base link resting on it does not.
     low = doc | {"trajectory_rad": [list(READY_Q), [0.0, 2.6, -0.6, -1.2, 0.0, 0.0]], "pregrasp_index": 1}
-    floor = _lone_world([Body("support base plane", "support", 0, coal.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0), np.eye(4))])
+    floor = _lone_world(
+        [Body("support base plane", "support", 0, coal.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0), np.eye(4))]
+    )
     fingertip = robot.tcp_pose(np.array(low["trajectory_rad"][1]))[2, 3]
     assert fingertip < -0.03
     assert judge_plan(low, floor).supports == ("support base plane",)
@@ -154,8 +170,12 @@ def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
                                  "--conditions", "partial,completed,oracle",
                                  "--reach-samples", "60", "--reach-path-iterations", "2000", "--workers", "2"])  # fmt: skip
     assert result.exit_code == 0, result.output
-    files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file() and p.name not in ("manifest.json", "batch-log.jsonl"))
-    assert files == sorted(p.relative_to(two) for p in two.rglob("*") if p.is_file() and p.name not in ("manifest.json", "batch-log.jsonl"))
+    files = sorted(
+        p.relative_to(one) for p in one.rglob("*") if p.is_file() and p.name not in ("manifest.json", "batch-log.jsonl")
+    )
+    assert files == sorted(
+        p.relative_to(two) for p in two.rglob("*") if p.is_file() and p.name not in ("manifest.json", "batch-log.jsonl")
+    )
     for name in files:
         a, b = (one / name).read_bytes(), (two / name).read_bytes()
         if name.suffix == ".npz":

@@ -20,9 +20,12 @@ app = typer_app("Offline grasp evaluation.")
 @cli_options(EvaluateConfig, ExecutionConfig, OutputOptions)
 def evaluate(
     scenes: Path = typer.Argument(
-        ..., help="A `synth scenes` output (truth/, scenes/, frames/) or a folder of <scene>/truth.json (`synth clusters`)."
+        ...,
+        help="A `synth scenes` output (truth/, scenes/, frames/) or a folder of <scene>/truth.json (`synth clusters`).",
     ),
-    out: Path = typer.Argument(..., help="Output folder: summary.json, <scene>.json and <scene>/<condition>/<target>/plan.json."),
+    out: Path = typer.Argument(
+        ..., help="Output folder: summary.json, <scene>.json and <scene>/<condition>/<target>/plan.json."
+    ),
     *,
     configs: list,
 ) -> None:

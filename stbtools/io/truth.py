@@ -129,7 +129,9 @@ def read_synth_truth(path: str | Path) -> SynthTruth:
         raise InputError("the truth file has no camera", path)
     camera = parse_camera(doc["camera"], path)
     if "camera_to_base" not in doc:
-        raise InputError("the truth file has no camera_to_base: it places no arm (made by an older synth scenes?)", path)
+        raise InputError(
+            "the truth file has no camera_to_base: it places no arm (made by an older synth scenes?)", path
+        )
     mount = check_rigid(doc["camera_to_base"], "camera_to_base", path)
     supports = []
     for n, item in enumerate(doc.get("supports", [])):
@@ -139,7 +141,11 @@ def read_synth_truth(path: str | Path) -> SynthTruth:
             name = str(item["name"])
         except (KeyError, TypeError, ValueError):
             raise InputError(f"support {n} needs a name, a normal (3 numbers) and an offset", path) from None
-        if normal.shape != (3,) or not np.isfinite(np.r_[normal, offset]).all() or abs(np.linalg.norm(normal) - 1) > 1e-6:
+        if (
+            normal.shape != (3,)
+            or not np.isfinite(np.r_[normal, offset]).all()
+            or abs(np.linalg.norm(normal) - 1) > 1e-6
+        ):
             raise InputError(f"support {n} needs a finite unit normal and a finite offset", path)
         supports.append(Support(name, (float(normal[0]), float(normal[1]), float(normal[2])), offset))
     labels, poses = {}, {}

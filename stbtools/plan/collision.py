@@ -53,10 +53,7 @@ class CollisionChecker:
             self.geometry.addGeometryObject(pin.GeometryObject(ob.name, 0, 0, pose, ob.geometry))
         joints = robot.shape_joints
         pairs = [
-            (i, arm + k)
-            for i in range(arm)
-            for k, ob in enumerate(obstacles)
-            if not (ob.support and joints[i] == 0)
+            (i, arm + k) for i in range(arm) for k, ob in enumerate(obstacles) if not (ob.support and joints[i] == 0)
         ]
         if self_collision:
             pairs += [

@@ -157,7 +157,9 @@ def evaluate_scene(
         "berries": len(world.labels),
         "detected": len(capture.visible),
         "scene_cloud_points": len(capture.rest),
-        "reachable": {str(t): {"reachable": r.reachable, "reason": r.reason, "grasps_tried": r.tried} for t, r in reach.items()},
+        "reachable": {
+            str(t): {"reachable": r.reachable, "reason": r.reason, "grasps_tried": r.tried} for t, r in reach.items()
+        },
         "conditions": {},
     }
     if "completed" in conditions and completed_dir is None and completer is None:
@@ -318,7 +320,9 @@ def evaluate_folder(
     by_name = {s.name: s for s in sources}
 
     def process(sample: Sample) -> list[str]:
-        record, written = evaluate_scene(by_name[sample.id], config, completed, completer, output.root, config.condition_names)
+        record, written = evaluate_scene(
+            by_name[sample.id], config, completed, completer, output.root, config.condition_names
+        )
         write_json(output.root / f"{sample.id}.json", record)
         return [*written, f"{sample.id}.json"]
 

@@ -94,9 +94,18 @@ def judge_plan(plan: dict, world: World, config: JudgeConfig = JudgeConfig()) ->
         mount = np.asarray(plan["camera_to_base"], np.float64)
         gripper = Gripper(opening_m=float(plan["opening_max_m"]), finger_length_m=float(plan["finger_length_m"]))
     except (KeyError, TypeError, ValueError):
-        raise InputError("not a planned attempt: needs trajectory_rad, pregrasp_index, grasp, target_id, camera_to_base") from None
-    if trajectory.ndim != 2 or trajectory.shape[1] != 6 or not 0 <= pregrasp < len(trajectory) or not np.isfinite(trajectory).all():
-        raise InputError(f"trajectory_rad must be (k, 6) finite joint values with pregrasp_index inside, got {trajectory.shape}")
+        raise InputError(
+            "not a planned attempt: needs trajectory_rad, pregrasp_index, grasp, target_id, camera_to_base"
+        ) from None
+    if (
+        trajectory.ndim != 2
+        or trajectory.shape[1] != 6
+        or not 0 <= pregrasp < len(trajectory)
+        or not np.isfinite(trajectory).all()
+    ):
+        raise InputError(
+            f"trajectory_rad must be (k, 6) finite joint values with pregrasp_index inside, got {trajectory.shape}"
+        )
     if mount.shape != (4, 4) or not np.allclose(mount, world.camera_to_base, atol=1e-9):
         raise InputError("the plan was made for another camera_to_base than the world's")
     if target_id not in world.labels:

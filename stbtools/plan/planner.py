@@ -149,7 +149,9 @@ class ObstacleVoxels:
         return (self._keys(False) + 0.5) * self.voxel_size_m
 
     def _keys(self, with_target: bool) -> np.ndarray:
-        groups = [self.berries, self.attached if self.scene_pushed else self.scene] + ([self.target] if with_target else [])
+        groups = [self.berries, self.attached if self.scene_pushed else self.scene] + (
+            [self.target] if with_target else []
+        )
         keys = np.concatenate(groups)
         return keys[np.unique(keys, axis=0, return_index=True)[1]] if len(keys) else keys
 
@@ -201,7 +203,9 @@ class PlanResult:
             "joints": list(JOINTS),
         }
         if self.obstacles is not None:
-            doc["supports"] = [{"name": s.name, "normal": list(s.normal), "offset": s.offset} for s in self.obstacles.supports]
+            doc["supports"] = [
+                {"name": s.name, "normal": list(s.normal), "offset": s.offset} for s in self.obstacles.supports
+            ]
             doc["scene_cloud_pushed"] = self.obstacles.scene_pushed
         if self.centre is not None:
             doc["target_centre_base"] = _rounded(self.centre)
@@ -317,7 +321,9 @@ def plan_scene(
         transit = CollisionChecker(robot, _map_obstacles(used.transit()) + fences)
         approach = CollisionChecker(robot, _map_obstacles(used.approach()) + fences)
         lap("occupancy")
-        found = _plan_tier(robot, config, transit, approach, used, clouds[chosen], centre, camera, start_q, lap, target_id)
+        found = _plan_tier(
+            robot, config, transit, approach, used, clouds[chosen], centre, camera, start_q, lap, target_id
+        )
         for checker in (transit, approach):
             checks[0] += checker.checks
             checks[1] += checker.seconds
@@ -373,7 +379,10 @@ def _plan_tier(
     if hits:
         return _Found(-2, f"the start configuration is in collision ({'; '.join(hits)})", 0)
     rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
-    reached = [(robot.tcp_pose(q)[:3, :3].copy(), q) for q in _reaching(robot, centre, start_q, rng, config.orientation_samples)]
+    reached = [
+        (robot.tcp_pose(q)[:3, :3].copy(), q)
+        for q in _reaching(robot, centre, start_q, rng, config.orientation_samples)
+    ]
     candidates = grasp_candidates(
         target,
         voxels.approach_points(),
@@ -388,7 +397,9 @@ def _plan_tier(
     )
     lap("grasp")
     if not candidates:
-        return _Found(-1, f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", 0)
+        return _Found(
+            -1, f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", 0
+        )
     step = _step_rad(robot, config)
     best, reasons = 0, []
     tried = 0
@@ -460,14 +471,18 @@ def straight_approach(
     return np.array(path[::-1])
 
 
-def _reaching(robot: Z1, point: np.ndarray, start_q: np.ndarray, rng: np.random.Generator, count: int) -> list[np.ndarray]:
+def _reaching(
+    robot: Z1, point: np.ndarray, start_q: np.ndarray, rng: np.random.Generator, count: int
+) -> list[np.ndarray]:
     """Joint values putting the TCP at ``point`` (orientation free), from ``start_q`` and then
     ``count - 1`` random starts; the starts that do not converge give none."""
     starts = [start_q] + [rng.uniform(robot.lower, robot.upper) for _ in range(count - 1)] if count else []
     return [q for q in (position_ik(robot, point, s) for s in starts) if q is not None]
 
 
-def position_ik(robot: Z1, point: np.ndarray, q: np.ndarray, iterations: int = 40, tol_m: float = 5e-4) -> np.ndarray | None:
+def position_ik(
+    robot: Z1, point: np.ndarray, q: np.ndarray, iterations: int = 40, tol_m: float = 5e-4
+) -> np.ndarray | None:
     """Joint values within the limits putting the TCP at ``point`` (3,), its orientation free
     (damped least squares on the position rows from ``q``), or None when they do not converge."""
     pin, model, data, frame = robot.pin, robot.model, robot.data, robot.tcp_frame
@@ -479,7 +494,9 @@ def position_ik(robot: Z1, point: np.ndarray, q: np.ndarray, iterations: int = 4
         if np.linalg.norm(error) < tol_m:
             return q
         jacobian = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
-        q = np.clip(q + jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + 1e-4 * np.eye(3), error), robot.lower, robot.upper)
+        q = np.clip(
+            q + jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + 1e-4 * np.eye(3), error), robot.lower, robot.upper
+        )
     return None
 
 
@@ -498,6 +515,7 @@ def joint_path(
 ) -> np.ndarray | None:
     """(m, 6) collision-free joint path start -> goal: the direct motion when it is free, else
     RRT-Connect's path, shortcut; None when the budget finds none."""
+
     def motion(a: np.ndarray, b: np.ndarray) -> bool:
         return checker.motion_valid(a, b, step)
 

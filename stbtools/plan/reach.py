@@ -63,7 +63,9 @@ class Reach:
     """The joint values of the grasp found (radians), or None."""
 
 
-def reachable(world: World, target_id: int, plan: PlanConfig = PlanConfig(), config: ReachConfig = ReachConfig()) -> Reach:
+def reachable(
+    world: World, target_id: int, plan: PlanConfig = PlanConfig(), config: ReachConfig = ReachConfig()
+) -> Reach:
     """Search for a grasp of berry ``target_id`` that the world allows (module docstring); the
     gripper, start pose, approach length, jaw clearance and collision-check spacing are ``plan``'s,
     seeded by ``plan.seed`` and the berry."""
@@ -78,7 +80,9 @@ def reachable(world: World, target_id: int, plan: PlanConfig = PlanConfig(), con
             if not (b.kind in BERRY_KINDS and b.berry == target_id)
         ],
     )
-    line_config = replace(plan, ik_restarts=0, ik_time_s=0.0, path_time_s=0.0, path_iterations=config.reach_path_iterations)
+    line_config = replace(
+        plan, ik_restarts=0, ik_time_s=0.0, path_time_s=0.0, path_iterations=config.reach_path_iterations
+    )
     start = np.asarray(plan.start_q, np.float64)
     centre = world.centre_base(target_id)
     fruit = robot.to_base(world.fruit[target_id]) - centre
@@ -91,7 +95,9 @@ def reachable(world: World, target_id: int, plan: PlanConfig = PlanConfig(), con
     if not transit.is_valid(start):
         return verdict(False, "the start pose touches the true geometry", 0)
     if np.linalg.norm(centre - shoulder) > _REACH_M:
-        return verdict(False, f"the berry is {np.linalg.norm(centre - shoulder):.3f} m from the shoulder, beyond reach", 0)
+        return verdict(
+            False, f"the berry is {np.linalg.norm(centre - shoulder):.3f} m from the shoulder, beyond reach", 0
+        )
     rng = np.random.default_rng([plan.seed, 1, target_id & 0x7FFFFFFF])
     step = plan.resolution * float(np.linalg.norm(robot.upper - robot.lower))
     stopped: list[str] = []

@@ -49,7 +49,7 @@ def render_attempt(plan_file: str | Path, scenes: str | Path, path: str | Path, 
     for k, (name, u, v) in enumerate(VIEWS):
         ax = figure.add_subplot(1, 2, k + 1)
 
-        def draw(points: np.ndarray, **style) -> None:
+        def draw(points: np.ndarray, ax=ax, u=u, v=v, **style) -> None:
             local = 1e3 * (points - centre)
             ax.scatter(local[:, u], local[:, v], linewidths=0, **style)
 

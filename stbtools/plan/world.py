@@ -28,7 +28,7 @@ from stbtools.errors import InputError
 from stbtools.geometry import transform_points
 from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
 from stbtools.io.masks import open_masks
-from stbtools.io.truth import TRUTH_FILE, read_synth_truth, read_truth
+from stbtools.io.truth import TRUTH_FILE, TruthScene, read_synth_truth, read_truth
 from stbtools.optional import require
 from stbtools.plan.collision import mesh_shape
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
@@ -109,7 +109,9 @@ def find_scenes(src: Path) -> list[SceneSource]:
     if (src / "truth").is_dir() and (src / "scenes").is_dir():
         frames = src / "frames"
         # A frame with a stage but no truth (or the reverse) is a scene too: it fails, naming the missing file.
-        names = sorted({t.stem for t in (src / "truth").glob("*.json")} | {t.stem for t in (src / "scenes").glob("*.usda")})
+        names = sorted(
+            {t.stem for t in (src / "truth").glob("*.json")} | {t.stem for t in (src / "scenes").glob("*.usda")}
+        )
         return [
             SceneSource(
                 name,
@@ -176,7 +178,9 @@ def _synth_world(source: SceneSource, oracle_points: int) -> World:
     truth = read_synth_truth(truth_path)
     parts, stage_mount, stage_supports = read_stage_parts(stage_path)
     if stage_mount is None or not np.allclose(stage_mount, truth.camera_to_base, atol=1e-6):
-        raise InputError("the stage's arm mount (/World/Robot) differs from camera_to_base in the truth file", stage_path)
+        raise InputError(
+            "the stage's arm mount (/World/Robot) differs from camera_to_base in the truth file", stage_path
+        )
     berries = {p.berry: p for p in parts if p.kind == "berry"}
     if set(berries) != set(truth.labels):
         raise InputError(
@@ -188,7 +192,8 @@ def _synth_world(source: SceneSource, oracle_points: int) -> World:
         raise InputError("no ripe berry in the scene: nothing to grasp", truth_path)
     coal = require("coal", "plan")
     mount = truth.camera_to_base
-    bodies, counts = [], {}
+    bodies: list[Body] = []
+    counts: dict[str, int] = {}
     for part in parts:
         counts[part.kind] = counts.get(part.kind, 0) + 1
         name = f"{part.kind} {part.berry or counts[part.kind]}"
@@ -206,6 +211,12 @@ def _cluster_world(source: SceneSource, oracle_points: int) -> World:
         raise InputError("the truth file lists no berry", source.files[0])
     if not any(b.kind == "ripe" for b in truth.berries):
         raise InputError("no ripe berry in the scene: nothing to grasp", source.files[0])
+    return cluster_world(truth, oracle_points)
+
+
+def cluster_world(truth: TruthScene, oracle_points: int = 3000) -> World:
+    """The :class:`World` of a scene of ellipsoid berries: each berry an exact ellipsoid, the
+    arm on its mount (the default one unless the truth gives one) and its base plane."""
     coal = require("coal", "plan")
     mount = DEFAULT_CAMERA_TO_BASE if truth.camera_to_base is None else truth.camera_to_base
     bodies = []
@@ -229,4 +240,7 @@ def _cluster_world(source: SceneSource, oracle_points: int) -> World:
 
 
 def _support_bodies(coal, supports: tuple[Support, ...]) -> list[Body]:
-    return [Body(f"support {s.name}", "support", 0, coal.Halfspace(np.array(s.normal), s.offset), np.eye(4)) for s in supports]
+    return [
+        Body(f"support {s.name}", "support", 0, coal.Halfspace(np.array(s.normal), s.offset), np.eye(4))
+        for s in supports
+    ]

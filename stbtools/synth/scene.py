@@ -263,7 +263,9 @@ def sample_scene(
         Support("base plane", (0.0, 0.0, 1.0), 0.0),
         Support("ground", (0.0, 0.0, 1.0), ground - float(world_from_base[2, 3])),
     )
-    return Scene(camera, world_from_camera, berries, objects, np.linalg.inv(world_from_base) @ world_from_camera, supports)
+    return Scene(
+        camera, world_from_camera, berries, objects, np.linalg.inv(world_from_base) @ world_from_camera, supports
+    )
 
 
 def _base_pose(world_from_camera: np.ndarray, config: SceneConfig) -> np.ndarray:
@@ -297,7 +299,9 @@ def _place_in_cluster(
         gap = rng.uniform(*config.cluster_gap_m)
         # Slide along the direction until the surfaces are ``gap`` apart (the distance is close to
         # linear in the offset once the meshes are apart, so a few secant steps converge).
-        spacing = float(np.linalg.norm(anchor_mesh.vertices, axis=1).max() + np.linalg.norm(mesh.vertices, axis=1).max())
+        spacing = float(
+            np.linalg.norm(anchor_mesh.vertices, axis=1).max() + np.linalg.norm(mesh.vertices, axis=1).max()
+        )
         for _ in range(6):
             pose = _matrix(rotation, anchor_pose[:3, 3] + spacing * direction)
             distance = _distance(coal, anchor, anchor_pose, shape, pose)
@@ -306,7 +310,10 @@ def _place_in_cluster(
             spacing += gap - distance
         if abs(distance - gap) > 1e-3 or np.linalg.norm(pose[:3, 3]) > config.spread_m:
             continue
-        if all(_distance(coal, other, other_pose, shape, pose) >= config.cluster_gap_m[0] for _, other, other_pose in cluster):
+        if all(
+            _distance(coal, other, other_pose, shape, pose) >= config.cluster_gap_m[0]
+            for _, other, other_pose in cluster
+        ):
             cluster.append((mesh, shape, pose))
             return pose[:3, 3]
     raise ConfigError(f"cannot place {len(cluster) + 1} berries in a cluster: lower --berries or widen --cluster-gap-m")

@@ -213,7 +213,9 @@ def read_stage_parts(path: str | Path) -> tuple[list[StagePart], np.ndarray | No
                     f"{prim.GetPath()} has no points or faces (is its .geometry.usdc sublayer beside it?)", path
                 )
             world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time)).T
-            mesh = Mesh(np.asarray(points, np.float64), np.asarray(faces, np.int64)).transformed(camera_from_world @ world)
+            mesh = Mesh(np.asarray(points, np.float64), np.asarray(faces, np.int64)).transformed(
+                camera_from_world @ world
+            )
             if kind_of is None:
                 parts.append(StagePart("berry", int(prim.GetAttribute("stbtools:instanceId").Get()), mesh))
             else:
