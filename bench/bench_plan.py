@@ -24,16 +24,19 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     single_core()
-    from stbtools.plan.evaluate import EvaluateConfig, condition_scene
+    import numpy as np
+
+    from stbtools.plan.evaluate import condition_scene
     from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
-    from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
+    from stbtools.plan.world import Capture, cluster_world
+    from stbtools.synth.ellipsoid_scenes import cluster_scene
 
     rows = {}
     for name, config in (("stbtools 4 mm", PlanConfig()), ("baseline 25 mm", PlanConfig(voxel_size_m=0.025))):
         times, checks, check_s, planned, steps = [], 0, 0.0, 0, {}
         for k in range(args.scenes):
             truth = cluster_scene(args.seed + k)
-            scene = condition_scene(truth, "oracle", visible_points(truth, 30), EvaluateConfig(), None)
+            scene = condition_scene(cluster_world(truth), Capture({}, np.empty((0, 3))), "oracle")
             robot = make_robot(scene, config)
             plan_scene(scene, config, robot)  # warm-up: imports, first allocations
             start = time.perf_counter()

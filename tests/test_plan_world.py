@@ -184,7 +184,7 @@ def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
             assert _strip(json.loads(a)) == _strip(json.loads(b)), name
     summary = json.loads((one / "summary.json").read_text())
     rows = summary["conditions"]
-    assert list(rows) == ["partial", "completed", "oracle"] and summary["scenes"] == 2
+    assert set(rows) == {"partial", "completed", "oracle"} and summary["scenes"] == 2
     for row in rows.values():
         assert row["detections"] > 0 and sum(row["failures"].values()) == row["detections"] - row["successes"]
         assert set(row["failures"]) == set(CAUSES) and row["reachable"] == rows["oracle"]["reachable"]
