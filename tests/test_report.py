@@ -38,7 +38,8 @@ def _results(root: Path, seed: int = 0) -> Path:
     (pairs / "p5.npz").write_bytes(b"broken")
     for method in ("ellipsoid", "none"):
         complete_folder(pairs, root / "complete" / method, CompleteConfig(method))
-    clusters_folder(root / "clusters", ClustersConfig(count=1, seed=seed, berries=4))
+    # Seed 0 makes a cluster without a ripe berry, which the evaluation refuses as a bad scene.
+    clusters_folder(root / "clusters", ClustersConfig(count=1, seed=seed + 1, berries=4))
     evaluate_folder(root / "clusters", root / "plan-evaluate")
     (root / "complete" / "ellipsoid" / "qa.json").write_text(
         json.dumps(
@@ -120,7 +121,12 @@ def test_baseline_shows_the_differences(results, tmp_path):
         m = row["method"]
         for key in ("cd_l1_mm", "cd_l1_fps_mm"):
             assert row[key]["delta"] == pytest.approx(now[m][key]["mean"] - base[m][key]["mean"])
-    assert {r["condition"] for r in doc["baseline"]["planning"]} == {"partial", "completed", "oracle"}
+    assert {r["condition"] for r in doc["baseline"]["planning"]} == {
+        "partial",
+        "partial_centred",
+        "completed",
+        "oracle",
+    }
     assert "Against the baseline" in (tmp_path / "rep" / "index.html").read_text()
 
 

@@ -314,7 +314,7 @@ def evaluate_folder(
     # The weights load once, before any scene.
     wanted = completed is None and "completed" in config.condition_names
     completer = make_completer(CompleteConfig(config.completion_method)) if wanted else None
-    settings = to_dict(config)
+    settings = to_dict(config) | {"conditions": list(config.condition_names)}  # a list, as the report reads it
     inputs = (src,) if completed is None else (src, completed)
     output = OutputFolder(out, "plan-evaluate", settings, overwrite, inputs=inputs, summaries=(SUMMARY,))
     by_name = {s.name: s for s in sources}
