@@ -165,6 +165,7 @@ class OutputFolder:
         manifest_path = self.root / MANIFEST
         if self.root.exists() and not self.root.is_dir():
             raise OutputConflictError("output exists and is not a folder", self.root)
+        inputs = tuple(inputs)
         refuse_inputs_inside(self.root, inputs)
         self._lock = _FolderLock(self.root)
         try:
@@ -183,7 +184,13 @@ class OutputFolder:
                 raise OutputConflictError(
                     "output folder is not empty and holds no stbtools manifest; choose an empty folder", self.root
                 )
-            run = {"started": _now(), "ended": None, "command": [Path(sys.argv[0]).name, *sys.argv[1:]], **provenance()}
+            run = {
+                "started": _now(),
+                "ended": None,
+                "command": [Path(sys.argv[0]).name, *sys.argv[1:]],
+                "inputs": [str(Path(source).resolve()) for source in inputs],  # what the report looks up
+                **provenance(),
+            }
             if manifest_path.exists():
                 self.manifest = self._manifest(manifest_path)
                 self.manifest["runs"] = [*self.manifest.get("runs", []), run][

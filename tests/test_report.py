@@ -80,6 +80,19 @@ def test_numbers_match_the_per_sample_files(results, tmp_path):
         assert row["detections"] == len(records)
         assert row["attempts"] == sum(a["planned"] for a in records)
         assert row["successes"] == sum(a.get("success", False) for a in records)
+        assert sum(row["failures"].values()) == row["detections"] - row["successes"]
+        assert row["reachable"] == sum(a.get("reachable", False) for a in records)
+    examples = doc["planning"][0]["examples"]
+    assert examples and all(e["render"] and (tmp_path / "rep" / e["render"]).is_file() for e in examples)
+    for e in examples:  # the first success, and the first hit (else the first planned failure)
+        records = [a for s in sorted(scenes, key=lambda s: s["scene"]) for a in s["conditions"][e["condition"]]]
+        if e["kind"] == "best":
+            first = next(a for a in records if a.get("success"))
+        else:
+            first = next((a for a in records if a.get("hit")), None) or next(
+                a for a in records if a["planned"] and not a.get("success")
+            )
+        assert e["attempt"]["target_id"] == first["target_id"]
     failures = {(f["stage"], f["sample"]) for f in doc["failures"]}
     assert failures == {("complete", "p5")} and "malformed .npz" in doc["failures"][0]["message"]
     assert doc["qa"][0]["flagged"] == [
@@ -87,6 +100,7 @@ def test_numbers_match_the_per_sample_files(results, tmp_path):
     ]
     assert doc["missing"] == []
     html = (tmp_path / "rep" / "index.html").read_text()
+    assert "Failures by cause" in html and 'src="figures/plan_' in html
     assert f"{methods['ellipsoid']:.2f}" in html and "CD-L1 (Chamfer distance)" in html and "malformed .npz" in html
     markdown = (tmp_path / "rep" / "report.md").read_text()
     assert f"| ellipsoid | 5 | {methods['ellipsoid']:.2f} |" in markdown

@@ -166,10 +166,14 @@ def completion_section(folder: Path, manifest: dict, root: Path, problems: Probl
 
 
 def planning_section(folder: Path, manifest: dict, root: Path, problems: Problems) -> dict:
-    """``plan evaluate`` results: rho_a, rho_s, rho_s/rho_a, rho_h with counts, per condition."""
+    """``plan evaluate`` results per condition: rho_a, rho_s, rho_s/rho_a, rho_h with counts, the
+    reachable share, leaf and stem contacts, failures by cause, planning times; and the attempts
+    to draw (``examples``: each condition's first success and first berry hit, else its first
+    planned failure), found in the scenes the evaluation read (the manifest's inputs)."""
     from stbtools.plan.evaluate import summarise_attempts  # the definition the evaluation uses
 
-    listed = _manifest_view(manifest)["config"].get("conditions")
+    view = _manifest_view(manifest)
+    listed = view["config"].get("conditions")
     conditions = tuple(c for c in listed if isinstance(c, str)) if isinstance(listed, list) else ()
     scenes = []
     for path in sorted(folder.glob("*.json")):
@@ -177,20 +181,46 @@ def planning_section(folder: Path, manifest: dict, root: Path, problems: Problem
             continue
         doc = problems.read_json(path)
         if isinstance(doc, dict) and isinstance(doc.get("conditions"), dict):
-            scenes.append({"conditions": {name: [_attempt(a) for a in attempts if isinstance(a, dict)]
-                                          for name, attempts in doc["conditions"].items() if isinstance(attempts, list)}})  # fmt: skip
+            scenes.append({"scene": path.stem, "conditions": {
+                name: [_attempt(a) for a in attempts if isinstance(a, dict)]
+                for name, attempts in doc["conditions"].items() if isinstance(attempts, list)}})  # fmt: skip
         elif doc is not None:
             problems.add(path, "not a per-scene evaluation file")
+    examples = []
+    for condition in conditions:
+        attempts = [(s["scene"], a) for s in scenes for a in s["conditions"].get(condition, [])]
+        success = next(((s, a) for s, a in attempts if a["success"]), None)
+        worst = next(((s, a) for s, a in attempts if a["hit"]), None) or next(
+            ((s, a) for s, a in attempts if a["planned"] and not a["success"]), None
+        )
+        for kind, found in (("best", success), ("worst", worst)):
+            if found is not None and found[1]["target_id"] is not None:
+                scene, attempt = found
+                plan = folder / scene / condition / f"{attempt['target_id']:03d}" / "plan.json"
+                examples.append({"condition": condition, "kind": kind, "scene": scene, "attempt": attempt,
+                                 "plan": str(plan)})  # fmt: skip
+    runs = manifest.get("runs") if isinstance(manifest.get("runs"), list) else []
+    inputs = runs[-1].get("inputs") if runs and isinstance(runs[-1], dict) else None
     return {
         "folder": _relative(folder, root),
         "scenes": len(scenes),
+        "scenes_folder": inputs[0] if isinstance(inputs, list) and inputs and isinstance(inputs[0], str) else None,
         "conditions": summarise_attempts(scenes, conditions),
+        "examples": examples,
     }
 
 
 def _attempt(record: dict) -> dict:
-    """An attempt's verdicts as booleans (anything but true is false)."""
-    return {key: record.get(key) is True for key in ("planned", "success", "hit")}
+    """An attempt's record as the report reads it: verdicts as booleans (anything but true is
+    false), the failure's cause as text, the planning time and the target's id where valid."""
+    out: dict = {key: record.get(key) is True
+                 for key in ("planned", "success", "hit", "reachable", "plant_contact", "scene_cloud_pushed")}  # fmt: skip
+    out["supports"] = bool(record.get("supports")) and isinstance(record.get("supports"), list)
+    out["cause"] = _text(record.get("cause"))
+    out["plan_s"] = _number(record.get("plan_s"))
+    target = record.get("target_id")
+    out["target_id"] = target if isinstance(target, int) and not isinstance(target, bool) and target >= 0 else None
+    return out
 
 
 def plans_section(folder: Path, root: Path, problems: Problems) -> dict:

@@ -67,6 +67,27 @@ def _renders(results: Path, report: dict, figures: Path) -> None:
                 entry["render"] = f"figures/{name}"
 
 
+def _attempt_renders(report: dict, figures: Path) -> None:
+    """Draw each planning section's example attempts (arm at the grasp, target, obstacles) into
+    ``figures/``; adds ``render`` or ``render_missing`` (why not) to each example."""
+    from stbtools.plan.render import render_attempt
+
+    for section in report["planning"]:
+        for example in section["examples"]:
+            plan = example.pop("plan")  # a path on the machine that made the report: not kept
+            example["render"] = example["render_missing"] = None
+            if section["scenes_folder"] is None:
+                example["render_missing"] = "the evaluation's manifest does not name the scenes it read"
+                continue
+            name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"plan_{example['condition']}_{example['kind']}") + ".png"
+            try:
+                render_attempt(plan, section["scenes_folder"], figures / name)
+            except StbError as exc:  # a picture is not worth the report
+                example["render_missing"] = str(exc)
+                continue
+            example["render"] = f"figures/{name}"
+
+
 def _markdown_text(value):
     """Text from the results as Markdown shows it literally: HTML and table syntax defused."""
     if not isinstance(value, str):
@@ -127,6 +148,7 @@ def write_report(
         distributions(figures / "distributions.png", _values(report), _values(base) if base else None)
         report["figures"] = {"distributions": "figures/distributions.png"}
     _renders(results, report, figures)
+    _attempt_renders(report, figures)
     write_json(out / "report.json", report)
     context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY, "fps_key": FPS_KEY}
     write_bytes(out / "index.html", environment(markdown=False).get_template("report.html.j2").render(context).encode())
