@@ -1,0 +1,314 @@
+"""Per-point uncertainty of the learned completion (research prototype; docs/uncertainty-research.md).
+
+Every completed point gets ``sigma`` in millimetres: a calibrated scale of its error ``e``, the
+distance from the point to the nearest ground-truth point (the error that CD-L1's completion side
+averages). ``sigma`` is normalised as an RMS error (``mean(e**2 / sigma**2) = 1`` on the real
+validation berries it was calibrated on), and the bound of each reported level is a multiple of it:
+``e <= calibration.multiplier(level) * sigma`` for that share of points.
+
+A raw spread comes first, then a calibration fitted on validation pairs only maps it to ``sigma``:
+
+- ``constant``: no information (every point alike); the baseline every other method must beat.
+- ``mc_dropout``: the authors' way (Malak-Mansour/Uncertainty_aware_grasping, ``test_pcn_MC.py``):
+  dropout kept on at test time, ``samples`` passes, per point the norm of the per-axis standard
+  deviation. The shipped network was trained without dropout, so it is inserted after every ReLU of
+  its pose heads (post hoc); the shape's points correspond across passes, so no nearest-neighbour
+  re-ordering is needed.
+- ``tta``: the spread over test-time poses: ``samples`` passes of the partial bootstrapped (512 of
+  its points drawn with replacement), cut by a view-consistent disc of up to ``occlude_max`` of its
+  points and turned by up to ``turn_deg``; per point the standard deviation along the completion's
+  surface normal (the part of a displacement that changes ``e``).
+- ``residual``: how far the partial lies from the completed surface: the mean of the closest
+  ``trim`` share of the partial's nearest distances to the completion, the same for every point.
+- ``residual_tta``: ``sqrt(residual**2 + tta**2)``.
+
+The calibration: ``sigma = scale * sqrt(floor**2 + (gain * raw)**2)``; ``floor`` and ``gain`` are
+chosen on a grid by the quantile (pinball) loss at the reported levels over all validation pairs
+of the shipped split (real and simulated, so that the gain sees berries of different difficulty),
+and ``scale`` and the per-level multipliers on its real berries alone.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Annotated, Literal
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stbtools.complete.learned import UNIT_M, Learned, resample
+from stbtools.config import FRACTION, Range, check_config
+from stbtools.geometry import check_berry_cloud
+from stbtools.optional import require
+from stbtools.synth.occlude import occluded
+
+LEVELS = (0.5, 0.8, 0.95)
+UncertaintyMethod = Literal["residual_tta", "residual", "tta", "mc_dropout", "constant"]
+
+
+@dataclass(frozen=True)
+class UncertaintyConfig:
+    """How the raw per-point spread is made."""
+
+    method: UncertaintyMethod = "residual"
+    """Raw spread (module docstring); ``residual`` is the recommended default
+    (docs/uncertainty-research.md)."""
+    samples: Annotated[int, Range(2, 10_000)] = 16
+    """Network passes of ``tta`` and ``mc_dropout``, count."""
+    dropout: Annotated[float, Range(0, 1, open_low=True, open_high=True)] = 0.1
+    """Dropout probability of ``mc_dropout`` (the authors': 0.1), fraction."""
+    occlude_max: Annotated[float, Range(0, 1, open_high=True)] = 0.3
+    """Largest share of the partial a ``tta`` pass hides behind an image-plane disc, fraction."""
+    turn_deg: Annotated[float, Range(0, 180)] = 10.0
+    """Largest turn of the partial in a ``tta`` pass, degrees (undone on the output)."""
+    trim: Annotated[float, FRACTION] = 0.9
+    """Share of the partial's nearest distances the ``residual`` averages (the closest), fraction."""
+    seed: int = 0
+    """Seeds the passes: the same seed gives the same sigma."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Maps a raw spread (mm) to ``sigma`` (mm) and ``sigma`` to the bound of each level."""
+
+    method: str
+    floor_mm: float
+    gain: float
+    scale: float
+    levels: tuple[float, ...]
+    multipliers: tuple[float, ...]
+    fitted_on: str = ""
+
+    def sigma(self, raw_mm: np.ndarray) -> np.ndarray:
+        """Calibrated sigma (mm) of raw spreads (mm)."""
+        raw = np.asarray(raw_mm, dtype=np.float64)
+        return self.scale * np.sqrt(self.floor_mm**2 + (self.gain * raw) ** 2)
+
+    def multiplier(self, level: float) -> float:
+        """The bound of ``level`` in units of sigma (KeyError for a level not calibrated)."""
+        for q, m in zip(self.levels, self.multipliers):
+            if np.isclose(q, level):
+                return m
+        raise KeyError(f"no calibrated level {level} (have {self.levels})")
+
+    def bound(self, sigma_mm: np.ndarray, level: float) -> np.ndarray:
+        """The distance (mm) within which ``level`` of the points' errors are expected."""
+        return self.multiplier(level) * np.asarray(sigma_mm, dtype=np.float64)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, record: dict) -> Calibration:
+        fields = dict(record)
+        fields["levels"] = tuple(float(v) for v in fields["levels"])
+        fields["multipliers"] = tuple(float(v) for v in fields["multipliers"])
+        return cls(**fields)
+
+
+# Fitted by `bench/bench_uncertainty.py` (16 passes) on the validation split of the shipped weights
+# (stbtools/data/weights/train-log.json: 63 pairs, 39 of them real); nothing of test/ was used.
+_FITTED = "validation split of the shipped weights (bench/bench_uncertainty.py)"
+SHIPPED_CALIBRATIONS: dict[str, Calibration] = {
+    "residual": Calibration("residual", 0.75, 0.5, 1.380977, LEVELS, (0.876963, 1.243157, 1.620838), _FITTED),
+    "residual_tta": Calibration("residual_tta", 0.25, 0.125, 4.502203, LEVELS, (0.879967, 1.238321, 1.615585), _FITTED),
+    "tta": Calibration("tta", 0.75, 0.25, 1.809569, LEVELS, (0.885615, 1.223579, 1.602059), _FITTED),
+    "mc_dropout": Calibration("mc_dropout", 0.25, 0.0, 5.499201, LEVELS, (0.884566, 1.220628, 1.601649), _FITTED),
+    "constant": Calibration("constant", 0.0, 1.0, 1.3748, LEVELS, (0.884566, 1.220628, 1.601649), _FITTED),
+}
+
+
+def point_errors(completed: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(m,) mm: each completed point's distance to the nearest ground-truth point."""
+    return cKDTree(np.asarray(truth, dtype=np.float64)).query(np.asarray(completed, dtype=np.float64))[0] * 1e3
+
+
+def coverage(errors_mm: np.ndarray, sigma_mm: np.ndarray, calibration: Calibration) -> dict[float, float]:
+    """Share of points whose error is within each level's bound."""
+    e = np.asarray(errors_mm, dtype=np.float64)
+    return {q: float(np.mean(e <= calibration.bound(sigma_mm, q))) for q in calibration.levels}
+
+
+def pinball_loss(errors_mm: np.ndarray, bound_mm: np.ndarray, level: float) -> float:
+    """The quantile (pinball) loss of ``bound_mm`` as the ``level`` quantile of the errors (mm)."""
+    d = np.asarray(errors_mm, dtype=np.float64) - np.asarray(bound_mm, dtype=np.float64)
+    return float(np.mean(np.maximum(level * d, (level - 1) * d)))
+
+
+FLOOR_GRID_MM = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
+GAIN_GRID = (0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+
+
+def fit_calibration(
+    errors_mm: Sequence[np.ndarray],
+    raw_mm: Sequence[np.ndarray],
+    level_set: Sequence[bool],
+    method: str,
+    levels: tuple[float, ...] = LEVELS,
+    fitted_on: str = "",
+    form: Literal["floor_gain", "proportional"] = "floor_gain",
+) -> Calibration:
+    """Fit a :class:`Calibration` on validation pairs: per pair its points' errors and raw spreads
+    (mm); ``level_set`` marks the pairs (the real berries) that set the scale and the multipliers.
+    ``floor`` and ``gain`` minimise the summed pinball loss of all pairs at ``levels``, with the
+    multipliers at each grid point set to the empirical quantiles of ``e / sigma``. ``form``
+    "proportional" fixes ``floor = 0, gain = 1``: sigma is the raw spread times one scale, and
+    each level its own multiple of it (the per-level scale of the raw spread alone)."""
+    e_all = np.concatenate([np.ravel(e) for e in errors_mm])
+    u_all = np.concatenate([np.ravel(u) for u in raw_mm])
+    in_level = np.concatenate([np.full(np.size(e), bool(k)) for e, k in zip(errors_mm, level_set)])
+    if not in_level.any():
+        raise ValueError("no pair in the level set")
+    best: tuple[float, float, float] | None = None
+    grid = [(f, g) for f in FLOOR_GRID_MM for g in GAIN_GRID] if form == "floor_gain" else [(0.0, 1.0)]
+    for floor, gain in grid:
+        sigma = np.sqrt(floor**2 + (gain * u_all) ** 2)
+        if not np.all(sigma > 0):
+            continue
+        ratio = e_all / sigma
+        loss = sum(pinball_loss(e_all, np.quantile(ratio, q) * sigma, q) for q in levels)
+        if best is None or loss < best[0]:
+            best = (loss, floor, gain)
+    if best is None:
+        raise ValueError("every grid point gives a zero sigma (all raw spreads are 0)")
+    _, floor, gain = best
+    sigma = np.sqrt(floor**2 + (gain * u_all[in_level]) ** 2)
+    ratio = e_all[in_level] / sigma
+    scale = float(np.sqrt(np.mean(ratio**2)))  # sigma as an RMS error on the level set
+    multipliers = tuple(float(np.quantile(ratio / scale, q)) for q in levels)
+    return Calibration(method, float(floor), float(gain), scale, tuple(levels), multipliers, fitted_on)
+
+
+def _rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    axis = rng.normal(size=3)
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(max_deg) * rng.random()).as_matrix()
+
+
+def _with_dropout(network, p: float):
+    """A copy of the pose network with dropout (active) after every ReLU of its heads."""
+    torch = require("torch", "learn")
+    nn = torch.nn
+    copied = copy.deepcopy(network)
+    for head in [copied.head, *copied.refine_heads]:
+        layers: list = []
+        for layer in list(head):
+            layers.append(layer)
+            if isinstance(layer, nn.ReLU):
+                layers.append(nn.Dropout(p))
+        nn.Module.__init__(head)  # empty the Sequential, then refill it in order
+        for index, layer in enumerate(layers):
+            head.add_module(str(index), layer)
+    copied.eval()
+    for module in copied.modules():
+        if isinstance(module, nn.Dropout):
+            module.train()
+    return copied
+
+
+class UncertainLearned:
+    """The learned completion with a per-point sigma. ``complete`` returns exactly what
+    :class:`stbtools.complete.learned.Learned` returns; ``complete_with_sigma`` adds sigma (mm)
+    and ``raw_spread`` the uncalibrated spread."""
+
+    name = "learned"
+
+    def __init__(
+        self,
+        learned: Learned | None = None,
+        config: UncertaintyConfig = UncertaintyConfig(),
+        calibration: Calibration | None = None,
+    ):
+        self.learned = learned if learned is not None else Learned()
+        self.config = config
+        self.calibration = calibration if calibration is not None else SHIPPED_CALIBRATIONS.get(config.method)
+        from stbtools.align import make_template
+
+        shape = self.learned.network.shape.detach().numpy().astype(np.float64)
+        self._normals = make_template(shape * UNIT_M).normals  # canonical shape's outward normals
+        self._mc_network = (
+            _with_dropout(self.learned.network, config.dropout) if config.method == "mc_dropout" else None
+        )
+
+    def _forward(self, network, inputs: np.ndarray):
+        torch = require("torch", "learn")
+        size = self.learned.batch_size
+        points, rotations = [], []
+        with torch.no_grad():
+            for start in range(0, len(inputs), size):
+                batch = torch.tensor(inputs[start : start + size], dtype=torch.float32)
+                rotation, offset = network.poses(batch)[-1]
+                points.append((network.shape @ rotation.transpose(1, 2) + offset[:, None]).numpy())
+                rotations.append(rotation.numpy())
+        return np.concatenate(points).astype(np.float64), np.concatenate(rotations).astype(np.float64)
+
+    def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
+        return [c for c, _ in self.raw_spread(partials, spread=False)]
+
+    def complete_with_sigma(self, partials: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per partial: the completion ((m, 3) metres) and its points' sigma ((m,) mm)."""
+        if self.calibration is None:
+            raise ValueError(f"no calibration for uncertainty method {self.config.method!r}")
+        return [(c, self.calibration.sigma(u)) for c, u in self.raw_spread(partials)]
+
+    def raw_spread(self, partials: list[np.ndarray], spread: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per partial: the completion ((m, 3) metres) and its raw spread ((m,) mm)."""
+        points = [check_berry_cloud(p) for p in partials]
+        centres = [p.mean(axis=0) for p in points]
+        n_in = self.learned.config.input_points
+        inputs = np.stack([(resample(p, n_in) - c) / UNIT_M for p, c in zip(points, centres)])
+        shapes, rotations = self._forward(self.learned.network, inputs)
+        completed = [s * UNIT_M + c for s, c in zip(shapes, centres)]
+        if not spread:
+            return [(c, np.zeros(len(c))) for c in completed]
+        method, cfg = self.config.method, self.config
+        out = []
+        for k, (partial, complete, rotation) in enumerate(zip(points, completed, rotations)):
+            rng = np.random.default_rng([cfg.seed, k])
+            if method == "constant":
+                raw = np.ones(len(complete))
+            else:
+                parts = []
+                if method in ("residual", "residual_tta"):
+                    d = np.sort(cKDTree(complete).query(partial)[0])
+                    parts.append(np.full(len(complete), d[: max(1, int(cfg.trim * len(d)))].mean() * 1e3))
+                if method in ("tta", "residual_tta"):
+                    parts.append(self._tta(partial, complete, rotation, rng))
+                if method == "mc_dropout":
+                    parts.append(self._mc(inputs[k], centres[k], k))
+                raw = np.sqrt(np.sum(np.square(parts), axis=0))
+            out.append((complete, raw))
+        return out
+
+    def _tta(self, partial: np.ndarray, complete: np.ndarray, rotation: np.ndarray, rng: np.random.Generator):
+        cfg, n_in = self.config, self.learned.config.input_points
+        inputs, undo = [], []
+        for _ in range(cfg.samples):
+            cut = partial
+            if cfg.occlude_max > 0:
+                keep = occluded(partial, rng.uniform(0, cfg.occlude_max), rng)
+                cut = partial[keep] if keep.sum() >= 10 else partial
+            centre = cut.mean(axis=0)
+            turn = _rotation(rng, cfg.turn_deg) if cfg.turn_deg > 0 else np.eye(3)
+            drawn = cut[rng.integers(0, len(cut), n_in)]
+            inputs.append(((drawn - centre) @ turn.T) / UNIT_M)
+            undo.append((turn, centre))
+        shapes, _ = self._forward(self.learned.network, np.stack(inputs))
+        samples = np.stack([(s * UNIT_M) @ turn + centre for s, (turn, centre) in zip(shapes, undo)])
+        normals = self._normals @ rotation.T  # the completion's normals (its rotation of the shape)
+        along = np.einsum("tmi,mi->tm", samples - samples.mean(axis=0), normals)
+        return np.sqrt(np.mean(along**2, axis=0)) * 1e3
+
+    def _mc(self, network_input: np.ndarray, centre: np.ndarray, index: int):
+        torch = require("torch", "learn")
+        torch.manual_seed(self.config.seed * 1_000_003 + index)
+        batch = np.repeat(network_input[None], self.config.samples, axis=0)
+        shapes, _ = self._forward(self._mc_network, batch)
+        samples = shapes * UNIT_M + centre
+        return np.linalg.norm(samples.std(axis=0), axis=1) * 1e3  # the authors' norm of per-axis stds

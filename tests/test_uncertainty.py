@@ -1,0 +1,145 @@
+"""The per-point uncertainty prototype: calibration on known distributions, and the learned
+completion with sigma (same completion as the plain method, finite positive sigma, seeded)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stbtools.complete.uncertainty import (
+    LEVELS,
+    Calibration,
+    UncertaintyConfig,
+    coverage,
+    fit_calibration,
+    pinball_loss,
+    point_errors,
+)
+from stbtools.errors import ConfigError
+
+
+def _known(seed: int, pairs: int = 40, points: int = 300):
+    """Errors |N(0, s)| with a per-pair s that the raw spread knows up to a floor."""
+    rng = np.random.default_rng(seed)
+    spread = rng.uniform(0.5, 3.0, pairs)
+    raw = [np.full(points, s) for s in spread]
+    errors = [np.abs(rng.normal(0, np.sqrt(0.5**2 + s**2), points)) for s in spread]
+    return errors, raw
+
+
+def test_calibration_covers_nominal_on_new_pairs_of_the_same_law():
+    errors, raw = _known(0)
+    cal = fit_calibration(errors, raw, [True] * len(errors), "known")
+    assert cal.gain > 0
+    new_errors, new_raw = _known(1)
+    sigma = [cal.sigma(u) for u in new_raw]
+    got = coverage(np.concatenate(new_errors), np.concatenate(sigma), cal)
+    for level in LEVELS:
+        assert got[level] == pytest.approx(level, abs=0.03)
+    # sigma is an RMS error: mean(e^2 / sigma^2) = 1 on the calibration sample
+    ratio = np.concatenate(errors) / np.concatenate([cal.sigma(u) for u in raw])
+    assert np.mean(ratio**2) == pytest.approx(1.0, rel=1e-9)
+
+
+def test_an_informative_spread_beats_a_constant_one():
+    errors, raw = _known(2)
+    informed = fit_calibration(errors, raw, [True] * len(errors), "known")
+    flat = fit_calibration(
+        errors, [np.ones_like(u) for u in raw], [True] * len(errors), "constant", form="proportional"
+    )
+    e = np.concatenate(errors)
+    loss = lambda cal, r: np.mean([pinball_loss(e, cal.bound(cal.sigma(r), q), q) for q in LEVELS])  # noqa: E731
+    assert loss(informed, np.concatenate(raw)) < 0.9 * loss(flat, np.ones_like(e))
+
+
+def test_level_set_sets_the_multipliers():
+    errors, raw = _known(3)
+    half = [k < 20 for k in range(len(errors))]
+    cal = fit_calibration(errors, raw, half, "known")
+    e = np.concatenate([e for e, k in zip(errors, half) if k])
+    s = np.concatenate([cal.sigma(u) for u, k in zip(raw, half) if k])
+    assert np.mean(e <= cal.bound(s, 0.8)) == pytest.approx(0.8, abs=0.005)
+
+
+def test_calibration_round_trips_and_refuses_unknown_levels():
+    cal = Calibration("residual", 0.75, 0.5, 1.4, (0.5, 0.8, 0.95), (0.9, 1.2, 1.6), "test")
+    assert Calibration.from_dict(cal.as_dict()) == cal
+    assert cal.bound(np.array([2.0]), 0.8)[0] == pytest.approx(2.4)
+    with pytest.raises(KeyError):
+        cal.multiplier(0.9)
+
+
+def test_point_errors_are_nearest_truth_distances_in_mm():
+    truth = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
+    assert point_errors(np.array([[0.001, 0.0, 0.0], [0.01, 0.002, 0.0]]), truth) == pytest.approx([1.0, 2.0])
+
+
+def test_config_is_checked():
+    with pytest.raises(ConfigError):
+        UncertaintyConfig(samples=1)
+    with pytest.raises(ConfigError):
+        UncertaintyConfig(dropout=1.0)
+
+
+@pytest.fixture(scope="module")
+def learned():
+    pytest.importorskip("torch")
+    from stbtools.complete.learned import Learned
+
+    return Learned()
+
+
+def _partial(seed: int) -> np.ndarray:
+    from stbtools.synth.ellipsoids import Ellipsoid
+
+    rng = np.random.default_rng(seed)
+    berry = Ellipsoid(np.array([0.0, 0.01, 0.35]), np.array([0.016, 0.02, 0.016]), np.eye(3), "ripe")
+    surface = berry.surface_points(3000)
+    facing = ((surface - berry.centre_m) @ -berry.centre_m) > 0
+    return surface[facing][rng.choice(int(facing.sum()), 512, replace=False)]
+
+
+@pytest.mark.parametrize("method", ["constant", "residual", "tta", "mc_dropout", "residual_tta"])
+def test_every_method_keeps_the_completion_and_gives_a_positive_spread(learned, method):
+    from stbtools.complete.uncertainty import UncertainLearned
+
+    partials = [_partial(0), _partial(1)]
+    plain = learned.complete(partials)
+    model = UncertainLearned(learned, UncertaintyConfig(method=method, samples=4))
+    out = model.raw_spread(partials)
+    again = model.raw_spread(partials)
+    for (points, raw), reference, (_, raw2) in zip(out, plain, again):
+        np.testing.assert_array_equal(points, reference)
+        assert raw.shape == (len(points),)
+        assert np.all(np.isfinite(raw)) and np.all(raw > 0)
+        np.testing.assert_array_equal(raw, raw2)  # seeded
+    # MC dropout works on a copy: the shipped network still completes deterministically
+    np.testing.assert_array_equal(learned.complete(partials)[0], plain[0])
+
+
+def test_sigma_needs_a_calibration(learned):
+    from stbtools.complete.uncertainty import UncertainLearned
+
+    model = UncertainLearned(learned, UncertaintyConfig(method="residual"), calibration=None)
+    model.calibration = None
+    with pytest.raises(ValueError, match="no calibration"):
+        model.complete_with_sigma([_partial(0)])
+    model.calibration = Calibration("residual", 0.75, 0.5, 1.4, LEVELS, (0.9, 1.2, 1.6))
+    ((points, sigma),) = model.complete_with_sigma([_partial(0)])
+    assert sigma.shape == (len(points),) and np.all(sigma > 0)
+
+
+def test_shipped_residual_calibration_on_published_pairs(learned, seed_data):
+    """The default (residual) sigma on published validation pairs of the shipped split: about the
+    validation berries' RMS error, and the 95 % bound covers most points."""
+    from stbtools.complete.uncertainty import UncertainLearned
+    from stbtools.io.clouds import read_pair
+
+    pairs = [read_pair(seed_data / "train" / f"processed_dataset_{n}.npz") for n in (500, 1242, 1284, 1443)]
+    model = UncertainLearned(learned)
+    assert model.config.method == "residual"
+    done = model.complete_with_sigma([p.partial for p in pairs])
+    errors = np.concatenate([point_errors(c, p.complete) for (c, _), p in zip(done, pairs)])
+    sigma = np.concatenate([s for _, s in done])
+    assert 0.8 < sigma.mean() < 3.0
+    assert coverage(errors, sigma, model.calibration)[0.95] > 0.85
