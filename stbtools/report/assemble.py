@@ -175,7 +175,7 @@ def planning_section(folder: Path, manifest: dict, root: Path, problems: Problem
     view = _manifest_view(manifest)
     listed = view["config"].get("conditions")
     conditions = tuple(c for c in listed if isinstance(c, str)) if isinstance(listed, list) else ()
-    scenes = []
+    scenes: list[dict[str, Any]] = []
     for path in sorted(folder.glob("*.json")):
         if path.name in (MANIFEST, "summary.json"):
             continue
