@@ -28,8 +28,8 @@ from stbtools.config import FRACTION, POSITIVE, Range, check_config, to_dict
 from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame
 from stbtools.errors import InputError
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
-from stbtools.io.frames import CAMERA_FILE, frame_files, frame_samples, read_camera, read_frame
-from stbtools.io.images import write_png
+from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, frame_files, frame_samples, read_camera, read_frame
+from stbtools.io.images import read_image, write_png
 from stbtools.io.masks import MaskSource, open_masks, parse_class_map
 from stbtools.io.paths import input_files
 from stbtools.io.scene import write_instances
@@ -81,6 +81,15 @@ class SegmentConfig:
     cluster_link_m: Annotated[float, Range(0, 0.05, open_low=True)] = 0.003
     """Clouds without masks: points closer than this, metres, belong to one berry (about 3 pixel
     spacings of a D435i at 0.6 m, and less than the gap between neighbouring berries)."""
+    merge_gap_m: Annotated[float, Range(0, 0.05)] = 0.006
+    """Clouds without masks: pieces this close, metres, are one berry torn by a hole or a stem in
+    front, and merge when together they are no larger than a berry; 0 merges nothing."""
+    berry_extent_m: Annotated[tuple[float, float], POSITIVE] = (0.012, 0.05)
+    """Clouds without masks: the smallest and largest extent, metres, of a berry's visible side;
+    smaller pieces are fragments, larger ones more than one berry or not fruit."""
+    min_thickness: Annotated[float, FRACTION] = 0.12
+    """Clouds without masks: a berry's visible side bulges, so its thinnest spread (PCA) is at least
+    this fraction of its widest; flatter pieces (flying-pixel sheets, a leaf's edge) are dropped."""
 
     denoise: DenoiseConfig = DenoiseConfig()
     """The denoise stage's parameters, applied to each frame first."""
@@ -127,12 +136,20 @@ def remove_outliers(points: np.ndarray, config: SegmentConfig = SegmentConfig())
     return counts >= config.radius_min_neighbours
 
 
-def split_clusters(points: np.ndarray, config: SegmentConfig = SegmentConfig()) -> list[np.ndarray]:
+def split_clusters(
+    points: np.ndarray, config: SegmentConfig = SegmentConfig()
+) -> tuple[list[np.ndarray], list[tuple[np.ndarray, str]]]:
     """Split a masked scene cloud with no per-instance masks into berries.
 
-    Points within ``config.cluster_link_m`` of each other are linked; each connected group of at
-    least ``config.min_points`` points, after the outlier filter, is one berry. Returns the index
-    arrays into (n, 3) ``points``, largest cluster first.
+    Points within ``config.cluster_link_m`` of each other are linked; pieces within
+    ``config.merge_gap_m`` merge while together they stay berry-sized; then a piece is a berry
+    when, after the outlier filter, it has ``config.min_points`` points, an extent inside
+    ``config.berry_extent_m`` and a thickness of at least ``config.min_thickness``.
+
+    Returns
+    -------
+    berries : list of index arrays into (n, 3) ``points``, largest first.
+    dropped : list of (index array, reason) for the pieces that cannot be a berry.
     """
     if len(points) > MAX_CLUSTER_POINTS:
         raise InputError(f"a scene cloud of {len(points)} points is more than the {MAX_CLUSTER_POINTS} split into "
@@ -145,15 +162,76 @@ def split_clusters(points: np.ndarray, config: SegmentConfig = SegmentConfig()) 
     pairs = tree.query_pairs(config.cluster_link_m, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
     _, labels = connected_components(graph, directed=False)
-    clusters = []
-    for label in np.argsort(-np.bincount(labels), kind="stable"):
-        index = np.flatnonzero(labels == label)
+    pieces = [np.flatnonzero(labels == label) for label in np.argsort(-np.bincount(labels), kind="stable")]
+    berries, dropped, specks = [], [], []
+    for index in _merge_torn(points, pieces, config):
         if len(index) < config.min_points:
-            break
+            specks.append(index)
+            continue
         index = index[remove_outliers(points[index], config)]
-        if len(index) >= config.min_points:
-            clusters.append(index)
-    return clusters
+        reason = _not_a_berry(points[index], config)
+        if reason:
+            dropped.append((index, reason))
+        else:
+            berries.append(index)
+    if specks:  # one record for the dust of flying pixels, not one each
+        dropped.append((np.concatenate(specks), f"{len(specks)} specks of fewer than {config.min_points} points each"))
+    berries.sort(key=len, reverse=True)
+    return berries, dropped
+
+
+def _extents(points: np.ndarray) -> np.ndarray:
+    """Spreads (standard deviations, ascending) of (n, 3) points along their principal axes."""
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(points, rowvar=False)), 0.0))
+
+
+def _size(points: np.ndarray) -> float:
+    """Largest extent of (n, 3) points along their principal axes, metres."""
+    centred = points - points.mean(axis=0)
+    axes = np.linalg.eigh(np.cov(centred, rowvar=False))[1]
+    return float(np.ptp(centred @ axes, axis=0).max())
+
+
+def _merge_torn(points: np.ndarray, pieces: list[np.ndarray], config: SegmentConfig) -> list[np.ndarray]:
+    """Merge pieces within ``merge_gap_m`` of each other, closest pair first, while the merged
+    piece is no larger than a berry (``berry_extent_m[1]``)."""
+    if config.merge_gap_m <= 0 or len(pieces) < 2:
+        return pieces
+    trees = [cKDTree(points[p]) for p in pieces]
+    gaps = []
+    for i in range(len(pieces)):
+        for j in range(i + 1, len(pieces)):
+            gap = float(trees[i].query(points[pieces[j]], distance_upper_bound=config.merge_gap_m)[0].min())
+            if gap <= config.merge_gap_m:
+                gaps.append((gap, i, j))
+    group = list(range(len(pieces)))  # each piece's group: the lowest index merged with it
+    for _, i, j in sorted(gaps):
+        a, b = group[i], group[j]
+        if a == b:
+            continue
+        merged = np.concatenate([pieces[k] for k in range(len(pieces)) if group[k] in (a, b)])
+        if len(merged) >= 3 and _size(points[merged]) <= config.berry_extent_m[1]:
+            group = [min(a, b) if g in (a, b) else g for g in group]
+    return [
+        np.sort(np.concatenate([pieces[k] for k in range(len(pieces)) if group[k] == g])) for g in sorted(set(group))
+    ]
+
+
+def _not_a_berry(points: np.ndarray, config: SegmentConfig) -> str:
+    """Why a piece of a scene cloud cannot be a berry, or "" when it can."""
+    if len(points) < config.min_points:
+        return f"{len(points)} points, fewer than {config.min_points}"
+    size, (smallest, largest) = _size(points), config.berry_extent_m
+    if not smallest <= size <= largest:
+        which = "small" if size < smallest else "large"
+        return f"{1e3 * size:.1f} mm across: too {which} for a berry ({1e3 * smallest:.0f} to {1e3 * largest:.0f} mm)"
+    spread = _extents(points)
+    if spread[0] < config.min_thickness * spread[2]:
+        ratio = spread[0] / spread[2]
+        return (
+            f"flat: its thinnest spread is {ratio:.3f} of its widest (a berry bulges: at least {config.min_thickness})"
+        )
+    return ""
 
 
 def extract_instances(
@@ -229,14 +307,17 @@ def segment_folder(
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
 ) -> list[Outcome]:
-    """Segment every frame of a frames folder, or every masked scene cloud of a folder of clouds
+    """Segment every frame of a frames folder, every image of a folder of RGB images (no depth: 2-D
+    results only, :func:`_segment_images`), or every masked scene cloud of a folder of clouds
     (:func:`split_clusters`: clouds carry no masks), into ``out/<frame>/``: one PLY per berry and
     ``instances.json`` (written last, so its presence means the frame is complete). Frames use
-    ``config.masks`` (see :class:`SegmentConfig`); a frame without berries gets an
-    ``instances.json`` listing none. Resumes like every batch."""
+    ``config.masks`` (see :class:`SegmentConfig`); the colour segmenter sees the depth too. A frame without berries gets an ``instances.json`` listing none. Resumes like every batch."""
     src = Path(src)
-    if src.is_file() or (src.is_dir() and not (src / CAMERA_FILE).exists() and not (src / "rgb").is_dir()):
+    kind = input_kind(src)
+    if kind == "clouds":
         return _segment_clouds(src, Path(out), config, overwrite, on_outcome)
+    if kind == "images":
+        return _segment_images(src, Path(out), config, overwrite, on_outcome)
     camera = read_camera(src / CAMERA_FILE)
     masks = config.masks
     if masks == "auto":
@@ -252,11 +333,12 @@ def segment_folder(
 
     def process(sample: Sample) -> list[str]:
         frame = read_frame(src, sample.id, camera)
-        if source is None:
-            detections = segment_by_colour(frame.rgb, config.colour)
+        denoised = denoise_frame(frame, config.denoise)
+        if source is None:  # the raw depth: the segmenter reads the sensor's noise from it, unsmoothed
+            detections = segment_by_colour(frame.rgb, config.colour, depth_m=frame.depth_m(), camera=camera)
         else:
             detections = source.read(sample.id, frame_files(src, sample.id)[0].name, frame.depth.shape)
-        result = extract_instances(denoise_frame(frame, config.denoise), detections, config)
+        result = extract_instances(denoised, detections, config)
         written = []
         if config.overlay:
             write_png(output.root / sample.id / "overlay.png", draw_instances(frame.rgb, detections))
@@ -264,6 +346,77 @@ def segment_folder(
         return written + write_segmentation(output.root, sample.id, result)
 
     return run_batch(samples, process, output, on_outcome)
+
+
+def input_kind(src: Path) -> Literal["frames", "images", "clouds"]:
+    """What ``segment`` was given: a frames folder (camera.json, rgb/ and depth/), RGB images without
+    depth (a folder of images, a frames folder without depth/, or one image), or point clouds."""
+    if src.is_file():
+        return "images" if src.suffix.lower() in RGB_SUFFIXES else "clouds"
+    if (src / CAMERA_FILE).exists() or (src / "rgb").is_dir():
+        return "frames" if (src / "depth").is_dir() else "images"
+    try:
+        suffixes = {p.suffix.lower() for p in src.iterdir() if p.is_file()}
+    except OSError:
+        return "clouds"  # the clouds' reader says what is wrong with the folder
+    return "images" if suffixes & set(RGB_SUFFIXES) and not suffixes & set(CLOUD_SUFFIXES) else "clouds"
+
+
+def _segment_images(
+    src: Path, out: Path, config: SegmentConfig, overwrite: bool, on_outcome: Callable[[Outcome], None] | None
+) -> list[Outcome]:
+    """RGB images without depth: the colour segmenter's (or a detector's) masks, with 2-D results
+    only. Per image: ``<stem>/masks.png`` (uint16 instance ids, 0 = none), ``<stem>/overlay.png``
+    and ``<stem>/instances.json`` (``"depth": false``; each instance's ``bbox_px`` [x, y, w, h],
+    ``area_px`` and ``centroid_px`` [x, y]; no clouds)."""
+    images = (src / "rgb") if (src / "rgb").is_dir() else src
+    files = input_files(images, RGB_SUFFIXES, "colour images")
+    masks = config.masks
+    if masks == "auto":
+        masks = str(src / "masks") if src.is_dir() and (src / "masks").exists() else "colour"
+    source = None if masks == "colour" else open_masks(masks, parse_class_map(config.class_map))
+    if source is not None:
+        _check_mask_names(source, files)
+    used = "colour" if source is None else f"{source.kind}:{Path(masks).resolve()}"
+    settings = to_dict(replace(config, masks=used)) | {"depth": False}
+    output = OutputFolder(out, "segment", settings, overwrite, inputs=(src,) if source is None else (src, Path(masks)))
+
+    def process(sample: Sample) -> list[str]:
+        rgb = read_image(sample.inputs[0], color=True)
+        if source is None:
+            detections = segment_by_colour(rgb, config.colour)
+        else:
+            detections = source.read(sample.id, sample.inputs[0].name, rgb.shape[:2])
+        ids = np.zeros(rgb.shape[:2], np.uint16)
+        records, dropped = [], []
+        for det in detections:
+            if det.score < config.min_score:
+                dropped.append(
+                    {"id": det.id, "label": det.label, "reason": f"score {det.score:.2f} below {config.min_score}"}
+                )
+                continue
+            mask = kept_mask(det)
+            ids[mask & (ids == 0)] = det.id
+            x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+            rows, cols = np.nonzero(mask)
+            records.append({"id": det.id, "label": det.label, "score": round(float(det.score), 6),
+                            "class_name": det.class_name, "bbox_px": [x, y, w, h], "area_px": int(mask.sum()),
+                            "centroid_px": [round(float(cols.mean()), 2), round(float(rows.mean()), 2)]})  # fmt: skip
+        folder = output.root / sample.id
+        write_png(folder / "masks.png", ids)
+        write_png(folder / "overlay.png", draw_instances(rgb, detections))
+        name = write_instances(folder, sample.id, records, dropped, depth=False)
+        return [f"{sample.id}/masks.png", f"{sample.id}/overlay.png", f"{sample.id}/{name}"]
+
+    samples = [Sample(p.stem, (p, *(_mask_files(Path(masks), p.stem) if source else ()))) for p in files]
+    return run_batch(samples, process, output, on_outcome)
+
+
+def kept_mask(inst: Instance) -> np.ndarray:
+    """The (h, w) bool mask of a detection; InputError for an instance found in a cloud."""
+    if inst.mask is None:
+        raise InputError(f"instance {inst.id} has no mask")
+    return inst.mask
 
 
 def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[str]:
@@ -305,11 +458,13 @@ def _segment_clouds(
         cloud = read_cloud(sample.inputs[0])
         z = cloud.points[:, 2]
         cloud = cloud.select((z >= config.denoise.min_range_m) & (z <= config.denoise.max_range_m))
-        clusters = split_clusters(cloud.points, config)
+        berries, fragments = split_clusters(cloud.points, config)
         instances = [
-            Instance(k, config.label, 1.0, None, cloud=cloud.select(index)) for k, index in enumerate(clusters, start=1)
+            Instance(k, config.label, 1.0, None, cloud=cloud.select(index)) for k, index in enumerate(berries, start=1)
         ]
-        return write_segmentation(output.root, sample.id, Segmentation(instances, []))
+        first = len(instances) + 1  # fragments are numbered after the berries
+        dropped = [Dropped(first + k, config.label, reason) for k, (_, reason) in enumerate(fragments)]
+        return write_segmentation(output.root, sample.id, Segmentation(instances, dropped))
 
     return run_batch([Sample(p.stem, (p,)) for p in files], process, output, on_outcome)
 

@@ -103,3 +103,30 @@ def test_a_baseline_is_compared_on_the_samples_both_have(tmp_path):
     assert "compared on the 2 samples both folders have; 1 in one only were left out" in " ".join(result.output.split())
     entry = json.loads((tmp_path / "rep" / "report.json").read_text())["baseline"]["completion"][0]
     assert entry["shared_samples"] == 2 and entry["left_out"] == 1 and entry["cd_l1_mm"]["delta"] == pytest.approx(0.0)
+
+
+def test_segment_takes_rgb_images_without_depth(tmp_path):
+    from test_colour_segment import drawn_scene
+
+    from stbtools.io.images import read_image, write_png
+
+    images = tmp_path / "images"
+    rgb, berries, _ = drawn_scene()
+    write_png(images / "berries.png", rgb)
+    write_png(images / "wall.png", np.full((480, 640, 3), 150, np.uint8))  # a frame without a berry
+    result = stb("segment", images, tmp_path / "out")
+    assert result.exit_code == 0, result.output
+    text = " ".join(result.stdout.split())
+    assert "3 ripe and 2 unripe berries kept; 1 frame without a berry" in text and "no depth" in text
+    doc = json.loads((tmp_path / "out" / "berries" / "instances.json").read_text())
+    assert doc["depth"] is False and len(doc["instances"]) == len(berries)
+    ids = read_image(tmp_path / "out" / "berries" / "masks.png", color=False)
+    for instance in doc["instances"]:
+        x, y, w, h = instance["bbox_px"]
+        assert (ids == instance["id"]).sum() == instance["area_px"] and (
+            ids[y : y + h, x : x + w] == instance["id"]
+        ).any()
+    assert (tmp_path / "out" / "wall" / "overlay.png").is_file()
+    assert json.loads((tmp_path / "out" / "wall" / "instances.json").read_text())["instances"] == []
+    completed = stb("complete", tmp_path / "out", tmp_path / "completed")
+    assert completed.exit_code != 0 and "RGB image without depth" in completed.output

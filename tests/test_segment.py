@@ -92,15 +92,45 @@ def test_mask_of_the_wrong_size_is_refused():
 
 def test_real_scans_become_berry_sized_clouds(seed_data):
     """The published masked scans stretch over hundreds of mm (flying pixels, background, zero-depth
-    points); after range, clustering and the MAD filter every cloud is berry-sized."""
-    stretched = 0
+    points); after range, clustering, merging and the fragment rules every cloud is berry-sized,
+    and every piece left out says why. 87 clouds before the fragment rules, 73 after."""
+    stretched, berries = 0, 0
     for path in sorted((seed_data / "real-scans").glob("*.ply")):
         points = read_cloud(path).points
         stretched += np.ptp(points, axis=0).max() > 0.3
         points = points[(points[:, 2] > 0.1) & (points[:, 2] < 2.0)]
-        clusters = split_clusters(points)
-        assert 2 <= len(clusters) <= 10, path.name
+        clusters, dropped = split_clusters(points)
+        assert 2 <= len(clusters) <= 8, path.name
         sizes = [np.ptp(points[c], axis=0).max() for c in clusters]
         assert max(sizes) < 0.05, f"{path.name}: a cloud {max(sizes) * 1000:.0f} mm across"
-        assert len(clusters[0]) > 300
+        assert len(clusters[0]) > 300 and all(reason for _, reason in dropped)
+        berries += len(clusters)
     assert stretched >= 12  # the input really was stretched
+    assert berries == 73
+
+
+def _cap(centre, radius, rng, n=800, facing=(0.0, 0.0, -1.0)) -> np.ndarray:
+    """Points on the half of a sphere that faces ``facing`` (the camera side)."""
+    v = rng.normal(size=(4 * n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return centre + radius * v[v @ np.array(facing) > 0][:n]
+
+
+def test_fragments_are_dropped_with_a_reason_and_torn_berries_merged():
+    rng = np.random.default_rng(4)
+    whole = _cap(np.array([0.0, 0.0, 0.5]), 0.015, rng)
+    torn = _cap(np.array([0.05, 0.0, 0.5]), 0.015, rng)
+    torn = torn[np.abs(torn[:, 0] - 0.05) > 0.002]  # a stem in front leaves a 4 mm gap across it
+    sheet = np.column_stack([rng.uniform(-0.1, -0.07, 400), rng.uniform(0, 0.03, 400), np.full(400, 0.55)])
+    sheet[:, 2] += rng.normal(0, 0.0003, 400)  # flying pixels in a plane: a 30 mm flat sheet
+    specks = np.array([[0.0, 0.1, 0.5], [0.02, 0.1, 0.5], [0.04, 0.1, 0.5]]) + rng.normal(0, 1e-4, (3, 3))
+    crumb = _cap(np.array([0.0, -0.08, 0.5]), 0.004, rng, n=60)  # 8 mm across: too small
+    points = np.concatenate([whole, torn, sheet, specks, crumb])
+    clusters, dropped = split_clusters(points)
+    assert sorted(len(c) for c in clusters) == sorted([len(whole), len(torn)])  # the torn halves are one
+    reasons = [reason for _, reason in dropped]
+    assert len(reasons) == 3 and reasons[0].startswith("flat") and "too small for a berry" in reasons[1], reasons
+    assert reasons[2] == "3 specks of fewer than 30 points each"
+    # Two berries side by side, 5 mm apart, stay two: together they are more than a berry across.
+    pair = np.concatenate([_cap(np.array([0.0, 0.0, 0.5]), 0.016, rng), _cap(np.array([0.037, 0.0, 0.5]), 0.016, rng)])
+    assert len(split_clusters(pair)[0]) == 2

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+from collections import Counter
 from pathlib import Path
 
 import typer
@@ -29,28 +31,41 @@ def segment(
     """Cut each berry's points out of the denoised frame with its mask, then remove outliers."""
     config, run, options = configs
     outcomes = run_stage("segment", segment_folder, frames, out, config, run, options)
+    manifest = read_json(out / "manifest.json")
+    depth = manifest["config"].get("depth", True)
     summarise(
         outcomes,
         out,
         "frames",
         berry_lines(out, outcomes),
-        next_step=f"stbtools complete {out} COMPLETED (berries completed beside each frame), or stbtools run for every stage",
+        next_step=(
+            f"stbtools complete {out} COMPLETED (berries completed beside each frame), or stbtools run for every stage"
+            if depth
+            else f"open {out}/<image>/overlay.png; masks.png holds the instance ids (no depth, so no clouds)"
+        ),
     )
 
 
 def berry_lines(out: Path, outcomes) -> list[str]:
-    """What the frames hold: berries kept by label, berries dropped, and the mask source."""
-    kept = {"ripe": 0, "unripe": 0}
-    dropped = 0
+    """What the frames hold: berries kept by label, frames without a berry, the detections dropped
+    by reason, and the mask source."""
+    kept: Counter[str] = Counter()
+    reasons: Counter[str] = Counter()
+    empty = 0
     for outcome in outcomes:
         if outcome.status != "failed":
             index = read_json(out / outcome.sample / "instances.json")
-            for instance in index["instances"]:
-                kept[instance["label"]] = kept.get(instance["label"], 0) + 1
-            dropped += len(index["dropped"])
-    masks = read_json(out / "manifest.json")["config"]["masks"]
-    return [
-        f"{kept['ripe']} ripe and {kept['unripe']} unripe berries kept, {dropped} detections dropped "
-        f"(instances.json says why)",
-        f"masks: {masks}",
+            kept.update(instance["label"] for instance in index["instances"])
+            empty += not index["instances"]
+            # The reason's kind, without its numbers: "score 0.31 below 0.5" and "score 0.2 below 0.5" alike.
+            reasons.update(re.sub(r"\d+(\.\d+)?", "N", d["reason"]) for d in index["dropped"])
+    config = read_json(out / "manifest.json")["config"]
+    lines = [
+        f"{kept['ripe']} ripe and {kept['unripe']} unripe berries kept"
+        + (f"; {empty} frame{'s' if empty != 1 else ''} without a berry" if empty else ""),
+        f"masks: {config['masks']}" + ("" if config.get("depth", True) else "; no depth: 2-D masks only"),
     ]
+    if reasons:
+        lines.append(f"{sum(reasons.values())} detections dropped (instances.json says why):")
+        lines += [f"  {count} x {reason}" for reason, count in reasons.most_common()]
+    return lines

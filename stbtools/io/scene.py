@@ -73,6 +73,8 @@ def read_scene(path: str | Path) -> Scene:
     doc = read_json(path)
     if not isinstance(doc, dict) or not isinstance(doc.get("instances"), list):
         raise InputError("not a scene: expected an object with an 'instances' list", path)
+    if doc.get("depth") is False:
+        raise InputError("a segmentation of an RGB image without depth: its berries have no clouds", path)
     berries, seen = [], set()
     for n, item in enumerate(doc["instances"]):
         berries.append(_berry(item, n, path))
@@ -116,11 +118,13 @@ def scene_sources(path: Path) -> tuple[Path, ...]:
         return ()
 
 
-def write_instances(folder: Path, frame_id: str, instances: list[dict], dropped: list[dict]) -> str:
+def write_instances(folder: Path, frame_id: str, instances: list[dict], dropped: list[dict], depth: bool = True) -> str:
     """Write ``folder/instances.json`` (the segment stage's record of one frame: ``instances`` as
-    described in the module docstring, ``dropped`` with ``id``, ``label``, ``reason``); returns
-    its name. Written after the clouds it lists, so its presence means the frame is complete."""
-    write_json(folder / INSTANCES_FILE, {"frame": frame_id, "instances": instances, "dropped": dropped})
+    described in the module docstring, ``dropped`` with ``id``, ``label``, ``reason``; without
+    ``depth``, 2-D results of an RGB image, marked ``"depth": false``); returns its name. Written
+    after the clouds it lists, so its presence means the frame is complete."""
+    doc = {"frame": frame_id, "instances": instances, "dropped": dropped} | ({} if depth else {"depth": False})
+    write_json(folder / INSTANCES_FILE, doc)
     return INSTANCES_FILE
 
 
