@@ -95,3 +95,34 @@ def test_run_does_every_stage_and_resumes(synthetic_frames, tmp_path):
     config.write_text('[complete]\nmethod = "mirror"\n')
     other = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config)])
     assert other.exit_code == 2 and "holds a run made with another config" in other.output
+
+
+TIMING = ("_s", "_ms", "scene")  # the time fields, and the scene path (which names the output folder)
+
+
+def _without_timings(value):
+    if isinstance(value, dict):
+        return {k: _without_timings(v) for k, v in value.items() if not k.endswith(TIMING) and k != "timings_s"}
+    if isinstance(value, list):
+        return [_without_timings(v) for v in value]
+    return value
+
+
+@pytest.mark.slow
+def test_run_gives_the_same_results_with_one_or_two_workers(synthetic_frames, tmp_path):
+    """The learned completions byte for byte, and the plans (seeded searches with budgets, never
+    wall-clock limits) field for field; only timings differ."""
+    outs = [tmp_path / "one", tmp_path / "two"]
+    for out, workers in zip(outs, ("1", "2")):
+        result = runner.invoke(app, [str(synthetic_frames), str(out), "--workers", workers])
+        assert result.exit_code == 0, result.output
+    one, two = ({p.relative_to(o): p for p in o.rglob("*") if p.is_file()} for o in outs)
+    assert one.keys() == two.keys()
+    for name, path in one.items():
+        if name.name in ("manifest.json", "batch-log.jsonl"):
+            continue
+        if name.name == "plan.json":
+            a, b = (json.loads(p.read_text()) for p in (path, two[name]))
+            assert _without_timings(a) == _without_timings(b), name
+        else:
+            assert path.read_bytes() == two[name].read_bytes(), name
