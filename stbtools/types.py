@@ -96,20 +96,22 @@ def depth_to_metres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Cloud:
-    """A point cloud: ``points`` (n, 3) float64 metres; optional ``colors`` (n, 3) uint8 RGB and
-    ``normals`` (n, 3) float64 unit vectors."""
+    """A point cloud: ``points`` (n, 3) float64 metres; optional ``colors`` (n, 3) uint8 RGB,
+    ``normals`` (n, 3) float64 unit vectors, and ``sigma_mm`` (n,) float64, each point's
+    uncertainty (a completion's calibrated standard deviation, millimetres)."""
 
     points: np.ndarray
     colors: np.ndarray | None = None
     normals: np.ndarray | None = None
+    sigma_mm: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
         object.__setattr__(self, "points", pts)
-        for name, dtype in (("colors", np.uint8), ("normals", np.float64)):
+        for name, dtype, width in (("colors", np.uint8, 3), ("normals", np.float64, 3), ("sigma_mm", np.float64, 1)):
             value = getattr(self, name)
             if value is not None:
-                value = np.asarray(value, dtype=dtype).reshape(-1, 3)
+                value = np.asarray(value, dtype=dtype).reshape((-1, 3) if width == 3 else (-1,))
                 if len(value) != len(pts):
                     raise ValueError(f"{name} has {len(value)} rows for {len(pts)} points")
                 object.__setattr__(self, name, value)
@@ -121,7 +123,8 @@ class Cloud:
         """The cloud restricted to ``index`` (boolean mask or integer indices)."""
         colors = None if self.colors is None else self.colors[index]
         normals = None if self.normals is None else self.normals[index]
-        return Cloud(self.points[index], colors, normals)
+        sigma = None if self.sigma_mm is None else self.sigma_mm[index]
+        return Cloud(self.points[index], colors, normals, sigma)
 
 
 @dataclass(frozen=True, eq=False)

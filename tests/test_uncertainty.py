@@ -122,7 +122,7 @@ def test_sigma_needs_a_calibration(learned):
 
     model = UncertainLearned(learned, UncertaintyConfig(method="residual"), calibration=None)
     model.calibration = None
-    with pytest.raises(ValueError, match="no calibration"):
+    with pytest.raises(ConfigError, match="no calibration"):
         model.complete_with_sigma([_partial(0)])
     model.calibration = Calibration("residual", 0.75, 0.5, 1.4, LEVELS, (0.9, 1.2, 1.6))
     ((points, sigma),) = model.complete_with_sigma([_partial(0)])
@@ -143,3 +143,65 @@ def test_shipped_residual_calibration_on_published_pairs(learned, seed_data):
     sigma = np.concatenate([s for _, s in done])
     assert 0.8 < sigma.mean() < 3.0
     assert coverage(errors, sigma, model.calibration)[0.95] > 0.85
+
+
+def test_sigma_is_written_and_read_back_in_every_cloud_format(tmp_path):
+    from stbtools.io.clouds import read_cloud, write_npz, write_ply
+    from stbtools.types import Cloud
+
+    rng = np.random.default_rng(2)
+    cloud = Cloud(rng.normal(size=(50, 3)), sigma_mm=rng.uniform(0.5, 3.0, 50))
+    write_ply(tmp_path / "c.ply", cloud)
+    write_npz(tmp_path / "c.npz", {"points": cloud.points, "sigma_mm": cloud.sigma_mm})
+    pcd = tmp_path / "c.pcd"
+    header = "VERSION .7\nFIELDS x y z sigma_mm\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH 50\nHEIGHT 1\n"
+    rows = "\n".join(" ".join(f"{v:.6f}" for v in (*p, s)) for p, s in zip(cloud.points, cloud.sigma_mm))
+    pcd.write_text(header + "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 50\nDATA ascii\n" + rows + "\n")
+    for path in (tmp_path / "c.ply", tmp_path / "c.npz", pcd):
+        back = read_cloud(path)
+        np.testing.assert_allclose(back.sigma_mm, cloud.sigma_mm, rtol=1e-6, err_msg=path.name)
+        np.testing.assert_allclose(back.select(np.arange(5)).sigma_mm, cloud.sigma_mm[:5], rtol=1e-6)
+    assert read_cloud(tmp_path / "c.ply").colors is None  # nothing else appears
+
+
+def test_a_bad_sigma_is_one_line(tmp_path):
+    from stbtools.errors import InputError
+    from stbtools.io.clouds import read_cloud, write_npz
+
+    write_npz(tmp_path / "neg.npz", {"points": np.zeros((4, 3)), "sigma_mm": np.array([1.0, -1.0, 1.0, 1.0])})
+    write_npz(tmp_path / "short.npz", {"points": np.zeros((4, 3)), "sigma_mm": np.ones(3)})
+    for name in ("neg.npz", "short.npz"):
+        with pytest.raises(InputError, match="sigma_mm"):
+            read_cloud(tmp_path / name)
+
+
+def test_uncertainty_is_an_option_of_the_learned_method_only():
+    from stbtools.complete import CompleteConfig
+
+    assert CompleteConfig().uncertainty_method() == "residual"
+    assert CompleteConfig(method="template").uncertainty_method() is None  # it says so: no sigma
+    assert CompleteConfig(uncertainty="none").uncertainty_method() is None
+    with pytest.raises(ConfigError, match="calibrated for --method learned"):
+        CompleteConfig(method="ellipsoid", uncertainty="tta")
+    with pytest.raises(ConfigError, match="shipped weights only"):
+        CompleteConfig(weights="other.pt", uncertainty="mc_dropout")
+
+
+def test_complete_writes_sigma_and_scores_its_calibration(tmp_path, seed_data):
+    """The 67 published test pairs: the shipped calibration's coverage and its Spearman, as
+    docs/uncertainty-research.md measured them (chosen on validation only)."""
+    import json
+
+    from stbtools.complete import CompleteConfig
+    from stbtools.complete.run import complete_folder
+    from stbtools.io.clouds import read_cloud
+
+    complete_folder(seed_data / "test", tmp_path / "out", CompleteConfig())
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert metrics["summary"]["cd_l1_mm"]["mean"] == pytest.approx(1.592, abs=0.001)  # completions unchanged
+    unc = metrics["uncertainty"]
+    assert unc["samples"] == 67 and unc["spearman_sigma_cd_l1"] == pytest.approx(0.57, abs=0.02)
+    assert [round(100 * unc[f"coverage_{q}"]) for q in (50, 80, 95)] == [39, 68, 83]
+    cloud = read_cloud(tmp_path / "out" / "processed_dataset_757.ply")
+    row = json.loads((tmp_path / "out" / "processed_dataset_757.metrics.json").read_text())
+    assert cloud.sigma_mm is not None and row["sigma_mean_mm"] == pytest.approx(cloud.sigma_mm.mean(), rel=1e-6)

@@ -40,7 +40,8 @@ def complete(
     outcomes = run_stage(f"complete ({config.method})", complete_folder, input_dir, out_dir, config, run, options)
     lines = []
     if (out_dir / METRICS).exists() and any(o.status != "failed" for o in outcomes):
-        summary = read_json(out_dir / METRICS)["summary"]
+        metrics = read_json(out_dir / METRICS)
+        summary = metrics["summary"]
         sized = summary.get("cd_l1_fps_mm")  # absent where samples kept from an earlier release lack it
         lines.append(
             f"CD-L1 mean {summary['cd_l1_mm']['mean']:.3f} mm, median {summary['cd_l1_mm']['median']:.3f} mm"
@@ -50,6 +51,13 @@ def complete(
             f"F-score at 1 mm {summary['fscore_1mm']['mean']:.3f}, at 2 mm {summary['fscore_2mm']['mean']:.3f} "
             f"({out_dir / METRICS})"
         )
+        if uncertainty := metrics.get("uncertainty"):
+            shares = "/".join(f"{100 * uncertainty[f'coverage_{q}']:.0f}" for q in (50, 80, 95))
+            rho = uncertainty.get("spearman_sigma_cd_l1")
+            lines.append(
+                f"uncertainty ({config.uncertainty_method()}): points within the 50/80/95 % bounds {shares} %"
+                + (f"; Spearman of sigma and CD-L1 across berries {rho:.2f}" if rho is not None else "")
+            )
     summarise(
         outcomes,
         out_dir,

@@ -21,7 +21,8 @@ from stbtools.errors import ConfigError, StbError
 
 class Completer(Protocol):
     """What every completion method provides. One built from a weights file also has
-    ``weights_sha256``, the file's digest, recorded with its output."""
+    ``weights_sha256``, the file's digest, recorded with its output; one that knows how sure it
+    is also has ``complete_with_sigma`` (:func:`complete_with_sigma`)."""
 
     name: str
 
@@ -30,7 +31,17 @@ class Completer(Protocol):
         ...
 
 
+def complete_with_sigma(completer: Completer, partials: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray | None]]:
+    """Each partial's completion ((m, 3) metres) and its points' calibrated sigma ((m,) mm), or
+    None for a method that has no calibrated spread (it says so rather than invent one)."""
+    with_sigma = getattr(completer, "complete_with_sigma", None)
+    if with_sigma is not None:
+        return with_sigma(partials)
+    return [(completed, None) for completed in completer.complete(partials)]
+
+
 Method = Literal["learned", "template", "ellipsoid", "mirror", "none"]
+Uncertainty = Literal["auto", "residual", "residual_tta", "tta", "mc_dropout", "none"]
 # name -> (module, class); imported on demand so that torch loads only for the learned method.
 METHODS: dict[Method, tuple[str, str]] = {
     "learned": ("stbtools.complete.learned", "Learned"),
@@ -59,12 +70,27 @@ class CompleteConfig:
     gt: str = ""
     """Folder of ground truth for partials that carry none (PLY): <stem>.ply or .npz, to score
     the completions; empty: score only the published-format pairs that carry their own."""
+    uncertainty: Uncertainty = "auto"
+    """Each completed point's sigma (mm) of --method learned with the shipped weights: residual
+    (how far the partial lies from the completion), tta (the spread over test-time poses),
+    residual_tta, mc_dropout (the authors' Monte-Carlo dropout) or none; auto: residual for the
+    learned method, none for the others, which have no calibrated spread."""
 
     def __post_init__(self) -> None:
         check_config(self)
         for method, option in (("template", "template"), ("learned", "weights")):
             if getattr(self, option) and self.method != method:
                 raise ConfigError(f"--{option} is an option of --method {method}, not of --method {self.method}")
+        if self.uncertainty not in ("auto", "none") and (self.method != "learned" or self.weights):
+            raise ConfigError(
+                f"--uncertainty {self.uncertainty} is calibrated for --method learned with the shipped weights only"
+            )
+
+    def uncertainty_method(self) -> str | None:
+        """The uncertainty this completion gives (None: no sigma)."""
+        if self.uncertainty == "auto":
+            return "residual" if self.method == "learned" and not self.weights else None
+        return None if self.uncertainty == "none" else self.uncertainty
 
     def options(self) -> dict[str, str]:
         """The keyword arguments of the method's class (its file, when one is given)."""
@@ -78,9 +104,15 @@ class CompleteConfig:
 
 
 def make_completer(config: CompleteConfig) -> Completer:
-    """The completion method of ``config``, built (weights and templates load here, once)."""
+    """The completion method of ``config``, built (weights and templates load here, once), with
+    its uncertainty when it gives one."""
     module, cls = METHODS[config.method]
-    return getattr(importlib.import_module(module), cls)(**config.options())
+    completer = getattr(importlib.import_module(module), cls)(**config.options())
+    if (uncertainty := config.uncertainty_method()) is None:
+        return completer
+    from stbtools.complete.uncertainty import UncertainLearned, UncertaintyConfig
+
+    return UncertainLearned(completer, UncertaintyConfig(method=uncertainty))  # type: ignore[arg-type]
 
 
 def available_methods() -> list[Method]:

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
-from stbtools.complete import CompleteConfig, make_completer
+from stbtools.complete import CompleteConfig, complete_with_sigma, make_completer
+from stbtools.complete.uncertainty import UNCERTAINTY_DEFINITIONS, calibration_summary, sigma_scores
 from stbtools.config import to_dict
 from stbtools.errors import InputError
 from stbtools.io.atomic import read_json, write_json
@@ -61,29 +62,32 @@ def complete_folder(
         if truth is not None and len(truth) == 0:  # checked before anything is written
             raise InputError("the ground truth holds no points", sample.inputs[0])
         try:
-            (completed,) = completer.complete([pair.partial])
+            ((completed, sigma),) = complete_with_sigma(completer, [pair.partial])
         except InputError as exc:
             raise InputError(exc.message, sample.inputs[0]) from None
-        write_ply(output.root / f"{sample.id}.ply", Cloud(completed))
+        write_ply(output.root / f"{sample.id}.ply", Cloud(completed, sigma_mm=sigma))
         written = [f"{sample.id}.ply"]
         if truth is not None:
             scores = score_completion(completed, truth).as_dict()
+            if sigma is not None:
+                scores |= sigma_scores(completed, sigma, truth, completer.calibration)  # type: ignore[attr-defined]
             write_json(output.root / f"{sample.id}.metrics.json", {"sample": sample.id, **scores})
             written.append(f"{sample.id}.metrics.json")
         return written
 
     def complete_frame(sample: Sample) -> list[str]:
         scene = read_scene(sample.inputs[0])
-        completed = completer.complete([b.points for b in scene.berries]) if scene.berries else []
+        completed = complete_with_sigma(completer, [b.points for b in scene.berries]) if scene.berries else []
         records, written = [], []
-        for berry, cloud in zip(scene.berries, completed):
+        for berry, (cloud, sigma) in zip(scene.berries, completed):
             name = f"{berry.id:03d}_{berry.label}"
             write_ply(output.root / sample.id / f"{name}.partial.ply", Cloud(berry.points))
-            write_ply(output.root / sample.id / f"{name}.ply", Cloud(cloud))
+            write_ply(output.root / sample.id / f"{name}.ply", Cloud(cloud, sigma_mm=sigma))
             written += [f"{sample.id}/{name}.partial.ply", f"{sample.id}/{name}.ply"]
-            records.append(
-                {"id": berry.id, "label": berry.label, "cloud": f"{name}.partial.ply", "completed": f"{name}.ply"}
-            )
+            record = {"id": berry.id, "label": berry.label, "cloud": f"{name}.partial.ply", "completed": f"{name}.ply"}
+            if sigma is not None:  # how sure the completion is, which the planner may weigh
+                record["sigma_mean_mm"] = round(float(np.mean(sigma)), 4)
+            records.append(record)
         write_scene(output.root / sample.id / "scene.json", records)
         return [*written, f"{sample.id}/scene.json"]
 
@@ -126,8 +130,9 @@ def summarise_metrics(out_dir: Path, method: str, samples: list[str]) -> dict | 
         "method": method,
         "samples": len(rows),
         "summary": summary,
-        "definitions": DEFINITIONS,
+        "definitions": DEFINITIONS | UNCERTAINTY_DEFINITIONS,
         "per_sample": rows,
+        "uncertainty": calibration_summary(rows),
     }
     write_json(out_dir / METRICS, report)
     return report

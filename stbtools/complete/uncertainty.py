@@ -40,11 +40,23 @@ from scipy.spatial import cKDTree
 
 from stbtools.complete.learned import UNIT_M, Learned, resample
 from stbtools.config import FRACTION, Range, check_config
+from stbtools.errors import ConfigError
 from stbtools.geometry import check_berry_cloud
 from stbtools.optional import require
 from stbtools.synth.occlude import occluded
 
 LEVELS = (0.5, 0.8, 0.95)
+UNCERTAINTY_DEFINITIONS = {
+    "sigma_mean_mm": "mean over the completed points of their sigma (mm): the completion's calibrated "
+    "uncertainty, an RMS error scale of each point's distance to the nearest ground-truth point",
+    **{
+        f"coverage_{round(100 * q)}": f"share of completed points whose distance to the nearest ground-truth "
+        f"point is within the {round(100 * q)} % bound (a calibrated multiple of sigma); {q} if calibrated"
+        for q in LEVELS
+    },
+    "spearman_sigma_cd_l1": "Spearman rank correlation, across berries, of mean sigma and CD-L1 (1: the "
+    "spread orders the berries by their error)",
+}
 UncertaintyMethod = Literal["residual_tta", "residual", "tta", "mc_dropout", "constant"]
 
 
@@ -132,6 +144,30 @@ def coverage(errors_mm: np.ndarray, sigma_mm: np.ndarray, calibration: Calibrati
     """Share of points whose error is within each level's bound."""
     e = np.asarray(errors_mm, dtype=np.float64)
     return {q: float(np.mean(e <= calibration.bound(sigma_mm, q))) for q in calibration.levels}
+
+
+def sigma_scores(completed: np.ndarray, sigma_mm: np.ndarray, truth: np.ndarray, calibration: Calibration) -> dict:
+    """A completion's uncertainty against its truth: the mean sigma (mm) and the share of points
+    whose error lies within each level's bound (``coverage_50`` ... ``coverage_95``)."""
+    shares = coverage(point_errors(completed, truth), sigma_mm, calibration)
+    return {"sigma_mean_mm": float(np.mean(sigma_mm)), **{f"coverage_{round(100 * q)}": v for q, v in shares.items()}}
+
+
+def calibration_summary(rows: Sequence[dict]) -> dict | None:
+    """Over samples scored by :func:`sigma_scores` (and with ``cd_l1_mm``): the coverage of each
+    level, pooled over samples (each weighs alike), and the Spearman rank correlation between a
+    berry's mean sigma and its CD-L1 (does the spread know which berries are worse?)."""
+    rows = [r for r in rows if "sigma_mean_mm" in r]
+    if not rows:
+        return None
+    levels = [k for k in rows[0] if k.startswith("coverage_")]
+    summary: dict = {"samples": len(rows), **{k: float(np.mean([r[k] for r in rows])) for k in levels}}
+    if len(rows) >= 3:
+        from scipy.stats import spearmanr
+
+        rho = spearmanr([r["sigma_mean_mm"] for r in rows], [r["cd_l1_mm"] for r in rows]).statistic
+        summary["spearman_sigma_cd_l1"] = None if np.isnan(rho) else float(rho)
+    return summary
 
 
 def pinball_loss(errors_mm: np.ndarray, bound_mm: np.ndarray, level: float) -> float:
@@ -248,43 +284,53 @@ class UncertainLearned:
                 rotations.append(rotation.numpy())
         return np.concatenate(points).astype(np.float64), np.concatenate(rotations).astype(np.float64)
 
+    @property
+    def weights_sha256(self) -> str | None:
+        return getattr(self.learned, "weights_sha256", None)
+
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
-        return [c for c, _ in self.raw_spread(partials, spread=False)]
+        return self.learned.complete(partials)
 
     def complete_with_sigma(self, partials: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per partial: the completion ((m, 3) metres) and its points' sigma ((m,) mm)."""
         if self.calibration is None:
-            raise ValueError(f"no calibration for uncertainty method {self.config.method!r}")
+            raise ConfigError(f"no calibration for uncertainty method {self.config.method!r}")
         return [(c, self.calibration.sigma(u)) for c, u in self.raw_spread(partials)]
 
-    def raw_spread(self, partials: list[np.ndarray], spread: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
+    def raw_spread(self, partials: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per partial: the completion ((m, 3) metres) and its raw spread ((m,) mm)."""
+        method, cfg = self.config.method, self.config
+        if method in ("residual", "constant"):  # the learned completion itself, as without sigma
+            completed = self.learned.complete(partials)
+            points = [check_berry_cloud(p) for p in partials]
+            return [
+                (c, self._residual(p, c) if method == "residual" else np.ones(len(c)))
+                for p, c in zip(points, completed)
+            ]
         points = [check_berry_cloud(p) for p in partials]
         centres = [p.mean(axis=0) for p in points]
         n_in = self.learned.config.input_points
         inputs = np.stack([(resample(p, n_in) - c) / UNIT_M for p, c in zip(points, centres)])
         shapes, rotations = self._forward(self.learned.network, inputs)
         completed = [s * UNIT_M + c for s, c in zip(shapes, centres)]
-        if not spread:
-            return [(c, np.zeros(len(c))) for c in completed]
-        method, cfg = self.config.method, self.config
         out = []
         for k, (partial, complete, rotation) in enumerate(zip(points, completed, rotations)):
             rng = np.random.default_rng([cfg.seed, k])
-            if method == "constant":
-                raw = np.ones(len(complete))
-            else:
-                parts = []
-                if method in ("residual", "residual_tta"):
-                    d = np.sort(cKDTree(complete).query(partial)[0])
-                    parts.append(np.full(len(complete), d[: max(1, int(cfg.trim * len(d)))].mean() * 1e3))
-                if method in ("tta", "residual_tta"):
-                    parts.append(self._tta(partial, complete, rotation, rng))
-                if method == "mc_dropout":
-                    parts.append(self._mc(inputs[k], centres[k], k))
-                raw = np.sqrt(np.sum(np.square(parts), axis=0))
-            out.append((complete, raw))
+            parts = []
+            if method == "residual_tta":
+                parts.append(self._residual(partial, complete))
+            if method in ("tta", "residual_tta"):
+                parts.append(self._tta(partial, complete, rotation, rng))
+            if method == "mc_dropout":
+                parts.append(self._mc(inputs[k], centres[k], k))
+            out.append((complete, np.sqrt(np.sum(np.square(parts), axis=0))))
         return out
+
+    def _residual(self, partial: np.ndarray, complete: np.ndarray) -> np.ndarray:
+        """(m,) mm: the mean of the closest ``trim`` share of the partial's distances to the
+        completed surface, the same for every completed point."""
+        d = np.sort(cKDTree(complete).query(partial)[0])
+        return np.full(len(complete), d[: max(1, int(self.config.trim * len(d)))].mean() * 1e3)
 
     def _tta(self, partial: np.ndarray, complete: np.ndarray, rotation: np.ndarray, rng: np.random.Generator):
         cfg, n_in = self.config, self.learned.config.input_points

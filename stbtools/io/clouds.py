@@ -278,16 +278,27 @@ def _cloud_from_fields(vertices: np.ndarray, path: Path) -> Cloud:
                 colors = np.clip(colors, 0, 1) * 255 + 0.5
             break
     normals = _columns(vertices, ("nx", "ny", "nz"), path)
-    return Cloud(points.astype(np.float64), colors, None if normals is None else normals.astype(np.float64))
+    sigma = _columns(vertices, ("sigma_mm",), path)
+    if sigma is not None and not (np.isfinite(sigma).all() and (sigma >= 0).all()):
+        raise InputError("sigma_mm holds negative, NaN or infinite values", path)
+    return Cloud(
+        points.astype(np.float64),
+        colors,
+        None if normals is None else normals.astype(np.float64),
+        None if sigma is None else sigma[:, 0].astype(np.float64),
+    )
 
 
 def write_ply(path: str | Path, cloud: Cloud) -> None:
-    """Write binary little-endian PLY: float32 x, y, z, optional uint8 rgb, float32 normals."""
+    """Write binary little-endian PLY: float32 x, y, z, optional uint8 rgb, float32 normals, and
+    float32 ``sigma_mm`` (each point's uncertainty, millimetres)."""
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if cloud.colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     if cloud.normals is not None:
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if cloud.sigma_mm is not None:
+        fields += [("sigma_mm", "<f4")]
     table = np.empty(len(cloud), dtype=fields)
     for i, k in enumerate("xyz"):
         table[k] = cloud.points[:, i]
@@ -297,6 +308,8 @@ def write_ply(path: str | Path, cloud: Cloud) -> None:
     if cloud.normals is not None:
         for i, k in enumerate(("nx", "ny", "nz")):
             table[k] = cloud.normals[:, i]
+    if cloud.sigma_mm is not None:
+        table["sigma_mm"] = cloud.sigma_mm
     ply_type = {"<f4": "float", "u1": "uchar"}
     header = ["ply", "format binary_little_endian 1.0", "comment stbtools", f"element vertex {len(cloud)}"]
     header += [f"property {ply_type[t]} {name}" for name, t in fields]
@@ -549,7 +562,12 @@ def _read_npz(path: Path) -> Cloud:
     if key is None:
         has = _cut(str(sorted(archive.members)))
         raise InputError(f"no point array (expected 'points' or 'src_pcd'; has {has})", path)
-    return Cloud(_points_array(archive[key], key, path))
+    sigma = None
+    if "sigma_mm" in archive:
+        sigma = _float64(archive["sigma_mm"])
+        if sigma.shape != (len(archive[key]),) or not (np.isfinite(sigma).all() and (sigma >= 0).all()):
+            raise InputError(f"'sigma_mm' must be ({len(archive[key])},) non-negative finite values", path)
+    return Cloud(_points_array(archive[key], key, path), sigma_mm=sigma)
 
 
 def _points_array(array: np.ndarray, key: str, path: Path) -> np.ndarray:
