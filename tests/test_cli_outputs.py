@@ -130,3 +130,18 @@ def test_segment_takes_rgb_images_without_depth(tmp_path):
     assert json.loads((tmp_path / "out" / "wall" / "instances.json").read_text())["instances"] == []
     completed = stb("complete", tmp_path / "out", tmp_path / "completed")
     assert completed.exit_code != 0 and "RGB image without depth" in completed.output
+
+
+def test_view_colours_by_sigma_only_where_the_completion_has_one(tmp_path):
+    pairs = _pairs(tmp_path / "pairs", ["a"])
+    assert stb("complete", pairs, tmp_path / "plain", "--method", "none").exit_code == 0
+    refused = stb("view", pairs, tmp_path / "pictures", "--completed", tmp_path / "plain", "--colour", "sigma")
+    assert refused.exit_code == 1 and "carries no sigma" in refused.output
+    from stbtools.io.clouds import read_cloud, write_ply
+    from stbtools.types import Cloud
+
+    points = read_cloud(tmp_path / "plain" / "a.ply").points
+    write_ply(tmp_path / "sure" / "a.ply", Cloud(points, sigma_mm=np.linspace(0.5, 4.0, len(points))))
+    shown = stb("view", pairs, tmp_path / "sigma", "--completed", tmp_path / "sure", "--colour", "sigma")
+    assert shown.exit_code == 0, shown.output
+    assert (tmp_path / "sigma" / "a.png").stat().st_size > 10_000

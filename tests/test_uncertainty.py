@@ -205,3 +205,11 @@ def test_complete_writes_sigma_and_scores_its_calibration(tmp_path, seed_data):
     cloud = read_cloud(tmp_path / "out" / "processed_dataset_757.ply")
     row = json.loads((tmp_path / "out" / "processed_dataset_757.metrics.json").read_text())
     assert cloud.sigma_mm is not None and row["sigma_mean_mm"] == pytest.approx(cloud.sigma_mm.mean(), rel=1e-6)
+    from stbtools.report.write import write_report
+
+    report = write_report(tmp_path / "out", tmp_path / "report")
+    (section,) = report["completion"]
+    assert section["uncertainty"]["coverage"][80] == pytest.approx(unc["coverage_80"])
+    assert section["uncertainty"]["spearman_sigma_cd_l1"] == pytest.approx(unc["spearman_sigma_cd_l1"])
+    assert (tmp_path / "report" / "figures" / "calibration.png").is_file()
+    assert "Spearman of sigma and CD-L1" in (tmp_path / "report" / "index.html").read_text()

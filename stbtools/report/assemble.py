@@ -27,6 +27,8 @@ CD_KEY = "cd_l1_mm"
 FPS_KEY = "cd_l1_fps_mm"  # CD-L1 at the ground truth's size: comparable across methods and with papers
 FSCORE_KEYS = ("fscore_1mm", "fscore_2mm", "fscore_5mm")
 SCORE_KEYS = (FPS_KEY, *FSCORE_KEYS)  # reported beside CD-L1 for every sample and method
+COVERAGE_LEVELS = (50, 80, 95)  # the nominal levels of the completions' uncertainty bounds, %
+SIGMA_KEYS = ("sigma_mean_mm", *(f"coverage_{level}" for level in COVERAGE_LEVELS))
 RANKED = 3  # best and worst samples rendered per method
 
 
@@ -148,7 +150,7 @@ def completion_section(folder: Path, manifest: dict, root: Path, problems: Probl
     for path in sorted(folder.glob("*.metrics.json")):
         row = problems.read_json(path)
         if isinstance(row, dict) and _number(row.get(CD_KEY)) is not None:
-            scores = {key: _number(row.get(key)) for key in (CD_KEY, *SCORE_KEYS)}
+            scores = {key: _number(row.get(key)) for key in (CD_KEY, *SCORE_KEYS, *SIGMA_KEYS)}
             rows.append({"sample": _text(row.get("sample")) or path.name.removesuffix(".metrics.json"), **scores})
         elif row is not None:
             problems.add(path, f"no '{CD_KEY}' in the metrics file")
@@ -162,6 +164,28 @@ def completion_section(folder: Path, manifest: dict, root: Path, problems: Probl
         "best": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[:RANKED]],
         "worst": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[::-1][:RANKED]],
         "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in SCORE_KEYS}} for r in rows],
+        "uncertainty": _uncertainty(rows),
+    }
+
+
+def _uncertainty(rows: list[dict[str, Any]]) -> dict | None:
+    """Calibration of the completions' sigma where every sample has one: the observed coverage of
+    each nominal level, the Spearman of mean sigma against CD-L1, and the per-sample pairs."""
+    rows = [r for r in rows if all(r.get(k) is not None for k in SIGMA_KEYS)]
+    if not rows:
+        return None
+    from scipy.stats import spearmanr
+
+    rho = (
+        float(spearmanr([r["sigma_mean_mm"] for r in rows], [r[CD_KEY] for r in rows]).statistic)
+        if len(rows) > 2
+        else None
+    )
+    return {
+        "samples": len(rows),
+        "coverage": {level: float(np.mean([r[f"coverage_{level}"] for r in rows])) for level in COVERAGE_LEVELS},
+        "spearman_sigma_cd_l1": None if rho is None or math.isnan(rho) else rho,
+        "per_sample": [{"sample": r["sample"], "sigma_mean_mm": r["sigma_mean_mm"], CD_KEY: r[CD_KEY]} for r in rows],
     }
 
 

@@ -70,21 +70,54 @@ def distributions(
     _save(figure, path)
 
 
+def calibration(path: Path, methods: dict[str, dict]) -> None:
+    """The uncertainty of each method that gives one: a reliability diagram (observed share of
+    points within each nominal bound, against the nominal share; on the diagonal when calibrated)
+    and each berry's mean sigma against its CD-L1. ``methods`` maps a method to a report
+    completion section's ``uncertainty``."""
+    figure = _figure(10, 4.0)
+    reliability, spread = figure.add_subplot(1, 2, 1), figure.add_subplot(1, 2, 2)
+    reliability.plot([0, 100], [0, 100], ":", color="#888888", label="calibrated")
+    for colour, (method, u) in zip(_cycle(), sorted(methods.items())):
+        shares = {int(k): v for k, v in u["coverage"].items()}  # JSON keys are text
+        levels = sorted(shares)
+        observed = [100 * shares[level] for level in levels]
+        reliability.plot(levels, observed, "o-", color=colour, label=f"{method} (n={u['samples']})")
+        rows = u["per_sample"]
+        rho = u.get("spearman_sigma_cd_l1")
+        spread.scatter([r["sigma_mean_mm"] for r in rows], [r["cd_l1_mm"] for r in rows], s=12, color=colour,
+                       label=method + (f", Spearman {rho:.2f}" if rho is not None else ""))  # fmt: skip
+    reliability.set_xlabel("nominal share of points within the bound (%)")
+    reliability.set_ylabel("observed share (%)")
+    reliability.set_xlim(0, 100), reliability.set_ylim(0, 100)
+    spread.set_xlabel("mean sigma of the berry's completed points (mm)")
+    spread.set_ylabel("CD-L1 (mm)")
+    for ax in (reliability, spread):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
+    _save(figure, path)
+
+
 def _cycle() -> list[str]:
     return ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
 
 
-def render_sample(path: Path, title: str, clouds: dict[str, np.ndarray], size: float = 1.0) -> None:
+def render_sample(
+    path: Path, title: str, clouds: dict[str, np.ndarray], size: float = 1.0, sigma_mm: np.ndarray | None = None
+) -> None:
     """Three views of one sample, its clouds overlaid (``partial``, ``completed``, ``ground truth``:
-    (n, 3) metres, camera frame), centred on the ground truth (or the completion), in mm. With a
-    ground truth, each completed point is coloured by its distance to it (colour bar in mm);
+    (n, 3) metres, camera frame), centred on the ground truth (or the completion), in mm. Each
+    completed point is coloured by its uncertainty when ``sigma_mm`` (one per completed point) is
+    given, else by its distance to the ground truth when there is one (colour bar in mm);
     ``size`` scales the picture."""
     from scipy.spatial import cKDTree
 
     figure = _figure(12.0 * size, 4.2 * size)  # axes placed by hand: a layout engine costs 0.5 s
     centre = clouds.get("ground truth", clouds.get("completed", next(iter(clouds.values())))).mean(axis=0)
-    error = None
-    if "completed" in clouds and "ground truth" in clouds:
+    error, bar_label = None, "completed point to ground truth (mm)"
+    if sigma_mm is not None:
+        error, bar_label = np.asarray(sigma_mm, np.float64), "sigma of the completed point (mm)"
+    elif "completed" in clouds and "ground truth" in clouds:
         error = 1e3 * cKDTree(clouds["ground truth"]).query(clouds["completed"])[0]
     shown = None
     for k, (name, u, v) in enumerate(VIEWS):
@@ -110,6 +143,6 @@ def render_sample(path: Path, title: str, clouds: dict[str, np.ndarray], size: f
             ax.legend(fontsize=8, loc="upper right", markerscale=2)
     if shown is not None:
         bar = figure.colorbar(shown, cax=figure.add_axes((0.955, 0.14, 0.012, 0.72)))
-        bar.set_label("completed point to ground truth (mm)", fontsize=9)
+        bar.set_label(bar_label, fontsize=9)
     figure.suptitle(title, fontsize=11)
     _save(figure, path, tight=False)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import Range, check_config, to_dict
@@ -31,6 +31,9 @@ class ViewConfig:
     cloud file; empty: the partial and its truth only."""
     size: Annotated[float, Range(0.5, 4)] = 1.0
     """Scale of each picture (1: 1200 x 420 pixels)."""
+    colour: Literal["error", "sigma"] = "error"
+    """What colours the completed points: error (the distance to the ground truth) or sigma (the
+    completion's own uncertainty, for completions that carry one)."""
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -66,11 +69,18 @@ def view_folder(
         clouds = {"partial": pair.partial}
         if pair.complete is not None:
             clouds["ground truth"] = pair.complete
+        sigma = None
         if len(sample.inputs) > 1:
-            clouds["completed"] = read_cloud(sample.inputs[1]).points
+            completion = read_cloud(sample.inputs[1])
+            clouds["completed"], sigma = completion.points, completion.sigma_mm
+            if config.colour == "sigma" and sigma is None:
+                raise InputError(
+                    "the completion carries no sigma to colour by (--colour error shows the error)", sample.inputs[1]
+                )
         elif completed is not None:
             raise InputError(f"no completion {sample.id}.ply", completed)
-        render_sample(output.root / f"{sample.id}.png", sample.id, clouds, config.size)
+        shown = sigma if config.colour == "sigma" else None
+        render_sample(output.root / f"{sample.id}.png", sample.id, clouds, config.size, sigma_mm=shown)
         return [f"{sample.id}.png"]
 
     return run_batch([Sample(p.stem, (p, *completion_of(p))) for p in files], process, output, on_outcome)

@@ -14,7 +14,7 @@ from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import read_cloud, read_pair
 from stbtools.optional import require
 from stbtools.report.assemble import CD_KEY, FPS_KEY, FSCORE_KEYS, assemble, compare
-from stbtools.report.plots import distributions, render_sample
+from stbtools.report.plots import calibration, distributions, render_sample
 
 TEMPLATES = data_path("templates")
 REPORT_FILES = ("index.html", "report.md", "report.json")
@@ -147,6 +147,10 @@ def write_report(
     if report["completion"]:
         distributions(figures / "distributions.png", _values(report), _values(base) if base else None)
         report["figures"] = {"distributions": "figures/distributions.png"}
+    uncertain = {c["method"]: c["uncertainty"] for c in report["completion"] if c["uncertainty"]}
+    if uncertain:
+        calibration(figures / "calibration.png", uncertain)
+        report["figures"]["calibration"] = "figures/calibration.png"
     _renders(results, report, figures)
     _attempt_renders(report, figures)
     write_json(out / "report.json", report)
