@@ -135,7 +135,8 @@ def write_report(
     report = assemble(results)
     if not report["provenance"]:
         raise InputError(f"no {MANIFEST} anywhere below: not a folder of stbtools results", results)
-    report["baseline"], report["figures"] = None, {}
+    report["baseline"] = None
+    report["figures"] = {"distributions": None, "calibration": None}
     base = None
     if baseline is not None:
         if not Path(baseline).is_dir():
@@ -146,7 +147,7 @@ def write_report(
     figures = out / "figures"
     if report["completion"]:
         distributions(figures / "distributions.png", _values(report), _values(base) if base else None)
-        report["figures"] = {"distributions": "figures/distributions.png"}
+        report["figures"]["distributions"] = "figures/distributions.png"
     uncertain = {c["method"]: c["uncertainty"] for c in report["completion"] if c["uncertainty"]}
     if uncertain:
         calibration(figures / "calibration.png", uncertain)
