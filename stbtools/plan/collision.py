@@ -52,8 +52,12 @@ class CollisionChecker:
             pose = pin.SE3(np.asarray(ob.pose[:3, :3], np.float64), np.asarray(ob.pose[:3, 3], np.float64))
             self.geometry.addGeometryObject(pin.GeometryObject(ob.name, 0, 0, pose, ob.geometry))
         joints = robot.shape_joints
+        # The gripper's boxes (added last) first: they touch most often, and a check stops at the first contact.
         pairs = [
-            (i, arm + k) for i in range(arm) for k, ob in enumerate(obstacles) if not (ob.support and joints[i] == 0)
+            (i, arm + k)
+            for i in reversed(range(arm))
+            for k, ob in enumerate(obstacles)
+            if not (ob.support and joints[i] == 0)
         ]
         if self_collision:
             pairs += [
@@ -66,15 +70,20 @@ class CollisionChecker:
             self.geometry.addCollisionPair(pin.CollisionPair(i, j))
         self.pairs = pairs
         self.names = [g.name for g in self.geometry.geometryObjects]
+        self._index = {name: i for i, name in enumerate(self.names)}
         self.data = robot.model.createData()
         self.geometry_data = self.geometry.createData()
         self.checks = 0
         self.seconds = 0.0
+        self.opening_m = robot.gripper.opening_m
 
     def set_opening(self, opening_m: float) -> None:
         """Open the gripper's fingers to ``opening_m`` for the checks that follow."""
+        if opening_m == self.opening_m:
+            return
+        self.opening_m = opening_m
         for name, placement in self.robot.finger_placements(opening_m).items():
-            self.geometry.geometryObjects[self.names.index(name)].placement = placement
+            self.geometry.geometryObjects[self._index[name]].placement = placement
 
     def collisions(self, q: np.ndarray) -> list[str]:
         """Names of every colliding pair at ``q`` ('shape vs obstacle' or 'shape vs shape')."""
@@ -102,6 +111,19 @@ class CollisionChecker:
         """True when every configuration on the straight joint-space segment from ``qa`` to ``qb``,
         sampled at most ``step_rad`` apart in the largest joint, is valid (``qa`` not rechecked)."""
         return all(self.is_valid(q) for q in interpolate(qa, qb, step_rad)[1:])
+
+    def closes_clear(self, q: np.ndarray, opening_m: float, held_m: float, step_m: float = 0.001) -> bool:
+        """Whether the jaws at ``q`` close from ``opening_m`` to ``held_m`` (every ``step_m``)
+        touching nothing; the fingers are left open to ``opening_m``."""
+        steps = max(int(np.ceil((opening_m - held_m) / step_m)), 1)
+        try:
+            for width in np.linspace(opening_m, min(held_m, opening_m), steps + 1)[1:]:
+                self.set_opening(width)
+                if not self.is_valid(q):
+                    return False
+            return True
+        finally:
+            self.set_opening(opening_m)
 
 
 def interpolate(qa: np.ndarray, qb: np.ndarray, step_rad: float) -> np.ndarray:

@@ -126,6 +126,8 @@ def condition_scene(
         berries = [Berry(i, world.labels[i], _complete_one(completer, v)) for i, v in capture.visible.items()]
     else:
         raise ConfigError(f"condition {condition!r} needs a completer or a folder of completions")
+    if condition != "oracle":  # a berry seen but not detected stays an obstacle, as its points show it
+        berries += [Berry(i, world.labels.get(i, "unripe"), v) for i, v in capture.undetected.items()]
     return Scene(berries, world.camera_to_base, capture.rest)
 
 

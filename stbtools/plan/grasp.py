@@ -14,9 +14,10 @@ squarely the jaws close across the long axis.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from stbtools.plan.robot import PIVOT_X_M, Gripper
 
@@ -36,33 +37,32 @@ class GraspCandidate:
     seed_q: np.ndarray | None = None
     """Joint values known to put the TCP at this grasp's position with this approach (an IK
     start close to a solution), or None."""
+    preference: float = 0.0
+    """The ranking's tie-breaks, metres of clearance: a direction the arm is known to reach, then
+    straightness, then jaws closing across the long axis."""
+    exact: bool = False
+    """``seed_q`` puts the TCP at this very pose (a reaching configuration's own grasp)."""
 
 
 def grasp_candidates(
     target: np.ndarray,
-    obstacles: np.ndarray,
     camera_position: np.ndarray,
-    gripper: Gripper,
     max_opening_m: float,
     jaw_clearance_m: float = 0.005,
-    approach_m: float = 0.07,
     max_approach_deg: float = 60.0,
     directions: int = 96,
     centre: np.ndarray | None = None,
     reached: list[tuple[np.ndarray, np.ndarray]] = (),  # type: ignore[assignment]
     rolls: int = 4,
 ) -> list[GraspCandidate]:
-    """Ranked grasp candidates for a berry.
+    """Grasp candidates for a berry, unranked (:func:`rank_grasps` orders them by the obstacles).
 
     Parameters
     ----------
     target : (n, 3) float, the target's cloud, metres, base frame.
-    obstacles : (m, 3) float, every obstacle point, metres, base frame (may be empty).
     camera_position : (3,) float, the camera centre in the base frame, metres.
-    gripper : finger length and thickness, palm size (its ``opening_m`` is ignored).
     max_opening_m : the widest the jaws open, metres.
     jaw_clearance_m : gap left between each jaw and the berry when open, metres.
-    approach_m : length of the straight approach before the grasp, metres (the corridor's length).
     max_approach_deg : largest angle between the approach and the camera's view ray, degrees.
     directions : approach directions tried over the whole sphere (those facing away are dropped).
     centre : (3,) float, where the TCP grasps, metres, base frame (default: the cloud's centroid).
@@ -78,59 +78,103 @@ def grasp_candidates(
     long_axis = np.linalg.eigh(centred.T @ centred)[1][:, -1]
     view = centre - camera_position
     view /= np.linalg.norm(view)
-    candidates = []
-    known = [(x, None, None) for x in _sphere(directions)] + [(r[:, 0], r[:, 1], q) for r, q in reached]
-    for x, own, seed_q in known:
-        facing = float(x @ view)
-        if facing < np.cos(np.radians(max_approach_deg)):
-            continue
-        across = np.cross(long_axis, x)
-        if np.linalg.norm(across) < 1e-3:  # approaching along the long axis: any closing direction
-            across = np.cross(x, [1.0, 0.0, 0.0] if abs(x[0]) < 0.9 else [0.0, 1.0, 0.0])
-        across /= np.linalg.norm(across)
-        closings = [np.cos(a) * across + np.sin(a) * np.cross(x, across) for a in np.pi * np.arange(rolls) / rolls]
-        for y in closings + ([] if own is None else [own]):
-            extent = centred @ y
-            width = float(extent.max() - extent.min())
-            # The jaws open symmetrically about the TCP: wide enough for the side farther from it.
-            opening = 2 * (float(np.abs((target - centre) @ y).max()) + jaw_clearance_m)
-            if opening > max_opening_m:
-                continue
-            pose = np.eye(4)
-            pose[:3, :3] = np.stack([x, y, np.cross(x, y)], axis=1)
-            pose[:3, 3] = centre
-            clearance = _corridor_clearance(obstacles, pose, gripper, opening, approach_m)
-            # Clearance counts up to 2 cm (beyond that a neighbour is no concern); then a direction
-            # the arm is known to reach, then straightness, then jaws closing across the long axis.
-            score = (
-                min(clearance, 0.02)
-                + 0.004 * (seed_q is not None)
-                + 0.002 * facing
-                - 0.001 * (1 - abs(float(y @ across)))
-            )
-            candidates.append(GraspCandidate(pose, opening, width, clearance, score, seed_q))
-    return sorted(candidates, key=lambda c: -c.score)
+    even = _sphere(directions)
+    own = np.array([r[:, :2] for r, _ in reached]).reshape(-1, 3, 2)
+    x = np.concatenate([even, own[:, :, 0]])
+    facing = x @ view
+    keep = facing >= np.cos(np.radians(max_approach_deg))
+    x, facing = x[keep], facing[keep]
+    known = np.concatenate([np.zeros(len(even), bool), np.ones(len(own), bool)])[keep]
+    seeds_of = [None] * len(even) + [q for _, q in reached]
+    seed_index = np.flatnonzero(keep)
+    across = np.cross(long_axis, x)
+    along = np.linalg.norm(across, axis=1) < 1e-3  # approaching along the long axis: any closing direction
+    helper = np.where(np.abs(x[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    across[along] = np.cross(x[along], helper[along])
+    across /= np.linalg.norm(across, axis=1, keepdims=True)
+    angles = np.pi * np.arange(rolls) / rolls
+    # (d, rolls + 1, 3): the rolled closing directions of each approach, then its own (reached ones only).
+    closing = (
+        np.cos(angles)[None, :, None] * across[:, None] + np.sin(angles)[None, :, None] * np.cross(x, across)[:, None]
+    )
+    closing = np.concatenate([closing, np.concatenate([np.zeros((len(even), 3)), own[:, :, 1]])[keep][:, None]], axis=1)
+    # A reaching configuration's approach is tried with its own closing direction only (the rolls of
+    # it would need IK of their own; the even directions have those).
+    valid = np.zeros(closing.shape[:2], bool)
+    valid[~known, :rolls] = True
+    valid[:, rolls] = known
+    d, k = np.nonzero(valid)
+    y = closing[d, k]
+    hull = _hull(target[:: max(1, len(target) // 1000)])  # extents along any direction are the hull vertices' extents
+    extent = (hull - centroid) @ y.T  # (h, c)
+    # The jaws open symmetrically about the TCP: wide enough for the side farther from it.
+    openings = 2 * (np.abs((hull - centre) @ y.T).max(axis=0) + jaw_clearance_m)
+    fits = openings <= max_opening_m
+    d, k, y, openings, widths = d[fits], k[fits], y[fits], openings[fits], np.ptp(extent[:, fits], axis=0)
+    poses = np.broadcast_to(np.eye(4), (len(d), 4, 4)).copy()
+    poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2], poses[:, :3, 3] = x[d], y, np.cross(x[d], y), centre
+    seeds = [seeds_of[seed_index[i]] for i in d]
+    # A direction the arm is known to reach, then straightness, then jaws closing across the long axis.
+    bonus = 0.004 * known[d] + 0.002 * facing[d] - 0.001 * (1 - np.abs((y * across[d]).sum(axis=1)))
+    return [
+        GraspCandidate(p, float(o), float(w), np.inf, float(b), q, float(b), bool(e))
+        for p, o, w, b, q, e in zip(poses, openings, widths, bonus, seeds, k == rolls)
+    ]
+
+
+def rank_grasps(
+    candidates: list[GraspCandidate], obstacles: np.ndarray, gripper: Gripper, approach_m: float = 0.07
+) -> list[GraspCandidate]:
+    """The candidates best first, each with its ``clearance_m`` from (m, 3) obstacle points (metres,
+    base frame; may be empty) along a straight approach of ``approach_m`` and its ``score``: the
+    clearance up to 2 cm (beyond that a neighbour is no concern), plus its ``preference``."""
+    if not candidates:
+        return []
+    poses = np.array([c.pose for c in candidates])
+    clearance = _corridor_clearance(obstacles, poses, gripper, np.array([c.opening_m for c in candidates]), approach_m)
+    ranked = [
+        replace(c, clearance_m=float(d), score=min(float(d), 0.02) + c.preference)
+        for c, d in zip(candidates, clearance)
+    ]
+    return sorted(ranked, key=lambda c: -c.score)
 
 
 def _corridor_clearance(
-    points: np.ndarray, pose: np.ndarray, gripper: Gripper, opening_m: float, approach_m: float
-) -> float:
-    """Distance, metres, from (m, 3) points to the box the open gripper sweeps on its straight
-    approach to ``pose`` (negative: a point inside, by its depth; +inf with no points)."""
-    if not len(points):
-        return float("inf")
-    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    points: np.ndarray, poses: np.ndarray, gripper: Gripper, openings: np.ndarray, approach_m: float
+) -> np.ndarray:
+    """(c,) distances, metres, from (m, 3) points to the box the open gripper sweeps on its straight
+    approach to each of (c, 4, 4) ``poses`` opened to (c,) ``openings`` (negative: a point inside,
+    by its depth; +inf with no points near)."""
     tip = gripper.finger_length_m - gripper.tcp_x_m
     back = gripper.tcp_x_m + PIVOT_X_M + approach_m
-    low = np.array([-back, -(opening_m / 2 + gripper.finger_thickness_m), -gripper.palm_height_m / 2])
-    high = np.array([tip, opening_m / 2 + gripper.finger_thickness_m, gripper.palm_height_m / 2])
-    outside = np.maximum(np.maximum(low - local, local - high), 0.0)
-    distance = np.linalg.norm(outside, axis=1)
-    inside = distance == 0
-    if inside.any():  # depth of the deepest point inside the box
-        depth = np.minimum(local[inside] - low, high - local[inside]).min(axis=1)
-        return -float(depth.max())
-    return float(distance.min())
+    half_width = openings / 2 + gripper.finger_thickness_m
+    # Only points within the box's reach of the centre can matter.
+    reach = float(np.linalg.norm([back, half_width.max(), gripper.palm_height_m / 2]))
+    centre = poses[0, :3, 3]
+    points = points[np.linalg.norm(points - centre, axis=1) <= reach + 0.03] if len(points) else points
+    if not len(points):
+        return np.full(len(poses), np.inf)
+    # Every candidate shares the centre: one product gives each point in every candidate's frame.
+    rotations = poses[:, :3, :3].transpose(1, 2, 0).reshape(3, -1).astype(np.float32)  # columns x, y, z per axis
+    local = (points - centre).astype(np.float32) @ rotations
+    c = len(poses)
+    # Per axis, how far each point is outside the box (negative: inside), (m, c); the box is
+    # centred (tip - back) / 2 along x.
+    ox = np.abs(local[:, :c] - np.float32((tip - back) / 2)) - np.float32((tip + back) / 2)
+    oy = np.abs(local[:, c : 2 * c]) - half_width.astype(np.float32)
+    oz = np.abs(local[:, 2 * c :]) - np.float32(gripper.palm_height_m / 2)
+    outside = np.sqrt(np.maximum(ox, 0) ** 2 + np.maximum(oy, 0) ** 2 + np.maximum(oz, 0) ** 2)
+    inside = np.maximum(np.maximum(ox, oy), oz)  # a point inside: minus its depth
+    deepest = np.where(inside < 0, inside, np.inf).min(axis=0)
+    return np.where(deepest < np.inf, deepest, outside.min(axis=0)).astype(np.float64)
+
+
+def _hull(points: np.ndarray) -> np.ndarray:
+    """The (h, 3) vertices of the points' convex hull (all the points when they span no volume)."""
+    try:
+        return points[ConvexHull(points).vertices]
+    except QhullError:
+        return points
 
 
 def _sphere(count: int) -> np.ndarray:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stbtools.plan.robot import Z1
+from stbtools.plan.robot import Z1, Chain
 
 # Iterations over which a start must halve its pose error to go on.
 _STALL_ITERATIONS = 10
@@ -103,3 +103,83 @@ def solve_ik(
         f"{np.degrees(best[1]):.1f} deg)"
     )
     return IkResult(None, best[0], best[1], attempt + 1, reason, rejected)
+
+
+def solve_batch(
+    chain: Chain,
+    seeds: np.ndarray,
+    positions: np.ndarray,
+    rotations: np.ndarray | None = None,
+    iterations: int = 60,
+    position_tol_m: float = 5e-4,
+    rotation_tol_rad: float = 5e-3,
+    damping: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray]:
+    """IK of many goals at once with the batched ``chain``: (n, 6) joint values within the limits from (n, 6) ``seeds``
+    towards TCP ``positions`` (n, 3) and, unless None, ``rotations`` (n, 3, 3) (base frame),
+    and (n,) bool whether each converged. Damped least squares on the world-aligned error, the
+    damping fading near the goal, clipped to the limits; a start that has not halved its error
+    in 10 iterations is given up (as :func:`solve_ik` does)."""
+    q = np.clip(np.asarray(seeds, np.float64), chain.lower, chain.upper)
+    rows = 3 if rotations is None else 6
+    converged = np.zeros(len(q), bool)
+    active = np.ones(len(q), bool)
+    checkpoint = np.full(len(q), np.inf)
+    eye = np.eye(rows)
+    for iteration in range(iterations):
+        index = np.flatnonzero(active)
+        if not len(index):
+            break
+        rotation, position, origins, axes = chain.forward(q[index])
+        error = positions[index] - position
+        position_error = np.linalg.norm(error, axis=1)
+        done = position_error < position_tol_m
+        if rotations is not None:
+            spin = _log3(rotations[index] @ np.swapaxes(rotation, 1, 2))
+            error = np.concatenate([error, spin], axis=1)
+            done &= np.linalg.norm(spin, axis=1) < rotation_tol_rad
+        converged[index[done]] = True
+        size = np.linalg.norm(error, axis=1)
+        stuck = np.zeros(len(index), bool)
+        if iteration % _STALL_ITERATIONS == 0:
+            stuck = size > 0.5 * checkpoint[index]
+            checkpoint[index] = size
+        active[index[done | stuck]] = False
+        go = ~(done | stuck)
+        index, error, size = index[go], error[go], size[go]
+        if not len(index):
+            break
+        lever = position[go][:, None] - origins[go]
+        jacobian = np.cross(axes[go], lever).transpose(0, 2, 1)  # (k, 3, 6) linear rows
+        if rotations is not None:
+            jacobian = np.concatenate([jacobian, axes[go].transpose(0, 2, 1)], axis=1)
+        lam = (damping * np.minimum(1.0, 10 * size)) ** 2
+        normal = jacobian @ jacobian.transpose(0, 2, 1) + lam[:, None, None] * eye
+        step = (jacobian.transpose(0, 2, 1) @ np.linalg.solve(normal, error[..., None]))[..., 0]
+        q[index] = np.clip(q[index] + step, chain.lower, chain.upper)
+    return q, converged
+
+
+def _log3(rotation: np.ndarray) -> np.ndarray:
+    """(n, 3) rotation vectors (axis times angle) of (n, 3, 3) rotation matrices."""
+    cos = np.clip((np.trace(rotation, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    skew = np.stack(
+        [
+            rotation[:, 2, 1] - rotation[:, 1, 2],
+            rotation[:, 0, 2] - rotation[:, 2, 0],
+            rotation[:, 1, 0] - rotation[:, 0, 1],
+        ],
+        axis=1,
+    )
+    sin = np.sin(angle)
+    small = sin < 1e-6
+    factor = np.where(small, 0.5, angle / (2 * np.where(small, 1.0, sin)))
+    out = skew * factor[:, None]
+    near_pi = small & (cos < 0)
+    if near_pi.any():  # the skew part vanishes at pi: the axis is the column of R + I with the largest norm
+        plus = (rotation[near_pi] + np.eye(3)) / 2
+        k = np.argmax(np.diagonal(plus, axis1=1, axis2=2), axis=1)
+        axis = plus[np.arange(len(k)), :, k]
+        out[near_pi] = axis / np.linalg.norm(axis, axis=1, keepdims=True) * angle[near_pi, None]
+    return out

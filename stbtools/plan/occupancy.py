@@ -44,7 +44,7 @@ class OccupancyMap:
         if not len(self.voxels):
             return np.zeros(len(points), bool)
         keys = np.floor(points / self.voxel_size_m).astype(np.int64)
-        return np.isin(_encode(keys), _encode(self.voxels))
+        return np.isin(encode_keys(keys), encode_keys(self.voxels))
 
     def save(self, path: str | Path) -> None:
         """Write ``.npz``: ``voxels`` (k, 3) int64, ``voxel_size_m``, ``margin_m``, ``observed``."""
@@ -77,7 +77,7 @@ def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """(k, 3) int64 indices of the voxels (n, 3) points fall in, unique and sorted."""
     points = np.asarray(points, np.float64).reshape(-1, 3)
     keys = np.floor(points / voxel_size_m).astype(np.int64)
-    return keys[np.unique(_encode(keys), return_index=True)[1]]  # sorted, like argwhere below
+    return keys[np.unique(encode_keys(keys), return_index=True)[1]]  # sorted, like argwhere below
 
 
 def inflate(keys: np.ndarray, voxel_size_m: float, margin_m: float) -> OccupancyMap:
@@ -87,7 +87,7 @@ def inflate(keys: np.ndarray, voxel_size_m: float, margin_m: float) -> Occupancy
         return OccupancyMap(np.empty((0, 3), np.int64), voxel_size_m, margin_m, 0)
     reach = int(np.floor(margin_m / voxel_size_m + 1e-9))
     if reach == 0:
-        return OccupancyMap(keys[np.argsort(_encode(keys))], voxel_size_m, margin_m, len(keys))
+        return OccupancyMap(keys[np.argsort(encode_keys(keys))], voxel_size_m, margin_m, len(keys))
     # Dense grid over the bounding box plus the margin: a berry cluster is tens of voxels a side.
     low = keys.min(axis=0) - reach
     grid = np.zeros(keys.max(axis=0) - low + reach + 1, bool)
@@ -112,7 +112,7 @@ def load_occupancy(path: str | Path) -> OccupancyMap:
     return OccupancyMap(voxels, float(scalars[0]), float(scalars[1]), int(scalars[2]))
 
 
-def _encode(keys: np.ndarray) -> np.ndarray:
+def encode_keys(keys: np.ndarray) -> np.ndarray:
     """(n,) int64 codes of (n, 3) int voxel indices (each within +-2**20 voxels of the origin)."""
     shifted = keys + (1 << 20)
     return (shifted[:, 0] << 42) | (shifted[:, 1] << 21) | shifted[:, 2]

@@ -35,10 +35,10 @@ from stbtools.config import POSITIVE, SIGNED, Range, check_config
 from stbtools.io.scene import Scene
 from stbtools.optional import require
 from stbtools.plan.collision import CollisionChecker, Obstacle
-from stbtools.plan.grasp import GraspCandidate, grasp_candidates
-from stbtools.plan.ik import solve_ik
-from stbtools.plan.occupancy import OccupancyMap, inflate, voxel_keys
-from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, JOINTS, READY_Q, Z1, Gripper
+from stbtools.plan.grasp import GraspCandidate, grasp_candidates, rank_grasps
+from stbtools.plan.ik import solve_batch
+from stbtools.plan.occupancy import OccupancyMap, encode_keys, inflate, voxel_keys
+from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, JOINTS, READY_Q, Z1, Chain, Gripper
 from stbtools.plan.rrt import rrt_connect, shortcut
 from stbtools.plan.target import select_target
 from stbtools.synth.scene import Support
@@ -47,16 +47,20 @@ from stbtools.synth.scene import Support
 BASE_PLANE = Support("base plane", (0.0, 0.0, 1.0), 0.0)
 # Failure causes in the order a grasp candidate gets through the planner's steps.
 SEARCH_CAUSES = ("unreachable", "no_ik", "no_path")
+# Largest joint motion between two IK solutions 5 mm apart on a straight approach, radians.
+_LINE_JUMP_RAD = 0.25
 
 
 @dataclass(frozen=True)
 class PlanConfig:
     """Parameters of the plan stage."""
 
-    voxel_size_m: Annotated[float, Range(0.0025, 0.05)] = 0.004
-    """Occupancy voxel edge, metres (2.5 to 5 mm resolves a berry)."""
-    margin_m: float = 0.005
-    """Safety margin the occupancy map (and every support) is inflated by, metres."""
+    voxel_size_m: Annotated[float, Range(0.001, 0.05)] = 0.002
+    """Occupancy voxel edge, metres (2 mm: a finger fits between berries 2 to 12 mm apart where it
+    truly fits, which 4 mm voxels and a 5 mm margin close)."""
+    margin_m: float = 0.0
+    """Safety margin the occupancy map (and every support) is inflated by, metres (0: the voxels
+    holding points; the grasps are ranked by their clearance, so the roomiest are tried first)."""
     include_scene_cloud: bool = True
     """Also make the scene's other points (its scene_cloud, if any: leaves, stems) obstacles."""
     push_scene: bool = True
@@ -83,12 +87,13 @@ class PlanConfig:
     cap_depth: Annotated[float, Range(0, 3)] = 1.0
     """With centre 'cap': how many estimated berry radii the centre lies behind the visible cap's
     centroid (the radius: half the cap's narrower extent across the view ray, 12.5 to 20 mm)."""
-    grasp_tries: Annotated[int, Range(1, 1000)] = 8
+    grasp_tries: Annotated[int, Range(1, 1000)] = 16
     """Best-ranked grasp candidates tried before giving up."""
-    orientation_samples: Annotated[int, Range(0, 10_000)] = 24
-    """Position-only IK solves from seeded random starts that put the TCP at the target's centre:
-    the approach directions the arm can take there join the grasp candidates."""
-    ik_restarts: Annotated[int, Range(0, 1000)] = 8
+    orientation_samples: Annotated[int, Range(0, 10_000)] = 512
+    """Position-only IK solves from seeded random starts that put the TCP at the target's centre
+    (solved at once): each is a grasp the arm reaches, checked with one collision check and tried
+    first when free; its approach direction also seeds the IK of the even directions."""
+    ik_restarts: Annotated[int, Range(0, 1000)] = 2
     """Random restarts of each IK solve after the seeded start."""
     ik_time_s: float = 0.0
     """Wall-clock limit of each IK solve for live use, seconds; 0: none (the restarts alone bound it,
@@ -134,26 +139,54 @@ class ObstacleVoxels:
     margin_m: float
     supports: tuple[Support, ...]
     scene_pushed: bool = False
+    _octrees: dict = field(default_factory=dict, repr=False)
+    """Each group's coal octree once built (shared by the pushed copy: the groups do not change)."""
 
     def transit(self) -> OccupancyMap:
         """The map on the way to the pre-grasp: every obstacle and the target, inflated."""
-        return inflate(self._keys(True), self.voxel_size_m, self.margin_m)
+        return inflate(_union(self._groups(True)), self.voxel_size_m, self.margin_m)
 
     def approach(self) -> OccupancyMap:
         """The map of the straight approach and the closing jaws: the same without the target."""
-        return inflate(self._keys(False), self.voxel_size_m, self.margin_m)
+        return inflate(_union(self._groups(False)), self.voxel_size_m, self.margin_m)
 
-    def approach_points(self) -> np.ndarray:
-        """(k, 3) centres of the approach map's observed voxels, metres: its obstacle points, a
-        tenth as many as the clouds, same geometry."""
-        return (self._keys(False) + 0.5) * self.voxel_size_m
+    def obstacles(self, with_target: bool) -> list[Obstacle]:
+        """The transit (``with_target``) or approach map as collision obstacles: one octree per
+        group (the union of the groups inflated is the union of each inflated)."""
+        out = []
+        for name in self._names(with_target):
+            if name not in self._octrees:
+                self._octrees[name] = inflate(getattr(self, name), self.voxel_size_m, self.margin_m).octree()
+            if self._octrees[name] is not None:
+                out.append(Obstacle(f"occupancy {name}", self._octrees[name], np.eye(4)))
+        return out
 
-    def _keys(self, with_target: bool) -> np.ndarray:
-        groups = [self.berries, self.attached if self.scene_pushed else self.scene] + (
-            [self.target] if with_target else []
-        )
-        keys = np.concatenate(groups)
-        return keys[np.unique(keys, axis=0, return_index=True)[1]] if len(keys) else keys
+    def approach_points(self, spacing_m: float = 0.005) -> np.ndarray:
+        """(k, 3) obstacle points of the approach map, one per ``spacing_m`` cube its observed voxels
+        fall in (metres): the same geometry as the clouds, few enough to rank grasps by."""
+        centres = (np.concatenate(self._groups(False)) + 0.5) * self.voxel_size_m
+        return (voxel_keys(centres, spacing_m) + 0.5) * spacing_m
+
+    def _names(self, with_target: bool) -> list[str]:
+        # The scene cloud is its attached part (calyces) and the rest (leaves, stems), pushed or not.
+        return ["berries", "attached"] + ([] if self.scene_pushed else ["loose"]) + (["target"] if with_target else [])
+
+    def _groups(self, with_target: bool) -> list[np.ndarray]:
+        return [getattr(self, name) for name in self._names(with_target)]
+
+    @property
+    def loose(self) -> np.ndarray:
+        """The scene voxels not attached to a berry (leaves and stems: what pushing leaves out)."""
+        return _difference(self.scene, self.attached)
+
+
+def _union(groups: list[np.ndarray]) -> np.ndarray:
+    keys = np.concatenate(groups)
+    return keys[np.unique(encode_keys(keys), return_index=True)[1]] if len(keys) else keys
+
+
+def _difference(keys: np.ndarray, removed: np.ndarray) -> np.ndarray:
+    return keys[~np.isin(encode_keys(keys), encode_keys(removed))] if len(removed) else keys
 
 
 @dataclass(frozen=True, eq=False)
@@ -317,13 +350,18 @@ def plan_scene(
     tiers = [voxels] + ([_pushed(voxels)] if config.push_scene and len(voxels.scene) else [])
     failures: list[tuple[int, str]] = []
     tried = 0
+    rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
+    reached = [
+        (robot.tcp_pose(q)[:3, :3].copy(), q)
+        for q in _reaching(robot.chain, centre, start_q, rng, config.orientation_samples)
+    ]
+    candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
+                                  config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
     for used in tiers:
-        transit = CollisionChecker(robot, _map_obstacles(used.transit()) + fences)
-        approach = CollisionChecker(robot, _map_obstacles(used.approach()) + fences)
+        transit = CollisionChecker(robot, used.obstacles(True) + fences)
+        approach = CollisionChecker(robot, used.obstacles(False) + fences)
         lap("occupancy")
-        found = _plan_tier(
-            robot, config, transit, approach, used, clouds[chosen], centre, camera, start_q, lap, target_id
-        )
+        found = _plan_tier(robot, config, transit, approach, used, start_q, candidates, reached, rng, lap, target_id)
         for checker in (transit, approach):
             checks[0] += checker.checks
             checks[1] += checker.seconds
@@ -340,11 +378,6 @@ def plan_scene(
 
 def _pushed(voxels: ObstacleVoxels) -> ObstacleVoxels:
     return replace(voxels, scene_pushed=True)
-
-
-def _map_obstacles(occupancy: OccupancyMap) -> list[Obstacle]:
-    octree = occupancy.octree()
-    return [Obstacle("occupancy", octree, np.eye(4))] if octree is not None else []
 
 
 @dataclass(frozen=True, eq=False)
@@ -366,53 +399,60 @@ def _plan_tier(
     transit: CollisionChecker,
     approach: CollisionChecker,
     voxels: ObstacleVoxels,
-    target: np.ndarray,
-    centre: np.ndarray,
-    camera: np.ndarray,
     start_q: np.ndarray,
+    candidates: list[GraspCandidate],
+    reached: list[tuple[np.ndarray, np.ndarray]],
+    rng: np.random.Generator,
     lap,
     target_id: int,
 ) -> _Found:
-    """Grasp candidates, IK, approach and path with one pair of maps (transit, approach)."""
+    """Grasp candidates, IK, closing, approach and path with one pair of maps (transit, approach)."""
     transit.set_opening(config.max_opening_m)
     hits = transit.collisions(start_q)
     if hits:
         return _Found(-2, f"the start configuration is in collision ({'; '.join(hits)})", 0)
-    rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
-    reached = [
-        (robot.tcp_pose(q)[:3, :3].copy(), q)
-        for q in _reaching(robot, centre, start_q, rng, config.orientation_samples)
-    ]
-    candidates = grasp_candidates(
-        target,
-        voxels.approach_points(),
-        camera,
-        robot.gripper,
-        config.max_opening_m,
-        config.jaw_clearance_m,
-        config.approach_m,
-        config.max_approach_deg,
-        centre=centre,
-        reached=reached,
-    )
-    lap("grasp")
     if not candidates:
         return _Found(
             -1, f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", 0
         )
-    step = _step_rad(robot, config)
+    # A reaching configuration's own grasp is solved already: one check says whether it is free, and
+    # the free ones go first, best ranked first (a search like the reachability one, within the samples).
+    free = []
+    for grasp in candidates:
+        if grasp.exact:
+            approach.set_opening(grasp.opening_m)
+            if approach.is_valid(grasp.seed_q):
+                free.append(grasp)
+    points = voxels.approach_points()
+    others = [g for g in candidates if not g.exact]
+    candidates = (rank_grasps(free, points, robot.gripper, config.approach_m)
+                  + rank_grasps(others, points, robot.gripper, config.approach_m))[: config.grasp_tries]  # fmt: skip
+    lap("grasp")
+    solutions = _grasp_solutions(robot.chain, candidates, reached, start_q, rng, config)
+    step = step_rad(robot, config)
     best, reasons = 0, []
     tried = 0
-    for tried, grasp in enumerate(candidates[: config.grasp_tries], start=1):
+    for tried, (grasp, found) in enumerate(zip(candidates, solutions), start=1):
         for checker in (transit, approach):
             checker.set_opening(grasp.opening_m)
-        line = straight_approach(robot, approach, grasp, start_q if grasp.seed_q is None else grasp.seed_q, rng, config)
-        lap("ik")
-        if isinstance(line, tuple):
-            best = max(best, line[0])
-            reasons.append(line[1])
+        valid = next((q for q in found if approach.is_valid(q)), None)
+        if valid is None or not approach.closes_clear(valid, grasp.opening_m, grasp.width_m):
+            lap("ik")
+            best = max(best, 1 if len(found) else 0)
+            reasons.append(
+                "grasp pose: no joint values within the limits reach the pose"
+                if not len(found)
+                else f"grasp pose: {len(found)} solutions found, every one in collision"
+                if valid is None
+                else "the closing jaws squeeze an obstacle"
+            )
             continue
+        line = _approach_line(robot, approach, grasp, valid, config, step)
+        lap("ik")
         best = max(best, 2)
+        if line is None:
+            reasons.append("the straight approach is blocked or leaves the joint limits")
+            continue
         if not transit.is_valid(line[0]):
             reasons.append("the pre-grasp is in collision with the target's map")
             continue
@@ -425,82 +465,77 @@ def _plan_tier(
     return _Found(best, f"berry {target_id}: no grasp of {tried} tried can be reached: {_most_common(reasons)}", tried)
 
 
-def straight_approach(
-    robot: Z1,
-    checker: CollisionChecker,
-    grasp: GraspCandidate,
+def _grasp_solutions(
+    chain: Chain,
+    candidates: list[GraspCandidate],
+    reached: list[tuple[np.ndarray, np.ndarray]],
     start_q: np.ndarray,
     rng: np.random.Generator,
     config: PlanConfig,
-) -> np.ndarray | tuple[int, str]:
-    """(k, 6) joint values along the straight approach to ``grasp``, pre-grasp first and grasp last,
-    each valid for ``checker`` and the motions between them too (IK from ``start_q``, then
-    ``config.ik_restarts`` random starts); or (rank, reason) when there is none (rank: the index in
-    SEARCH_CAUSES of how far it got)."""
-    step = _step_rad(robot, config)
-    grasp_ik = solve_ik(
-        robot,
-        grasp.pose,
-        start_q,
-        rng,
-        config.ik_restarts,
-        time_limit_s=config.ik_time_s,
-        rotation_tol_rad=config.ik_rotation_tol_rad,
-        accept=checker.is_valid,
-    )
-    if grasp_ik.q is None:
-        return (1 if grasp_ik.rejected else 0), f"grasp pose: {grasp_ik.reason}"
-    steps = max(int(np.ceil(config.approach_m / config.approach_step_m)), 1)
-    path = [grasp_ik.q]
-    for s in range(1, steps + 1):  # backwards from the grasp, so each solve starts next to the last
-        pose = grasp.pose.copy()
-        pose[:3, 3] -= grasp.pose[:3, 0] * config.approach_m * s / steps
-        ik = solve_ik(
-            robot,
-            pose,
-            path[-1],
-            rng,
-            restarts=0,
-            time_limit_s=config.ik_time_s,
-            rotation_tol_rad=config.ik_rotation_tol_rad,
-            accept=checker.is_valid,
-        )
-        if ik.q is None or not checker.motion_valid(path[-1], ik.q, step):
-            return 2, "the straight approach is blocked or leaves the joint limits"
-        path.append(ik.q)
-    return np.array(path[::-1])
-
-
-def _reaching(
-    robot: Z1, point: np.ndarray, start_q: np.ndarray, rng: np.random.Generator, count: int
 ) -> list[np.ndarray]:
-    """Joint values putting the TCP at ``point`` (orientation free), from ``start_q`` and then
-    ``count - 1`` random starts; the starts that do not converge give none."""
-    starts = [start_q] + [rng.uniform(robot.lower, robot.upper) for _ in range(count - 1)] if count else []
-    return [q for q in (position_ik(robot, point, s) for s in starts) if q is not None]
+    """Per candidate, the (k, 6) IK solutions of its grasp pose, in the order of their starts: a
+    reaching configuration's own grasp its joint values alone; any other from the joint values of
+    its approach's reaching configuration (or of the one whose approach is nearest, else the start
+    pose), then ``config.ik_restarts`` random starts, every candidate solved at once."""
+    directions = np.array([r[:, 0] for r, _ in reached]).reshape(-1, 3)
+    solve = [k for k, grasp in enumerate(candidates) if not grasp.exact]
+    starts = []
+    for k in solve:
+        grasp = candidates[k]
+        if grasp.seed_q is not None:
+            seed = grasp.seed_q
+        elif len(reached):
+            seed = reached[int(np.argmax(directions @ grasp.pose[:3, 0]))][1]
+        else:
+            seed = start_q
+        starts.append([seed, *rng.uniform(chain.lower, chain.upper, (config.ik_restarts, 6))])
+    out = [np.asarray(grasp.seed_q)[None] for grasp in candidates]
+    if solve:
+        goals = np.repeat(np.array([candidates[k].pose for k in solve]), config.ik_restarts + 1, axis=0)
+        q, converged = solve_batch(chain, np.array(starts).reshape(-1, 6), goals[:, :3, 3], goals[:, :3, :3],
+                                   rotation_tol_rad=config.ik_rotation_tol_rad)  # fmt: skip
+        q, converged = q.reshape(len(solve), -1, 6), converged.reshape(len(solve), -1)
+        for row, k in enumerate(solve):
+            out[k] = q[row][converged[row]]
+    return out
 
 
-def position_ik(
-    robot: Z1, point: np.ndarray, q: np.ndarray, iterations: int = 40, tol_m: float = 5e-4
+def _approach_line(
+    robot: Z1, checker: CollisionChecker, grasp: GraspCandidate, q: np.ndarray, config: PlanConfig, step: float
 ) -> np.ndarray | None:
-    """Joint values within the limits putting the TCP at ``point`` (3,), its orientation free
-    (damped least squares on the position rows from ``q``), or None when they do not converge."""
-    pin, model, data, frame = robot.pin, robot.model, robot.data, robot.tcp_frame
-    q = np.clip(np.asarray(q, np.float64), robot.lower, robot.upper)
-    for _ in range(iterations):
-        pin.computeJointJacobians(model, data, q)
-        pin.updateFramePlacement(model, data, frame)
-        error = point - data.oMf[frame].translation
-        if np.linalg.norm(error) < tol_m:
-            return q
-        jacobian = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
-        q = np.clip(
-            q + jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + 1e-4 * np.eye(3), error), robot.lower, robot.upper
-        )
-    return None
+    """(k, 6) joint values along the straight approach to ``grasp`` (at joint values ``q``),
+    pre-grasp first and grasp last, every ``approach_step_m`` solved from ``q`` at once; None unless
+    each converges, stays near its neighbour, and it and the motion to it are valid for ``checker``."""
+    steps = max(int(np.ceil(config.approach_m / config.approach_step_m)), 1)
+    back = config.approach_m * np.arange(1, steps + 1) / steps
+    positions = grasp.pose[:3, 3] - back[:, None] * grasp.pose[:3, 0]
+    rotations = np.broadcast_to(grasp.pose[:3, :3], (steps, 3, 3))
+    line, converged = solve_batch(
+        robot.chain, np.tile(q, (steps, 1)), positions, rotations, rotation_tol_rad=config.ik_rotation_tol_rad
+    )
+    if not converged.all():
+        return None
+    path = np.concatenate([q[None], line])
+    # A step of the TCP this short moves no joint far: a jump is another IK branch, not this line.
+    if np.abs(np.diff(path, axis=0)).max() > _LINE_JUMP_RAD:
+        return None
+    for a, b in zip(path[:-1], path[1:]):
+        if not (checker.is_valid(b) and checker.motion_valid(a, b, step)):
+            return None
+    return path[::-1].copy()
 
 
-def _step_rad(robot: Z1, config: PlanConfig) -> float:
+def _reaching(chain: Chain, point: np.ndarray, start_q: np.ndarray, rng: np.random.Generator, count: int) -> np.ndarray:
+    """(k, 6) joint values putting the TCP at ``point`` (orientation free), from ``start_q`` and
+    ``count - 1`` random starts, solved at once; the starts that do not converge give none."""
+    if not count:
+        return np.empty((0, 6))
+    starts = np.concatenate([start_q[None], rng.uniform(chain.lower, chain.upper, (count - 1, 6))])
+    q, converged = solve_batch(chain, starts, np.tile(point, (count, 1)), iterations=40)
+    return q[converged]
+
+
+def step_rad(robot: Z1, config: PlanConfig) -> float:
     return config.resolution * float(np.linalg.norm(robot.upper - robot.lower))
 
 

@@ -29,7 +29,8 @@ import numpy as np
 from stbtools.config import Range, check_config
 from stbtools.plan.collision import CollisionChecker, Obstacle
 from stbtools.plan.grasp import GraspCandidate
-from stbtools.plan.planner import PlanConfig, joint_path, position_ik, straight_approach
+from stbtools.plan.ik import solve_ik
+from stbtools.plan.planner import PlanConfig, joint_path, step_rad
 from stbtools.plan.robot import Z1, Gripper
 from stbtools.plan.world import BERRY_KINDS, PLANT_KINDS, World
 
@@ -116,7 +117,7 @@ def reachable(
         if not final.is_valid(q):
             stopped.append("the grasp touches another berry, a support or the arm itself")
             continue
-        if not _closes_clear(final, q, opening, float(np.ptp(fruit @ pose[:3, 1]))):
+        if not final.closes_clear(q, opening, float(np.ptp(fruit @ pose[:3, 1]))):
             stopped.append("the closing jaws squeeze another berry")
             continue
         line = straight_approach(robot, final, GraspCandidate(pose, opening, 0.0, 0.0, 0.0), q, rng, line_config)
@@ -134,16 +135,67 @@ def reachable(
     return verdict(False, f"{common} ({stopped.count(common)} of {config.reach_samples} grasps)", config.reach_samples)
 
 
-def _closes_clear(checker: CollisionChecker, q: np.ndarray, opening: float, held: float, step_m: float = 0.001) -> bool:
-    """Whether the jaws at ``q`` close from ``opening`` to ``held`` (every ``step_m``) touching
-    nothing ``checker`` holds."""
-    steps = max(int(np.ceil((opening - held) / step_m)), 1)
-    try:
-        return all(_valid_at(checker, q, w) for w in np.linspace(opening, min(held, opening), steps + 1)[1:])
-    finally:
-        checker.set_opening(opening)
+def straight_approach(
+    robot: Z1,
+    checker: CollisionChecker,
+    grasp: GraspCandidate,
+    start_q: np.ndarray,
+    rng: np.random.Generator,
+    config: PlanConfig,
+) -> np.ndarray | tuple[int, str]:
+    """(k, 6) joint values along the straight approach to ``grasp``, pre-grasp first and grasp last,
+    each valid for ``checker`` and the motions between them too (IK from ``start_q``, then
+    ``config.ik_restarts`` random starts); or (rank, reason) when there is none (rank: the index in
+    SEARCH_CAUSES of how far it got)."""
+    step = step_rad(robot, config)
+    grasp_ik = solve_ik(
+        robot,
+        grasp.pose,
+        start_q,
+        rng,
+        config.ik_restarts,
+        time_limit_s=config.ik_time_s,
+        rotation_tol_rad=config.ik_rotation_tol_rad,
+        accept=checker.is_valid,
+    )
+    if grasp_ik.q is None:
+        return (1 if grasp_ik.rejected else 0), f"grasp pose: {grasp_ik.reason}"
+    steps = max(int(np.ceil(config.approach_m / config.approach_step_m)), 1)
+    path = [grasp_ik.q]
+    for s in range(1, steps + 1):  # backwards from the grasp, so each solve starts next to the last
+        pose = grasp.pose.copy()
+        pose[:3, 3] -= grasp.pose[:3, 0] * config.approach_m * s / steps
+        ik = solve_ik(
+            robot,
+            pose,
+            path[-1],
+            rng,
+            restarts=0,
+            time_limit_s=config.ik_time_s,
+            rotation_tol_rad=config.ik_rotation_tol_rad,
+            accept=checker.is_valid,
+        )
+        if ik.q is None or not checker.motion_valid(path[-1], ik.q, step):
+            return 2, "the straight approach is blocked or leaves the joint limits"
+        path.append(ik.q)
+    return np.array(path[::-1])
 
 
-def _valid_at(checker: CollisionChecker, q: np.ndarray, opening: float) -> bool:
-    checker.set_opening(opening)
-    return checker.is_valid(q)
+def position_ik(
+    robot: Z1, point: np.ndarray, q: np.ndarray, iterations: int = 40, tol_m: float = 5e-4
+) -> np.ndarray | None:
+    """Joint values within the limits putting the TCP at ``point`` (3,), its orientation free
+    (damped least squares on the position rows from ``q``), or None when they do not converge."""
+    pin, model, data, frame = robot.pin, robot.model, robot.data, robot.tcp_frame
+    q = np.clip(np.asarray(q, np.float64), robot.lower, robot.upper)
+    for _ in range(iterations):
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacement(model, data, frame)
+        error = point - data.oMf[frame].translation
+        if np.linalg.norm(error) < tol_m:
+            return q
+        jacobian = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+        q = np.clip(
+            q + jacobian.T @ np.linalg.solve(jacobian @ jacobian.T + 1e-4 * np.eye(3), error), robot.lower, robot.upper
+        )
+    return None

@@ -9,7 +9,7 @@ approach direction, y the closing direction (the jaws move along it) and z = x c
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -63,13 +63,67 @@ class Gripper:
 
     def boxes(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """(name, size (3,), centre (3,)) of each box in the jaw-pivot frame, metres."""
-        half_gap = self.opening_m / 2 + self.finger_thickness_m / 2
         finger = np.array([self.finger_length_m, self.finger_thickness_m, self.finger_height_m])
+        palm = ("palm", np.array([PIVOT_X_M, self.palm_width_m, self.palm_height_m]), np.array([-PIVOT_X_M / 2, 0, 0]))
+        return [palm, *((name, finger, centre) for name, centre in self.finger_centres(self.opening_m))]
+
+    def finger_centres(self, opening_m: float) -> list[tuple[str, np.ndarray]]:
+        """(name, centre (3,)) of each finger box in the jaw-pivot frame opened to ``opening_m``, metres."""
+        half_gap = opening_m / 2 + self.finger_thickness_m / 2
         return [
-            ("palm", np.array([PIVOT_X_M, self.palm_width_m, self.palm_height_m]), np.array([-PIVOT_X_M / 2, 0, 0])),
-            ("finger_left", finger, np.array([self.finger_length_m / 2, half_gap, 0.0])),
-            ("finger_right", finger, np.array([self.finger_length_m / 2, -half_gap, 0.0])),
+            ("finger_left", np.array([self.finger_length_m / 2, half_gap, 0.0])),
+            ("finger_right", np.array([self.finger_length_m / 2, -half_gap, 0.0])),
         ]
+
+
+class Chain:
+    """The arm's serial chain as arrays, to move many configurations at once (numpy, batched): the
+    same pinocchio model, read once (joint placements, revolute axes, the TCP frame's placement).
+
+    Hundreds of IK starts in lock-step cost about what one start costs in a Python loop over
+    pinocchio calls (which is where a plan's time went)."""
+
+    def __init__(self, model, tcp_frame: int):
+        self.lower, self.upper = model.lowerPositionLimit.copy(), model.upperPositionLimit.copy()
+        self.offsets, self.rotations, self.axes = [], [], []
+        for joint in range(1, model.njoints):
+            if model.parents[joint] != joint - 1 or model.joints[joint].shortname()[-2:] not in ("RX", "RY", "RZ"):
+                raise ValueError("Chain handles a serial chain of revolute joints about x, y or z")
+            self.offsets.append(model.jointPlacements[joint].translation.copy())
+            self.rotations.append(model.jointPlacements[joint].rotation.copy())
+            self.axes.append("XYZ".index(model.joints[joint].shortname()[-1]))
+        tcp = model.frames[tcp_frame]
+        if tcp.parentJoint != model.njoints - 1:
+            raise ValueError("the TCP frame must ride on the last joint")
+        self.tcp_offset = tcp.placement.translation.copy()
+        self.tcp_rotation = tcp.placement.rotation.copy()
+
+    def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """TCP rotations (n, 3, 3) and positions (n, 3) at (n, 6) joint values ``q``, with every
+        joint's origin (n, 6, 3) and axis (n, 6, 3) in the base frame (for the Jacobian)."""
+        q = np.asarray(q, np.float64)
+        n = len(q)
+        rotation = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        position = np.zeros((n, 3))
+        origins, axes = np.empty((n, len(self.axes), 3)), np.empty((n, len(self.axes), 3))
+        for j, (offset, fixed, axis) in enumerate(zip(self.offsets, self.rotations, self.axes)):
+            position = position + rotation @ offset
+            rotation = rotation @ fixed
+            origins[:, j], axes[:, j] = position, rotation[:, :, axis]
+            # Rotating about the local axis mixes the other two columns.
+            a, b = [(1, 2), (2, 0), (0, 1)][axis]
+            c, s = np.cos(q[:, j])[:, None], np.sin(q[:, j])[:, None]
+            col_a, col_b = rotation[:, :, a].copy(), rotation[:, :, b].copy()
+            rotation[:, :, a] = c * col_a + s * col_b
+            rotation[:, :, b] = c * col_b - s * col_a
+        return rotation @ self.tcp_rotation, position + rotation @ self.tcp_offset, origins, axes
+
+    def poses(self, q: np.ndarray) -> np.ndarray:
+        """(n, 4, 4) TCP poses at (n, 6) joint values."""
+        rotation, position, _, _ = self.forward(q)
+        out = np.broadcast_to(np.eye(4), (len(rotation), 4, 4)).copy()
+        out[:, :3, :3], out[:, :3, 3] = rotation, position
+        return out
 
 
 class Z1:
@@ -108,21 +162,24 @@ class Z1:
         self.geometry_data = self.geometry.createData()
         self.lower = self.model.lowerPositionLimit.copy()
         self.upper = self.model.upperPositionLimit.copy()
+        self._low, self._high = self.lower - 1e-9, self.upper + 1e-9
         self.shape_names = [g.name for g in self.geometry.geometryObjects]
         self.shape_joints = np.array([g.parentJoint for g in self.geometry.geometryObjects])
         self.shapes = [g.geometry for g in self.geometry.geometryObjects]
+        self.chain = Chain(self.model, self.tcp_frame)
+        placement = frame.placement  # the jaw pivot relative to joint6
+        self._pivot = (placement.rotation.copy(), placement.translation.copy())
 
     def finger_placements(self, opening_m: float) -> dict[str, object]:
         """Placements (pinocchio ``SE3``, relative to joint6) of the finger boxes opened to ``opening_m``."""
-        pin = self.pin
-        frame = self.model.frames[self.model.getFrameId(PIVOT_FRAME)]
-        boxes = replace(self.gripper, opening_m=opening_m).boxes()
+        rotation, origin = self._pivot
         return {
-            name: frame.placement * pin.SE3(np.eye(3), centre) for name, _, centre in boxes if name.startswith("finger")
+            name: self.pin.SE3(rotation, origin + rotation @ centre)
+            for name, centre in self.gripper.finger_centres(opening_m)
         }
 
     def within_limits(self, q: np.ndarray) -> bool:
-        return bool(np.all(q >= self.lower - 1e-9) and np.all(q <= self.upper + 1e-9))
+        return not bool(((q < self._low) | (q > self._high)).any())
 
     def tcp_pose(self, q: np.ndarray) -> np.ndarray:
         """(4, 4) TCP pose in the base frame at joint values ``q``."""

@@ -17,7 +17,7 @@ frame. Two sources:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -85,11 +85,14 @@ class World:
 
 @dataclass(frozen=True, eq=False)
 class Capture:
-    """One sensed view: ``visible`` (n, 3) points of each detected berry by id, and ``rest`` (m, 3)
-    the other points near the berries (leaves, stems, calyces), camera frame, metres."""
+    """One sensed view: ``visible`` (n, 3) points of each detected berry by id, ``rest`` (m, 3)
+    the other points near the berries (leaves, stems, calyces), and ``undetected`` the points under
+    each berry mask that is no detection (too few pixels, or too few points with depth: a berry
+    seen but not measured), by id; camera frame, metres."""
 
     visible: dict[int, np.ndarray]
     rest: np.ndarray
+    undetected: dict[int, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -165,12 +168,17 @@ def sense(source: SceneSource, world: World, min_pixels: int, sensed: bool = Tru
             berry_pixels |= m.mask
     pixels = denoised.pixels()
     rest = denoised.cloud(pixels[~berry_pixels.ravel()[pixels]]).points
+    undetected = {
+        m.id: denoised.cloud(pixels[m.mask.ravel()[pixels]]).points
+        for m in masks
+        if m.mask is not None and m.id not in visible
+    }
     if visible and len(rest):
         centroids = np.array([v.mean(axis=0) for v in visible.values()])
         rest = rest[cKDTree(centroids).query(rest, distance_upper_bound=crop_m)[0] <= crop_m]
     else:
         rest = np.empty((0, 3))
-    return Capture(visible, rest)
+    return Capture(visible, rest, {i: v for i, v in undetected.items() if len(v)})
 
 
 def _synth_world(source: SceneSource, oracle_points: int) -> World:
