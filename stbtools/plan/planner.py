@@ -61,6 +61,9 @@ class PlanConfig:
     margin_m: float = 0.0
     """Safety margin the occupancy map (and every support) is inflated by, metres (0: the voxels
     holding points; the grasps are ranked by their clearance, so the roomiest are tried first)."""
+    safe_margin_m: float = 0.003
+    """A wider margin tried first (then ``margin_m``): a grasp that keeps this far from every
+    obstacle is preferred to a tighter one, as the clouds are not the truth, metres."""
     include_scene_cloud: bool = True
     """Also make the scene's other points (its scene_cloud, if any: leaves, stems) obstacles."""
     push_scene: bool = True
@@ -140,7 +143,8 @@ class ObstacleVoxels:
     supports: tuple[Support, ...]
     scene_pushed: bool = False
     _octrees: dict = field(default_factory=dict, repr=False)
-    """Each group's coal octree once built (shared by the pushed copy: the groups do not change)."""
+    """Each group's coal octree by (group, margin) once built (shared by the copies of other tiers:
+    the groups do not change)."""
 
     def transit(self) -> OccupancyMap:
         """The map on the way to the pre-grasp: every obstacle and the target, inflated."""
@@ -155,10 +159,11 @@ class ObstacleVoxels:
         group (the union of the groups inflated is the union of each inflated)."""
         out = []
         for name in self._names(with_target):
-            if name not in self._octrees:
-                self._octrees[name] = inflate(getattr(self, name), self.voxel_size_m, self.margin_m).octree()
-            if self._octrees[name] is not None:
-                out.append(Obstacle(f"occupancy {name}", self._octrees[name], np.eye(4)))
+            key = (name, self.margin_m)
+            if key not in self._octrees:
+                self._octrees[key] = inflate(getattr(self, name), self.voxel_size_m, self.margin_m).octree()
+            if self._octrees[key] is not None:
+                out.append(Obstacle(f"occupancy {name}", self._octrees[key], np.eye(4)))
         return out
 
     def approach_points(self, spacing_m: float = 0.005) -> np.ndarray:
@@ -347,7 +352,10 @@ def plan_scene(
         return result("the start configuration is outside the joint limits", "start_invalid", target_id)
     camera = robot.camera_to_base[:3, 3]
     centre = estimate_centre(clouds[chosen], camera, config)
-    tiers = [voxels] + ([_pushed(voxels)] if config.push_scene and len(voxels.scene) else [])
+    # Safest first: with the wider margin, then the scene cloud pushed; then both again with the margin.
+    pushes = [False] + ([True] if config.push_scene and len(voxels.scene) else [])
+    margins = sorted({config.safe_margin_m, config.margin_m}, reverse=True)
+    tiers = [replace(voxels, margin_m=m, scene_pushed=p) for m in margins for p in pushes]
     failures: list[tuple[int, str]] = []
     tried = 0
     rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
@@ -369,15 +377,11 @@ def plan_scene(
         if found.trajectory is not None:
             return result("", "", target_id, found.grasp, found.trajectory, found.pregrasp, tried, centre, used)
         failures.append((found.rank, found.reason))
-        if found.rank < 0:  # the start or the target itself is the problem: pushing leaves does not help
+        if found.rank == -1:  # the target itself is the problem: no tier helps
             break
     rank, reason = max(failures, key=lambda f: f[0])
     cause = {-2: "start_invalid", -1: "no_grasp"}.get(rank) or SEARCH_CAUSES[rank]
     return result(reason, cause, target_id, tried=tried, centre=centre)
-
-
-def _pushed(voxels: ObstacleVoxels) -> ObstacleVoxels:
-    return replace(voxels, scene_pushed=True)
 
 
 @dataclass(frozen=True, eq=False)
