@@ -46,6 +46,11 @@ def test_partial_clouds_see_only_the_front_and_the_oracle_everything():
     assert [b.id for b in condition_scene(world, capture, "partial").berries] == [1]
     assert [b.id for b in condition_scene(world, capture, "partial_centred").berries] == [1]
     assert [b.id for b in condition_scene(world, capture, "oracle").berries] == [1, 2]
+    # A berry seen without a detection (its few points under a mask) stays an obstacle, never in the oracle twice.
+    seen = Capture(visible, np.empty((0, 3)), {2: truth.berries[1].surface_points(20)})
+    for condition in ("partial", "partial_centred"):
+        assert [(b.id, len(b.points)) for b in condition_scene(world, seen, condition).berries][1] == (2, 20)
+    assert [b.id for b in condition_scene(world, seen, "oracle").berries] == [1, 2]
 
 
 def test_sensed_partials_are_noisy_rimless_and_seeded():

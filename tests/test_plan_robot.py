@@ -110,3 +110,29 @@ def test_camera_to_base_must_be_rigid():
         check_rigid(np.diag([2.0, 1.0, 1.0, 1.0]), "camera_to_base", "scene.json")
     with pytest.raises(InputError, match="4x4"):
         check_rigid(np.eye(3), "camera_to_base", "scene.json")
+
+
+def test_batched_chain_matches_pinocchio_and_solves_many_poses_at_once(robot):
+    from stbtools.plan.ik import solve_batch
+
+    rng = np.random.default_rng(4)
+    q = rng.uniform(robot.lower, robot.upper, (50, 6))
+    poses = robot.chain.poses(q)
+    assert max(np.abs(poses[i] - robot.tcp_pose(q[i])).max() for i in range(50)) < 1e-12
+    rotation, position, origins, axes = robot.chain.forward(q[:1])
+    jacobian = robot.pin.computeFrameJacobian(
+        robot.model, robot.data, q[0], robot.tcp_frame, robot.pin.LOCAL_WORLD_ALIGNED
+    )
+    assert np.allclose(jacobian[:3], np.cross(axes[0], position[0] - origins[0]).T)
+    assert np.allclose(jacobian[3:], axes[0].T)
+    # Poses reachable by construction, from the ready pose: most converge, and each that does is the pose.
+    truth = robot.chain.poses(rng.uniform(robot.lower * 0.8, robot.upper * 0.8, (40, 6)))
+    solved, converged = solve_batch(robot.chain, np.tile(READY_Q, (40, 1)), truth[:, :3, 3], truth[:, :3, :3])
+    assert converged.mean() > 0.6
+    reached = robot.chain.poses(solved[converged])
+    assert np.abs(reached[:, :3, 3] - truth[converged, :3, 3]).max() < 5e-4
+    assert all(robot.within_limits(s) for s in solved)
+    # Position only: the TCP at a point, any orientation.
+    point = robot.tcp_pose(np.array(READY_Q))[:3, 3] + [0.05, 0.02, -0.03]
+    at, ok = solve_batch(robot.chain, rng.uniform(robot.lower, robot.upper, (30, 6)), np.tile(point, (30, 1)))
+    assert ok.sum() > 5 and np.abs(robot.chain.poses(at[ok])[:, :3, 3] - point).max() < 5e-4

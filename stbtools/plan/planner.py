@@ -423,7 +423,7 @@ def _plan_tier(
     # the free ones go first, best ranked first (a search like the reachability one, within the samples).
     free = []
     for grasp in candidates:
-        if grasp.exact:
+        if grasp.exact and grasp.seed_q is not None:
             approach.set_opening(grasp.opening_m)
             if approach.is_valid(grasp.seed_q):
                 free.append(grasp)
