@@ -145,6 +145,7 @@ def align_folder(
     sources = [Path(src), template_file, *([init] if init else [])]
     folder = OutputFolder(out, "annotate-align", to_dict(config), overwrite, inputs=sources)
     align = config.align
+    recorded = to_dict(align)  # what every sample's record says of the config: made once per batch
 
     def process(sample: Sample) -> list[str]:
         cloud = sample.inputs[0]
@@ -154,15 +155,22 @@ def align_folder(
             alignment = align_with_prior(partial, template, completer, align, config.seed, source=cloud)
         else:
             alignment = align_template(partial, template, align, config.seed, pose, source=cloud)
-        return write_alignment(folder.root, cloud, partial, alignment, template, config)
+        return write_alignment(folder.root, cloud, partial, alignment, template, config, recorded)
 
     return run_batch(samples, process, folder, on_outcome)
 
 
 def write_alignment(
-    root: Path, cloud: Path, partial: np.ndarray, alignment: Alignment, template: Template, config: AnnotateConfig
+    root: Path,
+    cloud: Path,
+    partial: np.ndarray,
+    alignment: Alignment,
+    template: Template,
+    config: AnnotateConfig,
+    align_config: dict | None = None,
 ) -> list[str]:
-    """Write ``<stem>.npz`` then ``<stem>.json`` into ``root``; returns their names."""
+    """Write ``<stem>.npz`` then ``<stem>.json`` into ``root``; returns their names.
+    ``align_config`` is ``to_dict(config.align)``, when the caller has it already."""
     stem = cloud.stem
     write_pair(root / f"{stem}.npz", CompletionPair(partial, alignment.apply(template), alignment.transform))
     write_json(
@@ -171,7 +179,7 @@ def write_alignment(
             "sample": stem,
             "input": cloud.name,
             **alignment.as_dict(),
-            "config": to_dict(config.align),
+            "config": to_dict(config.align) if align_config is None else align_config,
             "seed": config.seed,
         },
     )
@@ -222,7 +230,9 @@ def check_pair(
         raise InputError("no ground truth ('model_pcd_transformed') to check", source)
     partial = check_berry_cloud(pair.partial, source)
     gt = make_template(pair.complete, source=source)  # outward normals of the complete cloud
-    d_partial, _ = nearest_distances(partial, gt.points)
+    # The partial's distances to the ground truth, in the ground truth's own tree, which the
+    # alignment below uses too (any tree gives the same, exact distances).
+    d_partial = gt.tree.query(partial)[0]
     record: dict[str, Any] = {
         "partial_to_gt_mean_m": float(d_partial.mean()),
         "partial_to_gt_p90_m": float(np.percentile(d_partial, 90)),

@@ -69,6 +69,37 @@ def hash_files(paths: Iterable[Path]) -> str:
     return digest.hexdigest()
 
 
+# Marks the inputs hash of :func:`hash_inputs`; logs of earlier releases hold :func:`hash_files`.
+_INPUTS_HASH = b"stbtools inputs: name and sha256 of each file\0"
+
+
+def _file_digest(path: Path) -> bytes:
+    """The sha256 of one input's bytes; :class:`InputError` as :func:`hash_files` gives."""
+    try:
+        if not path.is_file():  # a FIFO or a device would block or never end
+            raise InputError("no such file" if not path.exists() else "not a regular file", path)
+        with open(path, "rb") as handle:
+            return hashlib.file_digest(handle, "sha256").digest()
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+
+
+def hash_inputs(paths: Iterable[Path], digests: dict[Path, bytes] | None = None) -> str:
+    """The hash of a sample's inputs that its log line records: sha256 over each input's name and
+    the sha256 of its bytes, in order. ``digests`` keeps each file's digest, so that a file that
+    every sample of a batch reads (a COCO file, a template, camera.json) is read and hashed once
+    per batch, not once per sample (which grew with the batch for a COCO file of every frame)."""
+    digest = hashlib.sha256(_INPUTS_HASH)
+    for path in paths:
+        file_digest = None if digests is None else digests.get(path)
+        if file_digest is None:
+            file_digest = _file_digest(path)
+            if digests is not None:
+                digests[path] = file_digest
+        digest.update(os.fsencode(path.name) + b"\0" + file_digest)
+    return digest.hexdigest()
+
+
 def hash_bytes(path: Path) -> str:
     """sha256 of one file's bytes."""
     with open(path, "rb") as handle:
@@ -588,13 +619,21 @@ def run_batch(
         first[sample.id] = sample
     hashes = {}
     outcomes: dict[str, Outcome] = {}
+    digests: dict[Path, bytes] = {}  # each input file hashed once, however many samples read it
     for sample in samples:
         try:
             if (problem := name_problem(sample.id)) is not None:
                 raise InputError(
                     f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None
                 )
-            hashes[sample.id] = hash_files(sample.inputs)
+            hashes[sample.id] = hash_inputs(sample.inputs, digests)
+            record = output.records.get(sample.id)
+            if record is not None and record["status"] == "done" and record["inputs"] != hashes[sample.id]:
+                # Logs of earlier releases record hash_files: a sample whose inputs are unchanged
+                # keeps that hash, so that such a folder still resumes.
+                legacy = hash_files(sample.inputs)
+                if legacy == record["inputs"]:
+                    hashes[sample.id] = legacy
         except StbError as exc:
             hashes[sample.id] = ""
             outcomes[sample.id] = Outcome(sample.id, "failed", message=str(exc))

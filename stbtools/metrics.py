@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from stbtools.errors import InputError
 from stbtools.geometry import farthest_point_sample
@@ -42,6 +41,10 @@ DEFINITIONS: dict[str, str] = {
 # The tree's leaf size and build options, measured fastest for 16k vs 16k berry-sized clouds on
 # one core (bench/bench_metrics.py); any values give the same, exact distances.
 _LEAFSIZE = 32
+# From this many points in both clouds together, querying in tree order pays for its reordering
+# (measured: 5 to 10 % slower at 893 + 893 points, a completion and its ground truth; 4 % faster
+# at 2048 + 2048; 9 % at 16,384 + 16,384). Both orders give the same, exact distances.
+_ORDERED_FROM = 4096
 
 
 def _points(points: np.ndarray, name: str) -> np.ndarray:
@@ -60,10 +63,19 @@ def _points(points: np.ndarray, name: str) -> np.ndarray:
     return array
 
 
-def _nearest(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Both directed nearest distances of validated float64 clouds."""
-    tree_a = cKDTree(a, leafsize=_LEAFSIZE, balanced_tree=False)
-    tree_b = cKDTree(b, leafsize=_LEAFSIZE, balanced_tree=False)
+def _tree(points: np.ndarray):
+    from scipy.spatial import cKDTree  # here: scipy.spatial takes a quarter of a second to import
+
+    return cKDTree(points, leafsize=_LEAFSIZE, balanced_tree=False)
+
+
+def _nearest(a: np.ndarray, b: np.ndarray, tree_b=None) -> tuple[np.ndarray, np.ndarray]:
+    """Both directed nearest distances of validated float64 clouds; ``tree_b``, b's tree when the
+    caller has it (any tree of b gives the same, exact distances)."""
+    tree_a = _tree(a)
+    tree_b = _tree(b) if tree_b is None else tree_b
+    if len(a) + len(b) < _ORDERED_FROM:
+        return tree_b.query(a, workers=1)[0], tree_a.query(b, workers=1)[0]
     # Each cloud is queried in its own tree's order (tree.indices): consecutive queries are then
     # neighbours in space and walk the same branches of the other tree, which measured ~15 %
     # faster than the input order; the results are scattered back to the input order.
@@ -235,12 +247,18 @@ def score_completion(
     thresholds = tuple(_threshold(t) for t in thresholds_m)
     pred = _points(pred, "predicted cloud")
     gt = _points(gt, "ground-truth cloud")
-    d_pred, d_gt = _nearest(pred, gt)
+    tree_gt = _tree(gt)
+    d_pred, d_gt = _nearest(pred, gt, tree_gt)
     prf = [_prf(d_pred, d_gt, t) for t in thresholds]
     cd_l1 = float((d_pred.mean() + d_gt.mean()) / 2.0)
+    cd_l1_fps = cd_l1  # a prediction no larger than the ground truth is compared as it is
+    if len(pred) > len(gt):
+        # Farthest-point sampled to the ground truth's size, against the same ground-truth tree.
+        d_sampled, d_gt_sampled = _nearest(farthest_point_sample(pred, len(gt)), gt, tree_gt)
+        cd_l1_fps = float((d_sampled.mean() + d_gt_sampled.mean()) / 2.0)
     return CompletionScores(
         cd_l1_mm=1e3 * cd_l1,
-        cd_l1_fps_mm=1e3 * (chamfer_l1(farthest_point_sample(pred, len(gt)), gt) if len(pred) > len(gt) else cd_l1),
+        cd_l1_fps_mm=1e3 * cd_l1_fps,
         cd_l2_mm2=1e6 * float(np.mean(d_pred**2) + np.mean(d_gt**2)),
         # Rounded so that 0.001 m reads 1 mm, not 1.0000000000000002.
         thresholds_mm=tuple(round(1e3 * t, 9) for t in thresholds),

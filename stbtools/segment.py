@@ -18,9 +18,6 @@ from typing import Annotated, Literal
 
 import cv2
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment_by_colour
@@ -118,6 +115,9 @@ def remove_outliers(points: np.ndarray, config: SegmentConfig = SegmentConfig())
         dist = np.linalg.norm(points - points.mean(axis=0), axis=1)
         median = np.median(dist)
         return dist <= median + config.mad_factor * np.median(np.abs(dist - median))
+    # Imported here: the default filter (mad) needs no tree, and scipy.spatial loads slowly.
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(points)
     if config.outlier == "statistical":
         k = min(config.statistical_neighbours, n - 1)
@@ -134,6 +134,10 @@ def split_clusters(points: np.ndarray, config: SegmentConfig = SegmentConfig()) 
     least ``config.min_points`` points, after the outlier filter, is one berry. Returns the index
     arrays into (n, 3) ``points``, largest cluster first.
     """
+    from scipy.sparse import coo_matrix  # here: only clouds without masks need them
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
     if len(points) > MAX_CLUSTER_POINTS:
         raise InputError(f"a scene cloud of {len(points)} points is more than the {MAX_CLUSTER_POINTS} split into "
                          "berries here (a D435i frame has at most 1,000,000): thin it first")  # fmt: skip

@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from stbtools.geometry import check_berry_cloud, fibonacci_directions
 
@@ -21,6 +20,10 @@ BERRY_RADIUS_M = (0.012, 0.018)
 def fit_sphere(points: np.ndarray, radius_m: tuple[float, float] = BERRY_RADIUS_M) -> tuple[np.ndarray, float]:
     """Sphere (centre (3,), radius) through (n, 3) points, metres, with the radius held softly in
     ``radius_m``: a free fit to a shallow cap can have any radius."""
+    # Imported here: scipy.optimize takes a tenth of a second to load, and the learned method
+    # (which imports this module) needs none of it.
+    from scipy.optimize import least_squares
+
     A = np.hstack([2 * points, np.ones((len(points), 1))])
     solution = np.linalg.lstsq(A, (points**2).sum(axis=1), rcond=None)[0]
     centre = solution[:3]
@@ -102,6 +105,8 @@ class EllipsoidFit:
         return [self._fit(check_berry_cloud(p)) for p in partials]
 
     def _fit(self, points: np.ndarray) -> np.ndarray:
+        from scipy.optimize import least_squares
+
         centre, radius = fit_sphere(points)
         low, high = self.radius_prior_m
         weight = self.prior_weight * np.sqrt(len(points))

@@ -1,0 +1,149 @@
+"""Per-sample overheads cut for the whole-command speed (bench/bench_commands.py), pinned: a file
+that every sample reads is hashed once per batch, logs of earlier releases still resume, and the
+imports a command does not use stay out of it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.distance import cdist
+
+import stbtools.batch
+from stbtools.annotate import check_pair
+from stbtools.batch import LOG, OutputFolder, Sample, hash_files, hash_inputs, run_batch
+from stbtools.errors import InputError, OutputConflictError
+from stbtools.geometry import farthest_point_sample
+from stbtools.io.clouds import read_pair
+from stbtools.metrics import chamfer_l1, chamfer_l2, fscore, nearest_distances, score_completion
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _samples(tmp_path: Path, count: int) -> tuple[list[Sample], Path]:
+    shared = tmp_path / "in" / "coco.json"
+    shared.parent.mkdir()
+    shared.write_text('{"every": "frame"}')
+    samples = []
+    for k in range(count):
+        own = tmp_path / "in" / f"{k}.txt"
+        own.write_text(f"frame {k}")
+        samples.append(Sample(f"s{k}", (own, shared)))
+    return samples, shared
+
+
+def _process(root: Path, calls: list[str]):
+    def process(sample: Sample) -> list[str]:
+        calls.append(sample.id)
+        (root / f"{sample.id}.out").write_text(sample.inputs[0].read_text())
+        return [f"{sample.id}.out"]
+
+    return process
+
+
+def test_a_file_every_sample_reads_is_hashed_once_per_batch(tmp_path, monkeypatch):
+    samples, shared = _samples(tmp_path, 5)
+    read = []
+    digest = stbtools.batch._file_digest
+    monkeypatch.setattr(stbtools.batch, "_file_digest", lambda path: read.append(path) or digest(path))
+    out = OutputFolder(tmp_path / "out", "test", {})
+    outcomes = run_batch(samples, _process(out.root, []), out)
+    assert [o.status for o in outcomes] == ["done"] * 5
+    assert read.count(shared) == 1
+    assert sorted(read) == sorted({shared, *(s.inputs[0] for s in samples)})
+
+
+def test_the_inputs_hash_covers_names_and_bytes_in_order(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.write_bytes(b"12")
+    b.write_bytes(b"3")
+    base = hash_inputs([a, b])
+    assert hash_inputs([a, b], {}) == base
+    assert hash_inputs([b, a]) != base
+    b.write_bytes(b"4")
+    assert hash_inputs([a, b]) != base
+    c = tmp_path / "c"
+    c.write_bytes(b"4")
+    assert hash_inputs([a, c]) != hash_inputs([a, b])  # the name counts
+    with pytest.raises(InputError, match="no such file"):
+        hash_inputs([tmp_path / "missing"])
+
+
+def test_a_log_of_an_earlier_release_still_resumes(tmp_path):
+    samples, _ = _samples(tmp_path, 3)
+    calls: list[str] = []
+    out = OutputFolder(tmp_path / "out", "test", {})
+    run_batch(samples, _process(out.root, calls), out)
+    # Rewrite the log as releases before hash_inputs wrote it: hash_files of the inputs.
+    log = tmp_path / "out" / LOG
+    records = [json.loads(line) for line in log.read_text().splitlines()]
+    by_id = {s.id: s for s in samples}
+    for record in records:
+        record["inputs"] = hash_files(by_id[record["sample"]].inputs)
+    log.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+    calls.clear()
+    out = OutputFolder(tmp_path / "out", "test", {})
+    outcomes = run_batch(samples, _process(out.root, calls), out)
+    assert [o.status for o in outcomes] == ["skipped"] * 3 and calls == []
+    # ... and a changed input is still told apart.
+    samples[1].inputs[0].write_text("another frame")
+    out = OutputFolder(tmp_path / "out", "test", {})
+    with pytest.raises(OutputConflictError, match="made from other inputs"):
+        run_batch(samples, _process(out.root, calls), out)
+
+
+@pytest.mark.parametrize(
+    ("module", "absent"),
+    [
+        ("stbtools.cli.segment", ("scipy", "torch", "open3d")),
+        ("stbtools.cli.complete", ("scipy", "torch", "open3d")),
+        ("stbtools.cli.denoise", ("scipy", "torch", "open3d")),
+        ("stbtools.complete.learned", ("scipy", "open3d")),
+    ],
+)
+def test_commands_import_only_what_they_use(module, absent):
+    """segment (masks, the default filter) and complete (learned) run without scipy's slow
+    imports; torch loads only when the learned method is built."""
+    code = f"import sys, {module}; print(sorted({{m.split('.')[0] for m in sys.modules}} & {set(absent)!r}))"
+    loaded = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert loaded.stdout.strip() == "[]"
+
+
+def _clouds(seed: int, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    gt = rng.normal(size=(m, 3)) * 0.012 + [0.0, 0.0, 0.4]
+    pred = gt[rng.integers(0, m, n)] + rng.normal(size=(n, 3)) * 0.001
+    return pred, gt
+
+
+@pytest.mark.parametrize(("n", "m"), [(893, 893), (1024, 893), (4096, 893), (300, 893), (3000, 3000)])
+def test_scores_reusing_the_ground_truths_tree_are_the_same_numbers(n, m):
+    """score_completion builds the ground truth's tree once (also for the farthest-point sampled
+    prediction) and queries small clouds in input order: the same numbers, to the bit, as the
+    separate metrics."""
+    pred, gt = _clouds(n, n, m)
+    scores = score_completion(pred, gt)
+    assert scores.cd_l1_mm == 1e3 * chamfer_l1(pred, gt)
+    assert scores.cd_l2_mm2 == 1e6 * chamfer_l2(pred, gt)
+    assert scores.fscore_at(2.0) == fscore(pred, gt, 0.002)
+    expected = chamfer_l1(farthest_point_sample(pred, m), gt) if n > m else chamfer_l1(pred, gt)
+    assert scores.cd_l1_fps_mm == 1e3 * expected
+    d = cdist(pred, gt)
+    da, db = nearest_distances(pred, gt)
+    assert (da == d.min(axis=1)).all() and (db == d.min(axis=0)).all()
+
+
+def test_label_review_distances_are_those_of_nearest_distances(seed_data):
+    """check_pair takes the partial's distances from the ground truth's own tree (the one its
+    alignment uses), not from a second pair of trees: the same, exact numbers."""
+    for path in sorted((seed_data / "test").glob("*.npz"))[:8]:
+        pair = read_pair(path)
+        record = check_pair(pair)
+        d = nearest_distances(pair.partial, pair.complete)[0]
+        assert record["partial_to_gt_mean_m"] == float(d.mean())
+        assert record["partial_to_gt_p90_m"] == float(np.percentile(d, 90))
+        assert record["near_fraction"] == float(np.mean(d <= 0.005))
