@@ -140,6 +140,9 @@ TARGET_COMPLETE_S = 5.0
 TARGET_DEMO_S = 30.0
 # Outputs that hold times, versions or the command line: left out of the byte comparison.
 VOLATILE = {"manifest.json", "batch-log.jsonl"}
+# Fields of JSON outputs that are measured times (the planner's): a JSON file differing only in
+# these counts as the same result.
+TIMING_KEYS = {"plan_s", "timing"}
 
 
 # --------------------------------------------------------------------------- the Open3D chain
@@ -342,6 +345,14 @@ def subset_frames(src: Path, ids: list[str], out: Path) -> Path:
     return out
 
 
+def fresh(path: Path) -> Path:
+    """``path``, removed if it exists (its parent made)."""
+    if path.exists():
+        shutil.rmtree(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def link_or_copy(src: Path, dst: Path) -> None:
     try:
         os.link(src, dst)
@@ -443,16 +454,35 @@ def align_work(files: list[Path]) -> dict[str, Work]:
 # --------------------------------------------------------------------------- comparing outputs
 
 
-def compare_outputs(a: Path, b: Path) -> list[str]:
-    """Relative paths whose bytes differ, or that only one side has (volatile files left out)."""
+def without_timings(value: object) -> object:
+    """A JSON value with its timing fields (:data:`TIMING_KEYS`) left out, at any depth."""
+    if isinstance(value, dict):
+        return {k: without_timings(v) for k, v in value.items() if k not in TIMING_KEYS}
+    if isinstance(value, list):
+        return [without_timings(v) for v in value]
+    return value
+
+
+def compare_outputs(a: Path, b: Path) -> tuple[list[str], list[str]]:
+    """(relative paths whose bytes differ, or that only one side has; JSON files among those that
+    are equal once their timing fields are left out). Volatile files are left out."""
 
     def files(root: Path) -> dict[str, Path]:
         return {str(p.relative_to(root)): p for p in root.rglob("*") if p.is_file() and p.name not in VOLATILE}
 
     fa, fb = files(a), files(b)
     problems = [f"only in {'after' if n in fa else 'before'}: {n}" for n in sorted(set(fa) ^ set(fb))]
-    problems += [f"differs: {n}" for n in sorted(set(fa) & set(fb)) if fa[n].read_bytes() != fb[n].read_bytes()]
-    return problems
+    timed = []
+    for n in sorted(set(fa) & set(fb)):
+        if fa[n].read_bytes() == fb[n].read_bytes():
+            continue
+        if n.endswith(".json"):
+            pair = [without_timings(json.loads(f.read_text())) for f in (fa[n], fb[n])]
+            if pair[0] == pair[1]:
+                timed.append(n)
+                continue
+        problems.append(f"differs: {n}")
+    return problems, timed
 
 
 # --------------------------------------------------------------------------- the cases
@@ -658,23 +688,23 @@ def main(args: argparse.Namespace) -> int:
                 case.compute.setdefault(name, Timing()).add(*time_work(w))
             for tree in case.trees:
                 for k in case.sizes:
-                    out = out_root / case.name / tree.name / str(k)
-                    if out.exists():
-                        shutil.rmtree(out)
+                    # Every checkout writes to the same path (then moved aside), so that paths
+                    # written into the outputs compare equal.
+                    out = fresh(out_root / case.name / "run")
                     case.timings.setdefault((tree.name, k), Timing()).add(
                         *run_timed(case.argv(tree, k, out), tree.path)
                     )
                     if k == case.sizes[1]:
-                        case.outputs[tree.name] = out
+                        case.outputs[tree.name] = fresh(out_root / case.name / tree.name)
+                        out.rename(case.outputs[tree.name])
     demo: dict[str, Timing] = {}
     if "demo" in selected:
         for r in range(args.demo_repeats):
             print(f"demo {r + 1} of {args.demo_repeats} (CPUs {ALL_CPUS}) ...", flush=True)
             for tree in trees:
-                out = out_root / "demo" / tree.name
-                if out.exists():
-                    shutil.rmtree(out)
+                out = fresh(out_root / "demo" / "run")
                 demo.setdefault(tree.name, Timing()).add(*run_timed(stbtools(tree, "demo", out), tree.path, True))
+                out.rename(fresh(out_root / "demo" / tree.name))
 
     # ---- report
     results: dict = {"trees": {t.name: str(t.path) for t in trees}, "cpus": cpus, "repeats": args.repeats}
@@ -747,9 +777,12 @@ def main(args: argparse.Namespace) -> int:
         if demo:
             outputs.append(("demo", {t.name: out_root / "demo" / t.name for t in trees}))
         for name, where in outputs:
-            problems = compare_outputs(where["after"], where["before"])
+            problems, timed = compare_outputs(where["after"], where["before"])
             count = sum(1 for p in where["after"].rglob("*") if p.is_file() and p.name not in VOLATILE)
-            print(f"  {name:<20} {count:>5} files: {'identical' if not problems else f'{len(problems)} differ'}")
+            print(
+                f"  {name:<20} {count:>5} files: {'identical' if not problems else f'{len(problems)} differ'}"
+                + (f" ({len(timed)} JSON files differ only in timing fields {sorted(TIMING_KEYS)})" if timed else "")
+            )
             for p in problems[:10]:
                 print(f"      {p}")
             failed |= bool(problems)

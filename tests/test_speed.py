@@ -147,3 +147,51 @@ def test_label_review_distances_are_those_of_nearest_distances(seed_data):
         assert record["partial_to_gt_mean_m"] == float(d.mean())
         assert record["partial_to_gt_p90_m"] == float(np.percentile(d, 90))
         assert record["near_fraction"] == float(np.mean(d <= 0.005))
+
+
+def _via_bgr(path: Path) -> np.ndarray:
+    """What read_image(color=True) gave before 8-bit RGB PNGs decoded straight to RGB."""
+    import cv2
+
+    image = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image.ndim == 2:
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    elif image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def test_colour_images_decode_to_the_same_pixels(tmp_path):
+    """8-bit RGB PNGs decode straight to RGB: the same pixels as decoding to BGR and swapping,
+    for PNGs of OpenCV (stbtools' own frames) and of Pillow (adaptive filters, a transparent
+    colour); other kinds take the old way."""
+    import cv2
+
+    from stbtools.io.images import read_image, write_png
+
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    rgb[:10] = rgb[0, 0]  # flat rows, for filters other than Sub
+    names = ["stbtools.png", "default.png", "rgba.png", "grey.png", "photo.jpg"]
+    write_png(tmp_path / "stbtools.png", rgb)
+    cv2.imwrite(str(tmp_path / "default.png"), rgb[:, :, ::-1])
+    cv2.imwrite(str(tmp_path / "rgba.png"), np.dstack([rgb[:, :, ::-1], rgb[:, :, 0]]))
+    cv2.imwrite(str(tmp_path / "grey.png"), rgb[:, :, 0])
+    cv2.imwrite(str(tmp_path / "photo.jpg"), rgb[:, :, ::-1])
+    try:
+        from PIL import Image
+    except ImportError:
+        pass
+    else:
+        Image.fromarray(rgb).save(tmp_path / "pillow.png", optimize=True)
+        Image.fromarray(rgb).save(tmp_path / "transparent.png", transparency=tuple(int(v) for v in rgb[0, 0]))
+        Image.fromarray(rgb[:, :, 0]).convert("P").save(tmp_path / "palette.png")
+        names += ["pillow.png", "transparent.png", "palette.png"]
+    for name in names:
+        got = read_image(tmp_path / name, color=True)
+        assert got.dtype == np.uint8 and got.shape == (37, 53, 3) and got.flags.c_contiguous, name
+        assert np.array_equal(got, _via_bgr(tmp_path / name)), name
+    assert np.array_equal(read_image(tmp_path / "stbtools.png", color=True), rgb)
+    cv2.imwrite(str(tmp_path / "deep.png"), rgb.astype(np.uint16) * 257)
+    with pytest.raises(InputError, match="must be 8-bit"):
+        read_image(tmp_path / "deep.png", color=True)

@@ -33,7 +33,9 @@ def read_image(path: str | Path, *, color: bool) -> np.ndarray:
     corrupt, or has the wrong number of channels.
     """
     path = Path(path)
-    image = decode_image(path)
+    image, rgb = _decode(path, rgb=color)
+    if rgb:  # an 8-bit RGB PNG, decoded straight to RGB order
+        return image
     if color:
         if image.ndim == 2:
             image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
@@ -50,18 +52,28 @@ def read_image(path: str | Path, *, color: bool) -> np.ndarray:
 def decode_image(path: str | Path) -> np.ndarray:
     """A PNG or JPEG as OpenCV decodes it (any channels, BGR order), after the checks that keep a
     truncated, corrupt or oversized file from reaching the decoder."""
-    path = Path(path)
+    return _decode(Path(path), rgb=False)[0]
+
+
+def _decode(path: Path, rgb: bool) -> tuple[np.ndarray, bool]:
+    """:func:`decode_image`, and whether the image came out in RGB order: with ``rgb``, an 8-bit
+    RGB PNG (colour type 2, as every frame stbtools writes) is decoded straight to RGB, the very
+    pixels that decoding to BGR and swapping give, without the swap (a millisecond a 1280x720
+    frame)."""
     data = read_regular_file(path)
     size = None
+    straight = False
     if data.startswith(_PNG_SIGNATURE):
-        size = _png_size(data, path)
+        width, height, depth, colour = _png_header(data, path)
+        size = (width, height)
+        straight = rgb and depth == 8 and colour == 2
     elif data.startswith(_JPEG_SIGNATURE) and path.suffix.lower() != ".png":
         if not _jpeg_complete(data):
             raise InputError("truncated JPEG (no end-of-image marker after its first scan)", path)
     else:
         raise InputError("not a PNG file" if path.suffix.lower() == ".png" else "not a PNG or JPEG image", path)
     try:
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB if straight else cv2.IMREAD_UNCHANGED)
     except cv2.error:
         image = None
     if image is None:
@@ -70,12 +82,12 @@ def decode_image(path: str | Path) -> np.ndarray:
         raise InputError(
             f"the PNG header says {size[0]}x{size[1]} but it decodes to {image.shape[1]}x{image.shape[0]}", path
         )
-    return image
+    return image, straight
 
 
-def _png_size(data: bytes, path: Path) -> tuple[int, int]:
-    """(width, height) of a PNG whose chunks all lie inside the file, pass their CRC and end with
-    IEND. A CRC failure is refused here rather than by libpng, which prints it; a header claiming
+def _png_header(data: bytes, path: Path) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) of a PNG whose chunks all lie inside the file, pass
+    their CRC and end with IEND. A CRC failure is refused here rather than by libpng, which prints it; a header claiming
     more pixels than the image data can inflate to is refused before OpenCV allocates them."""
     view = memoryview(data)
     offset, header, image_data = len(_PNG_SIGNATURE), None, 0
@@ -107,7 +119,7 @@ def _png_size(data: bytes, path: Path) -> tuple[int, int]:
         raise InputError(
             f"the PNG header claims {width}x{height} pixels, more than its {image_data} bytes of image data hold", path
         )
-    return width, height
+    return width, height, depth, colour
 
 
 def _jpeg_complete(data: bytes) -> bool:
