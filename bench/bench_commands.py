@@ -104,6 +104,12 @@ def parse_args() -> argparse.Namespace:
     )
     p.add_argument("--tree", default=os.path.dirname(HERE), help="checkout to time (default: this one)")
     p.add_argument("--before", default="", help="another checkout to time beside it (e.g. a `git archive` of main)")
+    p.add_argument(
+        "--after-pythonpath",
+        default="",
+        help="PYTHONPATH of the timed checkout's commands only, e.g. a folder with isal installed "
+        "(pip install --target DIR isal) against --before of the same checkout without it",
+    )
     p.add_argument("--work", default="", help="folder for data and outputs (default: a new temporary one, removed)")
     p.add_argument("--keep", action="store_true", help="keep the work folder")
     p.add_argument("--json", default="", help="also write the measured numbers to this JSON file")
@@ -142,7 +148,7 @@ TARGET_DEMO_S = 30.0
 VOLATILE = {"manifest.json", "batch-log.jsonl"}
 # Fields of JSON outputs that are measured times (the planner's): a JSON file differing only in
 # these counts as the same result.
-TIMING_KEYS = {"plan_s", "timing"}
+TIMING_KEYS = {"plan_s", "timing", "timings_s", "collision_check_s"}
 
 
 # --------------------------------------------------------------------------- the Open3D chain
@@ -216,6 +222,7 @@ def o3d_chain(frames: Path, coco_file: Path, out: Path) -> None:
 class Tree:
     name: str
     path: Path
+    pythonpath: str = ""  # PYTHONPATH of its commands (e.g. a folder holding an optional package)
 
 
 @dataclass
@@ -254,13 +261,15 @@ class Timing:
         return sum(self.cpu) / max(sum(self.wall), 1e-9)
 
 
-def child_env() -> dict[str, str]:
+def child_env(pythonpath: str = "") -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1", COLUMNS="120")
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
     return env
 
 
-def run_timed(argv: Sequence[str], cwd: Path, all_cores: bool = False) -> tuple[float, float]:
+def run_timed(argv: Sequence[str], cwd: Path, all_cores: bool = False, pythonpath: str = "") -> tuple[float, float]:
     """(wall seconds, CPU seconds) of one process; exits the benchmark when it fails."""
 
     def widen() -> None:  # the demo's target is for two idle cores
@@ -272,7 +281,7 @@ def run_timed(argv: Sequence[str], cwd: Path, all_cores: bool = False) -> tuple[
     done = subprocess.run(
         list(argv),
         cwd=cwd,
-        env=child_env(),
+        env=child_env(pythonpath),
         capture_output=True,
         preexec_fn=widen if all_cores else None,
     )
@@ -526,7 +535,7 @@ def main(args: argparse.Namespace) -> int:
     unknown = sorted(set(selected) - set(CASES))
     if unknown:
         sys.exit(f"unknown cases {unknown}; known: {', '.join(CASES)}")
-    trees = [Tree("after", Path(args.tree).resolve())]
+    trees = [Tree("after", Path(args.tree).resolve(), args.after_pythonpath)]
     if args.before:
         trees.append(Tree("before", Path(args.before).resolve()))
     after = trees[0]
@@ -539,7 +548,7 @@ def main(args: argparse.Namespace) -> int:
     data.mkdir()
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     print(
-        f"whole-command benchmark: {', '.join(f'{t.name} = {t.path}' for t in trees)}; "
+        f"whole-command benchmark: {', '.join(f'{t.name} = {t.path}' + (f' (PYTHONPATH {t.pythonpath})' if t.pythonpath else '') for t in trees)}; "
         f"CPUs {cpus} of {ALL_CPUS} ({'pinned' if not args.no_pin else 'NOT pinned'}), {args.repeats} rounds; "
         f"work folder {work}",
         flush=True,
@@ -681,7 +690,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"round {r + 1} of {args.repeats} ...", flush=True)
         for label, argv in startup_cmds:
             for tree in trees if not label.startswith("python") else [after]:
-                wall, cpu = run_timed(argv(tree), tree.path)
+                wall, cpu = run_timed(argv(tree), tree.path, pythonpath=tree.pythonpath)
                 startup.setdefault((label, tree.name), Timing()).add(wall, cpu)
         for case in cases:
             for name, w in case.works.items():
@@ -692,7 +701,7 @@ def main(args: argparse.Namespace) -> int:
                     # written into the outputs compare equal.
                     out = fresh(out_root / case.name / "run")
                     case.timings.setdefault((tree.name, k), Timing()).add(
-                        *run_timed(case.argv(tree, k, out), tree.path)
+                        *run_timed(case.argv(tree, k, out), tree.path, pythonpath=tree.pythonpath)
                     )
                     if k == case.sizes[1]:
                         case.outputs[tree.name] = fresh(out_root / case.name / tree.name)
@@ -703,7 +712,9 @@ def main(args: argparse.Namespace) -> int:
             print(f"demo {r + 1} of {args.demo_repeats} (CPUs {ALL_CPUS}) ...", flush=True)
             for tree in trees:
                 out = fresh(out_root / "demo" / "run")
-                demo.setdefault(tree.name, Timing()).add(*run_timed(stbtools(tree, "demo", out), tree.path, True))
+                demo.setdefault(tree.name, Timing()).add(
+                    *run_timed(stbtools(tree, "demo", out), tree.path, True, tree.pythonpath)
+                )
                 out.rename(fresh(out_root / "demo" / tree.name))
 
     # ---- report

@@ -5,8 +5,10 @@ imports a command does not use stay out of it."""
 from __future__ import annotations
 
 import json
+import struct
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +16,7 @@ import pytest
 from scipy.spatial.distance import cdist
 
 import stbtools.batch
+import stbtools.io.images
 from stbtools.annotate import check_pair
 from stbtools.batch import LOG, OutputFolder, Sample, hash_files, hash_inputs, run_batch
 from stbtools.errors import InputError, OutputConflictError
@@ -195,3 +198,104 @@ def test_colour_images_decode_to_the_same_pixels(tmp_path):
     cv2.imwrite(str(tmp_path / "deep.png"), rgb.astype(np.uint16) * 257)
     with pytest.raises(InputError, match="must be 8-bit"):
         read_image(tmp_path / "deep.png", color=True)
+
+
+def _png(pixels: np.ndarray, filters: list[int], chunks: int = 3, tail: bytes = b"") -> bytes:
+    """A PNG of 8-bit RGB (h, w, 3) or 16-bit grey (h, w) ``pixels``, row y filtered with
+    ``filters[y]`` (0 None, 1 Sub, 2 Up, 3 Average), its zlib stream (plus ``tail``) split over
+    ``chunks`` IDAT chunks."""
+    grey = pixels.ndim == 2
+    rows = (pixels.astype(">u2").view(np.uint8) if grey else pixels).reshape(len(pixels), -1).astype(np.int64)
+    bpp = 2 if grey else 3
+    above = np.zeros_like(rows[0])
+    lines = []
+    for row, kind in zip(rows, filters):
+        left = np.concatenate([np.zeros(bpp, np.int64), row[:-bpp]])
+        predictor = {0: 0, 1: left, 2: above, 3: (left + above) // 2}[kind]
+        lines.append(bytes([kind]) + ((row - predictor) % 256).astype(np.uint8).tobytes())
+        above = row
+    stream = zlib.compress(b"".join(lines)) + tail
+    cut = np.linspace(0, len(stream), chunks + 1).astype(int)
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    h, w = pixels.shape[:2]
+    header = chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16 if grey else 8, 0 if grey else 2, 0, 0, 0))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + header
+        + b"".join(chunk(b"IDAT", stream[a:b]) for a, b in zip(cut[:-1], cut[1:]))
+        + chunk(b"IEND", b"")
+    )
+
+
+@pytest.fixture(params=["zlib", "none"])
+def inflater(request, monkeypatch):
+    """The PNG fast path with zlib standing in for isal (the same stream format), or without an
+    inflater (isal not installed: OpenCV decodes every PNG)."""
+
+    calls: list[int] = []
+
+    def decompressobj():
+        calls.append(1)
+        return zlib.decompressobj()
+
+    monkeypatch.setattr(stbtools.io.images, "_inflater", lambda: decompressobj if request.param == "zlib" else None)
+    return request.param, calls
+
+
+def test_pngs_decode_to_the_pixels_opencv_gives(tmp_path, inflater):
+    """With an inflater, PNGs as stbtools writes them (8-bit RGB, 16-bit grey; rows filtered with
+    None, Sub or Up) are decoded by numpy, to OpenCV's very pixels; a row with another filter, or
+    a stream with bytes after its end, goes to OpenCV; damage is refused as before."""
+    import cv2
+
+    from stbtools.io.images import read_image, write_png
+    from stbtools.io.masks import write_id_masks
+
+    kind, calls = inflater
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (23, 31, 3), dtype=np.uint8)
+    depth = rng.integers(0, 65536, (23, 31), dtype=np.uint16)
+    files = {}
+    write_png(tmp_path / "rgb.png", rgb)
+    write_png(tmp_path / "depth.png", depth)
+    write_id_masks(tmp_path, "ids", (depth % 3).astype(np.uint16), {1: "ripe", 2: "unripe"})
+    files.update({"rgb.png": True, "depth.png": False, "ids.png": False})
+    mixed = [0, 1, 2] * 7 + [2, 1]
+    for name, pixels, filters in (
+        ("mixed-rgb.png", rgb, mixed),
+        ("mixed-depth.png", depth, mixed),
+        ("up-first.png", rgb, [2] * 23),
+        ("average.png", rgb, [1] * 11 + [3] + [1] * 11),
+    ):
+        (tmp_path / name).write_bytes(_png(pixels, filters))
+        files[name] = pixels.ndim == 3
+    (tmp_path / "tail.png").write_bytes(_png(depth, [1] * 23, tail=b"\0\0"))
+    files["tail.png"] = False
+    for name, colour in files.items():
+        path = tmp_path / name
+        expected = _via_bgr(path) if colour else cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_UNCHANGED)
+        got = read_image(path, color=colour)
+        assert got.dtype == expected.dtype and got.flags.c_contiguous, name
+        assert np.array_equal(got, expected), name
+    assert np.array_equal(read_image(tmp_path / "rgb.png", color=True), rgb)
+    assert np.array_equal(read_image(tmp_path / "mixed-depth.png", color=False), depth)
+    assert len(calls) == (len(files) + 2 if kind == "zlib" else 0)  # every PNG here was tried
+    # A stream cut short (its chunks and CRCs intact) is refused, as OpenCV refuses it.
+    whole = _png(rgb, [1] * 23, chunks=1)
+    start = whole.index(b"IDAT") + 4
+    length = int.from_bytes(whole[start - 8 : start - 4], "big")
+    body = whole[start : start + length][:-40]
+    cut = (
+        whole[: start - 8]
+        + len(body).to_bytes(4, "big")
+        + b"IDAT"
+        + body
+        + zlib.crc32(b"IDAT" + body).to_bytes(4, "big")
+        + whole[start + length + 4 :]
+    )
+    (tmp_path / "cut.png").write_bytes(cut)
+    with pytest.raises(InputError):
+        read_image(tmp_path / "cut.png", color=True)

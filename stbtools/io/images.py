@@ -3,13 +3,22 @@
 OpenCV decodes a truncated PNG or JPEG without complaint (or returns ``None`` with only a log line),
 and allocates whatever size a header claims, so readers here check the file's structure first and
 fail with the file's name. Only PNG and JPEG are handed to OpenCV.
+
+Inflating is most of the cost of reading a frame (about 30 of 35 ms for a 1280x720 colour and
+depth pair here, zlib's inflate in libpng). When the optional ``isal`` package is installed, the
+PNGs stbtools itself writes are inflated with ISA-L instead (2 to 3 times as fast) and their row
+filters undone with numpy, to the very pixels OpenCV gives (:func:`_fast_png`); every other PNG,
+and every PNG without isal, is decoded by OpenCV.
 """
 
 from __future__ import annotations
 
+import functools
 import struct
 import zlib
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -49,6 +58,72 @@ def read_image(path: str | Path, *, color: bool) -> np.ndarray:
     return image
 
 
+class _PngHeader(NamedTuple):
+    width: int
+    height: int
+    depth: int  # bits per sample
+    colour: int  # colour type
+    interlace: int
+    image_data: list[tuple[int, int]]  # (start, end) of each IDAT chunk's data
+
+
+@functools.cache
+def _inflater() -> Callable[[], Any] | None:
+    """ISA-L's zlib-compatible ``decompressobj`` (``isal``; it inflates 2 to 3 times as fast as
+    zlib), or None when isal is not installed (then OpenCV decodes every PNG)."""
+    try:
+        from isal import isal_zlib
+    except ImportError:
+        return None
+    return isal_zlib.decompressobj
+
+
+def _fast_png(data: bytes, header: _PngHeader, rgb: bool) -> np.ndarray | None:
+    """The pixels of a PNG as stbtools writes them, decoded here when isal is installed: 8-bit
+    RGB (with ``rgb``, as RGB) or 16-bit grey (depth), not interlaced, every row filtered with
+    None, Sub or Up (OpenCV's writer filters every row with Sub). Inflating is most of a PNG's
+    decoding, and ISA-L's is 2 to 3 times zlib's, the one libpng uses; the filters are undone
+    with numpy, exactly. None for anything else (a stream that is not clean to its end
+    included), which OpenCV then decodes as before."""
+    inflater = _inflater()
+    kinds = {(8, 2): 3, (16, 0): 2} if rgb else {(16, 0): 2}
+    width = kinds.get((header.depth, header.colour))  # bytes per pixel
+    if inflater is None or width is None or header.interlace:
+        return None
+    view = memoryview(data)
+    stream = b"".join(view[start:end] for start, end in header.image_data)
+    row = 1 + header.width * width
+    expected = header.height * row
+    try:
+        inflate = inflater()
+        raw = inflate.decompress(stream, expected + 1)
+        clean = len(raw) == expected and inflate.eof and not inflate.unused_data
+    except Exception:  # noqa: BLE001 - any inflate error: OpenCV decodes it, and says what is wrong
+        return None
+    if not clean:
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(header.height, row)
+    filters, body = rows[:, 0], rows[:, 1:].reshape(header.height, header.width, width)
+    if (filters == 1).all():  # Sub: each byte adds the one a pixel to its left (mod 256)
+        pixels = np.cumsum(body, axis=1, dtype=np.uint8)
+    elif (filters <= 2).all():
+        pixels = np.empty_like(body)
+        above = np.zeros_like(body[0])
+        for y, kind in enumerate(filters):
+            if kind == 0:
+                pixels[y] = body[y]
+            elif kind == 1:
+                np.cumsum(body[y], axis=0, dtype=np.uint8, out=pixels[y])
+            else:  # Up: adds the byte above
+                np.add(body[y], above, out=pixels[y])
+            above = pixels[y]
+    else:  # Average and Paeth run pixel by pixel: libpng's business
+        return None
+    if width == 2:  # 16-bit samples are big-endian
+        return pixels.reshape(header.height, 2 * header.width).view(">u2").astype(np.uint16)
+    return pixels
+
+
 def decode_image(path: str | Path) -> np.ndarray:
     """A PNG or JPEG as OpenCV decodes it (any channels, BGR order), after the checks that keep a
     truncated, corrupt or oversized file from reaching the decoder."""
@@ -64,9 +139,12 @@ def _decode(path: Path, rgb: bool) -> tuple[np.ndarray, bool]:
     size = None
     straight = False
     if data.startswith(_PNG_SIGNATURE):
-        width, height, depth, colour = _png_header(data, path)
-        size = (width, height)
-        straight = rgb and depth == 8 and colour == 2
+        header = _png_header(data, path)
+        size = (header.width, header.height)
+        straight = rgb and header.depth == 8 and header.colour == 2
+        fast = _fast_png(data, header, straight)
+        if fast is not None:
+            return fast, straight
     elif data.startswith(_JPEG_SIGNATURE) and path.suffix.lower() != ".png":
         if not _jpeg_complete(data):
             raise InputError("truncated JPEG (no end-of-image marker after its first scan)", path)
@@ -85,12 +163,14 @@ def _decode(path: Path, rgb: bool) -> tuple[np.ndarray, bool]:
     return image, straight
 
 
-def _png_header(data: bytes, path: Path) -> tuple[int, int, int, int]:
-    """(width, height, bit depth, colour type) of a PNG whose chunks all lie inside the file, pass
-    their CRC and end with IEND. A CRC failure is refused here rather than by libpng, which prints it; a header claiming
-    more pixels than the image data can inflate to is refused before OpenCV allocates them."""
+def _png_header(data: bytes, path: Path) -> _PngHeader:
+    """The header and image data chunks of a PNG whose chunks all lie inside the file, pass
+    their CRC and end with IEND. A CRC failure is refused here rather than by libpng, which
+    prints it; a header claiming more pixels than the image data can inflate to is refused before
+    OpenCV allocates them."""
     view = memoryview(data)
     offset, header, image_data = len(_PNG_SIGNATURE), None, 0
+    chunks: list[tuple[int, int]] = []
     while True:
         # Too few bytes left for a chunk's length and type counts as a chunk running past the end.
         length, kind = struct.unpack_from(">I4s", data, offset) if offset + 8 <= len(data) else (len(data), b"")
@@ -102,13 +182,14 @@ def _png_header(data: bytes, path: Path) -> tuple[int, int, int, int]:
         if header is None:
             if kind != b"IHDR" or end - offset != 25:
                 raise InputError("not a PNG file (it does not start with an IHDR chunk)", path)
-            header = struct.unpack_from(">IIBB", data, offset + 8)
+            header = struct.unpack_from(">IIBBBBB", data, offset + 8)
         if kind == b"IDAT":
             image_data += end - offset - 12
+            chunks.append((offset + 8, end - 4))
         elif kind == b"IEND":
             break
         offset = end
-    width, height, depth, colour = header
+    width, height, depth, colour, _, _, interlace = header
     samples, depths = _PNG_COLOUR_TYPES.get(colour, (0, ()))
     if depth not in depths:
         raise InputError(f"the PNG header's bit depth {depth} and colour type {colour} do not go together", path)
@@ -119,7 +200,7 @@ def _png_header(data: bytes, path: Path) -> tuple[int, int, int, int]:
         raise InputError(
             f"the PNG header claims {width}x{height} pixels, more than its {image_data} bytes of image data hold", path
         )
-    return width, height, depth, colour
+    return _PngHeader(width, height, depth, colour, interlace, chunks)
 
 
 def _jpeg_complete(data: bytes) -> bool:
