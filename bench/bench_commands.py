@@ -10,8 +10,10 @@ Run by hand, never in CI:
 Each command runs as ``python -m stbtools ...`` with the checkout as its working folder (so that
 the checkout's own package is imported), into a fresh output folder, on N and on 2N samples; the
 per-sample cost is the slope ``(t(2N) - t(N)) / N`` and the fixed cost (start-up: the interpreter,
-imports, weights, the output folder) ``t(N) - N * slope``. Medians over ``--repeats`` rounds, the
-sizes, commands and checkouts interleaved round by round, so that a busy machine slows them alike.
+imports, weights, the output folder) ``t(N) - N * slope``, both from the processes' CPU time
+(user + system; wall time beside it) and the least of ``--repeats`` rounds (``--median``: their
+medians), the sizes, commands and checkouts interleaved round by round, so that a busy machine
+slows them alike. The in-process compute is timed once a round the same way (``process_time``).
 
 Beside each command, in the same run:
 
@@ -28,9 +30,12 @@ Beside each command, in the same run:
   on the scene, the COCO polygons filled with ``cv2.fillPoly``, per berry the points under its
   mask and the MAD filter, one PLY per berry with ``o3d.io.write_point_cloud`` and a JSON index;
   the same steps as ``bench_denoise_segment.py``, whole-process.
-- **before** (``--before TREE``): the same commands from another checkout, whose outputs are
-  also compared byte for byte with this one's (``manifest.json`` and ``batch-log.jsonl`` left out:
-  they hold times, versions and the command line).
+- **before** (``--before TREE``): the same commands from another checkout, into the same output
+  path, whose outputs are also compared byte for byte with this one's (``manifest.json`` and
+  ``batch-log.jsonl`` left out: they hold times, versions and the command line; JSON files that
+  differ only in the planner's timing fields are reported as such). ``--after-pythonpath DIR``
+  gives the timed checkout's commands alone a PYTHONPATH (e.g. an optional package installed with
+  ``pip install --target DIR``), to measure what it buys against ``--before`` the same checkout.
 
 Start-up alone is timed too: ``python -c pass``, ``import torch``, ``stbtools --help`` and each
 command's ``--help`` (which imports the command's module).
