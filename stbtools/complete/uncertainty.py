@@ -36,7 +36,6 @@ from dataclasses import asdict, dataclass
 from typing import Annotated, Literal
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from stbtools.complete.learned import UNIT_M, Learned, resample
 from stbtools.config import FRACTION, Range, check_config
@@ -137,6 +136,8 @@ SHIPPED_CALIBRATIONS: dict[str, Calibration] = {
 
 def point_errors(completed: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """(m,) mm: each completed point's distance to the nearest ground-truth point."""
+    from scipy.spatial import cKDTree  # here: importing the CLI stays free of scipy
+
     return cKDTree(np.asarray(truth, dtype=np.float64)).query(np.asarray(completed, dtype=np.float64))[0] * 1e3
 
 
@@ -329,6 +330,8 @@ class UncertainLearned:
     def _residual(self, partial: np.ndarray, complete: np.ndarray) -> np.ndarray:
         """(m,) mm: the mean of the closest ``trim`` share of the partial's distances to the
         completed surface, the same for every completed point."""
+        from scipy.spatial import cKDTree
+
         d = np.sort(cKDTree(complete).query(partial)[0])
         return np.full(len(complete), d[: max(1, int(self.config.trim * len(d)))].mean() * 1e3)
 
