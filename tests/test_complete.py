@@ -235,6 +235,14 @@ def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
     (completed,) = Learned(tmp_path / "w" / "posenet.pt").complete([_berry_pair(9)[0]])
     assert completed.shape == (256, 3) and np.isfinite(completed).all()
     assert (tmp_path / "w" / "curve.png").stat().st_size > 0
+    # The new weights' sigma is calibrated on the same validation pairs and stored beside them.
+    weights = str(tmp_path / "w" / "posenet.pt")
+    assert json.loads((tmp_path / "w" / "posenet.calibration.json").read_text())["residual"] == log["calibration"]
+    assert CompleteConfig(weights=weights).uncertainty_method() == "residual"
+    ((points, sigma),) = make_completer(CompleteConfig(weights=weights)).complete_with_sigma([_berry_pair(9)[0]])
+    assert np.array_equal(points, completed) and sigma.shape == (256,) and (sigma > 0).all()
+    with pytest.raises(ConfigError, match="no calibration for it in .*posenet.calibration.json"):
+        make_completer(CompleteConfig(weights=weights, uncertainty="tta"))
 
 
 def test_cli_trains_on_every_pair_and_validates_on_a_given_folder(tmp_path):
@@ -291,5 +299,6 @@ def test_cli_trains_on_every_berry_without_validation_and_keeps_the_last_epoch(t
     assert log["kept_epoch"] == 3 and log["best_val_cd_l1_mm"] is None
     assert all(h["val_cd_l1_mm"] is None for h in log["history"])
     assert torch.load(tmp_path / "w" / "posenet.pt", weights_only=True)["log"]["best_epoch"] == 3
+    assert not (tmp_path / "w" / "posenet.calibration.json").exists()  # nothing to calibrate on
     bad = CliRunner().invoke(app, [*args[:-1], "1"])
     assert bad.exit_code != 0 and "val_fraction" in bad.output

@@ -3,6 +3,8 @@ completion with sigma (same completion as the plain method, finite positive sigm
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -15,7 +17,7 @@ from stbtools.complete.uncertainty import (
     pinball_loss,
     point_errors,
 )
-from stbtools.errors import ConfigError
+from stbtools.errors import ConfigError, InputError
 
 
 def _known(seed: int, pairs: int = 40, points: int = 300):
@@ -181,10 +183,23 @@ def test_uncertainty_is_an_option_of_the_learned_method_only():
     assert CompleteConfig().uncertainty_method() == "residual"
     assert CompleteConfig(method="template").uncertainty_method() is None  # it says so: no sigma
     assert CompleteConfig(uncertainty="none").uncertainty_method() is None
-    with pytest.raises(ConfigError, match="calibrated for --method learned"):
+    with pytest.raises(ConfigError, match="an option of --method learned only"):
         CompleteConfig(method="ellipsoid", uncertainty="tta")
-    with pytest.raises(ConfigError, match="shipped weights only"):
-        CompleteConfig(weights="other.pt", uncertainty="mc_dropout")
+    # Weights without a stored calibration give no sigma (their own is written by complete train).
+    assert CompleteConfig(weights="other.pt").uncertainty_method() is None
+
+
+def test_a_stored_calibration_is_read_and_a_broken_one_named(tmp_path):
+    from stbtools.complete.uncertainty import SHIPPED_CALIBRATIONS, calibration_file, read_calibrations
+
+    weights = tmp_path / "posenet.pt"
+    assert calibration_file(weights) == tmp_path / "posenet.calibration.json" and read_calibrations(weights) == {}
+    residual = SHIPPED_CALIBRATIONS["residual"]
+    calibration_file(weights).write_text(json.dumps({"residual": residual.as_dict()}))
+    assert read_calibrations(weights) == {"residual": residual}
+    calibration_file(weights).write_text(json.dumps({"residual": {"method": "residual"}}))
+    with pytest.raises(InputError, match="posenet.calibration.json: malformed calibration"):
+        read_calibrations(weights)
 
 
 def test_complete_writes_sigma_and_scores_its_calibration(tmp_path, seed_data):

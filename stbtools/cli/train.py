@@ -58,6 +58,6 @@ def train_command(
         else f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm (epoch {log['kept_epoch']})"
     )
     out.print(
-        f"{kept}; {len(log['left_out_mislabelled'])} mislabelled pairs left out; weights, train-log.json and "
-        f"curve.png in {out_dir}"
+        f"{kept}; {len(log['left_out_mislabelled'])} mislabelled pairs left out; weights, train-log.json"
+        f"{', posenet.calibration.json (sigma)' if 'calibration' in log else ''} and curve.png in {out_dir}"
     )

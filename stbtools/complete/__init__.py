@@ -71,25 +71,29 @@ class CompleteConfig:
     """Folder of ground truth for partials that carry none (PLY): <stem>.ply or .npz, to score
     the completions; empty: score only the published-format pairs that carry their own."""
     uncertainty: Uncertainty = "auto"
-    """Each completed point's sigma (mm) of --method learned with the shipped weights: residual
+    """Each completed point's sigma (mm) of --method learned: residual
     (how far the partial lies from the completion), tta (the spread over test-time poses),
     residual_tta, mc_dropout (the authors' Monte-Carlo dropout) or none; auto: residual for the
-    learned method, none for the others, which have no calibrated spread."""
+    learned method where a calibration exists (the shipped weights', or the one `complete train`
+    stores beside new weights), none for the others, which have no calibrated spread."""
 
     def __post_init__(self) -> None:
         check_config(self)
         for method, option in (("template", "template"), ("learned", "weights")):
             if getattr(self, option) and self.method != method:
                 raise ConfigError(f"--{option} is an option of --method {method}, not of --method {self.method}")
-        if self.uncertainty not in ("auto", "none") and (self.method != "learned" or self.weights):
-            raise ConfigError(
-                f"--uncertainty {self.uncertainty} is calibrated for --method learned with the shipped weights only"
-            )
+        if self.uncertainty not in ("auto", "none") and self.method != "learned":
+            raise ConfigError(f"--uncertainty {self.uncertainty} is an option of --method learned only")
 
     def uncertainty_method(self) -> str | None:
-        """The uncertainty this completion gives (None: no sigma)."""
+        """The uncertainty this completion gives (None: no sigma). ``auto`` gives one where a
+        calibration exists: the shipped weights', or one stored beside ``weights``."""
         if self.uncertainty == "auto":
-            return "residual" if self.method == "learned" and not self.weights else None
+            if self.method != "learned":
+                return None
+            from stbtools.complete.uncertainty import calibration_file
+
+            return "residual" if not self.weights or calibration_file(self.weights).exists() else None
         return None if self.uncertainty == "none" else self.uncertainty
 
     def options(self) -> dict[str, str]:
@@ -110,9 +114,19 @@ def make_completer(config: CompleteConfig) -> Completer:
     completer = getattr(importlib.import_module(module), cls)(**config.options())
     if (uncertainty := config.uncertainty_method()) is None:
         return completer
-    from stbtools.complete.uncertainty import UncertainLearned, UncertaintyConfig
+    from stbtools.complete.uncertainty import (
+        SHIPPED_CALIBRATIONS,
+        UncertainLearned,
+        UncertaintyConfig,
+        calibration_file,
+        read_calibrations,
+    )
 
-    return UncertainLearned(completer, UncertaintyConfig(method=uncertainty))  # type: ignore[arg-type]
+    calibrations = read_calibrations(config.weights) if config.weights else SHIPPED_CALIBRATIONS
+    if uncertainty not in calibrations:
+        where = calibration_file(config.weights) if config.weights else "the shipped weights"
+        raise ConfigError(f"--uncertainty {uncertainty}: no calibration for it in {where}")
+    return UncertainLearned(completer, UncertaintyConfig(method=uncertainty), calibrations[uncertainty])  # type: ignore[arg-type]
 
 
 def available_methods() -> list[Method]:

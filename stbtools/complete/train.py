@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 from stbtools import metrics
 from stbtools.complete.learned import (
     UNIT_M,
+    Learned,
     NetConfig,
     build_network,
     resample,
@@ -224,6 +225,19 @@ def train(
         "val_samples": [val_pairs.stems[i] for i in val_idx],
         "history": history,
     }
+    if len(val_idx):
+        # Sigma of the new weights, fitted on the same validation pairs that chose the epoch.
+        from stbtools.complete.uncertainty import calibrate, calibration_file
+
+        weights = out_dir / "posenet.pt"
+        calibrations = calibrate(
+            Learned(weights),
+            [val_pairs.partials[i] for i in val_idx],
+            [val_pairs.completes[i] for i in val_idx],
+            fitted_on=f"validation pairs of {weights} ({len(val_idx)})",
+        )
+        write_json(calibration_file(weights), {m: c.as_dict() for m, c in calibrations.items()})
+        log["calibration"] = calibrations["residual"].as_dict()
     write_json(out_dir / "train-log.json", log)
     _plot(history, out_dir / "curve.png")
     return log

@@ -33,14 +33,16 @@ from __future__ import annotations
 import copy
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 
 from stbtools.complete.learned import UNIT_M, Learned, resample
 from stbtools.config import FRACTION, Range, check_config
-from stbtools.errors import ConfigError
+from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import check_berry_cloud
+from stbtools.io.atomic import read_json
 from stbtools.optional import require
 from stbtools.synth.occlude import occluded
 
@@ -132,6 +134,35 @@ SHIPPED_CALIBRATIONS: dict[str, Calibration] = {
     "mc_dropout": Calibration("mc_dropout", 0.25, 0.0, 5.499201, LEVELS, (0.884566, 1.220628, 1.601649), _FITTED),
     "constant": Calibration("constant", 0.0, 1.0, 1.3748, LEVELS, (0.884566, 1.220628, 1.601649), _FITTED),
 }
+
+
+def calibration_file(weights: str | Path) -> Path:
+    """Where the calibration of a weights file lives: beside it, ``<weights stem>.calibration.json``
+    (``stbtools complete train`` writes it when it validates)."""
+    return Path(weights).with_suffix(".calibration.json")
+
+
+def read_calibrations(weights: str | Path) -> dict[str, Calibration]:
+    """The calibrations stored beside ``weights``, by uncertainty method ({} when there is no file)."""
+    path = calibration_file(weights)
+    if not path.exists():
+        return {}
+    record = read_json(path)
+    try:
+        return {method: Calibration.from_dict(fields) for method, fields in record.items()}
+    except (AttributeError, TypeError, KeyError, ValueError) as error:
+        raise InputError(f"malformed calibration: {error}", path) from None
+
+
+def calibrate(
+    learned: Learned, partials: Sequence[np.ndarray], truths: Sequence[np.ndarray], fitted_on: str
+) -> dict[str, Calibration]:
+    """Fit the default uncertainty (``residual``) of ``learned`` on validation pairs (metres);
+    every pair sets the scale and the multipliers."""
+    spread = UncertainLearned(learned, UncertaintyConfig(method="residual")).raw_spread(list(partials))
+    errors = [point_errors(completed, truth) for (completed, _), truth in zip(spread, truths)]
+    raw = [u for _, u in spread]
+    return {"residual": fit_calibration(errors, raw, [True] * len(errors), "residual", fitted_on=fitted_on)}
 
 
 def point_errors(completed: np.ndarray, truth: np.ndarray) -> np.ndarray:
