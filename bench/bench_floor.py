@@ -7,8 +7,8 @@ Pairs: ``stbtools.synth.partials.synthetic_partial`` of the published template
 (``template/strawberry_fruit.xyz`` through ``stbtools.align.make_template``) at
 ``hanging_pose(rng)``, behind a leaf hiding a share ``c ~ U(0, 0.4)`` of what the camera sees
 (``visible_fraction = seen * (1 - c)``, where ``seen`` is the share of the template's surface that
-wins the z-buffer, computed as ``synthetic_partial`` does: about 0.25 to 0.31, not the docstring's
-"about half", so ``0.5 * (1 - c)`` would hide nothing). The truth is the template at that pose
+wins the z-buffer, ``stbtools.synth.partials.seen_share``: about 0.23 to 0.31, so ``0.5 * (1 - c)``
+would hide nothing). The truth is the template at that pose
 (893 points); everything is scored at the truth's size (``cd_l1_fps_mm``).
 
 Rows: the floor (``align_template(partial, template, AlignConfig(depth_bias_m=0), init=pose)``:
@@ -56,41 +56,17 @@ if ARGS is not None:
     single_core(pin=not ARGS.no_pin)
 
 import numpy as np
-from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from stbtools.align import AlignConfig, Template, align_template, make_template
 from stbtools.geometry import transform_points
-from stbtools.synth.ellipsoids import D435I_COLOUR_640
-from stbtools.synth.partials import hanging_pose, synthetic_partial
+from stbtools.synth.partials import hanging_pose, seen_share, synthetic_partial
 
 LEAF_MAX = 0.4
 
 
 def published_template(data: Path = SEED_DATA) -> Template:
     return make_template(np.loadtxt(data / "template" / "strawberry_fruit.xyz"))
-
-
-def seen_share(template: Template, pose: np.ndarray, seed: int, camera=D435I_COLOUR_640) -> float:
-    """The share of the template's surface samples that ``synthetic_partial(template, pose, ...,
-    seed)`` finds visible before its leaf: the same draws from the same seed."""
-    rng = np.random.default_rng(seed)
-    hull = ConvexHull(template.points)
-    tri = template.points[hull.simplices]
-    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    pick = rng.choice(len(tri), 60000, p=area / area.sum())
-    u, v = rng.random((2, len(pick)))
-    flip = u + v > 1
-    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
-    t = tri[pick]
-    cam = transform_points(pose, t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0]))
-    col, row = np.rint(camera.project(cam)).astype(int).T
-    inside = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height) & (cam[:, 2] > 0)
-    depth = np.full((camera.height, camera.width), float(cam[:, 2].max() + 0.3))
-    np.minimum.at(depth, (row[inside], col[inside]), cam[inside, 2])
-    seen = inside.copy()
-    seen[inside] = cam[inside, 2] <= depth[row[inside], col[inside]] + 5e-4
-    return float(seen.mean())
 
 
 def label_spin(pose: np.ndarray, template: Template, rng: np.random.Generator) -> np.ndarray:

@@ -17,7 +17,7 @@ from stbtools.align import (
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import chamfer_l1
-from stbtools.synth.partials import hanging_pose, synthetic_partial
+from stbtools.synth.partials import hanging_pose, seen_share, synthetic_partial
 
 # The synthetic sensor has no subsurface bias, so it is not corrected for (see docs/annotate.md).
 SYNTH = AlignConfig(depth_bias_m=0.0)
@@ -59,6 +59,16 @@ def test_known_pose_is_found_on_a_simulated_partial(seed):
     assert alignment.visible_chamfer_m < 0.0015 and alignment.free_space_violation < 0.1
     assert 0 <= alignment.ambiguity_rad <= np.pi
     np.testing.assert_allclose(alignment.transform[:3, :3] @ alignment.transform[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_the_leaf_hides_what_the_camera_sees_down_to_the_visible_fraction():
+    pose = hanging_pose(np.random.default_rng(3))
+    share = seen_share(TEMPLATE, pose, seed=3)
+    assert 0.15 < share < 0.4  # one view sees well under half of the surface
+    whole = synthetic_partial(TEMPLATE, pose, 1.0, seed=3, points=10**6)
+    assert np.array_equal(synthetic_partial(TEMPLATE, pose, 1.01 * share, seed=3, points=10**6), whole)
+    half = synthetic_partial(TEMPLATE, pose, 0.5 * share, seed=3, points=10**6)
+    assert 0.35 < len(half) / len(whole) < 0.65
 
 
 def test_same_seed_same_pose_and_starting_pose_refines():

@@ -3,6 +3,8 @@ leaf: the known-answer fixtures of the aligner, the annotation stage and the tem
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
@@ -28,7 +30,7 @@ def synthetic_partial(
 
     The template's convex hull is sampled densely and z-buffered into the camera image at ``pose``;
     a leaf (a half-plane 30 mm in front, at a seeded angle) hides the berry until only
-    ``visible_fraction`` of its whole surface is seen (about half is, unoccluded); :func:`stbtools.synth.sensor.simulate_depth` adds disparity noise,
+    ``visible_fraction`` of its whole surface is seen (unoccluded, :func:`seen_share` is); :func:`stbtools.synth.sensor.simulate_depth` adds disparity noise,
     quantisation, flying pixels at the leaf's edge and holes; the berry's pixels are back-projected
     filtered as the published clouds were (median + 3 MAD of the distance to the centroid) and
     ``points`` of them kept (seeded).
@@ -46,6 +48,39 @@ def synthetic_partial(
     (k, 3) float64 metres, camera frame, k <= ``points``.
     """
     rng = np.random.default_rng(seed)
+    view = _surface_view(template, pose, rng, camera)
+    cam, col, row, seen, depth = view.cam, view.col, view.row, view.seen, view.depth
+    berry = depth < view.wall
+    # A leaf edge across the image hides what is beyond a seeded line until ``visible_fraction``
+    # of the whole surface remains.
+    angle = rng.uniform(0, 2 * np.pi)
+    direction = np.array([np.cos(angle), np.sin(angle)])
+    keep = min(1.0, max(visible_fraction, 1e-3) / max(seen.mean(), 1e-9))
+    cut = np.quantile(np.c_[col[seen], row[seen]] @ direction, keep) if keep < 1 else np.inf
+    yy, xx = np.mgrid[: camera.height, : camera.width]
+    hidden = xx * direction[0] + yy * direction[1] > cut
+    depth = np.where(hidden, float(cam[:, 2].min()) - 0.03, depth)
+    berry &= ~hidden
+    raw = simulate_depth(depth, camera, rng, sensor).astype(np.float64) * sensor.depth_unit_m
+    cloud = camera.backproject(raw, np.flatnonzero(berry & (raw > 0)))
+    cloud = cloud[remove_outliers(cloud)]  # the published per-instance filter (median + 3 MAD)
+    if len(cloud) > points:
+        cloud = cloud[np.sort(rng.choice(len(cloud), points, replace=False))]
+    return cloud
+
+
+class _SurfaceView(NamedTuple):
+    cam: np.ndarray  # (n, 3) surface samples, camera frame
+    col: np.ndarray  # (n,) their pixel columns
+    row: np.ndarray  # (n,) and rows
+    seen: np.ndarray  # (n,) bool: the samples that win the z-buffer
+    depth: np.ndarray  # (h, w) z-buffer, ``wall`` where no sample lands
+    wall: float
+
+
+def _surface_view(template: Template, pose: np.ndarray, rng: np.random.Generator, camera: Camera) -> _SurfaceView:
+    """The template's convex hull sampled densely (60,000 area-weighted points, seeded) and
+    z-buffered into ``camera`` at ``pose``."""
     hull = ConvexHull(template.points)
     triangles = template.points[hull.simplices]
     area = np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
@@ -61,26 +96,16 @@ def synthetic_partial(
     wall = float(cam[:, 2].max() + 0.3)
     depth = np.full((camera.height, camera.width), wall)
     np.minimum.at(depth, (row[inside], col[inside]), cam[inside, 2])
-    berry = depth < wall
-    # Surface samples that win the z-buffer are the visible ones; an unoccluded view sees about
-    # half of the surface, so a leaf edge across the image hides what is beyond a seeded line
-    # until ``visible_fraction`` of the whole surface remains.
     seen = inside.copy()
     seen[inside] = cam[inside, 2] <= depth[row[inside], col[inside]] + 5e-4
-    angle = rng.uniform(0, 2 * np.pi)
-    direction = np.array([np.cos(angle), np.sin(angle)])
-    keep = min(1.0, max(visible_fraction, 1e-3) / max(seen.mean(), 1e-9))
-    cut = np.quantile(np.c_[col[seen], row[seen]] @ direction, keep) if keep < 1 else np.inf
-    yy, xx = np.mgrid[: camera.height, : camera.width]
-    hidden = xx * direction[0] + yy * direction[1] > cut
-    depth = np.where(hidden, float(cam[:, 2].min()) - 0.03, depth)
-    berry &= ~hidden
-    raw = simulate_depth(depth, camera, rng, sensor).astype(np.float64) * sensor.depth_unit_m
-    cloud = camera.backproject(raw, np.flatnonzero(berry & (raw > 0)))
-    cloud = cloud[remove_outliers(cloud)]  # the published per-instance filter (median + 3 MAD)
-    if len(cloud) > points:
-        cloud = cloud[np.sort(rng.choice(len(cloud), points, replace=False))]
-    return cloud
+    return _SurfaceView(cam, col, row, seen, depth, wall)
+
+
+def seen_share(template: Template, pose: np.ndarray, seed: int, camera: Camera = D435I_COLOUR_640) -> float:
+    """The share of the template's surface that :func:`synthetic_partial` with the same ``seed``
+    finds visible before its leaf (about 0.23 to 0.31 for the published template): a leaf that
+    hides a share ``c`` of what the camera sees is ``visible_fraction = seen_share * (1 - c)``."""
+    return float(_surface_view(template, pose, np.random.default_rng(seed), camera).seen.mean())
 
 
 def hanging_pose(rng: np.random.Generator, tilt_rad: float = 0.25) -> np.ndarray:
