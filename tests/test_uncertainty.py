@@ -185,7 +185,7 @@ def test_uncertainty_is_an_option_of_the_learned_method_only():
     assert CompleteConfig(uncertainty="none").uncertainty_method() is None
     with pytest.raises(ConfigError, match="an option of --method learned only"):
         CompleteConfig(method="ellipsoid", uncertainty="tta")
-    # Weights without a stored calibration give no sigma (their own is written by complete train).
+    # Weights without a stored calibration give no sigma (their own is written by stbtools train).
     assert CompleteConfig(weights="other.pt").uncertainty_method() is None
 
 

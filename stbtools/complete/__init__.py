@@ -74,7 +74,7 @@ class CompleteConfig:
     """Each completed point's sigma (mm) of --method learned: residual
     (how far the partial lies from the completion), tta (the spread over test-time poses),
     residual_tta, mc_dropout (the authors' Monte-Carlo dropout) or none; auto: residual for the
-    learned method where a calibration exists (the shipped weights', or the one `complete train`
+    learned method where a calibration exists (the shipped weights', or the one `stbtools train`
     stores beside new weights), none for the others, which have no calibrated spread."""
 
     def __post_init__(self) -> None:

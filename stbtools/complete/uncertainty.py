@@ -138,7 +138,7 @@ SHIPPED_CALIBRATIONS: dict[str, Calibration] = {
 
 def calibration_file(weights: str | Path) -> Path:
     """Where the calibration of a weights file lives: beside it, ``<weights stem>.calibration.json``
-    (``stbtools complete train`` writes it when it validates)."""
+    (``stbtools train`` writes it when it validates)."""
     return Path(weights).with_suffix(".calibration.json")
 
 
