@@ -136,7 +136,8 @@ def test_output_folders_with_broken_records_open_or_refuse(tmp_path_factory, man
         output = OutputFolder(root, "square", {})
     except OutputConflictError:
         return
-    run_batch([Sample("a", ())], lambda s: [], output)  # a resume over whatever the log held
+    (outcome,) = run_batch([Sample("a", ())], lambda s: [], output)  # a resume over whatever the log held
+    assert outcome.status in ("done", "skipped")
 
 
 @FAST
