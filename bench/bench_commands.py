@@ -20,7 +20,7 @@ Beside each command, in the same run:
 - **compute**: the stage's algorithm alone, in this process, on the same samples, inputs already in
   memory (segment: ``denoise_frame`` + masks to instances with ``extract_instances``, with
   ``segment_by_colour`` for the colour segmenter; denoise: ``denoise_frame`` + the back-projected
-  scene cloud; complete: ``complete([partial])`` per berry, and for the learned method the network's
+  scene cloud; complete: ``complete_with_sigma(completer, [partial])`` per berry, and for the learned method the network's
   forward pass alone; annotate align: ``align_template``). The command's per-sample overhead is
   its slope minus this: reading, decoding, writing, hashing and logging.
 - **Open3D chain** (segment): the usual Open3D pipeline as a whole command too, this same script
@@ -418,7 +418,7 @@ def denoise_work(frames: Path, ids: list[str]) -> dict[str, Work]:
 
 
 def complete_work(method: str, files: list[Path]) -> dict[str, Work]:
-    from stbtools.complete import CompleteConfig, make_completer
+    from stbtools.complete import CompleteConfig, complete_with_sigma, make_completer
     from stbtools.io.clouds import read_partial
 
     completer = make_completer(CompleteConfig(method))  # type: ignore[arg-type]
@@ -426,7 +426,7 @@ def complete_work(method: str, files: list[Path]) -> dict[str, Work]:
 
     def work() -> int:
         for p in partials:
-            completer.complete([p])
+            complete_with_sigma(completer, [p])  # with the default uncertainty, as the command
         return len(partials)
 
     works = {"compute": work}
@@ -436,13 +436,14 @@ def complete_work(method: str, files: list[Path]) -> dict[str, Work]:
         from stbtools.complete.learned import UNIT_M, resample
 
         torch.set_num_threads(1)
-        n = completer.config.input_points  # type: ignore[attr-defined]
+        learned = getattr(completer, "learned", completer)  # the network inside the uncertainty's wrapper
+        n = learned.config.input_points
         inputs = [torch.tensor(((resample(p, n) - p.mean(0)) / UNIT_M)[None], dtype=torch.float32) for p in partials]
 
         def forward() -> int:
             with torch.no_grad():
                 for x in inputs:
-                    completer.network(x)  # type: ignore[attr-defined]
+                    learned.network(x)
             return len(inputs)
 
         works["network"] = forward

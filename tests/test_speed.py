@@ -116,6 +116,38 @@ def test_commands_import_only_what_they_use(module, absent):
     assert loaded.stdout.strip() == "[]"
 
 
+# Runs ``python -m stbtools ARGS`` and prints, as it exits, whether torch was imported.
+_TORCH_PROBE = (
+    "import atexit, runpy, sys; sys.argv = ['stbtools', *sys.argv[1:]]; "
+    "atexit.register(lambda: print('torch' in sys.modules, file=sys.stderr)); "
+    "runpy.run_module('stbtools', run_name='__main__')"
+)
+
+
+@pytest.mark.parametrize(("method", "loads_torch"), [("ellipsoid", False), ("learned", True)])
+def test_torch_loads_for_the_learned_completion_only(tmp_path, method, loads_torch):
+    """The whole command, not only its module: completing with a geometric method never imports
+    torch (over a second of every start-up); the learned method does, which shows the probe sees it."""
+    from stbtools.io.clouds import write_ply
+    from stbtools.types import Cloud
+
+    rng = np.random.default_rng(0)
+    normal = rng.normal(size=(600, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    normal[:, 2] = -np.abs(normal[:, 2])  # the half facing the camera
+    (tmp_path / "in").mkdir()
+    write_ply(tmp_path / "in" / "berry.ply", Cloud(normal * [0.014, 0.014, 0.018] + [0.0, 0.0, 0.35]))
+    done = subprocess.run(
+        [sys.executable, "-c", _TORCH_PROBE, "complete", tmp_path / "in", tmp_path / "out", "--method", method],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (tmp_path / "out" / "berry.ply").is_file()
+    assert done.stderr.strip().splitlines()[-1] == str(loads_torch)
+
+
 def _clouds(seed: int, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     gt = rng.normal(size=(m, 3)) * 0.012 + [0.0, 0.0, 0.4]
