@@ -201,6 +201,8 @@ def _merge_torn(points: np.ndarray, pieces: list[np.ndarray], config: SegmentCon
     piece is no larger than a berry (``berry_extent_m[1]``)."""
     if config.merge_gap_m <= 0 or len(pieces) < 2:
         return pieces
+    from scipy.spatial import cKDTree  # here, as in split_clusters: only clouds without masks need it
+
     trees = [cKDTree(points[p]) for p in pieces]
     gaps = []
     for i in range(len(pieces)):
