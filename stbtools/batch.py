@@ -480,6 +480,27 @@ def _remove_temporaries(root: Path) -> None:
 # --- running samples -----------------------------------------------------------------------------
 
 
+# glibc's mallopt parameters (malloc.h) and the values set by keep_freed_memory.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD = 64 << 20
+_TRIM_THRESHOLD = 256 << 20
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Let this process reuse the memory one sample frees for the next (glibc only; whether it
+    was set). By default glibc maps every array above its threshold afresh and returns freed memory
+    above 2x that threshold to the system, so each 1280x720 frame's arrays were faulted in and
+    zeroed again: 6,000 to 8,000 page faults and 10 to 20 ms of system time per frame of ``segment``
+    (bench/README.md). Arrays up to 64 MiB now come from the heap, and up to 256 MiB of freed
+    heap is kept: the peak memory is the same, it is only not given back between samples."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD))
+
+
 def _run_one(process: Callable[[Sample], Sequence[str]], sample: Sample) -> tuple[str, tuple[str, ...], str]:
     """Run one sample where it is sent. A typed error becomes a failed result (its text keeps the
     path, which pickling the exception would lose); so does any other exception, with its type:
@@ -660,6 +681,8 @@ def run_batch(
         if execution.dask_scheduler:
             results = _dask_results(process, todo, execution.dask_scheduler)
         else:
+            if todo:
+                keep_freed_memory()  # before the fork: the workers inherit it
             results = _local_results(process, todo, execution.workers)
         for sample, (status, written, message) in results:
             outcome = Outcome(sample.id, status, written, message)

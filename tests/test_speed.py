@@ -116,6 +116,42 @@ def test_commands_import_only_what_they_use(module, absent):
     assert loaded.stdout.strip() == "[]"
 
 
+# Frees and allocates again, ten times, what a frame's arrays hold at once (five of 10 MB); prints
+# the page faults that took, before and after keep_freed_memory.
+_FAULTS = """
+import resource, sys
+import numpy as np
+from stbtools.batch import keep_freed_memory
+
+def faults():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(10):
+        arrays = [np.ones(10 << 20, np.uint8) for _ in range(5)]
+        del arrays
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+print(faults(), keep_freed_memory(), faults())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_memory_is_reused_by_the_next_sample(tmp_path, monkeypatch):
+    """A batch keeps the memory a sample frees for the next one: without it glibc gave every
+    frame's arrays back and faulted them in again (10 to 20 ms of system time per frame)."""
+    done = subprocess.run([sys.executable, "-c", _FAULTS], cwd=ROOT, capture_output=True, text=True, check=True)
+    before, was_set, after = done.stdout.split()
+    assert was_set == "True"
+    # glibc's own adaptive thresholds keep some (21,000 faults measured, of 128,000 pages
+    # allocated); with the setting only the first round's pages fault (2,000).
+    assert int(after) < int(before) / 5
+    calls = []
+    monkeypatch.setattr(stbtools.batch, "keep_freed_memory", lambda: calls.append(1))
+    samples, _ = _samples(tmp_path, 2)
+    out = OutputFolder(tmp_path / "out", "test", {})
+    run_batch(samples, _process(out.root, []), out)
+    assert calls == [1]
+
+
 # Runs ``python -m stbtools ARGS`` and prints, as it exits, whether torch was imported.
 _TORCH_PROBE = (
     "import atexit, runpy, sys; sys.argv = ['stbtools', *sys.argv[1:]]; "
