@@ -19,10 +19,11 @@ Beside each command, in the same run:
 
 - **compute**: the stage's algorithm alone, in this process, on the same samples, inputs already in
   memory (segment: ``denoise_frame`` + masks to instances with ``extract_instances``, with
-  ``segment_by_colour`` for the colour segmenter; denoise: ``denoise_frame`` + the back-projected
-  scene cloud; complete: ``complete_with_sigma(completer, [partial])`` per berry, and for the
-  learned method the network's forward pass alone; annotate align: ``align_template``). The command's per-sample overhead is
-  its slope minus this: reading, decoding, writing, hashing and logging.
+  ``segment_by_colour`` on the colour and the raw depth for the colour segmenter; denoise:
+  ``denoise_frame`` + the back-projected scene cloud; complete: ``complete_with_sigma(completer,
+  [partial])`` per berry, and for the learned method the network's forward pass alone; annotate
+  align: ``align_template``). The command's per-sample overhead is its slope minus this: reading,
+  decoding, writing, hashing and logging.
 - **Open3D chain** (segment): the usual Open3D pipeline as a whole command too, this same script
   run with ``--o3d-chain`` (imports numpy, OpenCV and Open3D only): per frame read the PNGs with
   OpenCV, 5x5 median blur, ``create_from_rgbd_image``, the voxel density filter by
@@ -155,7 +156,7 @@ TARGET_DEMO_S = 30.0
 VOLATILE = {"manifest.json", "batch-log.jsonl"}
 # Fields of JSON outputs that are measured times (the planner's): a JSON file differing only in
 # these counts as the same result.
-TIMING_KEYS = {"plan_s", "timing", "timings_s", "collision_check_s"}
+TIMING_KEYS = {"plan_s", "plan_ms_median", "plan_total_s", "timing", "timings_s", "collision_check_s"}
 
 
 # --------------------------------------------------------------------------- the Open3D chain
@@ -397,7 +398,12 @@ def segment_work(frames: Path, ids: list[str], masks: Path | str) -> dict[str, W
 
     def work() -> int:
         for frame, dets in zip(loaded, detections):
-            found = segment_by_colour(frame.rgb, config.colour) if dets is None else dets
+            # The colour segmenter sees the frame's raw depth, as segment_folder gives it.
+            found = (
+                segment_by_colour(frame.rgb, config.colour, depth_m=frame.depth_m(), camera=camera)
+                if dets is None
+                else dets
+            )
             extract_instances(denoise_frame(frame, config.denoise), found, config)
         return len(loaded)
 
