@@ -493,7 +493,8 @@ def keep_freed_memory() -> bool:
     above 2x that threshold to the system, so each 1280x720 frame's arrays were faulted in and
     zeroed again: 6,000 to 8,000 page faults and 10 to 20 ms of system time per frame of ``segment``
     (bench/README.md). Arrays up to 64 MiB now come from the heap, and up to 256 MiB of freed
-    heap is kept: the peak memory is the same, it is only not given back between samples."""
+    heap is kept rather than given back between samples (segment's peak memory measured the same,
+    120 MB)."""
     try:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):  # not glibc
