@@ -116,6 +116,74 @@ def test_commands_import_only_what_they_use(module, absent):
     assert loaded.stdout.strip() == "[]"
 
 
+# Frees and allocates again, ten times, what a frame's arrays hold at once (five of 10 MB); prints
+# the page faults that took, before and after keep_freed_memory.
+_FAULTS = """
+import resource, sys
+import numpy as np
+from stbtools.batch import keep_freed_memory
+
+def faults():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(10):
+        arrays = [np.ones(10 << 20, np.uint8) for _ in range(5)]
+        del arrays
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+print(faults(), keep_freed_memory(), faults())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_memory_is_reused_by_the_next_sample(tmp_path, monkeypatch):
+    """A batch keeps the memory a sample frees for the next one: without it glibc gave every
+    frame's arrays back and faulted them in again (10 to 20 ms of system time per frame)."""
+    done = subprocess.run([sys.executable, "-c", _FAULTS], cwd=ROOT, capture_output=True, text=True, check=True)
+    before, was_set, after = done.stdout.split()
+    assert was_set == "True"
+    # glibc's own adaptive thresholds keep some (21,000 faults measured, of 128,000 pages
+    # allocated); with the setting only the first round's pages fault (2,000).
+    assert int(after) < int(before) / 5
+    calls = []
+    monkeypatch.setattr(stbtools.batch, "keep_freed_memory", lambda: calls.append(1))
+    samples, _ = _samples(tmp_path, 2)
+    out = OutputFolder(tmp_path / "out", "test", {})
+    run_batch(samples, _process(out.root, []), out)
+    assert calls == [1]
+
+
+# Runs ``python -m stbtools ARGS`` and prints, as it exits, whether torch was imported.
+_TORCH_PROBE = (
+    "import atexit, runpy, sys; sys.argv = ['stbtools', *sys.argv[1:]]; "
+    "atexit.register(lambda: print('torch' in sys.modules, file=sys.stderr)); "
+    "runpy.run_module('stbtools', run_name='__main__')"
+)
+
+
+@pytest.mark.parametrize(("method", "loads_torch"), [("ellipsoid", False), ("learned", True)])
+def test_torch_loads_for_the_learned_completion_only(tmp_path, method, loads_torch):
+    """The whole command, not only its module: completing with a geometric method never imports
+    torch (over a second of every start-up); the learned method does, which shows the probe sees it."""
+    from stbtools.io.clouds import write_ply
+    from stbtools.types import Cloud
+
+    rng = np.random.default_rng(0)
+    normal = rng.normal(size=(600, 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    normal[:, 2] = -np.abs(normal[:, 2])  # the half facing the camera
+    (tmp_path / "in").mkdir()
+    write_ply(tmp_path / "in" / "berry.ply", Cloud(normal * [0.014, 0.014, 0.018] + [0.0, 0.0, 0.35]))
+    done = subprocess.run(
+        [sys.executable, "-c", _TORCH_PROBE, "complete", tmp_path / "in", tmp_path / "out", "--method", method],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (tmp_path / "out" / "berry.ply").is_file()
+    assert done.stderr.strip().splitlines()[-1] == str(loads_torch)
+
+
 def _clouds(seed: int, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     gt = rng.normal(size=(m, 3)) * 0.012 + [0.0, 0.0, 0.4]
