@@ -494,7 +494,8 @@ def keep_freed_memory() -> bool:
     zeroed again: 6,000 to 8,000 page faults and 10 to 20 ms of system time per frame of ``segment``
     (bench/README.md). Arrays up to 64 MiB now come from the heap, and up to 256 MiB of freed
     heap is kept rather than given back between samples (segment's peak memory measured the same,
-    120 MB)."""
+    120 MB). A setting of the whole process: the command line sets it (``stbtools.cli.main``), and
+    a program that runs batches of its own may call it."""
     try:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):  # not glibc
@@ -682,8 +683,6 @@ def run_batch(
         if execution.dask_scheduler:
             results = _dask_results(process, todo, execution.dask_scheduler)
         else:
-            if todo:
-                keep_freed_memory()  # before the fork: the workers inherit it
             results = _local_results(process, todo, execution.workers)
         for sample, (status, written, message) in results:
             outcome = Outcome(sample.id, status, written, message)

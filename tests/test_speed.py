@@ -14,11 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
+from typer.testing import CliRunner
 
 import stbtools.batch
 import stbtools.io.images
 from stbtools.annotate import check_pair
 from stbtools.batch import LOG, OutputFolder, Sample, hash_files, hash_inputs, run_batch
+from stbtools.cli.main import app
 from stbtools.errors import InputError, OutputConflictError
 from stbtools.geometry import farthest_point_sample
 from stbtools.io.clouds import read_pair
@@ -144,11 +146,14 @@ def test_freed_memory_is_reused_by_the_next_sample(tmp_path, monkeypatch):
     # glibc's own adaptive thresholds keep some (21,000 faults measured, of 128,000 pages
     # allocated); with the setting only the first round's pages fault (2,000).
     assert int(after) < int(before) / 5
+    # The command sets it for its process (and the workers it forks), not the library.
     calls = []
     monkeypatch.setattr(stbtools.batch, "keep_freed_memory", lambda: calls.append(1))
     samples, _ = _samples(tmp_path, 2)
     out = OutputFolder(tmp_path / "out", "test", {})
     run_batch(samples, _process(out.root, []), out)
+    assert calls == []
+    assert CliRunner().invoke(app, ["report", str(tmp_path / "nothing"), str(tmp_path / "rep")]).exit_code == 2
     assert calls == [1]
 
 

@@ -94,3 +94,6 @@ def main(
     """Dataset tooling for robotic strawberry harvesting under occlusion."""
     if debug:
         os.environ[DEBUG_ENV] = "1"  # worker processes inherit it
+    from stbtools.batch import keep_freed_memory
+
+    keep_freed_memory()  # a setting of the whole process, so the command sets it; forked workers inherit it

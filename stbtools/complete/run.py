@@ -18,6 +18,7 @@ import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.complete import CompleteConfig, complete_with_sigma, make_completer
+from stbtools.complete.uncertainty import UNCERTAINTY_DEFINITIONS, calibration_summary, sigma_scores
 from stbtools.config import to_dict
 from stbtools.errors import InputError
 from stbtools.io.atomic import read_json, write_json
@@ -46,9 +47,6 @@ def complete_folder(
 ) -> list[Outcome]:
     """Complete every partial of ``src`` into ``out`` (see the module docstring for both layouts).
     Resumes like every batch; a bad partial is recorded as failed and the others go on."""
-    # Here, not at the top: it imports scipy.spatial, which `stbtools complete --help` does without.
-    from stbtools.complete.uncertainty import sigma_scores
-
     src = Path(src)
     frames = segmented_frames(src)
     completer = make_completer(config)  # weights and templates load once, before any sample
@@ -115,8 +113,6 @@ def _ground_truth(gt_dir: Path | None, stem: str) -> np.ndarray | None:
 def summarise_metrics(out_dir: Path, method: str, samples: list[str]) -> dict | None:
     """Gather the metrics files of ``samples`` (this run's inputs, not whatever an earlier run
     left) into ``metrics.json``: mean, median and p90 of each metric."""
-    from stbtools.complete.uncertainty import UNCERTAINTY_DEFINITIONS, calibration_summary
-
     rows = [read_json(path) for s in samples if (path := out_dir / f"{s}.metrics.json").is_file()]
     if not rows:
         return None

@@ -5,10 +5,10 @@ and allocates whatever size a header claims, so readers here check the file's st
 fail with the file's name. Only PNG and JPEG are handed to OpenCV.
 
 Inflating is most of the cost of reading a frame (about 30 of 35 ms for a 1280x720 colour and
-depth pair here, zlib's inflate in libpng). When the optional ``isal`` package is installed, the
-PNGs stbtools itself writes are inflated with ISA-L instead (2 to 3 times as fast) and their row
-filters undone with numpy, to the very pixels OpenCV gives (:func:`_fast_png`); every other PNG,
-and every PNG without isal, is decoded by OpenCV.
+depth pair here, zlib's inflate in libpng). So the PNGs stbtools itself writes are inflated with ISA-L (``isal``,
+a dependency; 2 to 3 times as fast) and their row filters undone with numpy, to the very pixels
+OpenCV gives (:func:`_fast_png`); every other PNG, and every PNG where isal cannot be imported, is
+decoded by OpenCV.
 """
 
 from __future__ import annotations
