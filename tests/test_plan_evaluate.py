@@ -14,8 +14,9 @@ pytest.importorskip("ompl")
 from stbtools.cli.main import app
 from stbtools.complete import CompleteConfig, make_completer
 from stbtools.errors import ConfigError
+from stbtools.io.scene import Berry
 from stbtools.io.truth import TruthScene
-from stbtools.plan.evaluate import CONDITIONS, EvaluateConfig, condition_scene, summarise_attempts
+from stbtools.plan.evaluate import CONDITIONS, EvaluateConfig, completions, condition_scene, summarise_attempts
 from stbtools.plan.judge import judge_plan
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
@@ -76,18 +77,32 @@ def test_completed_condition_completes_the_detected_partials():
     visible = visible_points(truth, 30)
     completer = make_completer(CompleteConfig("ellipsoid"))
     world = cluster_world(truth)
-    scene = condition_scene(world, Capture(visible, np.empty((0, 3))), "completed", None, completer)
+    capture = Capture(visible, np.empty((0, 3)))
+    scene = condition_scene(world, capture, "completed", completions(world, capture, completer=completer))
     for berry, sphere in zip(scene.berries, truth.berries):
         # The completed cloud closes the berry: its far side is there, and its centroid is the true centre.
         assert berry.points[:, 2].max() > sphere.centre_m[2] + 0.01
         assert np.linalg.norm(berry.points.mean(axis=0) - sphere.centre_m) < 0.002
     # A berry the completer cannot take (a handful of points) keeps what was seen.
-    few = {1: visible[1][:5]}
-    assert np.array_equal(
-        condition_scene(world, Capture(few, np.empty((0, 3))), "completed", None, completer).berries[0].points, few[1]
-    )
+    few = Capture({1: visible[1][:5]}, np.empty((0, 3)))
+    kept = condition_scene(world, few, "completed", completions(world, few, completer=completer)).berries[0]
+    assert np.array_equal(kept.points, few.visible[1]) and kept.sigma_mm is None
     with pytest.raises(ConfigError, match="completion_method must be one of 'learned'"):
         EvaluateConfig(completion_method="pointattn")
+
+
+def test_completed_sigma_keeps_the_sigma_that_completed_drops_and_needs_one():
+    truth = TruthScene("t", [_berry((0, 0, 0.4), "ripe")], [1], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE)
+    world = cluster_world(truth)
+    capture = Capture(visible_points(truth, 30), np.empty((0, 3)))
+    sure = {1: Berry(1, "ripe", world.fruit[1], np.full(len(world.fruit[1]), 1.2))}
+    assert condition_scene(world, capture, "completed", sure).berries[0].sigma_mm is None
+    assert np.allclose(condition_scene(world, capture, "completed_sigma", sure).berries[0].sigma_mm, 1.2)
+    geometric = completions(world, capture, completer=make_completer(CompleteConfig("ellipsoid")))
+    with pytest.raises(ConfigError, match="completed_sigma condition needs completions with per-point sigma"):
+        condition_scene(world, capture, "completed_sigma", geometric)
+    with pytest.raises(ConfigError, match="--completion-method ellipsoid does not give"):
+        EvaluateConfig(conditions="completed_sigma", completion_method="ellipsoid")
 
 
 def _lone_berry_plan():
@@ -188,6 +203,8 @@ def test_cli_clusters_plan_and_evaluate(tmp_path):
     assert set(summary["conditions"]) == set(CONDITIONS) and summary["scenes"] == 2
     rows = summary["conditions"]
     assert rows["oracle"]["detections"] == rows["completed"]["detections"] == rows["partial"]["detections"] > 0
+    assert rows["completed_sigma"]["detections"] == rows["completed"]["detections"]
+    assert rows["completed_sigma"]["first_picks"] == 2
 
 
 def test_cli_bad_scene_is_one_clear_line(tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from stbtools.io.clouds import write_ply
 from stbtools.io.scene import Berry, Scene, read_scene
 from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.occupancy import build_occupancy, load_occupancy
-from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
+from stbtools.plan.planner import PlanConfig, choose_target, make_robot, plan_scene, sigma_inflated
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, READY_Q, Z1
 from stbtools.plan.rrt import rrt_connect, shortcut
 from stbtools.plan.target import select_target
@@ -43,6 +44,54 @@ def test_nearest_ripe_is_chosen_and_unripe_never():
     assert select_target(labels, centroids, np.array([0.26, 0, 0])) == 1
     assert select_target(["unripe", "ripe"], centroids[[3, 1]], np.zeros(3)) == 1  # nearer unripe skipped
     assert select_target(["unripe", "unripe"], centroids[:2], np.zeros(3)) is None
+
+
+def test_the_surest_of_the_nearly_nearest_is_chosen():
+    centroids = np.array([[0.10, 0, 0], [0.105, 0, 0], [0.20, 0, 0], [0.104, 0, 0]])
+    labels = ["ripe", "ripe", "ripe", "ripe"]
+    # Berries 0, 1 and 3 are within 20 mm of the nearest: the surest of them; the far, surest one never.
+    assert select_target(labels, centroids, np.zeros(3), [3.0, 1.0, 0.5, 1.0], 0.02) == 3  # a tie: the nearer
+    assert select_target(labels, centroids, np.zeros(3), [3.0, 1.0, 0.5, None], 0.02) == 1  # no sigma: last
+    assert select_target(labels, centroids, np.zeros(3), [3.0, 1.0, 0.5, 1.0], 0.0) == 0  # no tolerance: nearest
+    # In the plan stage: two ripe berries 6 mm apart in reach, the farther one completed more surely.
+    mount = np.linalg.inv(DEFAULT_CAMERA_TO_BASE)
+    ee = make_robot(_scene([]), PlanConfig()).tcp_pose(np.asarray(READY_Q))[:3, 3]
+    near, far = ee + [0.12, 0.03, 0.0], ee + [0.12, -0.03, 0.006]
+    clouds = [_sphere_points((mount @ np.append(c, 1))[:3]) for c in (near, far)]
+    berries = [Berry(1, "ripe", clouds[0], np.full(600, 2.0)), Berry(2, "ripe", clouds[1], np.full(600, 1.0))]
+    scene = Scene(berries, DEFAULT_CAMERA_TO_BASE, np.empty((0, 3)))
+    robot = make_robot(scene, PlanConfig())
+    assert choose_target(scene, PlanConfig(), robot) == 1
+    assert choose_target(scene, PlanConfig(sure_tolerance_m=0.0), robot) == 0
+    assert choose_target(Scene([replace(b, sigma_mm=None) for b in berries], DEFAULT_CAMERA_TO_BASE,
+                               np.empty((0, 3))), PlanConfig(), robot) == 0  # fmt: skip
+    assert choose_target(scene, PlanConfig(), robot, candidates={1}) == 0
+
+
+def test_sigma_grows_a_cloud_about_its_centroid_and_the_map_with_it(tmp_path):
+    centre = np.array([0.0, 0.0, 0.4])
+    points = _sphere_points(centre)
+    grown = sigma_inflated(points, np.full(len(points), 1.5), 2.0)  # 3 mm further out, every point
+    assert np.allclose(np.linalg.norm(grown - points.mean(axis=0), axis=1),
+                       np.linalg.norm(points - points.mean(axis=0), axis=1) + 0.003)  # fmt: skip
+    assert np.allclose(grown.mean(axis=0), centre, atol=5e-4)
+    assert sigma_inflated(points, None, 2.0) is points and sigma_inflated(points, np.ones(600), 0.0) is points
+    # A neighbour with sigma enters the map 3 mm wider; the target's centre stays the centroid.
+    target = Berry(1, "ripe", _sphere_points((0, 0.0, 0.4)))
+    for sigma, radius in ((None, 0.015), (np.full(600, 1.5), 0.018)):
+        scene = Scene([target, Berry(2, "unripe", _sphere_points((0.04, 0, 0.4)), sigma)], DEFAULT_CAMERA_TO_BASE,
+                      np.empty((0, 3)))  # fmt: skip
+        robot = make_robot(scene, PlanConfig())
+        result = plan_scene(scene, PlanConfig(grasp_tries=1, orientation_samples=8), robot, target_id=1)
+        voxels = (result.obstacles.berries + 0.5) * result.obstacles.voxel_size_m
+        neighbour = robot.to_base(np.array([[0.04, 0, 0.4]]))[0]
+        assert abs(np.linalg.norm(voxels - neighbour, axis=1).max() - radius) < 0.002
+        assert np.allclose(result.centre, robot.to_base(target.points).mean(axis=0))
+    # Read with its cloud: a PLY's sigma_mm is the berry's.
+    write_ply(tmp_path / "a.ply", Cloud(points, sigma_mm=np.full(600, 1.5)))
+    (tmp_path / "scene.json").write_text(json.dumps({"instances": [{"id": 4, "label": "ripe", "cloud": "a.ply"}]}))
+    berry = read_scene(tmp_path).berries[0]
+    assert berry.sigma_mm is not None and np.allclose(berry.sigma_mm, 1.5)
 
 
 def test_occupancy_inflates_by_the_margin_and_round_trips(tmp_path):

@@ -31,11 +31,13 @@ INSTANCES_FILE = "instances.json"
 @dataclass(frozen=True, eq=False)
 class Berry:
     """One berry: ``points`` (n, 3) float64 metres, camera frame (the completed cloud when the
-    file gives one, else the partial)."""
+    file gives one, else the partial); ``sigma_mm`` (n,) float64, each point's uncertainty in
+    millimetres when its cloud carries one (a learned completion's ``sigma_mm``), else None."""
 
     id: int
     label: str
     points: np.ndarray
+    sigma_mm: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,10 +103,10 @@ def _berry(item: object, n: int, path: Path) -> Berry:
     if not isinstance(item["id"], int) or isinstance(item["id"], bool) or not 0 <= item["id"] < 2**31:
         raise InputError(f"instance {n} has id {item['id']!r}; expected a whole number from 0 to 2^31", path)
     cloud_path = referenced(path, cloud, f"instance {item['id']}'s cloud")
-    points = read_cloud(cloud_path).points
-    if not len(points):
+    loaded = read_cloud(cloud_path)
+    if not len(loaded.points):
         raise InputError(f"instance {item['id']}'s cloud is empty", cloud_path)
-    return Berry(item["id"], item["label"], points)
+    return Berry(item["id"], item["label"], loaded.points, loaded.sigma_mm)
 
 
 def scene_sources(path: Path) -> tuple[Path, ...]:

@@ -13,6 +13,9 @@ scene cloud (leaves, stems) as obstacles, under each condition of :data:`CONDITI
   centroid along the view ray (a fair centre without completion);
 - ``completed``: every detected berry's visible points completed by the completion stage
   (``completion_method``), or the clouds of ``<completed>/<scene>/<id>.ply`` when given;
+- ``completed_sigma``: the same completions with their per-point sigma: each completed cloud
+  grown by ``plan.sigma_k`` sigma about its centroid, and where the targets are chosen, the surest
+  of the nearly nearest preferred (``plan.sure_tolerance_m``); the completion must give sigma;
 - ``oracle``: the true surfaces of every berry, detected or not.
 
 Every plan is judged on the true geometry (:mod:`stbtools.plan.judge`) and written with its
@@ -33,21 +36,23 @@ from typing import Annotated
 import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
-from stbtools.complete import CompleteConfig, Completer, Method, make_completer
+from stbtools.complete import CompleteConfig, Completer, Method, complete_with_sigma, make_completer
 from stbtools.config import POSITIVE, Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import read_cloud, write_npz
 from stbtools.io.scene import Berry, Scene
 from stbtools.plan.judge import JUDGED_CAUSES, PLAN_FILE, JudgeConfig, judge_plan
-from stbtools.plan.planner import PlanConfig, PlanResult, make_robot, plan_scene
+from stbtools.plan.planner import PlanConfig, PlanResult, choose_target, make_robot, plan_scene
 from stbtools.plan.reach import ReachConfig, reachable
 from stbtools.plan.world import Capture, SceneSource, World, find_scenes, load_world, sense
 from stbtools.synth.ellipsoid_scenes import MIN_PIXELS
 
 # A condition is a name here, its berry clouds in `condition_scene` and its planner settings in
-# `condition_plan`: a new one (say, completion with per-point uncertainty) is added in those three places.
-CONDITIONS = ("partial", "partial_centred", "completed", "oracle")
+# `condition_plan`: a new one is added in those three places.
+CONDITIONS = ("partial", "partial_centred", "completed", "completed_sigma", "oracle")
+# The conditions that plan on completions (the same completions, with or without their sigma).
+COMPLETED = ("completed", "completed_sigma")
 SUMMARY = "summary.json"
 OBSTACLES_FILE = "obstacles.npz"
 # Every way a detection can end without a success, in the order the planner and the judge reach them.
@@ -60,7 +65,7 @@ class EvaluateConfig:
 
     conditions: str = ",".join(CONDITIONS)
     """Obstacle conditions to plan under, comma-separated (any of partial, partial_centred,
-    completed, oracle)."""
+    completed, completed_sigma, oracle)."""
     judge: JudgeConfig = JudgeConfig()
     """How an executed plan is judged on the true geometry."""
     min_pixels: int = MIN_PIXELS
@@ -73,11 +78,13 @@ class EvaluateConfig:
     scene_crop_m: Annotated[float, POSITIVE] = 0.12
     """The sensed scene cloud (leaves, stems) is kept within this distance of a detected berry, metres."""
     completion_method: Method = "learned"
-    """Completion method of the completed condition (see ``stbtools complete``); a berry it cannot
-    complete (too few points) keeps its visible points."""
+    """Completion method of the completed conditions (see ``stbtools complete``; completed_sigma
+    needs one that gives sigma: learned); a berry it cannot complete (too few points) keeps its
+    visible points, without sigma."""
     completed: str = ""
-    """Folder of completed clouds, <completed>/<scene>/<id>.ply, for the completed condition
-    instead of completing the partials with completion_method; empty: complete them."""
+    """Folder of completed clouds, <completed>/<scene>/<id>.ply (with a sigma_mm property for
+    completed_sigma), for the completed conditions instead of completing the partials with
+    completion_method; empty: complete them."""
     reach: ReachConfig = ReachConfig()
     """The budget of the reachability search on the true geometry."""
     plan: PlanConfig = PlanConfig()
@@ -94,6 +101,15 @@ class EvaluateConfig:
             raise ConfigError(f"unknown condition {unknown[0]!r} (known: {', '.join(CONDITIONS)})")
         if not self.condition_names:
             raise ConfigError("no condition to evaluate")
+        if (
+            "completed_sigma" in self.condition_names
+            and not self.completed
+            and CompleteConfig(self.completion_method).uncertainty_method() is None
+        ):
+            raise ConfigError(
+                f"the completed_sigma condition needs per-point sigma, which --completion-method "
+                f"{self.completion_method} does not give (learned does)"
+            )
         if not self.plan.repeatable:
             raise ConfigError(
                 "the evaluation plans without wall-clock limits, so that it is repeatable: leave "
@@ -106,36 +122,50 @@ def condition_plan(condition: str, plan: PlanConfig) -> PlanConfig:
     return replace(plan, centre="cap") if condition == "partial_centred" else plan
 
 
-def condition_scene(
-    world: World,
-    capture: Capture,
-    condition: str,
-    completed_dir: Path | None = None,
-    completer: Completer | None = None,
-) -> Scene:
+def completions(
+    world: World, capture: Capture, completed_dir: Path | None = None, completer: Completer | None = None
+) -> dict[int, Berry]:
+    """Every detected berry completed, by id: read from ``<completed_dir>/<scene>/<id>.ply`` (with
+    its sigma_mm when the file has one), or made by ``completer`` (with sigma when it gives one); a
+    berry the completer cannot take keeps its visible points, without sigma."""
+    if completed_dir is not None:
+        clouds = {i: read_cloud(completed_dir / world.name / f"{i:03d}.ply") for i in capture.visible}
+        return {i: Berry(i, world.labels[i], c.points, c.sigma_mm) for i, c in clouds.items()}
+    if completer is None:
+        raise ConfigError("the completed conditions need a completer or a folder of completions")
+    return {i: Berry(i, world.labels[i], *_complete_one(completer, v)) for i, v in capture.visible.items()}
+
+
+def condition_scene(world: World, capture: Capture, condition: str, completed: dict[int, Berry] | None = None) -> Scene:
     """The planner's view of a scene under one condition: berry clouds and the sensed scene cloud
-    (camera frame), and the arm's mount."""
+    (camera frame), and the arm's mount; the completed conditions take the scene's ``completed``
+    berries (:func:`completions`), ``completed`` without their sigma, ``completed_sigma`` with it
+    (ConfigError when none of them carries sigma)."""
     if condition == "oracle":
         berries = [Berry(i, world.labels[i], world.fruit[i]) for i in world.labels]
     elif condition in ("partial", "partial_centred"):
         berries = [Berry(i, world.labels[i], v) for i, v in capture.visible.items()]
-    elif completed_dir is not None:
-        clouds = {i: read_cloud(completed_dir / world.name / f"{i:03d}.ply").points for i in capture.visible}
-        berries = [Berry(i, world.labels[i], c) for i, c in clouds.items()]
-    elif completer is not None and condition == "completed":
-        berries = [Berry(i, world.labels[i], _complete_one(completer, v)) for i, v in capture.visible.items()]
+    elif condition in COMPLETED and completed is not None:
+        berries = list(completed.values())
+        if condition == "completed":
+            berries = [replace(b, sigma_mm=None) for b in berries]
+        elif berries and all(b.sigma_mm is None for b in berries):
+            raise ConfigError(
+                f"scene {world.name}: the completed_sigma condition needs completions with per-point sigma, "
+                "and none of them carries one (a geometric method, or clouds without a sigma_mm property)"
+            )
     else:
-        raise ConfigError(f"condition {condition!r} needs a completer or a folder of completions")
+        raise ConfigError(f"condition {condition!r} needs the scene's completions")
     if condition != "oracle":  # a berry seen but not detected stays an obstacle, as its points show it
         berries += [Berry(i, world.labels.get(i, "unripe"), v) for i, v in capture.undetected.items()]
     return Scene(berries, world.camera_to_base, capture.rest)
 
 
-def _complete_one(completer: Completer, partial: np.ndarray) -> np.ndarray:
+def _complete_one(completer: Completer, partial: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     try:
-        return completer.complete([partial])[0]
+        return complete_with_sigma(completer, [partial])[0]
     except InputError:  # too few points, or not one berry's worth: plan around what was seen
-        return partial
+        return partial, None
 
 
 def evaluate_scene(
@@ -164,13 +194,20 @@ def evaluate_scene(
         },
         "conditions": {},
     }
-    if "completed" in conditions and completed_dir is None and completer is None:
-        completer = make_completer(CompleteConfig(config.completion_method))
+    completed = None
+    if set(COMPLETED) & set(conditions):
+        if completed_dir is None and completer is None:
+            completer = make_completer(CompleteConfig(config.completion_method))
+        completed = completions(world, capture, completed_dir, completer)
     written: list[str] = []
+    record["first_pick"] = {}
     for condition in conditions:
-        scene = condition_scene(world, capture, condition, completed_dir, completer)
+        scene = condition_scene(world, capture, condition, completed)
         plan_config = condition_plan(condition, config.plan)
         robot = make_robot(scene, plan_config)
+        # The detection the plan stage would pick first under this condition's clouds.
+        first = choose_target(scene, plan_config, robot, set(targets))
+        record["first_pick"][condition] = None if first is None else scene.berries[first].id
         attempts = []
         for target_id in targets:
             plan = plan_scene(scene, plan_config, robot, target_id, world.supports)
@@ -228,7 +265,9 @@ def _write_attempt(out: Path, folder: str, doc: dict, plan: PlanResult, scene: S
 def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
     """Per condition: counts, rho_a, rho_s, rho_s_over_rho_a, rho_h (design section 5), the
     reachable detections and the successes among them, contacts with leaves and stems and with
-    supports, every failure by cause (:data:`CAUSES`), and planning times (ms per attempt)."""
+    supports, every failure by cause (:data:`CAUSES`), planning times (ms per attempt), and
+    ``first_pick_successes`` of ``first_picks``: the scenes whose target rule's first pick (the
+    scene record's ``first_pick``) succeeded."""
     summary = {}
     for condition in conditions:
         records = [a for s in scenes for a in s["conditions"].get(condition, [])]
@@ -243,6 +282,10 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
                 cause = a.get("cause") or "unknown"
                 failures[cause] = failures.get(cause, 0) + 1
         times = [1000 * a["plan_s"] for a in records if isinstance(a.get("plan_s"), (int, float))]
+        # The attempt on the detection each scene's target rule picks first (where recorded).
+        picks = [(s["first_pick"][condition], s["conditions"].get(condition, [])) for s in scenes
+                 if s.get("first_pick", {}).get(condition) is not None]  # fmt: skip
+        first = [any(a.get("target_id") == t and a.get("success", False) for a in rows) for t, rows in picks]
         summary[condition] = {
             "detections": detections,
             "reachable": len(reach),
@@ -260,6 +303,8 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
             "reachable_fraction": _ratio(len(reach), detections),
             "success_of_reachable": _ratio(sum(a.get("success", False) for a in reach), len(reach)),
             "failures": failures,
+            "first_picks": len(first),
+            "first_pick_successes": sum(first),
             "plan_ms_median": round(statistics.median(times), 3) if times else None,
             "plan_total_s": round(sum(times) / 1000, 3),
         }
@@ -267,23 +312,21 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
 
 
 def compare_conditions(summary: dict) -> dict:
-    """The issue's comparisons where the conditions are there: completed's hit rate over each
-    partial variant's, and its success rate against the better partial variant's."""
-    if not {"partial", "partial_centred", "completed"} <= set(summary):
+    """The issue's comparisons where the conditions are there: each completed condition's hit rate
+    over each partial variant's, and its success rate against the better partial variant's."""
+    present = [name for name in COMPLETED if name in summary]
+    if not {"partial", "partial_centred"} <= set(summary) or not present:
         return {}
     partials = {name: summary[name] for name in ("partial", "partial_centred")}
     better = max(partials, key=lambda n: (partials[n]["rho_s"] or 0.0, n == "partial_centred"))
-    completed = summary["completed"]
-    return {
-        "better_partial": better,
-        "completed_rho_s": completed["rho_s"],
-        "better_partial_rho_s": partials[better]["rho_s"],
-        "completed_succeeds_at_least_as_often": (completed["rho_s"] or 0.0) >= (partials[better]["rho_s"] or 0.0),
-        **{
-            f"hit_rate_ratio_completed_over_{name}": _ratio_of(completed["rho_h"], row["rho_h"])
-            for name, row in partials.items()
-        },
-    }
+    out: dict = {"better_partial": better, "better_partial_rho_s": partials[better]["rho_s"]}
+    for name in present:
+        row = summary[name]
+        out[f"{name}_rho_s"] = row["rho_s"]
+        out[f"{name}_succeeds_at_least_as_often"] = (row["rho_s"] or 0.0) >= (partials[better]["rho_s"] or 0.0)
+        for partial, base in partials.items():
+            out[f"hit_rate_ratio_{name}_over_{partial}"] = _ratio_of(row["rho_h"], base["rho_h"])
+    return out
 
 
 def _ratio(a: int, b: int) -> float | None:
@@ -314,7 +357,7 @@ def evaluate_folder(
     if completed is not None and not completed.is_dir():
         raise InputError("completed-clouds folder not found", completed)
     # The weights load once, before any scene.
-    wanted = completed is None and "completed" in config.condition_names
+    wanted = completed is None and bool(set(COMPLETED) & set(config.condition_names))
     completer = make_completer(CompleteConfig(config.completion_method)) if wanted else None
     settings = to_dict(config) | {"conditions": list(config.condition_names)}  # a list, as the report reads it
     inputs = (src,) if completed is None else (src, completed)

@@ -1,6 +1,8 @@
 """The plan stage: target, occupancy map, grasp, IK and a collision-free Z1 trajectory for one scene.
 
-Steps (each timed): pick the ripe berry nearest the TCP (:mod:`target`) and estimate its centre;
+Steps (each timed): pick the ripe berry nearest the TCP (:mod:`target`; where the clouds carry
+sigma, the surest of the nearly nearest) and estimate its centre; grow each cloud that carries
+sigma by ``sigma_k`` sigma about its centroid;
 voxelise every berry and the rest of the scene (leaves, stems: its scene cloud) into inflated
 occupancy maps (:mod:`occupancy`); rank grasp candidates (:mod:`grasp`); for each in turn solve
 collision-free IK for the grasp and a pre-grasp ``approach_m`` behind it (:mod:`ik`,
@@ -90,6 +92,15 @@ class PlanConfig:
     cap_depth: Annotated[float, Range(0, 3)] = 1.0
     """With centre 'cap': how many estimated berry radii the centre lies behind the visible cap's
     centroid (the radius: half the cap's narrower extent across the view ray, 12.5 to 20 mm)."""
+    sigma_k: Annotated[float, Range(0, 10)] = 2.0
+    """Each point of a cloud that carries an uncertainty (a learned completion's sigma_mm) is pushed
+    away from its berry's centroid by sigma_k * sigma before it enters the maps and the jaw opening
+    (2: beyond the calibrated 95 % bound, 1.62 sigma); 0: the points as they are."""
+    sure_tolerance_m: Annotated[float, Range(0, 1)] = 0.02
+    """With clouds that carry sigma, the ripe berries at most this much farther from the TCP than
+    the nearest are as near (0.02: less than the spacing of two neighbours' centres in a truss), and
+    the one whose completion is surest (lowest mean sigma) is the target (the authors'
+    rank_stddev), metres; 0: the nearest."""
     grasp_tries: Annotated[int, Range(1, 1000)] = 16
     """Best-ranked grasp candidates tried before giving up."""
     orientation_samples: Annotated[int, Range(0, 10_000)] = 512
@@ -268,6 +279,33 @@ def make_robot(scene: Scene, config: PlanConfig) -> Z1:
     return Z1(Gripper(opening_m=config.max_opening_m, finger_length_m=config.finger_length_m), mount)
 
 
+def sigma_inflated(points: np.ndarray, sigma_mm: np.ndarray | None, k: float) -> np.ndarray:
+    """(n, 3) points pushed radially away from their centroid by ``k`` times each point's (n,)
+    ``sigma_mm`` (millimetres; the points in metres): the cloud grown to a bound of its
+    uncertainty. The points themselves when there is no sigma or ``k`` is 0."""
+    if sigma_mm is None or k == 0:
+        return points
+    offset = points - points.mean(axis=0)
+    length = np.linalg.norm(offset, axis=1, keepdims=True)
+    unit = np.divide(offset, length, out=np.zeros_like(offset), where=length > 0)
+    return points + unit * (k * np.asarray(sigma_mm, np.float64)[:, None] / 1000)
+
+
+def choose_target(scene: Scene, config: PlanConfig, robot: Z1, candidates: set[int] | None = None) -> int | None:
+    """Index in ``scene.berries`` of the target: the ripe berry nearest the TCP at the start pose
+    or, where the clouds carry sigma, the surest of those within ``config.sure_tolerance_m`` of the
+    nearest (:func:`~stbtools.plan.target.select_target`); ``candidates`` (ids) limits the choice."""
+    if not scene.berries:
+        return None
+    centroids = np.array([robot.to_base(b.points).mean(axis=0) for b in scene.berries])
+    labels = [b.label if candidates is None or b.id in candidates else "unripe" for b in scene.berries]
+    sigma = [None if b.sigma_mm is None else float(np.mean(b.sigma_mm)) for b in scene.berries]
+    ee = robot.tcp_pose(np.asarray(config.start_q, np.float64))[:3, 3]
+    if all(s is None for s in sigma):
+        return select_target(labels, centroids, ee)
+    return select_target(labels, centroids, ee, sigma, config.sure_tolerance_m)
+
+
 def estimate_centre(cloud: np.ndarray, camera: np.ndarray, config: PlanConfig) -> np.ndarray:
     """(3,) the target's centre from its (n, 3) cloud (base frame) as ``config.centre`` says: the
     centroid, or ``cap_depth`` radii behind it along the view ray from ``camera`` (3,)."""
@@ -305,10 +343,9 @@ def plan_scene(
         clock = now
 
     start_q = np.asarray(config.start_q, np.float64)
-    clouds = [robot.to_base(b.points) for b in scene.berries]
+    clouds = [robot.to_base(sigma_inflated(b.points, b.sigma_mm, config.sigma_k)) for b in scene.berries]
     if target_id is None:
-        centroids = np.array([c.mean(axis=0) for c in clouds]).reshape(-1, 3)
-        chosen = select_target([b.label for b in scene.berries], centroids, robot.tcp_pose(start_q)[:3, 3])
+        chosen = choose_target(scene, config, robot)
     else:
         chosen = next(k for k, b in enumerate(scene.berries) if b.id == target_id)
     lap("target")
@@ -351,7 +388,7 @@ def plan_scene(
     if not robot.within_limits(start_q):
         return result("the start configuration is outside the joint limits", "start_invalid", target_id)
     camera = robot.camera_to_base[:3, 3]
-    centre = estimate_centre(clouds[chosen], camera, config)
+    centre = estimate_centre(robot.to_base(scene.berries[chosen].points), camera, config)  # sigma grows, not moves
     # Safest first: with the wider margin, then the scene cloud pushed; then both again with the margin.
     pushes = [False] + ([True] if config.push_scene and len(voxels.scene) else [])
     margins = sorted({config.safe_margin_m, config.margin_m}, reverse=True)
