@@ -388,7 +388,8 @@ def plan_scene(
     if not robot.within_limits(start_q):
         return result("the start configuration is outside the joint limits", "start_invalid", target_id)
     camera = robot.camera_to_base[:3, 3]
-    centre = estimate_centre(robot.to_base(scene.berries[chosen].points), camera, config)  # sigma grows, not moves
+    # The centre comes from the cloud as seen or completed: sigma grows a cloud, it does not move it.
+    centre = estimate_centre(robot.to_base(scene.berries[chosen].points), camera, config)
     # Safest first: with the wider margin, then the scene cloud pushed; then both again with the margin.
     pushes = [False] + ([True] if config.push_scene and len(voxels.scene) else [])
     margins = sorted({config.safe_margin_m, config.margin_m}, reverse=True)
@@ -402,11 +403,13 @@ def plan_scene(
     ]
     candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
                                   config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
+    solved: dict[bytes, np.ndarray] = {}  # each grasp pose's IK solutions, solved once for every tier
     for used in tiers:
         transit = CollisionChecker(robot, used.obstacles(True) + fences)
         approach = CollisionChecker(robot, used.obstacles(False) + fences)
         lap("occupancy")
-        found = _plan_tier(robot, config, transit, approach, used, start_q, candidates, reached, rng, lap, target_id)
+        found = _plan_tier(robot, config, transit, approach, used, start_q, candidates, reached, rng, lap, target_id,
+                           solved)  # fmt: skip
         for checker in (transit, approach):
             checks[0] += checker.checks
             checks[1] += checker.seconds
@@ -446,8 +449,10 @@ def _plan_tier(
     rng: np.random.Generator,
     lap,
     target_id: int,
+    solved: dict[bytes, np.ndarray],
 ) -> _Found:
-    """Grasp candidates, IK, closing, approach and path with one pair of maps (transit, approach)."""
+    """Grasp candidates, IK, closing, approach and path with one pair of maps (transit, approach);
+    ``solved`` holds the IK solutions of the grasp poses solved by earlier tiers, and gains this one's."""
     transit.set_opening(config.max_opening_m)
     hits = transit.collisions(start_q)
     if hits:
@@ -469,7 +474,7 @@ def _plan_tier(
     candidates = (rank_grasps(free, points, robot.gripper, config.approach_m)
                   + rank_grasps(others, points, robot.gripper, config.approach_m))[: config.grasp_tries]  # fmt: skip
     lap("grasp")
-    solutions = _grasp_solutions(robot.chain, candidates, reached, start_q, rng, config)
+    solutions = _grasp_solutions(robot.chain, candidates, reached, start_q, rng, config, solved)
     step = step_rad(robot, config)
     best, reasons = 0, []
     tried = 0
@@ -513,13 +518,15 @@ def _grasp_solutions(
     start_q: np.ndarray,
     rng: np.random.Generator,
     config: PlanConfig,
+    solved: dict[bytes, np.ndarray],
 ) -> list[np.ndarray]:
     """Per candidate, the (k, 6) IK solutions of its grasp pose, in the order of their starts: a
     reaching configuration's own grasp its joint values alone; any other from the joint values of
     its approach's reaching configuration (or of the one whose approach is nearest, else the start
-    pose), then ``config.ik_restarts`` random starts, every candidate solved at once."""
+    pose), then ``config.ik_restarts`` random starts, every candidate not in ``solved`` (by pose)
+    solved at once and added to it."""
     directions = np.array([r[:, 0] for r, _ in reached]).reshape(-1, 3)
-    solve = [k for k, grasp in enumerate(candidates) if not grasp.exact]
+    solve = [k for k, grasp in enumerate(candidates) if not grasp.exact and grasp.pose.tobytes() not in solved]
     starts = []
     for k in solve:
         grasp = candidates[k]
@@ -530,15 +537,14 @@ def _grasp_solutions(
         else:
             seed = start_q
         starts.append([seed, *rng.uniform(chain.lower, chain.upper, (config.ik_restarts, 6))])
-    out = [np.asarray(grasp.seed_q)[None] for grasp in candidates]
     if solve:
         goals = np.repeat(np.array([candidates[k].pose for k in solve]), config.ik_restarts + 1, axis=0)
         q, converged = solve_batch(chain, np.array(starts).reshape(-1, 6), goals[:, :3, 3], goals[:, :3, :3],
                                    rotation_tol_rad=config.ik_rotation_tol_rad)  # fmt: skip
         q, converged = q.reshape(len(solve), -1, 6), converged.reshape(len(solve), -1)
         for row, k in enumerate(solve):
-            out[k] = q[row][converged[row]]
-    return out
+            solved[candidates[k].pose.tobytes()] = q[row][converged[row]]
+    return [np.asarray(g.seed_q)[None] if g.exact else solved[g.pose.tobytes()] for g in candidates]
 
 
 def _approach_line(
