@@ -3,9 +3,11 @@ then ``plan evaluate`` under every condition, judged on the true meshes.
 
 Prints, per condition, detections, reachable (a long search on the true geometry, independent of
 the planner), attempts, successes, berry hits, leaf or stem contacts, rho_a, rho_s, rho_h, the
-failures by cause and the median planning time per attempt (each worker pinned to one core); then
-the issue's comparisons (completed against the partial variants, oracle successes against the
-reachable detections) with PASS/FAIL. ``--rerun N`` evaluates the first N scenes again with one
+failures by cause and the median planning time per attempt (each worker pinned to one core), the
+first picks' successes (the berry each scene's target rule picks first) and the berry hits split by
+whether the hit berry was in the planner's map at all (a berry no camera pixel measured is in none);
+then the issue's comparisons (each completed condition against the better partial variant, oracle
+successes against the reachable detections) with PASS/FAIL (completed_sigma's as information). ``--rerun N`` evaluates the first N scenes again with one
 worker and compares every output file with the first run's: byte for byte, or equal but for the
 timing fields (keys ending in ``_s``). Exit status 1 if a target is missed or a rerun differs.
 """
@@ -23,7 +25,23 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 ROW = ("detections", "reachable", "attempts", "successes", "hits", "leaf_stem_contacts", "rho_a", "rho_s", "rho_h",
-       "success_of_reachable", "plan_ms_median", "plan_total_s")  # fmt: skip
+       "success_of_reachable", "first_pick_successes", "first_picks", "plan_ms_median", "plan_total_s")  # fmt: skip
+
+
+def hits_by_map(out: Path, condition: str) -> tuple[int, int]:
+    """(hit attempts whose every hit berry was in the planner's map, hit attempts with one that was
+    not) of one condition, from the per-scene records and each attempt's plan.json."""
+    mapped = unmapped = 0
+    for record in sorted(out.glob("[0-9]*.json")):
+        for attempt in json.loads(record.read_text())["conditions"].get(condition, []):
+            if attempt.get("hit"):
+                plan = json.loads(
+                    (out / record.stem / condition / f"{attempt['target_id']:03d}" / "plan.json").read_text()
+                )
+                known = set(plan["obstacles"]["berry_ids"])
+                mapped += all(i in known for i in attempt["hit_ids"])
+                unmapped += not all(i in known for i in attempt["hit_ids"])
+    return mapped, unmapped
 
 
 def _strip(doc):
@@ -88,10 +106,20 @@ def main() -> int:
     print("failures by cause:")
     for name, row in rows.items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in row["failures"].items() if v))
+    print("berry hits (attempts) by whether the hit berries were in the planner's map:")
+    for name in rows:
+        mapped, unmapped = hits_by_map(out, name)
+        print(f"  {name}: {mapped} on berries in the map, {unmapped} on a berry in no map")
     comparison = summary["comparison"]
     print("comparison:", json.dumps(comparison))
+    better = comparison.get("better_partial", "partial_centred")
+    for name in ("completed_sigma",):
+        if f"{name}_rho_s" in comparison:
+            ratio = comparison.get(f"hit_rate_ratio_{name}_over_{better}")
+            print(f"info: {name} hit rate / {better}'s {ratio}; succeeds at least as often as {better}: "
+                  f"{comparison.get(f'{name}_succeeds_at_least_as_often')}")  # fmt: skip
     checks = {
-        "completed hits at most a third as often as partial": (comparison.get("hit_rate_ratio_completed_over_partial") or 0) <= 1 / 3,
+        f"completed hits at most a third as often as the better partial variant ({better})": (comparison.get(f"hit_rate_ratio_completed_over_{better}") or 0) <= 1 / 3,
         "completed succeeds at least as often as the better partial variant": comparison.get("completed_succeeds_at_least_as_often"),
         "oracle succeeds on >= 85 % of the reachable": (rows["oracle"]["success_of_reachable"] or 0) >= 0.85,
         "median planning time per attempt <= 100 ms": all((r["plan_ms_median"] or 0) <= 100 for r in rows.values()),

@@ -32,7 +32,8 @@ def main() -> int:
     from stbtools.synth.ellipsoid_scenes import cluster_scene
 
     rows = {}
-    for name, config in (("stbtools 4 mm", PlanConfig()), ("baseline 25 mm", PlanConfig(voxel_size_m=0.025))):
+    fine = f"stbtools {PlanConfig().voxel_size_m * 1000:g} mm"
+    for name, config in ((fine, PlanConfig()), ("baseline 25 mm", PlanConfig(voxel_size_m=0.025))):
         times, checks, check_s, planned, steps = [], 0, 0.0, 0, {}
         for k in range(args.scenes):
             truth = cluster_scene(args.seed + k)
@@ -54,7 +55,7 @@ def main() -> int:
             f"checks per scene, {check_s / max(checks, 1) * 1e6:.1f} us per check"
         )
         print("   median ms per step: " + ", ".join(f"{s} {statistics.median(v) * 1000:.2f}" for s, v in steps.items()))
-    median = statistics.median(rows["stbtools 4 mm"])
+    median = statistics.median(rows[fine])
     ratio = median / statistics.median(rows["baseline 25 mm"])
     print(f"ratio fine / coarse map: {ratio:.2f}x")
     ok = median <= 0.100
