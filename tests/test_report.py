@@ -139,6 +139,7 @@ def test_baseline_shows_the_differences(results, tmp_path):
         "partial",
         "partial_centred",
         "completed",
+        "completed_sigma",
         "oracle",
     }
     assert "Against the baseline" in (tmp_path / "rep" / "index.html").read_text()
