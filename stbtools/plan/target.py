@@ -41,5 +41,5 @@ def select_target(
     if sigma_mm is None:
         return int(ripe[np.argmin(distance)])
     near = np.flatnonzero(distance <= distance.min() + tolerance_m)
-    spread = [np.inf if sigma_mm[ripe[k]] is None else float(sigma_mm[ripe[k]]) for k in near]  # type: ignore[arg-type]
+    spread = [np.inf if sigma_mm[ripe[k]] is None else float(sigma_mm[ripe[k]]) for k in near]
     return int(ripe[min(zip(spread, distance[near], near))[2]])
