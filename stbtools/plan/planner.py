@@ -375,6 +375,7 @@ def plan_scene(
         for s in supports
     ]  # fmt: skip
     checks = [0, 0.0]
+    lap("occupancy")
 
     def result(reason: str, cause: str, target_id=None, grasp=None, trajectory=None, pregrasp=0, tried=0,
                centre=None, used=voxels) -> PlanResult:  # fmt: skip
@@ -404,6 +405,7 @@ def plan_scene(
     candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
                                   config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
     solved: dict[bytes, np.ndarray] = {}  # each grasp pose's IK solutions, solved once for every tier
+    lap("grasp")  # the reaching configurations and the candidates
     for used in tiers:
         transit = CollisionChecker(robot, used.obstacles(True) + fences)
         approach = CollisionChecker(robot, used.obstacles(False) + fences)
