@@ -405,13 +405,14 @@ def plan_scene(
     candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
                                   config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
     solved: dict[bytes, np.ndarray] = {}  # each grasp pose's IK solutions, solved once for every tier
+    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]] = {}  # by scene_pushed
     lap("grasp")  # the reaching configurations and the candidates
     for used in tiers:
         transit = CollisionChecker(robot, used.obstacles(True) + fences)
         approach = CollisionChecker(robot, used.obstacles(False) + fences)
         lap("occupancy")
         found = _plan_tier(robot, config, transit, approach, used, start_q, candidates, reached, rng, lap, target_id,
-                           solved)  # fmt: skip
+                           solved, ranked)  # fmt: skip
         for checker in (transit, approach):
             checks[0] += checker.checks
             checks[1] += checker.seconds
@@ -452,9 +453,12 @@ def _plan_tier(
     lap,
     target_id: int,
     solved: dict[bytes, np.ndarray],
+    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]],
 ) -> _Found:
     """Grasp candidates, IK, closing, approach and path with one pair of maps (transit, approach);
-    ``solved`` holds the IK solutions of the grasp poses solved by earlier tiers, and gains this one's."""
+    ``solved`` holds the IK solutions of the grasp poses solved by earlier tiers, and gains this one's;
+    ``ranked`` the candidates ranked (reaching configurations' own grasps, the others) by whether
+    the scene cloud is pushed (the ranking's obstacle points do not depend on the margin)."""
     transit.set_opening(config.max_opening_m)
     hits = transit.collisions(start_q)
     if hits:
@@ -463,18 +467,24 @@ def _plan_tier(
         return _Found(
             -1, f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", 0
         )
+    if voxels.scene_pushed not in ranked:
+        points = voxels.approach_points()
+        ranked[voxels.scene_pushed] = (
+            rank_grasps([g for g in candidates if g.exact], points, robot.gripper, config.approach_m),
+            rank_grasps([g for g in candidates if not g.exact], points, robot.gripper, config.approach_m),
+        )
+    exact, others = ranked[voxels.scene_pushed]
     # A reaching configuration's own grasp is solved already: one check says whether it is free, and
-    # the free ones go first, best ranked first (a search like the reachability one, within the samples).
-    free = []
-    for grasp in candidates:
-        if grasp.exact and grasp.seed_q is not None:
-            approach.set_opening(grasp.opening_m)
-            if approach.is_valid(grasp.seed_q):
-                free.append(grasp)
-    points = voxels.approach_points()
-    others = [g for g in candidates if not g.exact]
-    candidates = (rank_grasps(free, points, robot.gripper, config.approach_m)
-                  + rank_grasps(others, points, robot.gripper, config.approach_m))[: config.grasp_tries]  # fmt: skip
+    # the free ones go first, best ranked first (a search like the reachability one, within the
+    # samples); checked in rank order until enough are free.
+    free: list[GraspCandidate] = []
+    for grasp in exact:
+        if len(free) == config.grasp_tries:
+            break
+        approach.set_opening(grasp.opening_m)
+        if approach.is_valid(np.asarray(grasp.seed_q)):
+            free.append(grasp)
+    candidates = (free + others)[: config.grasp_tries]
     lap("grasp")
     solutions = _grasp_solutions(robot.chain, candidates, reached, start_q, rng, config, solved)
     step = step_rad(robot, config)
