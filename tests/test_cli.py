@@ -202,7 +202,7 @@ def test_demo_runs_end_to_end(tmp_path):
     cd = summary["completion_cd_l1_mm"]
     assert {"ellipsoid", "mirror", "none"} <= set(cd) and cd["ellipsoid"] < cd["none"] < 10.0
     assert summary["completion_cd_l1_fps_mm"]["none"] == cd["none"]  # a partial is smaller than its truth: not sampled
-    assert set(summary["planning"]) == {"partial", "partial_centred", "completed", "oracle"}
+    assert set(summary["planning"]) == {"partial", "partial_centred", "completed", "completed_sigma", "oracle"}
     assert summary["planning"]["oracle"]["detections"] > 0
     report = json.loads((tmp_path / "demo" / "report" / "report.json").read_text())
     assert {c["method"]: c["cd_l1_mm"]["mean"] for c in report["completion"]} == cd

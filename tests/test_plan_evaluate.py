@@ -103,6 +103,9 @@ def test_completed_sigma_keeps_the_sigma_that_completed_drops_and_needs_one():
         condition_scene(world, capture, "completed_sigma", geometric)
     with pytest.raises(ConfigError, match="--completion-method ellipsoid does not give"):
         EvaluateConfig(conditions="completed_sigma", completion_method="ellipsoid")
+    # By default every condition, completed_sigma where the completion gives sigma.
+    assert EvaluateConfig().condition_names == CONDITIONS
+    assert "completed_sigma" not in EvaluateConfig(completion_method="ellipsoid").condition_names
 
 
 def _lone_berry_plan():

@@ -63,9 +63,10 @@ CAUSES = ("no_grasp", "start_invalid", "unreachable", "no_ik", "no_path", *JUDGE
 class EvaluateConfig:
     """Parameters of the offline grasp evaluation."""
 
-    conditions: str = ",".join(CONDITIONS)
+    conditions: str = "auto"
     """Obstacle conditions to plan under, comma-separated (any of partial, partial_centred,
-    completed, completed_sigma, oracle)."""
+    completed, completed_sigma, oracle); auto: all of them, completed_sigma where the completion
+    gives sigma (completion_method learned; with a completed folder, name it to have it)."""
     judge: JudgeConfig = JudgeConfig()
     """How an executed plan is judged on the true geometry."""
     min_pixels: int = MIN_PIXELS
@@ -92,7 +93,12 @@ class EvaluateConfig:
 
     @property
     def condition_names(self) -> tuple[str, ...]:
+        if self.conditions == "auto":
+            return tuple(c for c in CONDITIONS if c != "completed_sigma" or self._completion_gives_sigma())
         return tuple(c.strip() for c in self.conditions.split(",") if c.strip())
+
+    def _completion_gives_sigma(self) -> bool:
+        return not self.completed and CompleteConfig(self.completion_method).uncertainty_method() is not None
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -101,11 +107,7 @@ class EvaluateConfig:
             raise ConfigError(f"unknown condition {unknown[0]!r} (known: {', '.join(CONDITIONS)})")
         if not self.condition_names:
             raise ConfigError("no condition to evaluate")
-        if (
-            "completed_sigma" in self.condition_names
-            and not self.completed
-            and CompleteConfig(self.completion_method).uncertainty_method() is None
-        ):
+        if "completed_sigma" in self.condition_names and not self.completed and not self._completion_gives_sigma():
             raise ConfigError(
                 f"the completed_sigma condition needs per-point sigma, which --completion-method "
                 f"{self.completion_method} does not give (learned does)"
