@@ -63,6 +63,10 @@ class PlanConfig:
     margin_m: float = 0.0
     """Safety margin the occupancy map (and every support) is inflated by, metres (0: the voxels
     holding points; the grasps are ranked by their clearance, so the roomiest are tried first)."""
+    tight_voxel_size_m: Annotated[float, Range(0.0005, 0.05)] = 0.001
+    """Voxel edge of the tiers with margin_m, metres: no margin covers there what a voxel holding a
+    point adds to the surface (up to one voxel), so they are finer (1 mm: gaps of 2 mm between
+    berries stay open where 2 mm voxels close them)."""
     safe_margin_m: float = 0.003
     """A wider margin tried first (then ``margin_m``): a grasp that keeps this far from every
     obstacle is preferred to a tighter one, as the clouds are not the truth, metres."""
@@ -349,26 +353,8 @@ def plan_scene(
     else:
         chosen = next(k for k, b in enumerate(scene.berries) if b.id == target_id)
     lap("target")
-    size = config.voxel_size_m
     rest = robot.to_base(scene.rest) if config.include_scene_cloud and len(scene.rest) else np.empty((0, 3))
-    others = [c for k, c in enumerate(clouds) if k != chosen]
-    berry_keys = voxel_keys(np.concatenate(others) if others else np.empty((0, 3)), size)
-    scene_keys = voxel_keys(rest, size)
-    near = (
-        cKDTree(berry_keys).query(scene_keys, distance_upper_bound=config.attached_m / size + 1)[0]
-        <= config.attached_m / size
-        if len(berry_keys) and len(scene_keys)
-        else np.zeros(len(scene_keys), bool)
-    )
-    voxels = ObstacleVoxels(
-        voxel_keys(clouds[chosen], size) if chosen is not None else np.empty((0, 3), np.int64),
-        berry_keys,
-        scene_keys,
-        scene_keys[near],
-        size,
-        config.margin_m,
-        supports,
-    )
+    voxels = _voxelised(clouds, chosen, rest, config.voxel_size_m, config, supports)
     fences = [
         Obstacle(f"support {s.name}", require("coal", "plan").Halfspace(np.array(s.normal), s.offset + config.margin_m),
                  np.eye(4), support=True)
@@ -394,7 +380,7 @@ def plan_scene(
     # Safest first: with the wider margin, then the scene cloud pushed; then both again with the margin.
     pushes = [False] + ([True] if config.push_scene and len(voxels.scene) else [])
     margins = sorted({config.safe_margin_m, config.margin_m}, reverse=True)
-    tiers = [replace(voxels, margin_m=m, scene_pushed=p) for m in margins for p in pushes]
+    fine: list[ObstacleVoxels] = []  # the tight tiers' finer voxels, made when a tight tier is reached
     failures: list[tuple[int, str]] = []
     tried = 0
     rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
@@ -405,9 +391,15 @@ def plan_scene(
     candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
                                   config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
     solved: dict[bytes, np.ndarray] = {}  # each grasp pose's IK solutions, solved once for every tier
-    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]] = {}  # by scene_pushed
+    ranked: dict[tuple[float, bool], tuple[list[GraspCandidate], list[GraspCandidate]]] = {}
     lap("grasp")  # the reaching configurations and the candidates
-    for used in tiers:
+    for margin, pushed in ((m, p) for m in margins for p in pushes):
+        base = voxels
+        if margin == config.margin_m and config.tight_voxel_size_m != config.voxel_size_m:
+            if not fine:
+                fine.append(_voxelised(clouds, chosen, rest, config.tight_voxel_size_m, config, supports))
+            base = fine[0]
+        used = replace(base, margin_m=margin, scene_pushed=pushed)
         transit = CollisionChecker(robot, used.obstacles(True) + fences)
         approach = CollisionChecker(robot, used.obstacles(False) + fences)
         lap("occupancy")
@@ -425,6 +417,29 @@ def plan_scene(
     rank, reason = max(failures, key=lambda f: f[0])
     cause = {-2: "start_invalid", -1: "no_grasp"}.get(rank) or SEARCH_CAUSES[rank]
     return result(reason, cause, target_id, tried=tried, centre=centre)
+
+
+def _voxelised(
+    clouds: list[np.ndarray],
+    chosen: int | None,
+    rest: np.ndarray,
+    size: float,
+    config: PlanConfig,
+    supports: tuple[Support, ...],
+) -> ObstacleVoxels:
+    """The observed voxels of every group (module docstring) at voxel edge ``size`` (metres):
+    the berries' (n_i, 3) ``clouds`` and the scene cloud ``rest`` (m, 3), base frame."""
+    others = [c for k, c in enumerate(clouds) if k != chosen]
+    berry_keys = voxel_keys(np.concatenate(others) if others else np.empty((0, 3)), size)
+    scene_keys = voxel_keys(rest, size)
+    near = (
+        cKDTree(berry_keys).query(scene_keys, distance_upper_bound=config.attached_m / size + 1)[0]
+        <= config.attached_m / size
+        if len(berry_keys) and len(scene_keys)
+        else np.zeros(len(scene_keys), bool)
+    )
+    target = voxel_keys(clouds[chosen], size) if chosen is not None else np.empty((0, 3), np.int64)
+    return ObstacleVoxels(target, berry_keys, scene_keys, scene_keys[near], size, config.margin_m, supports)
 
 
 @dataclass(frozen=True, eq=False)
@@ -453,12 +468,13 @@ def _plan_tier(
     lap,
     target_id: int,
     solved: dict[bytes, np.ndarray],
-    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]],
+    ranked: dict[tuple[float, bool], tuple[list[GraspCandidate], list[GraspCandidate]]],
 ) -> _Found:
     """Grasp candidates, IK, closing, approach and path with one pair of maps (transit, approach);
     ``solved`` holds the IK solutions of the grasp poses solved by earlier tiers, and gains this one's;
-    ``ranked`` the candidates ranked (reaching configurations' own grasps, the others) by whether
-    the scene cloud is pushed (the ranking's obstacle points do not depend on the margin)."""
+    ``ranked`` the candidates ranked (reaching configurations' own grasps, the others) by voxel
+    size and whether the scene cloud is pushed (the ranking's obstacle points do not depend on the
+    margin)."""
     transit.set_opening(config.max_opening_m)
     hits = transit.collisions(start_q)
     if hits:
@@ -467,13 +483,14 @@ def _plan_tier(
         return _Found(
             -1, f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", 0
         )
-    if voxels.scene_pushed not in ranked:
+    key = (voxels.voxel_size_m, voxels.scene_pushed)
+    if key not in ranked:
         points = voxels.approach_points()
-        ranked[voxels.scene_pushed] = (
+        ranked[key] = (
             rank_grasps([g for g in candidates if g.exact], points, robot.gripper, config.approach_m),
             rank_grasps([g for g in candidates if not g.exact], points, robot.gripper, config.approach_m),
         )
-    exact, others = ranked[voxels.scene_pushed]
+    exact, others = ranked[key]
     # A reaching configuration's own grasp is solved already: one check says whether it is free, and
     # the free ones go first, best ranked first (a search like the reachability one, within the
     # samples); checked in rank order until enough are free.
