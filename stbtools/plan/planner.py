@@ -391,7 +391,7 @@ def plan_scene(
     candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
                                   config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
     solved: dict[bytes, np.ndarray] = {}  # each grasp pose's IK solutions, solved once for every tier
-    ranked: dict[tuple[float, bool], tuple[list[GraspCandidate], list[GraspCandidate]]] = {}
+    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]] = {}  # by scene_pushed
     lap("grasp")  # the reaching configurations and the candidates
     for margin, pushed in ((m, p) for m in margins for p in pushes):
         base = voxels
@@ -468,13 +468,13 @@ def _plan_tier(
     lap,
     target_id: int,
     solved: dict[bytes, np.ndarray],
-    ranked: dict[tuple[float, bool], tuple[list[GraspCandidate], list[GraspCandidate]]],
+    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]],
 ) -> _Found:
     """Grasp candidates, IK, closing, approach and path with one pair of maps (transit, approach);
     ``solved`` holds the IK solutions of the grasp poses solved by earlier tiers, and gains this one's;
-    ``ranked`` the candidates ranked (reaching configurations' own grasps, the others) by voxel
-    size and whether the scene cloud is pushed (the ranking's obstacle points do not depend on the
-    margin)."""
+    ``ranked`` the candidates ranked (reaching configurations' own grasps, the others) by whether
+    the scene cloud is pushed: the ranking's obstacle points, one per 5 mm cube, do not depend on
+    the margin, and the first tier of each push setting ranks for the finer tiers too."""
     transit.set_opening(config.max_opening_m)
     hits = transit.collisions(start_q)
     if hits:
@@ -483,7 +483,7 @@ def _plan_tier(
         return _Found(
             -1, f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", 0
         )
-    key = (voxels.voxel_size_m, voxels.scene_pushed)
+    key = voxels.scene_pushed
     if key not in ranked:
         points = voxels.approach_points()
         ranked[key] = (
