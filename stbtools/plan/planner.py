@@ -13,7 +13,9 @@ The target is an obstacle like any other on the way to the pre-grasp (transit); 
 approach and the closing jaws use the map without it. Every plan also keeps out of the supports:
 the arm's own base plane and what the scene adds (the ground). When no plan keeps clear of the
 scene cloud, and ``push_scene`` is set, the search runs again with the scene cloud left out of the
-map (leaves and stems may be pushed aside; berries never).
+map (leaves and stems may be pushed aside; berries never). The tiers go from the safe margin
+(``safe_margin_m``, ``voxel_size_m`` voxels) to the tight one (``margin_m``, the finer
+``tight_voxel_size_m`` voxels, since no margin covers what a coarse voxel adds to a surface).
 
 Searches are bounded by budgets (IK restarts, RRT samples) and seeded per call: the same scene and
 config give the same trajectory in any process. ``ik_time_s`` and ``path_time_s`` add wall-clock
