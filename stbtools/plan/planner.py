@@ -1,6 +1,8 @@
 """The plan stage: target, occupancy map, grasp, IK and a collision-free Z1 trajectory for one scene.
 
-Steps (each timed): pick the ripe berry nearest the TCP (:mod:`target`) and estimate its centre;
+Steps (each timed): pick the ripe berry nearest the TCP (:mod:`target`; where the clouds carry
+sigma, the surest of the nearly nearest) and estimate its centre; grow each cloud that carries
+sigma by ``sigma_k`` sigma about its centroid;
 voxelise every berry and the rest of the scene (leaves, stems: its scene cloud) into inflated
 occupancy maps (:mod:`occupancy`); rank grasp candidates (:mod:`grasp`); for each in turn solve
 collision-free IK for the grasp and a pre-grasp ``approach_m`` behind it (:mod:`ik`,
@@ -11,7 +13,9 @@ The target is an obstacle like any other on the way to the pre-grasp (transit); 
 approach and the closing jaws use the map without it. Every plan also keeps out of the supports:
 the arm's own base plane and what the scene adds (the ground). When no plan keeps clear of the
 scene cloud, and ``push_scene`` is set, the search runs again with the scene cloud left out of the
-map (leaves and stems may be pushed aside; berries never).
+map (leaves and stems may be pushed aside; berries never). The tiers go from the safe margin
+(``safe_margin_m``, ``voxel_size_m`` voxels) to the tight one (``margin_m``, the finer
+``tight_voxel_size_m`` voxels, since no margin covers what a coarse voxel adds to a surface).
 
 Searches are bounded by budgets (IK restarts, RRT samples) and seeded per call: the same scene and
 config give the same trajectory in any process. ``ik_time_s`` and ``path_time_s`` add wall-clock
@@ -61,6 +65,10 @@ class PlanConfig:
     margin_m: float = 0.0
     """Safety margin the occupancy map (and every support) is inflated by, metres (0: the voxels
     holding points; the grasps are ranked by their clearance, so the roomiest are tried first)."""
+    tight_voxel_size_m: Annotated[float, Range(0.0005, 0.05)] = 0.001
+    """Voxel edge of the tiers with margin_m, metres: no margin covers there what a voxel holding a
+    point adds to the surface (up to one voxel), so they are finer (1 mm: gaps of 2 mm between
+    berries stay open where 2 mm voxels close them)."""
     safe_margin_m: float = 0.003
     """A wider margin tried first (then ``margin_m``): a grasp that keeps this far from every
     obstacle is preferred to a tighter one, as the clouds are not the truth, metres."""
@@ -90,6 +98,15 @@ class PlanConfig:
     cap_depth: Annotated[float, Range(0, 3)] = 1.0
     """With centre 'cap': how many estimated berry radii the centre lies behind the visible cap's
     centroid (the radius: half the cap's narrower extent across the view ray, 12.5 to 20 mm)."""
+    sigma_k: Annotated[float, Range(0, 10)] = 2.0
+    """Each point of a cloud that carries an uncertainty (a learned completion's sigma_mm) is pushed
+    away from its berry's centroid by sigma_k * sigma before it enters the maps and the jaw opening
+    (2: beyond the calibrated 95 % bound, 1.62 sigma); 0: the points as they are."""
+    sure_tolerance_m: Annotated[float, Range(0, 1)] = 0.02
+    """With clouds that carry sigma, the ripe berries at most this much farther from the TCP than
+    the nearest are as near (0.02: less than the spacing of two neighbours' centres in a truss), and
+    the one whose completion is surest (lowest mean sigma) is the target (the authors'
+    rank_stddev), metres; 0: the nearest."""
     grasp_tries: Annotated[int, Range(1, 1000)] = 16
     """Best-ranked grasp candidates tried before giving up."""
     orientation_samples: Annotated[int, Range(0, 10_000)] = 512
@@ -268,6 +285,33 @@ def make_robot(scene: Scene, config: PlanConfig) -> Z1:
     return Z1(Gripper(opening_m=config.max_opening_m, finger_length_m=config.finger_length_m), mount)
 
 
+def sigma_inflated(points: np.ndarray, sigma_mm: np.ndarray | None, k: float) -> np.ndarray:
+    """(n, 3) points pushed radially away from their centroid by ``k`` times each point's (n,)
+    ``sigma_mm`` (millimetres; the points in metres): the cloud grown to a bound of its
+    uncertainty. The points themselves when there is no sigma or ``k`` is 0."""
+    if sigma_mm is None or k == 0:
+        return points
+    offset = points - points.mean(axis=0)
+    length = np.linalg.norm(offset, axis=1, keepdims=True)
+    unit = np.divide(offset, length, out=np.zeros_like(offset), where=length > 0)
+    return points + unit * (k * np.asarray(sigma_mm, np.float64)[:, None] / 1000)
+
+
+def choose_target(scene: Scene, config: PlanConfig, robot: Z1, candidates: set[int] | None = None) -> int | None:
+    """Index in ``scene.berries`` of the target: the ripe berry nearest the TCP at the start pose
+    or, where the clouds carry sigma, the surest of those within ``config.sure_tolerance_m`` of the
+    nearest (:func:`~stbtools.plan.target.select_target`); ``candidates`` (ids) limits the choice."""
+    if not scene.berries:
+        return None
+    centroids = np.array([robot.to_base(b.points).mean(axis=0) for b in scene.berries])
+    labels = [b.label if candidates is None or b.id in candidates else "unripe" for b in scene.berries]
+    sigma = [None if b.sigma_mm is None else float(np.mean(b.sigma_mm)) for b in scene.berries]
+    ee = robot.tcp_pose(np.asarray(config.start_q, np.float64))[:3, 3]
+    if all(s is None for s in sigma):
+        return select_target(labels, centroids, ee)
+    return select_target(labels, centroids, ee, sigma, config.sure_tolerance_m)
+
+
 def estimate_centre(cloud: np.ndarray, camera: np.ndarray, config: PlanConfig) -> np.ndarray:
     """(3,) the target's centre from its (n, 3) cloud (base frame) as ``config.centre`` says: the
     centroid, or ``cap_depth`` radii behind it along the view ray from ``camera`` (3,)."""
@@ -305,39 +349,21 @@ def plan_scene(
         clock = now
 
     start_q = np.asarray(config.start_q, np.float64)
-    clouds = [robot.to_base(b.points) for b in scene.berries]
+    clouds = [robot.to_base(sigma_inflated(b.points, b.sigma_mm, config.sigma_k)) for b in scene.berries]
     if target_id is None:
-        centroids = np.array([c.mean(axis=0) for c in clouds]).reshape(-1, 3)
-        chosen = select_target([b.label for b in scene.berries], centroids, robot.tcp_pose(start_q)[:3, 3])
+        chosen = choose_target(scene, config, robot)
     else:
         chosen = next(k for k, b in enumerate(scene.berries) if b.id == target_id)
     lap("target")
-    size = config.voxel_size_m
     rest = robot.to_base(scene.rest) if config.include_scene_cloud and len(scene.rest) else np.empty((0, 3))
-    others = [c for k, c in enumerate(clouds) if k != chosen]
-    berry_keys = voxel_keys(np.concatenate(others) if others else np.empty((0, 3)), size)
-    scene_keys = voxel_keys(rest, size)
-    near = (
-        cKDTree(berry_keys).query(scene_keys, distance_upper_bound=config.attached_m / size + 1)[0]
-        <= config.attached_m / size
-        if len(berry_keys) and len(scene_keys)
-        else np.zeros(len(scene_keys), bool)
-    )
-    voxels = ObstacleVoxels(
-        voxel_keys(clouds[chosen], size) if chosen is not None else np.empty((0, 3), np.int64),
-        berry_keys,
-        scene_keys,
-        scene_keys[near],
-        size,
-        config.margin_m,
-        supports,
-    )
+    voxels = _voxelised(clouds, chosen, rest, config.voxel_size_m, config, supports)
     fences = [
         Obstacle(f"support {s.name}", require("coal", "plan").Halfspace(np.array(s.normal), s.offset + config.margin_m),
                  np.eye(4), support=True)
         for s in supports
     ]  # fmt: skip
     checks = [0, 0.0]
+    lap("occupancy")
 
     def result(reason: str, cause: str, target_id=None, grasp=None, trajectory=None, pregrasp=0, tried=0,
                centre=None, used=voxels) -> PlanResult:  # fmt: skip
@@ -351,11 +377,12 @@ def plan_scene(
     if not robot.within_limits(start_q):
         return result("the start configuration is outside the joint limits", "start_invalid", target_id)
     camera = robot.camera_to_base[:3, 3]
-    centre = estimate_centre(clouds[chosen], camera, config)
+    # The centre comes from the cloud as seen or completed: sigma grows a cloud, it does not move it.
+    centre = estimate_centre(robot.to_base(scene.berries[chosen].points), camera, config)
     # Safest first: with the wider margin, then the scene cloud pushed; then both again with the margin.
     pushes = [False] + ([True] if config.push_scene and len(voxels.scene) else [])
     margins = sorted({config.safe_margin_m, config.margin_m}, reverse=True)
-    tiers = [replace(voxels, margin_m=m, scene_pushed=p) for m in margins for p in pushes]
+    fine: list[ObstacleVoxels] = []  # the tight tiers' finer voxels, made when a tight tier is reached
     failures: list[tuple[int, str]] = []
     tried = 0
     rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
@@ -365,11 +392,21 @@ def plan_scene(
     ]
     candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
                                   config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
-    for used in tiers:
+    solved: dict[bytes, np.ndarray] = {}  # each grasp pose's IK solutions, solved once for every tier
+    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]] = {}  # by scene_pushed
+    lap("grasp")  # the reaching configurations and the candidates
+    for margin, pushed in ((m, p) for m in margins for p in pushes):
+        base = voxels
+        if margin == config.margin_m and config.tight_voxel_size_m != config.voxel_size_m:
+            if not fine:
+                fine.append(_voxelised(clouds, chosen, rest, config.tight_voxel_size_m, config, supports))
+            base = fine[0]
+        used = replace(base, margin_m=margin, scene_pushed=pushed)
         transit = CollisionChecker(robot, used.obstacles(True) + fences)
         approach = CollisionChecker(robot, used.obstacles(False) + fences)
         lap("occupancy")
-        found = _plan_tier(robot, config, transit, approach, used, start_q, candidates, reached, rng, lap, target_id)
+        found = _plan_tier(robot, config, transit, approach, used, start_q, candidates, reached, rng, lap, target_id,
+                           solved, ranked)  # fmt: skip
         for checker in (transit, approach):
             checks[0] += checker.checks
             checks[1] += checker.seconds
@@ -382,6 +419,29 @@ def plan_scene(
     rank, reason = max(failures, key=lambda f: f[0])
     cause = {-2: "start_invalid", -1: "no_grasp"}.get(rank) or SEARCH_CAUSES[rank]
     return result(reason, cause, target_id, tried=tried, centre=centre)
+
+
+def _voxelised(
+    clouds: list[np.ndarray],
+    chosen: int | None,
+    rest: np.ndarray,
+    size: float,
+    config: PlanConfig,
+    supports: tuple[Support, ...],
+) -> ObstacleVoxels:
+    """The observed voxels of every group (module docstring) at voxel edge ``size`` (metres):
+    the berries' (n_i, 3) ``clouds`` and the scene cloud ``rest`` (m, 3), base frame."""
+    others = [c for k, c in enumerate(clouds) if k != chosen]
+    berry_keys = voxel_keys(np.concatenate(others) if others else np.empty((0, 3)), size)
+    scene_keys = voxel_keys(rest, size)
+    near = (
+        cKDTree(berry_keys).query(scene_keys, distance_upper_bound=config.attached_m / size + 1)[0]
+        <= config.attached_m / size
+        if len(berry_keys) and len(scene_keys)
+        else np.zeros(len(scene_keys), bool)
+    )
+    target = voxel_keys(clouds[chosen], size) if chosen is not None else np.empty((0, 3), np.int64)
+    return ObstacleVoxels(target, berry_keys, scene_keys, scene_keys[near], size, config.margin_m, supports)
 
 
 @dataclass(frozen=True, eq=False)
@@ -409,8 +469,14 @@ def _plan_tier(
     rng: np.random.Generator,
     lap,
     target_id: int,
+    solved: dict[bytes, np.ndarray],
+    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]],
 ) -> _Found:
-    """Grasp candidates, IK, closing, approach and path with one pair of maps (transit, approach)."""
+    """Grasp candidates, IK, closing, approach and path with one pair of maps (transit, approach);
+    ``solved`` holds the IK solutions of the grasp poses solved by earlier tiers, and gains this one's;
+    ``ranked`` the candidates ranked (reaching configurations' own grasps, the others) by whether
+    the scene cloud is pushed: the ranking's obstacle points, one per 5 mm cube, do not depend on
+    the margin, and the first tier of each push setting ranks for the finer tiers too."""
     transit.set_opening(config.max_opening_m)
     hits = transit.collisions(start_q)
     if hits:
@@ -419,20 +485,27 @@ def _plan_tier(
         return _Found(
             -1, f"berry {target_id} is wider than the gripper opens ({config.max_opening_m * 1000:.0f} mm)", 0
         )
+    key = voxels.scene_pushed
+    if key not in ranked:
+        points = voxels.approach_points()
+        ranked[key] = (
+            rank_grasps([g for g in candidates if g.exact], points, robot.gripper, config.approach_m),
+            rank_grasps([g for g in candidates if not g.exact], points, robot.gripper, config.approach_m),
+        )
+    exact, others = ranked[key]
     # A reaching configuration's own grasp is solved already: one check says whether it is free, and
-    # the free ones go first, best ranked first (a search like the reachability one, within the samples).
-    free = []
-    for grasp in candidates:
-        if grasp.exact and grasp.seed_q is not None:
-            approach.set_opening(grasp.opening_m)
-            if approach.is_valid(grasp.seed_q):
-                free.append(grasp)
-    points = voxels.approach_points()
-    others = [g for g in candidates if not g.exact]
-    candidates = (rank_grasps(free, points, robot.gripper, config.approach_m)
-                  + rank_grasps(others, points, robot.gripper, config.approach_m))[: config.grasp_tries]  # fmt: skip
+    # the free ones go first, best ranked first (a search like the reachability one, within the
+    # samples); checked in rank order until enough are free.
+    free: list[GraspCandidate] = []
+    for grasp in exact:
+        if len(free) == config.grasp_tries:
+            break
+        approach.set_opening(grasp.opening_m)
+        if approach.is_valid(np.asarray(grasp.seed_q)):
+            free.append(grasp)
+    candidates = (free + others)[: config.grasp_tries]
     lap("grasp")
-    solutions = _grasp_solutions(robot.chain, candidates, reached, start_q, rng, config)
+    solutions = _grasp_solutions(robot.chain, candidates, reached, start_q, rng, config, solved)
     step = step_rad(robot, config)
     best, reasons = 0, []
     tried = 0
@@ -476,13 +549,15 @@ def _grasp_solutions(
     start_q: np.ndarray,
     rng: np.random.Generator,
     config: PlanConfig,
+    solved: dict[bytes, np.ndarray],
 ) -> list[np.ndarray]:
     """Per candidate, the (k, 6) IK solutions of its grasp pose, in the order of their starts: a
     reaching configuration's own grasp its joint values alone; any other from the joint values of
     its approach's reaching configuration (or of the one whose approach is nearest, else the start
-    pose), then ``config.ik_restarts`` random starts, every candidate solved at once."""
+    pose), then ``config.ik_restarts`` random starts, every candidate not in ``solved`` (by pose)
+    solved at once and added to it."""
     directions = np.array([r[:, 0] for r, _ in reached]).reshape(-1, 3)
-    solve = [k for k, grasp in enumerate(candidates) if not grasp.exact]
+    solve = [k for k, grasp in enumerate(candidates) if not grasp.exact and grasp.pose.tobytes() not in solved]
     starts = []
     for k in solve:
         grasp = candidates[k]
@@ -493,15 +568,14 @@ def _grasp_solutions(
         else:
             seed = start_q
         starts.append([seed, *rng.uniform(chain.lower, chain.upper, (config.ik_restarts, 6))])
-    out = [np.asarray(grasp.seed_q)[None] for grasp in candidates]
     if solve:
         goals = np.repeat(np.array([candidates[k].pose for k in solve]), config.ik_restarts + 1, axis=0)
         q, converged = solve_batch(chain, np.array(starts).reshape(-1, 6), goals[:, :3, 3], goals[:, :3, :3],
                                    rotation_tol_rad=config.ik_rotation_tol_rad)  # fmt: skip
         q, converged = q.reshape(len(solve), -1, 6), converged.reshape(len(solve), -1)
         for row, k in enumerate(solve):
-            out[k] = q[row][converged[row]]
-    return out
+            solved[candidates[k].pose.tobytes()] = q[row][converged[row]]
+    return [np.asarray(g.seed_q)[None] if g.exact else solved[g.pose.tobytes()] for g in candidates]
 
 
 def _approach_line(
