@@ -384,7 +384,6 @@ KEY_PACKAGES = (
     "trimesh",
     "pymeshlab",
     "pin",
-    "ompl",
     "coal",
     "pycolmap",
     "usd-core",

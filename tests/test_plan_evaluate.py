@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 pytest.importorskip("coal")
-pytest.importorskip("ompl")
+pytest.importorskip("pinocchio")
 
 from stbtools.cli.main import app
 from stbtools.complete import CompleteConfig, make_completer

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 coal = pytest.importorskip("coal")
-pytest.importorskip("ompl")
+pytest.importorskip("pinocchio")
 
 from stbtools.errors import InputError
 from stbtools.io.clouds import write_ply

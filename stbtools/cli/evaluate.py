@@ -30,8 +30,9 @@ def evaluate(
     configs: list,
 ) -> None:
     """Check every detected ripe berry for reachability on the true geometry, plan it under the
-    partial, partial_centred, completed and oracle obstacle conditions and judge each attempt against
-    the true geometry: rho_a, rho_s, rho_s/rho_a, rho_h, leaf and stem contacts, failures by cause."""
+    partial, partial_centred, completed, completed_sigma (completions grown by their sigma, the
+    surest berry first) and oracle obstacle conditions and judge each attempt against the true
+    geometry: rho_a, rho_s, rho_s/rho_a, rho_h, leaf and stem contacts, failures by cause."""
     config, run, options = configs
     outcomes = run_stage("evaluate", evaluate_folder, scenes, out, config, run, options)
     lines = []
