@@ -64,7 +64,7 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from common import single_core
+from common import Timing, single_core
 
 ALL_CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
 
@@ -134,7 +134,6 @@ if ARGS is not None:
 import json
 import resource
 import shutil
-import statistics
 import subprocess
 import tempfile
 import time
@@ -233,40 +232,11 @@ class Tree:
     pythonpath: str = ""  # PYTHONPATH of its commands (e.g. a folder holding an optional package)
 
 
-@dataclass
-class Timing:
-    wall: list[float] = field(default_factory=list)
-    cpu: list[float] = field(default_factory=list)
-
-    def add(self, wall: float, cpu: float) -> None:
-        self.wall.append(wall)
-        self.cpu.append(cpu)
-
-    @property
-    def median(self) -> float:
-        return statistics.median(self.wall)
-
-    @property
-    def cpu_median(self) -> float:
-        return statistics.median(self.cpu)
-
-    @property
-    def best(self) -> float:
-        return min(self.wall)
-
-    @property
-    def cpu_best(self) -> float:
-        return min(self.cpu)
-
-    def pick(self, cpu: bool) -> float:
-        """The statistic the slopes are made of: the least of the rounds (``--median``: their median)."""
-        if MEDIAN:
-            return self.cpu_median if cpu else self.median
-        return self.cpu_best if cpu else self.best
-
-    @property
-    def cores(self) -> float:
-        return sum(self.cpu) / max(sum(self.wall), 1e-9)
+def pick(timing: Timing, cpu: bool) -> float:
+    """The statistic the slopes are made of: the least of the rounds (``--median``: their median)."""
+    if MEDIAN:
+        return timing.cpu_median if cpu else timing.median
+    return timing.cpu_best if cpu else timing.best
 
 
 def child_env(pythonpath: str = "") -> dict[str, str]:
@@ -526,14 +496,14 @@ class Case:
     def slope(self, tree: str, cpu: bool) -> float:
         """Seconds per sample: (t(2N) - t(N)) / N, of the CPU time or the wall time."""
         n1, n2 = self.sizes
-        return (self.timings[tree, n2].pick(cpu) - self.timings[tree, n1].pick(cpu)) / (n2 - n1)
+        return (pick(self.timings[tree, n2], cpu) - pick(self.timings[tree, n1], cpu)) / (n2 - n1)
 
     def fixed(self, tree: str, cpu: bool) -> float:
-        return self.timings[tree, self.sizes[0]].pick(cpu) - self.sizes[0] * self.slope(tree, cpu)
+        return pick(self.timings[tree, self.sizes[0]], cpu) - self.sizes[0] * self.slope(tree, cpu)
 
     def compute_s(self, name: str = "compute", cpu: bool = True) -> float | None:
         t = self.compute.get(name)
-        return None if t is None else t.pick(cpu)
+        return None if t is None else pick(t, cpu)
 
 
 def time_work(work: Work) -> tuple[float, float]:
@@ -742,10 +712,10 @@ def main(args: argparse.Namespace) -> int:
             row = [startup.get((label, t.name)) for t in trees]
             print(
                 f"  {label:<34}"
-                + "".join(f"{x.pick(False):>9.2f} ({x.pick(True):.2f})" if x else f"{'':>16}" for x in row)
+                + "".join(f"{pick(x, False):>9.2f} ({pick(x, True):.2f})" if x else f"{'':>16}" for x in row)
             )
             results.setdefault("startup", {})[label] = {
-                t.name: {"wall_s": x.pick(False), "cpu_s": x.pick(True)} for t, x in zip(trees, row) if x
+                t.name: {"wall_s": pick(x, False), "cpu_s": pick(x, True)} for t, x in zip(trees, row) if x
             }
     print(
         f"\nwhole commands on N and 2N samples ({'medians' if MEDIAN else 'the least'} of the rounds): fixed cost (s)"
@@ -763,15 +733,15 @@ def main(args: argparse.Namespace) -> int:
             compute = case.compute_s()
             ratio = "" if compute is None else f"{(slope_ms / 1000 - compute) / compute:.2f}"
             print(
-                f"  {case.name:<20}{tree.name:<8}{case.sizes[0]:>5}{t1.pick(False):>8.2f}{t2.pick(False):>9.2f}"
+                f"  {case.name:<20}{tree.name:<8}{case.sizes[0]:>5}{pick(t1, False):>8.2f}{pick(t2, False):>9.2f}"
                 f"{case.fixed(tree.name, True):>7.2f} ({case.fixed(tree.name, False):.2f})"
                 f"{slope_ms:>11.1f} ({slope_wall_ms:.1f})"
                 f"{'' if compute is None else f'{1000 * compute:.1f}':>12}{ratio:>18}{(t1.cores + t2.cores) / 2:>7.2f}"
             )
             results.setdefault("commands", {}).setdefault(case.name, {})[tree.name] = {
                 "sizes": case.sizes,
-                "t_n_s": t1.pick(False),
-                "t_2n_s": t2.pick(False),
+                "t_n_s": pick(t1, False),
+                "t_2n_s": pick(t2, False),
                 "fixed_cpu_s": case.fixed(tree.name, True),
                 "fixed_wall_s": case.fixed(tree.name, False),
                 "per_sample_cpu_ms": slope_ms,
@@ -847,7 +817,7 @@ def main(args: argparse.Namespace) -> int:
         whole_runs = comp.timings["after", len(pairs)]
         # CPU time, as every slope here: what the single-threaded command takes on the pinned core
         # when nothing else wants it (the wall time beside it also holds the other jobs' share).
-        whole = whole_runs.pick(True)
+        whole = pick(whole_runs, True)
         failed |= beyond > TARGET_COMPLETE_BEYOND_MS or whole > TARGET_COMPLETE_S
         print(
             f"  complete (learned): per berry beyond the network ({1000 * network:.1f} ms) {beyond:.1f} ms, "

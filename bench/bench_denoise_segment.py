@@ -36,7 +36,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from common import single_core
+from common import Timing, single_core
 
 
 def parse_args() -> argparse.Namespace:
@@ -60,9 +60,8 @@ ARGS = parse_args() if __name__ == "__main__" else None
 if ARGS is not None:
     single_core(pin=not ARGS.no_pin)  # before numpy, OpenCV and Open3D are imported
 
-import statistics
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -284,34 +283,6 @@ def print_agreement(title: str, rows: list[Agreement], both_ways: bool) -> None:
 # --------------------------------------------------------------------------- timing
 
 
-@dataclass
-class Timing:
-    wall: list[float] = field(default_factory=list)
-    cpu: list[float] = field(default_factory=list)
-
-    def add(self, wall: float, cpu: float) -> None:
-        self.wall.append(wall)
-        self.cpu.append(cpu)
-
-    @property
-    def median_ms(self) -> float:
-        return 1000.0 * statistics.median(self.wall)
-
-    @property
-    def min_ms(self) -> float:
-        return 1000.0 * min(self.wall)
-
-    @property
-    def cpu_median_ms(self) -> float:
-        """Median process CPU time: on a shared machine (cores < 1) closer to the work done than wall time."""
-        return 1000.0 * statistics.median(self.cpu)
-
-    @property
-    def cores(self) -> float:
-        """Process CPU time over wall time: 1.00 means one core was used."""
-        return sum(self.cpu) / sum(self.wall)
-
-
 def clock() -> tuple[float, float]:
     return time.perf_counter(), time.process_time()
 
@@ -410,7 +381,7 @@ def main(args: argparse.Namespace) -> int:
     ours0_total, _, _ = time_stbtools(frame, detections, LIKE_FOR_LIKE, args.repeats, 1)
     base_total, base_parts = time_baseline(frame, detections, args.baseline_repeats)
 
-    ratio = base_total.median_ms / ours_total.median_ms
+    ratio = base_total.median / ours_total.median
     print(f"\n{'ms per frame (wall)':<38} {'median':>9} {'min':>9} {'cpu med':>9} {'cores':>6}")
     for name, t in (
         ("stbtools (denoise + segment)", ours_total),
@@ -419,21 +390,21 @@ def main(args: argparse.Namespace) -> int:
         ("stbtools, like for like", ours0_total),
         ("Open3D chain", base_total),
     ):
-        print(f"{name:<38} {t.median_ms:>9.2f} {t.min_ms:>9.2f} {t.cpu_median_ms:>9.2f} {t.cores:>6.2f}")
+        print(f"{name:<38} {1000 * t.median:>9.2f} {1000 * t.best:>9.2f} {1000 * t.cpu_median:>9.2f} {t.cores:>6.2f}")
     for name, ms in base_parts.items():
         print(f"  {name:<36} {ms:>9.2f} {'(mean)':>9}")
     print(
-        f"ratio Open3D / stbtools (medians)      {ratio:>9.1f}x   (min / min {base_total.min_ms / ours_total.min_ms:.1f}x)"
+        f"ratio Open3D / stbtools (medians)      {ratio:>9.1f}x   (min / min {base_total.best / ours_total.best:.1f}x)"
     )
 
     print("\ntargets")
     ratio_ok = ratio >= TARGET_RATIO
-    ms_ok = ours_total.median_ms < TARGET_MS
+    ms_ok = 1000 * ours_total.median < TARGET_MS
     print(
         f"  at least {TARGET_RATIO:.0f}x faster than the Open3D chain: {ratio:.1f}x  {'PASS' if ratio_ok else 'FAIL'}"
     )
     print(
-        f"  under {TARGET_MS:.0f} ms per frame on one core:      {ours_total.median_ms:.1f} ms  {'PASS' if ms_ok else 'FAIL'}"
+        f"  under {TARGET_MS:.0f} ms per frame on one core:      {1000 * ours_total.median:.1f} ms  {'PASS' if ms_ok else 'FAIL'}"
     )
     if args.no_pin:
         print("  (not pinned: the Open3D chain may have used several cores, the targets are for one)")
