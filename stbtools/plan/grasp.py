@@ -163,10 +163,17 @@ def _corridor_clearance(
     ox = np.abs(local[:, :c] - np.float32((tip - back) / 2)) - np.float32((tip + back) / 2)
     oy = np.abs(local[:, c : 2 * c]) - half_width.astype(np.float32)
     oz = np.abs(local[:, 2 * c :]) - np.float32(gripper.palm_height_m / 2)
-    outside = np.sqrt(np.maximum(ox, 0) ** 2 + np.maximum(oy, 0) ** 2 + np.maximum(oz, 0) ** 2)
     inside = np.maximum(np.maximum(ox, oy), oz)  # a point inside: minus its depth
     deepest = np.where(inside < 0, inside, np.inf).min(axis=0)
-    return np.where(deepest < np.inf, deepest, outside.min(axis=0)).astype(np.float64)
+    # The distance from outside only where no point is inside (in place: these arrays are large).
+    clear = np.flatnonzero(deepest == np.inf)
+    if len(clear):
+        squares = [np.square(np.maximum(o[:, clear], 0)) for o in (ox, oy, oz)]
+        outside = squares[0]
+        outside += squares[1]
+        outside += squares[2]
+        deepest[clear] = np.sqrt(outside).min(axis=0)
+    return deepest.astype(np.float64)
 
 
 def _hull(points: np.ndarray) -> np.ndarray:

@@ -20,6 +20,8 @@ from stbtools.optional import require
 URDF_PATH = data_path("z1.urdf")
 JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 PIVOT_FRAME = "jaw_pivot"
+# Openings whose finger placements a Z1 keeps (a plan sets a few hundred).
+_FINGER_CACHE = 4096
 MOUNT_X_M = 0.051  # gripper mount beyond joint6, along its x (design section 6)
 PIVOT_X_M = 0.049  # jaw pivot beyond the mount
 
@@ -169,14 +171,22 @@ class Z1:
         self.chain = Chain(self.model, self.tcp_frame)
         placement = frame.placement  # the jaw pivot relative to joint6
         self._pivot = (placement.rotation.copy(), placement.translation.copy())
+        self._fingers: dict[float, dict[str, object]] = {}  # finger placements by opening, made once
+
 
     def finger_placements(self, opening_m: float) -> dict[str, object]:
-        """Placements (pinocchio ``SE3``, relative to joint6) of the finger boxes opened to ``opening_m``."""
-        rotation, origin = self._pivot
-        return {
-            name: self.pin.SE3(rotation, origin + rotation @ centre)
-            for name, centre in self.gripper.finger_centres(opening_m)
-        }
+        """Placements (pinocchio ``SE3``, relative to joint6) of the finger boxes opened to ``opening_m``
+        (made once per opening: a plan sets the same candidates' openings in every tier; not to be
+        modified)."""
+        if opening_m not in self._fingers:
+            if len(self._fingers) >= _FINGER_CACHE:
+                self._fingers.clear()
+            rotation, origin = self._pivot
+            self._fingers[opening_m] = {
+                name: self.pin.SE3(rotation, origin + rotation @ centre)
+                for name, centre in self.gripper.finger_centres(opening_m)
+            }
+        return self._fingers[opening_m]
 
     def within_limits(self, q: np.ndarray) -> bool:
         return not bool(((q < self._low) | (q > self._high)).any())
