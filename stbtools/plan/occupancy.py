@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from stbtools.errors import InputError
 from stbtools.io.clouds import read_npz, write_npz
@@ -96,8 +95,35 @@ def inflate(keys: np.ndarray, voxel_size_m: float, margin_m: float) -> Occupancy
     ball = (offsets[:, None, None] ** 2 + offsets[None, :, None] ** 2 + offsets[None, None, :] ** 2) <= (
         margin_m / voxel_size_m
     ) ** 2 + 1e-9
-    inflated = ndimage.binary_dilation(grid, structure=ball)
-    return OccupancyMap(np.argwhere(inflated) + low, voxel_size_m, margin_m, len(keys))
+    return OccupancyMap(np.argwhere(_dilated(grid, ball)) + low, voxel_size_m, margin_m, len(keys))
+
+
+def _dilated(grid: np.ndarray, ball: np.ndarray) -> np.ndarray:
+    """``grid`` (bool, at least ``reach`` empty voxels on every side) dilated by the (2 reach + 1)^3
+    ``ball``: each of its columns along z is an interval, so the grid is dilated along z once per
+    column height and each of those shifted across x and y (what ``ndimage.binary_dilation`` gives,
+    at a few whole-array operations)."""
+    reach = len(ball) // 2
+    heights = np.where(ball.any(axis=2), np.abs(np.arange(-reach, reach + 1))[np.argmax(ball, axis=2)], -1)
+    along_z = [grid]
+    for _ in range(heights.max()):
+        wider = along_z[-1].copy()
+        wider[:, :, 1:] |= along_z[-1][:, :, :-1]
+        wider[:, :, :-1] |= along_z[-1][:, :, 1:]
+        along_z.append(wider)
+    out = np.zeros_like(grid)
+    for (i, j), height in np.ndenumerate(heights):
+        if height >= 0:
+            di, dj = i - reach, j - reach
+            out[_shifted(di, len(grid)), _shifted(dj, grid.shape[1])] |= along_z[height][
+                _shifted(-di, len(grid)), _shifted(-dj, grid.shape[1])
+            ]
+    return out
+
+
+def _shifted(offset: int, size: int) -> slice:
+    """The slice of an axis of ``size`` that a shift by ``offset`` moves the rest of the axis onto."""
+    return slice(max(offset, 0), size + min(offset, 0))
 
 
 def load_occupancy(path: str | Path) -> OccupancyMap:
