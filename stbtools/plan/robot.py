@@ -173,7 +173,6 @@ class Z1:
         self._pivot = (placement.rotation.copy(), placement.translation.copy())
         self._fingers: dict[float, dict[str, object]] = {}  # finger placements by opening, made once
 
-
     def finger_placements(self, opening_m: float) -> dict[str, object]:
         """Placements (pinocchio ``SE3``, relative to joint6) of the finger boxes opened to ``opening_m``
         (made once per opening: a plan sets the same candidates' openings in every tier; not to be
