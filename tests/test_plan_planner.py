@@ -109,6 +109,23 @@ def test_occupancy_inflates_by_the_margin_and_round_trips(tmp_path):
         load_occupancy(tmp_path / "nothing" / "map.npz")
 
 
+def test_occupancy_inflation_marks_the_voxels_of_a_dilation_by_the_ball():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(0)
+    for size, margin in [(0.002, 0.003), (0.001, 0.003), (0.002, 0.0075), (0.004, 0.012)]:
+        points = rng.normal(0.05, 0.01, (500, 3))
+        observed = build_occupancy(points, size, 0.0).voxels
+        reach = int(margin / size + 1e-9)
+        low = observed.min(axis=0) - reach
+        grid = np.zeros(observed.max(axis=0) - low + reach + 1, bool)
+        grid[tuple((observed - low).T)] = True
+        offsets = np.arange(-reach, reach + 1)
+        ball = offsets[:, None, None] ** 2 + offsets[None, :, None] ** 2 + offsets[None, None, :] ** 2
+        expected = np.argwhere(ndimage.binary_dilation(grid, structure=ball <= (margin / size) ** 2 + 1e-9)) + low
+        assert np.array_equal(build_occupancy(points, size, margin).voxels, expected)
+
+
 def test_a_path_through_an_obstacle_is_refused_and_one_around_it_found_the_same_every_time():
     robot = Z1()
     qa, qb = np.array([-1.0, 1.0, -1.0, 0, 0, 0]), np.array([1.0, 1.0, -1.0, 0, 0, 0])
