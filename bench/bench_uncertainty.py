@@ -115,9 +115,8 @@ def finetuned_dropout(seconds: float, p: float = 0.1, seed: int = 1):
     """A copy of the shipped network with dropout after every ReLU of its heads, trained on from
     the shipped weights for up to ``seconds`` (one thread)."""
     import torch
-    from scipy.spatial import cKDTree
 
-    from stbtools.complete.train import TrainConfig, _batch, load_pairs, sampled_chamfer_l1
+    from stbtools.complete.train import TrainConfig, load_pairs, train_step
     from stbtools.complete.uncertainty import _with_dropout
 
     learned = Learned()
@@ -130,20 +129,11 @@ def finetuned_dropout(seconds: float, p: float = 0.1, seed: int = 1):
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     optimiser = torch.optim.AdamW(network.parameters(), lr=1e-4)
-    counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
     start, epochs = time.perf_counter(), 0
     while time.perf_counter() - start < seconds:
         network.train()
         for chunk in np.array_split(rng.permutation(train_idx), int(np.ceil(len(train_idx) / config.batch_size))):
-            inputs, targets = _batch(pairs, chunk, net, rng, config)
-            trees, shape_tree = [cKDTree(t) for t in targets.numpy()], cKDTree(network.shape.detach().numpy())
-            loss = sum(
-                sampled_chamfer_l1(network.shape, shape_tree, r, o, targets, trees, counts, rng, torch)
-                for r, o in network.poses(inputs)
-            )
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
+            train_step(network, optimiser, pairs, chunk, net, config, rng)
         epochs += 1
     network.eval()
     learned.network = network  # dropout off (eval) for the completion; the MC copy turns it on

@@ -178,25 +178,15 @@ def train(
     steps = config.epochs * int(np.ceil(len(train_idx) / config.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
     val_inputs, val_targets = _batch(val_pairs, val_idx, net, None, config) if len(val_idx) else (None, None)
-    counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
     history, kept, start = [], None, time.perf_counter()
     best: float | None = np.inf  # None without validation
     for epoch in range(1, config.epochs + 1):
         network.train()
         losses = []
         for chunk in np.array_split(rng.permutation(train_idx), int(np.ceil(len(train_idx) / config.batch_size))):
-            inputs, targets = _batch(pairs, chunk, net, rng, config)
-            trees, shape_tree = [cKDTree(t) for t in targets.numpy()], cKDTree(network.shape.detach().numpy())
-            # Every pass is scored, so that each one learns to correct the one before it.
-            loss = sum(
-                sampled_chamfer_l1(network.shape, shape_tree, rotation, offset, targets, trees, counts, rng, torch)
-                for rotation, offset in network.poses(inputs)
-            )
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
+            loss = train_step(network, optimiser, pairs, chunk, net, config, rng)
             schedule.step()
-            losses.append(loss.item() / (net.refine_steps + 1) * len(chunk))
+            losses.append(loss / (net.refine_steps + 1) * len(chunk))
         network.eval()
         with torch.no_grad():
             val = None if val_inputs is None else _mean_chamfer_l1(network, val_inputs, val_targets) * UNIT_M * 1000
@@ -241,6 +231,24 @@ def train(
     write_json(out_dir / "train-log.json", log)
     _plot(history, out_dir / "curve.png")
     return log
+
+
+def train_step(network, optimiser, pairs: Pairs, chunk: np.ndarray, net: NetConfig, config: TrainConfig, rng) -> float:
+    """One optimiser step on the pairs ``chunk`` (augmented with ``rng``); returns the summed loss
+    of every pose pass."""
+    torch = require("torch", "learn")
+    inputs, targets = _batch(pairs, chunk, net, rng, config)
+    trees, shape_tree = [cKDTree(t) for t in targets.numpy()], cKDTree(network.shape.detach().numpy())
+    counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
+    # Every pass is scored, so that each one learns to correct the one before it.
+    loss = sum(
+        sampled_chamfer_l1(network.shape, shape_tree, rotation, offset, targets, trees, counts, rng, torch)
+        for rotation, offset in network.poses(inputs)
+    )
+    optimiser.zero_grad()
+    loss.backward()
+    optimiser.step()
+    return loss.item()
 
 
 def sampled_chamfer_l1(
