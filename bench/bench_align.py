@@ -44,10 +44,11 @@ from stbtools.align import (
     estimate_view_direction,
     load_template,
 )
-from stbtools.annotate import align_with_prior, hanging_pose, synthetic_partial
-from stbtools.complete import make_completer
+from stbtools.annotate import align_with_prior
+from stbtools.complete import CompleteConfig, make_completer
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import chamfer_l1, nearest_distances
+from stbtools.synth.partials import hanging_pose, synthetic_partial
 
 SEED_DATA = Path(__file__).resolve().parents[2] / "shared" / "seed-data"
 reg = o3d.pipelines.registration
@@ -133,7 +134,7 @@ def run_real(split: str, template, seed: int) -> dict:
     rows = {"stbtools": [], "stbtools, learned prior": [], "plain ICP": [], "FPFH+RANSAC+ICP": []}
     times = {k: [] for k in rows}
     views = []
-    completer = make_completer("learned")
+    completer = make_completer(CompleteConfig("learned"))
     for path in real_samples(split):
         pair = read_pair(path)
         alignment, dt = timed(align_template, pair.partial, template, AlignConfig(), seed)

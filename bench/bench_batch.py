@@ -19,13 +19,13 @@ from common import single_core
 single_core(pin=False)
 
 from stbtools.batch import ExecutionConfig, OutputFolder, Sample, execution, run_batch
-from stbtools.synth.dataset import synth_scenes
+from stbtools.synth.dataset import SynthConfig, synthesize_folder
 
 
 def timed_synth(root: Path, name: str, scenes: int, config: ExecutionConfig) -> float:
     with execution(config):
         start = time.perf_counter()
-        outcomes = synth_scenes(root / name, scenes, seed=0)
+        outcomes = synthesize_folder(root / name, SynthConfig(count=scenes, seed=0))
         elapsed = time.perf_counter() - start
     assert all(o.status == "done" for o in outcomes)
     return elapsed

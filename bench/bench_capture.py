@@ -31,7 +31,7 @@ import time
 import cv2
 import numpy as np
 
-from stbtools.capture import convert, open_source
+from stbtools.capture import capture_folder
 from stbtools.io.frames import write_camera
 from stbtools.types import Camera
 
@@ -125,10 +125,12 @@ def main() -> int:
             for name, path in sources.items():
                 out = work / f"{name}-{r}"
                 start = time.perf_counter()
-                result = convert(open_source(path), out)
+                outcomes = capture_folder(path, out)
                 times[name].append(time.perf_counter() - start)
-                if result.written != ARGS.frames or result.stopped:
-                    print(f"{name}: wrote {result.written} of {ARGS.frames} frames ({result.stopped})")
+                written = sum(o.status == "done" for o in outcomes)
+                if written != ARGS.frames:
+                    failed = [o.message for o in outcomes if o.status == "failed"]
+                    print(f"{name}: wrote {written} of {ARGS.frames} frames ({failed})")
                     return 1
                 for sub in ("rgb", "depth"):
                     shutil.rmtree(out / sub)

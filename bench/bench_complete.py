@@ -39,7 +39,8 @@ if ARGS is not None:
 
 import numpy as np
 
-from stbtools.complete import METHODS, make_completer
+from stbtools.complete import METHODS, CompleteConfig, make_completer
+from stbtools.complete.learned import Learned
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import score_completion
 from stbtools.synth.occlude import occluded
@@ -72,10 +73,10 @@ def main() -> None:
         torch.set_num_threads(len(os.sched_getaffinity(0)))
     print(f"completion benchmark: {len(pairs)} pairs from {ARGS.data}, CPUs {sorted(os.sched_getaffinity(0))}")
     default = next(iter(METHODS))  # the complete command's default
-    methods = {name: make_completer(name) for name in METHODS}
+    methods = {name: make_completer(CompleteConfig(name)) for name in METHODS}  # type: ignore[arg-type]
     methods["learned"].complete(partials[:2])  # warm up torch
     rows = {name: score(method, partials, truths) for name, method in methods.items()}
-    batch_one = make_completer("learned", batch_size=1)
+    batch_one = Learned(batch_size=1)
     learned_single = score(batch_one, partials, truths)[1]
     print(f"\n{'method':<18}{'mean CD-L1 mm':>15}{'at GT size':>15}{'points':>9}{'ms per berry':>15}")
     for name, (cd, ms, cd_published, points) in sorted(rows.items(), key=lambda r: r[1][0]):

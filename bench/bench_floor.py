@@ -21,7 +21,8 @@ every real label of ``train/`` has (hanging_pose's is 90 degrees from all of the
 diagnostic. ``--real`` runs the same learned variants on the validation split of the shipped
 weights (real and simulated berries) and on the 67 test pairs: what the refinement costs there.
 
-Target (issue): the default (learned) within 0.15 mm of the floor, mean over at least 60 pairs.
+Target (issue): the default (learned) and ``annotate align`` (``align_template`` with its defaults
+and the published template) within 0.15 mm of the floor, mean over at least 60 pairs.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=7, help="seeds poses, leaves and sensor noise")
     p.add_argument("--spin", choices=("hanging", "label"), default="hanging")
     p.add_argument("--real", action="store_true", help="also score the learned variants on validation and test")
+    p.add_argument("--weights", type=Path, help="the learned method's weights (default: the shipped ones)")
     p.add_argument("--json", type=Path, help="write the numbers here")
     p.add_argument("--no-pin", action="store_true")
     return p.parse_args()
@@ -60,7 +62,7 @@ from scipy.spatial.transform import Rotation
 
 from stbtools.align import AlignConfig, Template, align_template, make_template
 from stbtools.geometry import transform_points
-from stbtools.synth.partials import hanging_pose, seen_share, synthetic_partial
+from stbtools.synth.partials import exact_truth_pair
 
 LEAF_MAX = 0.4
 
@@ -69,46 +71,27 @@ def published_template(data: Path = SEED_DATA) -> Template:
     return make_template(np.loadtxt(data / "template" / "strawberry_fruit.xyz"))
 
 
-def label_spin(pose: np.ndarray, template: Template, rng: np.random.Generator) -> np.ndarray:
-    """``pose`` turned about the template's long axis (y, through its centroid) by +-90 degrees
-    (sd 15): the spin of the published real labels."""
-    angle = np.radians(rng.choice([-90.0, 90.0]) + rng.normal(0, 15))
-    c = template.points.mean(0)
-    spin = np.eye(4)
-    spin[:3, :3] = Rotation.from_rotvec([0, angle, 0]).as_matrix()
-    spin[:3, 3] = c - spin[:3, :3] @ c
-    return pose @ spin
-
-
 def synthetic_pairs(template: Template, count: int, seed: int, spin: str = "hanging") -> list[dict]:
     """``count`` exact-truth pairs: pose, leaf coverage, partial (n, 3) and truth (893, 3), metres."""
     pairs = []
     for k in range(count):
-        rng = np.random.default_rng([seed, k])
-        pose = hanging_pose(rng)
-        if spin == "label":
-            pose = label_spin(pose, template, rng)
-        cover = float(rng.uniform(0, LEAF_MAX))
-        noise_seed = int(rng.integers(1 << 31))
-        visible = seen_share(template, pose, noise_seed) * (1 - cover) if cover > 0 else 1.0
-        partial = synthetic_partial(template, pose, visible, noise_seed)
-        pairs.append(
-            {"pose": pose, "coverage": cover, "partial": partial, "truth": transform_points(pose, template.points)}
-        )
+        pair, cover = exact_truth_pair(template, seed, k, spin, LEAF_MAX)
+        pairs.append({"pose": pair.transform, "coverage": cover, "partial": pair.partial, "truth": pair.complete})
     return pairs
 
 
 class LearnedVariants:
     """The shipped network's pose, and refinements of it against the partial."""
 
-    def __init__(self):
+    def __init__(self, weights: Path | None = None):
         import torch
 
-        from stbtools.complete.learned import UNIT_M, Learned, resample
+        from stbtools.complete.learned import DEFAULT_WEIGHTS, UNIT_M, Learned, resample
 
         torch.set_num_threads(1)
         self.torch, self.unit, self.resample = torch, UNIT_M, resample
-        self.learned = Learned()
+        self.weights = weights or DEFAULT_WEIGHTS
+        self.learned = Learned(self.weights)
         self.shape = self.learned.network.shape.detach().numpy().astype(np.float64) * UNIT_M
         self.shape_template = make_template(self.shape)
         local = self.shape - self.shape.mean(0)
@@ -210,15 +193,17 @@ def floor_rows(pairs: list[dict], template: Template) -> dict[str, tuple[float, 
     return rows
 
 
-def validation_and_test(data: Path) -> dict[str, tuple[list, list]]:
-    """The shipped split's validation pairs (real / simulated) and the test pairs: (partials, truths)."""
-    from stbtools.complete.learned import DEFAULT_WEIGHTS
+def validation_and_test(data: Path, weights: Path) -> dict[str, tuple[list, list]]:
+    """The validation pairs of the weights' own split (the published real and simulated berries,
+    and any exact-truth pairs trained beside them) and the test pairs: (partials, truths)."""
     from stbtools.io.clouds import read_pair
 
-    log = json.loads((Path(DEFAULT_WEIGHTS).parent / "train-log.json").read_text())
-    stems = [s.split("/", 1)[1] for s in log["val_samples"]]
+    log = json.loads((Path(weights).parent / "train-log.json").read_text())
     sets: dict[str, tuple[list, list]] = {"validation, real": ([], []), "validation, simulated": ([], [])}
-    for stem in stems:
+    for sample in log["val_samples"]:
+        folder, stem = sample.rsplit("/", 1)
+        if folder != "train":
+            continue  # another folder trained beside train/ (its pairs are not here to read)
         pair = read_pair(data / "train" / f"{stem}.npz")
         key = "validation, real" if int(stem.rsplit("_", 1)[1]) >= 500 else "validation, simulated"
         sets[key][0].append(pair.partial)
@@ -241,27 +226,35 @@ def main() -> None:
         f"partials of {min(len(p['partial']) for p in pairs)} to {max(len(p['partial']) for p in pairs)} points "
         f"({time.perf_counter() - start:.1f} s)"
     )
-    variants = LearnedVariants()
+    variants = LearnedVariants(ARGS.weights)
     fit = TemplateFit(ARGS.data / "template" / "strawberry_fruit.xyz")
     partials, truths = [p["partial"] for p in pairs], [p["truth"] for p in pairs]
     rows = floor_rows(pairs, template)
     rows |= score_rows(
-        variants, partials, truths, {"template (TemplateFit, published template)": lambda q: fit.complete([q])[0]}
+        variants,
+        partials,
+        truths,
+        {
+            "template (TemplateFit, published template)": lambda q: fit.complete([q])[0],
+            "annotate align (align_template defaults, published template)": lambda q: align_template(q, template).apply(
+                template
+            ),
+        },
     )
     floor = next(iter(rows.values()))[0]
     print(f"\n{'method':<62}{'CD-L1 mm':>10}{'- floor':>9}{'ms/berry':>10}")
     for name, (cd, ms) in rows.items():
         print(f"{name:<62}{cd:>10.3f}{cd - floor:>+9.3f}{ms:>10.1f}")
-    learned = rows["learned (default)"][0]
-    verdict = "PASS" if learned - floor <= 0.15 else "FAIL"
-    print(
-        f"\ntarget: learned within 0.15 mm of the floor: {learned:.3f} - {floor:.3f} = {learned - floor:+.3f}  {verdict}"
-    )
+    print()
+    for name in ("learned (default)", "annotate align (align_template defaults, published template)"):
+        cd = rows[name][0]
+        verdict = "PASS" if cd - floor <= 0.15 else "FAIL"
+        print(f"target: {name} within 0.15 mm of the floor: {cd:.3f} - {floor:.3f} = {cd - floor:+.3f}  {verdict}")
     report = {"synthetic": {"pairs": len(pairs), "spin": ARGS.spin, "seed": ARGS.seed, "rows": rows}}
     if ARGS.real:
         print("\nthe learned variants on real data (mean CD-L1 at the truth's size, mm; ms per berry)")
         report["real"] = {}
-        for name, (ps, ts) in validation_and_test(ARGS.data).items():
+        for name, (ps, ts) in validation_and_test(ARGS.data, variants.weights).items():
             real_rows = score_rows(variants, ps, ts)
             report["real"][name] = real_rows
             print(

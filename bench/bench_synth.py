@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from stbtools.synth.dataset import STAT_NAMES, pair_statistics, scene_seed, synth_scenes
+from stbtools.synth.dataset import STAT_NAMES, SynthConfig, pair_statistics, scene_seed, synthesize_folder
 from stbtools.synth.render import camera_rays
 from stbtools.synth.scene import SceneConfig, sample_scene
 
@@ -77,10 +77,17 @@ def main(args: argparse.Namespace) -> int:
         f"CPUs allowed {cpus}{' (pinned)' if not args.no_pin else ' (NOT pinned)'}"
     )
     with tempfile.TemporaryDirectory() as tmp:
-        synth_scenes(Path(tmp) / "warm", 1, args.seed + 1, config)  # imports, pymeshlab/pxr start-up
+        # imports, pymeshlab/pxr start-up
+        synthesize_folder(Path(tmp) / "warm", SynthConfig(count=1, seed=args.seed + 1, scene=config))
         out = Path(tmp) / "ds"
-        outcomes = synth_scenes(out, args.scenes, args.seed, config)
-        scene_s = [float(o.message.split()[0]) for o in outcomes if o.status == "done"]
+        stamps = [time.perf_counter()]
+        outcomes = synthesize_folder(
+            out,
+            SynthConfig(count=args.scenes, seed=args.seed, scene=config),
+            on_outcome=lambda outcome: stamps.append(time.perf_counter()),
+        )
+        assert all(o.status == "done" for o in outcomes), [o.message for o in outcomes if o.status != "done"]
+        scene_s = list(np.diff(stamps))  # one worker: each scene's time from one report to the next
         build, cast = zip(*(raycast_only(args.seed, config, k) for k in range(args.scenes)))
         synthetic = pair_statistics(sorted((out / "pairs").rglob("*.npz")))
         points = [

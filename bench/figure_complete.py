@@ -19,7 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from stbtools.complete import METHODS, make_completer
+from stbtools.complete import METHODS, CompleteConfig, make_completer
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import chamfer_l1
 
@@ -34,7 +34,10 @@ def main() -> None:
     files = sorted(args.data.glob("*.npz"))
     pairs = [read_pair(p) for p in files]
     partials = [p.partial for p in pairs]
-    completed = {name: make_completer(name).complete(partials) for name in METHODS}
+    completed = {
+        name: make_completer(CompleteConfig(name)).complete(partials)  # type: ignore[arg-type]
+        for name in METHODS
+    }
     default = next(iter(METHODS))
     scores = {
         name: [1e3 * chamfer_l1(c, p.complete) for c, p in zip(clouds, pairs)] for name, clouds in completed.items()

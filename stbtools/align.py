@@ -83,10 +83,12 @@ class AlignConfig:
     tilt_weight_m: float = 0.0
     """Score added per radian between the long axis and ``up`` (a soft hanging-berry prior),
     metres of Chamfer."""
-    depth_bias_m: Annotated[float, SIGNED] = 0.001
+    depth_bias_m: Annotated[float, SIGNED] = 0.0
     """Observed points are taken to lie this far behind the fruit's surface along their rays and
-    are moved forward by it before fitting (light entering a translucent berry reads deep on an
-    active-stereo sensor), metres."""
+    are moved forward by it before fitting (for a sensor known to read deep on fruit, whose skin
+    lets light in), metres. 0 by default: on the validation split of the published ``train/`` it
+    scores 2.085 mm against 2.116 for 1 mm, and on exact-truth pairs, whose sensor has no such
+    bias, 0.945 against 1.229 (docs/annotate.md)."""
     scale_mode: Literal["fixed", "free", "bounded"] = "fixed"
     """'fixed' (template size as given; the published labels have no scale), 'free', or 'bounded'."""
     scale_min: float = 0.85

@@ -234,3 +234,49 @@ def test_a_given_template_is_used_for_every_berry(tmp_path):
     pair = read_pair(next((out / "pairs").rglob("*.npz")))
     local = (pair.complete - pair.transform[:3, 3]) @ pair.transform[:3, :3]
     np.testing.assert_allclose(np.ptp(local, axis=0)[1], 0.036, atol=0.001)
+
+
+def test_partials_are_the_template_at_their_pose_seen_from_the_camera(tmp_path):
+    from stbtools.align import load_template
+    from stbtools.metrics import nearest_distances
+
+    out = tmp_path / "p"
+    result = synth("partials", out, "--count", "4", "--seed", "3")
+    assert result.exit_code == 0, result.output
+    files = sorted(out.glob("*.npz"))
+    assert [f.name for f in files] == [f"partial_{k:05d}.npz" for k in range(4)]
+    template = load_template("default")
+    for path in files:
+        pair = read_pair(path)
+        # The truth is the template moved by the pose, and the partial lies on its camera-facing side.
+        np.testing.assert_allclose(pair.complete, template.points @ pair.transform[:3, :3].T + pair.transform[:3, 3])
+        assert 0.30 <= pair.transform[2, 3] <= 0.45
+        assert np.median(nearest_distances(pair.partial, pair.complete)[0]) < 0.002
+        assert pair.partial[:, 2].mean() < pair.complete[:, 2].mean()
+    # Pair k depends on (seed, k) only: a longer run repeats it to the byte, and another seed differs.
+    more = tmp_path / "more"
+    assert synth("partials", more, "--count", "5", "--seed", "3").exit_code == 0
+    assert all((more / f.name).read_bytes() == f.read_bytes() for f in files)
+    other = tmp_path / "other"
+    assert synth("partials", other, "--count", "1", "--seed", "4").exit_code == 0
+    assert (other / files[0].name).read_bytes() != files[0].read_bytes()
+
+
+def test_partials_spin_turns_the_berry_about_its_long_axis(tmp_path):
+    from stbtools.align import load_template
+    from stbtools.synth.partials import exact_truth_pair
+
+    template = load_template("default")
+    hanging, _ = exact_truth_pair(template, 0, 1, "hanging")
+    label, _ = exact_truth_pair(template, 0, 1, "label")
+    mixed_even, _ = exact_truth_pair(template, 0, 0, "mixed")
+    np.testing.assert_array_equal(mixed_even.transform, exact_truth_pair(template, 0, 0, "hanging")[0].transform)
+    turn = np.linalg.inv(hanging.transform) @ label.transform  # template frame: a turn about y
+    angle = np.degrees(np.arctan2(turn[0, 2], turn[0, 0]))
+    assert np.allclose(turn[:3, 1], [0, 1, 0], atol=1e-9) and 30 < abs(angle) < 150
+
+
+def test_partials_with_a_missing_template_fail_in_one_line(tmp_path):
+    result = synth("partials", tmp_path / "out", "--template", tmp_path / "none.ply")
+    assert result.exit_code == 2 and "no such template file" in _error_lines(result)[0]
+    assert len(_error_lines(result)) == 1 and not (tmp_path / "out").exists()

@@ -1,4 +1,4 @@
-"""`stbtools synth scenes|clusters|occlude|stats`: synthetic data seen by a simulated D435i."""
+"""`stbtools synth scenes|clusters|partials|occlude|stats`: synthetic data seen by a simulated D435i."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from stbtools.io.atomic import read_json
 from stbtools.synth.dataset import STAT_NAMES, SynthConfig, pair_statistics, synthesize_folder
 from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 from stbtools.synth.occlude import OccludeConfig, occlude_folder
+from stbtools.synth.partials import PartialsConfig, partials_folder
 
 app = typer_app("Synthetic RGB-D scenes of strawberry plants seen by a simulated D435i.")
 
@@ -59,6 +60,20 @@ def clusters(
     config, run, options = configs
     outcomes = run_stage("synth clusters", clusters_folder, None, out_dir, config, run, options)
     summarise(outcomes, out_dir, "scenes")
+
+
+@app.command()
+@reports_errors
+@cli_options(PartialsConfig, ExecutionConfig, OutputOptions)
+def partials(
+    out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: partial_<k>.npz pairs."),
+    *,
+    configs: list,
+) -> None:
+    """Exact-truth completion pairs: a template at known poses seen by the simulated D435i behind a leaf."""
+    config, run, options = configs
+    outcomes = run_stage("synth partials", partials_folder, None, out_dir, config, run, options)
+    summarise(outcomes, out_dir, "pairs", next_step=f"stbtools complete {out_dir} OUT")
 
 
 @app.command()

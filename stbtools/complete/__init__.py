@@ -1,7 +1,7 @@
 """Completion of partial berry clouds: one module per method behind one registry.
 
 Every method maps a partial cloud, (n, 3) float64 metres in the camera frame (camera at the
-origin), to a complete one, (m, 3) float64 metres. ``make_completer(name)`` builds one;
+origin), to a complete one, (m, 3) float64 metres. ``make_completer(CompleteConfig(method))`` builds one;
 ``METHODS`` lists them, most accurate first (the first is the default).
 """
 

@@ -16,8 +16,9 @@ DEFAULT_TEMPLATE = template_path("default")
 
 # The search is lighter than annotation's: completion is judged on the whole berry, where a few
 # fewer hypotheses cost little (validation split of train/: 1.95 against 1.93 mm) and it runs in
-# under 50 ms per berry on one core.
-COMPLETION_SEARCH = AlignConfig(axes=12, spins=2, refine_top=4)
+# under 50 ms per berry on one core. With the shipped default template a 1 mm depth bias scores
+# better there (2.052 against 2.087 mm at the truth's size), so completion keeps it.
+COMPLETION_SEARCH = AlignConfig(axes=12, spins=2, refine_top=4, depth_bias_m=0.001)
 
 
 class TemplateFit:

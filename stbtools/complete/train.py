@@ -11,7 +11,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -241,7 +241,7 @@ def train_step(network, optimiser, pairs: Pairs, chunk: np.ndarray, net: NetConf
     trees, shape_tree = [cKDTree(t) for t in targets.numpy()], cKDTree(network.shape.detach().numpy())
     counts = (config.loss_points * net.shape_points // 1024, config.loss_points)
     # Every pass is scored, so that each one learns to correct the one before it.
-    loss = sum(
+    loss: Any = sum(  # a tensor: sum() starts from 0
         sampled_chamfer_l1(network.shape, shape_tree, rotation, offset, targets, trees, counts, rng, torch)
         for rotation, offset in network.poses(inputs)
     )

@@ -3,14 +3,20 @@ leaf: the known-answer fixtures of the aligner, the annotation stage and the tem
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from stbtools.align import Template
+from stbtools.align import Template, load_template
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.config import Range, check_config, to_dict
 from stbtools.geometry import transform_points
+from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.segment import remove_outliers
 from stbtools.synth.ellipsoids import D435I_COLOUR_640
 from stbtools.synth.sensor import SensorConfig, simulate_depth
@@ -117,3 +123,79 @@ def hanging_pose(rng: np.random.Generator, tilt_rad: float = 0.25) -> np.ndarray
     pose[:3, :3] = rotation.as_matrix()
     pose[:3, 3] = [rng.uniform(-0.05, 0.05), rng.uniform(-0.04, 0.04), rng.uniform(0.30, 0.45)]
     return pose
+
+
+def label_spin(pose: np.ndarray, template: Template, rng: np.random.Generator) -> np.ndarray:
+    """``pose`` turned about the template's long axis (y, through its centroid) by +-90 degrees
+    (sd 15): the spin every real label of the published ``train/`` has (``hanging_pose``'s is about
+    90 degrees from all of them)."""
+    angle = np.radians(rng.choice([-90.0, 90.0]) + rng.normal(0, 15))
+    c = template.points.mean(0)
+    spin = np.eye(4)
+    spin[:3, :3] = Rotation.from_rotvec([0, angle, 0]).as_matrix()
+    spin[:3, 3] = c - spin[:3, :3] @ c
+    return pose @ spin
+
+
+Spin = Literal["hanging", "label", "mixed"]
+
+
+def exact_truth_pair(
+    template: Template, seed: int, index: int, spin: Spin = "hanging", leaf_max: float = 0.4
+) -> tuple[CompletionPair, float]:
+    """Pair ``index`` of the exact-truth set ``seed``: the template at :func:`hanging_pose` (turned
+    by :func:`label_spin` with ``spin`` 'label', or on odd indices with 'mixed') behind a leaf that
+    hides a share ``c ~ U(0, leaf_max)`` of what the camera sees, and the template at that pose as
+    its truth. Returns the pair (``transform`` the pose) and ``c``."""
+    rng = np.random.default_rng([seed, index])
+    pose = hanging_pose(rng)
+    if spin == "label" or (spin == "mixed" and index % 2):
+        pose = label_spin(pose, template, rng)
+    cover = float(rng.uniform(0, leaf_max))
+    noise_seed = int(rng.integers(1 << 31))
+    visible = seen_share(template, pose, noise_seed) * (1 - cover) if cover > 0 else 1.0
+    partial = synthetic_partial(template, pose, visible, noise_seed)
+    return CompletionPair(partial, transform_points(pose, template.points), pose), cover
+
+
+@dataclass(frozen=True)
+class PartialsConfig:
+    """The `synth partials` stage: exact-truth completion pairs of one template shape."""
+
+    template: str = "default"
+    """The berry's shape: a template file (points or mesh, metres) or a shipped template's name;
+    its points are the truth."""
+    count: Annotated[int, Range(1, 1_000_000)] = 64
+    """Pairs to write."""
+    seed: int = 0
+    """Seed of the set: pair k draws from (seed, k), so a pair does not depend on the count."""
+    spin: Spin = "mixed"
+    """The berry's turn about its long axis: 'hanging' (as ``hanging_pose`` draws it), 'label'
+    (as the published real labels have it) or 'mixed' (alternately)."""
+    leaf_max: Annotated[float, Range(0, 1, open_high=True)] = 0.4
+    """Largest share of what the camera sees that the leaf hides (drawn uniformly from 0 to this)."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
+
+
+def partials_folder(
+    out: str | Path,
+    config: PartialsConfig = PartialsConfig(),
+    *,
+    overwrite: bool = False,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Write ``config.count`` exact-truth pairs, ``out/partial_<k>.npz`` in the published format
+    (``src_pcd``, ``model_pcd_transformed``, ``transform_gt``): the input of ``complete``,
+    ``annotate`` and ``train``. Resumes like every batch."""
+    template = load_template(config.template)
+    output = OutputFolder(out, "synth-partials", to_dict(config), overwrite)
+    index = {f"partial_{k:05d}": k for k in range(config.count)}
+
+    def process(sample: Sample) -> list[str]:
+        pair, _ = exact_truth_pair(template, config.seed, index[sample.id], config.spin, config.leaf_max)
+        write_pair(output.root / f"{sample.id}.npz", pair)
+        return [f"{sample.id}.npz"]
+
+    return run_batch([Sample(name, ()) for name in index], process, output, on_outcome)
