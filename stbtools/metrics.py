@@ -268,3 +268,28 @@ def score_completion(
         n_pred=len(pred),
         n_gt=len(gt),
     )
+
+
+def _ranks(values: np.ndarray) -> np.ndarray:
+    """1-based ranks of ``values``, ties given the mean of the ranks they span."""
+    order = np.argsort(values, kind="stable")
+    ordered = values[order]
+    starts = np.flatnonzero(np.r_[True, ordered[1:] != ordered[:-1]])
+    ends = np.r_[starts[1:], len(values)]
+    ranks = np.empty(len(values))
+    ranks[order] = np.repeat((starts + ends + 1) / 2, ends - starts)
+    return ranks
+
+
+def spearman(a, b) -> float | None:
+    """Spearman's rank correlation of two equal-length sequences (ties ranked by their mean, as
+    ``scipy.stats.spearmanr`` does, without its import time); None with fewer than 3 values, a
+    constant one or one that is not finite."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if len(a) != len(b):
+        raise ValueError(f"spearman needs equal lengths, got {len(a)} and {len(b)}")
+    if len(a) < 3 or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return None
+    ra, rb = _ranks(a) - (len(a) + 1) / 2, _ranks(b) - (len(b) + 1) / 2
+    norm = np.sqrt((ra @ ra) * (rb @ rb))
+    return None if norm == 0 else float(ra @ rb / norm)

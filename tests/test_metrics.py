@@ -192,3 +192,22 @@ def test_published_partial_alone_cd_l1(seed_data):
     cds = [score_completion(p.partial, p.complete).cd_l1_mm for p in pairs]
     assert np.mean(cds) == pytest.approx(SEED_PARTIAL_CD_L1_MM, abs=0.05)
     assert np.mean(cds) == pytest.approx(6.43, abs=0.005)
+
+
+def test_spearman_matches_scipy_with_ties_and_has_known_answers():
+    from scipy.stats import spearmanr
+
+    from stbtools.metrics import spearman
+
+    rng = np.random.default_rng(0)
+    for size in (3, 5, 20, 67):
+        a, b = rng.integers(0, 6, size).astype(float), rng.normal(size=size)  # a has ties
+        if np.ptp(a) == 0:
+            continue
+        assert spearman(a, b) == pytest.approx(spearmanr(a, b).statistic, abs=1e-12)
+    x = rng.normal(size=10)
+    assert spearman(x, np.exp(x)) == pytest.approx(1.0) and spearman(x, -(x**3)) == pytest.approx(-1.0)
+    assert spearman([1, 2], [2, 1]) is None and spearman([1, 1, 1], [1, 2, 3]) is None
+    assert spearman([1, 2, np.nan], [1, 2, 3]) is None
+    with pytest.raises(ValueError):
+        spearman([1, 2, 3], [1, 2])

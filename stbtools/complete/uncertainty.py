@@ -43,6 +43,7 @@ from stbtools.config import FRACTION, Range, check_config
 from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import check_berry_cloud
 from stbtools.io.atomic import read_json
+from stbtools.metrics import spearman
 from stbtools.optional import require
 from stbtools.synth.occlude import occluded
 
@@ -195,10 +196,7 @@ def calibration_summary(rows: Sequence[dict]) -> dict | None:
     levels = [k for k in rows[0] if k.startswith("coverage_")]
     summary: dict = {"samples": len(rows), **{k: float(np.mean([r[k] for r in rows])) for k in levels}}
     if len(rows) >= 3:
-        from scipy.stats import spearmanr
-
-        rho = spearmanr([r["sigma_mean_mm"] for r in rows], [r["cd_l1_mm"] for r in rows]).statistic
-        summary["spearman_sigma_cd_l1"] = None if np.isnan(rho) else float(rho)
+        summary["spearman_sigma_cd_l1"] = spearman([r["sigma_mean_mm"] for r in rows], [r["cd_l1_mm"] for r in rows])
     return summary
 
 

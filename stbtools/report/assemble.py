@@ -20,7 +20,7 @@ from stbtools.batch import LOG, MANIFEST
 from stbtools.complete.run import FRAMES_INPUT
 from stbtools.errors import InputError
 from stbtools.io.atomic import read_json
-from stbtools.metrics import DEFINITIONS
+from stbtools.metrics import DEFINITIONS, spearman
 
 # The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
 CD_KEY = "cd_l1_mm"
@@ -174,17 +174,11 @@ def _uncertainty(rows: list[dict[str, Any]]) -> dict | None:
     rows = [r for r in rows if all(r.get(k) is not None for k in SIGMA_KEYS)]
     if not rows:
         return None
-    from scipy.stats import spearmanr
-
-    rho = (
-        float(spearmanr([r["sigma_mean_mm"] for r in rows], [r[CD_KEY] for r in rows]).statistic)
-        if len(rows) > 2
-        else None
-    )
+    rho = spearman([r["sigma_mean_mm"] for r in rows], [r[CD_KEY] for r in rows])
     return {
         "samples": len(rows),
         "coverage": {level: float(np.mean([r[f"coverage_{level}"] for r in rows])) for level in COVERAGE_LEVELS},
-        "spearman_sigma_cd_l1": None if rho is None or math.isnan(rho) else rho,
+        "spearman_sigma_cd_l1": rho,
         "per_sample": [{"sample": r["sample"], "sigma_mean_mm": r["sigma_mean_mm"], CD_KEY: r[CD_KEY]} for r in rows],
     }
 
