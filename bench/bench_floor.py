@@ -3,23 +3,22 @@ the floor (a refinement of the true shape started at the true pose against the s
 
     .venv/bin/python bench/bench_floor.py [--pairs 64] [--seed 7] [--spin hanging|label] [--real]
 
-Pairs: ``stbtools.synth.partials.synthetic_partial`` of the published template
-(``template/strawberry_fruit.xyz`` through ``stbtools.align.make_template``) at
-``hanging_pose(rng)``, behind a leaf hiding a share ``c ~ U(0, 0.4)`` of what the camera sees
-(``visible_fraction = seen * (1 - c)``, where ``seen`` is the share of the template's surface that
-wins the z-buffer, ``stbtools.synth.partials.seen_share``: about 0.23 to 0.31, so ``0.5 * (1 - c)``
-would hide nothing). The truth is the template at that pose
+Pairs: ``stbtools.synth.partials.exact_truth_pair`` (what ``stbtools synth partials`` writes) of
+the published template (``template/strawberry_fruit.xyz``) at ``hanging_pose(rng)``, behind a leaf
+hiding a share ``c ~ U(0, 0.4)`` of what the camera sees. The truth is the template at that pose
 (893 points); everything is scored at the truth's size (``cd_l1_fps_mm``).
 
-Rows: the floor (``align_template(partial, template, AlignConfig(depth_bias_m=0), init=pose)``:
-the synthetic sensor has no translucency bias; also with the default 1 mm), ``learned``,
-``template`` (``TemplateFit`` with the published template), and refinements of the learned pose
-against the partial with ``align_template`` (the learned canonical shape as the template, started at
-the network's pose, optionally at 4 spins of it about the shape's long axis, the best scored kept).
-``--spin label`` turns every pose by +-90 degrees (sd 15) about the template's long axis, the spin
-every real label of ``train/`` has (hanging_pose's is 90 degrees from all of them), as a
-diagnostic. ``--real`` runs the same learned variants on the validation split of the shipped
-weights (real and simulated berries) and on the 67 test pairs: what the refinement costs there.
+Rows: the floor (``align_template(partial, template, AlignConfig(depth_bias_m=0), init=pose)``: the
+synthetic sensor has no translucency bias; also with the 1 mm that template completion assumes);
+``learned``; the learned shape at the pose that fits the truth best (what no estimate from the
+partial can beat); refinements of the learned pose against the partial with ``align_template``
+(the learned canonical shape as the template, started at the network's pose, optionally at 4 spins
+of it about the shape's long axis, the best scored kept); ``template`` (``TemplateFit`` with the
+published template); ``annotate align`` (``align_template`` with its defaults). ``--spin label``
+turns every pose by +-90 degrees (sd 15) about the template's long axis, the spin every real label
+of ``train/`` has (hanging_pose's is 90 degrees from all of them); ``--spin mixed`` alternates.
+``--real`` runs the learned variants on the validation split of the weights (``--weights``, default
+the shipped ones; real and simulated berries) and on the 67 test pairs: what each costs there.
 
 Target (issue): the default (learned) and ``annotate align`` (``align_template`` with its defaults
 and the published template) within 0.15 mm of the floor, mean over at least 60 pairs.
@@ -45,7 +44,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--data", type=Path, default=SEED_DATA, help="the published seed data folder")
     p.add_argument("--pairs", type=int, default=64, help="synthetic pairs (at least 60 for the target)")
     p.add_argument("--seed", type=int, default=7, help="seeds poses, leaves and sensor noise")
-    p.add_argument("--spin", choices=("hanging", "label"), default="hanging")
+    p.add_argument("--spin", choices=("hanging", "label", "mixed"), default="hanging")
     p.add_argument("--real", action="store_true", help="also score the learned variants on validation and test")
     p.add_argument("--weights", type=Path, help="the learned method's weights (default: the shipped ones)")
     p.add_argument("--json", type=Path, help="write the numbers here")
@@ -112,6 +111,37 @@ class LearnedVariants:
                 out[s : s + 8, :3, 3] = t.numpy() * self.unit + centres[s : s + 8]
         return out
 
+    def best_fit(self, truth: np.ndarray, pose: np.ndarray, spins: int = 8) -> float:
+        """CD-L1 at the truth's size (mm) of the shape at the pose that fits the truth itself best:
+        point-to-point ICP against the truth from ``pose`` turned to each of ``spins`` spins about
+        the long axis (the network's spin can be far off), the best kept. No estimate from the
+        partial can place this shape better."""
+        from stbtools.metrics import score_completion
+
+        return min(
+            score_completion(
+                transform_points(self.best_pose(truth, self.spun(pose, 360.0 * k / spins)), self.shape), truth
+            ).cd_l1_fps_mm
+            for k in range(spins)
+        )
+
+    def best_pose(self, truth: np.ndarray, pose: np.ndarray, iterations: int = 60) -> np.ndarray:
+        """The shape's pose nearest ``pose`` that fits the truth itself best (point-to-point ICP,
+        matched both ways)."""
+        from scipy.spatial import cKDTree
+
+        from stbtools.geometry import pose_from_pairs
+
+        truth_tree, shape_tree = cKDTree(truth), cKDTree(self.shape)
+        for _ in range(iterations):
+            posed = transform_points(pose, self.shape)
+            to_truth = truth_tree.query(posed)[1]
+            to_shape = shape_tree.query(transform_points(np.linalg.inv(pose), truth))[1]
+            pose = pose_from_pairs(
+                np.concatenate([self.shape, self.shape[to_shape]]), np.concatenate([truth[to_truth], truth])
+            )
+        return pose
+
     def spun(self, pose: np.ndarray, degrees: float) -> np.ndarray:
         c = self.shape.mean(0)
         turn = np.eye(4)
@@ -161,6 +191,10 @@ def score_rows(
         ),
         base_ms,
     )
+    rows["learned shape at its best pose against the truth (no estimate can beat it)"] = (
+        float(np.mean([variants.best_fit(t, p) for p, t in zip(poses, truths)])),
+        float("nan"),
+    )
     for name, (iterations, spins) in REFINEMENTS.items():
         start = time.perf_counter()
         done = [variants.refined(q, p, iterations, spins) for q, p in zip(partials, poses)]
@@ -180,7 +214,7 @@ def floor_rows(pairs: list[dict], template: Template) -> dict[str, tuple[float, 
     rows = {}
     for name, config in (
         ("floor: true shape from the true pose, ICP (no depth bias)", AlignConfig(depth_bias_m=0.0)),
-        ("floor with the aligner's default 1 mm depth bias", AlignConfig()),
+        ("floor with a 1 mm depth bias (as template completion assumes)", AlignConfig(depth_bias_m=0.001)),
     ):
         start = time.perf_counter()
         cds = [

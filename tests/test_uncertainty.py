@@ -228,3 +228,18 @@ def test_complete_writes_sigma_and_scores_its_calibration(tmp_path, seed_data):
     assert section["uncertainty"]["spearman_sigma_cd_l1"] == pytest.approx(unc["spearman_sigma_cd_l1"])
     assert (tmp_path / "report" / "figures" / "calibration.png").is_file()
     assert "Spearman of sigma and CD-L1" in (tmp_path / "report" / "index.html").read_text()
+
+
+def test_the_shipped_weights_named_by_path_keep_their_calibration(tmp_path):
+    import shutil
+
+    from stbtools.complete import CompleteConfig, make_completer
+    from stbtools.complete.learned import DEFAULT_WEIGHTS
+    from stbtools.complete.uncertainty import UncertainLearned
+
+    assert isinstance(make_completer(CompleteConfig("learned", weights=str(DEFAULT_WEIGHTS))), UncertainLearned)
+    copy = tmp_path / "copy.pt"  # a copy elsewhere is other weights: no calibration beside it
+    shutil.copy(DEFAULT_WEIGHTS, copy)
+    assert not isinstance(make_completer(CompleteConfig("learned", weights=str(copy))), UncertainLearned)
+    with pytest.raises(ConfigError, match="no calibration"):
+        make_completer(CompleteConfig("learned", weights=str(copy), uncertainty="residual"))

@@ -93,8 +93,15 @@ class CompleteConfig:
                 return None
             from stbtools.complete.uncertainty import calibration_file
 
-            return "residual" if not self.weights or calibration_file(self.weights).exists() else None
+            return "residual" if self.shipped_weights() or calibration_file(self.weights).exists() else None
         return None if self.uncertainty == "none" else self.uncertainty
+
+    def shipped_weights(self) -> bool:
+        """Whether the learned method runs the shipped weights (no ``weights``, or their own path),
+        whose calibrations ship with them."""
+        from stbtools.data import shipped_weights
+
+        return not self.weights or Path(self.weights).resolve() == shipped_weights().resolve()
 
     def options(self) -> dict[str, str]:
         """The keyword arguments of the method's class (its file, when one is given)."""
@@ -122,9 +129,10 @@ def make_completer(config: CompleteConfig) -> Completer:
         read_calibrations,
     )
 
-    calibrations = read_calibrations(config.weights) if config.weights else SHIPPED_CALIBRATIONS
+    shipped = config.shipped_weights()
+    calibrations = SHIPPED_CALIBRATIONS if shipped else read_calibrations(config.weights)
     if uncertainty not in calibrations:
-        where = calibration_file(config.weights) if config.weights else "the shipped weights"
+        where = "the shipped weights" if shipped else calibration_file(config.weights)
         raise ConfigError(f"--uncertainty {uncertainty}: no calibration for it in {where}")
     return UncertainLearned(completer, UncertaintyConfig(method=uncertainty), calibrations[uncertainty])  # type: ignore[arg-type]
 

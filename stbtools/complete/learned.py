@@ -19,7 +19,7 @@ import numpy as np
 from stbtools.batch import torch_threads
 from stbtools.complete.geometric import fibonacci_sphere
 from stbtools.config import Range, check_config
-from stbtools.data import data_path
+from stbtools.data import shipped_weights
 from stbtools.errors import InputError
 from stbtools.geometry import check_berry_cloud
 from stbtools.io.atomic import atomic_write
@@ -27,7 +27,7 @@ from stbtools.optional import require
 
 WEIGHTS_FORMAT = "stbtools-posenet"
 WEIGHTS_VERSION = 1
-DEFAULT_WEIGHTS = data_path("weights", "posenet.pt")
+DEFAULT_WEIGHTS = shipped_weights()
 # Partials are centred on their centroid and divided by this, so that coordinates are about unit.
 UNIT_M = 0.02
 

@@ -28,6 +28,11 @@ def data_path(*parts: str) -> Path:
     return path
 
 
+def shipped_weights() -> Path:
+    """The learned completion's shipped weights file."""
+    return data_path("weights", "posenet.pt")
+
+
 def template_path(template: str | Path) -> Path:
     """A template file, or the shipped template of that name (:data:`CAD_TEMPLATES`)."""
     name = str(template)
