@@ -61,7 +61,7 @@ def within(call, seconds: float = TIME_LIMIT_S):
     return outcome["value"]
 
 
-def refused(call, path: Path, *fragments: str) -> str:
+def assert_refused(call, path: Path, *fragments: str) -> str:
     """Assert that ``call()`` raises one-line InputError naming ``path`` and holding every
     fragment, within the time limit; return what the CLI would print."""
     with pytest.raises(InputError) as info:
@@ -171,7 +171,7 @@ ZIGZAG = [v for i in range(1000) for v in (i * 0.5, -10, i * 0.5 + 0.25, 490)]  
 )
 def test_coco_hostile_segmentations(tmp_path, segmentation, fragment):
     path = coco_file(tmp_path, [segmentation], VGA)
-    refused(lambda: read(path, VGA), path, "annotation 10: ", fragment)
+    assert_refused(lambda: read(path, VGA), path, "annotation 10: ", fragment)
 
 
 def test_the_overflowing_rle_no_longer_crashes_stbtools_segment(synthetic_frames, tmp_path):
@@ -231,7 +231,7 @@ def test_coco_ids_must_be_integers(tmp_path, where, fragment, value):
     document = coco_document(tmp_path)
     set_field(document, where, value)
     path = write_json(tmp_path / "coco.json", document)
-    refused(lambda: read(path), path, fragment)
+    assert_refused(lambda: read(path), path, fragment)
 
 
 @pytest.mark.parametrize(
@@ -262,7 +262,7 @@ def test_coco_hostile_fields(tmp_path, where, value, fragment):
     document = coco_document(tmp_path)
     set_field(document, where, value)
     path = write_json(tmp_path / "coco.json", document)
-    refused(lambda: read(path), path, fragment)
+    assert_refused(lambda: read(path), path, fragment)
 
 
 @pytest.mark.parametrize(
@@ -284,21 +284,21 @@ def test_coco_hostile_fields(tmp_path, where, value, fragment):
 def test_coco_hostile_json(tmp_path, content, fragment):
     path = tmp_path / "coco.json"
     path.write_bytes(content)
-    refused(lambda: open_masks(path), path, fragment)
+    assert_refused(lambda: open_masks(path), path, fragment)
 
 
 def test_coco_too_many_annotations_for_one_frame(tmp_path):
     segmentations = [[[i % 1000, 0, i % 1000 + 1, 0, i % 1000, 1]] for i in range(1166)]
     path = coco_file(tmp_path, segmentations, HD)
-    refused(lambda: read(path, HD), path, "1166 instances in one frame: at most 1165 masks of 1280x720")
+    assert_refused(lambda: read(path, HD), path, "1166 instances in one frame: at most 1165 masks of 1280x720")
 
 
 def test_fifos_and_devices_are_refused_not_read(tmp_path):
     pipe = fifo(tmp_path / "coco.json")
-    refused(lambda: open_masks(pipe), pipe, "not a regular file")
+    assert_refused(lambda: open_masks(pipe), pipe, "not a regular file")
     device = tmp_path / "zero.json"
     device.symlink_to("/dev/zero")
-    refused(lambda: open_masks(device), device, "not a regular file")
+    assert_refused(lambda: open_masks(device), device, "not a regular file")
 
 
 # --- YOLO-seg -----------------------------------------------------------------------------
@@ -337,13 +337,13 @@ def test_yolo_hostile_lines(tmp_path, line, fragment):
     (tmp_path / "classes.txt").write_text("ripe\n")
     txt = tmp_path / "f1.txt"
     txt.write_text(f"0 {TRIANGLE}\n{line}\n")
-    refused(lambda: read(tmp_path), txt, "line 2: ", fragment)
+    assert_refused(lambda: read(tmp_path), txt, "line 2: ", fragment)
 
 
 def test_yolo_line_numbers_count_newlines_only(tmp_path):
     txt = tmp_path / "f1.txt"
     txt.write_text(f"0 {TRIANGLE}\x0c\n0 {TRIANGLE}\u2028\n0 x\n", encoding="utf-8")
-    refused(lambda: read(tmp_path, class_map={"0": "ripe"}), txt, "line 3: expected numbers")
+    assert_refused(lambda: read(tmp_path, class_map={"0": "ripe"}), txt, "line 3: expected numbers")
 
 
 @pytest.mark.parametrize(
@@ -360,22 +360,22 @@ def test_yolo_hostile_files(tmp_path, name, content, fragment):
     (tmp_path / "f1.txt").write_text(f"0 {TRIANGLE}\n")
     path = tmp_path / name
     path.write_bytes(content)
-    refused(lambda: read(tmp_path), path, fragment)
+    assert_refused(lambda: read(tmp_path), path, fragment)
 
 
 def test_yolo_fifos_are_refused(tmp_path):
     (tmp_path / "f2.txt").write_text(f"0 {TRIANGLE}\n")
     label = fifo(tmp_path / "f1.txt")
-    refused(lambda: read(tmp_path, class_map={"0": "ripe"}), label, "not a regular file")
+    assert_refused(lambda: read(tmp_path, class_map={"0": "ripe"}), label, "not a regular file")
     label.unlink()
     names = fifo(tmp_path / "classes.txt")
-    refused(lambda: open_masks(tmp_path), names, "not a regular file")
+    assert_refused(lambda: open_masks(tmp_path), names, "not a regular file")
 
 
 def test_yolo_too_many_lines_for_one_frame(tmp_path):
     txt = tmp_path / "f1.txt"
     txt.write_text(f"0 {TRIANGLE}\n" * 1166)
-    refused(lambda: read(tmp_path, HD), txt, "1166 instances in one frame")
+    assert_refused(lambda: read(tmp_path, HD), txt, "1166 instances in one frame")
 
 
 # --- instance-id PNGs and mask folders ----------------------------------------------------
@@ -413,7 +413,7 @@ def test_hostile_mask_images(tmp_path, layout, write, fragment):
         write_png(tmp_path / "f1" / "0_ripe.png", disc((20, 20), 8).astype(np.uint8))
         path = tmp_path / "f1" / "1_ripe.png"
     write(path)
-    refused(lambda: read(tmp_path), path, fragment)
+    assert_refused(lambda: read(tmp_path), path, fragment)
 
 
 @pytest.mark.parametrize(
@@ -438,7 +438,7 @@ def test_id_png_hostile_sidecars(tmp_path, sidecar, fragment):
     ids[disc((20, 20), 8)] = 7
     write_png(tmp_path / "f1.png", ids)
     path = write_json(tmp_path / "f1.json", sidecar)
-    refused(lambda: read(tmp_path), path, fragment)
+    assert_refused(lambda: read(tmp_path), path, fragment)
 
 
 @pytest.mark.parametrize(
@@ -453,22 +453,22 @@ def test_id_png_hostile_sidecar_files(tmp_path, content, fragment):
     write_png(tmp_path / "f1.png", disc((20, 20), 8).astype(np.uint8) * 7)
     path = tmp_path / "f1.json"
     path.write_bytes(content)
-    refused(lambda: read(tmp_path), path, fragment)
+    assert_refused(lambda: read(tmp_path), path, fragment)
 
 
 def test_id_png_sidecar_fifo_and_device(tmp_path):
     write_png(tmp_path / "f1.png", disc((20, 20), 8).astype(np.uint8) * 7)
     pipe = fifo(tmp_path / "f1.json")
-    refused(lambda: read(tmp_path), pipe, "not a regular file")
+    assert_refused(lambda: read(tmp_path), pipe, "not a regular file")
     pipe.unlink()
     (tmp_path / "f1.json").symlink_to("/dev/null")
-    refused(lambda: read(tmp_path), tmp_path / "f1.json", "not a regular file")
+    assert_refused(lambda: read(tmp_path), tmp_path / "f1.json", "not a regular file")
 
 
 def test_id_png_with_too_many_ids_for_one_frame(tmp_path):
     ids = (np.arange(HD[0] * HD[1]) % 2000 + 1).astype(np.uint16).reshape(HD)
     path = write_png(tmp_path / "f1.png", ids)
-    refused(lambda: read(tmp_path, HD), path, "2000 instances in one frame: at most 1165")
+    assert_refused(lambda: read(tmp_path, HD), path, "2000 instances in one frame: at most 1165")
 
 
 def test_mask_folder_with_too_many_masks_for_one_frame(tmp_path):
@@ -476,7 +476,7 @@ def test_mask_folder_with_too_many_masks_for_one_frame(tmp_path):
     write_png(folder / "0_ripe.png", np.ones((4, 4), np.uint8))
     for i in range(1, 1166):
         (folder / f"{i}_ripe.png").touch()  # counted before any is read
-    refused(lambda: read(tmp_path, HD), folder, "1166 instances in one frame")
+    assert_refused(lambda: read(tmp_path, HD), folder, "1166 instances in one frame")
 
 
 def test_mask_names_take_ascii_digits_only(tmp_path):
@@ -500,7 +500,7 @@ def test_sixteen_bit_and_huge_index_masks_are_fine(tmp_path):
 PROPERTY = settings(max_examples=40, deadline=timedelta(seconds=2), database=None)
 
 
-def valid_or_refused(path: Path) -> None:
+def assert_valid_or_refused(path: Path) -> None:
     """Read frame 'f1' of the masks at ``path``: either valid instances, or a one-line InputError
     naming a file (the broken one, or another of the layout that it made unreadable)."""
     try:
@@ -546,26 +546,26 @@ def test_the_valid_layout_files_are_valid(tmp_path, layout):
     assert len(read(path)) == 2
 
 
-def broken(layout: str, damage) -> None:
+def assert_damaged_valid_or_refused(layout: str, damage) -> None:
     """Write ``layout``, replace its chosen file's bytes by ``damage(bytes)``, and read it."""
     with tempfile.TemporaryDirectory() as folder:
         path, file = layout_files(Path(folder), layout)
         file.write_bytes(damage(file.read_bytes()))
-        valid_or_refused(path)
+        assert_valid_or_refused(path)
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
 @PROPERTY
 @given(content=st.binary(max_size=600))
 def test_random_bytes(layout, content):
-    broken(layout, lambda _: content)
+    assert_damaged_valid_or_refused(layout, lambda _: content)
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
 @PROPERTY
 @given(cut=st.floats(0, 1, exclude_max=True))
 def test_truncations(layout, cut):
-    broken(layout, lambda data: data[: int(cut * len(data))])
+    assert_damaged_valid_or_refused(layout, lambda data: data[: int(cut * len(data))])
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
@@ -579,7 +579,7 @@ def test_bit_flips(layout, flips):
             data[bit // 8] ^= 1 << (bit % 8)
         return bytes(data)
 
-    broken(layout, flip)
+    assert_damaged_valid_or_refused(layout, flip)
 
 
 JSON_VALUES = st.recursive(
@@ -631,7 +631,7 @@ def test_random_json_in_every_coco_field(where, value):
         else:
             document = value
         path.write_text(json.dumps(document))
-        valid_or_refused(path)
+        assert_valid_or_refused(path)
 
 
 @PROPERTY
@@ -644,7 +644,7 @@ def test_random_json_in_the_sidecar(key, value, keys):
         document[key] = value
         document.update(dict.fromkeys(keys, "ripe"))
         sidecar.write_text(json.dumps(document))
-        valid_or_refused(path)
+        assert_valid_or_refused(path)
 
 
 YOLO_TOKENS = ["0", "1", "2", "-1", "0.5", "0.25", "1.0", ".5", "1e999", "1e300"]
@@ -657,7 +657,7 @@ def test_random_yolo_lines(lines):
     with tempfile.TemporaryDirectory() as folder:
         path, txt = layout_files(Path(folder), "yolo")
         txt.write_text("\n".join(" ".join(line) for line in lines))
-        valid_or_refused(path)
+        assert_valid_or_refused(path)
 
 
 @PROPERTY

@@ -876,7 +876,7 @@ def workdir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("hostile")
 
 
-def read_bytes_as(workdir: Path, key: str, data: bytes):
+def assert_read_or_refused(workdir: Path, key: str, data: bytes):
     path = workdir / ("sample" + key if key.startswith(".") else key)
     path.write_bytes(data)
     return outcome(READERS[key], path)
@@ -884,7 +884,7 @@ def read_bytes_as(workdir: Path, key: str, data: bytes):
 
 def test_valid_files_are_read(valid_files, workdir):
     for name, (key, data) in valid_files.items():
-        assert not isinstance(read_bytes_as(workdir, key, data), InputError), name
+        assert not isinstance(assert_read_or_refused(workdir, key, data), InputError), name
 
 
 def test_every_truncation_of_a_valid_file(valid_files, workdir):
@@ -892,7 +892,7 @@ def test_every_truncation_of_a_valid_file(valid_files, workdir):
     for name, (key, data) in valid_files.items():
         for length in range(len(data)):
             try:
-                read_bytes_as(workdir, key, data[:length])
+                assert_read_or_refused(workdir, key, data[:length])
             except AssertionError as exc:
                 raise AssertionError(f"{name} cut to {length} bytes: {exc}") from None
 
@@ -914,7 +914,7 @@ MAGIC = [
 @FAST
 @given(key=st.sampled_from(sorted(READERS)), prefix=st.sampled_from(MAGIC), data=st.binary(max_size=600))
 def test_random_bytes(workdir, key, prefix, data):
-    read_bytes_as(workdir, key, prefix + data)
+    assert_read_or_refused(workdir, key, prefix + data)
 
 
 @FAST
@@ -941,7 +941,7 @@ def test_bit_flips_of_valid_files(valid_files, workdir, name, flips):
     data = bytearray(data)
     for where, bit in flips:
         data[int(where * len(data))] ^= 1 << bit
-    read_bytes_as(workdir, key, bytes(data))
+    assert_read_or_refused(workdir, key, bytes(data))
 
 
 SHAPES = st.lists(st.one_of(st.integers(0, 4), st.integers(0, 2**64), st.integers(-(2**40), -1)), max_size=4)
@@ -962,7 +962,7 @@ DESCRS = st.sampled_from(
 def test_random_npy_headers(workdir, shape, descr, fortran, payload, deflate, key):
     member = npy(descr=descr, shape=repr(tuple(shape)), fortran=fortran, payload=payload)
     data = npz({f"{key}.npy": member}, zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED)
-    read_bytes_as(workdir, "pair.npz" if key == "src_pcd" else ".npz", data)
+    assert_read_or_refused(workdir, "pair.npz" if key == "src_pcd" else ".npz", data)
 
 
 @FAST
@@ -1039,7 +1039,7 @@ def test_random_ply_headers(workdir, lines, binary, body):
     header = [" ".join([keyword, *words]).strip() for keyword, words in lines]
     fmt = "binary_little_endian" if binary else "ascii"
     data = ("\n".join(["ply", f"format {fmt} 1.0", *header, "end_header", ""])).encode("utf-8") + body
-    read_bytes_as(workdir, ".ply", data)
+    assert_read_or_refused(workdir, ".ply", data)
 
 
 @FAST
@@ -1052,7 +1052,7 @@ def test_random_ply_headers(workdir, lines, binary, body):
     body=st.binary(max_size=200),
 )
 def test_random_pcd_headers(workdir, replace, binary, body):
-    read_bytes_as(workdir, ".pcd", pcd(replace, data="binary" if binary else "ascii", body=body))
+    assert_read_or_refused(workdir, ".pcd", pcd(replace, data="binary" if binary else "ascii", body=body))
 
 
 SIDES = st.one_of(st.integers(0, 64), st.sampled_from([2**15, 10**5, 2**31 - 1, 2**31, 2**32 - 1]))
@@ -1069,7 +1069,7 @@ SIDES = st.one_of(st.integers(0, 64), st.sampled_from([2**15, 10**5, 2**31 - 1, 
 )
 def test_random_png_headers(workdir, width, height, depth, colour, raw, color):
     """Any IHDR with right CRCs: decoded, or refused before OpenCV sizes its buffer from it."""
-    result = read_bytes_as(workdir, ".png" if color else "depth.png", png_claiming(width, height, depth, colour, raw))
+    result = assert_read_or_refused(workdir, ".png" if color else "depth.png", png_claiming(width, height, depth, colour, raw))
     if not isinstance(result, InputError):
         assert result.shape[:2] == (height, width)
 
@@ -1079,4 +1079,4 @@ def test_random_png_headers(workdir, width, height, depth, colour, raw, color):
 @given(key=st.sampled_from(sorted(READERS)), prefix=st.sampled_from(MAGIC), data=st.binary(max_size=4000))
 def test_random_bytes_at_length(workdir, key, prefix, data):
     """The random-bytes property at length, with fresh examples on each run."""
-    read_bytes_as(workdir, key, prefix + data)
+    assert_read_or_refused(workdir, key, prefix + data)
