@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 from stbtools.align import Template, load_template
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import Range, check_config, to_dict
+from stbtools.data import template_path
 from stbtools.geometry import transform_points
 from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.segment import remove_outliers
@@ -190,7 +191,7 @@ def partials_folder(
     (``src_pcd``, ``model_pcd_transformed``, ``transform_gt``): the input of ``complete``,
     ``annotate`` and ``train``. Resumes like every batch."""
     template = load_template(config.template)
-    output = OutputFolder(out, "synth-partials", to_dict(config), overwrite)
+    output = OutputFolder(out, "synth-partials", to_dict(config), overwrite, inputs=(template_path(config.template),))
     index = {f"partial_{k:05d}": k for k in range(config.count)}
 
     def process(sample: Sample) -> list[str]:
