@@ -52,6 +52,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=7, help="seed of the synthetic pairs")
     p.add_argument("--methods", default="constant,residual,mc_dropout,tta,residual_tta")
     p.add_argument("--finetune-seconds", type=float, default=0.0)
+    p.add_argument("--weights", type=Path, help="weights to calibrate (default: the shipped ones)")
     p.add_argument("--json", type=Path, help="write every number here")
     p.add_argument("--no-pin", action="store_true")
     return p.parse_args()
@@ -78,15 +79,17 @@ from stbtools.io.clouds import read_pair
 from stbtools.metrics import score_completion
 
 
-def load_sets(data: Path, synthetic: int, seed: int) -> dict[str, dict]:
-    """{set: {partials, truths, real (per pair), groups (berry per pair)}}: the validation split,
-    the test pairs and exact-truth synthetic pairs."""
+def load_sets(data: Path, synthetic: int, seed: int, weights: Path = DEFAULT_WEIGHTS) -> dict[str, dict]:
+    """{set: {partials, truths, real (per pair), groups (berry per pair)}}: the weights' validation
+    split of the published ``train/`` (pairs of other folders trained beside it are left out), the
+    test pairs and exact-truth synthetic pairs."""
     import bench_floor
 
-    log = json.loads((Path(DEFAULT_WEIGHTS).parent / "train-log.json").read_text())
+    log = json.loads((Path(weights).parent / "train-log.json").read_text())
+    published = [s.split("/", 1)[1] for s in log["val_samples"] if s.split("/", 1)[0] == "train"]
     sets: dict[str, dict] = {}
     for name, files in (
-        ("validation", [data / "train" / f"{s.split('/', 1)[1]}.npz" for s in log["val_samples"]]),
+        ("validation", [data / "train" / f"{stem}.npz" for stem in published]),
         ("test", sorted((data / "test").glob("*.npz"))),
     ):
         pairs = [read_pair(f) for f in files]
@@ -246,7 +249,8 @@ def main() -> None:
     if not (ARGS.data / "test").is_dir():
         sys.exit(f"no published pairs at {ARGS.data}")
     start = time.perf_counter()
-    sets = load_sets(ARGS.data, ARGS.synthetic, ARGS.seed)
+    weights = ARGS.weights or DEFAULT_WEIGHTS
+    sets = load_sets(ARGS.data, ARGS.synthetic, ARGS.seed, weights)
     print(
         "uncertainty benchmark: "
         + ", ".join(f"{k} {len(v['partials'])} pairs" for k, v in sets.items())
@@ -255,7 +259,7 @@ def main() -> None:
         f"{ARGS.samples} passes; loaded in {time.perf_counter() - start:.0f} s",
         flush=True,
     )
-    learned = Learned()
+    learned = Learned(weights)
     learned.complete(sets["test"]["partials"][:8])  # warm up
     start = time.perf_counter()
     learned.complete(sets["test"]["partials"])

@@ -245,6 +245,24 @@ def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
         make_completer(CompleteConfig(weights=weights, uncertainty="tta"))
 
 
+def test_a_failing_calibration_keeps_the_weights_log_and_curve(tmp_path, monkeypatch):
+    """The calibration runs after the last epoch: whatever fails there, the run's record stays."""
+    import stbtools.complete.uncertainty as uncertainty
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("calibration failed")
+
+    monkeypatch.setattr(uncertainty, "calibrate", broken)
+    _write_copied_berries(tmp_path / "pairs", range(4))
+    args = ["train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val-fraction", "0.25"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code != 0 and "calibration failed" in result.output
+    log = json.loads((tmp_path / "w" / "train-log.json").read_text())
+    assert len(log["history"]) == 3 and "calibration" not in log
+    assert (tmp_path / "w" / "curve.png").stat().st_size > 0 and (tmp_path / "w" / "posenet.pt").is_file()
+    assert not (tmp_path / "w" / "posenet.calibration.json").exists()
+
+
 def test_cli_trains_on_every_pair_and_validates_on_a_given_folder(tmp_path):
     _write_copied_berries(tmp_path / "pairs", range(3))
     _write_copied_berries(tmp_path / "held", [7])

@@ -1069,7 +1069,9 @@ SIDES = st.one_of(st.integers(0, 64), st.sampled_from([2**15, 10**5, 2**31 - 1, 
 )
 def test_random_png_headers(workdir, width, height, depth, colour, raw, color):
     """Any IHDR with right CRCs: decoded, or refused before OpenCV sizes its buffer from it."""
-    result = assert_read_or_refused(workdir, ".png" if color else "depth.png", png_claiming(width, height, depth, colour, raw))
+    result = assert_read_or_refused(
+        workdir, ".png" if color else "depth.png", png_claiming(width, height, depth, colour, raw)
+    )
     if not isinstance(result, InputError):
         assert result.shape[:2] == (height, width)
 

@@ -215,6 +215,9 @@ def train(
         "val_samples": [val_pairs.stems[i] for i in val_idx],
         "history": history,
     }
+    # The log and curve first: a failure of the calibration below must not lose the run's record.
+    write_json(out_dir / "train-log.json", log)
+    _plot(history, out_dir / "curve.png")
     if len(val_idx):
         # Sigma of the new weights, fitted on the same validation pairs that chose the epoch.
         from stbtools.complete.uncertainty import calibrate, calibration_file
@@ -228,8 +231,7 @@ def train(
         )
         write_json(calibration_file(weights), {m: c.as_dict() for m, c in calibrations.items()})
         log["calibration"] = calibrations["residual"].as_dict()
-    write_json(out_dir / "train-log.json", log)
-    _plot(history, out_dir / "curve.png")
+        write_json(out_dir / "train-log.json", log)
     return log
 
 
