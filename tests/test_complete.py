@@ -263,6 +263,28 @@ def test_a_failing_calibration_keeps_the_weights_log_and_curve(tmp_path, monkeyp
     assert not (tmp_path / "w" / "posenet.calibration.json").exists()
 
 
+def test_fine_tuning_starts_from_the_given_weights_and_keeps_their_network(tmp_path):
+    from stbtools.complete.learned import load_weights, weights_digest
+
+    _write_copied_berries(tmp_path / "pairs", range(4))
+    first = ["train", str(tmp_path / "pairs"), str(tmp_path / "a"), *SMALL_TRAINING, "--val-fraction", "0"]
+    assert CliRunner().invoke(app, first).exit_code == 0
+    start = tmp_path / "a" / "posenet.pt"
+    args = ["train", str(tmp_path / "pairs"), str(tmp_path / "b"), "--epochs", "1", "--batch-size", "4"]
+    args += ["--threads", "1", "--val-fraction", "0", "--learning-rate", "1e-12", "--init-weights", str(start)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    log = json.loads((tmp_path / "b" / "train-log.json").read_text())
+    assert log["init_weights"] == {"path": str(start), "sha256": weights_digest(start)}
+    (before, net_before), (after, net_after) = load_weights(start), load_weights(tmp_path / "b" / "posenet.pt")
+    assert net_after == net_before and net_after.shape_points == 256  # not the default 893
+    # A step of 1e-12 leaves the weights where they started: the run began from them.
+    for name, value in before.state_dict().items():
+        np.testing.assert_allclose(after.state_dict()[name].numpy(), value.numpy(), atol=1e-6)
+    bad = CliRunner().invoke(app, [*args[:2], str(tmp_path / "c"), *args[3:-1], str(tmp_path / "none.pt")])
+    assert bad.exit_code == 2 and "no such weights file" in bad.output and not (tmp_path / "c").exists()
+
+
 def test_cli_trains_on_every_pair_and_validates_on_a_given_folder(tmp_path):
     _write_copied_berries(tmp_path / "pairs", range(3))
     _write_copied_berries(tmp_path / "held", [7])

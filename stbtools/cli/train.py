@@ -28,6 +28,11 @@ def train_command(
         help="Folder of pairs to validate on, all of them, while all of DATASET trains "
         "(default: a split of DATASET by berry).",
     ),
+    init_weights: Path = typer.Option(
+        None,
+        help="Start from this weights file (its network shape too) instead of a new network: "
+        "fine-tuning, e.g. of the shipped weights (stbtools/data/weights/posenet.pt) on your own berries.",
+    ),
     *,
     configs: list,
 ) -> None:
@@ -51,7 +56,7 @@ def train_command(
                     f"{record['seconds']:.0f} s"
                 )
 
-        log = train(pairs, out_dir, config, net, seed, on_epoch, validation)
+        log = train(pairs, out_dir, config, net, seed, on_epoch, validation, init_weights)
     kept = (
         f"no validation: weights of the last epoch ({log['kept_epoch']})"
         if log["best_val_cd_l1_mm"] is None

@@ -23,8 +23,10 @@ from stbtools.complete.learned import (
     Learned,
     NetConfig,
     build_network,
+    load_weights,
     resample,
     save_weights,
+    weights_digest,
 )
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import InputError
@@ -148,9 +150,13 @@ def train(
     seed: int = 0,
     on_epoch: Callable[[dict], None] = lambda record: None,
     val_pairs: Pairs | None = None,
+    init_weights: str | Path | None = None,
 ) -> dict:
     """Train, keep the weights of the best validation epoch in ``out_dir/posenet.pt``, and write
     ``out_dir/train-log.json`` (config, split, per-epoch losses) and ``curve.png``.
+
+    With ``init_weights`` the network starts from that weights file (and takes its shape from it,
+    not from ``net``): fine-tuning, e.g. the shipped weights on a lab's own berries.
 
     Validation is on a split of ``pairs`` by berry, or, given ``val_pairs``, on all of those pairs (none
     left out) while every pair of ``pairs`` trains. Choosing the epoch on the pairs that are then
@@ -173,7 +179,10 @@ def train(
     else:
         train_idx, val_idx = np.arange(len(pairs.stems)), np.arange(len(val_pairs.stems))
     train_idx = np.array([i for i in train_idx if gaps[i] <= config.max_label_gap_m])
-    network = build_network(net)
+    if init_weights is None:
+        network = build_network(net)
+    else:
+        network, net = load_weights(init_weights)
     optimiser = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     steps = config.epochs * int(np.ceil(len(train_idx) / config.batch_size))
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
@@ -207,6 +216,9 @@ def train(
         "config": asdict(config),
         "net": asdict(net),
         "seed": seed,
+        "init_weights": None
+        if init_weights is None
+        else {"path": str(init_weights), "sha256": weights_digest(Path(init_weights))},
         "kept_epoch": kept,
         "best_val_cd_l1_mm": best,
         "train_pairs": len(train_idx),
