@@ -59,7 +59,7 @@ _MALFORMED = (
     zipfile.BadZipFile,
     zipfile.LargeZipFile,
     zlib.error,
-    RuntimeError,  # NotImplementedError (deflate64), RecursionError, encrypted zip members
+    RuntimeError,  # with its subclasses: zip methods zipfile lacks (deflate64), RecursionError; encrypted members
     ArithmeticError,  # OverflowError
     MemoryError,
 )
