@@ -63,7 +63,6 @@ if ARGS is not None:
     single_core(pin=not ARGS.no_pin)
 
 import numpy as np
-from scipy.stats import spearmanr
 
 from stbtools.complete.learned import DEFAULT_WEIGHTS, Learned
 from stbtools.complete.uncertainty import (
@@ -76,7 +75,7 @@ from stbtools.complete.uncertainty import (
     point_errors,
 )
 from stbtools.io.clouds import read_pair
-from stbtools.metrics import score_completion
+from stbtools.metrics import score_completion, spearman
 
 
 def load_sets(data: Path, synthetic: int, seed: int, weights: Path = DEFAULT_WEIGHTS) -> dict[str, dict]:
@@ -166,6 +165,13 @@ def pinball_of(errors: list, sigmas: list, calibration: Calibration) -> float:
     return float(np.mean([pinball_loss(e, calibration.bound(s, q), q) for q in LEVELS]))
 
 
+def sigma_spearman(sigmas: list, cds) -> float:
+    """Spearman of the berries' mean sigma against their CD-L1 (NaN where it is undefined, e.g. a
+    constant sigma)."""
+    rho = spearman([s.mean() for s in sigmas], cds)
+    return float("nan") if rho is None else rho
+
+
 def evaluate(name: str, method, sets: dict, base_ms: float, form: str = "floor_gain") -> dict:
     """Raw spreads on every set, the calibration on validation, and every number of one method."""
     raw, errors, cds, ms = {}, {}, {}, 0.0
@@ -220,17 +226,10 @@ def evaluate(name: str, method, sets: dict, base_ms: float, form: str = "floor_g
         "test": coverage_of(errors["test"], sig["test"], cal),
         "synthetic": coverage_of(errors["synthetic"], sig["synthetic"], cal),
     }
-    constant = lambda values: np.ptp([np.mean(v) for v in values]) == 0  # noqa: E731
     row["spearman"] = {
-        "validation real": float("nan")
-        if constant([sig["validation"][i] for i in real_idx])
-        else float(spearmanr([sig["validation"][i].mean() for i in real_idx], cds["validation"][real_idx])[0]),
-        "test": float("nan")
-        if constant(sig["test"])
-        else float(spearmanr([s.mean() for s in sig["test"]], cds["test"])[0]),
-        "synthetic": float("nan")
-        if constant(sig["synthetic"])
-        else float(spearmanr([s.mean() for s in sig["synthetic"]], cds["synthetic"])[0]),
+        "validation real": sigma_spearman([sig["validation"][i] for i in real_idx], cds["validation"][real_idx]),
+        "test": sigma_spearman(sig["test"], cds["test"]),
+        "synthetic": sigma_spearman(sig["synthetic"], cds["synthetic"]),
     }
     row["pinball_mm"] = {
         "validation real (leave one berry out)": lobo_loss / count,
