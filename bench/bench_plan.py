@@ -74,17 +74,17 @@ def main() -> int:
 def per_condition(folder: Path, count: int) -> bool:
     """Print the median planning time per attempt of each evaluation condition on the first
     ``count`` scenes of ``folder``; True when every median is within 100 ms."""
-    from stbtools.complete import CompleteConfig, make_completer
+    from stbtools.complete import make_completer
     from stbtools.plan.evaluate import EvaluateConfig, completions, condition_plan, condition_scene
     from stbtools.plan.planner import make_robot, plan_scene
     from stbtools.plan.world import find_scenes, load_world, sense
 
     config = EvaluateConfig()
-    completer = make_completer(CompleteConfig(config.completion_method))
+    completer = make_completer(config.complete)
     sensed = []
     for source in find_scenes(folder)[:count]:
         world = load_world(source)
-        capture = sense(source, world, config.min_pixels)
+        capture = sense(source, world, config.segment)
         sensed.append((world, capture, completions(world, capture, completer=completer)))
     ok = True
     for condition in config.condition_names:

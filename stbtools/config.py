@@ -141,20 +141,23 @@ def to_dict(config: Any) -> dict:
 # --- the command line ----------------------------------------------------------------------------
 
 
-def _leaves(cls: type) -> list[tuple[type, dataclasses.Field]]:
-    """Every scalar field of a config and of the configs inside it, depth first."""
+def _leaves(cls: type, tables: tuple[str, ...] = ()) -> list[tuple[type, dataclasses.Field]]:
+    """Every scalar field of a config and of the configs inside it, depth first, but for the
+    configs named in ``tables``."""
     out = []
     for field in dataclasses.fields(cls):
         hint, _ = _split(_hints(cls)[field.name])
-        out += _leaves(hint) if is_config(hint) else [(cls, field)]
+        if field.name not in tables:
+            out += _leaves(hint) if is_config(hint) else [(cls, field)]
     return out
 
 
-def _build(cls: type, values: dict[str, Any]) -> Any:
+def _build(cls: type, values: dict[str, Any], tables: tuple[str, ...] = ()) -> Any:
     kwargs = {}
     for field in dataclasses.fields(cls):
         hint, _ = _split(_hints(cls)[field.name])
-        kwargs[field.name] = _build(hint, values) if is_config(hint) else values.pop(field.name)
+        if field.name not in tables:
+            kwargs[field.name] = _build(hint, values) if is_config(hint) else values.pop(field.name)
     return cls(**kwargs)
 
 
@@ -165,19 +168,21 @@ def _comma_separated(name: str, text: str) -> tuple[float, ...]:
         raise ConfigError(f"{name}: expected comma-separated numbers like 0.1,0.2, got {text!r}") from None
 
 
-def cli_options(*classes: type, arguments: tuple[str, ...] = ()):
+def cli_options(*classes: type, arguments: tuple[str, ...] = (), tables: tuple[str, ...] = ()):
     """Decorate a typer command so that every field of each config class (and of the configs
     inside it) becomes an option (``voxel_size_m`` -> ``--voxel-size-m``, help from the field's
     docstring, choices from a ``Literal``; a field without a default is a required option), or,
     for the fields named in ``arguments``, a positional argument before the command's own; the
-    command receives the built configs as ``configs``, checked before the command's body runs."""
+    configs named in ``tables`` are no options (they come from a TOML file: the command sets
+    them) and keep their defaults. The command receives the built configs as ``configs``,
+    checked before the command's body runs."""
     import typer
 
     def decorate(fn):
         signature = inspect.signature(fn)
         params = [p for p in signature.parameters.values() if p.name != "configs"]
         first = []
-        leaves = [leaf for cls in classes for leaf in _leaves(cls)]
+        leaves = [leaf for cls in classes for leaf in _leaves(cls, tables)]
         names = [f.name for _, f in leaves] + [p.name for p in params]
         clashes = sorted({n for n in names if names.count(n) > 1})
         if clashes:
@@ -208,7 +213,7 @@ def cli_options(*classes: type, arguments: tuple[str, ...] = ()):
         def wrapper(*args, **kwargs):
             for name in listed:
                 kwargs[name] = _comma_separated(name, kwargs[name])
-            configs = [_build(cls, kwargs) for cls in classes]
+            configs = [_build(cls, kwargs, tables) for cls in classes]
             return fn(*args, configs=configs, **kwargs)
 
         # typer reads the options from __signature__, which typeshed's functions do not declare.

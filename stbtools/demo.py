@@ -107,14 +107,9 @@ def run_demo(
     outcomes = synthesize_folder(dataset, synth, overwrite=True, on_outcome=on_outcome)
     methods = available_methods()
     method = methods[0]  # the most accurate that builds here
-    on_step("run: denoise, segment, complete, plan", 4 * config.scenes)
-    outcomes += run_folder(
-        dataset / "frames",
-        results / "run",
-        PipelineConfig(complete=CompleteConfig(method)),
-        overwrite=True,
-        on_outcome=on_outcome,
-    )
+    on_step("run: segment, complete, plan", 3 * config.scenes)
+    pipeline = PipelineConfig(complete=CompleteConfig(method))
+    outcomes += run_folder(dataset / "frames", results / "run", pipeline, overwrite=True, on_outcome=on_outcome)
     pairs = read_json(dataset / "dataset.json")["counts"]["pairs"]
     for name in methods:
         on_step(f"complete ({name})", pairs)
@@ -136,7 +131,7 @@ def run_demo(
     outcomes += evaluate_folder(
         results / "clusters",
         results / "plan-evaluate",
-        EvaluateConfig(completion_method=method),
+        EvaluateConfig(segment=pipeline.segment, complete=pipeline.complete, plan=pipeline.plan),  # what run ran
         overwrite=True,
         on_outcome=on_outcome,
     )

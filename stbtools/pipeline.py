@@ -1,13 +1,13 @@
-"""The whole method on captured frames: ``stbtools run FRAMES OUT`` (denoise, segment, complete,
-plan), with one TOML file configuring every stage. It composes the stages' folder runners and
-adds nothing of its own but the summary.
+"""The whole method on captured frames: ``stbtools run FRAMES OUT`` (segment, which denoises
+first, complete, plan), with one TOML file configuring every stage. It composes the stages' folder
+runners and adds nothing of its own but the summary; each frame is perceived once, by
+:func:`stbtools.segment.perceive`, the function ``stbtools evaluate`` perceives with.
 
 Layout of ``OUT``::
 
     config.toml                 the full configuration used (every field, defaults filled in)
-    denoised/<frame>.ply        scene clouds (the denoise stage)
-    segmented/<frame>/          one PLY per berry and instances.json (the segment stage)
-    completed/<frame>/          partial and completed PLY per berry and scene.json (the complete stage)
+    segmented/<frame>/          one PLY per berry, the scene cloud and instances.json (the segment stage)
+    completed/<frame>/          partial and completed PLY per berry, the scene cloud and scene.json
     plans/<frame>/              plan.json and occupancy.npz (the plan stage)
     summary.json                per frame: berries, target, whether a trajectory was found
 
@@ -28,7 +28,6 @@ from stbtools.batch import Outcome
 from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
 from stbtools.config import from_mapping, to_toml
-from stbtools.denoise import denoise_folder
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import read_json, write_bytes, write_json
 from stbtools.io.masks import open_masks, parse_class_map
@@ -84,7 +83,7 @@ def run_folder(
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
 ) -> list[Outcome]:
-    """Denoise, segment, complete and plan every frame of a frames folder into ``out`` (see the
+    """Segment (denoising first), complete and plan every frame of a frames folder into ``out`` (see the
     module docstring); resumes like every batch. The outcomes of every stage, in order; the
     summary is written to ``summary.json``."""
     src, out = Path(src), Path(out)
@@ -105,8 +104,7 @@ def run_folder(
     if (out / CONFIG_FILE).exists() and not overwrite and (out / CONFIG_FILE).read_text() != text:
         raise ConfigError("holds a run made with another config; use --overwrite or another folder", out)
     write_bytes(out / CONFIG_FILE, text.encode())
-    outcomes = denoise_folder(src, out / "denoised", config.segment.denoise, overwrite=overwrite, on_outcome=on_outcome)
-    outcomes += segment_folder(src, out / "segmented", config.segment, overwrite=overwrite, on_outcome=on_outcome)
+    outcomes = segment_folder(src, out / "segmented", config.segment, overwrite=overwrite, on_outcome=on_outcome)
     outcomes += complete_folder(
         out / "segmented", out / "completed", config.complete, overwrite=overwrite, on_outcome=on_outcome
     )

@@ -1,5 +1,10 @@
-"""The segment stage: instance masks select each berry's points from the denoised scene, then a
-per-instance outlier filter removes what the mask caught of the background and of flying pixels.
+"""The segment stage, and the one perception path: :func:`perceive` turns a frame and its
+detections into berries and the rest of the scene. Instance masks select each berry's points from
+the denoised depth, then a per-instance outlier filter removes what the mask caught of the
+background and of flying pixels; the points under no mask near the berries are the scene cloud
+(leaves, stems), and a berry seen but not measured keeps the points under its mask. ``segment``,
+``run``, ``evaluate`` and the synthetic generators all perceive through :func:`perceive`, so an
+evaluation measures what ships.
 
 Filters (``SegmentConfig.outlier``):
 
@@ -12,7 +17,7 @@ Filters (``SegmentConfig.outlier``):
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -29,8 +34,8 @@ from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, frame_files, frame_sam
 from stbtools.io.images import read_image, write_png
 from stbtools.io.masks import MaskSource, open_masks, parse_class_map
 from stbtools.io.paths import input_files
-from stbtools.io.scene import write_instances
-from stbtools.types import Cloud, Instance, Ripeness
+from stbtools.io.scene import SCENE_CLOUD_FILE, write_instances
+from stbtools.types import Cloud, Frame, Instance, Ripeness
 
 OutlierMethod = Literal["mad", "statistical", "radius", "none"]
 # Bounds of cloud clustering (split_clusters): points, and neighbour pairs (16 bytes each).
@@ -73,6 +78,14 @@ class SegmentConfig:
     mask meets a nearer leaf or berry inside its outline; 0 turns it off."""
     min_score: Annotated[float, FRACTION] = 0.5
     """Detections scoring below this are dropped (the published YOLO confidence)."""
+    min_mask_pixels: Annotated[int, Range(0, None)] = 30
+    """Detections whose mask covers fewer pixels are dropped before extraction: a detector reports
+    nothing it sees in so few pixels (of a 640x480 frame a berry 0.4 m away covers about 1,700);
+    the evaluation's detections are the true masks, filtered by this."""
+    scene_crop_m: Annotated[float, POSITIVE] = 0.12
+    """The scene cloud (denoised points under no berry mask: leaves, stems) is kept within this
+    distance of a kept berry's centroid, metres: the arm's surroundings at the plant, not the far
+    background. The planner treats it as obstacles."""
     min_points: Annotated[int, Range(1, None)] = 30
     """Instances left with fewer points are dropped, with the reason recorded."""
     cluster_link_m: Annotated[float, Range(0, 0.05, open_low=True)] = 0.003
@@ -98,21 +111,25 @@ class SegmentConfig:
         parse_class_map(self.class_map)  # a malformed map fails here, before any work
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Dropped:
-    """An instance the stage dropped, and why."""
+    """An instance the stage dropped, and why; ``cloud`` the denoised points under its mask when
+    it has any (a berry seen but not measured: still an obstacle)."""
 
     id: int
     label: str
     reason: str
+    cloud: Cloud | None = None
 
 
 @dataclass(frozen=True, eq=False)
 class Segmentation:
-    """Result of the segment stage for one frame: kept instances (with clouds) and dropped ones."""
+    """Result of the segment stage for one frame: kept instances (with clouds), dropped ones, and
+    the scene cloud (the rest of the scene near the kept berries; empty for clouds without masks)."""
 
     instances: list[Instance]
     dropped: list[Dropped]
+    scene_cloud: Cloud = field(default_factory=lambda: Cloud(np.empty((0, 3))))
 
 
 def remove_outliers(points: np.ndarray, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
@@ -243,7 +260,8 @@ def _not_a_berry(points: np.ndarray, config: SegmentConfig) -> str:
 def extract_instances(
     scene: DenoisedFrame, detections: list[Instance], config: SegmentConfig = SegmentConfig()
 ) -> Segmentation:
-    """Give each detection the scene points under its mask, filtered for outliers.
+    """Give each detection the scene points under its mask, filtered for outliers; a dropped
+    detection keeps the points under its mask (:class:`Dropped`). No scene cloud: see :func:`perceive`.
 
     Parameters
     ----------
@@ -253,25 +271,62 @@ def extract_instances(
     h, w = scene.depth_m.shape
     kept, dropped = [], []
     for det in detections:
-        if det.mask is None:
-            raise InputError(f"instance {det.id} has no mask")
-        if det.mask.shape != (h, w):
-            raise InputError(
-                f"mask of instance {det.id} is {det.mask.shape[1]}x{det.mask.shape[0]}, the frame is {w}x{h}"
-            )
+        mask = _checked_mask(det, (h, w))
         if det.score < config.min_score:
-            dropped.append(Dropped(det.id, det.label, f"score {det.score:.2f} below {config.min_score}"))
-            continue
-        cloud = scene.cloud(_instance_pixels(scene.depth_m, det.mask, config))
-        if len(cloud):
-            cloud = cloud.select(remove_outliers(cloud.points, config))
-        if len(cloud) < config.min_points:
-            dropped.append(
-                Dropped(det.id, det.label, f"{len(cloud)} points after filtering, fewer than {config.min_points}")
-            )
-            continue
-        kept.append(replace(det, cloud=cloud))
+            reason = f"score {det.score:.2f} below {config.min_score}"
+        elif (pixels := int(mask.sum())) < config.min_mask_pixels:
+            reason = f"{pixels} mask pixels, fewer than {config.min_mask_pixels}"
+        else:
+            cloud = scene.cloud(_instance_pixels(scene.depth_m, mask, config))
+            if len(cloud):
+                cloud = cloud.select(remove_outliers(cloud.points, config))
+            if len(cloud) >= config.min_points:
+                kept.append(replace(det, cloud=cloud))
+                continue
+            reason = f"{len(cloud)} points after filtering, fewer than {config.min_points}"
+        under = scene.cloud(_mask_pixels(scene, mask))
+        dropped.append(Dropped(det.id, det.label, reason, under if len(under) else None))
     return Segmentation(kept, dropped)
+
+
+def perceive(frame: Frame, detections: list[Instance], config: SegmentConfig = SegmentConfig()) -> Segmentation:
+    """The one perception path: denoise ``frame`` (``config.denoise``), give each detection its
+    berry's points (:func:`extract_instances`), and keep the rest of the scene near the kept
+    berries (``config.scene_crop_m``) as the scene cloud: the denoised points under no detection's
+    mask. Camera frame, metres."""
+    denoised = denoise_frame(frame, config.denoise)
+    result = extract_instances(denoised, detections, config)
+    pixels = denoised.pixels()
+    berry = np.zeros(denoised.depth_m.size, bool)
+    for det in detections:
+        berry |= _checked_mask(det, denoised.depth_m.shape).ravel()
+    scene_cloud = denoised.cloud(pixels[~berry[pixels]])
+    if result.instances and len(scene_cloud):
+        centroids = np.array([kept_cloud(i).points.mean(axis=0) for i in result.instances])
+        near = np.zeros(len(scene_cloud), bool)
+        for centroid in centroids:  # a few berries: one pass each beats building a tree
+            near |= np.sum((scene_cloud.points - centroid) ** 2, axis=1) <= config.scene_crop_m**2
+        scene_cloud = scene_cloud.select(near)
+    else:
+        scene_cloud = scene_cloud.select(np.zeros(len(scene_cloud), bool))
+    return replace(result, scene_cloud=scene_cloud)
+
+
+def _checked_mask(det: Instance, shape: tuple[int, int]) -> np.ndarray:
+    """A detection's (h, w) bool mask; InputError when it has none or another size than the frame."""
+    if det.mask is None:
+        raise InputError(f"instance {det.id} has no mask")
+    if det.mask.shape != shape:
+        raise InputError(
+            f"mask of instance {det.id} is {det.mask.shape[1]}x{det.mask.shape[0]}, the frame is {shape[1]}x{shape[0]}"
+        )
+    return det.mask
+
+
+def _mask_pixels(scene: DenoisedFrame, mask: np.ndarray) -> np.ndarray:
+    """Row-major indices of the kept pixels under ``mask`` (no rim filters)."""
+    pixels = scene.pixels()
+    return pixels[mask.ravel()[pixels]]
 
 
 def kept_cloud(inst: Instance) -> Cloud:
@@ -339,12 +394,11 @@ def segment_folder(
 
     def process(sample: Sample) -> list[str]:
         frame = read_frame(src, sample.id, camera)
-        denoised = denoise_frame(frame, config.denoise)
         if source is None:  # the raw depth: the segmenter reads the sensor's noise from it, unsmoothed
             detections = segment_by_colour(frame.rgb, config.colour, depth_m=frame.depth_m(), camera=camera)
         else:
             detections = source.read(sample.id, frame_files(src, sample.id)[0].name, frame.depth.shape)
-        result = extract_instances(denoised, detections, config)
+        result = perceive(frame, detections, config)
         written = []
         if config.overlay:
             write_png(output.root / sample.id / "overlay.png", draw_instances(frame.rgb, detections))
@@ -426,10 +480,12 @@ def kept_mask(inst: Instance) -> np.ndarray:
 
 
 def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[str]:
-    """Write ``root/<frame_id>/``: one PLY per instance, then ``instances.json`` (last, so that its
-    presence means the frame is complete). Returns the paths written, relative to ``root``."""
+    """Write ``root/<frame_id>/``: one PLY per instance, one per dropped berry that has points
+    under its mask (``NNN_label.dropped.ply``), the scene cloud (``scene.ply``, when it has points),
+    then ``instances.json`` (last, so that its presence means the frame is complete). Returns the
+    paths written, relative to ``root``."""
     folder = root / frame_id
-    records, written = [], []
+    records, dropped, written = [], [], []
     for inst in result.instances:
         cloud = kept_cloud(inst)
         name = f"{inst.id:03d}_{inst.label}.ply"
@@ -446,8 +502,19 @@ def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[
                 "cloud": name,
             }
         )
-    dropped = [{"id": d.id, "label": d.label, "reason": d.reason} for d in result.dropped]
-    return [*written, f"{frame_id}/{write_instances(folder, frame_id, records, dropped)}"]
+    for d in result.dropped:
+        record: dict = {"id": d.id, "label": d.label, "reason": d.reason}
+        if d.cloud is not None:
+            record["cloud"] = f"{d.id:03d}_{d.label}.dropped.ply"
+            write_ply(folder / record["cloud"], d.cloud)
+            written.append(f"{frame_id}/{record['cloud']}")
+        dropped.append(record)
+    scene_cloud = None
+    if len(result.scene_cloud):
+        scene_cloud = SCENE_CLOUD_FILE
+        write_ply(folder / scene_cloud, result.scene_cloud)
+        written.append(f"{frame_id}/{scene_cloud}")
+    return [*written, f"{frame_id}/{write_instances(folder, frame_id, records, dropped, scene_cloud=scene_cloud)}"]
 
 
 def _segment_clouds(

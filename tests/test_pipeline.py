@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import tomllib
+from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -12,7 +14,15 @@ from stbtools.cli.run import app
 from stbtools.config import from_mapping
 from stbtools.denoise import DenoiseConfig
 from stbtools.errors import ConfigError
+from stbtools.geometry import transform_points
+from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
+from stbtools.io.masks import write_id_masks
+from stbtools.io.scene import read_scene
 from stbtools.pipeline import PipelineConfig, config_toml
+from stbtools.plan.planner import PlanConfig, make_robot
+from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, render, shade
+from stbtools.synth.sensor import SensorConfig, simulate_depth
+from stbtools.types import Frame
 
 runner = CliRunner()
 
@@ -87,7 +97,9 @@ def test_run_does_every_stage_and_resumes(synthetic_frames, tmp_path):
         assert row["berries"] == len(instances) == len(scene["instances"]) > 0
         plan = json.loads((out / "plans" / row["frame"] / "plan.json").read_text())
         assert row["planned"] == (plan["status"] == "planned")
-    assert sorted(p.name for p in (out / "denoised").glob("*.ply")) == ["000000.ply", "000001.ply", "000002.ply"]
+        # Each frame denoised once, by the segment stage; the scene cloud (leaves) goes on to the planner.
+        assert (out / "segmented" / row["frame"] / "scene.ply").is_file() and scene["scene_cloud"] == "scene.ply"
+    assert not (out / "denoised").exists()
     assert "seed = 3" in (out / "config.toml").read_text()
     before = (out / "summary.json").read_bytes()
     again = runner.invoke(app, [str(synthetic_frames), str(out), "--config", str(config)])
@@ -126,3 +138,50 @@ def test_run_gives_the_same_results_with_one_or_two_workers(synthetic_frames, tm
             assert _without_timings(a) == _without_timings(b), name
         else:
             assert path.read_bytes() == two[name].read_bytes(), name
+
+
+# A ripe berry 0.4 m ahead, and a leaf facing the camera where the arm's straight way from its start
+# pose to the berry crosses (beside the camera's view of the berry: the berry stays in sight).
+BERRY = Ellipsoid(np.array([0.0, 0.0, 0.4]), np.array([0.015, 0.018, 0.015]), np.eye(3), "ripe")
+LEAF = Ellipsoid(np.array([0.0005, -0.0845, 0.3127]), np.array([0.02, 0.02, 0.0015]), np.eye(3), "leaf")
+
+
+def _frames_of(folder: Path, bodies: list[Ellipsoid]) -> Path:
+    """A one-frame frames folder of ``bodies`` through the D435i model, with the first body's mask."""
+    camera = D435I_COLOUR_640
+    write_camera(folder / CAMERA_FILE, camera)
+    depth, index, cosine = render(bodies, camera, wall_z_m=0.75)
+    rng = np.random.default_rng(0)
+    raw = simulate_depth(depth, camera, rng, SensorConfig(), incidence_cos=cosine)
+    write_frame(folder, Frame("000000", shade(index, cosine, [b.kind for b in bodies], rng), raw, camera))
+    write_id_masks(folder / "masks", "000000", np.where(index == 0, 1, 0).astype(np.uint16), {1: "ripe"})
+    return folder
+
+
+def _tcp_path_m(out: Path) -> np.ndarray:
+    """(n, 3) the TCP along the planned trajectory of ``out``'s one frame, densely sampled, camera frame."""
+    plan = json.loads((out / "plans" / "000000" / "plan.json").read_text())
+    assert plan["status"] == "planned", plan["reason"]
+    robot = make_robot(read_scene(out / "completed" / "000000"), PlanConfig())
+    q = np.array(plan["trajectory_rad"])
+    dense = np.concatenate([np.linspace(q[k], q[k + 1], 40) for k in range(len(q) - 1)])
+    tcp = np.array([robot.tcp_pose(x)[:3, 3] for x in dense])
+    return transform_points(np.linalg.inv(robot.camera_to_base), tcp)
+
+
+@pytest.mark.slow
+def test_run_plans_around_a_leaf_that_blocks_the_straight_approach(tmp_path):
+    pytest.importorskip("coal")
+    frames = _frames_of(tmp_path / "frames", [BERRY, LEAF])
+    for name, plan in (("sees", ""), ("blind", "[plan]\ninclude_scene_cloud = false\n")):
+        (tmp_path / f"{name}.toml").write_text('[complete]\nmethod = "ellipsoid"\n' + plan)
+        config = ["--config", str(tmp_path / f"{name}.toml")]
+        result = runner.invoke(app, [str(frames), str(tmp_path / name), *config])
+        assert result.exit_code == 0, result.output
+    scene = read_scene(tmp_path / "sees" / "completed" / "000000")
+    assert [b.id for b in scene.berries] == [1] and len(scene.rest) > 1000  # the leaf reached the planner
+    assert np.median(np.abs(LEAF.surface_distance(scene.rest))) < 0.002
+    blind, sees = (np.abs(LEAF.surface_distance(_tcp_path_m(tmp_path / n))) for n in ("blind", "sees"))
+    assert blind.min() < 0.003  # planned without the leaf, the arm goes through it
+    assert sees.min() > 0.01  # run keeps the TCP a centimetre clear of it
+    assert not json.loads((tmp_path / "sees" / "plans" / "000000" / "plan.json").read_text())["scene_cloud_pushed"]

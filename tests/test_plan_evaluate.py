@@ -21,7 +21,8 @@ from stbtools.plan.judge import judge_plan
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
 from stbtools.plan.world import Capture, cluster_world
-from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
+from stbtools.segment import kept_cloud, perceive
+from stbtools.synth.ellipsoid_scenes import cluster_scene, sensed_view, visible_points
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
 
 runner = CliRunner()
@@ -54,15 +55,19 @@ def test_partial_clouds_see_only_the_front_and_the_oracle_everything():
     assert [b.id for b in condition_scene(world, seen, "oracle").berries] == [1, 2]
 
 
+def _sensed(truth: TruthScene) -> dict[int, np.ndarray]:
+    return {b.id: kept_cloud(b).points for b in perceive(*sensed_view(truth)).instances}
+
+
 def test_sensed_partials_are_noisy_rimless_and_seeded():
     truth = cluster_scene(3, "c3")
-    exact, sensed = visible_points(truth, 30), visible_points(truth, 30, sensed=True)
+    exact, sensed = visible_points(truth, 30), _sensed(truth)
     assert set(sensed) <= set(exact) and sensed
     for berry_id, points in sensed.items():
         distance = np.abs(truth.berries[truth.ids.index(berry_id)].surface_distance(points))
         assert 0.5 * len(exact[berry_id]) < len(points) < len(exact[berry_id])  # the rim is filtered away
         assert 1e-4 < np.median(distance) < 5e-4 and np.percentile(distance, 99) < 2e-3  # D435i noise, no outliers
-    again = visible_points(truth, 30, sensed=True)
+    again = _sensed(truth)
     assert all(np.array_equal(sensed[i], again[i]) for i in sensed)
 
 
@@ -87,8 +92,6 @@ def test_completed_condition_completes_the_detected_partials():
     few = Capture({1: visible[1][:5]}, np.empty((0, 3)))
     kept = condition_scene(world, few, "completed", completions(world, few, completer=completer)).berries[0]
     assert np.array_equal(kept.points, few.visible[1]) and kept.sigma_mm is None
-    with pytest.raises(ConfigError, match="completion_method must be one of 'learned'"):
-        EvaluateConfig(completion_method="pointattn")
 
 
 def test_completed_sigma_keeps_the_sigma_that_completed_drops_and_needs_one():
@@ -101,11 +104,11 @@ def test_completed_sigma_keeps_the_sigma_that_completed_drops_and_needs_one():
     geometric = completions(world, capture, completer=make_completer(CompleteConfig("ellipsoid")))
     with pytest.raises(ConfigError, match="completed_sigma condition needs completions with per-point sigma"):
         condition_scene(world, capture, "completed_sigma", geometric)
-    with pytest.raises(ConfigError, match="--completion-method ellipsoid does not give"):
-        EvaluateConfig(conditions="completed_sigma", completion_method="ellipsoid")
+    with pytest.raises(ConfigError, match="completion method ellipsoid does not give"):
+        EvaluateConfig(conditions="completed_sigma", complete=CompleteConfig("ellipsoid"))
     # By default every condition, completed_sigma where the completion gives sigma.
     assert EvaluateConfig().condition_names == CONDITIONS
-    assert "completed_sigma" not in EvaluateConfig(completion_method="ellipsoid").condition_names
+    assert "completed_sigma" not in EvaluateConfig(complete=CompleteConfig("ellipsoid")).condition_names
 
 
 def _lone_berry_plan():

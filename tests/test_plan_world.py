@@ -17,8 +17,11 @@ coal = pytest.importorskip("coal")
 pytest.importorskip("pxr")
 
 from stbtools.cli.main import app
+from stbtools.complete import CompleteConfig
+from stbtools.io.clouds import read_cloud
 from stbtools.io.scene import Berry, Scene
 from stbtools.io.truth import read_synth_truth
+from stbtools.pipeline import read_config
 from stbtools.plan.collision import mesh_shape
 from stbtools.plan.evaluate import CAUSES, EvaluateConfig, evaluate_folder
 from stbtools.plan.judge import judge_plan, rejudge_folder
@@ -26,7 +29,7 @@ from stbtools.plan.planner import PlanConfig, estimate_centre, make_robot, plan_
 from stbtools.plan.reach import ReachConfig, reachable
 from stbtools.plan.render import render_attempt
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, READY_Q
-from stbtools.plan.world import Body, World, find_scenes, load_world
+from stbtools.plan.world import Body, World, find_scenes, load_world, sense
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
 from stbtools.synth.scene import SceneConfig, Support, sample_scene
 from stbtools.synth.usd import read_stage_parts
@@ -49,7 +52,7 @@ SMALL = [
 ]
 FAST = EvaluateConfig(
     conditions="partial,completed,oracle",
-    completion_method="ellipsoid",
+    complete=CompleteConfig("ellipsoid"),
     reach=ReachConfig(reach_samples=60, reach_path_iterations=2000),
 )
 TIMING = ("timings_s", "plan_ms_median")
@@ -166,7 +169,9 @@ def _strip(doc):
 def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     evaluate_folder(scenes, one, FAST)
-    result = runner.invoke(app, ["evaluate", str(scenes), str(two), "--completion-method", "ellipsoid",
+    config = tmp_path / "run.toml"
+    config.write_text('[complete]\nmethod = "ellipsoid"\n')
+    result = runner.invoke(app, ["evaluate", str(scenes), str(two), "--config", str(config),
                                  "--conditions", "partial,completed,oracle",
                                  "--reach-samples", "60", "--reach-path-iterations", "2000", "--workers", "2"])  # fmt: skip
     assert result.exit_code == 0, result.output
@@ -204,6 +209,45 @@ def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
     picture = tmp_path / "attempt.png"
     render_attempt(one / scene / condition / f"{target:03d}" / "plan.json", scenes, picture)
     assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _written(folder: Path, items: list[dict]) -> dict[int, bytes]:
+    """The float32 xyz bytes of each listed cloud, by id."""
+    return {i["id"]: read_cloud(folder / i["cloud"]).points.astype(np.float32).tobytes() for i in items}
+
+
+def _bytes(clouds: dict[int, np.ndarray]) -> dict[int, bytes]:
+    return {i: points.astype(np.float32).tobytes() for i, points in clouds.items()}
+
+
+def test_run_and_evaluate_perceive_the_same_berries_and_scene_cloud(scenes, tmp_path):
+    """One perception path: with one config file, what evaluate senses of each scene is, byte for
+    byte, what run wrote of its frame (berries, berries seen but not measured, the scene cloud),
+    and the file's [segment] settings reach both."""
+    config = tmp_path / "run.toml"
+    config.write_text(
+        "[segment]\nmad_factor = 2.5\nscene_crop_m = 0.1\n[segment.denoise]\nmedian_kernel_px = 3\n"
+        '[complete]\nmethod = "ellipsoid"\n'
+    )
+    result = runner.invoke(app, ["run", str(scenes / "frames"), str(tmp_path / "run"), "--config", str(config)])
+    assert result.exit_code == 0, result.output
+    segment = read_config(config).segment
+    rests = 0
+    for source in find_scenes(scenes):
+        world = load_world(source)
+        capture = sense(source, world, segment)
+        folder = tmp_path / "run" / "segmented" / source.name
+        doc = json.loads((folder / "instances.json").read_text())
+
+        assert _written(folder, doc["instances"]) == _bytes(capture.visible) and capture.visible
+        assert _written(folder, [d for d in doc["dropped"] if "cloud" in d]) == _bytes(capture.undetected)
+        if len(capture.rest):
+            rests += 1
+            scene_cloud = read_cloud(folder / doc["scene_cloud"]).points
+            assert scene_cloud.astype(np.float32).tobytes() == capture.rest.astype(np.float32).tobytes()
+        # The published defaults perceive another scene: the file's settings were used.
+        assert _bytes(sense(source, world).visible) != _bytes(capture.visible)
+    assert rests == 2  # both scenes have leaves near their berries
 
 
 @pytest.mark.parametrize(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -10,6 +11,7 @@ from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
 from stbtools.io.atomic import read_json
+from stbtools.pipeline import read_config
 from stbtools.plan.evaluate import SUMMARY, EvaluateConfig, evaluate_folder
 
 app = typer_app("Offline grasp evaluation.")
@@ -17,7 +19,7 @@ app = typer_app("Offline grasp evaluation.")
 
 @app.command()
 @reports_errors
-@cli_options(EvaluateConfig, ExecutionConfig, OutputOptions)
+@cli_options(EvaluateConfig, ExecutionConfig, OutputOptions, tables=("segment", "complete", "plan"))
 def evaluate(
     scenes: Path = typer.Argument(
         ...,
@@ -25,6 +27,12 @@ def evaluate(
     ),
     out: Path = typer.Argument(
         ..., help="Output folder: summary.json, <scene>.json and <scene>/<condition>/<target>/plan.json."
+    ),
+    pipeline_config: Path = typer.Option(
+        None,
+        "--config",
+        help="The TOML file of `stbtools run` ([segment], [complete], [plan]): the scenes are perceived, "
+        "completed and planned as run does with it; missing keys take the published defaults.",
     ),
     *,
     configs: list,
@@ -34,6 +42,8 @@ def evaluate(
     surest berry first) and oracle obstacle conditions and judge each attempt against the true
     geometry: rho_a, rho_s, rho_s/rho_a, rho_h, leaf and stem contacts, failures by cause."""
     config, run, options = configs
+    pipeline = read_config(pipeline_config)
+    config = replace(config, segment=pipeline.segment, complete=pipeline.complete, plan=pipeline.plan)
     outcomes = run_stage("evaluate", evaluate_folder, scenes, out, config, run, options)
     lines = []
     for condition, row in read_json(out / SUMMARY)["conditions"].items():

@@ -27,7 +27,7 @@ def _print_config(value: bool) -> None:
 def run(
     frames: Path = typer.Argument(..., help="A frames folder (camera.json, rgb/, depth/, optional masks/)."),
     out_dir: Path = typer.Argument(
-        ..., metavar="OUT", help="Output folder: denoised/, segmented/, completed/, plans/, summary.json."
+        ..., metavar="OUT", help="Output folder: segmented/, completed/, plans/, summary.json."
     ),
     config: Path = typer.Option(
         None,

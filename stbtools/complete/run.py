@@ -24,7 +24,7 @@ from stbtools.errors import InputError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, read_partial, write_ply
 from stbtools.io.paths import input_files
-from stbtools.io.scene import INSTANCES_FILE, read_scene, scene_sources, write_scene
+from stbtools.io.scene import INSTANCES_FILE, SCENE_CLOUD_FILE, SCENE_FILE, read_scene, scene_sources, write_scene
 from stbtools.metrics import DEFINITIONS, score_completion
 from stbtools.types import Cloud
 
@@ -77,19 +77,33 @@ def complete_folder(
 
     def complete_frame(sample: Sample) -> list[str]:
         scene = read_scene(sample.inputs[0])
-        completed = complete_with_sigma(completer, [b.points for b in scene.berries]) if scene.berries else []
-        records, written = [], []
-        for berry, (cloud, sigma) in zip(scene.berries, completed):
+        berries = [b for b in scene.berries if b.detected]
+        completed = complete_with_sigma(completer, [b.points for b in berries]) if berries else []
+        folder = output.root / sample.id
+        records, dropped, written = [], [], []
+        for berry, (cloud, sigma) in zip(berries, completed):
             name = f"{berry.id:03d}_{berry.label}"
-            write_ply(output.root / sample.id / f"{name}.partial.ply", Cloud(berry.points))
-            write_ply(output.root / sample.id / f"{name}.ply", Cloud(cloud, sigma_mm=sigma))
+            write_ply(folder / f"{name}.partial.ply", Cloud(berry.points))
+            write_ply(folder / f"{name}.ply", Cloud(cloud, sigma_mm=sigma))
             written += [f"{sample.id}/{name}.partial.ply", f"{sample.id}/{name}.ply"]
             record = {"id": berry.id, "label": berry.label, "cloud": f"{name}.partial.ply", "completed": f"{name}.ply"}
             if sigma is not None:  # how sure the completion is, which the planner may weigh
                 record["sigma_mean_mm"] = round(float(np.mean(sigma)), 4)
             records.append(record)
-        write_scene(output.root / sample.id / "scene.json", records)
-        return [*written, f"{sample.id}/scene.json"]
+        # Berries seen but not measured, and the scene cloud, pass through: the planner keeps clear of them.
+        for berry in scene.berries:
+            if not berry.detected:
+                name = f"{berry.id:03d}_{berry.label}.dropped.ply"
+                write_ply(folder / name, Cloud(berry.points))
+                written.append(f"{sample.id}/{name}")
+                dropped.append({"id": berry.id, "label": berry.label, "reason": "not measured", "cloud": name})
+        scene_cloud = None
+        if len(scene.rest):
+            scene_cloud = SCENE_CLOUD_FILE
+            write_ply(folder / scene_cloud, Cloud(scene.rest))
+            written.append(f"{sample.id}/{scene_cloud}")
+        write_scene(folder / SCENE_FILE, records, scene.camera_to_base, scene_cloud, dropped)
+        return [*written, f"{sample.id}/{SCENE_FILE}"]
 
     if frames:
         samples = [Sample(f.parent.name, (f, *scene_sources(f))) for f in frames]

@@ -3,11 +3,13 @@ plan stage's ``scene.json`` (docs/formats.md).
 
 Both are ``{"instances": [...]}``, each instance ``{"id": 1, "label": "ripe", "cloud": "001_ripe.ply"}``
 with optional ``completed`` (the completed cloud, which the planner uses when present), and in
-``instances.json`` the detector's ``score`` and ``class_name``, the ``points`` and ``centroid_m``,
-and the instances the stage ``dropped`` with the reason. ``scene.json`` may add ``camera_to_base``
-(4x4, metres) and ``scene_cloud`` (the rest of the scene: leaves, stems, supports). Cloud paths are
-relative to the file's folder and stay inside it (:func:`stbtools.io.paths.referenced`). Files
-written before this vocabulary name the cloud ``file``; they are still read.
+``instances.json`` the detector's ``score`` and ``class_name``, the ``points`` and ``centroid_m``.
+Both may list the instances the stage ``dropped`` (``id``, ``label``, ``reason``), each with the
+``cloud`` of the points under its mask when it has any: a berry seen but not measured, which the
+planner keeps clear of but never targets. ``scene.json`` may add ``camera_to_base`` (4x4, metres);
+both may name a ``scene_cloud`` (the rest of the scene near the berries: leaves, stems). Cloud
+paths are relative to the file's folder and stay inside it (:func:`stbtools.io.paths.referenced`).
+Files written before this vocabulary name the cloud ``file``; they are still read.
 """
 
 from __future__ import annotations
@@ -25,19 +27,23 @@ from stbtools.io.paths import referenced
 from stbtools.types import RIPENESS
 
 SCENE_FILES = ("scene.json", "instances.json")
+SCENE_FILE = "scene.json"
 INSTANCES_FILE = "instances.json"
+SCENE_CLOUD_FILE = "scene.ply"  # the scene cloud, beside the berries' clouds
 
 
 @dataclass(frozen=True, eq=False)
 class Berry:
     """One berry: ``points`` (n, 3) float64 metres, camera frame (the completed cloud when the
     file gives one, else the partial); ``sigma_mm`` (n,) float64, each point's uncertainty in
-    millimetres when its cloud carries one (a learned completion's ``sigma_mm``), else None."""
+    millimetres when its cloud carries one (a learned completion's ``sigma_mm``), else None;
+    ``detected`` False for a berry seen but not measured (an obstacle, never a target)."""
 
     id: int
     label: str
     points: np.ndarray
     sigma_mm: np.ndarray | None = None
+    detected: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,9 +83,14 @@ def read_scene(path: str | Path) -> Scene:
         raise InputError("not a scene: expected an object with an 'instances' list", path)
     if doc.get("depth") is False:
         raise InputError("a segmentation of an RGB image without depth: its berries have no clouds", path)
+    dropped = doc.get("dropped", [])
+    if not isinstance(dropped, list):
+        raise InputError("'dropped' is not a list", path)
+    items = [(item, True) for item in doc["instances"]]
+    items += [(item, False) for item in dropped if isinstance(item, dict) and item.get("cloud")]
     berries, seen = [], set()
-    for n, item in enumerate(doc["instances"]):
-        berries.append(_berry(item, n, path))
+    for n, (item, detected) in enumerate(items):
+        berries.append(_berry(item, n, path, detected))
         if berries[-1].id in seen:
             raise InputError(f"instance id {berries[-1].id} appears twice", path)
         seen.add(berries[-1].id)
@@ -90,7 +101,7 @@ def read_scene(path: str | Path) -> Scene:
     return Scene(berries, transform, rest, path)
 
 
-def _berry(item: object, n: int, path: Path) -> Berry:
+def _berry(item: object, n: int, path: Path, detected: bool = True) -> Berry:
     if not isinstance(item, dict):
         raise InputError(f"instance {n} is not an object", path)
     missing = [k for k in ("id", "label") if k not in item]
@@ -106,36 +117,55 @@ def _berry(item: object, n: int, path: Path) -> Berry:
     loaded = read_cloud(cloud_path)
     if not len(loaded.points):
         raise InputError(f"instance {item['id']}'s cloud is empty", cloud_path)
-    return Berry(item["id"], item["label"], loaded.points, loaded.sigma_mm)
+    return Berry(item["id"], item["label"], loaded.points, loaded.sigma_mm, detected)
 
 
 def scene_sources(path: Path) -> tuple[Path, ...]:
-    """The cloud files a scene file lists, as far as it can be read (hashed with it for resume;
-    a broken file is reported when it is read as a scene)."""
+    """The cloud files a scene file lists (berries, dropped berries with points, the scene cloud),
+    as far as it can be read (hashed with it for resume; a broken file is reported when it is read
+    as a scene)."""
     try:
         doc = read_json(path)
-        names = [_cloud_name(i) for i in doc["instances"] if isinstance(i, dict)]
+        items = [*doc["instances"], *doc.get("dropped", [])]
+        names = [_cloud_name(i) for i in items if isinstance(i, dict) and _cloud_name(i)]
+        if doc.get("scene_cloud"):
+            names.append(doc["scene_cloud"])
         return tuple(referenced(path, name) for name in names)
-    except (InputError, KeyError, TypeError):
+    except (InputError, KeyError, TypeError, AttributeError):
         return ()
 
 
-def write_instances(folder: Path, frame_id: str, instances: list[dict], dropped: list[dict], depth: bool = True) -> str:
-    """Write ``folder/instances.json`` (the segment stage's record of one frame: ``instances`` as
-    described in the module docstring, ``dropped`` with ``id``, ``label``, ``reason``; without
-    ``depth``, 2-D results of an RGB image, marked ``"depth": false``); returns its name. Written
-    after the clouds it lists, so its presence means the frame is complete."""
+def write_instances(
+    folder: Path,
+    frame_id: str,
+    instances: list[dict],
+    dropped: list[dict],
+    depth: bool = True,
+    scene_cloud: str | None = None,
+) -> str:
+    """Write ``folder/instances.json`` (the segment stage's record of one frame: ``instances`` and
+    ``dropped`` as described in the module docstring, the ``scene_cloud`` file's name when there is
+    one; without ``depth``, 2-D results of an RGB image, marked ``"depth": false``); returns its
+    name. Written after the clouds it lists, so its presence means the frame is complete."""
     doc = {"frame": frame_id, "instances": instances, "dropped": dropped} | ({} if depth else {"depth": False})
+    if scene_cloud is not None:
+        doc["scene_cloud"] = scene_cloud
     write_json(folder / INSTANCES_FILE, doc)
     return INSTANCES_FILE
 
 
 def write_scene(
-    path: Path, instances: list[dict], camera_to_base: np.ndarray | None = None, scene_cloud: str | None = None
+    path: Path,
+    instances: list[dict],
+    camera_to_base: np.ndarray | None = None,
+    scene_cloud: str | None = None,
+    dropped: list[dict] | None = None,
 ) -> None:
-    """Write a ``scene.json``: ``instances`` as described in the module docstring, and optionally
-    the camera-to-base transform and the scene cloud's file name."""
+    """Write a ``scene.json``: ``instances`` and ``dropped`` as described in the module docstring,
+    and optionally the camera-to-base transform and the scene cloud's file name."""
     doc: dict = {"instances": instances}
+    if dropped:
+        doc["dropped"] = dropped
     if camera_to_base is not None:
         doc["camera_to_base"] = np.asarray(camera_to_base, np.float64).tolist()
     if scene_cloud is not None:

@@ -12,7 +12,7 @@ scene cloud (leaves, stems) as obstacles, under each condition of :data:`CONDITI
 - ``partial_centred``: the same clouds, the grasp centred one estimated radius behind the cap's
   centroid along the view ray (a fair centre without completion);
 - ``completed``: every detected berry's visible points completed by the completion stage
-  (``completion_method``), or the clouds of ``<completed>/<scene>/<id>.ply`` when given;
+  (its ``[complete]`` config), or the clouds of ``<completed>/<scene>/<id>.ply`` when given;
 - ``completed_sigma``: the same completions with their per-point sigma: each completed cloud
   grown by ``plan.sigma_k`` sigma about its centroid, and where the targets are chosen, the surest
   of the nearly nearest preferred (``plan.sure_tolerance_m``); the completion must give sigma;
@@ -36,8 +36,8 @@ from typing import Annotated
 import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
-from stbtools.complete import CompleteConfig, Completer, Method, complete_with_sigma, make_completer
-from stbtools.config import POSITIVE, Range, check_config, to_dict
+from stbtools.complete import CompleteConfig, Completer, complete_with_sigma, make_completer
+from stbtools.config import Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import read_cloud, write_npz
@@ -46,7 +46,7 @@ from stbtools.plan.judge import JUDGED_CAUSES, PLAN_FILE, JudgeConfig, judge_pla
 from stbtools.plan.planner import PlanConfig, PlanResult, choose_target, make_robot, plan_scene
 from stbtools.plan.reach import ReachConfig, reachable
 from stbtools.plan.world import Capture, SceneSource, World, find_scenes, load_world, sense
-from stbtools.synth.ellipsoid_scenes import MIN_PIXELS
+from stbtools.segment import SegmentConfig
 
 # A condition is a name here, its berry clouds in `condition_scene` and its planner settings in
 # `condition_plan`: a new one is added in those three places.
@@ -66,30 +66,29 @@ class EvaluateConfig:
     conditions: str = "auto"
     """Obstacle conditions to plan under, comma-separated (any of partial, partial_centred,
     completed, completed_sigma, oracle); auto: all of them, completed_sigma where the completion
-    gives sigma (completion_method learned; with a completed folder, name it to have it)."""
+    gives sigma ([complete] method learned; with a completed folder, name it to have it)."""
     judge: JudgeConfig = JudgeConfig()
     """How an executed plan is judged on the true geometry."""
-    min_pixels: int = MIN_PIXELS
-    """Visible pixels a berry needs to count as detected."""
     oracle_points: Annotated[int, Range(10, 1_000_000)] = 3000
     """Points sampled on each true surface for the oracle condition."""
     sensed: bool = True
-    """Partials as a real capture makes them: the D435i model, then the denoise and segment stages
+    """Partials as a real capture makes them: the D435i model, then the segment stage's perception
     (False: the exact ray-cast surface, no noise; clusters only)."""
-    scene_crop_m: Annotated[float, POSITIVE] = 0.12
-    """The sensed scene cloud (leaves, stems) is kept within this distance of a detected berry, metres."""
-    completion_method: Method = "learned"
-    """Completion method of the completed conditions (see ``stbtools complete``; completed_sigma
-    needs one that gives sigma: learned); a berry it cannot complete (too few points) keeps its
-    visible points, without sigma."""
     completed: str = ""
     """Folder of completed clouds, <completed>/<scene>/<id>.ply (with a sigma_mm property for
-    completed_sigma), for the completed conditions instead of completing the partials with
-    completion_method; empty: complete them."""
+    completed_sigma), for the completed conditions instead of completing the partials with the
+    [complete] method; empty: complete them."""
     reach: ReachConfig = ReachConfig()
     """The budget of the reachability search on the true geometry."""
+    segment: SegmentConfig = SegmentConfig()
+    """Perception: the [segment] table of ``stbtools run``'s config (masks are the scenes' own)."""
+    complete: CompleteConfig = CompleteConfig()
+    """The completion of the completed conditions: the [complete] table of ``stbtools run``'s
+    config (completed_sigma needs a method that gives sigma: learned); a berry it cannot complete
+    (too few points) keeps its visible points, without sigma."""
     plan: PlanConfig = PlanConfig()
-    """The planner's parameters, the same in every condition (but where its grasp centres)."""
+    """The planner: the [plan] table of ``stbtools run``'s config, the same in every condition
+    (but where its grasp centres)."""
 
     @property
     def condition_names(self) -> tuple[str, ...]:
@@ -98,7 +97,7 @@ class EvaluateConfig:
         return tuple(c.strip() for c in self.conditions.split(",") if c.strip())
 
     def _completion_gives_sigma(self) -> bool:
-        return not self.completed and CompleteConfig(self.completion_method).uncertainty_method() is not None
+        return not self.completed and self.complete.uncertainty_method() is not None
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -109,8 +108,8 @@ class EvaluateConfig:
             raise ConfigError("no condition to evaluate")
         if "completed_sigma" in self.condition_names and not self.completed and not self._completion_gives_sigma():
             raise ConfigError(
-                f"the completed_sigma condition needs per-point sigma, which --completion-method "
-                f"{self.completion_method} does not give (learned does)"
+                f"the completed_sigma condition needs per-point sigma, which the completion method "
+                f"{self.complete.method} does not give (learned does)"
             )
         if not self.plan.repeatable:
             raise ConfigError(
@@ -159,7 +158,7 @@ def condition_scene(world: World, capture: Capture, condition: str, completed: d
     else:
         raise ConfigError(f"condition {condition!r} needs the scene's completions")
     if condition != "oracle":  # a berry seen but not detected stays an obstacle, as its points show it
-        berries += [Berry(i, world.labels.get(i, "unripe"), v) for i, v in capture.undetected.items()]
+        berries += [Berry(i, world.labels.get(i, "unripe"), v, detected=False) for i, v in capture.undetected.items()]
     return Scene(berries, world.camera_to_base, capture.rest)
 
 
@@ -183,7 +182,7 @@ def evaluate_scene(
     ``<scene>/<condition>/<target>/plan.json`` and ``obstacles.npz``, relative to ``out``; none
     when ``out`` is None)."""
     world = load_world(source, config.oracle_points)
-    capture = sense(source, world, config.min_pixels, config.sensed, config.scene_crop_m)
+    capture = sense(source, world, config.segment, config.sensed)
     targets = sorted(i for i in capture.visible if world.labels[i] == "ripe")
     reach = {t: reachable(world, t, config.plan, config.reach) for t in targets}
     record: dict = {
@@ -199,7 +198,7 @@ def evaluate_scene(
     completed = None
     if set(COMPLETED) & set(conditions):
         if completed_dir is None and completer is None:
-            completer = make_completer(CompleteConfig(config.completion_method))
+            completer = make_completer(config.complete)
         completed = completions(world, capture, completed_dir, completer)
     written: list[str] = []
     record["first_pick"] = {}
@@ -360,7 +359,7 @@ def evaluate_folder(
         raise InputError("completed-clouds folder not found", completed)
     # The weights load once, before any scene.
     wanted = completed is None and bool(set(COMPLETED) & set(config.condition_names))
-    completer = make_completer(CompleteConfig(config.completion_method)) if wanted else None
+    completer = make_completer(config.complete) if wanted else None
     settings = to_dict(config) | {"conditions": list(config.condition_names)}  # a list, as the report reads it
     inputs = (src,) if completed is None else (src, completed)
     output = OutputFolder(out, "plan-evaluate", settings, overwrite, inputs=inputs, summaries=(SUMMARY,))

@@ -304,7 +304,8 @@ def choose_target(scene: Scene, config: PlanConfig, robot: Z1, candidates: set[i
     if not scene.berries:
         return None
     centroids = np.array([robot.to_base(b.points).mean(axis=0) for b in scene.berries])
-    labels = [b.label if candidates is None or b.id in candidates else "unripe" for b in scene.berries]
+    # A berry seen but not measured, or one outside the candidates, is an obstacle, never a target.
+    labels = [b.label if b.detected and (candidates is None or b.id in candidates) else "unripe" for b in scene.berries]
     sigma = [None if b.sigma_mm is None else float(np.mean(b.sigma_mm)) for b in scene.berries]
     ee = robot.tcp_pose(np.asarray(config.start_q, np.float64))[:3, 3]
     if all(s is None for s in sigma):

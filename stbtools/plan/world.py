@@ -9,10 +9,13 @@ frame. Two sources:
 
 - ``synth scenes`` output (CAD berries with calyx and stem, leaves, a background; the arm's mount
   and supports): the world from ``truth/<frame>.json`` and the USD stage ``scenes/<frame>.usda`` as
-  written, the capture from the frames folder's depth image and instance masks through the denoise
-  and segment stages;
+  written, the capture from the frames folder's depth image and instance masks;
 - the ellipsoid clusters of ``synth clusters`` (``<scene>/truth.json``): ellipsoids and the default
-  mount, the capture ray-cast and passed through the D435i model (:func:`visible_points`).
+  mount, the capture ray-cast and passed through the D435i model
+  (:func:`~stbtools.synth.ellipsoid_scenes.sensed_view`).
+
+Either capture is perceived by :func:`~stbtools.segment.perceive`, the function ``segment`` and
+``run`` perceive with, under the user's ``[segment]`` config.
 """
 
 from __future__ import annotations
@@ -21,9 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from stbtools.denoise import denoise_frame
 from stbtools.errors import InputError
 from stbtools.geometry import transform_points
 from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
@@ -32,9 +33,9 @@ from stbtools.io.truth import TRUTH_FILE, TruthScene, read_synth_truth, read_tru
 from stbtools.optional import require
 from stbtools.plan.collision import mesh_shape
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
-from stbtools.segment import extract_instances, kept_cloud
+from stbtools.segment import SegmentConfig, kept_cloud, perceive
 from stbtools.synth.dataset import template_points
-from stbtools.synth.ellipsoid_scenes import visible_points
+from stbtools.synth.ellipsoid_scenes import sensed_view, visible_points
 from stbtools.synth.ellipsoids import D435I_COLOUR_640
 from stbtools.synth.scene import Support
 from stbtools.synth.usd import read_stage_parts
@@ -145,40 +146,35 @@ def load_world(source: SceneSource, oracle_points: int = 3000) -> World:
     return _synth_world(source, oracle_points) if source.kind == "synth" else _cluster_world(source, oracle_points)
 
 
-def sense(source: SceneSource, world: World, min_pixels: int, sensed: bool = True, crop_m: float = 0.12) -> Capture:
-    """What the camera saw of a scene (see the module docstring): a berry with at least
-    ``min_pixels`` mask pixels whose cloud survives the segment stage's filters is detected; the
-    scene cloud keeps the points within ``crop_m`` of a detected berry's centroid (the arm's
-    surroundings at the plant, not the far background)."""
+def sense(source: SceneSource, world: World, config: SegmentConfig = SegmentConfig(), sensed: bool = True) -> Capture:
+    """What the camera saw of a scene, perceived as ``stbtools segment`` and ``run`` perceive a
+    frame (:func:`~stbtools.segment.perceive` with ``config``): the frames folder's depth image
+    and instance masks, or for clusters the D435i's view and the true masks; a berry whose cloud
+    survives the filters is detected, one that does not keeps the points under its mask. Without
+    ``sensed`` (clusters only), the exact surface of every berry seen in at least
+    ``config.min_mask_pixels`` pixels, and no scene cloud."""
     if source.kind == "clusters":
-        return Capture(visible_points(read_truth(source.files[0]), min_pixels, sensed), np.empty((0, 3)))
-    if not sensed:
+        truth = read_truth(source.files[0])
+        if not sensed:
+            return Capture(visible_points(truth, config.min_mask_pixels), np.empty((0, 3)))
+        frame, detections = sensed_view(truth)
+    elif not sensed:
         raise InputError("synth scenes are evaluated on their sensed frames only (the exact surface is not kept)")
-    frames = source.files[3].parent
-    frame = read_frame(frames, source.name, read_camera(source.files[3]))
-    if (frame.camera.width, frame.camera.height) != (world.camera.width, world.camera.height):
-        raise InputError("the frame's camera differs from the truth file's", source.files[3])
-    masks = open_masks(frames / "masks").read(source.name, f"{source.name}.png", frame.depth.shape)
-    detections = [m for m in masks if m.mask is not None and m.mask.sum() >= min_pixels and m.id in world.labels]
-    denoised = denoise_frame(frame)
-    visible = {i.id: kept_cloud(i).points for i in extract_instances(denoised, detections).instances}
-    berry_pixels = np.zeros(frame.depth.shape, bool)
-    for m in masks:
-        if m.mask is not None:
-            berry_pixels |= m.mask
-    pixels = denoised.pixels()
-    rest = denoised.cloud(pixels[~berry_pixels.ravel()[pixels]]).points
-    undetected = {
-        m.id: denoised.cloud(pixels[m.mask.ravel()[pixels]]).points
-        for m in masks
-        if m.mask is not None and m.id not in visible
-    }
-    if visible and len(rest):
-        centroids = np.array([v.mean(axis=0) for v in visible.values()])
-        rest = rest[cKDTree(centroids).query(rest, distance_upper_bound=crop_m)[0] <= crop_m]
     else:
-        rest = np.empty((0, 3))
-    return Capture(visible, rest, {i: v for i, v in undetected.items() if len(v)})
+        frames = source.files[3].parent
+        frame = read_frame(frames, source.name, read_camera(source.files[3]))
+        if (frame.camera.width, frame.camera.height) != (world.camera.width, world.camera.height):
+            raise InputError("the frame's camera differs from the truth file's", source.files[3])
+        detections = open_masks(frames / "masks").read(source.name, f"{source.name}.png", frame.depth.shape)
+        strangers = sorted(d.id for d in detections if d.id not in world.labels)
+        if strangers:
+            raise InputError(f"masks of berries the truth file does not list: {strangers}", source.files[5])
+    perceived = perceive(frame, detections, config)
+    return Capture(
+        {b.id: kept_cloud(b).points for b in perceived.instances},
+        perceived.scene_cloud.points,
+        {d.id: d.cloud.points for d in perceived.dropped if d.cloud is not None},
+    )
 
 
 def _synth_world(source: SceneSource, oracle_points: int) -> World:

@@ -10,9 +10,10 @@ Layout of ``OUT``::
     scenes/<frame>.usda, .geometry.usdc     the USD stage and its meshes
     dataset.json, manifest.json             seed, config, counts and splits; provenance
 
-Each berry's partial cloud is made the way real ones are: the simulated depth goes through the
-denoise stage and the berry's mask through the segment stage's extraction and outlier filter (the
-published defaults), then farthest-point sampling to ``points``.
+Each berry's partial cloud is made the way real ones are: the simulated frame and the berries'
+true masks go through the one perception path (:func:`stbtools.segment.perceive`: the denoise
+stage, the segment stage's extraction and outlier filter, the published defaults), then
+farthest-point sampling to ``points``.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.cad import ShapeRanges, read_template
 from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.data import template_path
-from stbtools.denoise import denoise_frame
 from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import farthest_point_sample, transform_points
 from stbtools.io.atomic import read_json, write_json
@@ -39,7 +39,7 @@ from stbtools.io.masks import write_id_masks
 from stbtools.io.truth import read_scene_truth, write_scene_truth
 from stbtools.metrics import nearest_distances
 from stbtools.optional import require
-from stbtools.segment import extract_instances, kept_cloud
+from stbtools.segment import kept_cloud, perceive
 from stbtools.synth.render import Render, render
 from stbtools.synth.scene import Scene, SceneConfig, check_scene_config, sample_scene
 from stbtools.synth.sensor import SensorConfig, simulate_depth
@@ -202,7 +202,7 @@ def write_scene(
         f"frames/masks/{frame_id}.json",
     ]
     detections = [Instance(k, b.label, 1.0, ideal.instance_ids == k) for k, b in visible.items()]
-    extracted = {i.id: kept_cloud(i).points for i in extract_instances(denoise_frame(frame), detections).instances}
+    extracted = {i.id: kept_cloud(i).points for i in perceive(frame, detections).instances}
     records = []
     for berry in scene.berries:
         silhouette = _silhouette(scene.objects[berry.id - 1].mesh, camera)

@@ -1,7 +1,8 @@
 """Scenes of ellipsoid berries, whose truth is exact: dense clusters (``stbtools synth clusters``),
 frames folders of hanging berries behind leaves (:func:`write_frames`, the tests' fixtures), and
-what a camera sees of such a scene (:func:`visible_points`), exactly or through the D435i model
-and the denoise and segment stages."""
+what a camera sees of such a scene: the exact surface (:func:`visible_points`), or the D435i's
+frame and the true masks (:func:`sensed_view`) for the one perception path
+(:func:`stbtools.segment.perceive`)."""
 
 from __future__ import annotations
 
@@ -16,13 +17,12 @@ from scipy.spatial.transform import Rotation
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import Range, check_config, to_dict
-from stbtools.denoise import denoise_frame
 from stbtools.io.clouds import write_ply
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.masks import write_id_masks
 from stbtools.io.scene import write_scene
 from stbtools.io.truth import TRUTH_FILE, TruthScene, write_truth
-from stbtools.segment import extract_instances, kept_cloud
+from stbtools.segment import SegmentConfig, kept_cloud, perceive
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, SyntheticFrame, berry_scene, render
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.types import Camera, Cloud, Frame, Instance, as_ripeness
@@ -100,9 +100,10 @@ def clusters_folder(
         truth = cluster_scene(config.seed + index[sample.id], sample.id, config.berries)
         folder = output.root / sample.id
         records, written = [], []
-        for berry_id, points in visible_points(truth, config.min_pixels, sensed=True).items():
-            name = f"partial/{berry_id:03d}.ply"
-            write_ply(folder / name, Cloud(points))
+        perceived = perceive(*sensed_view(truth), SegmentConfig(min_mask_pixels=config.min_pixels))
+        for berry in perceived.instances:
+            berry_id, name = berry.id, f"partial/{berry.id:03d}.ply"
+            write_ply(folder / name, Cloud(kept_cloud(berry).points))
             label = truth.berries[truth.ids.index(berry_id)].kind
             records.append({"id": berry_id, "label": label, "cloud": name})
             written.append(f"{sample.id}/{name}")
@@ -113,30 +114,37 @@ def clusters_folder(
     return run_batch([Sample(name, ()) for name in index], process, output, on_outcome)
 
 
-def visible_points(truth: TruthScene, min_pixels: int, sensed: bool = False) -> dict[int, np.ndarray]:
-    """The camera-visible points (n, 3) of each berry seen in at least ``min_pixels`` pixels, by id.
-
-    Without ``sensed`` they are the exact ray-cast surface. With it the capture is made as a real
-    one is: the D435i model (disparity noise, 1 mm steps, flying pixels at edges, holes at grazing
-    angles, the projector shadow; seeded by the scene's name), then the denoise stage and the
-    segment stage's extraction under each berry's true mask (rim erosion, flying-pixel and outlier
-    filters, published defaults); a berry left with too few points is not detected.
-    """
-    cam = truth.camera or D435I_COLOUR_640
-    far = max(b.centre_m[2] for b in truth.berries) + 1.0
-    depth, index, cosine = render(truth.berries, cam, wall_z_m=far)
+def visible_points(truth: TruthScene, min_pixels: int) -> dict[int, np.ndarray]:
+    """The exact ray-cast surface points (n, 3) of each berry seen in at least ``min_pixels``
+    pixels, by id, camera frame; no sensor. :func:`sensed_view` is what a camera gives."""
+    depth, index, _ = _render(truth)
     seen = [k for k in range(len(truth.berries)) if np.sum(index == k) >= min_pixels]
-    if sensed:
-        rng = np.random.default_rng(zlib.crc32(truth.name.encode()))
-        raw = simulate_depth(depth, cam, rng, SensorConfig(), incidence_cos=cosine)
-        frame = Frame(truth.name, np.zeros((cam.height, cam.width, 3), np.uint8), raw, cam)
-        detections = [Instance(truth.ids[k], as_ripeness(truth.berries[k].kind), 1.0, index == k) for k in seen]
-        found = extract_instances(denoise_frame(frame), detections).instances
-        return {i.id: kept_cloud(i).points for i in found}
     pixels = np.flatnonzero(index >= 0)
-    points = cam.backproject(depth, pixels)
+    points = _camera(truth).backproject(depth, pixels)
     owner = index.ravel()[pixels]
     return {truth.ids[k]: points[owner == k] for k in seen}
+
+
+def sensed_view(truth: TruthScene) -> tuple[Frame, list[Instance]]:
+    """The frame a D435i gives of the scene (disparity noise, 1 mm steps, flying pixels at edges,
+    holes at grazing angles, the projector shadow; seeded by the scene's name) and a detection for
+    every berry in view with its true mask: what :func:`stbtools.segment.perceive` takes."""
+    cam = _camera(truth)
+    depth, index, cosine = _render(truth)
+    rng = np.random.default_rng(zlib.crc32(truth.name.encode()))
+    raw = simulate_depth(depth, cam, rng, SensorConfig(), incidence_cos=cosine)
+    frame = Frame(truth.name, np.zeros((cam.height, cam.width, 3), np.uint8), raw, cam)
+    in_view = [k for k in range(len(truth.berries)) if (index == k).any()]
+    return frame, [Instance(truth.ids[k], as_ripeness(truth.berries[k].kind), 1.0, index == k) for k in in_view]
+
+
+def _camera(truth: TruthScene) -> Camera:
+    return truth.camera or D435I_COLOUR_640
+
+
+def _render(truth: TruthScene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    far = max(b.centre_m[2] for b in truth.berries) + 1.0
+    return render(truth.berries, _camera(truth), wall_z_m=far)
 
 
 TRUTH_FOLDER = "truth"
