@@ -20,18 +20,30 @@ from scipy.spatial.transform import Rotation
 
 from stbtools.align import AlignConfig, Alignment, Template, align_template, load_template, make_template
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
-from stbtools.config import FRACTION, check_config, to_dict
+from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.data import template_path
 from stbtools.errors import InputError
 from stbtools.geometry import check_berry_cloud, transform_points
-from stbtools.io.atomic import read_json, write_bytes, write_json
+from stbtools.io.atomic import write_bytes
 from stbtools.io.clouds import CLOUD_SUFFIXES, CompletionPair, read_partial, write_pair
+from stbtools.io.documents import (
+    QA_FILE,
+    QA_FOLDER,
+    AlignmentRecord,
+    QARecord,
+    read_alignment_record,
+    read_qa_record,
+    write_alignment_record,
+    write_qa,
+    write_qa_record,
+)
 from stbtools.io.paths import input_files
 from stbtools.io.poses import pose_file, read_pose
 from stbtools.metrics import nearest_distances
 from stbtools.review import REVIEW_PAGE, refit, write_review_page
+from stbtools.stage import StageRun
 
-QA_FILES = ("qa.json", "qa.html", REVIEW_PAGE)
+QA_FILES = (QA_FILE, "qa.html", REVIEW_PAGE)
 
 
 # --- annotate align ------------------------------------------------------------------------------
@@ -54,6 +66,9 @@ class AnnotateConfig:
     """Seed of the hypothesis grid and subsamples."""
     align: AlignConfig = AlignConfig()
     """The aligner's search and scoring."""
+    ambiguous_deg: Annotated[float, Range(0.0, 180.0)] = 20.0
+    """A pose is ambiguous, to be reviewed, when near-best axes lie more than this apart, degrees
+    (its ``ambiguity_rad``; the summary counts them)."""
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -122,13 +137,14 @@ def align_folder(
     *,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> list[Outcome]:
+) -> StageRun[AlignSummary]:
     """Align the template to every partial cloud of ``src`` (a folder or one file).
 
     Writes ``OUT/<stem>.json`` (``transform``, ``scale``, scores, ``view``, ``method``, ``config``,
     ``seed``) and ``OUT/<stem>.npz`` (``src_pcd`` the partial, ``model_pcd_transformed`` the posed
     template, ``transform_gt`` the pose). Samples without a starting pose (``config.init``) are
-    searched globally, or with the learned prior (:func:`align_with_prior`).
+    searched globally, or with the learned prior (:func:`align_with_prior`). The summary covers
+    every sample aligned, in this run or before.
     """
     completer = None
     if config.prior == "learned":
@@ -159,7 +175,29 @@ def align_folder(
             alignment = align_template(partial, template, align, config.seed, pose, source=cloud)
         return write_alignment(folder.root, cloud, partial, alignment, template, config, recorded)
 
-    return run_batch(samples, process, folder, on_outcome)
+    outcomes = run_batch(samples, process, folder, on_outcome)
+    records = [read_alignment_record(folder.root / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
+    return StageRun(outcomes, summarise_alignments(records, config.ambiguous_deg))
+
+
+@dataclass(frozen=True)
+class AlignSummary:
+    """What an ``annotate align`` run gives: its records, the poses more ambiguous than the
+    threshold (``ambiguous_deg``, degrees), and the visible-side Chamfer's median and worst
+    (metres; None without records)."""
+
+    records: list[AlignmentRecord]
+    ambiguous: int
+    ambiguous_deg: float
+    chamfer_median_m: float | None
+    chamfer_worst_m: float | None
+
+
+def summarise_alignments(records: list[AlignmentRecord], ambiguous_deg: float) -> AlignSummary:
+    chamfer = sorted(r.visible_chamfer_m for r in records)
+    ambiguous = sum(r.ambiguity_rad > np.radians(ambiguous_deg) for r in records)
+    middle, worst = (chamfer[len(chamfer) // 2], chamfer[-1]) if chamfer else (None, None)
+    return AlignSummary(records, int(ambiguous), ambiguous_deg, middle, worst)
 
 
 def write_alignment(
@@ -175,15 +213,16 @@ def write_alignment(
     ``align_config`` is ``to_dict(config.align)``, when the caller has it already."""
     stem = cloud.stem
     write_pair(root / f"{stem}.npz", CompletionPair(partial, alignment.apply(template), alignment.transform))
-    write_json(
+    scores = alignment.as_dict()
+    write_alignment_record(
         root / f"{stem}.json",
-        {
-            "sample": stem,
-            "input": cloud.name,
-            **alignment.as_dict(),
-            "config": to_dict(config.align) if align_config is None else align_config,
-            "seed": config.seed,
-        },
+        AlignmentRecord(
+            sample=stem,
+            input=cloud.name,
+            **scores,
+            config=to_dict(config.align) if align_config is None else align_config,
+            seed=config.seed,
+        ),
     )
     return [f"{stem}.npz", f"{stem}.json"]
 
@@ -283,7 +322,7 @@ def check_folder(
     *,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> list[Outcome]:
+) -> StageRun[list[QARecord]]:
     """Review the labels of every ``.npz`` pair in ``src`` (published files or ``annotate
     align`` output): ``OUT/qa/<stem>.json`` per sample (and a render of each flagged one), then
     ``OUT/qa.json`` (every sample of this run's inputs) and the review sheet ``OUT/qa.html``."""
@@ -303,42 +342,40 @@ def check_folder(
     def process(sample: Sample) -> list[str]:
         path = sample.inputs[0]
         pair = read_partial(path)
-        record = {"sample": sample.id, "input": path.name, **check_pair(pair, config, template, path)}
+        record = QARecord(sample=sample.id, input=path.name, **check_pair(pair, config, template, path))
         if pair.complete is not None:  # the pose the review page offers beside the label's
             fitted = refit(pair, path)
-            record["fitted_transform"] = np.round(fitted, 9).tolist()
             centre = pair.complete.mean(axis=0)  # how far the fit moves the berry's centre
-            record["fitted_shift_mm"] = 1e3 * float(np.linalg.norm(transform_points(fitted, centre[None])[0] - centre))
+            shift = 1e3 * float(np.linalg.norm(transform_points(fitted, centre[None])[0] - centre))
+            record = replace(record, fitted_transform=np.round(fitted, 9).tolist(), fitted_shift_mm=shift)
         written = []
-        if record["flagged"] and pair.complete is not None:  # check_pair refused a pair without it
+        if record.flagged and pair.complete is not None:  # check_pair refused a pair without it
             render_sample(
                 folder.root / "renders" / f"{sample.id}.png",
                 sample.id,
                 {"partial": pair.partial, "ground truth": pair.complete},
             )
             written.append(f"renders/{sample.id}.png")
-        write_json(folder.root / "qa" / f"{sample.id}.json", record)
-        return [*written, f"qa/{sample.id}.json"]
+        write_qa_record(folder.root / QA_FOLDER / f"{sample.id}.json", record)
+        return [*written, f"{QA_FOLDER}/{sample.id}.json"]
 
     outcomes = run_batch(samples, process, folder, on_outcome)
     records = []
     for outcome in outcomes:
         if outcome.status == "failed":
-            records.append(
-                {"sample": outcome.sample, "flagged": True, "reasons": [f"could not be checked: {outcome.message}"]}
-            )
+            records.append(QARecord(outcome.sample, True, [f"could not be checked: {outcome.message}"]))
         else:
-            record = read_json(folder.root / "qa" / f"{outcome.sample}.json")
-            records.append(record | ({"render": f"renders/{outcome.sample}.png"} if record["flagged"] else {}))
-    write_json(folder.root / "qa.json", records)
+            record = read_qa_record(folder.root / QA_FOLDER / f"{outcome.sample}.json")
+            records.append(replace(record, render=f"renders/{outcome.sample}.png") if record.flagged else record)
+    write_qa(folder.root / QA_FILE, records)
     limits = {
         "distance_mm": f"{1e3 * config.max_partial_distance_m:g}",
         "near_pct": f"{100 * config.min_near_fraction:g}",
         "near_mm": f"{1e3 * config.near_m:g}",
         "free_space_pct": f"{100 * config.max_free_space_violation:g}",
     }
-    sheet = page.render(records=records, flagged=[r for r in records if r["flagged"]], limits=limits)
+    sheet = page.render(records=records, flagged=[r for r in records if r.flagged], limits=limits)
     write_bytes(folder.root / "qa.html", sheet.encode())
     done = {s.id: read_partial(s.inputs[0]) for s, o in zip(samples, outcomes) if o.status != "failed"}
     write_review_page(folder.root / REVIEW_PAGE, records, done)
-    return outcomes
+    return StageRun(outcomes, records)

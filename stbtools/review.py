@@ -26,14 +26,15 @@ from stbtools.align import AlignConfig, align_template, make_template
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import check_config, to_dict
 from stbtools.errors import InputError
-from stbtools.geometry import check_rigid, transform_points
-from stbtools.io.atomic import read_json, write_bytes, write_json
+from stbtools.geometry import transform_points
+from stbtools.io.atomic import write_bytes
 from stbtools.io.clouds import CompletionPair, read_partial, write_pair
+from stbtools.io.documents import CHANGES_FILE, Change, Changes, QARecord, read_decisions, write_changes
 from stbtools.io.paths import input_files
 from stbtools.optional import require
+from stbtools.stage import StageRun
 
 REVIEW_PAGE = "review.html"
-DECISIONS = ("accept", "reject", "fitted")
 
 
 def refit(pair: CompletionPair, source: str | Path | None = None) -> np.ndarray:
@@ -50,24 +51,24 @@ def refit(pair: CompletionPair, source: str | Path | None = None) -> np.ndarray:
     return fitted @ np.linalg.inv(start)
 
 
-def write_review_page(path: Path, records: list[dict], pairs: dict[str, CompletionPair]) -> None:
+def write_review_page(path: Path, records: list[QARecord], pairs: dict[str, CompletionPair]) -> None:
     """The review page of ``records`` (``annotate check``'s, with ``fitted_transform``) and
     their ``pairs`` by sample (see the module docstring)."""
     plotly = require("plotly", "report")
     from stbtools.report.write import environment
 
     samples = []
-    for record in sorted(records, key=lambda r: not r.get("flagged")):  # flagged first, as on qa.html
-        pair = pairs.get(record["sample"])
-        entry = {key: record.get(key) for key in ("sample", "flagged", "reasons", "partial_to_gt_mean_m",
+    for record in sorted(records, key=lambda r: not r.flagged):  # flagged first, as on qa.html
+        pair = pairs.get(record.sample)
+        entry: dict = {key: getattr(record, key) for key in ("sample", "flagged", "reasons", "partial_to_gt_mean_m",
                                                   "near_fraction", "free_space_violation", "fitted_shift_mm")}  # fmt: skip
-        if pair is not None and pair.complete is not None and "fitted_transform" in record:
+        if pair is not None and pair.complete is not None and record.fitted_transform is not None:
             centre = pair.complete.mean(axis=0)
-            fitted = transform_points(np.asarray(record["fitted_transform"]), pair.complete)
+            fitted = transform_points(np.asarray(record.fitted_transform), pair.complete)
             entry["clouds"] = {name: np.round(1e3 * (cloud - centre), 1).tolist()
                                for name, cloud in (("partial", pair.partial), ("label", pair.complete),
                                                    ("fitted", fitted))}  # fmt: skip
-            entry["fitted_transform"] = record["fitted_transform"]
+            entry["fitted_transform"] = record.fitted_transform
         samples.append(entry)
     page = (
         environment().get_template("review3d.html.j2").render(samples=samples, plotly_js=plotly.offline.get_plotlyjs())
@@ -88,26 +89,6 @@ class ApplyConfig:
         check_config(self)
 
 
-def read_decisions(path: Path) -> dict[str, dict]:
-    """The decisions of a review page's export by sample, each checked (decision one of accept,
-    reject, fitted; a fitted one with a rigid ``fitted_transform``)."""
-    doc = read_json(path)
-    if not isinstance(doc, dict) or doc.get("kind") != "label-decisions" or not isinstance(doc.get("decisions"), list):
-        raise InputError("not a review page's decisions (kind 'label-decisions' with a list of decisions)", path)
-    decisions: dict[str, dict] = {}
-    for n, item in enumerate(doc["decisions"]):
-        if (
-            not isinstance(item, dict)
-            or not isinstance(item.get("sample"), str)
-            or item.get("decision") not in DECISIONS
-        ):
-            raise InputError(f"decision {n} needs a sample name and a decision, one of {', '.join(DECISIONS)}", path)
-        if item["decision"] == "fitted":
-            check_rigid(item.get("fitted_transform"), f"decision {n}'s fitted_transform", path)
-        decisions[item["sample"]] = item
-    return decisions
-
-
 def apply_folder(
     src: str | Path,
     out: str | Path,
@@ -115,26 +96,26 @@ def apply_folder(
     *,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> list[Outcome]:
+) -> StageRun[Changes]:
     """Write the pairs of ``src`` as the reviewer decided: *accept* copies a pair, *fitted* moves
     its ground truth to the fitted pose (``transform_gt`` with it), *reject* leaves it out.
     ``OUT/changes.json`` logs each sample's decision and how far its ground truth moved (mm)."""
     decisions_file = Path(config.decisions)
-    decisions = read_decisions(decisions_file)
+    decisions = {d.sample: d for d in read_decisions(decisions_file).decisions}
     files = input_files(src, (".npz",), "completion pairs (.npz)")
     output = OutputFolder(out, "annotate-apply", to_dict(config), overwrite, inputs=(Path(src), decisions_file),
-                          summaries=("changes.json",))  # fmt: skip
+                          summaries=(CHANGES_FILE,))  # fmt: skip
 
     def decision_of(sample: str) -> str:
         default = "accept" if config.undecided == "keep" else "reject"
-        return decisions[sample]["decision"] if sample in decisions else default
+        return decisions[sample].decision if sample in decisions else default
 
     def process(sample: Sample) -> list[str]:
         if decision_of(sample.id) == "reject":
             return []
         pair = read_partial(sample.inputs[0])
         if decision_of(sample.id) == "fitted" and pair.complete is not None:
-            correction = np.asarray(decisions[sample.id]["fitted_transform"], np.float64)
+            correction = np.asarray(decisions[sample.id].fitted_transform, np.float64)
             moved = pair.transform if pair.transform is None else correction @ pair.transform
             pair = CompletionPair(pair.partial, transform_points(correction, pair.complete), moved)
         write_pair(output.root / f"{sample.id}.npz", pair)
@@ -144,18 +125,15 @@ def apply_folder(
     paths = {p.stem: p for p in files}
     changes = []
     for outcome in outcomes:
-        entry = {
-            "sample": outcome.sample,
-            "decision": decision_of(outcome.sample),
-            "decided": outcome.sample in decisions,
-        }
-        if entry["decision"] == "fitted" and outcome.status == "done":
+        decision, moved = decision_of(outcome.sample), None
+        if decision == "fitted" and outcome.status == "done":
             before, after = (
                 read_partial(paths[outcome.sample]).complete,
                 read_partial(output.root / f"{outcome.sample}.npz").complete,
             )
             if before is not None and after is not None:
-                entry["moved_mm"] = round(1e3 * float(np.linalg.norm(after - before, axis=1).mean()), 3)
-        changes.append(entry)
-    write_json(output.root / "changes.json", {"decisions": str(decisions_file), "samples": changes})
-    return outcomes
+                moved = round(1e3 * float(np.linalg.norm(after - before, axis=1).mean()), 3)
+        changes.append(Change(outcome.sample, decision, outcome.sample in decisions, moved))
+    summary = Changes(str(decisions_file), changes)
+    write_changes(output.root / CHANGES_FILE, summary)
+    return StageRun(outcomes, summary)

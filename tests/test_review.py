@@ -17,7 +17,7 @@ from stbtools.cli.main import app
 from stbtools.errors import InputError
 from stbtools.geometry import transform_points
 from stbtools.io.clouds import read_pair
-from stbtools.review import read_decisions
+from stbtools.io.documents import read_decisions
 
 runner = CliRunner()
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -72,8 +72,8 @@ def test_a_reviewer_decides_in_the_browser_and_apply_writes_the_decisions(checke
             page.click("#export")
         download.value.save_as(tmp_path / "decisions.json")
         browser.close()
-    decisions = read_decisions(tmp_path / "decisions.json")
-    assert {s: d["decision"] for s, d in decisions.items()} == wanted
+    decisions = {d.sample: d for d in read_decisions(tmp_path / "decisions.json").decisions}
+    assert {s: d.decision for s, d in decisions.items()} == wanted
     result = stb("annotate", "apply", tmp_path / "decisions.json", labels, tmp_path / "fixed")
     assert result.exit_code == 0, result.output
     assert "6 accepted, 1 moved to the fitted pose, 1 rejected (5 without a decision: keep)" in result.output
@@ -81,7 +81,7 @@ def test_a_reviewer_decides_in_the_browser_and_apply_writes_the_decisions(checke
     kept, original = read_pair(tmp_path / "fixed" / f"{samples[1]}.npz"), read_pair(labels / f"{samples[1]}.npz")
     assert np.array_equal(kept.complete, original.complete) and np.array_equal(kept.transform, original.transform)
     fitted, before = read_pair(tmp_path / "fixed" / f"{samples[5]}.npz"), read_pair(labels / f"{samples[5]}.npz")
-    correction = np.asarray(decisions[samples[5]]["fitted_transform"])
+    correction = np.asarray(decisions[samples[5]].fitted_transform)
     np.testing.assert_allclose(fitted.complete, transform_points(correction, before.complete), atol=1e-12)
     np.testing.assert_allclose(fitted.transform, correction @ before.transform, atol=1e-12)
     # the shifted label moved back towards the truth: its partial now lies nearer its ground truth

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import typer
@@ -11,7 +10,7 @@ from stbtools.annotate import AnnotateConfig, CheckConfig, align_folder, check_f
 from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import JSON_OPTION, OutputOptions, print_json, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
-from stbtools.io.atomic import read_json
+from stbtools.io.documents import DECISIONS, QA_FILE, as_json_value
 from stbtools.review import ApplyConfig, apply_folder
 
 app = typer_app("Label partial berry clouds with the CAD template, and review labels.")
@@ -30,20 +29,22 @@ def align(
 ) -> None:
     """Align the template to every partial cloud: global axis search, trimmed ICP, scores."""
     config, run, options = configs
-    outcomes = run_stage("align", align_folder, input, out_dir, config, run, options)
-    records = [read_json(out_dir / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
-    ambiguous = sum(r["ambiguity_rad"] > math.radians(20) for r in records)
-    chamfer = sorted(r["visible_chamfer_m"] for r in records if "visible_chamfer_m" in r)
-    lines = (
-        [f"visible-side Chamfer median {1e3 * chamfer[len(chamfer) // 2]:.2f} mm, worst {1e3 * chamfer[-1]:.2f} mm"]
-        if chamfer
-        else []
-    )
+    result = run_stage("align", align_folder, input, out_dir, config, run, options)
+    s = result.summary
+    lines = []
+    if s.chamfer_median_m is not None and s.chamfer_worst_m is not None:
+        lines.append(
+            f"visible-side Chamfer median {1e3 * s.chamfer_median_m:.2f} mm, worst {1e3 * s.chamfer_worst_m:.2f} mm"
+        )
     lines.append(
-        f"{ambiguous} of {len(records)} poses ambiguous (near-best axes more than 20 degrees apart): review them"
+        f"{s.ambiguous} of {len(s.records)} poses ambiguous (near-best axes more than {s.ambiguous_deg:g} degrees apart): review them"
     )
     summarise(
-        outcomes, out_dir, "partials", lines, next_step=f"stbtools annotate check {out_dir} QA to review the labels"
+        result.outcomes,
+        out_dir,
+        "partials",
+        lines,
+        next_step=f"stbtools annotate check {out_dir} QA to review the labels",
     )
 
 
@@ -62,16 +63,16 @@ def check(
 ) -> None:
     """Review labels: partial-to-ground-truth distances, free-space violations, stale transforms."""
     config, run, options = configs
-    outcomes = run_stage("check", check_folder, input, out_dir, config, run, options)
-    records = read_json(out_dir / "qa.json")
-    flagged = [r["sample"] for r in records if r["flagged"]]
+    result = run_stage("check", check_folder, input, out_dir, config, run, options)
+    records = result.summary
+    flagged = [r.sample for r in records if r.flagged]
     if as_json:
-        print_json({"checked": len(records), "flagged": flagged, "records": records})
+        print_json({"checked": len(records), "flagged": flagged, "records": as_json_value(records)})
     lines = [
-        f"{len(flagged)} of {len(records)} flagged; review sheet {out_dir / 'qa.html'}",
+        f"{len(flagged)} of {len(records)} flagged; review sheet {out_dir / 'qa.html'} ({out_dir / QA_FILE})",
     ]
     next_step = f"decide in {out_dir / 'review.html'}, export, then stbtools annotate apply DECISIONS {input} OUT"
-    summarise(outcomes, out_dir, "labels", lines, next_step=next_step, quiet=as_json)
+    summarise(result.outcomes, out_dir, "labels", lines, next_step=next_step, quiet=as_json)
     if fail_on_flag and flagged:
         raise typer.Exit(1)
 
@@ -88,12 +89,14 @@ def apply(
     """Write the pairs as the review page's decisions say: accepted as they are, fitted at the fitted
     pose, rejected left out; changes.json logs what changed."""
     config, run, options = configs
-    outcomes = run_stage("apply", apply_folder, input, out_dir, config, run, options)
-    changes = read_json(out_dir / "changes.json")["samples"]
-    counts = {d: sum(c["decision"] == d for c in changes) for d in ("accept", "fitted", "reject")}
-    undecided = sum(not c["decided"] for c in changes)
+    result = run_stage("apply", apply_folder, input, out_dir, config, run, options)
+    changes = result.summary.samples
+    counts = {d: sum(c.decision == d for c in changes) for d in DECISIONS}
+    undecided = sum(not c.decided for c in changes)
     line = (
         f"{counts['accept']} accepted, {counts['fitted']} moved to the fitted pose, "
         f"{counts['reject']} rejected ({undecided} without a decision: {config.undecided})"
     )
-    summarise(outcomes, out_dir, "pairs", [line], next_step=f"stbtools annotate check {out_dir} QA to check them again")
+    summarise(
+        result.outcomes, out_dir, "pairs", [line], next_step=f"stbtools annotate check {out_dir} QA to check them again"
+    )

@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
@@ -143,16 +143,19 @@ def batch_progress(description: str | None) -> Iterator[_Advance]:
         yield _Advance(progress, None if description is None else progress.add_task(description, total=None, failed=""))
 
 
+R = TypeVar("R")
+
+
 def run_stage(
     description: str,
-    runner: Callable[..., list[Outcome]],
+    runner: Callable[..., R],
     src: Path | None,
     out_dir: Path,
     config: Any,
     run: ExecutionConfig,
     options: OutputOptions,
-) -> list[Outcome]:
-    """Run one stage's folder runner as every command does: its execution settings, the path
+) -> R:
+    """Run one stage's folder runner (its outcomes, or a :class:`~stbtools.stage.StageRun`) as every command does: its execution settings, the path
     rule, a progress bar."""
     with execution(run), outside_reads(options.allow_outside), batch_progress(description) as advance:
         args = (out_dir,) if src is None else (src, out_dir)

@@ -1,0 +1,664 @@
+"""The JSON documents the stages write, one frozen dataclass and one ``read_``/``write_`` pair each
+(as the BOP toolkit's ``inout.py`` has for each of its files), and the names of their files.
+
+Stages and the CLI use these dataclasses, never the parsed dict. Every field keeps its on-disk
+name (docs/formats.md). A reader checks each field's type, so a malformed document is one
+:class:`InputError` naming the file and the field; keys a document does not declare are ignored
+(a newer release's additions). Numbers stay as written (an integer is not turned into a float), so
+that a document read and written again gives the same bytes.
+
+Fields whose default is ``None`` are optional keys: absent on disk when ``None``. A field with the
+``REST`` metadata holds the document's other keys (a metrics file's scores, a QA record's checks);
+one with ``FLAT`` is a nested record written into its parent's keys (an attempt's verdict).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from stbtools.errors import InputError
+from stbtools.geometry import check_rigid
+from stbtools.io.atomic import read_json, write_json
+
+# File names of the stages' documents: the one place writers, readers, the report and the CLI take them from.
+PLAN_FILE = "plan.json"  # plan: OUT[/<frame>]/plan.json; evaluate: OUT/<scene>/<condition>/<target>/plan.json
+SUMMARY_FILE = "summary.json"  # plan, evaluate, run and the demo: OUT/summary.json
+METRICS_FILE = "metrics.json"  # complete: OUT/metrics.json
+SAMPLE_METRICS_SUFFIX = ".metrics.json"  # complete: OUT/<stem>.metrics.json
+QA_FILE = "qa.json"  # annotate check: OUT/qa.json, and OUT/qa/<sample>.json per sample
+QA_FOLDER = "qa"
+CHANGES_FILE = "changes.json"  # annotate apply
+DATASET_FILE = "dataset.json"  # synth scenes
+
+REST = {"rest": True}
+FLAT = {"flat": True}
+
+D = TypeVar("D")
+
+
+# --- the generic part: a dataclass from checked JSON, and back ------------------------------------
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _kind(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+
+
+def _load(hint: Any, value: Any, path: Path, where: str) -> Any:
+    """``value`` checked against the type ``hint`` (dataclasses built), else InputError at ``where``."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (one,) = [a for a in args if a is not type(None)]
+        return _load(one, value, path, where)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise InputError(f"{where} must be an object", path)
+        return _build(hint, value, path, where)  # type: ignore[arg-type]
+    if origin in (list, tuple):
+        if not isinstance(value, list):
+            raise InputError(f"{where} must be a list", path)
+        items = [_load(args[0], v, path, f"{where}[{n}]") for n, v in enumerate(value)]
+        return items if origin is list else tuple(items)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise InputError(f"{where} must be an object", path)
+        return {k: _load(args[1], v, path, f"{where}.{k}") for k, v in value.items()}
+    ok = {
+        bool: isinstance(value, bool),
+        int: isinstance(value, int) and not isinstance(value, bool),
+        float: isinstance(value, (int, float)) and not isinstance(value, bool),
+        str: isinstance(value, str),
+    }
+    if not ok.get(hint, False):
+        raise InputError(f"{where} must be {'a number' if hint is float else _kind(hint)}, got {value!r:.40}", path)
+    return value
+
+
+def _build(cls: type[D], doc: dict, path: Path, where: str) -> D:
+    hints, values, known = _hints(cls), {}, set()
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if f.metadata.get("rest"):
+            continue
+        if f.metadata.get("flat"):
+            (inner,) = [a for a in typing.get_args(hints[f.name]) if a is not type(None)]
+            first = dataclasses.fields(inner)[0].name
+            values[f.name] = _build(inner, doc, path, where) if first in doc else None
+            known |= {g.name for g in dataclasses.fields(inner)}
+            continue
+        known.add(f.name)
+        if f.name in doc:
+            values[f.name] = _load(hints[f.name], doc[f.name], path, f"{where}.{f.name}".lstrip("."))
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise InputError(f"{where or 'the document'} has no '{f.name}'", path)
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if f.metadata.get("rest"):
+            (value_hint,) = typing.get_args(hints[f.name])[1:]
+            rest = {k: v for k, v in doc.items() if k not in known}
+            values[f.name] = _load(dict[str, value_hint], rest, path, where or "the document")  # type: ignore[valid-type]
+    return cls(**values)
+
+
+def as_json_value(value: Any) -> Any:
+    """The JSON-ready form of a document (or a list of them), as its writer writes it (see the module docstring for optional, REST and FLAT fields)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        doc: dict[str, Any] = {}
+        for f in dataclasses.fields(value):
+            item = getattr(value, f.name)
+            if f.metadata.get("rest") or f.metadata.get("flat"):
+                doc |= as_json_value(item) if item is not None else {}
+            elif item is not None or f.default is not None:
+                doc[f.name] = as_json_value(item)
+        return doc
+    if isinstance(value, (list, tuple)):
+        return [as_json_value(v) for v in value]
+    if isinstance(value, dict):
+        return {k: as_json_value(v) for k, v in value.items()}
+    return value
+
+
+def _read(cls: type[D], path: str | Path) -> D:
+    path = Path(path)
+    doc = read_json(path)
+    if not isinstance(doc, dict):
+        raise InputError(f"not a {cls.__name__} document: expected a JSON object", path)
+    return _build(cls, doc, path, "")
+
+
+def _read_list(cls: type[D], path: str | Path) -> list[D]:
+    path = Path(path)
+    return _load(list[cls], read_json(path), path, "the document")  # type: ignore[valid-type]
+
+
+# --- plan.json -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OccupancyRecord:
+    """The occupancy map a plan was made in: its voxels (after inflation), the observed ones, metres."""
+
+    voxels: int
+    observed_voxels: int
+    voxel_size_m: float
+    margin_m: float
+
+
+@dataclass(frozen=True)
+class SupportRecord:
+    """A plane the arm stays on one side of: ``normal . x <= offset`` is free, base frame, metres."""
+
+    name: str
+    normal: list[float]
+    offset: float
+
+
+@dataclass(frozen=True)
+class GraspRecord:
+    """The chosen grasp: poses 4x4 row-major (base and camera frame), jaw opening, the berry's width
+    across the jaws and the clearance to the nearest obstacle, metres."""
+
+    pose_base: list[list[float]]
+    pose_camera: list[list[float]]
+    opening_m: float
+    berry_width_m: float
+    clearance_m: float
+
+
+@dataclass(frozen=True)
+class ObstaclesRecord:
+    """An evaluation attempt's ``obstacles.npz`` and what it holds."""
+
+    file: str
+    berry_ids: list[int]
+    target_voxels: int
+    berry_voxels: int
+    scene_voxels: int
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """The verdict on one executed plan (:mod:`stbtools.plan.judge`). ``hit_ids`` the non-target
+    berries touched, ``hit_closing`` when only the closing jaws touched them; ``plant_parts`` the
+    leaves and stems touched (names of the world's bodies), ``supports`` the rigid bodies touched;
+    ``touched_target`` '' or where the target was touched ('transit', 'approach');
+    ``centre_offset_m`` the true centre's distance from the TCP across the closing axis (rounded to
+    a micrometre); ``cause`` why a plan that is no success failed ('' for a success)."""
+
+    hit: bool
+    hit_ids: tuple[int, ...]
+    hit_parts: tuple[str, ...]
+    hit_closing: bool
+    plant_contact: bool
+    plant_parts: tuple[str, ...]
+    supports: tuple[str, ...]
+    touched_target: str
+    centre_offset_m: float
+    success: bool
+    cause: str
+
+
+@dataclass(frozen=True)
+class PlanDocument:
+    """``plan.json``: one scene's plan (``status`` 'planned' or 'no_plan', with ``reason`` and its
+    ``cause``), its timings and collision checks, the map, the arm's mount and gripper; with a
+    target its centre (base frame), with a grasp the grasp, with a plan the trajectory (k, 6)
+    radians, the pre-grasp at row ``pregrasp_index``. The plan stage adds the ``scene`` file and
+    the ``occupancy_file``; an evaluation the ``scene`` name, ``condition``, ``obstacles`` and
+    the ``verdict``."""
+
+    status: str
+    reason: str
+    cause: str
+    target_id: int | None
+    timings_s: dict[str, float]
+    collision_checks: int
+    collision_check_s: float
+    grasp_candidates_tried: int
+    occupancy: OccupancyRecord
+    camera_to_base: list[list[float]]
+    opening_max_m: float
+    finger_length_m: float
+    joints: list[str]
+    supports: list[SupportRecord] | None = None
+    scene_cloud_pushed: bool | None = None
+    target_centre_base: list[float] | None = None
+    grasp: GraspRecord | None = None
+    trajectory_rad: list[list[float]] | None = None
+    pregrasp_index: int | None = None
+    scene: str | None = None
+    occupancy_file: str | None = None
+    condition: str | None = None
+    obstacles: ObstaclesRecord | None = None
+    verdict: Judgement | None = None
+
+
+def read_plan(path: str | Path) -> PlanDocument:
+    return _read(PlanDocument, path)
+
+
+def write_plan(path: str | Path, plan: PlanDocument) -> None:
+    write_json(path, as_json_value(plan))
+
+
+# --- the plan stage's summary.json ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlanRow:
+    """One frame of a plan run: its status, target, the trajectory's waypoints and why not."""
+
+    frame: str
+    status: str
+    target_id: int | None
+    waypoints: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class PlanSummary:
+    """``summary.json`` of ``plan``: the frames with a trajectory, and every frame's row."""
+
+    planned: int
+    per_frame: list[PlanRow]
+
+
+def read_plan_summary(path: str | Path) -> PlanSummary:
+    return _read(PlanSummary, path)
+
+
+def write_plan_summary(path: str | Path, summary: PlanSummary) -> None:
+    write_json(path, as_json_value(summary))
+
+
+# --- evaluate: <scene>.json and summary.json -----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Reach:
+    """Whether a long search on the true geometry reaches a detection, why not, grasps tried."""
+
+    reachable: bool
+    reason: str
+    grasps_tried: int
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One detection planned under one condition; a planned one carries its verdict (written into
+    the attempt's keys, whose ``cause`` is then the verdict's)."""
+
+    target_id: int
+    reachable: bool
+    planned: bool
+    reason: str
+    cause: str
+    scene_cloud_pushed: bool
+    collision_checks: int
+    plan_s: float
+    verdict: Judgement | None = field(default=None, metadata=FLAT)
+
+
+@dataclass(frozen=True)
+class SceneEvaluation:
+    """``<scene>.json`` of ``evaluate``: the scene's berries, detections and scene-cloud points,
+    each detection's reachability (by id), each condition's attempts and its first pick (the
+    detection the target rule picks first, None when none)."""
+
+    scene: str
+    berries: int
+    detected: int
+    scene_cloud_points: int
+    reachable: dict[str, Reach]
+    conditions: dict[str, list[Attempt]]
+    first_pick: dict[str, int | None]
+
+
+def scene_evaluation_file(scene: str) -> str:
+    return f"{scene}.json"
+
+
+def read_scene_evaluation(path: str | Path) -> SceneEvaluation:
+    return _read(SceneEvaluation, path)
+
+
+def write_scene_evaluation(path: str | Path, record: SceneEvaluation) -> None:
+    write_json(path, as_json_value(record))
+
+
+@dataclass(frozen=True)
+class ConditionSummary:
+    """One condition over an evaluation's scenes (:func:`stbtools.plan.evaluate.summarise_attempts`):
+    counts, the ratios of design section 5 (None where the denominator is 0), failures by cause,
+    planning times."""
+
+    detections: int
+    reachable: int
+    attempts: int
+    successes: int
+    successes_of_reachable: int
+    hits: int
+    leaf_stem_contacts: int
+    support_contacts: int
+    scene_cloud_pushed: int
+    rho_a: float | None
+    rho_s: float | None
+    rho_s_over_rho_a: float | None
+    rho_h: float | None
+    reachable_fraction: float | None
+    success_of_reachable: float | None
+    failures: dict[str, int]
+    first_picks: int
+    first_pick_successes: int
+    plan_ms_median: float | None
+    plan_total_s: float
+
+
+@dataclass(frozen=True)
+class Failure:
+    """A sample that failed, and the one line saying why."""
+
+    sample: str
+    message: str
+
+
+@dataclass(frozen=True)
+class SceneFailure:
+    """A scene an evaluation could not evaluate, and the one line saying why."""
+
+    scene: str
+    message: str
+
+
+@dataclass(frozen=True)
+class EvaluateSummary:
+    """``summary.json`` of ``evaluate``: each condition's summary, the comparisons of the
+    completed conditions with the partial ones (:func:`stbtools.plan.evaluate.compare_conditions`),
+    the scenes evaluated, those that failed, and every scene's record."""
+
+    conditions: dict[str, ConditionSummary]
+    comparison: dict[str, Any]
+    scenes: int
+    failed: list[SceneFailure]
+    per_scene: list[SceneEvaluation]
+
+
+def read_evaluate_summary(path: str | Path) -> EvaluateSummary:
+    return _read(EvaluateSummary, path)
+
+
+def write_evaluate_summary(path: str | Path, summary: EvaluateSummary) -> None:
+    write_json(path, as_json_value(summary))
+
+
+# --- run: summary.json ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunRow:
+    """One frame of ``stbtools run``: its berries, the ripe ones, the target and whether it got a plan."""
+
+    frame: str
+    berries: int
+    ripe: int
+    target_id: int | None
+    planned: bool
+    reason: str
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """``summary.json`` of ``stbtools run``: the frames folder, where the masks came from, the
+    completion method, the frames with a plan, every frame's row and the samples that failed."""
+
+    frames: str
+    masks: str
+    method: str
+    planned: int
+    per_frame: list[RunRow]
+    failed: list[Failure]
+
+
+def read_run_summary(path: str | Path) -> RunSummary:
+    return _read(RunSummary, path)
+
+
+def write_run_summary(path: str | Path, summary: RunSummary) -> None:
+    write_json(path, as_json_value(summary))
+
+
+# --- complete: <stem>.metrics.json and metrics.json ----------------------------------------------
+
+
+@dataclass(frozen=True)
+class SampleMetrics:
+    """``<stem>.metrics.json``: one completion's scores against its ground truth, by name
+    (:data:`stbtools.metrics.DEFINITIONS`; with sigma, :data:`~stbtools.complete.uncertainty.UNCERTAINTY_DEFINITIONS`)."""
+
+    sample: str
+    scores: dict[str, float] = field(default_factory=dict, metadata=REST)
+
+
+def sample_metrics_file(stem: str) -> str:
+    return f"{stem}{SAMPLE_METRICS_SUFFIX}"
+
+
+def read_sample_metrics(path: str | Path) -> SampleMetrics:
+    return _read(SampleMetrics, path)
+
+
+def write_sample_metrics(path: str | Path, metrics: SampleMetrics) -> None:
+    write_json(path, as_json_value(metrics))
+
+
+@dataclass(frozen=True)
+class Statistic:
+    """Mean, median and 90th percentile of one metric over samples."""
+
+    mean: float
+    median: float
+    p90: float
+
+
+@dataclass(frozen=True)
+class MetricsSummary:
+    """``metrics.json`` of ``complete``: the method, the samples scored, each metric's statistics,
+    the definitions, every sample's scores, and the calibration of the completions' sigma (None
+    without sigma: ``samples``, ``coverage_<level>`` and, from 3 samples, ``spearman_sigma_cd_l1``)."""
+
+    method: str
+    samples: int
+    summary: dict[str, Statistic]
+    definitions: dict[str, str]
+    per_sample: list[SampleMetrics]
+    uncertainty: dict[str, float] | None
+
+
+def read_metrics(path: str | Path) -> MetricsSummary:
+    return _read(MetricsSummary, path)
+
+
+def write_metrics(path: str | Path, metrics: MetricsSummary) -> None:
+    write_json(path, as_json_value(metrics))
+
+
+# --- annotate check: qa/<sample>.json and qa.json ------------------------------------------------
+
+
+@dataclass(frozen=True)
+class QARecord:
+    """One label's review (``annotate check``; :func:`stbtools.annotate.check_pair` gives the
+    checks): flagged or not and why, the pair file, the partial's mean and 90th-percentile distance
+    to its ground truth (m), the share of it near the ground truth, the free-space violation, the
+    view, with a template the stale-transform error (m), the fit's correction (4x4) and how far it
+    moves the centre (mm), and the render of a flagged label. A sample that could not be checked
+    has only ``sample``, ``flagged`` and ``reasons``."""
+
+    sample: str
+    flagged: bool
+    reasons: list[str]
+    input: str | None = None
+    partial_to_gt_mean_m: float | None = None
+    partial_to_gt_p90_m: float | None = None
+    near_fraction: float | None = None
+    free_space_violation: float | None = None
+    view: str | None = None
+    transform_error_m: float | None = None
+    fitted_transform: list[list[float]] | None = None
+    fitted_shift_mm: float | None = None
+    render: str | None = None
+
+
+def read_qa_record(path: str | Path) -> QARecord:
+    return _read(QARecord, path)
+
+
+def write_qa_record(path: str | Path, record: QARecord) -> None:
+    write_json(path, as_json_value(record))
+
+
+def read_qa(path: str | Path) -> list[QARecord]:
+    """``qa.json``: every label's :class:`QARecord`, failed ones included."""
+    return _read_list(QARecord, path)
+
+
+def write_qa(path: str | Path, records: list[QARecord]) -> None:
+    write_json(path, as_json_value(records))
+
+
+# --- annotate align: <stem>.json ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AlignmentRecord:
+    """``<stem>.json`` of ``annotate align``: the partial file, the pose (``transform``, 4x4
+    template-to-camera, metres) and ``scale``, the scores (:class:`stbtools.align.Alignment`),
+    the aligner's config and the seed. ``read_pose`` reads it as a starting pose."""
+
+    sample: str
+    input: str
+    transform: list[list[float]]
+    scale: float
+    fit_residual_m: float
+    visible_chamfer_m: float
+    free_space_violation: float
+    ambiguity_rad: float
+    view: str
+    method: str
+    config: dict[str, Any]
+    seed: int
+
+
+def read_alignment_record(path: str | Path) -> AlignmentRecord:
+    return _read(AlignmentRecord, path)
+
+
+def write_alignment_record(path: str | Path, record: AlignmentRecord) -> None:
+    write_json(path, as_json_value(record))
+
+
+# --- annotate apply: decisions.json and changes.json ---------------------------------------------
+
+DECISIONS = ("accept", "reject", "fitted")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A reviewer's decision on one sample (docs/formats.md): ``accept``, ``reject`` or ``fitted``
+    (with the fit's correction ``fitted_transform``, 4x4, rigid)."""
+
+    sample: str
+    decision: str
+    fitted_transform: list[list[float]] | None = None
+
+
+@dataclass(frozen=True)
+class Decisions:
+    """A review page's export: ``kind`` 'label-decisions' and the decisions."""
+
+    kind: str
+    decisions: list[Decision]
+
+
+def read_decisions(path: str | Path) -> Decisions:
+    """A review page's export; InputError for another kind of file, a decision outside
+    :data:`DECISIONS`, or a fitted one without a rigid ``fitted_transform``."""
+    path = Path(path)
+    doc = read_json(path)
+    if not isinstance(doc, dict) or doc.get("kind") != "label-decisions" or not isinstance(doc.get("decisions"), list):
+        raise InputError("not a review page's decisions (kind 'label-decisions' with a list of decisions)", path)
+    for n, item in enumerate(doc["decisions"]):
+        if (
+            not isinstance(item, dict)
+            or not isinstance(item.get("sample"), str)
+            or item.get("decision") not in DECISIONS
+        ):
+            raise InputError(f"decision {n} needs a sample name and a decision, one of {', '.join(DECISIONS)}", path)
+        if item["decision"] == "fitted":
+            check_rigid(item.get("fitted_transform"), f"decision {n}'s fitted_transform", path)
+    return _build(Decisions, doc, path, "")
+
+
+def write_decisions(path: str | Path, decisions: Decisions) -> None:
+    write_json(path, as_json_value(decisions))
+
+
+@dataclass(frozen=True)
+class Change:
+    """What ``annotate apply`` did to one sample: the decision, whether a reviewer made it, and for
+    a fitted one how far its ground truth moved (mean, mm)."""
+
+    sample: str
+    decision: str
+    decided: bool
+    moved_mm: float | None = None
+
+
+@dataclass(frozen=True)
+class Changes:
+    """``changes.json``: the decisions file applied and every sample's change."""
+
+    decisions: str
+    samples: list[Change]
+
+
+def read_changes(path: str | Path) -> Changes:
+    return _read(Changes, path)
+
+
+def write_changes(path: str | Path, changes: Changes) -> None:
+    write_json(path, as_json_value(changes))
+
+
+# --- synth scenes: dataset.json ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SynthDataset:
+    """``dataset.json`` of ``synth scenes``: the counts (scenes, berries, visible_berries, ripe,
+    unripe, pairs, pairs_<split>), the pair files of each split, and the stage's config (its
+    fields are the document's other keys)."""
+
+    counts: dict[str, int]
+    splits: dict[str, list[str]]
+    config: dict[str, Any] = field(default_factory=dict, metadata=REST)
+
+
+def read_synth_dataset(path: str | Path) -> SynthDataset:
+    """The file, or a ``synth scenes`` output folder holding it."""
+    path = Path(path)
+    return _read(SynthDataset, path / DATASET_FILE if path.is_dir() else path)
+
+
+def write_synth_dataset(path: str | Path, dataset: SynthDataset) -> None:
+    write_json(path, as_json_value(dataset))
