@@ -25,7 +25,7 @@ from stbtools.synth.dataset import SynthConfig, synthesize_folder
 def timed_synth(root: Path, name: str, scenes: int, config: ExecutionConfig) -> float:
     with execution(config):
         start = time.perf_counter()
-        outcomes = synthesize_folder(root / name, SynthConfig(count=scenes, seed=0))
+        outcomes = synthesize_folder(root / name, SynthConfig(count=scenes, seed=0)).outcomes
         elapsed = time.perf_counter() - start
     assert all(o.status == "done" for o in outcomes)
     return elapsed

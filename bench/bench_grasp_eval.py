@@ -94,7 +94,7 @@ def main() -> int:
         synthesize_folder(scenes, synth)
         print(f"synth scenes: {args.scenes} scenes in {time.perf_counter() - start:.0f} s")
         start = time.perf_counter()
-        outcomes = evaluate_folder(scenes, out, EvaluateConfig())
+        outcomes = evaluate_folder(scenes, out, EvaluateConfig()).outcomes
     print(f"evaluate: {sum(o.status != 'failed' for o in outcomes)} scenes in {time.perf_counter() - start:.0f} s "
           f"with {args.workers} workers; failed: {[(o.sample, o.message) for o in outcomes if o.status == 'failed']}")  # fmt: skip
     summary = json.loads((out / "summary.json").read_text())

@@ -25,7 +25,8 @@ from stbtools.complete import CompleteConfig, available_methods
 from stbtools.complete.run import complete_folder
 from stbtools.config import Range, check_config
 from stbtools.errors import InputError
-from stbtools.io.atomic import read_json, write_json
+from stbtools.io.atomic import write_json
+from stbtools.io.documents import SUMMARY_FILE, as_json_value
 from stbtools.io.images import read_image
 from stbtools.io.scene import INSTANCES_FILE, read_scene
 from stbtools.io.truth import read_truth
@@ -104,18 +105,20 @@ def run_demo(
         scene=SceneConfig(template="default"),
         dataset=DatasetConfig(train_fraction=0.0, val_fraction=0.0),
     )
-    outcomes = synthesize_folder(dataset, synth, overwrite=True, on_outcome=on_outcome)
+    synthesized = synthesize_folder(dataset, synth, overwrite=True, on_outcome=on_outcome)
+    outcomes = synthesized.outcomes
     methods = available_methods()
     method = methods[0]  # the most accurate that builds here
     on_step("run: denoise, segment, complete, plan", 4 * config.scenes)
-    outcomes += run_folder(
+    run = run_folder(
         dataset / "frames",
         results / "run",
         PipelineConfig(complete=CompleteConfig(method)),
         overwrite=True,
         on_outcome=on_outcome,
     )
-    pairs = read_json(dataset / "dataset.json")["counts"]["pairs"]
+    outcomes += run.outcomes
+    pairs = synthesized.summary.counts["pairs"]
     for name in methods:
         on_step(f"complete ({name})", pairs)
         outcomes += complete_folder(
@@ -124,7 +127,7 @@ def run_demo(
             CompleteConfig(name),
             overwrite=True,
             on_outcome=on_outcome,
-        )
+        ).outcomes
     on_step("dense clusters", config.clusters)
     outcomes += clusters_folder(
         results / "clusters",
@@ -133,30 +136,30 @@ def run_demo(
         on_outcome=on_outcome,
     )
     on_step("grasp evaluation", config.clusters)
-    outcomes += evaluate_folder(
+    evaluation = evaluate_folder(
         results / "clusters",
         results / "plan-evaluate",
         EvaluateConfig(completion_method=method),
         overwrite=True,
         on_outcome=on_outcome,
     )
+    outcomes += evaluation.outcomes
     on_step("report", 1)
     report = write_report(results, out / "report", overwrite=True)
     if on_outcome:
         on_outcome(Outcome("report", "done"))
-    run = read_json(results / "run" / "summary.json")
     summary = {
         "seed": config.seed,
         "scenes": config.scenes,
         "pairs": pairs,
         "completion_cd_l1_mm": {c["method"]: c["cd_l1_mm"]["mean"] for c in report["completion"]},
         "completion_cd_l1_fps_mm": {c["method"]: c["cd_l1_fps_mm"]["mean"] for c in report["completion"]},
-        "frames_planned": run["planned"],
-        "frames": len(run["per_frame"]),
-        "planning": read_json(results / "plan-evaluate" / "summary.json")["conditions"],
+        "frames_planned": run.summary.planned,
+        "frames": len(run.summary.per_frame),
+        "planning": as_json_value(evaluation.summary.conditions),
         "failed_samples": [o.sample for o in outcomes if o.status == "failed"],
         "missing": report["missing"],
         "report": str((out / "report" / "index.html").resolve()),
     }
-    write_json(out / "summary.json", summary)
+    write_json(out / SUMMARY_FILE, summary)
     return summary

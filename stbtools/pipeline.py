@@ -24,21 +24,23 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from stbtools.batch import Outcome
+from stbtools.batch import MANIFEST, Outcome
 from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
 from stbtools.config import from_mapping, to_toml
 from stbtools.denoise import denoise_folder
 from stbtools.errors import ConfigError, InputError
-from stbtools.io.atomic import read_json, write_bytes, write_json
+from stbtools.io.atomic import read_json, write_bytes
+from stbtools.io.documents import SUMMARY_FILE, Failure, RunRow, RunSummary, write_run_summary
 from stbtools.io.masks import open_masks, parse_class_map
+from stbtools.io.scene import read_scene
 from stbtools.optional import require
 from stbtools.plan.planner import PlanConfig
 from stbtools.plan.run import plan_folder
 from stbtools.segment import SegmentConfig, segment_folder
+from stbtools.stage import StageRun
 
 CONFIG_FILE = "config.toml"
-SUMMARY = "summary.json"
 
 
 @dataclass(frozen=True)
@@ -83,7 +85,7 @@ def run_folder(
     *,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> list[Outcome]:
+) -> StageRun[RunSummary]:
     """Denoise, segment, complete and plan every frame of a frames folder into ``out`` (see the
     module docstring); resumes like every batch. The outcomes of every stage, in order; the
     summary is written to ``summary.json``."""
@@ -109,31 +111,18 @@ def run_folder(
     outcomes += segment_folder(src, out / "segmented", config.segment, overwrite=overwrite, on_outcome=on_outcome)
     outcomes += complete_folder(
         out / "segmented", out / "completed", config.complete, overwrite=overwrite, on_outcome=on_outcome
-    )
-    outcomes += plan_folder(out / "completed", out / "plans", config.plan, overwrite=overwrite, on_outcome=on_outcome)
-    segmented = read_json(out / "segmented" / "manifest.json")["config"]["masks"]
+    ).outcomes
+    plans = plan_folder(out / "completed", out / "plans", config.plan, overwrite=overwrite, on_outcome=on_outcome)
+    outcomes += plans.outcomes
+    segmented = read_json(out / "segmented" / MANIFEST)["config"]["masks"]  # the manifest: helper-batch's to type
     rows = []
-    for plan in read_json(out / "plans" / "summary.json")["per_frame"]:
-        scene = read_json(out / "completed" / plan["frame"] / "scene.json")
-        rows.append(
-            {
-                "frame": plan["frame"],
-                "berries": len(scene["instances"]),
-                "ripe": sum(i["label"] == "ripe" for i in scene["instances"]),
-                "target_id": plan["target_id"],
-                "planned": plan["status"] == "planned",
-                "reason": plan["reason"],
-            }
-        )
-    write_json(
-        out / SUMMARY,
-        {
-            "frames": str(src.resolve()),
-            "masks": segmented,
-            "method": config.complete.method,
-            "planned": sum(r["planned"] for r in rows),
-            "per_frame": rows,
-            "failed": [{"sample": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
-        },
+    for plan in plans.summary.per_frame:
+        berries = read_scene(out / "completed" / plan.frame / "scene.json").berries
+        ripe = sum(b.label == "ripe" for b in berries)
+        rows.append(RunRow(plan.frame, len(berries), ripe, plan.target_id, plan.status == "planned", plan.reason))
+    failed = [Failure(o.sample, o.message) for o in outcomes if o.status == "failed"]
+    summary = RunSummary(
+        str(src.resolve()), segmented, config.complete.method, sum(r.planned for r in rows), rows, failed
     )
-    return outcomes
+    write_run_summary(out / SUMMARY_FILE, summary)
+    return StageRun(outcomes, summary)

@@ -115,7 +115,7 @@ def _lone_berry_plan():
     robot = make_robot(scene, PlanConfig())
     plan = plan_scene(scene, PlanConfig(), robot)
     assert plan.trajectory is not None, plan.reason
-    return lone, robot, plan, plan.to_dict(robot)
+    return lone, robot, plan, plan.document(robot)
 
 
 def judge(truth, doc):

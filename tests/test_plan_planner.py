@@ -236,7 +236,7 @@ def test_a_scene_without_berries_is_valid_and_gets_a_plan_saying_so(tmp_path):
     result = plan_scene(scene)
     assert result.trajectory is None and result.target_id is None
     assert result.reason == "no ripe berry in the scene"
-    assert result.to_dict(make_robot(scene, PlanConfig()))["status"] == "no_plan"
+    assert result.document(make_robot(scene, PlanConfig())).status == "no_plan"
 
 
 def test_a_cloud_outside_the_scene_folder_is_read_only_when_allowed(tmp_path):

@@ -16,6 +16,7 @@ from typer.testing import CliRunner
 coal = pytest.importorskip("coal")
 pytest.importorskip("pxr")
 
+from stbtools.io.documents import as_json_value
 from stbtools.cli.main import app
 from stbtools.io.scene import Berry, Scene
 from stbtools.io.truth import read_synth_truth
@@ -116,7 +117,7 @@ def test_judge_tells_berries_from_leaves_and_supports():
     robot = make_robot(scene, config)
     plan = plan_scene(scene, config, robot)
     assert plan.trajectory is not None, plan.reason
-    doc = plan.to_dict(robot)
+    doc = plan.document(robot)
     clean = judge_plan(doc, world)
     assert clean.success and not clean.hit and not clean.plant_contact and clean.cause == ""
     tcp = robot.tcp_pose(plan.trajectory[-1])
@@ -130,11 +131,11 @@ def test_judge_tells_berries_from_leaves_and_supports():
     wall = judge_plan(doc, _lone_world([Body("background 1", "background", 0, box, in_the_way)]))
     assert wall.supports == ("background 1",) and not wall.success and wall.cause == "support_contact"
     # A trajectory that puts a finger 52 mm below the base plane touches it; the base link resting on it does not.
-    low = doc | {"trajectory_rad": [list(READY_Q), [0.0, 2.6, -0.6, -1.2, 0.0, 0.0]], "pregrasp_index": 1}
+    low = replace(doc, trajectory_rad=[list(READY_Q), [0.0, 2.6, -0.6, -1.2, 0.0, 0.0]], pregrasp_index=1)
     floor = _lone_world(
         [Body("support base plane", "support", 0, coal.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0), np.eye(4))]
     )
-    fingertip = robot.tcp_pose(np.array(low["trajectory_rad"][1]))[2, 3]
+    fingertip = robot.tcp_pose(np.array(low.trajectory_rad[1]))[2, 3]
     assert fingertip < -0.03
     assert judge_plan(low, floor).supports == ("support base plane",)
     assert judge_plan(doc, floor).supports == ()
@@ -197,7 +198,7 @@ def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
                 assert (one / scene / condition / f"{attempt['target_id']:03d}" / "plan.json").exists()
                 if attempt["planned"]:
                     planned += 1
-                    record = verdicts[(scene, condition, attempt["target_id"])].record()
+                    record = as_json_value(verdicts[(scene, condition, attempt["target_id"])])
                     assert {k: attempt[k] for k in record} == record
     assert planned == len(verdicts) > 0
     scene, condition, target = sorted(verdicts)[0]
@@ -223,7 +224,7 @@ def test_a_bad_scene_file_is_one_line_and_the_batch_goes_on(scenes, tmp_path, da
     shutil.copytree(scenes, root)
     damage(root)
     quick = replace(FAST, conditions="oracle", reach=ReachConfig(reach_samples=5, reach_path_iterations=10))
-    outcomes = evaluate_folder(root, tmp_path / "out", quick)
+    outcomes = evaluate_folder(root, tmp_path / "out", quick).outcomes
     assert [o.status for o in outcomes] == ["done", "failed"]
     assert message in outcomes[1].message and "\n" not in outcomes[1].message and "000001" in outcomes[1].message
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())

@@ -9,9 +9,9 @@ import typer
 from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.complete import CompleteConfig
-from stbtools.complete.run import METRICS, complete_folder
+from stbtools.complete.run import complete_folder
 from stbtools.config import cli_options
-from stbtools.io.atomic import read_json
+from stbtools.io.documents import METRICS_FILE
 
 app = typer_app("Complete partial berry clouds.")
 
@@ -37,21 +37,21 @@ def complete(
 ) -> None:
     """Complete every partial berry cloud; score it where the ground truth is known."""
     config, run, options = configs
-    outcomes = run_stage(f"complete ({config.method})", complete_folder, input_dir, out_dir, config, run, options)
+    result = run_stage(f"complete ({config.method})", complete_folder, input_dir, out_dir, config, run, options)
+    outcomes, metrics = result.outcomes, result.summary
     lines = []
-    if (out_dir / METRICS).exists() and any(o.status != "failed" for o in outcomes):
-        metrics = read_json(out_dir / METRICS)
-        summary = metrics["summary"]
+    if metrics is not None:
+        summary = metrics.summary
         sized = summary.get("cd_l1_fps_mm")  # absent where samples kept from an earlier release lack it
         lines.append(
-            f"CD-L1 mean {summary['cd_l1_mm']['mean']:.3f} mm, median {summary['cd_l1_mm']['median']:.3f} mm"
-            + (f"; at the ground truth's size (as published) {sized['mean']:.3f} mm" if sized else "")
+            f"CD-L1 mean {summary['cd_l1_mm'].mean:.3f} mm, median {summary['cd_l1_mm'].median:.3f} mm"
+            + (f"; at the ground truth's size (as published) {sized.mean:.3f} mm" if sized else "")
         )
         lines.append(
-            f"F-score at 1 mm {summary['fscore_1mm']['mean']:.3f}, at 2 mm {summary['fscore_2mm']['mean']:.3f} "
-            f"({out_dir / METRICS})"
+            f"F-score at 1 mm {summary['fscore_1mm'].mean:.3f}, at 2 mm {summary['fscore_2mm'].mean:.3f} "
+            f"({out_dir / METRICS_FILE})"
         )
-        if uncertainty := metrics.get("uncertainty"):
+        if uncertainty := metrics.uncertainty:
             shares = "/".join(f"{100 * uncertainty[f'coverage_{q}']:.0f}" for q in (50, 80, 95))
             rho = uncertainty.get("spearman_sigma_cd_l1")
             lines.append(

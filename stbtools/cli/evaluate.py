@@ -9,8 +9,7 @@ import typer
 from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
-from stbtools.io.atomic import read_json
-from stbtools.plan.evaluate import SUMMARY, EvaluateConfig, evaluate_folder
+from stbtools.plan.evaluate import EvaluateConfig, evaluate_folder
 
 app = typer_app("Offline grasp evaluation.")
 
@@ -34,13 +33,13 @@ def evaluate(
     surest berry first) and oracle obstacle conditions and judge each attempt against the true
     geometry: rho_a, rho_s, rho_s/rho_a, rho_h, leaf and stem contacts, failures by cause."""
     config, run, options = configs
-    outcomes = run_stage("evaluate", evaluate_folder, scenes, out, config, run, options)
+    result = run_stage("evaluate", evaluate_folder, scenes, out, config, run, options)
     lines = []
-    for condition, row in read_json(out / SUMMARY)["conditions"].items():
-        causes = ", ".join(f"{k} {v}" for k, v in row["failures"].items() if v)
+    for condition, row in result.summary.conditions.items():
+        causes = ", ".join(f"{k} {v}" for k, v in row.failures.items() if v)
         lines.append(
-            f"{condition}: {row['detections']} detections ({row['reachable']} reachable), {row['attempts']} attempts, "
-            f"{row['successes']} successes, {row['hits']} berry hits, {row['leaf_stem_contacts']} leaf/stem contacts; "
-            f"rho_a {row['rho_a']}, rho_s {row['rho_s']}, rho_h {row['rho_h']}; failures: {causes or 'none'}"
+            f"{condition}: {row.detections} detections ({row.reachable} reachable), {row.attempts} attempts, "
+            f"{row.successes} successes, {row.hits} berry hits, {row.leaf_stem_contacts} leaf/stem contacts; "
+            f"rho_a {row.rho_a}, rho_s {row.rho_s}, rho_h {row.rho_h}; failures: {causes or 'none'}"
         )
-    summarise(outcomes, out, "scenes", lines)
+    summarise(result.outcomes, out, "scenes", lines)

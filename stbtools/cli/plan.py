@@ -9,9 +9,8 @@ import typer
 from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
-from stbtools.io.atomic import read_json
 from stbtools.plan.planner import PlanConfig
-from stbtools.plan.run import SUMMARY, plan_folder
+from stbtools.plan.run import plan_folder
 
 app = typer_app("Grasp plans for the Unitree Z1.")
 
@@ -33,14 +32,12 @@ def plan(
 ) -> None:
     """Plan a grasp of the ripe berry nearest the gripper: target, occupancy map, grasp, IK, path."""
     config, run, options = configs
-    outcomes = run_stage("plan", plan_folder, scene, out, config, run, options)
-    rows = read_json(out / SUMMARY)["per_frame"]
+    result = run_stage("plan", plan_folder, scene, out, config, run, options)
+    rows = result.summary.per_frame
     lines = [
-        f"{r['frame']}: target {r['target_id']}, {r['waypoints']} waypoints"
-        if r["status"] == "planned"
-        else f"{r['frame']}: no plan: {r['reason']}"
+        f"{r.frame}: target {r.target_id}, {r.waypoints} waypoints"
+        if r.status == "planned"
+        else f"{r.frame}: no plan: {r.reason}"
         for r in rows
     ]
-    summarise(
-        outcomes, out, "scenes", [f"{sum(r['status'] == 'planned' for r in rows)} of {len(rows)} planned", *lines[:20]]
-    )
+    summarise(result.outcomes, out, "scenes", [f"{result.summary.planned} of {len(rows)} planned", *lines[:20]])

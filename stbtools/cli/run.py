@@ -9,8 +9,7 @@ import typer
 from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
-from stbtools.io.atomic import read_json
-from stbtools.pipeline import SUMMARY, config_toml, read_config, run_folder
+from stbtools.pipeline import config_toml, read_config, run_folder
 
 app = typer_app("The whole method on captured frames.")
 
@@ -49,15 +48,15 @@ def run(
     """The whole method on captured frames: denoise, segment, complete every berry, plan a grasp."""
     execution, options = configs
     pipeline = read_config(config)
-    outcomes = run_stage("run", run_folder, frames, out_dir, pipeline, execution, options)
-    summary = read_json(out_dir / SUMMARY)
+    result = run_stage("run", run_folder, frames, out_dir, pipeline, execution, options)
+    summary = result.summary
     summarise(
-        outcomes,
+        result.outcomes,
         out_dir,
         "samples",
         [
-            f"{len(summary['per_frame'])} frames, {summary['planned']} with a grasp trajectory",
-            f"masks: {summary['masks']}; completion: {summary['method']}",
+            f"{len(summary.per_frame)} frames, {summary.planned} with a grasp trajectory",
+            f"masks: {summary.masks}; completion: {summary.method}",
         ],
         next_step=f"stbtools report {out_dir} REPORT, or stbtools view on {out_dir}/<frame>/ to see the berries",
     )

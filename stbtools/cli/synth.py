@@ -12,7 +12,6 @@ from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, out, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
 from stbtools.dataset import pair_files
-from stbtools.io.atomic import read_json
 from stbtools.synth.dataset import STAT_NAMES, SynthConfig, pair_statistics, synthesize_folder
 from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 from stbtools.synth.occlude import OccludeConfig, occlude_folder
@@ -33,10 +32,10 @@ def scenes(
 ) -> None:
     """Sample, render and sense scenes; write frames, masks, per-berry truth, pairs and USD stages."""
     config, run, options = configs
-    outcomes = run_stage("synth scenes", synthesize_folder, None, out_dir, config, run, options)
-    counts = read_json(out_dir / "dataset.json")["counts"]
+    result = run_stage("synth scenes", synthesize_folder, None, out_dir, config, run, options)
+    counts = result.summary.counts
     summarise(
-        outcomes,
+        result.outcomes,
         out_dir,
         "scenes",
         [

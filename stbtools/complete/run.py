@@ -21,14 +21,23 @@ from stbtools.complete import CompleteConfig, complete_with_sigma, make_complete
 from stbtools.complete.uncertainty import UNCERTAINTY_DEFINITIONS, calibration_summary, sigma_scores
 from stbtools.config import to_dict
 from stbtools.errors import InputError
-from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, read_partial, write_ply
+from stbtools.io.documents import (
+    METRICS_FILE,
+    MetricsSummary,
+    SampleMetrics,
+    Statistic,
+    read_sample_metrics,
+    sample_metrics_file,
+    write_metrics,
+    write_sample_metrics,
+)
 from stbtools.io.paths import input_files
 from stbtools.io.scene import INSTANCES_FILE, read_scene, scene_sources, write_scene
 from stbtools.metrics import DEFINITIONS, score_completion
+from stbtools.stage import StageRun
 from stbtools.types import Cloud
 
-METRICS = "metrics.json"
 FRAMES_INPUT = "segmented frames"  # the manifest's "input" of a completion of segment output
 
 
@@ -44,7 +53,7 @@ def complete_folder(
     *,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> list[Outcome]:
+) -> StageRun[MetricsSummary | None]:
     """Complete every partial of ``src`` into ``out`` (see the module docstring for both layouts).
     Resumes like every batch; a bad partial is recorded as failed and the others go on."""
     src = Path(src)
@@ -53,7 +62,9 @@ def complete_folder(
     settings = to_dict(config) | {"input": FRAMES_INPUT if frames else "partials"}
     if config.method == "learned":
         settings["weights_sha256"] = getattr(completer, "weights_sha256", None)
-    output = OutputFolder(out, "complete", settings, overwrite, inputs=[src, *config.sources()], summaries=(METRICS,))
+    output = OutputFolder(
+        out, "complete", settings, overwrite, inputs=[src, *config.sources()], summaries=(METRICS_FILE,)
+    )
     gt_dir = Path(config.gt) if config.gt else None
 
     def complete_partial(sample: Sample) -> list[str]:
@@ -71,8 +82,8 @@ def complete_folder(
             scores = score_completion(completed, truth).as_dict()
             if sigma is not None:
                 scores |= sigma_scores(completed, sigma, truth, completer.calibration)  # type: ignore[attr-defined]
-            write_json(output.root / f"{sample.id}.metrics.json", {"sample": sample.id, **scores})
-            written.append(f"{sample.id}.metrics.json")
+            write_sample_metrics(output.root / sample_metrics_file(sample.id), SampleMetrics(sample.id, scores))
+            written.append(sample_metrics_file(sample.id))
         return written
 
     def complete_frame(sample: Sample) -> list[str]:
@@ -93,11 +104,11 @@ def complete_folder(
 
     if frames:
         samples = [Sample(f.parent.name, (f, *scene_sources(f))) for f in frames]
-        return run_batch(samples, complete_frame, output, on_outcome)
+        return StageRun(run_batch(samples, complete_frame, output, on_outcome), None)
     samples = [Sample(p.stem, (p,)) for p in input_files(src, CLOUD_SUFFIXES, "partial clouds")]
     outcomes = run_batch(samples, complete_partial, output, on_outcome)
-    summarise_metrics(output.root, config.method, [o.sample for o in outcomes if o.status != "failed"])
-    return outcomes
+    summary = summarise_metrics(output.root, config.method, [o.sample for o in outcomes if o.status != "failed"])
+    return StageRun(outcomes, summary)
 
 
 def _ground_truth(gt_dir: Path | None, stem: str) -> np.ndarray | None:
@@ -110,29 +121,29 @@ def _ground_truth(gt_dir: Path | None, stem: str) -> np.ndarray | None:
     return None
 
 
-def summarise_metrics(out_dir: Path, method: str, samples: list[str]) -> dict | None:
+def summarise_metrics(out_dir: Path, method: str, samples: list[str]) -> MetricsSummary | None:
     """Gather the metrics files of ``samples`` (this run's inputs, not whatever an earlier run
     left) into ``metrics.json``: mean, median and p90 of each metric."""
-    rows = [read_json(path) for s in samples if (path := out_dir / f"{s}.metrics.json").is_file()]
+    rows = [read_sample_metrics(path) for s in samples if (path := out_dir / sample_metrics_file(s)).is_file()]
     if not rows:
         return None
     # Only metrics every sample has: samples kept from an earlier release may lack newer ones.
-    keys = [k for k in rows[0] if k != "sample" and not k.startswith("n_") and all(k in r for r in rows)]
+    keys = [k for k in rows[0].scores if not k.startswith("n_") and all(k in r.scores for r in rows)]
     summary = {
-        k: {
-            "mean": float(np.mean([r[k] for r in rows])),
-            "median": float(np.median([r[k] for r in rows])),
-            "p90": float(np.percentile([r[k] for r in rows], 90)),
-        }
+        k: Statistic(
+            float(np.mean([r.scores[k] for r in rows])),
+            float(np.median([r.scores[k] for r in rows])),
+            float(np.percentile([r.scores[k] for r in rows], 90)),
+        )
         for k in keys
     }
-    report = {
-        "method": method,
-        "samples": len(rows),
-        "summary": summary,
-        "definitions": DEFINITIONS | UNCERTAINTY_DEFINITIONS,
-        "per_sample": rows,
-        "uncertainty": calibration_summary(rows),
-    }
-    write_json(out_dir / METRICS, report)
+    report = MetricsSummary(
+        method=method,
+        samples=len(rows),
+        summary=summary,
+        definitions=DEFINITIONS | UNCERTAINTY_DEFINITIONS,
+        per_sample=rows,
+        uncertainty=calibration_summary([r.scores for r in rows]),
+    )
+    write_metrics(out_dir / METRICS_FILE, report)
     return report

@@ -39,13 +39,31 @@ from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.complete import CompleteConfig, Completer, Method, complete_with_sigma, make_completer
 from stbtools.config import POSITIVE, Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
-from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import read_cloud, write_npz
+from stbtools.io.documents import (
+    PLAN_FILE,
+    SUMMARY_FILE,
+    Attempt,
+    ConditionSummary,
+    EvaluateSummary,
+    ObstaclesRecord,
+    PlanDocument,
+    Reach,
+    SceneEvaluation,
+    SceneFailure,
+    as_json_value,
+    read_scene_evaluation,
+    scene_evaluation_file,
+    write_evaluate_summary,
+    write_plan,
+    write_scene_evaluation,
+)
 from stbtools.io.scene import Berry, Scene
-from stbtools.plan.judge import JUDGED_CAUSES, PLAN_FILE, JudgeConfig, judge_plan
+from stbtools.plan.judge import JUDGED_CAUSES, JudgeConfig, judge_plan
 from stbtools.plan.planner import PlanConfig, PlanResult, choose_target, make_robot, plan_scene
 from stbtools.plan.reach import ReachConfig, reachable
 from stbtools.plan.world import Capture, SceneSource, World, find_scenes, load_world, sense
+from stbtools.stage import StageRun
 from stbtools.synth.ellipsoid_scenes import MIN_PIXELS
 
 # A condition is a name here, its berry clouds in `condition_scene` and its planner settings in
@@ -53,7 +71,6 @@ from stbtools.synth.ellipsoid_scenes import MIN_PIXELS
 CONDITIONS = ("partial", "partial_centred", "completed", "completed_sigma", "oracle")
 # The conditions that plan on completions (the same completions, with or without their sigma).
 COMPLETED = ("completed", "completed_sigma")
-SUMMARY = "summary.json"
 OBSTACLES_FILE = "obstacles.npz"
 # Every way a detection can end without a success, in the order the planner and the judge reach them.
 CAUSES = ("no_grasp", "start_invalid", "unreachable", "no_ik", "no_path", *JUDGED_CAUSES)
@@ -177,7 +194,7 @@ def evaluate_scene(
     completer: Completer | None = None,
     out: Path | None = None,
     conditions: tuple[str, ...] = CONDITIONS,
-) -> tuple[dict, list[str]]:
+) -> tuple[SceneEvaluation, list[str]]:
     """Every detection of one scene checked for reachability, planned and judged under each
     condition; returns the scene's record and the files written under ``out`` (each attempt's
     ``<scene>/<condition>/<target>/plan.json`` and ``obstacles.npz``, relative to ``out``; none
@@ -186,69 +203,60 @@ def evaluate_scene(
     capture = sense(source, world, config.min_pixels, config.sensed, config.scene_crop_m)
     targets = sorted(i for i in capture.visible if world.labels[i] == "ripe")
     reach = {t: reachable(world, t, config.plan, config.reach) for t in targets}
-    record: dict = {
-        "scene": source.name,
-        "berries": len(world.labels),
-        "detected": len(capture.visible),
-        "scene_cloud_points": len(capture.rest),
-        "reachable": {
-            str(t): {"reachable": r.reachable, "reason": r.reason, "grasps_tried": r.tried} for t, r in reach.items()
-        },
-        "conditions": {},
-    }
+    record = SceneEvaluation(
+        scene=source.name,
+        berries=len(world.labels),
+        detected=len(capture.visible),
+        scene_cloud_points=len(capture.rest),
+        reachable={str(t): Reach(r.reachable, r.reason, r.tried) for t, r in reach.items()},
+        conditions={},
+        first_pick={},
+    )
     completed = None
     if set(COMPLETED) & set(conditions):
         if completed_dir is None and completer is None:
             completer = make_completer(CompleteConfig(config.completion_method))
         completed = completions(world, capture, completed_dir, completer)
     written: list[str] = []
-    record["first_pick"] = {}
     for condition in conditions:
         scene = condition_scene(world, capture, condition, completed)
         plan_config = condition_plan(condition, config.plan)
         robot = make_robot(scene, plan_config)
         # The detection the plan stage would pick first under this condition's clouds.
         first = choose_target(scene, plan_config, robot, set(targets))
-        record["first_pick"][condition] = None if first is None else scene.berries[first].id
+        record.first_pick[condition] = None if first is None else scene.berries[first].id
         attempts = []
         for target_id in targets:
             plan = plan_scene(scene, plan_config, robot, target_id, world.supports)
-            doc = plan.to_dict(robot) | {"scene": source.name, "condition": condition}
-            attempt = {
-                "target_id": target_id,
-                "reachable": reach[target_id].reachable,
-                "planned": plan.trajectory is not None,
-                "reason": plan.reason,
-                "cause": plan.cause,
-                "scene_cloud_pushed": bool(plan.obstacles and plan.obstacles.scene_pushed),
-                "collision_checks": plan.checks,
-                "plan_s": round(plan.timings_s["total"], 6),
-            }
-            if plan.trajectory is not None:
-                verdict = judge_plan(doc, world, config.judge)
-                attempt.update(verdict.record())
-                doc["verdict"] = verdict.record()
+            doc = replace(plan.document(robot), scene=source.name, condition=condition)
+            verdict = judge_plan(doc, world, config.judge) if plan.trajectory is not None else None
+            doc = replace(doc, verdict=verdict)
+            attempt = Attempt(
+                target_id=target_id,
+                reachable=reach[target_id].reachable,
+                planned=plan.trajectory is not None,
+                reason=plan.reason,
+                cause=plan.cause if verdict is None else verdict.cause,
+                scene_cloud_pushed=bool(plan.obstacles and plan.obstacles.scene_pushed),
+                collision_checks=plan.checks,
+                plan_s=round(plan.timings_s["total"], 6),
+                verdict=verdict,
+            )
             if out is not None:
                 written += _write_attempt(out, f"{source.name}/{condition}/{target_id:03d}", doc, plan, scene)
             attempts.append(attempt)
-        record["conditions"][condition] = attempts
+        record.conditions[condition] = attempts
     return record, written
 
 
-def _write_attempt(out: Path, folder: str, doc: dict, plan: PlanResult, scene: Scene) -> list[str]:
+def _write_attempt(out: Path, folder: str, doc: PlanDocument, plan: PlanResult, scene: Scene) -> list[str]:
     """Write one attempt's plan.json and obstacles.npz (the observed voxels of its maps, int16
     voxel indices: the maps are these inflated by the margin)."""
     voxels = plan.obstacles
     assert voxels is not None  # every plan with a target records its maps
-    doc = doc | {
-        "obstacles": {
-            "file": OBSTACLES_FILE,
-            "berry_ids": [b.id for b in scene.berries if b.id != plan.target_id],
-            "target_voxels": len(voxels.target),
-            "berry_voxels": len(voxels.berries),
-            "scene_voxels": len(voxels.scene),
-        }
-    }
+    berry_ids = [b.id for b in scene.berries if b.id != plan.target_id]
+    obstacles = ObstaclesRecord(OBSTACLES_FILE, berry_ids, len(voxels.target), len(voxels.berries), len(voxels.scene))
+    doc = replace(doc, obstacles=obstacles)
     write_npz(
         out / folder / OBSTACLES_FILE,
         {
@@ -260,7 +268,7 @@ def _write_attempt(out: Path, folder: str, doc: dict, plan: PlanResult, scene: S
             "margin_m": np.float64(voxels.margin_m),
         },
     )
-    write_json(out / folder / PLAN_FILE, doc)
+    write_plan(out / folder / PLAN_FILE, doc)
     return [f"{folder}/{OBSTACLES_FILE}", f"{folder}/{PLAN_FILE}"]
 
 
@@ -346,7 +354,7 @@ def evaluate_folder(
     *,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> list[Outcome]:
+) -> StageRun[EvaluateSummary]:
     """Evaluate every scene of ``src`` (a ``synth scenes`` output or a folder of cluster scenes):
     ``out/<scene>.json`` per scene (every attempt's record), its attempts' plans under
     ``out/<scene>/``, and ``out/summary.json`` (:func:`summarise_attempts` per condition over this
@@ -363,31 +371,31 @@ def evaluate_folder(
     completer = make_completer(CompleteConfig(config.completion_method)) if wanted else None
     settings = to_dict(config) | {"conditions": list(config.condition_names)}  # a list, as the report reads it
     inputs = (src,) if completed is None else (src, completed)
-    output = OutputFolder(out, "plan-evaluate", settings, overwrite, inputs=inputs, summaries=(SUMMARY,))
+    output = OutputFolder(out, "plan-evaluate", settings, overwrite, inputs=inputs, summaries=(SUMMARY_FILE,))
     by_name = {s.name: s for s in sources}
 
     def process(sample: Sample) -> list[str]:
         record, written = evaluate_scene(
             by_name[sample.id], config, completed, completer, output.root, config.condition_names
         )
-        write_json(output.root / f"{sample.id}.json", record)
-        return [*written, f"{sample.id}.json"]
+        write_scene_evaluation(output.root / scene_evaluation_file(sample.id), record)
+        return [*written, scene_evaluation_file(sample.id)]
 
     samples = [Sample(s.name, s.files + _completed_files(completed, s.name)) for s in sources]
     outcomes = run_batch(samples, process, output, on_outcome)
-    done = [read_json(output.root / f"{o.sample}.json") for o in outcomes if o.status != "failed"]
-    conditions = summarise_attempts(done, config.condition_names)
-    write_json(
-        output.root / SUMMARY,
-        {
-            "conditions": conditions,
-            "comparison": compare_conditions(conditions),
-            "scenes": len(done),
-            "failed": [{"scene": o.sample, "message": o.message} for o in outcomes if o.status == "failed"],
-            "per_scene": done,
-        },
+    done = [
+        read_scene_evaluation(output.root / scene_evaluation_file(o.sample)) for o in outcomes if o.status != "failed"
+    ]
+    conditions = summarise_attempts([as_json_value(d) for d in done], config.condition_names)
+    summary = EvaluateSummary(
+        conditions={name: ConditionSummary(**row) for name, row in conditions.items()},
+        comparison=compare_conditions(conditions),
+        scenes=len(done),
+        failed=[SceneFailure(o.sample, o.message) for o in outcomes if o.status == "failed"],
+        per_scene=done,
     )
-    return outcomes
+    write_evaluate_summary(output.root / SUMMARY_FILE, summary)
+    return StageRun(outcomes, summary)
 
 
 def _completed_files(completed: Path | None, scene: str) -> tuple[Path, ...]:

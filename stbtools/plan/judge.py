@@ -20,7 +20,7 @@ A planned attempt that is no success fails for one ``cause``: ``target_touched_t
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
@@ -28,12 +28,11 @@ import numpy as np
 
 from stbtools.config import POSITIVE, Range, check_config
 from stbtools.errors import InputError
-from stbtools.io.atomic import read_json
+from stbtools.io.documents import PLAN_FILE, Judgement, PlanDocument, read_plan
 from stbtools.plan.collision import CollisionChecker, Obstacle, densify
 from stbtools.plan.robot import Z1, Gripper
 from stbtools.plan.world import BERRY_KINDS, PLANT_KINDS, World, find_scenes, load_world
 
-PLAN_FILE = "plan.json"
 JUDGED_CAUSES = ("target_touched_transit", "target_touched_approach", "support_contact", "off_centre")
 
 
@@ -52,51 +51,19 @@ class JudgeConfig:
         check_config(self)
 
 
-@dataclass(frozen=True)
-class Judgement:
-    """The verdict on one executed plan (see the module docstring). ``hit_ids`` the non-target
-    berries touched, ``hit_closing`` when only the closing jaws touched them; ``plant_parts`` the
-    leaves and stems touched (names of the world's bodies), ``supports`` the rigid bodies touched;
-    ``touched_target`` '' or where the target was touched ('transit', 'approach');
-    ``centre_offset_m`` the true centre's distance from the TCP across the closing axis; ``cause``
-    why a plan that is no success failed ('' for a success)."""
-
-    hit: bool
-    hit_ids: tuple[int, ...]
-    hit_parts: tuple[str, ...]
-    hit_closing: bool
-    plant_contact: bool
-    plant_parts: tuple[str, ...]
-    supports: tuple[str, ...]
-    touched_target: str
-    centre_offset_m: float
-    success: bool
-    cause: str
-
-    def record(self) -> dict:
-        """The verdict as JSON-ready fields (lists for tuples, the offset rounded to a micrometre)."""
-        doc = asdict(self)
-        doc.update(hit_ids=list(self.hit_ids), hit_parts=list(self.hit_parts), plant_parts=list(self.plant_parts),
-                   supports=list(self.supports))  # fmt: skip
-        doc["centre_offset_m"] = round(self.centre_offset_m, 6)
-        return doc
-
-
-def judge_plan(plan: dict, world: World, config: JudgeConfig = JudgeConfig()) -> Judgement:
-    """Judge one plan record (a ``plan.json`` as :meth:`PlanResult.to_dict` writes it, with its
-    trajectory) against ``world``; InputError for a record without a trajectory or one made for
+def judge_plan(plan: PlanDocument, world: World, config: JudgeConfig = JudgeConfig()) -> Judgement:
+    """Judge one plan (a ``plan.json`` as :meth:`PlanResult.document` makes it, with its
+    trajectory) against ``world``; InputError for a plan without a trajectory or one made for
     another arm mount."""
+    if plan.trajectory_rad is None or plan.pregrasp_index is None or plan.grasp is None or plan.target_id is None:
+        raise InputError("not a planned attempt: needs trajectory_rad, pregrasp_index, grasp, target_id")
     try:
-        trajectory = np.asarray(plan["trajectory_rad"], np.float64)
-        pregrasp = int(plan["pregrasp_index"])
-        opening = float(plan["grasp"]["opening_m"])
-        target_id = int(plan["target_id"])
-        mount = np.asarray(plan["camera_to_base"], np.float64)
-        gripper = Gripper(opening_m=float(plan["opening_max_m"]), finger_length_m=float(plan["finger_length_m"]))
-    except (KeyError, TypeError, ValueError):
-        raise InputError(
-            "not a planned attempt: needs trajectory_rad, pregrasp_index, grasp, target_id, camera_to_base"
-        ) from None
+        trajectory = np.asarray(plan.trajectory_rad, np.float64)
+        mount = np.asarray(plan.camera_to_base, np.float64)
+    except ValueError:
+        raise InputError("trajectory_rad and camera_to_base must be arrays of numbers") from None
+    pregrasp, opening, target_id = plan.pregrasp_index, plan.grasp.opening_m, plan.target_id
+    gripper = Gripper(opening_m=plan.opening_max_m, finger_length_m=plan.finger_length_m)
     if (
         trajectory.ndim != 2
         or trajectory.shape[1] != 6
@@ -158,7 +125,7 @@ def judge_plan(plan: dict, world: World, config: JudgeConfig = JudgeConfig()) ->
         plants,
         rigid,
         touched,
-        across,
+        round(across, 6),  # a micrometre: what plan.json records
         success,
         cause,
     )
@@ -184,15 +151,15 @@ def rejudge_folder(
     verdicts = {}
     for path in plan_files(folder):
         scene, condition = path.parent.parent.parent.name, path.parent.parent.name
-        plan = read_json(path)
-        if not isinstance(plan, dict) or plan.get("status") != "planned":
+        plan = read_plan(path)
+        if plan.status != "planned" or plan.target_id is None:
             continue
         if scene not in sources:
             raise InputError(f"no scene {scene!r} in {scenes}", path)
         if scene not in worlds:
             worlds[scene] = load_world(sources[scene], oracle_points)
         try:
-            verdicts[(scene, condition, int(plan["target_id"]))] = judge_plan(plan, worlds[scene], config)
+            verdicts[(scene, condition, plan.target_id)] = judge_plan(plan, worlds[scene], config)
         except InputError as exc:
             raise InputError(exc.message, path) from None
     return verdicts

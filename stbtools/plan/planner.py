@@ -36,6 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from stbtools.config import POSITIVE, SIGNED, Range, check_config
+from stbtools.io.documents import GraspRecord, OccupancyRecord, PlanDocument, SupportRecord
 from stbtools.io.scene import Scene
 from stbtools.optional import require
 from stbtools.plan.collision import CollisionChecker, Obstacle
@@ -234,48 +235,46 @@ class PlanResult:
     centre: np.ndarray | None = None
     obstacles: ObstacleVoxels | None = None
 
-    def to_dict(self, robot: Z1) -> dict:
-        """The JSON record written as ``plan.json`` (poses as 4x4 row-major lists)."""
+    def document(self, robot: Z1) -> PlanDocument:
+        """The record written as ``plan.json`` (poses as 4x4 row-major lists)."""
         base_to_camera = np.linalg.inv(robot.camera_to_base)
-        doc: dict[str, object] = {
-            "status": "planned" if self.trajectory is not None else "no_plan",
-            "reason": self.reason,
-            "cause": self.cause,
-            "target_id": self.target_id,
-            "timings_s": {k: round(v, 6) for k, v in self.timings_s.items()},
-            "collision_checks": self.checks,
-            "collision_check_s": round(self.check_s, 6),
-            "grasp_candidates_tried": self.candidates_tried,
-            "occupancy": {
-                "voxels": len(self.occupancy.voxels),
-                "observed_voxels": self.occupancy.observed,
-                "voxel_size_m": self.occupancy.voxel_size_m,
-                "margin_m": self.occupancy.margin_m,
-            },
-            "camera_to_base": _rounded(robot.camera_to_base, 12),
-            "opening_max_m": robot.gripper.opening_m,
-            "finger_length_m": robot.gripper.finger_length_m,
-            "joints": list(JOINTS),
-        }
-        if self.obstacles is not None:
-            doc["supports"] = [
-                {"name": s.name, "normal": list(s.normal), "offset": s.offset} for s in self.obstacles.supports
-            ]
-            doc["scene_cloud_pushed"] = self.obstacles.scene_pushed
-        if self.centre is not None:
-            doc["target_centre_base"] = _rounded(self.centre)
+        grasp = None
         if self.grasp is not None:
-            doc["grasp"] = {
-                "pose_base": _rounded(self.grasp.pose),
-                "pose_camera": _rounded(base_to_camera @ self.grasp.pose),
-                "opening_m": round(self.grasp.opening_m, 6),
-                "berry_width_m": round(self.grasp.width_m, 6),
-                "clearance_m": round(min(self.grasp.clearance_m, 1.0), 6),
-            }
-        if self.trajectory is not None:
-            doc["trajectory_rad"] = _rounded(self.trajectory, 12)
-            doc["pregrasp_index"] = self.pregrasp_index
-        return doc
+            grasp = GraspRecord(
+                pose_base=_rounded(self.grasp.pose),
+                pose_camera=_rounded(base_to_camera @ self.grasp.pose),
+                opening_m=round(self.grasp.opening_m, 6),
+                berry_width_m=round(self.grasp.width_m, 6),
+                clearance_m=round(min(self.grasp.clearance_m, 1.0), 6),
+            )
+        return PlanDocument(
+            status="planned" if self.trajectory is not None else "no_plan",
+            reason=self.reason,
+            cause=self.cause,
+            target_id=self.target_id,
+            timings_s={k: round(v, 6) for k, v in self.timings_s.items()},
+            collision_checks=self.checks,
+            collision_check_s=round(self.check_s, 6),
+            grasp_candidates_tried=self.candidates_tried,
+            occupancy=OccupancyRecord(
+                len(self.occupancy.voxels),
+                self.occupancy.observed,
+                self.occupancy.voxel_size_m,
+                self.occupancy.margin_m,
+            ),
+            camera_to_base=_rounded(robot.camera_to_base, 12),
+            opening_max_m=robot.gripper.opening_m,
+            finger_length_m=robot.gripper.finger_length_m,
+            joints=list(JOINTS),
+            supports=None
+            if self.obstacles is None
+            else [SupportRecord(s.name, list(s.normal), s.offset) for s in self.obstacles.supports],
+            scene_cloud_pushed=None if self.obstacles is None else self.obstacles.scene_pushed,
+            target_centre_base=None if self.centre is None else _rounded(self.centre),
+            grasp=grasp,
+            trajectory_rad=None if self.trajectory is None else _rounded(self.trajectory, 12),
+            pregrasp_index=None if self.trajectory is None else self.pregrasp_index,
+        )
 
 
 def make_robot(scene: Scene, config: PlanConfig) -> Z1:

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from stbtools.errors import InputError
-from stbtools.io.atomic import read_json
 from stbtools.io.clouds import read_npz
+from stbtools.io.documents import read_plan
 from stbtools.plan.collision import densify
 from stbtools.plan.robot import Z1, Gripper
 from stbtools.plan.world import find_scenes, load_world
@@ -27,22 +27,22 @@ def render_attempt(plan_file: str | Path, scenes: str | Path, path: str | Path, 
     obstacle voxels (berries blue, the scene cloud green), the TCP's path and the arm's collision
     shapes at the grasp, in mm about the target's true centre; the title gives the verdict."""
     plan_file = Path(plan_file)
-    plan = read_json(plan_file)
-    if not isinstance(plan, dict) or plan.get("status") != "planned":
+    plan = read_plan(plan_file)
+    if (plan.status != "planned" or plan.trajectory_rad is None or plan.grasp is None or plan.target_id is None
+            or plan.obstacles is None):  # fmt: skip
         raise InputError("not a planned attempt (no trajectory to draw)", plan_file)
     sources = {s.name: s for s in find_scenes(Path(scenes))}
-    if plan.get("scene") not in sources:
-        raise InputError(f"no scene {plan.get('scene')!r} in {scenes}", plan_file)
-    world = load_world(sources[plan["scene"]])
-    target = int(plan["target_id"])
-    verdict = plan.get("verdict", {})
-    robot = Z1(Gripper(opening_m=float(plan["grasp"]["opening_m"]), finger_length_m=float(plan["finger_length_m"])),
-               world.camera_to_base)  # fmt: skip
-    trajectory = np.asarray(plan["trajectory_rad"], np.float64)
+    if plan.scene not in sources:
+        raise InputError(f"no scene {plan.scene!r} in {scenes}", plan_file)
+    world = load_world(sources[plan.scene])
+    target = plan.target_id
+    verdict = plan.verdict
+    robot = Z1(Gripper(opening_m=plan.grasp.opening_m, finger_length_m=plan.finger_length_m), world.camera_to_base)
+    trajectory = np.asarray(plan.trajectory_rad, np.float64)
     centre = world.centre_base(target)
-    obstacles = read_npz(plan_file.parent / plan["obstacles"]["file"])
+    obstacles = read_npz(plan_file.parent / plan.obstacles.file)
     voxel = float(np.asarray(obstacles["voxel_size_m"]).reshape(-1)[0])
-    hit = set(verdict.get("hit_ids", []))
+    hit = set(verdict.hit_ids if verdict else ())
     tcp = np.array([robot.tcp_pose(q)[:3, 3] for q in densify(trajectory, 0.02)])
     shapes = _shape_points(robot, trajectory[-1])
     figure = _figure(10.0 * size, 4.8 * size, layout="constrained")
@@ -69,12 +69,12 @@ def render_attempt(plan_file: str | Path, scenes: str | Path, path: str | Path, 
         ax.set_xlabel("mm", fontsize=9)
         ax.tick_params(labelsize=8)
         ax.grid(alpha=0.2)
-    outcome = "success" if verdict.get("success") else f"failed: {verdict.get('cause', '?')}"
+    outcome = "success" if verdict and verdict.success else f"failed: {verdict.cause if verdict else '?'}"
     if hit:
         outcome += f"; hit berr{'y' if len(hit) == 1 else 'ies'} {', '.join(map(str, sorted(hit)))}"
-    if verdict.get("plant_parts"):
-        outcome += f"; touched {', '.join(verdict['plant_parts'])}"
-    figure.suptitle(f"{plan['scene']} / {plan.get('condition', '?')} / berry {target}: {outcome}", fontsize=11)
+    if verdict and verdict.plant_parts:
+        outcome += f"; touched {', '.join(verdict.plant_parts)}"
+    figure.suptitle(f"{plan.scene} / {plan.condition or '?'} / berry {target}: {outcome}", fontsize=11)
     _save(figure, Path(path), tight=False)
 
 

@@ -10,16 +10,26 @@ A scene without a ripe berry gets a plan saying so.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import to_dict
 from stbtools.errors import InputError
-from stbtools.io.atomic import read_json, write_json
+from stbtools.io.documents import (
+    PLAN_FILE,
+    SUMMARY_FILE,
+    PlanRow,
+    PlanSummary,
+    read_plan,
+    write_plan,
+    write_plan_summary,
+)
 from stbtools.io.scene import SCENE_FILES, read_scene, scene_file, scene_sources
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
+from stbtools.stage import StageRun
 
-SUMMARY = "summary.json"
+OCCUPANCY_FILE = "occupancy.npz"
 
 
 def scene_files(path: Path) -> tuple[list[Path], bool]:
@@ -44,40 +54,33 @@ def plan_folder(
     *,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> list[Outcome]:
+) -> StageRun[PlanSummary]:
     """Plan a grasp of the nearest ripe berry of every scene of ``src`` (see the module docstring)."""
     src = Path(src)
     files, single = scene_files(src)
     if single:
         read_scene(files[0])  # a bad single file fails here, with its name, before any output
-    output = OutputFolder(out, "plan", to_dict(config), overwrite, inputs=(src,), summaries=(SUMMARY,))
+    output = OutputFolder(out, "plan", to_dict(config), overwrite, inputs=(src,), summaries=(SUMMARY_FILE,))
 
     def process(sample: Sample) -> list[str]:
         scene = read_scene(sample.inputs[0])
         prefix = "" if single else f"{sample.id}/"
         result = plan_scene(scene, config)
-        result.occupancy.save(output.root / f"{prefix}occupancy.npz")
-        doc = result.to_dict(make_robot(scene, config)) | {
-            "scene": str(sample.inputs[0]),
-            "occupancy_file": "occupancy.npz",
-        }
-        write_json(output.root / f"{prefix}plan.json", doc)
-        return [f"{prefix}occupancy.npz", f"{prefix}plan.json"]
+        result.occupancy.save(output.root / f"{prefix}{OCCUPANCY_FILE}")
+        plan = replace(
+            result.document(make_robot(scene, config)), scene=str(sample.inputs[0]), occupancy_file=OCCUPANCY_FILE
+        )
+        write_plan(output.root / f"{prefix}{PLAN_FILE}", plan)
+        return [f"{prefix}{OCCUPANCY_FILE}", f"{prefix}{PLAN_FILE}"]
 
     samples = [Sample(f.parent.name, (f, *scene_sources(f))) for f in files]
     outcomes = run_batch(samples, process, output, on_outcome)
     rows = []
     for outcome in outcomes:
         if outcome.status != "failed":
-            plan = read_json(output.root / ("" if single else outcome.sample) / "plan.json")
-            rows.append(
-                {
-                    "frame": outcome.sample,
-                    "status": plan["status"],
-                    "target_id": plan["target_id"],
-                    "waypoints": len(plan.get("trajectory_rad", [])),
-                    "reason": plan["reason"],
-                }
-            )
-    write_json(output.root / SUMMARY, {"planned": sum(r["status"] == "planned" for r in rows), "per_frame": rows})
-    return outcomes
+            plan = read_plan(output.root / ("" if single else outcome.sample) / PLAN_FILE)
+            waypoints = len(plan.trajectory_rad or [])
+            rows.append(PlanRow(outcome.sample, plan.status, plan.target_id, waypoints, plan.reason))
+    summary = PlanSummary(sum(r.status == "planned" for r in rows), rows)
+    write_plan_summary(output.root / SUMMARY_FILE, summary)
+    return StageRun(outcomes, summary)

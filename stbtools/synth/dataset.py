@@ -34,12 +34,14 @@ from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import farthest_point_sample, transform_points
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import CompletionPair, read_pair, write_pair
+from stbtools.io.documents import DATASET_FILE, SynthDataset, write_synth_dataset
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.masks import write_id_masks
 from stbtools.io.truth import read_scene_truth, write_scene_truth
 from stbtools.metrics import nearest_distances
 from stbtools.optional import require
 from stbtools.segment import extract_instances, kept_cloud
+from stbtools.stage import StageRun
 from stbtools.synth.render import Render, render
 from stbtools.synth.scene import Scene, SceneConfig, check_scene_config, sample_scene
 from stbtools.synth.sensor import SensorConfig, simulate_depth
@@ -326,7 +328,7 @@ def synthesize_folder(
     *,
     overwrite: bool = False,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> list[Outcome]:
+) -> StageRun[SynthDataset]:
     """Generate ``config.count`` seeded scenes into ``out`` (see the module docstring for the layout).
 
     Every configuration problem (impossible ranges, a camera that could be inside a berry, a bad
@@ -350,11 +352,12 @@ def synthesize_folder(
         return write_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
 
     outcomes = run_batch(samples, process, output, on_outcome)
-    write_summary(root, [o.sample for o in outcomes if o.status != "failed"], to_dict(config))
-    return outcomes
+    return StageRun(
+        outcomes, write_summary(root, [o.sample for o in outcomes if o.status != "failed"], to_dict(config))
+    )
 
 
-def write_summary(root: Path, frames: list[str], settings: dict) -> None:
+def write_summary(root: Path, frames: list[str], settings: dict) -> SynthDataset:
     """Merge the per-scene COCO files into ``coco.json`` and write ``dataset.json``: seed,
     config, counts and the pairs of each split."""
     images: list[dict] = []
@@ -376,7 +379,9 @@ def write_summary(root: Path, frames: list[str], settings: dict) -> None:
     counts["pairs"] = sum(len(p) for p in pairs.values())
     counts |= {f"pairs_{s}": len(p) for s, p in pairs.items()}
     write_json(root / "coco.json", {"images": images, "annotations": annotations, "categories": COCO_CATEGORIES})
-    write_json(root / "dataset.json", {**settings, "counts": counts, "splits": pairs})
+    dataset = SynthDataset(counts, pairs, settings)
+    write_synth_dataset(root / DATASET_FILE, dataset)
+    return dataset
 
 
 # --- realism: statistics of partial clouds, synthetic or real ----------------------------------

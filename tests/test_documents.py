@@ -1,0 +1,156 @@
+"""Every stage document of io/documents.py: written and read back it is the same object and the
+same bytes, a malformed one is one InputError naming the file and the field."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from stbtools.errors import InputError
+from stbtools.io import documents as d
+
+EYE = np.eye(4).tolist()
+VERDICT = d.Judgement(True, (2,), ("berry 2",), False, False, (), (), "", 0.0012, False, "off_centre")
+PLAN = d.PlanDocument(
+    status="planned",
+    reason="",
+    cause="",
+    target_id=3,
+    timings_s={"total": 0.5},
+    collision_checks=12,
+    collision_check_s=0.01,
+    grasp_candidates_tried=2,
+    occupancy=d.OccupancyRecord(40, 30, 0.002, 0.0),
+    camera_to_base=EYE,
+    opening_max_m=0.065,
+    finger_length_m=0.05,
+    joints=["joint1"],
+    supports=[d.SupportRecord("floor", [0.0, 0.0, -1.0], 0.0)],
+    scene_cloud_pushed=False,
+    target_centre_base=[0.3, 0.0, 0.2],
+    grasp=d.GraspRecord(EYE, EYE, 0.04, 0.03, 0.004),
+    trajectory_rad=[[0.0] * 6, [0.1] * 6],
+    pregrasp_index=0,
+    scene="000000",
+    condition="oracle",
+    obstacles=d.ObstaclesRecord("obstacles.npz", [1, 2], 5, 6, 7),
+    verdict=VERDICT,
+)
+NO_PLAN = d.PlanDocument("no_plan", "no ripe berry", "no_target", None, {}, 0, 0.0, 0, d.OccupancyRecord(0, 0, 0.002, 0.0),
+                         EYE, 0.065, 0.05, ["joint1"])  # fmt: skip
+ATTEMPT = d.Attempt(3, True, True, "", "off_centre", False, 12, 0.5, VERDICT)
+SCENE = d.SceneEvaluation("000000", 4, 3, 100, {"3": d.Reach(True, "", 4)},
+                          {"oracle": [ATTEMPT, d.Attempt(4, False, False, "no IK", "no_ik", False, 3, 0.1)]},
+                          {"oracle": 3, "partial": None})  # fmt: skip
+CONDITION = d.ConditionSummary(2, 1, 1, 0, 0, 1, 0, 0, 0, 0.5, 0.0, 0.0, 1.0, 0.5, 0.0, {"no_ik": 1}, 1, 0, 300.0, 0.6)
+METRICS_ROW = d.SampleMetrics("a", {"cd_l1_mm": 1.5, "fscore_1mm": 0.4, "n_points": 512})
+
+CASES = [
+    (d.read_plan, d.write_plan, PLAN),
+    (d.read_plan, d.write_plan, NO_PLAN),
+    (d.read_plan_summary, d.write_plan_summary, d.PlanSummary(1, [d.PlanRow("f", "planned", 3, 20, "")])),
+    (d.read_scene_evaluation, d.write_scene_evaluation, SCENE),
+    (
+        d.read_evaluate_summary,
+        d.write_evaluate_summary,
+        d.EvaluateSummary({"oracle": CONDITION}, {}, 1, [d.SceneFailure("000001", "no truth")], [SCENE]),
+    ),  # fmt: skip
+    (
+        d.read_run_summary,
+        d.write_run_summary,
+        d.RunSummary("/frames", "colour", "template", 1, [d.RunRow("f", 2, 1, 3, True, "")], [d.Failure("g", "bad")]),
+    ),  # fmt: skip
+    (d.read_sample_metrics, d.write_sample_metrics, METRICS_ROW),
+    (
+        d.read_metrics,
+        d.write_metrics,
+        d.MetricsSummary(
+            "template", 1, {"cd_l1_mm": d.Statistic(1.5, 1.5, 1.5)}, {"cd_l1_mm": "CD-L1"}, [METRICS_ROW], None
+        ),
+    ),  # fmt: skip
+    (d.read_qa_record, d.write_qa_record, d.QARecord("a", False, [], "a.npz", 0.001, 0.002, 0.9, 0.0, "origin")),
+    (
+        d.read_qa,
+        d.write_qa,
+        [d.QARecord("a", True, ["could not be checked: bad"]), d.QARecord("b", False, [], "b.npz")],
+    ),
+    (
+        d.read_alignment_record,
+        d.write_alignment_record,
+        d.AlignmentRecord("a", "a.ply", EYE, 1.0, 0.001, 0.002, 0.0, 0.1, "origin", "search", {"k": 1}, 0),
+    ),  # fmt: skip
+    (
+        d.read_decisions,
+        d.write_decisions,
+        d.Decisions("label-decisions", [d.Decision("a", "accept"), d.Decision("b", "fitted", EYE)]),
+    ),  # fmt: skip
+    (
+        d.read_changes,
+        d.write_changes,
+        d.Changes("decisions.json", [d.Change("a", "accept", True), d.Change("b", "fitted", True, 5.2)]),
+    ),
+    (d.read_synth_dataset, d.write_synth_dataset, d.SynthDataset({"pairs": 2}, {"train": ["p/a.npz"]}, {"seed": 0})),
+]
+
+
+@pytest.mark.parametrize("read, write, document", CASES, ids=lambda c: getattr(c, "__name__", ""))
+def test_a_document_round_trips_to_the_same_object_and_bytes(tmp_path, read, write, document):
+    path = tmp_path / "doc.json"
+    write(path, document)
+    again = read(path)
+    assert again == document
+    first = path.read_bytes()
+    write(path, again)
+    assert path.read_bytes() == first
+
+
+def test_optional_flat_and_rest_fields_keep_the_on_disk_layout(tmp_path):
+    d.write_plan(tmp_path / "p.json", NO_PLAN)
+    assert "grasp" not in json.loads((tmp_path / "p.json").read_text())  # absent, not null
+    assert json.loads((tmp_path / "p.json").read_text())["target_id"] is None  # a required field is written as null
+    d.write_scene_evaluation(tmp_path / "s.json", SCENE)
+    attempt = json.loads((tmp_path / "s.json").read_text())["conditions"]["oracle"][0]
+    assert attempt["hit_ids"] == [2] and attempt["cause"] == "off_centre" and "verdict" not in attempt
+    d.write_sample_metrics(tmp_path / "m.json", METRICS_ROW)
+    assert json.loads((tmp_path / "m.json").read_text()) == {
+        "sample": "a",
+        "cd_l1_mm": 1.5,
+        "fscore_1mm": 0.4,
+        "n_points": 512,
+    }
+    d.write_synth_dataset(tmp_path / "dataset.json", d.SynthDataset({"pairs": 2}, {}, {"seed": 7}))
+    assert json.loads((tmp_path / "dataset.json").read_text())["seed"] == 7
+    assert d.read_synth_dataset(tmp_path).config == {"seed": 7}  # the folder names its dataset.json
+
+
+@pytest.mark.parametrize(
+    "read, doc, message",
+    [
+        (d.read_plan_summary, [1], "expected a JSON object"),
+        (d.read_plan_summary, {"planned": 1}, "has no 'per_frame'"),
+        (d.read_plan_summary, {"planned": "1", "per_frame": []}, "planned must be int"),
+        (d.read_plan_summary, {"planned": True, "per_frame": []}, "planned must be int"),
+        (d.read_plan_summary, {"planned": 0, "per_frame": [{"frame": "f"}]}, r"per_frame\[0\] has no 'status'"),
+        (d.read_sample_metrics, {"sample": "a", "cd_l1_mm": "x"}, "cd_l1_mm must be a number"),
+        (d.read_qa, {"sample": "a"}, "must be a list"),
+        (
+            d.read_changes,
+            {"decisions": "d", "samples": [{"sample": "a", "decision": "accept", "decided": 1}]},
+            r"samples\[0\].decided must be bool",
+        ),  # fmt: skip
+    ],
+)
+def test_a_malformed_document_is_one_input_error_naming_file_and_field(tmp_path, read, doc, message):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=message) as error:
+        read(path)
+    assert error.value.path == path
+
+
+def test_unknown_keys_are_ignored(tmp_path):
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps({"planned": 0, "per_frame": [], "added_later": 1}))
+    assert d.read_plan_summary(path) == d.PlanSummary(0, [])
