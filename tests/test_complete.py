@@ -105,8 +105,8 @@ def test_metrics_summary_keeps_samples_scored_by_an_earlier_release(tmp_path):
     (tmp_path / "b.metrics.json").write_text(
         json.dumps({"sample": "b", "cd_l1_mm": 3.0, "n_pred": 9})
     )  # no cd_l1_fps_mm
-    summary = summarise_metrics(tmp_path, "mirror", ["a", "b"])["summary"]
-    assert set(summary) == {"cd_l1_mm"} and summary["cd_l1_mm"]["mean"] == 2.0
+    metrics = summarise_metrics(tmp_path, "mirror", ["a", "b"])
+    assert metrics is not None and set(metrics.summary) == {"cd_l1_mm"} and metrics.summary["cd_l1_mm"].mean == 2.0
 
 
 def test_published_test_pairs_baselines(seed_data, tmp_path):

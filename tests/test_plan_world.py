@@ -16,8 +16,8 @@ from typer.testing import CliRunner
 coal = pytest.importorskip("coal")
 pytest.importorskip("pxr")
 
-from stbtools.io.documents import as_json_value
 from stbtools.cli.main import app
+from stbtools.io.documents import as_json_value
 from stbtools.io.scene import Berry, Scene
 from stbtools.io.truth import read_synth_truth
 from stbtools.plan.collision import mesh_shape
