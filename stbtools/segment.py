@@ -296,20 +296,38 @@ def perceive(frame: Frame, detections: list[Instance], config: SegmentConfig = S
     mask. Camera frame, metres."""
     denoised = denoise_frame(frame, config.denoise)
     result = extract_instances(denoised, detections, config)
-    pixels = denoised.pixels()
-    berry = np.zeros(denoised.depth_m.size, bool)
+    centroids = [kept_cloud(i).points.mean(axis=0) for i in result.instances]
+    near = _near_pixels(denoised, centroids, config.scene_crop_m)
     for det in detections:
-        berry |= _checked_mask(det, denoised.depth_m.shape).ravel()
-    scene_cloud = denoised.cloud(pixels[~berry[pixels]])
-    if result.instances and len(scene_cloud):
-        centroids = np.array([kept_cloud(i).points.mean(axis=0) for i in result.instances])
-        near = np.zeros(len(scene_cloud), bool)
-        for centroid in centroids:  # a few berries: one pass each beats building a tree
-            near |= np.sum((scene_cloud.points - centroid) ** 2, axis=1) <= config.scene_crop_m**2
-        scene_cloud = scene_cloud.select(near)
-    else:
-        scene_cloud = scene_cloud.select(np.zeros(len(scene_cloud), bool))
-    return replace(result, scene_cloud=scene_cloud)
+        near &= ~_checked_mask(det, near.shape)
+    pixels = np.flatnonzero(near)
+    points = denoised.camera.backproject(denoised.depth_m, pixels)
+    within = np.zeros(len(pixels), bool)
+    for centroid in centroids:  # a few berries: one pass each beats building a tree
+        within |= np.sum((points - centroid) ** 2, axis=1) <= config.scene_crop_m**2
+    return replace(result, scene_cloud=denoised.cloud(pixels[within]))
+
+
+def _near_pixels(scene: DenoisedFrame, centroids: list[np.ndarray], radius_m: float) -> np.ndarray:
+    """(h, w) bool: the kept pixels inside the image box of each sphere of ``radius_m`` about a
+    centroid (camera frame): every pixel whose point can lie within ``radius_m`` of one, and few
+    others, so that only those are back-projected."""
+    depth, camera = scene.depth_m, scene.camera
+    h, w = depth.shape
+    near = np.zeros((h, w), bool)
+    for x, y, z in centroids:
+        if z - radius_m <= 0:  # the sphere reaches the camera: anything in view may be near
+            near |= depth > 0
+            continue
+        z_near, z_far = z - radius_m, z + radius_m
+        spans = []
+        for centre, focal, principal, size in ((x, camera.fx, camera.cx, w), (y, camera.fy, camera.cy, h)):
+            low = min((centre - radius_m) / z_near, (centre - radius_m) / z_far) * focal + principal
+            high = max((centre + radius_m) / z_near, (centre + radius_m) / z_far) * focal + principal
+            spans.append(slice(int(np.clip(np.floor(low), 0, size)), int(np.clip(np.ceil(high) + 1, 0, size))))
+        box = depth[spans[1], spans[0]]
+        near[spans[1], spans[0]] |= (box >= z_near) & (box <= z_far)
+    return near
 
 
 def _checked_mask(det: Instance, shape: tuple[int, int]) -> np.ndarray:
@@ -324,9 +342,10 @@ def _checked_mask(det: Instance, shape: tuple[int, int]) -> np.ndarray:
 
 
 def _mask_pixels(scene: DenoisedFrame, mask: np.ndarray) -> np.ndarray:
-    """Row-major indices of the kept pixels under ``mask`` (no rim filters)."""
-    pixels = scene.pixels()
-    return pixels[mask.ravel()[pixels]]
+    """Row-major indices of the kept pixels under ``mask`` (no rim filters), found in its box."""
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+    r, c = np.nonzero(mask[y : y + h, x : x + w] & (scene.depth_m[y : y + h, x : x + w] > 0))
+    return (r + y) * mask.shape[1] + (c + x)
 
 
 def kept_cloud(inst: Instance) -> Cloud:
