@@ -35,7 +35,7 @@ import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -44,37 +44,21 @@ from typing import Annotated
 from stbtools import __version__
 from stbtools.config import Range, check_config
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
-from stbtools.io.atomic import write_json
-from stbtools.io.paths import leaves_folder, name_problem
+from stbtools.io.atomic import TEMP_PREFIX, check_no_link, owned_tree, write_bytes
+from stbtools.io.batchlog import LOG, BatchLog, LogRecord, append_batch_log, read_batch_log
+from stbtools.io.manifest import MANIFEST, Manifest, Run, read_manifest, write_manifest
+from stbtools.io.paths import holds, leaves_folder, name_problem, same_file
 from stbtools.optional import require
 
-MANIFEST = "manifest.json"
-LOG = "batch-log.jsonl"
 DEBUG_ENV = "STBTOOLS_DEBUG"  # set by the CLI's --debug; inherited by worker processes
 
 
-def hash_files(paths: Iterable[Path]) -> str:
-    """sha256 over the names and bytes of ``paths``, in order."""
-    digest = hashlib.sha256()
-    for path in paths:
-        digest.update(os.fsencode(path.name) + b"\0")
-        try:
-            if not path.is_file():  # a FIFO or a device would block or never end
-                raise InputError("no such file" if not path.exists() else "not a regular file", path)
-            with open(path, "rb") as handle:
-                while chunk := handle.read(1 << 20):
-                    digest.update(chunk)
-        except OSError as exc:
-            raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
-    return digest.hexdigest()
-
-
-# Marks the inputs hash of :func:`hash_inputs`; logs of earlier releases hold :func:`hash_files`.
+# Starts every inputs hash (:func:`hash_inputs`), so that it cannot equal a plain file's sha256.
 _INPUTS_HASH = b"stbtools inputs: name and sha256 of each file\0"
 
 
 def _file_digest(path: Path) -> bytes:
-    """The sha256 of one input's bytes; :class:`InputError` as :func:`hash_files` gives."""
+    """The sha256 of one input's bytes; :class:`InputError` when it is missing or unreadable."""
     try:
         if not path.is_file():  # a FIFO or a device would block or never end
             raise InputError("no such file" if not path.exists() else "not a regular file", path)
@@ -84,12 +68,15 @@ def _file_digest(path: Path) -> bytes:
         raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
 
 
-def hash_inputs(paths: Iterable[Path], digests: dict[Path, bytes] | None = None) -> str:
+def hash_inputs(paths: Iterable[Path], digests: dict[Path, bytes] | None = None, key: str = "") -> str:
     """The hash of a sample's inputs that its log line records: sha256 over each input's name and
     the sha256 of its bytes, in order. ``digests`` keeps each file's digest, so that a file that
     every sample of a batch reads (a COCO file, a template, camera.json) is read and hashed once
-    per batch, not once per sample (which grew with the batch for a COCO file of every frame)."""
+    per batch, not once per sample (which grew with the batch for a COCO file of every frame).
+    ``key`` stands for inputs that are not files (a frame inside a recording)."""
     digest = hashlib.sha256(_INPUTS_HASH)
+    if key:
+        digest.update(b"key\0" + key.encode("utf-8", "surrogateescape") + b"\0")
     for path in paths:
         file_digest = None if digests is None else digests.get(path)
         if file_digest is None:
@@ -108,10 +95,12 @@ def hash_bytes(path: Path) -> str:
 
 @dataclass(frozen=True)
 class Sample:
-    """One unit of work: its id, and the files it is made from (hashed for resume)."""
+    """One unit of work: its id, and the files it is made from (hashed for resume); ``key``
+    stands for what it is made from that is no file of its own (a recording's fingerprint)."""
 
     id: str
     inputs: tuple[Path, ...]
+    key: str = ""
 
 
 @dataclass(frozen=True)
@@ -170,13 +159,22 @@ def execution(config: ExecutionConfig) -> Iterator[ExecutionConfig]:
 
 
 class OutputFolder:
-    """An output folder tied to one stage and config. Opening it creates or checks the manifest.
+    """An output folder tied to one stage and config: a tree stbtools owns (docs/formats.md,
+    "Output folders, names and paths").
 
-    ``inputs`` are the stage's sources (files or folders): a folder that is one of them, or holds
-    one, is refused, so that nothing a stage reads can be replaced or deleted by it. With
-    ``overwrite`` the results of an earlier run of the same stage are deleted first: the files its
-    log lists, its ``summaries`` (files written beside the samples, e.g. ``metrics.json``), the log
-    and the manifest; nothing else is touched, and a folder of another stage is refused.
+    Making one only checks, and writes nothing: a folder of another stage, another config (unless
+    ``overwrite``), or one not empty and holding no manifest is refused; so is one that is one of
+    ``inputs`` (the stage's sources, files or folders) or holds one, judged by device and inode.
+    Entering it (``with``; :func:`run_batch` does) creates the folder and takes the OS lock, and
+    :meth:`begin` (called before the first sample) clears an earlier run with ``overwrite`` and
+    writes the manifest. Leaving it records the run's end and releases the lock; a run that ends
+    in an error before any sample was recorded leaves the folder as it found it.
+
+    ``overwrite`` deletes what an earlier run of this stage wrote: the files its log lists, its
+    ``summaries`` (files written beside the samples, e.g. ``metrics.json``), the log and the
+    manifest, and the folders that this leaves empty; nothing else. Every one is checked first
+    (no link on the way, a regular file or nothing), so it deletes all or nothing, and the
+    manifest goes last, so an interrupted one can be run again.
     """
 
     def __init__(
@@ -192,141 +190,205 @@ class OutputFolder:
         self.stage = stage
         # As the manifest will hold it (tuples become lists), so that a resume compares like with like.
         self.config = json.loads(json.dumps(config))
+        self.overwrite = overwrite
+        self.inputs = tuple(inputs)
         self.summaries = tuple(summaries)
-        manifest_path = self.root / MANIFEST
+        self._depth = 0
+        self._lock: _FolderLock | None = None
+        self._created: list[Path] = []  # the folders that entering made, deepest first
+        self._before: bytes | None = None  # the manifest as it was on entering
+        self._begun = False
+        self._cleared = False  # an earlier run's results deleted (by overwrite): nothing to restore
+        self._recorded = 0
+        self._inspect()
+
+    def _inspect(self) -> None:
+        """The checks of the class docstring; sets ``manifest`` and ``log`` as found (None and an
+        empty log for a new folder)."""
         if self.root.exists() and not self.root.is_dir():
             raise OutputConflictError("output exists and is not a folder", self.root)
-        inputs = tuple(inputs)
-        refuse_inputs_inside(self.root, inputs)
-        self._lock = _FolderLock(self.root)
+        refuse_inputs_inside(self.root, self.inputs)
+        self.manifest: Manifest | None = None
+        self._take_log(BatchLog())
+        if not self.root.exists():
+            return
         try:
-            try:
-                holds_files = any(self.root.iterdir())
-            except OSError as exc:
-                raise OutputConflictError(f"cannot read the output folder: {exc.strerror or exc}", self.root) from None
-            if manifest_path.exists():
-                self._check_stage(manifest_path)
-                if overwrite:
-                    self._clear()
-                else:
-                    self._check_config(manifest_path)
-                    _remove_temporaries(self.root)
-            elif holds_files:
+            holds_files = any(self.root.iterdir())
+        except OSError as exc:
+            raise OutputConflictError(f"cannot read the output folder: {exc.strerror or exc}", self.root) from None
+        manifest_path = self.root / MANIFEST
+        if not os.path.lexists(manifest_path):
+            if holds_files:
                 raise OutputConflictError(
                     "output folder is not empty and holds no stbtools manifest; choose an empty folder", self.root
                 )
-            run = {
-                "started": _now(),
-                "ended": None,
-                "command": [Path(sys.argv[0]).name, *sys.argv[1:]],
-                "inputs": [str(Path(source).resolve()) for source in inputs],  # what the report looks up
-                **provenance(),
-            }
-            if manifest_path.exists():
-                self.manifest = self._manifest(manifest_path)
-                self.manifest["runs"] = [*self.manifest.get("runs", []), run][
-                    -20:
-                ]  # the latest runs; a resumed batch has several
-            else:
-                self.manifest = {
-                    "tool": "stbtools",
-                    "version": __version__,
-                    "stage": stage,
-                    "config": self.config,
-                    "command": run["command"],
-                    "runs": [run],
-                }
-            try:
-                write_json(manifest_path, self.manifest)
-            except OSError as exc:
+            return
+        try:
+            self.manifest = read_manifest(manifest_path)
+        except InputError as exc:
+            raise OutputConflictError(
+                f"unreadable manifest ({exc.message}); remove the folder or choose another", manifest_path
+            ) from None
+        if self.manifest.stage != self.stage:
+            raise OutputConflictError(
+                f"holds results of stage '{self.manifest.stage}', not '{self.stage}' (even --overwrite replaces only "
+                "this stage's results); use another folder",
+                self.root,
+            )
+        if not self.overwrite:
+            old = self.manifest.config
+            changed = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in self.config.items() if old.get(k) != v]
+            if changed:
                 raise OutputConflictError(
-                    f"cannot write to the output folder: {exc.strerror or exc}", self.root
+                    f"holds results made with another config ({'; '.join(changed)}); use --overwrite or another folder",
+                    self.root,
+                )
+        if os.path.lexists(self.root / LOG):
+            try:
+                self._take_log(read_batch_log(self.root / LOG))
+            except InputError as exc:
+                raise OutputConflictError(
+                    f"unreadable batch log ({exc.message}); remove the folder or choose another", self.root / LOG
                 ) from None
-        except BaseException:
-            self._lock.close()  # a refused folder is not kept locked
-            raise
-        self.records = self._read_log()
+
+    def _take_log(self, log: BatchLog) -> None:
+        self.records: dict[str, LogRecord] = log.latest()
+        """The last log record of each sample (empty once ``overwrite`` has cleared the folder)."""
+        self.written = log.written()
+        """Every file a log line lists: what stbtools wrote here."""
+        self._torn = log.torn
 
     def __getstate__(self) -> dict:
         # Sent to Dask workers with a stage's closure: the lock stays with the process that holds it.
         return {k: v for k, v in self.__dict__.items() if k != "_lock"}
 
-    def close(self) -> None:
-        """Record the end of this run in the manifest (run times are kept out of every output that
-        is compared byte for byte) and let other processes write here again."""
-        self.manifest["runs"][-1]["ended"] = _now()
-        write_json(self.root / MANIFEST, self.manifest)
-        if hasattr(self, "_lock"):
-            self._lock.close()
+    def __enter__(self) -> OutputFolder:
+        if self._depth == 0:
+            missing = [p for p in (self.root, *self.root.absolute().parents) if not p.exists()]
+            self._lock = _FolderLock(self.root)
+            self._created = [p for p in missing if p.is_dir()]
+            try:
+                self._inspect()  # again, under the lock: another process may have written meanwhile
+                manifest_path = self.root / MANIFEST
+                self._before = manifest_path.read_bytes() if self.manifest is not None else None
+            except BaseException:
+                self._release()
+                raise
+        self._depth += 1
+        return self
 
-    def _manifest(self, path: Path) -> dict:
+    def __exit__(self, kind, error, trace) -> None:
+        self._depth -= 1
+        if self._depth:
+            return
         try:
-            manifest = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise OutputConflictError(
-                f"unreadable manifest ({exc}); remove the folder or choose another", path
-            ) from None
-        if not isinstance(manifest, dict) or not isinstance(manifest.get("config", {}), dict):
-            raise OutputConflictError("not an stbtools manifest; remove the folder or choose another", path)
-        return manifest
+            if self._begun and error is not None and not self._recorded and not self._cleared:
+                self._restore()
+            elif self._begun:
+                self._write_manifest(self._manifest().ended(_now()))
+        finally:
+            self._release()
 
-    def _check_stage(self, path: Path) -> None:
-        stage = self._manifest(path).get("stage")
-        if stage != self.stage:
-            raise OutputConflictError(
-                f"holds results of stage '{stage}', not '{self.stage}' (even --overwrite replaces only this "
-                "stage's results); use another folder",
-                self.root,
-            )
+    def _manifest(self) -> Manifest:
+        assert self.manifest is not None
+        return self.manifest
 
-    def _check_config(self, path: Path) -> None:
-        old = self._manifest(path).get("config", {})
-        changed = [f"{k} {old.get(k)!r} -> {v!r}" for k, v in self.config.items() if old.get(k) != v]
-        if changed:
-            raise OutputConflictError(
-                f"holds results made with another config ({'; '.join(changed)}); use --overwrite or another folder",
-                self.root,
-            )
+    def begin(self) -> None:
+        """Start the run (once): clear the folder with ``overwrite``, remove what a killed run
+        left, and write the manifest with this run. Called before the first sample."""
+        if self._begun:
+            return
+        if self._depth == 0:
+            raise RuntimeError("OutputFolder.begin outside its with block")
+        if self.overwrite and self.manifest is not None:
+            self._clear()
+            self.manifest, self._cleared = None, True
+            self._take_log(BatchLog())
+        _remove_temporaries(self.root)
+        if self._torn:  # a line cut short by a killed run: the next append starts a clean line
+            log = self.root / LOG
+            os.truncate(log, log.stat().st_size - self._torn)
+            self._torn = 0
+        run = Run(
+            _now(),
+            None,
+            (Path(sys.argv[0]).name, *sys.argv[1:]),
+            tuple(str(Path(source).resolve()) for source in self.inputs),  # what the report looks up
+            provenance(),
+        )
+        if self.manifest is None:
+            self.manifest = Manifest(self.stage, self.config, __version__, run.command, (), "stbtools")
+        self._write_manifest(self.manifest.with_run(run))
+        self._begun = True
+
+    def _write_manifest(self, manifest: Manifest) -> None:
+        try:
+            write_manifest(self.root / MANIFEST, manifest)
+        except OSError as exc:
+            raise OutputConflictError(f"cannot write to the output folder: {exc.strerror or exc}", self.root) from None
+        self.manifest = manifest
+
+    def _restore(self) -> None:
+        """Put the manifest back as it was (or remove it and the folders entering made)."""
+        manifest_path = self.root / MANIFEST
+        if self._before is None:
+            manifest_path.unlink(missing_ok=True)
+        else:
+            write_bytes(manifest_path, self._before)
+        _remove_temporaries(self.root)
+
+    def _release(self) -> None:
+        for folder in self._created:  # deepest first; only folders that are still empty
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        self._created = []
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
     def _clear(self) -> None:
-        """Delete what an earlier run of this stage wrote here (see the class docstring), and the
-        folders that this leaves empty."""
-        written = {out for record in self._read_log().values() for out in record.get("outputs", ())}
-        written |= {*self.summaries, LOG, MANIFEST}
-        for name in sorted(written):
-            path = self.root / name
-            if not leaves_folder(name) and path.is_file():
-                path.unlink()
-        _remove_temporaries(self.root)
-        for folder in sorted((p for p in self.root.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
-            if not any(folder.iterdir()):
-                folder.rmdir()
-
-    def _read_log(self) -> dict[str, dict]:
-        records: dict[str, dict] = {}
-        path = self.root / LOG
-        try:
-            text = path.read_text()
-        except FileNotFoundError:
-            return records
-        if text and not text.endswith("\n"):
-            # A line cut short by a killed run: drop it, so that the next append starts a clean line.
-            text = text[: text.rfind("\n") + 1]
-            os.truncate(path, len(text.encode()))
-        for line in text.splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
+        """Delete what an earlier run of this stage wrote here (see the class docstring), after
+        checking that every one of them can go."""
+        written = sorted(self.written | set(self.summaries) | {LOG})
+        doomed = []
+        for name in written:
+            if leaves_folder(name):
                 continue
-            if _well_formed(record):
-                records[record["sample"]] = record
-        return records
+            check_no_link(self.root, name)
+            path = self.root / name
+            if not os.path.lexists(path):
+                continue
+            if not path.is_file():
+                raise OutputConflictError(
+                    f"{name!r} is listed as written here but is not a file; --overwrite deletes nothing (move it away)",
+                    self.root,
+                )
+            if not os.access(path.parent, os.W_OK | os.X_OK):
+                raise OutputConflictError(
+                    f"cannot delete {name!r} (its folder is read-only); --overwrite deletes nothing", self.root
+                )
+            doomed.append(path)
+        for path in doomed:
+            try:
+                path.unlink(missing_ok=True)
+            except OSError as exc:  # checked above: a race; the manifest stays, so a rerun goes on
+                raise OutputConflictError(f"cannot delete: {exc.strerror or exc}; run again", path) from None
+            for folder in path.parents:  # the folders this leaves empty, never a user's own
+                if folder == self.root or not folder.is_relative_to(self.root):
+                    break
+                try:
+                    folder.rmdir()
+                except OSError:
+                    break
+        (self.root / MANIFEST).unlink(missing_ok=True)
 
     def check_inputs(self, samples: Sequence[Sample], hashes: dict[str, str]) -> None:
         """Refuse to mix results of other inputs into this folder."""
-        done = {k: r for k, r in self.records.items() if r["status"] == "done"}
+        done = {k: r for k, r in self.records.items() if r.status == "done"}
         for sample in samples:
-            if sample.id in done and done[sample.id]["inputs"] != hashes[sample.id]:
+            if sample.id in done and done[sample.id].inputs != hashes[sample.id]:
                 raise OutputConflictError(
                     f"holds a result for '{sample.id}' made from other inputs; use --overwrite or another folder",
                     self.root,
@@ -335,39 +397,41 @@ class OutputFolder:
             raise OutputConflictError("holds results of other inputs; use --overwrite or another folder", self.root)
 
     def is_done(self, sample: str, inputs_hash: str) -> bool:
-        """Whether ``sample`` is done with these inputs and every output it wrote is there, whole."""
+        """Whether ``sample`` is done with these inputs and every output it wrote is there, whole,
+        and not reached through a link."""
         record = self.records.get(sample)
-        if record is None or record["status"] != "done" or record["inputs"] != inputs_hash:
+        if record is None or record.status != "done" or record.inputs != inputs_hash:
             return False
-        sizes = record.get("sizes", {})  # logs written before sizes were recorded: existence only
-        for out in record["outputs"]:
+        for out in record.outputs:
+            path = self.root / out
             try:
-                size = (self.root / out).stat().st_size
-            except OSError:
+                check_no_link(self.root, out)
+                size = path.stat().st_size
+            except (OSError, OutputConflictError):
                 return False
-            if out in sizes and sizes[out] != size:
+            if out in record.sizes and record.sizes[out] != size:
                 return False
         return True
+
+    def owned(self) -> AbstractContextManager[list[str]]:
+        """The block in which samples write: see :func:`stbtools.io.atomic.owned_tree`."""
+        return owned_tree(self.root, self.written | set(self.summaries) | {MANIFEST, LOG})
 
     def record(self, sample: str, inputs_hash: str, outcome: Outcome) -> None:
         for out in outcome.outputs:
             if leaves_folder(out):
                 raise InputError(f"sample '{sample}' wrote {out!r}, outside the output folder", self.root)
-        entry: dict[str, object] = {
-            "sample": sample,
-            "status": outcome.status,
-            "inputs": inputs_hash,
-            "outputs": list(outcome.outputs),
-            "message": outcome.message,
-        }
+        sizes: dict[str, int] = {}
+        digests: dict[str, str] = {}
         if outcome.status == "done":
             # Sizes make resume's completeness check cheap; hashes let `dataset validate` find changes.
-            entry["sizes"] = {out: (self.root / out).stat().st_size for out in outcome.outputs}
-            entry["sha256"] = {out: hash_bytes(self.root / out) for out in outcome.outputs}
+            sizes = {out: (self.root / out).stat().st_size for out in outcome.outputs}
+            digests = {out: hash_bytes(self.root / out) for out in outcome.outputs}
+        entry = LogRecord(sample, outcome.status, inputs_hash, tuple(outcome.outputs), outcome.message, sizes, digests)
         self.records[sample] = entry
-        # One short append per sample: O_APPEND writes of this size are not interleaved or torn.
-        with open(self.root / LOG, "a") as log:
-            log.write(json.dumps(entry, sort_keys=True) + "\n")
+        self.written.update(entry.outputs)
+        append_batch_log(self.root / LOG, entry)
+        self._recorded += 1
 
 
 def _now() -> str:
@@ -419,26 +483,12 @@ def provenance() -> dict:
     return info
 
 
-def _well_formed(record: object) -> bool:
-    """Whether a log line is a record this module wrote (a hand-edited or foreign line is ignored)."""
-    return (
-        isinstance(record, dict)
-        and isinstance(record.get("sample"), str)
-        and isinstance(record.get("status"), str)
-        and isinstance(record.get("inputs"), str)
-        and isinstance(record.get("outputs", []), list)
-        and all(isinstance(o, str) for o in record.get("outputs", []))
-        and isinstance(record.get("sizes", {}), dict)
-    )
-
-
 def refuse_inputs_inside(root: Path, inputs: Iterable[str | Path]) -> None:
-    """:class:`OutputConflictError` when the output folder ``root`` is one of ``inputs`` or holds one."""
-    out = root.resolve()
+    """:class:`OutputConflictError` when the output folder ``root`` is one of ``inputs`` or holds
+    one, by device and inode (a symlinked path or a bind mount of an input is seen through)."""
     for source in inputs:
-        path = Path(source).resolve()
-        if path == out or path.is_relative_to(out):
-            what = "is the input" if path == out else f"holds the input {source}"
+        if holds(root, source):
+            what = "is the input" if same_file(root, source) else f"holds the input {source}"
             raise OutputConflictError(f"the output folder {what}; choose another folder", root)
 
 
@@ -471,9 +521,14 @@ class _FolderLock:
 
 
 def _remove_temporaries(root: Path) -> None:
-    """Delete what :func:`stbtools.io.atomic.atomic_write` leaves when a run is killed mid-write."""
-    for tmp in root.rglob(".*.tmp"):
-        tmp.unlink(missing_ok=True)
+    """Delete what :func:`stbtools.io.atomic.atomic_write` leaves when a run is killed mid-write:
+    its own temporaries (named with :data:`TEMP_PREFIX`), never a user's ``.*.tmp``, and never
+    below a link."""
+    for folder, _, files in os.walk(root):  # links to folders are not followed
+        for name in files:
+            path = Path(folder) / name
+            if name.startswith(TEMP_PREFIX) and not path.is_symlink() and path.is_file():
+                path.unlink(missing_ok=True)
 
 
 # --- running samples -----------------------------------------------------------------------------
@@ -510,12 +565,12 @@ def _run_one(process: Callable[[Sample], Sequence[str]], sample: Sample) -> tupl
     try:
         written = tuple(process(sample))
     except StbError as exc:
-        return "failed", (), str(exc)
+        return "failed", getattr(exc, "written", ()), str(exc)
     except Exception as exc:  # noqa: BLE001 - the batch goes on; the failure names the type
         if os.environ.get(DEBUG_ENV):
             traceback.print_exc()
         text = " ".join(str(exc).split())[:300]
-        return "failed", (), f"unexpected {type(exc).__name__}" + (f": {text}" if text else "")
+        return "failed", getattr(exc, "written", ()), f"unexpected {type(exc).__name__}" + (f": {text}" if text else "")
     return "done", written, f"{time.perf_counter() - start:.3f} s"
 
 
@@ -619,8 +674,20 @@ def _dask_results(process, samples: Sequence[Sample], address: str) -> Iterator[
             client.cancel(list(futures))
 
 
+def _in_tree(process: Callable[[Sample], Sequence[str]], tree: OutputFolder, sample: Sample) -> Sequence[str]:
+    """``process`` inside the owned tree of its output folder, wherever it runs. A failing sample's
+    error carries the files it wrote before failing (``written``), for the log to list: so that a
+    rerun may replace them and ``--overwrite`` deletes them."""
+    with tree.owned() as written:
+        try:
+            return process(sample)
+        except Exception as exc:
+            exc.written = tuple(written)  # type: ignore[attr-defined]
+            raise
+
+
 def run_batch(
-    samples: Sequence[Sample],
+    samples: Iterable[Sample],
     process: Callable[[Sample], Sequence[str]],
     output: OutputFolder,
     on_outcome: Callable[[Outcome], None] | None = None,
@@ -628,66 +695,100 @@ def run_batch(
 ) -> list[Outcome]:
     """Run ``process`` on every sample not already done; it returns the output paths it wrote,
     relative to the output folder. A sample raising :class:`StbError` is recorded as failed and the
-    batch goes on.
+    batch goes on. The folder is entered (``with output``) for the batch; a batch refused before
+    its first sample leaves it as it was. ``process`` writes inside the folder's owned tree
+    (:func:`stbtools.io.atomic.owned_tree`): a write through a link, or onto a file no stbtools run
+    wrote, fails that sample.
 
-    ``execution`` (default: the one set by :func:`execution`, else in this process) says where the
-    samples run; ``process`` must then depend only on its sample and write only its own outputs.
+    ``samples`` given as a sequence are checked as a whole first (two inputs making one sample,
+    results of other inputs in the folder) and run where ``execution`` (default: the one set by
+    :func:`execution`, else in this process) says; ``process`` must then depend only on its sample
+    and write only its own outputs. Samples given as another iterable (a recording read as it is
+    decoded) run one by one in this process as they come, and one whose inputs changed is redone.
     ``on_outcome`` is called in the main process as each sample finishes (when it has an
     ``expect(n)`` method, that hears the number of samples first: a progress bar's total); the
     returned outcomes are in the order of ``samples``.
     """
     report = on_outcome or (lambda outcome: None)
-    if hasattr(report, "expect"):
-        report.expect(len(samples))
-    execution = execution or _execution.get()
-    first: dict[str, Sample] = {}
-    for sample in samples:
-        if sample.id in first:
-            named = " and ".join(str(s.inputs[0]) if s.inputs else s.id for s in (first[sample.id], sample))
-            raise InputError(f"two inputs make the sample '{sample.id}': {named}; rename one or move it elsewhere")
-        first[sample.id] = sample
-    hashes = {}
-    outcomes: dict[str, Outcome] = {}
-    digests: dict[Path, bytes] = {}  # each input file hashed once, however many samples read it
-    for sample in samples:
-        try:
-            if (problem := name_problem(sample.id)) is not None:
-                raise InputError(
-                    f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None
-                )
-            hashes[sample.id] = hash_inputs(sample.inputs, digests)
-            record = output.records.get(sample.id)
-            if record is not None and record["status"] == "done" and record["inputs"] != hashes[sample.id]:
-                # Logs of earlier releases record hash_files: a sample whose inputs are unchanged
-                # keeps that hash, so that such a folder still resumes.
-                legacy = hash_files(sample.inputs)
-                if legacy == record["inputs"]:
-                    hashes[sample.id] = legacy
-        except StbError as exc:
-            hashes[sample.id] = ""
-            outcomes[sample.id] = Outcome(sample.id, "failed", message=str(exc))
-    output.check_inputs([s for s in samples if hashes[s.id]], hashes)
-    for outcome in outcomes.values():
-        report(outcome)
-    todo = []
-    for sample in samples:
-        if sample.id in outcomes:
-            continue
-        if output.is_done(sample.id, hashes[sample.id]):
-            outcomes[sample.id] = Outcome(sample.id, "skipped", tuple(output.records[sample.id]["outputs"]))
-            report(outcomes[sample.id])
-        else:
-            todo.append(sample)
-    try:
+    guarded = functools.partial(_in_tree, process, output)
+    with output:
+        if not isinstance(samples, Sequence):
+            return _run_stream(samples, guarded, output, report)
+        if hasattr(report, "expect"):
+            report.expect(len(samples))
+        execution = execution or _execution.get()
+        first: dict[str, Sample] = {}
+        for sample in samples:
+            if sample.id in first:
+                named = " and ".join(str(s.inputs[0]) if s.inputs else s.id for s in (first[sample.id], sample))
+                raise InputError(f"two inputs make the sample '{sample.id}': {named}; rename one or move it elsewhere")
+            first[sample.id] = sample
+        hashes = {}
+        outcomes: dict[str, Outcome] = {}
+        digests: dict[Path, bytes] = {}  # each input file hashed once, however many samples read it
+        for sample in samples:
+            try:
+                hashes[sample.id] = _sample_hash(sample, digests)
+            except StbError as exc:
+                hashes[sample.id] = ""
+                outcomes[sample.id] = Outcome(sample.id, "failed", message=str(exc))
+        if not output.overwrite:
+            output.check_inputs([s for s in samples if hashes[s.id]], hashes)
+        output.begin()
+        for outcome in outcomes.values():
+            report(outcome)
+        todo = []
+        for sample in samples:
+            if sample.id in outcomes:
+                continue
+            if output.is_done(sample.id, hashes[sample.id]):
+                outcomes[sample.id] = Outcome(sample.id, "skipped", output.records[sample.id].outputs)
+                report(outcomes[sample.id])
+            else:
+                todo.append(sample)
         if execution.dask_scheduler:
-            results = _dask_results(process, todo, execution.dask_scheduler)
+            results = _dask_results(guarded, todo, execution.dask_scheduler)
         else:
-            results = _local_results(process, todo, execution.workers)
+            results = _local_results(guarded, todo, execution.workers)
         for sample, (status, written, message) in results:
             outcome = Outcome(sample.id, status, written, message)
             output.record(sample.id, hashes[sample.id], outcome)
             outcomes[sample.id] = outcome
             report(outcome)
-    finally:
-        output.close()
     return [outcomes[s.id] for s in samples]
+
+
+def _sample_hash(sample: Sample, digests: dict[Path, bytes]) -> str:
+    """The inputs hash of a sample whose id can name an output; :class:`StbError` otherwise."""
+    if (problem := name_problem(sample.id)) is not None:
+        raise InputError(
+            f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None
+        )
+    return hash_inputs(sample.inputs, digests, sample.key)
+
+
+def _run_stream(
+    samples: Iterable[Sample], process: Callable[[Sample], Sequence[str]], output: OutputFolder, report
+) -> list[Outcome]:
+    output.begin()
+    outcomes: list[Outcome] = []
+    seen: set[str] = set()
+    digests: dict[Path, bytes] = {}
+    for sample in samples:
+        try:
+            if sample.id in seen:
+                raise InputError(f"two inputs make the sample '{sample.id}'; the first is kept")
+            inputs = _sample_hash(sample, digests)
+        except StbError as exc:
+            outcome = Outcome(sample.id, "failed", message=str(exc))
+        else:
+            seen.add(sample.id)
+            if output.is_done(sample.id, inputs):
+                outcome = Outcome(sample.id, "skipped", output.records[sample.id].outputs)
+            else:
+                status, written, message = _run_one(process, sample)
+                outcome = Outcome(sample.id, status, written, message)
+                output.record(sample.id, inputs, outcome)
+        outcomes.append(outcome)
+        report(outcome)
+    return outcomes

@@ -237,11 +237,13 @@ def test_a_file_as_output_folder_and_a_read_only_folder_are_one_line(tmp_path):
 
 
 def test_a_second_writer_is_refused_while_the_first_holds_the_folder(tmp_path):
-    out = OutputFolder(tmp_path / "out", "square", {})
-    with pytest.raises(OutputConflictError, match="another stbtools process is writing"):
-        OutputFolder(tmp_path / "out", "square", {})
-    out.close()
-    OutputFolder(tmp_path / "out", "square", {}).close()  # released
+    with OutputFolder(tmp_path / "out", "square", {}) as out:
+        out.begin()
+        with pytest.raises(OutputConflictError, match="another stbtools process is writing"):
+            with OutputFolder(tmp_path / "out", "square", {}):
+                pass
+    with OutputFolder(tmp_path / "out", "square", {}):  # released
+        pass
 
 
 def test_an_unexpected_error_in_a_sample_fails_that_sample_only(tmp_path):

@@ -4,7 +4,6 @@ imports a command does not use stay out of it."""
 
 from __future__ import annotations
 
-import json
 import struct
 import subprocess
 import sys
@@ -19,9 +18,9 @@ from typer.testing import CliRunner
 import stbtools.batch
 import stbtools.io.images
 from stbtools.annotate import check_pair
-from stbtools.batch import LOG, OutputFolder, Sample, hash_files, hash_inputs, run_batch
+from stbtools.batch import OutputFolder, Sample, hash_inputs, run_batch
 from stbtools.cli.main import app
-from stbtools.errors import InputError, OutputConflictError
+from stbtools.errors import InputError
 from stbtools.geometry import farthest_point_sample
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import chamfer_l1, chamfer_l2, fscore, nearest_distances, score_completion
@@ -76,29 +75,6 @@ def test_the_inputs_hash_covers_names_and_bytes_in_order(tmp_path):
     assert hash_inputs([a, c]) != hash_inputs([a, b])  # the name counts
     with pytest.raises(InputError, match="no such file"):
         hash_inputs([tmp_path / "missing"])
-
-
-def test_a_log_of_an_earlier_release_still_resumes(tmp_path):
-    samples, _ = _samples(tmp_path, 3)
-    calls: list[str] = []
-    out = OutputFolder(tmp_path / "out", "test", {})
-    run_batch(samples, _process(out.root, calls), out)
-    # Rewrite the log as releases before hash_inputs wrote it: hash_files of the inputs.
-    log = tmp_path / "out" / LOG
-    records = [json.loads(line) for line in log.read_text().splitlines()]
-    by_id = {s.id: s for s in samples}
-    for record in records:
-        record["inputs"] = hash_files(by_id[record["sample"]].inputs)
-    log.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
-    calls.clear()
-    out = OutputFolder(tmp_path / "out", "test", {})
-    outcomes = run_batch(samples, _process(out.root, calls), out)
-    assert [o.status for o in outcomes] == ["skipped"] * 3 and calls == []
-    # ... and a changed input is still told apart.
-    samples[1].inputs[0].write_text("another frame")
-    out = OutputFolder(tmp_path / "out", "test", {})
-    with pytest.raises(OutputConflictError, match="made from other inputs"):
-        run_batch(samples, _process(out.root, calls), out)
 
 
 @pytest.mark.parametrize(

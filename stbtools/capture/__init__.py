@@ -30,16 +30,14 @@ from typing import Literal
 
 import numpy as np
 
-from stbtools.batch import Outcome, OutputFolder, hash_files
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import to_dict
 from stbtools.errors import ConfigError, InputError, StbError
-from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import write_ply
 from stbtools.io.frames import CAMERA_FILE, check_camera, write_camera, write_frame
-from stbtools.io.paths import check_name
+from stbtools.io.frames_index import FRAMES_INDEX, FrameRecord, FramesIndex, read_frames_index, write_frames_index
 from stbtools.types import Camera, Cloud, Frame, depth_to_metres
 
-FRAMES_INDEX = "frames.json"
 FORMATS = ("folder", "tum", "realsense", "rosbag", "isaac")
 Format = Literal["auto", "folder", "tum", "realsense", "rosbag", "isaac"]
 
@@ -216,12 +214,13 @@ def capture_folder(
 ) -> list[Outcome]:
     """Write the selected frames of a capture source as a frames folder (see the module docstring).
 
-    Frame by frame through the batch log, as every stage: a rerun skips the frames already written
-    from the same inputs (a frame's own files, or for a recording the container's size and
-    modification time), and ``stbtools dataset validate`` checks the result. A frame that fails to
-    decode is recorded as failed and the others go on; an error of the container itself (a
-    truncated recording) ends the conversion with a last failed outcome, named after the recording, saying after
-    how many frames; either way the frames written stay valid and ``frames.json`` lists them.
+    Frame by frame through :func:`stbtools.batch.run_batch`, as every stage, in this process and
+    as the source is read: a rerun skips the frames already written from the same inputs (a
+    frame's own files, or for a recording the container's size and modification time), and
+    ``stbtools dataset validate`` checks the result. A frame that fails to decode is recorded as
+    failed and the others go on; an error of the container itself (a truncated recording) ends the
+    conversion with a last failed outcome, named after the recording, saying after how many
+    frames; either way the frames written stay valid and ``frames.json`` lists them.
     """
     source = open_source(src, config)
     settings = to_dict(config) | {"format": source.format, "source": str(source.path.resolve())}
@@ -229,14 +228,36 @@ def capture_folder(
         out, "capture", settings, overwrite, inputs=(source.path,), summaries=(CAMERA_FILE, FRAMES_INDEX)
     )
     camera = source.camera
-    write_camera(output.root / CAMERA_FILE, camera)
     earlier = _earlier_records(output.root / FRAMES_INDEX)
     container = _fingerprint(source.path) if source.path.is_file() else ""
+    items: dict[str, Item] = {}  # read from the source, not yet done
+    records: dict[str, FrameRecord] = {}  # frames.json's, in time order
     outcomes: list[Outcome] = []
-    records: list[dict] = []
     stopped: str | None = "interrupted"
 
+    def samples() -> Iterator[Sample]:
+        nonlocal stopped
+        try:
+            for item in source.items:
+                items[item.id] = item
+                yield Sample(item.id, item.inputs, "" if item.inputs else container)
+            stopped = None
+        except StbError as exc:
+            stopped = str(exc)
+
+    def process(sample: Sample) -> list[str]:
+        if not records:  # before the first frame, so that the frames written are a frames folder
+            write_camera(output.root / CAMERA_FILE, camera)
+        written, records[sample.id] = _write_frame(
+            output.root, items.pop(sample.id), camera, config.clouds, source.path
+        )
+        return written
+
     def report(outcome: Outcome) -> None:
+        item = items.pop(outcome.sample, None)
+        if outcome.status == "skipped" and item is not None:
+            found = earlier.get(outcome.sample)
+            records[outcome.sample] = found if found is not None else _frame_record(item, item.load())
         outcomes.append(outcome)
         if on_outcome:
             on_outcome(outcome)
@@ -244,43 +265,31 @@ def capture_folder(
     if source.count is not None and on_outcome is not None and hasattr(on_outcome, "expect"):
         on_outcome.expect(source.count)  # a progress bar's total
 
-    try:
+    with output:
         try:
-            for item in source.items:
-                try:
-                    inputs = hash_files(item.inputs) if item.inputs else container
-                    if output.is_done(item.id, inputs) and item.id in earlier:
-                        records.append(earlier[item.id])
-                        report(Outcome(item.id, "skipped", tuple(output.records[item.id]["outputs"])))
-                        continue
-                    written, record = _write_frame(output.root, item, camera, config.clouds, source.path)
-                    outcome = Outcome(item.id, "done", tuple(written))
-                    records.append(record)
-                except StbError as exc:
-                    outcome = Outcome(item.id, "failed", message=str(exc))
-                    inputs = ""
-                output.record(item.id, inputs, outcome)
-                report(outcome)
-            stopped = None
-        except StbError as exc:
-            stopped = str(exc)
-    finally:
-        source.close()
-        output.close()
-        write_json(
-            output.root / FRAMES_INDEX,
-            {
-                "format": source.format,
-                "source": str(source.path),
-                "description": source.description,
-                "camera": camera.to_dict(),
-                "frames": records,
-                "notes": source.notes,
-                "complete": stopped is None,
-                "stopped": stopped,
-                "failed": {o.sample: o.message for o in outcomes if o.status == "failed"},
-            },
-        )
+            run_batch(samples(), process, output, report)
+        finally:
+            source.close()
+            if outcomes or stopped not in (None, "interrupted"):
+                write_camera(output.root / CAMERA_FILE, camera)
+                write_frames_index(
+                    output.root / FRAMES_INDEX,
+                    FramesIndex(
+                        source.format,
+                        str(source.path),
+                        source.description,
+                        camera,
+                        tuple(records.values()),
+                        tuple(source.notes),
+                        stopped is None,
+                        stopped,
+                        {o.sample: o.message for o in outcomes if o.status == "failed"},
+                    ),
+                )
+        if not outcomes and stopped is None:  # refused before any frame: the folder stays as it was
+            raise InputError(
+                "no frame is in the selected range (--start-s, --end-s, --every-n, --max-frames)", source.path
+            )
     if stopped is not None:
         frames = sum(o.status != "failed" for o in outcomes)
         report(
@@ -291,8 +300,6 @@ def capture_folder(
                 f"(the frames written are complete; {FRAMES_INDEX} lists them)",
             )
         )
-    if not outcomes:
-        raise InputError("no frame is in the selected range (--start-s, --end-s, --every-n, --max-frames)", source.path)
     return outcomes
 
 
@@ -303,17 +310,22 @@ def _fingerprint(path: Path) -> str:
     return f"{path.name}:{info.st_size}:{info.st_mtime_ns}"
 
 
-def _earlier_records(path: Path) -> dict[str, dict]:
+def _earlier_records(path: Path) -> dict[str, FrameRecord]:
     """The frame records of an earlier run's ``frames.json`` by id (resumed frames keep theirs)."""
     try:
-        frames = read_json(path).get("frames", []) if path.exists() else []
-    except (StbError, AttributeError):
+        frames = read_frames_index(path).frames if path.exists() else ()
+    except StbError:
         return {}
-    return {r["id"]: r for r in frames if isinstance(r, dict) and isinstance(r.get("id"), str)}
+    return {r.id: r for r in frames}
 
 
-def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Path) -> tuple[list[str], dict]:
-    check_name(item.id, path)
+def _frame_record(item: Item, frame: CapturedFrame) -> FrameRecord:
+    pose = frame.camera_to_world
+    matrix = None if pose is None else tuple(tuple(row) for row in np.asarray(pose, dtype=np.float64).tolist())
+    return FrameRecord(item.id, item.timestamp_s, matrix, item.info)
+
+
+def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Path) -> tuple[list[str], FrameRecord]:
     frame = item.load()
     rgb, depth = frame.rgb, frame.depth
     size = (camera.height, camera.width)
@@ -338,10 +350,7 @@ def _write_frame(root: Path, item: Item, camera: Camera, clouds: bool, path: Pat
             root / "clouds" / f"{item.id}.ply", Cloud(camera.backproject(depth_m, pixels), rgb.reshape(-1, 3)[pixels])
         )
         written.append(f"clouds/{item.id}.ply")
-    record = {"id": item.id, "timestamp_s": item.timestamp_s, **item.info}
-    if frame.camera_to_world is not None:
-        record["camera_to_world"] = np.asarray(frame.camera_to_world, dtype=np.float64).tolist()
-    return written, record
+    return written, _frame_record(item, frame)
 
 
 def pair_by_time(a: np.ndarray, b: np.ndarray, tolerance_s: float) -> list[tuple[int, int]]:

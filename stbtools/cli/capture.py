@@ -11,7 +11,7 @@ from stbtools.capture import FRAMES_INDEX, CaptureConfig, capture_folder
 from stbtools.capture.colmap import ColmapConfig, SfmConfig, colmap_folder, sfm_folder
 from stbtools.cli.common import OutputOptions, batch_progress, console, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
-from stbtools.io.atomic import read_json
+from stbtools.io.frames_index import read_frames_index
 from stbtools.io.paths import outside_reads
 
 app = typer_app(
@@ -35,12 +35,12 @@ def convert(
     """Write a frames folder (and with --clouds one coloured PLY per frame) from a capture source."""
     config, run, options = configs
     outcomes = run_stage("convert", capture_folder, src, out_dir, config, run, options)
-    index = read_json(out_dir / FRAMES_INDEX)
+    index = read_frames_index(out_dir / FRAMES_INDEX)
     summarise(
         outcomes,
         out_dir,
         "frames",
-        [f"{src}: {index['description']}, format {index['format']}", *index["notes"]],
+        [f"{src}: {index.description}, format {index.format}", *index.notes],
         next_step=f"stbtools run {out_dir} RESULTS (every stage), or stbtools segment {out_dir} OUT",
     )
 

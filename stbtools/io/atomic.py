@@ -4,21 +4,92 @@ reader every format of the project's own uses.
 Every writer in stbtools goes through :func:`atomic_write`, which writes a temporary file in the
 destination folder and renames it into place (``os.replace`` is atomic on POSIX file systems).
 That protects against a killed run; against a power cut it would take an fsync per file, which
-costs more than writing a synthetic scene, so it is not done.
+costs more than writing a synthetic scene, so it is not done. Temporary names start with
+:data:`TEMP_PREFIX`, so that the leftovers of a killed run can be told from a user's own files.
+
+Inside :func:`owned_tree` (a batch runs its samples there) a write into the output folder is
+refused when it would pass through a link, replace a link, or replace a file that no stbtools
+run wrote there: the folder is a tree stbtools owns, and nothing outside it is written.
 """
 
 from __future__ import annotations
 
+import contextvars
 import json
 import os
 import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
-from stbtools.errors import InputError
+from stbtools.errors import InputError, OutputConflictError
+
+TEMP_PREFIX = ".stbtools-tmp."
+
+
+class _Tree:
+    """An output folder and the files (relative paths) stbtools wrote there."""
+
+    def __init__(self, root: Path, files: Iterable[str]):
+        self.root = Path(os.path.abspath(root))
+        self.files = set(files)
+        self.new: list[str] = []  # written inside the block, in order
+
+    def relative(self, path: Path) -> str | None:
+        """``path`` relative to the root, or None when it is outside."""
+        try:
+            return Path(os.path.abspath(path)).relative_to(self.root).as_posix()
+        except ValueError:
+            return None
+
+    def check(self, path: Path) -> str | None:
+        """Refuse a write to ``path`` that would leave the tree or replace what is not ours."""
+        relative = self.relative(path)
+        if relative is None:
+            return None
+        check_no_link(self.root, relative)
+        target = self.root / relative
+        if os.path.lexists(target) and relative not in self.files:
+            raise OutputConflictError(
+                f"{relative!r} is already there and no stbtools run wrote it (it is not in the batch log); "
+                "move it away",
+                self.root,
+            )
+        return relative
+
+
+_tree: contextvars.ContextVar[_Tree | None] = contextvars.ContextVar("owned_tree", default=None)
+
+
+def check_no_link(root: Path, relative: str) -> None:
+    """:class:`OutputConflictError` when ``root / relative``, or a folder on the way to it below
+    ``root``, is a symbolic link: stbtools neither writes nor deletes through a link."""
+    path = Path(root)
+    for part in Path(relative).parts:
+        path = path / part
+        if path.is_symlink():
+            raise OutputConflictError(
+                f"{os.fspath(path.relative_to(root))!r} is a link; stbtools writes and deletes nothing through a "
+                "link in its output folder (replace it with a folder or remove it)",
+                root,
+            )
+        if not path.is_dir():
+            return
+
+
+@contextmanager
+def owned_tree(root: str | Path, files: Iterable[str]) -> Iterator[list[str]]:
+    """Inside the block every :func:`atomic_write` below ``root`` is checked (module docstring);
+    ``files`` are those stbtools wrote there, and each write adds its own. Yields the list of the
+    files written inside the block (relative paths), filled as they are written."""
+    tree = _Tree(Path(root), files)
+    token = _tree.set(tree)
+    try:
+        yield tree.new
+    finally:
+        _tree.reset(token)
 
 
 @contextmanager
@@ -29,8 +100,10 @@ def atomic_write(path: str | Path, mode: str = "wb", suffix: str = ".tmp") -> It
     to the name themselves (``handle.name``).
     """
     path = Path(path)
+    tree = _tree.get()
+    relative = None if tree is None else tree.check(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f"{TEMP_PREFIX}{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         with open(tmp, mode) as handle:  # by name, so that handle.name is the temporary path
@@ -40,6 +113,9 @@ def atomic_write(path: str | Path, mode: str = "wb", suffix: str = ".tmp") -> It
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    if tree is not None and relative is not None and relative not in tree.new:
+        tree.files.add(relative)
+        tree.new.append(relative)
 
 
 def write_bytes(path: str | Path, data: bytes) -> None:

@@ -110,3 +110,30 @@ def referenced(source: Path, reference: object, what: str = "path", base: Path |
     if leaves_folder(reference) and not _outside_allowed.get():
         raise InputError(f"{what} {reference!r} points outside its folder (pass --allow-outside to read it)", source)
     return (source.parent if base is None else base) / reference
+
+
+def holds(folder: str | Path, path: str | Path) -> bool:
+    """Whether ``path`` is ``folder`` or lies inside it, decided by device and inode of ``path``
+    and every ancestor (so a symlinked path or a bind mount of ``folder`` is seen through);
+    False when ``folder`` does not exist."""
+    try:
+        info = os.stat(folder)
+    except OSError:
+        return False
+    key = (info.st_dev, info.st_ino)
+    for ancestor in (Path(path).resolve(), *Path(path).resolve().parents):
+        try:
+            found = os.stat(ancestor)
+        except OSError:
+            continue
+        if (found.st_dev, found.st_ino) == key:
+            return True
+    return False
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether ``a`` and ``b`` both exist and are one file (device and inode: links seen through)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
