@@ -14,7 +14,9 @@ from typer.testing import CliRunner
 from stbtools.capture.colmap import ModelSummary, SfmConfig, colmap_folder, sfm_folder
 from stbtools.cli.capture import app
 from stbtools.errors import InputError
+from stbtools.io.batchlog import LOG, read_batch_log
 from stbtools.io.clouds import read_cloud
+from stbtools.io.manifest import MANIFEST, read_manifest
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -156,11 +158,38 @@ def test_images_where_nothing_registers(tmp_path):
     for k in range(3):
         cv2.imwrite(str(images / f"{k}.png"), np.full((120, 160, 3), 90 + k, np.uint8))
     result = CliRunner().invoke(app, ["sfm", str(images), str(tmp_path / "out")])
-    assert result.exit_code == 2
+    assert result.exit_code == 1  # the model is a failed sample, logged; a rerun tries again
     assert [line for line in result.output.splitlines() if line.startswith("error:")] == [
-        f"error: {images}: no image registered: COLMAP found no initial pair among 3 images (they need "
+        f"error: model: {images}: no image registered: COLMAP found no initial pair among 3 images (they need "
         "overlapping, textured views of a static scene)"
     ]
+    (record,) = read_batch_log(tmp_path / "out" / LOG).records
+    assert record.status == "failed" and "no image registered" in record.message
+
+
+def test_sfm_and_colmap_close_log_and_resume_in_one_process(tmp_path):
+    """Twice into one folder in one process: the second run resumes (no 'another stbtools process
+    is writing'), each run's end is recorded, and the log holds the model with every file."""
+    images = tmp_path / "blank"
+    images.mkdir()
+    for k in range(3):
+        cv2.imwrite(str(images / f"{k}.png"), np.full((60, 80, 3), 90 + k, np.uint8))
+    for _ in range(2):
+        (outcome,) = sfm_folder(images, tmp_path / "sfm")
+        assert outcome.status == "failed"
+    manifest = read_manifest(tmp_path / "sfm" / MANIFEST)
+    assert len(manifest.runs) == 2 and all(run.ended for run in manifest.runs)
+    model = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=80, height=60, params=[70.0, 40.0, 30.0])
+    model.add_camera(camera)
+    folder = tmp_path / "model"
+    folder.mkdir()
+    model.write_text(folder)
+    statuses = [colmap_folder(folder, tmp_path / "conv")[0].status for _ in range(2)]
+    assert statuses == ["done", "skipped"]
+    assert all(run.ended for run in read_manifest(tmp_path / "conv" / MANIFEST).runs)
+    (record,) = read_batch_log(tmp_path / "conv" / LOG).records
+    assert {"points.ply", "summary.json", "sparse/cameras.bin"} <= set(record.outputs)
 
 
 def test_not_a_model(tmp_path):

@@ -1,7 +1,7 @@
 """Image sets through COLMAP's structure from motion, by pycolmap's API (never the ``colmap`` binary).
 
-:func:`run_sfm` extracts SIFT features, matches them (exhaustive, or sequential for video), and
-maps incrementally on the CPU, reporting each registered image; :func:`convert_model` reads an
+:func:`sfm_folder` extracts SIFT features, matches them (exhaustive, or sequential for video), and
+maps incrementally on the CPU, reporting each registered image; :func:`colmap_folder` reads an
 existing model (binary or text). Both write the same folder::
 
     OUT/points.ply        the sparse cloud: float32 xyz (model units), uint8 rgb
@@ -9,7 +9,7 @@ existing model (binary or text). Both write the same folder::
     OUT/poses.json        per registered image: name, camera id, camera_to_world (4, 4; COLMAP's
                           camera axes are OpenCV's: x right, y down, z forward)
     OUT/summary.json      images, images registered, points, mean reprojection error (px), warnings
-    OUT/sparse/           the model in COLMAP's binary format (run_sfm also keeps database.db)
+    OUT/sparse/           the model in COLMAP's binary format (sfm_folder also keeps colmap/database.db)
 
 SfM has no metric scale: translations are in the model's arbitrary units.
 """
@@ -18,16 +18,16 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 
-from stbtools.batch import Outcome, OutputFolder
+from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.errors import InputError
-from stbtools.io.atomic import write_json
+from stbtools.io.atomic import check_no_link, write_json
 from stbtools.io.clouds import write_ply
 from stbtools.optional import require
 from stbtools.types import Cloud
@@ -96,7 +96,9 @@ def image_files(folder: Path) -> list[str]:
     return names
 
 
-MODEL_FILES = ("points.ply", "cameras.json", "poses.json", "summary.json")  # sparse/ and colmap/ are rewritten whole
+MODEL_FILES = ("points.ply", "cameras.json", "poses.json", "summary.json")
+WORK = "colmap"  # sfm's COLMAP database and mapper output, rewritten whole by each run
+SPARSE = "sparse"  # the model in COLMAP's binary format, rewritten whole
 
 
 def sfm_folder(
@@ -109,8 +111,9 @@ def sfm_folder(
     on_stage: Callable[[str], None] = lambda stage: None,
 ) -> list[Outcome]:
     """Structure from motion on a folder of images, written to ``out`` (see the module docstring):
-    one outcome, the model. ``on_stage`` hears "features", "matching" and "mapping" as each
-    begins; ``on_outcome`` hears each image as it registers (twice for the initial pair)."""
+    one sample, the model, through :func:`stbtools.batch.run_batch` (a rerun on the same images
+    resumes; a failure is that sample's). ``on_stage`` hears "features", "matching" and "mapping"
+    as each begins; ``on_outcome`` hears each image as it registers (twice for the initial pair)."""
     pycolmap = require("pycolmap", "sfm")
     images = Path(src)
     names = image_files(images)
@@ -123,57 +126,64 @@ def sfm_folder(
         summaries=MODEL_FILES,
     )
     registered = (lambda: on_outcome(Outcome("image", "done"))) if on_outcome else (lambda: None)
-    work = output.root / "colmap"
-    shutil.rmtree(work, ignore_errors=True)  # a database of an interrupted run would be appended to
-    work.mkdir()
-    database = work / "database.db"
-    pycolmap.set_random_seed(config.seed)
-    device = pycolmap.Device.cpu
-    on_stage("features")
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = config.max_image_size_px
-    extraction.num_threads = config.threads
-    extraction.sift.max_num_features = config.max_features
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = config.camera_model
-    mode = pycolmap.CameraMode.SINGLE if config.single_camera else pycolmap.CameraMode.AUTO
-    try:
-        pycolmap.extract_features(database, images, names, mode, reader, extraction, device)
-        on_stage("matching")
-        if config.matcher == "sequential":
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = config.overlap
-            pycolmap.match_sequential(database, pairing_options=pairing, device=device)
-        else:
-            pycolmap.match_exhaustive(database, device=device)
-    except (RuntimeError, ValueError) as exc:
-        raise InputError(f"COLMAP could not process the images: {exc}", images) from None
-    on_stage("mapping")
-    options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = config.threads
-    options.random_seed = config.seed
-    models = pycolmap.incremental_mapping(
-        database,
-        images,
-        work / "sparse",
-        options,
-        initial_image_pair_callback=lambda: (registered(), registered()),
-        next_image_callback=registered,
-    )
-    if not models:
-        raise InputError(
-            f"no image registered: COLMAP found no initial pair among {len(names)} images (they need overlapping, "
-            "textured views of a static scene)",
+    summaries: list[ModelSummary] = []
+
+    def process(sample: Sample) -> list[str]:
+        check_no_link(output.root, WORK)
+        work = output.root / WORK
+        shutil.rmtree(work, ignore_errors=True)  # a database of an interrupted run would be appended to
+        work.mkdir()
+        database = work / "database.db"
+        pycolmap.set_random_seed(config.seed)
+        device = pycolmap.Device.cpu
+        on_stage("features")
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.max_image_size = config.max_image_size_px
+        extraction.num_threads = config.threads
+        extraction.sift.max_num_features = config.max_features
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = config.camera_model
+        mode = pycolmap.CameraMode.SINGLE if config.single_camera else pycolmap.CameraMode.AUTO
+        try:
+            pycolmap.extract_features(database, images, names, mode, reader, extraction, device)
+            on_stage("matching")
+            if config.matcher == "sequential":
+                pairing = pycolmap.SequentialPairingOptions()
+                pairing.overlap = config.overlap
+                pycolmap.match_sequential(database, pairing_options=pairing, device=device)
+            else:
+                pycolmap.match_exhaustive(database, device=device)
+        except (RuntimeError, ValueError) as exc:
+            raise InputError(f"COLMAP could not process the images: {exc}", images) from None
+        on_stage("mapping")
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = config.threads
+        options.random_seed = config.seed
+        models = pycolmap.incremental_mapping(
+            database,
             images,
+            work / "sparse",
+            options,
+            initial_image_pair_callback=lambda: (registered(), registered()),
+            next_image_callback=registered,
         )
-    model = max(models.values(), key=lambda m: m.num_reg_images())
-    warnings = (
-        [f"{len(models)} separate models; the largest ({model.num_reg_images()} images) is written"]
-        if len(models) > 1
-        else []
-    )
-    summary = write_model(model, output.root, len(names), config.min_registered_share, warnings)
-    return [Outcome("model", "done", MODEL_FILES, _describe(summary))]
+        if not models:
+            raise InputError(
+                f"no image registered: COLMAP found no initial pair among {len(names)} images (they need "
+                "overlapping, textured views of a static scene)",
+                images,
+            )
+        model = max(models.values(), key=lambda m: m.num_reg_images())
+        warnings = (
+            [f"{len(models)} separate models; the largest ({model.num_reg_images()} images) is written"]
+            if len(models) > 1
+            else []
+        )
+        summaries.append(write_model(model, output.root, len(names), config.min_registered_share, warnings))
+        return _model_outputs(output.root, WORK)
+
+    (outcome,) = run_batch([Sample("model", tuple(images / n for n in names))], process, output)
+    return [_described(outcome, summaries)]
 
 
 def colmap_folder(
@@ -185,12 +195,11 @@ def colmap_folder(
     on_outcome: Callable[[Outcome], None] | None = None,
 ) -> list[Outcome]:
     """Read a COLMAP model folder (cameras/images/points3D as .bin or .txt) and write it as
-    :func:`sfm_folder` does: one outcome, the model."""
+    :func:`sfm_folder` does: one sample, the model, through :func:`stbtools.batch.run_batch`."""
     pycolmap = require("pycolmap", "sfm")
     model = Path(src)
-    kinds = [
-        k for k in ("bin", "txt") if all((model / f"{n}.{k}").is_file() for n in ("cameras", "images", "points3D"))
-    ]
+    parts = ("cameras", "images", "points3D")
+    kinds = [k for k in ("bin", "txt") if all((model / f"{n}.{k}").is_file() for n in parts)]
     if not model.is_dir() or not kinds:
         raise InputError("not a COLMAP model (expected cameras, images and points3D as .bin or .txt)", model)
     try:
@@ -205,11 +214,31 @@ def colmap_folder(
         inputs=(model,),
         summaries=MODEL_FILES,
     )
-    summary = write_model(reconstruction, output.root, reconstruction.num_images(), config.min_registered_share, [])
-    outcome = Outcome("model", "done", MODEL_FILES, _describe(summary))
-    if on_outcome:
-        on_outcome(outcome)
-    return [outcome]
+    summaries: list[ModelSummary] = []
+
+    def process(sample: Sample) -> list[str]:
+        images = reconstruction.num_images()
+        summaries.append(write_model(reconstruction, output.root, images, config.min_registered_share, []))
+        return _model_outputs(output.root)
+
+    sample = Sample("model", tuple(model / f"{n}.{k}" for k in kinds for n in parts))
+    (outcome,) = run_batch([sample], process, output, on_outcome)
+    return [_described(outcome, summaries)]
+
+
+def _model_outputs(root: Path, *folders: str) -> list[str]:
+    """The files a model's run wrote: :data:`MODEL_FILES` and those under sparse/ and ``folders``."""
+    found = [p for folder in (SPARSE, *folders) for p in sorted((root / folder).rglob("*")) if p.is_file()]
+    return [*MODEL_FILES, *(p.relative_to(root).as_posix() for p in found)]
+
+
+def _described(outcome: Outcome, summaries: list[ModelSummary]) -> Outcome:
+    """``outcome`` with the model's description as its message (a resumed one says so)."""
+    if summaries and outcome.status == "done":
+        return replace(outcome, message=_describe(summaries[0]))
+    if outcome.status == "skipped":
+        return replace(outcome, message="written before from the same inputs (resumed)")
+    return outcome
 
 
 def _describe(summary: ModelSummary) -> str:
@@ -252,7 +281,8 @@ def write_model(model, root: Path, images: int, min_share: float, warnings: list
         images, registered, len(xyz), float(model.compute_mean_reprojection_error()), tuple(warnings)
     )
     write_json(root / "summary.json", to_dict(summary) | {"warnings": list(summary.warnings)})
-    sparse = root / "sparse"
+    check_no_link(root, SPARSE)
+    sparse = root / SPARSE
     sparse.mkdir(exist_ok=True)
     model.write_binary(sparse)
     return summary
