@@ -520,6 +520,17 @@ class _FolderLock:
             os.close(self.fd)
 
 
+@contextmanager
+def folder_lock(root: str | Path) -> Iterator[None]:
+    """Hold the OS lock an :class:`OutputFolder` takes, for a writer that runs no batch (``report``,
+    ``dataset split``): a second stbtools process writing into ``root`` is refused meanwhile."""
+    lock = _FolderLock(Path(root))
+    try:
+        yield
+    finally:
+        lock.close()
+
+
 def _remove_temporaries(root: Path) -> None:
     """Delete what :func:`stbtools.io.atomic.atomic_write` leaves when a run is killed mid-write:
     its own temporaries (named with :data:`TEMP_PREFIX`), never a user's ``.*.tmp``, and never

@@ -10,7 +10,7 @@ they always land in the same split.
 
 from __future__ import annotations
 
-import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,14 +18,16 @@ from typing import Literal
 
 import numpy as np
 
-from stbtools.batch import LOG, MANIFEST, Outcome, OutputFolder, Sample, hash_bytes, run_batch
+from stbtools.batch import Outcome, OutputFolder, Sample, folder_lock, hash_bytes, run_batch
 from stbtools.complete.train import load_pairs, split_by_group
 from stbtools.config import check_config, to_dict
-from stbtools.errors import ConfigError, InputError, StbError
+from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
 from stbtools.io.atomic import read_json, write_bytes, write_json
+from stbtools.io.batchlog import LOG, read_batch_log
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
 from stbtools.io.images import decode_image
-from stbtools.io.paths import check_name, leaves_folder, referenced
+from stbtools.io.manifest import MANIFEST
+from stbtools.io.paths import check_name, referenced, same_file
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
 
 SPLITS = ("train", "val", "test")
@@ -62,35 +64,19 @@ def validate(folder: str | Path) -> dict:
     folder = Path(folder)
     if not (folder / MANIFEST).is_file() or not (folder / LOG).is_file():
         raise InputError(f"no {MANIFEST} and {LOG}: not an stbtools dataset folder", folder)
-    problems, files = [], 0
-    try:
-        lines = (folder / LOG).read_bytes().decode("utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"unreadable batch log: {exc}", folder / LOG) from None
-    for number, line in enumerate(lines, 1):
-        try:
-            record = json.loads(line)
-        except (json.JSONDecodeError, RecursionError):
-            problems.append({"path": LOG, "problem": f"line {number} is not JSON (a killed run?)"})
+    log = read_batch_log(folder / LOG)
+    problems: list[dict] = [{"path": LOG, "problem": f"line {number} {why}"} for number, why in log.problems]
+    files = 0
+    for record in log.latest().values():
+        if record.status != "done":
             continue
-        outputs = record.get("outputs") if isinstance(record, dict) else None
-        if not isinstance(outputs, list) or not all(isinstance(o, str) for o in outputs):
-            problems.append({"path": LOG, "problem": f"line {number} is not a batch record (no list of outputs)"})
-            continue
-        if record.get("status") != "done":
-            continue
-        sizes = record.get("sizes") if isinstance(record.get("sizes"), dict) else {}
-        digests = record.get("sha256") if isinstance(record.get("sha256"), dict) else {}
-        for out in outputs:
-            if leaves_folder(out):
-                problems.append({"path": LOG, "problem": f"line {number} lists {out!r}, outside the folder"})
-                continue
+        for out in record.outputs:
             files += 1
             path = folder / out
             if not path.is_file():
                 problems.append({"path": out, "problem": "missing"})
                 continue
-            size, digest = sizes.get(out), digests.get(out)
+            size, digest = record.sizes.get(out), record.sha256.get(out)
             if size is not None and path.stat().st_size != size:
                 problems.append({"path": out, "problem": f"size {path.stat().st_size} bytes, manifest says {size}"})
             elif digest is not None and hash_bytes(path) != digest:
@@ -130,6 +116,32 @@ def split_pairs(folder: str | Path, val_fraction: float = 0.1, test_fraction: fl
         "berries": len(set(pairs.groups)),
         **{s: sorted(files[i] for i in names[s]) for s in SPLITS},
     }
+
+
+def write_split(
+    folder: str | Path,
+    out_file: str | Path,
+    val_fraction: float = 0.1,
+    test_fraction: float = 0.1,
+    seed: int = 0,
+    *,
+    overwrite: bool = False,
+) -> dict:
+    """:func:`split_pairs` of ``folder`` written to ``out_file`` (JSON), under the OS lock of its
+    folder; returns the split. An existing ``out_file`` is refused without ``overwrite``, and one
+    that is a pair being split is refused always: no input is ever written onto."""
+    out_file = Path(out_file)
+    if out_file.is_dir():
+        raise OutputConflictError("is a folder; name the split file to write", out_file)
+    if os.path.lexists(out_file):
+        if any(same_file(out_file, pair) for pair in pair_files(folder)):
+            raise OutputConflictError("is one of the pairs being split; write the split elsewhere", out_file)
+        if not overwrite:
+            raise OutputConflictError("exists; pass --overwrite to replace it", out_file)
+    split = split_pairs(folder, val_fraction, test_fraction, seed)
+    with folder_lock(out_file.parent):
+        write_json(out_file, split)
+    return split
 
 
 def pair_files(folder: str | Path) -> list[Path]:

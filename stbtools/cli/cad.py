@@ -14,6 +14,7 @@ from stbtools.cli.common import out, reports_errors, typer_app
 from stbtools.config import cli_options
 from stbtools.errors import OutputConflictError
 from stbtools.io.meshes import write_mesh
+from stbtools.io.paths import same_file
 
 app = typer_app("Strawberry CAD templates: generate, import (points or meshes) and check.")
 
@@ -79,6 +80,8 @@ def import_(
     overwrite: bool = typer.Option(False, help="Replace OUT if it exists."),
 ) -> None:
     """Make a watertight template mesh from a point set (pymeshlab) or repair a mesh (trimesh)."""
+    if same_file(source, path):
+        raise OutputConflictError("is INPUT itself; write the template to another file", path)
     _refuse_overwrite(path, overwrite)
     mesh = read_template(source, from_mm, poisson_depth)
     write_mesh(path, mesh)

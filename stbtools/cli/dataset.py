@@ -20,8 +20,8 @@ from stbtools.cli.common import (
     typer_app,
 )
 from stbtools.config import cli_options
-from stbtools.dataset import SPLIT_FILE, SPLITS, ExportConfig, export_folder, split_pairs, stats, validate
-from stbtools.io.atomic import read_json, write_json
+from stbtools.dataset import SPLIT_FILE, SPLITS, ExportConfig, export_folder, stats, validate, write_split
+from stbtools.io.atomic import read_json
 
 app = typer_app("Dataset folders: validate against the manifest, split by berry, statistics, export.")
 
@@ -52,11 +52,11 @@ def split_command(
     val_fraction: float = typer.Option(0.1, help="Share of the berries for validation."),
     test_fraction: float = typer.Option(0.1, help="Share of the berries for testing."),
     seed: int = typer.Option(0, help="Seed of the split; the same seed gives the same split."),
+    overwrite: bool = typer.Option(False, help="Replace OUT if it exists (never one of the pairs)."),
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Split pairs into train/val/test by berry: translated copies of one berry stay together."""
-    split = split_pairs(folder, val_fraction, test_fraction, seed)
-    write_json(out_file, split)
+    split = write_split(folder, out_file, val_fraction, test_fraction, seed, overwrite=overwrite)
     if as_json:
         return print_json(split)
     out.print(

@@ -8,18 +8,19 @@ unreadable is listed under ``missing`` with the reason, and the rest of the repo
 
 from __future__ import annotations
 
-import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from stbtools import __version__
-from stbtools.batch import LOG, MANIFEST
 from stbtools.complete.run import FRAMES_INPUT
-from stbtools.errors import InputError
+from stbtools.errors import InputError, StbError
 from stbtools.io.atomic import read_json
+from stbtools.io.batchlog import LOG, read_batch_log
+from stbtools.io.manifest import MANIFEST
 from stbtools.metrics import DEFINITIONS, spearman
 
 # The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
@@ -100,35 +101,23 @@ def batch_records(folder: Path, problems: Problems) -> list[dict]:
     """The last record of each sample in ``folder/batch-log.jsonl``; outputs a done record lists
     but that are not there are recorded as missing."""
     path = folder / LOG
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
+    if not os.path.lexists(path):
         problems.add(path, "missing (the stage never finished a sample)")
         return []
-    except (OSError, UnicodeDecodeError) as exc:
-        problems.add(path, f"unreadable: {exc}")
+    try:
+        log = read_batch_log(path)
+    except StbError as exc:
+        problems.add(path, f"unreadable: {exc.message}")
         return []
-    records: dict[str, dict] = {}
-    bad = 0
-    for line in lines:
-        try:
-            record = json.loads(line)
-        except (json.JSONDecodeError, RecursionError):
-            record = None
-        outputs = record.get("outputs", []) if isinstance(record, dict) else None
-        if not isinstance(record, dict) or not isinstance(record.get("sample"), str) or not isinstance(outputs, list):
-            bad += 1
-            continue
-        records[record["sample"]] = record | {"outputs": [o for o in outputs if isinstance(o, str)],
-                                              "message": _text(record.get("message"))}  # fmt: skip
-    if bad:
-        problems.add(path, f"{bad} unreadable line(s)")
-    for record in records.values():
-        if record.get("status") == "done":
-            for out in record.get("outputs", []):
+    if log.problems:
+        problems.add(path, f"{len(log.problems)} unreadable line(s)")
+    records = [record.to_dict() | {"message": _text(record.message)} for record in log.latest().values()]
+    for record in records:
+        if record["status"] == "done":
+            for out in record["outputs"]:
                 if not (folder / out).exists():
                     problems.add(folder / out, f"missing (listed as written for sample '{record['sample']}')")
-    return list(records.values())
+    return records
 
 
 def statistics(values: list[float]) -> dict:

@@ -7,11 +7,12 @@ import json
 import re
 from pathlib import Path
 
-from stbtools.batch import MANIFEST
+from stbtools.batch import MANIFEST, folder_lock
 from stbtools.data import data_path
 from stbtools.errors import InputError, OutputConflictError, StbError
 from stbtools.io.atomic import write_bytes, write_json
 from stbtools.io.clouds import read_cloud, read_pair
+from stbtools.io.paths import holds
 from stbtools.optional import require
 from stbtools.report.assemble import CD_KEY, FPS_KEY, FSCORE_KEYS, assemble, compare
 from stbtools.report.plots import calibration, distributions, render_sample
@@ -129,7 +130,7 @@ def write_report(
         raise OutputConflictError("output exists and is not a folder", out)
     if out.exists() and not overwrite and any((out / f).exists() for f in REPORT_FILES):
         raise OutputConflictError("holds a report already; use --overwrite or another folder", out)
-    if out.resolve().is_relative_to(results.resolve()):
+    if holds(results, out):
         raise OutputConflictError("the report folder must not be inside the results folder", out)
     require("jinja2", "report")  # before any work
     report = assemble(results)
@@ -144,18 +145,21 @@ def write_report(
         base = assemble(baseline)
         report["baseline"] = compare(report, base)
         report["baseline"]["missing"] = base["missing"]
-    figures = out / "figures"
-    if report["completion"]:
-        distributions(figures / "distributions.png", _values(report), _values(base) if base else None)
-        report["figures"]["distributions"] = "figures/distributions.png"
-    uncertain = {c["method"]: c["uncertainty"] for c in report["completion"] if c["uncertainty"]}
-    if uncertain:
-        calibration(figures / "calibration.png", uncertain)
-        report["figures"]["calibration"] = "figures/calibration.png"
-    _renders(results, report, figures)
-    _attempt_renders(report, figures)
-    write_json(out / "report.json", report)
-    context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY, "fps_key": FPS_KEY}
-    write_bytes(out / "index.html", environment(markdown=False).get_template("report.html.j2").render(context).encode())
-    write_bytes(out / "report.md", environment(markdown=True).get_template("report.md.j2").render(context).encode())
+    with folder_lock(out):  # two reports into one folder: the second is refused
+        figures = out / "figures"
+        if report["completion"]:
+            distributions(figures / "distributions.png", _values(report), _values(base) if base else None)
+            report["figures"]["distributions"] = "figures/distributions.png"
+        uncertain = {c["method"]: c["uncertainty"] for c in report["completion"] if c["uncertainty"]}
+        if uncertain:
+            calibration(figures / "calibration.png", uncertain)
+            report["figures"]["calibration"] = "figures/calibration.png"
+        _renders(results, report, figures)
+        _attempt_renders(report, figures)
+        write_json(out / "report.json", report)
+        context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY, "fps_key": FPS_KEY}
+        write_bytes(
+            out / "index.html", environment(markdown=False).get_template("report.html.j2").render(context).encode()
+        )
+        write_bytes(out / "report.md", environment(markdown=True).get_template("report.md.j2").render(context).encode())
     return report
