@@ -5,14 +5,19 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from stbtools.batch import OutputFolder, Sample, folder_lock, run_batch
 from stbtools.cli.main import app
+from stbtools.errors import InputError, OutputConflictError
+from stbtools.io.atomic import TEMP_PREFIX, write_bytes
 from stbtools.io.clouds import CompletionPair, write_pair
+from stbtools.io.manifest import MANIFEST, read_manifest
 
 runner = CliRunner()
 
@@ -293,3 +298,192 @@ def _alive(pid: int) -> bool:
         return False
     status = open(f"/proc/{pid}/status").read() if os.path.exists(f"/proc/{pid}/status") else ""
     return "zombie" not in status
+
+
+# --- OUT is a tree stbtools owns: no link followed, only its own files deleted, all or nothing ------
+
+
+def _writer(root: Path, calls: list[str] | None = None):
+    """A stage writing ``<sample>/x.txt`` (its own folder, as a frame's results) atomically."""
+
+    def process(sample: Sample) -> list[str]:
+        if calls is not None:
+            calls.append(sample.id)
+        write_bytes(root / sample.id / "x.txt", sample.id.encode())
+        return [f"{sample.id}/x.txt"]
+
+    return process
+
+
+def _batch(out: Path, ids: str, overwrite: bool = False, calls: list[str] | None = None):
+    output = OutputFolder(out, "square", {}, overwrite)
+    return run_batch([Sample(k, ()) for k in ids], _writer(out, calls), output)
+
+
+def _elsewhere(tmp_path: Path) -> Path:
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    for k in range(6):
+        (elsewhere / f"{k}.txt").write_text(str(k))
+    (elsewhere / "x.txt").write_text("the user's")
+    return elsewhere
+
+
+def test_overwrite_does_not_delete_through_a_linked_frame_folder(tmp_path):
+    out = tmp_path / "out"
+    _batch(out, "ab")
+    elsewhere = _elsewhere(tmp_path)
+    before = _snapshot(elsewhere)
+    shutil.rmtree(out / "a")
+    (out / "a").symlink_to(elsewhere, target_is_directory=True)
+    with pytest.raises(OutputConflictError, match="'a' is a link"):
+        _batch(out, "ab", overwrite=True)
+    assert _snapshot(elsewhere) == before
+    assert (out / MANIFEST).is_file() and (out / "b" / "x.txt").is_file()  # all or nothing
+    (out / "a").unlink()
+    assert [o.status for o in _batch(out, "ab", overwrite=True)] == ["done", "done"]  # then it can be rerun
+
+
+def test_kept_and_resumed_samples_write_nothing_through_a_link(tmp_path):
+    out = tmp_path / "out"
+    _batch(out, "a")
+    elsewhere = _elsewhere(tmp_path)
+    before = _snapshot(elsewhere)
+    shutil.rmtree(out / "a")
+    (out / "a").symlink_to(elsewhere, target_is_directory=True)  # a kept frame's folder, now a link
+    (out / "c").symlink_to(elsewhere, target_is_directory=True)  # a new frame's folder, a link
+    outcomes = _batch(out, "abc")
+    assert [o.status for o in outcomes] == ["failed", "done", "failed"]
+    assert all("is a link" in outcomes[k].message for k in (0, 2))
+    assert _snapshot(elsewhere) == before
+
+
+def test_overwrite_checks_every_file_before_deleting_one(tmp_path):
+    out = tmp_path / "out"
+    _batch(out, "abc")
+    (out / "b" / "x.txt").unlink()
+    (out / "b" / "x.txt").mkdir()  # a listed output that is no longer a file
+    before = _snapshot(out)
+    with pytest.raises(OutputConflictError, match="not a file"):
+        _batch(out, "abc", overwrite=True)
+    assert _snapshot(out) == before  # nothing deleted, the manifest kept
+    (out / "b" / "x.txt").rmdir()
+    assert [o.status for o in _batch(out, "abc", overwrite=True)] == ["done"] * 3
+
+
+def test_a_users_empty_folders_and_tmp_files_stay(tmp_path):
+    out = tmp_path / "out"
+    _batch(out, "ab")
+    (out / "mine").mkdir()
+    (out / ".notes.tmp").write_text("mine")
+    (out / "a" / ".draft.tmp").write_text("mine")
+    (out / "a" / f"{TEMP_PREFIX}x.txt.abc.tmp").write_text("left by a killed run")
+    _batch(out, "ab")
+    assert not (out / "a" / f"{TEMP_PREFIX}x.txt.abc.tmp").exists()
+    _batch(out, "ab", overwrite=True)
+    assert (out / "mine").is_dir() and (out / ".notes.tmp").read_text() == "mine"
+    assert (out / "a" / ".draft.tmp").read_text() == "mine"
+
+
+def test_a_users_file_is_not_replaced_when_its_sample_appears(tmp_path):
+    out = tmp_path / "out"
+    _batch(out, "a")
+    (out / "g").mkdir()
+    (out / "g" / "x.txt").write_text("the user's")
+    outcomes = _batch(out, "ag")
+    assert outcomes[1].status == "failed" and "no stbtools run wrote it" in outcomes[1].message
+    assert (out / "g" / "x.txt").read_text() == "the user's"
+    # A file stbtools wrote is replaced when its sample is redone.
+    (out / "a" / "x.txt").write_text("changed")
+    assert _batch(out, "a")[0].status == "done" and (out / "a" / "x.txt").read_text() == "a"
+
+
+def test_a_failed_samples_own_files_may_be_rewritten(tmp_path):
+    out = tmp_path / "out"
+
+    def half(sample: Sample) -> list[str]:
+        write_bytes(out / "h.txt", b"half")
+        raise InputError("fails after writing")
+
+    run_batch([Sample("h", ())], half, OutputFolder(out, "square", {}))
+
+    def whole(sample: Sample) -> list[str]:
+        write_bytes(out / "h.txt", b"whole")
+        return ["h.txt"]
+
+    assert run_batch([Sample("h", ())], whole, OutputFolder(out, "square", {}))[0].status == "done"
+
+
+def test_output_through_a_symlinked_path_of_the_input_is_refused(tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    (frames / "a.txt").write_text("input")
+    (tmp_path / "link").symlink_to(frames, target_is_directory=True)
+    with pytest.raises(OutputConflictError, match="is the input"):
+        OutputFolder(tmp_path / "link", "square", {}, overwrite=True, inputs=(frames,))
+    with pytest.raises(OutputConflictError, match="holds the input"):
+        OutputFolder(tmp_path, "square", {}, overwrite=True, inputs=(tmp_path / "link" / "a.txt",))
+
+
+def test_output_as_a_bind_mount_of_the_input_is_refused(tmp_path):
+    frames, mount = tmp_path / "frames", tmp_path / "mount"
+    frames.mkdir()
+    mount.mkdir()
+    (frames / "a.txt").write_text("input")
+    if subprocess.run(["mount", "--bind", str(frames), str(mount)], capture_output=True).returncode:
+        pytest.skip("bind mounts need privileges this run does not have")
+    try:
+        with pytest.raises(OutputConflictError, match="is the input"):
+            OutputFolder(mount, "square", {}, overwrite=True, inputs=(frames,))
+    finally:
+        subprocess.run(["umount", str(mount)], check=True)
+    assert (frames / "a.txt").read_text() == "input"
+
+
+def test_a_run_refused_before_its_first_sample_leaves_out_as_it_was(tmp_path):
+    pairs = _pairs(tmp_path / "pairs", ["a", "b"])
+    out = tmp_path / "out1"
+    assert stb("complete", tmp_path / "nonexistent", out).exit_code == 2
+    assert not out.exists()
+    assert stb("complete", pairs, out, "--method", "none").exit_code == 0  # not "another config"
+    before = (out / MANIFEST).read_bytes()
+    other = _pairs(tmp_path / "other", ["c"])
+    result = stb("complete", other, out, "--method", "none")
+    assert result.exit_code == 2 and "holds results of other inputs" in result.output
+    assert (out / MANIFEST).read_bytes() == before
+    assert read_manifest(out / MANIFEST).runs[-1].ended is not None
+
+
+def test_dataset_split_never_writes_onto_an_input_or_an_existing_file(tmp_path):
+    pairs = _pairs(tmp_path / "pairs", [f"partial_{k:05d}" for k in range(10)])
+    before = _snapshot(pairs)
+    for extra in ((), ("--overwrite",)):
+        result = stb("dataset", "split", pairs, pairs / "partial_00000.npz", *extra)
+        assert result.exit_code == 2 and "one of the pairs being split" in result.output
+    assert _snapshot(pairs) == before
+    thesis = tmp_path / "thesis.tex"
+    thesis.write_text("chapter 1")
+    result = stb("dataset", "split", pairs, thesis)
+    assert result.exit_code == 2 and "pass --overwrite" in result.output and thesis.read_text() == "chapter 1"
+    assert stb("dataset", "split", pairs, thesis, "--overwrite").exit_code == 0
+    assert set(json.loads(thesis.read_text())) >= {"train", "val", "test"}
+
+
+def test_dataset_split_and_report_take_the_folder_lock(tmp_path):
+    pairs = _pairs(tmp_path / "pairs", [f"p{k}" for k in range(10)])
+    with folder_lock(tmp_path / "splits"):
+        result = stb("dataset", "split", pairs, tmp_path / "splits" / "split.json")
+        assert result.exit_code == 2 and "another stbtools process is writing" in result.output
+    assert stb("complete", pairs, tmp_path / "results" / "c", "--method", "none").exit_code == 0
+    with folder_lock(tmp_path / "report"):
+        result = stb("report", tmp_path / "results", tmp_path / "report")
+        assert result.exit_code == 2 and "another stbtools process is writing" in result.output
+
+
+def test_cad_import_refuses_to_replace_its_own_input(tmp_path):
+    mesh = tmp_path / "m.ply"
+    assert stb("cad", "generate", mesh).exit_code == 0
+    before = mesh.read_bytes()
+    result = stb("cad", "import", mesh, mesh, "--from-mm", "--overwrite")
+    assert result.exit_code == 2 and "is INPUT itself" in result.output
+    assert mesh.read_bytes() == before

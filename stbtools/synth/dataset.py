@@ -340,7 +340,6 @@ def synthesize_folder(
     inputs = (template_file,) if template_file else ()
     output = OutputFolder(out, "synth-scenes", to_dict(config), overwrite, inputs=inputs, summaries=SUMMARY_FILES)
     root = output.root
-    write_camera(root / "frames" / CAMERA_FILE, camera)
     samples = [Sample(f"{k:06d}", inputs) for k in range(config.count)]
     split_of = dict(zip((s.id for s in samples), split_scenes(config.count, config.seed, dataset)))
 
@@ -350,6 +349,7 @@ def synthesize_folder(
         return write_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
 
     outcomes = run_batch(samples, process, output, on_outcome)
+    write_camera(root / "frames" / CAMERA_FILE, camera)  # after the batch: entering it needs OUT as it was
     write_summary(root, [o.sample for o in outcomes if o.status != "failed"], to_dict(config))
     return outcomes
 
