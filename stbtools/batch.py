@@ -5,9 +5,10 @@ An output folder holds ``manifest.json`` (tool version, stage, command line, con
 ``batch-log.jsonl``, one line per finished sample with the hash of its inputs and the files it
 wrote, with their sizes and sha256 hashes (what ``stbtools dataset validate`` checks). A sample counts as done when its line says so, its inputs hash the same
 and its outputs exist with the sizes recorded; outputs are written atomically, so a killed run
-leaves either a complete file or none (its temporaries are removed when the folder is opened
-again). Running the same command again resumes; running another config, or other inputs, into the
-same folder is refused.
+leaves either a complete file or none (its temporaries are removed by the next run). Running the
+same command again resumes; running another config, or other inputs, into the same folder is
+refused, and a run refused before its first sample leaves the folder as it was. The documents
+themselves are :mod:`stbtools.io.manifest` and :mod:`stbtools.io.batchlog`.
 
 Where the samples run is an :class:`ExecutionConfig`: in this process, in ``workers`` local
 processes, or on a Dask cluster (``dask_scheduler``). Only the main process appends to the log,

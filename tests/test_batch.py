@@ -9,13 +9,16 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from stbtools.batch import LOG, ExecutionConfig, OutputFolder, Sample, execution, run_batch
+from stbtools.batch import ExecutionConfig, OutputFolder, Sample, execution, run_batch
 from stbtools.denoise import denoise_folder
 from stbtools.errors import ConfigError
+from stbtools.io.batchlog import LOG, LogRecord, append_batch_log, read_batch_log
+from stbtools.io.manifest import MANIFEST, Manifest, Run, read_manifest, write_manifest
 from stbtools.synth.ellipsoid_scenes import write_frames
 
 
@@ -118,3 +121,23 @@ def test_sigkill_halfway_then_rerun_finishes_with_every_output_whole(tmp_path, w
     assert all(o.status in ("done", "skipped") for o in outcomes)
     assert _files(killed) == _files(clean)
     assert not list(killed.rglob("*.tmp"))
+
+
+def test_the_batch_log_and_the_manifest_round_trip(tmp_path):
+    done = LogRecord("a", "done", "h1", ("a/x.txt",), "0.1 s", {"a/x.txt": 3}, {"a/x.txt": "f" * 64})
+    failed = LogRecord("b", "failed", "h2", (), "bad input")
+    log = tmp_path / LOG
+    for record in (done, failed, replace(done, inputs="h3")):
+        append_batch_log(log, record)
+    with open(log, "a") as handle:
+        handle.write('{"sample": 1}\n["not a record"]\n{"sample": "c", "status": "do')  # foreign lines, a torn one
+    read = read_batch_log(log)
+    assert read.records == (done, failed, replace(done, inputs="h3"))
+    assert read.latest()["a"].inputs == "h3" and read.written() == {"a/x.txt"}
+    assert [n for n, _ in read.problems] == [4, 5, 6] and read.torn == len('{"sample": "c", "status": "do')
+    run = Run("2026-01-01T00:00:00+00:00", None, ("stbtools", "x"), ("/in",), {"version": "1", "packages": {}})
+    manifest = Manifest("square", {"k": [1, 2]}, "1", ("stbtools", "x"), (run,))
+    write_manifest(tmp_path / MANIFEST, manifest.ended("2026-01-01T00:00:01+00:00"))
+    back = read_manifest(tmp_path / MANIFEST)
+    assert back == manifest.ended("2026-01-01T00:00:01+00:00") and back.runs[0].ended is not None
+    assert len(Manifest("s", {}).with_run(run).with_run(run).runs) == 2

@@ -18,7 +18,9 @@ from stbtools.denoise import denoise_folder
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import read_cloud
 from stbtools.io.frames import list_frames, read_camera, read_frame
+from stbtools.io.frames_index import FRAMES_INDEX, FrameRecord, FramesIndex, read_frames_index, write_frames_index
 from stbtools.segment import segment_folder
+from stbtools.types import Camera
 
 runner = CliRunner()
 
@@ -185,3 +187,22 @@ def test_unrecognised_source(tmp_path):
     assert result.exit_code == 2 and error_lines(result)[0].startswith(
         f"error: {tmp_path}: not a recognised capture source"
     )
+
+
+def test_the_frames_index_round_trips(tmp_path):
+    camera = Camera(640, 480, 612.0, 611.0, 314.0, 238.0, 1000.0)
+    pose = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
+    index = FramesIndex(
+        "tum", "/data/seq", "a TUM sequence", camera,
+        (FrameRecord("000000", 1.5, pose, {"rgb": "rgb/1.5.png"}), FrameRecord("000001")),
+        ("a note",), False, "truncated", {"000002": "bad png"},
+    )  # fmt: skip
+    write_frames_index(tmp_path / FRAMES_INDEX, index)
+    assert read_frames_index(tmp_path / FRAMES_INDEX) == index
+    doc = json.loads((tmp_path / FRAMES_INDEX).read_text())
+    assert doc["frames"][0] == {
+        "id": "000000",
+        "timestamp_s": 1.5,
+        "rgb": "rgb/1.5.png",
+        "camera_to_world": [list(r) for r in pose],
+    }

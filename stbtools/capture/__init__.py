@@ -2,8 +2,8 @@
 
 Every source (one flat module each: ``folder``, ``tum``, ``realsense``, ``rosbag``, ``isaac``) is
 opened into a :class:`Source`: the camera, and the frames in time order, each with an id, a
-timestamp and a loader that decodes it only if it is selected. :func:`convert` selects frames
-(time range, every N-th, a limit) and writes the frames folder that ``denoise`` and ``segment``
+timestamp and a loader that decodes it only if it is selected. :func:`select` picks frames
+(time range, every N-th, a limit) and :func:`capture_folder` writes the frames folder that ``denoise`` and ``segment``
 read::
 
     OUT/camera.json         intrinsics and depth scale carried over from the source
