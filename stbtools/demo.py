@@ -25,8 +25,7 @@ from stbtools.complete import CompleteConfig, available_methods
 from stbtools.complete.run import complete_folder
 from stbtools.config import Range, check_config
 from stbtools.errors import InputError
-from stbtools.io.atomic import write_json
-from stbtools.io.documents import SUMMARY_FILE, as_json_value
+from stbtools.io.documents import SUMMARY_FILE, DemoSummary, write_demo_summary
 from stbtools.io.images import read_image
 from stbtools.io.scene import INSTANCES_FILE, read_scene
 from stbtools.io.truth import read_truth
@@ -89,7 +88,7 @@ def run_demo(
     *,
     on_step: Callable[[str, int], None] = lambda step, total: None,
     on_outcome: Callable[[Outcome], None] | None = None,
-) -> dict:
+) -> DemoSummary:
     """Make the synthetic data, run every stage and write the report into ``out`` (see the module
     docstring); returns the summary written to ``out/summary.json``. ``on_step`` hears each step
     and how many samples it has, ``on_outcome`` each sample as it finishes."""
@@ -143,18 +142,18 @@ def run_demo(
     report = write_report(results, out / "report", overwrite=True)
     if on_outcome:
         on_outcome(Outcome("report", "done"))
-    summary = {
-        "seed": config.seed,
-        "scenes": config.scenes,
-        "pairs": pairs,
-        "completion_cd_l1_mm": {c["method"]: c["cd_l1_mm"]["mean"] for c in report["completion"]},
-        "completion_cd_l1_fps_mm": {c["method"]: c["cd_l1_fps_mm"]["mean"] for c in report["completion"]},
-        "frames_planned": run.summary.planned,
-        "frames": len(run.summary.per_frame),
-        "planning": as_json_value(evaluation.summary.conditions),
-        "failed_samples": [o.sample for o in outcomes if o.status == "failed"],
-        "missing": report["missing"],
-        "report": str((out / "report" / "index.html").resolve()),
-    }
-    write_json(out / SUMMARY_FILE, summary)
+    summary = DemoSummary(
+        seed=config.seed,
+        scenes=config.scenes,
+        pairs=pairs,
+        completion_cd_l1_mm={c["method"]: c["cd_l1_mm"]["mean"] for c in report["completion"]},
+        completion_cd_l1_fps_mm={c["method"]: c["cd_l1_fps_mm"]["mean"] for c in report["completion"]},
+        frames_planned=run.summary.planned,
+        frames=len(run.summary.per_frame),
+        planning=evaluation.summary.conditions,
+        failed_samples=[o.sample for o in outcomes if o.status == "failed"],
+        missing=report["missing"],
+        report=str((out / "report" / "index.html").resolve()),
+    )
+    write_demo_summary(out / SUMMARY_FILE, summary)
     return summary

@@ -45,6 +45,7 @@ SCENE = d.SceneEvaluation("000000", 4, 3, 100, {"3": d.Reach(True, "", 4)},
                           {"oracle": [ATTEMPT, d.Attempt(4, False, False, "no IK", "no_ik", False, 3, 0.1)]},
                           {"oracle": 3, "partial": None})  # fmt: skip
 CONDITION = d.ConditionSummary(2, 1, 1, 0, 0, 1, 0, 0, 0, 0.5, 0.0, 0.0, 1.0, 0.5, 0.0, {"no_ik": 1}, 1, 0, 300.0, 0.6)
+CALIBRATION = d.CalibrationRecord("residual", 0.75, 0.5, 1.4, (0.5, 0.8, 0.95), (0.9, 1.2, 1.6), "validation")
 METRICS_ROW = d.SampleMetrics("a", {"cd_l1_mm": 1.5, "fscore_1mm": 0.4, "n_points": 512})
 
 CASES = [
@@ -92,6 +93,75 @@ CASES = [
         d.Changes("decisions.json", [d.Change("a", "accept", True), d.Change("b", "fitted", True, 5.2)]),
     ),
     (d.read_synth_dataset, d.write_synth_dataset, d.SynthDataset({"pairs": 2}, {"train": ["p/a.npz"]}, {"seed": 0})),
+    (
+        d.read_coco,
+        d.write_coco,
+        d.CocoDocument(
+            [d.CocoImage(1, "000000.png", 4, 2)],
+            [d.CocoAnnotation(1, 1, 2, 0, d.CocoRle([2, 4], [3, 2, 3]), 2, [1, 1, 1, 2])],
+            [d.CocoCategory(2, "unripe", "strawberry")],
+        ),
+    ),
+    (d.read_calibrations, d.write_calibrations, {"residual": CALIBRATION}),
+    (
+        d.read_train_log,
+        d.write_train_log,
+        d.TrainLog(
+            {"epochs": 2},
+            {"points": 512},
+            0,
+            d.WeightsRecord("w.pt", "ab12"),
+            2,
+            1.25,
+            9,
+            3,
+            ["x"],
+            ["v"],
+            [d.EpochRecord(1, 2.5, 1.5, 0.4), d.EpochRecord(2, 2.0, 1.25, 0.8)],
+            CALIBRATION,
+        ),
+    ),  # fmt: skip
+    (
+        d.read_train_log,
+        d.write_train_log,
+        d.TrainLog({}, {}, 0, None, 1, None, 3, 0, [], [], [d.EpochRecord(1, 2.5, None, 0.4)]),
+    ),
+    (
+        d.read_report_document,
+        d.write_report_document,
+        d.ReportDocument(
+            "/r",
+            "1.0",
+            [{"folder": "c", "stage": "complete"}],
+            [],
+            [{"method": "template"}],
+            [],
+            [],
+            [],
+            [],
+            {"cd_l1_mm": "CD-L1"},
+            [{"path": "c/a.ply", "problem": "missing"}],
+            None,
+            {"distributions": "figures/distributions.png", "calibration": None},
+        ),
+    ),  # fmt: skip
+    (
+        d.read_demo_summary,
+        d.write_demo_summary,
+        d.DemoSummary(
+            0,
+            2,
+            3,
+            {"template": 1.5},
+            {"template": None},
+            1,
+            2,
+            {"oracle": CONDITION},
+            ["s"],
+            [{"path": "x", "problem": "missing"}],
+            "/out/report/index.html",
+        ),
+    ),  # fmt: skip
 ]
 
 
@@ -140,6 +210,8 @@ def test_optional_flat_and_rest_fields_keep_the_on_disk_layout(tmp_path):
             {"decisions": "d", "samples": [{"sample": "a", "decision": "accept", "decided": 1}]},
             r"samples\[0\].decided must be bool",
         ),  # fmt: skip
+        (d.read_calibrations, {"residual": {"method": "residual"}}, "residual has no 'floor_mm'"),
+        (d.read_coco, {"images": [], "annotations": [{"id": 1}], "categories": []}, r"annotations\[0\] has no"),
     ],
 )
 def test_a_malformed_document_is_one_input_error_naming_file_and_field(tmp_path, read, doc, message):

@@ -63,9 +63,8 @@ def test_level_set_sets_the_multipliers():
     assert np.mean(e <= cal.bound(s, 0.8)) == pytest.approx(0.8, abs=0.005)
 
 
-def test_calibration_round_trips_and_refuses_unknown_levels():
+def test_calibration_bounds_and_refuses_unknown_levels():
     cal = Calibration("residual", 0.75, 0.5, 1.4, (0.5, 0.8, 0.95), (0.9, 1.2, 1.6), "test")
-    assert Calibration.from_dict(cal.as_dict()) == cal
     assert cal.bound(np.array([2.0]), 0.8)[0] == pytest.approx(2.4)
     with pytest.raises(KeyError):
         cal.multiplier(0.9)
@@ -191,14 +190,15 @@ def test_uncertainty_is_an_option_of_the_learned_method_only():
 
 def test_a_stored_calibration_is_read_and_a_broken_one_named(tmp_path):
     from stbtools.complete.uncertainty import SHIPPED_CALIBRATIONS, calibration_file, read_calibrations
+    from stbtools.io.documents import write_calibrations
 
     weights = tmp_path / "posenet.pt"
     assert calibration_file(weights) == tmp_path / "posenet.calibration.json" and read_calibrations(weights) == {}
     residual = SHIPPED_CALIBRATIONS["residual"]
-    calibration_file(weights).write_text(json.dumps({"residual": residual.as_dict()}))
+    write_calibrations(calibration_file(weights), {"residual": residual})
     assert read_calibrations(weights) == {"residual": residual}
     calibration_file(weights).write_text(json.dumps({"residual": {"method": "residual"}}))
-    with pytest.raises(InputError, match="posenet.calibration.json: malformed calibration"):
+    with pytest.raises(InputError, match="posenet.calibration.json: calibrations.residual has no 'floor_mm'"):
         read_calibrations(weights)
 
 

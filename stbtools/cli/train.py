@@ -11,6 +11,7 @@ from stbtools.complete.learned import NetConfig
 from stbtools.complete.train import TrainConfig, load_pairs, train
 from stbtools.config import cli_options
 from stbtools.errors import ConfigError
+from stbtools.io.documents import EpochRecord
 
 app = typer_app("Train the learned completion method.")
 
@@ -45,24 +46,21 @@ def train_command(
     with batch_progress("train") as advance:
         advance.expect(config.epochs)
 
-        def on_epoch(record: dict) -> None:
+        def on_epoch(record: EpochRecord) -> None:
             advance.progress.update(advance.task, advance=1)
-            if (
-                record["epoch"] % max(1, config.epochs // 10) == 0
-            ):  # printed as it goes, so that a log file shows progress
-                val = "" if record["val_cd_l1_mm"] is None else f"validation {record['val_cd_l1_mm']:.3f} mm, "
+            if record.epoch % max(1, config.epochs // 10) == 0:  # printed as it goes, so that a log file shows progress
+                val = "" if record.val_cd_l1_mm is None else f"validation {record.val_cd_l1_mm:.3f} mm, "
                 console.print(
-                    f"epoch {record['epoch']}: train CD-L1 {record['train_cd_l1_mm']:.3f} mm, {val}"
-                    f"{record['seconds']:.0f} s"
+                    f"epoch {record.epoch}: train CD-L1 {record.train_cd_l1_mm:.3f} mm, {val}{record.seconds:.0f} s"
                 )
 
         log = train(pairs, out_dir, config, net, seed, on_epoch, validation, init_weights)
     kept = (
-        f"no validation: weights of the last epoch ({log['kept_epoch']})"
-        if log["best_val_cd_l1_mm"] is None
-        else f"best validation CD-L1 {log['best_val_cd_l1_mm']:.3f} mm (epoch {log['kept_epoch']})"
+        f"no validation: weights of the last epoch ({log.kept_epoch})"
+        if log.best_val_cd_l1_mm is None
+        else f"best validation CD-L1 {log.best_val_cd_l1_mm:.3f} mm (epoch {log.kept_epoch})"
     )
     out.print(
-        f"{kept}; {len(log['left_out_mislabelled'])} mislabelled pairs left out; weights, train-log.json"
-        f"{', posenet.calibration.json (sigma)' if 'calibration' in log else ''} and curve.png in {out_dir}"
+        f"{kept}; {len(log.left_out_mislabelled)} mislabelled pairs left out; weights, train-log.json"
+        f"{', posenet.calibration.json (sigma)' if log.calibration else ''} and curve.png in {out_dir}"
     )

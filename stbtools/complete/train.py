@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -30,8 +30,15 @@ from stbtools.complete.learned import (
 )
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import InputError
-from stbtools.io.atomic import write_json
 from stbtools.io.clouds import read_pair
+from stbtools.io.documents import (
+    TRAIN_LOG_FILE,
+    EpochRecord,
+    TrainLog,
+    WeightsRecord,
+    write_calibrations,
+    write_train_log,
+)
 from stbtools.optional import require
 from stbtools.synth.occlude import occluded
 
@@ -148,10 +155,10 @@ def train(
     config: TrainConfig = TrainConfig(),
     net: NetConfig = NetConfig(),
     seed: int = 0,
-    on_epoch: Callable[[dict], None] = lambda record: None,
+    on_epoch: Callable[[EpochRecord], None] = lambda record: None,
     val_pairs: Pairs | None = None,
     init_weights: str | Path | None = None,
-) -> dict:
+) -> TrainLog:
     """Train, keep the weights of the best validation epoch in ``out_dir/posenet.pt``, and write
     ``out_dir/train-log.json`` (config, split, per-epoch losses) and ``curve.png``.
 
@@ -199,12 +206,7 @@ def train(
         network.eval()
         with torch.no_grad():
             val = None if val_inputs is None else _mean_chamfer_l1(network, val_inputs, val_targets) * UNIT_M * 1000
-        record = {
-            "epoch": epoch,
-            "train_cd_l1_mm": sum(losses) / len(train_idx) * UNIT_M * 1000,
-            "val_cd_l1_mm": val,
-            "seconds": time.perf_counter() - start,
-        }
+        record = EpochRecord(epoch, sum(losses) / len(train_idx) * UNIT_M * 1000, val, time.perf_counter() - start)
         history.append(record)
         # Without validation: the last epoch (best is None only then).
         keep = epoch == config.epochs if val is None else best is not None and val < best
@@ -212,23 +214,23 @@ def train(
             best, kept = val, epoch
             save_weights(out_dir / "posenet.pt", network, net, {"best_epoch": kept, "best_val_cd_l1_mm": val})
         on_epoch(record)
-    log = {
-        "config": asdict(config),
-        "net": asdict(net),
-        "seed": seed,
-        "init_weights": None
+    log = TrainLog(
+        config=asdict(config),
+        net=asdict(net),
+        seed=seed,
+        init_weights=None
         if init_weights is None
-        else {"path": str(init_weights), "sha256": weights_digest(Path(init_weights))},
-        "kept_epoch": kept,
-        "best_val_cd_l1_mm": best,
-        "train_pairs": len(train_idx),
-        "val_pairs": len(val_idx),
-        "left_out_mislabelled": mislabelled,
-        "val_samples": [val_pairs.stems[i] for i in val_idx],
-        "history": history,
-    }
+        else WeightsRecord(str(init_weights), weights_digest(Path(init_weights))),
+        kept_epoch=kept,
+        best_val_cd_l1_mm=best,
+        train_pairs=len(train_idx),
+        val_pairs=len(val_idx),
+        left_out_mislabelled=mislabelled,
+        val_samples=[val_pairs.stems[i] for i in val_idx],
+        history=history,
+    )
     # The log and curve first: a failure of the calibration below must not lose the run's record.
-    write_json(out_dir / "train-log.json", log)
+    write_train_log(out_dir / TRAIN_LOG_FILE, log)
     _plot(history, out_dir / "curve.png")
     if len(val_idx):
         # Sigma of the new weights, fitted on the same validation pairs that chose the epoch.
@@ -241,9 +243,9 @@ def train(
             [val_pairs.completes[i] for i in val_idx],
             fitted_on=f"validation pairs of {weights} ({len(val_idx)})",
         )
-        write_json(calibration_file(weights), {m: c.as_dict() for m, c in calibrations.items()})
-        log["calibration"] = calibrations["residual"].as_dict()
-        write_json(out_dir / "train-log.json", log)
+        write_calibrations(calibration_file(weights), calibrations)
+        log = replace(log, calibration=calibrations["residual"])
+        write_train_log(out_dir / TRAIN_LOG_FILE, log)
     return log
 
 
@@ -326,17 +328,17 @@ def _batch(pairs: Pairs, index: np.ndarray, net: NetConfig, rng: np.random.Gener
     return (torch.tensor(np.stack(inputs), dtype=torch.float32), torch.tensor(np.stack(targets), dtype=torch.float32))
 
 
-def _plot(history: list[dict], path: Path) -> None:
+def _plot(history: list[EpochRecord], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    epochs = [h["epoch"] for h in history]
-    ax.plot(epochs, [h["train_cd_l1_mm"] for h in history], label="train")
-    if history[0]["val_cd_l1_mm"] is not None:
-        ax.plot(epochs, [h["val_cd_l1_mm"] for h in history], label="validation")
+    epochs = [h.epoch for h in history]
+    ax.plot(epochs, [h.train_cd_l1_mm for h in history], label="train")
+    if history[0].val_cd_l1_mm is not None:
+        ax.plot(epochs, np.array([h.val_cd_l1_mm for h in history], float), label="validation")
     ax.set_xlabel("epoch")
     ax.set_ylabel("CD-L1 (mm)")
     ax.set_yscale("log")

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -40,9 +40,10 @@ import numpy as np
 
 from stbtools.complete.learned import UNIT_M, Learned, resample
 from stbtools.config import FRACTION, Range, check_config
-from stbtools.errors import ConfigError, InputError
+from stbtools.errors import ConfigError
 from stbtools.geometry import check_berry_cloud
-from stbtools.io.atomic import read_json
+from stbtools.io import documents
+from stbtools.io.documents import CalibrationRecord
 from stbtools.metrics import spearman
 from stbtools.optional import require
 from stbtools.synth.occlude import occluded
@@ -87,16 +88,9 @@ class UncertaintyConfig:
 
 
 @dataclass(frozen=True)
-class Calibration:
-    """Maps a raw spread (mm) to ``sigma`` (mm) and ``sigma`` to the bound of each level."""
-
-    method: str
-    floor_mm: float
-    gain: float
-    scale: float
-    levels: tuple[float, ...]
-    multipliers: tuple[float, ...]
-    fitted_on: str = ""
+class Calibration(CalibrationRecord):
+    """Maps a raw spread (mm) to ``sigma`` (mm) and ``sigma`` to the bound of each level (the
+    fields: :class:`~stbtools.io.documents.CalibrationRecord`, as stored beside the weights)."""
 
     def sigma(self, raw_mm: np.ndarray) -> np.ndarray:
         """Calibrated sigma (mm) of raw spreads (mm)."""
@@ -113,16 +107,6 @@ class Calibration:
     def bound(self, sigma_mm: np.ndarray, level: float) -> np.ndarray:
         """The distance (mm) within which ``level`` of the points' errors are expected."""
         return self.multiplier(level) * np.asarray(sigma_mm, dtype=np.float64)
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, record: dict) -> Calibration:
-        fields = dict(record)
-        fields["levels"] = tuple(float(v) for v in fields["levels"])
-        fields["multipliers"] = tuple(float(v) for v in fields["multipliers"])
-        return cls(**fields)
 
 
 # Fitted by `bench/bench_uncertainty.py` (16 passes) on the validation split of the shipped weights
@@ -148,11 +132,7 @@ def read_calibrations(weights: str | Path) -> dict[str, Calibration]:
     path = calibration_file(weights)
     if not path.exists():
         return {}
-    record = read_json(path)
-    try:
-        return {method: Calibration.from_dict(fields) for method, fields in record.items()}
-    except (AttributeError, TypeError, KeyError, ValueError) as error:
-        raise InputError(f"malformed calibration: {error}", path) from None
+    return {method: Calibration(**vars(record)) for method, record in documents.read_calibrations(path).items()}
 
 
 def calibrate(

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -662,3 +663,206 @@ def read_synth_dataset(path: str | Path) -> SynthDataset:
 
 def write_synth_dataset(path: str | Path, dataset: SynthDataset) -> None:
     write_json(path, as_json_value(dataset))
+
+
+# --- synth scenes: coco/<frame>.json and coco.json -----------------------------------------------
+
+COCO_FILE = "coco.json"  # synth scenes: OUT/coco.json, every scene's; OUT/coco/<frame>.json, one scene's
+COCO_FOLDER = "coco"
+
+
+@dataclass(frozen=True)
+class CocoImage:
+    id: int
+    file_name: str
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class CocoRle:
+    """An uncompressed RLE mask: ``size`` [height, width], ``counts`` the runs down the columns,
+    background first."""
+
+    size: list[int]
+    counts: list[int]
+
+
+@dataclass(frozen=True)
+class CocoAnnotation:
+    """One berry's mask, its pixel count and its bounding box [x, y, w, h], pixels."""
+
+    id: int
+    image_id: int
+    category_id: int
+    iscrowd: int
+    segmentation: CocoRle
+    area: int
+    bbox: list[int]
+
+
+@dataclass(frozen=True)
+class CocoCategory:
+    id: int
+    name: str
+    supercategory: str
+
+
+@dataclass(frozen=True)
+class CocoDocument:
+    """A COCO instance file as ``synth scenes`` writes it (RLE masks only; :mod:`stbtools.io.masks`
+    reads any COCO file, polygons and scores included)."""
+
+    images: list[CocoImage]
+    annotations: list[CocoAnnotation]
+    categories: list[CocoCategory]
+
+
+def read_coco(path: str | Path) -> CocoDocument:
+    return _read(CocoDocument, path)
+
+
+def write_coco(path: str | Path, coco: CocoDocument) -> None:
+    write_json(path, as_json_value(coco))
+
+
+# --- train: train-log.json and <weights>.calibration.json ----------------------------------------
+
+TRAIN_LOG_FILE = "train-log.json"
+
+
+@dataclass(frozen=True)
+class CalibrationRecord:
+    """How an uncertainty method's raw spread (mm) maps to sigma (mm) and sigma to the bound of
+    each level (:class:`stbtools.complete.uncertainty.Calibration`), and what it was fitted on."""
+
+    method: str
+    floor_mm: float
+    gain: float
+    scale: float
+    levels: tuple[float, ...]
+    multipliers: tuple[float, ...]
+    fitted_on: str = ""
+
+
+def read_calibrations(path: str | Path) -> dict[str, CalibrationRecord]:
+    """``<weights stem>.calibration.json``: the calibrations of a weights file, by uncertainty method."""
+    path = Path(path)
+    return _load(dict[str, CalibrationRecord], read_json(path), path, "calibrations")
+
+
+def write_calibrations(path: str | Path, calibrations: Mapping[str, CalibrationRecord]) -> None:
+    write_json(path, as_json_value(calibrations))
+
+
+@dataclass(frozen=True)
+class WeightsRecord:
+    """A weights file and its SHA-256."""
+
+    path: str
+    sha256: str
+
+
+@dataclass(frozen=True)
+class EpochRecord:
+    """One training epoch: the mean training and validation CD-L1 (mm; None without validation)
+    and the seconds since training began."""
+
+    epoch: int
+    train_cd_l1_mm: float
+    val_cd_l1_mm: float | None
+    seconds: float
+
+
+@dataclass(frozen=True)
+class TrainLog:
+    """``train-log.json`` of ``stbtools train``: the training and network configs, the seed, the
+    weights it started from, the epoch kept and its validation CD-L1 (mm; None without
+    validation), the pairs trained and validated on, those left out as mislabelled, the validation
+    samples, every epoch, and the calibration of sigma fitted on the validation pairs (None
+    without them)."""
+
+    config: dict[str, Any]
+    net: dict[str, Any]
+    seed: int
+    init_weights: WeightsRecord | None
+    kept_epoch: int | None
+    best_val_cd_l1_mm: float | None
+    train_pairs: int
+    val_pairs: int
+    left_out_mislabelled: list[str]
+    val_samples: list[str]
+    history: list[EpochRecord]
+    calibration: CalibrationRecord | None = None
+
+
+def read_train_log(path: str | Path) -> TrainLog:
+    return _read(TrainLog, path)
+
+
+def write_train_log(path: str | Path, log: TrainLog) -> None:
+    write_json(path, as_json_value(log))
+
+
+# --- report: report.json, and the demo's summary.json --------------------------------------------
+
+REPORT_FILE = "report.json"
+
+
+@dataclass(frozen=True)
+class ReportDocument:
+    """``report.json`` of ``stbtools report``: the results folder and the release, then each
+    section as :func:`stbtools.report.assemble.assemble` gives it (provenance, datasets,
+    completion, planning, plans, qa, failures; the comparison with a ``baseline``; the
+    ``figures``), the metric definitions, and the parts ``missing`` (each its ``path``, relative to
+    the results folder, and the ``problem``)."""
+
+    results: str
+    stbtools_version: str
+    provenance: list[dict[str, Any]]
+    datasets: list[dict[str, Any]]
+    completion: list[dict[str, Any]]
+    planning: list[dict[str, Any]]
+    plans: list[dict[str, Any]]
+    qa: list[dict[str, Any]]
+    failures: list[dict[str, Any]]
+    definitions: dict[str, str]
+    missing: list[dict[str, str]]
+    baseline: dict[str, Any] | None
+    figures: dict[str, str | None]
+
+
+def read_report_document(path: str | Path) -> ReportDocument:
+    return _read(ReportDocument, path)
+
+
+def write_report_document(path: str | Path, report: ReportDocument) -> None:
+    write_json(path, as_json_value(report))
+
+
+@dataclass(frozen=True)
+class DemoSummary:
+    """``summary.json`` of ``stbtools demo``: the seed, scenes and pairs made, each method's mean
+    CD-L1 and CD-L1 at the truth's size (mm; None without samples), the frames planned of those
+    run, each condition's planning summary, the samples that failed, the report's missing parts
+    and the report's page."""
+
+    seed: int
+    scenes: int
+    pairs: int
+    completion_cd_l1_mm: dict[str, float | None]
+    completion_cd_l1_fps_mm: dict[str, float | None]
+    frames_planned: int
+    frames: int
+    planning: dict[str, ConditionSummary]
+    failed_samples: list[str]
+    missing: list[dict[str, str]]
+    report: str
+
+
+def read_demo_summary(path: str | Path) -> DemoSummary:
+    return _read(DemoSummary, path)
+
+
+def write_demo_summary(path: str | Path, summary: DemoSummary) -> None:
+    write_json(path, as_json_value(summary))

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -20,6 +21,19 @@ from stbtools.batch import LOG, MANIFEST
 from stbtools.complete.run import FRAMES_INPUT
 from stbtools.errors import InputError
 from stbtools.io.atomic import read_json
+from stbtools.io.documents import (
+    DATASET_FILE,
+    PLAN_FILE,
+    QA_FILE,
+    SAMPLE_METRICS_SUFFIX,
+    SUMMARY_FILE,
+    Attempt,
+    read_plan,
+    read_qa,
+    read_sample_metrics,
+    read_scene_evaluation,
+    read_synth_dataset,
+)
 from stbtools.metrics import DEFINITIONS, spearman
 
 # The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
@@ -30,6 +44,8 @@ SCORE_KEYS = (FPS_KEY, *FSCORE_KEYS)  # reported beside CD-L1 for every sample a
 COVERAGE_LEVELS = (50, 80, 95)  # the nominal levels of the completions' uncertainty bounds, %
 SIGMA_KEYS = ("sigma_mean_mm", *(f"coverage_{level}" for level in COVERAGE_LEVELS))
 RANKED = 3  # best and worst samples rendered per method
+
+D = TypeVar("D")
 
 
 class Problems:
@@ -42,13 +58,14 @@ class Problems:
     def add(self, path: Path, problem: str) -> None:
         self.items.append({"path": _relative(path, self.root), "problem": problem})
 
-    def read_json(self, path: Path):
-        """Parsed JSON of ``path``, or None with the problem recorded."""
+    def read(self, reader: Callable[[Path], D], path: Path) -> D | None:
+        """``reader(path)``, or None with the problem recorded (missing, or the reader's InputError:
+        the file, or the field, that is malformed), so that the rest of the report goes on."""
         if not path.exists():
             self.add(path, "missing")
             return None
         try:
-            return read_json(path)
+            return reader(path)
         except InputError as exc:
             self.add(path, f"unreadable: {exc.message}")
         return None
@@ -88,7 +105,7 @@ def stage_folders(root: Path, problems: Problems) -> list[tuple[Path, dict]]:
     """Every folder under ``root`` (itself included) holding a readable stbtools manifest."""
     folders = []
     for manifest_path in sorted(root.rglob(MANIFEST)):
-        manifest = problems.read_json(manifest_path)
+        manifest = problems.read(read_json, manifest_path)
         if isinstance(manifest, dict) and manifest.get("tool") == "stbtools":
             folders.append((manifest_path.parent, manifest))
         elif manifest is not None:
@@ -147,11 +164,11 @@ def statistics(values: list[float]) -> dict:
 def completion_section(folder: Path, manifest: dict, root: Path, problems: Problems) -> dict:
     """One completion method: per-sample scores and their statistics, best and worst samples."""
     rows: list[dict[str, Any]] = []
-    for path in sorted(folder.glob("*.metrics.json")):
-        row = problems.read_json(path)
-        if isinstance(row, dict) and _number(row.get(CD_KEY)) is not None:
-            scores = {key: _number(row.get(key)) for key in (CD_KEY, *SCORE_KEYS, *SIGMA_KEYS)}
-            rows.append({"sample": _text(row.get("sample")) or path.name.removesuffix(".metrics.json"), **scores})
+    for path in sorted(folder.glob(f"*{SAMPLE_METRICS_SUFFIX}")):
+        row = problems.read(read_sample_metrics, path)
+        if row is not None and _number(row.scores.get(CD_KEY)) is not None:
+            scores = {key: _number(row.scores.get(key)) for key in (CD_KEY, *SCORE_KEYS, *SIGMA_KEYS)}
+            rows.append({"sample": row.sample or path.name.removesuffix(SAMPLE_METRICS_SUFFIX), **scores})
         elif row is not None:
             problems.add(path, f"no '{CD_KEY}' in the metrics file")
     ranked = sorted(rows, key=lambda r: (r[CD_KEY], r["sample"]))
@@ -195,15 +212,12 @@ def planning_section(folder: Path, manifest: dict, root: Path, problems: Problem
     conditions = tuple(c for c in listed if isinstance(c, str)) if isinstance(listed, list) else ()
     scenes: list[dict[str, Any]] = []
     for path in sorted(folder.glob("*.json")):
-        if path.name in (MANIFEST, "summary.json"):
+        if path.name in (MANIFEST, SUMMARY_FILE):
             continue
-        doc = problems.read_json(path)
-        if isinstance(doc, dict) and isinstance(doc.get("conditions"), dict):
+        doc = problems.read(read_scene_evaluation, path)
+        if doc is not None:
             scenes.append({"scene": path.stem, "conditions": {
-                name: [_attempt(a) for a in attempts if isinstance(a, dict)]
-                for name, attempts in doc["conditions"].items() if isinstance(attempts, list)}})  # fmt: skip
-        elif doc is not None:
-            problems.add(path, "not a per-scene evaluation file")
+                name: [_attempt(a) for a in attempts] for name, attempts in doc.conditions.items()}})  # fmt: skip
     examples = []
     for condition in conditions:
         attempts = [(s["scene"], a) for s in scenes for a in s["conditions"].get(condition, [])]
@@ -214,7 +228,7 @@ def planning_section(folder: Path, manifest: dict, root: Path, problems: Problem
         for kind, found in (("best", success), ("worst", worst)):
             if found is not None and found[1]["target_id"] is not None:
                 scene, attempt = found
-                plan = folder / scene / condition / f"{attempt['target_id']:03d}" / "plan.json"
+                plan = folder / scene / condition / f"{attempt['target_id']:03d}" / PLAN_FILE
                 examples.append({"condition": condition, "kind": kind, "scene": scene, "attempt": attempt,
                                  "plan": str(plan)})  # fmt: skip
     runs = manifest.get("runs") if isinstance(manifest.get("runs"), list) else []
@@ -228,31 +242,36 @@ def planning_section(folder: Path, manifest: dict, root: Path, problems: Problem
     }
 
 
-def _attempt(record: dict) -> dict:
-    """An attempt's record as the report reads it: verdicts as booleans (anything but true is
-    false), the failure's cause as text, the planning time and the target's id where valid."""
-    out: dict = {key: record.get(key) is True
-                 for key in ("planned", "success", "hit", "reachable", "plant_contact", "scene_cloud_pushed")}  # fmt: skip
-    out["supports"] = bool(record.get("supports")) and isinstance(record.get("supports"), list)
-    out["cause"] = _text(record.get("cause"))
-    out["plan_s"] = _number(record.get("plan_s"))
-    target = record.get("target_id")
-    out["target_id"] = target if isinstance(target, int) and not isinstance(target, bool) and target >= 0 else None
-    return out
+def _attempt(attempt: Attempt) -> dict:
+    """An attempt as the report reads it: the verdict's booleans (false without a verdict), the
+    failure's cause, the planning time where finite and the target's id where valid."""
+    verdict = attempt.verdict
+    return {
+        "planned": attempt.planned,
+        "success": verdict is not None and verdict.success,
+        "hit": verdict is not None and verdict.hit,
+        "reachable": attempt.reachable,
+        "plant_contact": verdict is not None and verdict.plant_contact,
+        "scene_cloud_pushed": attempt.scene_cloud_pushed,
+        "supports": verdict is not None and bool(verdict.supports),
+        "cause": verdict.cause if verdict is not None else attempt.cause,
+        "plan_s": _number(attempt.plan_s),
+        "target_id": attempt.target_id if attempt.target_id >= 0 else None,
+    }
 
 
 def plans_section(folder: Path, root: Path, problems: Problems) -> dict:
     """Plans of `stbtools run` / `plan`: how many frames got a trajectory, and why the others did not."""
     rows = []
-    for path in sorted(folder.rglob("plan.json")):
-        doc = problems.read_json(path)
-        if isinstance(doc, dict):
+    for path in sorted(folder.rglob(PLAN_FILE)):
+        doc = problems.read(read_plan, path)
+        if doc is not None:
             rows.append(
                 {
                     "frame": _relative(path.parent, folder),
-                    "status": _text(doc.get("status"), "?"),
-                    "target_id": doc.get("target_id") if isinstance(doc.get("target_id"), int) else None,
-                    "reason": _text(doc.get("reason")),
+                    "status": doc.status,
+                    "target_id": doc.target_id,
+                    "reason": doc.reason,
                 }
             )
     return {
@@ -265,28 +284,20 @@ def plans_section(folder: Path, root: Path, problems: Problems) -> dict:
 
 def dataset_section(folder: Path, root: Path, problems: Problems) -> dict | None:
     """The counts of a synthetic dataset (``dataset.json`` of ``synth scenes``)."""
-    doc = problems.read_json(folder / "dataset.json")
-    if not isinstance(doc, dict):
+    doc = problems.read(read_synth_dataset, folder / DATASET_FILE)
+    if doc is None:
         return None
-    counts = doc.get("counts")
-    counts = {k: v for k, v in counts.items() if _number(v) is not None} if isinstance(counts, dict) else {}
-    return {"folder": _relative(folder, root), "seed": doc.get("seed") if isinstance(doc.get("seed"), int) else None,
-            "counts": counts}  # fmt: skip
+    seed = doc.config.get("seed")
+    return {"folder": _relative(folder, root), "seed": seed if isinstance(seed, int) and not isinstance(seed, bool) else None,
+            "counts": doc.counts}  # fmt: skip
 
 
 def qa_section(path: Path, root: Path, problems: Problems) -> dict | None:
     """Annotation QA flags (``qa.json`` of ``annotate check``)."""
-    doc = problems.read_json(path)
-    if not isinstance(doc, list):
-        if doc is not None:
-            problems.add(path, "not a list of QA records")
+    records = problems.read(read_qa, path)
+    if records is None:
         return None
-    records = [r for r in doc if isinstance(r, dict)]
-    if len(records) < len(doc):
-        problems.add(path, f"{len(doc) - len(records)} QA record(s) are not objects")
-    flagged = [{"sample": _text(r.get("sample"), "?"),
-                "reasons": [str(x) for x in r.get("reasons", [])] if isinstance(r.get("reasons"), list) else []}
-               for r in records if r.get("flagged") is True]  # fmt: skip
+    flagged = [{"sample": r.sample, "reasons": r.reasons} for r in records if r.flagged]
     return {"file": _relative(path, root), "checked": len(records), "flagged": flagged}
 
 
@@ -334,8 +345,8 @@ def assemble(results: str | Path) -> dict:
             section = dataset_section(folder, root, problems)
             if section:
                 report["datasets"].append(section)
-        if (folder / "qa.json").exists() or stage == "annotate-check":
-            section = qa_section(folder / "qa.json", root, problems)
+        if (folder / QA_FILE).exists() or stage == "annotate-check":
+            section = qa_section(folder / QA_FILE, root, problems)
             if section:
                 report["qa"].append(section)
     report["missing"] = problems.items

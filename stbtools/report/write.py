@@ -10,14 +10,15 @@ from pathlib import Path
 from stbtools.batch import MANIFEST
 from stbtools.data import data_path
 from stbtools.errors import InputError, OutputConflictError, StbError
-from stbtools.io.atomic import write_bytes, write_json
+from stbtools.io.atomic import write_bytes
 from stbtools.io.clouds import read_cloud, read_pair
+from stbtools.io.documents import REPORT_FILE, ReportDocument, write_report_document
 from stbtools.optional import require
 from stbtools.report.assemble import CD_KEY, FPS_KEY, FSCORE_KEYS, assemble, compare
 from stbtools.report.plots import calibration, distributions, render_sample
 
 TEMPLATES = data_path("templates")
-REPORT_FILES = ("index.html", "report.md", "report.json")
+REPORT_FILES = ("index.html", "report.md", REPORT_FILE)
 
 
 def _values(report: dict) -> dict[str, dict[str, list[float]]]:
@@ -154,7 +155,7 @@ def write_report(
         report["figures"]["calibration"] = "figures/calibration.png"
     _renders(results, report, figures)
     _attempt_renders(report, figures)
-    write_json(out / "report.json", report)
+    write_report_document(out / REPORT_FILE, ReportDocument(**report))
     context = {"r": report, "fscore_keys": FSCORE_KEYS, "cd_key": CD_KEY, "fps_key": FPS_KEY}
     write_bytes(out / "index.html", environment(markdown=False).get_template("report.html.j2").render(context).encode())
     write_bytes(out / "report.md", environment(markdown=True).get_template("report.md.j2").render(context).encode())

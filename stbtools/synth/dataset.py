@@ -19,7 +19,7 @@ farthest-point sampling to ``points``.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Annotated
 
@@ -32,9 +32,21 @@ from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.data import template_path
 from stbtools.errors import ConfigError, InputError
 from stbtools.geometry import farthest_point_sample, transform_points
-from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import CompletionPair, read_pair, write_pair
-from stbtools.io.documents import DATASET_FILE, SynthDataset, write_synth_dataset
+from stbtools.io.documents import (
+    COCO_FILE,
+    COCO_FOLDER,
+    DATASET_FILE,
+    CocoAnnotation,
+    CocoCategory,
+    CocoDocument,
+    CocoImage,
+    CocoRle,
+    SynthDataset,
+    read_coco,
+    write_coco,
+    write_synth_dataset,
+)
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.masks import write_id_masks
 from stbtools.io.truth import read_scene_truth, write_scene_truth
@@ -49,10 +61,7 @@ from stbtools.synth.usd import write_stage
 from stbtools.types import Frame, Instance, Mesh
 
 SPLITS = ("train", "val", "test")
-COCO_CATEGORIES = [
-    {"id": 1, "name": "ripe", "supercategory": "strawberry"},
-    {"id": 2, "name": "unripe", "supercategory": "strawberry"},
-]
+COCO_CATEGORIES = [CocoCategory(1, "ripe", "strawberry"), CocoCategory(2, "unripe", "strawberry")]
 
 
 @dataclass(frozen=True)
@@ -111,7 +120,7 @@ def template_points(mesh: Mesh, count: int) -> np.ndarray:
     return sample_to_count(dense, count, rng)
 
 
-def _coco(frame_id: str, ids: np.ndarray, labels: Mapping[int, str], camera) -> dict:
+def _coco(frame_id: str, ids: np.ndarray, labels: Mapping[int, str], camera) -> CocoDocument:
     """One image's COCO record with an uncompressed RLE mask (column-major runs) per berry."""
     annotations = []
     column_major = ids.T.ravel()  # COCO runs go down the columns; one transpose for every berry
@@ -124,19 +133,11 @@ def _coco(frame_id: str, ids: np.ndarray, labels: Mapping[int, str], camera) -> 
         if flat[0]:
             counts = [0] + counts  # COCO runs start with background
         x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
-        annotations.append(
-            {
-                "id": k,
-                "image_id": 1,
-                "category_id": 1 if label == "ripe" else 2,
-                "iscrowd": 0,
-                "segmentation": {"size": [camera.height, camera.width], "counts": counts},
-                "area": int(mask.sum()),
-                "bbox": [x, y, w, h],
-            }
-        )
-    image = {"id": 1, "file_name": f"{frame_id}.png", "width": camera.width, "height": camera.height}
-    return {"images": [image], "annotations": annotations, "categories": COCO_CATEGORIES}
+        rle = CocoRle([camera.height, camera.width], counts)
+        category = 1 if label == "ripe" else 2
+        annotations.append(CocoAnnotation(k, 1, category, 0, rle, int(mask.sum()), [x, y, w, h]))
+    image = CocoImage(1, f"{frame_id}.png", camera.width, camera.height)
+    return CocoDocument([image], annotations, COCO_CATEGORIES)
 
 
 def depth_sigma_m(z: np.ndarray, fx: float, sensor: SensorConfig) -> np.ndarray:
@@ -239,7 +240,7 @@ def write_scene(
             record["pair"] = name
             written.append(name)
         records.append(record)
-    write_json(root / "coco" / f"{frame_id}.json", _coco(frame_id, ideal.instance_ids, labels, camera))
+    write_coco(root / COCO_FOLDER / f"{frame_id}.json", _coco(frame_id, ideal.instance_ids, labels, camera))
     write_stage(root / "scenes" / f"{frame_id}.usda", scene, frame_id)
     write_scene_truth(
         root / "truth" / f"{frame_id}.json",
@@ -254,7 +255,7 @@ def write_scene(
         },
     )
     return written + [
-        f"coco/{frame_id}.json",
+        f"{COCO_FOLDER}/{frame_id}.json",
         f"scenes/{frame_id}.geometry.usdc",
         f"scenes/{frame_id}.usda",
         f"truth/{frame_id}.json",
@@ -272,7 +273,7 @@ def mount_record(scene: Scene) -> dict:
     }
 
 
-SUMMARY_FILES = ("coco.json", "dataset.json", "frames/camera.json")  # written beside the scenes
+SUMMARY_FILES = (COCO_FILE, DATASET_FILE, "frames/camera.json")  # written beside the scenes
 
 
 @dataclass(frozen=True)
@@ -360,15 +361,15 @@ def synthesize_folder(
 def write_summary(root: Path, frames: list[str], settings: dict) -> SynthDataset:
     """Merge the per-scene COCO files into ``coco.json`` and write ``dataset.json``: seed,
     config, counts and the pairs of each split."""
-    images: list[dict] = []
-    annotations: list[dict] = []
+    images: list[CocoImage] = []
+    annotations: list[CocoAnnotation] = []
     pairs: dict[str, list[str]] = {s: [] for s in SPLITS}
     counts = {"scenes": len(frames), "berries": 0, "visible_berries": 0, "ripe": 0, "unripe": 0, "pairs": 0}
     for image_id, frame_id in enumerate(frames, 1):
-        coco = read_json(root / "coco" / f"{frame_id}.json")
-        images.append({**coco["images"][0], "id": image_id})
-        for ann in coco["annotations"]:
-            annotations.append({**ann, "id": len(annotations) + 1, "image_id": image_id})
+        coco = read_coco(root / COCO_FOLDER / f"{frame_id}.json")
+        images.append(replace(coco.images[0], id=image_id))
+        for ann in coco.annotations:
+            annotations.append(replace(ann, id=len(annotations) + 1, image_id=image_id))
         truth = read_scene_truth(root / "truth" / f"{frame_id}.json")
         for berry in truth["berries"]:
             counts["berries"] += 1
@@ -378,7 +379,7 @@ def write_summary(root: Path, frames: list[str], settings: dict) -> SynthDataset
                 pairs[truth["split"]].append(berry["pair"])
     counts["pairs"] = sum(len(p) for p in pairs.values())
     counts |= {f"pairs_{s}": len(p) for s, p in pairs.items()}
-    write_json(root / "coco.json", {"images": images, "annotations": annotations, "categories": COCO_CATEGORIES})
+    write_coco(root / COCO_FILE, CocoDocument(images, annotations, COCO_CATEGORIES))
     dataset = SynthDataset(counts, pairs, settings)
     write_synth_dataset(root / DATASET_FILE, dataset)
     return dataset
