@@ -70,8 +70,8 @@ from scipy.spatial import cKDTree
 
 from stbtools.denoise import DenoiseConfig, denoise_depth, denoise_frame
 from stbtools.segment import SegmentConfig, extract_instances
-from stbtools.synth.ellipsoids import D435I_COLOUR_1280, Ellipsoid, berry_scene
-from stbtools.types import Frame, Instance
+from stbtools.synth.ellipsoids import D435I_COLOUR_1280, berry_scene
+from stbtools.types import Ellipsoid, Frame, Instance
 
 cv2.setNumThreads(1)
 o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # (0.20 has no "set_verbose_level")

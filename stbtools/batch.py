@@ -45,6 +45,7 @@ from stbtools import __version__
 from stbtools.config import Range, check_config
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
 from stbtools.io.atomic import write_json
+from stbtools.io.frames import CAMERA_FILE, frame_files, list_frames
 from stbtools.io.paths import leaves_folder, name_problem
 from stbtools.optional import require
 
@@ -112,6 +113,11 @@ class Sample:
 
     id: str
     inputs: tuple[Path, ...]
+
+
+def frame_samples(folder: Path) -> list[Sample]:
+    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth."""
+    return [Sample(i, (folder / CAMERA_FILE, *frame_files(folder, i))) for i in list_frames(folder)]
 
 
 @dataclass(frozen=True)

@@ -19,11 +19,11 @@ from typing import Annotated
 import cv2
 import numpy as np
 
-from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.batch import Outcome, OutputFolder, Sample, frame_samples, run_batch
 from stbtools.config import POSITIVE, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import write_ply
-from stbtools.io.frames import CAMERA_FILE, frame_samples, read_camera, read_frame
+from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
 from stbtools.types import Camera, Cloud, Frame
 
 # Above this many voxels a dense count grid would cost more than sorting the keys.

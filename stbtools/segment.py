@@ -19,13 +19,13 @@ from typing import Annotated, Literal
 import cv2
 import numpy as np
 
-from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.batch import Outcome, OutputFolder, Sample, frame_samples, run_batch
 from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment_by_colour
 from stbtools.config import FRACTION, POSITIVE, Range, check_config, to_dict
 from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame
 from stbtools.errors import InputError
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
-from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, frame_files, frame_samples, read_camera, read_frame
+from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, frame_files, read_camera, read_frame
 from stbtools.io.images import read_image, write_png
 from stbtools.io.masks import MaskSource, open_masks, parse_class_map
 from stbtools.io.paths import input_files

@@ -10,9 +10,10 @@ from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from stbtools.errors import InputError
-from stbtools.geometry import transform_points
+from stbtools.geometry import fibonacci_directions, transform_points
 
 Ripeness = Literal["ripe", "unripe"]
 RIPENESS: tuple[Ripeness, ...] = ("ripe", "unripe")  # ``x in RIPENESS`` narrows x to Ripeness
@@ -160,3 +161,37 @@ class Mesh:
     def extent_m(self) -> np.ndarray:
         """(3,) bounding-box size, metres."""
         return np.ptp(self.vertices, axis=0) if len(self.vertices) else np.zeros(3)
+
+
+@dataclass(frozen=True, eq=False)
+class Ellipsoid:
+    """``centre_m`` (3,) and ``semi_axes_m`` (3,) in metres, ``rotation`` (3, 3) object-to-camera;
+    ``kind`` is 'ripe', 'unripe' or 'leaf'."""
+
+    centre_m: np.ndarray
+    semi_axes_m: np.ndarray
+    rotation: np.ndarray
+    kind: str
+
+    def surface_points(self, count: int = 20000) -> np.ndarray:
+        """(count, 3) points spread evenly in angle over the surface (a Fibonacci sphere, stretched)."""
+        return (fibonacci_directions(count) * self.semi_axes_m) @ self.rotation.T + self.centre_m
+
+    def surface_distance(self, points: np.ndarray) -> np.ndarray:
+        """(n,) approximate distance of (n, 3) points to the surface, metres (dense-sample KD-tree;
+        error below 0.5 mm for berry-sized ellipsoids)."""
+        return cKDTree(self.surface_points(80000)).query(points)[0]
+
+
+@dataclass(frozen=True)
+class Support:
+    """A solid half-space the arm must not enter: points x (base frame) with ``normal`` . x <
+    ``offset`` are inside; ``normal`` (3,) is a unit vector pointing out of the solid (up)."""
+
+    name: str
+    normal: tuple[float, float, float]
+    offset: float
+
+    def depth(self, points: np.ndarray) -> np.ndarray:
+        """(n,) how far each of (n, 3) base-frame points lies inside the solid, metres (<= 0: outside)."""
+        return self.offset - np.asarray(points, np.float64) @ np.asarray(self.normal)

@@ -14,7 +14,7 @@ from stbtools.complete.geometric import fit_sphere
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.metrics import chamfer_l1
-from stbtools.synth.ellipsoids import Ellipsoid
+from stbtools.types import Ellipsoid
 
 
 def _berry_pair(seed: int, centre=(0.01, 0.02, 0.4)) -> tuple[np.ndarray, np.ndarray]:

@@ -22,7 +22,8 @@ from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
 from stbtools.plan.world import Capture, cluster_world
 from stbtools.synth.ellipsoid_scenes import cluster_scene, visible_points
-from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
+from stbtools.synth.ellipsoids import D435I_COLOUR_640
+from stbtools.types import Ellipsoid
 
 runner = CliRunner()
 

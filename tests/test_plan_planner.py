@@ -21,8 +21,7 @@ from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, READY_Q, Z1
 from stbtools.plan.rrt import rrt_connect, shortcut
 from stbtools.plan.target import select_target
 from stbtools.segment import Segmentation, write_segmentation
-from stbtools.synth.ellipsoids import Ellipsoid
-from stbtools.types import Cloud, Instance
+from stbtools.types import Cloud, Ellipsoid, Instance
 
 
 def _sphere_points(centre, radius=0.015, count=600) -> np.ndarray:

@@ -19,7 +19,6 @@ pytest.importorskip("pxr")
 from stbtools.cli.main import app
 from stbtools.io.scene import Berry, Scene
 from stbtools.io.truth import read_synth_truth
-from stbtools.plan.collision import mesh_shape
 from stbtools.plan.evaluate import CAUSES, EvaluateConfig, evaluate_folder
 from stbtools.plan.judge import judge_plan, rejudge_folder
 from stbtools.plan.planner import PlanConfig, estimate_centre, make_robot, plan_scene
@@ -27,9 +26,11 @@ from stbtools.plan.reach import ReachConfig, reachable
 from stbtools.plan.render import render_attempt
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, READY_Q
 from stbtools.plan.world import Body, World, find_scenes, load_world
-from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
-from stbtools.synth.scene import SceneConfig, Support, sample_scene
+from stbtools.shapes import mesh_shape
+from stbtools.synth.ellipsoids import D435I_COLOUR_640
+from stbtools.synth.scene import SceneConfig, sample_scene
 from stbtools.synth.usd import read_stage_parts
+from stbtools.types import Ellipsoid, Support
 
 runner = CliRunner()
 SMALL = [

@@ -92,7 +92,7 @@ def learned():
 
 
 def _partial(seed: int) -> np.ndarray:
-    from stbtools.synth.ellipsoids import Ellipsoid
+    from stbtools.types import Ellipsoid
 
     rng = np.random.default_rng(seed)
     berry = Ellipsoid(np.array([0.0, 0.01, 0.35]), np.array([0.016, 0.02, 0.016]), np.eye(3), "ripe")

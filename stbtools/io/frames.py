@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-from stbtools.batch import Sample
 from stbtools.errors import InputError
 from stbtools.io.atomic import atomic_write, read_json, write_json
 from stbtools.io.clouds import read_npy
@@ -128,11 +127,6 @@ def frame_files(folder: str | Path, frame_id: str) -> tuple[Path, Path]:
     if not depth.exists() and (folder / "depth" / f"{frame_id}.npy").exists():
         depth = folder / "depth" / f"{frame_id}.npy"
     return rgb, depth
-
-
-def frame_samples(folder: Path) -> list[Sample]:
-    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth."""
-    return [Sample(i, (folder / CAMERA_FILE, *frame_files(folder, i))) for i in list_frames(folder)]
 
 
 def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) -> Frame:

@@ -23,9 +23,7 @@ from stbtools.errors import InputError
 from stbtools.geometry import check_rigid, check_rotation
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.frames import parse_camera
-from stbtools.synth.ellipsoids import Ellipsoid
-from stbtools.synth.scene import Support
-from stbtools.types import RIPENESS, Camera
+from stbtools.types import RIPENESS, Camera, Ellipsoid, Support
 
 TRUTH_FILE = "truth.json"
 

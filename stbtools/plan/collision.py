@@ -12,9 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stbtools.optional import require
 from stbtools.plan.robot import Z1
-from stbtools.types import Mesh
 
 # Shapes on joints closer than this in the chain touch by construction (a motor sits on its link).
 _MIN_CHAIN_GAP = 2
@@ -138,14 +136,3 @@ def densify(path: np.ndarray, step_rad: float) -> np.ndarray:
     between rows; the waypoints are kept."""
     pieces = [interpolate(a, b, step_rad)[:-1] for a, b in zip(path[:-1], path[1:])]
     return np.concatenate([*pieces, path[-1:]]) if pieces else path.copy()
-
-
-def mesh_shape(mesh: Mesh):
-    """A coal BVH (OBBRSS) of a triangle mesh, exact to its triangles, in the mesh's own frame."""
-    coal = require("coal", "plan")
-    model = coal.BVHModelOBBRSS()
-    model.beginModel(len(mesh.faces), len(mesh.vertices))
-    model.addVertices(np.ascontiguousarray(mesh.vertices, np.float64))
-    model.addTriangles(np.ascontiguousarray(mesh.faces, np.int64))
-    model.endModel()
-    return model

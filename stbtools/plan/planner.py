@@ -45,7 +45,7 @@ from stbtools.plan.occupancy import OccupancyMap, encode_keys, inflate, voxel_ke
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, JOINTS, READY_Q, Z1, Chain, Gripper
 from stbtools.plan.rrt import rrt_connect, shortcut
 from stbtools.plan.target import select_target
-from stbtools.synth.scene import Support
+from stbtools.types import Support
 
 # The plane the arm is mounted on: always a support, whatever the scene says.
 BASE_PLANE = Support("base plane", (0.0, 0.0, 1.0), 0.0)

@@ -30,15 +30,14 @@ from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
 from stbtools.io.masks import open_masks
 from stbtools.io.truth import TRUTH_FILE, TruthScene, read_synth_truth, read_truth
 from stbtools.optional import require
-from stbtools.plan.collision import mesh_shape
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
 from stbtools.segment import extract_instances, kept_cloud
+from stbtools.shapes import mesh_shape
 from stbtools.synth.dataset import template_points
 from stbtools.synth.ellipsoid_scenes import visible_points
 from stbtools.synth.ellipsoids import D435I_COLOUR_640
-from stbtools.synth.scene import Support
 from stbtools.synth.usd import read_stage_parts
-from stbtools.types import Camera
+from stbtools.types import Camera, Support
 
 # Kinds of bodies, by what touching one means: a berry (its fruit or calyx) must not be pushed,
 # leaves and stems may be, and the background and the supports are rigid.

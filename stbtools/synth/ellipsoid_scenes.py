@@ -23,9 +23,9 @@ from stbtools.io.masks import write_id_masks
 from stbtools.io.scene import write_scene
 from stbtools.io.truth import TRUTH_FILE, TruthScene, write_truth
 from stbtools.segment import extract_instances, kept_cloud
-from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, SyntheticFrame, berry_scene, render
+from stbtools.synth.ellipsoids import D435I_COLOUR_640, SyntheticFrame, berry_scene, render
 from stbtools.synth.sensor import SensorConfig, simulate_depth
-from stbtools.types import Camera, Cloud, Frame, Instance, as_ripeness
+from stbtools.types import Camera, Cloud, Ellipsoid, Frame, Instance, as_ripeness
 
 # Visible pixels a berry needs to count as detected (of a 640x480 frame: a berry 0.4 m away covers
 # about 1,700).

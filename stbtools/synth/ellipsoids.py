@@ -9,12 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from stbtools.geometry import fibonacci_directions
 from stbtools.synth.sensor import SensorConfig, simulate_depth
-from stbtools.types import Camera, Frame
+from stbtools.types import Camera, Ellipsoid, Frame
 
 # Colours (RGB) of the simulated materials, before Lambertian shading.
 _ALBEDO = {
@@ -26,26 +24,6 @@ _ALBEDO = {
 
 D435I_COLOUR_640 = Camera(640, 480, 612.0, 611.0, 314.0, 238.0, 1000.0)
 D435I_COLOUR_1280 = Camera(1280, 720, 918.0, 916.0, 631.0, 357.0, 1000.0)
-
-
-@dataclass(frozen=True, eq=False)
-class Ellipsoid:
-    """``centre_m`` (3,) and ``semi_axes_m`` (3,) in metres, ``rotation`` (3, 3) object-to-camera;
-    ``kind`` is 'ripe', 'unripe' or 'leaf'."""
-
-    centre_m: np.ndarray
-    semi_axes_m: np.ndarray
-    rotation: np.ndarray
-    kind: str
-
-    def surface_points(self, count: int = 20000) -> np.ndarray:
-        """(count, 3) points spread evenly in angle over the surface (a Fibonacci sphere, stretched)."""
-        return (fibonacci_directions(count) * self.semi_axes_m) @ self.rotation.T + self.centre_m
-
-    def surface_distance(self, points: np.ndarray) -> np.ndarray:
-        """(n,) approximate distance of (n, 3) points to the surface, metres (dense-sample KD-tree;
-        error below 0.5 mm for berry-sized ellipsoids)."""
-        return cKDTree(self.surface_points(80000)).query(points)[0]
 
 
 @dataclass(frozen=True, eq=False)

@@ -36,7 +36,8 @@ from stbtools.cad import (
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import ConfigError
 from stbtools.optional import require
-from stbtools.types import Camera, Mesh, Ripeness
+from stbtools.shapes import mesh_shape
+from stbtools.types import Camera, Mesh, Ripeness, Support
 
 # D435i colour presets (design section 6); 848x480 is the depth stream's native size.
 CAMERA_PRESETS: dict[str, Camera] = {
@@ -138,20 +139,6 @@ class SceneObject:
     mesh: Mesh
     berry: int
     material: str
-
-
-@dataclass(frozen=True)
-class Support:
-    """A solid half-space the arm must not enter: points x (base frame) with ``normal`` . x <
-    ``offset`` are inside; ``normal`` (3,) is a unit vector pointing out of the solid (up)."""
-
-    name: str
-    normal: tuple[float, float, float]
-    offset: float
-
-    def depth(self, points: np.ndarray) -> np.ndarray:
-        """(n,) how far each of (n, 3) base-frame points lies inside the solid, metres (<= 0: outside)."""
-        return self.offset - np.asarray(points, np.float64) @ np.asarray(self.normal)
 
 
 @dataclass(frozen=True, eq=False)
@@ -284,8 +271,6 @@ def _place_in_cluster(
     """A berry centre beside a random berry of the cluster, its surface ``cluster_gap_m`` from that
     berry's (exact mesh distance, coal), at least the smallest gap from every other, and within
     ``spread_m`` of the plant centre; appends it to ``cluster``."""
-    from stbtools.plan.collision import mesh_shape  # coal, the plan extra, only for this layout
-
     coal = require("coal", "plan")
     shape = mesh_shape(mesh)
     if not cluster:

@@ -26,8 +26,8 @@ from stbtools.errors import InputError
 from stbtools.geometry import transform_points
 from stbtools.io.atomic import atomic_write, write_bytes
 from stbtools.optional import require
-from stbtools.synth.scene import ALBEDO, Scene, Support
-from stbtools.types import Camera, Mesh
+from stbtools.synth.scene import ALBEDO, Scene
+from stbtools.types import Camera, Mesh, Support
 
 # USD camera axes from OpenCV camera axes: x stays, y and z flip.
 OPENCV_TO_USD_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
