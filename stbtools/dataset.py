@@ -22,11 +22,12 @@ from stbtools.batch import LOG, MANIFEST, Outcome, OutputFolder, Sample, hash_by
 from stbtools.complete.train import load_pairs, split_by_group
 from stbtools.config import check_config, to_dict
 from stbtools.errors import ConfigError, InputError, StbError
-from stbtools.io.atomic import read_json, write_bytes, write_json
-from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
+from stbtools.io.atomic import read_json, write_json
+from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_cloud, write_pair
 from stbtools.io.images import decode_image
 from stbtools.io.paths import check_name, leaves_folder, referenced
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
+from stbtools.types import Cloud
 
 SPLITS = ("train", "val", "test")
 SPLIT_FILE = "split.json"
@@ -172,16 +173,6 @@ def stats(folder: str | Path) -> dict:
 # --- export --------------------------------------------------------------------------------------
 
 
-def write_pcd(path: Path, points: np.ndarray) -> None:
-    """A binary PCD v0.7 file of (n, 3) points, float32 x y z (what PCN-style loaders read)."""
-    points = np.ascontiguousarray(points, dtype="<f4")
-    header = (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
-        f"COUNT 1 1 1\nWIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(points)}\nDATA binary\n"
-    )
-    write_bytes(path, header.encode("ascii") + points.tobytes())
-
-
 @dataclass(frozen=True)
 class ExportConfig:
     """The `dataset export` stage: the layout written, and which split each pair goes to."""
@@ -261,8 +252,8 @@ def export_folder(
             f"{name}/partial/{PCN_CATEGORY}/{model}/00.pcd",
             f"{name}/complete/{PCN_CATEGORY}/{model}.pcd",
         )
-        write_pcd(output.root / partial, pair.partial)
-        write_pcd(output.root / complete, pair.complete)
+        write_cloud(output.root / partial, Cloud(pair.partial))
+        write_cloud(output.root / complete, Cloud(pair.complete))
         return [partial, complete]
 
     samples, where = [], {}

@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 
 from stbtools.errors import InputError
-from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair, write_ply
+from stbtools.io.clouds import CLOUD_SUFFIXES, CompletionPair, read_cloud, read_pair, write_cloud, write_pair, write_ply
 from stbtools.types import Cloud
 
 
@@ -26,6 +26,59 @@ def test_ply_round_trip_keeps_float32_points_colours_normals(cloud, tmp_path):
     np.testing.assert_array_equal(back.points, cloud.points.astype(np.float32))
     np.testing.assert_array_equal(back.colors, cloud.colors)
     np.testing.assert_allclose(back.normals, cloud.normals, atol=1e-7)
+
+
+# What each suffix keeps of a cloud with every field: points (at which precision), colours, normals, sigma.
+KEEPS = {
+    ".ply": (np.float32, True, True, True),
+    ".pcd": (np.float32, True, True, True),
+    ".xyz": (np.float64, False, False, False),
+    ".npz": (np.float64, False, False, True),
+}
+
+
+@pytest.mark.parametrize("suffix", [*CLOUD_SUFFIXES, ".PCD"])
+def test_write_cloud_round_trips_what_each_format_holds(cloud, tmp_path, suffix):
+    sigma = np.linspace(0.1, 3.0, len(cloud))
+    full = Cloud(cloud.points, cloud.colors, cloud.normals, sigma)
+    write_cloud(tmp_path / f"c{suffix}", full)
+    back = read_cloud(tmp_path / f"c{suffix}")
+    precision, colours, normals, sigmas = KEEPS[suffix.lower()]
+    np.testing.assert_array_equal(back.points, full.points.astype(precision))
+    if colours:
+        np.testing.assert_array_equal(back.colors, full.colors)
+    else:
+        assert back.colors is None
+    if normals:
+        np.testing.assert_array_equal(back.normals, full.normals.astype(np.float32))
+    else:
+        assert back.normals is None
+    if sigmas:
+        np.testing.assert_allclose(back.sigma_mm, sigma, rtol=1e-7)
+    else:
+        assert back.sigma_mm is None
+
+
+def test_write_cloud_pcd_of_points_is_the_plain_xyz_layout_open3d_reads(cloud, tmp_path):
+    write_cloud(tmp_path / "c.pcd", Cloud(cloud.points))
+    data = (tmp_path / "c.pcd").read_bytes()
+    assert b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n" in data
+    assert len(data.split(b"DATA binary\n", 1)[1]) == 12 * len(cloud)
+    theirs = o3d.io.read_point_cloud(str(tmp_path / "c.pcd"))
+    np.testing.assert_array_equal(np.asarray(theirs.points), cloud.points.astype(np.float32))
+
+
+def test_write_cloud_packs_colour_as_pcl_does(tmp_path):
+    write_cloud(tmp_path / "c.pcd", Cloud(np.zeros((1, 3)), np.array([[1, 2, 3]])))
+    packed = np.frombuffer((tmp_path / "c.pcd").read_bytes()[-4:], "<u4")[0]
+    assert packed == (1 << 16) | (2 << 8) | 3
+
+
+@pytest.mark.parametrize("name", ["c.obj", "c"])
+def test_write_cloud_refuses_an_unknown_suffix(cloud, tmp_path, name):
+    with pytest.raises(InputError, match="unknown point-cloud format"):
+        write_cloud(tmp_path / name, cloud)
+    assert not (tmp_path / name).exists()
 
 
 def test_ply_written_by_us_is_read_by_open3d(cloud, tmp_path):

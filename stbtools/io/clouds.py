@@ -73,14 +73,18 @@ def read_cloud(path: str | Path) -> Cloud:
     suffix = path.suffix.lower()
     reader = _READERS.get(suffix)
     if reader is None:
-        named = _shown(path.suffix) if path.suffix else "(no suffix)"
-        raise InputError(f"unknown point-cloud format {named} (known: {', '.join(CLOUD_SUFFIXES)})", path)
+        raise _unknown_format(path)
     with _reading(path, suffix):
         cloud = reader(path)
     bad = ~np.isfinite(cloud.points).all(axis=1)
     if bad.any():
         raise InputError(f"{int(bad.sum())} of {len(cloud)} points are NaN or infinite", path)
     return cloud
+
+
+def _unknown_format(path: Path) -> InputError:
+    named = _shown(path.suffix) if path.suffix else "(no suffix)"
+    return InputError(f"unknown point-cloud format {named} (known: {', '.join(CLOUD_SUFFIXES)})", path)
 
 
 @contextmanager
@@ -368,11 +372,41 @@ def _read_pcd(path: Path) -> Cloud:
             raise InputError(f"PCD field {packed!r} must be one 4-byte value (packed colour)", path)
         bits = np.ascontiguousarray(vertices[packed]).view(np.uint32)
         colors = np.stack([(bits >> 16) & 255, (bits >> 8) & 255, bits & 255], axis=1)
-        cloud = Cloud(cloud.points, colors, cloud.normals)
+        cloud = Cloud(cloud.points, colors, cloud.normals, cloud.sigma_mm)
     normals = _columns(vertices, ("normal_x", "normal_y", "normal_z"), path)
     if normals is not None:
-        cloud = Cloud(cloud.points, cloud.colors, normals)
+        cloud = Cloud(cloud.points, cloud.colors, normals, cloud.sigma_mm)
     return cloud
+
+
+def _write_pcd(path: Path, cloud: Cloud) -> None:
+    """Binary PCD v0.7: float32 x y z, optional colour packed into one uint32 ``rgb`` (PCL's way),
+    float32 ``normal_*`` and ``sigma_mm``; points only is what PCN-style loaders read."""
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    fields += [("rgb", "<u4")] if cloud.colors is not None else []
+    fields += [(f"normal_{k}", "<f4") for k in "xyz"] if cloud.normals is not None else []
+    fields += [("sigma_mm", "<f4")] if cloud.sigma_mm is not None else []
+    table = np.empty(len(cloud), dtype=fields)
+    for i, k in enumerate("xyz"):
+        table[k] = cloud.points[:, i]
+    if cloud.colors is not None:
+        rgb = cloud.colors.astype(np.uint32)
+        table["rgb"] = (rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]
+    if cloud.normals is not None:
+        for i, k in enumerate("xyz"):
+            table[f"normal_{k}"] = cloud.normals[:, i]
+    if cloud.sigma_mm is not None:
+        table["sigma_mm"] = cloud.sigma_mm
+    n = len(cloud)
+    header = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
+        f"FIELDS {' '.join(name for name, _ in fields)}\nSIZE {' '.join('4' for _ in fields)}\n"
+        f"TYPE {' '.join('U' if t == '<u4' else 'F' for _, t in fields)}\nCOUNT {' '.join('1' for _ in fields)}\n"
+        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n"
+    )
+    with atomic_write(path) as handle:
+        handle.write(header.encode("ascii"))
+        handle.write(table.tobytes())
 
 
 def _pcd_header(data: bytes, path: Path) -> _PcdHeader:
@@ -442,6 +476,13 @@ def _read_xyz(path: Path) -> Cloud:
     if table.shape[1] < 3:
         raise InputError(f"expected at least 3 columns (x y z), got {table.shape[1]}", path)
     return Cloud(table[:, :3])
+
+
+def _write_xyz(path: Path, cloud: Cloud) -> None:
+    """Text ``x y z`` per line, every float64 digit kept (XYZ holds points only)."""
+    text = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in cloud.points.tolist())
+    with atomic_write(path) as handle:
+        handle.write(text.encode("ascii"))
 
 
 def _text_table(stream: IO, **options) -> np.ndarray:
@@ -583,12 +624,36 @@ def _float64(array: np.ndarray) -> np.ndarray:
         return array.astype(np.float64)
 
 
+def _write_npz(path: Path, cloud: Cloud) -> None:
+    """``points`` (n, 3) float64 and, when known, ``sigma_mm`` (NPZ holds no colours or normals)."""
+    arrays = {"points": cloud.points} | ({} if cloud.sigma_mm is None else {"sigma_mm": cloud.sigma_mm})
+    write_npz(path, arrays)
+
+
 _READERS: dict[str, Callable[[Path], Cloud]] = {
     ".ply": _read_ply,
     ".pcd": _read_pcd,
     ".xyz": _read_xyz,
     ".npz": _read_npz,
 }
+_WRITERS: dict[str, Callable[[Path, Cloud], None]] = {
+    ".ply": write_ply,
+    ".pcd": _write_pcd,
+    ".xyz": _write_xyz,
+    ".npz": _write_npz,
+}
+
+
+def write_cloud(path: str | Path, cloud: Cloud) -> None:
+    """Write a point cloud by suffix, as :func:`read_cloud` reads it back: .ply (points, colours,
+    normals, sigma_mm; float32), .pcd (the same, binary, colour packed into ``rgb``), .xyz (points,
+    exact text) or .npz (``points`` float64 and ``sigma_mm``). Atomic; an unknown suffix is an
+    :class:`InputError`."""
+    path = Path(path)
+    writer = _WRITERS.get(path.suffix.lower())
+    if writer is None:
+        raise _unknown_format(path)
+    writer(path, cloud)
 
 
 # --- the published completion-pair format --------------------------------------------------------
