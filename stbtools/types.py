@@ -10,7 +10,6 @@ from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from stbtools.errors import InputError
 from stbtools.geometry import fibonacci_directions, transform_points
@@ -180,6 +179,8 @@ class Ellipsoid:
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
         """(n,) approximate distance of (n, 3) points to the surface, metres (dense-sample KD-tree;
         error below 0.5 mm for berry-sized ellipsoids)."""
+        from scipy.spatial import cKDTree  # scipy's import is slow: types.py is loaded by every command
+
         return cKDTree(self.surface_points(80000)).query(points)[0]
 
 
