@@ -26,45 +26,12 @@ from stbtools.complete.run import complete_folder
 from stbtools.config import Range, check_config
 from stbtools.errors import InputError
 from stbtools.io.atomic import read_json, write_json
-from stbtools.io.images import read_image
-from stbtools.io.scene import INSTANCES_FILE, read_scene
-from stbtools.io.truth import read_truth
 from stbtools.pipeline import PipelineConfig, run_folder
 from stbtools.plan.evaluate import EvaluateConfig, evaluate_folder
 from stbtools.report import write_report
 from stbtools.synth.dataset import DatasetConfig, SynthConfig, synthesize_folder
-from stbtools.synth.ellipsoid_scenes import TRUTH_FOLDER, ClustersConfig, clusters_folder
+from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 from stbtools.synth.scene import SceneConfig
-
-
-def evaluate_segmentation(frames_dir: str | Path, segmented_dir: str | Path) -> list[dict]:
-    """Judge segment output against the truth of synthetic frames (:func:`write_frames`): per
-    berry, whether it was found with the right label, the share of its visible pixels kept as
-    points, and how far its points lie from the true surface (mm)."""
-    frames_dir, segmented_dir = Path(frames_dir), Path(segmented_dir)
-    rows = []
-    for truth_file in sorted((frames_dir / TRUTH_FOLDER).glob("*.json")):
-        frame_id = truth_file.stem
-        truth = read_truth(truth_file, frame_id)
-        ids = read_image(frames_dir / "masks" / f"{frame_id}.png", color=False)
-        found = {b.id: b for b in read_scene(segmented_dir / frame_id / INSTANCES_FILE).berries}
-        for k, berry in zip(truth.ids, truth.berries):
-            visible = int((ids == k).sum())
-            if visible == 0:
-                continue
-            row = {"frame": frame_id, "berry": k, "label": berry.kind, "visible_px": visible, "found": k in found}
-            if k in found:
-                points = found[k].points
-                error_mm = berry.surface_distance(points) * 1000
-                row |= {
-                    "label_ok": found[k].label == berry.kind,
-                    "points": len(points),
-                    "kept": len(points) / visible,
-                    "max_error_mm": float(error_mm.max()),
-                    "mean_error_mm": float(error_mm.mean()),
-                }
-            rows.append(row)
-    return rows
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,6 @@ JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 PIVOT_FRAME = "jaw_pivot"
 # Openings whose finger placements a Z1 keeps (a plan sets a few hundred).
 _FINGER_CACHE = 4096
-MOUNT_X_M = 0.051  # gripper mount beyond joint6, along its x (design section 6)
 PIVOT_X_M = 0.049  # jaw pivot beyond the mount
 
 # Camera 0.30 m above the base, looking along the base's +x: camera x (right) = base -y,
@@ -199,12 +198,6 @@ class Z1:
         """(3,) position of a URDF frame (a joint or link name) in the base frame, metres."""
         self.pin.framesForwardKinematics(self.model, self.data, np.asarray(q, np.float64))
         return self.data.oMf[self.model.getFrameId(frame)].translation.copy()
-
-    def tcp_jacobian(self, q: np.ndarray) -> np.ndarray:
-        """(6, 6) TCP Jacobian in the TCP's own frame (linear rows first); call after tcp_pose(q)."""
-        return self.pin.computeFrameJacobian(
-            self.model, self.data, np.asarray(q, np.float64), self.tcp_frame, self.pin.LOCAL
-        )
 
     def placements(self, q: np.ndarray) -> list:
         """coal ``Transform3s`` of every collision shape (``self.shapes`` order) at ``q``."""
