@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import TEMPLATE, pose_errors
 from scipy.spatial.transform import Rotation
 
 from stbtools.align import (
@@ -21,29 +22,6 @@ from stbtools.synth.partials import hanging_pose, seen_share, synthetic_partial
 
 # The synthetic sensor has no subsurface bias, so it is not corrected for (see docs/annotate.md).
 SYNTH = AlignConfig(depth_bias_m=0.0)
-
-
-def berry_template():
-    """A strawberry-like template (metres, long axis y, 34 x 42 x 37 mm, pointed at -y)."""
-    i = np.arange(900) + 0.5
-    polar = np.arccos(1 - 2 * i / 900)
-    azimuth = np.pi * (1 + 5**0.5) * i
-    unit = np.stack([np.sin(polar) * np.cos(azimuth), np.cos(polar), np.sin(polar) * np.sin(azimuth)], 1)
-    taper = 1.0 - 0.25 * np.clip(-unit[:, 1], 0, 1)  # narrower towards the tip
-    points = unit * np.array([0.017, 0.021, 0.0185]) * np.c_[taper, np.ones(900), taper]
-    return make_template(points)
-
-
-TEMPLATE = berry_template()
-
-
-def pose_errors(alignment, pose, template=TEMPLATE):
-    """Centre error (m) and long-axis angle (rad) of an alignment against a known pose."""
-    centre = template.points.mean(0)
-    true_centre = pose[:3, :3] @ centre + pose[:3, 3]
-    found_centre = alignment.transform[:3, :3] @ centre + alignment.transform[:3, 3]
-    axis = alignment.transform[:3, 1] / np.linalg.norm(alignment.transform[:3, 1])
-    return float(np.linalg.norm(true_centre - found_centre)), float(np.arccos(np.clip(axis @ pose[:3, 1], -1, 1)))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

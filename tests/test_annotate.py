@@ -7,15 +7,15 @@ import json
 
 import numpy as np
 import pytest
+from helpers import TEMPLATE, labelled_pairs, pose_errors
 from scipy.spatial.transform import Rotation
-from test_align import TEMPLATE, pose_errors
 from typer.testing import CliRunner
 
 from stbtools.align import Alignment
 from stbtools.annotate import CheckConfig, check_folder, check_pair, fit_to_complete
 from stbtools.cli.annotate import app
 from stbtools.errors import InputError
-from stbtools.io.clouds import CompletionPair, read_pair, write_pair, write_ply
+from stbtools.io.clouds import CompletionPair, read_pair, write_ply
 from stbtools.io.poses import read_pose
 from stbtools.metrics import chamfer_l1
 from stbtools.synth.partials import hanging_pose, synthetic_partial
@@ -128,29 +128,6 @@ def test_a_template_in_millimetres_stops_the_command_with_one_line(partials, tmp
         f"error: {path}: template extent 42 m is not a strawberry's (25-45 mm): "
         "is it in millimetres? templates must be in metres"
     ]
-
-
-def labelled_pairs(folder):
-    """Good synthetic labels, and three kinds of plainly wrong ones, as published .npz files.
-    (A berry turned about its centre is not among them: it is nearly round, and such a label is
-    as close to its partial as the real manual labels are.)"""
-    folder.mkdir()
-    kinds = {}
-    for k in range(8):
-        pose = hanging_pose(np.random.default_rng(40 + k))
-        partial = synthetic_partial(TEMPLATE, pose, 0.4, seed=40 + k)
-        wrong = pose.copy()
-        kind = (["good"] * 5 + ["shifted", "swapped", "nearer"])[k]
-        if kind == "shifted":  # 12 mm sideways
-            wrong[:3, 3] += [0.012, 0.0, 0.0]
-        elif kind == "swapped":  # another berry's label
-            wrong = hanging_pose(np.random.default_rng(99))
-        elif kind == "nearer":  # pulled 8 mm towards the camera: template in front of the points
-            wrong[:3, 3] -= 0.008 * wrong[:3, 3] / np.linalg.norm(wrong[:3, 3])
-        complete = TEMPLATE.points @ wrong[:3, :3].T + wrong[:3, 3]
-        write_pair(folder / f"s{k}.npz", CompletionPair(partial, complete, wrong))
-        kinds[f"s{k}"] = kind
-    return kinds
 
 
 def test_check_flags_the_corrupted_labels_only_and_writes_a_review_sheet(tmp_path):

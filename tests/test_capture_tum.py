@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from helpers import T0, tum_sequence
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
@@ -15,38 +14,6 @@ from stbtools.capture import CaptureConfig, capture_folder, detect, open_source
 from stbtools.cli.capture import app
 from stbtools.errors import InputError
 from stbtools.io.frames import list_frames, read_camera, read_frame
-
-T0 = 1305031102.175304
-
-
-def tum_sequence(root: Path, n: int = 6, depth_offset_s: float = 0.011, name: str = "rgbd_dataset_freiburg1_xyz"):
-    """A TUM layout: colour at 30 Hz, depth ``depth_offset_s`` later, ground truth at 100 Hz."""
-    seq = root / name
-    (seq / "rgb").mkdir(parents=True)
-    (seq / "depth").mkdir()
-    rng = np.random.default_rng(5)
-    rgb_lines, depth_lines, depths = ["# color images", "# timestamp filename"], ["# depth maps"], []
-    for k in range(n):
-        t_rgb, t_depth = T0 + k / 30, T0 + k / 30 + depth_offset_s
-        # TUM frames are 640x480; blocks of 10x10 pixels keep the PNGs small
-        depth = rng.integers(0, 20000, (48, 64), dtype=np.uint16).repeat(10, 0).repeat(10, 1)
-        rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8).repeat(10, 0).repeat(10, 1)
-        cv2.imwrite(str(seq / "rgb" / f"{t_rgb:.6f}.png"), rgb)
-        cv2.imwrite(str(seq / "depth" / f"{t_depth:.6f}.png"), depth)
-        rgb_lines.append(f"{t_rgb:.6f} rgb/{t_rgb:.6f}.png")
-        depth_lines.append(f"{t_depth:.6f} depth/{t_depth:.6f}.png")
-        depths.append(depth)
-    (seq / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
-    (seq / "depth.txt").write_text("\n".join(depth_lines) + "\n")
-    truth = ["# ground truth trajectory", "# timestamp tx ty tz qx qy qz qw"]
-    for k in range(int(n / 30 * 100) + 5):
-        q = Rotation.from_rotvec([0.0, 0.01 * k, 0.002 * k]).as_quat()
-        truth.append(
-            f"{T0 + k / 100 - 0.001:.4f} {1.0 + 0.01 * k:.4f} {0.5:.4f} {-0.002 * k:.4f} "
-            + " ".join(f"{v:.4f}" for v in q)
-        )
-    (seq / "groundtruth.txt").write_text("\n".join(truth) + "\n")
-    return seq, depths
 
 
 def test_tum_round_trip_with_poses_and_timestamps(tmp_path):

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import drawn_scene
 from typer.testing import CliRunner
 
 from stbtools.cli.main import app
@@ -106,7 +107,6 @@ def test_a_baseline_is_compared_on_the_samples_both_have(tmp_path):
 
 
 def test_segment_takes_rgb_images_without_depth(tmp_path):
-    from test_colour_segment import drawn_scene
 
     from stbtools.io.images import read_image, write_png
 

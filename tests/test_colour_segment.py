@@ -5,90 +5,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from helpers import BACKGROUND_HSV, RIPE_HSV, UNRIPE, _ellipse, drawn_scene
 
 from stbtools.colour_segment import ColourSegmentConfig, draw_instances, segment_by_colour
 from stbtools.errors import InputError
 from stbtools.types import Camera, Instance
-
-# --- drawn scenes -----------------------------------------------------------------------------
-# Geometry in units of the 640x480 reference: centres (x, y) and semi-axes (a, b) in pixels there,
-# mapped to other sizes by x * w / 640, y * h / 480 and axes * sqrt(w * h / (640 * 480)).
-RIPE = [((150, 300), (13, 16)), ((250, 330), (10, 13)), ((420, 300), (16, 19))]
-# An unripe berry shades from green shoulders (top) to a yellow tip (bottom), as on the rig.
-UNRIPE = [((330, 290), (12, 15)), ((530, 340), (11, 14))]
-PANEL = ((40, 60), (75, 420))  # top-left and bottom-right corners of a long red panel
-LEMON = ((580, 200), (14, 12))  # uniformly yellow: fruit-like, but not a strawberry
-# Leaves: (centre, semi-axes, angle in degrees, HSV). Pale leaves with the unripe berries' own
-# yellow-to-green shading, but long and thin; a dark leaf; a broad leaf without any yellow.
-LEAVES = [
-    ((230, 170), (45, 9), 30, None),
-    ((390, 140), (40, 8), -40, None),
-    ((480, 200), (38, 22), 10, (55, 150, 70)),
-    ((300, 100), (25, 18), 0, (42, 160, 110)),
-]
-BACKGROUND_HSV = (15, 12, 150)  # the grey wall
-RIPE_HSV = (2, 210, 170)
-PANEL_HSV = (3, 200, 150)
-LEMON_HSV = (27, 200, 200)
-
-
-def _scale(size: tuple[int, int]) -> tuple[float, float, float]:
-    w, h = size
-    return w / 640, h / 480, np.sqrt(w * h / (640 * 480))
-
-
-def _ellipse(size, centre, axes, angle=0.0) -> np.ndarray:
-    """(h, w) bool mask of an ellipse given in reference units."""
-    sx, sy, s = _scale(size)
-    mask = np.zeros(size[::-1], np.uint8)
-    cv2.ellipse(
-        mask,
-        (round(centre[0] * sx), round(centre[1] * sy)),
-        (round(axes[0] * s), round(axes[1] * s)),
-        angle,
-        0,
-        360,
-        1,
-        -1,
-    )
-    return mask.astype(bool)
-
-
-def _unripe_hsv(mask: np.ndarray) -> np.ndarray:
-    """(n, 3) HSV of the pixels in ``mask``: hue 42 (green) at the top to 20 (yellow) at the bottom."""
-    rows = np.nonzero(mask)[0]
-    t = (rows - rows.min()) / max(rows.max() - rows.min(), 1)
-    hue = np.round(42 - 22 * t).astype(np.uint8)
-    return np.stack([hue, np.full_like(hue, 200), np.full_like(hue, 150)], axis=1)
-
-
-def drawn_scene(size=(640, 480), seed=0) -> tuple[np.ndarray, list[tuple[str, np.ndarray]], np.ndarray]:
-    """An RGB scene, its berries as (label, (h, w) bool mask), and the (h, w) bool mask of all the
-    things that must not be found (panel, leaves, lemon)."""
-    w, h = size
-    sx, sy, _ = _scale(size)
-    hsv = np.empty((h, w, 3), np.uint8)
-    hsv[:] = BACKGROUND_HSV
-    decoys = np.zeros((h, w), bool)
-    for centre, axes, angle, colour in LEAVES:
-        leaf = _ellipse(size, centre, axes, angle)
-        hsv[leaf] = _unripe_hsv(leaf) if colour is None else colour
-        decoys |= leaf
-    (x0, y0), (x1, y1) = PANEL
-    panel = np.zeros((h, w), bool)
-    panel[round(y0 * sy) : round(y1 * sy), round(x0 * sx) : round(x1 * sx)] = True
-    lemon = _ellipse(size, *LEMON)
-    hsv[panel], hsv[lemon] = PANEL_HSV, LEMON_HSV
-    decoys |= panel | lemon
-    berries = []
-    for label, layout in (("ripe", RIPE), ("unripe", UNRIPE)):
-        for centre, axes in layout:
-            mask = _ellipse(size, centre, axes)
-            hsv[mask] = RIPE_HSV if label == "ripe" else _unripe_hsv(mask)
-            berries.append((label, mask))
-    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).astype(np.int16)
-    rgb += np.random.default_rng(seed).normal(0, 4, rgb.shape).round().astype(np.int16)  # sensor noise
-    return np.clip(rgb, 0, 255).astype(np.uint8), berries, decoys
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import tum_sequence
 from typer.testing import CliRunner
 
 from stbtools.cli.main import app
@@ -185,7 +186,6 @@ def test_bad_intrinsics_are_refused_before_any_frame_is_written(frames_copy, tmp
 
 
 def test_a_zero_quaternion_in_tum_ground_truth_is_one_line(tmp_path):
-    from test_capture_tum import tum_sequence
 
     seq, _ = tum_sequence(tmp_path)
     lines = (seq / "groundtruth.txt").read_text().splitlines()
@@ -197,7 +197,6 @@ def test_a_zero_quaternion_in_tum_ground_truth_is_one_line(tmp_path):
 
 
 def test_tum_lists_out_of_order_are_read_in_time_order(tmp_path):
-    from test_capture_tum import tum_sequence
 
     seq, _ = tum_sequence(tmp_path)
     head, *entries = (seq / "rgb.txt").read_text().splitlines()[1:]

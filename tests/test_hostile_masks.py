@@ -17,19 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SHAPE, coco_file, coco_rle_string, disc, disc_polygon, rle_counts, rle_string, save_json, save_png
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_masks import (
-    SHAPE,
-    coco_file,
-    coco_rle_string,
-    disc,
-    disc_polygon,
-    rle_counts,
-    rle_string,
-    write_json,
-    write_png,
-)
 
 from stbtools.errors import InputError
 from stbtools.io.masks import _coco_mask, open_masks
@@ -179,7 +169,7 @@ def test_the_overflowing_rle_no_longer_crashes_stbtools_segment(synthetic_frames
 
     from stbtools.cli.main import app
 
-    coco = write_json(
+    coco = save_json(
         tmp_path / "coco.json",
         {
             "images": [{"id": 1, "file_name": "000000.png", "width": 640, "height": 480}],
@@ -230,7 +220,7 @@ def set_field(document: dict, where: tuple, value: object) -> None:
 def test_coco_ids_must_be_integers(tmp_path, where, fragment, value):
     document = coco_document(tmp_path)
     set_field(document, where, value)
-    path = write_json(tmp_path / "coco.json", document)
+    path = save_json(tmp_path / "coco.json", document)
     assert_refused(lambda: read(path), path, fragment)
 
 
@@ -261,7 +251,7 @@ def test_coco_ids_must_be_integers(tmp_path, where, fragment, value):
 def test_coco_hostile_fields(tmp_path, where, value, fragment):
     document = coco_document(tmp_path)
     set_field(document, where, value)
-    path = write_json(tmp_path / "coco.json", document)
+    path = save_json(tmp_path / "coco.json", document)
     assert_refused(lambda: read(path), path, fragment)
 
 
@@ -395,7 +385,7 @@ PALETTE = png_chunk(b"PLTE", bytes(6))  # two black entries, for a palette PNG
         # The header alone says 100000 x 100000 (20 GB as uint16): refused before decoding.
         (lambda p: png_file(p, 100_000, 100_000), "mask is 100000x100000 but the frame is 64x48"),
         (lambda p: png_file(p, 2**31 - 1, 1), "mask is 2147483647x1 but the frame is 64x48"),
-        (lambda p: write_png(p, np.ones((*SHAPE, 3), np.uint8)), "expected a single-channel image"),
+        (lambda p: save_png(p, np.ones((*SHAPE, 3), np.uint8)), "expected a single-channel image"),
         (lambda p: png_file(p, 64, 48, gray_rows(64, 48, 2), colour=4), "expected a single-channel image"),
         (lambda p: png_file(p, 64, 48, gray_rows(64, 48), colour=3, extra=PALETTE), "single-channel image"),
         (lambda p: png_file(p, 64, 48, b"\x00" * 10), "not a readable PNG"),
@@ -407,10 +397,10 @@ PALETTE = png_chunk(b"PLTE", bytes(6))  # two black entries, for a palette PNG
 @pytest.mark.parametrize("layout", ["id-png", "mask-folder"])
 def test_hostile_mask_images(tmp_path, layout, write, fragment):
     if layout == "id-png":
-        write_png(tmp_path / "f2.png", disc((20, 20), 8).astype(np.uint8))  # so that the layout is id-png
+        save_png(tmp_path / "f2.png", disc((20, 20), 8).astype(np.uint8))  # so that the layout is id-png
         path = tmp_path / "f1.png"
     else:
-        write_png(tmp_path / "f1" / "0_ripe.png", disc((20, 20), 8).astype(np.uint8))
+        save_png(tmp_path / "f1" / "0_ripe.png", disc((20, 20), 8).astype(np.uint8))
         path = tmp_path / "f1" / "1_ripe.png"
     write(path)
     assert_refused(lambda: read(tmp_path), path, fragment)
@@ -436,8 +426,8 @@ def test_hostile_mask_images(tmp_path, layout, write, fragment):
 def test_id_png_hostile_sidecars(tmp_path, sidecar, fragment):
     ids = np.zeros(SHAPE, np.uint16)
     ids[disc((20, 20), 8)] = 7
-    write_png(tmp_path / "f1.png", ids)
-    path = write_json(tmp_path / "f1.json", sidecar)
+    save_png(tmp_path / "f1.png", ids)
+    path = save_json(tmp_path / "f1.json", sidecar)
     assert_refused(lambda: read(tmp_path), path, fragment)
 
 
@@ -450,14 +440,14 @@ def test_id_png_hostile_sidecars(tmp_path, sidecar, fragment):
     ],
 )
 def test_id_png_hostile_sidecar_files(tmp_path, content, fragment):
-    write_png(tmp_path / "f1.png", disc((20, 20), 8).astype(np.uint8) * 7)
+    save_png(tmp_path / "f1.png", disc((20, 20), 8).astype(np.uint8) * 7)
     path = tmp_path / "f1.json"
     path.write_bytes(content)
     assert_refused(lambda: read(tmp_path), path, fragment)
 
 
 def test_id_png_sidecar_fifo_and_device(tmp_path):
-    write_png(tmp_path / "f1.png", disc((20, 20), 8).astype(np.uint8) * 7)
+    save_png(tmp_path / "f1.png", disc((20, 20), 8).astype(np.uint8) * 7)
     pipe = fifo(tmp_path / "f1.json")
     assert_refused(lambda: read(tmp_path), pipe, "not a regular file")
     pipe.unlink()
@@ -467,28 +457,28 @@ def test_id_png_sidecar_fifo_and_device(tmp_path):
 
 def test_id_png_with_too_many_ids_for_one_frame(tmp_path):
     ids = (np.arange(HD[0] * HD[1]) % 2000 + 1).astype(np.uint16).reshape(HD)
-    path = write_png(tmp_path / "f1.png", ids)
+    path = save_png(tmp_path / "f1.png", ids)
     assert_refused(lambda: read(tmp_path, HD), path, "2000 instances in one frame: at most 1165")
 
 
 def test_mask_folder_with_too_many_masks_for_one_frame(tmp_path):
     folder = tmp_path / "f1"
-    write_png(folder / "0_ripe.png", np.ones((4, 4), np.uint8))
+    save_png(folder / "0_ripe.png", np.ones((4, 4), np.uint8))
     for i in range(1, 1166):
         (folder / f"{i}_ripe.png").touch()  # counted before any is read
     assert_refused(lambda: read(tmp_path, HD), folder, "1166 instances in one frame")
 
 
 def test_mask_names_take_ascii_digits_only(tmp_path):
-    write_png(tmp_path / "f1" / "\u0661_ripe.png", disc((20, 20), 8).astype(np.uint8))
-    write_png(tmp_path / "f1" / "2_\u212aelvin.png", disc((40, 30), 6).astype(np.uint8))
+    save_png(tmp_path / "f1" / "\u0661_ripe.png", disc((20, 20), 8).astype(np.uint8))
+    save_png(tmp_path / "f1" / "2_\u212aelvin.png", disc((40, 30), 6).astype(np.uint8))
     first, second = within(lambda: read(tmp_path, default_class="unripe"))
     # Neither name is <index>_<class>.png, so both take the default class, in name order.
     assert (first.class_name, second.class_name) == ("unripe", "unripe")
 
 
 def test_sixteen_bit_and_huge_index_masks_are_fine(tmp_path):
-    write_png(tmp_path / "f1" / ("9" * 200 + "_ripe_0.5.png"), disc((20, 20), 8).astype(np.uint16) * 40000)
+    save_png(tmp_path / "f1" / ("9" * 200 + "_ripe_0.5.png"), disc((20, 20), 8).astype(np.uint16) * 40000)
     (instance,) = within(lambda: read(tmp_path))
     assert (instance.label, instance.score) == ("ripe", 0.5)
     np.testing.assert_array_equal(instance.mask, disc((20, 20), 8))
@@ -529,11 +519,11 @@ def layout_files(folder: Path, layout: str) -> tuple[Path, Path]:
     if layout in ("id-png", "sidecar"):
         ids = np.zeros(SHAPE, np.uint16)
         ids[berry], ids[disc((10, 10), 5)] = 7, 300
-        write_png(folder / "f1.png", ids)
-        write_json(folder / "f1.json", {"7": "ripe", "300": {"class": "green", "score": 0.5}})
+        save_png(folder / "f1.png", ids)
+        save_json(folder / "f1.json", {"7": "ripe", "300": {"class": "green", "score": 0.5}})
         return folder, folder / ("f1.png" if layout == "id-png" else "f1.json")
-    file = write_png(folder / "f1" / "3_ripe_0.75.png", berry.astype(np.uint8) * 255)
-    write_png(folder / "f1" / "mask.png", disc((10, 10), 5).astype(np.uint8))
+    file = save_png(folder / "f1" / "3_ripe_0.75.png", berry.astype(np.uint8) * 255)
+    save_png(folder / "f1" / "mask.png", disc((10, 10), 5).astype(np.uint8))
     return folder, file
 
 

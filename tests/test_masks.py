@@ -5,73 +5,21 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from helpers import SHAPE, coco_file, coco_rle_string, disc, disc_polygon, save_json, save_png
 
 from stbtools.errors import InputError
 from stbtools.io.masks import DEFAULT_CLASS_MAP, open_masks, parse_class_map
-
-SHAPE = (48, 64)  # (height, width) of the test frames
-
-
-def disc(centre: tuple[float, float], radius: float, shape: tuple[int, int] = SHAPE) -> np.ndarray:
-    """(h, w) bool mask of pixels whose centre lies within ``radius`` of ``centre`` (x, y)."""
-    ys, xs = np.mgrid[: shape[0], : shape[1]]
-    return (xs + 0.5 - centre[0]) ** 2 + (ys + 0.5 - centre[1]) ** 2 <= radius**2
-
-
-def disc_polygon(centre: tuple[float, float], radius: float, n: int = 48) -> np.ndarray:
-    """(n, 2) vertices (x, y) of a regular polygon approximating a disc."""
-    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    return np.stack([centre[0] + radius * np.cos(angles), centre[1] + radius * np.sin(angles)], axis=1)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
     return (a & b).sum() / (a | b).sum()
 
 
-def write_png(path: Path, image: np.ndarray) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(path), image)
-    return path
-
-
-def write_json(path: Path, data: object) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data))
-    return path
-
-
 def truncate(path: Path) -> Path:
     path.write_bytes(path.read_bytes()[:-20])
     return path
-
-
-def rle_counts(mask: np.ndarray) -> list[int]:
-    """Uncompressed COCO counts of a mask: column-major runs, starting with a run of zeros."""
-    flat = mask.flatten(order="F")
-    edges = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-    counts = np.diff(np.concatenate([[0], edges, [flat.size]])).tolist()
-    return [0, *counts] if flat[0] else counts  # an "on" first pixel needs an empty first run
-
-
-def rle_string(counts: list[int]) -> str:
-    """Compress counts as cocoapi's ``rleToString`` does, independently of the reader under test."""
-    chars = []
-    for i, run in enumerate(counts):
-        x = run - counts[i - 2] if i > 2 else run
-        more = True
-        while more:
-            c = x & 0x1F
-            x >>= 5
-            more = x != -1 if c & 0x10 else x != 0
-            chars.append(chr(48 + (c | 0x20 if more else c)))
-    return "".join(chars)
-
-
-def coco_rle_string(mask: np.ndarray) -> str:
-    return rle_string(rle_counts(mask))
 
 
 def read_f1(path: Path, shape: tuple[int, int] = SHAPE, **options) -> list:
@@ -126,30 +74,12 @@ def test_unknown_layouts_are_rejected(tmp_path):
 
 
 def test_bad_class_map_value_is_rejected(tmp_path):
-    coco = write_json(tmp_path / "c.json", {"images": [], "annotations": [], "categories": []})
+    coco = save_json(tmp_path / "c.json", {"images": [], "annotations": [], "categories": []})
     with pytest.raises(InputError):
         open_masks(coco, class_map={"berry": "rotten"})
 
 
 # --- COCO ---------------------------------------------------------------------------------
-
-
-def coco_file(tmp_path: Path, segmentations: list, shape: tuple[int, int] = SHAPE, **extra) -> Path:
-    """A COCO file annotating 'frames/f1.png' of ``shape`` with one annotation per segmentation,
-    all of category 'Ripe Strawberry ', and an unannotated 'f2.png'."""
-    annotations = [
-        {"id": 10 + i, "image_id": 1, "category_id": 5, "segmentation": seg, **extra}
-        for i, seg in enumerate(segmentations)
-    ]
-    data = {
-        "images": [
-            {"id": 1, "file_name": "frames/f1.png", "width": shape[1], "height": shape[0]},
-            {"id": 2, "file_name": "f2.png", "width": SHAPE[1], "height": SHAPE[0]},
-        ],
-        "annotations": annotations,
-        "categories": [{"id": 5, "name": "Ripe Strawberry "}],
-    }
-    return write_json(tmp_path / "coco.json", data)
 
 
 def test_coco_polygons(tmp_path):
@@ -247,7 +177,7 @@ def coco_data(tmp_path: Path) -> dict:
 def test_coco_bad_input(tmp_path, mutate, fragment):
     data = coco_data(tmp_path)
     mutate(data)
-    path = write_json(tmp_path / "coco.json", data)
+    path = save_json(tmp_path / "coco.json", data)
     assert_input_error(lambda: read_f1(path), path, fragment)
 
 
@@ -261,7 +191,7 @@ def test_coco_size_mismatch_names_image_and_sizes(tmp_path):
 def test_coco_unreadable_json(tmp_path):
     path = truncate(coco_file(tmp_path, [[[1, 1, 9, 1, 9, 9]]]))
     assert_input_error(lambda: open_masks(path), path, "invalid JSON")
-    bare = write_json(tmp_path / "results.json", [{"image_id": 1}])
+    bare = save_json(tmp_path / "results.json", [{"image_id": 1}])
     assert_input_error(lambda: open_masks(bare), bare, "bare list")
 
 
@@ -355,7 +285,7 @@ def id_image(dtype=np.uint16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def test_id_png_without_sidecar(tmp_path):
     ids, a, b = id_image()
-    write_png(tmp_path / "f1.png", ids)
+    save_png(tmp_path / "f1.png", ids)
     source = open_masks(tmp_path, default_class="unripe")
     assert source.kind == "id-png"
     first, second = source.read("f1", "f1.png", SHAPE)
@@ -368,8 +298,8 @@ def test_id_png_without_sidecar(tmp_path):
 
 def test_id_png_with_sidecar(tmp_path):
     ids, a, _ = id_image(np.uint8)
-    write_png(tmp_path / "f1.png", ids)
-    write_json(tmp_path / "f1.json", {"3": "green", "7": {"class": "ripe", "score": 0.5}})
+    save_png(tmp_path / "f1.png", ids)
+    save_json(tmp_path / "f1.json", {"3": "green", "7": {"class": "ripe", "score": 0.5}})
     first, second = read_f1(tmp_path)
     assert (first.id, first.label, first.score) == (3, "unripe", 1.0)
     assert (second.id, second.label, second.score, second.class_name) == (7, "ripe", 0.5, "ripe")
@@ -388,23 +318,23 @@ def test_id_png_with_sidecar(tmp_path):
     ],
 )
 def test_id_png_bad_sidecar(tmp_path, sidecar, fragment):
-    write_png(tmp_path / "f1.png", id_image()[0])
-    path = write_json(tmp_path / "f1.json", sidecar)
+    save_png(tmp_path / "f1.png", id_image()[0])
+    path = save_json(tmp_path / "f1.json", sidecar)
     assert_input_error(lambda: read_f1(tmp_path), path, fragment)
 
 
 def test_id_png_bad_images(tmp_path):
-    png = write_png(tmp_path / "f1.png", id_image()[0])
+    png = save_png(tmp_path / "f1.png", id_image()[0])
     source = open_masks(tmp_path)
     message = "mask is 64x48 but the frame is 640x480"
     assert_input_error(lambda: source.read("f1", "f1.png", (480, 640)), png, message)
     truncate(png)
     assert_input_error(lambda: source.read("f1", "f1.png", SHAPE), png, "truncated")
-    write_png(png, np.zeros((*SHAPE, 3), np.uint8))
+    save_png(png, np.zeros((*SHAPE, 3), np.uint8))
     assert_input_error(lambda: source.read("f1", "f1.png", SHAPE), png, "single-channel")
     png.write_bytes(b"not a png at all, really not")
     assert_input_error(lambda: source.read("f1", "f1.png", SHAPE), png, "not a PNG")
-    write_png(png, id_image()[0])
+    save_png(png, id_image()[0])
     sidecar = tmp_path / "f1.json"
     sidecar.write_text('{"3": "ripe"')
     assert_input_error(lambda: source.read("f1", "f1.png", SHAPE), sidecar, "invalid JSON")
@@ -416,9 +346,9 @@ def test_id_png_bad_images(tmp_path):
 def test_mask_folder(tmp_path):
     a, b, c = disc((20, 20), 8), disc((45, 30), 10), disc((10, 40), 5)
     frame = tmp_path / "f1"
-    write_png(frame / "10_unripe_0.87.png", b.astype(np.uint8) * 255)
-    write_png(frame / "2_ripe-berry.png", a.astype(np.uint8))
-    write_png(frame / "mask.png", c.astype(np.uint8) * 255)
+    save_png(frame / "10_unripe_0.87.png", b.astype(np.uint8) * 255)
+    save_png(frame / "2_ripe-berry.png", a.astype(np.uint8))
+    save_png(frame / "mask.png", c.astype(np.uint8) * 255)
     source = open_masks(tmp_path, class_map={"Ripe-Berry": "ripe"})
     assert source.kind == "mask-folder"
     instances = source.read("f1", "f1.png", SHAPE)
@@ -434,7 +364,7 @@ def test_mask_folder(tmp_path):
 
 
 def test_user_class_map_overrides_defaults(tmp_path):
-    write_png(tmp_path / "f1" / "0_red.png", disc((20, 20), 8).astype(np.uint8))
+    save_png(tmp_path / "f1" / "0_red.png", disc((20, 20), 8).astype(np.uint8))
     (instance,) = read_f1(tmp_path, class_map={"RED ": "unripe"})
     assert instance.label == "unripe"
 
@@ -449,14 +379,14 @@ def test_user_class_map_overrides_defaults(tmp_path):
     ],
 )
 def test_mask_folder_bad_masks(tmp_path, name, image, fragment):
-    write_png(tmp_path / "f1" / "1_ripe.png", disc((20, 20), 8).astype(np.uint8))
-    path = write_png(tmp_path / "f1" / name, image)
+    save_png(tmp_path / "f1" / "1_ripe.png", disc((20, 20), 8).astype(np.uint8))
+    path = save_png(tmp_path / "f1" / name, image)
     assert_input_error(lambda: read_f1(tmp_path), path, fragment)
 
 
 def test_mask_folder_truncated_png(tmp_path):
     mask = disc((20, 20), 8).astype(np.uint8) * 255
-    path = truncate(write_png(tmp_path / "f1" / "0_ripe.png", mask))
+    path = truncate(save_png(tmp_path / "f1" / "0_ripe.png", mask))
     assert_input_error(lambda: read_f1(tmp_path), path, "truncated")
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from test_annotate import labelled_pairs
+from helpers import labelled_pairs
 from typer.testing import CliRunner
 
 from stbtools.cli.main import app

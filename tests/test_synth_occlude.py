@@ -28,11 +28,10 @@ def test_the_hidden_points_are_exactly_those_behind_a_disc():
     assert (~keep).sum() == 128
     image = points[:, :2] / points[:, 2:]
     hidden = image[~keep]
-    # A disc: some centre has every hidden point nearer than every kept point.
-    centre = next(
-        c for c in hidden if np.linalg.norm(hidden - c, axis=1).max() <= np.linalg.norm(image[keep] - c, axis=1).min()
+    # A disc: some centre (the drawn point, hidden itself) has every hidden point nearer than every kept point.
+    assert any(
+        np.linalg.norm(hidden - c, axis=1).max() <= np.linalg.norm(image[keep] - c, axis=1).min() for c in hidden
     )
-    assert centre is not None
     assert (occluded(points, 0.25, np.random.default_rng(3)) == keep).all()
     assert (occluded(points, 0.25, np.random.default_rng(4)) != keep).any()
 
