@@ -49,7 +49,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from stbtools.synth.dataset import STAT_NAMES, SynthConfig, pair_statistics, scene_seed, synthesize_folder
+from stbtools.pairs import STAT_NAMES, pair_statistics
+from stbtools.synth.dataset import SynthConfig, scene_seed, synthesize_folder
 from stbtools.synth.render import camera_rays
 from stbtools.synth.scene import SceneConfig, sample_scene
 

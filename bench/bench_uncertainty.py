@@ -98,7 +98,7 @@ def load_sets(data: Path, synthetic: int, seed: int, weights: Path = DEFAULT_WEI
             "real": np.array([int(f.stem.rsplit("_", 1)[1]) >= 500 for f in files])
             if name == "validation"
             else np.ones(len(files), bool),
-            # translated copies of one berry share their rotation (stbtools.complete.train.load_pairs)
+            # translated copies of one berry share their rotation (stbtools.pairs.load_pairs)
             "groups": np.array(
                 [hashlib.sha1(np.round(p.transform[:3, :3], 6).tobytes()).hexdigest()[:12] for p in pairs]
             ),
@@ -118,8 +118,9 @@ def finetuned_dropout(seconds: float, p: float = 0.1, seed: int = 1):
     the shipped weights for up to ``seconds`` (one thread)."""
     import torch
 
-    from stbtools.complete.train import TrainConfig, load_pairs, train_step
+    from stbtools.complete.train import TrainConfig, train_step
     from stbtools.complete.uncertainty import _with_dropout
+    from stbtools.pairs import load_pairs
 
     learned = Learned()
     network = _with_dropout(learned.network, p)

@@ -4,7 +4,7 @@ A dataset folder is any stbtools output folder (``synth scenes``, ``annotate ali
 ``batch-log.jsonl`` lists every file each sample wrote with its size and sha256, which is the
 manifest ``validate`` checks. The completion pairs in it (published ``.npz`` format) are what
 ``split``, ``stats`` and ``export`` work on. Splits are by berry: the translated copies of one
-berry share the rotation of ``transform_gt`` (see :func:`stbtools.complete.train.load_pairs`), so
+berry share the rotation of ``transform_gt`` (see :func:`stbtools.pairs.load_pairs`), so
 they always land in the same split.
 """
 
@@ -19,14 +19,13 @@ from typing import Literal
 import numpy as np
 
 from stbtools.batch import LOG, MANIFEST, Outcome, OutputFolder, Sample, hash_bytes, run_batch
-from stbtools.complete.train import load_pairs, split_by_group
 from stbtools.config import check_config, to_dict
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_cloud, write_pair
 from stbtools.io.images import decode_image
 from stbtools.io.paths import check_name, leaves_folder, referenced
-from stbtools.synth.dataset import STAT_NAMES, pair_statistics
+from stbtools.pairs import STAT_NAMES, load_pairs, pair_statistics, split_by_group
 from stbtools.types import Cloud
 
 SPLITS = ("train", "val", "test")
@@ -148,7 +147,7 @@ def _pair_files(folder: Path) -> list[str]:
 
 def stats(folder: str | Path) -> dict:
     """Counts (pairs, distinct berries, folders) and per-pair statistics of the partials
-    (:data:`stbtools.synth.dataset.STAT_NAMES`: p10, median, p90)."""
+    (:data:`stbtools.pairs.STAT_NAMES`: p10, median, p90)."""
     folder = Path(folder)
     folders = pair_folders(folder)
     pairs = load_pairs(folders)

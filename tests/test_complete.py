@@ -160,7 +160,7 @@ def test_learned_golden_number_on_published_test_pairs(seed_data):
 
 
 def test_split_keeps_copies_together_and_ignores_added_folders():
-    from stbtools.complete.train import split_by_group
+    from stbtools.pairs import split_by_group
 
     real = [f"real:{k // 3}" for k in range(60)]  # 20 berries, three copies each
     train, val = split_by_group(real, 0.2, seed=3)
@@ -299,7 +299,7 @@ def test_cli_trains_on_every_pair_and_validates_on_a_given_folder(tmp_path):
 
 
 def test_pairs_of_folders_with_one_name_keep_apart(tmp_path):
-    from stbtools.complete.train import load_pairs
+    from stbtools.pairs import load_pairs
 
     _write_copied_berries(tmp_path / "a" / "train", [0])
     _write_copied_berries(tmp_path / "b" / "train", [1])
@@ -314,7 +314,8 @@ def test_weight_decay_reaches_the_optimiser(tmp_path):
     import torch
 
     from stbtools.complete.learned import NetConfig
-    from stbtools.complete.train import TrainConfig, load_pairs, train
+    from stbtools.complete.train import TrainConfig, train
+    from stbtools.pairs import load_pairs
 
     _write_copied_berries(tmp_path / "pairs", range(3))
     pairs, net = load_pairs([tmp_path / "pairs"]), NetConfig(width=32, shape_points=256)

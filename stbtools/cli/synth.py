@@ -13,7 +13,8 @@ from stbtools.cli.common import OutputOptions, out, reports_errors, run_stage, s
 from stbtools.config import cli_options
 from stbtools.dataset import pair_files
 from stbtools.io.atomic import read_json
-from stbtools.synth.dataset import STAT_NAMES, SynthConfig, pair_statistics, synthesize_folder
+from stbtools.pairs import STAT_NAMES, pair_statistics
+from stbtools.synth.dataset import SynthConfig, synthesize_folder
 from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 from stbtools.synth.occlude import OccludeConfig, occlude_folder
 from stbtools.synth.partials import PartialsConfig, partials_folder

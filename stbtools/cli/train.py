@@ -8,9 +8,10 @@ import typer
 
 from stbtools.cli.common import batch_progress, console, out, reports_errors, typer_app
 from stbtools.complete.learned import NetConfig
-from stbtools.complete.train import TrainConfig, load_pairs, train
+from stbtools.complete.train import TrainConfig, train
 from stbtools.config import cli_options
 from stbtools.errors import ConfigError
+from stbtools.pairs import load_pairs
 
 app = typer_app("Train the learned completion method.")
 

@@ -1,14 +1,12 @@
 """Training the pose network on published-format completion pairs, on the CPU.
 
-The split is by berry, not by file: the published training set holds each real berry three
-times, translated, and copies of one berry on both sides of a split would flatter validation.
+Validation is on a split by berry (:func:`stbtools.pairs.split_by_group`), never by file.
 """
 
 from __future__ import annotations
 
-import hashlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -29,10 +27,9 @@ from stbtools.complete.learned import (
     weights_digest,
 )
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
-from stbtools.errors import InputError
 from stbtools.io.atomic import write_json
-from stbtools.io.clouds import read_pair
 from stbtools.optional import require
+from stbtools.pairs import Pairs, split_by_group
 from stbtools.synth.occlude import occluded
 
 
@@ -77,69 +74,10 @@ class TrainConfig:
         check_config(self)
 
 
-@dataclass(frozen=True, eq=False)
-class Pairs:
-    """Training data: stems, partials and complete clouds (lists of (n, 3) metres), berry groups."""
-
-    stems: list[str]
-    partials: list[np.ndarray]
-    completes: list[np.ndarray]
-    groups: list[str]
-
-
-def load_pairs(folders: Sequence[str | Path]) -> Pairs:
-    """Every published-format pair with ground truth in ``folders``. A berry's translated copies
-    share their rotation (their ``transform_gt`` keeps the original's), which groups them."""
-    stems, partials, completes, groups = [], [], [], []
-    paths = [Path(f) for f in folders]
-    for folder, label in zip(paths, folder_labels(paths)):
-        files = sorted(folder.glob("*.npz"))
-        if not files:
-            raise InputError("no .npz completion pairs in the folder", folder)
-        for path in files:
-            pair = read_pair(path)
-            if pair.complete is None:
-                raise InputError("pair has no ground truth ('model_pcd_transformed')", path)
-            stems.append(f"{label}/{path.stem}")
-            partials.append(pair.partial)
-            completes.append(pair.complete)
-            key = np.round(pair.transform[:3, :3], 6).tobytes() if pair.transform is not None else path.name.encode()
-            groups.append(f"{label}:{hashlib.sha1(key).hexdigest()[:12]}")
-    return Pairs(stems, partials, completes, groups)
-
-
-def folder_labels(folders: Sequence[Path]) -> list[str]:
-    """Each folder's name, with as many of its parents as it takes to tell folders of one name
-    apart (``data/pairs/train`` and ``seed-data/train``: ``pairs/train``, ``seed-data/train``),
-    so that their stems and berry groups never merge."""
-    paths = [f.resolve() for f in folders]
-    labels = []
-    for path in paths:
-        depth = 1
-        while depth < len(path.parts) and any(o != path and o.parts[-depth:] == path.parts[-depth:] for o in paths):
-            depth += 1
-        labels.append("/".join(path.parts[-depth:]))
-    return labels
-
-
 def random_turn(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     """(3, 3): a rotation by a uniform angle of up to ``max_deg`` about a uniformly random axis."""
     axis = rng.normal(size=3)
     return Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(max_deg) * rng.random()).as_matrix()
-
-
-def split_by_group(groups: Sequence[str], val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded train and validation indices with every group wholly on one side. Each dataset
-    folder (the group's prefix) is split on its own, in the order given, so that adding a folder
-    leaves the split of the ones before it unchanged and validation numbers stay comparable."""
-    rng = np.random.default_rng(seed)
-    held: set[str] = set()
-    for folder in dict.fromkeys(g.split(":", 1)[0] for g in groups):
-        unique = sorted({g for g in groups if g.split(":", 1)[0] == folder})
-        held |= set(rng.choice(unique, max(1, round(len(unique) * val_fraction)), replace=False))
-    val = np.array([i for i, g in enumerate(groups) if g in held], dtype=np.intp)
-    train = np.array([i for i, g in enumerate(groups) if g not in held], dtype=np.intp)
-    return train, val
 
 
 def train(

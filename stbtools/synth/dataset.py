@@ -30,14 +30,13 @@ from stbtools.cad import ShapeRanges, read_template
 from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.data import template_path
 from stbtools.denoise import denoise_frame
-from stbtools.errors import ConfigError, InputError
+from stbtools.errors import ConfigError
 from stbtools.geometry import farthest_point_sample, transform_points
 from stbtools.io.atomic import read_json, write_json
-from stbtools.io.clouds import CompletionPair, read_pair, write_pair
+from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.masks import write_id_masks
 from stbtools.io.truth import read_scene_truth, write_scene_truth
-from stbtools.metrics import nearest_distances
 from stbtools.optional import require
 from stbtools.segment import extract_instances, kept_cloud
 from stbtools.synth.render import Render, render
@@ -377,52 +376,3 @@ def write_summary(root: Path, frames: list[str], settings: dict) -> None:
     counts |= {f"pairs_{s}": len(p) for s, p in pairs.items()}
     write_json(root / "coco.json", {"images": images, "annotations": annotations, "categories": COCO_CATEGORIES})
     write_json(root / "dataset.json", {**settings, "counts": counts, "splits": pairs})
-
-
-# --- realism: statistics of partial clouds, synthetic or real ----------------------------------
-
-STAT_NAMES = {
-    "unique_points": "distinct points in src_pcd (fewer than its length when the partial was padded)",
-    "visible_fraction": "share of ground-truth points within 3 mm of the partial",
-    "extent_x_mm": "partial's extent in x, mm",
-    "extent_y_mm": "partial's extent in y, mm",
-    "extent_z_mm": "partial's extent in z (depth), mm",
-    "cd_l1_mm": "CD-L1 of the partial against its ground truth, mm",
-    "partial_to_gt_mm": "mean distance of partial points to the ground truth, mm",
-    "roughness_mm": "median distance of a partial point to the plane of its 12 nearest neighbours, mm "
-    "(sensor noise, whatever the labels)",
-}
-
-
-def roughness(points: np.ndarray, neighbours: int = 12) -> float:
-    """Median distance (metres) of each of (n, 3) ``points`` to the least-squares plane of its
-    ``neighbours`` nearest points: the cloud's noise, independent of any label or template."""
-    from scipy.spatial import cKDTree
-
-    _, index = cKDTree(points).query(points, min(neighbours, len(points)))
-    centred = points[index] - points[index].mean(axis=1, keepdims=True)
-    normal = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))[1][:, :, 0]
-    return float(np.median(np.abs(np.einsum("ni,ni->n", centred[:, 0], normal))))
-
-
-def pair_statistics(paths: list[Path]) -> dict[str, np.ndarray]:
-    """Per-pair statistics of published-format pairs (see :data:`STAT_NAMES`), each an (n,) array."""
-    rows = []
-    for path in paths:
-        pair = read_pair(path)
-        if pair.complete is None:
-            raise InputError("the pair has no 'model_pcd_transformed' to compare with", path)
-        d_partial, d_gt = nearest_distances(pair.partial, pair.complete)
-        extent = 1e3 * np.ptp(pair.partial, axis=0)
-        rows.append(
-            [
-                len(np.unique(pair.partial, axis=0)),
-                float(np.mean(d_gt <= 0.003)),
-                *extent,
-                1e3 * (d_partial.mean() + d_gt.mean()) / 2,
-                1e3 * d_partial.mean(),
-                1e3 * roughness(pair.partial),
-            ]
-        )
-    table = np.array(rows, np.float64).reshape(-1, len(STAT_NAMES))
-    return {name: table[:, i] for i, name in enumerate(STAT_NAMES)}
