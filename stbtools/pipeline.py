@@ -32,7 +32,6 @@ from stbtools.denoise import denoise_folder
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.atomic import read_json, write_bytes, write_json
 from stbtools.io.masks import open_masks, parse_class_map
-from stbtools.optional import require
 from stbtools.plan.planner import PlanConfig
 from stbtools.plan.run import plan_folder
 from stbtools.segment import SegmentConfig, segment_folder
@@ -99,8 +98,7 @@ def run_folder(
     for path in config.complete.sources():  # and so does a missing weights or template file
         if not path.exists():
             raise InputError("no such file", path)
-    if config.complete.method == "learned":
-        require("torch", "learn")
+    config.complete.check_installed()
     text = config_toml(config)
     if (out / CONFIG_FILE).exists() and not overwrite and (out / CONFIG_FILE).read_text() != text:
         raise ConfigError("holds a run made with another config; use --overwrite or another folder", out)

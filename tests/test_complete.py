@@ -67,6 +67,31 @@ def test_unknown_method_and_options_of_another_method_are_refused():
         CompleteConfig("mirror", weights="w.pt")
 
 
+def test_uncertainty_is_refused_for_a_method_without_sigma():
+    with pytest.raises(ConfigError, match="--uncertainty tta is an option of --method learned only"):
+        CompleteConfig("template", uncertainty="tta")
+    assert CompleteConfig("ellipsoid").uncertainty_method() is None
+
+
+def test_each_method_states_its_provenance_and_the_manifest_records_it(tmp_path):
+    import hashlib
+
+    from stbtools.complete import METHODS
+    from stbtools.complete.learned import DEFAULT_WEIGHTS
+    from stbtools.complete.run import complete_folder
+
+    sha = hashlib.sha256(DEFAULT_WEIGHTS.read_bytes()).hexdigest()
+    assert make_completer(CompleteConfig("learned")).provenance() == {"weights_sha256": sha}
+    assert make_completer(CompleteConfig("learned", uncertainty="none")).provenance() == {"weights_sha256": sha}
+    for method in ("template", "ellipsoid", "mirror", "none"):
+        assert make_completer(CompleteConfig(method)).provenance() == {}
+    assert [m for m, spec in METHODS.items() if spec.needs] == ["learned"]
+    partial, truth = _berry_pair(0)
+    write_pair(tmp_path / "in" / "b.npz", CompletionPair(partial, truth))
+    complete_folder(tmp_path / "in", tmp_path / "out", CompleteConfig("learned"))
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["config"]["weights_sha256"] == sha
+
+
 def test_cli_completes_a_folder_and_its_metrics_match_the_samples(tmp_path):
     for k in range(3):
         partial, truth = _berry_pair(k)

@@ -66,3 +66,38 @@ def test_the_import_reader_sees_every_form(tmp_path, source, expected):
     path = tmp_path / "m.py"
     path.write_text(source)
     assert stbtools_imports(path) == expected
+
+
+def method_name_checks(path: Path, names: tuple[str, ...]) -> list[int]:
+    """Lines of ``path`` that compare something called ``*method*`` with a completion method's name."""
+
+    def named_method(node: ast.expr) -> bool:
+        name = node.attr if isinstance(node, ast.Attribute) else node.id if isinstance(node, ast.Name) else ""
+        return "method" in name
+
+    def literals(node: ast.expr) -> set:
+        items = node.elts if isinstance(node, ast.Tuple | ast.List | ast.Set) else [node]
+        return {i.value for i in items if isinstance(i, ast.Constant)}
+
+    lines = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Compare):
+            sides = [node.left, *node.comparators]
+            if any(named_method(s) for s in sides) and any(literals(s) & set(names) for s in sides):
+                lines.append(node.lineno)
+    return lines
+
+
+def test_no_completion_method_is_named_outside_its_registry(tmp_path):
+    from stbtools.complete import METHODS
+
+    registry = PACKAGE / "complete" / "__init__.py"
+    found = {
+        str(path.relative_to(PACKAGE.parent)): lines
+        for path in sorted(PACKAGE.rglob("*.py"))
+        if path != registry and (lines := method_name_checks(path, tuple(METHODS)))
+    }
+    assert found == {}
+    # The check sees the form it forbids.
+    (tmp_path / "m.py").write_text('if config.complete.method == "learned" or method in ("mirror", "x"):\n    pass\n')
+    assert method_name_checks(tmp_path / "m.py", tuple(METHODS)) == [1, 1]

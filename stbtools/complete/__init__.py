@@ -17,17 +17,22 @@ import numpy as np
 
 from stbtools.config import check_config
 from stbtools.errors import ConfigError, StbError
+from stbtools.optional import require
 
 
 class Completer(Protocol):
-    """What every completion method provides. One built from a weights file also has
-    ``weights_sha256``, the file's digest, recorded with its output; one that knows how sure it
-    is also has ``complete_with_sigma`` (:func:`complete_with_sigma`)."""
+    """What every completion method provides. One that knows how sure it is also has
+    ``complete_with_sigma`` (:func:`complete_with_sigma`)."""
 
     name: str
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         """Complete each (n_i, 3) partial into an (m_i, 3) cloud, metres, camera frame."""
+        ...
+
+    def provenance(self) -> dict[str, str]:
+        """What the method was built from beyond its config, recorded with its output (the
+        learned method: ``weights_sha256``, its weights file's digest); empty for most."""
         ...
 
 
@@ -42,17 +47,30 @@ def complete_with_sigma(completer: Completer, partials: list[np.ndarray]) -> lis
 
 Method = Literal["learned", "template", "ellipsoid", "mirror", "none"]
 Uncertainty = Literal["auto", "residual", "residual_tta", "tta", "mc_dropout", "none"]
-# name -> (module, class); imported on demand so that torch loads only for the learned method.
-METHODS: dict[Method, tuple[str, str]] = {
-    "learned": ("stbtools.complete.learned", "Learned"),
-    "template": ("stbtools.complete.template", "TemplateFit"),
-    "ellipsoid": ("stbtools.complete.geometric", "EllipsoidFit"),
-    "mirror": ("stbtools.complete.geometric", "Mirror"),
-    "none": ("stbtools.complete.geometric", "PartialOnly"),
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """What the registry knows of a method before building it: its class (imported on demand, so
+    that torch loads only for the learned method), the :class:`CompleteConfig` file option its
+    class takes as a keyword, whether it gives a calibrated per-point sigma (``--uncertainty``),
+    and the module it needs with the extra that installs it."""
+
+    module: str
+    cls: str
+    option: str = ""
+    sigma: bool = False
+    needs: tuple[str, str] | None = None  # (module, extra) for :func:`stbtools.optional.require`
+
+
+METHODS: dict[Method, MethodSpec] = {
+    "learned": MethodSpec("stbtools.complete.learned", "Learned", "weights", sigma=True, needs=("torch", "learn")),
+    "template": MethodSpec("stbtools.complete.template", "TemplateFit", "template"),
+    "ellipsoid": MethodSpec("stbtools.complete.geometric", "EllipsoidFit"),
+    "mirror": MethodSpec("stbtools.complete.geometric", "Mirror"),
+    "none": MethodSpec("stbtools.complete.geometric", "PartialOnly"),
 }
 assert tuple(METHODS) == typing.get_args(Method)
-# The option each method takes besides its name (none for the geometric ones).
-METHOD_OPTIONS = {"learned": "weights", "template": "template"}
 
 
 @dataclass(frozen=True)
@@ -79,17 +97,18 @@ class CompleteConfig:
 
     def __post_init__(self) -> None:
         check_config(self)
-        for method, option in (("template", "template"), ("learned", "weights")):
-            if getattr(self, option) and self.method != method:
-                raise ConfigError(f"--{option} is an option of --method {method}, not of --method {self.method}")
-        if self.uncertainty not in ("auto", "none") and self.method != "learned":
-            raise ConfigError(f"--uncertainty {self.uncertainty} is an option of --method learned only")
+        for method, spec in METHODS.items():
+            if spec.option and getattr(self, spec.option) and self.method != method:
+                raise ConfigError(f"--{spec.option} is an option of --method {method}, not of --method {self.method}")
+        if self.uncertainty not in ("auto", "none") and not METHODS[self.method].sigma:
+            takes = ", ".join(m for m, spec in METHODS.items() if spec.sigma)
+            raise ConfigError(f"--uncertainty {self.uncertainty} is an option of --method {takes} only")
 
     def uncertainty_method(self) -> str | None:
         """The uncertainty this completion gives (None: no sigma). ``auto`` gives one where a
         calibration exists: the shipped weights', or one stored beside ``weights``."""
         if self.uncertainty == "auto":
-            if self.method != "learned":
+            if not METHODS[self.method].sigma:
                 return None
             from stbtools.complete.uncertainty import calibration_file
 
@@ -105,8 +124,15 @@ class CompleteConfig:
 
     def options(self) -> dict[str, str]:
         """The keyword arguments of the method's class (its file, when one is given)."""
-        option = METHOD_OPTIONS.get(self.method)
+        option = METHODS[self.method].option
         return {option: getattr(self, option)} if option and getattr(self, option) else {}
+
+    def check_installed(self) -> None:
+        """Raise :class:`stbtools.errors.MissingDependencyError`, naming the extra to install,
+        when the method needs a package that is missing (before any work starts)."""
+        needs = METHODS[self.method].needs
+        if needs is not None:
+            require(*needs)
 
     def sources(self) -> list[Path]:
         """The files and folders the completion reads besides its partials (for provenance and
@@ -117,8 +143,8 @@ class CompleteConfig:
 def make_completer(config: CompleteConfig) -> Completer:
     """The completion method of ``config``, built (weights and templates load here, once), with
     its uncertainty when it gives one."""
-    module, cls = METHODS[config.method]
-    completer = getattr(importlib.import_module(module), cls)(**config.options())
+    spec = METHODS[config.method]
+    completer = getattr(importlib.import_module(spec.module), spec.cls)(**config.options())
     if (uncertainty := config.uncertainty_method()) is None:
         return completer
     from stbtools.complete.uncertainty import (

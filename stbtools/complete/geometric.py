@@ -63,6 +63,9 @@ class PartialOnly:
 
     name: str = "none"
 
+    def provenance(self) -> dict[str, str]:
+        return {}
+
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         return [check_berry_cloud(p).copy() for p in partials]
 
@@ -73,6 +76,9 @@ class Mirror:
     the berry's centre (the centre of the best sphere through the visible side)."""
 
     name: str = "mirror"
+
+    def provenance(self) -> dict[str, str]:
+        return {}
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         out = []
@@ -100,6 +106,9 @@ class EllipsoidFit:
     """Range of plausible long semi-axes, metres (chosen on the real train/ pairs)."""
     prior_weight: float = 1.0
     """Weight of the radius prior against the mean surface residual."""
+
+    def provenance(self) -> dict[str, str]:
+        return {}
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         return [self._fit(check_berry_cloud(p)) for p in partials]

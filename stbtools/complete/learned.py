@@ -177,6 +177,9 @@ class Learned:
         self.weights_sha256 = weights_digest(Path(weights))
         self.batch_size = batch_size
 
+    def provenance(self) -> dict[str, str]:
+        return {"weights_sha256": self.weights_sha256}
+
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         torch = require("torch", "learn")
         points = [check_berry_cloud(p) for p in partials]

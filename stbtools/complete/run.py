@@ -51,8 +51,7 @@ def complete_folder(
     frames = segmented_frames(src)
     completer = make_completer(config)  # weights and templates load once, before any sample
     settings = to_dict(config) | {"input": FRAMES_INPUT if frames else "partials"}
-    if config.method == "learned":
-        settings["weights_sha256"] = getattr(completer, "weights_sha256", None)
+    settings |= completer.provenance()
     output = OutputFolder(out, "complete", settings, overwrite, inputs=[src, *config.sources()], summaries=(METRICS,))
     gt_dir = Path(config.gt) if config.gt else None
 

@@ -45,6 +45,9 @@ class TemplateFit:
         self.config = config
         self.seed = seed
 
+    def provenance(self) -> dict[str, str]:
+        return {}
+
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         out = []
         for partial in partials:

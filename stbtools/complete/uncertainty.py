@@ -314,9 +314,8 @@ class UncertainLearned:
                 rotations.append(rotation.numpy())
         return np.concatenate(points).astype(np.float64), np.concatenate(rotations).astype(np.float64)
 
-    @property
-    def weights_sha256(self) -> str | None:
-        return getattr(self.learned, "weights_sha256", None)
+    def provenance(self) -> dict[str, str]:
+        return self.learned.provenance()
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         return self.learned.complete(partials)
