@@ -10,7 +10,7 @@ from stbtools.align import AlignConfig, align_template, load_template, make_temp
 from stbtools.data import template_path
 from stbtools.geometry import transform_points
 
-# The procedural strawberry shipped in stbtools/data/cad/ (its README gives the command that made it).
+# The procedural strawberry shipped in the top-level cad/ (its README gives the command that made it).
 DEFAULT_TEMPLATE = template_path("default")
 
 

@@ -1,7 +1,11 @@
-"""Data shipped inside the package, found with :mod:`importlib.resources` so that a wheel installed
+"""Data shipped with the package, found with :mod:`importlib.resources` so that a wheel installed
 with pip carries it: the CAD templates (``cad/``, how each was made: ``cad/README.md``), the
 Jinja templates of the report and the label review sheet (``templates/``), the learned
-completion's weights (``weights/``) and the Unitree Z1 model (``z1.urdf``)."""
+completion's weights (``weights/``) and the Unitree Z1 model (``z1.urdf``).
+
+``cad/`` and ``templates/`` live at the top of the source tree; pyproject.toml maps them into this
+package, so a wheel holds them here and a source checkout (an editable install, or the tree on
+``PYTHONPATH``) reads them from the top level."""
 
 from __future__ import annotations
 
@@ -20,9 +24,19 @@ CAD_TEMPLATES = {
 }
 
 
+# Folders a wheel holds in this package and a source checkout at its top level.
+_TOP_LEVEL = ("cad", "templates")
+
+
 def data_path(*parts: str) -> Path:
     """The path of a shipped file, e.g. ``data_path("weights", "posenet.pt")``."""
-    path = resources.files(__name__).joinpath(*parts)
+    root = resources.files(__name__)
+    path = root.joinpath(*parts)
+    if parts and parts[0] in _TOP_LEVEL and not root.joinpath(parts[0]).is_dir():
+        home = Path(__file__).resolve().parents[2] / parts[0]  # not installed from a wheel: the checkout's
+        if not home.is_dir():
+            raise InputError(f"stbtools' shipped {parts[0]}/ folder is missing (reinstall stbtools)", home)
+        path = home.joinpath(*parts[1:])
     if not isinstance(path, Path):  # pip installs packages unzipped; a zipapp would not have paths
         raise InputError(f"stbtools' data is not on the file system ({path}); install stbtools unzipped")
     return path

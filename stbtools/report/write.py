@@ -1,5 +1,5 @@
 """Writing a report: ``report.json`` (every number), ``report.md`` and ``index.html`` (Jinja2
-templates shipped in ``stbtools/data/templates/``), and ``figures/``."""
+templates of the top-level ``templates/`` folder), and ``figures/``."""
 
 from __future__ import annotations
 
@@ -96,7 +96,7 @@ def _markdown_text(value):
 
 
 def environment(markdown: bool = False):
-    """The Jinja environment of the shipped templates (``stbtools/data/templates``): for HTML pages
+    """The Jinja environment of the shipped templates (the top-level ``templates/``): for HTML pages
     everything the results hold is escaped; for Markdown, HTML and table syntax are defused."""
     jinja2 = require("jinja2", "report")
     env = jinja2.Environment(
