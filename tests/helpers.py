@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
 import json
+import time
 from pathlib import Path
 
 import cv2
@@ -259,3 +261,86 @@ def drawn_scene(size=(640, 480), seed=0) -> tuple[np.ndarray, list[tuple[str, np
     rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB).astype(np.int16)
     rgb += np.random.default_rng(seed).normal(0, 4, rgb.shape).round().astype(np.int16)  # sensor noise
     return np.clip(rgb, 0, 255).astype(np.uint8), berries, decoys
+
+
+RS_W, RS_H = 64, 48  # colour size of record_realsense
+
+
+def rs_intrinsics(width: int, height: int, fx: float, fy: float, cx: float, cy: float):
+    rs = importlib.import_module("pyrealsense2")
+    intr = rs.intrinsics()
+    intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = width, height, fx, fy, cx, cy
+    intr.model, intr.coeffs = rs.distortion.none, [0.0] * 5
+    return intr
+
+
+def record_realsense(
+    path: Path, frames: int = 5, depth_size: tuple[int, int] = (RS_W, RS_H), depth_value: int | None = None
+):
+    """Record ``frames`` colour (rgb8) + depth (z16, 1 mm units) frames at 30 fps with a software
+    device; returns the arrays. Colour intrinsics fx 50, fy 51, cx 31.5, cy 23.5; depth the same
+    scaled to ``depth_size``; identity extrinsics. Needs pyrealsense2 (the realsense extra)."""
+    rs = importlib.import_module("pyrealsense2")
+    device = rs.software_device()
+    depth_sensor, colour_sensor = device.add_sensor("Depth"), device.add_sensor("Color")
+    dw, dh = depth_size
+    s = dw / RS_W
+    profiles = []
+    for sensor, kind, uid, size, bpp, fmt, intr in (
+        (
+            depth_sensor,
+            rs.stream.depth,
+            0,
+            depth_size,
+            2,
+            rs.format.z16,
+            rs_intrinsics(dw, dh, 50 * s, 51 * s, (31.5 + 0.5) * s - 0.5, (23.5 + 0.5) * s - 0.5),
+        ),
+        (
+            colour_sensor,
+            rs.stream.color,
+            1,
+            (RS_W, RS_H),
+            3,
+            rs.format.rgb8,
+            rs_intrinsics(RS_W, RS_H, 50.0, 51.0, 31.5, 23.5),
+        ),
+    ):
+        stream = rs.video_stream()
+        stream.type, stream.index, stream.uid, stream.width, stream.height = kind, 0, uid, size[0], size[1]
+        stream.fps, stream.bpp, stream.fmt, stream.intrinsics = 30, bpp, fmt, intr
+        profiles.append(sensor.add_video_stream(stream))
+    depth_sensor.add_read_only_option(rs.option.depth_units, 0.001)
+    extrinsics = rs.extrinsics()
+    extrinsics.rotation, extrinsics.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0, 0, 0]
+    profiles[0].register_extrinsics_to(profiles[1], extrinsics)
+    recorder = rs.recorder(str(path), device)
+    queues = [rs.frame_queue(), rs.frame_queue()]
+    for sensor, profile, queue in zip((depth_sensor, colour_sensor), profiles, queues):
+        sensor.open(profile)
+        sensor.start(queue)
+    rng = np.random.default_rng(11)
+    written = []
+    for k in range(frames):
+        depth = (
+            rng.integers(300, 2000, (dh, dw), dtype=np.uint16)
+            if depth_value is None
+            else np.full((dh, dw), depth_value, np.uint16)
+        )
+        rgb = rng.integers(0, 256, (RS_H, RS_W, 3), dtype=np.uint8)
+        for sensor, profile, image, bpp, width in (
+            (depth_sensor, profiles[0], depth, 2, dw),
+            (colour_sensor, profiles[1], rgb, 3, RS_W),
+        ):
+            frame = rs.software_video_frame()
+            frame.pixels, frame.stride, frame.bpp = image, width * bpp, bpp
+            frame.timestamp, frame.domain, frame.frame_number = k * 1000 / 30, rs.timestamp_domain.hardware_clock, k
+            frame.profile = profile.as_video_stream_profile()
+            sensor.on_video_frame(frame)
+        written.append((rgb, depth))
+        time.sleep(0.02)  # the recorder writes from its own thread
+    for sensor in (depth_sensor, colour_sensor):
+        sensor.stop()
+        sensor.close()
+    del recorder  # closes the file
+    return written

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import json
 import sqlite3
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import RS_H, RS_W, record_realsense
 from typer.testing import CliRunner
 
 from stbtools.capture import CaptureConfig, capture_folder, detect, open_source
@@ -18,81 +17,11 @@ from stbtools.io.frames import list_frames, read_camera, read_frame
 
 rs = pytest.importorskip("pyrealsense2")
 
-W, H = 64, 48
-
-
-def intrinsics(width: int, height: int, fx: float, fy: float, cx: float, cy: float):
-    intr = rs.intrinsics()
-    intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = width, height, fx, fy, cx, cy
-    intr.model, intr.coeffs = rs.distortion.none, [0.0] * 5
-    return intr
-
-
-def record(path: Path, frames: int = 5, depth_size: tuple[int, int] = (W, H), depth_value: int | None = None):
-    """Record ``frames`` colour (rgb8) + depth (z16, 1 mm units) frames at 30 fps with a software
-    device; returns the arrays. Colour intrinsics fx 50, fy 51, cx 31.5, cy 23.5; depth the same
-    scaled to ``depth_size``; identity extrinsics."""
-    device = rs.software_device()
-    depth_sensor, colour_sensor = device.add_sensor("Depth"), device.add_sensor("Color")
-    dw, dh = depth_size
-    s = dw / W
-    profiles = []
-    for sensor, kind, uid, size, bpp, fmt, intr in (
-        (
-            depth_sensor,
-            rs.stream.depth,
-            0,
-            depth_size,
-            2,
-            rs.format.z16,
-            intrinsics(dw, dh, 50 * s, 51 * s, (31.5 + 0.5) * s - 0.5, (23.5 + 0.5) * s - 0.5),
-        ),
-        (colour_sensor, rs.stream.color, 1, (W, H), 3, rs.format.rgb8, intrinsics(W, H, 50.0, 51.0, 31.5, 23.5)),
-    ):
-        stream = rs.video_stream()
-        stream.type, stream.index, stream.uid, stream.width, stream.height = kind, 0, uid, size[0], size[1]
-        stream.fps, stream.bpp, stream.fmt, stream.intrinsics = 30, bpp, fmt, intr
-        profiles.append(sensor.add_video_stream(stream))
-    depth_sensor.add_read_only_option(rs.option.depth_units, 0.001)
-    extrinsics = rs.extrinsics()
-    extrinsics.rotation, extrinsics.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0, 0, 0]
-    profiles[0].register_extrinsics_to(profiles[1], extrinsics)
-    recorder = rs.recorder(str(path), device)
-    queues = [rs.frame_queue(), rs.frame_queue()]
-    for sensor, profile, queue in zip((depth_sensor, colour_sensor), profiles, queues):
-        sensor.open(profile)
-        sensor.start(queue)
-    rng = np.random.default_rng(11)
-    written = []
-    for k in range(frames):
-        depth = (
-            rng.integers(300, 2000, (dh, dw), dtype=np.uint16)
-            if depth_value is None
-            else np.full((dh, dw), depth_value, np.uint16)
-        )
-        rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-        for sensor, profile, image, bpp, width in (
-            (depth_sensor, profiles[0], depth, 2, dw),
-            (colour_sensor, profiles[1], rgb, 3, W),
-        ):
-            frame = rs.software_video_frame()
-            frame.pixels, frame.stride, frame.bpp = image, width * bpp, bpp
-            frame.timestamp, frame.domain, frame.frame_number = k * 1000 / 30, rs.timestamp_domain.hardware_clock, k
-            frame.profile = profile.as_video_stream_profile()
-            sensor.on_video_frame(frame)
-        written.append((rgb, depth))
-        time.sleep(0.02)  # the recorder writes from its own thread
-    for sensor in (depth_sensor, colour_sensor):
-        sensor.stop()
-        sensor.close()
-    del recorder  # closes the file
-    return written
-
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory):
     path = tmp_path_factory.mktemp("rs") / "capture.db3"
-    return path, record(path)
+    return path, record_realsense(path)
 
 
 def test_recorder_writes_a_ros2_sqlite_file(recording):
@@ -110,7 +39,14 @@ def test_recording_round_trip_is_exact(recording, tmp_path):
     path, frames = recording
     source = open_source(path)
     camera = source.camera
-    assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy) == (W, H, 50.0, 51.0, 31.5, 23.5)
+    assert (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy) == (
+        RS_W,
+        RS_H,
+        50.0,
+        51.0,
+        31.5,
+        23.5,
+    )
     assert camera.depth_scale == 1000.0
     assert "depth already registered to colour: kept as recorded" in source.notes
     outcomes = capture_folder(path, tmp_path / "out", CaptureConfig())
@@ -134,12 +70,12 @@ def test_every_nth_and_limit(recording, tmp_path):
 
 def test_depth_of_another_size_is_aligned_to_colour(tmp_path):
     path = tmp_path / "half.db3"
-    record(path, frames=2, depth_size=(W // 2, H // 2), depth_value=800)
+    record_realsense(path, frames=2, depth_size=(RS_W // 2, RS_H // 2), depth_value=800)
     source = open_source(path)
     assert "depth aligned to colour" in source.notes
     capture_folder(path, tmp_path / "out")
     depth = read_frame(tmp_path / "out", "000000").depth
-    assert depth.shape == (H, W)
+    assert depth.shape == (RS_H, RS_W)
     # a plane at 0.8 m stays at 0.8 m wherever the aligned depth has a value
     assert set(np.unique(depth)) <= {0, 800} and (depth == 800).mean() > 0.9
 
@@ -160,7 +96,7 @@ def test_truncated_recording(recording, tmp_path):
 
 def test_corrupt_message_stops_with_the_frames_written_valid(tmp_path):
     path = tmp_path / "long.db3"
-    record(path, frames=12)
+    record_realsense(path, frames=12)
     with sqlite3.connect(path) as db:  # garble the 7th colour image; the SQLite file stays valid
         (topic,) = db.execute("SELECT id FROM topics WHERE name LIKE '%Color_0/image/data%'").fetchone()
         ids = [i for (i,) in db.execute("SELECT id FROM messages WHERE topic_id = ? ORDER BY timestamp", (topic,))]
