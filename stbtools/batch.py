@@ -45,7 +45,6 @@ from stbtools import __version__
 from stbtools.config import Range, check_config
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
 from stbtools.io.atomic import write_json
-from stbtools.io.frames import CAMERA_FILE, frame_files, list_frames
 from stbtools.io.paths import leaves_folder, name_problem
 from stbtools.optional import require
 
@@ -117,6 +116,8 @@ class Sample:
 
 def frame_samples(folder: Path) -> list[Sample]:
     """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth."""
+    from stbtools.io.frames import CAMERA_FILE, frame_files, list_frames  # numpy and cv2: not for `--help`
+
     return [Sample(i, (folder / CAMERA_FILE, *frame_files(folder, i))) for i in list_frames(folder)]
 
 
