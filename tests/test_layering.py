@@ -101,3 +101,22 @@ def test_no_completion_method_is_named_outside_its_registry(tmp_path):
     # The check sees the form it forbids.
     (tmp_path / "m.py").write_text('if config.complete.method == "learned" or method in ("mirror", "x"):\n    pass\n')
     assert method_name_checks(tmp_path / "m.py", tuple(METHODS)) == [1, 1]
+
+
+def test_one_meaning_per_public_name():
+    """No two library modules define a public class or function of the same name (the CLI's
+    command functions aside, and the capture sources' ``detect``/``open_source``, one interface)."""
+    homes: dict[str, list[str]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if path.parent.name == "cli":
+            continue
+        for node in ast.parse(path.read_text(), str(path)).body:
+            if isinstance(node, ast.FunctionDef | ast.ClassDef) and not node.name.startswith("_"):
+                homes.setdefault(node.name, []).append(str(path.relative_to(PACKAGE.parent)))
+    interface = {"detect", "open_source"}
+    shared = {
+        name: paths
+        for name, paths in homes.items()
+        if len(paths) > 1 and not (name in interface and all("/capture/" in p for p in paths))
+    }
+    assert shared == {}

@@ -21,7 +21,7 @@ from stbtools.io.meshes import write_mesh
 from stbtools.segment import segment_folder
 from stbtools.synth.dataset import template_points
 from stbtools.synth.render import cast
-from stbtools.synth.scene import Scene, SceneConfig, SceneObject, sample_scene
+from stbtools.synth.scene import SceneConfig, SceneObject, SynthScene, sample_scene
 from stbtools.synth.sensor import SensorConfig, projector_shadow
 from stbtools.synth.usd import read_stage_berries
 from stbtools.types import Camera, Mesh
@@ -166,7 +166,7 @@ def test_a_plate_beside_the_view_is_missed_in_closed_form():
     moved = Mesh(plate.vertices + [0.12, 0.0, 0.5], plate.faces)  # covers only the right of the image
     berry = strawberry_mesh(StrawberryShape())
     camera = Camera(160, 120, 100.0, 100.0, 79.5, 59.5)
-    scene = Scene(
+    scene = SynthScene(
         camera,
         np.eye(4),
         [],

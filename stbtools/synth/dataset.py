@@ -40,7 +40,7 @@ from stbtools.io.truth import read_scene_truth, write_scene_truth
 from stbtools.optional import require
 from stbtools.segment import extract_instances, kept_cloud
 from stbtools.synth.render import Render, render
-from stbtools.synth.scene import Scene, SceneConfig, check_scene_config, sample_scene
+from stbtools.synth.scene import SceneConfig, SynthScene, check_scene_config, sample_scene
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.synth.usd import write_stage
 from stbtools.types import Frame, Instance, Mesh
@@ -167,7 +167,7 @@ def make_scene(
     shapes: ShapeRanges,
     sensor: SensorConfig,
     template: Mesh | None = None,
-) -> tuple[Scene, Render, Frame]:
+) -> tuple[SynthScene, Render, Frame]:
     """Sample, render and sense one scene: the scene, its ideal render and the frame a D435i gives."""
     rng = np.random.default_rng(seed)
     scene = sample_scene(int(rng.integers(2**63)), config, shapes, template)
@@ -176,12 +176,12 @@ def make_scene(
     return scene, ideal, Frame(frame_id, ideal.rgb, depth, scene.camera)
 
 
-def write_scene(
+def write_synth_scene(
     root: Path,
     frame_id: str,
     seed: int,
     split: str,
-    scene: Scene,
+    scene: SynthScene,
     ideal: Render,
     frame: Frame,
     config: DatasetConfig,
@@ -258,7 +258,7 @@ def write_scene(
     ]
 
 
-def mount_record(scene: Scene) -> dict:
+def mount_record(scene: SynthScene) -> dict:
     """The truth file's record of where the arm stands: ``camera_to_base`` (4x4) and ``supports``
     (each ``name``, ``normal`` and ``offset`` in the base frame; see :class:`~stbtools.synth.scene.Support`)."""
     if scene.camera_to_base is None:
@@ -346,7 +346,7 @@ def synthesize_folder(
     def process(sample: Sample) -> list[str]:
         k_seed = scene_seed(config.seed, int(sample.id))
         scene, ideal, frame = make_scene(sample.id, k_seed, scene_config, config.shapes, sensor, template)
-        return write_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
+        return write_synth_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
 
     outcomes = run_batch(samples, process, output, on_outcome)
     write_summary(root, [o.sample for o in outcomes if o.status != "failed"], to_dict(config))

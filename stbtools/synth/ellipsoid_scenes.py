@@ -23,7 +23,7 @@ from stbtools.io.masks import write_id_masks
 from stbtools.io.scene import write_scene
 from stbtools.io.truth import TRUTH_FILE, TruthScene, write_truth
 from stbtools.segment import extract_instances, kept_cloud
-from stbtools.synth.ellipsoids import D435I_COLOUR_640, SyntheticFrame, berry_scene, render
+from stbtools.synth.ellipsoids import D435I_COLOUR_640, SyntheticFrame, berry_scene, render_ellipsoids
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.types import Camera, Cloud, Ellipsoid, Frame, Instance, as_ripeness
 
@@ -124,7 +124,7 @@ def visible_points(truth: TruthScene, min_pixels: int, sensed: bool = False) -> 
     """
     cam = truth.camera or D435I_COLOUR_640
     far = max(b.centre_m[2] for b in truth.berries) + 1.0
-    depth, index, cosine = render(truth.berries, cam, wall_z_m=far)
+    depth, index, cosine = render_ellipsoids(truth.berries, cam, wall_z_m=far)
     seen = [k for k in range(len(truth.berries)) if np.sum(index == k) >= min_pixels]
     if sensed:
         rng = np.random.default_rng(zlib.crc32(truth.name.encode()))

@@ -38,7 +38,9 @@ class SyntheticFrame:
     true_depth_m: np.ndarray | None = None
 
 
-def render(bodies: list[Ellipsoid], camera: Camera, wall_z_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render_ellipsoids(
+    bodies: list[Ellipsoid], camera: Camera, wall_z_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast ellipsoids in front of a fronto-parallel wall.
 
     Returns depth (h, w) float64 metres, body index (h, w) int32 (-1 = wall) and the cosine of the
@@ -129,7 +131,7 @@ def berry_scene(
         ).as_matrix()
         foliage.append(Ellipsoid(centre, axes, rotation, "leaf"))
     bodies = fruit + foliage
-    depth, index, cosine = render(bodies, camera, wall_z_m=max(f.centre_m[2] for f in fruit) + 0.30)
+    depth, index, cosine = render_ellipsoids(bodies, camera, wall_z_m=max(f.centre_m[2] for f in fruit) + 0.30)
     rgb = shade(index, cosine, [b.kind for b in bodies], rng)
     raw = simulate_depth(depth, camera, rng, sensor, incidence_cos=cosine)
     ids = np.where((index >= 0) & (index < len(fruit)), index + 1, 0).astype(np.int32)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from stbtools.synth.scene import ALBEDO, Scene
+from stbtools.synth.scene import ALBEDO, SynthScene
 from stbtools.types import Camera
 
 
@@ -44,7 +44,7 @@ def camera_rays(camera: Camera) -> np.ndarray:
     return rays
 
 
-def raycasting_scene(scene: Scene):
+def raycasting_scene(scene: SynthScene):
     """An Open3D RaycastingScene holding every object of ``scene``; geometry id i is object i."""
     import open3d as o3d
 
@@ -55,7 +55,7 @@ def raycasting_scene(scene: Scene):
     return raycaster
 
 
-def cast(scene: Scene, closed_form_background: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cast(scene: SynthScene, closed_form_background: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cast one ray per pixel: depth (h, w) float64 metres (0 = no hit), object index (h, w)
     int32 (-1 = no hit), cosine of incidence (h, w) float32.
 
@@ -95,7 +95,7 @@ def cast(scene: Scene, closed_form_background: bool = True) -> tuple[np.ndarray,
     return depth.astype(np.float64).reshape(shape), index.reshape(shape), cosine.reshape(shape)
 
 
-def _foreground_region(scene: Scene) -> np.ndarray | None:
+def _foreground_region(scene: SynthScene) -> np.ndarray | None:
     """(h, w) bool: the pixels inside the projected convex hull of an object other than the
     background, grown by a pixel so that no pixel whose ray grazes an object is left out; None when
     an object reaches behind the camera."""
@@ -161,7 +161,7 @@ def _unit_directions(camera: Camera) -> np.ndarray:
     return np.ascontiguousarray(directions / np.linalg.norm(directions, axis=0))
 
 
-def render(scene: Scene, rng: np.random.Generator) -> Render:
+def render(scene: SynthScene, rng: np.random.Generator) -> Render:
     """Render a scene: ray-cast it, then shade each pixel as albedo * (0.3 + 0.7 cos) under a
     light at the camera, with a little seeded sensor noise; nothing hit is black."""
     depth, index, cosine = cast(scene)

@@ -118,7 +118,7 @@ class SceneConfig:
 
 
 @dataclass(frozen=True, eq=False)
-class Berry:
+class SynthBerry:
     """One berry: 1-based ``id`` (its instance id), ``label`` (ripeness) and colour, its template in object
     coordinates (``shape`` is None for a given template), and ``pose`` (4, 4) object-to-camera."""
 
@@ -142,14 +142,14 @@ class SceneObject:
 
 
 @dataclass(frozen=True, eq=False)
-class Scene:
+class SynthScene:
     """A sampled scene: camera intrinsics, ``world_from_camera`` (4, 4), berries and every object
     (berries first, in id order); where the arm stands (``camera_to_base`` (4, 4), None for none)
     and the ``supports`` it must stay out of (base frame)."""
 
     camera: Camera
     world_from_camera: np.ndarray
-    berries: list[Berry]
+    berries: list[SynthBerry]
     objects: list[SceneObject]
     camera_to_base: np.ndarray | None = None
     supports: tuple[Support, ...] = ()
@@ -181,7 +181,7 @@ def camera_pose(rng: np.random.Generator, config: SceneConfig) -> np.ndarray:
 
 def sample_scene(
     seed: int, config: SceneConfig = SceneConfig(), shapes: ShapeRanges = ShapeRanges(), template: Mesh | None = None
-) -> Scene:
+) -> SynthScene:
     """A seeded scene (the same seed gives the same scene).
 
     Parameters
@@ -226,7 +226,7 @@ def sample_scene(
         label: Ripeness = "unripe" if rng.random() < config.unripe_fraction else "ripe"
         colour = "red" if label == "ripe" else ("white" if rng.random() < config.white_fraction else "green")
         pose = camera_from_world @ world_from_object
-        berries.append(Berry(k, label, colour, mesh, pose, shape))
+        berries.append(SynthBerry(k, label, colour, mesh, pose, shape))
         objects.append(SceneObject("berry", mesh.transformed(pose), k, colour))
         if config.calyx:
             top = centre + axis * mesh.vertices[:, 1].max()
@@ -250,7 +250,7 @@ def sample_scene(
         Support("base plane", (0.0, 0.0, 1.0), 0.0),
         Support("ground", (0.0, 0.0, 1.0), ground - float(world_from_base[2, 3])),
     )
-    return Scene(
+    return SynthScene(
         camera, world_from_camera, berries, objects, np.linalg.inv(world_from_base) @ world_from_camera, supports
     )
 

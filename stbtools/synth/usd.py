@@ -26,7 +26,7 @@ from stbtools.errors import InputError
 from stbtools.geometry import transform_points
 from stbtools.io.atomic import atomic_write, write_bytes
 from stbtools.optional import require
-from stbtools.synth.scene import ALBEDO, Scene
+from stbtools.synth.scene import ALBEDO, SynthScene
 from stbtools.types import Camera, Mesh, Support
 
 # USD camera axes from OpenCV camera axes: x stays, y and z flip.
@@ -50,7 +50,7 @@ def camera_apertures(camera: Camera) -> dict[str, float]:
     }
 
 
-def write_stage(path: str | Path, scene: Scene, frame_id: str) -> None:
+def write_stage(path: str | Path, scene: SynthScene, frame_id: str) -> None:
     """Write ``scene`` as a USD text stage and its geometry sublayer next to it (both atomically,
     the geometry first; the same scene gives the same bytes)."""
     require("pxr", "usd")
