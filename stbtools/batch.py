@@ -104,6 +104,13 @@ class Sample:
     key: str = ""
 
 
+def frame_samples(folder: Path) -> list[Sample]:
+    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth."""
+    from stbtools.io.frames import CAMERA_FILE, frame_files, list_frames  # numpy and cv2: not for `--help`
+
+    return [Sample(i, (folder / CAMERA_FILE, *frame_files(folder, i))) for i in list_frames(folder)]
+
+
 @dataclass(frozen=True)
 class Outcome:
     """What became of a sample: ``status`` is 'done', 'skipped' (done before) or 'failed'."""

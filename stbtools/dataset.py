@@ -4,7 +4,7 @@ A dataset folder is any stbtools output folder (``synth scenes``, ``annotate ali
 ``batch-log.jsonl`` lists every file each sample wrote with its size and sha256, which is the
 manifest ``validate`` checks. The completion pairs in it (published ``.npz`` format) are what
 ``split``, ``stats`` and ``export`` work on. Splits are by berry: the translated copies of one
-berry share the rotation of ``transform_gt`` (see :func:`stbtools.complete.train.load_pairs`), so
+berry share the rotation of ``transform_gt`` (see :func:`stbtools.pairs.load_pairs`), so
 they always land in the same split.
 """
 
@@ -19,16 +19,16 @@ from typing import Literal
 import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder, Sample, folder_lock, hash_bytes, run_batch
-from stbtools.complete.train import load_pairs, split_by_group
 from stbtools.config import check_config, to_dict
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
-from stbtools.io.atomic import read_json, write_bytes, write_json
+from stbtools.io.atomic import read_json, write_json
 from stbtools.io.batchlog import LOG, read_batch_log
-from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
+from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_cloud, write_pair
 from stbtools.io.images import decode_image
 from stbtools.io.manifest import MANIFEST
 from stbtools.io.paths import check_name, referenced, same_file
-from stbtools.synth.dataset import STAT_NAMES, pair_statistics
+from stbtools.pairs import STAT_NAMES, load_pairs, pair_statistics, split_by_group
+from stbtools.types import Cloud
 
 SPLITS = ("train", "val", "test")
 SPLIT_FILE = "split.json"
@@ -159,7 +159,7 @@ def _pair_files(folder: Path) -> list[str]:
 
 def stats(folder: str | Path) -> dict:
     """Counts (pairs, distinct berries, folders) and per-pair statistics of the partials
-    (:data:`stbtools.synth.dataset.STAT_NAMES`: p10, median, p90)."""
+    (:data:`stbtools.pairs.STAT_NAMES`: p10, median, p90)."""
     folder = Path(folder)
     folders = pair_folders(folder)
     pairs = load_pairs(folders)
@@ -182,16 +182,6 @@ def stats(folder: str | Path) -> dict:
 
 
 # --- export --------------------------------------------------------------------------------------
-
-
-def write_pcd(path: Path, points: np.ndarray) -> None:
-    """A binary PCD v0.7 file of (n, 3) points, float32 x y z (what PCN-style loaders read)."""
-    points = np.ascontiguousarray(points, dtype="<f4")
-    header = (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
-        f"COUNT 1 1 1\nWIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(points)}\nDATA binary\n"
-    )
-    write_bytes(path, header.encode("ascii") + points.tobytes())
 
 
 @dataclass(frozen=True)
@@ -273,8 +263,8 @@ def export_folder(
             f"{name}/partial/{PCN_CATEGORY}/{model}/00.pcd",
             f"{name}/complete/{PCN_CATEGORY}/{model}.pcd",
         )
-        write_pcd(output.root / partial, pair.partial)
-        write_pcd(output.root / complete, pair.complete)
+        write_cloud(output.root / partial, Cloud(pair.partial))
+        write_cloud(output.root / complete, Cloud(pair.complete))
         return [partial, complete]
 
     samples, where = [], {}

@@ -14,7 +14,7 @@ from stbtools.complete.geometric import fit_sphere
 from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.metrics import chamfer_l1
-from stbtools.synth.ellipsoids import Ellipsoid
+from stbtools.types import Ellipsoid
 
 
 def _berry_pair(seed: int, centre=(0.01, 0.02, 0.4)) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +65,31 @@ def test_unknown_method_and_options_of_another_method_are_refused():
         CompleteConfig("learned", template="default")
     with pytest.raises(ConfigError, match="--weights is an option of --method learned, not of --method mirror"):
         CompleteConfig("mirror", weights="w.pt")
+
+
+def test_uncertainty_is_refused_for_a_method_without_sigma():
+    with pytest.raises(ConfigError, match="--uncertainty tta is an option of --method learned only"):
+        CompleteConfig("template", uncertainty="tta")
+    assert CompleteConfig("ellipsoid").uncertainty_method() is None
+
+
+def test_each_method_states_its_provenance_and_the_manifest_records_it(tmp_path):
+    import hashlib
+
+    from stbtools.complete import METHODS
+    from stbtools.complete.learned import DEFAULT_WEIGHTS
+    from stbtools.complete.run import complete_folder
+
+    sha = hashlib.sha256(DEFAULT_WEIGHTS.read_bytes()).hexdigest()
+    assert make_completer(CompleteConfig("learned")).provenance() == {"weights_sha256": sha}
+    assert make_completer(CompleteConfig("learned", uncertainty="none")).provenance() == {"weights_sha256": sha}
+    for method in ("template", "ellipsoid", "mirror", "none"):
+        assert make_completer(CompleteConfig(method)).provenance() == {}
+    assert [m for m, spec in METHODS.items() if spec.needs] == ["learned"]
+    partial, truth = _berry_pair(0)
+    write_pair(tmp_path / "in" / "b.npz", CompletionPair(partial, truth))
+    complete_folder(tmp_path / "in", tmp_path / "out", CompleteConfig("learned"))
+    assert json.loads((tmp_path / "out" / "manifest.json").read_text())["config"]["weights_sha256"] == sha
 
 
 def test_cli_completes_a_folder_and_its_metrics_match_the_samples(tmp_path):
@@ -160,7 +185,7 @@ def test_learned_golden_number_on_published_test_pairs(seed_data):
 
 
 def test_split_keeps_copies_together_and_ignores_added_folders():
-    from stbtools.complete.train import split_by_group
+    from stbtools.pairs import split_by_group
 
     real = [f"real:{k // 3}" for k in range(60)]  # 20 berries, three copies each
     train, val = split_by_group(real, 0.2, seed=3)
@@ -299,7 +324,7 @@ def test_cli_trains_on_every_pair_and_validates_on_a_given_folder(tmp_path):
 
 
 def test_pairs_of_folders_with_one_name_keep_apart(tmp_path):
-    from stbtools.complete.train import load_pairs
+    from stbtools.pairs import load_pairs
 
     _write_copied_berries(tmp_path / "a" / "train", [0])
     _write_copied_berries(tmp_path / "b" / "train", [1])
@@ -314,7 +339,8 @@ def test_weight_decay_reaches_the_optimiser(tmp_path):
     import torch
 
     from stbtools.complete.learned import NetConfig
-    from stbtools.complete.train import TrainConfig, load_pairs, train
+    from stbtools.complete.train import TrainConfig, train
+    from stbtools.pairs import load_pairs
 
     _write_copied_berries(tmp_path / "pairs", range(3))
     pairs, net = load_pairs([tmp_path / "pairs"]), NetConfig(width=32, shape_points=256)

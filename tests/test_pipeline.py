@@ -20,9 +20,9 @@ from stbtools.io.masks import write_id_masks
 from stbtools.io.scene import read_scene
 from stbtools.pipeline import PipelineConfig, config_toml
 from stbtools.plan.planner import PlanConfig, make_robot
-from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid, render, shade
+from stbtools.synth.ellipsoids import D435I_COLOUR_640, render_ellipsoids, shade
 from stbtools.synth.sensor import SensorConfig, simulate_depth
-from stbtools.types import Frame
+from stbtools.types import Ellipsoid, Frame
 
 runner = CliRunner()
 
@@ -150,7 +150,7 @@ def _frames_of(folder: Path, bodies: list[Ellipsoid]) -> Path:
     """A one-frame frames folder of ``bodies`` through the D435i model, with the first body's mask."""
     camera = D435I_COLOUR_640
     write_camera(folder / CAMERA_FILE, camera)
-    depth, index, cosine = render(bodies, camera, wall_z_m=0.75)
+    depth, index, cosine = render_ellipsoids(bodies, camera, wall_z_m=0.75)
     rng = np.random.default_rng(0)
     raw = simulate_depth(depth, camera, rng, SensorConfig(), incidence_cos=cosine)
     write_frame(folder, Frame("000000", shade(index, cosine, [b.kind for b in bodies], rng), raw, camera))

@@ -23,7 +23,8 @@ from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
 from stbtools.plan.world import Capture, cluster_world
 from stbtools.segment import kept_cloud, perceive
 from stbtools.synth.ellipsoid_scenes import cluster_scene, sensed_view, visible_points
-from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
+from stbtools.synth.ellipsoids import D435I_COLOUR_640
+from stbtools.types import Ellipsoid
 
 runner = CliRunner()
 

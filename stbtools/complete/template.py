@@ -10,7 +10,7 @@ from stbtools.align import AlignConfig, align_template, load_template, make_temp
 from stbtools.data import template_path
 from stbtools.geometry import transform_points
 
-# The procedural strawberry shipped in stbtools/data/cad/ (its README gives the command that made it).
+# The procedural strawberry shipped in the top-level cad/ (its README gives the command that made it).
 DEFAULT_TEMPLATE = template_path("default")
 
 
@@ -44,6 +44,9 @@ class TemplateFit:
         self.fit_template = make_template(self.template.points[keep], self.template.normals[keep])
         self.config = config
         self.seed = seed
+
+    def provenance(self) -> dict[str, str]:
+        return {}
 
     def complete(self, partials: list[np.ndarray]) -> list[np.ndarray]:
         out = []

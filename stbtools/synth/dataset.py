@@ -30,9 +30,9 @@ from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.cad import ShapeRanges, read_template
 from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.data import template_path
-from stbtools.errors import ConfigError, InputError
+from stbtools.errors import ConfigError
 from stbtools.geometry import farthest_point_sample, transform_points
-from stbtools.io.clouds import CompletionPair, read_pair, write_pair
+from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.io.documents import (
     COCO_FILE,
     COCO_FOLDER,
@@ -50,12 +50,11 @@ from stbtools.io.documents import (
 from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
 from stbtools.io.masks import write_id_masks
 from stbtools.io.truth import read_scene_truth, write_scene_truth
-from stbtools.metrics import nearest_distances
 from stbtools.optional import require
 from stbtools.segment import kept_cloud, perceive
 from stbtools.stage import StageRun
 from stbtools.synth.render import Render, render
-from stbtools.synth.scene import Scene, SceneConfig, check_scene_config, sample_scene
+from stbtools.synth.scene import SceneConfig, SynthScene, check_scene_config, sample_scene
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.synth.usd import write_stage
 from stbtools.types import Frame, Instance, Mesh
@@ -171,7 +170,7 @@ def make_scene(
     shapes: ShapeRanges,
     sensor: SensorConfig,
     template: Mesh | None = None,
-) -> tuple[Scene, Render, Frame]:
+) -> tuple[SynthScene, Render, Frame]:
     """Sample, render and sense one scene: the scene, its ideal render and the frame a D435i gives."""
     rng = np.random.default_rng(seed)
     scene = sample_scene(int(rng.integers(2**63)), config, shapes, template)
@@ -180,12 +179,12 @@ def make_scene(
     return scene, ideal, Frame(frame_id, ideal.rgb, depth, scene.camera)
 
 
-def write_scene(
+def write_synth_scene(
     root: Path,
     frame_id: str,
     seed: int,
     split: str,
-    scene: Scene,
+    scene: SynthScene,
     ideal: Render,
     frame: Frame,
     config: DatasetConfig,
@@ -262,7 +261,7 @@ def write_scene(
     ]
 
 
-def mount_record(scene: Scene) -> dict:
+def mount_record(scene: SynthScene) -> dict:
     """The truth file's record of where the arm stands: ``camera_to_base`` (4x4) and ``supports``
     (each ``name``, ``normal`` and ``offset`` in the base frame; see :class:`~stbtools.synth.scene.Support`)."""
     if scene.camera_to_base is None:
@@ -349,7 +348,7 @@ def synthesize_folder(
     def process(sample: Sample) -> list[str]:
         k_seed = scene_seed(config.seed, int(sample.id))
         scene, ideal, frame = make_scene(sample.id, k_seed, scene_config, config.shapes, sensor, template)
-        return write_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
+        return write_synth_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
 
     outcomes = run_batch(samples, process, output, on_outcome)
     write_camera(root / "frames" / CAMERA_FILE, camera)  # after the batch: entering it needs OUT as it was
@@ -383,52 +382,3 @@ def write_summary(root: Path, frames: list[str], settings: dict) -> SynthDataset
     dataset = SynthDataset(counts, pairs, settings)
     write_synth_dataset(root / DATASET_FILE, dataset)
     return dataset
-
-
-# --- realism: statistics of partial clouds, synthetic or real ----------------------------------
-
-STAT_NAMES = {
-    "unique_points": "distinct points in src_pcd (fewer than its length when the partial was padded)",
-    "visible_fraction": "share of ground-truth points within 3 mm of the partial",
-    "extent_x_mm": "partial's extent in x, mm",
-    "extent_y_mm": "partial's extent in y, mm",
-    "extent_z_mm": "partial's extent in z (depth), mm",
-    "cd_l1_mm": "CD-L1 of the partial against its ground truth, mm",
-    "partial_to_gt_mm": "mean distance of partial points to the ground truth, mm",
-    "roughness_mm": "median distance of a partial point to the plane of its 12 nearest neighbours, mm "
-    "(sensor noise, whatever the labels)",
-}
-
-
-def roughness(points: np.ndarray, neighbours: int = 12) -> float:
-    """Median distance (metres) of each of (n, 3) ``points`` to the least-squares plane of its
-    ``neighbours`` nearest points: the cloud's noise, independent of any label or template."""
-    from scipy.spatial import cKDTree
-
-    _, index = cKDTree(points).query(points, min(neighbours, len(points)))
-    centred = points[index] - points[index].mean(axis=1, keepdims=True)
-    normal = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))[1][:, :, 0]
-    return float(np.median(np.abs(np.einsum("ni,ni->n", centred[:, 0], normal))))
-
-
-def pair_statistics(paths: list[Path]) -> dict[str, np.ndarray]:
-    """Per-pair statistics of published-format pairs (see :data:`STAT_NAMES`), each an (n,) array."""
-    rows = []
-    for path in paths:
-        pair = read_pair(path)
-        if pair.complete is None:
-            raise InputError("the pair has no 'model_pcd_transformed' to compare with", path)
-        d_partial, d_gt = nearest_distances(pair.partial, pair.complete)
-        extent = 1e3 * np.ptp(pair.partial, axis=0)
-        rows.append(
-            [
-                len(np.unique(pair.partial, axis=0)),
-                float(np.mean(d_gt <= 0.003)),
-                *extent,
-                1e3 * (d_partial.mean() + d_gt.mean()) / 2,
-                1e3 * d_partial.mean(),
-                1e3 * roughness(pair.partial),
-            ]
-        )
-    table = np.array(rows, np.float64).reshape(-1, len(STAT_NAMES))
-    return {name: table[:, i] for i, name in enumerate(STAT_NAMES)}

@@ -9,12 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from stbtools.geometry import fibonacci_directions
 from stbtools.synth.sensor import SensorConfig, simulate_depth
-from stbtools.types import Camera, Frame
+from stbtools.types import Camera, Ellipsoid, Frame
 
 # Colours (RGB) of the simulated materials, before Lambertian shading.
 _ALBEDO = {
@@ -29,26 +27,6 @@ D435I_COLOUR_1280 = Camera(1280, 720, 918.0, 916.0, 631.0, 357.0, 1000.0)
 
 
 @dataclass(frozen=True, eq=False)
-class Ellipsoid:
-    """``centre_m`` (3,) and ``semi_axes_m`` (3,) in metres, ``rotation`` (3, 3) object-to-camera;
-    ``kind`` is 'ripe', 'unripe' or 'leaf'."""
-
-    centre_m: np.ndarray
-    semi_axes_m: np.ndarray
-    rotation: np.ndarray
-    kind: str
-
-    def surface_points(self, count: int = 20000) -> np.ndarray:
-        """(count, 3) points spread evenly in angle over the surface (a Fibonacci sphere, stretched)."""
-        return (fibonacci_directions(count) * self.semi_axes_m) @ self.rotation.T + self.centre_m
-
-    def surface_distance(self, points: np.ndarray) -> np.ndarray:
-        """(n,) approximate distance of (n, 3) points to the surface, metres (dense-sample KD-tree;
-        error below 0.5 mm for berry-sized ellipsoids)."""
-        return cKDTree(self.surface_points(80000)).query(points)[0]
-
-
-@dataclass(frozen=True, eq=False)
 class SyntheticFrame:
     """A rendered frame with its ground truth: ``instance_ids`` (h, w) int32 (0 = not a berry,
     k = ``berries[k-1]``), the berries, the leaves, and the ideal (noise-free) depth in metres."""
@@ -60,7 +38,9 @@ class SyntheticFrame:
     true_depth_m: np.ndarray | None = None
 
 
-def render(bodies: list[Ellipsoid], camera: Camera, wall_z_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render_ellipsoids(
+    bodies: list[Ellipsoid], camera: Camera, wall_z_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast ellipsoids in front of a fronto-parallel wall.
 
     Returns depth (h, w) float64 metres, body index (h, w) int32 (-1 = wall) and the cosine of the
@@ -151,7 +131,7 @@ def berry_scene(
         ).as_matrix()
         foliage.append(Ellipsoid(centre, axes, rotation, "leaf"))
     bodies = fruit + foliage
-    depth, index, cosine = render(bodies, camera, wall_z_m=max(f.centre_m[2] for f in fruit) + 0.30)
+    depth, index, cosine = render_ellipsoids(bodies, camera, wall_z_m=max(f.centre_m[2] for f in fruit) + 0.30)
     rgb = shade(index, cosine, [b.kind for b in bodies], rng)
     raw = simulate_depth(depth, camera, rng, sensor, incidence_cos=cosine)
     ids = np.where((index >= 0) & (index < len(fruit)), index + 1, 0).astype(np.int32)

@@ -26,8 +26,8 @@ from stbtools.errors import InputError
 from stbtools.geometry import transform_points
 from stbtools.io.atomic import atomic_write, write_bytes
 from stbtools.optional import require
-from stbtools.synth.scene import ALBEDO, Scene, Support
-from stbtools.types import Camera, Mesh
+from stbtools.synth.scene import ALBEDO, SynthScene
+from stbtools.types import Camera, Mesh, Support
 
 # USD camera axes from OpenCV camera axes: x stays, y and z flip.
 OPENCV_TO_USD_CAMERA = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -50,7 +50,7 @@ def camera_apertures(camera: Camera) -> dict[str, float]:
     }
 
 
-def write_stage(path: str | Path, scene: Scene, frame_id: str) -> None:
+def write_stage(path: str | Path, scene: SynthScene, frame_id: str) -> None:
     """Write ``scene`` as a USD text stage and its geometry sublayer next to it (both atomically,
     the geometry first; the same scene gives the same bytes)."""
     require("pxr", "usd")
