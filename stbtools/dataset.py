@@ -22,16 +22,25 @@ from stbtools.batch import Outcome, OutputFolder, Sample, folder_lock, hash_byte
 from stbtools.complete.train import load_pairs, split_by_group
 from stbtools.config import check_config, to_dict
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
-from stbtools.io.atomic import read_json, write_bytes, write_json
+from stbtools.io.atomic import write_bytes
 from stbtools.io.batchlog import LOG, read_batch_log
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
+from stbtools.io.documents import (
+    PCN_FILE,
+    SPLIT_FILE,
+    SPLITS,
+    PcnCategory,
+    Split,
+    check_document,
+    read_split,
+    write_pcn,
+    write_split,
+)
 from stbtools.io.images import decode_image
 from stbtools.io.manifest import MANIFEST
 from stbtools.io.paths import check_name, referenced, same_file
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
 
-SPLITS = ("train", "val", "test")
-SPLIT_FILE = "split.json"
 PCN_CATEGORY = "strawberry"
 
 
@@ -43,7 +52,7 @@ def _parse_check(path: Path) -> str | None:
     suffix = path.suffix.lower()
     try:
         if suffix == ".json":
-            read_json(path)
+            check_document(path)
         elif suffix == ".npz" and path.name != "occupancy.npz":
             read_pair(path)
         elif suffix in (".ply", ".pcd", ".xyz"):
@@ -98,10 +107,10 @@ def pair_folders(folder: str | Path) -> list[Path]:
     return found
 
 
-def split_pairs(folder: str | Path, val_fraction: float = 0.1, test_fraction: float = 0.1, seed: int = 0) -> dict:
+def split_pairs(folder: str | Path, val_fraction: float = 0.1, test_fraction: float = 0.1, seed: int = 0) -> Split:
     """A seeded split of the pairs under ``folder`` by berry (groups of ``load_pairs``): about
-    ``test_fraction`` of the berries to test, ``val_fraction`` to val, the rest to train. Returns
-    ``{"seed", "fractions", "train": [...], "val": [...], "test": [...]}``, paths relative to ``folder``."""
+    ``test_fraction`` of the berries to test, ``val_fraction`` to val, the rest to train; paths
+    relative to ``folder``."""
     if not (0 < val_fraction and 0 < test_fraction and val_fraction + test_fraction < 1):
         raise ConfigError("--val-fraction and --test-fraction must be > 0 and add up to less than 1")
     folder = Path(folder)
@@ -110,15 +119,15 @@ def split_pairs(folder: str | Path, val_fraction: float = 0.1, test_fraction: fl
     rest, test = split_by_group(pairs.groups, test_fraction, seed)
     train, val = split_by_group([pairs.groups[i] for i in rest], val_fraction / (1 - test_fraction), seed + 1)
     names = {"train": rest[train], "val": rest[val], "test": test}
-    return {
-        "seed": seed,
-        "fractions": {"val": val_fraction, "test": test_fraction},
-        "berries": len(set(pairs.groups)),
+    return Split(
         **{s: sorted(files[i] for i in names[s]) for s in SPLITS},
-    }
+        seed=seed,
+        fractions={"val": val_fraction, "test": test_fraction},
+        berries=len(set(pairs.groups)),
+    )
 
 
-def write_split(
+def split_folder(
     folder: str | Path,
     out_file: str | Path,
     val_fraction: float = 0.1,
@@ -126,8 +135,8 @@ def write_split(
     seed: int = 0,
     *,
     overwrite: bool = False,
-) -> dict:
-    """:func:`split_pairs` of ``folder`` written to ``out_file`` (JSON), under the OS lock of its
+) -> Split:
+    """:func:`split_pairs` of ``folder`` written to ``out_file`` (a ``split.json``), under the OS lock of its
     folder; returns the split. An existing ``out_file`` is refused without ``overwrite``, and one
     that is a pair being split is refused always: no input is ever written onto."""
     out_file = Path(out_file)
@@ -140,7 +149,7 @@ def write_split(
             raise OutputConflictError("exists; pass --overwrite to replace it", out_file)
     split = split_pairs(folder, val_fraction, test_fraction, seed)
     with folder_lock(out_file.parent):
-        write_json(out_file, split)
+        write_split(out_file, split)
     return split
 
 
@@ -212,22 +221,11 @@ class ExportConfig:
         check_config(self)
 
 
-def folder_split(folder: Path) -> dict | None:
+def folder_split(folder: Path) -> Split | None:
     """The split a folder's own ``train/``, ``val/`` and ``test/`` subfolders make (paths relative
     to it), or None when it has none of them."""
-    found = {name: sorted(f"{name}/{p.name}" for p in (folder / name).glob("*.npz")) for name in SPLITS}
-    return found if any(found.values()) else None
-
-
-def read_split(path: Path) -> dict:
-    """A split file: ``{"train": [...], "val": [...], "test": [...]}`` of pair paths (strings)."""
-    doc = read_json(path)
-    if not isinstance(doc, dict) or not any(name in doc for name in SPLITS):
-        raise InputError("not a split file: expected 'train', 'val' and 'test' lists of pair paths", path)
-    for name in SPLITS:
-        if not isinstance(doc.get(name, []), list) or not all(isinstance(r, str) for r in doc.get(name, [])):
-            raise InputError(f"'{name}' must be a list of pair paths (strings)", path)
-    return doc
+    train, val, test = (sorted(f"{name}/{p.name}" for p in (folder / name).glob("*.npz")) for name in SPLITS)
+    return Split(train, val, test) if train or val or test else None
 
 
 def export_folder(
@@ -251,14 +249,14 @@ def export_folder(
     src = Path(src)
     own = None if config.resplit else folder_split(src)
     split = read_split(Path(config.split)) if config.split else own or split_pairs(src)
-    entries = [(name, rel) for name in SPLITS for rel in split.get(name, [])]
+    entries = [(name, rel) for name in SPLITS for rel in getattr(split, name)]
     stems = [(name, Path(rel).stem) for name, rel in entries]
     models = {}
     for (name, rel), key in zip(entries, stems):
         models[(name, rel)] = Path(rel).stem if stems.count(key) == 1 else rel.removesuffix(".npz").replace("/", "__")
     sources = [src, *([Path(config.split)] if config.split else [])]
     output = OutputFolder(
-        out, "dataset-export", to_dict(config), overwrite, inputs=sources, summaries=(SPLIT_FILE, "PCN.json")
+        out, "dataset-export", to_dict(config), overwrite, inputs=sources, summaries=(SPLIT_FILE, PCN_FILE)
     )
 
     def process(sample: Sample) -> list[str]:
@@ -286,7 +284,7 @@ def export_folder(
     outcomes = run_batch(samples, process, output, on_outcome)
     done = [where[o.sample] for o in outcomes if o.status != "failed"]
     if config.layout == "pcn":
-        ids = {name: [model for split_name, model in done if split_name == name] for name in SPLITS}
-        write_json(output.root / "PCN.json", [{"taxonomy_id": PCN_CATEGORY, "taxonomy_name": PCN_CATEGORY, **ids}])
-    write_json(output.root / SPLIT_FILE, split)
+        ids = [[model for split_name, model in done if split_name == name] for name in SPLITS]
+        write_pcn(output.root / PCN_FILE, [PcnCategory(PCN_CATEGORY, PCN_CATEGORY, *ids)])
+    write_split(output.root / SPLIT_FILE, split)
     return outcomes

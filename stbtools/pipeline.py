@@ -29,8 +29,9 @@ from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
 from stbtools.config import from_mapping, to_toml
 from stbtools.errors import ConfigError, InputError
-from stbtools.io.atomic import read_json, write_bytes
+from stbtools.io.atomic import write_bytes
 from stbtools.io.documents import SUMMARY_FILE, Failure, RunRow, RunSummary, write_run_summary
+from stbtools.io.manifest import read_manifest
 from stbtools.io.masks import open_masks, parse_class_map
 from stbtools.io.scene import SCENE_FILE, read_scene
 from stbtools.optional import require
@@ -112,7 +113,7 @@ def run_folder(
     ).outcomes
     plans = plan_folder(out / "completed", out / "plans", config.plan, overwrite=overwrite, on_outcome=on_outcome)
     outcomes += plans.outcomes
-    segmented = read_json(out / "segmented" / MANIFEST)["config"]["masks"]
+    segmented = read_manifest(out / "segmented" / MANIFEST).config["masks"]
     rows = []
     for plan in plans.summary.per_frame:
         berries = [b for b in read_scene(out / "completed" / plan.frame / SCENE_FILE).berries if b.detected]

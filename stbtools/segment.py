@@ -30,11 +30,12 @@ from stbtools.config import FRACTION, POSITIVE, Range, check_config, to_dict
 from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame
 from stbtools.errors import InputError
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
+from stbtools.io.documents import INSTANCES_FILE, DroppedRecord, InstanceRecord, InstancesIndex, write_instances
 from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, frame_files, frame_samples, read_camera, read_frame
 from stbtools.io.images import read_image, write_png
 from stbtools.io.masks import MaskSource, open_masks, parse_class_map
 from stbtools.io.paths import input_files
-from stbtools.io.scene import SCENE_CLOUD_FILE, write_instances
+from stbtools.io.scene import SCENE_CLOUD_FILE
 from stbtools.types import Cloud, Frame, Instance, Ripeness
 
 OutlierMethod = Literal["mad", "statistical", "radius", "none"]
@@ -470,22 +471,20 @@ def _segment_images(
         records, dropped = [], []
         for det in detections:
             if det.score < config.min_score:
-                dropped.append(
-                    {"id": det.id, "label": det.label, "reason": f"score {det.score:.2f} below {config.min_score}"}
-                )
+                dropped.append(DroppedRecord(det.id, det.label, f"score {det.score:.2f} below {config.min_score}"))
                 continue
             mask = kept_mask(det)
             ids[mask & (ids == 0)] = det.id
             x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
             rows, cols = np.nonzero(mask)
-            records.append({"id": det.id, "label": det.label, "score": round(float(det.score), 6),
-                            "class_name": det.class_name, "bbox_px": [x, y, w, h], "area_px": int(mask.sum()),
-                            "centroid_px": [round(float(cols.mean()), 2), round(float(rows.mean()), 2)]})  # fmt: skip
+            records.append(InstanceRecord(det.id, det.label, round(float(det.score), 6), det.class_name,
+                                          bbox_px=[x, y, w, h], area_px=int(mask.sum()),
+                                          centroid_px=[round(float(cols.mean()), 2), round(float(rows.mean()), 2)]))  # fmt: skip
         folder = output.root / sample.id
         write_png(folder / "masks.png", ids)
         write_png(folder / "overlay.png", draw_instances(rgb, detections))
-        name = write_instances(folder, sample.id, records, dropped, depth=False)
-        return [f"{sample.id}/masks.png", f"{sample.id}/overlay.png", f"{sample.id}/{name}"]
+        write_instances(folder / INSTANCES_FILE, InstancesIndex(sample.id, records, dropped, depth=False))
+        return [f"{sample.id}/masks.png", f"{sample.id}/overlay.png", f"{sample.id}/{INSTANCES_FILE}"]
 
     samples = [Sample(p.stem, (p, *(_mask_files(Path(masks), p.stem) if source else ()))) for p in files]
     return run_batch(samples, process, output, on_outcome)
@@ -511,29 +510,30 @@ def write_segmentation(root: Path, frame_id: str, result: Segmentation) -> list[
         write_ply(folder / name, cloud)
         written.append(f"{frame_id}/{name}")
         records.append(
-            {
-                "id": inst.id,
-                "label": inst.label,
-                "score": round(float(inst.score), 6),
-                "class_name": inst.class_name,
-                "points": len(cloud),
-                "centroid_m": [round(float(c), 6) for c in cloud.points.mean(axis=0)],
-                "cloud": name,
-            }
+            InstanceRecord(
+                inst.id,
+                inst.label,
+                round(float(inst.score), 6),
+                inst.class_name,
+                points=len(cloud),
+                centroid_m=[round(float(c), 6) for c in cloud.points.mean(axis=0)],
+                cloud=name,
+            )
         )
     for d in result.dropped:
-        record: dict = {"id": d.id, "label": d.label, "reason": d.reason}
+        dropped_name = None
         if d.cloud is not None:
-            record["cloud"] = f"{d.id:03d}_{d.label}.dropped.ply"
-            write_ply(folder / record["cloud"], d.cloud)
-            written.append(f"{frame_id}/{record['cloud']}")
-        dropped.append(record)
+            dropped_name = f"{d.id:03d}_{d.label}.dropped.ply"
+            write_ply(folder / dropped_name, d.cloud)
+            written.append(f"{frame_id}/{dropped_name}")
+        dropped.append(DroppedRecord(d.id, d.label, d.reason, dropped_name))
     scene_cloud = None
     if len(result.scene_cloud):
         scene_cloud = SCENE_CLOUD_FILE
         write_ply(folder / scene_cloud, result.scene_cloud)
         written.append(f"{frame_id}/{scene_cloud}")
-    return [*written, f"{frame_id}/{write_instances(folder, frame_id, records, dropped, scene_cloud=scene_cloud)}"]
+    write_instances(folder / INSTANCES_FILE, InstancesIndex(frame_id, records, dropped, scene_cloud=scene_cloud))
+    return [*written, f"{frame_id}/{INSTANCES_FILE}"]
 
 
 def _segment_clouds(

@@ -15,6 +15,7 @@ from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
 from stbtools.dataset import ExportConfig, export_folder, split_pairs, stats
 from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
+from stbtools.io.documents import as_json_value
 
 runner = CliRunner()
 
@@ -43,11 +44,11 @@ def _berry(name: str) -> int:
 
 def test_split_keeps_translated_copies_together_and_is_seeded(pairs):
     split = split_pairs(pairs, 0.2, 0.2, seed=4)
-    assert split["berries"] == 10
-    sides = {s: {_berry(n) for n in split[s]} for s in ("train", "val", "test")}
+    assert split.berries == 10
+    sides = {s: {_berry(n) for n in getattr(split, s)} for s in ("train", "val", "test")}
     assert sum(map(len, sides.values())) == 10  # no berry on two sides
     assert (len(sides["val"]), len(sides["test"])) == (2, 2)
-    assert all(len(split[s]) == 3 * len(sides[s]) for s in sides)
+    assert all(len(getattr(split, s)) == 3 * len(sides[s]) for s in sides)
     assert split_pairs(pairs, 0.2, 0.2, seed=4) == split != split_pairs(pairs, 0.2, 0.2, seed=5)
 
 
@@ -60,10 +61,10 @@ def test_stats_counts_pairs_and_berries(pairs):
 def test_export_npz_and_pcn_round_trip(pairs, tmp_path):
     split = split_pairs(pairs, 0.2, 0.2, seed=0)
     split_file = tmp_path / "split.json"
-    split_file.write_text(json.dumps(split))
+    split_file.write_text(json.dumps(as_json_value(split)))
     outcomes = export_folder(pairs, tmp_path / "npz", ExportConfig("npz", str(split_file)))
     assert [o.status for o in outcomes] == ["done"] * 30
-    name = split["test"][0]  # train/processed_dataset_<n>.npz: the stem is unique, so it is the name
+    name = split.test[0]  # train/processed_dataset_<n>.npz: the stem is unique, so it is the name
     exported = read_pair(tmp_path / "npz" / "test" / Path(name).name)
     original = read_pair(pairs / name)
     assert np.array_equal(exported.partial, original.partial) and np.array_equal(exported.transform, original.transform)
@@ -73,7 +74,7 @@ def test_export_npz_and_pcn_round_trip(pairs, tmp_path):
     complete = read_cloud(tmp_path / "pcn" / "test" / "complete" / "strawberry" / f"{model}.pcd").points
     assert np.allclose(partial, original.partial, atol=1e-7) and np.allclose(complete, original.complete, atol=1e-7)
     taxonomy = json.loads((tmp_path / "pcn" / "PCN.json").read_text())
-    assert taxonomy[0]["test"] == [Path(n).stem for n in split["test"]]
+    assert taxonomy[0]["test"] == [Path(n).stem for n in split.test]
     assert runner.invoke(app, ["validate", str(tmp_path / "npz")]).exit_code == 0  # logged like every stage
 
 
@@ -131,7 +132,7 @@ def test_cli_split_and_bad_folder(pairs, tmp_path):
         ],
     )
     assert result.exit_code == 0, result.output
-    assert json.loads((tmp_path / "split.json").read_text()) == split_pairs(pairs, 0.2, 0.2, seed=4)
+    assert json.loads((tmp_path / "split.json").read_text()) == as_json_value(split_pairs(pairs, 0.2, 0.2, seed=4))
     bad = runner.invoke(app, ["validate", str(tmp_path)])
     assert bad.exit_code == 2
     assert f"error: {tmp_path}: no manifest.json and batch-log.jsonl: not an stbtools dataset folder" in bad.output

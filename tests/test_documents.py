@@ -1,9 +1,12 @@
 """Every stage document of io/documents.py: written and read back it is the same object and the
-same bytes, a malformed one is one InputError naming the file and the field."""
+same bytes, a malformed one is one InputError naming the file and the field; and no module outside
+io/ reads or writes JSON itself."""
 
 from __future__ import annotations
 
+import ast
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -47,6 +50,16 @@ SCENE = d.SceneEvaluation("000000", 4, 3, 100, {"3": d.Reach(True, "", 4)},
 CONDITION = d.ConditionSummary(2, 1, 1, 0, 0, 1, 0, 0, 0, 0.5, 0.0, 0.0, 1.0, 0.5, 0.0, {"no_ik": 1}, 1, 0, 300.0, 0.6)
 CALIBRATION = d.CalibrationRecord("residual", 0.75, 0.5, 1.4, (0.5, 0.8, 0.95), (0.9, 1.2, 1.6), "validation")
 METRICS_ROW = d.SampleMetrics("a", {"cd_l1_mm": 1.5, "fscore_1mm": 0.4, "n_points": 512})
+SPLIT = d.Split(["train/a.npz"], ["val/b.npz"], [], seed=4, fractions={"val": 0.2, "test": 0.2}, berries=2)
+INSTANCES = d.InstancesIndex(
+    "000000",
+    [d.InstanceRecord(1, "ripe", 0.9, "ripe", points=40, centroid_m=[0.0, 0.01, 0.4], cloud="001_ripe.ply")],
+    [d.DroppedRecord(2, "unripe", "12 points, below 30", "002_unripe.dropped.ply"), d.DroppedRecord(3, "ripe", "x")],
+    scene_cloud="scene.ply",
+)
+IMAGE_INSTANCES = d.InstancesIndex(
+    "img", [d.InstanceRecord(1, "ripe", 1.0, "", bbox_px=[1, 2, 3, 4], area_px=9, centroid_px=[2.5, 3.5])], [], False
+)
 
 CASES = [
     (d.read_plan, d.write_plan, PLAN),
@@ -162,6 +175,18 @@ CASES = [
             "/out/report/index.html",
         ),
     ),  # fmt: skip
+    (d.read_split, d.write_split, SPLIT),
+    (d.read_split, d.write_split, d.Split(["train/a.npz"], [], ["test/a.npz"])),
+    (d.read_pcn, d.write_pcn, [d.PcnCategory("strawberry", "strawberry", ["a"], [], ["b"])]),
+    (
+        d.read_colmap_cameras,
+        d.write_colmap_cameras,
+        {"1": d.ColmapCamera("SIMPLE_RADIAL", 64, 48, [50.0, 32.0, 24.0, 0.01], 50.0, 50.0, 32.0, 24.0)},
+    ),  # fmt: skip
+    (d.read_colmap_poses, d.write_colmap_poses, d.ColmapPoses("model units", [d.ColmapImage("a.png", 1, 1, EYE)])),
+    (d.read_model_summary, d.write_model_summary, d.ModelSummary(3, 2, 150, 0.5, ("only 2 of 3 images registered",))),
+    (d.read_instances, d.write_instances, INSTANCES),
+    (d.read_instances, d.write_instances, IMAGE_INSTANCES),
 ]
 
 
@@ -212,10 +237,18 @@ def test_optional_flat_and_rest_fields_keep_the_on_disk_layout(tmp_path):
         ),  # fmt: skip
         (d.read_calibrations, {"residual": {"method": "residual"}}, "residual has no 'floor_mm'"),
         (d.read_coco, {"images": [], "annotations": [{"id": 1}], "categories": []}, r"annotations\[0\] has no"),
+        (d.read_split, {"seed": 1}, "not a split file"),
+        (d.read_split, {"train": ["a.npz", 3]}, r"train\[1\] must be str"),
+        (d.read_pcn, {"taxonomy_id": "s"}, "must be a list"),
+        (d.read_colmap_cameras, {"1": {"model": "PINHOLE", "width": "64"}}, "1.width must be int"),
+        (d.read_colmap_poses, {"units": "m", "images": [{"name": "a.png"}]}, r"images\[0\] has no 'image_id'"),
+        (d.read_model_summary, {"images": 1, "registered": 1, "points": 0, "warnings": []}, "no 'mean_reprojection"),
+        (d.read_instances, {"frame": "f", "instances": [{"id": 1, "label": "ripe"}], "dropped": []}, "has no 'score'"),
+        (d.check_document, {"frame": "f"}, "has no 'instances'"),
     ],
 )
 def test_a_malformed_document_is_one_input_error_naming_file_and_field(tmp_path, read, doc, message):
-    path = tmp_path / "bad.json"
+    path = tmp_path / (d.INSTANCES_FILE if read is d.check_document else "bad.json")
     path.write_text(json.dumps(doc))
     with pytest.raises(InputError, match=message) as error:
         read(path)
@@ -226,3 +259,77 @@ def test_unknown_keys_are_ignored(tmp_path):
     path = tmp_path / "summary.json"
     path.write_text(json.dumps({"planned": 0, "per_frame": [], "added_later": 1}))
     assert d.read_plan_summary(path) == d.PlanSummary(0, [])
+
+
+def test_the_stage_documents_keep_their_bytes(tmp_path):
+    """The bytes the stages wrote before these dataclasses (sorted keys, optional keys absent)."""
+    d.write_instances(tmp_path / "i.json", IMAGE_INSTANCES)
+    assert json.loads((tmp_path / "i.json").read_text()) == {
+        "frame": "img",
+        "instances": [
+            {
+                "id": 1,
+                "label": "ripe",
+                "score": 1.0,
+                "class_name": "",
+                "bbox_px": [1, 2, 3, 4],
+                "area_px": 9,
+                "centroid_px": [2.5, 3.5],
+            }
+        ],  # fmt: skip
+        "dropped": [],
+        "depth": False,
+    }
+    d.write_instances(tmp_path / "i.json", INSTANCES)
+    doc = json.loads((tmp_path / "i.json").read_text())
+    assert "depth" not in doc and doc["dropped"][1] == {"id": 3, "label": "ripe", "reason": "x"}
+    d.write_split(tmp_path / "s.json", d.Split(["train/a.npz"]))
+    assert (
+        tmp_path / "s.json"
+    ).read_text() == '{\n  "test": [],\n  "train": [\n    "train/a.npz"\n  ],\n  "val": []\n}\n'
+    d.write_model_summary(tmp_path / "m.json", d.ModelSummary(3, 2, 150, 0.5, ("w",)))
+    assert json.loads((tmp_path / "m.json").read_text()) == {
+        "images": 3, "registered": 2, "points": 150, "mean_reprojection_error_px": 0.5, "warnings": ["w"]
+    }  # fmt: skip
+
+
+def test_check_document_reads_a_known_name_with_its_reader_and_others_as_json(tmp_path):
+    (tmp_path / "split.json").write_text(json.dumps({"train": "a.npz"}))
+    with pytest.raises(InputError, match="train must be a list"):
+        d.check_document(tmp_path / "split.json")
+    (tmp_path / "other.json").write_text(json.dumps({"train": "a.npz"}))
+    d.check_document(tmp_path / "other.json")  # no document of stbtools by that name: JSON is enough
+    (tmp_path / "other.json").write_text("{")
+    with pytest.raises(InputError):
+        d.check_document(tmp_path / "other.json")
+
+
+RAW_JSON = {"read_json", "write_json"}
+
+
+def _raw_json_uses(tree: ast.AST) -> list[int]:
+    """Lines that import ``read_json``/``write_json`` or reach them as an attribute (``atomic.read_json``)."""
+    lines = []
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            lines += [node.lineno for a in node.names if a.name.rsplit(".", 1)[-1] in RAW_JSON]
+        elif isinstance(node, ast.Attribute) and node.attr in RAW_JSON:
+            lines.append(node.lineno)
+    return lines
+
+
+def test_the_raw_json_rule_sees_imports_and_attributes():
+    source = "from stbtools.io.atomic import read_json\nfrom stbtools.io import atomic\natomic.write_json(p, 1)\n"
+    assert _raw_json_uses(ast.parse(source)) == [1, 3]
+
+
+def test_only_io_reads_and_writes_json():
+    """Every JSON document has its typed reader and writer in io/: no module outside it uses the raw ones."""
+    package = Path(d.__file__).parents[1]
+    offenders = [
+        f"{path.relative_to(package)}:{line}"
+        for path in sorted(package.rglob("*.py"))
+        if not path.is_relative_to(package / "io")
+        for line in _raw_json_uses(ast.parse(path.read_text(), str(path)))
+    ]
+    assert offenders == []

@@ -27,8 +27,20 @@ import numpy as np
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.errors import InputError
-from stbtools.io.atomic import check_no_link, write_json
+from stbtools.io.atomic import check_no_link
 from stbtools.io.clouds import write_ply
+from stbtools.io.documents import (
+    CAMERAS_FILE,
+    POSES_FILE,
+    SUMMARY_FILE,
+    ColmapCamera,
+    ColmapImage,
+    ColmapPoses,
+    ModelSummary,
+    write_colmap_cameras,
+    write_colmap_poses,
+    write_model_summary,
+)
 from stbtools.optional import require
 from stbtools.types import Cloud
 
@@ -74,18 +86,6 @@ class ColmapConfig:
         check_config(self)
 
 
-@dataclass(frozen=True)
-class ModelSummary:
-    """What a model holds: ``registered`` of ``images``, ``points`` 3D points, the mean
-    reprojection error in pixels, and warnings worth a look."""
-
-    images: int
-    registered: int
-    points: int
-    mean_reprojection_error_px: float
-    warnings: tuple[str, ...]
-
-
 def image_files(folder: Path) -> list[str]:
     """Sorted names of the images directly in ``folder``."""
     if not folder.is_dir():
@@ -96,7 +96,7 @@ def image_files(folder: Path) -> list[str]:
     return names
 
 
-MODEL_FILES = ("points.ply", "cameras.json", "poses.json", "summary.json")
+MODEL_FILES = ("points.ply", CAMERAS_FILE, POSES_FILE, SUMMARY_FILE)
 WORK = "colmap"  # sfm's COLMAP database and mapper output, rewritten whole by each run
 SPARSE = "sparse"  # the model in COLMAP's binary format, rewritten whole
 
@@ -254,21 +254,16 @@ def write_model(model, root: Path, images: int, min_share: float, warnings: list
     xyz = np.array([p.xyz for p in points], dtype=np.float64).reshape(-1, 3)
     colours = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
     write_ply(root / "points.ply", Cloud(xyz, colours))
-    write_json(root / "cameras.json", {str(i): _camera_json(c) for i, c in sorted(model.cameras.items())})
+    write_colmap_cameras(root / CAMERAS_FILE, {str(i): _camera(c) for i, c in sorted(model.cameras.items())})
     poses = []
     for image_id in sorted(model.reg_image_ids()):
         image = model.image(image_id)
         world_to_camera = np.eye(4)
         world_to_camera[:3] = image.cam_from_world().matrix()
         poses.append(
-            {
-                "name": image.name,
-                "image_id": int(image_id),
-                "camera_id": int(image.camera_id),
-                "camera_to_world": np.linalg.inv(world_to_camera).tolist(),
-            }
+            ColmapImage(image.name, int(image_id), int(image.camera_id), np.linalg.inv(world_to_camera).tolist())
         )
-    write_json(root / "poses.json", {"units": "model units (SfM has no metric scale)", "images": poses})
+    write_colmap_poses(root / POSES_FILE, ColmapPoses("model units (SfM has no metric scale)", poses))
     registered = len(poses)
     if registered < min_share * images:
         warnings.append(
@@ -280,7 +275,7 @@ def write_model(model, root: Path, images: int, min_share: float, warnings: list
     summary = ModelSummary(
         images, registered, len(xyz), float(model.compute_mean_reprojection_error()), tuple(warnings)
     )
-    write_json(root / "summary.json", to_dict(summary) | {"warnings": list(summary.warnings)})
+    write_model_summary(root / SUMMARY_FILE, summary)
     check_no_link(root, SPARSE)
     sparse = root / SPARSE
     sparse.mkdir(exist_ok=True)
@@ -288,15 +283,15 @@ def write_model(model, root: Path, images: int, min_share: float, warnings: list
     return summary
 
 
-def _camera_json(camera) -> dict:
+def _camera(camera) -> ColmapCamera:
     k = camera.calibration_matrix()
-    return {
-        "model": camera.model_name,
-        "width": int(camera.width),
-        "height": int(camera.height),
-        "params": [float(v) for v in camera.params],
-        "fx": float(k[0, 0]),
-        "fy": float(k[1, 1]),
-        "cx": float(k[0, 2]),
-        "cy": float(k[1, 2]),
-    }
+    return ColmapCamera(
+        camera.model_name,
+        int(camera.width),
+        int(camera.height),
+        [float(v) for v in camera.params],
+        float(k[0, 0]),
+        float(k[1, 1]),
+        float(k[0, 2]),
+        float(k[1, 2]),
+    )

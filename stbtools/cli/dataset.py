@@ -20,8 +20,8 @@ from stbtools.cli.common import (
     typer_app,
 )
 from stbtools.config import cli_options
-from stbtools.dataset import SPLIT_FILE, SPLITS, ExportConfig, export_folder, stats, validate, write_split
-from stbtools.io.atomic import read_json
+from stbtools.dataset import ExportConfig, export_folder, split_folder, stats, validate
+from stbtools.io.documents import SPLIT_FILE, SPLITS, as_json_value, read_split
 
 app = typer_app("Dataset folders: validate against the manifest, split by berry, statistics, export.")
 
@@ -56,12 +56,12 @@ def split_command(
     as_json: bool = JSON_OPTION,
 ) -> None:
     """Split pairs into train/val/test by berry: translated copies of one berry stay together."""
-    split = write_split(folder, out_file, val_fraction, test_fraction, seed, overwrite=overwrite)
+    split = split_folder(folder, out_file, val_fraction, test_fraction, seed, overwrite=overwrite)
     if as_json:
-        return print_json(split)
+        return print_json(as_json_value(split))
     out.print(
-        f"{split['berries']} berries: "
-        + ", ".join(f"{s} {len(split[s])} pairs" for s in ("train", "val", "test"))
+        f"{split.berries} berries: "
+        + ", ".join(f"{s} {len(getattr(split, s))} pairs" for s in SPLITS)
         + f"; written {out_file}"
     )
 
@@ -97,11 +97,11 @@ def export_command(
     """Export pairs to the layouts completion-training code reads."""
     config, run, options = configs
     outcomes = run_stage("export", export_folder, folder, out_dir, config, run, options)
-    split = read_json(out_dir / SPLIT_FILE)
+    split = read_split(out_dir / SPLIT_FILE)
     summarise(
         outcomes,
         out_dir,
         "pairs",
-        [", ".join(f"{s} {len(split.get(s, []))}" for s in SPLITS) + f" ({config.layout})"],
+        [", ".join(f"{s} {len(getattr(split, s))}" for s in SPLITS) + f" ({config.layout})"],
         next_step=f"train on {out_dir}; stbtools dataset stats {folder} for what is in it",
     )

@@ -11,7 +11,8 @@ import typer
 from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
 from stbtools.config import cli_options
-from stbtools.io.atomic import read_json
+from stbtools.io.documents import INSTANCES_FILE, read_instances
+from stbtools.io.manifest import MANIFEST, read_manifest
 from stbtools.segment import SegmentConfig, segment_folder
 
 app = typer_app("Per-berry clouds from masks and denoised depth.")
@@ -31,8 +32,7 @@ def segment(
     """Cut each berry's points out of the denoised frame with its mask, then remove outliers."""
     config, run, options = configs
     outcomes = run_stage("segment", segment_folder, frames, out, config, run, options)
-    manifest = read_json(out / "manifest.json")
-    depth = manifest["config"].get("depth", True)
+    depth = read_manifest(out / MANIFEST).config.get("depth", True)
     summarise(
         outcomes,
         out,
@@ -54,18 +54,18 @@ def berry_lines(out: Path, outcomes) -> list[str]:
     empty = 0
     for outcome in outcomes:
         if outcome.status != "failed":
-            index = read_json(out / outcome.sample / "instances.json")
-            kept.update(instance["label"] for instance in index["instances"])
-            empty += not index["instances"]
+            index = read_instances(out / outcome.sample / INSTANCES_FILE)
+            kept.update(instance.label for instance in index.instances)
+            empty += not index.instances
             # The reason's kind, without its numbers: "score 0.31 below 0.5" and "score 0.2 below 0.5" alike.
-            reasons.update(re.sub(r"\d+(\.\d+)?", "N", d["reason"]) for d in index["dropped"])
-    config = read_json(out / "manifest.json")["config"]
+            reasons.update(re.sub(r"\d+(\.\d+)?", "N", d.reason) for d in index.dropped)
+    config = read_manifest(out / MANIFEST).config
     lines = [
         f"{kept['ripe']} ripe and {kept['unripe']} unripe berries kept"
         + (f"; {empty} frame{'s' if empty != 1 else ''} without a berry" if empty else ""),
         f"masks: {config['masks']}" + ("" if config.get("depth", True) else "; no depth: 2-D masks only"),
     ]
     if reasons:
-        lines.append(f"{sum(reasons.values())} detections dropped (instances.json says why):")
+        lines.append(f"{sum(reasons.values())} detections dropped ({INSTANCES_FILE} says why):")
         lines += [f"  {count} x {reason}" for reason, count in reasons.most_common()]
     return lines

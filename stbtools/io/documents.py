@@ -35,6 +35,11 @@ QA_FILE = "qa.json"  # annotate check: OUT/qa.json, and OUT/qa/<sample>.json per
 QA_FOLDER = "qa"
 CHANGES_FILE = "changes.json"  # annotate apply
 DATASET_FILE = "dataset.json"  # synth scenes
+SPLIT_FILE = "split.json"  # dataset split: the file named; dataset export: OUT/split.json
+PCN_FILE = "PCN.json"  # dataset export --layout pcn
+CAMERAS_FILE = "cameras.json"  # sfm and colmap: OUT/cameras.json
+POSES_FILE = "poses.json"  # sfm and colmap: OUT/poses.json
+INSTANCES_FILE = "instances.json"  # segment: OUT/<frame>/instances.json
 
 REST = {"rest": True}
 FLAT = {"flat": True}
@@ -129,7 +134,8 @@ def as_json_value(value: Any) -> Any:
     return value
 
 
-def _read(cls: type[D], path: str | Path) -> D:
+def read_document(cls: type[D], path: str | Path) -> D:
+    """The document at ``path`` as ``cls`` (for the io modules that own a document's dataclass)."""
     path = Path(path)
     doc = read_json(path)
     if not isinstance(doc, dict):
@@ -245,7 +251,7 @@ class PlanDocument:
 
 
 def read_plan(path: str | Path) -> PlanDocument:
-    return _read(PlanDocument, path)
+    return read_document(PlanDocument, path)
 
 
 def write_plan(path: str | Path, plan: PlanDocument) -> None:
@@ -275,7 +281,7 @@ class PlanSummary:
 
 
 def read_plan_summary(path: str | Path) -> PlanSummary:
-    return _read(PlanSummary, path)
+    return read_document(PlanSummary, path)
 
 
 def write_plan_summary(path: str | Path, summary: PlanSummary) -> None:
@@ -330,7 +336,7 @@ def scene_evaluation_file(scene: str) -> str:
 
 
 def read_scene_evaluation(path: str | Path) -> SceneEvaluation:
-    return _read(SceneEvaluation, path)
+    return read_document(SceneEvaluation, path)
 
 
 def write_scene_evaluation(path: str | Path, record: SceneEvaluation) -> None:
@@ -395,7 +401,7 @@ class EvaluateSummary:
 
 
 def read_evaluate_summary(path: str | Path) -> EvaluateSummary:
-    return _read(EvaluateSummary, path)
+    return read_document(EvaluateSummary, path)
 
 
 def write_evaluate_summary(path: str | Path, summary: EvaluateSummary) -> None:
@@ -431,7 +437,7 @@ class RunSummary:
 
 
 def read_run_summary(path: str | Path) -> RunSummary:
-    return _read(RunSummary, path)
+    return read_document(RunSummary, path)
 
 
 def write_run_summary(path: str | Path, summary: RunSummary) -> None:
@@ -455,7 +461,7 @@ def sample_metrics_file(stem: str) -> str:
 
 
 def read_sample_metrics(path: str | Path) -> SampleMetrics:
-    return _read(SampleMetrics, path)
+    return read_document(SampleMetrics, path)
 
 
 def write_sample_metrics(path: str | Path, metrics: SampleMetrics) -> None:
@@ -486,7 +492,7 @@ class MetricsSummary:
 
 
 def read_metrics(path: str | Path) -> MetricsSummary:
-    return _read(MetricsSummary, path)
+    return read_document(MetricsSummary, path)
 
 
 def write_metrics(path: str | Path, metrics: MetricsSummary) -> None:
@@ -521,7 +527,7 @@ class QARecord:
 
 
 def read_qa_record(path: str | Path) -> QARecord:
-    return _read(QARecord, path)
+    return read_document(QARecord, path)
 
 
 def write_qa_record(path: str | Path, record: QARecord) -> None:
@@ -561,7 +567,7 @@ class AlignmentRecord:
 
 
 def read_alignment_record(path: str | Path) -> AlignmentRecord:
-    return _read(AlignmentRecord, path)
+    return read_document(AlignmentRecord, path)
 
 
 def write_alignment_record(path: str | Path, record: AlignmentRecord) -> None:
@@ -634,7 +640,7 @@ class Changes:
 
 
 def read_changes(path: str | Path) -> Changes:
-    return _read(Changes, path)
+    return read_document(Changes, path)
 
 
 def write_changes(path: str | Path, changes: Changes) -> None:
@@ -658,7 +664,7 @@ class SynthDataset:
 def read_synth_dataset(path: str | Path) -> SynthDataset:
     """The file, or a ``synth scenes`` output folder holding it."""
     path = Path(path)
-    return _read(SynthDataset, path / DATASET_FILE if path.is_dir() else path)
+    return read_document(SynthDataset, path / DATASET_FILE if path.is_dir() else path)
 
 
 def write_synth_dataset(path: str | Path, dataset: SynthDataset) -> None:
@@ -719,7 +725,7 @@ class CocoDocument:
 
 
 def read_coco(path: str | Path) -> CocoDocument:
-    return _read(CocoDocument, path)
+    return read_document(CocoDocument, path)
 
 
 def write_coco(path: str | Path, coco: CocoDocument) -> None:
@@ -797,7 +803,7 @@ class TrainLog:
 
 
 def read_train_log(path: str | Path) -> TrainLog:
-    return _read(TrainLog, path)
+    return read_document(TrainLog, path)
 
 
 def write_train_log(path: str | Path, log: TrainLog) -> None:
@@ -833,7 +839,7 @@ class ReportDocument:
 
 
 def read_report_document(path: str | Path) -> ReportDocument:
-    return _read(ReportDocument, path)
+    return read_document(ReportDocument, path)
 
 
 def write_report_document(path: str | Path, report: ReportDocument) -> None:
@@ -861,8 +867,219 @@ class DemoSummary:
 
 
 def read_demo_summary(path: str | Path) -> DemoSummary:
-    return _read(DemoSummary, path)
+    return read_document(DemoSummary, path)
 
 
 def write_demo_summary(path: str | Path, summary: DemoSummary) -> None:
     write_json(path, as_json_value(summary))
+
+
+# --- dataset split: split.json; dataset export: split.json and PCN.json --------------------------
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class Split:
+    """``split.json``: the pair files of each split (paths relative to the folder split); a split
+    by berry (``dataset split``) adds its ``seed``, the ``fractions`` of val and test and the
+    number of ``berries``."""
+
+    train: list[str] = field(default_factory=list)
+    val: list[str] = field(default_factory=list)
+    test: list[str] = field(default_factory=list)
+    seed: int | None = None
+    fractions: dict[str, float] | None = None
+    berries: int | None = None
+
+
+def read_split(path: str | Path) -> Split:
+    """A split file; InputError when it lists none of the splits, or one that is not a list of paths."""
+    path = Path(path)
+    doc = read_json(path)
+    if not isinstance(doc, dict) or not any(name in doc for name in SPLITS):
+        raise InputError("not a split file: expected 'train', 'val' and 'test' lists of pair paths", path)
+    return _build(Split, doc, path, "")
+
+
+def write_split(path: str | Path, split: Split) -> None:
+    write_json(path, as_json_value(split))
+
+
+@dataclass(frozen=True)
+class PcnCategory:
+    """One category of ``PCN.json`` (the PCN / PoinTr layout's index): its id and name, and the
+    model names of each split."""
+
+    taxonomy_id: str
+    taxonomy_name: str
+    train: list[str]
+    val: list[str]
+    test: list[str]
+
+
+def read_pcn(path: str | Path) -> list[PcnCategory]:
+    return _read_list(PcnCategory, path)
+
+
+def write_pcn(path: str | Path, categories: list[PcnCategory]) -> None:
+    write_json(path, as_json_value(categories))
+
+
+# --- sfm and colmap: cameras.json, poses.json and summary.json -----------------------------------
+
+
+@dataclass(frozen=True)
+class ColmapCamera:
+    """One camera of a COLMAP model: its model name, image size and parameters (COLMAP's order),
+    and the pinhole intrinsics they give, pixels."""
+
+    model: str
+    width: int
+    height: int
+    params: list[float]
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+def read_colmap_cameras(path: str | Path) -> dict[str, ColmapCamera]:
+    """``cameras.json``: the model's cameras, by COLMAP camera id."""
+    path = Path(path)
+    return _load(dict[str, ColmapCamera], read_json(path), path, "cameras")
+
+
+def write_colmap_cameras(path: str | Path, cameras: Mapping[str, ColmapCamera]) -> None:
+    write_json(path, as_json_value(cameras))
+
+
+@dataclass(frozen=True)
+class ColmapImage:
+    """One registered image: its file name, COLMAP ids and ``camera_to_world`` (4x4 row-major,
+    model units; COLMAP's camera axes are OpenCV's)."""
+
+    name: str
+    image_id: int
+    camera_id: int
+    camera_to_world: list[list[float]]
+
+
+@dataclass(frozen=True)
+class ColmapPoses:
+    """``poses.json``: the ``units`` of the translations (SfM has no metric scale) and every
+    registered image, by image id."""
+
+    units: str
+    images: list[ColmapImage]
+
+
+def read_colmap_poses(path: str | Path) -> ColmapPoses:
+    return read_document(ColmapPoses, path)
+
+
+def write_colmap_poses(path: str | Path, poses: ColmapPoses) -> None:
+    write_json(path, as_json_value(poses))
+
+
+@dataclass(frozen=True)
+class ModelSummary:
+    """``summary.json`` of ``sfm`` and ``colmap``: what a model holds, ``registered`` of
+    ``images``, ``points`` 3D points, the mean reprojection error in pixels, and warnings worth a look."""
+
+    images: int
+    registered: int
+    points: int
+    mean_reprojection_error_px: float
+    warnings: tuple[str, ...]
+
+
+def read_model_summary(path: str | Path) -> ModelSummary:
+    return read_document(ModelSummary, path)
+
+
+def write_model_summary(path: str | Path, summary: ModelSummary) -> None:
+    write_json(path, as_json_value(summary))
+
+
+# --- segment: <frame>/instances.json -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InstanceRecord:
+    """One berry the segment stage kept: its id, label, the detector's score and class name; with
+    depth the ``points`` of its ``cloud`` file and their ``centroid_m`` (camera frame, metres);
+    without depth its ``bbox_px`` [x, y, w, h], ``area_px`` and ``centroid_px`` [x, y], pixels."""
+
+    id: int
+    label: str
+    score: float
+    class_name: str
+    points: int | None = None
+    centroid_m: list[float] | None = None
+    cloud: str | None = None
+    bbox_px: list[int] | None = None
+    area_px: int | None = None
+    centroid_px: list[float] | None = None
+
+
+@dataclass(frozen=True)
+class DroppedRecord:
+    """A detection the segment stage dropped and why, with the ``cloud`` of the points under its
+    mask when it has any (an obstacle the planner never targets)."""
+
+    id: int
+    label: str
+    reason: str
+    cloud: str | None = None
+
+
+@dataclass(frozen=True)
+class InstancesIndex:
+    """``instances.json``: one frame's kept and dropped berries, ``depth`` False for the 2-D results
+    of an RGB image (absent otherwise), and the ``scene_cloud`` file when the frame has one.
+    :func:`stbtools.io.scene.read_scene` reads it as a scene, clouds loaded."""
+
+    frame: str
+    instances: list[InstanceRecord]
+    dropped: list[DroppedRecord]
+    depth: bool | None = None
+    scene_cloud: str | None = None
+
+
+def read_instances(path: str | Path) -> InstancesIndex:
+    return read_document(InstancesIndex, path)
+
+
+def write_instances(path: str | Path, index: InstancesIndex) -> None:
+    """Written after the clouds it lists, so that its presence means the frame is complete."""
+    write_json(path, as_json_value(index))
+
+
+# --- dataset validate: any document, by its name -------------------------------------------------
+
+_READERS: dict[str, Any] = {
+    PLAN_FILE: read_plan,
+    METRICS_FILE: read_metrics,
+    QA_FILE: read_qa,
+    CHANGES_FILE: read_changes,
+    DATASET_FILE: read_synth_dataset,
+    COCO_FILE: read_coco,
+    TRAIN_LOG_FILE: read_train_log,
+    REPORT_FILE: read_report_document,
+    SPLIT_FILE: read_split,
+    PCN_FILE: read_pcn,
+    CAMERAS_FILE: read_colmap_cameras,
+    POSES_FILE: read_colmap_poses,
+    INSTANCES_FILE: read_instances,
+}
+
+
+def check_document(path: str | Path) -> None:
+    """InputError naming ``path`` unless it reads as the document its name says (its typed reader;
+    a name several stages write, such as ``summary.json``, or none of theirs: as JSON)."""
+    path = Path(path)
+    if path.name.endswith(SAMPLE_METRICS_SUFFIX):
+        read_sample_metrics(path)
+    else:
+        _READERS.get(path.name, read_json)(path)

@@ -23,12 +23,12 @@ from stbtools.errors import InputError
 from stbtools.geometry import check_rigid
 from stbtools.io.atomic import read_json, write_json
 from stbtools.io.clouds import read_cloud
+from stbtools.io.documents import INSTANCES_FILE
 from stbtools.io.paths import referenced
 from stbtools.types import RIPENESS
 
-SCENE_FILES = ("scene.json", "instances.json")
 SCENE_FILE = "scene.json"
-INSTANCES_FILE = "instances.json"
+SCENE_FILES = (SCENE_FILE, INSTANCES_FILE)
 SCENE_CLOUD_FILE = "scene.ply"  # the scene cloud, beside the berries' clouds
 
 
@@ -133,25 +133,6 @@ def scene_sources(path: Path) -> tuple[Path, ...]:
         return tuple(referenced(path, name) for name in names)
     except (InputError, KeyError, TypeError, AttributeError):
         return ()
-
-
-def write_instances(
-    folder: Path,
-    frame_id: str,
-    instances: list[dict],
-    dropped: list[dict],
-    depth: bool = True,
-    scene_cloud: str | None = None,
-) -> str:
-    """Write ``folder/instances.json`` (the segment stage's record of one frame: ``instances`` and
-    ``dropped`` as described in the module docstring, the ``scene_cloud`` file's name when there is
-    one; without ``depth``, 2-D results of an RGB image, marked ``"depth": false``); returns its
-    name. Written after the clouds it lists, so its presence means the frame is complete."""
-    doc = {"frame": frame_id, "instances": instances, "dropped": dropped} | ({} if depth else {"depth": False})
-    if scene_cloud is not None:
-        doc["scene_cloud"] = scene_cloud
-    write_json(folder / INSTANCES_FILE, doc)
-    return INSTANCES_FILE
 
 
 def write_scene(
