@@ -16,6 +16,7 @@ from stbtools.complete.run import complete_folder
 from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.plan.evaluate import evaluate_folder
 from stbtools.report import write_report
+from stbtools.report.assemble import best_and_worst, partial_keys
 from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 
 runner = CliRunner()
@@ -124,17 +125,36 @@ def test_missing_and_corrupt_parts_are_listed(results, tmp_path):
 
 
 @pytest.mark.slow
-def test_baseline_shows_the_differences(results, tmp_path):
-    other = _results(tmp_path / "other", seed=1)
+def test_baseline_matches_samples_by_content(results, tmp_path):
+    """The baseline's pairs: p0 and p1 as they are, p1 also renamed, p2 another berry under its
+    name; the comparison is of p0 and p1 (twice: by content), p2 is not compared (exit 1)."""
+    import shutil
+
+    other = tmp_path / "other"
+    pairs = other / "pairs"
+    pairs.mkdir(parents=True)
+    for name in ("p0", "p1"):
+        shutil.copy(results / "pairs" / f"{name}.npz", pairs / f"{name}.npz")
+    shutil.copy(results / "pairs" / "p1.npz", pairs / "renamed.npz")
+    rng = np.random.default_rng(7)
+    sphere = _sphere(893, rng) + [0.0, 0.05, 0.4]
+    write_pair(pairs / "p2.npz", CompletionPair(sphere[sphere[:, 2] < 0.4][:400], sphere, np.eye(4)))
+    complete_folder(pairs, other / "complete" / "ellipsoid", CompleteConfig("ellipsoid"))
+    shutil.copytree(results / "plan-evaluate", other / "plan-evaluate")
     result = runner.invoke(app, [str(results), str(tmp_path / "rep"), "--baseline", str(other)])
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 1, result.output
+    assert "error: ellipsoid: p2 not compared: another partial cloud under the same name" in result.output
+    assert "warning: ellipsoid: compared on the 2 samples both folders have" in result.output
+    assert result.output.count("error:") == 1  # the left-out samples are a warning
     doc = json.loads((tmp_path / "rep" / "report.json").read_text())
-    now = {c["method"]: c for c in doc["completion"]}
-    base = {c["method"]: c for c in write_report(other, tmp_path / "rep2")["completion"]}
-    for row in doc["baseline"]["completion"]:
-        m = row["method"]
-        for key in ("cd_l1_mm", "cd_l1_fps_mm"):
-            assert row[key]["delta"] == pytest.approx(now[m][key]["mean"] - base[m][key]["mean"])
+    [row] = doc["baseline"]["completion"]  # "none" is in the current results only
+    assert row["method"] == "ellipsoid" and row["shared_samples"] == 2
+    assert row["not_compared"] == [{"sample": "p2", "reason": "another partial cloud under the same name"}]
+    assert row["left_out"] == 3  # p3 and p4 in the current results, renamed in the baseline
+    now = {r["sample"]: r["cd_l1_mm"] for r in doc["completion"][0]["per_sample"]}
+    before = {r["sample"]: r["cd_l1_mm"] for r in write_report(other, tmp_path / "rep2")["completion"][0]["per_sample"]}
+    expected = np.mean([now["p0"], now["p1"]]) - np.mean([before["p0"], before["p1"]])
+    assert row["cd_l1_mm"]["delta"] == pytest.approx(expected, abs=1e-12)
     assert {r["condition"] for r in doc["baseline"]["planning"]} == {
         "partial",
         "partial_centred",
@@ -142,7 +162,42 @@ def test_baseline_shows_the_differences(results, tmp_path):
         "completed_sigma",
         "oracle",
     }
-    assert "Against the baseline" in (tmp_path / "rep" / "index.html").read_text()
+    html = (tmp_path / "rep" / "index.html").read_text()
+    assert "Against the baseline" in html and "another partial cloud under the same name" in html
+
+
+def test_pairs_are_found_through_the_manifest_or_pairs(results, tmp_path):
+    import shutil
+
+    moved = Path(shutil.copytree(results / "complete", tmp_path / "moved" / "complete"))
+    doc = write_report(moved.parent, tmp_path / "rep")
+    ellipsoid = next(c for c in doc["completion"] if c["method"] == "ellipsoid")
+    assert all(r["pair"] == str(results / "pairs" / f"{r['sample']}.npz") for r in ellipsoid["per_sample"])
+    assert all(e["render_missing"] is None for e in ellipsoid["best"] + ellipsoid["worst"])
+    (tmp_path / "elsewhere").mkdir()
+    shutil.copy(results / "pairs" / "p0.npz", tmp_path / "elsewhere" / "p0.npz")
+    doc = write_report(moved.parent, tmp_path / "rep3", pairs=[tmp_path / "elsewhere"])
+    found = {r["sample"]: r["pair"] for r in doc["completion"][0]["per_sample"]}
+    assert found["p0"] == str(tmp_path / "elsewhere" / "p0.npz") and found["p1"] == str(results / "pairs" / "p1.npz")
+
+
+def test_best_and_worst_are_disjoint_and_count_a_berry_once():
+    rows = [{"sample": f"s{k}", "cd_l1_mm": cd, "berry": berry} for k, (cd, berry) in
+            enumerate([(1.0, "a"), (2.0, "b"), (3.0, "c"), (9.0, "d"), (9.0, "d"), (9.0, "d")])]  # fmt: skip
+    best, worst = best_and_worst(rows)
+    assert [r["sample"] for r in best] == ["s0", "s1", "s2"]
+    assert [r["sample"] for r in worst] == ["s5"]  # the three copies of berry d, once; no sample twice
+    best, worst = best_and_worst(rows[:2])
+    assert [r["sample"] for r in best] == ["s0", "s1"] and worst == []
+
+
+def test_translated_copies_share_a_berry_key_and_not_a_content_key():
+    rng = np.random.default_rng(3)
+    partial = _sphere(300, rng) + [0.01, 0.02, 0.4]
+    exact, berry = partial_keys(partial)
+    shifted_exact, shifted_berry = partial_keys(partial + [0.003, -0.0007, 0.01])
+    assert berry == shifted_berry and exact != shifted_exact
+    assert partial_keys(partial[::-1])[1] != berry  # another cloud (here: other point order) is another key
 
 
 def test_not_a_results_folder_is_one_line(tmp_path):

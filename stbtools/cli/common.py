@@ -71,6 +71,11 @@ def error_line(message: str) -> None:
     console.print(Text("error: ", style="bold red") + Text(message), soft_wrap=True)
 
 
+def warning_line(message: str) -> None:
+    """One unwrapped line on stderr for what went on but should be read (never an error)."""
+    console.print(Text("warning: ", style="bold yellow") + Text(message), soft_wrap=True)
+
+
 def reports_errors(fn: Callable) -> Callable:
     """Turn a typed stbtools error into one line on stderr and exit status 2; Ctrl-C into one line
     and 130; anything else into one line and 3 (with the traceback under ``--debug``)."""

@@ -8,9 +8,10 @@ unreadable is listed under ``missing`` with the reason, and the rest of the repo
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -20,6 +21,7 @@ from stbtools import __version__
 from stbtools.complete.run import FRAMES_INPUT
 from stbtools.errors import InputError, StbError
 from stbtools.io.batchlog import LOG, read_batch_log
+from stbtools.io.clouds import read_pair
 from stbtools.io.documents import (
     DATASET_FILE,
     PLAN_FILE,
@@ -44,6 +46,9 @@ SCORE_KEYS = (FPS_KEY, *FSCORE_KEYS)  # reported beside CD-L1 for every sample a
 COVERAGE_LEVELS = (50, 80, 95)  # the nominal levels of the completions' uncertainty bounds, %
 SIGMA_KEYS = ("sigma_mean_mm", *(f"coverage_{level}" for level in COVERAGE_LEVELS))
 RANKED = 3  # best and worst samples rendered per method
+# Translated copies of one berry (the published labels were saved three times, shifted) are the
+# same points once centred; rounded to this grid, float noise of the shift does not tell them apart.
+BERRY_GRID_M = 1e-6
 
 D = TypeVar("D")
 
@@ -147,8 +152,71 @@ def statistics(values: list[float]) -> dict:
     }
 
 
-def completion_section(folder: Path, manifest: Manifest, root: Path, problems: Problems) -> dict:
-    """One completion method: per-sample scores and their statistics, best and worst samples."""
+def pair_sources(manifest: Manifest, pairs: Sequence[Path] = ()) -> tuple[Path, ...]:
+    """Where a completion's input pairs are looked for: the folders given (``--pairs``), then
+    what the complete stage read (its manifest's inputs)."""
+    inputs = manifest.runs[-1].inputs if manifest.runs else ()
+    return (*pairs, *(Path(i) for i in inputs))
+
+
+def find_pair(sample: str, sources: Sequence[Path]) -> Path | None:
+    """The pair file ``<sample>.npz`` in the first source that holds it (a source is a folder of
+    pairs, or one pair file)."""
+    for source in sources:
+        candidate = source if source.suffix.lower() == ".npz" else source / f"{sample}.npz"
+        if candidate.stem == sample and candidate.is_file():
+            return candidate
+    return None
+
+
+def partial_keys(partial: np.ndarray) -> tuple[str, str]:
+    """Two sha256 of a partial cloud: of its exact points (the same input, whatever its file is
+    named), and of its points centred on their mean on a 1 um grid (the same berry, translated)."""
+    points = np.ascontiguousarray(partial, np.float64)
+    centred = np.round((points - points.mean(axis=0)) / BERRY_GRID_M).astype(np.int64)
+    return hashlib.sha256(points.tobytes()).hexdigest(), hashlib.sha256(centred.tobytes()).hexdigest()
+
+
+def _identify(rows: list[dict[str, Any]], sources: Sequence[Path]) -> None:
+    """Add each row's ``pair`` (path, or None when not found) and its partial's ``partial_sha256``
+    and ``berry`` keys (None without a readable pair)."""
+    for row in rows:
+        path = find_pair(row["sample"], sources)
+        row["pair"], row["partial_sha256"], row["berry"] = (str(path) if path else None), None, None
+        if path is not None:
+            try:
+                row["partial_sha256"], row["berry"] = partial_keys(read_pair(path).partial)
+            except StbError:  # the completion stage reports a bad pair; here it is only not found
+                row["pair"] = None
+
+
+def best_and_worst(rows: list[dict[str, Any]], count: int = RANKED) -> tuple[list[dict], list[dict]]:
+    """The ``count`` lowest and highest CD-L1, each berry once (its translated copies are one
+    berry: the best of them is its best, the worst its worst) and no sample in both lists."""
+    ranked = sorted(rows, key=lambda r: (r[CD_KEY], r["sample"]))
+
+    def distinct(ordered: list[dict]) -> list[dict]:
+        seen: set[str] = set()
+        kept = []
+        for row in ordered:
+            key = row.get("berry") or row["sample"]
+            if key not in seen:
+                seen.add(key)
+                kept.append(row)
+        return kept
+
+    best = distinct(ranked)[:count]
+    taken = {r.get("berry") or r["sample"] for r in best}
+    worst = [r for r in distinct(ranked[::-1]) if (r.get("berry") or r["sample"]) not in taken][:count]
+    return best, worst
+
+
+def completion_section(
+    folder: Path, manifest: Manifest, root: Path, problems: Problems, pairs: Sequence[Path] = ()
+) -> dict:
+    """One completion method: per-sample scores and their statistics, the input pair of each
+    sample (found in ``pairs``, else where the stage read it) with its content keys, and the best
+    and worst samples."""
     rows: list[dict[str, Any]] = []
     for path in sorted(folder.glob(f"*{SAMPLE_METRICS_SUFFIX}")):
         row = problems.read(read_sample_metrics, path)
@@ -157,16 +225,21 @@ def completion_section(folder: Path, manifest: Manifest, root: Path, problems: P
             rows.append({"sample": row.sample or path.name.removesuffix(SAMPLE_METRICS_SUFFIX), **scores})
         elif row is not None:
             problems.add(path, f"no '{CD_KEY}' in the metrics file")
-    ranked = sorted(rows, key=lambda r: (r[CD_KEY], r["sample"]))
+    _identify(rows, pair_sources(manifest, pairs))
+    best, worst = best_and_worst(rows)
+    ids = ("sample", "pair", "partial_sha256", "berry")
     return {
         "method": _text(_manifest_view(manifest)["config"].get("method"), "?"),
         "folder": _relative(folder, root),
         "samples": len(rows),
+        "berries": len({r["berry"] or r["sample"] for r in rows}),
         CD_KEY: statistics([r[CD_KEY] for r in rows]),
         **{key: statistics([r[key] for r in rows if r[key] is not None]) for key in SCORE_KEYS},
-        "best": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[:RANKED]],
-        "worst": [{"sample": r["sample"], CD_KEY: r[CD_KEY]} for r in ranked[::-1][:RANKED]],
-        "per_sample": [{"sample": r["sample"], CD_KEY: r[CD_KEY], **{k: r.get(k) for k in SCORE_KEYS}} for r in rows],
+        "best": [{k: r[k] for k in (*ids, CD_KEY)} for r in best],
+        "worst": [{k: r[k] for k in (*ids, CD_KEY)} for r in worst],
+        "per_sample": [
+            {**{k: r[k] for k in ids}, CD_KEY: r[CD_KEY], **{k: r.get(k) for k in SCORE_KEYS}} for r in rows
+        ],
         "uncertainty": _uncertainty(rows),
     }
 
@@ -286,8 +359,9 @@ def qa_section(path: Path, root: Path, problems: Problems) -> dict | None:
     return {"file": _relative(path, root), "checked": len(records), "flagged": flagged}
 
 
-def assemble(results: str | Path) -> dict:
-    """Every section of the report of ``results`` as a JSON-ready dict (see the module docstring)."""
+def assemble(results: str | Path, pairs: Sequence[str | Path] = ()) -> dict:
+    """Every section of the report of ``results`` as a JSON-ready dict (see the module docstring);
+    completions' input pairs are looked for in ``pairs`` first, then where each stage read them."""
     root = Path(results)
     problems = Problems(root)
     report: dict = {
@@ -321,7 +395,9 @@ def assemble(results: str | Path) -> dict:
             if r.get("status") == "failed"
         ]
         if stage == "complete" and view["config"].get("input") != FRAMES_INPUT:  # frames carry no truth
-            report["completion"].append(completion_section(folder, manifest, root, problems))
+            report["completion"].append(
+                completion_section(folder, manifest, root, problems, tuple(Path(p) for p in pairs))
+            )
         elif stage == "plan-evaluate":
             report["planning"].append(planning_section(folder, manifest, root, problems))
         elif stage == "plan":
@@ -338,9 +414,33 @@ def assemble(results: str | Path) -> dict:
     return report
 
 
+def match_samples(now: list[dict], before: list[dict]) -> tuple[list[tuple[dict, dict]], list[dict], int]:
+    """Pair the samples of two completions by their input's content (``partial_sha256``), never by
+    name alone: the pairs, the samples ``not_compared`` (one name, different or unknown content:
+    each with its ``reason``), and how many are in one only (left out)."""
+    by_hash = {}
+    for row in before:
+        if row.get("partial_sha256"):
+            by_hash.setdefault(row["partial_sha256"], row)
+    pairs = [(row, by_hash[row["partial_sha256"]]) for row in now if row.get("partial_sha256") in by_hash]
+    matched = {id(r) for pair in pairs for r in pair}
+    before_names = {r["sample"]: r for r in before if id(r) not in matched}
+    not_compared = []
+    for row in now:
+        if id(row) in matched or row["sample"] not in before_names:
+            continue
+        other = before_names.pop(row["sample"])
+        known = row.get("partial_sha256") and other.get("partial_sha256")
+        reason = "another partial cloud under the same name" if known else "its input pair was not found in both"
+        not_compared.append({"sample": row["sample"], "reason": reason})
+    left_out = len(now) + len(before) - 2 * len(pairs) - 2 * len(not_compared)
+    return pairs, not_compared, left_out
+
+
 def compare(current: dict, baseline: dict) -> dict:
     """Differences (current - baseline) of the completion metrics per method, over the samples
-    both have (``shared_samples``; ``left_out`` counts those only one has), and of the planning
+    both have with the same input (``shared_samples``; ``not_compared`` lists each name both have
+    for different or unknown inputs; ``left_out`` counts those only one has), and of the planning
     ratios per condition, for the methods and conditions both reports have."""
 
     def by_method(report):
@@ -355,17 +455,15 @@ def compare(current: dict, baseline: dict) -> dict:
         if method not in base_methods:
             continue
         base = base_methods[method]
-        # Means over the samples both have: a method scored on other samples is no comparison.
-        now_rows = {r["sample"]: r for r in row["per_sample"]}
-        base_rows = {r["sample"]: r for r in base["per_sample"]}
-        shared = sorted(now_rows.keys() & base_rows.keys())
+        # Means over the same inputs in both: a method scored on other berries is no comparison.
+        shared, not_compared, left_out = match_samples(row["per_sample"], base["per_sample"])
         entry = {"method": method, "samples": row["samples"], "baseline_samples": base["samples"],
-                 "shared_samples": len(shared), "left_out": len(now_rows.keys() ^ base_rows.keys())}  # fmt: skip
+                 "shared_samples": len(shared), "not_compared": not_compared, "left_out": left_out}  # fmt: skip
         for key in (CD_KEY, *SCORE_KEYS):
-            pairs = [(now_rows[s].get(key), base_rows[s].get(key)) for s in shared]
-            pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
-            now = float(np.mean([a for a, _ in pairs])) if pairs else None
-            before = float(np.mean([b for _, b in pairs])) if pairs else None
+            values = [(a.get(key), b.get(key)) for a, b in shared]
+            values = [(a, b) for a, b in values if a is not None and b is not None]
+            now = float(np.mean([a for a, _ in values])) if values else None
+            before = float(np.mean([b for _, b in values])) if values else None
             entry[key] = {
                 "current": now,
                 "baseline": before,

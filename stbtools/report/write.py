@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Sequence
 from pathlib import Path
 
 from stbtools.batch import MANIFEST, folder_lock
@@ -28,17 +29,18 @@ def _values(report: dict) -> dict[str, dict[str, list[float]]]:
     }
 
 
-def _clouds(results: Path, section: dict, sample: str, pairs: dict[str, Path]) -> dict:
-    """Partial, completed and ground-truth clouds of one completed sample, as far as they are found."""
+def _clouds(results: Path, section: dict, entry: dict) -> dict:
+    """Partial, completed and ground-truth clouds of one completed sample, as far as they are found
+    (the pair where the report found it: ``--pairs``, else the folder the complete stage read)."""
     clouds = {}
-    completed = results / section["folder"] / f"{sample}.ply"
+    completed = results / section["folder"] / f"{entry['sample']}.ply"
     try:
         clouds["completed"] = read_cloud(completed).points
     except StbError:
         pass
-    if sample in pairs:
+    if entry["pair"] is not None:
         try:
-            pair = read_pair(pairs[sample])
+            pair = read_pair(entry["pair"])
         except StbError:  # the render goes without it; the file's fault is the completion stage's to report
             return clouds
         clouds["partial"] = pair.partial
@@ -50,21 +52,21 @@ def _clouds(results: Path, section: dict, sample: str, pairs: dict[str, Path]) -
 def _renders(results: Path, report: dict, figures: Path) -> None:
     """Render the best and worst samples of every method into ``figures/``; adds ``render`` (a
     path relative to the report) or ``render_missing`` (why not) to each ranked sample."""
-    pairs = {p.stem: p for p in sorted(results.rglob("*.npz"))}
     for section in report["completion"]:
         for rank, samples in (("best", section["best"]), ("worst", section["worst"])):
             for entry in samples:
                 entry["render"] = entry["render_missing"] = None
-                clouds = _clouds(results, section, entry["sample"], pairs)
+                clouds = _clouds(results, section, entry)
                 if not clouds:
                     entry["render_missing"] = "no completed cloud or pair file found"
                     continue
                 if "partial" not in clouds:
                     entry["render_missing"] = (
-                        f"no pair file {entry['sample']}.npz under the results (partial and ground truth not shown)"
+                        f"no pair file {entry['sample']}.npz where the complete stage read it, nor in --pairs "
+                        "(partial and ground truth not shown)"
                     )
                 name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{section['method']}_{entry['sample']}") + ".png"
-                title = f"{section['method']}, {rank}: {entry['sample']}, CD-L1 {entry[CD_KEY]:.2f} mm"
+                title = f"{entry['sample']} · {section['method']} ({rank}) · CD-L1 {entry[CD_KEY]:.2f} mm"
                 render_sample(figures / name, title, clouds)
                 entry["render"] = f"figures/{name}"
 
@@ -119,11 +121,16 @@ def environment(markdown: bool = False):
 
 
 def write_report(
-    results: str | Path, out: str | Path, baseline: str | Path | None = None, overwrite: bool = False
+    results: str | Path,
+    out: str | Path,
+    baseline: str | Path | None = None,
+    overwrite: bool = False,
+    pairs: Sequence[str | Path] = (),
 ) -> dict:
-    """Assemble the report of ``results`` (compared with ``baseline`` if given) and write it to
-    ``out``; returns the dict written to ``report.json``. A results folder with missing or corrupt
-    parts still gives a report, listing them under ``missing``."""
+    """Assemble the report of ``results`` (compared with ``baseline`` if given; completions' input
+    pairs looked for in ``pairs`` first, then where each stage read them) and write it to ``out``;
+    returns the dict written to ``report.json``. A results folder with missing or corrupt parts
+    still gives a report, listing them under ``missing``."""
     results, out = Path(results), Path(out)
     if not results.is_dir():
         raise InputError("results folder not found", results)
@@ -134,7 +141,10 @@ def write_report(
     if holds(results, out):
         raise OutputConflictError("the report folder must not be inside the results folder", out)
     require("jinja2", "report")  # before any work
-    report = assemble(results)
+    for folder in pairs:
+        if not Path(folder).exists():
+            raise InputError("pairs folder not found", folder)
+    report = assemble(results, pairs)
     if not report["provenance"]:
         raise InputError(f"no {MANIFEST} anywhere below: not a folder of stbtools results", results)
     report["baseline"] = None
@@ -143,7 +153,7 @@ def write_report(
     if baseline is not None:
         if not Path(baseline).is_dir():
             raise InputError("baseline results folder not found", baseline)
-        base = assemble(baseline)
+        base = assemble(baseline)  # its own pairs: --pairs would make every same-named sample match
         report["baseline"] = compare(report, base)
         report["baseline"]["missing"] = base["missing"]
     with folder_lock(out):  # two reports into one folder: the second is refused
