@@ -4,6 +4,8 @@ empty, and comparisons that say what they compared."""
 from __future__ import annotations
 
 import json
+import re
+import shlex
 from collections import Counter
 from pathlib import Path
 
@@ -88,9 +90,10 @@ def test_a_summary_ends_with_where_to_look_next(tmp_path):
     pairs = _pairs(tmp_path / "pairs", ["a", "b"])
     completed = stb("complete", pairs, tmp_path / "done", "--method", "none")
     assert completed.exit_code == 0, completed.output
-    assert "next: stbtools view INPUT PICTURES --completed" in " ".join(completed.stdout.split())
+    hint = f"next: stbtools view {pairs} {tmp_path / 'done'}-pictures --completed {tmp_path / 'done'}"
+    assert hint in " ".join(completed.stdout.split())
     exported = stb("dataset", "export", pairs, tmp_path / "exported")
-    assert exported.stdout.rstrip().splitlines()[-1].startswith("next: train on")
+    assert exported.stdout.rstrip().splitlines()[-1] == f"next: stbtools dataset stats {pairs} for what is in it"
 
 
 def test_a_baseline_is_compared_on_the_samples_both_have(tmp_path):
@@ -145,3 +148,80 @@ def test_view_colours_by_sigma_only_where_the_completion_has_one(tmp_path):
     shown = stb("view", pairs, tmp_path / "sigma", "--completed", tmp_path / "sure", "--colour", "sigma")
     assert shown.exit_code == 0, shown.output
     assert (tmp_path / "sigma" / "a.png").stat().st_size > 10_000
+
+
+def _hints(output: str) -> list[list[str]]:
+    """The stbtools commands of the `next:` line, as arguments (each ends at its "to ..." words)."""
+    line = next(line for line in output.splitlines() if line.startswith("next: "))
+    commands = re.findall(r"stbtools (.+?)(?= to | for |, or |$)", line.removeprefix("next: "))
+    return [shlex.split(command) for command in commands]
+
+
+@pytest.mark.slow
+def test_every_next_hint_is_a_command_that_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    made = stb("synth", "scenes", "d", "--count", "1")
+    assert made.exit_code == 0, made.output
+    ran = stb("run", "d/frames", "r")
+    assert ran.exit_code == 0, ran.output
+    frames = len(list(Path("d/frames/rgb").iterdir()))
+    assert f"frames: {frames} done" in ran.stdout and f"of {frames} frame" in ran.stdout
+    completed = stb("complete", "d/pairs/train", "c", "--method", "ellipsoid")
+    segmented = stb("complete", "r/segmented", "s", "--method", "ellipsoid")
+    hints = [args for result in (ran, completed, segmented) for args in _hints(result.stdout)]
+    assert {args[0] for args in hints} == {"report", "view"} and len(hints) == 5
+    for args in hints:
+        result = stb(*args)
+        assert result.exit_code == 0, f"{args}\n{result.output}"
+        assert "error:" not in result.output
+    assert Path("r-pictures").is_dir() and (Path("c-pictures") / "index.html").is_file()
+
+
+def test_reasons_of_one_kind_show_the_range_of_their_numbers():
+    from stbtools.cli.segment import reason_kinds
+
+    reasons = ["score 0.31 below 0.5", "flat: 0.041 of its widest", "score 0.2 below 0.5", "score 0.4 below 0.5"]
+    assert reason_kinds(reasons) == [(3, "score 0.2 to 0.4 below 0.5"), (1, "flat: 0.041 of its widest")]
+
+
+def test_a_run_counts_frames_and_rates_carry_their_counts():
+    from stbtools.batch import Outcome
+    from stbtools.cli.common import counted, rate
+    from stbtools.cli.run import per_frame
+
+    steps = [Outcome("f0", "done"), Outcome("f1", "skipped"), Outcome("f0", "done"), Outcome("f1", "failed", (), "no")]
+    steps += [Outcome("f2", "skipped"), Outcome("f2", "skipped")]
+    assert per_frame(steps) == [Outcome("f0", "done"), Outcome("f1", "failed", (), "no"), Outcome("f2", "skipped")]
+    assert rate(12, 25) == "12/25 (48 %)" and rate(0, 0) == "0/0"
+    assert counted(1, "success", "successes") == "1 success" and counted(2, "detection") == "2 detections"
+
+
+@pytest.mark.slow
+def test_evaluate_says_why_a_condition_is_left_out_and_prints_json(tmp_path):
+    assert stb("synth", "clusters", tmp_path / "c", "--count", "1", "--seed", "1").exit_code == 0
+    config = tmp_path / "c.toml"
+    config.write_text('[complete]\nmethod = "template"\n')
+    result = stb("evaluate", tmp_path / "c", tmp_path / "e", "--config", config, "--json")
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert set(doc["conditions"]) == {"partial", "partial_centred", "completed", "oracle"}
+    assert "completed_sigma left out: the completion method template gives no per-point sigma" in result.stderr
+    row = doc["conditions"]["oracle"]
+    assert f"planned (rho_a) {row['attempts']}/{row['detections']} (" in " ".join(result.stderr.split())
+
+
+def test_a_view_is_titled_with_sample_method_and_cd_and_has_a_fixed_legend(tmp_path):
+    from stbtools.report import plots
+
+    pairs = _pairs(tmp_path / "pairs", ["a", "b"])
+    assert stb("complete", pairs, tmp_path / "done", "--method", "ellipsoid").exit_code == 0
+    result = stb("view", pairs, tmp_path / "pictures", "--completed", tmp_path / "done")
+    assert result.exit_code == 0, result.output
+    cd = json.loads((tmp_path / "done" / "b.metrics.json").read_text())["cd_l1_mm"]
+    figure = plots._FIGURES[1.0]  # the figure the last picture (b) was drawn in
+    assert figure.title.get_text() == f"b · ellipsoid · CD-L1 {cd:.2f} mm"
+    legend = {t.get_text(): h.get_color() for t, h in zip(figure.legend.get_texts(), figure.legend.legend_handles)}
+    assert legend == {"partial": plots.COLOURS["partial"], "completed (colour: bar at right)": plots.COMPLETED_LEGEND,
+                      "ground truth": plots.COLOURS["ground truth"]}  # fmt: skip
+    index = (tmp_path / "pictures" / "index.html").read_text()
+    assert index.count("<img ") == 2 and 'href="a.png"' in index and "<h1>2 pictures</h1>" in index

@@ -44,7 +44,7 @@ def align(
         out_dir,
         "partials",
         lines,
-        next_step=f"stbtools annotate check {out_dir} QA to review the labels",
+        next_step=f"stbtools annotate check {out_dir} {out_dir}-qa to review the labels",
     )
 
 
@@ -98,5 +98,9 @@ def apply(
         f"{counts['reject']} rejected ({undecided} without a decision: {config.undecided})"
     )
     summarise(
-        result.outcomes, out_dir, "pairs", [line], next_step=f"stbtools annotate check {out_dir} QA to check them again"
+        result.outcomes,
+        out_dir,
+        "pairs",
+        [line],
+        next_step=f"stbtools annotate check {out_dir} {out_dir}-qa to check them again",
     )

@@ -41,7 +41,7 @@ def convert(
         out_dir,
         "frames",
         [f"{src}: {index.description}, format {index.format}", *index.notes],
-        next_step=f"stbtools run {out_dir} RESULTS (every stage), or stbtools segment {out_dir} OUT",
+        next_step=f"stbtools run {out_dir} {out_dir}-results (every stage)",
     )
 
 

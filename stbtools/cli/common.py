@@ -61,6 +61,16 @@ class OutputOptions:
 JSON_OPTION = typer.Option(False, "--json", help="Print the result as JSON on stdout (messages go to stderr).")
 
 
+def counted(count: int, thing: str, plural: str = "") -> str:
+    """``1 success``, ``2 successes``: a count with its noun in the right number."""
+    return f"{count} {thing if count == 1 else plural or thing + 's'}"
+
+
+def rate(part: int, whole: int) -> str:
+    """A share with its counts, ``12/25 (48 %)``; ``0/0`` has no percentage."""
+    return f"{part}/{whole} ({100 * part / whole:.0f} %)" if whole else f"{part}/{whole}"
+
+
 def print_json(doc: object) -> None:
     """Machine output: one JSON document on stdout."""
     print(json.dumps(doc, indent=2, sort_keys=True))

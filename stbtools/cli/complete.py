@@ -7,11 +7,12 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
+from stbtools.cli.common import JSON_OPTION, OutputOptions, print_json, reports_errors, run_stage, summarise, typer_app
 from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
 from stbtools.config import cli_options
-from stbtools.io.documents import METRICS_FILE
+from stbtools.io.documents import METRICS_FILE, as_json_value
+from stbtools.io.manifest import MANIFEST, read_manifest
 
 app = typer_app("Complete partial berry clouds.")
 
@@ -32,6 +33,7 @@ def complete(
         help="Output folder: <stem>.ply per partial and metrics.json, "
         "or <frame>/scene.json per frame of a segment output.",
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -58,10 +60,17 @@ def complete(
                 f"uncertainty ({config.uncertainty_method()}): points within the 50/80/95 % bounds {shares} %"
                 + (f"; Spearman of sigma and CD-L1 across berries {rho:.2f}" if rho is not None else "")
             )
-    summarise(
-        outcomes,
-        out_dir,
-        "partials",
-        lines,
-        next_step=f"stbtools view INPUT PICTURES --completed {out_dir} to see the errors, stbtools report RESULTS REPORT to compare methods",
-    )
+    if as_json:
+        print_json({"outcomes": as_json_value(outcomes), "metrics": as_json_value(metrics)})
+    summarise(outcomes, out_dir, "partials", lines, next_step=_next_step(input_dir, out_dir, outcomes), quiet=as_json)
+
+
+def _next_step(input_dir: Path, out_dir: Path, outcomes) -> str:
+    """A command that draws what was completed: a frame's berries for a segment output (each
+    frame is a folder of its own), the partials with their completions otherwise."""
+    if not (input_dir / MANIFEST).is_file() or read_manifest(input_dir / MANIFEST).stage != "segment":
+        return f"stbtools view {input_dir} {out_dir}-pictures --completed {out_dir} to see the errors, stbtools report {out_dir} {out_dir}-report"
+    frame = next((o.sample for o in outcomes if o.status != "failed"), None)
+    if frame is None:
+        return f"stbtools report {out_dir} {out_dir}-report"
+    return f"stbtools view {input_dir / frame} {out_dir}-pictures/{frame} --completed {out_dir / frame} to see the berries of frame {frame}"

@@ -103,5 +103,5 @@ def export_command(
         out_dir,
         "pairs",
         [", ".join(f"{s} {len(split.get(s, []))}" for s in SPLITS) + f" ({config.layout})"],
-        next_step=f"train on {out_dir}; stbtools dataset stats {folder} for what is in it",
+        next_step=f"stbtools dataset stats {folder} for what is in it",
     )

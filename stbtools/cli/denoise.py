@@ -30,5 +30,5 @@ def denoise(
         outcomes,
         out,
         "frames",
-        next_step=f"open {out}/<frame>.ply, or stbtools segment FRAMES OUT for per-berry clouds",
+        next_step=f"stbtools segment {frames} {out}-segmented for per-berry clouds",
     )

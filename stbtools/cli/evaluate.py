@@ -8,8 +8,19 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    counted,
+    print_json,
+    rate,
+    reports_errors,
+    run_stage,
+    summarise,
+    typer_app,
+)
 from stbtools.config import cli_options
+from stbtools.io.documents import as_json_value
 from stbtools.pipeline import read_config
 from stbtools.plan.evaluate import EvaluateConfig, evaluate_folder
 
@@ -33,6 +44,7 @@ def evaluate(
         help="The TOML file of `stbtools run` ([segment], [complete], [plan]): the scenes are perceived, "
         "completed and planned as run does with it; missing keys take the published defaults.",
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -48,8 +60,18 @@ def evaluate(
     for condition, row in result.summary.conditions.items():
         causes = ", ".join(f"{k} {v}" for k, v in row.failures.items() if v)
         lines.append(
-            f"{condition}: {row.detections} detections ({row.reachable} reachable), {row.attempts} attempts, "
-            f"{row.successes} successes, {row.hits} berry hits, {row.leaf_stem_contacts} leaf/stem contacts; "
-            f"rho_a {row.rho_a}, rho_s {row.rho_s}, rho_h {row.rho_h}; failures: {causes or 'none'}"
+            f"{condition}: {counted(row.detections, 'detection')} ({row.reachable} reachable); "
+            f"planned (rho_a) {rate(row.attempts, row.detections)}, grasped (rho_s) {rate(row.successes, row.detections)}, "
+            f"berry hit (rho_h) {rate(row.hits, row.attempts)} of the attempts; "
+            f"{counted(row.leaf_stem_contacts, 'leaf/stem contact')}; failures: {causes or 'none'}"
         )
-    summarise(result.outcomes, out, "scenes", lines)
+    if config.conditions == "auto" and "completed_sigma" not in config.condition_names:
+        why = (
+            "completions from --completed carry no promise of sigma (name it in --conditions to have it)"
+            if config.completed
+            else f"the completion method {config.complete.method} gives no per-point sigma (learned does)"
+        )
+        lines.append(f"completed_sigma left out: {why}")
+    if as_json:
+        print_json(as_json_value(result.summary))
+    summarise(result.outcomes, out, "scenes", lines, next_step=f"stbtools report {out} {out}-report", quiet=as_json)

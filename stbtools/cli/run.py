@@ -6,9 +6,19 @@ from pathlib import Path
 
 import typer
 
-from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
+from stbtools.batch import ExecutionConfig, Outcome
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    counted,
+    print_json,
+    reports_errors,
+    run_stage,
+    summarise,
+    typer_app,
+)
 from stbtools.config import cli_options
+from stbtools.io.documents import as_json_value
 from stbtools.pipeline import config_toml, read_config, run_folder
 
 app = typer_app("The whole method on captured frames.")
@@ -42,6 +52,7 @@ def run(
         is_eager=True,
         help="Print the default config, every field documented, and exit.",
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -50,13 +61,37 @@ def run(
     pipeline = read_config(config)
     result = run_stage("run", run_folder, frames, out_dir, pipeline, execution, options)
     summary = result.summary
+    if as_json:
+        print_json(as_json_value(summary))
+    hint = f"stbtools report {out_dir} {out_dir}-report"
+    if summary.per_frame:
+        frame = summary.per_frame[0].frame
+        hint += (
+            f", or stbtools view {out_dir}/segmented/{frame} {out_dir}-pictures/{frame} "
+            f"--completed {out_dir}/completed/{frame} to see the berries of frame {frame}"
+        )
     summarise(
-        result.outcomes,
+        per_frame(result.outcomes),
         out_dir,
-        "samples",
+        "frames",
         [
-            f"{len(summary.per_frame)} frames, {summary.planned} with a grasp trajectory",
+            f"{summary.planned} of {counted(len(summary.per_frame), 'frame')} with a grasp trajectory",
             f"masks: {summary.masks}; completion: {summary.method}",
         ],
-        next_step=f"stbtools report {out_dir} REPORT, or stbtools view on {out_dir}/<frame>/ to see the berries",
+        next_step=hint,
+        quiet=as_json,
     )
+
+
+def per_frame(outcomes: list[Outcome]) -> list[Outcome]:
+    """One outcome per frame from those of its stages (segment, complete, plan): failed with the
+    first stage's reason if one failed, else done if one ran, else resumed."""
+    stages: dict[str, list[Outcome]] = {}
+    for outcome in outcomes:
+        stages.setdefault(outcome.sample, []).append(outcome)
+    frames = []
+    for frame, steps in stages.items():
+        failed = next((o for o in steps if o.status == "failed"), None)
+        status = "done" if any(o.status == "done" for o in steps) else "skipped"
+        frames.append(failed or Outcome(frame, status))
+    return frames

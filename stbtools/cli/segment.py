@@ -39,9 +39,9 @@ def segment(
         "frames",
         berry_lines(out, outcomes),
         next_step=(
-            f"stbtools complete {out} COMPLETED (berries completed beside each frame), or stbtools run for every stage"
+            f"stbtools complete {out} {out}-completed (berries completed beside each frame)"
             if depth
-            else f"open {out}/<image>/overlay.png; masks.png holds the instance ids (no depth, so no clouds)"
+            else f"open the overlay.png of each image in {out}; masks.png holds the instance ids (no depth, so no clouds)"
         ),
     )
 
@@ -50,22 +50,43 @@ def berry_lines(out: Path, outcomes) -> list[str]:
     """What the frames hold: berries kept by label, frames without a berry, the detections dropped
     by reason, and the mask source."""
     kept: Counter[str] = Counter()
-    reasons: Counter[str] = Counter()
+    dropped: list[str] = []
     empty = 0
     for outcome in outcomes:
         if outcome.status != "failed":
             index = read_json(out / outcome.sample / "instances.json")
             kept.update(instance["label"] for instance in index["instances"])
             empty += not index["instances"]
-            # The reason's kind, without its numbers: "score 0.31 below 0.5" and "score 0.2 below 0.5" alike.
-            reasons.update(re.sub(r"\d+(\.\d+)?", "N", d["reason"]) for d in index["dropped"])
+            dropped += [d["reason"] for d in index["dropped"]]
     config = read_json(out / "manifest.json")["config"]
     lines = [
         f"{kept['ripe']} ripe and {kept['unripe']} unripe berries kept"
         + (f"; {empty} frame{'s' if empty != 1 else ''} without a berry" if empty else ""),
         f"masks: {config['masks']}" + ("" if config.get("depth", True) else "; no depth: 2-D masks only"),
     ]
-    if reasons:
-        lines.append(f"{sum(reasons.values())} detections dropped (instances.json says why):")
-        lines += [f"  {count} x {reason}" for reason, count in reasons.most_common()]
+    if dropped:
+        lines.append(f"{len(dropped)} detections dropped (instances.json says why):")
+        lines += [f"  {count} x {reason}" for count, reason in reason_kinds(dropped)]
     return lines
+
+
+NUMBER = re.compile(r"\d+(?:\.\d+)?")
+
+
+def reason_kinds(reasons: list[str]) -> list[tuple[int, str]]:
+    """Reasons of one kind (the same words, other numbers: "score 0.31 below 0.5", "score 0.2 below
+    0.5") counted as one, each number that varies shown as its range ("score 0.2 to 0.31 below
+    0.5"); the most frequent first."""
+    kinds: dict[str, list[list[str]]] = {}
+    for reason in reasons:
+        kinds.setdefault(NUMBER.sub("\0", reason), []).append(NUMBER.findall(reason))
+    shown = []
+    for words, numbers in kinds.items():
+        ranges = []
+        for values in zip(*numbers):
+            low, high = min(values, key=float), max(values, key=float)
+            ranges.append(low if float(low) == float(high) else f"{low} to {high}")
+        parts = words.split("\0")
+        text = parts[0] + "".join(r + p for r, p in zip(ranges, parts[1:]))
+        shown.append((len(numbers), text))
+    return sorted(shown, key=lambda kind: -kind[0])

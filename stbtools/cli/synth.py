@@ -72,7 +72,7 @@ def partials(
     """Exact-truth completion pairs: a template at known poses seen by the simulated D435i behind a leaf."""
     config, run, options = configs
     outcomes = run_stage("synth partials", partials_folder, None, out_dir, config, run, options)
-    summarise(outcomes, out_dir, "pairs", next_step=f"stbtools complete {out_dir} OUT")
+    summarise(outcomes, out_dir, "pairs", next_step=f"stbtools complete {out_dir} {out_dir}-completed")
 
 
 @app.command()

@@ -29,4 +29,4 @@ def view(
     to the truth (colour bar in mm), from the camera, the side and above."""
     config, run, options = configs
     outcomes = run_stage("view", view_folder, input, out, config, run, options)
-    summarise(outcomes, out, "pictures", next_step=f"open {out}/<stem>.png")
+    summarise(outcomes, out, "pictures", next_step=f"open {out / 'index.html'}")

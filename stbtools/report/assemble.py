@@ -418,7 +418,7 @@ def match_samples(now: list[dict], before: list[dict]) -> tuple[list[tuple[dict,
     """Pair the samples of two completions by their input's content (``partial_sha256``), never by
     name alone: the pairs, the samples ``not_compared`` (one name, different or unknown content:
     each with its ``reason``), and how many are in one only (left out)."""
-    by_hash = {}
+    by_hash: dict[str, dict] = {}
     for row in before:
         if row.get("partial_sha256"):
             by_hash.setdefault(row["partial_sha256"], row)
@@ -460,8 +460,7 @@ def compare(current: dict, baseline: dict) -> dict:
         entry = {"method": method, "samples": row["samples"], "baseline_samples": base["samples"],
                  "shared_samples": len(shared), "not_compared": not_compared, "left_out": left_out}  # fmt: skip
         for key in (CD_KEY, *SCORE_KEYS):
-            values = [(a.get(key), b.get(key)) for a, b in shared]
-            values = [(a, b) for a, b in values if a is not None and b is not None]
+            values = [(a[key], b[key]) for a, b in shared if a.get(key) is not None and b.get(key) is not None]
             now = float(np.mean([a for a, _ in values])) if values else None
             before = float(np.mean([b for _, b in values])) if values else None
             entry[key] = {
