@@ -502,12 +502,17 @@ def _shape(mask: np.ndarray) -> tuple[float, float]:
     return solidity, max(a, b) / max(min(a, b), 1.0)
 
 
-_LABEL_RGB = {"ripe": (230, 40, 40), "unripe": (40, 200, 40)}
+# Each label's colour contrasts with the berry it covers: cyan on a red (ripe) berry, magenta on a
+# green (unripe) one, blue on anything else.
+_LABEL_RGB = {"ripe": (0, 230, 255), "unripe": (255, 0, 200)}
+_OTHER_RGB = (40, 90, 255)
+_FILL = 0.45  # share of the label colour in a mask's pixels
 
 
 def draw_instances(rgb: np.ndarray, instances: Sequence[Instance]) -> np.ndarray:
-    """Review overlay: each mask tinted and outlined in its label's colour (red ripe, green
-    unripe, yellow anything else), with "id label" written beside it.
+    """Review overlay: each mask filled semi-transparent and outlined in a colour that contrasts
+    with its label's berry (cyan ripe, magenta unripe, blue anything else), with "id label" in
+    white on a dark box at its top left, kept inside the image and clear of the other labels.
 
     Parameters
     ----------
@@ -527,24 +532,41 @@ def draw_instances(rgb: np.ndarray, instances: Sequence[Instance]) -> np.ndarray
         If an instance has no mask (a berry found in a cloud).
     """
     out = rgb.copy()
-    thickness = max(1, round(min(rgb.shape[:2]) / 480))  # 1 px at 480 rows, 2 px at 720 and more
+    height, width = rgb.shape[:2]
+    scale = max(1.0, min(height, width) / 480)  # 2 px lines and a 0.5 font at 480 rows, more above
+    thickness, font_scale = max(2, round(2 * scale)), 0.5 * scale
+    placed: list[tuple[int, int, int, int]] = []
     for inst in instances:
         if inst.mask is None:
             raise InputError(f"instance {inst.id} has no mask to draw")
-        colour = _LABEL_RGB.get(inst.label, (255, 220, 0))
-        out[inst.mask] = (0.6 * out[inst.mask] + 0.4 * np.array(colour)).astype(np.uint8)
+        colour = _LABEL_RGB.get(inst.label, _OTHER_RGB)
+        out[inst.mask] = ((1 - _FILL) * out[inst.mask] + _FILL * np.array(colour)).astype(np.uint8)
         mask = inst.mask.astype(np.uint8)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         cv2.drawContours(out, contours, -1, colour, thickness)
-        x, y, w, _ = cv2.boundingRect(mask)
-        cv2.putText(
-            out,
-            f"{inst.id} {inst.label}",
-            (x + w + 2, y + 10 * thickness),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.4 * thickness,
-            colour,
-            thickness,
-            cv2.LINE_AA,
-        )
+        text = f"{inst.id} {inst.label}"
+        (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, font_scale, max(1, thickness // 2))
+        x, y, _, mask_h = cv2.boundingRect(mask)
+        box_h = h + base + 4
+        above = y - box_h - 1  # above the berry where there is room, else below it
+        box = _label_box(x, above if above >= 0 else y + mask_h + 1, w + 6, box_h, width, height, placed)
+        placed.append(box)
+        x0, y0, bw, bh = box
+        cv2.rectangle(out, (x0, y0), (x0 + bw - 1, y0 + bh - 1), (20, 20, 20), cv2.FILLED)
+        cv2.rectangle(out, (x0, y0), (x0 + bw - 1, y0 + bh - 1), colour, 1)
+        cv2.putText(out, text, (x0 + 3, y0 + h + 2), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (255, 255, 255),
+                    max(1, thickness // 2), cv2.LINE_AA)  # fmt: skip
     return out
+
+
+def _label_box(x: int, y: int, w: int, h: int, width: int, height: int, placed: list) -> tuple[int, int, int, int]:
+    """A label's box near (x, y) inside the image, moved down past the boxes already placed."""
+    x, y = min(max(0, x), max(0, width - w)), min(max(0, y), max(0, height - h))
+    for _ in range(len(placed) + 1):
+        hit = next((b for b in placed if x < b[0] + b[2] and b[0] < x + w and y < b[1] + b[3] and b[1] < y + h), None)
+        if hit is None:
+            break
+        y = hit[1] + hit[3] + 1
+        if y + h > height:  # no room below: above the box it met
+            y = max(0, hit[1] - h - 1)
+    return x, y, w, h

@@ -290,18 +290,26 @@ def test_recall_on_synthetic_frames_with_depth():
     assert found["ripe"] >= 39 and found["unripe"] >= 28, found
 
 
-def test_overlay_tints_outlines_and_labels_each_instance():
+def test_overlay_fills_in_contrasting_colours_and_keeps_labels_inside_and_apart():
     grey = np.full((120, 200, 3), 128, np.uint8)
-    masks = [_ellipse((200, 120), (40, 60), (12, 15)), _ellipse((200, 120), (120, 60), (12, 15))]
+    # Two berries side by side at the top edge: their labels would leave the image and overlap.
+    masks = [_ellipse((200, 120), (30, 20), (15, 15)), _ellipse((200, 120), (50, 20), (15, 15))]
     instances = [Instance(1, "ripe", 0.9, masks[0], "ripe"), Instance(2, "unripe", 0.8, masks[1], "unripe")]
     overlay = draw_instances(grey, instances)
     assert overlay.shape == grey.shape and overlay.dtype == np.uint8
     assert (grey == 128).all()  # the input is not drawn on
-    red, green = overlay[masks[0]].astype(int), overlay[masks[1]].astype(int)
-    assert np.median(red[:, 0] - red[:, 1]) > 50 and np.median(green[:, 1] - green[:, 0]) > 50
-    label_area = np.zeros(grey.shape[:2], bool)
-    label_area[:, 56:100] = True  # right of the first berry, where its "1 ripe" is written
-    assert (overlay[label_area & ~masks[0]] != 128).any()
+    # White text on dark boxes: the neutral pixels that are not the grey of the image.
+    spread = overlay.astype(int).max(axis=2) - overlay.astype(int).min(axis=2)
+    labels = (spread < 8) & (overlay[..., 0] != 128)
+    ripe, unripe = overlay[masks[0] & ~labels].astype(int), overlay[masks[1] & ~labels].astype(int)
+    assert np.median(ripe[:, 2] - ripe[:, 0]) > 50  # cyan on a red berry: blue over red
+    assert np.median(unripe[:, 0] - unripe[:, 1]) > 50  # magenta on a green berry: red over green
+    # Two label boxes, apart (two connected pieces) and whole inside the image (each as wide as
+    # its text: the box of "2 unripe" wider than that of "1 ripe").
+    count, pieces, stats, _ = cv2.connectedComponentsWithStats(labels.astype(np.uint8))
+    assert count == 3, count
+    widths = sorted(stats[1:, cv2.CC_STAT_WIDTH])
+    assert 25 < widths[0] < widths[1] < 100
     np.testing.assert_array_equal(draw_instances(grey, []), grey)
 
 
