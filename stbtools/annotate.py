@@ -40,7 +40,7 @@ from stbtools.io.documents import (
 from stbtools.io.paths import input_files
 from stbtools.io.poses import pose_file, read_pose
 from stbtools.metrics import nearest_distances
-from stbtools.review import REVIEW_PAGE, refit, write_review_page
+from stbtools.review import REVIEW_PAGE, pose_change, refit, write_review_page
 from stbtools.stage import StageRun
 
 QA_FILES = (QA_FILE, "qa.html", REVIEW_PAGE)
@@ -345,8 +345,7 @@ def check_folder(
         record = QARecord(sample=sample.id, input=path.name, **check_pair(pair, config, template, path))
         if pair.complete is not None:  # the pose the review page offers beside the label's
             fitted = refit(pair, path)
-            centre = pair.complete.mean(axis=0)  # how far the fit moves the berry's centre
-            shift = 1e3 * float(np.linalg.norm(transform_points(fitted, centre[None])[0] - centre))
+            shift = 1e3 * pose_change(fitted, pair.complete.mean(axis=0))[0]  # how far the fit moves the centre
             record = replace(record, fitted_transform=np.round(fitted, 9).tolist(), fitted_shift_mm=shift)
         written = []
         if record.flagged and pair.complete is not None:  # check_pair refused a pair without it

@@ -3,18 +3,23 @@
 
 The page (``OUT/review.html``) is one self-contained HTML file (plotly.js inside it, nothing fetched
 from a network). For each sample it lists the flags and their numbers; the 3-D view (rotate, zoom)
-shows the partial, the template at the label's pose and at the fitted pose (the label refined
-against the partial by trimmed ICP). The reviewer marks each sample *accept*, *reject* or *fitted*
-(use the fitted pose) and exports the decisions as ``decisions.json``::
+shows the partial, the template at the label's pose, at the fitted pose (the label refined
+against the partial by trimmed ICP) and at the pose being edited. The reviewer marks each sample
+*accept*, *reject*, *fitted* (use the fitted pose) or *edited* (the pose set by hand on the page)
+and exports the decisions as ``decisions.json`` (served by :mod:`stbtools.review_server`, the page
+saves them there itself)::
 
     {"tool": "stbtools", "kind": "label-decisions",
-     "decisions": [{"sample": "p1", "decision": "fitted", "fitted_transform": [[...4x4...]]}, ...]}
+     "decisions": [{"sample": "p1", "decision": "fitted", "fitted_transform": [[...4x4...]]},
+                   {"sample": "p2", "decision": "edited", "transform": [[...4x4...]]}, ...]}
 
-``fitted_transform`` maps the label's ground truth onto the fitted one (camera frame, metres).
+``fitted_transform`` maps the label's ground truth onto the fitted one (camera frame, metres);
+``transform`` is the edited pose itself, the pair's new ``transform_gt``.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +34,15 @@ from stbtools.errors import InputError
 from stbtools.geometry import transform_points
 from stbtools.io.atomic import write_bytes
 from stbtools.io.clouds import CompletionPair, read_partial, write_pair
-from stbtools.io.documents import CHANGES_FILE, Change, Changes, QARecord, read_decisions, write_changes
+from stbtools.io.documents import (
+    CHANGES_FILE,
+    Change,
+    Changes,
+    Decision,
+    QARecord,
+    read_decisions,
+    write_changes,
+)
 from stbtools.io.paths import input_files
 from stbtools.optional import require
 from stbtools.stage import StageRun
@@ -51,6 +64,22 @@ def refit(pair: CompletionPair, source: str | Path | None = None) -> np.ndarray:
     return fitted @ np.linalg.inv(start)
 
 
+def pose_change(correction: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
+    """How far a (4, 4) ``correction`` (camera frame, metres) moves a label whose ground truth is
+    centred at ``centre`` ((3,) metres): the shift of that centre (metres) and the angle of the
+    turn (radians). The one "moved" of the review page, ``qa.json`` and ``changes.json``."""
+    correction = np.asarray(correction, np.float64)
+    shift = float(np.linalg.norm(correction[:3, :3] @ centre + correction[:3, 3] - centre))
+    cos = (np.trace(correction[:3, :3]) - 1.0) / 2.0
+    return shift, float(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def review_key(qa_dir: Path) -> str:
+    """The name under which the page autosaves in the browser: the QA folder's absolute path,
+    hashed, so that two QA folders never share decisions."""
+    return "stbtools-review:" + hashlib.sha256(str(qa_dir.resolve()).encode()).hexdigest()[:16]
+
+
 def write_review_page(path: Path, records: list[QARecord], pairs: dict[str, CompletionPair]) -> None:
     """The review page of ``records`` (``annotate check``'s, with ``fitted_transform``) and
     their ``pairs`` by sample (see the module docstring)."""
@@ -61,17 +90,22 @@ def write_review_page(path: Path, records: list[QARecord], pairs: dict[str, Comp
     for record in sorted(records, key=lambda r: not r.flagged):  # flagged first, as on qa.html
         pair = pairs.get(record.sample)
         entry: dict = {key: getattr(record, key) for key in ("sample", "flagged", "reasons", "partial_to_gt_mean_m",
-                                                  "near_fraction", "free_space_violation", "fitted_shift_mm")}  # fmt: skip
+                                                  "near_fraction", "free_space_violation")}  # fmt: skip
         if pair is not None and pair.complete is not None and record.fitted_transform is not None:
             centre = pair.complete.mean(axis=0)
-            fitted = transform_points(np.asarray(record.fitted_transform), pair.complete)
-            entry["clouds"] = {name: np.round(1e3 * (cloud - centre), 1).tolist()
-                               for name, cloud in (("partial", pair.partial), ("label", pair.complete),
-                                                   ("fitted", fitted))}  # fmt: skip
+            # Points centred on the label in mm, to 0.01 mm: the page's distances match the library's.
+            entry["clouds"] = {name: np.round(1e3 * (cloud - centre), 2).tolist()
+                               for name, cloud in (("partial", pair.partial), ("label", pair.complete))}  # fmt: skip
+            entry["centre"] = centre.tolist()
             entry["fitted_transform"] = record.fitted_transform
+            shift, turn = pose_change(np.asarray(record.fitted_transform), centre)
+            entry["fit_moved"] = [1e3 * shift, float(np.degrees(turn))]
+            entry["transform"] = None if pair.transform is None else pair.transform.tolist()
         samples.append(entry)
     page = (
-        environment().get_template("review3d.html.j2").render(samples=samples, plotly_js=plotly.offline.get_plotlyjs())
+        environment()
+        .get_template("review3d.html.j2")
+        .render(samples=samples, key=review_key(path.parent), plotly_js=plotly.offline.get_plotlyjs())
     )
     write_bytes(path, page.encode())
 
@@ -98,8 +132,10 @@ def apply_folder(
     on_outcome: Callable[[Outcome], None] | None = None,
 ) -> StageRun[Changes]:
     """Write the pairs of ``src`` as the reviewer decided: *accept* copies a pair, *fitted* moves
-    its ground truth to the fitted pose (``transform_gt`` with it), *reject* leaves it out.
-    ``OUT/changes.json`` logs each sample's decision and how far its ground truth moved (mm)."""
+    its ground truth to the fitted pose (``transform_gt`` with it), *edited* writes the reviewer's
+    ``transform`` as ``transform_gt`` exactly and moves the ground truth with it, *reject* leaves
+    it out. ``OUT/changes.json`` logs each sample's decision and how far its ground truth moved
+    (:func:`pose_change`)."""
     decisions_file = Path(config.decisions)
     decisions = {d.sample: d for d in read_decisions(decisions_file).decisions}
     files = input_files(src, (".npz",), "completion pairs (.npz)")
@@ -114,9 +150,12 @@ def apply_folder(
         if decision_of(sample.id) == "reject":
             return []
         pair = read_partial(sample.inputs[0])
-        if decision_of(sample.id) == "fitted" and pair.complete is not None:
-            correction = np.asarray(decisions[sample.id].fitted_transform, np.float64)
-            moved = pair.transform if pair.transform is None else correction @ pair.transform
+        correction = _correction(decisions.get(sample.id), pair, sample.inputs[0])
+        if correction is not None and pair.complete is not None:
+            edited = decisions[sample.id].transform
+            moved: np.ndarray | None = pair.transform if pair.transform is None else correction @ pair.transform
+            if edited is not None:  # the reviewer's pose itself, not a product that rounds it
+                moved = np.asarray(edited, np.float64)
             pair = CompletionPair(pair.partial, transform_points(correction, pair.complete), moved)
         write_pair(output.root / f"{sample.id}.npz", pair)
         return [f"{sample.id}.npz"]
@@ -125,15 +164,29 @@ def apply_folder(
     paths = {p.stem: p for p in files}
     changes = []
     for outcome in outcomes:
-        decision, moved = decision_of(outcome.sample), None
-        if decision == "fitted" and outcome.status == "done":
-            before, after = (
-                read_partial(paths[outcome.sample]).complete,
-                read_partial(output.root / f"{outcome.sample}.npz").complete,
-            )
-            if before is not None and after is not None:
-                moved = round(1e3 * float(np.linalg.norm(after - before, axis=1).mean()), 3)
-        changes.append(Change(outcome.sample, decision, outcome.sample in decisions, moved))
+        decision, moved, turned = decision_of(outcome.sample), None, None
+        if decision in ("fitted", "edited") and outcome.status == "done":
+            before = read_partial(paths[outcome.sample])
+            correction = _correction(decisions[outcome.sample], before, paths[outcome.sample])
+            if correction is not None and before.complete is not None:
+                shift, turn = pose_change(correction, before.complete.mean(axis=0))
+                moved, turned = round(1e3 * shift, 3), round(float(np.degrees(turn)), 3)
+        changes.append(Change(outcome.sample, decision, outcome.sample in decisions, moved, turned))
     summary = Changes(str(decisions_file), changes)
     write_changes(output.root / CHANGES_FILE, summary)
     return StageRun(outcomes, summary)
+
+
+def _correction(decision: Decision | None, pair: CompletionPair, source: Path) -> np.ndarray | None:
+    """The (4, 4) correction a fitted or edited ``decision`` applies to ``pair``'s ground truth
+    (camera frame), None for the others; an edited one needs the label's ``transform_gt``."""
+    if decision is None or decision.decision not in ("fitted", "edited"):
+        return None
+    if decision.decision == "fitted":
+        return np.asarray(decision.fitted_transform, np.float64)
+    if pair.transform is None:
+        raise InputError("an edited pose needs the label's transform_gt, and this pair has none", source)
+    label = pair.transform
+    inverse = np.eye(4)
+    inverse[:3, :3], inverse[:3, 3] = label[:3, :3].T, -label[:3, :3].T @ label[:3, 3]
+    return np.asarray(decision.transform, np.float64) @ inverse

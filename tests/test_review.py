@@ -4,20 +4,27 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from test_annotate import labelled_pairs
+from test_annotate import TEMPLATE, labelled_pairs
 from typer.testing import CliRunner
 
+from stbtools.annotate import check_pair
 from stbtools.cli.main import app
 from stbtools.errors import InputError
 from stbtools.geometry import transform_points
-from stbtools.io.clouds import read_pair
+from stbtools.io.clouds import CompletionPair, read_pair, write_pair
 from stbtools.io.documents import read_decisions
+from stbtools.review import pose_change
+from stbtools.review_server import DECISIONS_FILE, ReviewServer
+from stbtools.synth.partials import hanging_pose, synthetic_partial
 
 runner = CliRunner()
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -46,55 +53,186 @@ def test_the_page_is_self_contained_and_escapes_sample_names(checked):
     assert all(name in page for name in kinds) and len(page) > 1_000_000
 
 
-def test_a_reviewer_decides_in_the_browser_and_apply_writes_the_decisions(checked, tmp_path):
-    playwright = pytest.importorskip(
-        "playwright.sync_api", reason="the playwright driver is installed by scripts/setup"
-    )
+def browser_page(driver, **options):
     if not Path(CHROMIUM).exists():
         pytest.skip("chromium is installed by scripts/setup (Debian's package)")
+    browser = driver.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
+    return browser, browser.new_page(viewport={"width": 1400, "height": 900}, **options)
+
+
+def sync_playwright():
+    return pytest.importorskip(
+        "playwright.sync_api", reason="the playwright driver is installed by scripts/setup"
+    ).sync_playwright()
+
+
+def correction_of(decision, before):
+    """The correction an edited decision applies to its pair's label (camera frame)."""
+    return np.asarray(decision.transform) @ np.linalg.inv(before.transform)
+
+
+def test_a_reviewer_edits_decides_reloads_and_apply_writes_the_decisions(checked, tmp_path):
     labels, qa, kinds = checked
-    samples = sorted(kinds)
-    wanted = {samples[0]: "reject", samples[5]: "fitted", samples[1]: "accept"}
-    with playwright.sync_playwright() as driver:
-        browser = driver.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
-        page = browser.new_page(viewport={"width": 1400, "height": 800}, accept_downloads=True)
+    records = {r["sample"]: r for r in json.loads((qa / "qa.json").read_text())}
+    with sync_playwright() as driver:
+        browser, page = browser_page(driver, accept_downloads=True)
+        dialogs = []
+        page.on("dialog", lambda d: (dialogs.append(d.message), d.accept()))
         page.goto((qa / "review.html").as_uri())
-        for index, sample in enumerate(samples):  # every sample's 3-D view draws something
-            page.click(f"a.show[data-index='{index}']")
-            page.wait_for_timeout(300)
+        for sample in sorted(kinds):  # every sample's 3-D view draws something
+            page.click(f"a.show:text-is('{sample}')")
+            page.wait_for_timeout(200)
             shot = cv2.imdecode(np.frombuffer(page.locator("#viewer").screenshot(), np.uint8), cv2.IMREAD_COLOR)
             red = (shot[:, :, 2] > 150) & (shot[:, :, 1] < 90) & (shot[:, :, 0] < 90)  # the partial's points
             assert red.sum() > 200, f"{sample}: the 3-D view is blank"
-        for sample, decision in wanted.items():
-            page.check(f"input[name$='-{sample}'][value='{decision}']")
-        assert page.inner_text("#decided") == f"3 of {len(samples)} decided"
+        # s0 (a good label): 2 mm along camera x typed, 15 degrees about camera z typed, the y slider to 3 mm
+        page.click("a.show:text-is('s0')")
+        for control, value in (("#n-tx", "2"), ("#n-rz", "15")):
+            page.fill(control, value)
+            page.dispatch_event(control, "change")
+        page.eval_on_selector("#s-ty", "e => { e.value = 3; e.dispatchEvent(new Event('input')); }")
+        s0 = json.loads(page.evaluate("JSON.stringify(exported())"))["decisions"]
+        before = read_pair(labels / "s0.npz")
+        centre = before.complete.mean(axis=0)
+        correction = np.asarray(s0[0]["transform"]) @ np.linalg.inv(before.transform)
+        turn = np.radians(15)
+        expected = [[np.cos(turn), -np.sin(turn), 0], [np.sin(turn), np.cos(turn), 0], [0, 0, 1]]
+        np.testing.assert_allclose(correction[:3, :3], expected, atol=1e-12)
+        np.testing.assert_allclose(
+            transform_points(correction, centre[None])[0] - centre, [0.002, 0.003, 0], atol=1e-12
+        )
+        # the live readout is annotate check's number for that pose
+        moved = CompletionPair(before.partial, transform_points(correction, before.complete), before.transform)
+        assert abs(float(page.inner_text("#readout")) - 1e3 * check_pair(moved)["partial_to_gt_mean_m"]) < 0.01
+        # a key nudges 1 mm along the label's own x axis
+        page.select_option("#frame", "label")
+        page.click("#editing")
+        page.keyboard.press("ArrowRight")
+        nudged = json.loads(page.evaluate("JSON.stringify(exported())"))["decisions"][0]
+        # s5 (shifted 12 mm): reset to the fit shows the same "moved" as the table and qa.json; f takes it
+        page.click("a.show:text-is('s5')")
+        page.click("#reset-fit")
+        assert page.inner_text("#moved") == f"{records['s5']['fitted_shift_mm']:.2f}"
+        page.keyboard.press("f")
+        page.keyboard.press("n")  # the next sample in the list, s6, rejected by key
+        assert page.inner_text("#editing") == "s6"
+        page.keyboard.press("r")
+        page.click("#accept-unflagged")  # s1..s4: s0 is decided already
+        assert dialogs == ["accept the 4 unflagged samples without a decision?"]
+        page.reload()
+        assert page.inner_text("#decided") == "7 of 8 decided"
+        assert page.inner_text("#kinds") == "(4 accept, 1 reject, 1 fitted, 1 edited)"
+        assert page.is_checked("input[name$='-s6'][value='reject']")
         with page.expect_download() as download:
             page.click("#export")
         download.value.save_as(tmp_path / "decisions.json")
         browser.close()
     decisions = {d.sample: d for d in read_decisions(tmp_path / "decisions.json").decisions}
-    assert {s: d.decision for s, d in decisions.items()} == wanted
+    assert {s: d.decision for s, d in decisions.items()} == {"s0": "edited", "s1": "accept", "s2": "accept", "s3": "accept", "s4": "accept", "s5": "fitted", "s6": "reject"}  # fmt: skip
+    assert decisions["s0"].transform == nudged["transform"]
+    after = correction_of(decisions["s0"], before)
+    np.testing.assert_allclose(after[:3, :3], correction[:3, :3], atol=1e-12)
+    step = transform_points(after, centre[None])[0] - transform_points(correction, centre[None])[0]
+    np.testing.assert_allclose(step, 1e-3 * before.transform[:3, 0], atol=1e-12)  # the label's own x
     result = stb("annotate", "apply", tmp_path / "decisions.json", labels, tmp_path / "fixed")
     assert result.exit_code == 0, result.output
-    assert "6 accepted, 1 moved to the fitted pose, 1 rejected (5 without a decision: keep)" in result.output
-    assert not (tmp_path / "fixed" / f"{samples[0]}.npz").exists()
-    kept, original = read_pair(tmp_path / "fixed" / f"{samples[1]}.npz"), read_pair(labels / f"{samples[1]}.npz")
+    assert not (tmp_path / "fixed" / "s6.npz").exists()
+    kept, original = read_pair(tmp_path / "fixed" / "s1.npz"), read_pair(labels / "s1.npz")
     assert np.array_equal(kept.complete, original.complete) and np.array_equal(kept.transform, original.transform)
-    fitted, before = read_pair(tmp_path / "fixed" / f"{samples[5]}.npz"), read_pair(labels / f"{samples[5]}.npz")
-    correction = np.asarray(decisions[samples[5]].fitted_transform)
-    np.testing.assert_allclose(fitted.complete, transform_points(correction, before.complete), atol=1e-12)
-    np.testing.assert_allclose(fitted.transform, correction @ before.transform, atol=1e-12)
-    # the shifted label moved back towards the truth: its partial now lies nearer its ground truth
-    record = next(r for r in json.loads((qa / "qa.json").read_text()) if r["sample"] == samples[5])
-    assert record["fitted_shift_mm"] > 5
+    edited = read_pair(tmp_path / "fixed" / "s0.npz")
+    assert np.array_equal(edited.transform, np.asarray(decisions["s0"].transform))  # exactly the reviewer's pose
+    np.testing.assert_allclose(
+        edited.complete, transform_points(correction_of(decisions["s0"], before), before.complete), atol=1e-12
+    )
+    fitted, before5 = read_pair(tmp_path / "fixed" / "s5.npz"), read_pair(labels / "s5.npz")
+    correction5 = np.asarray(decisions["s5"].fitted_transform)
+    np.testing.assert_allclose(fitted.complete, transform_points(correction5, before5.complete), atol=1e-12)
+    np.testing.assert_allclose(fitted.transform, correction5 @ before5.transform, atol=1e-12)
+    # one "moved": changes.json's is qa.json's and the page's (the centre's shift), with the turn beside it
     changes = {c["sample"]: c for c in json.loads((tmp_path / "fixed" / "changes.json").read_text())["samples"]}
-    assert changes[samples[5]]["moved_mm"] > 5 and changes[samples[2]]["decided"] is False
+    assert records["s5"]["fitted_shift_mm"] > 5 and changes["s5"]["moved_mm"] == round(
+        records["s5"]["fitted_shift_mm"], 3
+    )
+    shift, turn = pose_change(correction_of(decisions["s0"], before), centre)
+    assert changes["s0"]["moved_mm"] == round(1e3 * shift, 3) and changes["s0"]["turned_deg"] == round(
+        np.degrees(turn), 3
+    )
+    assert abs(changes["s0"]["turned_deg"] - 15) < 1e-6 and changes["s7"]["decided"] is False
+
+
+def test_the_served_page_saves_each_decision_and_a_reload_restores_it(checked, tmp_path):
+    qa = tmp_path / "qa"
+    shutil.copytree(checked[1], qa)
+    with ReviewServer(qa, port=0) as server, sync_playwright() as driver:
+        assert server.server.server_address[0] == "127.0.0.1"
+        browser, page = browser_page(driver)
+        page.goto(server.url)
+        page.wait_for_function("document.getElementById('decided').textContent === '0 of 8 decided'")
+        first = page.inner_text("#editing")
+        page.keyboard.press("r")
+        page.wait_for_function("document.getElementById('saved').textContent === 'saved to decisions.json'")
+        saved = read_decisions(qa / DECISIONS_FILE).decisions
+        assert [(d.sample, d.decision) for d in saved] == [(first, "reject")]
+        page.reload()
+        page.wait_for_function("document.getElementById('decided').textContent === '1 of 8 decided'")
+        assert page.is_checked(f"input[name$='-{first}'][value='reject']")
+        browser.close()
+
+
+def request(url, data=None, headers=None):
+    try:
+        with urllib.request.urlopen(urllib.request.Request(url, data, headers or {}), timeout=10) as answer:
+            return answer.status, answer.read()
+    except urllib.error.HTTPError as error:
+        return error.code, error.read()
+
+
+def test_the_server_answers_its_own_routes_only_and_checks_what_it_saves(checked, tmp_path):
+    qa = tmp_path / "qa"
+    shutil.copytree(checked[1], qa)
+    with ReviewServer(qa) as server:
+        assert request(server.url)[0] == 200 and b"Label review" in request(server.url)[1]
+        assert request(server.url + "decisions.json") == (200, b'{"kind": "label-decisions", "decisions": []}')
+        for path in ("qa.json", "../qa.json", "%2e%2e/%2e%2e/etc/passwd", "qa/s0.json"):
+            assert request(server.url + path)[0] == 404, path
+        assert request(server.url, headers={"Host": "evil.example:80"})[0] == 403  # DNS rebinding
+        good = json.dumps({"kind": "label-decisions", "decisions": [{"sample": "s1", "decision": "accept"}]}).encode()
+        assert request(server.url + "decisions.json", good, {"Origin": "http://evil.example"})[0] == 403
+        assert request(server.url + "decisions.json", good)[0] == 200
+        bad = {"kind": "label-decisions", "decisions": [{"sample": "s1", "decision": "edited", "transform": [[2, 0, 0, 0]] * 4}]}  # fmt: skip
+        status, body = request(server.url + "decisions.json", json.dumps(bad).encode())
+        assert status == 400 and b"not a rigid transform" in body
+        assert request(server.url + "decisions.json", b"{not json")[0] == 400
+    assert [(d.sample, d.decision) for d in read_decisions(qa / DECISIONS_FILE).decisions] == [("s1", "accept")]
+
+
+def test_annotate_review_prints_the_url_and_refuses_a_folder_without_a_page(checked, tmp_path):
+    result = stb("annotate", "review", checked[1], "--port", "0", "--stop-after-s", "0.2")
+    assert result.exit_code == 0, result.output
+    assert re.search(r"review page: http://127\.0\.0\.1:\d+/ ", result.output)
+    result = stb("annotate", "review", tmp_path)
+    assert result.exit_code == 2 and "no review.html" in result.output
+
+
+def test_an_edited_decision_needs_the_pairs_transform(tmp_path):
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    pose = hanging_pose(np.random.default_rng(1))
+    partial = synthetic_partial(TEMPLATE, pose, 0.4, seed=1)
+    write_pair(labels / "a.npz", CompletionPair(partial, transform_points(pose, TEMPLATE.points), None))
+    doc = {
+        "kind": "label-decisions",
+        "decisions": [{"sample": "a", "decision": "edited", "transform": np.eye(4).tolist()}],
+    }
+    (tmp_path / "d.json").write_text(json.dumps(doc))
+    result = stb("annotate", "apply", tmp_path / "d.json", labels, tmp_path / "fixed")
+    assert result.exit_code != 0 and "needs the label's transform_gt" in result.output
 
 
 def test_bad_decision_files_are_one_line(tmp_path):
     path = tmp_path / "d.json"
     for doc, message in (([1], "not a review page's decisions"),
-                         ({"kind": "label-decisions", "decisions": [{"sample": "a", "decision": "maybe"}]}, "one of accept, reject, fitted"),
+                         ({"kind": "label-decisions", "decisions": [{"sample": "a", "decision": "maybe"}]}, "one of accept, reject, fitted, edited"),
                          ({"kind": "label-decisions", "decisions": [{"sample": "a", "decision": "fitted", "fitted_transform": [[2, 0, 0, 0]] * 4}]}, "is not a rigid transform")):  # fmt: skip
         path.write_text(json.dumps(doc))
         with pytest.raises(InputError, match=message):

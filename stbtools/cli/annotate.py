@@ -1,4 +1,4 @@
-"""`stbtools annotate align|check`: template labels of partial clouds, and their review."""
+"""`stbtools annotate align|check|review|apply`: template labels of partial clouds, and their review."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from stbtools.cli.common import JSON_OPTION, OutputOptions, print_json, reports_
 from stbtools.config import cli_options
 from stbtools.io.documents import DECISIONS, QA_FILE, as_json_value
 from stbtools.review import ApplyConfig, apply_folder
+from stbtools.review_server import DECISIONS_FILE, serve_review
 
 app = typer_app("Label partial berry clouds with the CAD template, and review labels.")
 
@@ -75,6 +76,24 @@ def check(
     summarise(result.outcomes, out_dir, "labels", lines, next_step=next_step, quiet=as_json)
     if fail_on_flag and flagged:
         raise typer.Exit(1)
+
+
+@app.command()
+@reports_errors
+def review(
+    qa_dir: Path = typer.Argument(..., metavar="QA_DIR", help="An `annotate check` output folder."),
+    port: int = typer.Option(0, "--port", min=0, max=65535, help="Port on 127.0.0.1; 0 picks a free one."),
+    stop_after_s: float | None = typer.Option(
+        None, "--stop-after-s", min=0, help="Stop after this many seconds (default: at Ctrl-C)."
+    ),
+) -> None:
+    """Serve the review page on 127.0.0.1 only: every decision is saved to QA_DIR/decisions.json as it is made."""
+    saved = qa_dir / DECISIONS_FILE
+    try:
+        serve_review(qa_dir, port, stop_after_s, lambda url: typer.echo(f"review page: {url} (decisions: {saved})"))
+    except KeyboardInterrupt:
+        pass
+    typer.echo(f"stopped; next: stbtools annotate apply {saved} INPUT OUT")
 
 
 @app.command()

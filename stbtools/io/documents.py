@@ -570,17 +570,19 @@ def write_alignment_record(path: str | Path, record: AlignmentRecord) -> None:
 
 # --- annotate apply: decisions.json and changes.json ---------------------------------------------
 
-DECISIONS = ("accept", "reject", "fitted")
+DECISIONS = ("accept", "reject", "fitted", "edited")
 
 
 @dataclass(frozen=True)
 class Decision:
-    """A reviewer's decision on one sample (docs/formats.md): ``accept``, ``reject`` or ``fitted``
-    (with the fit's correction ``fitted_transform``, 4x4, rigid)."""
+    """A reviewer's decision on one sample (docs/formats.md): ``accept``, ``reject``, ``fitted``
+    (with the fit's correction ``fitted_transform``, 4x4, rigid) or ``edited`` (with the pose the
+    reviewer set, ``transform``: the new ``transform_gt``, 4x4 template-to-camera, rigid)."""
 
     sample: str
     decision: str
     fitted_transform: list[list[float]] | None = None
+    transform: list[list[float]] | None = None
 
 
 @dataclass(frozen=True)
@@ -593,9 +595,14 @@ class Decisions:
 
 def read_decisions(path: str | Path) -> Decisions:
     """A review page's export; InputError for another kind of file, a decision outside
-    :data:`DECISIONS`, or a fitted one without a rigid ``fitted_transform``."""
+    :data:`DECISIONS`, a fitted one without a rigid ``fitted_transform`` or an edited one without
+    a rigid ``transform``."""
     path = Path(path)
-    doc = read_json(path)
+    return parse_decisions(read_json(path), path)
+
+
+def parse_decisions(doc: Any, path: Path) -> Decisions:
+    """:func:`read_decisions` of a parsed document (a review server's POST); ``path`` names it."""
     if not isinstance(doc, dict) or doc.get("kind") != "label-decisions" or not isinstance(doc.get("decisions"), list):
         raise InputError("not a review page's decisions (kind 'label-decisions' with a list of decisions)", path)
     for n, item in enumerate(doc["decisions"]):
@@ -607,6 +614,8 @@ def read_decisions(path: str | Path) -> Decisions:
             raise InputError(f"decision {n} needs a sample name and a decision, one of {', '.join(DECISIONS)}", path)
         if item["decision"] == "fitted":
             check_rigid(item.get("fitted_transform"), f"decision {n}'s fitted_transform", path)
+        if item["decision"] == "edited":
+            check_rigid(item.get("transform"), f"decision {n}'s transform", path)
     return _build(Decisions, doc, path, "")
 
 
@@ -617,12 +626,14 @@ def write_decisions(path: str | Path, decisions: Decisions) -> None:
 @dataclass(frozen=True)
 class Change:
     """What ``annotate apply`` did to one sample: the decision, whether a reviewer made it, and for
-    a fitted one how far its ground truth moved (mean, mm)."""
+    a fitted or edited one how far its ground truth moved (:func:`stbtools.review.pose_change`:
+    its centre's shift, mm, and its rotation's angle, degrees)."""
 
     sample: str
     decision: str
     decided: bool
     moved_mm: float | None = None
+    turned_deg: float | None = None
 
 
 @dataclass(frozen=True)
