@@ -57,7 +57,9 @@ def browser_page(driver, **options):
     if not Path(CHROMIUM).exists():
         pytest.skip("chromium is installed by scripts/setup (Debian's package)")
     browser = driver.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
-    return browser, browser.new_page(viewport={"width": 1400, "height": 900}, **options)
+    page = browser.new_page(viewport={"width": 1400, "height": 900}, **options)
+    page.set_default_timeout(120_000)  # the shared test machine can be slow to load a 4 MB page
+    return browser, page
 
 
 def sync_playwright():
