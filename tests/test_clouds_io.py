@@ -6,8 +6,18 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from stbtools.align import load_template
 from stbtools.errors import InputError
-from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair, write_ply
+from stbtools.io.clouds import (
+    CompletionPair,
+    ply_element_counts,
+    read_cloud,
+    read_cloud_file,
+    read_pair,
+    write_pair,
+    write_ply,
+)
+from stbtools.io.meshes import is_mesh
 from stbtools.types import Cloud
 
 
@@ -111,10 +121,12 @@ def test_malformed_files_fail_clearly(tmp_path, name, content, message):
     assert err.value.path.name == name
 
 
-def test_nan_points_are_refused(tmp_path):
-    (tmp_path / "n.xyz").write_text("0 0 0.4\nnan 0 0.4\n")
-    with pytest.raises(InputError, match="1 of 2 points are NaN"):
+def test_infinite_points_are_refused_and_nan_points_dropped(tmp_path):
+    (tmp_path / "n.xyz").write_text("0 0 0.4\ninf 0 0.4\n")
+    with pytest.raises(InputError, match="1 of 2 points are infinite"):
         read_cloud(tmp_path / "n.xyz")
+    (tmp_path / "n.xyz").write_text("0 0 0.4\nnan 0 0.4\n")
+    assert read_cloud_file(tmp_path / "n.xyz").note.startswith("dropped 1 of 2 points with NaN")
 
 
 def test_pair_with_wrong_shapes_is_refused(tmp_path):
@@ -124,3 +136,146 @@ def test_pair_with_wrong_shapes_is_refused(tmp_path):
     np.savez(tmp_path / "q.npz", other=np.zeros((10, 3)))
     with pytest.raises(InputError, match="no 'src_pcd'"):
         read_pair(tmp_path / "q.npz")
+
+
+# --- what the field's writers produce --------------------------------------------------------------
+
+
+def _ply(path, props: list[tuple[str, str, str]], rows: np.ndarray, extra_header: str = "") -> None:
+    """A binary little-endian PLY as plyfile writes it: ``props`` (name, PLY type, numpy type)."""
+    header = f"ply\nformat binary_little_endian 1.0\n{extra_header}element vertex {len(rows)}\n"
+    header += "".join(f"property {t} {n}\n" for n, t, _ in props) + "end_header\n"
+    table = np.empty(len(rows), dtype=[(n, "<" + d) for n, _, d in props])
+    for i, (n, _, _) in enumerate(props):
+        table[n] = rows[:, i]
+    path.write_bytes(header.encode() + table.tobytes())
+
+
+_XYZ = [("x", "float", "f4"), ("y", "float", "f4"), ("z", "float", "f4")]
+
+
+@pytest.mark.parametrize(
+    "kind,numpy_type,values,expected",
+    [
+        ("ushort", "u2", [65535, 32768, 0], [255, 128, 0]),  # 16-bit colours scale by 257, never wrap
+        ("float", "f4", [255.0, 128.0, 0.0], [255, 128, 0]),  # floats of 0 to 255 are not clipped
+        ("float", "f4", [1.0, 0.5, 0.0], [255, 128, 0]),  # floats of 0 to 1, as Open3D's colours
+        ("uchar", "u1", [255, 128, 0], [255, 128, 0]),
+        ("int", "i4", [255, 128, 0], [255, 128, 0]),  # a widened 8-bit colour
+    ],
+)
+def test_ply_colours_scale_by_their_type(tmp_path, kind, numpy_type, values, expected):
+    props = _XYZ + [(c, kind, numpy_type) for c in ("red", "green", "blue")]
+    _ply(tmp_path / "c.ply", props, np.array([[0.0, 0.0, 0.4, *values], [0.0, 0.01, 0.4, 0, 0, 0]]))
+    np.testing.assert_array_equal(read_cloud(tmp_path / "c.ply").colors, [expected, [0, 0, 0]])
+
+
+@pytest.mark.parametrize(
+    "kind,numpy_type,value,message",
+    [
+        ("float", "f4", 300.0, "float colours span 0 to 300; expected 0 to 1 or 0 to 255"),
+        ("float", "f4", -0.5, "float colours span -0.5 to 0"),
+        ("uint", "u4", 1000, "uint32 colours span 0 to 1000; expected 0 to 255"),
+    ],
+)
+def test_ply_colours_out_of_their_range_are_refused(tmp_path, kind, numpy_type, value, message):
+    props = _XYZ + [(c, kind, numpy_type) for c in ("red", "green", "blue")]
+    _ply(tmp_path / "c.ply", props, np.array([[0.0, 0.0, 0.4, value, 0, 0]]))
+    with pytest.raises(InputError, match=message):
+        read_cloud(tmp_path / "c.ply")
+
+
+def test_binary_ply_whose_body_does_not_match_its_header_is_refused(tmp_path):
+    """pcl_pcd2ply on a cloud of U-typed rgb declares three uchar colours but writes the packed
+    uint32: 16 bytes per vertex under a header of 15."""
+    header = b"ply\nformat binary_little_endian 1.0\nelement vertex 3\n"
+    header += b"property float x\nproperty float y\nproperty float z\n"
+    header += b"property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    body = np.zeros(3, dtype=[("xyz", "<f4", 3), ("rgb", "<u4")])
+    body["xyz"], body["rgb"] = [[0, 0, 0.4], [0, 0.01, 0.4], [0.01, 0, 0.4]], 0xFF8000
+    (tmp_path / "pcl.ply").write_bytes(header + body.tobytes())
+    with pytest.raises(InputError, match=r"PLY body holds 48 bytes where its header declares 45 \(3 vertices of 15"):
+        read_cloud(tmp_path / "pcl.ply")
+
+
+def test_pcd_binary_compressed_from_open3d_reads_exactly(cloud, tmp_path):
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
+    pc.colors = o3d.utility.Vector3dVector(cloud.colors / 255.0)
+    path = tmp_path / "c.pcd"
+    assert o3d.io.write_point_cloud(str(path), pc, compressed=True)
+    assert b"DATA binary_compressed\n" in path.read_bytes()[:400]
+    back = read_cloud(path)
+    np.testing.assert_array_equal(back.points, cloud.points.astype(np.float32))
+    np.testing.assert_array_equal(back.colors, cloud.colors)
+
+
+def _compressed_pcd(path, packed: int, size: int, stream: bytes, points: int = 2) -> None:
+    header = f"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {points}\nHEIGHT 1\n"
+    header += f"POINTS {points}\nDATA binary_compressed\n"
+    path.write_bytes(header.encode() + packed.to_bytes(4, "little") + size.to_bytes(4, "little") + stream)
+
+
+@pytest.mark.parametrize(
+    "packed,size,stream,message",
+    [
+        (4, 2**31, b"\x00abc", r"inflates to 2147483648 bytes where its header declares 24 \(2 points of 12"),
+        (1000, 24, b"\x00abc", "truncated PCD: 4 of the 1000 compressed bytes"),
+        (4, 24, b"\x02abc", "not a valid LZF stream of its size"),  # a valid stream of 3 bytes
+        (4, 24, b"\x00abc", "malformed .pcd: error in compressed data"),
+    ],
+)
+def test_pcd_binary_compressed_sizes_are_checked_before_inflating(tmp_path, packed, size, stream, message):
+    _compressed_pcd(tmp_path / "c.pcd", packed, size, stream)
+    with pytest.raises(InputError, match=message):
+        read_cloud(tmp_path / "c.pcd")
+
+
+def test_organized_pcd_drops_its_nan_points_with_a_note(tmp_path):
+    """An organized cloud (WIDTH x HEIGHT, one point per pixel) as PCL and ROS write it: NaN where
+    the sensor measured nothing."""
+    grid = np.stack(np.meshgrid(np.arange(4) * 0.01, np.arange(3) * 0.01), axis=-1).reshape(-1, 2)
+    points = np.c_[grid, np.full(12, 0.4)].astype("<f4")
+    points[[1, 5, 6, 11]] = np.nan
+    header = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 4\nHEIGHT 3\n"
+    header += "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 12\nDATA binary\n"
+    (tmp_path / "o.pcd").write_bytes(header.encode() + points.tobytes())
+    read = read_cloud_file(tmp_path / "o.pcd")
+    assert read.note == "dropped 4 of 12 points with NaN coordinates (an organized cloud's invalid points)"
+    np.testing.assert_array_equal(read.cloud.points, np.delete(points, [1, 5, 6, 11], axis=0))
+    assert read_cloud_file(tmp_path / "o.pcd").cloud.points.shape == (8, 3)
+
+
+def test_binary_pcd_with_bytes_beyond_its_points_is_refused(tmp_path):
+    header = (
+        b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA binary\n"
+    )
+    (tmp_path / "c.pcd").write_bytes(header + np.zeros((2, 4), "<f4").tobytes())
+    with pytest.raises(InputError, match="PCD body holds 32 bytes where its header declares 24"):
+        read_cloud(tmp_path / "c.pcd")
+
+
+def test_mesh_ply_with_a_long_header_is_a_mesh(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.017)  # 2562 vertices
+    data = sphere.export(file_type="ply")
+    head, body = data.split(b"end_header\n", 1)
+    comments = b"".join(b"comment exported with a long provenance line %04d\n" % i for i in range(120))
+    path = tmp_path / "berry.ply"
+    path.write_bytes(
+        head.replace(b"format binary_little_endian 1.0\n", b"format binary_little_endian 1.0\n" + comments)
+        + b"end_header\n"
+        + body
+    )
+    assert path.read_bytes().index(b"element face") > 4096
+    assert ply_element_counts(path) == {"vertex": 2562, "face": 5120}
+    assert is_mesh(path)
+    template = load_template(path)
+    assert len(template.points) == 4096  # surface samples of the mesh, not its 2562 vertices
+
+
+def test_what_we_write_is_read_by_trimesh(cloud, tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    write_ply(tmp_path / "c.ply", cloud)
+    theirs = trimesh.load(tmp_path / "c.ply", process=False)
+    np.testing.assert_allclose(np.asarray(theirs.vertices), cloud.points, atol=1e-8)
+    np.testing.assert_array_equal(np.asarray(theirs.colors)[:, :3], cloud.colors)

@@ -465,7 +465,7 @@ NAMED = [
         "a.ply",
         ply_text(body="1e300 0 0\n0 0 0\n"),
         read_cloud,
-        "1 of 2 points are NaN or infinite",
+        "1 of 2 points are infinite",
     ),
     # PCD
     (
@@ -555,7 +555,7 @@ NAMED = [
         "a.pcd",
         pcd(data="binary_compressed", body=b""),
         read_cloud,
-        "unsupported PCD DATA mode 'binary_compressed'",
+        "truncated PCD: a binary_compressed body without its two sizes",
     ),
     (
         "pcd-garbage-line",

@@ -13,6 +13,7 @@ from __future__ import annotations
 import ast
 import io
 import math
+import re
 import warnings
 import zipfile
 import zlib
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, NamedTuple
 
+import lzf  # python-neo-lzf: liblzf, the library PCL's binary_compressed uses
 import numpy as np
 
 from stbtools.errors import InputError
@@ -67,8 +69,23 @@ _MALFORMED = (
 _REASONS = {EOFError: "the data ends early", RecursionError: "nested too deeply", MemoryError: "too large to read"}
 
 
+class CloudFile(NamedTuple):
+    """A cloud as read, and ``note``: what reading left out ("" when nothing), for a summary."""
+
+    cloud: Cloud
+    note: str
+
+
 def read_cloud(path: str | Path) -> Cloud:
-    """Read a point cloud by suffix (.ply, .pcd, .xyz, .npz, in any case). Points must be finite."""
+    """Read a point cloud by suffix (.ply, .pcd, .xyz, .npz, in any case); see :func:`read_cloud_file`."""
+    return read_cloud_file(path).cloud
+
+
+def read_cloud_file(path: str | Path) -> CloudFile:
+    """Read a point cloud by suffix, with a note of what was left out. Points with a NaN
+    coordinate are dropped and counted in the note: they are the invalid points of an organized
+    cloud (PCL and ROS keep one point per pixel, NaN where nothing was measured). An infinite
+    coordinate is refused."""
     path = Path(path)
     suffix = path.suffix.lower()
     reader = _READERS.get(suffix)
@@ -77,10 +94,13 @@ def read_cloud(path: str | Path) -> Cloud:
         raise InputError(f"unknown point-cloud format {named} (known: {', '.join(CLOUD_SUFFIXES)})", path)
     with _reading(path, suffix):
         cloud = reader(path)
-    bad = ~np.isfinite(cloud.points).all(axis=1)
-    if bad.any():
-        raise InputError(f"{int(bad.sum())} of {len(cloud)} points are NaN or infinite", path)
-    return cloud
+    if np.isinf(cloud.points).any():
+        raise InputError(f"{int(np.isinf(cloud.points).any(axis=1).sum())} of {len(cloud)} points are infinite", path)
+    invalid = np.isnan(cloud.points).any(axis=1)
+    if not invalid.any():
+        return CloudFile(cloud, "")
+    note = f"dropped {int(invalid.sum())} of {len(cloud)} points with NaN coordinates (an organized cloud's invalid points)"
+    return CloudFile(cloud.select(~invalid), note)
 
 
 @contextmanager
@@ -173,8 +193,35 @@ def _read_ply(path: Path) -> Cloud:
         needed = body_start + skip + vertex.count * dtype.itemsize
         if len(data) < needed:
             raise InputError(f"truncated PLY: {len(data)} bytes, the header promises at least {needed}", path)
+        records = [e.record_dtype(order) for e in elements]
+        if all(r is not None for r in records):  # list elements (faces) differ in size: bounded above only
+            body = sum(e.count * r.itemsize for e, r in zip(elements, records) if r is not None)
+            if len(data) - body_start != body:
+                raise InputError(
+                    f"PLY body holds {len(data) - body_start} bytes where its header declares {body}"
+                    f" ({vertex.count} vertices of {dtype.itemsize} bytes): the header does not describe the data",
+                    path,
+                )
         vertices = np.frombuffer(data, dtype=dtype, count=vertex.count, offset=body_start + skip)
     return _cloud_from_fields(vertices, path)
+
+
+_END_HEADER = re.compile(rb"^[ \t\r\f\v]*end_header[ \t\r\f\v]*\n", re.MULTILINE)
+
+
+def ply_element_counts(path: str | Path) -> dict[str, int]:
+    """The element counts a PLY header declares (``{"vertex": 2562, "face": 5120}``), the whole
+    header read however long it is (comments and ``obj_info`` lines can take many kilobytes), and
+    nothing of the body."""
+    path = Path(path)
+    with _reading(path, ".ply"), path.open("rb") as handle:
+        head = b""
+        while chunk := handle.read(1 << 16):
+            head += chunk
+            if _END_HEADER.search(head):
+                break
+        _, elements, _ = _ply_header(head, path)
+    return {e.name: e.count for e in elements}
 
 
 def _ply_header(data: bytes, path: Path) -> tuple[str, list[_Element], int]:
@@ -272,10 +319,7 @@ def _cloud_from_fields(vertices: np.ndarray, path: Path) -> Cloud:
     for names in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
         colors = _columns(vertices, names, path)
         if colors is not None:
-            if colors.dtype.kind == "f":  # colours stored as floats are in [0, 1]
-                if not np.isfinite(colors).all():
-                    raise InputError("colours hold NaN or infinite values", path)
-                colors = np.clip(colors, 0, 1) * 255 + 0.5
+            colors = _colours_8bit(colors, path)
             break
     normals = _columns(vertices, ("nx", "ny", "nz"), path)
     sigma = _columns(vertices, ("sigma_mm",), path)
@@ -287,6 +331,27 @@ def _cloud_from_fields(vertices: np.ndarray, path: Path) -> Cloud:
         None if normals is None else normals.astype(np.float64),
         None if sigma is None else sigma[:, 0].astype(np.float64),
     )
+
+
+def _colours_8bit(colors: np.ndarray, path: Path) -> np.ndarray:
+    """(n, 3) colours of any stored type as uint8, scaled by what the type holds: 16-bit unsigned
+    values are 0 to 65535 (divided by 257, so 65535 is 255); floats are 0 to 1, or 0 to 255 where a
+    value exceeds 1 (Open3D writes the first, several exporters the second); other integer types
+    must hold 0 to 255. Anything else is refused rather than wrapped or clipped."""
+    kind, size = colors.dtype.kind, colors.dtype.itemsize
+    if kind == "f":
+        if not np.isfinite(colors).all():
+            raise InputError("colours hold NaN or infinite values", path)
+        low, high = float(colors.min(initial=0)), float(colors.max(initial=0))
+        if low < 0 or high > 255:
+            raise InputError(f"float colours span {low:g} to {high:g}; expected 0 to 1 or 0 to 255", path)
+        return np.rint(colors * (255 if high <= 1 else 1)).astype(np.uint8)
+    if kind == "u" and size == 2:
+        return ((colors.astype(np.uint32) * 255 + 32767) // 65535).astype(np.uint8)  # rounded /257
+    low, high = int(colors.min(initial=0)), int(colors.max(initial=0))
+    if low < 0 or high > 255:
+        raise InputError(f"{colors.dtype} colours span {low} to {high}; expected 0 to 255", path)
+    return colors.astype(np.uint8)
 
 
 def write_ply(path: str | Path, cloud: Cloud) -> None:
@@ -356,11 +421,22 @@ def _read_pcd(path: Path) -> Cloud:
             raise InputError(f"PCD rows hold {table.shape[1]} values, the header declares {sum(header.counts)}", path)
         vertices = _from_text(table[:points], dtype, path)
     elif header.data == "binary":
-        if len(data) - offset < points * dtype.itemsize:
+        held, body = len(data) - offset, points * dtype.itemsize
+        if held < body:
             raise InputError(f"truncated PCD: the header promises {points} points", path)
+        if held > body:
+            raise InputError(
+                f"PCD body holds {held} bytes where its header declares {body} ({points} points of"
+                f" {dtype.itemsize} bytes): the header does not describe the data",
+                path,
+            )
         vertices = np.frombuffer(data, dtype=dtype, count=points, offset=offset)
+    elif header.data == "binary_compressed":
+        vertices = _pcd_compressed(data[offset:], dtype, points, path)
     else:
-        raise InputError(f"unsupported PCD DATA mode {_shown(header.data)} (ascii and binary are read)", path)
+        raise InputError(
+            f"unsupported PCD DATA mode {_shown(header.data)} (ascii, binary and binary_compressed are read)", path
+        )
     cloud = _cloud_from_fields(vertices, path)
     packed = next((n for n in ("rgb", "rgba") if n in header.fields), None)
     if packed is not None:  # PCL packs colour into the bits of one float
@@ -373,6 +449,43 @@ def _read_pcd(path: Path) -> Cloud:
     if normals is not None:
         cloud = Cloud(cloud.points, cloud.colors, normals)
     return cloud
+
+
+_LZF_MAX_RATIO = 88  # an LZF back reference of 3 bytes expands to at most 264: no stream inflates more
+
+
+def _pcd_compressed(body: bytes, dtype: np.dtype, points: int, path: Path) -> np.ndarray:
+    """The records of a ``binary_compressed`` body (PCL's and Open3D's ``compressed=True``): two
+    little-endian uint32 sizes, compressed then uncompressed, and an LZF stream of the fields one
+    after the other (all of the first field's values, then the second's). Both sizes are checked
+    against the header and the file before anything is inflated."""
+    if len(body) < 8:
+        raise InputError("truncated PCD: a binary_compressed body without its two sizes", path)
+    packed, size = (int.from_bytes(body[i : i + 4], "little") for i in (0, 4))
+    expected = points * dtype.itemsize
+    if size != expected:
+        raise InputError(
+            f"PCD binary_compressed body inflates to {size} bytes where its header declares {expected}"
+            f" ({points} points of {dtype.itemsize} bytes)",
+            path,
+        )
+    if packed > len(body) - 8:
+        raise InputError(f"truncated PCD: {len(body) - 8} of the {packed} compressed bytes", path)
+    if size > packed * _LZF_MAX_RATIO:
+        raise InputError(f"PCD binary_compressed body of {packed} bytes cannot inflate to {size}", path)
+    raw = lzf.decompress(body[8 : 8 + packed], size) if size else b""
+    if raw is None or len(raw) != size:
+        raise InputError("malformed PCD: the binary_compressed body is not a valid LZF stream of its size", path)
+    out = np.empty(points, dtype=dtype)
+    start = 0
+    for name in dtype.names or ():
+        field = dtype[name]
+        width = points * field.itemsize
+        out[name] = np.frombuffer(raw, field.base, count=points * math.prod(field.shape), offset=start).reshape(
+            (points, *field.shape)
+        )
+        start += width
+    return out
 
 
 def _pcd_header(data: bytes, path: Path) -> _PcdHeader:
@@ -430,7 +543,7 @@ def _pcd_header(data: bytes, path: Path) -> _PcdHeader:
         if len(values[keyword]) != 1 or _count(values[keyword][0]) is None:
             raise fault(keyword, "expected one non-negative integer")
     if len(values["DATA"]) != 1:
-        raise fault("DATA", "expected 'DATA ascii' or 'DATA binary'")
+        raise fault("DATA", "expected 'DATA ascii', 'DATA binary' or 'DATA binary_compressed'")
     points = math.prod(int(values[k][0]) for k in keys)
     return _PcdHeader(fields, sizes, types, counts, points, values["DATA"][0], offset)
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from stbtools.errors import InputError
 from stbtools.io.atomic import write_bytes
+from stbtools.io.clouds import ply_element_counts
 from stbtools.optional import require
 from stbtools.types import Mesh
 
@@ -22,25 +23,7 @@ POINT_SUFFIXES = (".xyz", ".pcd", ".npz")
 def is_mesh(path: Path) -> bool:
     """Whether ``path`` holds triangles: a mesh format, or a PLY whose header declares faces."""
     suffix = path.suffix.lower()
-    return suffix in MESH_SUFFIXES and (suffix != ".ply" or _ply_faces(path) > 0)
-
-
-def _ply_faces(path: Path) -> int:
-    try:
-        with path.open("rb") as handle:
-            head = handle.read(4096)
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
-    for line in head.split(b"end_header")[0].splitlines():
-        words = line.split()
-        if len(words) >= 3 and words[:2] == [b"element", b"face"]:
-            try:
-                return int(words[2])
-            except ValueError:
-                raise InputError(
-                    f"PLY header line {line.decode('ascii', 'replace')!r}: the face count is no number", path
-                ) from None
-    return 0
+    return suffix in MESH_SUFFIXES and (suffix != ".ply" or ply_element_counts(path).get("face", 0) > 0)
 
 
 def read_mesh(path: str | Path) -> Mesh | None:
