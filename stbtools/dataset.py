@@ -11,24 +11,29 @@ they always land in the same split.
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from stbtools.align import make_template
 from stbtools.batch import Outcome, OutputFolder, Sample, folder_lock, hash_bytes, run_batch
 from stbtools.complete.train import load_pairs, split_by_group
-from stbtools.config import check_config, to_dict
+from stbtools.config import Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
+from stbtools.geometry import hull_surface_points
 from stbtools.io.atomic import read_json, write_bytes, write_json
 from stbtools.io.batchlog import LOG, read_batch_log
-from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
+from stbtools.io.clouds import read_cloud, read_npz, read_pair, write_npz
 from stbtools.io.images import decode_image
 from stbtools.io.manifest import MANIFEST
 from stbtools.io.paths import check_name, referenced, same_file
 from stbtools.synth.dataset import STAT_NAMES, pair_statistics
+from stbtools.synth.partials import synthetic_partial
 
 SPLITS = ("train", "val", "test")
 SPLIT_FILE = "split.json"
@@ -199,14 +204,22 @@ class ExportConfig:
     """The `dataset export` stage: the layout written, and which split each pair goes to."""
 
     layout: Literal["npz", "pcn"] = "npz"
-    """npz: published pairs per split (PointAttN-style code); pcn: partial/complete PCD folders
-    and PCN.json (the PCN / PoinTr layout)."""
+    """npz: published pairs per split, named processed_dataset_<n>.npz (what PointAttN's
+    PCDDataset reads); pcn: partial/complete PCD folders and PCN.json (the PCN / PoinTr layout)."""
     split: str = ""
     """A split file from `dataset split`; empty: the folder's own train/, val/ and test/
     subfolders where it has them (the published data's), else a seed-0 split by berry, 10 % val
     and 10 % test."""
     resplit: bool = False
     """Split by berry even where the folder has train/, val/ and test/ subfolders of its own."""
+    views: Annotated[int, Range(1, 64)] = 8
+    """pcn: partial views per model, 00.pcd on: the pair's own partial, then the simulated D435i's
+    views of the truth turned about the camera's vertical axis in equal steps (PCN has 8)."""
+    complete_points: Annotated[int, Range(1, 1_000_000)] = 16384
+    """pcn: points of each complete cloud, spread uniformly over the convex hull of the truth
+    (PCN's complete clouds have 16384)."""
+    seed: int = 0
+    """pcn: seed of the simulated views and of the complete clouds' samples."""
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -230,6 +243,44 @@ def read_split(path: Path) -> dict:
     return doc
 
 
+_PUBLISHED_NAME = re.compile(r"processed_dataset_(\d+)")
+
+
+def published_names(models: list[str]) -> list[str]:
+    """The ``processed_dataset_<n>`` file stems (what PointAttN's loader reads) of one split's
+    models: a model named so keeps its name, the others are numbered on from the largest kept."""
+    kept = [m for m in models if _PUBLISHED_NAME.fullmatch(m)]
+    free = max((int(m.rsplit("_", 1)[1]) for m in kept), default=-1) + 1
+    names = []
+    for model in models:
+        if _PUBLISHED_NAME.fullmatch(model):
+            names.append(model)
+        else:
+            names.append(f"processed_dataset_{free}")
+            free += 1
+    return names
+
+
+_VIEW_DISTANCE_M = 0.4  # where the simulated camera sees the truth from: the D435i's working range
+
+
+def pcn_views(partial: np.ndarray, complete: np.ndarray, views: int, seed: int) -> list[np.ndarray]:
+    """``views`` partial clouds of ``complete`` (m, 3) in its frame: ``partial`` first, then what
+    the simulated D435i (:func:`stbtools.synth.partials.synthetic_partial`, no leaf) sees of the
+    truth's convex hull 0.4 m ahead, turned by k * 360 / ``views`` degrees about the camera's y
+    axis, moved back onto the truth; each of as many points as ``partial`` (n, 3)."""
+    centre = complete.mean(axis=0)
+    template = make_template(complete - centre)
+    out = [partial]
+    for k in range(1, views):
+        turn = np.eye(4)
+        turn[:3, :3] = Rotation.from_rotvec([0.0, 2 * np.pi * k / views, 0.0]).as_matrix()
+        turn[:3, 3] = [0.0, 0.0, _VIEW_DISTANCE_M]
+        seen = synthetic_partial(template, turn, 1.0, seed + k, points=len(partial))
+        out.append((seen - turn[:3, 3]) @ turn[:3, :3] + centre)
+    return out
+
+
 def export_folder(
     src: str | Path,
     out: str | Path,
@@ -240,13 +291,17 @@ def export_folder(
 ) -> list[Outcome]:
     """Export the pairs under ``src`` by split (see :class:`ExportConfig`) to ``out``:
 
-    - ``npz``: ``out/<split>/<name>.npz``, the published pair format (``src_pcd``,
-      ``model_pcd_transformed``, ``transform_gt``), for PointAttN-style training code;
-    - ``pcn``: ``out/<split>/partial/strawberry/<name>/00.pcd`` and
-      ``out/<split>/complete/strawberry/<name>.pcd`` with ``out/PCN.json``.
+    - ``npz``: ``out/<split>/processed_dataset_<n>.npz``, every array of the source pair as it is
+      stored (``src_pcd``, ``model_pcd_transformed``, ``transform_gt`` (3, 4) or (4, 4), and the
+      simulated files' ``model_pcd``, ``model_pcd_normal``, ``src_pcd_normal``), for PointAttN;
+      a pair named ``processed_dataset_<n>`` keeps its name, the others are numbered on;
+    - ``pcn``: ``out/<split>/partial/strawberry/<name>/00.pcd`` to ``07.pcd``
+      (:func:`pcn_views`) and ``out/<split>/complete/strawberry/<name>.pcd`` (16384 points on the
+      truth's hull) with ``out/PCN.json``, for PCN and PoinTr.
 
-    A pair keeps its file's stem as its name; only when two pairs of one split share a stem are
-    their folders joined in with ``__``. ``out/split.json`` records the split used.
+    A pcn model keeps its file's stem as its name; only when two pairs of one split share a stem
+    are their folders joined in with ``__``. ``out/split.json`` records the split used, and each
+    sample of the batch log (``<split>-<name>``) lists the files it became.
     """
     src = Path(src)
     own = None if config.resplit else folder_split(src)
@@ -256,35 +311,40 @@ def export_folder(
     models = {}
     for (name, rel), key in zip(entries, stems):
         models[(name, rel)] = Path(rel).stem if stems.count(key) == 1 else rel.removesuffix(".npz").replace("/", "__")
+    files: dict[tuple[str, str], str] = {}
+    for name in SPLITS:
+        keys = [k for k in models if k[0] == name]
+        files.update(zip(keys, published_names([models[k] for k in keys])))
     sources = [src, *([Path(config.split)] if config.split else [])]
     output = OutputFolder(
         out, "dataset-export", to_dict(config), overwrite, inputs=sources, summaries=(SPLIT_FILE, "PCN.json")
     )
 
     def process(sample: Sample) -> list[str]:
-        name, model = where[sample.id]
+        name, model, file = where[sample.id]
         pair = read_pair(sample.inputs[0])
         if pair.complete is None:
             raise InputError("pair has no ground truth ('model_pcd_transformed') to export", sample.inputs[0])
         if config.layout == "npz":
-            write_pair(output.root / name / f"{model}.npz", CompletionPair(pair.partial, pair.complete, pair.transform))
-            return [f"{name}/{model}.npz"]
-        partial, complete = (
-            f"{name}/partial/{PCN_CATEGORY}/{model}/00.pcd",
-            f"{name}/complete/{PCN_CATEGORY}/{model}.pcd",
-        )
-        write_pcd(output.root / partial, pair.partial)
-        write_pcd(output.root / complete, pair.complete)
-        return [partial, complete]
+            write_npz(output.root / name / f"{file}.npz", read_npz(sample.inputs[0]))
+            return [f"{name}/{file}.npz"]
+        written = []
+        for index, view in enumerate(pcn_views(pair.partial, pair.complete, config.views, config.seed)):
+            written.append(f"{name}/partial/{PCN_CATEGORY}/{model}/{index:02d}.pcd")
+            write_pcd(output.root / written[-1], view)
+        rng = np.random.default_rng(config.seed)
+        written.append(f"{name}/complete/{PCN_CATEGORY}/{model}.pcd")
+        write_pcd(output.root / written[-1], hull_surface_points(pair.complete, config.complete_points, rng))
+        return written
 
     samples, where = [], {}
     for (name, rel), model in models.items():
         path = referenced(src, rel, f"split entry of {name}", base=src)
         sample = Sample(f"{name}-{check_name(model, path)}", (path,))  # one log line per split and name
-        where[sample.id] = (name, model)
+        where[sample.id] = (name, model, files[(name, rel)])
         samples.append(sample)
     outcomes = run_batch(samples, process, output, on_outcome)
-    done = [where[o.sample] for o in outcomes if o.status != "failed"]
+    done = [where[o.sample][:2] for o in outcomes if o.status != "failed"]
     if config.layout == "pcn":
         ids = {name: [model for split_name, model in done if split_name == name] for name in SPLITS}
         write_json(output.root / "PCN.json", [{"taxonomy_id": PCN_CATEGORY, "taxonomy_name": PCN_CATEGORY, **ids}])

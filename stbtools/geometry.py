@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import ConvexHull
 
 from stbtools.errors import InputError
 
@@ -71,6 +72,20 @@ def fibonacci_directions(count: int, max_angle_rad: float = np.pi, offset: float
     polar = np.arccos(1 - (1 - np.cos(max_angle_rad)) * i / count)
     azimuth = np.pi * (1 + 5**0.5) * i
     return np.stack([np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], axis=1)
+
+
+def hull_surface_points(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) float64 points spread uniformly over the convex hull of the (n, 3) ``points``
+    (area-weighted facets, uniform within each; seeded by ``rng``): a dense surface of a convex
+    shape such as a berry sampled by a few hundred points."""
+    triangles = points[ConvexHull(points).simplices]
+    area = np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
+    pick = rng.choice(len(triangles), count, p=area / area.sum())
+    u, v = rng.random((2, len(pick)))
+    flip = u + v > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    tri = triangles[pick]
+    return tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
 
 
 def farthest_point_sample(points: np.ndarray, count: int) -> np.ndarray:

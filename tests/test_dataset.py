@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import pytest
+from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from stbtools.cli.dataset import app
 from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
-from stbtools.dataset import ExportConfig, export_folder, split_pairs, stats
-from stbtools.io.clouds import CompletionPair, read_cloud, read_pair, write_pair
+from stbtools.dataset import ExportConfig, export_folder, published_names, split_pairs, stats
+from stbtools.io.clouds import CompletionPair, read_pair, write_npz, write_pair
 
 runner = CliRunner()
 
@@ -57,24 +60,131 @@ def test_stats_counts_pairs_and_berries(pairs):
     assert doc["statistics"]["unique_points"]["median"] == 512
 
 
-def test_export_npz_and_pcn_round_trip(pairs, tmp_path):
+def pointattn_files(root: Path, split: str) -> list[dict[str, np.ndarray]]:
+    """PointAttN's PCDDataset (the published strawberry code), as it finds and reads pairs: every
+    ``processed_dataset_*`` file of the split's folder, through ``numpy.load``; its ``src_pcd`` is
+    the input and ``model_pcd_transformed`` the target."""
+    names = sorted(n for n in os.listdir(root / split) if n.startswith("processed_dataset_") and n.endswith(".npz"))
+    loaded = []
+    for name in names:
+        with np.load(root / split / name) as data:
+            loaded.append({k: data[k] for k in data.files})
+            assert data["src_pcd"].ndim == 2 and data["model_pcd_transformed"].shape[1] == 3
+    return loaded
+
+
+def pcn_samples(root: Path, subset: str) -> list[tuple[list[np.ndarray], np.ndarray]]:
+    """PoinTr's PCNDataset: the models of PCN.json's ``subset``, each with ``n_renderings`` partial
+    views (8 in train, view 00 elsewhere) and its complete cloud, read with Open3D."""
+    categories = json.loads((root / "PCN.json").read_text())
+    renderings = 8 if subset == "train" else 1
+    out = []
+    for category in categories:
+        for model in category[subset]:
+            folder = root / subset / "partial" / category["taxonomy_id"] / model
+            views = [
+                np.asarray(o3d.io.read_point_cloud(str(folder / f"{i:02d}.pcd")).points) for i in range(renderings)
+            ]
+            complete = root / subset / "complete" / category["taxonomy_id"] / f"{model}.pcd"
+            out.append((views, np.asarray(o3d.io.read_point_cloud(str(complete)).points)))
+    return out
+
+
+def test_export_npz_is_read_by_pointattn_and_keeps_each_pair(pairs, tmp_path):
     split = split_pairs(pairs, 0.2, 0.2, seed=0)
     split_file = tmp_path / "split.json"
     split_file.write_text(json.dumps(split))
     outcomes = export_folder(pairs, tmp_path / "npz", ExportConfig("npz", str(split_file)))
     assert [o.status for o in outcomes] == ["done"] * 30
-    name = split["test"][0]  # train/processed_dataset_<n>.npz: the stem is unique, so it is the name
+    name = split["test"][0]  # train/processed_dataset_<n>.npz: a published name, so it is kept
     exported = read_pair(tmp_path / "npz" / "test" / Path(name).name)
     original = read_pair(pairs / name)
     assert np.array_equal(exported.partial, original.partial) and np.array_equal(exported.transform, original.transform)
-    export_folder(pairs, tmp_path / "pcn", ExportConfig("pcn", str(split_file)))
-    model = Path(name).stem
-    partial = read_cloud(tmp_path / "pcn" / "test" / "partial" / "strawberry" / model / "00.pcd").points
-    complete = read_cloud(tmp_path / "pcn" / "test" / "complete" / "strawberry" / f"{model}.pcd").points
-    assert np.allclose(partial, original.partial, atol=1e-7) and np.allclose(complete, original.complete, atol=1e-7)
-    taxonomy = json.loads((tmp_path / "pcn" / "PCN.json").read_text())
-    assert taxonomy[0]["test"] == [Path(n).stem for n in split["test"]]
+    assert [len(pointattn_files(tmp_path / "npz", s)) for s in ("train", "val", "test")] == [
+        len(split[s]) for s in ("train", "val", "test")
+    ]
     assert runner.invoke(app, ["validate", str(tmp_path / "npz")]).exit_code == 0  # logged like every stage
+
+
+def test_export_npz_names_and_keeps_simulated_pairs_as_they_are(tmp_path):
+    """Pairs named otherwise (synth's scene_<n>_<berry>) become processed_dataset_<n>, numbered on
+    from the published names in the split, with every array as stored: the simulated files'
+    template and normals, and their (3, 4) transform."""
+    rng = np.random.default_rng(1)
+    source = tmp_path / "sim" / "train"
+    arrays = {}
+    for stem in ("processed_dataset_7", "scene_0000_001", "scene_0000_002"):
+        arrays[stem] = {
+            "src_pcd": rng.normal(size=(512, 3)),
+            "src_pcd_normal": rng.normal(size=(512, 3)),
+            "model_pcd": rng.normal(size=(893, 3)),
+            "model_pcd_normal": rng.normal(size=(893, 3)),
+            "model_pcd_transformed": rng.normal(size=(893, 3)),
+            "transform_gt": rng.normal(size=(3, 4)),
+        }
+        write_npz(source / f"{stem}.npz", arrays[stem])
+    export_folder(tmp_path / "sim", tmp_path / "out")
+    loaded = pointattn_files(tmp_path / "out", "train")
+    assert sorted(p.name for p in (tmp_path / "out" / "train").iterdir()) == [
+        "processed_dataset_7.npz",
+        "processed_dataset_8.npz",
+        "processed_dataset_9.npz",
+    ]
+    for stem, name in (("processed_dataset_7", 0), ("scene_0000_001", 1), ("scene_0000_002", 2)):
+        assert sorted(loaded[name]) == sorted(arrays[stem])
+        for key, value in arrays[stem].items():
+            np.testing.assert_array_equal(loaded[name][key], value)
+    assert loaded[0]["transform_gt"].shape == (3, 4)
+    assert published_names(["processed_dataset_3", "a", "processed_dataset_x"]) == [
+        "processed_dataset_3",
+        "processed_dataset_4",
+        "processed_dataset_5",
+    ]
+
+
+def test_export_pcn_is_read_by_pointrs_loader(pairs, tmp_path):
+    split = {
+        "train": [f"train/processed_dataset_{i}.npz" for i in (0, 3)],
+        "val": [],
+        "test": ["train/processed_dataset_6.npz"],
+    }
+    split_file = tmp_path / "split.json"
+    split_file.write_text(json.dumps(split))
+    outcomes = export_folder(pairs, tmp_path / "pcn", ExportConfig("pcn", str(split_file)))
+    assert [o.status for o in outcomes] == ["done"] * 3
+    train = pcn_samples(tmp_path / "pcn", "train")
+    assert len(train) == 2 and len(pcn_samples(tmp_path / "pcn", "test")) == 1
+    for (views, complete), rel in zip(train, split["train"]):
+        original = read_pair(pairs / rel)
+        assert len(views) == 8 and complete.shape == (16384, 3)
+        np.testing.assert_allclose(views[0], original.partial, atol=1e-7)  # 00.pcd: the pair's own partial
+        hull = ConvexHull(original.complete)  # the truth's surface here: the fixture's berries are blobs
+
+        def off_hull(points: np.ndarray, hull: ConvexHull = hull) -> np.ndarray:
+            return np.abs((points @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1))
+
+        for view in views[1:]:  # the simulated views lie on the truth, each seeing another side
+            assert len(view) == 512 and np.median(off_hull(view)) < 0.002
+        sides = [np.mean(v - original.complete.mean(axis=0), axis=0) for v in views[1:]]
+        assert min(np.linalg.norm(a - b) for i, a in enumerate(sides) for b in sides[i + 1 :]) > 1e-3
+        assert off_hull(complete).max() < 1e-6  # float32 of points on the hull
+        assert cKDTree(complete).query(original.complete[hull.vertices])[0].max() < 0.005  # all of it covered
+    taxonomy = json.loads((tmp_path / "pcn" / "PCN.json").read_text())
+    assert taxonomy[0]["test"] == ["processed_dataset_6"]
+
+
+def test_export_of_published_pairs_feeds_both_loaders(seed_data, tmp_path):
+    split = {"train": ["train/processed_dataset_5.npz"], "val": [], "test": ["test/processed_dataset_757.npz"]}
+    split_file = tmp_path / "split.json"
+    split_file.write_text(json.dumps(split))
+    export_folder(seed_data, tmp_path / "npz", ExportConfig("npz", str(split_file)))
+    simulated = pointattn_files(tmp_path / "npz", "train")
+    assert len(simulated) == 1 and simulated[0]["transform_gt"].shape == (3, 4)
+    assert sorted(simulated[0]) == sorted(np.load(seed_data / "train" / "processed_dataset_5.npz").files)
+    assert len(pointattn_files(tmp_path / "npz", "test")) == 1
+    export_folder(seed_data, tmp_path / "pcn", ExportConfig("pcn", str(split_file)))
+    ((views, complete),) = pcn_samples(tmp_path / "pcn", "train")
+    assert len(views) == 8 and complete.shape == (16384, 3)
 
 
 def test_export_keeps_a_folders_own_split_and_names(tmp_path):

@@ -9,14 +9,13 @@ from pathlib import Path
 from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
-from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from stbtools.align import Template, load_template
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.config import Range, check_config, to_dict
 from stbtools.data import template_path
-from stbtools.geometry import transform_points
+from stbtools.geometry import hull_surface_points, transform_points
 from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.segment import remove_outliers
 from stbtools.synth.ellipsoids import D435I_COLOUR_640
@@ -88,16 +87,7 @@ class _SurfaceView(NamedTuple):
 def _surface_view(template: Template, pose: np.ndarray, rng: np.random.Generator, camera: Camera) -> _SurfaceView:
     """The template's convex hull sampled densely (60,000 area-weighted points, seeded) and
     z-buffered into ``camera`` at ``pose``."""
-    hull = ConvexHull(template.points)
-    triangles = template.points[hull.simplices]
-    area = np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
-    pick = rng.choice(len(triangles), 60000, p=area / area.sum())
-    u, v = rng.random((2, len(pick)))
-    flip = u + v > 1
-    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
-    tri = triangles[pick]
-    surface = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
-    cam = transform_points(pose, surface)
+    cam = transform_points(pose, hull_surface_points(template.points, 60000, rng))
     col, row = np.rint(camera.project(cam)).astype(int).T
     inside = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height) & (cam[:, 2] > 0)
     wall = float(cam[:, 2].max() + 0.3)
