@@ -59,7 +59,8 @@ def test_export_keeps_the_folders_split_unless_told_to_resplit(tmp_path):
     _pairs(source / "train", [f"t{k}" for k in range(8)])
     _pairs(source / "test", ["x0", "x1"], shift=0.2)
     assert stb("dataset", "export", source, tmp_path / "kept").exit_code == 0
-    assert sorted(p.name for p in (tmp_path / "kept" / "test").glob("*.npz")) == ["x0.npz", "x1.npz"]
+    kept = sorted(p.name for p in (tmp_path / "kept" / "test").glob("*.npz"))
+    assert kept == ["processed_dataset_0.npz", "processed_dataset_1.npz"]  # the names PointAttN reads
     result = stb("dataset", "export", source, tmp_path / "resplit", "--resplit")
     assert result.exit_code == 0, result.output
     split = json.loads((tmp_path / "resplit" / "split.json").read_text())
