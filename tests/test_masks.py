@@ -548,3 +548,64 @@ def test_coco_polygons_through_the_reader_match_the_rule(tmp_path):
     instances = read_f1(coco_file(tmp_path, segs))
     for instance, polys in zip(instances, polygons, strict=True):
         np.testing.assert_array_equal(instance.mask, reference_fill(polys))
+
+
+# --- COCO RLE against pycocotools, the format's reference ----------------------------------------
+
+
+def random_masks(seed: int, shape: tuple[int, int] = SHAPE, count: int = 6) -> list[np.ndarray]:
+    """Blobs of random discs, noise and masks touching the first and last pixels (the runs' edge cases)."""
+    rng = np.random.default_rng(seed)
+    masks = [
+        disc((rng.uniform(0, shape[1]), rng.uniform(0, shape[0])), rng.uniform(2, 20), shape) for _ in range(count)
+    ]
+    masks += [rng.random(shape) < 0.5, np.ones(shape, bool)]
+    corner = np.zeros(shape, bool)
+    corner[0, 0] = corner[-1, -1] = True
+    return [*masks, corner]
+
+
+@pytest.mark.filterwarnings("ignore:__array__ implementation:DeprecationWarning")  # pycocotools under numpy 2
+@pytest.mark.parametrize("seed", range(3))
+def test_coco_rle_decodes_as_pycocotools_does(tmp_path, seed):
+    mask_util = pytest.importorskip("pycocotools.mask")
+    masks = random_masks(seed)
+    compressed = [mask_util.encode(np.asfortranarray(m.astype(np.uint8))) for m in masks]
+    segs = [{"counts": r["counts"].decode("ascii"), "size": r["size"]} for r in compressed]
+    uncompressed = [{"counts": rle_counts(m), "size": list(SHAPE)} for m in masks]
+    for segmentations in (segs, uncompressed):
+        ours = read_f1(coco_file(tmp_path, segmentations))
+        # A compressed RLE object is pycocotools' own type; an uncompressed one goes through frPyObjects.
+        theirs = [
+            mask_util.decode(s if isinstance(s["counts"], str) else mask_util.frPyObjects(s, *SHAPE)).astype(bool)
+            for s in segmentations
+        ]
+        assert len(ours) == len(masks)
+        for instance, reference, original in zip(ours, theirs, masks):
+            np.testing.assert_array_equal(reference, original)
+            np.testing.assert_array_equal(instance.mask, reference)
+
+
+@pytest.mark.filterwarnings("ignore:__array__ implementation:DeprecationWarning")  # pycocotools under numpy 2
+def test_synthetic_coco_rle_is_what_pycocotools_decodes():
+    """The COCO records ``synth scenes`` writes (uncompressed RLE) decode in pycocotools to the
+    rendered instance ids, with pycocotools' area and box."""
+    mask_util = pytest.importorskip("pycocotools.mask")
+    from stbtools.synth.dataset import _coco
+    from stbtools.types import Camera
+
+    ids = np.zeros(SHAPE, np.int32)
+    for k, m in enumerate(random_masks(4, count=4)[:4], start=1):
+        ids[m & (ids == 0)] = k
+    ids[0, 0], ids[-1, -1] = 1, 2  # runs that start and end on the image's corners
+    document = _coco(
+        "f1", ids, {1: "ripe", 2: "unripe", 3: "ripe", 4: "unripe"}, Camera(SHAPE[1], SHAPE[0], 50, 50, 32, 24)
+    )
+    assert len(document.annotations) == 4
+    for annotation in document.annotations:
+        rle = mask_util.frPyObjects(
+            {"counts": annotation.segmentation.counts, "size": annotation.segmentation.size}, *SHAPE
+        )
+        np.testing.assert_array_equal(mask_util.decode(rle).astype(bool), ids == annotation.id)
+        assert annotation.area == int(mask_util.area(rle))
+        assert annotation.bbox == mask_util.toBbox(rle).tolist()
