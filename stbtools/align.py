@@ -225,7 +225,8 @@ def make_template(points: np.ndarray, normals: np.ndarray | None = None, source:
 
 
 def load_template(path: str | Path) -> Template:
-    """Read a template: a point file (.xyz, .ply, .pcd, .npz; PLY normals are used) or a mesh
+    """Read a template: a point file (:data:`stbtools.io.clouds.CLOUD_SUFFIXES`; PLY and XYZN
+    normals are used) or a mesh
     (.obj, .stl, .off, .glb, or a PLY with faces; 4096 points sampled evenly, face normals), or a
     shipped template by name (:data:`stbtools.data.CAD_TEMPLATES`)."""
     path = template_path(path)

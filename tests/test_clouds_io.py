@@ -279,3 +279,33 @@ def test_what_we_write_is_read_by_trimesh(cloud, tmp_path):
     theirs = trimesh.load(tmp_path / "c.ply", process=False)
     np.testing.assert_allclose(np.asarray(theirs.vertices), cloud.points, atol=1e-8)
     np.testing.assert_array_equal(np.asarray(theirs.colors)[:, :3], cloud.colors)
+
+
+@pytest.mark.parametrize("suffix", [".pts", ".xyzn", ".xyzrgb"])
+def test_text_clouds_written_by_open3d_read_back(cloud, tmp_path, suffix):
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
+    pc.colors = o3d.utility.Vector3dVector(cloud.colors / 255.0)
+    pc.normals = o3d.utility.Vector3dVector(cloud.normals)
+    path = tmp_path / f"c{suffix}"
+    assert o3d.io.write_point_cloud(str(path), pc)
+    back = read_cloud(path)
+    np.testing.assert_allclose(back.points, cloud.points, atol=1e-9)
+    if suffix == ".xyzn":
+        np.testing.assert_allclose(back.normals, cloud.normals, atol=1e-9)
+    else:
+        np.testing.assert_array_equal(back.colors, cloud.colors)
+
+
+@pytest.mark.parametrize(
+    "content,message",
+    [
+        ("x\n0 0 0.4\n", "PTS first line 'x': expected the point count"),
+        ("2\n0 0 0.4\n", "PTS holds 1 points where its first line says 2"),
+        ("1\n0 0 0.4 1 2\n", "PTS rows hold 5 values"),
+        ("1\n0 0 0.4 0 300 0 0\n", "PTS colours must be 0 to 255"),
+    ],
+)
+def test_malformed_pts_is_refused(tmp_path, content, message):
+    (tmp_path / "c.pts").write_text(content)
+    with pytest.raises(InputError, match=message):
+        read_cloud(tmp_path / "c.pts")

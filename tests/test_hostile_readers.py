@@ -586,7 +586,7 @@ NAMED = [
         "a.stl",
         b"solid x\nfacet",
         read_cloud,
-        r"unknown point-cloud format '.stl' \(known: .ply, .pcd, .xyz, .npz\)",
+        r"unknown point-cloud format '.stl' \(known: .ply, .pcd, .xyz, .xyzn, .xyzrgb, .pts, .npz\)",
     ),
     # images
     (

@@ -1,5 +1,5 @@
-"""Point-cloud files: PLY (read and write), PCD, XYZ text and NPZ (read), and the published
-completion-pair ``.npz`` format (read and write).
+"""Point-cloud files: PLY (read and write), PCD, the text formats (XYZ, XYZN, XYZRGB, PTS) and
+NPZ (read), and the published completion-pair ``.npz`` format (read and write).
 
 Readers fail loudly: a truncated, malformed or non-finite file raises :class:`InputError` naming the
 file, where Open3D's reader would only warn and return an empty cloud. Every size a header declares
@@ -30,7 +30,7 @@ from stbtools.errors import InputError
 from stbtools.io.atomic import atomic_write, read_regular_file
 from stbtools.types import Cloud
 
-CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".npz")
+CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts", ".npz")
 
 _PLY_TYPES = {
     "char": "i1",
@@ -77,7 +77,7 @@ class CloudFile(NamedTuple):
 
 
 def read_cloud(path: str | Path) -> Cloud:
-    """Read a point cloud by suffix (.ply, .pcd, .xyz, .npz, in any case); see :func:`read_cloud_file`."""
+    """Read a point cloud by suffix (:data:`CLOUD_SUFFIXES`, in any case); see :func:`read_cloud_file`."""
     return read_cloud_file(path).cloud
 
 
@@ -549,12 +549,50 @@ def _pcd_header(data: bytes, path: Path) -> _PcdHeader:
 
 
 def _read_xyz(path: Path) -> Cloud:
+    return Cloud(_text_columns(path, 3, "x y z")[:, :3])
+
+
+def _read_xyzn(path: Path) -> Cloud:
+    table = _text_columns(path, 6, "x y z nx ny nz")
+    return Cloud(table[:, :3], normals=table[:, 3:6])
+
+
+def _read_xyzrgb(path: Path) -> Cloud:
+    table = _text_columns(path, 6, "x y z r g b")
+    return Cloud(table[:, :3], _colours_8bit(table[:, 3:6], path))
+
+
+def _read_pts(path: Path) -> Cloud:
+    """Leica / Open3D PTS: a line with the point count, then ``x y z``, ``x y z intensity``,
+    ``x y z r g b`` or ``x y z intensity r g b`` rows, colours 0 to 255."""
+    text = read_regular_file(path).decode("utf-8")
+    first, _, rest = text.lstrip().partition("\n")
+    count = _count(first.strip())
+    if count is None:
+        raise InputError(f"PTS first line {_shown(first.strip())}: expected the point count", path)
+    table = _text_table(io.StringIO(rest))
+    if len(table) != count:
+        raise InputError(f"PTS holds {len(table)} points where its first line says {count}", path)
+    if not count:
+        return Cloud(np.empty((0, 3)))
+    if table.shape[1] not in (3, 4, 6, 7):
+        raise InputError(f"PTS rows hold {table.shape[1]} values; expected 3, 4, 6 or 7 (x y z [i] [r g b])", path)
+    if table.shape[1] < 6:
+        return Cloud(table[:, :3])
+    colours = table[:, -3:]
+    if not ((colours >= 0) & (colours <= 255)).all():
+        raise InputError("PTS colours must be 0 to 255", path)
+    return Cloud(table[:, :3], np.rint(colours).astype(np.uint8))
+
+
+def _text_columns(path: Path, least: int, layout: str) -> np.ndarray:
+    """The rows of a whitespace-separated text cloud (``#`` comments), with at least ``least`` columns."""
     table = _text_table(io.StringIO(read_regular_file(path).decode("utf-8")), comments="#")
     if not len(table):
-        return Cloud(np.empty((0, 3)))
-    if table.shape[1] < 3:
-        raise InputError(f"expected at least 3 columns (x y z), got {table.shape[1]}", path)
-    return Cloud(table[:, :3])
+        return np.empty((0, least))
+    if table.shape[1] < least:
+        raise InputError(f"expected at least {least} columns ({layout}), got {table.shape[1]}", path)
+    return table
 
 
 def _text_table(stream: IO, **options) -> np.ndarray:
@@ -700,6 +738,9 @@ _READERS: dict[str, Callable[[Path], Cloud]] = {
     ".ply": _read_ply,
     ".pcd": _read_pcd,
     ".xyz": _read_xyz,
+    ".xyzn": _read_xyzn,
+    ".xyzrgb": _read_xyzrgb,
+    ".pts": _read_pts,
     ".npz": _read_npz,
 }
 

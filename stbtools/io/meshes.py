@@ -10,14 +10,14 @@ import numpy as np
 
 from stbtools.errors import InputError
 from stbtools.io.atomic import write_bytes
-from stbtools.io.clouds import ply_element_counts
+from stbtools.io.clouds import CLOUD_SUFFIXES, ply_element_counts
 from stbtools.optional import require
 from stbtools.types import Mesh
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
 WRITE_SUFFIXES = (".ply", ".obj", ".stl")
 # Point sets a template may also be (a PLY without faces is one too).
-POINT_SUFFIXES = (".xyz", ".pcd", ".npz")
+POINT_SUFFIXES = tuple(s for s in CLOUD_SUFFIXES if s not in MESH_SUFFIXES)
 
 
 def is_mesh(path: Path) -> bool:
