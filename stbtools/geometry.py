@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
 from stbtools.errors import InputError
 
@@ -78,6 +77,8 @@ def hull_surface_points(points: np.ndarray, count: int, rng: np.random.Generator
     """(count, 3) float64 points spread uniformly over the convex hull of the (n, 3) ``points``
     (area-weighted facets, uniform within each; seeded by ``rng``): a dense surface of a convex
     shape such as a berry sampled by a few hundred points."""
+    from scipy.spatial import ConvexHull  # here: the commands that import this module load without scipy
+
     triangles = points[ConvexHull(points).simplices]
     area = np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
     pick = rng.choice(len(triangles), count, p=area / area.sum())
