@@ -44,7 +44,7 @@ PLAN = d.PlanDocument(
 NO_PLAN = d.PlanDocument("no_plan", "no ripe berry", "no_target", None, {}, 0, 0.0, 0, d.OccupancyRecord(0, 0, 0.002, 0.0),
                          EYE, 0.065, 0.05, ["joint1"])  # fmt: skip
 ATTEMPT = d.Attempt(3, True, True, "", "off_centre", False, 12, 0.5, VERDICT)
-SCENE = d.SceneEvaluation("000000", 4, 3, 100, {"3": d.Reach(True, "", 4)},
+SCENE = d.SceneEvaluation("000000", 4, 3, 100, {"3": d.ReachRecord(True, "", 4)},
                           {"oracle": [ATTEMPT, d.Attempt(4, False, False, "no IK", "no_ik", False, 3, 0.1)]},
                           {"oracle": 3, "partial": None})  # fmt: skip
 CONDITION = d.ConditionSummary(2, 1, 1, 0, 0, 1, 0, 0, 0, 0.5, 0.0, 0.0, 1.0, 0.5, 0.0, {"no_ik": 1}, 1, 0, 300.0, 0.6)

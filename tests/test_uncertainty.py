@@ -189,17 +189,17 @@ def test_uncertainty_is_an_option_of_the_learned_method_only():
 
 
 def test_a_stored_calibration_is_read_and_a_broken_one_named(tmp_path):
-    from stbtools.complete.uncertainty import SHIPPED_CALIBRATIONS, calibration_file, read_calibrations
+    from stbtools.complete.uncertainty import SHIPPED_CALIBRATIONS, calibration_file, weights_calibrations
     from stbtools.io.documents import write_calibrations
 
     weights = tmp_path / "posenet.pt"
-    assert calibration_file(weights) == tmp_path / "posenet.calibration.json" and read_calibrations(weights) == {}
+    assert calibration_file(weights) == tmp_path / "posenet.calibration.json" and weights_calibrations(weights) == {}
     residual = SHIPPED_CALIBRATIONS["residual"]
     write_calibrations(calibration_file(weights), {"residual": residual})
-    assert read_calibrations(weights) == {"residual": residual}
+    assert weights_calibrations(weights) == {"residual": residual}
     calibration_file(weights).write_text(json.dumps({"residual": {"method": "residual"}}))
     with pytest.raises(InputError, match="posenet.calibration.json: calibrations.residual has no 'floor_mm'"):
-        read_calibrations(weights)
+        weights_calibrations(weights)
 
 
 def test_complete_writes_sigma_and_scores_its_calibration(tmp_path, seed_data):

@@ -152,11 +152,11 @@ def make_completer(config: CompleteConfig) -> Completer:
         UncertainLearned,
         UncertaintyConfig,
         calibration_file,
-        read_calibrations,
+        weights_calibrations,
     )
 
     shipped = config.shipped_weights()
-    calibrations = SHIPPED_CALIBRATIONS if shipped else read_calibrations(config.weights)
+    calibrations = SHIPPED_CALIBRATIONS if shipped else weights_calibrations(config.weights)
     if uncertainty not in calibrations:
         where = "the shipped weights" if shipped else calibration_file(config.weights)
         raise ConfigError(f"--uncertainty {uncertainty}: no calibration for it in {where}")

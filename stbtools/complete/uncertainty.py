@@ -127,7 +127,7 @@ def calibration_file(weights: str | Path) -> Path:
     return Path(weights).with_suffix(".calibration.json")
 
 
-def read_calibrations(weights: str | Path) -> dict[str, Calibration]:
+def weights_calibrations(weights: str | Path) -> dict[str, Calibration]:
     """The calibrations stored beside ``weights``, by uncertainty method ({} when there is no file)."""
     path = calibration_file(weights)
     if not path.exists():

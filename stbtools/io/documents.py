@@ -292,7 +292,7 @@ def write_plan_summary(path: str | Path, summary: PlanSummary) -> None:
 
 
 @dataclass(frozen=True)
-class Reach:
+class ReachRecord:
     """Whether a long search on the true geometry reaches a detection, why not, grasps tried."""
 
     reachable: bool
@@ -326,7 +326,7 @@ class SceneEvaluation:
     berries: int
     detected: int
     scene_cloud_points: int
-    reachable: dict[str, Reach]
+    reachable: dict[str, ReachRecord]
     conditions: dict[str, list[Attempt]]
     first_pick: dict[str, int | None]
 

@@ -48,7 +48,7 @@ from stbtools.io.documents import (
     EvaluateSummary,
     ObstaclesRecord,
     PlanDocument,
-    Reach,
+    ReachRecord,
     SceneEvaluation,
     SceneFailure,
     as_json_value,
@@ -207,7 +207,7 @@ def evaluate_scene(
         berries=len(world.labels),
         detected=len(capture.visible),
         scene_cloud_points=len(capture.rest),
-        reachable={str(t): Reach(r.reachable, r.reason, r.tried) for t, r in reach.items()},
+        reachable={str(t): ReachRecord(r.reachable, r.reason, r.tried) for t, r in reach.items()},
         conditions={},
         first_pick={},
     )
