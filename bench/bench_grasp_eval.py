@@ -9,7 +9,7 @@ whether the hit berry was in the planner's map at all (a berry no camera pixel m
 then the issue's comparisons (each completed condition against the better partial variant, oracle
 successes against the reachable detections) with PASS/FAIL (completed_sigma's as information). ``--rerun N`` evaluates the first N scenes again with one
 worker and compares every output file with the first run's: byte for byte, or equal but for the
-timing fields (keys ending in ``_s``). Exit status 1 if a target is missed or a rerun differs.
+timing fields (``stbtools.plan.evaluate.TIMING_KEYS``). Exit status 1 if a target is missed or a rerun differs.
 """
 
 from __future__ import annotations
@@ -24,8 +24,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-ROW = ("detections", "reachable", "attempts", "successes", "hits", "leaf_stem_contacts", "rho_a", "rho_s", "rho_h",
-       "success_of_reachable", "first_pick_successes", "first_picks", "plan_ms_median", "plan_total_s")  # fmt: skip
+ROW = ("detections", "reachable", "reachable_by_search", "attempts", "successes", "clean_successes", "hits",
+       "leaf_stem_contacts", "rho_a", "rho_s", "rho_s_clean", "rho_h", "success_of_reachable",
+       "first_pick_successes", "first_picks", "plan_ms_median", "plan_total_s")  # fmt: skip
 
 
 def hits_by_map(out: Path, condition: str) -> tuple[int, int]:
@@ -45,8 +46,11 @@ def hits_by_map(out: Path, condition: str) -> tuple[int, int]:
 
 
 def _strip(doc):
+    """The document without its timing keys (and nothing else: rho_s stays compared)."""
+    from stbtools.plan.evaluate import TIMING_KEYS
+
     if isinstance(doc, dict):
-        return {k: _strip(v) for k, v in doc.items() if not (k.endswith("_s") or k in ("timings_s", "plan_ms_median"))}
+        return {k: _strip(v) for k, v in doc.items() if k not in TIMING_KEYS}
     return [_strip(v) for v in doc] if isinstance(doc, list) else doc
 
 
@@ -122,6 +126,7 @@ def main() -> int:
         f"completed hits at most a third as often as the better partial variant ({better})": (comparison.get(f"hit_rate_ratio_completed_over_{better}") or 0) <= 1 / 3,
         "completed succeeds at least as often as the better partial variant": comparison.get("completed_succeeds_at_least_as_often"),
         "oracle succeeds on >= 85 % of the reachable": (rows["oracle"]["success_of_reachable"] or 0) >= 0.85,
+        "no clean success outside the reachable set": all(r["clean_successes"] == r["clean_successes_of_reachable"] for r in rows.values()),
         "median planning time per attempt <= 100 ms": all((r["plan_ms_median"] or 0) <= 100 for r in rows.values()),
     }  # fmt: skip
     for text, ok in checks.items():

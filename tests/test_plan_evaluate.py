@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,10 +14,18 @@ pytest.importorskip("pinocchio")
 
 from stbtools.cli.main import app
 from stbtools.complete import CompleteConfig, make_completer
-from stbtools.errors import ConfigError
+from stbtools.errors import ConfigError, InputError
+from stbtools.io.documents import Attempt, JawPhase, Judgement, Reach, SceneEvaluation
 from stbtools.io.scene import Berry
 from stbtools.io.truth import TruthScene
-from stbtools.plan.evaluate import CONDITIONS, EvaluateConfig, completions, condition_scene, summarise_attempts
+from stbtools.plan.evaluate import (
+    CONDITIONS,
+    EvaluateConfig,
+    _add_witnesses,
+    completions,
+    condition_scene,
+    summarise_attempts,
+)
 from stbtools.plan.judge import judge_plan
 from stbtools.plan.planner import PlanConfig, make_robot, plan_scene
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE
@@ -166,6 +175,56 @@ def test_closing_jaws_squeeze_a_neighbour_between_them():
     assert not judge(clear, doc).hit
 
 
+def test_plan_records_the_jaw_schedule_the_judge_checks():
+    # A small berry 36.5 mm beside the TCP: clear of a finger at the grasp's opening (40 mm: the
+    # finger spans 20 to 28 mm), inside one at the gripper's widest (65 mm: 32.5 to 40.5 mm).
+    lone, robot, plan, doc = _lone_berry_plan()
+    opening = doc.grasp.opening_m
+    assert abs(opening - 0.04) < 1e-4
+    last = len(plan.trajectory) - 1
+    assert [(p.phase, p.first_row, p.last_row, p.opening_from_m, p.opening_to_m) for p in doc.jaws] == [
+        ("transit", 0, plan.pregrasp_index, opening, opening),
+        ("pregrasp", plan.pregrasp_index, plan.pregrasp_index, opening, opening),
+        ("approach", plan.pregrasp_index, last, opening, opening),
+        ("closing", last, last, opening, doc.grasp.berry_width_m),
+    ]
+    tcp = robot.tcp_pose(plan.trajectory[-1])
+    beside = (np.linalg.inv(DEFAULT_CAMERA_TO_BASE) @ np.append(tcp[:3, 3] + 0.0365 * tcp[:3, 1], 1.0))[:3]
+    truth = TruthScene(
+        "beside", [lone.berries[0], _berry(beside, "unripe", 0.002)], [1, 2], D435I_COLOUR_640, DEFAULT_CAMERA_TO_BASE
+    )
+    assert not judge(truth, doc).hit  # as planned
+    assert not judge(truth, replace(doc, jaws=None)).hit  # a plan.json without a schedule: the same one
+    wide = [replace(p, opening_from_m=0.065, opening_to_m=0.065) if p.phase == "approach" else p for p in doc.jaws]
+    verdict = judge(truth, replace(doc, jaws=wide))
+    assert verdict.hit and verdict.hit_ids == (2,) and not verdict.hit_closing
+    for bad, message in (
+        ([JawPhase("approach", 0, last, 0.04, 0.03)], "moves the arm and the jaws at once"),
+        ([JawPhase("transit", 0, last + 1, 0.04, 0.04)], "not a phase of this trajectory"),
+        ([JawPhase("transit", 0, last, 0.08, 0.08)], "openings outside"),
+    ):
+        with pytest.raises(InputError, match=message):
+            judge(truth, replace(doc, jaws=bad))
+
+
+def test_a_clean_success_marks_a_missed_detection_reachable():
+    def attempt(target, success, hit):
+        verdict = Judgement(hit, (3,) if hit else (), (), False, False, (), (), "", 0.0, success, "")
+        return Attempt(target, False, True, "", "", False, 0, 0.0, verdict)
+
+    record = SceneEvaluation(
+        "s", 3, 3, 0,
+        {"1": Reach(False, "missed", 5), "2": Reach(False, "missed", 5), "4": Reach(True, "", 1, "search")},
+        {"partial": [attempt(1, True, True), attempt(2, True, False)], "oracle": [attempt(1, True, False)]},
+        {},
+    )  # fmt: skip
+    _add_witnesses(record)
+    # Berry 1 succeeded with a hit under partial (no witness), cleanly under the oracle: its witness.
+    assert record.reachable["1"] == Reach(True, "missed", 5, "witness: oracle")
+    assert record.reachable["2"].by == "witness: partial" and record.reachable["4"].by == "search"
+    assert all(a.reachable for rows in record.conditions.values() for a in rows)
+
+
 def test_rates_follow_the_design_definitions():
     scenes = [
         {
@@ -184,6 +243,8 @@ def test_rates_follow_the_design_definitions():
     assert row["failures"]["unknown"] == 2 and row["reachable"] == 0  # records without a cause or reach
     assert row["rho_a"] == 0.75 and row["rho_s"] == 0.5 and row["rho_s_over_rho_a"] == round(2 / 3, 6)
     assert row["rho_h"] == round(2 / 3, 6)
+    # A clean success hits no berry: one of the two successes.
+    assert row["clean_successes"] == 1 and row["rho_s_clean"] == 0.25 and row["clean_successes_of_reachable"] == 0
 
 
 def test_clusters_are_dense_and_seeded():
@@ -211,6 +272,10 @@ def test_cli_clusters_plan_and_evaluate(tmp_path):
     assert rows["oracle"]["detections"] == rows["completed"]["detections"] == rows["partial"]["detections"] > 0
     assert rows["completed_sigma"]["detections"] == rows["completed"]["detections"]
     assert rows["completed_sigma"]["first_picks"] == 2
+    for row in rows.values():  # a clean success is reachable, by the search or as its own witness
+        assert row["clean_successes"] == row["clean_successes_of_reachable"] <= row["successes"]
+        assert row["reachable_by_search"] <= row["reachable"]
+    assert f"{rows['oracle']['clean_successes']} clean: no berry hit" in result.output
 
 
 def test_cli_bad_scene_is_one_clear_line(tmp_path):

@@ -18,22 +18,24 @@ pytest.importorskip("pxr")
 
 from stbtools.cli.main import app
 from stbtools.complete import CompleteConfig
+from stbtools.errors import InputError
 from stbtools.io.clouds import read_cloud
 from stbtools.io.documents import as_json_value
 from stbtools.io.scene import Berry, Scene
 from stbtools.io.truth import read_synth_truth
 from stbtools.pipeline import read_config
 from stbtools.plan.collision import mesh_shape
-from stbtools.plan.evaluate import CAUSES, EvaluateConfig, evaluate_folder
+from stbtools.plan.evaluate import CAUSES, TIMING_KEYS, EvaluateConfig, evaluate_folder
 from stbtools.plan.judge import judge_plan, rejudge_folder
 from stbtools.plan.planner import PlanConfig, estimate_centre, make_robot, plan_scene
 from stbtools.plan.reach import ReachConfig, reachable
 from stbtools.plan.render import render_attempt
 from stbtools.plan.robot import DEFAULT_CAMERA_TO_BASE, READY_Q
-from stbtools.plan.world import Body, World, find_scenes, load_world, sense
+from stbtools.plan.world import Body, World, find_scenes, load_world, sense, volume_centroid
 from stbtools.synth.ellipsoids import D435I_COLOUR_640, Ellipsoid
 from stbtools.synth.scene import SceneConfig, Support, sample_scene
 from stbtools.synth.usd import read_stage_parts
+from stbtools.types import Mesh
 
 runner = CliRunner()
 SMALL = [
@@ -56,7 +58,6 @@ FAST = EvaluateConfig(
     complete=CompleteConfig("ellipsoid"),
     reach=ReachConfig(reach_samples=60, reach_path_iterations=2000),
 )
-TIMING = ("timings_s", "plan_ms_median")
 
 
 @pytest.fixture(scope="module")
@@ -98,8 +99,12 @@ def test_the_world_is_read_from_the_truth_and_the_stage_as_written(scenes):
     for berry_id, pose in truth.poses.items():
         fruit = next(p for p in parts if p.kind == "berry" and p.berry == berry_id).mesh.vertices
         local = (fruit - pose[:3, 3]) @ pose[:3, :3]  # back in template coordinates
-        assert np.allclose((local.min(0) + local.max(0)) / 2, 0, atol=1e-6)  # the pose's origin is the centre
+        assert np.allclose((local.min(0) + local.max(0)) / 2, 0, atol=1e-6)  # the pose's origin: the box's centre
         assert np.abs(np.linalg.norm(world.fruit[berry_id] - pose[:3, 3], axis=1)).max() < 0.03
+        # The true centre is the fruit's volume centroid, which lies towards the wide shoulder.
+        mesh = next(p for p in parts if p.kind == "berry" and p.berry == berry_id).mesh
+        assert np.allclose(world.centres[berry_id], volume_centroid(mesh))
+        assert 0.0005 < np.linalg.norm(world.centres[berry_id] - pose[:3, 3]) < 0.01
     kinds = {b.kind for b in world.bodies}
     assert {"berry", "calyx", "stem", "leaf", "background", "support"} <= kinds
 
@@ -134,7 +139,7 @@ def test_judge_tells_berries_from_leaves_and_supports():
     wall = judge_plan(doc, _lone_world([Body("background 1", "background", 0, box, in_the_way)]))
     assert wall.supports == ("background 1",) and not wall.success and wall.cause == "support_contact"
     # A trajectory that puts a finger 52 mm below the base plane touches it; the base link resting on it does not.
-    low = replace(doc, trajectory_rad=[list(READY_Q), [0.0, 2.6, -0.6, -1.2, 0.0, 0.0]], pregrasp_index=1)
+    low = replace(doc, trajectory_rad=[list(READY_Q), [0.0, 2.6, -0.6, -1.2, 0.0, 0.0]], pregrasp_index=1, jaws=None)
     floor = _lone_world(
         [Body("support base plane", "support", 0, coal.Halfspace(np.array([0.0, 0.0, 1.0]), 0.0), np.eye(4))]
     )
@@ -142,6 +147,17 @@ def test_judge_tells_berries_from_leaves_and_supports():
     assert fingertip < -0.03
     assert judge_plan(low, floor).supports == ("support base plane",)
     assert judge_plan(doc, floor).supports == ()
+
+
+def test_the_volume_centroid_of_a_pyramid_is_a_quarter_up():
+    # A square pyramid 0.04 m high: the solid's centroid 0.01 m above the base, where the vertices'
+    # mean (0.008 m) and the bounding box's centre (0.02 m) are not.
+    vertices = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0], [0, 0, 4]]) * 0.01
+    faces = np.array([[0, 2, 1], [0, 3, 2], [0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    moved = np.array([0.1, -0.2, 0.3])
+    assert np.allclose(volume_centroid(Mesh(vertices + moved, faces)), moved + [0, 0, 0.01], atol=1e-12)
+    with pytest.raises(InputError, match="bounds no volume"):
+        volume_centroid(Mesh(vertices, faces[:, ::-1]))  # turned inside out
 
 
 def test_reachability_on_true_geometry():
@@ -163,7 +179,7 @@ def test_a_cap_centre_lies_a_radius_behind_its_centroid():
 
 def _strip(doc):
     if isinstance(doc, dict):
-        return {k: _strip(v) for k, v in doc.items() if not (k.endswith("_s") or k in TIMING)}
+        return {k: _strip(v) for k, v in doc.items() if k not in TIMING_KEYS}
     return [_strip(v) for v in doc] if isinstance(doc, list) else doc
 
 
@@ -193,6 +209,7 @@ def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
     assert set(rows) == {"partial", "completed", "oracle"} and summary["scenes"] == 2
     for row in rows.values():
         assert row["detections"] > 0 and sum(row["failures"].values()) == row["detections"] - row["successes"]
+        assert row["clean_successes"] == row["clean_successes_of_reachable"]  # no plan disproves the reachable set
         assert set(row["failures"]) == set(CAUSES) and row["reachable"] == rows["oracle"]["reachable"]
     # Every attempt's plan is on disk, and judged again from it alone, it gets the same verdict.
     verdicts = rejudge_folder(one, scenes)

@@ -39,7 +39,8 @@ def evaluate(
     """Check every detected ripe berry for reachability on the true geometry, plan it under the
     partial, partial_centred, completed, completed_sigma (completions grown by their sigma, the
     surest berry first) and oracle obstacle conditions and judge each attempt against the true
-    geometry: rho_a, rho_s, rho_s/rho_a, rho_h, leaf and stem contacts, failures by cause."""
+    geometry: rho_a, rho_s (and clean successes: no berry hit), rho_s/rho_a, rho_h, leaf and stem
+    contacts, failures by cause."""
     config, run, options = configs
     pipeline = read_config(pipeline_config)
     config = replace(config, segment=pipeline.segment, complete=pipeline.complete, plan=pipeline.plan)
@@ -49,7 +50,8 @@ def evaluate(
         causes = ", ".join(f"{k} {v}" for k, v in row.failures.items() if v)
         lines.append(
             f"{condition}: {row.detections} detections ({row.reachable} reachable), {row.attempts} attempts, "
-            f"{row.successes} successes, {row.hits} berry hits, {row.leaf_stem_contacts} leaf/stem contacts; "
-            f"rho_a {row.rho_a}, rho_s {row.rho_s}, rho_h {row.rho_h}; failures: {causes or 'none'}"
+            f"{row.successes} successes ({row.clean_successes} clean: no berry hit), {row.hits} berry hits, "
+            f"{row.leaf_stem_contacts} leaf/stem contacts; rho_a {row.rho_a}, rho_s {row.rho_s} "
+            f"(clean {row.rho_s_clean}), rho_h {row.rho_h}; failures: {causes or 'none'}"
         )
     summarise(result.outcomes, out, "scenes", lines)

@@ -210,11 +210,25 @@ class Judgement:
 
 
 @dataclass(frozen=True)
+class JawPhase:
+    """One phase of a plan's jaw schedule (:func:`stbtools.plan.planner.jaw_schedule`): ``phase``
+    ('transit', 'pregrasp', 'approach' or 'closing'), the trajectory rows it spans (``first_row``
+    to ``last_row``, inclusive) and the jaw opening at its start and end, metres. A phase that
+    moves the arm holds one opening; one that changes the opening stays on one row."""
+
+    phase: str
+    first_row: int
+    last_row: int
+    opening_from_m: float
+    opening_to_m: float
+
+
+@dataclass(frozen=True)
 class PlanDocument:
     """``plan.json``: one scene's plan (``status`` 'planned' or 'no_plan', with ``reason`` and its
     ``cause``), its timings and collision checks, the map, the arm's mount and gripper; with a
     target its centre (base frame), with a grasp the grasp, with a plan the trajectory (k, 6)
-    radians, the pre-grasp at row ``pregrasp_index``. The plan stage adds the ``scene`` file and
+    radians, the pre-grasp at row ``pregrasp_index``, and the ``jaws`` schedule along it. The plan stage adds the ``scene`` file and
     the ``occupancy_file``; an evaluation the ``scene`` name, ``condition``, ``obstacles`` and
     the ``verdict``."""
 
@@ -237,6 +251,7 @@ class PlanDocument:
     grasp: GraspRecord | None = None
     trajectory_rad: list[list[float]] | None = None
     pregrasp_index: int | None = None
+    jaws: list[JawPhase] | None = None
     scene: str | None = None
     occupancy_file: str | None = None
     condition: str | None = None
@@ -292,6 +307,9 @@ class Reach:
     reachable: bool
     reason: str
     grasps_tried: int
+    by: str = ""
+    """What shows it reachable: 'search' (the reach search found a grasp), 'witness: <condition>'
+    (a condition's plan was judged a clean success, the search having found none), '' when not."""
 
 
 @dataclass(frozen=True)
@@ -347,13 +365,17 @@ class ConditionSummary:
     reachable: int
     attempts: int
     successes: int
+    clean_successes: int
     successes_of_reachable: int
+    clean_successes_of_reachable: int
+    reachable_by_search: int
     hits: int
     leaf_stem_contacts: int
     support_contacts: int
     scene_cloud_pushed: int
     rho_a: float | None
     rho_s: float | None
+    rho_s_clean: float | None
     rho_s_over_rho_a: float | None
     rho_h: float | None
     reachable_fraction: float | None

@@ -72,6 +72,9 @@ CONDITIONS = ("partial", "partial_centred", "completed", "completed_sigma", "ora
 # The conditions that plan on completions (the same completions, with or without their sigma).
 COMPLETED = ("completed", "completed_sigma")
 OBSTACLES_FILE = "obstacles.npz"
+# The keys of the evaluation's outputs that hold wall-clock times: the only ones that differ between
+# two runs of the same scenes and config (plan.json, <scene>.json, summary.json).
+TIMING_KEYS = ("timings_s", "collision_check_s", "plan_s", "plan_ms_median", "plan_total_s")
 # Every way a detection can end without a success, in the order the planner and the judge reach them.
 CAUSES = ("no_grasp", "start_invalid", "unreachable", "no_ik", "no_path", *JUDGED_CAUSES)
 
@@ -207,7 +210,9 @@ def evaluate_scene(
         berries=len(world.labels),
         detected=len(capture.visible),
         scene_cloud_points=len(capture.rest),
-        reachable={str(t): Reach(r.reachable, r.reason, r.tried) for t, r in reach.items()},
+        reachable={
+            str(t): Reach(r.reachable, r.reason, r.tried, "search" if r.reachable else "") for t, r in reach.items()
+        },
         conditions={},
         first_pick={},
     )
@@ -226,13 +231,15 @@ def evaluate_scene(
         record.first_pick[condition] = None if first is None else scene.berries[first].id
         attempts = []
         for target_id in targets:
-            plan = plan_scene(scene, plan_config, robot, target_id, world.supports)
+            # The oracle knows each berry's true centre; the others estimate it from their clouds.
+            centre = world.centre_base(target_id) if condition == "oracle" else None
+            plan = plan_scene(scene, plan_config, robot, target_id, world.supports, centre)
             doc = replace(plan.document(robot), scene=source.name, condition=condition)
             verdict = judge_plan(doc, world, config.judge) if plan.trajectory is not None else None
             doc = replace(doc, verdict=verdict)
             attempt = Attempt(
                 target_id=target_id,
-                reachable=reach[target_id].reachable,
+                reachable=reach[target_id].reachable,  # or a witness's, below
                 planned=plan.trajectory is not None,
                 reason=plan.reason,
                 cause=plan.cause if verdict is None else verdict.cause,
@@ -245,7 +252,30 @@ def evaluate_scene(
                 written += _write_attempt(out, f"{source.name}/{condition}/{target_id:03d}", doc, plan, scene)
             attempts.append(attempt)
         record.conditions[condition] = attempts
+    _add_witnesses(record)
     return record, written
+
+
+def _add_witnesses(record: SceneEvaluation) -> None:
+    """Mark reachable every detection the search found unreachable that some condition grasped
+    cleanly (judged a success hitting no berry on the true geometry: the attempt is the grasp the
+    search missed), naming the first such condition, in every condition's attempts."""
+    for key, reach in list(record.reachable.items()):
+        if reach.reachable:
+            continue
+        witness = next(
+            (c for c, rows in record.conditions.items() for a in rows if str(a.target_id) == key and _clean(a)), None
+        )
+        if witness is not None:
+            record.reachable[key] = replace(reach, reachable=True, by=f"witness: {witness}")
+            for condition, rows in record.conditions.items():
+                record.conditions[condition] = [
+                    replace(a, reachable=True) if str(a.target_id) == key else a for a in rows
+                ]
+
+
+def _clean(attempt: Attempt) -> bool:
+    return attempt.verdict is not None and attempt.verdict.success and not attempt.verdict.hit
 
 
 def _write_attempt(out: Path, folder: str, doc: PlanDocument, plan: PlanResult, scene: Scene) -> list[str]:
@@ -272,8 +302,9 @@ def _write_attempt(out: Path, folder: str, doc: PlanDocument, plan: PlanResult, 
 
 
 def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
-    """Per condition: counts, rho_a, rho_s, rho_s_over_rho_a, rho_h (design section 5), the
-    reachable detections and the successes among them, contacts with leaves and stems and with
+    """Per condition: counts, rho_a, rho_s, rho_s_over_rho_a, rho_h (design section 5), the clean
+    successes (a success hitting no berry) and rho_s_clean, the reachable detections (and those
+    the search found, not a witness) and the successes and clean successes among them, contacts with leaves and stems and with
     supports, every failure by cause (:data:`CAUSES`), planning times (ms per attempt), and
     ``first_pick_successes`` of ``first_picks``: the scenes whose target rule's first pick (the
     scene record's ``first_pick``) succeeded."""
@@ -283,8 +314,14 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
         detections = len(records)
         attempts = sum(a.get("planned", False) for a in records)
         successes = sum(a.get("success", False) for a in records)
+        clean = sum(a.get("success", False) and not a.get("hit", False) for a in records)
         hits = sum(a.get("hit", False) for a in records)
         reach = [a for a in records if a.get("reachable") is True]
+        searched = sum(
+            s.get("reachable", {}).get(str(a.get("target_id")), {}).get("by") == "search"
+            for s in scenes
+            for a in s["conditions"].get(condition, [])
+        )
         failures = {cause: 0 for cause in CAUSES}
         for a in records:
             if not a.get("success", False):
@@ -300,13 +337,17 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
             "reachable": len(reach),
             "attempts": attempts,
             "successes": successes,
+            "clean_successes": clean,
             "successes_of_reachable": sum(a.get("success", False) for a in reach),
+            "clean_successes_of_reachable": sum(a.get("success", False) and not a.get("hit", False) for a in reach),
+            "reachable_by_search": searched,
             "hits": hits,
             "leaf_stem_contacts": sum(a.get("plant_contact", False) for a in records),
             "support_contacts": sum(bool(a.get("supports")) for a in records),
             "scene_cloud_pushed": sum(a.get("scene_cloud_pushed", False) for a in records),
             "rho_a": _ratio(attempts, detections),
             "rho_s": _ratio(successes, detections),
+            "rho_s_clean": _ratio(clean, detections),
             "rho_s_over_rho_a": _ratio(successes, attempts),
             "rho_h": _ratio(hits, attempts),
             "reachable_fraction": _ratio(len(reach), detections),

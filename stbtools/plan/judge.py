@@ -2,17 +2,20 @@
 the planner used), and re-judging a folder of written plans.
 
 The arm's cylinders and the gripper's boxes are checked against every body of the :class:`World`
-along the trajectory, sampled so that no joint moves more than ``judge_step_rad`` between samples,
-and then while the jaws close at the grasp pose, from the approach opening down to the true
-target's extent along the closing axis, every ``closing_step_m`` (the fingers sweep the gap
-between them, so a neighbour caught there is squeezed):
+along the trajectory with the jaws as the plan's jaw schedule says (``plan.json``'s ``jaws``;
+:func:`~stbtools.plan.planner.jaw_schedule` for a plan written without one): each phase that
+moves the arm sampled so that no joint moves more than ``judge_step_rad`` between samples at its
+opening, each that moves the jaws every ``closing_step_m``. The closing ends where the jaws meet
+the true target (its extent along the closing axis, centred between them), not at the width the
+plan expected (its ``opening_to_m``); the fingers sweep the gap between them, so a neighbour caught there is squeezed:
 
 - a **hit**: a non-target berry (its fruit or calyx) touched on the way in or while closing;
 - a **plant contact**: a leaf or a stem touched (they may be pushed aside; counted apart);
 - a **support contact**: the background wall, the base plane or the ground touched;
 - a **success**: nothing touches the target before the jaws close (transit: start to pre-grasp;
   approach: the straight line to the grasp), no support is touched, and the target's true centre
-  lies within ``centre_tolerance_m`` of the TCP across the closing axis.
+  (its volume centroid) lies within ``centre_tolerance_m`` of the TCP across the closing axis;
+- a **clean success**: a success that hits no berry.
 
 A planned attempt that is no success fails for one ``cause``: ``target_touched_transit``,
 ``target_touched_approach``, ``support_contact`` or ``off_centre`` (checked in that order).
@@ -28,12 +31,15 @@ import numpy as np
 
 from stbtools.config import POSITIVE, Range, check_config
 from stbtools.errors import InputError
-from stbtools.io.documents import PLAN_FILE, Judgement, PlanDocument, read_plan
+from stbtools.io.documents import PLAN_FILE, JawPhase, Judgement, PlanDocument, read_plan
 from stbtools.plan.collision import CollisionChecker, Obstacle, densify
+from stbtools.plan.planner import jaw_schedule
 from stbtools.plan.robot import Z1, Gripper
 from stbtools.plan.world import BERRY_KINDS, PLANT_KINDS, World, find_scenes, load_world
 
 JUDGED_CAUSES = ("target_touched_transit", "target_touched_approach", "support_contact", "off_centre")
+# Where each phase of a jaw schedule touching the target counts (the closing jaws are meant to).
+_PHASE_GROUP = {"transit": "transit", "pregrasp": "transit", "approach": "approach", "closing": "closing"}
 
 
 @dataclass(frozen=True)
@@ -86,21 +92,26 @@ def judge_plan(plan: PlanDocument, world: World, config: JudgeConfig = JudgeConf
     def touching(q: np.ndarray) -> set[str]:
         return {pair.split(" vs ", 1)[1] for pair in checker.collisions(q)}
 
-    checker.set_opening(opening)
-    transit = set().union(*(touching(q) for q in densify(trajectory[: pregrasp + 1], config.judge_step_rad)))
-    approach = set().union(*(touching(q) for q in densify(trajectory[pregrasp:], config.judge_step_rad)))
+    schedule = plan.jaws or jaw_schedule(len(trajectory), pregrasp, opening, plan.grasp.berry_width_m)
     tcp = robot.tcp_pose(trajectory[-1])
     offset = (world.centre_base(target_id) - tcp[:3, 3]) @ tcp[:3, :3]
     across = float(np.hypot(offset[0], offset[2]))  # along the approach and the fingers' height
-    # The jaws then close until they hold the true target (its extent along the closing axis y,
-    # centred between them); the fingers sweep the gap, so a neighbour between them is squeezed.
     fruit = robot.to_base(world.fruit[target_id]) - tcp[:3, 3]
-    held = min(float(np.ptp(fruit @ tcp[:3, 1])), opening)
-    steps = max(int(np.ceil((opening - held) / config.closing_step_m)), 1)
-    closing: set[str] = set()
-    for width in np.linspace(opening, held, steps + 1)[1:]:
-        checker.set_opening(width)
-        closing |= touching(trajectory[-1])
+    held = float(np.ptp(fruit @ tcp[:3, 1]))
+    contacts: dict[str, set[str]] = {"transit": set(), "approach": set(), "closing": set()}
+    for phase in _checked(schedule, len(trajectory), plan.opening_max_m):
+        rows = trajectory[phase.first_row : phase.last_row + 1]
+        if phase.opening_from_m == phase.opening_to_m:
+            checker.set_opening(phase.opening_from_m)
+            widths, poses = [phase.opening_from_m], densify(rows, config.judge_step_rad)
+        else:  # the jaws move at one pose; a closing goes on until they meet the true target
+            end = min(held, phase.opening_from_m) if phase.phase == "closing" else phase.opening_to_m
+            steps = max(int(np.ceil(abs(phase.opening_from_m - end) / config.closing_step_m)), 1)
+            widths, poses = list(np.linspace(phase.opening_from_m, end, steps + 1)[1:]), rows
+        for width in widths:
+            checker.set_opening(float(width))
+            contacts[_PHASE_GROUP[phase.phase]].update(*(touching(q) for q in poses))
+    transit, approach, closing = contacts["transit"], contacts["approach"], contacts["closing"]
 
     def berries(names: set[str]) -> set[int]:
         return {kinds[n][1] for n in names if kinds[n][0] in BERRY_KINDS and kinds[n][1] != target_id}
@@ -129,6 +140,21 @@ def judge_plan(plan: PlanDocument, world: World, config: JudgeConfig = JudgeConf
         success,
         cause,
     )
+
+
+def _checked(schedule: list[JawPhase], rows: int, opening_max_m: float) -> list[JawPhase]:
+    """The schedule's phases, InputError unless each names a known phase, spans rows of the
+    trajectory, opens the jaws within the gripper and moves either the arm or the jaws."""
+    for p in schedule:
+        if p.phase not in _PHASE_GROUP or not 0 <= p.first_row <= p.last_row < rows:
+            raise InputError(
+                f"jaw phase {p.phase!r} rows {p.first_row} to {p.last_row}: not a phase of this trajectory"
+            )
+        if not all(0 <= w <= opening_max_m + 1e-9 for w in (p.opening_from_m, p.opening_to_m)):
+            raise InputError(f"jaw phase {p.phase!r}: openings outside 0 to {opening_max_m} m")
+        if p.opening_from_m != p.opening_to_m and p.first_row != p.last_row:
+            raise InputError(f"jaw phase {p.phase!r} moves the arm and the jaws at once")
+    return schedule
 
 
 def plan_files(folder: str | Path) -> list[Path]:

@@ -9,6 +9,10 @@ collision-free IK for the grasp and a pre-grasp ``approach_m`` behind it (:mod:`
 :mod:`collision`), check the straight approach between them, and plan start -> pre-grasp with
 RRT-Connect (:mod:`rrt`), then shortcut it.
 
+The jaws follow one schedule (:func:`jaw_schedule`, recorded in ``plan.json``): open to the grasp
+opening at the start pose and held there through the transit, the pre-grasp and the approach, then
+closed at the grasp; every check of the search uses that opening.
+
 The target is an obstacle like any other on the way to the pre-grasp (transit); only the straight
 approach and the closing jaws use the map without it. Every plan also keeps out of the supports:
 the arm's own base plane and what the scene adds (the ground). When no plan keeps clear of the
@@ -36,7 +40,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from stbtools.config import POSITIVE, SIGNED, Range, check_config
-from stbtools.io.documents import GraspRecord, OccupancyRecord, PlanDocument, SupportRecord
+from stbtools.io.documents import GraspRecord, JawPhase, OccupancyRecord, PlanDocument, SupportRecord
 from stbtools.io.scene import Scene
 from stbtools.optional import require
 from stbtools.plan.collision import CollisionChecker, Obstacle
@@ -274,7 +278,25 @@ class PlanResult:
             grasp=grasp,
             trajectory_rad=None if self.trajectory is None else _rounded(self.trajectory, 12),
             pregrasp_index=None if self.trajectory is None else self.pregrasp_index,
+            jaws=None
+            if self.trajectory is None or grasp is None
+            else jaw_schedule(len(self.trajectory), self.pregrasp_index, grasp.opening_m, grasp.berry_width_m),
         )
+
+
+def jaw_schedule(rows: int, pregrasp_index: int, opening_m: float, held_m: float) -> list[JawPhase]:
+    """The jaw opening along a trajectory of ``rows`` rows, the one schedule the planner plans with
+    and the judge checks: the jaws open to the grasp's ``opening_m`` at the start pose, before the
+    arm moves, and hold it through the transit (start to pre-grasp), at the pre-grasp and along the
+    straight approach; at the grasp (the last row) they close towards ``held_m``, the berry's width
+    between them (they stop where they meet it). Why a Z1 would do so: docs/plan.md."""
+    last = rows - 1
+    return [
+        JawPhase("transit", 0, pregrasp_index, opening_m, opening_m),
+        JawPhase("pregrasp", pregrasp_index, pregrasp_index, opening_m, opening_m),
+        JawPhase("approach", pregrasp_index, last, opening_m, opening_m),
+        JawPhase("closing", last, last, opening_m, min(held_m, opening_m)),
+    ]
 
 
 def make_robot(scene: Scene, config: PlanConfig) -> Z1:
@@ -333,10 +355,13 @@ def plan_scene(
     robot: Z1 | None = None,
     target_id: int | None = None,
     supports: tuple[Support, ...] = (BASE_PLANE,),
+    centre: np.ndarray | None = None,
 ) -> PlanResult:
     """Plan a grasp of the scene's nearest ripe berry (or of berry ``target_id``), keeping out of
     ``supports`` (base-frame half-spaces; the arm's base plane is always one); see the module
-    docstring for the steps. ``robot`` defaults to :func:`make_robot` of the scene."""
+    docstring for the steps. ``robot`` defaults to :func:`make_robot` of the scene; ``centre`` (3,),
+    base frame, is the target's centre where it is known (the truth's, for the oracle), else it is
+    estimated from the target's cloud."""
     robot = robot or make_robot(scene, config)
     supports = (BASE_PLANE, *(s for s in supports if s != BASE_PLANE))
     timings: dict[str, float] = {}
@@ -378,7 +403,8 @@ def plan_scene(
         return result("the start configuration is outside the joint limits", "start_invalid", target_id)
     camera = robot.camera_to_base[:3, 3]
     # The centre comes from the cloud as seen or completed: sigma grows a cloud, it does not move it.
-    centre = estimate_centre(robot.to_base(scene.berries[chosen].points), camera, config)
+    if centre is None:
+        centre = estimate_centre(robot.to_base(scene.berries[chosen].points), camera, config)
     # Safest first: with the wider margin, then the scene cloud pushed; then both again with the margin.
     pushes = [False] + ([True] if config.push_scene and len(voxels.scene) else [])
     margins = sorted({config.safe_margin_m, config.margin_m}, reverse=True)
@@ -532,6 +558,9 @@ def _plan_tier(
             continue
         if not transit.is_valid(line[0]):
             reasons.append("the pre-grasp is in collision with the target's map")
+            continue
+        if not transit.is_valid(start_q):  # the jaws open at the start pose (jaw_schedule)
+            reasons.append("the start pose is in collision with the jaws open to this grasp")
             continue
         path = joint_path(robot, transit, start_q, line[0], rng, config, step)
         lap("path")

@@ -1,14 +1,17 @@
 """Is a berry reachable at all? A search over the arm's grasps of the true geometry, with a long
 budget, independent of what any planner knows or chooses.
 
-A berry is **reachable** when some grasp of it exists that the world allows: the TCP at its true
-centre, in any orientation the arm can take there whose jaws, open to the true berry's extent
-across them plus the jaw clearance, fit the gripper's opening, such that
+A berry is **reachable** when some grasp of it exists that the judge (:mod:`stbtools.plan.judge`)
+would call a clean success: the TCP at its true centre (the fruit mesh's volume centroid), in any
+orientation the arm can take there whose jaws, open to the true berry's extent across them plus the
+jaw clearance, fit the gripper's opening, with the jaws as the plans hold them
+(:func:`~stbtools.plan.planner.jaw_schedule`: open at that width from the start pose to the
+grasp, then closed), such that
 
-- the grasp and the straight approach to it (``approach_m`` back along the approach direction)
-  have collision-free IK against the true bodies that may not be pushed (every other berry with
-  its calyx, the background, the supports; leaves and stems may be pushed, so they do not block),
-  with the arm clear of itself;
+- the open grasp and the straight approach to it (``approach_m`` back along the approach
+  direction) have collision-free IK against the target and every true body that may not be
+  pushed (every other berry with its calyx, the background, the supports; leaves and stems may be
+  pushed, so they do not block), with the arm clear of itself;
 - closing the jaws squeezes no other berry;
 - a collision-free path from the start pose to the pre-grasp exists with the target an obstacle
   too (RRT-Connect with ``reach_path_iterations`` samples).
@@ -16,7 +19,9 @@ across them plus the jaw clearance, fit the gripper's opening, such that
 The grasps searched are the arm configurations that put the TCP at the centre: position-only IK
 from ``reach_samples`` seeded random starts (the orientation left free), so every orientation the
 arm can reach there is sampled, not a grid of directions. The search stops at the first grasp that
-passes every test: a reachable berry is found fast, an unreachable one costs the whole budget.
+passes every test: a reachable berry is found fast, an unreachable one costs the whole budget. A
+search can miss a grasp; the evaluation adds every detection that some condition's plan grasped
+cleanly (a witness, judged on the same truth), so no plan disproves the set it reports.
 """
 
 from __future__ import annotations
@@ -114,18 +119,18 @@ def reachable(
             continue
         for checker in (transit, final):
             checker.set_opening(opening)
-        if not final.is_valid(q):
-            stopped.append("the grasp touches another berry, a support or the arm itself")
+        if not transit.is_valid(q):
+            stopped.append("the open grasp touches the target, another berry, a support or the arm itself")
             continue
         if not final.closes_clear(q, opening, float(np.ptp(fruit @ pose[:3, 1]))):
             stopped.append("the closing jaws squeeze another berry")
             continue
-        line = straight_approach(robot, final, GraspCandidate(pose, opening, 0.0, 0.0, 0.0), q, rng, line_config)
+        line = straight_approach(robot, transit, GraspCandidate(pose, opening, 0.0, 0.0, 0.0), q, rng, line_config)
         if isinstance(line, tuple):
             stopped.append("the straight approach is blocked or leaves the joint limits")
             continue
-        if not transit.is_valid(line[0]):
-            stopped.append("the pre-grasp touches the target")
+        if not transit.is_valid(start):  # the jaws open there, before the arm moves
+            stopped.append("the start pose touches the true geometry with the jaws open to this grasp")
             continue
         if joint_path(robot, transit, start, line[0], rng, line_config, step) is None:
             stopped.append(f"no path to the pre-grasp within {config.reach_path_iterations} samples")

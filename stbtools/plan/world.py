@@ -3,7 +3,10 @@ geometry the evaluation reads.
 
 A :class:`World` is the truth in the arm's base frame: every body as a coal geometry (berries,
 their calyces and stems, leaves, the background wall, the supports) with its kind and the berry it
-belongs to, each berry's label, true centre and surface. A :class:`Capture` is one sensed view: the
+belongs to, each berry's label, true centre and surface. The true centre is the volume centroid
+of the berry's fruit mesh (:func:`volume_centroid`; an ellipsoid's centre), the one centre that
+grasp targets, the judge's centre tolerance and reachability use: the truth pose's origin lies
+1 to 7 mm from it along the long axis. A :class:`Capture` is one sensed view: the
 visible points of each detected berry and the rest of the scene cloud (leaves, stems), camera
 frame. Two sources:
 
@@ -39,7 +42,7 @@ from stbtools.synth.ellipsoid_scenes import sensed_view, visible_points
 from stbtools.synth.ellipsoids import D435I_COLOUR_640
 from stbtools.synth.scene import Support
 from stbtools.synth.usd import read_stage_parts
-from stbtools.types import Camera
+from stbtools.types import Camera, Mesh
 
 # Kinds of bodies, by what touching one means: a berry (its fruit or calyx) must not be pushed,
 # leaves and stems may be, and the background and the supports are rigid.
@@ -72,6 +75,7 @@ class World:
     camera_to_base: np.ndarray
     labels: dict[int, str]
     centres: dict[int, np.ndarray]
+    """Each berry's volume centroid, camera frame."""
     fruit: dict[int, np.ndarray]
     bodies: tuple[Body, ...]
     supports: tuple[Support, ...]
@@ -204,9 +208,21 @@ def _synth_world(source: SceneSource, oracle_points: int) -> World:
         kind = part.kind if part.kind in BERRY_KINDS + PLANT_KINDS + RIGID_KINDS else "background"
         bodies.append(Body(name, kind, part.berry, mesh_shape(part.mesh.transformed(mount)), np.eye(4)))
     bodies += _support_bodies(coal, truth.supports)
-    centres = {i: truth.poses[i][:3, 3].copy() for i in truth.labels}
+    centres = {i: volume_centroid(berries[i].mesh) for i in truth.labels}
     fruit = {i: template_points(berries[i].mesh, oracle_points) for i in truth.labels}
     return World(source.name, truth.camera, mount, dict(truth.labels), centres, fruit, tuple(bodies), truth.supports)
+
+
+def volume_centroid(mesh: Mesh) -> np.ndarray:
+    """(3,) the centroid of the solid a closed, outward-oriented triangle ``mesh`` bounds: the
+    volume-weighted mean of the centroids of the tetrahedra its faces make with an inner point
+    (the vertices' mean, which keeps the sums small); InputError for a mesh that bounds no volume."""
+    origin = mesh.vertices.mean(axis=0)
+    a, b, c = (mesh.vertices[mesh.faces[:, k]] - origin for k in range(3))
+    volumes = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6
+    if not volumes.sum() > 0:
+        raise InputError("a berry mesh that bounds no volume (open, or its faces turned inwards)")
+    return origin + (volumes[:, None] * (a + b + c)).sum(axis=0) / (4 * volumes.sum())
 
 
 def _cluster_world(source: SceneSource, oracle_points: int) -> World:

@@ -188,6 +188,7 @@ def _uncertainty(rows: list[dict[str, Any]]) -> dict | None:
 
 def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Problems) -> dict:
     """``plan evaluate`` results per condition: rho_a, rho_s, rho_s/rho_a, rho_h with counts, the
+    clean successes (no berry hit),
     reachable share, leaf and stem contacts, failures by cause, planning times; and the attempts
     to draw (``examples``: each condition's first success and first berry hit, else its first
     planned failure), found in the scenes the evaluation read (the manifest's inputs)."""
@@ -202,8 +203,9 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
             continue
         doc = problems.read(read_scene_evaluation, path)
         if doc is not None:
-            scenes.append({"scene": path.stem, "conditions": {
-                name: [_attempt(a) for a in attempts] for name, attempts in doc.conditions.items()}})  # fmt: skip
+            scenes.append({"scene": path.stem, "reachable": {k: {"by": r.by} for k, r in doc.reachable.items()},
+                           "conditions": {name: [_attempt(a) for a in attempts]
+                                          for name, attempts in doc.conditions.items()}})  # fmt: skip
     examples = []
     for condition in conditions:
         attempts = [(s["scene"], a) for s in scenes for a in s["conditions"].get(condition, [])]
@@ -379,8 +381,8 @@ def compare(current: dict, baseline: dict) -> dict:
             continue
         base = base_conditions[condition]
         entry = {"condition": condition}
-        for key in ("rho_a", "rho_s", "rho_s_over_rho_a", "rho_h"):
-            now, before = row[key], base[key]
+        for key in ("rho_a", "rho_s", "rho_s_clean", "rho_s_over_rho_a", "rho_h"):
+            now, before = row.get(key), base.get(key)  # a baseline from before rho_s_clean has none
             entry[key] = {
                 "current": now,
                 "baseline": before,
