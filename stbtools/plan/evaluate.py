@@ -304,17 +304,21 @@ def _write_attempt(out: Path, folder: str, doc: PlanDocument, plan: PlanResult, 
 def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
     """Per condition: counts, rho_a, rho_s, rho_s_over_rho_a, rho_h (design section 5), the clean
     successes (a success hitting no berry) and rho_s_clean, the reachable detections (and those
-    the search found, not a witness) and the successes and clean successes among them, contacts with leaves and stems and with
-    supports, every failure by cause (:data:`CAUSES`), planning times (ms per attempt), and
+    the search found, not a witness) and the successes and clean successes among them, contacts
+    with leaves and stems and with supports, every failure by cause (:data:`CAUSES`), planning times (ms per attempt), and
     ``first_pick_successes`` of ``first_picks``: the scenes whose target rule's first pick (the
     scene record's ``first_pick``) succeeded."""
+
+    def clean(a: dict) -> bool:
+        return a.get("success", False) and not a.get("hit", False)
+
     summary = {}
     for condition in conditions:
         records = [a for s in scenes for a in s["conditions"].get(condition, [])]
         detections = len(records)
         attempts = sum(a.get("planned", False) for a in records)
         successes = sum(a.get("success", False) for a in records)
-        clean = sum(a.get("success", False) and not a.get("hit", False) for a in records)
+        cleanly = sum(map(clean, records))
         hits = sum(a.get("hit", False) for a in records)
         reach = [a for a in records if a.get("reachable") is True]
         searched = sum(
@@ -337,9 +341,9 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
             "reachable": len(reach),
             "attempts": attempts,
             "successes": successes,
-            "clean_successes": clean,
+            "clean_successes": cleanly,
             "successes_of_reachable": sum(a.get("success", False) for a in reach),
-            "clean_successes_of_reachable": sum(a.get("success", False) and not a.get("hit", False) for a in reach),
+            "clean_successes_of_reachable": sum(map(clean, reach)),
             "reachable_by_search": searched,
             "hits": hits,
             "leaf_stem_contacts": sum(a.get("plant_contact", False) for a in records),
@@ -347,7 +351,7 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
             "scene_cloud_pushed": sum(a.get("scene_cloud_pushed", False) for a in records),
             "rho_a": _ratio(attempts, detections),
             "rho_s": _ratio(successes, detections),
-            "rho_s_clean": _ratio(clean, detections),
+            "rho_s_clean": _ratio(cleanly, detections),
             "rho_s_over_rho_a": _ratio(successes, attempts),
             "rho_h": _ratio(hits, attempts),
             "reachable_fraction": _ratio(len(reach), detections),

@@ -47,7 +47,7 @@ _REACH_M = 0.35 + float(np.hypot(0.218, 0.057)) + 0.07 + 0.0492 + 0.051 + 0.049 
 class ReachConfig:
     """The budget of the reachability search (see :mod:`stbtools.plan.reach`)."""
 
-    reach_samples: Annotated[int, Range(1, 1_000_000)] = 400
+    reach_samples: Annotated[int, Range(1, 1_000_000)] = 2000
     """Random starts of the position-only IK, each a candidate grasp of the berry's centre."""
     reach_path_iterations: Annotated[int, Range(1, 10_000_000)] = 20000
     """Samples of the path search from the start pose to each pre-grasp."""
