@@ -33,6 +33,7 @@ PLAN = d.PlanDocument(
     grasp=d.GraspRecord(EYE, EYE, 0.04, 0.03, 0.004),
     trajectory_rad=[[0.0] * 6, [0.1] * 6],
     pregrasp_index=0,
+    jaws=[d.JawPhase("transit", 0, 1, 0.04, 0.04), d.JawPhase("closing", 1, 1, 0.04, 0.03)],
     scene="000000",
     condition="oracle",
     obstacles=d.ObstaclesRecord("obstacles.npz", [1, 2], 5, 6, 7),

@@ -359,23 +359,19 @@ def write_scene_evaluation(path: str | Path, record: SceneEvaluation) -> None:
 class ConditionSummary:
     """One condition over an evaluation's scenes (:func:`stbtools.plan.evaluate.summarise_attempts`):
     counts, the ratios of design section 5 (None where the denominator is 0), failures by cause,
-    planning times."""
+    planning times, and the clean successes (no berry hit)."""
 
     detections: int
     reachable: int
     attempts: int
     successes: int
-    clean_successes: int
     successes_of_reachable: int
-    clean_successes_of_reachable: int
-    reachable_by_search: int
     hits: int
     leaf_stem_contacts: int
     support_contacts: int
     scene_cloud_pushed: int
     rho_a: float | None
     rho_s: float | None
-    rho_s_clean: float | None
     rho_s_over_rho_a: float | None
     rho_h: float | None
     reachable_fraction: float | None
@@ -385,6 +381,13 @@ class ConditionSummary:
     first_pick_successes: int
     plan_ms_median: float | None
     plan_total_s: float
+    clean_successes: int | None = None
+    """Successes that hit no berry (None in a summary written before they were counted)."""
+    clean_successes_of_reachable: int | None = None
+    rho_s_clean: float | None = None
+    """clean_successes / detections."""
+    reachable_by_search: int | None = None
+    """The reachable detections the search found (the rest: a clean success as witness)."""
 
 
 @dataclass(frozen=True)
