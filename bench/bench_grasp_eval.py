@@ -2,14 +2,17 @@
 then ``plan evaluate`` under every condition, judged on the true meshes.
 
 Prints, per condition, detections, reachable (a long search on the true geometry, independent of
-the planner), attempts, successes, berry hits, leaf or stem contacts, rho_a, rho_s, rho_h, the
-failures by cause and the median planning time per attempt (each worker pinned to one core), the
-first picks' successes (the berry each scene's target rule picks first) and the berry hits split by
-whether the hit berry was in the planner's map at all (a berry no camera pixel measured is in none);
-then the issue's comparisons (each completed condition against the better partial variant, oracle
-successes against the reachable detections) with PASS/FAIL (completed_sigma's as information). ``--rerun N`` evaluates the first N scenes again with one
-worker and compares every output file with the first run's: byte for byte, or equal but for the
-timing fields (``stbtools.plan.evaluate.TIMING_KEYS``). Exit status 1 if a target is missed or a rerun differs.
+the planner, with the clean successes it missed as witnesses; those it found apart), attempts,
+successes and clean successes (no berry hit), berry hits, leaf or stem contacts, rho_a, rho_s,
+rho_h, the failures by cause and the median planning time per attempt (each worker pinned to one
+core), the first picks' successes (the berry each scene's target rule picks first) and the berry
+hits split by whether the hit berry was in the planner's map at all (a berry no camera pixel
+measured is in none); then the issue's comparisons (each completed condition against the better
+partial variant, oracle successes against the reachable detections, no clean success outside the
+reachable set) with PASS/FAIL (completed_sigma's as information). ``--rerun N`` evaluates the
+first N scenes again with one worker and compares every output file with the first run's: byte for
+byte, or equal but for the timing fields (``stbtools.plan.evaluate.TIMING_KEYS``). Exit status 1
+if a target is missed or a rerun differs.
 """
 
 from __future__ import annotations
