@@ -51,7 +51,8 @@ def evaluate(
     """Check every detected ripe berry for reachability on the true geometry, plan it under the
     partial, partial_centred, completed, completed_sigma (completions grown by their sigma, the
     surest berry first) and oracle obstacle conditions and judge each attempt against the true
-    geometry: rho_a, rho_s, rho_s/rho_a, rho_h, leaf and stem contacts, failures by cause."""
+    geometry: rho_a, rho_s (and clean successes: no berry hit), rho_s/rho_a, rho_h, leaf and stem
+    contacts, failures by cause."""
     config, run, options = configs
     pipeline = read_config(pipeline_config)
     config = replace(config, segment=pipeline.segment, complete=pipeline.complete, plan=pipeline.plan)
@@ -62,6 +63,7 @@ def evaluate(
         lines.append(
             f"{condition}: {counted(row.detections, 'detection')} ({row.reachable} reachable); "
             f"planned (rho_a) {rate(row.attempts, row.detections)}, grasped (rho_s) {rate(row.successes, row.detections)}, "
+            f"clean (no berry hit) {rate(row.clean_successes or 0, row.detections)}, "
             f"berry hit (rho_h) {rate(row.hits, row.attempts)} of the attempts; "
             f"{counted(row.leaf_stem_contacts, 'leaf/stem contact')}; failures: {causes or 'none'}"
         )

@@ -216,11 +216,25 @@ class Judgement:
 
 
 @dataclass(frozen=True)
+class JawPhase:
+    """One phase of a plan's jaw schedule (:func:`stbtools.plan.planner.jaw_schedule`): ``phase``
+    ('transit', 'pregrasp', 'approach' or 'closing'), the trajectory rows it spans (``first_row``
+    to ``last_row``, inclusive) and the jaw opening at its start and end, metres. A phase that
+    moves the arm holds one opening; one that changes the opening stays on one row."""
+
+    phase: str
+    first_row: int
+    last_row: int
+    opening_from_m: float
+    opening_to_m: float
+
+
+@dataclass(frozen=True)
 class PlanDocument:
     """``plan.json``: one scene's plan (``status`` 'planned' or 'no_plan', with ``reason`` and its
     ``cause``), its timings and collision checks, the map, the arm's mount and gripper; with a
     target its centre (base frame), with a grasp the grasp, with a plan the trajectory (k, 6)
-    radians, the pre-grasp at row ``pregrasp_index``. The plan stage adds the ``scene`` file and
+    radians, the pre-grasp at row ``pregrasp_index``, and the ``jaws`` schedule along it. The plan stage adds the ``scene`` file and
     the ``occupancy_file``; an evaluation the ``scene`` name, ``condition``, ``obstacles`` and
     the ``verdict``."""
 
@@ -243,6 +257,7 @@ class PlanDocument:
     grasp: GraspRecord | None = None
     trajectory_rad: list[list[float]] | None = None
     pregrasp_index: int | None = None
+    jaws: list[JawPhase] | None = None
     scene: str | None = None
     occupancy_file: str | None = None
     condition: str | None = None
@@ -298,6 +313,9 @@ class ReachRecord:
     reachable: bool
     reason: str
     grasps_tried: int
+    by: str = ""
+    """What shows it reachable: 'search' (the reach search found a grasp), 'witness: <condition>'
+    (a condition's plan was judged a clean success, the search having found none), '' when not."""
 
 
 @dataclass(frozen=True)
@@ -347,7 +365,7 @@ def write_scene_evaluation(path: str | Path, record: SceneEvaluation) -> None:
 class ConditionSummary:
     """One condition over an evaluation's scenes (:func:`stbtools.plan.evaluate.summarise_attempts`):
     counts, the ratios of design section 5 (None where the denominator is 0), failures by cause,
-    planning times."""
+    planning times, and the clean successes (no berry hit)."""
 
     detections: int
     reachable: int
@@ -369,6 +387,13 @@ class ConditionSummary:
     first_pick_successes: int
     plan_ms_median: float | None
     plan_total_s: float
+    clean_successes: int | None = None
+    """Successes that hit no berry (None in a summary written before they were counted)."""
+    clean_successes_of_reachable: int | None = None
+    rho_s_clean: float | None = None
+    """clean_successes / detections."""
+    reachable_by_search: int | None = None
+    """The reachable detections the search found (the rest: a clean success as witness)."""
 
 
 @dataclass(frozen=True)
