@@ -28,23 +28,26 @@ import json
 import logging
 import multiprocessing
 import os
+import pickle
 import re
 import signal
 import subprocess
 import sys
 import time
 import traceback
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import CancelledError
 from contextlib import AbstractContextManager, contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata
+from multiprocessing import connection
 from pathlib import Path
 from typing import Annotated
 
 from stbtools import __version__
 from stbtools.config import Range, check_config
-from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
+from stbtools.errors import BatchIncompleteError, ConfigError, InputError, OutputConflictError, StbError
 from stbtools.io.atomic import TEMP_PREFIX, check_no_link, owned_tree, write_bytes
 from stbtools.io.batchlog import LOG, BatchLog, LogRecord, append_batch_log, read_batch_log
 from stbtools.io.manifest import MANIFEST, Manifest, Run, read_manifest, write_manifest
@@ -418,18 +421,22 @@ class OutputFolder:
         """The block in which samples write: see :func:`stbtools.io.atomic.owned_tree`."""
         return owned_tree(self.root, self.written | set(self.summaries) | {MANIFEST, LOG})
 
-    def record(self, sample: str, inputs_hash: str, outcome: Outcome) -> None:
-        for out in outcome.outputs:
+    def record(self, result: Result) -> None:
+        """Append a finished sample's line to the log (its sizes and sha256 were taken where it ran)."""
+        for out in result.outputs:
             if leaves_folder(out):
-                raise InputError(f"sample '{sample}' wrote {out!r}, outside the output folder", self.root)
-        sizes: dict[str, int] = {}
-        digests: dict[str, str] = {}
-        if outcome.status == "done":
-            # Sizes make resume's completeness check cheap; hashes let `dataset validate` find changes.
-            sizes = {out: (self.root / out).stat().st_size for out in outcome.outputs}
-            digests = {out: hash_bytes(self.root / out) for out in outcome.outputs}
-        entry = LogRecord(sample, outcome.status, inputs_hash, tuple(outcome.outputs), outcome.message, sizes, digests)
-        self.records[sample] = entry
+                raise InputError(f"sample '{result.sample}' wrote {out!r}, outside the output folder", self.root)
+        entry = LogRecord(
+            result.sample,
+            result.status,
+            result.inputs,
+            result.outputs,
+            result.message,
+            result.sizes,
+            result.sha256,
+            result.timings,
+        )
+        self.records[result.sample] = entry
         self.written.update(entry.outputs)
         append_batch_log(self.root / LOG, entry)
         self._recorded += 1
@@ -496,7 +503,7 @@ def refuse_inputs_inside(root: Path, inputs: Iterable[str | Path]) -> None:
 class _FolderLock:
     """An OS lock on a folder itself (flock on its descriptor: no file is left in it), refusing a
     second stbtools process that would write there. The kernel releases it when the process ends,
-    however it ends; forked workers drop their inherited copy (:func:`_init_worker`)."""
+    however it ends; forked workers drop their inherited copy (:func:`_worker_main`)."""
 
     held: set[int] = set()
 
@@ -569,45 +576,152 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD))
 
 
-def _run_one(process: Callable[[Sample], Sequence[str]], sample: Sample) -> tuple[str, tuple[str, ...], str]:
-    """Run one sample where it is sent. A typed error becomes a failed result (its text keeps the
-    path, which pickling the exception would lose); so does any other exception, with its type:
-    one bad sample never ends the batch. ``STBTOOLS_DEBUG`` prints the traceback too."""
+@dataclass(frozen=True)
+class Result:
+    """A sample's run as sent back to the main process: its outcome, the hash of its inputs, and
+    the sizes, sha256 and timings its log line records (all taken where the sample ran)."""
+
+    sample: str
+    status: str
+    outputs: tuple[str, ...] = ()
+    message: str = ""
+    inputs: str = ""
+    sizes: dict[str, int] = field(default_factory=dict)
+    sha256: dict[str, str] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def outcome(self) -> Outcome:
+        return Outcome(self.sample, self.status, self.outputs, self.message)
+
+
+_timings: contextvars.ContextVar[dict[str, float] | None] = contextvars.ContextVar("timings", default=None)
+
+
+def note_timing(name: str, seconds: float) -> None:
+    """Record how long a part of the running sample took, for the ``timings`` of its batch-log
+    line: timings stay out of result files, which are then the same bytes however the batch runs
+    (docs/formats.md). Outside a batch's sample it does nothing."""
+    sink = _timings.get()
+    if sink is not None:
+        sink[name] = round(seconds, 6)
+
+
+def _run_sample(
+    process: Callable[[Sample], Sequence[str]],
+    output: OutputFolder,
+    digests: dict[Path, bytes],
+    sample: Sample,
+    inputs: str | None = None,
+) -> Result:
+    """Run one sample where it is sent, inside the owned tree of its output folder: hash its inputs
+    (unless ``inputs`` is given), run it, and hash what it wrote. A typed error becomes a failed
+    result (its text keeps the path, which pickling the exception would lose); so does any other
+    exception, with its type: one bad sample never ends the batch. ``STBTOOLS_DEBUG`` prints the
+    traceback too. A failing sample's result lists the files it wrote before failing, so that a
+    rerun may replace them and ``--overwrite`` deletes them."""
+    timings: dict[str, float] = {}
+    token = _timings.set(timings)
     start = time.perf_counter()
     try:
-        written = tuple(process(sample))
-    except StbError as exc:
-        return "failed", getattr(exc, "written", ()), str(exc)
-    except Exception as exc:  # noqa: BLE001 - the batch goes on; the failure names the type
-        if os.environ.get(DEBUG_ENV):
-            traceback.print_exc()
-        text = " ".join(str(exc).split())[:300]
-        return "failed", getattr(exc, "written", ()), f"unexpected {type(exc).__name__}" + (f": {text}" if text else "")
-    return "done", written, f"{time.perf_counter() - start:.3f} s"
+        with output.owned() as written:
+            try:
+                if inputs is None:
+                    inputs = hash_inputs(sample.inputs, digests, sample.key)
+                outputs = tuple(process(sample))
+            except StbError as exc:
+                return Result(sample.id, "failed", tuple(written), str(exc), inputs or "")
+            except Exception as exc:  # noqa: BLE001 - the batch goes on; the failure names the type
+                if os.environ.get(DEBUG_ENV):
+                    traceback.print_exc()
+                text = " ".join(str(exc).split())[:300]
+                message = f"unexpected {type(exc).__name__}" + (f": {text}" if text else "")
+                return Result(sample.id, "failed", tuple(written), message, inputs or "")
+        # Sizes make resume's completeness check cheap; hashes let `dataset validate` find changes.
+        sizes = {out: (output.root / out).stat().st_size for out in outputs if not leaves_folder(out)}
+        sha256 = {out: hash_bytes(output.root / out) for out in sizes}
+        elapsed = time.perf_counter() - start
+        timings["sample_s"] = round(elapsed, 6)
+        return Result(sample.id, "done", outputs, f"{elapsed:.3f} s", inputs, sizes, sha256, timings)
+    finally:
+        _timings.reset(token)
 
 
-_worker_process: Callable[[Sample], Sequence[str]] | None = None
+# --- dispatch: chunks of samples to local workers or a Dask cluster ------------------------------
+
+CHUNK_S = 1.0
+"""Seconds of work a chunk of samples should keep a worker busy: long enough that sending it
+costs little, short enough that a lost worker loses little."""
+NO_WORKERS_S = 60.0
+"""Seconds a Dask cluster may go without a worker before the run gives up on its samples."""
 
 
-def _init_worker(
-    process: Callable[[Sample], Sequence[str]], counter, cpus: list[int], threads: int, parent: int
-) -> None:
-    # Forked workers inherit ``process`` (a closure, which pickle cannot send) from the parent.
-    global _worker_process
-    _worker_process = process
+def chunk_size(per_sample_s: float | None, remaining: int, slots: int) -> int:
+    """How many samples the next chunk takes: one until a sample's time is known, then about
+    :data:`CHUNK_S` of work, and never more than a share of the rest that leaves every one of
+    ``slots`` workers at least two chunks (so that the last ones end together)."""
+    if per_sample_s is None:
+        return 1
+    wanted = max(1, round(CHUNK_S / max(per_sample_s, 1e-6)))
+    return max(1, min(wanted, -(-remaining // (2 * slots))))
+
+
+class _Chunks:
+    """The samples still to send, cut into chunks by :func:`chunk_size` as the times of finished
+    samples come in."""
+
+    def __init__(self, samples: Sequence[Sample], slots: int):
+        self.todo = deque(samples)
+        self.slots = slots
+        self.seconds, self.timed = 0.0, 0
+
+    def __bool__(self) -> bool:
+        return bool(self.todo)
+
+    def __len__(self) -> int:
+        return len(self.todo)
+
+    def took(self, result: Result) -> None:
+        if "sample_s" in result.timings:
+            self.seconds += result.timings["sample_s"]
+            self.timed += 1
+
+    def next(self) -> list[Sample]:
+        per_sample = self.seconds / self.timed if self.timed else None
+        return [
+            self.todo.popleft() for _ in range(min(len(self.todo), chunk_size(per_sample, len(self.todo), self.slots)))
+        ]
+
+    def put_back(self, samples: Iterable[Sample]) -> None:
+        self.todo.extendleft(reversed(list(samples)))
+
+
+def _lost(sample: Sample, why: str) -> Result:
+    return Result(sample.id, "failed", message=f"{why}; rerun to retry it")
+
+
+SampleRun = Callable[[Sample], Result]
+
+
+def _worker_main(conn, run: SampleRun, cpu: int | None, threads: int, parent: int) -> None:
+    """A local worker: run each chunk it is sent, sending each sample's result back as it ends."""
+    # Forked workers inherit ``run`` (a closure, which pickle cannot send) from the parent.
     _die_with(parent)
     for fd in list(_FolderLock.held):  # the parent's folder locks are the parent's alone
         os.close(fd)
     _FolderLock.held.clear()
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)  # a core per worker, not every core per worker
-    with counter.get_lock():
-        rank = counter.value
-        counter.value += 1
-    if hasattr(os, "sched_setaffinity") and rank < len(cpus):
+    if cpu is not None:
         # Open3D's TBB pool sizes itself by the affinity: without this each worker would spread
         # over every core and the workers would fight for them.
-        os.sched_setaffinity(0, {cpus[rank]})
+        os.sched_setaffinity(0, {cpu})
+    try:
+        while (chunk := conn.recv()) is not None:
+            for sample in chunk:
+                conn.send(run(sample))
+    except (EOFError, OSError, KeyboardInterrupt):  # the parent is gone or ending the run
+        pass
 
 
 def _die_with(parent: int) -> None:
@@ -621,44 +735,109 @@ def _die_with(parent: int) -> None:
         os._exit(1)
 
 
-def _run_in_worker(sample: Sample) -> tuple[str, tuple[str, ...], str]:
-    assert _worker_process is not None
-    return _run_one(_worker_process, sample)
+class _Worker:
+    """A forked worker process, its end of a pipe, and the samples it holds in sample order (the
+    first is the one it is running)."""
+
+    def __init__(self, run: SampleRun, cpu: int | None, threads: int):
+        context = multiprocessing.get_context("fork")
+        self.conn, child = context.Pipe()
+        self.cpu = cpu
+        self.process = context.Process(target=_worker_main, args=(child, run, cpu, threads, os.getpid()), daemon=True)
+        self.process.start()
+        child.close()
+        self.held: deque[Sample] = deque()
+
+    def give(self, chunk: list[Sample]) -> bool:
+        try:
+            self.conn.send(chunk)
+        except OSError:  # it died idle
+            return False
+        self.held.extend(chunk)
+        return True
+
+    def receive(self) -> Iterator[Result]:
+        """The results it has sent; stops at the first it cannot read (it died)."""
+        try:
+            while self.held and self.conn.poll():
+                result = self.conn.recv()
+                self.held.popleft()
+                yield result
+        except (EOFError, OSError, pickle.UnpicklingError):
+            return
+
+    def why_lost(self) -> str:
+        self.process.join(5)
+        code = self.process.exitcode
+        if code is not None and code < 0:
+            return f"its worker process was killed by {signal.Signals(-code).name} (out of memory?)"
+        return f"its worker process ended with status {code}"
+
+    def stop(self, now: bool) -> None:
+        if not now:
+            try:
+                self.conn.send(None)
+            except OSError:
+                pass
+            self.process.join(10)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.conn.close()
 
 
-Result = tuple[str, tuple[str, ...], str]
-
-
-def _local_results(process, samples: Sequence[Sample], workers: int) -> Iterator[tuple[Sample, Result]]:
-    if workers == 1 or len(samples) < 2:
-        for sample in samples:
-            yield sample, _run_one(process, sample)
-        return
-    context = multiprocessing.get_context("fork")
+def _local_results(run: SampleRun, samples: Sequence[Sample], workers: int) -> Iterator[Result]:
+    """Run the samples on ``workers`` forked processes, a chunk at a time each. A worker that dies
+    (the OOM killer's SIGKILL) fails the sample it was running, gives its other samples back, and
+    is replaced."""
     workers = min(workers, len(samples))
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    counter = context.Value("i", 0)
-    pinned = cpus if workers <= len(cpus) else []
+    pinned: list[int | None] = list(cpus[:workers]) if workers <= len(cpus) else [None] * workers
     threads = _execution.get().threads
-    with ProcessPoolExecutor(workers, context, _init_worker, (process, counter, pinned, threads, os.getpid())) as pool:
-        pending = {pool.submit(_run_in_worker, s): s for s in samples}
-        try:
-            while pending:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    yield pending.pop(future), future.result()
-        finally:
-            for future in pending:
-                future.cancel()
+    chunks = _Chunks(samples, workers)
+    pool = [_Worker(run, cpu, threads) for cpu in pinned]
+    ended = False
+    try:
+        while chunks or any(w.held for w in pool):
+            for k, worker in enumerate(pool):
+                while not worker.held and chunks:
+                    chunk = chunks.next()
+                    if not worker.give(chunk):
+                        chunks.put_back(chunk)
+                        worker.stop(now=True)
+                        pool[k] = worker = _Worker(run, worker.cpu, threads)
+            busy = [w for w in pool if w.held]
+            connection.wait([w.conn for w in busy] + [w.process.sentinel for w in busy])
+            for k, worker in enumerate(pool):
+                for result in worker.receive():
+                    chunks.took(result)
+                    yield result
+                if worker.held and not worker.process.is_alive():
+                    yield from worker.receive()  # what it sent before it died
+                    if worker.held:
+                        yield _lost(worker.held.popleft(), worker.why_lost())
+                        chunks.put_back(worker.held)
+                    worker.stop(now=True)
+                    pool[k] = _Worker(run, worker.cpu, threads)
+        ended = True
+    finally:
+        for worker in pool:
+            worker.stop(now=not ended)
 
 
-def _run_remote(process: Callable[[Sample], Sequence[str]], sample: Sample, threads: int) -> Result:
+def _run_chunk(run: SampleRun, chunk: list[Sample], threads: int) -> list[Result]:
+    """A Dask task: one chunk of samples."""
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)
-    return _run_one(process, sample)
+    return [run(sample) for sample in chunk]
 
 
-def _dask_results(process, samples: Sequence[Sample], address: str) -> Iterator[tuple[Sample, Result]]:
+def _dask_results(run: SampleRun, samples: Sequence[Sample], address: str) -> Iterator[Result]:
+    """Run the samples on a Dask cluster, at most one chunk per worker thread at a time, each
+    chunk's results collected (and released on the cluster) as soon as it ends: a killed worker
+    recomputes at most the chunk it held. A chunk the cluster gives up on (it killed its workers)
+    fails its samples; a cluster left without workers for :data:`NO_WORKERS_S`, or whose
+    scheduler is gone, ends the run with :class:`BatchIncompleteError`."""
     distributed = require("distributed", "dask")
     quiet = logging.getLogger("distributed")
     level = quiet.level
@@ -671,31 +850,54 @@ def _dask_results(process, samples: Sequence[Sample], address: str) -> Iterator[
         quiet.setLevel(level)
     threads = _execution.get().threads
     with client, client.as_current():
-        # Sent once to every worker, not once per sample: a stage's closure can hold a model.
-        [shared] = client.scatter([process], broadcast=True, hash=False)
-        futures = {
-            client.submit(
-                _run_remote, shared, s, threads, pure=False, key=f"stbtools-{s.id}-{os.getpid()}-{time.time_ns()}"
-            ): s
-            for s in samples
-        }
+        # Sent once to every worker, not once per chunk: a stage's closure can hold a model.
+        [shared] = client.scatter([run], broadcast=True, hash=False)
+        chunks = _Chunks(samples, max(1, sum(client.nthreads().values())))
+        running: dict = {}
+
+        def submit() -> None:
+            chunk = chunks.next()
+            key = f"stbtools-{chunk[0].id}-{len(chunk)}-{os.getpid()}-{time.time_ns()}"
+            running[client.submit(_run_chunk, shared, chunk, threads, pure=False, key=key)] = chunk
+
         try:
-            for future in distributed.as_completed(futures):
-                yield futures[future], future.result()
+            while chunks and len(running) < chunks.slots:
+                submit()
+            workerless = None  # when the cluster was first seen without a worker
+            while running:
+                try:
+                    finished = distributed.wait(list(running), timeout=1, return_when="FIRST_COMPLETED").done
+                except CancelledError:  # the scheduler is gone, or the process lost with every worker
+                    break
+                except TimeoutError:
+                    try:
+                        served = bool(client.nthreads())
+                    except (OSError, TimeoutError):  # the scheduler is gone
+                        break
+                    workerless = None if served else (workerless or time.monotonic())
+                    if workerless is not None and time.monotonic() - workerless > NO_WORKERS_S:
+                        break
+                    continue
+                for future in finished:
+                    chunk = running.pop(future)
+                    if future.status == "finished":
+                        for result in future.result():
+                            chunks.took(result)
+                            yield result
+                    else:  # KilledWorker: the chunk killed every worker it ran on
+                        why = " ".join(str(future.exception()).split())[:200]
+                        for sample in chunk:
+                            yield _lost(sample, f"its Dask task failed ({why})")
+                    future.release()
+                while chunks and len(running) < chunks.slots:
+                    submit()
+            left = len(chunks) + sum(len(chunk) for chunk in running.values())
+            if left:
+                raise BatchIncompleteError(
+                    f"{left} samples not done (the Dask cluster has no workers left); rerun to resume"
+                )
         finally:
-            client.cancel(list(futures))
-
-
-def _in_tree(process: Callable[[Sample], Sequence[str]], tree: OutputFolder, sample: Sample) -> Sequence[str]:
-    """``process`` inside the owned tree of its output folder, wherever it runs. A failing sample's
-    error carries the files it wrote before failing (``written``), for the log to list: so that a
-    rerun may replace them and ``--overwrite`` deletes them."""
-    with tree.owned() as written:
-        try:
-            return process(sample)
-        except Exception as exc:
-            exc.written = tuple(written)  # type: ignore[attr-defined]
-            raise
+            client.cancel(list(running))
 
 
 def run_batch(
@@ -710,22 +912,24 @@ def run_batch(
     batch goes on. The folder is entered (``with output``) for the batch; a batch refused before
     its first sample leaves it as it was. ``process`` writes inside the folder's owned tree
     (:func:`stbtools.io.atomic.owned_tree`): a write through a link, or onto a file no stbtools run
-    wrote, fails that sample.
+    wrote, fails that sample; it may record timings with :func:`note_timing`.
 
     ``samples`` given as a sequence are checked as a whole first (two inputs making one sample,
     results of other inputs in the folder) and run where ``execution`` (default: the one set by
-    :func:`execution`, else in this process) says; ``process`` must then depend only on its sample
-    and write only its own outputs. Samples given as another iterable (a recording read as it is
-    decoded) run one by one in this process as they come, and one whose inputs changed is redone.
-    ``on_outcome`` is called in the main process as each sample finishes (when it has an
-    ``expect(n)`` method, that hears the number of samples first: a progress bar's total); the
-    returned outcomes are in the order of ``samples``.
+    :func:`execution`, else in this process) says, in chunks (:func:`chunk_size`); ``process``
+    must then depend only on its sample and write only its own outputs. A sample whose worker
+    died is a failed sample; a Dask cluster left without workers ends the run with
+    :class:`BatchIncompleteError` (what was done is recorded, and a rerun resumes). Samples given
+    as another iterable (a recording read as it is decoded) run one by one in this process as
+    they come, and one whose inputs changed is redone. ``on_outcome`` is called in the main
+    process as each sample finishes (when it has an ``expect(n)`` method, that hears the number of
+    samples first: a progress bar's total); the returned outcomes are in the order of ``samples``.
     """
     report = on_outcome or (lambda outcome: None)
-    guarded = functools.partial(_in_tree, process, output)
+    run = functools.partial(_run_sample, process, output, {})
     with output:
         if not isinstance(samples, Sequence):
-            return _run_stream(samples, guarded, output, report)
+            return _run_stream(samples, run, output, report)
         if hasattr(report, "expect"):
             report.expect(len(samples))
         execution = execution or _execution.get()
@@ -735,17 +939,23 @@ def run_batch(
                 named = " and ".join(str(s.inputs[0]) if s.inputs else s.id for s in (first[sample.id], sample))
                 raise InputError(f"two inputs make the sample '{sample.id}': {named}; rename one or move it elsewhere")
             first[sample.id] = sample
-        hashes = {}
         outcomes: dict[str, Outcome] = {}
+        for sample in samples:
+            if (problem := _name_problem(sample)) is not None:
+                outcomes[sample.id] = Outcome(sample.id, "failed", message=str(problem))
+        # Only a sample the log says is done is hashed here (to skip it, or refuse other inputs);
+        # the others are hashed where they run.
+        hashes: dict[str, str] = {}
         digests: dict[Path, bytes] = {}  # each input file hashed once, however many samples read it
         for sample in samples:
-            try:
-                hashes[sample.id] = _sample_hash(sample, digests)
-            except StbError as exc:
-                hashes[sample.id] = ""
-                outcomes[sample.id] = Outcome(sample.id, "failed", message=str(exc))
+            record = output.records.get(sample.id)
+            if sample.id not in outcomes and record is not None and record.status == "done":
+                try:
+                    hashes[sample.id] = hash_inputs(sample.inputs, digests, sample.key)
+                except StbError as exc:
+                    outcomes[sample.id] = Outcome(sample.id, "failed", message=str(exc))
         if not output.overwrite:
-            output.check_inputs([s for s in samples if hashes[s.id]], hashes)
+            output.check_inputs([s for s in samples if s.id not in outcomes], hashes)
         output.begin()
         for outcome in outcomes.values():
             report(outcome)
@@ -753,35 +963,34 @@ def run_batch(
         for sample in samples:
             if sample.id in outcomes:
                 continue
-            if output.is_done(sample.id, hashes[sample.id]):
+            if sample.id in hashes and output.is_done(sample.id, hashes[sample.id]):
                 outcomes[sample.id] = Outcome(sample.id, "skipped", output.records[sample.id].outputs)
                 report(outcomes[sample.id])
             else:
                 todo.append(sample)
         if execution.dask_scheduler:
-            results = _dask_results(guarded, todo, execution.dask_scheduler)
+            results = _dask_results(run, todo, execution.dask_scheduler)
+        elif execution.workers > 1 and len(todo) > 1:
+            results = _local_results(run, todo, execution.workers)
         else:
-            results = _local_results(guarded, todo, execution.workers)
-        for sample, (status, written, message) in results:
-            outcome = Outcome(sample.id, status, written, message)
-            output.record(sample.id, hashes[sample.id], outcome)
-            outcomes[sample.id] = outcome
-            report(outcome)
+            results = (run(sample) for sample in todo)
+        for result in results:
+            output.record(result)
+            outcomes[result.sample] = result.outcome
+            report(result.outcome)
     return [outcomes[s.id] for s in samples]
 
 
-def _sample_hash(sample: Sample, digests: dict[Path, bytes]) -> str:
-    """The inputs hash of a sample whose id can name an output; :class:`StbError` otherwise."""
-    if (problem := name_problem(sample.id)) is not None:
-        raise InputError(
-            f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None
-        )
-    return hash_inputs(sample.inputs, digests, sample.key)
+def _name_problem(sample: Sample) -> InputError | None:
+    """Why a sample's id cannot name an output, or None."""
+    if (problem := name_problem(sample.id)) is None:
+        return None
+    return InputError(
+        f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None
+    )
 
 
-def _run_stream(
-    samples: Iterable[Sample], process: Callable[[Sample], Sequence[str]], output: OutputFolder, report
-) -> list[Outcome]:
+def _run_stream(samples: Iterable[Sample], run: Callable[..., Result], output: OutputFolder, report) -> list[Outcome]:
     output.begin()
     outcomes: list[Outcome] = []
     seen: set[str] = set()
@@ -790,7 +999,9 @@ def _run_stream(
         try:
             if sample.id in seen:
                 raise InputError(f"two inputs make the sample '{sample.id}'; the first is kept")
-            inputs = _sample_hash(sample, digests)
+            if (problem := _name_problem(sample)) is not None:
+                raise problem
+            inputs = hash_inputs(sample.inputs, digests, sample.key)
         except StbError as exc:
             outcome = Outcome(sample.id, "failed", message=str(exc))
         else:
@@ -798,9 +1009,9 @@ def _run_stream(
             if output.is_done(sample.id, inputs):
                 outcome = Outcome(sample.id, "skipped", output.records[sample.id].outputs)
             else:
-                status, written, message = _run_one(process, sample)
-                outcome = Outcome(sample.id, status, written, message)
-                output.record(sample.id, inputs, outcome)
+                result = run(sample, inputs)
+                output.record(result)
+                outcome = result.outcome
         outcomes.append(outcome)
         report(outcome)
     return outcomes

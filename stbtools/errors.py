@@ -35,6 +35,13 @@ class OutputConflictError(StbError):
     """An output folder holds results made from other inputs or another configuration."""
 
 
+class BatchIncompleteError(StbError):
+    """A batch ended with samples not done (its Dask cluster lost every worker): what was done is
+    recorded, and running the same command again resumes."""
+
+    exit_code = 1
+
+
 class MissingDependencyError(StbError):
     """An optional dependency is not installed; the message names the extra to install."""
 

@@ -3,6 +3,7 @@ after SIGKILL; torn logs and truncated outputs are redone."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -12,11 +13,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from stbtools.batch import ExecutionConfig, OutputFolder, Sample, execution, run_batch
+import stbtools.batch
+from stbtools.batch import ExecutionConfig, OutputFolder, Sample, chunk_size, execution, note_timing, run_batch
 from stbtools.denoise import denoise_folder
-from stbtools.errors import ConfigError
+from stbtools.errors import BatchIncompleteError, ConfigError
 from stbtools.io.batchlog import LOG, LogRecord, append_batch_log, read_batch_log
 from stbtools.io.manifest import MANIFEST, Manifest, Run, read_manifest, write_manifest
 from stbtools.synth.ellipsoid_scenes import write_frames
@@ -141,3 +144,122 @@ def test_the_batch_log_and_the_manifest_round_trip(tmp_path):
     back = read_manifest(tmp_path / MANIFEST)
     assert back == manifest.ended("2026-01-01T00:00:01+00:00") and back.runs[0].ended is not None
     assert len(Manifest("s", {}).with_run(run).with_run(run).runs) == 2
+
+
+def _killing(out: Path, victims: set[str], main: int, once: Path | None = None):
+    """A process that SIGKILLs its own worker (as the OOM killer would) on the ``victims``; with
+    ``once``, only the first time (a marker file says it happened)."""
+
+    def process(sample: Sample) -> list[str]:
+        with open(out.parent / f"{out.name}-runs.txt", "a") as runs:  # one short O_APPEND line per run
+            runs.write(sample.id + "\n")
+        if sample.id in victims and os.getpid() != main and (once is None or not once.exists()):
+            if once is not None:
+                once.touch()
+            os.kill(os.getpid(), signal.SIGKILL)
+        time.sleep(0.02)
+        (out / f"{sample.id}.txt").write_text(sample.id)
+        return [f"{sample.id}.txt"]
+
+    return process
+
+
+def test_a_killed_local_worker_fails_the_sample_it_ran_and_the_rest_go_on(tmp_path):
+    samples = [Sample(f"{k:02d}", ()) for k in range(12)]
+    victim = samples[int(np.random.default_rng(33).integers(2, 12))].id
+    folder = OutputFolder(tmp_path / "out", "square", {})
+    outcomes = run_batch(
+        samples, _killing(folder.root, {victim}, os.getpid()), folder, execution=ExecutionConfig(workers=2)
+    )
+    failed = [o for o in outcomes if o.status == "failed"]
+    assert [o.sample for o in failed] == [victim]
+    assert "killed by SIGKILL" in failed[0].message and "rerun" in failed[0].message
+    assert all(o.status == "done" for o in outcomes if o.sample != victim)
+    again = OutputFolder(tmp_path / "out", "square", {})
+    rerun = run_batch(samples, _killing(again.root, set(), os.getpid()), again, execution=ExecutionConfig(workers=2))
+    assert [o.sample for o in rerun if o.status == "done"] == [victim]  # resumable: only the lost one is redone
+    assert sorted(p.name for p in again.root.glob("*.txt")) == [f"{s.id}.txt" for s in samples]
+
+
+def test_chunks_hold_about_a_second_of_work_and_leave_the_tail_balanced():
+    assert chunk_size(None, 1000, 2) == 1  # no time known yet
+    assert chunk_size(0.01, 1000, 2) == 100
+    assert chunk_size(0.01, 100, 2) == 25  # two chunks per worker at least
+    assert chunk_size(3.0, 1000, 2) == 1
+    assert chunk_size(0.0, 3, 4) == 1
+
+
+def test_timings_go_to_the_log_and_a_sample_notes_its_own(tmp_path):
+    def process(sample: Sample) -> list[str]:
+        note_timing("step_s", 0.25)
+        (folder.root / f"{sample.id}.txt").write_text("x")
+        return [f"{sample.id}.txt"]
+
+    folder = OutputFolder(tmp_path / "out", "timed", {})
+    run_batch([Sample("a", ())], process, folder)
+    [record] = read_batch_log(folder.root / LOG).records
+    assert record.timings["step_s"] == 0.25 and record.timings["sample_s"] >= 0
+    assert record.sha256 == {"a.txt": hashlib.sha256(b"x").hexdigest()} and record.sizes == {"a.txt": 1}
+    line = json.loads((folder.root / LOG).read_text())
+    line["timings"] = {"step_s": "slow"}
+    (folder.root / LOG).write_text(json.dumps(line) + "\n")
+    assert read_batch_log(folder.root / LOG).problems == ((1, "is not a batch record (timings that are not seconds)"),)
+
+
+@pytest.mark.slow
+def test_a_killed_dask_worker_recomputes_at_most_one_chunk(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    samples = [Sample(f"{k:02d}", ()) for k in range(40)]
+    victim = samples[int(np.random.default_rng(33).integers(10, 40))].id
+    folder = OutputFolder(tmp_path / "out", "square", {})
+    process = _killing(folder.root, {victim}, os.getpid(), once=tmp_path / "killed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c:
+        outcomes = run_batch(samples, process, folder, execution=ExecutionConfig(dask_scheduler=c.scheduler_address))
+    assert (tmp_path / "killed").exists()
+    assert all(o.status == "done" for o in outcomes)
+    runs = (tmp_path / "out-runs.txt").read_text().split()
+    again = sorted({r for r in runs if runs.count(r) > 1})
+    assert victim in again
+    # What ran twice is one chunk: consecutive samples, at most a chunk's share of the batch.
+    numbers = [int(r) for r in again]
+    assert numbers == list(range(numbers[0], numbers[0] + len(numbers))) and len(numbers) <= 40 // 4
+
+
+@pytest.mark.slow
+def test_a_dask_cluster_without_workers_ends_the_run_resumable(tmp_path, monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    monkeypatch.setattr(stbtools.batch, "NO_WORKERS_S", 1.0)
+    samples = [Sample(f"{k:02d}", ()) for k in range(6)]
+    folder = OutputFolder(tmp_path / "out", "square", {})
+    process = _killing(folder.root, {s.id for s in samples}, os.getpid())
+    env = os.environ | {"PYTHONPATH": os.pathsep.join(sys.path)}
+    with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=None) as cluster:
+        workers = [  # no nanny: a killed worker stays dead
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "distributed.cli.dask_worker",
+                    cluster.scheduler_address,
+                    "--no-nanny",
+                    "--nthreads",
+                    "1",
+                    "--no-dashboard",
+                ],
+                env=env,
+                stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+            for _ in range(2)
+        ]
+        try:
+            with distributed.Client(cluster.scheduler_address) as client:
+                client.wait_for_workers(2, timeout=60)
+            with pytest.raises(BatchIncompleteError, match="^6 samples not done .*; rerun to resume$") as error:
+                run_batch(samples, process, folder, execution=ExecutionConfig(dask_scheduler=cluster.scheduler_address))
+        finally:
+            for worker in workers:
+                worker.kill()
+                worker.wait()
+    assert error.value.exit_code == 1
+    again = OutputFolder(tmp_path / "out", "square", {})
+    assert [o.status for o in run_batch(samples, _square(again.root), again)] == ["done"] * 6

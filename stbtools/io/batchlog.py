@@ -1,6 +1,8 @@
 """``batch-log.jsonl``, the record of every sample a stage finished: one JSON line per sample
-(its id, status, the hash of its inputs, the files it wrote with their sizes and sha256). One
-reader for every use: resuming a batch, ``dataset validate`` and ``report``.
+(its id, status, the hash of its inputs, the files it wrote with their sizes and sha256, and how
+long its parts took). One reader for every use: resuming a batch, ``dataset validate`` and
+``report``. Timings live here and in no result file, so that results are the same bytes however
+a batch runs.
 
 The log is appended one short line at a time (O_APPEND writes of that size are neither
 interleaved nor torn), so a killed run can leave at most its last line cut short; the reader
@@ -24,7 +26,9 @@ LOG = "batch-log.jsonl"
 @dataclass(frozen=True)
 class LogRecord:
     """One finished sample. ``status`` is 'done' or 'failed'; ``outputs`` are paths relative to
-    the output folder; ``sizes`` (bytes) and ``sha256`` are set for a done sample."""
+    the output folder; ``sizes`` (bytes) and ``sha256`` are set for a done sample; ``timings``
+    are seconds by name: ``sample_s`` the whole sample, and what its stage records
+    (:func:`stbtools.batch.note_timing`, e.g. ``plan evaluate``'s ``<condition>/<target>/plan_s``)."""
 
     sample: str
     status: str
@@ -33,6 +37,7 @@ class LogRecord:
     message: str = ""
     sizes: Mapping[str, int] = field(default_factory=dict)
     sha256: Mapping[str, str] = field(default_factory=dict)
+    timings: Mapping[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         entry: dict[str, object] = {
@@ -45,6 +50,8 @@ class LogRecord:
         if self.status == "done":
             entry["sizes"] = dict(self.sizes)
             entry["sha256"] = dict(self.sha256)
+        if self.timings:
+            entry["timings"] = dict(self.timings)
         return entry
 
 
@@ -72,7 +79,7 @@ def _record(value: object) -> LogRecord | str:
         return "is not a batch record"
     sample, status, inputs = value.get("sample"), value.get("status"), value.get("inputs")
     outputs, message = value.get("outputs", []), value.get("message", "")
-    sizes, digests = value.get("sizes", {}), value.get("sha256", {})
+    sizes, digests, timings = value.get("sizes", {}), value.get("sha256", {}), value.get("timings", {})
     if not (isinstance(sample, str) and isinstance(status, str) and isinstance(inputs, str)):
         return "is not a batch record (no sample, status and inputs)"
     if not isinstance(outputs, list) or not all(isinstance(o, str) for o in outputs):
@@ -85,7 +92,13 @@ def _record(value: object) -> LogRecord | str:
         return "is not a batch record (sizes that are not byte counts)"
     if not (isinstance(digests, dict) and all(isinstance(v, str) for v in digests.values())):
         return "is not a batch record (sha256 that are not text)"
-    return LogRecord(sample, status, inputs, tuple(outputs), message, sizes, digests)
+    if not (isinstance(timings, dict) and all(_seconds(v) for v in timings.values())):
+        return "is not a batch record (timings that are not seconds)"
+    return LogRecord(sample, status, inputs, tuple(outputs), message, sizes, digests, timings)
+
+
+def _seconds(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0
 
 
 def read_batch_log(path: str | Path) -> BatchLog:
