@@ -263,3 +263,28 @@ def test_a_dask_cluster_without_workers_ends_the_run_resumable(tmp_path, monkeyp
     assert error.value.exit_code == 1
     again = OutputFolder(tmp_path / "out", "square", {})
     assert [o.status for o in run_batch(samples, _square(again.root), again)] == ["done"] * 6
+
+
+@pytest.mark.slow
+def test_evaluate_writes_the_same_bytes_with_one_two_workers_and_dask(tmp_path, cluster):
+    from typer.testing import CliRunner
+
+    from stbtools.cli.main import app
+
+    runner = CliRunner()
+    scenes = tmp_path / "scenes"
+    assert runner.invoke(app, ["synth", "clusters", str(scenes), "--count", "2", "--seed", "1"]).exit_code == 0
+    args = ["--conditions", "partial,completed,oracle", "--reach-samples", "30", "--reach-path-iterations", "1000"]
+    runs = {"one": [], "two": ["--workers", "2"], "dask": ["--dask-scheduler", cluster.scheduler_address]}
+    for name, extra in runs.items():
+        result = runner.invoke(app, ["evaluate", str(scenes), str(tmp_path / name), *args, *extra])
+        assert result.exit_code == 0, result.output
+    reference = _files(tmp_path / "one")
+    assert "summary.json" in reference and sum(name.endswith("plan.json") for name in reference) > 2
+    for name in ("two", "dask"):
+        files = _files(tmp_path / name)
+        assert sorted(files) == sorted(reference)
+        assert [f for f in reference if files[f] != reference[f]] == []
+    # The planning times are in the batch log, one per attempt.
+    [record, _] = read_batch_log(tmp_path / "one" / LOG).records
+    assert any(key.startswith("oracle/") and key.endswith("/plan_s") for key in record.timings)

@@ -18,9 +18,7 @@ PLAN = d.PlanDocument(
     reason="",
     cause="",
     target_id=3,
-    timings_s={"total": 0.5},
     collision_checks=12,
-    collision_check_s=0.01,
     grasp_candidates_tried=2,
     occupancy=d.OccupancyRecord(40, 30, 0.002, 0.0),
     camera_to_base=EYE,
@@ -38,13 +36,13 @@ PLAN = d.PlanDocument(
     obstacles=d.ObstaclesRecord("obstacles.npz", [1, 2], 5, 6, 7),
     verdict=VERDICT,
 )
-NO_PLAN = d.PlanDocument("no_plan", "no ripe berry", "no_target", None, {}, 0, 0.0, 0, d.OccupancyRecord(0, 0, 0.002, 0.0),
+NO_PLAN = d.PlanDocument("no_plan", "no ripe berry", "no_target", None, 0, 0, d.OccupancyRecord(0, 0, 0.002, 0.0),
                          EYE, 0.065, 0.05, ["joint1"])  # fmt: skip
-ATTEMPT = d.Attempt(3, True, True, "", "off_centre", False, 12, 0.5, VERDICT)
+ATTEMPT = d.Attempt(3, True, True, "", "off_centre", False, 12, VERDICT)
 SCENE = d.SceneEvaluation("000000", 4, 3, 100, {"3": d.Reach(True, "", 4)},
-                          {"oracle": [ATTEMPT, d.Attempt(4, False, False, "no IK", "no_ik", False, 3, 0.1)]},
+                          {"oracle": [ATTEMPT, d.Attempt(4, False, False, "no IK", "no_ik", False, 3)]},
                           {"oracle": 3, "partial": None})  # fmt: skip
-CONDITION = d.ConditionSummary(2, 1, 1, 0, 0, 1, 0, 0, 0, 0.5, 0.0, 0.0, 1.0, 0.5, 0.0, {"no_ik": 1}, 1, 0, 300.0, 0.6)
+CONDITION = d.ConditionSummary(2, 1, 1, 0, 0, 1, 0, 0, 0, 0.5, 0.0, 0.0, 1.0, 0.5, 0.0, {"no_ik": 1}, 1, 0)
 CALIBRATION = d.CalibrationRecord("residual", 0.75, 0.5, 1.4, (0.5, 0.8, 0.95), (0.9, 1.2, 1.6), "validation")
 METRICS_ROW = d.SampleMetrics("a", {"cd_l1_mm": 1.5, "fscore_1mm": 0.4, "n_points": 512})
 

@@ -212,7 +212,7 @@ class Judgement:
 @dataclass(frozen=True)
 class PlanDocument:
     """``plan.json``: one scene's plan (``status`` 'planned' or 'no_plan', with ``reason`` and its
-    ``cause``), its timings and collision checks, the map, the arm's mount and gripper; with a
+    ``cause``), its collision checks, the map, the arm's mount and gripper; with a
     target its centre (base frame), with a grasp the grasp, with a plan the trajectory (k, 6)
     radians, the pre-grasp at row ``pregrasp_index``. The plan stage adds the ``scene`` file and
     the ``occupancy_file``; an evaluation the ``scene`` name, ``condition``, ``obstacles`` and
@@ -222,9 +222,7 @@ class PlanDocument:
     reason: str
     cause: str
     target_id: int | None
-    timings_s: dict[str, float]
     collision_checks: int
-    collision_check_s: float
     grasp_candidates_tried: int
     occupancy: OccupancyRecord
     camera_to_base: list[list[float]]
@@ -306,7 +304,6 @@ class Attempt:
     cause: str
     scene_cloud_pushed: bool
     collision_checks: int
-    plan_s: float
     verdict: Judgement | None = field(default=None, metadata=FLAT)
 
 
@@ -340,8 +337,8 @@ def write_scene_evaluation(path: str | Path, record: SceneEvaluation) -> None:
 @dataclass(frozen=True)
 class ConditionSummary:
     """One condition over an evaluation's scenes (:func:`stbtools.plan.evaluate.summarise_attempts`):
-    counts, the ratios of design section 5 (None where the denominator is 0), failures by cause,
-    planning times."""
+    counts, the ratios of design section 5 (None where the denominator is 0), failures by cause
+    (planning times are in the batch log, which ``report`` reads)."""
 
     detections: int
     reachable: int
@@ -361,8 +358,6 @@ class ConditionSummary:
     failures: dict[str, int]
     first_picks: int
     first_pick_successes: int
-    plan_ms_median: float | None
-    plan_total_s: float
 
 
 @dataclass(frozen=True)

@@ -22,12 +22,13 @@ Every plan is judged on the true geometry (:mod:`stbtools.plan.judge`) and writt
 trajectory, grasp and obstacles to ``OUT/<scene>/<condition>/<target>/plan.json`` and
 ``obstacles.npz``, so that :func:`~stbtools.plan.judge.rejudge_folder` can judge it again. The
 planner runs with budgets and no wall-clock limits: the same scenes and seed give the same
-trajectories, verdicts and counts however many workers run them (only the timings differ).
+trajectories, verdicts and counts however many workers run them: every file is the same bytes, and
+the timings (each attempt's ``<condition>/<target>/plan_s`` and ``collision_check_s``) are in the
+batch log.
 """
 
 from __future__ import annotations
 
-import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -35,7 +36,7 @@ from typing import Annotated
 
 import numpy as np
 
-from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.batch import Outcome, OutputFolder, Sample, note_timing, run_batch
 from stbtools.complete import CompleteConfig, Completer, complete_with_sigma, make_completer
 from stbtools.config import Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
@@ -238,9 +239,10 @@ def evaluate_scene(
                 cause=plan.cause if verdict is None else verdict.cause,
                 scene_cloud_pushed=bool(plan.obstacles and plan.obstacles.scene_pushed),
                 collision_checks=plan.checks,
-                plan_s=round(plan.timings_s["total"], 6),
                 verdict=verdict,
             )
+            note_timing(f"{condition}/{target_id:03d}/plan_s", plan.timings_s["total"])
+            note_timing(f"{condition}/{target_id:03d}/collision_check_s", plan.check_s)
             if out is not None:
                 written += _write_attempt(out, f"{source.name}/{condition}/{target_id:03d}", doc, plan, scene)
             attempts.append(attempt)
@@ -274,7 +276,7 @@ def _write_attempt(out: Path, folder: str, doc: PlanDocument, plan: PlanResult, 
 def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
     """Per condition: counts, rho_a, rho_s, rho_s_over_rho_a, rho_h (design section 5), the
     reachable detections and the successes among them, contacts with leaves and stems and with
-    supports, every failure by cause (:data:`CAUSES`), planning times (ms per attempt), and
+    supports, every failure by cause (:data:`CAUSES`), and
     ``first_pick_successes`` of ``first_picks``: the scenes whose target rule's first pick (the
     scene record's ``first_pick``) succeeded."""
     summary = {}
@@ -290,7 +292,6 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
             if not a.get("success", False):
                 cause = a.get("cause") or "unknown"
                 failures[cause] = failures.get(cause, 0) + 1
-        times = [1000 * a["plan_s"] for a in records if isinstance(a.get("plan_s"), (int, float))]
         # The attempt on the detection each scene's target rule picks first (where recorded).
         picks = [(s["first_pick"][condition], s["conditions"].get(condition, [])) for s in scenes
                  if s.get("first_pick", {}).get(condition) is not None]  # fmt: skip
@@ -314,8 +315,6 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
             "failures": failures,
             "first_picks": len(first),
             "first_pick_successes": sum(first),
-            "plan_ms_median": round(statistics.median(times), 3) if times else None,
-            "plan_total_s": round(sum(times) / 1000, 3),
         }
     return summary
 

@@ -252,9 +252,7 @@ class PlanResult:
             reason=self.reason,
             cause=self.cause,
             target_id=self.target_id,
-            timings_s={k: round(v, 6) for k, v in self.timings_s.items()},
             collision_checks=self.checks,
-            collision_check_s=round(self.check_s, 6),
             grasp_candidates_tried=self.candidates_tried,
             occupancy=OccupancyRecord(
                 len(self.occupancy.voxels),

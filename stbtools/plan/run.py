@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
+from stbtools.batch import Outcome, OutputFolder, Sample, note_timing, run_batch
 from stbtools.config import to_dict
 from stbtools.errors import InputError
 from stbtools.io.documents import (
@@ -66,6 +66,9 @@ def plan_folder(
         scene = read_scene(sample.inputs[0])
         prefix = "" if single else f"{sample.id}/"
         result = plan_scene(scene, config)
+        for step, seconds in result.timings_s.items():  # in the batch log: plan.json is the same bytes every run
+            note_timing(f"{step}_s", seconds)
+        note_timing("collision_check_s", result.check_s)
         result.occupancy.save(output.root / f"{prefix}{OCCUPANCY_FILE}")
         plan = replace(
             result.document(make_robot(scene, config)), scene=str(sample.inputs[0]), occupancy_file=OCCUPANCY_FILE

@@ -186,9 +186,10 @@ def _uncertainty(rows: list[dict[str, Any]]) -> dict | None:
     }
 
 
-def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Problems) -> dict:
+def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Problems, records: list[dict]) -> dict:
     """``plan evaluate`` results per condition: rho_a, rho_s, rho_s/rho_a, rho_h with counts, the
-    reachable share, leaf and stem contacts, failures by cause, planning times; and the attempts
+    reachable share, leaf and stem contacts, failures by cause, planning times (``plan_ms_median``
+    and ``plan_total_s``, from the timings of the folder's batch-log ``records``); and the attempts
     to draw (``examples``: each condition's first success and first berry hit, else its first
     planned failure), found in the scenes the evaluation read (the manifest's inputs)."""
     from stbtools.plan.evaluate import summarise_attempts  # the definition the evaluation uses
@@ -196,6 +197,7 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
     view = _manifest_view(manifest)
     listed = view["config"].get("conditions")
     conditions = tuple(c for c in listed if isinstance(c, str)) if isinstance(listed, list) else ()
+    timings = {r["sample"]: r.get("timings", {}) for r in records}
     scenes: list[dict[str, Any]] = []
     for path in sorted(folder.glob("*.json")):
         if path.name in (MANIFEST, SUMMARY_FILE):
@@ -203,7 +205,8 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
         doc = problems.read(read_scene_evaluation, path)
         if doc is not None:
             scenes.append({"scene": path.stem, "conditions": {
-                name: [_attempt(a) for a in attempts] for name, attempts in doc.conditions.items()}})  # fmt: skip
+                name: [_attempt(a, timings.get(path.stem, {}), name) for a in attempts]
+                for name, attempts in doc.conditions.items()}})  # fmt: skip
     examples = []
     for condition in conditions:
         attempts = [(s["scene"], a) for s in scenes for a in s["conditions"].get(condition, [])]
@@ -217,19 +220,27 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
                 plan = folder / scene / condition / f"{attempt['target_id']:03d}" / PLAN_FILE
                 examples.append({"condition": condition, "kind": kind, "scene": scene, "attempt": attempt,
                                  "plan": str(plan)})  # fmt: skip
+    summary = summarise_attempts(scenes, conditions)
+    for condition, row in summary.items():
+        times = [
+            1000 * a["plan_s"] for s in scenes for a in s["conditions"].get(condition, []) if a["plan_s"] is not None
+        ]
+        row["plan_ms_median"] = round(float(np.median(times)), 3) if times else None
+        row["plan_total_s"] = round(sum(times) / 1000, 3)
     inputs = manifest.runs[-1].inputs if manifest.runs else ()
     return {
         "folder": _relative(folder, root),
         "scenes": len(scenes),
         "scenes_folder": inputs[0] if inputs else None,
-        "conditions": summarise_attempts(scenes, conditions),
+        "conditions": summary,
         "examples": examples,
     }
 
 
-def _attempt(attempt: Attempt) -> dict:
+def _attempt(attempt: Attempt, timings: dict, condition: str) -> dict:
     """An attempt as the report reads it: the verdict's booleans (false without a verdict), the
-    failure's cause, the planning time where finite and the target's id where valid."""
+    failure's cause, the planning time where its scene's ``timings`` (batch log) give a finite one
+    and the target's id where valid."""
     verdict = attempt.verdict
     return {
         "planned": attempt.planned,
@@ -240,7 +251,7 @@ def _attempt(attempt: Attempt) -> dict:
         "scene_cloud_pushed": attempt.scene_cloud_pushed,
         "supports": verdict is not None and bool(verdict.supports),
         "cause": verdict.cause if verdict is not None else attempt.cause,
-        "plan_s": _number(attempt.plan_s),
+        "plan_s": _number(timings.get(f"{condition}/{attempt.target_id:03d}/plan_s")),
         "target_id": attempt.target_id if attempt.target_id >= 0 else None,
     }
 
@@ -323,7 +334,7 @@ def assemble(results: str | Path) -> dict:
         if stage == "complete" and view["config"].get("input") != FRAMES_INPUT:  # frames carry no truth
             report["completion"].append(completion_section(folder, manifest, root, problems))
         elif stage == "plan-evaluate":
-            report["planning"].append(planning_section(folder, manifest, root, problems))
+            report["planning"].append(planning_section(folder, manifest, root, problems, records))
         elif stage == "plan":
             report["plans"].append(plans_section(folder, root, problems))
         elif stage == "synth-scenes":
