@@ -11,7 +11,7 @@ measured is in none); then the issue's comparisons (each completed condition aga
 partial variant, oracle successes against the reachable detections, no clean success outside the
 reachable set) with PASS/FAIL (completed_sigma's as information). ``--rerun N`` evaluates the
 first N scenes again with one worker and compares every output file with the first run's: byte for
-byte, or equal but for the timing fields (``stbtools.plan.evaluate.TIMING_KEYS``). Exit status 1
+byte (the timings are in the batch log, not in the result files). Exit status 1
 if a target is missed or a rerun differs.
 """
 
@@ -48,32 +48,19 @@ def hits_by_map(out: Path, condition: str) -> tuple[int, int]:
     return mapped, unmapped
 
 
-def _strip(doc):
-    """The document without its timing keys (and nothing else: rho_s stays compared)."""
-    from stbtools.plan.evaluate import TIMING_KEYS
-
-    if isinstance(doc, dict):
-        return {k: _strip(v) for k, v in doc.items() if k not in TIMING_KEYS}
-    return [_strip(v) for v in doc] if isinstance(doc, list) else doc
-
-
-def compare(a: Path, b: Path, scenes: list[str]) -> tuple[int, int, list[str]]:
-    """(byte-identical files, files equal but for timings, files that differ) of the scenes' outputs."""
-    same = timing = 0
-    differ = []
+def compare(a: Path, b: Path, scenes: list[str]) -> tuple[int, list[str]]:
+    """(byte-identical files, files that differ) of the scenes' outputs."""
+    same, differ = 0, []
     for scene in scenes:
         for path in [a / f"{scene}.json", *sorted((a / scene).rglob("*"))]:
             if not path.is_file():
                 continue
             other = b / path.relative_to(a)
-            x, y = path.read_bytes(), other.read_bytes() if other.exists() else b""
-            if x == y:
+            if other.exists() and path.read_bytes() == other.read_bytes():
                 same += 1
-            elif path.suffix == ".json" and y and _strip(json.loads(x)) == _strip(json.loads(y)):
-                timing += 1
             else:
                 differ.append(str(path.relative_to(a)))
-    return same, timing, differ
+    return same, differ
 
 
 def main() -> int:
@@ -153,9 +140,10 @@ def main() -> int:
         shutil.rmtree(again, ignore_errors=True)
         with execution(ExecutionConfig(workers=1)):
             evaluate_folder(subset, again, replace(EvaluateConfig()))
-        same, timing, differ = compare(out, again, names)
-        print(f"rerun of {len(names)} scenes with 1 worker: {same} files byte-identical, {timing} equal but for "
-              f"timing fields, {len(differ)} differ {differ[:5]}")  # fmt: skip
+        same, differ = compare(out, again, names)
+        print(
+            f"rerun of {len(names)} scenes with 1 worker: {same} files byte-identical, {len(differ)} differ {differ[:5]}"
+        )
         ok &= not differ
     return 0 if ok else 1
 

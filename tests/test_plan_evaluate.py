@@ -211,7 +211,7 @@ def test_plan_records_the_jaw_schedule_the_judge_checks():
 def test_a_clean_success_marks_a_missed_detection_reachable():
     def attempt(target, success, hit):
         verdict = Judgement(hit, (3,) if hit else (), (), False, False, (), (), "", 0.0, success, "")
-        return Attempt(target, False, True, "", "", False, 0, 0.0, verdict)
+        return Attempt(target, False, True, "", "", False, 0, verdict)
 
     record = SceneEvaluation(
         "s", 3, 3, 0,

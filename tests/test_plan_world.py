@@ -24,7 +24,7 @@ from stbtools.io.documents import as_json_value
 from stbtools.io.scene import Berry, Scene
 from stbtools.io.truth import read_synth_truth
 from stbtools.pipeline import read_config
-from stbtools.plan.evaluate import CAUSES, TIMING_KEYS, EvaluateConfig, evaluate_folder
+from stbtools.plan.evaluate import CAUSES, EvaluateConfig, evaluate_folder
 from stbtools.plan.judge import judge_plan, rejudge_folder
 from stbtools.plan.planner import PlanConfig, estimate_centre, make_robot, plan_scene
 from stbtools.plan.reach import ReachConfig, reachable
@@ -177,12 +177,6 @@ def test_a_cap_centre_lies_a_radius_behind_its_centroid():
     assert centroid_error > 0.008 and np.linalg.norm(estimate - [0.5, 0, 0.3]) < 0.003
 
 
-def _strip(doc):
-    if isinstance(doc, dict):
-        return {k: _strip(v) for k, v in doc.items() if k not in TIMING_KEYS}
-    return [_strip(v) for v in doc] if isinstance(doc, list) else doc
-
-
 def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     evaluate_folder(scenes, one, FAST)
@@ -198,12 +192,8 @@ def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
     assert files == sorted(
         p.relative_to(two) for p in two.rglob("*") if p.is_file() and p.name not in ("manifest.json", "batch-log.jsonl")
     )
-    for name in files:
-        a, b = (one / name).read_bytes(), (two / name).read_bytes()
-        if name.suffix == ".npz":
-            assert a == b, name
-        else:  # trajectories, verdicts and counts the same; timings may differ
-            assert _strip(json.loads(a)) == _strip(json.loads(b)), name
+    for name in files:  # trajectories, verdicts and counts; the timings are in the batch log
+        assert (one / name).read_bytes() == (two / name).read_bytes(), name
     summary = json.loads((one / "summary.json").read_text())
     rows = summary["conditions"]
     assert set(rows) == {"partial", "completed", "oracle"} and summary["scenes"] == 2

@@ -232,7 +232,7 @@ class JawPhase:
 @dataclass(frozen=True)
 class PlanDocument:
     """``plan.json``: one scene's plan (``status`` 'planned' or 'no_plan', with ``reason`` and its
-    ``cause``), its timings and collision checks, the map, the arm's mount and gripper; with a
+    ``cause``), its collision checks, the map, the arm's mount and gripper; with a
     target its centre (base frame), with a grasp the grasp, with a plan the trajectory (k, 6)
     radians, the pre-grasp at row ``pregrasp_index``, and the ``jaws`` schedule along it. The plan stage adds the ``scene`` file and
     the ``occupancy_file``; an evaluation the ``scene`` name, ``condition``, ``obstacles`` and
@@ -242,9 +242,7 @@ class PlanDocument:
     reason: str
     cause: str
     target_id: int | None
-    timings_s: dict[str, float]
     collision_checks: int
-    collision_check_s: float
     grasp_candidates_tried: int
     occupancy: OccupancyRecord
     camera_to_base: list[list[float]]
@@ -330,7 +328,6 @@ class Attempt:
     cause: str
     scene_cloud_pushed: bool
     collision_checks: int
-    plan_s: float
     verdict: Judgement | None = field(default=None, metadata=FLAT)
 
 
@@ -365,7 +362,7 @@ def write_scene_evaluation(path: str | Path, record: SceneEvaluation) -> None:
 class ConditionSummary:
     """One condition over an evaluation's scenes (:func:`stbtools.plan.evaluate.summarise_attempts`):
     counts, the ratios of design section 5 (None where the denominator is 0), failures by cause,
-    planning times, and the clean successes (no berry hit)."""
+    and the clean successes (no berry hit); planning times are in the batch log, which ``report`` reads."""
 
     detections: int
     reachable: int
@@ -385,8 +382,6 @@ class ConditionSummary:
     failures: dict[str, int]
     first_picks: int
     first_pick_successes: int
-    plan_ms_median: float | None
-    plan_total_s: float
     clean_successes: int | None = None
     """Successes that hit no berry (None in a summary written before they were counted)."""
     clean_successes_of_reachable: int | None = None
