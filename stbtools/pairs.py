@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stbtools.errors import InputError
+from stbtools.errors import ConfigError, InputError
 from stbtools.io.clouds import read_pair
 from stbtools.metrics import nearest_distances
 
@@ -79,6 +79,29 @@ def split_by_group(groups: Sequence[str], val_fraction: float, seed: int) -> tup
     train = np.array([i for i, g in enumerate(groups) if g not in held], dtype=np.intp)
     return train, val
 
+
+
+def folds_by_group(groups: Sequence[str], folds: int, seed: int) -> list[np.ndarray]:
+    """Seeded k-fold indices with every group wholly in one fold (for cross-validation by berry).
+    Each dataset folder's groups are shuffled and dealt in turn, continuing where the previous
+    folder stopped, so that every fold holds a like share of each folder and the folds differ in
+    size by at most one berry of each."""
+    unique_all = dict.fromkeys(groups)
+    if folds < 2 or folds > len(unique_all):
+        raise ConfigError(f"--folds {folds}: need at least 2 folds and at most one per berry ({len(unique_all)})")
+    rng = np.random.default_rng(seed)
+    fold_of: dict[str, int] = {}
+    dealt = 0
+    for folder in dict.fromkeys(g.split(":", 1)[0] for g in groups):
+        for group in rng.permutation(sorted({g for g in unique_all if g.split(":", 1)[0] == folder})):
+            fold_of[str(group)] = dealt % folds
+            dealt += 1
+    return [np.array([i for i, g in enumerate(groups) if fold_of[g] == k], dtype=np.intp) for k in range(folds)]
+
+
+def subset(pairs: Pairs, index: Sequence[int] | np.ndarray) -> Pairs:
+    """The pairs at ``index``, in that order."""
+    return Pairs(*([values[i] for i in index] for values in (pairs.stems, pairs.partials, pairs.completes, pairs.groups)))
 
 # --- statistics of partial clouds, synthetic or real ---------------------------------------------
 

@@ -368,3 +368,63 @@ def test_cli_trains_on_every_berry_without_validation_and_keeps_the_last_epoch(t
     assert not (tmp_path / "w" / "posenet.calibration.json").exists()  # nothing to calibrate on
     bad = CliRunner().invoke(app, [*args[:-1], "1"])
     assert bad.exit_code != 0 and "val_fraction" in bad.output
+
+
+def test_folds_keep_every_berry_in_one_fold_and_share_out_each_folder():
+    from stbtools.pairs import folds_by_group
+
+    groups = [f"real:{k // 3}" for k in range(30)] + [f"synth:{k}" for k in range(7)]  # 10 + 7 berries
+    folds = folds_by_group(groups, 4, seed=1)
+    assert sorted(np.concatenate(folds)) == list(range(len(groups)))  # every pair in exactly one fold
+    where = {}
+    for k, fold in enumerate(folds):
+        for i in fold:
+            assert where.setdefault(groups[i], k) == k  # no berry straddles two folds
+    berries = [{groups[i] for i in fold} for fold in folds]
+    assert sorted(len(b) for b in berries) == [4, 4, 4, 5]
+    assert all(2 <= sum(g.startswith("real") for g in b) <= 3 for b in berries)
+    assert [list(f) for f in folds_by_group(groups, 4, seed=1)] == [list(f) for f in folds]  # seeded
+    with pytest.raises(ConfigError, match="at most one per berry"):
+        folds_by_group(groups, 18, seed=1)
+
+
+def test_paired_difference_of_recipes_on_the_same_folds():
+    """Known scores in: the spread over folds and seeds and the paired difference out."""
+    from stbtools.complete.learned import NetConfig
+    from stbtools.complete.train import Recipe, TrainConfig, _recipe_scores
+    from stbtools.io.documents import FoldScore
+
+    shipped = [FoldScore(k, s, 3, 1.0 + k + 0.1 * s) for k in range(3) for s in range(2)]
+    better = [FoldScore(k, s, 3, 0.8 + k + 0.1 * s + (0.02 if k == 1 else 0.0)) for k in range(3) for s in range(2)]
+    scores = _recipe_scores(Recipe("given", TrainConfig(), NetConfig()), better, 3, (0, 1), shipped)
+    assert scores.mean_cd_l1_mm == pytest.approx(np.mean([b.cd_l1_mm for b in better]))
+    assert scores.fold_std_mm == pytest.approx(np.std([0.85, 1.87, 2.85], ddof=1))
+    assert scores.seed_std_mm == pytest.approx(np.std([1.8 + 0.02 / 3, 1.9 + 0.02 / 3], ddof=1))
+    diff = np.array([-0.2, -0.2, -0.18, -0.18, -0.2, -0.2])
+    assert scores.against_shipped.mean_mm == pytest.approx(diff.mean())
+    assert scores.against_shipped.standard_error_mm == pytest.approx(np.std(diff, ddof=1) / np.sqrt(6))
+    assert (scores.against_shipped.networks, scores.against_shipped.lower) == (6, 6)
+
+
+@pytest.mark.slow
+def test_cli_cross_validates_a_recipe_against_the_shipped_one(tmp_path):
+    from stbtools.io.documents import read_cross_validation
+
+    _write_copied_berries(tmp_path / "pairs", range(4))
+    args = ["train", str(tmp_path / "pairs"), str(tmp_path / "cv"), "--epochs", "1", "--threads", "1"]
+    result = CliRunner().invoke(app, [*args, "--folds", "2", "--seeds", "2", "--width", "32"])
+    assert result.exit_code == 0, result.output
+    report = read_cross_validation(tmp_path / "cv" / "cross-validation.json")
+    assert report.fold_berries == [2, 2] and report.fold_pairs == [6, 6] and report.seeds == [0, 1]
+    shipped, given = report.recipes
+    assert (shipped.name, shipped.net["width"], given.net["width"], given.config["epochs"]) == ("shipped", 256, 32, 1)
+    assert len(given.scores) == 4 and given.against_shipped.networks == 4 and shipped.against_shipped is None
+    assert all(s.pairs == 6 and np.isfinite(s.cd_l1_mm) for s in given.scores)
+    assert "cross-validation by berry" in result.output and "- shipped" in result.output
+    assert f"{given.against_shipped.mean_mm:+.3f}" in result.output
+    for bad, message in (
+        (["--folds", "5"], "at most one per berry"),
+        (["--folds", "2", "--val", str(tmp_path / "pairs")], "takes no --val"),
+    ):
+        result = CliRunner().invoke(app, [*args, *bad])
+        assert result.exit_code != 0 and message in result.output, result.output

@@ -8,10 +8,10 @@ import typer
 
 from stbtools.cli.common import batch_progress, console, out, reports_errors, typer_app
 from stbtools.complete.learned import NetConfig
-from stbtools.complete.train import TrainConfig, train
+from stbtools.complete.train import Recipe, TrainConfig, cross_validate, train
 from stbtools.config import cli_options
 from stbtools.errors import ConfigError
-from stbtools.io.documents import EpochRecord
+from stbtools.io.documents import CROSS_VALIDATION_FILE, CrossValidation, EpochRecord, write_cross_validation
 from stbtools.pairs import load_pairs
 
 app = typer_app("Train the learned completion method.")
@@ -35,6 +35,14 @@ def train_command(
         help="Start from this weights file (its network shape too) instead of a new network: "
         "fine-tuning, e.g. of the shipped weights (stbtools/data/weights/posenet.pt) on your own berries.",
     ),
+    folds: int = typer.Option(
+        0,
+        metavar="K",
+        help="Compare recipes instead of training one: berry-grouped K-fold cross-validation (5 is usual) "
+        "of the recipe these options give against the shipped one at the same --epochs; writes "
+        f"OUT/{CROSS_VALIDATION_FILE}. 0: train.",
+    ),
+    seeds: int = typer.Option(1, min=1, help="With --folds: training seeds per fold (--seed, --seed+1, ...)."),
     *,
     configs: list,
 ) -> None:
@@ -43,6 +51,25 @@ def train_command(
         raise ConfigError("give at least one dataset folder and then the output folder")
     *folders, out_dir = datasets
     config, net = configs
+    if folds:
+        if val or init_weights:
+            raise ConfigError("--folds cross-validates new networks on DATASET: it takes no --val or --init-weights")
+        shipped = Recipe("shipped", TrainConfig(epochs=config.epochs, threads=config.threads), NetConfig())
+        given = Recipe("given", config, net)
+        recipes = [shipped] if given == shipped else [shipped, given]
+        with batch_progress("cross-validate") as advance:
+            advance.expect(len(recipes) * folds * seeds)
+            report = cross_validate(
+                load_pairs(folders),
+                recipes,
+                folds,
+                range(seed, seed + seeds),
+                seed,
+                lambda name, score: advance.progress.update(advance.task, advance=1),
+            )
+        write_cross_validation(Path(out_dir) / CROSS_VALIDATION_FILE, report)
+        _print_cross_validation(report, Path(out_dir))
+        return
     pairs, validation = load_pairs(folders), load_pairs([val]) if val else None
     with batch_progress("train") as advance:
         advance.expect(config.epochs)
@@ -64,4 +91,32 @@ def train_command(
     out.print(
         f"{kept}; {len(log.left_out_mislabelled)} mislabelled pairs left out; weights, train-log.json"
         f"{', posenet.calibration.json (sigma)' if log.calibration else ''} and curve.png in {out_dir}"
+    )
+
+
+def _print_cross_validation(report: CrossValidation, out_dir: Path) -> None:
+    from rich.table import Table
+
+    def mm(value: float | None) -> str:
+        return "" if value is None else f"{value:.3f}"
+
+    table = Table(title=f"{report.folds}-fold cross-validation by berry, {len(report.seeds)} seed(s); mm")
+    for column in ("recipe", "CD-L1", "sd folds", "sd seeds", "- shipped", "s.e.", "lower"):
+        table.add_column(column, justify="left" if column == "recipe" else "right")
+    for recipe in report.recipes:
+        paired = recipe.against_shipped
+        table.add_row(
+            recipe.name,
+            mm(recipe.mean_cd_l1_mm),
+            mm(recipe.fold_std_mm),
+            mm(recipe.seed_std_mm),
+            "" if paired is None else f"{paired.mean_mm:+.3f}",
+            "" if paired is None else mm(paired.standard_error_mm),
+            "" if paired is None else f"{paired.lower}/{paired.networks}",
+        )
+    out.print(table)
+    out.print(
+        f"CD-L1 at the truth's size, last epoch of each network, on its held-out fold ({sum(report.fold_pairs)} "
+        f"pairs of {sum(report.fold_berries)} berries; {len(report.left_out_mislabelled)} mislabelled left out); "
+        f"{CROSS_VALIDATION_FILE} in {out_dir}"
     )

@@ -1,12 +1,14 @@
 """Training the pose network on published-format completion pairs, on the CPU.
 
-Validation is on a split by berry (:func:`stbtools.pairs.split_by_group`), never by file.
+Validation is on a split by berry (:func:`stbtools.pairs.split_by_group`), never by file, and
+recipes are compared by cross-validation over folds of berries (:func:`cross_validate`).
 """
 
 from __future__ import annotations
 
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -29,14 +31,18 @@ from stbtools.complete.learned import (
 from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.io.documents import (
     TRAIN_LOG_FILE,
+    CrossValidation,
     EpochRecord,
+    FoldScore,
+    PairedDifference,
+    RecipeScores,
     TrainLog,
     WeightsRecord,
     write_calibrations,
     write_train_log,
 )
 from stbtools.optional import require
-from stbtools.pairs import Pairs, split_by_group
+from stbtools.pairs import Pairs, folds_by_group, split_by_group, subset
 from stbtools.synth.occlude import occluded
 
 
@@ -113,7 +119,7 @@ def train(
     torch.set_num_threads(config.threads)
     out_dir = Path(out_dir)
     rng = np.random.default_rng(seed)
-    gaps = [metrics.nearest_distances(p, c)[0].mean() for p, c in zip(pairs.partials, pairs.completes)]
+    gaps = label_gaps(pairs)
     mislabelled = [pairs.stems[i] for i, g in enumerate(gaps) if g > config.max_label_gap_m]
     if val_pairs is None and config.val_fraction == 0:
         train_idx, val_idx, val_pairs = np.arange(len(pairs.stems)), np.array([], int), pairs
@@ -185,6 +191,91 @@ def train(
         log = replace(log, calibration=calibrations["residual"])
         write_train_log(out_dir / TRAIN_LOG_FILE, log)
     return log
+
+
+def label_gaps(pairs: Pairs) -> list[float]:
+    """Each pair's mean distance from its partial to its own ground truth (metres): far beyond the
+    labels' usual 1 to 2 mm, the pair is mislabelled (``TrainConfig.max_label_gap_m``)."""
+    return [float(metrics.nearest_distances(p, c)[0].mean()) for p, c in zip(pairs.partials, pairs.completes)]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A way to train: its name and configs (what cross-validation compares)."""
+
+    name: str
+    config: TrainConfig
+    net: NetConfig
+
+
+def cross_validate(
+    pairs: Pairs,
+    recipes: Sequence[Recipe],
+    folds: int = 5,
+    seeds: Sequence[int] = (0,),
+    fold_seed: int = 0,
+    on_network: Callable[[str, FoldScore], None] = lambda name, score: None,
+) -> CrossValidation:
+    """Berry-grouped k-fold cross-validation of each recipe on ``pairs``, the first recipe being
+    the reference (the shipped one) the others are compared with on the same folds and seeds.
+
+    For every fold and seed, a network trains on the other folds for the recipe's epochs and its
+    last epoch is scored (nothing is chosen on the held-out fold, which would flatter it): mean
+    CD-L1 at the truth's size over the fold's pairs. Pairs whose partial lies farther than the
+    first recipe's ``max_label_gap_m`` from their label are neither trained nor scored."""
+    gap = recipes[0].config.max_label_gap_m
+    gaps = label_gaps(pairs)
+    index = folds_by_group(pairs.groups, folds, fold_seed)
+    scored = [np.array([i for i in held if gaps[i] <= gap], dtype=np.intp) for held in index]
+    results: list[RecipeScores] = []
+    for recipe in recipes:
+        scores = []
+        for k, held in enumerate(scored):
+            rest = np.concatenate([index[j] for j in range(folds) if j != k])
+            for seed in seeds:
+                with tempfile.TemporaryDirectory() as tmp:
+                    train(subset(pairs, rest), tmp, replace(recipe.config, val_fraction=0.0), recipe.net, seed)
+                    completed = Learned(Path(tmp) / "posenet.pt").complete([pairs.partials[i] for i in held])
+                cd = [metrics.score_completion(c, pairs.completes[i]).cd_l1_fps_mm for c, i in zip(completed, held)]
+                scores.append(FoldScore(k, seed, len(held), float(np.mean(cd))))
+                on_network(recipe.name, scores[-1])
+        results.append(_recipe_scores(recipe, scores, folds, seeds, results[0].scores if results else None))
+    return CrossValidation(
+        folds=folds,
+        fold_seed=fold_seed,
+        seeds=list(seeds),
+        fold_berries=[len({pairs.groups[i] for i in held}) for held in index],
+        fold_pairs=[len(held) for held in scored],
+        left_out_mislabelled=[pairs.stems[i] for i, g in enumerate(gaps) if g > gap],
+        recipes=results,
+    )
+
+
+def _recipe_scores(
+    recipe: Recipe, scores: list[FoldScore], folds: int, seeds: Sequence[int], shipped: list[FoldScore] | None
+) -> RecipeScores:
+    table = np.array([s.cd_l1_mm for s in scores]).reshape(folds, len(seeds))  # scores run fold by fold
+
+    def std(values: np.ndarray) -> float | None:
+        return float(np.std(values, ddof=1)) if len(values) > 1 else None
+
+    against = None
+    if shipped is not None:
+        diff = table.ravel() - np.array([s.cd_l1_mm for s in shipped])
+        error = std(diff)
+        against = PairedDifference(
+            float(diff.mean()), None if error is None else error / np.sqrt(len(diff)), len(diff), int((diff < 0).sum())
+        )
+    return RecipeScores(
+        recipe.name,
+        asdict(recipe.config),
+        asdict(recipe.net),
+        scores,
+        float(table.mean()),
+        std(table.mean(axis=1)),
+        std(table.mean(axis=0)),
+        against,
+    )
 
 
 def train_step(network, optimiser, pairs: Pairs, chunk: np.ndarray, net: NetConfig, config: TrainConfig, rng) -> float:

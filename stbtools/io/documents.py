@@ -821,6 +821,71 @@ def write_train_log(path: str | Path, log: TrainLog) -> None:
     write_json(path, as_json_value(log))
 
 
+
+CROSS_VALIDATION_FILE = "cross-validation.json"
+
+
+@dataclass(frozen=True)
+class FoldScore:
+    """One network of a cross-validation: trained on every fold but ``fold`` with ``seed``, its
+    mean CD-L1 at the truth's size (mm) over the ``pairs`` of that fold."""
+
+    fold: int
+    seed: int
+    pairs: int
+    cd_l1_mm: float
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """A recipe minus the shipped one, network by network (the same fold and seed): the mean
+    difference of CD-L1 (mm; negative: the recipe is better), its standard error over those
+    networks (None with one), how many networks and in how many the recipe scored lower."""
+
+    mean_mm: float
+    standard_error_mm: float | None
+    networks: int
+    lower: int
+
+
+@dataclass(frozen=True)
+class RecipeScores:
+    """A recipe's cross-validation: its configs, every network's score, the mean CD-L1 (mm) with
+    its spread over folds (standard deviation of the per-fold means over seeds) and over seeds (of
+    the per-seed means over folds; None with one), and its difference from the shipped recipe."""
+
+    name: str
+    config: dict[str, Any]
+    net: dict[str, Any]
+    scores: list[FoldScore]
+    mean_cd_l1_mm: float
+    fold_std_mm: float | None
+    seed_std_mm: float | None
+    against_shipped: PairedDifference | None = None
+
+
+@dataclass(frozen=True)
+class CrossValidation:
+    """``cross-validation.json`` of ``stbtools train --folds K``: the folds (seeded by
+    ``fold_seed``; berries and scored pairs in each), the training seeds, the pairs left out as
+    mislabelled (neither trained nor scored), and each recipe's scores, the shipped one first."""
+
+    folds: int
+    fold_seed: int
+    seeds: list[int]
+    fold_berries: list[int]
+    fold_pairs: list[int]
+    left_out_mislabelled: list[str]
+    recipes: list[RecipeScores]
+
+
+def read_cross_validation(path: str | Path) -> CrossValidation:
+    return read_document(CrossValidation, path)
+
+
+def write_cross_validation(path: str | Path, report: CrossValidation) -> None:
+    write_json(path, as_json_value(report))
+
 # --- report: report.json, and the demo's summary.json --------------------------------------------
 
 REPORT_FILE = "report.json"
@@ -1077,6 +1142,7 @@ _READERS: dict[str, Any] = {
     DATASET_FILE: read_synth_dataset,
     COCO_FILE: read_coco,
     TRAIN_LOG_FILE: read_train_log,
+    CROSS_VALIDATION_FILE: read_cross_validation,
     REPORT_FILE: read_report_document,
     SPLIT_FILE: read_split,
     PCN_FILE: read_pcn,
