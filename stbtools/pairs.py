@@ -80,7 +80,6 @@ def split_by_group(groups: Sequence[str], val_fraction: float, seed: int) -> tup
     return train, val
 
 
-
 def folds_by_group(groups: Sequence[str], folds: int, seed: int) -> list[np.ndarray]:
     """Seeded k-fold indices with every group wholly in one fold (for cross-validation by berry).
     Each dataset folder's groups are shuffled and dealt in turn, continuing where the previous
@@ -101,7 +100,13 @@ def folds_by_group(groups: Sequence[str], folds: int, seed: int) -> list[np.ndar
 
 def subset(pairs: Pairs, index: Sequence[int] | np.ndarray) -> Pairs:
     """The pairs at ``index``, in that order."""
-    return Pairs(*([values[i] for i in index] for values in (pairs.stems, pairs.partials, pairs.completes, pairs.groups)))
+    return Pairs(
+        [pairs.stems[i] for i in index],
+        [pairs.partials[i] for i in index],
+        [pairs.completes[i] for i in index],
+        [pairs.groups[i] for i in index],
+    )
+
 
 # --- statistics of partial clouds, synthetic or real ---------------------------------------------
 

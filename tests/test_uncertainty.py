@@ -100,7 +100,7 @@ def _partial(seed: int) -> np.ndarray:
     return surface[facing][rng.choice(int(facing.sum()), 512, replace=False)]
 
 
-@pytest.mark.parametrize("method", ["constant", "residual", "tta", "mc_dropout", "residual_tta"])
+@pytest.mark.parametrize("method", ["constant", "residual", "residual_point", "tta", "mc_dropout", "residual_tta"])
 def test_every_method_keeps_the_completion_and_gives_a_positive_spread(learned, method):
     from stbtools.complete.uncertainty import UncertainLearned
 
@@ -118,6 +118,24 @@ def test_every_method_keeps_the_completion_and_gives_a_positive_spread(learned, 
     np.testing.assert_array_equal(learned.complete(partials)[0], plain[0])
 
 
+def test_point_sigma_is_higher_on_the_unseen_half_of_a_sphere(learned):
+    """Known answer: a partial that covers the camera-facing half of a sphere. The default sigma
+    is lower on the completed points over that half than on those of the hidden half, and the
+    per-berry residual gives every point one value."""
+    from stbtools.complete.geometric import fibonacci_sphere
+    from stbtools.complete.uncertainty import UncertainLearned
+
+    centre = np.array([0.0, 0.0, 0.35])
+    surface = centre + 0.018 * fibonacci_sphere(4000)
+    partial = surface[(surface - centre) @ -centre > 0][::2]
+    ((points, sigma),) = UncertainLearned(learned).complete_with_sigma([partial])
+    seen = (points - points.mean(axis=0)) @ -centre > 0
+    assert UncertainLearned(learned).config.method == "residual_point"
+    assert sigma[~seen].mean() > 1.04 * sigma[seen].mean()  # 1.06: the calibration keeps a floor
+    ((_, flat),) = UncertainLearned(learned, UncertaintyConfig(method="residual")).complete_with_sigma([partial])
+    assert np.ptp(flat) == 0
+
+
 def test_sigma_needs_a_calibration(learned):
     from stbtools.complete.uncertainty import UncertainLearned
 
@@ -131,14 +149,14 @@ def test_sigma_needs_a_calibration(learned):
 
 
 def test_shipped_residual_calibration_on_published_pairs(learned, seed_data):
-    """The default (residual) sigma on published validation pairs of the shipped split: about the
+    """The default (residual_point) sigma on published validation pairs of the shipped split: about the
     validation berries' RMS error, and the 95 % bound covers most points."""
     from stbtools.complete.uncertainty import UncertainLearned
     from stbtools.io.clouds import read_pair
 
     pairs = [read_pair(seed_data / "train" / f"processed_dataset_{n}.npz") for n in (500, 1242, 1284, 1443)]
     model = UncertainLearned(learned)
-    assert model.config.method == "residual"
+    assert model.config.method == "residual_point"
     done = model.complete_with_sigma([p.partial for p in pairs])
     errors = np.concatenate([point_errors(c, p.complete) for (c, _), p in zip(done, pairs)])
     sigma = np.concatenate([s for _, s in done])
@@ -179,7 +197,7 @@ def test_a_bad_sigma_is_one_line(tmp_path):
 def test_uncertainty_is_an_option_of_the_learned_method_only():
     from stbtools.complete import CompleteConfig
 
-    assert CompleteConfig().uncertainty_method() == "residual"
+    assert CompleteConfig().uncertainty_method() == "residual_point"
     assert CompleteConfig(method="template").uncertainty_method() is None  # it says so: no sigma
     assert CompleteConfig(uncertainty="none").uncertainty_method() is None
     with pytest.raises(ConfigError, match="an option of --method learned only"):
@@ -216,10 +234,11 @@ def test_complete_writes_sigma_and_scores_its_calibration(tmp_path, seed_data):
     assert metrics["summary"]["cd_l1_mm"]["mean"] == pytest.approx(1.592, abs=0.001)  # completions unchanged
     unc = metrics["uncertainty"]
     assert unc["samples"] == 67 and unc["spearman_sigma_cd_l1"] == pytest.approx(0.57, abs=0.02)
-    assert [round(100 * unc[f"coverage_{q}"]) for q in (50, 80, 95)] == [39, 68, 83]
+    assert [round(100 * unc[f"coverage_{q}"]) for q in (50, 80, 95)] == [40, 68, 83]
     cloud = read_cloud(tmp_path / "out" / "processed_dataset_757.ply")
     row = json.loads((tmp_path / "out" / "processed_dataset_757.metrics.json").read_text())
-    assert cloud.sigma_mm is not None and row["sigma_mean_mm"] == pytest.approx(cloud.sigma_mm.mean(), rel=1e-6)
+    assert cloud.sigma_mm is not None and np.ptp(cloud.sigma_mm) > 0.05 * cloud.sigma_mm.mean()  # per point
+    assert row["sigma_mean_mm"] == pytest.approx(cloud.sigma_mm.mean(), rel=1e-6)
     from stbtools.report.write import write_report
 
     report = write_report(tmp_path / "out", tmp_path / "report")

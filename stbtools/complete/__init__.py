@@ -46,7 +46,7 @@ def complete_with_sigma(completer: Completer, partials: list[np.ndarray]) -> lis
 
 
 Method = Literal["learned", "template", "ellipsoid", "mirror", "none"]
-Uncertainty = Literal["auto", "residual", "residual_tta", "tta", "mc_dropout", "none"]
+Uncertainty = Literal["auto", "residual_point", "residual", "residual_tta", "tta", "mc_dropout", "none"]
 
 
 @dataclass(frozen=True)
@@ -89,11 +89,12 @@ class CompleteConfig:
     """Folder of ground truth for partials that carry none (PLY): <stem>.ply or .npz, to score
     the completions; empty: score only the published-format pairs that carry their own."""
     uncertainty: Uncertainty = "auto"
-    """Each completed point's sigma (mm) of --method learned: residual
-    (how far the partial lies from the completion), tta (the spread over test-time poses),
-    residual_tta, mc_dropout (the authors' Monte-Carlo dropout) or none; auto: residual for the
+    """Each completed point's sigma (mm) of --method learned: residual_point (residual, varied
+    per point: low on the seen cap, higher on the guessed rest and the silhouette), residual
+    (how far the partial lies from the completion, one value per berry), tta (the spread over test-time poses),
+    residual_tta, mc_dropout (the authors' Monte-Carlo dropout) or none; auto: residual_point for the
     learned method where a calibration exists (the shipped weights', or the one `stbtools train`
-    stores beside new weights), none for the others, which have no calibrated spread."""
+    stores beside new weights; residual for weights calibrated before residual_point), none for the others, which have no calibrated spread."""
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -110,9 +111,13 @@ class CompleteConfig:
         if self.uncertainty == "auto":
             if not METHODS[self.method].sigma:
                 return None
-            from stbtools.complete.uncertainty import calibration_file
+            from stbtools.complete.uncertainty import read_calibrations
 
-            return "residual" if self.shipped_weights() or calibration_file(self.weights).exists() else None
+            if self.shipped_weights():
+                return "residual_point"
+            # Weights calibrated before residual_point existed keep the per-berry residual.
+            stored = read_calibrations(self.weights)
+            return next((m for m in ("residual_point", "residual") if m in stored), None)
         return None if self.uncertainty == "none" else self.uncertainty
 
     def shipped_weights(self) -> bool:

@@ -188,7 +188,7 @@ def train(
             fitted_on=f"validation pairs of {weights} ({len(val_idx)})",
         )
         write_calibrations(calibration_file(weights), calibrations)
-        log = replace(log, calibration=calibrations["residual"])
+        log = replace(log, calibration=calibrations["residual_point"])
         write_train_log(out_dir / TRAIN_LOG_FILE, log)
     return log
 

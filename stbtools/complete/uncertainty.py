@@ -21,6 +21,14 @@ A raw spread comes first, then a calibration fitted on validation pairs only map
 - ``residual``: how far the partial lies from the completed surface: the mean of the closest
   ``trim`` share of the partial's nearest distances to the completion, the same for every point.
 - ``residual_tta``: ``sqrt(residual**2 + tta**2)``.
+- ``residual_point`` (the default): the ``residual`` level times a per-point factor
+  ``1 + min(d / see_mm, 1) + (1 - (n . u)**2)``: ``d`` the point's distance to the nearest
+  partial point (the seen cap low, the guessed rest high), ``n`` its outward normal and ``u`` the
+  direction from the completion's centre to the partial's (the silhouette as seen from the cap
+  high: the pose errs mostly across the line of sight, docs/complete.md, and such an error moves
+  the points whose normal lies across it off the surface). Chosen on the real validation berries
+  of the shipped split, where it ranks each berry's point errors best of the factors tried
+  (docs/uncertainty-research.md).
 
 The calibration: ``sigma = scale * sqrt(floor**2 + (gain * raw)**2)``; ``floor`` and ``gain`` are
 chosen on a grid by the quantile (pinball) loss at the reported levels over all validation pairs
@@ -39,7 +47,7 @@ from typing import Annotated, Literal
 import numpy as np
 
 from stbtools.complete.learned import UNIT_M, Learned, resample
-from stbtools.config import FRACTION, Range, check_config
+from stbtools.config import FRACTION, POSITIVE, Range, check_config
 from stbtools.errors import ConfigError
 from stbtools.geometry import check_berry_cloud
 from stbtools.io import documents
@@ -60,15 +68,15 @@ UNCERTAINTY_DEFINITIONS = {
     "spearman_sigma_cd_l1": "Spearman rank correlation, across berries, of mean sigma and CD-L1 (1: the "
     "spread orders the berries by their error)",
 }
-UncertaintyMethod = Literal["residual_tta", "residual", "tta", "mc_dropout", "constant"]
+UncertaintyMethod = Literal["residual_point", "residual_tta", "residual", "tta", "mc_dropout", "constant"]
 
 
 @dataclass(frozen=True)
 class UncertaintyConfig:
     """How the raw per-point spread is made."""
 
-    method: UncertaintyMethod = "residual"
-    """Raw spread (module docstring); ``residual`` is the recommended default
+    method: UncertaintyMethod = "residual_point"
+    """Raw spread (module docstring); ``residual_point`` is the recommended default
     (docs/uncertainty-research.md)."""
     samples: Annotated[int, Range(2, 10_000)] = 16
     """Network passes of ``tta`` and ``mc_dropout``, count."""
@@ -80,6 +88,9 @@ class UncertaintyConfig:
     """Largest turn of the partial in a ``tta`` pass, degrees (undone on the output)."""
     trim: Annotated[float, FRACTION] = 0.9
     """Share of the partial's nearest distances the ``residual`` averages (the closest), fraction."""
+    see_mm: Annotated[float, POSITIVE] = 4.0
+    """``residual_point``: distance from the partial beyond which a completed point counts as
+    wholly unseen, mm."""
     seed: int = 0
     """Seeds the passes: the same seed gives the same sigma."""
 
@@ -113,6 +124,9 @@ class Calibration(CalibrationRecord):
 # (stbtools/data/weights/train-log.json: 63 pairs, 39 of them real); nothing of test/ was used.
 _FITTED = "validation split of the shipped weights (bench/bench_uncertainty.py)"
 SHIPPED_CALIBRATIONS: dict[str, Calibration] = {
+    "residual_point": Calibration(
+        "residual_point", 1.25, 0.25, 0.926499, LEVELS, (0.882688, 1.236932, 1.605501), _FITTED
+    ),
     "residual": Calibration("residual", 0.75, 0.5, 1.380977, LEVELS, (0.876963, 1.243157, 1.620838), _FITTED),
     "residual_tta": Calibration("residual_tta", 0.25, 0.125, 4.502203, LEVELS, (0.879967, 1.238321, 1.615585), _FITTED),
     "tta": Calibration("tta", 0.75, 0.25, 1.809569, LEVELS, (0.885615, 1.223579, 1.602059), _FITTED),
@@ -138,12 +152,14 @@ def read_calibrations(weights: str | Path) -> dict[str, Calibration]:
 def calibrate(
     learned: Learned, partials: Sequence[np.ndarray], truths: Sequence[np.ndarray], fitted_on: str
 ) -> dict[str, Calibration]:
-    """Fit the default uncertainty (``residual``) of ``learned`` on validation pairs (metres);
-    every pair sets the scale and the multipliers."""
-    spread = UncertainLearned(learned, UncertaintyConfig(method="residual")).raw_spread(list(partials))
-    errors = [point_errors(completed, truth) for (completed, _), truth in zip(spread, truths)]
-    raw = [u for _, u in spread]
-    return {"residual": fit_calibration(errors, raw, [True] * len(errors), "residual", fitted_on=fitted_on)}
+    """Fit the default uncertainty (``residual_point``) of ``learned`` and its per-berry level
+    (``residual``) on validation pairs (metres); every pair sets the scale and the multipliers."""
+    out = {}
+    for method in ("residual_point", "residual"):
+        spread = UncertainLearned(learned, UncertaintyConfig(method=method)).raw_spread(list(partials))
+        errors = [point_errors(completed, truth) for (completed, _), truth in zip(spread, truths)]
+        out[method] = fit_calibration(errors, [u for _, u in spread], [True] * len(errors), method, fitted_on=fitted_on)
+    return out
 
 
 def point_errors(completed: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -326,6 +342,8 @@ class UncertainLearned:
         for k, (partial, complete, rotation) in enumerate(zip(points, completed, rotations)):
             rng = np.random.default_rng([cfg.seed, k])
             parts = []
+            if method == "residual_point":
+                parts.append(self._residual(partial, complete) * self._seen_factor(partial, complete, rotation))
             if method == "residual_tta":
                 parts.append(self._residual(partial, complete))
             if method in ("tta", "residual_tta"):
@@ -342,6 +360,15 @@ class UncertainLearned:
 
         d = np.sort(cKDTree(complete).query(partial)[0])
         return np.full(len(complete), d[: max(1, int(self.config.trim * len(d)))].mean() * 1e3)
+
+    def _seen_factor(self, partial: np.ndarray, complete: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """(m,) from 1 to 3: ``residual_point``'s per-point factor (module docstring)."""
+        from scipy.spatial import cKDTree
+
+        unseen = np.minimum(cKDTree(partial).query(complete)[0] * 1e3 / self.config.see_mm, 1.0)
+        towards = partial.mean(axis=0) - complete.mean(axis=0)
+        facing = (self._normals @ rotation.T) @ (towards / max(float(np.linalg.norm(towards)), 1e-12))
+        return 1.0 + unseen + (1.0 - facing**2)
 
     def _tta(self, partial: np.ndarray, complete: np.ndarray, rotation: np.ndarray, rng: np.random.Generator):
         cfg, n_in = self.config, self.learned.config.input_points

@@ -821,7 +821,6 @@ def write_train_log(path: str | Path, log: TrainLog) -> None:
     write_json(path, as_json_value(log))
 
 
-
 CROSS_VALIDATION_FILE = "cross-validation.json"
 
 
@@ -885,6 +884,7 @@ def read_cross_validation(path: str | Path) -> CrossValidation:
 
 def write_cross_validation(path: str | Path, report: CrossValidation) -> None:
     write_json(path, as_json_value(report))
+
 
 # --- report: report.json, and the demo's summary.json --------------------------------------------
 
