@@ -50,7 +50,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--samples", type=int, default=16, help="passes of tta and mc_dropout")
     p.add_argument("--synthetic", type=int, default=64, help="exact-truth synthetic pairs")
     p.add_argument("--seed", type=int, default=7, help="seed of the synthetic pairs")
-    p.add_argument("--methods", default="constant,residual,mc_dropout,tta,residual_tta")
+    p.add_argument("--methods", default="constant,residual,residual_point,mc_dropout,tta,residual_tta")
     p.add_argument("--finetune-seconds", type=float, default=0.0)
     p.add_argument("--weights", type=Path, help="weights to calibrate (default: the shipped ones)")
     p.add_argument("--json", type=Path, help="write every number here")
@@ -166,6 +166,13 @@ def pinball_of(errors: list, sigmas: list, calibration: Calibration) -> float:
     return float(np.mean([pinball_loss(e, calibration.bound(s, q), q) for q in LEVELS]))
 
 
+def within_spearman(sigmas: list, errors: list) -> float:
+    """Mean over berries of the Spearman of each point's sigma against its error (NaN where sigma
+    is one value per berry): does sigma know which points of a berry are worse?"""
+    rhos = [spearman(s, e) if np.ptp(s) > 0 else None for s, e in zip(sigmas, errors)]
+    return float(np.mean([r for r in rhos if r is not None])) if any(r is not None for r in rhos) else float("nan")
+
+
 def sigma_spearman(sigmas: list, cds) -> float:
     """Spearman of the berries' mean sigma against their CD-L1 (NaN where it is undefined, e.g. a
     constant sigma)."""
@@ -231,6 +238,12 @@ def evaluate(name: str, method, sets: dict, base_ms: float, form: str = "floor_g
         "validation real": sigma_spearman([sig["validation"][i] for i in real_idx], cds["validation"][real_idx]),
         "test": sigma_spearman(sig["test"], cds["test"]),
         "synthetic": sigma_spearman(sig["synthetic"], cds["synthetic"]),
+    }
+    row["within_berry_spearman"] = {
+        "validation real": within_spearman(
+            [sig["validation"][i] for i in real_idx], [errors["validation"][i] for i in real_idx]
+        ),
+        "test": within_spearman(sig["test"], errors["test"]),
     }
     row["pinball_mm"] = {
         "validation real (leave one berry out)": lobo_loss / count,
@@ -312,6 +325,11 @@ def report(results: dict) -> None:
             f"{fmt(c['validation simulated']):>11}{fmt(c['test']):>11}{fmt(c['synthetic']):>11}"
             f"{s['test']:>9.2f}{s['validation real']:>8.2f}{s['synthetic']:>8.2f}{r['pinball_mm']['validation real (leave one berry out)']:>13.4f}{r['pinball_mm']['test']:>13.4f}{r['ms_per_berry']:>10.1f}"
         )
+    print("\nwithin-berry Spearman of each point's sigma and its error (nan: one sigma per berry)")
+    print(f"{'method':<46}{'test':>9}{'val real':>10}")
+    for name, r in results.items():
+        w = r["within_berry_spearman"]
+        print(f"{name:<46}{w['test']:>9.2f}{w['validation real']:>10.2f}")
     base = next(iter(results.values()))["ms_plain_completion"]
     print(f"(the plain learned completion: {base:.1f} ms per berry in the same run, batches of 8)")
     print(
