@@ -111,12 +111,12 @@ class CompleteConfig:
         if self.uncertainty == "auto":
             if not METHODS[self.method].sigma:
                 return None
-            from stbtools.complete.uncertainty import read_calibrations
+            from stbtools.complete.uncertainty import weights_calibrations
 
             if self.shipped_weights():
                 return "residual_point"
             # Weights calibrated before residual_point existed keep the per-berry residual.
-            stored = read_calibrations(self.weights)
+            stored = weights_calibrations(self.weights)
             return next((m for m in ("residual_point", "residual") if m in stored), None)
         return None if self.uncertainty == "none" else self.uncertainty
 
