@@ -20,6 +20,7 @@ import functools
 import inspect
 import json
 import math
+import re
 import textwrap
 import typing
 from dataclasses import dataclass
@@ -141,22 +142,36 @@ def to_dict(config: Any) -> dict:
 # --- the command line ----------------------------------------------------------------------------
 
 
-def _leaves(cls: type, tables: tuple[str, ...] = ()) -> list[tuple[type, dataclasses.Field]]:
+def _leaves(
+    cls: type, omit: tuple[str, ...] = (), panel: str = "Stage settings"
+) -> list[tuple[type, dataclasses.Field, str]]:
     """Every scalar field of a config and of the configs inside it, depth first, but for the
-    configs named in ``tables``."""
+    fields named in ``omit``, each with its help panel: ``panel`` for the config's own fields,
+    "<Field> settings" for those of a config inside it (the table ``[stage.field]`` of a TOML file)."""
     out = []
     for field in dataclasses.fields(cls):
         hint, _ = _split(_hints(cls)[field.name])
-        if field.name not in tables:
-            out += _leaves(hint) if is_config(hint) else [(cls, field)]
+        if field.name not in omit:
+            nested = f"{field.name.replace('_', ' ').capitalize()} settings"
+            out += _leaves(hint, panel=nested) if is_config(hint) else [(cls, field, panel)]
     return out
 
 
-def _build(cls: type, values: dict[str, Any], tables: tuple[str, ...] = ()) -> Any:
+_ROLE = re.compile(r":[a-z]+:`(~?)([^`]+)`")
+
+
+def plain_text(doc: str) -> str:
+    """A docstring as help text: a Sphinx role shown as its target (``:func:`~a.b.c``` as ``c``,
+    the tilde's meaning), double backquotes dropped."""
+    doc = _ROLE.sub(lambda m: m.group(2).split(".")[-1] if m.group(1) else m.group(2), doc)
+    return doc.replace("``", "")
+
+
+def _build(cls: type, values: dict[str, Any], omit: tuple[str, ...] = ()) -> Any:
     kwargs = {}
     for field in dataclasses.fields(cls):
         hint, _ = _split(_hints(cls)[field.name])
-        if field.name not in tables:
+        if field.name not in omit:
             kwargs[field.name] = _build(hint, values) if is_config(hint) else values.pop(field.name)
     return cls(**kwargs)
 
@@ -168,33 +183,42 @@ def _comma_separated(name: str, text: str) -> tuple[float, ...]:
         raise ConfigError(f"{name}: expected comma-separated numbers like 0.1,0.2, got {text!r}") from None
 
 
-def cli_options(*classes: type, arguments: tuple[str, ...] = (), tables: tuple[str, ...] = ()):
+def cli_options(
+    *classes: type,
+    arguments: tuple[str, ...] = (),
+    omit: tuple[str, ...] = (),
+    panels: dict[type, str] | None = None,
+):
     """Decorate a typer command so that every field of each config class (and of the configs
     inside it) becomes an option (``voxel_size_m`` -> ``--voxel-size-m``, help from the field's
-    docstring, choices from a ``Literal``; a field without a default is a required option), or,
-    for the fields named in ``arguments``, a positional argument before the command's own; the
-    configs named in ``tables`` are no options (they come from a TOML file: the command sets
-    them) and keep their defaults. The command receives the built configs as ``configs``,
-    checked before the command's body runs."""
+    docstring as plain text, choices from a ``Literal``; a field without a default is a required
+    option), or, for the fields named in ``arguments``, a positional argument before the
+    command's own. The fields named in ``omit`` (scalars, or configs that a command sets from a
+    TOML file) are no options and keep their defaults. Options are grouped in help panels: a
+    class's own fields under its title in ``panels`` ("Stage settings" if it has none), a config inside
+    it under "<Field> settings". The command receives the built configs as ``configs``, checked
+    before the command's body runs."""
     import typer
+
+    titles = panels or {}
 
     def decorate(fn):
         signature = inspect.signature(fn)
         params = [p for p in signature.parameters.values() if p.name != "configs"]
         first = []
-        leaves = [leaf for cls in classes for leaf in _leaves(cls, tables)]
-        names = [f.name for _, f in leaves] + [p.name for p in params]
+        leaves = [leaf for cls in classes for leaf in _leaves(cls, omit, titles.get(cls, "Stage settings"))]
+        names = [f.name for _, f, _ in leaves] + [p.name for p in params]
         clashes = sorted({n for n in names if names.count(n) > 1})
         if clashes:
             raise TypeError(f"option names used twice: {', '.join(clashes)}")
         listed = set()  # variable-length tuples: one comma-separated option
-        for owner, field in leaves:
+        for owner, field, panel in leaves:
             default = ... if field.default is dataclasses.MISSING else field.default
             hint, _ = _split(_hints(owner)[field.name])
             if typing.get_args(hint)[1:] == (Ellipsis,):
                 listed.add(field.name)
                 hint, default = str, ",".join(map(str, default)) if default is not ... else ...
-            doc = field_docs(owner).get(field.name, "")
+            doc = plain_text(field_docs(owner).get(field.name, ""))
             if field.name in arguments:
                 argument = typer.Argument(default, help=doc, metavar=field.name.upper())
                 first.append(
@@ -203,7 +227,7 @@ def cli_options(*classes: type, arguments: tuple[str, ...] = (), tables: tuple[s
                     )
                 )
                 continue
-            option = typer.Option(default, help=doc, rich_help_panel=owner.__name__)
+            option = typer.Option(default, help=doc, rich_help_panel=panel)
             params.append(
                 inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=hint)
             )
@@ -213,7 +237,7 @@ def cli_options(*classes: type, arguments: tuple[str, ...] = (), tables: tuple[s
         def wrapper(*args, **kwargs):
             for name in listed:
                 kwargs[name] = _comma_separated(name, kwargs[name])
-            configs = [_build(cls, kwargs, tables) for cls in classes]
+            configs = [_build(cls, kwargs, omit) for cls in classes]
             return fn(*args, configs=configs, **kwargs)
 
         # typer reads the options from __signature__, which typeshed's functions do not declare.
@@ -295,5 +319,5 @@ def to_toml(config: Any, name: str = "") -> str:
         if dataclasses.is_dataclass(value):
             tables.append(to_toml(value, f"{name}.{field.name}" if name else field.name))
             continue
-        lines += [f"# {docs.get(field.name, '')}", f"{field.name} = {_toml_value(value)}"]
+        lines += [f"# {plain_text(docs.get(field.name, ''))}", f"{field.name} = {_toml_value(value)}"]
     return "\n".join((["\n".join(lines) + "\n"] if lines else []) + tables)

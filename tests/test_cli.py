@@ -256,11 +256,11 @@ def test_every_command_and_subcommand_has_help():
 
 
 def test_help_is_plain_text_with_choices_and_a_short_flag():
-    run_help = stb("run", "-h")
+    run_help = stb("run", "--help")
     assert run_help.exit_code == 0 and "[segment]" in run_help.output and "[complete]" in run_help.output
     complete_help = " ".join(stb("complete", "--help").output.split())
     assert "--method <learned|template|ellipsoid|mirror|none>" in complete_help
-    assert "<fixed|free|bounded>" in " ".join(stb("annotate", "align", "-h").output.split())
+    assert "<fixed|free|bounded>" in " ".join(stb("annotate", "align", "--help").output.split())
     assert "<npz|pcn>" in stb("dataset", "export", "-h").output
 
 

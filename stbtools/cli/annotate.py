@@ -8,8 +8,16 @@ import typer
 
 from stbtools.annotate import AnnotateConfig, CheckConfig, align_folder, check_folder
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import JSON_OPTION, OutputOptions, print_json, reports_errors, run_stage, summarise, typer_app
-from stbtools.config import cli_options
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    print_json,
+    reports_errors,
+    run_stage,
+    stage_options,
+    summarise,
+    typer_app,
+)
 from stbtools.io.documents import DECISIONS, QA_FILE, as_json_value
 from stbtools.review import ApplyConfig, apply_folder
 from stbtools.review_server import DECISIONS_FILE, serve_review
@@ -19,7 +27,7 @@ app = typer_app("Label partial berry clouds with the CAD template, and review la
 
 @app.command()
 @reports_errors
-@cli_options(AnnotateConfig, ExecutionConfig, OutputOptions)
+@stage_options(AnnotateConfig, ExecutionConfig, OutputOptions, omit=())  # the learned prior runs torch
 def align(
     input: Path = typer.Argument(
         ..., metavar="INPUT", help="A partial cloud, or a folder of them (PLY, PCD, XYZ, or published .npz)."
@@ -51,7 +59,7 @@ def align(
 
 @app.command()
 @reports_errors
-@cli_options(CheckConfig, ExecutionConfig, OutputOptions)
+@stage_options(CheckConfig, ExecutionConfig, OutputOptions)
 def check(
     input: Path = typer.Argument(
         ..., metavar="INPUT", help="A folder of .npz pairs (published, or `annotate align` output)."
@@ -98,7 +106,7 @@ def review(
 
 @app.command()
 @reports_errors
-@cli_options(ApplyConfig, ExecutionConfig, OutputOptions, arguments=("decisions",))
+@stage_options(ApplyConfig, ExecutionConfig, OutputOptions, arguments=("decisions",))
 def apply(
     input: Path = typer.Argument(..., metavar="INPUT", help="The folder of .npz pairs that was checked."),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: the corrected pairs and changes.json."),

@@ -9,8 +9,16 @@ import typer
 from stbtools.batch import ExecutionConfig
 from stbtools.capture import FRAMES_INDEX, CaptureConfig, capture_folder
 from stbtools.capture.colmap import ColmapConfig, SfmConfig, colmap_folder, sfm_folder
-from stbtools.cli.common import OutputOptions, batch_progress, console, reports_errors, run_stage, summarise, typer_app
-from stbtools.config import cli_options
+from stbtools.cli.common import (
+    OutputOptions,
+    batch_progress,
+    console,
+    reports_errors,
+    run_stage,
+    stage_options,
+    summarise,
+    typer_app,
+)
 from stbtools.io.frames_index import read_frames_index
 from stbtools.io.paths import outside_reads
 
@@ -21,7 +29,7 @@ app = typer_app(
 
 @app.command()
 @reports_errors
-@cli_options(CaptureConfig, ExecutionConfig, OutputOptions)
+@stage_options(CaptureConfig, OutputOptions)  # frames are converted as they are read, here
 def convert(
     src: Path = typer.Argument(
         ..., help="Source: a folder of pairs, a TUM sequence, a .bag/.db3 recording, a ROS bag, Isaac Sim output."
@@ -33,8 +41,8 @@ def convert(
     configs: list,
 ) -> None:
     """Write a frames folder (and with --clouds one coloured PLY per frame) from a capture source."""
-    config, run, options = configs
-    outcomes = run_stage("convert", capture_folder, src, out_dir, config, run, options)
+    config, options = configs
+    outcomes = run_stage("convert", capture_folder, src, out_dir, config, ExecutionConfig(), options)
     index = read_frames_index(out_dir / FRAMES_INDEX)
     summarise(
         outcomes,
@@ -47,7 +55,7 @@ def convert(
 
 @app.command()
 @reports_errors
-@cli_options(SfmConfig, OutputOptions)
+@stage_options(SfmConfig, OutputOptions)
 def sfm(
     images: Path = typer.Argument(..., help="Folder of overlapping images of a static scene."),
     out_dir: Path = typer.Argument(
@@ -72,7 +80,7 @@ def sfm(
 
 @app.command()
 @reports_errors
-@cli_options(ColmapConfig, ExecutionConfig, OutputOptions)
+@stage_options(ColmapConfig, OutputOptions)  # one sample: the model
 def colmap(
     model: Path = typer.Argument(..., help="COLMAP model folder: cameras, images, points3D as .bin or .txt."),
     out_dir: Path = typer.Argument(
@@ -82,6 +90,6 @@ def colmap(
     configs: list,
 ) -> None:
     """Convert an existing COLMAP model (binary or text) to a sparse cloud, cameras and poses."""
-    config, run, options = configs
-    outcomes = run_stage("convert model", colmap_folder, model, out_dir, config, run, options)
+    config, options = configs
+    outcomes = run_stage("convert model", colmap_folder, model, out_dir, config, ExecutionConfig(), options)
     summarise(outcomes, out_dir, "models", [o.message for o in outcomes], next_step=f"open {out_dir}/points.ply")

@@ -11,31 +11,137 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
+import sys
+import tomllib
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    ProgressColumn,
+    Task,
+    TaskID,
+    TextColumn,
+    TimeRemainingColumn,
+)
 from rich.text import Text
+from typer.core import TyperCommand
 
 from stbtools.batch import DEBUG_ENV, ExecutionConfig, Outcome, execution
-from stbtools.errors import StbError
+from stbtools.config import cli_options, from_mapping, to_dict
+from stbtools.errors import ConfigError, StbError
 from stbtools.io.paths import outside_reads
+
+if TYPE_CHECKING:
+    from typer import _click as click  # typer's own click, for annotations only (see cli/main.py)
 
 console = Console(stderr=True, highlight=False)
 out = Console(highlight=False)
 SETTINGS = {"help_option_names": ["-h", "--help"]}
 
 
+BRIEF = "stbtools.brief"  # ctx.meta key: -h was asked for (one line per option)
+FOLDED = 8  # in -h, a panel of a config inside the stage's config with more options is one line
+
+
+class Command(TyperCommand):
+    """Every stbtools command: arguments in upper case; options grouped in panels; ``--help`` in
+    full and ``-h`` with one line per option (a large panel of a config inside the stage's config
+    folded to one line), so that it fits on a screen; bad values said in plain words."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        for param in self.params:
+            if param.param_type_name == "argument" and param.metavar is None:
+                param.metavar = (param.name or "").upper()
+
+    def get_help_option(self, ctx: click.Context) -> Any:
+        option = super().get_help_option(ctx)
+        if option is not None:
+            option.help = "Show this help: -h one line per option, --help in full."
+        return option
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        ctx.meta[BRIEF] = "-h" in (args[: args.index("--")] if "--" in args else args)
+        try:
+            return super().parse_args(ctx, args)
+        except typer.BadParameter as exc:
+            exc.message = _plain_message(exc)
+            raise
+
+    def format_options(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        panels: dict[str, list[tuple[str, str]]] = {}
+        for param in self.get_params(ctx):
+            record = param.get_help_record(ctx)
+            if record is not None:
+                title = "Arguments" if param.param_type_name == "argument" else None
+                panels.setdefault(title or getattr(param, "rich_help_panel", None) or "Options", []).append(record)
+        panels["Options"] = panels.pop("Options", [])  # -h and --help last
+        brief = ctx.meta.get(BRIEF, False)
+        for title, rows in panels.items():
+            with formatter.section(title):
+                if not brief:
+                    formatter.write_dl(rows)
+                elif title.endswith(" settings") and title != "Stage settings" and len(rows) > FOLDED:
+                    names = ", ".join(name.split()[0] for name, _ in rows)
+                    _write_line(formatter, f"{len(rows)} options, listed by --help: {names}")
+                else:
+                    width = min(max(len(name) for name, _ in rows), 30)
+                    for name, text in rows:
+                        _write_line(formatter, f"{name:<{width}}  {_first_sentence(text)}")
+
+
+def _write_line(formatter: click.HelpFormatter, line: str) -> None:
+    """One line of the formatter's width, cut with an ellipsis where it is longer."""
+    room = formatter.width - formatter.current_indent
+    line = line if len(line) <= room else line[: room - 1].rstrip() + "…"
+    formatter.write(" " * formatter.current_indent + line + "\n")
+
+
+_SENTENCE_END = re.compile(r"(?<!e\.g)(?<!i\.e)\. ")
+
+
+def _first_sentence(text: str) -> str:
+    return _SENTENCE_END.split(text.split("  [")[0])[0].rstrip(".")
+
+
+def _plain_message(exc: typer.BadParameter) -> str:
+    """A bad value in the words stbtools uses elsewhere, not in the validator's (``Value error,
+    'foo' is not one of ...``, ``Input should be a valid integer, unable to parse ...``)."""
+    errors_of = getattr(exc.__cause__, "errors", None)  # pydantic's ValidationError, where typer used it
+    errors = errors_of() if callable(errors_of) else []
+    if not errors:
+        return exc.message
+    kind, value = errors[0]["type"], errors[0].get("input")
+    if kind == "value_error":
+        return str(errors[0]["ctx"]["error"])
+    for prefix, what in (("int", "a whole number"), ("float", "a number"), ("bool", "true or false")):
+        if kind.startswith(prefix):
+            return f"expected {what}, got {value!r}"
+    return exc.message
+
+
+class _App(typer.Typer):
+    """A command group whose commands are :class:`Command` s."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Any:
+        return super().command(*args, cls=Command, **kwargs)
+
+
 def typer_app(help: str, **kwargs: Any) -> typer.Typer:
     """A command group as every group of stbtools is made: -h, help text shown as written (no rich
-    markup, so that "[segment]" stays), no shell-completion commands, no pretty tracebacks."""
-    return typer.Typer(
+    markup, so that "[segment]" stays), no pretty tracebacks; shell completion is the top-level
+    command's (cli/main.py)."""
+    return _App(
         help=help,
         no_args_is_help=True,
         rich_markup_mode=None,
@@ -56,6 +162,57 @@ class OutputOptions:
     allow_outside: bool = False
     """Read the paths written inside input files (scene.json clouds, TUM lists, split files) even
     where they point outside their folder."""
+
+
+BATCH = {ExecutionConfig: "Batch", OutputOptions: "Batch"}
+NO_TORCH = ("threads",)
+"""The execution settings that a stage whose samples never run torch leaves out: --threads."""
+LOCAL = ("threads", "dask_scheduler")
+"""Left out where samples are quick and run in local processes only (view): --workers stays."""
+
+
+def stage_options(*classes: type, omit: tuple[str, ...] = NO_TORCH, arguments: tuple[str, ...] = ()):
+    """:func:`~stbtools.config.cli_options` for a stage command, ExecutionConfig and OutputOptions
+    under "Batch"; ``omit`` names the fields that do not apply to the command (see NO_TORCH, LOCAL)."""
+    return cli_options(*classes, arguments=arguments, omit=omit, panels=BATCH)
+
+
+SET_OPTION = typer.Option(
+    [],
+    "--set",
+    metavar="SECTION.KEY=VALUE",
+    rich_help_panel="Input",
+    help="Set one key of the config on top of --config, e.g. --set complete.method=template "
+    "(a value in TOML; text needs no quotes); give it again for more.",
+)
+
+C = TypeVar("C")
+
+
+def with_settings(config: C, settings: Sequence[str]) -> C:
+    """``config`` with each ``section.key=value`` of ``settings`` set, checked as a TOML file's
+    keys are (:func:`~stbtools.config.from_mapping`: the key, the type, the range)."""
+    if not settings:
+        return config
+    doc = to_dict(config)
+    for setting in settings:
+        key, equals, text = setting.partition("=")
+        *tables, name = key.strip().split(".")
+        if not equals or not name or not all(tables):
+            raise ConfigError(f"--set {setting!r}: expected SECTION.KEY=VALUE, e.g. complete.method=template")
+        table = doc
+        for part in tables:
+            table = table.setdefault(part, {}) if isinstance(table, dict) else table
+        if not isinstance(table, dict):
+            raise ConfigError(f"--set {setting!r}: {'.'.join(tables)} is a value, not a table")
+        try:
+            table[name] = tomllib.loads(f"value = {text}")["value"]
+        except tomllib.TOMLDecodeError:
+            table[name] = text  # plain text, given without TOML's quotes
+    try:
+        return from_mapping(type(config), doc)
+    except ConfigError as exc:
+        raise ConfigError(f"--set {exc.message}") from None
 
 
 JSON_OPTION = typer.Option(False, "--json", help="Print the result as JSON on stdout (messages go to stderr).")
@@ -86,9 +243,20 @@ def warning_line(message: str) -> None:
     console.print(Text("warning: ", style="bold yellow") + Text(message), soft_wrap=True)
 
 
+def closed_pipe() -> NoReturn:
+    """The reader of stdout went away (``stbtools ... --json | head -1``): stop quietly with the
+    status of a command ended by SIGPIPE, and point stdout at /dev/null so that Python's flush at
+    exit does not fail a second time."""
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout is no file (a test's capture)
+        pass
+    raise typer.Exit(128 + 13)
+
+
 def reports_errors(fn: Callable) -> Callable:
     """Turn a typed stbtools error into one line on stderr and exit status 2; Ctrl-C into one line
-    and 130; anything else into one line and 3 (with the traceback under ``--debug``)."""
+    and 130; a closed stdout into none and 141; anything else into one line and 3 (with the traceback under ``--debug``)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -97,6 +265,8 @@ def reports_errors(fn: Callable) -> Callable:
         except StbError as exc:
             error_line(str(exc))
             raise typer.Exit(exc.exit_code) from None
+        except BrokenPipeError:
+            closed_pipe()
         except OSError as exc:  # the file system refused: a full disk, a read-only folder, a name too long
             where = f"{exc.filename}: " if exc.filename else ""
             error_line(f"{where}{exc.strerror or exc}")
@@ -123,29 +293,43 @@ class _RateColumn(ProgressColumn):
 
 class _Advance:
     """The per-sample callback of a progress bar: each outcome advances it; ``expect`` (called by
-    a batch with its number of samples) grows its total, so that chained stages add up."""
+    a batch with its number of samples) grows its total, so that chained stages add up. The bar
+    is shown from the first of these calls, so that an input refused before any sample prints
+    its error alone (no ``0/?`` bar above it)."""
 
-    def __init__(self, progress: Progress, task: Any) -> None:
-        self.progress, self.task, self.failures, self.expected = progress, task, 0, 0
+    def __init__(self, progress: Progress, description: str | None) -> None:
+        self.progress, self.description, self.failures, self.expected = progress, description, 0, 0
+        self.task: TaskID | None = None
+
+    def _shown(self) -> TaskID:
+        if self.task is None:
+            self.progress.start()
+            self.task = self.progress.add_task(self.description or "", total=None, failed="")
+        return self.task
 
     def expect(self, count: int) -> None:
         self.expected += count
-        self.progress.update(self.task, total=self.expected)
+        self.progress.update(self._shown(), total=self.expected)
 
     def step(self, description: str, total: int) -> None:
         """Start a new bar (a multi-step command's next step)."""
+        self.progress.start()
         self.task = self.progress.add_task(description, total=total or None, failed="")
         self.failures, self.expected = 0, 0
 
+    def tick(self) -> None:
+        """One unit of work done that is no sample (a training epoch)."""
+        self.progress.update(self._shown(), advance=1)
+
     def __call__(self, outcome: Outcome) -> None:
         self.failures += outcome.status == "failed"
-        self.progress.update(self.task, advance=1, failed=f"{self.failures} failed" if self.failures else "")
+        self.progress.update(self._shown(), advance=1, failed=f"{self.failures} failed" if self.failures else "")
 
 
 @contextmanager
 def batch_progress(description: str | None) -> Iterator[_Advance]:
-    """A rich progress bar (count, rate, time left); yields the per-sample callback. With no
-    description, bars start with the callback's ``step``."""
+    """A rich progress bar (count, rate, time left), shown once work starts; yields the per-sample
+    callback. With no description, bars start with the callback's ``step``."""
     columns = (
         TextColumn("{task.description}"),
         BarColumn(),
@@ -154,8 +338,11 @@ def batch_progress(description: str | None) -> Iterator[_Advance]:
         TimeRemainingColumn(),
         TextColumn("{task.fields[failed]}", style="red"),
     )
-    with Progress(*columns, console=console, transient=False) as progress:
-        yield _Advance(progress, None if description is None else progress.add_task(description, total=None, failed=""))
+    progress = Progress(*columns, console=console, transient=False)
+    try:
+        yield _Advance(progress, description)
+    finally:
+        progress.stop()
 
 
 R = TypeVar("R")

@@ -7,10 +7,18 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import JSON_OPTION, OutputOptions, print_json, reports_errors, run_stage, summarise, typer_app
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    print_json,
+    reports_errors,
+    run_stage,
+    stage_options,
+    summarise,
+    typer_app,
+)
 from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
-from stbtools.config import cli_options
 from stbtools.io.documents import METRICS_FILE, as_json_value
 from stbtools.io.manifest import MANIFEST, read_manifest
 
@@ -19,7 +27,7 @@ app = typer_app("Complete partial berry clouds.")
 
 @app.command()
 @reports_errors
-@cli_options(CompleteConfig, ExecutionConfig, OutputOptions)
+@stage_options(CompleteConfig, ExecutionConfig, OutputOptions, omit=())  # learned runs torch
 def complete(
     input_dir: Path = typer.Argument(
         ...,

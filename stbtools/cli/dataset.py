@@ -16,10 +16,10 @@ from stbtools.cli.common import (
     print_json,
     reports_errors,
     run_stage,
+    stage_options,
     summarise,
     typer_app,
 )
-from stbtools.config import cli_options
 from stbtools.dataset import ExportConfig, export_folder, split_folder, stats, validate
 from stbtools.io.documents import SPLIT_FILE, SPLITS, as_json_value, read_split
 
@@ -87,7 +87,7 @@ def stats_command(
 
 @app.command("export")
 @reports_errors
-@cli_options(ExportConfig, ExecutionConfig, OutputOptions)
+@stage_options(ExportConfig, ExecutionConfig, OutputOptions)
 def export_command(
     folder: Path = typer.Argument(..., help="Folder with .npz completion pairs (searched recursively)."),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder for the exported dataset."),

@@ -7,8 +7,7 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
-from stbtools.config import cli_options
+from stbtools.cli.common import OutputOptions, reports_errors, run_stage, stage_options, summarise, typer_app
 from stbtools.denoise import DenoiseConfig, denoise_folder
 
 app = typer_app("Depth frames to clean scene clouds.")
@@ -16,7 +15,7 @@ app = typer_app("Depth frames to clean scene clouds.")
 
 @app.command()
 @reports_errors
-@cli_options(DenoiseConfig, ExecutionConfig, OutputOptions)
+@stage_options(DenoiseConfig, ExecutionConfig, OutputOptions)
 def denoise(
     frames: Path = typer.Argument(..., help="Frames folder (camera.json, rgb/, depth/)."),
     out: Path = typer.Argument(..., help="Output folder: one coloured PLY per frame."),

@@ -10,16 +10,18 @@ import typer
 from stbtools.batch import ExecutionConfig
 from stbtools.cli.common import (
     JSON_OPTION,
+    SET_OPTION,
     OutputOptions,
     counted,
     print_json,
     rate,
     reports_errors,
     run_stage,
+    stage_options,
     summarise,
     typer_app,
+    with_settings,
 )
-from stbtools.config import cli_options
 from stbtools.io.documents import as_json_value
 from stbtools.pipeline import read_config
 from stbtools.plan.evaluate import EvaluateConfig, evaluate_folder
@@ -29,7 +31,7 @@ app = typer_app("Offline grasp evaluation.")
 
 @app.command()
 @reports_errors
-@cli_options(EvaluateConfig, ExecutionConfig, OutputOptions, tables=("segment", "complete", "plan"))
+@stage_options(EvaluateConfig, ExecutionConfig, OutputOptions, omit=("segment", "complete", "plan"))
 def evaluate(
     scenes: Path = typer.Argument(
         ...,
@@ -43,7 +45,9 @@ def evaluate(
         "--config",
         help="The TOML file of `stbtools run` ([segment], [complete], [plan]): the scenes are perceived, "
         "completed and planned as run does with it; missing keys take the published defaults.",
+        rich_help_panel="Input",
     ),
+    settings: list[str] = SET_OPTION,
     as_json: bool = JSON_OPTION,
     *,
     configs: list,
@@ -53,7 +57,7 @@ def evaluate(
     surest berry first) and oracle obstacle conditions and judge each attempt against the true
     geometry: rho_a, rho_s, rho_s/rho_a, rho_h, leaf and stem contacts, failures by cause."""
     config, run, options = configs
-    pipeline = read_config(pipeline_config)
+    pipeline = with_settings(read_config(pipeline_config), settings)
     config = replace(config, segment=pipeline.segment, complete=pipeline.complete, plan=pipeline.plan)
     result = run_stage("evaluate", evaluate_folder, scenes, out, config, run, options)
     lines = []

@@ -7,8 +7,7 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
-from stbtools.config import cli_options
+from stbtools.cli.common import OutputOptions, reports_errors, run_stage, stage_options, summarise, typer_app
 from stbtools.plan.planner import PlanConfig
 from stbtools.plan.run import plan_folder
 
@@ -17,7 +16,7 @@ app = typer_app("Grasp plans for the Unitree Z1.")
 
 @app.command()
 @reports_errors
-@cli_options(PlanConfig, ExecutionConfig, OutputOptions)
+@stage_options(PlanConfig, ExecutionConfig, OutputOptions)
 def plan(
     scene: Path = typer.Argument(
         ...,

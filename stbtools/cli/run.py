@@ -9,15 +9,18 @@ import typer
 from stbtools.batch import ExecutionConfig, Outcome
 from stbtools.cli.common import (
     JSON_OPTION,
+    SET_OPTION,
     OutputOptions,
+    closed_pipe,
     counted,
     print_json,
     reports_errors,
     run_stage,
+    stage_options,
     summarise,
     typer_app,
+    with_settings,
 )
-from stbtools.config import cli_options
 from stbtools.io.documents import as_json_value
 from stbtools.pipeline import config_toml, read_config, run_folder
 
@@ -26,13 +29,16 @@ app = typer_app("The whole method on captured frames.")
 
 def _print_config(value: bool) -> None:
     if value:
-        print(config_toml(), end="")
+        try:
+            print(config_toml(), end="", flush=True)
+        except BrokenPipeError:  # an eager option runs before reports_errors
+            closed_pipe()
         raise typer.Exit()
 
 
 @app.command()
 @reports_errors
-@cli_options(ExecutionConfig, OutputOptions)
+@stage_options(ExecutionConfig, OutputOptions, omit=())
 def run(
     frames: Path = typer.Argument(..., help="A frames folder (camera.json, rgb/, depth/, optional masks/)."),
     out_dir: Path = typer.Argument(
@@ -44,7 +50,9 @@ def run(
         help="TOML file with [segment] (and [segment.denoise], "
         "[segment.colour]), [complete] and [plan] tables; missing keys take the published "
         "defaults (see --print-config).",
+        rich_help_panel="Input",
     ),
+    settings: list[str] = SET_OPTION,
     print_config: bool = typer.Option(
         False,
         "--print-config",
@@ -58,7 +66,7 @@ def run(
 ) -> None:
     """The whole method on captured frames: denoise, segment, complete every berry, plan a grasp."""
     execution, options = configs
-    pipeline = read_config(config)
+    pipeline = with_settings(read_config(config), settings)
     result = run_stage("run", run_folder, frames, out_dir, pipeline, execution, options)
     summary = result.summary
     if as_json:

@@ -9,8 +9,7 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
-from stbtools.config import cli_options
+from stbtools.cli.common import OutputOptions, reports_errors, run_stage, stage_options, summarise, typer_app
 from stbtools.io.documents import INSTANCES_FILE, read_instances
 from stbtools.io.manifest import MANIFEST, read_manifest
 from stbtools.segment import SegmentConfig, segment_folder
@@ -20,7 +19,7 @@ app = typer_app("Per-berry clouds from masks and denoised depth.")
 
 @app.command()
 @reports_errors
-@cli_options(SegmentConfig, ExecutionConfig, OutputOptions)
+@stage_options(SegmentConfig, ExecutionConfig, OutputOptions)
 def segment(
     frames: Path = typer.Argument(
         ..., help="Frames folder (camera.json, rgb/, depth/, optional masks/), or a folder of masked scene clouds."

@@ -9,8 +9,7 @@ import typer
 from rich.table import Table
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, out, reports_errors, run_stage, summarise, typer_app
-from stbtools.config import cli_options
+from stbtools.cli.common import OutputOptions, out, reports_errors, run_stage, stage_options, summarise, typer_app
 from stbtools.dataset import pair_files
 from stbtools.pairs import STAT_NAMES, pair_statistics
 from stbtools.synth.dataset import SynthConfig, synthesize_folder
@@ -23,7 +22,7 @@ app = typer_app("Synthetic RGB-D scenes of strawberry plants seen by a simulated
 
 @app.command()
 @reports_errors
-@cli_options(SynthConfig, ExecutionConfig, OutputOptions)
+@stage_options(SynthConfig, ExecutionConfig, OutputOptions)
 def scenes(
     out_dir: Path = typer.Argument(
         ..., metavar="OUT", help="Output folder (frames/, pairs/, scenes/, truth/, coco.json, dataset.json)."
@@ -48,7 +47,7 @@ def scenes(
 
 @app.command()
 @reports_errors
-@cli_options(ClustersConfig, ExecutionConfig, OutputOptions)
+@stage_options(ClustersConfig, ExecutionConfig, OutputOptions)
 def clusters(
     out_dir: Path = typer.Argument(
         ..., metavar="OUT", help="Output folder: <scene>/truth.json, scene.json and partial/<id>.ply."
@@ -64,7 +63,7 @@ def clusters(
 
 @app.command()
 @reports_errors
-@cli_options(PartialsConfig, ExecutionConfig, OutputOptions)
+@stage_options(PartialsConfig, ExecutionConfig, OutputOptions)
 def partials(
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: partial_<k>.npz pairs."),
     *,
@@ -78,7 +77,7 @@ def partials(
 
 @app.command()
 @reports_errors
-@cli_options(OccludeConfig, ExecutionConfig, OutputOptions)
+@stage_options(OccludeConfig, ExecutionConfig, OutputOptions)
 def occlude(
     source: Path = typer.Argument(
         ..., metavar="INPUT", help="A published-format .npz pair or .ply partial, or a folder of them."

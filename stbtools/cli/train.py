@@ -48,7 +48,7 @@ def train_command(
         advance.expect(config.epochs)
 
         def on_epoch(record: EpochRecord) -> None:
-            advance.progress.update(advance.task, advance=1)
+            advance.tick()
             if record.epoch % max(1, config.epochs // 10) == 0:  # printed as it goes, so that a log file shows progress
                 val = "" if record.val_cd_l1_mm is None else f"validation {record.val_cd_l1_mm:.3f} mm, "
                 console.print(

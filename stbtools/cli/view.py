@@ -7,8 +7,7 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, summarise, typer_app
-from stbtools.config import cli_options
+from stbtools.cli.common import LOCAL, OutputOptions, reports_errors, run_stage, stage_options, summarise, typer_app
 from stbtools.report.view import ViewConfig, view_folder
 
 app = typer_app("Pictures of partials, completions and their truth.")
@@ -16,7 +15,7 @@ app = typer_app("Pictures of partials, completions and their truth.")
 
 @app.command()
 @reports_errors
-@cli_options(ViewConfig, ExecutionConfig, OutputOptions)
+@stage_options(ViewConfig, ExecutionConfig, OutputOptions, omit=LOCAL)  # quick drawings: local workers
 def view(
     input: Path = typer.Argument(
         ..., metavar="INPUT", help="A partial cloud or published-format pair, or a folder of them."
