@@ -65,7 +65,7 @@ def train_command(
                 folds,
                 range(seed, seed + seeds),
                 seed,
-                lambda name, score: advance.progress.update(advance.task, advance=1),
+                lambda name, score: advance.tick(),
             )
         write_cross_validation(Path(out_dir) / CROSS_VALIDATION_FILE, report)
         _print_cross_validation(report, Path(out_dir))
