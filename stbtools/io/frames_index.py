@@ -20,19 +20,29 @@ FRAMES_INDEX = "frames.json"
 @dataclass(frozen=True)
 class FrameRecord:
     """One frame: its id, timestamp (s, None where the source has none), ``camera_to_world``
-    (4x4 nested lists, metres, where the source has poses) and ``info``, the source's details
+    (4x4 nested lists, metres, where the source has poses), ``camera_to_base`` (4x4, metres, where
+    the arm's base frame is known: the registered views of ``synth scenes --views``), the ``scene``
+    it is a view of (views of one scene share a base frame), and ``info``, the source's details
     (its files, the stamps of colour and depth), stored flat in the frame's object."""
 
     id: str
     timestamp_s: float | None = None
     camera_to_world: tuple[tuple[float, ...], ...] | None = None
     info: Mapping[str, Any] = field(default_factory=dict)
+    camera_to_base: tuple[tuple[float, ...], ...] | None = None
+    scene: str | None = None
 
     def to_dict(self) -> dict:
         record = {"id": self.id, "timestamp_s": self.timestamp_s, **self.info}
-        if self.camera_to_world is not None:
-            record["camera_to_world"] = [list(row) for row in self.camera_to_world]
+        for key in _POSES:
+            if getattr(self, key) is not None:
+                record[key] = [list(row) for row in getattr(self, key)]
+        if self.scene is not None:
+            record["scene"] = self.scene
         return record
+
+
+_POSES = ("camera_to_world", "camera_to_base")
 
 
 @dataclass(frozen=True)
@@ -68,18 +78,27 @@ class FramesIndex:
 def _frame(value: object, path: Path) -> FrameRecord:
     if not isinstance(value, dict) or not isinstance(value.get("id"), str):
         raise InputError("a frame record without an id", path)
-    stamp, pose = value.get("timestamp_s"), value.get("camera_to_world")
+    stamp, scene = value.get("timestamp_s"), value.get("scene")
     if stamp is not None and (isinstance(stamp, bool) or not isinstance(stamp, int | float)):
         raise InputError(f"frame {value['id']!r}: timestamp_s is not a number", path)
-    if pose is not None:
-        try:
-            pose = tuple(tuple(float(v) for v in row) for row in pose)
-        except (TypeError, ValueError):
-            pose = None
-        if pose is None or len(pose) != 4 or any(len(row) != 4 for row in pose):
-            raise InputError(f"frame {value['id']!r}: camera_to_world is not a 4x4 matrix", path)
-    info = {k: v for k, v in value.items() if k not in ("id", "timestamp_s", "camera_to_world")}
-    return FrameRecord(value["id"], stamp, pose, info)
+    if scene is not None and not isinstance(scene, str):
+        raise InputError(f"frame {value['id']!r}: scene is not a string", path)
+    poses = {key: _pose(value, key, path) for key in _POSES}
+    info = {k: v for k, v in value.items() if k not in ("id", "timestamp_s", "scene", *_POSES)}
+    return FrameRecord(value["id"], stamp, poses["camera_to_world"], info, poses["camera_to_base"], scene)
+
+
+def _pose(value: dict, key: str, path: Path) -> tuple[tuple[float, ...], ...] | None:
+    pose = value.get(key)
+    if pose is None:
+        return None
+    try:
+        pose = tuple(tuple(float(v) for v in row) for row in pose)
+    except (TypeError, ValueError):
+        pose = None
+    if pose is None or len(pose) != 4 or any(len(row) != 4 for row in pose):
+        raise InputError(f"frame {value['id']!r}: {key} is not a 4x4 matrix", path)
+    return pose
 
 
 def read_frames_index(path: str | Path) -> FramesIndex:

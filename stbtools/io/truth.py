@@ -115,6 +115,8 @@ class SynthTruth:
     supports: tuple[Support, ...]
     labels: dict[int, str]
     poses: dict[int, np.ndarray]
+    views: tuple[tuple[str, np.ndarray], ...] = ()
+    """Every registered view of the scene, view 0 first: its frame id and (4, 4) ``camera_to_base``."""
 
 
 def read_synth_truth(path: str | Path) -> SynthTruth:
@@ -154,4 +156,10 @@ def read_synth_truth(path: str | Path) -> SynthTruth:
             raise InputError(f"berry {n} needs a whole-number id of its own, got {item.get('id')!r}", path)
         poses[item["id"]] = check_rigid(item.get("pose"), f"berry {item['id']}'s pose", path)
         labels[item["id"]] = item["label"]
-    return SynthTruth(str(doc.get("frame", path.stem)), camera, mount, tuple(supports), labels, poses)
+    frame = str(doc.get("frame", path.stem))
+    views = [(frame, mount)]
+    for n, item in enumerate(doc.get("views", [])[1:] if doc.get("views") else [], 1):
+        if not isinstance(item, dict) or not isinstance(item.get("frame"), str):
+            raise InputError(f"view {n} needs a frame id", path)
+        views.append((item["frame"], check_rigid(item.get("camera_to_base"), f"view {n}'s camera_to_base", path)))
+    return SynthTruth(frame, camera, mount, tuple(supports), labels, poses, tuple(views))

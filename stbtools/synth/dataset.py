@@ -9,6 +9,12 @@ Layout of ``OUT``::
     pairs/<split>/<frame>_<berry>.npz       published-format completion pairs, split by scene
     scenes/<frame>.usda, .geometry.usdc     the USD stage and its meshes
     dataset.json, manifest.json             seed, config, counts and splits; provenance
+    frames/frames.json                      every frame's camera_to_base and the scene it views
+
+With ``views`` above 1, each scene also has frames ``<frame>_v<j>`` (and their masks): registered
+views from poses a wrist camera on the Z1 can take (:mod:`stbtools.synth.views`), listed in the
+truth file's ``views`` with their ``camera_to_base``. Masks, pairs, COCO and the USD stage are
+view 0's.
 
 Each berry's partial cloud is made the way real ones are: the simulated frame and the berries'
 true masks go through the one perception path (:func:`stbtools.segment.perceive`: the denoise
@@ -47,7 +53,8 @@ from stbtools.io.documents import (
     write_coco,
     write_synth_dataset,
 )
-from stbtools.io.frames import CAMERA_FILE, write_camera, write_frame
+from stbtools.io.frames import CAMERA_FILE, read_camera, write_camera, write_frame
+from stbtools.io.frames_index import FRAMES_INDEX, FrameRecord, FramesIndex, write_frames_index
 from stbtools.io.masks import write_id_masks
 from stbtools.io.truth import read_scene_truth, write_scene_truth
 from stbtools.optional import require
@@ -57,6 +64,7 @@ from stbtools.synth.render import Render, render
 from stbtools.synth.scene import SceneConfig, SynthScene, check_scene_config, sample_scene
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.synth.usd import write_stage
+from stbtools.synth.views import render_views
 from stbtools.types import Frame, Instance, Mesh
 
 SPLITS = ("train", "val", "test")
@@ -189,21 +197,18 @@ def write_synth_scene(
     frame: Frame,
     config: DatasetConfig,
     sensor: SensorConfig,
+    views: list[tuple[SynthScene, Render, Frame]] | None = None,
 ) -> list[str]:
-    """Write every output of one scene under ``root``; returns the paths written, relative to it."""
+    """Write every output of one scene under ``root`` (``views``: its further views, see
+    :func:`~stbtools.synth.views.render_views`); returns the paths written, relative to it."""
     rng = np.random.default_rng([seed, 1])
     camera = scene.camera
-    visible = {b.id: b for b in scene.berries if (ideal.instance_ids == b.id).any()}
-    labels = {k: b.label for k, b in visible.items()}
-    write_frame(root / "frames", frame)
-    write_id_masks(root / "frames" / "masks", frame_id, ideal.instance_ids, labels)
-    written = [
-        f"frames/rgb/{frame_id}.png",
-        f"frames/depth/{frame_id}.png",
-        f"frames/masks/{frame_id}.png",
-        f"frames/masks/{frame_id}.json",
-    ]
-    detections = [Instance(k, b.label, 1.0, ideal.instance_ids == k) for k, b in visible.items()]
+    labels = {b.id: b.label for b in scene.berries if (ideal.instance_ids == b.id).any()}
+    written = []
+    views = views or []
+    for seen, render_j, frame_j in [(scene, ideal, frame), *views]:
+        written += _write_view(root, seen, render_j, frame_j)
+    detections = [Instance(k, label, 1.0, ideal.instance_ids == k) for k, label in labels.items()]
     extracted = {i.id: kept_cloud(i).points for i in perceive(frame, detections).instances}
     records = []
     for berry in scene.berries:
@@ -251,6 +256,16 @@ def write_synth_scene(
             "world_from_camera": scene.world_from_camera.tolist(),
             **mount_record(scene),
             "berries": records,
+            **(
+                {
+                    "views": [
+                        {"frame": f.id, "camera_to_base": v.camera_to_base.tolist()}
+                        for v, _, f in [(scene, ideal, frame), *views]
+                    ]
+                }  # fmt: skip
+                if views and scene.camera_to_base is not None
+                else {}
+            ),
         },
     )
     return written + [
@@ -259,6 +274,15 @@ def write_synth_scene(
         f"scenes/{frame_id}.usda",
         f"truth/{frame_id}.json",
     ]
+
+
+def _write_view(root: Path, scene: SynthScene, ideal: Render, frame: Frame) -> list[str]:
+    """Write one view's frame and its instance masks (the berries it shows)."""
+    labels = {b.id: b.label for b in scene.berries if (ideal.instance_ids == b.id).any()}
+    write_frame(root / "frames", frame)
+    write_id_masks(root / "frames" / "masks", frame.id, ideal.instance_ids, labels)
+    return [f"frames/{kind}/{frame.id}.{ext}" for kind, ext in (("rgb", "png"), ("depth", "png"),
+                                                                  ("masks", "png"), ("masks", "json"))]  # fmt: skip
 
 
 def mount_record(scene: SynthScene) -> dict:
@@ -272,7 +296,7 @@ def mount_record(scene: SynthScene) -> dict:
     }
 
 
-SUMMARY_FILES = (COCO_FILE, DATASET_FILE, "frames/camera.json")  # written beside the scenes
+SUMMARY_FILES = (COCO_FILE, DATASET_FILE, "frames/camera.json", f"frames/{FRAMES_INDEX}")  # written beside the scenes
 
 
 @dataclass(frozen=True)
@@ -291,6 +315,9 @@ class SynthConfig:
     """The simulated D435i."""
     dataset: DatasetConfig = DatasetConfig()
     """What is written per berry, and the split of the scenes."""
+    views: Annotated[int, Range(1, 16)] = 1
+    """Registered views of each scene: view 0 as the scene's camera, the others turned about the
+    truss (+30, -30, +60 ... degrees) within the reach of a wrist camera on the Z1."""
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -348,7 +375,10 @@ def synthesize_folder(
     def process(sample: Sample) -> list[str]:
         k_seed = scene_seed(config.seed, int(sample.id))
         scene, ideal, frame = make_scene(sample.id, k_seed, scene_config, config.shapes, sensor, template)
-        return write_synth_scene(root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor)
+        views = render_views(sample.id, scene, config.views, k_seed, sensor)
+        return write_synth_scene(
+            root, sample.id, k_seed, split_of[sample.id], scene, ideal, frame, dataset, sensor, views
+        )
 
     outcomes = run_batch(samples, process, output, on_outcome)
     write_camera(root / "frames" / CAMERA_FILE, camera)  # after the batch: entering it needs OUT as it was
@@ -379,6 +409,25 @@ def write_summary(root: Path, frames: list[str], settings: dict) -> SynthDataset
     counts["pairs"] = sum(len(p) for p in pairs.values())
     counts |= {f"pairs_{s}": len(p) for s, p in pairs.items()}
     write_coco(root / COCO_FILE, CocoDocument(images, annotations, COCO_CATEGORIES))
+    write_frames_index(root / "frames" / FRAMES_INDEX, _frames_index(root, frames))
     dataset = SynthDataset(counts, pairs, settings)
     write_synth_dataset(root / DATASET_FILE, dataset)
     return dataset
+
+
+def _frames_index(root: Path, frames: list[str]) -> FramesIndex:
+    """The frames folder's index: every view's frame with its ``camera_to_base`` and its scene."""
+    records = []
+    for frame_id in frames:
+        truth = read_scene_truth(root / "truth" / f"{frame_id}.json")
+        views = truth.get("views") or [{"frame": frame_id, "camera_to_base": truth.get("camera_to_base")}]
+        for view in views:
+            pose = view["camera_to_base"]
+            records.append(FrameRecord(view["frame"], camera_to_base=None if pose is None else _matrix(pose),
+                                       scene=frame_id))  # fmt: skip
+    camera = read_camera(root / "frames" / CAMERA_FILE)
+    return FramesIndex("synth", str(root), "synth scenes: simulated D435i views", camera, tuple(records))
+
+
+def _matrix(rows: list) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(v) for v in row) for row in rows)
