@@ -131,6 +131,8 @@ class Segmentation:
     instances: list[Instance]
     dropped: list[Dropped]
     scene_cloud: Cloud = field(default_factory=lambda: Cloud(np.empty((0, 3))))
+    denoised: DenoisedFrame | None = None
+    """The denoised frame the clouds were made of (set by :func:`perceive`): what the camera measured."""
 
 
 def remove_outliers(points: np.ndarray, config: SegmentConfig = SegmentConfig()) -> np.ndarray:
@@ -306,7 +308,7 @@ def perceive(frame: Frame, detections: list[Instance], config: SegmentConfig = S
     within = np.zeros(len(pixels), bool)
     for centroid in centroids:  # a few berries: one pass each beats building a tree
         within |= np.sum((points - centroid) ** 2, axis=1) <= config.scene_crop_m**2
-    return replace(result, scene_cloud=denoised.cloud(pixels[within]))
+    return replace(result, scene_cloud=denoised.cloud(pixels[within]), denoised=denoised)
 
 
 def _near_pixels(scene: DenoisedFrame, centroids: list[np.ndarray], radius_m: float) -> np.ndarray:

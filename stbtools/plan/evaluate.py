@@ -39,6 +39,7 @@ from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
 from stbtools.complete import CompleteConfig, Completer, complete_with_sigma, make_completer
 from stbtools.config import Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
+from stbtools.geometry import transform_points
 from stbtools.io.clouds import read_cloud, write_npz
 from stbtools.io.documents import (
     PLAN_FILE,
@@ -62,6 +63,7 @@ from stbtools.io.scene import Berry, Scene
 from stbtools.plan.judge import JUDGED_CAUSES, JudgeConfig, judge_plan
 from stbtools.plan.planner import PlanConfig, PlanResult, choose_target, make_robot, plan_scene
 from stbtools.plan.reach import ReachConfig, reachable
+from stbtools.plan.unknown import UnknownConfig, unknown_obstacle, unknown_region, unknown_voxels
 from stbtools.plan.world import Capture, SceneSource, World, find_scenes, load_world, sense
 from stbtools.segment import SegmentConfig
 from stbtools.stage import StageRun
@@ -106,6 +108,10 @@ class EvaluateConfig:
     plan: PlanConfig = PlanConfig()
     """The planner: the [plan] table of ``stbtools run``'s config, the same in every condition
     (but where its grasp centres)."""
+    views: Annotated[int, Range(0, 16)] = 0
+    """Views of each scene perceived and fused (the first this many its truth file lists); 0: all."""
+    unknown: UnknownConfig = UnknownConfig()
+    """Space no view saw near the berries: an obstacle or free (every condition but oracle)."""
 
     @property
     def condition_names(self) -> tuple[str, ...]:
@@ -199,7 +205,13 @@ def evaluate_scene(
     ``<scene>/<condition>/<target>/plan.json`` and ``obstacles.npz``, relative to ``out``; none
     when ``out`` is None)."""
     world = load_world(source, config.oracle_points)
-    capture = sense(source, world, config.segment, config.sensed)
+    capture = sense(source, world, config.segment, config.sensed, config.views)
+    unseen = None
+    if config.unknown.obstacle(len(capture.views)) and capture.views:
+        clouds = [
+            transform_points(world.camera_to_base, c) for c in [*capture.visible.values(), *capture.undetected.values()]
+        ]
+        unseen = unknown_voxels(capture.views, *unknown_region(clouds, config.unknown), config.unknown)
     targets = sorted(i for i in capture.visible if world.labels[i] == "ripe")
     reach = {t: reachable(world, t, config.plan, config.reach) for t in targets}
     record = SceneEvaluation(
@@ -226,7 +238,11 @@ def evaluate_scene(
         record.first_pick[condition] = None if first is None else scene.berries[first].id
         attempts = []
         for target_id in targets:
-            plan = plan_scene(scene, plan_config, robot, target_id, world.supports)
+            unknown = None
+            if unseen is not None and condition != "oracle":
+                target = robot.to_base(next(b.points for b in scene.berries if b.id == target_id))
+                unknown = unknown_obstacle(unseen, target, config.unknown)
+            plan = plan_scene(scene, plan_config, robot, target_id, world.supports, unknown)
             doc = replace(plan.document(robot), scene=source.name, condition=condition)
             verdict = judge_plan(doc, world, config.judge) if plan.trajectory is not None else None
             doc = replace(doc, verdict=verdict)

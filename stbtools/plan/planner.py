@@ -333,10 +333,13 @@ def plan_scene(
     robot: Z1 | None = None,
     target_id: int | None = None,
     supports: tuple[Support, ...] = (BASE_PLANE,),
+    unknown: OccupancyMap | None = None,
 ) -> PlanResult:
     """Plan a grasp of the scene's nearest ripe berry (or of berry ``target_id``), keeping out of
-    ``supports`` (base-frame half-spaces; the arm's base plane is always one); see the module
-    docstring for the steps. ``robot`` defaults to :func:`make_robot` of the scene."""
+    ``supports`` (base-frame half-spaces; the arm's base plane is always one) and of ``unknown``,
+    space no camera saw (:mod:`stbtools.plan.unknown`; None: unknown space is free), on the way
+    and while closing; see the module docstring for the steps. ``robot`` defaults to
+    :func:`make_robot` of the scene."""
     robot = robot or make_robot(scene, config)
     supports = (BASE_PLANE, *(s for s in supports if s != BASE_PLANE))
     timings: dict[str, float] = {}
@@ -362,6 +365,9 @@ def plan_scene(
                  np.eye(4), support=True)
         for s in supports
     ]  # fmt: skip
+    unseen = None if unknown is None else unknown.octree()
+    if unseen is not None:
+        fences.append(Obstacle("unknown space", unseen, np.eye(4)))
     checks = [0, 0.0]
     lap("occupancy")
 

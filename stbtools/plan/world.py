@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from stbtools.errors import InputError
+from stbtools.fuse import fuse_by_id, fuse_points
 from stbtools.geometry import transform_points
 from stbtools.io.frames import CAMERA_FILE, read_camera, read_frame
 from stbtools.io.masks import open_masks
@@ -84,15 +85,28 @@ class World:
 
 
 @dataclass(frozen=True, eq=False)
+class SensedView:
+    """One view's measured depth: the denoised frame's ``depth_m`` (h, w) metres (0: none), its
+    camera and its (4, 4) ``camera_to_base``."""
+
+    depth_m: np.ndarray
+    camera: Camera
+    camera_to_base: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
 class Capture:
-    """One sensed view: ``visible`` (n, 3) points of each detected berry by id, ``rest`` (m, 3)
-    the other points near the berries (leaves, stems, calyces), and ``undetected`` the points under
-    each berry mask that is no detection (too few pixels, or too few points with depth: a berry
-    seen but not measured), by id; camera frame, metres."""
+    """What the views sensed, fused in view 0's camera frame (metres): ``visible`` (n, 3) points of
+    each detected berry by id, ``rest`` (m, 3) the other points near the berries (leaves, stems,
+    calyces), and ``undetected`` the points under each berry mask that no view detected (too few
+    pixels, or too few points with depth: a berry seen but not measured), by id; ``seen_in`` the
+    views (indices) each detected berry was detected in, ``views`` each view's measured depth."""
 
     visible: dict[int, np.ndarray]
     rest: np.ndarray
     undetected: dict[int, np.ndarray] = field(default_factory=dict)
+    seen_in: dict[int, tuple[int, ...]] = field(default_factory=dict)
+    views: tuple[SensedView, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -127,6 +141,8 @@ def find_scenes(src: Path) -> list[SceneSource]:
                     frames / "depth" / f"{name}.png",
                     frames / "masks" / f"{name}.png",
                     frames / "masks" / f"{name}.json",
+                    # The scene's further views (synth scenes --views), read as the truth lists them.
+                    *sorted(p for kind in ("depth", "masks") for p in (frames / kind).glob(f"{name}_v*.*")),
                 ),
             )
             for name in names
@@ -145,11 +161,15 @@ def load_world(source: SceneSource, oracle_points: int = 3000) -> World:
     return _synth_world(source, oracle_points) if source.kind == "synth" else _cluster_world(source, oracle_points)
 
 
-def sense(source: SceneSource, world: World, config: SegmentConfig = SegmentConfig(), sensed: bool = True) -> Capture:
-    """What the camera saw of a scene, perceived as ``stbtools segment`` and ``run`` perceive a
+def sense(
+    source: SceneSource, world: World, config: SegmentConfig = SegmentConfig(), sensed: bool = True, views: int = 0
+) -> Capture:
+    """What the cameras saw of a scene, perceived as ``stbtools segment`` and ``run`` perceive a
     frame (:func:`~stbtools.segment.perceive` with ``config``): the frames folder's depth image
-    and instance masks, or for clusters the D435i's view and the true masks; a berry whose cloud
-    survives the filters is detected, one that does not keeps the points under its mask. Without
+    and instance masks of every view the truth file lists (up to ``views``; 0: all of them), or for
+    clusters the D435i's view and the true masks; a berry whose cloud survives the filters in a view
+    is detected there, one that no view detects keeps the points under its masks. Several views are
+    fused by berry id (:func:`~stbtools.fuse.fuse_by_id`) in view 0's camera frame. Without
     ``sensed`` (clusters only), the exact surface of every berry seen in at least
     ``config.min_mask_pixels`` pixels, and no scene cloud."""
     if source.kind == "clusters":
@@ -157,22 +177,41 @@ def sense(source: SceneSource, world: World, config: SegmentConfig = SegmentConf
         if not sensed:
             return Capture(visible_points(truth, config.min_mask_pixels), np.empty((0, 3)))
         frame, detections = sensed_view(truth)
+        poses = [(frame, detections, world.camera_to_base)]
     elif not sensed:
         raise InputError("synth scenes are evaluated on their sensed frames only (the exact surface is not kept)")
     else:
         frames = source.files[3].parent
-        frame = read_frame(frames, source.name, read_camera(source.files[3]))
-        if (frame.camera.width, frame.camera.height) != (world.camera.width, world.camera.height):
+        camera = read_camera(source.files[3])
+        if (camera.width, camera.height) != (world.camera.width, world.camera.height):
             raise InputError("the frame's camera differs from the truth file's", source.files[3])
-        detections = open_masks(frames / "masks").read(source.name, f"{source.name}.png", frame.depth.shape)
-        strangers = sorted(d.id for d in detections if d.id not in world.labels)
-        if strangers:
-            raise InputError(f"masks of berries the truth file does not list: {strangers}", source.files[5])
-    perceived = perceive(frame, detections, config)
+        listed = read_synth_truth(source.files[0]).views or ((source.name, world.camera_to_base),)
+        poses = []
+        for frame_id, camera_to_base in listed[: views or None]:
+            frame = read_frame(frames, frame_id, camera)
+            detections = open_masks(frames / "masks").read(frame_id, f"{frame_id}.png", frame.depth.shape)
+            strangers = sorted(d.id for d in detections if d.id not in world.labels)
+            if strangers:
+                raise InputError(f"masks of berries the truth file does not list: {strangers}",
+                                 frames / "masks" / f"{frame_id}.png")  # fmt: skip
+            poses.append((frame, detections, camera_to_base))
+    perceived = [perceive(frame, detections, config) for frame, detections, _ in poses]
+    base_to_camera = np.linalg.inv(world.camera_to_base)
+    to_view0 = [np.eye(4)] + [base_to_camera @ pose for _, _, pose in poses[1:]]  # view 0's points as they are
+    visible, seen_in = fuse_by_id([{b.id: kept_cloud(b).points for b in p.instances} for p in perceived], to_view0)
+    dropped = [{d.id: d.cloud.points for d in p.dropped if d.cloud is not None and d.id not in visible}
+               for p in perceived]  # fmt: skip
+    sensed_views = tuple(
+        SensedView(p.denoised.depth_m, p.denoised.camera, pose)
+        for p, (_, _, pose) in zip(perceived, poses)
+        if p.denoised is not None
+    )
     return Capture(
-        {b.id: kept_cloud(b).points for b in perceived.instances},
-        perceived.scene_cloud.points,
-        {d.id: d.cloud.points for d in perceived.dropped if d.cloud is not None},
+        visible,
+        fuse_points([p.scene_cloud.points for p in perceived], to_view0),
+        fuse_by_id(dropped, to_view0)[0],
+        seen_in,
+        sensed_views,
     )
 
 

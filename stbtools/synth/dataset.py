@@ -256,16 +256,7 @@ def write_synth_scene(
             "world_from_camera": scene.world_from_camera.tolist(),
             **mount_record(scene),
             "berries": records,
-            **(
-                {
-                    "views": [
-                        {"frame": f.id, "camera_to_base": v.camera_to_base.tolist()}
-                        for v, _, f in [(scene, ideal, frame), *views]
-                    ]
-                }  # fmt: skip
-                if views and scene.camera_to_base is not None
-                else {}
-            ),
+            **({"views": _view_records([(scene, frame), *((v, f) for v, _, f in views)])} if views else {}),
         },
     )
     return written + [
@@ -274,6 +265,12 @@ def write_synth_scene(
         f"scenes/{frame_id}.usda",
         f"truth/{frame_id}.json",
     ]
+
+
+def _view_records(views: list[tuple[SynthScene, Frame]]) -> list[dict]:
+    """The truth file's ``views``: each view's frame id and ``camera_to_base``, view 0 first."""
+    return [{"frame": f.id, "camera_to_base": v.camera_to_base.tolist()} for v, f in views
+            if v.camera_to_base is not None]  # fmt: skip
 
 
 def _write_view(root: Path, scene: SynthScene, ideal: Render, frame: Frame) -> list[str]:
@@ -426,7 +423,8 @@ def _frames_index(root: Path, frames: list[str]) -> FramesIndex:
             records.append(FrameRecord(view["frame"], camera_to_base=None if pose is None else _matrix(pose),
                                        scene=frame_id))  # fmt: skip
     camera = read_camera(root / "frames" / CAMERA_FILE)
-    return FramesIndex("synth", str(root), "synth scenes: simulated D435i views", camera, tuple(records))
+    # No path in it: the same seed gives the same bytes wherever the dataset is written.
+    return FramesIndex("synth", "synth scenes", "simulated D435i views of synthetic scenes", camera, tuple(records))
 
 
 def _matrix(rows: list) -> tuple[tuple[float, ...], ...]:
