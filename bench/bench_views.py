@@ -48,7 +48,7 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|")
     for name, (views, mode) in SETTINGS.items():
-        config = EvaluateConfig(conditions="completed", views=views, unknown=UnknownConfig(mode=mode))
+        config = EvaluateConfig(conditions="completed", views=views, unknown=UnknownConfig(unknown=mode))
         run = evaluate_folder(data, args.out / name.replace(" ", "-").replace(",", ""), config, overwrite=True)
         row = run.summary.conditions["completed"]
         unseen = 0

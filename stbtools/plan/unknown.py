@@ -28,7 +28,7 @@ from stbtools.plan.world import SensedView
 class UnknownConfig:
     """Unknown space in the plan (see the module docstring)."""
 
-    mode: Literal["auto", "obstacle", "free"] = "free"
+    unknown: Literal["auto", "obstacle", "free"] = "free"
     """obstacle: unknown voxels near the berries are obstacles; free: they are free space (the
     published planner); auto: obstacle when the scene has several views, else free. Free by
     default: as an obstacle, the unknown space behind the target (its own shadow, beyond
@@ -50,7 +50,7 @@ class UnknownConfig:
 
     def obstacle(self, views: int) -> bool:
         """Is unknown space an obstacle for a scene of ``views`` views?"""
-        return self.mode == "obstacle" or (self.mode == "auto" and views > 1)
+        return self.unknown == "obstacle" or (self.unknown == "auto" and views > 1)
 
 
 def unknown_voxels(
