@@ -48,7 +48,7 @@ from typing import Annotated
 from stbtools import __version__
 from stbtools.config import Range, check_config
 from stbtools.errors import BatchIncompleteError, ConfigError, InputError, OutputConflictError, StbError
-from stbtools.io.atomic import TEMP_PREFIX, check_no_link, owned_tree, write_bytes
+from stbtools.io.atomic import JOURNAL, TEMP_PREFIX, check_no_link, journal_files, owned_tree, write_bytes
 from stbtools.io.batchlog import LOG, BatchLog, LogRecord, append_batch_log, read_batch_log
 from stbtools.io.manifest import MANIFEST, Manifest, Run, read_manifest, write_manifest
 from stbtools.io.paths import holds, leaves_folder, name_problem, same_file
@@ -265,8 +265,10 @@ class OutputFolder:
     def _take_log(self, log: BatchLog) -> None:
         self.records: dict[str, LogRecord] = log.latest()
         """The last log record of each sample (empty once ``overwrite`` has cleared the folder)."""
-        self.written = log.written()
-        """Every file a log line lists: what stbtools wrote here."""
+        self.logged = log.written()
+        """Every file a log line lists."""
+        self.written = self.logged | journal_files(self.root)
+        """What stbtools wrote here: the files the log or the journal lists."""
         self._torn = log.torn
 
     def __getstate__(self) -> dict:
@@ -297,6 +299,8 @@ class OutputFolder:
                 self._restore()
             elif self._begun:
                 self._write_manifest(self._manifest().ended(_now()))
+                if journal_files(self.root) <= self.logged:  # the log says it all: no killed sample left files
+                    (self.root / JOURNAL).unlink(missing_ok=True)
         finally:
             self._release()
 
@@ -362,7 +366,7 @@ class OutputFolder:
     def _clear(self) -> None:
         """Delete what an earlier run of this stage wrote here (see the class docstring), after
         checking that every one of them can go."""
-        written = sorted(self.written | set(self.summaries) | {LOG})
+        written = sorted(self.written | set(self.summaries) | {LOG, JOURNAL})
         doomed = []
         for name in written:
             if leaves_folder(name):
@@ -445,6 +449,7 @@ class OutputFolder:
         )
         self.records[result.sample] = entry
         self.written.update(entry.outputs)
+        self.logged.update(entry.outputs)
         append_batch_log(self.root / LOG, entry)
         self._recorded += 1
 

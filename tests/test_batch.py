@@ -20,6 +20,7 @@ import stbtools.batch
 from stbtools.batch import ExecutionConfig, OutputFolder, Sample, chunk_size, execution, note_timing, run_batch
 from stbtools.denoise import denoise_folder
 from stbtools.errors import BatchIncompleteError, ConfigError
+from stbtools.io.atomic import JOURNAL, write_bytes
 from stbtools.io.batchlog import LOG, LogRecord, append_batch_log, read_batch_log
 from stbtools.io.manifest import MANIFEST, Manifest, Run, read_manifest, write_manifest
 from stbtools.synth.ellipsoid_scenes import write_frames
@@ -90,6 +91,30 @@ def test_torn_log_line_and_truncated_output_are_redone(tmp_path):
     assert [o.status for o in outcomes] == ["skipped", "done", "skipped", "done"]
     assert (again.root / "1.txt").read_text() == "1"
     assert all(json.loads(line) for line in log.read_text().splitlines())
+
+
+def _written(out: Path):
+    def process(sample: Sample) -> list[str]:
+        write_bytes(out / f"{sample.id}.txt", sample.id.encode())
+        return [f"{sample.id}.txt"]
+
+    return process
+
+
+def test_a_file_that_landed_before_its_sample_was_logged_is_still_stbtools_own(tmp_path):
+    """The journal: a write that landed in a run killed before the log recorded its sample (a worker
+    killed mid-sample) is known as stbtools' own, so the rerun replaces it; a user's file is not."""
+    out = tmp_path / "out"
+    with OutputFolder(out, "write", {}) as folder:
+        folder.begin()
+        with folder.owned():
+            write_bytes(out / "a.txt", b"from a killed sample")  # landed; no log line follows
+    assert (out / JOURNAL).read_text() == "a.txt\n"
+    (out / "b.txt").write_bytes(b"the user's")
+    outcomes = run_batch([Sample("a", ()), Sample("b", ())], _written(out), OutputFolder(out, "write", {}))
+    assert [o.status for o in outcomes] == ["done", "failed"] and "no stbtools run wrote it" in outcomes[1].message
+    assert (out / "a.txt").read_bytes() == b"a" and (out / "b.txt").read_bytes() == b"the user's"
+    assert not (out / JOURNAL).exists()  # the log lists a.txt now: the journal is done with
 
 
 KILLED_RUN = """

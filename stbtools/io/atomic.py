@@ -9,7 +9,9 @@ costs more than writing a synthetic scene, so it is not done. Temporary names st
 
 Inside :func:`owned_tree` (a batch runs its samples there) a write into the output folder is
 refused when it would pass through a link, replace a link, or replace a file that no stbtools
-run wrote there: the folder is a tree stbtools owns, and nothing outside it is written.
+run wrote there: the folder is a tree stbtools owns, and nothing outside it is written. Each such
+write is noted in the folder's :data:`JOURNAL` before it lands, so that a file whose sample was
+killed before the batch log recorded it is still known as stbtools' own.
 """
 
 from __future__ import annotations
@@ -27,6 +29,18 @@ from typing import IO, Any
 from stbtools.errors import InputError, OutputConflictError
 
 TEMP_PREFIX = ".stbtools-tmp."
+JOURNAL = ".stbtools-written"  # one relative path a line, appended before each write lands
+
+
+def journal_files(root: str | Path) -> set[str]:
+    """The files the journal of the output folder ``root`` lists (none when it has no journal)."""
+    path = Path(root) / JOURNAL
+    if not path.is_file() or path.is_symlink():
+        return set()
+    try:
+        return {line for line in path.read_text(errors="replace").splitlines() if line}
+    except OSError:
+        return set()
 
 
 class _Tree:
@@ -109,6 +123,10 @@ def atomic_write(path: str | Path, mode: str = "wb", suffix: str = ".tmp") -> It
         with open(tmp, mode) as handle:  # by name, so that handle.name is the temporary path
             yield handle
         os.chmod(tmp, 0o644)  # mkstemp makes files private; outputs are for everyone to read
+        if tree is not None and relative is not None and relative not in tree.files:
+            # Before the rename: a run killed after it still knows the file as its own.
+            with open(tree.root / JOURNAL, "a") as journal:  # one short O_APPEND write: never torn
+                journal.write(relative + "\n")
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
