@@ -45,7 +45,15 @@ from typing import Annotated
 from stbtools import __version__
 from stbtools.config import Range, check_config
 from stbtools.errors import ConfigError, InputError, OutputConflictError, StbError
-from stbtools.io.atomic import TEMP_PREFIX, check_no_link, owned_tree, write_bytes
+from stbtools.io.atomic import (
+    MAX_JSON_BYTES,
+    TEMP_PREFIX,
+    check_no_link,
+    open_regular,
+    owned_tree,
+    read_regular_file,
+    write_bytes,
+)
 from stbtools.io.batchlog import LOG, BatchLog, LogRecord, append_batch_log, read_batch_log
 from stbtools.io.manifest import MANIFEST, Manifest, Run, read_manifest, write_manifest
 from stbtools.io.paths import holds, leaves_folder, name_problem, same_file
@@ -60,13 +68,11 @@ _INPUTS_HASH = b"stbtools inputs: name and sha256 of each file\0"
 
 def _file_digest(path: Path) -> bytes:
     """The sha256 of one input's bytes; :class:`InputError` when it is missing or unreadable."""
-    try:
-        if not path.is_file():  # a FIFO or a device would block or never end
-            raise InputError("no such file" if not path.exists() else "not a regular file", path)
-        with open(path, "rb") as handle:
+    with open_regular(path) as handle:
+        try:
             return hashlib.file_digest(handle, "sha256").digest()
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+        except OSError as exc:
+            raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
 
 
 def hash_inputs(paths: Iterable[Path], digests: dict[Path, bytes] | None = None, key: str = "") -> str:
@@ -90,7 +96,7 @@ def hash_inputs(paths: Iterable[Path], digests: dict[Path, bytes] | None = None,
 
 def hash_bytes(path: Path) -> str:
     """sha256 of one file's bytes."""
-    with open(path, "rb") as handle:
+    with open_regular(path) as handle:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
@@ -271,7 +277,7 @@ class OutputFolder:
             try:
                 self._inspect()  # again, under the lock: another process may have written meanwhile
                 manifest_path = self.root / MANIFEST
-                self._before = manifest_path.read_bytes() if self.manifest is not None else None
+                self._before = read_regular_file(manifest_path, MAX_JSON_BYTES) if self.manifest is not None else None
             except BaseException:
                 self._release()
                 raise

@@ -29,7 +29,7 @@ from stbtools.complete import CompleteConfig
 from stbtools.complete.run import complete_folder
 from stbtools.config import from_mapping, to_toml
 from stbtools.errors import ConfigError, InputError
-from stbtools.io.atomic import read_json, write_bytes
+from stbtools.io.atomic import read_json, read_regular_file, write_bytes
 from stbtools.io.documents import SUMMARY_FILE, Failure, RunRow, RunSummary, write_run_summary
 from stbtools.io.masks import open_masks, parse_class_map
 from stbtools.io.scene import SCENE_FILE, read_scene
@@ -40,6 +40,7 @@ from stbtools.segment import SegmentConfig, segment_folder
 from stbtools.stage import StageRun
 
 CONFIG_FILE = "config.toml"
+MAX_CONFIG_BYTES = 1 << 20  # a config of every stage is a few KiB
 
 
 @dataclass(frozen=True)
@@ -61,13 +62,13 @@ def read_config(path: str | Path | None) -> PipelineConfig:
         return PipelineConfig()
     path = Path(path)
     try:
-        doc = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise InputError("no such config file", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the config file: {exc}", path) from None
+        doc = tomllib.loads(read_regular_file(path, MAX_CONFIG_BYTES).decode("utf-8"))
+    except UnicodeDecodeError:
+        raise InputError("the config file is not UTF-8 text", path) from None
     except (tomllib.TOMLDecodeError, RecursionError) as exc:
         raise ConfigError(f"not valid TOML: {exc}", path) from None
+    except ValueError as exc:  # an integer of more digits than Python converts
+        raise ConfigError(f"not valid TOML: {' '.join(str(exc).split())[:200]}", path) from None
     return from_mapping(PipelineConfig, doc, path)
 
 
@@ -103,7 +104,11 @@ def run_folder(
     if config.complete.method == "learned":
         require("torch", "learn")
     text = config_toml(config)
-    if (out / CONFIG_FILE).exists() and not overwrite and (out / CONFIG_FILE).read_text() != text:
+    if (
+        (out / CONFIG_FILE).exists()
+        and not overwrite
+        and read_regular_file(out / CONFIG_FILE, MAX_CONFIG_BYTES) != text.encode()
+    ):
         raise ConfigError("holds a run made with another config; use --overwrite or another folder", out)
     write_bytes(out / CONFIG_FILE, text.encode())
     outcomes = segment_folder(src, out / "segmented", config.segment, overwrite=overwrite, on_outcome=on_outcome)

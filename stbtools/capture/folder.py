@@ -12,7 +12,6 @@ Intrinsics: ``--intrinsics`` or, in the folder, ``camera.json`` (the frames-fold
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 
 from stbtools.capture import CaptureConfig, CapturedFrame, Item, Source
 from stbtools.errors import InputError
+from stbtools.io.atomic import read_json, read_regular_file
 from stbtools.io.frames import read_camera, read_depth
 from stbtools.io.images import read_image
 from stbtools.types import Camera
@@ -122,6 +122,9 @@ def find_intrinsics(folder: Path, option: str) -> Path:
     return found
 
 
+MAX_INTRINSICS_BYTES = 1 << 20  # a K matrix or a camera_info YAML is under a KiB
+
+
 def read_intrinsics(path: Path, image_size: Callable[[], tuple[int, int]]) -> tuple[Camera, str]:
     """A camera from a camera.json, a ROS camera_info YAML or a 3x3 K text file.
 
@@ -132,14 +135,14 @@ def read_intrinsics(path: Path, image_size: Callable[[], tuple[int, int]]) -> tu
     default_note = f"depth scale not stated: {DEFAULT_DEPTH_SCALE:g} units/m (1 mm) assumed; set --depth-scale"
     if path.suffix.lower() == ".json":
         camera = read_camera(path)
-        stated = "depth_scale" in json.loads(path.read_text())
+        stated = "depth_scale" in read_json(path)
         return camera, "" if stated else default_note
     if path.suffix.lower() in (".yaml", ".yml"):
         return _read_camera_info_yaml(path), default_note
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path) from None
+        text = read_regular_file(path, MAX_INTRINSICS_BYTES).decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path) from None
     # Any separators: "fx 0 cx / 0 fy cy / 0 0 1", commas, or a printed numpy array with brackets.
     values = np.array([float(v) for v in _NUMBER.findall(text)])
     if values.size != 9:
@@ -156,9 +159,9 @@ def read_intrinsics(path: Path, image_size: Callable[[], tuple[int, int]]) -> tu
 def _read_camera_info_yaml(path: Path) -> Camera:
     """ROS camera_calibration YAML: image_width, image_height, camera_matrix, distortion_*."""
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path) from None
+        text = read_regular_file(path, MAX_INTRINSICS_BYTES).decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path) from None
     # OpenCV parses YAML with its directive line; ROS files have none. PyYAML is not a dependency.
     try:
         storage = cv2.FileStorage(

@@ -13,7 +13,6 @@ is its inverse turned to OpenCV axes (x right, y down, z forward), translation i
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 
 from stbtools.capture import CaptureConfig, CapturedFrame, Item, Source
 from stbtools.errors import InputError
+from stbtools.io.atomic import read_json
 from stbtools.io.clouds import read_npy
 from stbtools.io.frames import check_camera, check_float_depth
 from stbtools.io.images import read_image
@@ -109,14 +109,12 @@ def read_camera_params(path: Path) -> tuple[Camera, np.ndarray, float]:
     """The camera, the camera-to-world pose (4, 4, OpenCV axes, metres) and metres per scene unit
     from a BasicWriter ``camera_params_<n>.json``."""
     try:
-        params = json.loads(path.read_text())
+        params = read_json(path)
         width, height = (int(v) for v in params["renderProductResolution"])
         projection = np.asarray(params["cameraProjection"], dtype=np.float64).reshape(4, 4)
         view = np.asarray(params["cameraViewTransform"], dtype=np.float64).reshape(4, 4)
         metres_per_unit = float(params.get("metersPerSceneUnit", 1.0))
-    except FileNotFoundError:
-        raise InputError("missing camera_params file", path) from None
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise InputError(f"malformed camera_params ({type(exc).__name__}: {exc})", path) from None
     model = str(params.get("cameraModel", "pinhole")).lower()
     if model not in ("pinhole", "") or abs(projection[2, 3] + 1) > 1e-9:

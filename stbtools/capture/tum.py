@@ -30,6 +30,7 @@ from stbtools.capture import (
 )
 from stbtools.capture.folder import read_intrinsics
 from stbtools.errors import InputError
+from stbtools.io.atomic import read_regular_file
 from stbtools.io.frames import read_depth
 from stbtools.io.images import read_image
 from stbtools.io.paths import referenced
@@ -64,7 +65,7 @@ def read_list(path: Path, columns: int) -> tuple[np.ndarray, list[list[str]]]:
         raise InputError("missing TUM list file", path)
     stamps, rows = [], []
     # Only the stamps and file names must be text; a comment in another encoding is no fault.
-    for number, line in enumerate(path.read_bytes().decode("utf-8", errors="replace").splitlines(), start=1):
+    for number, line in enumerate(read_regular_file(path).decode("utf-8", errors="replace").splitlines(), start=1):
         words = line.split()
         if not words or words[0].startswith("#"):
             continue

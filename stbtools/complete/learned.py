@@ -22,12 +22,13 @@ from stbtools.config import Range, check_config
 from stbtools.data import shipped_weights
 from stbtools.errors import InputError
 from stbtools.geometry import check_berry_cloud
-from stbtools.io.atomic import atomic_write
+from stbtools.io.atomic import atomic_write, open_regular
 from stbtools.optional import require
 
 WEIGHTS_FORMAT = "stbtools-posenet"
 WEIGHTS_VERSION = 1
 DEFAULT_WEIGHTS = shipped_weights()
+MAX_WEIGHTS_BYTES = 1 << 30  # the shipped network is a few MiB; the widest trained one under 100
 # Partials are centred on their centroid and divided by this, so that coordinates are about unit.
 UNIT_M = 0.02
 
@@ -139,9 +140,10 @@ def load_weights(path: str | Path = DEFAULT_WEIGHTS):
     torch.set_num_threads(torch_threads())  # one per worker unless told otherwise: see ExecutionConfig
     path = Path(path)
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise InputError("no such weights file", path) from None
+        with open_regular(path, MAX_WEIGHTS_BYTES) as handle:
+            blob = torch.load(handle, map_location="cpu", weights_only=True)
+    except InputError:
+        raise
     except Exception as exc:  # noqa: BLE001 - torch raises many types for a damaged file
         raise InputError(f"not a readable weights file ({type(exc).__name__})", path) from None
     if not isinstance(blob, dict) or blob.get("format") != WEIGHTS_FORMAT:
@@ -162,7 +164,8 @@ def load_weights(path: str | Path = DEFAULT_WEIGHTS):
 
 def weights_digest(path: Path = DEFAULT_WEIGHTS) -> str:
     """sha256 of a weights file (recorded in every completion's manifest)."""
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    with open_regular(path, MAX_WEIGHTS_BYTES) as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
 class Learned:

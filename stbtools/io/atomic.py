@@ -15,6 +15,7 @@ run wrote there: the folder is a tree stbtools owns, and nothing outside it is w
 from __future__ import annotations
 
 import contextvars
+import io
 import json
 import os
 import stat
@@ -128,18 +129,51 @@ def write_json(path: str | Path, obj: Any) -> None:
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
-def read_regular_file(path: str | Path) -> bytes:
-    """The bytes of ``path``, which must be a regular file: reading a FIFO or a device would block
-    or never end, so those are refused from ``stat`` alone."""
+# Larger is no input of this project's (a cloud of a hundred million points is 1.2 GiB of float32).
+MAX_FILE_BYTES = 4 << 30
+
+
+@contextmanager
+def open_regular(path: str | Path, limit: int = MAX_FILE_BYTES) -> Iterator[io.BufferedReader]:
+    """``path`` opened for binary reading, which every input goes through: it must be a regular
+    file (a FIFO or a device would block or never end; it is opened without blocking and judged by
+    ``fstat`` of what was opened, so a swap after a check cannot slip one in) of at most ``limit``
+    bytes; :class:`InputError` naming it otherwise, and when it is missing or cannot be opened."""
     path = Path(path)
     try:
-        if not stat.S_ISREG(path.stat().st_mode):
-            raise InputError("not a regular file (a folder, FIFO or device)", path)
-        return path.read_bytes()
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except FileNotFoundError:
         raise InputError("no such file", path) from None
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise InputError("not a regular file (a folder, FIFO or device)", path)
+        if info.st_size > limit:
+            raise InputError(f"a file of {info.st_size} bytes is larger than any this reads (at most {limit})", path)
+        os.set_blocking(fd, True)
+        handle = os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+    with handle:
+        yield handle
+
+
+def read_regular_file(path: str | Path, limit: int = MAX_FILE_BYTES) -> bytes:
+    """The bytes of ``path``, opened by :func:`open_regular` (a regular file of at most ``limit``
+    bytes); :class:`InputError` naming it otherwise or when it cannot be read."""
+    path = Path(path)
+    with open_regular(path, limit) as handle:
+        try:
+            data = handle.read(os.fstat(handle.fileno()).st_size)  # read(n) allocates n bytes up front
+            grown = handle.read(1)
+        except OSError as exc:
+            raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+    if grown:
+        raise InputError("grew while it was read (another program is writing it?)", path)
+    return data
 
 
 # Larger JSON is no file of this project's (a scene, a manifest, a COCO file of a few thousand frames).
@@ -156,9 +190,7 @@ def read_json(path: str | Path) -> Any:
     not UTF-8, malformed or too deeply nested JSON, and NaN or Infinity (not JSON numbers)."""
     path = Path(path)
     try:
-        if path.is_file() and path.stat().st_size > MAX_JSON_BYTES:
-            raise InputError(f"a JSON file of {path.stat().st_size} bytes is larger than any this reads", path)
-        return json.loads(read_regular_file(path).decode("utf-8"), parse_constant=_refuse_constant)
+        return json.loads(read_regular_file(path, MAX_JSON_BYTES).decode("utf-8"), parse_constant=_refuse_constant)
     except UnicodeDecodeError:
         raise InputError("not UTF-8 text", path) from None
     except json.JSONDecodeError as exc:

@@ -48,7 +48,7 @@ from typing import TypeGuard
 import numpy as np
 
 from stbtools.errors import InputError
-from stbtools.io.atomic import write_json
+from stbtools.io.atomic import MAX_JSON_BYTES, open_regular, read_regular_file, write_json
 from stbtools.io.images import read_image, write_png
 from stbtools.types import RIPENESS, Instance, Ripeness
 
@@ -536,9 +536,7 @@ def _list_dir(folder: Path) -> list[Path]:
 
 def _read_text(path: Path) -> str:
     try:
-        return path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise InputError(f"cannot read the file: {err.strerror}", path) from None
+        return read_regular_file(path, MAX_JSON_BYTES).decode("utf-8")
     except UnicodeDecodeError:
         raise InputError("the file is not UTF-8 text", path) from None
 
@@ -564,7 +562,7 @@ def _read_mask_png(path: Path, shape: tuple[int, int]) -> np.ndarray:
     uint16). The header's size is checked before decoding, so that a PNG declaring a huge image
     is refused without allocating it."""
     try:
-        with path.open("rb") as file:
+        with open_regular(path) as file:
             head = file.read(24)
     except OSError as err:
         raise InputError(f"cannot read image: {err.strerror}", path) from None

@@ -17,9 +17,10 @@ import numpy as np
 
 from stbtools.errors import InputError
 from stbtools.geometry import pose_from_pairs
-from stbtools.io.atomic import read_json
+from stbtools.io.atomic import read_json, read_regular_file
 
 POSE_SUFFIXES = (".json", ".csv")
+MAX_POSE_BYTES = 1 << 20  # a pose or a few hundred picked pairs
 
 
 def read_pose(path: str | Path, with_scale: bool = False) -> np.ndarray:
@@ -29,9 +30,7 @@ def read_pose(path: str | Path, with_scale: bool = False) -> np.ndarray:
     if path.suffix.lower() != ".csv":
         return _json_pose(read_json(path), with_scale, path)
     try:
-        text = path.read_bytes().decode("utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+        text = read_regular_file(path, MAX_POSE_BYTES).decode("utf-8")
     except UnicodeDecodeError:
         raise InputError("not UTF-8 text", path) from None
     rows = [r for r in csv.reader(text.splitlines()) if r and not r[0].lstrip().startswith("#")]

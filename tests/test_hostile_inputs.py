@@ -1,0 +1,113 @@
+"""Hostile input, round 3 (issue 31, items 2 to 6), by family: every file opened as a regular file
+with a size limit, sizes known before decoding, values checked where they enter, names kept
+apart from what they mean below, one sample never ending a batch. Every case is built here."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from stbtools.cli.main import app
+from stbtools.errors import InputError
+from stbtools.io.atomic import read_regular_file
+from stbtools.io.clouds import CompletionPair, write_pair
+from stbtools.io.poses import read_pose
+
+runner = CliRunner()
+
+
+def stb(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def _fifo(path: Path) -> Path:
+    os.mkfifo(path)
+    return path
+
+
+def _pairs(folder: Path, names: list[str], points: int = 893) -> Path:
+    """Completion pairs of a 32 mm sphere 0.4 m away, ``points`` truth points each."""
+    rng = np.random.default_rng(0)
+    for name in names:
+        v = rng.normal(size=(points, 3))
+        complete = 0.016 * v / np.linalg.norm(v, axis=1, keepdims=True) + [0.0, 0.0, 0.4]
+        write_pair(folder / f"{name}.npz", CompletionPair(complete[complete[:, 2] < 0.4][:300], complete, np.eye(4)))
+    return folder
+
+
+def _one_error_line(result, pattern: str) -> None:
+    """Exit 2 with one error line matching ``pattern`` and no traceback."""
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    lines = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1, result.output
+    assert re.search(pattern, lines[0]), lines[0]
+
+
+# --- every file is opened as a regular file first, with a size limit --------------------------------
+
+
+def test_run_config_that_is_a_fifo_or_a_device_is_refused_without_reading(synthetic_frames, tmp_path):
+    _one_error_line(
+        stb("run", synthetic_frames, tmp_path / "o", "--config", _fifo(tmp_path / "c.toml")), "not a regular file"
+    )
+    _one_error_line(stb("run", synthetic_frames, tmp_path / "o", "--config", "/dev/zero"), "not a regular file")
+    assert not (tmp_path / "o").exists()
+
+
+def test_run_config_over_the_size_limit_is_refused_from_its_size(synthetic_frames, tmp_path):
+    big = tmp_path / "big.toml"
+    with open(big, "wb") as handle:
+        handle.truncate(2 << 20)  # sparse: the size alone refuses it
+    _one_error_line(
+        stb("run", synthetic_frames, tmp_path / "o", "--config", big), r"2097152 bytes is larger .*at most 1048576"
+    )
+
+
+def test_toml_integer_of_5000_digits_is_one_config_line(synthetic_frames, tmp_path):
+    config = tmp_path / "c.toml"
+    config.write_text(f"[segment]\nmin_points = {'9' * 5000}\n")
+    _one_error_line(stb("run", synthetic_frames, tmp_path / "o", "--config", config), "not valid TOML: .*digits")
+
+
+def test_weights_that_are_a_fifo_are_refused(tmp_path):
+    pytest.importorskip("torch")
+    from stbtools.complete.learned import load_weights, weights_digest
+
+    pipe = _fifo(tmp_path / "w.pt")
+    for read in (load_weights, weights_digest):
+        with pytest.raises(InputError, match="not a regular file") as caught:
+            read(pipe)
+        assert caught.value.path == pipe
+
+
+def test_init_pose_csv_that_is_a_fifo_is_refused(tmp_path):
+    with pytest.raises(InputError, match="not a regular file"):
+        read_pose(_fifo(tmp_path / "picks.csv"))
+
+
+def test_guarded_read_refuses_over_its_limit_and_reads_within_it(tmp_path):
+    path = tmp_path / "f"
+    path.write_bytes(b"x" * 100)
+    assert read_regular_file(path, limit=100) == b"x" * 100
+    with pytest.raises(InputError, match="100 bytes is larger than any this reads"):
+        read_regular_file(path, limit=99)
+    with pytest.raises(InputError, match="not a regular file"):
+        read_regular_file(tmp_path)
+
+
+def test_manifest_and_batch_log_that_are_fifos_fail_the_run_in_one_line(tmp_path):
+    pairs = _pairs(tmp_path / "p", ["a"])
+    for name in ("manifest.json", "batch-log.jsonl"):
+        out = tmp_path / name
+        assert stb("complete", pairs, out, "--method", "none").exit_code == 0
+        (out / name).unlink()
+        _fifo(out / name)
+        result = stb("complete", pairs, out, "--method", "none")
+        assert result.exit_code == 2, result.output
+        assert "not a regular file" in result.output
