@@ -111,3 +111,55 @@ def test_manifest_and_batch_log_that_are_fifos_fail_the_run_in_one_line(tmp_path
         result = stb("complete", pairs, out, "--method", "none")
         assert result.exit_code == 2, result.output
         assert "not a regular file" in result.output
+
+
+# --- sizes before decoding: grids sized by the voxels occupied, never by their bounding box ----------
+
+
+def _dilated_by_offsets(keys: np.ndarray, reach_voxels: float) -> np.ndarray:
+    """The margin's dilation spelled out: every key plus every offset within the ball, sorted."""
+    from stbtools.plan.occupancy import encode_keys
+
+    span = np.arange(-int(reach_voxels), int(reach_voxels) + 1)
+    offsets = np.array(np.meshgrid(span, span, span, indexing="ij")).reshape(3, -1).T
+    offsets = offsets[(offsets**2).sum(axis=1) <= reach_voxels**2 + 1e-9]
+    found = (keys[:, None, :] + offsets[None]).reshape(-1, 3)
+    codes, first = np.unique(encode_keys(found), return_index=True)
+    return found[first]
+
+
+@pytest.mark.parametrize("voxel_m", [0.004, 0.0025])
+def test_occupancy_with_stray_points_metres_away_stays_small_and_exact(voxel_m):
+    import tracemalloc
+
+    from stbtools.plan.occupancy import build_occupancy, voxel_keys
+
+    rng = np.random.default_rng(1)
+    points = np.r_[rng.normal(scale=0.02, size=(3000, 3)) + [0, 0, 0.4], [[3.0, 2.0, -1.0]], [[87.0, 0.0, 0.0]]]
+    tracemalloc.start()
+    occupancy = build_occupancy(points, voxel_m, 0.005)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 200 << 20  # the bounding box's dense grid would be terabytes
+    expected = _dilated_by_offsets(voxel_keys(points, voxel_m), 0.005 / voxel_m)
+    np.testing.assert_array_equal(occupancy.voxels, expected)
+    assert occupancy.occupied(np.array([[87.0, 0.0, 0.0], [3.0, 2.0, -1.0], [50.0, 0, 0]])).tolist() == [
+        True,
+        True,
+        False,
+    ]
+
+
+def test_npz_member_declaring_more_values_than_any_cloud_is_refused_before_inflating(tmp_path):
+    import io
+    import zipfile
+
+    from stbtools.io.clouds import MAX_ARRAY_ELEMENTS, read_pair
+
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (40_000_000, 3)})
+    path = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("src_pcd.npy", header.getvalue() + bytes(1 << 20))  # 1 MiB of the 480 MB declared
+    with pytest.raises(InputError, match=f"120000000 values, more than any cloud this reads .{MAX_ARRAY_ELEMENTS}"):
+        read_pair(path)

@@ -457,6 +457,9 @@ def _text_table(stream: IO, **options) -> np.ndarray:
 # refused before a byte of data is read.
 _NPY_NUMBERS = frozenset(np.dtype(o + c).str for c in "?bBhHiIlLqQefdg" for o in "<>")
 _NPY_HEADER_LIMIT = 10000  # numpy's own bound on the header text it evaluates
+# The most values one .npz member may declare, checked before it is inflated: 10 million points of
+# x, y, z (a fused scene of many views; a berry's cloud has a few thousand).
+MAX_ARRAY_ELEMENTS = 30_000_000
 
 
 class _Npz:
@@ -488,13 +491,18 @@ class _Npz:
         with self._zip.open(info) as member:
             dtype, shape, fortran, start = _npy_header(member, lambda problem: self.fault(f"{key!r}: {problem}"))
             count = math.prod(shape)
+            if count > MAX_ARRAY_ELEMENTS:
+                raise self.fault(
+                    f"{key!r} declares shape {_cut(str(shape))}: {count} values, more than any cloud this reads"
+                    f" ({MAX_ARRAY_ELEMENTS})"
+                )
             held = max(info.file_size - start, 0)
             if count * dtype.itemsize > held:
                 raise self.fault(
                     f"{key!r} declares shape {_cut(str(shape))} of {dtype} ({count * dtype.itemsize} bytes)"
                     f" but holds {held} bytes"
                 )
-            payload = member.read()  # grows with the data actually there, however large file_size claims
+            payload = member.read(count * dtype.itemsize)  # inflates no more than the declared array
         if len(payload) < count * dtype.itemsize:
             raise self.fault(f"{key!r} is truncated: {len(payload)} of {count * dtype.itemsize} bytes")
         array = np.frombuffer(payload, dtype, count=count)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from stbtools.errors import InputError
-from stbtools.io.atomic import open_regular, write_bytes
+from stbtools.io.atomic import write_bytes
 from stbtools.optional import require
 from stbtools.types import Mesh
 
@@ -27,7 +27,7 @@ def is_mesh(path: Path) -> bool:
 
 def _ply_faces(path: Path) -> int:
     try:
-        with open_regular(path) as handle:
+        with path.open("rb") as handle:
             head = handle.read(4096)
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror or exc}", path) from None

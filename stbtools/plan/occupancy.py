@@ -79,6 +79,14 @@ def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     return keys[np.unique(encode_keys(keys), return_index=True)[1]]  # sorted, like argwhere below
 
 
+# The dense grid that the margin's dilation runs on holds at most this many voxels (8 MiB of bool,
+# a few times that while dilating): a wider spread of voxels (one stray point metres away) is
+# dilated block by block, blocks of BLOCK_VOXELS a side, so that memory grows with the voxels
+# occupied, never with their bounding box. A berry cluster (tens of voxels a side) is one grid.
+MAX_GRID_VOXELS = 1 << 23
+BLOCK_VOXELS = 64
+
+
 def inflate(keys: np.ndarray, voxel_size_m: float, margin_m: float) -> OccupancyMap:
     """The map of occupied voxels ``keys`` (k, 3) (unique; any order) inflated by ``margin_m``."""
     keys = np.asarray(keys, np.int64).reshape(-1, 3)
@@ -87,15 +95,42 @@ def inflate(keys: np.ndarray, voxel_size_m: float, margin_m: float) -> Occupancy
     reach = int(np.floor(margin_m / voxel_size_m + 1e-9))
     if reach == 0:
         return OccupancyMap(keys[np.argsort(encode_keys(keys))], voxel_size_m, margin_m, len(keys))
-    # Dense grid over the bounding box plus the margin: a berry cluster is tens of voxels a side.
-    low = keys.min(axis=0) - reach
-    grid = np.zeros(keys.max(axis=0) - low + reach + 1, bool)
-    grid[tuple((keys - low).T)] = True
     offsets = np.arange(-reach, reach + 1)
     ball = (offsets[:, None, None] ** 2 + offsets[None, :, None] ** 2 + offsets[None, None, :] ** 2) <= (
         margin_m / voxel_size_m
     ) ** 2 + 1e-9
-    return OccupancyMap(np.argwhere(_dilated(grid, ball)) + low, voxel_size_m, margin_m, len(keys))
+    low, span = keys.min(axis=0) - reach, keys.max(axis=0) - keys.min(axis=0) + 2 * reach + 1
+    if np.prod(span + 2 * reach, dtype=np.float64) <= MAX_GRID_VOXELS:
+        voxels = _dilated_block(keys, low, span, ball)  # one grid: the box of the keys and their margin
+    else:
+        # Each key reaches the blocks of its corners +-reach (at most two a side, as reach <= a
+        # block): each block is dilated with the keys that reach it, and keeps what falls in it.
+        block = max(BLOCK_VOXELS, 2 * reach)
+        corners = np.array(np.meshgrid(*[(-reach, 0, reach)] * 3, indexing="ij")).reshape(3, -1).T
+        reached = np.floor_divide(keys[None, :, :] + corners[:, None, :], block).reshape(-1, 3)
+        codes, index = encode_keys(reached), np.tile(np.arange(len(keys)), len(corners))
+        order = np.lexsort((index, codes))
+        codes, index, reached = codes[order], index[order], reached[order]
+        first = np.r_[True, (codes[1:] != codes[:-1]) | (index[1:] != index[:-1])]
+        codes, index, reached = codes[first], index[first], reached[first]
+        starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1], True])
+        voxels = np.concatenate(
+            [
+                _dilated_block(keys[index[begin:end]], reached[begin] * block, np.full(3, block), ball)
+                for begin, end in zip(starts[:-1], starts[1:])
+            ]
+        )
+    return OccupancyMap(voxels[np.argsort(encode_keys(voxels))], voxel_size_m, margin_m, len(keys))
+
+
+def _dilated_block(keys: np.ndarray, low: np.ndarray, shape: np.ndarray, ball: np.ndarray) -> np.ndarray:
+    """(m, 3) voxels of the box ``low`` to ``low + shape`` within the ``ball`` of one of ``keys``
+    (which must hold every key within the ball's reach of the box; keys beyond it are allowed)."""
+    reach = len(ball) // 2
+    grid = np.zeros(shape + 2 * reach, bool)
+    grid[tuple((keys - low + reach).T)] = True
+    inside = _dilated(grid, ball)[reach:-reach, reach:-reach, reach:-reach]
+    return np.argwhere(inside) + low
 
 
 def _dilated(grid: np.ndarray, ball: np.ndarray) -> np.ndarray:
