@@ -149,7 +149,9 @@ def test_colour_and_depth_of_different_sizes_fail_that_frame_only(synthetic_fram
     cv2.imwrite(str(src / "depth" / "000001.png"), np.ones((240, 320), np.uint16))
     result = cli("convert", src, tmp_path / "out")
     assert result.exit_code == 1
-    assert error_lines(result) == [f"error: 000001: {src}: frame 000001: colour is 640x480 but depth is 320x240"]
+    assert error_lines(result) == [
+        f"error: 000001: {src / 'depth' / '000001.png'}: image is 320x240 but camera.json says 640x480"
+    ]
     assert list_frames(tmp_path / "out") == ["000000", "000002"]
     assert not list((tmp_path / "out").rglob("*.tmp"))
     index = json.loads((tmp_path / "out" / "frames.json").read_text())

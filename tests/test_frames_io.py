@@ -74,7 +74,7 @@ def _expect(folder, relative, message):
 
 def test_rgb_and_depth_of_different_sizes(folder):
     cv2.imwrite(str(folder / "depth" / "f0.png"), np.ones((40, 64), np.uint16))
-    _expect(folder, "depth/f0.png", "depth is 64x40 but the colour image f0.png is 64x48")
+    _expect(folder, "depth/f0.png", "image is 64x40 but camera.json says 64x48")
 
 
 def test_depth_that_is_not_16_bit(folder):

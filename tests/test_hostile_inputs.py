@@ -159,7 +159,40 @@ def test_npz_member_declaring_more_values_than_any_cloud_is_refused_before_infla
     header = io.BytesIO()
     np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": (40_000_000, 3)})
     path = tmp_path / "bomb.npz"
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
-        archive.writestr("src_pcd.npy", header.getvalue() + bytes(1 << 20))  # 1 MiB of the 480 MB declared
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive, archive.open("src_pcd.npy", "w") as member:
+        member.write(header.getvalue())
+        for _ in range(40_000_000 * 12 >> 20):  # 480 MB of points deflate to half a MiB
+            member.write(bytes(1 << 20))
+        member.write(bytes(40_000_000 * 12 % (1 << 20)))
+    assert path.stat().st_size < 1 << 20
     with pytest.raises(InputError, match=f"120000000 values, more than any cloud this reads .{MAX_ARRAY_ELEMENTS}"):
         read_pair(path)
+
+
+@pytest.mark.parametrize(("kind", "name"), [("rgb", "000000.png"), ("rgb", "000000.jpg"), ("depth", "000000.png")])
+def test_image_of_another_size_than_camera_json_is_refused_from_its_header(frames_copy, monkeypatch, kind, name):
+    import cv2
+
+    import stbtools.io.images
+    from stbtools.io.frames import read_frame
+
+    for old in (frames_copy / kind).glob("000000.*"):
+        old.unlink()
+    image = np.ones((900, 1200), np.uint16) if kind == "depth" else np.full((900, 1200, 3), 90, np.uint8)
+    cv2.imwrite(str(frames_copy / kind / name), image)
+
+    bad = (frames_copy / kind / name).read_bytes()
+    decoders = {"_fast_png": stbtools.io.images._fast_png, "imdecode": cv2.imdecode}
+
+    def guarded(decoder):
+        def decode(data, *args):
+            assert bytes(data) != bad, "decoded before its size was checked"
+            return decoders[decoder](data, *args)
+
+        return decode
+
+    monkeypatch.setattr(stbtools.io.images, "_fast_png", guarded("_fast_png"))
+    monkeypatch.setattr(stbtools.io.images.cv2, "imdecode", guarded("imdecode"))
+    with pytest.raises(InputError, match=r": image is 1200x900 but camera.json says 640x480$") as caught:
+        read_frame(frames_copy, "000000")
+    assert caught.value.path == frames_copy / kind / name

@@ -89,7 +89,13 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     if note and not config.depth_scale and any(depth.suffix.lower() == ".png" for _, depth in pairs.values()):
         notes.append(note)
     items = [
-        Item(key, None, _loader(rgb, depth), {"rgb_file": rgb.name, "depth_file": depth.name}, (rgb, depth))
+        Item(
+            key,
+            None,
+            _loader(rgb, depth, (camera.width, camera.height), intrinsics.name),
+            {"rgb_file": rgb.name, "depth_file": depth.name},
+            (rgb, depth),
+        )
         for key, (rgb, depth) in pairs.items()
     ]
     return Source(
@@ -103,8 +109,11 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     )
 
 
-def _loader(rgb: Path, depth: Path):
-    return lambda: CapturedFrame(read_image(rgb, color=True), read_depth(depth))
+def _loader(rgb: Path, depth: Path, size: tuple[int, int], sized_by: str):
+    """Reads one pair, each image's size checked against the camera's from its header."""
+    return lambda: CapturedFrame(
+        read_image(rgb, color=True, size=size, sized_by=sized_by), read_depth(depth, size, sized_by)
+    )
 
 
 def find_intrinsics(folder: Path, option: str) -> Path:

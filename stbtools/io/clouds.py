@@ -491,16 +491,16 @@ class _Npz:
         with self._zip.open(info) as member:
             dtype, shape, fortran, start = _npy_header(member, lambda problem: self.fault(f"{key!r}: {problem}"))
             count = math.prod(shape)
-            if count > MAX_ARRAY_ELEMENTS:
-                raise self.fault(
-                    f"{key!r} declares shape {_cut(str(shape))}: {count} values, more than any cloud this reads"
-                    f" ({MAX_ARRAY_ELEMENTS})"
-                )
             held = max(info.file_size - start, 0)
             if count * dtype.itemsize > held:
                 raise self.fault(
                     f"{key!r} declares shape {_cut(str(shape))} of {dtype} ({count * dtype.itemsize} bytes)"
                     f" but holds {held} bytes"
+                )
+            if count > MAX_ARRAY_ELEMENTS:
+                raise self.fault(
+                    f"{key!r} declares shape {_cut(str(shape))}: {count} values, more than any cloud this reads"
+                    f" ({MAX_ARRAY_ELEMENTS})"
                 )
             payload = member.read(count * dtype.itemsize)  # inflates no more than the declared array
         if len(payload) < count * dtype.itemsize:

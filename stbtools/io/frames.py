@@ -142,32 +142,29 @@ def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) 
     rgb_path, depth_path = frame_files(folder, frame_id)
     if not depth_path.exists():
         raise InputError("missing depth image", depth_path)
-    rgb = read_image(rgb_path, color=True)
-    depth = read_depth(depth_path)
-    if rgb.shape[:2] != depth.shape:
-        raise InputError(
-            f"depth is {_size(depth.shape)} but the colour image {rgb_path.name} is {_size(rgb.shape)}",
-            depth_path,
-        )
-    if rgb.shape[:2] != (camera.height, camera.width):
-        raise InputError(
-            f"image is {_size(rgb.shape)} but camera.json says {camera.width}x{camera.height}",
-            rgb_path,
-        )
+    # The headers' sizes are checked against camera.json before decoding: a huge image is never allocated.
+    size = (camera.width, camera.height)
+    rgb = read_image(rgb_path, color=True, size=size, sized_by=CAMERA_FILE)
+    depth = read_depth(depth_path, size, CAMERA_FILE)
     if not np.any(depth > 0):  # NaN compares false, so all-NaN is caught too
         raise InputError("depth image has no valid measurement (all zero or NaN)", depth_path)
     return Frame(frame_id, rgb, depth, camera)
 
 
-def read_depth(path: Path) -> np.ndarray:
+def read_depth(path: Path, size: tuple[int, int] | None = None, sized_by: str = "") -> np.ndarray:
+    """A depth image (16-bit PNG or a ``.npy`` array), of ``size`` (width, height) when given (see
+    :func:`~stbtools.io.images.read_image`)."""
     if path.suffix.lower() == ".npy":
         depth = read_npy(path)
+        if size is not None and depth.shape != tuple(size)[::-1]:
+            shown = "x".join(map(str, depth.shape[::-1]))
+            raise InputError(f"depth is {shown} but {sized_by or 'its camera'} says {size[0]}x{size[1]}", path)
         if depth.ndim != 2 or depth.dtype.kind not in "fu":
             raise InputError(f"expected a (h, w) float depth array, got {depth.dtype} {depth.shape}", path)
         if depth.dtype == np.uint16:
             return depth
         return check_float_depth(depth.astype(np.float32), path)
-    depth = read_image(path, color=False)
+    depth = read_image(path, color=False, size=size, sized_by=sized_by)
     if depth.dtype != np.uint16:
         raise InputError(f"depth PNG must be 16-bit, got {depth.dtype.itemsize * 8}-bit", path)
     return depth
@@ -184,10 +181,6 @@ def check_float_depth(depth: np.ndarray, path: Path | None = None) -> np.ndarray
             path,
         )
     return depth
-
-
-def _size(shape: tuple[int, ...]) -> str:
-    return f"{shape[1]}x{shape[0]}"
 
 
 def write_frame(folder: str | Path, frame: Frame) -> None:

@@ -34,15 +34,17 @@ _DEFLATE_MAX_RATIO = 1032  # no deflate stream inflates to more than this many t
 _MAX_PIXELS = 1 << 30  # OpenCV's CV_IO_MAX_IMAGE_PIXELS: it refuses larger images with an error
 
 
-def read_image(path: str | Path, *, color: bool) -> np.ndarray:
+def read_image(path: str | Path, *, color: bool, size: tuple[int, int] | None = None, sized_by: str = "") -> np.ndarray:
     """Read a PNG or JPEG.
 
     Returns (h, w, 3) uint8 RGB when ``color``, else the stored single-channel array unchanged
     (uint8 or uint16). Raises :class:`InputError` naming the file when it is missing, truncated,
-    corrupt, or has the wrong number of channels.
+    corrupt, or has the wrong number of channels, and when ``size`` (width, height) is given and
+    the header's differs (said before decoding, so a huge image is never allocated; ``sized_by``
+    names what gave the size, e.g. "camera.json").
     """
     path = Path(path)
-    image, rgb = _decode(path, rgb=color)
+    image, rgb = _decode(path, rgb=color, size=size, sized_by=sized_by)
     if rgb:  # an 8-bit RGB PNG, decoded straight to RGB order
         return image
     if color:
@@ -130,35 +132,41 @@ def decode_image(path: str | Path) -> np.ndarray:
     return _decode(Path(path), rgb=False)[0]
 
 
-def _decode(path: Path, rgb: bool) -> tuple[np.ndarray, bool]:
+def _decode(path: Path, rgb: bool, size: tuple[int, int] | None = None, sized_by: str = "") -> tuple[np.ndarray, bool]:
     """:func:`decode_image`, and whether the image came out in RGB order: with ``rgb``, an 8-bit
     RGB PNG (colour type 2, as every frame stbtools writes) is decoded straight to RGB, the very
     pixels that decoding to BGR and swapping give, without the swap (a millisecond a 1280x720
-    frame)."""
+    frame). With ``size``, the header's size must be it (see :func:`read_image`)."""
     data = read_regular_file(path)
-    size = None
-    straight = False
+    header = None
     if data.startswith(_PNG_SIGNATURE):
         header = _png_header(data, path)
-        size = (header.width, header.height)
-        straight = rgb and header.depth == 8 and header.colour == 2
-        fast = _fast_png(data, header, straight)
-        if fast is not None:
-            return fast, straight
+        declared: tuple[int, int] | None = (header.width, header.height)
     elif data.startswith(_JPEG_SIGNATURE) and path.suffix.lower() != ".png":
         if not _jpeg_complete(data):
             raise InputError("truncated JPEG (no end-of-image marker after its first scan)", path)
+        declared = _jpeg_size(data)
     else:
         raise InputError("not a PNG file" if path.suffix.lower() == ".png" else "not a PNG or JPEG image", path)
+    if size is not None and declared is not None and declared != tuple(size):
+        raise InputError(
+            f"image is {declared[0]}x{declared[1]} but {sized_by or 'its camera'} says {size[0]}x{size[1]}", path
+        )
+    straight = header is not None and rgb and header.depth == 8 and header.colour == 2
+    if header is not None:
+        fast = _fast_png(data, header, straight)
+        if fast is not None:
+            return fast, straight
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB if straight else cv2.IMREAD_UNCHANGED)
     except cv2.error:
         image = None
     if image is None:
         raise InputError("not a readable PNG or JPEG image", path)
-    if size is not None and image.shape[:2] != size[::-1]:
+    if header is not None and image.shape[:2] != (header.height, header.width):
         raise InputError(
-            f"the PNG header says {size[0]}x{size[1]} but it decodes to {image.shape[1]}x{image.shape[0]}", path
+            f"the PNG header says {header.width}x{header.height} but it decodes to {image.shape[1]}x{image.shape[0]}",
+            path,
         )
     return image, straight
 
@@ -216,6 +224,28 @@ def _jpeg_complete(data: bytes) -> bool:
         else:
             offset += 2 + int.from_bytes(data[offset + 2 : offset + 4], "big")
     return False
+
+
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic): each gives the size.
+_JPEG_FRAME_MARKERS = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a JPEG's start-of-frame segment, walking the marker segments before
+    the first scan; None when there is none there (the decoder then says what is wrong)."""
+    offset = 2
+    while offset + 4 <= len(data) and data[offset] == 0xFF:
+        marker = data[offset + 1]
+        if marker == 0xFF:
+            offset += 1
+            continue
+        if marker == 0xDA:
+            return None
+        if marker in _JPEG_FRAME_MARKERS and offset + 9 <= len(data):
+            height, width = struct.unpack_from(">HH", data, offset + 5)
+            return width, height
+        offset += 2 + int.from_bytes(data[offset + 2 : offset + 4], "big")
+    return None
 
 
 def write_png(path: str | Path, image: np.ndarray) -> None:
