@@ -196,3 +196,34 @@ def test_image_of_another_size_than_camera_json_is_refused_from_its_header(frame
     with pytest.raises(InputError, match=r": image is 1200x900 but camera.json says 640x480$") as caught:
         read_frame(frames_copy, "000000")
     assert caught.value.path == frames_copy / kind / name
+
+
+# --- names are data: escaped for the terminal and for rich ----------------------------------------
+
+HOSTILE = "\x1b]0;owned\x07\x1b[2J\u202e"  # set the title, clear the screen, reverse the text
+
+
+def test_error_lines_show_control_characters_as_escapes(synthetic_frames, tmp_path):
+    folder = tmp_path / f"in{HOSTILE}"
+    result = stb("run", synthetic_frames, tmp_path / "o", "--config", folder / "c.toml")
+    _one_error_line(result, r"in\\x1b\]0;owned\\x07\\x1b\[2J\\u202e")
+    assert not any(c in result.output for c in "\x1b\x07\u202e")
+
+
+def test_summary_lines_and_failures_show_control_characters_as_escapes(tmp_path):
+    pairs = _pairs(tmp_path / f"p{HOSTILE}", ["a", "b"])
+    (pairs / "b.npz").write_bytes(b"not a pair")
+    result = stb("complete", pairs, tmp_path / f"o{HOSTILE}", "--method", "none")
+    assert result.exit_code == 1, result.output
+    assert "1 done, 1 failed" in result.output
+    assert not any(c in result.output for c in "\x1b\x07\u202e")
+    assert "o\\x1b]0;owned\\x07" in result.output  # the output folder, escaped
+
+
+def test_paths_holding_rich_markup_are_printed_as_text(tmp_path):
+    pairs = _pairs(tmp_path / "a[/]b[red]", ["a", "b", "c"])
+    result = stb("dataset", "split", pairs, pairs / "[bold]split[/].json")
+    assert result.exit_code == 0, result.output
+    assert "written " in result.output and "[bold]split[/].json" in result.output
+    result = stb("run", tmp_path / "[/]missing", tmp_path / "o")
+    _one_error_line(result, r"\[/\]missing")

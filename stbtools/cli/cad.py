@@ -10,7 +10,7 @@ import typer
 from rich.table import Table
 
 from stbtools.cad import ShapeRanges, StrawberryShape, check_mesh, read_template, sample_shape, strawberry_mesh
-from stbtools.cli.common import out, reports_errors, typer_app
+from stbtools.cli.common import out, printable, reports_errors, typer_app
 from stbtools.config import cli_options
 from stbtools.errors import OutputConflictError
 from stbtools.io.meshes import write_mesh
@@ -25,7 +25,7 @@ def _refuse_overwrite(path: Path, overwrite: bool) -> None:
 
 
 def _describe(mesh, title: str) -> None:
-    table = Table(title=title, show_header=False, box=None)
+    table = Table(title=printable(title), show_header=False, box=None)
     table.add_row("vertices / triangles", f"{len(mesh.vertices)} / {len(mesh.faces)}")
     table.add_row("extent (mm)", " x ".join(f"{1e3 * e:.1f}" for e in mesh.extent_m()))
     table.add_row("watertight", "yes")

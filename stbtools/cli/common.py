@@ -27,9 +27,17 @@ from stbtools.batch import DEBUG_ENV, ExecutionConfig, Outcome, execution
 from stbtools.errors import StbError
 from stbtools.io.paths import outside_reads
 
-console = Console(stderr=True, highlight=False)
-out = Console(highlight=False)
+# No markup: what is printed holds paths and names, and a "[/]" in one is text, not a tag.
+console = Console(stderr=True, highlight=False, markup=False)
+out = Console(highlight=False, markup=False)
 SETTINGS = {"help_option_names": ["-h", "--help"]}
+
+
+def printable(text: object) -> str:
+    """``text`` safe for a terminal: every character that is not printable (ESC, BEL, other control
+    characters, bidirectional overrides) as its Python escape, so that a name cannot move the
+    cursor, set the title or clear the screen. Every line that shows a name or a path uses it."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(text))
 
 
 def typer_app(help: str, **kwargs: Any) -> typer.Typer:
@@ -68,7 +76,7 @@ def print_json(doc: object) -> None:
 
 def error_line(message: str) -> None:
     """One unwrapped line on stderr, so that a long path stays greppable."""
-    console.print(Text("error: ", style="bold red") + Text(message), soft_wrap=True)
+    console.print(Text("error: ", style="bold red") + Text(printable(message)), soft_wrap=True)
 
 
 def reports_errors(fn: Callable) -> Callable:
@@ -132,7 +140,7 @@ def batch_progress(description: str | None) -> Iterator[_Advance]:
     """A rich progress bar (count, rate, time left); yields the per-sample callback. With no
     description, bars start with the callback's ``step``."""
     columns = (
-        TextColumn("{task.description}"),
+        TextColumn("{task.description}", markup=False),
         BarColumn(),
         MofNCompleteColumn(),
         _RateColumn(),
@@ -179,14 +187,16 @@ def summarise(
     shown.print(
         f"{what}: {counts['done']} done"
         + (f", {counts['skipped']} already done (resumed)" if counts["skipped"] else "")
-        + (f", [red]{counts['failed']} failed[/]" if counts["failed"] else ""),
+        + (", " if counts["failed"] else ""),
+        Text(f"{counts['failed']} failed", style="red") if counts["failed"] else "",
+        sep="",
         soft_wrap=True,
     )
     for line in lines:
-        shown.print(Text(f"  {line}"), soft_wrap=True)
-    shown.print(Text(f"output: {out_dir}"), soft_wrap=True)
+        shown.print(Text(f"  {printable(line)}"), soft_wrap=True)
+    shown.print(Text(f"output: {printable(out_dir)}"), soft_wrap=True)
     if next_step:
-        shown.print(Text(f"next: {next_step}"), soft_wrap=True)
+        shown.print(Text(f"next: {printable(next_step)}"), soft_wrap=True)
     for outcome in outcomes:
         if outcome.status == "failed":
             error_line(f"{outcome.sample}: {outcome.message}")

@@ -14,6 +14,7 @@ from stbtools.cli.common import (
     error_line,
     out,
     print_json,
+    printable,
     reports_errors,
     run_stage,
     summarise,
@@ -62,7 +63,8 @@ def split_command(
     out.print(
         f"{split['berries']} berries: "
         + ", ".join(f"{s} {len(split[s])} pairs" for s in ("train", "val", "test"))
-        + f"; written {out_file}"
+        + f"; written {printable(out_file)}",
+        soft_wrap=True,
     )
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from stbtools.cli.common import batch_progress, error_line, out, reports_errors, typer_app
+from stbtools.cli.common import batch_progress, error_line, out, printable, reports_errors, typer_app
 from stbtools.config import cli_options
 from stbtools.demo import DemoConfig, run_demo
 from stbtools.plan.evaluate import CONDITIONS
@@ -45,4 +45,4 @@ def demo(
     out.print(f"{summary.frames_planned} of {summary.frames} frames got a grasp trajectory (`stbtools run`).")
     if summary.failed_samples or summary.missing:
         error_line(f"{len(summary.failed_samples)} failed samples, {len(summary.missing)} missing parts")
-    out.print(f"report: {summary.report}")
+    out.print(f"report: {printable(summary.report)}")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from stbtools.cli.common import batch_progress, console, out, reports_errors, typer_app
+from stbtools.cli.common import batch_progress, console, out, printable, reports_errors, typer_app
 from stbtools.complete.learned import NetConfig
 from stbtools.complete.train import TrainConfig, load_pairs, train
 from stbtools.config import cli_options
@@ -62,5 +62,5 @@ def train_command(
     )
     out.print(
         f"{kept}; {len(log.left_out_mislabelled)} mislabelled pairs left out; weights, train-log.json"
-        f"{', posenet.calibration.json (sigma)' if log.calibration else ''} and curve.png in {out_dir}"
+        f"{', posenet.calibration.json (sigma)' if log.calibration else ''} and curve.png in {printable(out_dir)}"
     )
