@@ -306,7 +306,7 @@ def check_pair(
         if len(moved) == len(gt.points):
             error = float(np.linalg.norm(moved - gt.points, axis=1).mean())
         else:
-            error = float(np.mean(nearest_distances(moved, gt.points)))
+            error = float(nearest_distances(moved, gt.points)[0].mean())  # template point to its nearest truth point
         record["transform_error_m"] = error
         if error > config.max_transform_error_m:
             reasons.append(f"transform_gt puts the template {1e3 * error:.1f} mm from the stored ground truth (stale)")

@@ -62,6 +62,7 @@ def write_review_page(path: Path, records: list[QARecord], pairs: dict[str, Comp
         pair = pairs.get(record.sample)
         entry: dict = {key: getattr(record, key) for key in ("sample", "flagged", "reasons", "partial_to_gt_mean_m",
                                                   "near_fraction", "free_space_violation", "fitted_shift_mm")}  # fmt: skip
+        entry |= {"clouds": None, "fitted_transform": None}  # a sample that failed its check has neither
         if pair is not None and pair.complete is not None and record.fitted_transform is not None:
             centre = pair.complete.mean(axis=0)
             fitted = transform_points(np.asarray(record.fitted_transform), pair.complete)

@@ -30,7 +30,7 @@ from stbtools.config import FRACTION, POSITIVE, Range, check_config, to_dict
 from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame
 from stbtools.errors import InputError
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
-from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, frame_files, frame_samples, read_camera, read_frame
+from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, frame_samples, read_camera, read_frame
 from stbtools.io.images import read_image, write_png
 from stbtools.io.masks import MaskSource, open_masks, parse_class_map
 from stbtools.io.paths import input_files
@@ -405,7 +405,7 @@ def segment_folder(
     source = None if masks == "colour" else open_masks(masks, parse_class_map(config.class_map))
     samples = frame_samples(src)
     if source is not None:
-        _check_mask_names(source, [frame_files(src, s.id)[0] for s in samples])
+        _check_mask_names(source, [s.inputs[1] for s in samples])
         samples = [replace(s, inputs=s.inputs + _mask_files(Path(masks), s.id)) for s in samples]
     used = "colour" if source is None else f"{source.kind}:{Path(masks).resolve()}"
     settings = to_dict(replace(config, masks=used))
@@ -416,7 +416,7 @@ def segment_folder(
         if source is None:  # the raw depth: the segmenter reads the sensor's noise from it, unsmoothed
             detections = segment_by_colour(frame.rgb, config.colour, depth_m=frame.depth_m(), camera=camera)
         else:
-            detections = source.read(sample.id, frame_files(src, sample.id)[0].name, frame.depth.shape)
+            detections = source.read(sample.id, sample.inputs[1].name, frame.depth.shape)
         result = perceive(frame, detections, config)
         written = []
         if config.overlay:

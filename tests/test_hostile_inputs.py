@@ -227,3 +227,62 @@ def test_paths_holding_rich_markup_are_printed_as_text(tmp_path):
     assert "written " in result.output and "[bold]split[/].json" in result.output
     result = stb("run", tmp_path / "[/]missing", tmp_path / "o")
     _one_error_line(result, r"\[/\]missing")
+
+
+# --- a batch survives what happens to one sample ---------------------------------------------------
+
+
+@pytest.mark.parametrize("command", ["denoise", "segment"])
+def test_colour_image_that_vanished_after_listing_fails_that_frame_only(frames_copy, tmp_path, command):
+    (frames_copy / "rgb" / "000001.png").unlink()
+    (frames_copy / "rgb" / "000001.png").symlink_to(tmp_path / "nowhere.png")  # dangling
+    (frames_copy / "rgb" / "000002.png").unlink()
+    (frames_copy / "rgb" / "000002.png").symlink_to("000002.png")  # a loop
+    result = stb(command, frames_copy, tmp_path / "o")
+    assert result.exit_code == 1, result.output
+    assert "1 done, 2 failed" in result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert errors[0].endswith("rgb/000001.png: no such file")
+    assert errors[1].startswith("error: 000002: ") and "symbolic links" in errors[1]
+
+
+def test_frame_with_two_depth_files_fails_that_frame_only(frames_copy, tmp_path):
+    np.save(frames_copy / "depth" / "000001.npy", np.ones((480, 640), np.float32))
+    result = stb("denoise", frames_copy, tmp_path / "o")
+    assert result.exit_code == 1, result.output
+    assert "2 done, 1 failed" in result.output
+    assert "two depth files for frame 000001 (000001.png and 000001.npy); keep one" in result.output
+
+
+def test_annotate_check_writes_its_review_page_when_one_sample_fails(tmp_path):
+    pairs = _pairs(tmp_path / "p", ["a", "b"])
+    (pairs / "c.npz").write_bytes(b"not a pair")
+    result = stb("annotate", "check", pairs, tmp_path / "o")
+    assert result.exit_code == 1, result.output
+    assert "unexpected" not in result.output
+    page = (tmp_path / "o" / "review.html").read_text()
+    assert all(re.search(rf'name="d\d+-{name}"', page) for name in ("a", "b", "c"))  # the failed one offered too
+
+
+def test_annotate_check_with_the_template_on_truths_of_another_point_count(tmp_path):
+    import json
+
+    from stbtools.align import load_template
+
+    template = load_template("default").points  # 893 points
+    truth = np.r_[template, template[:107] * 0.999]  # 1000 points holding every template point
+    pairs = tmp_path / "p"
+    for name in ("a", "b"):
+        write_pair(
+            pairs / f"{name}.npz", CompletionPair(template[template[:, 2] < template[:, 2].mean()], truth, np.eye(4))
+        )
+    result = stb("annotate", "check", pairs, tmp_path / "o", "--template", "default")
+    assert "unexpected" not in result.output and "failed" not in result.output, result.output
+    qa = json.loads((tmp_path / "o" / "qa.json").read_text())
+    assert [s["transform_error_m"] for s in qa] == [0.0, 0.0]  # each template point lies on the truth
+
+
+def test_train_on_a_folder_of_one_pair_is_one_line(tmp_path):
+    pytest.importorskip("torch")
+    result = stb("train", _pairs(tmp_path / "p", ["a"]), tmp_path / "o", "--epochs", "1")
+    _one_error_line(result, r"no pair left to train on: of 1 pairs .*--val-fraction 0")

@@ -186,6 +186,12 @@ def train(
     else:
         train_idx, val_idx = np.arange(len(pairs.stems)), np.arange(len(val_pairs.stems))
     train_idx = np.array([i for i in train_idx if gaps[i] <= config.max_label_gap_m])
+    if not len(train_idx):
+        raise InputError(
+            f"no pair left to train on: of {len(pairs.stems)} pairs ({len(set(pairs.groups))} distinct berries),"
+            f" {len(mislabelled)} are mislabelled and the validation split holds the rest's berries;"
+            " give more pairs, --val-fraction 0 or a --val folder"
+        )
     if init_weights is None:
         network = build_network(net)
     else:

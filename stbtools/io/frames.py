@@ -10,6 +10,7 @@ Layout::
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -118,21 +119,34 @@ def list_frames(folder: str | Path) -> list[str]:
     return ids
 
 
+def _frame_paths(folder: Path, frame_id: str) -> tuple[Path, list[Path]]:
+    """The colour file of a frame and every depth file there is for it (a link counts, even one that
+    leads nowhere: it fails as that frame's input). Where there is none, the name it should have."""
+    rgb = next((p for s in RGB_SUFFIXES if os.path.lexists(p := folder / "rgb" / f"{frame_id}{s}")), None)
+    depths = [p for s in (".png", ".npy") if os.path.lexists(p := folder / "depth" / f"{frame_id}{s}")]
+    return rgb or folder / "rgb" / f"{frame_id}.png", depths or [folder / "depth" / f"{frame_id}.png"]
+
+
 def frame_files(folder: str | Path, frame_id: str) -> tuple[Path, Path]:
-    """The colour and depth files of one frame (the depth path is where it should be, even if missing)."""
-    folder = Path(folder)
-    rgb = next((p for s in RGB_SUFFIXES if (p := folder / "rgb" / f"{frame_id}{s}").exists()), None)
-    if rgb is None:
-        raise InputError("missing colour image", folder / "rgb" / f"{frame_id}.png")
-    depth = folder / "depth" / f"{frame_id}.png"
-    if not depth.exists() and (folder / "depth" / f"{frame_id}.npy").exists():
-        depth = folder / "depth" / f"{frame_id}.npy"
-    return rgb, depth
+    """The colour and depth files of one frame (where one is missing, the path it should have);
+    :class:`InputError` when the frame has two depth files (.png and .npy): which one is meant?"""
+    rgb, depths = _frame_paths(Path(folder), frame_id)
+    if len(depths) > 1:
+        raise InputError(
+            f"two depth files for frame {frame_id} ({depths[0].name} and {depths[1].name}); keep one", depths[1]
+        )
+    return rgb, depths[0]
 
 
 def frame_samples(folder: Path) -> list[Sample]:
-    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth."""
-    return [Sample(i, (folder / CAMERA_FILE, *frame_files(folder, i))) for i in list_frames(folder)]
+    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth.
+    Nothing is read here: a file that vanished since the listing, or a frame with two depth
+    files, fails as that frame."""
+    samples = []
+    for frame_id in list_frames(folder):
+        rgb, depths = _frame_paths(folder, frame_id)
+        samples.append(Sample(frame_id, (folder / CAMERA_FILE, rgb, *depths)))
+    return samples
 
 
 def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) -> Frame:
@@ -140,7 +154,9 @@ def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) 
     folder = Path(folder)
     camera = camera or read_camera(folder / CAMERA_FILE)
     rgb_path, depth_path = frame_files(folder, frame_id)
-    if not depth_path.exists():
+    if not os.path.lexists(rgb_path):
+        raise InputError("missing colour image", rgb_path)
+    if not os.path.lexists(depth_path):
         raise InputError("missing depth image", depth_path)
     # The headers' sizes are checked against camera.json before decoding: a huge image is never allocated.
     size = (camera.width, camera.height)
