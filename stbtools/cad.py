@@ -8,7 +8,7 @@ Meshes are plain arrays in a :class:`Mesh`; trimesh and pymeshlab objects stay i
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -25,7 +25,7 @@ from stbtools.optional import require
 from stbtools.types import Mesh
 
 if TYPE_CHECKING:
-    from _typeshed import DataclassInstance
+    pass
 
 
 def concatenate(meshes: list[Mesh]) -> Mesh:
@@ -260,14 +260,6 @@ class ShapeRanges:
 
     def __post_init__(self) -> None:
         check_config(self)
-        check_ranges(self)
-
-
-def check_ranges(config: DataclassInstance) -> None:
-    """ConfigError for the first (min, max) field of a config dataclass with min > max."""
-    for name, value in asdict(config).items():
-        if isinstance(value, (tuple, list)) and len(value) == 2 and value[0] > value[1]:
-            raise ConfigError(f"--{name.replace('_', '-')}: min {value[0]} is above max {value[1]}")
 
 
 def sample_shape(rng: np.random.Generator, ranges: ShapeRanges = ShapeRanges(), calyx: bool = False) -> StrawberryShape:

@@ -8,7 +8,8 @@ own, and a sub-table ``[segment.denoise]`` in TOML.
 Every config checks its values when it is made (:func:`check_config`, called from each config's
 ``__post_init__``): the type of every field, and for numbers finiteness and a range. Numbers are
 non-negative unless the field says otherwise with ``Annotated[float, Range(...)]``; integers are
-at most 2^31 - 1. A bad value raises :class:`~stbtools.errors.ConfigError` naming the field, before
+at most 2^31 - 1. A field of two numbers (``tuple[float, float]``) is a (min, max) range: a
+reversed one is refused rather than keeping nothing (min = max is one value). A bad value raises :class:`~stbtools.errors.ConfigError` naming the field, before
 any work starts.
 """
 
@@ -129,8 +130,12 @@ def check_config(config: Any) -> None:
     cls: type = type(config)  # not type[Any], which mypy does not take as hashable for the cache
     for field in dataclasses.fields(config):
         hint, limits = _split(_hints(cls)[field.name])
-        if (why := _problem(getattr(config, field.name), hint, limits)) is not None:
+        value = getattr(config, field.name)
+        if (why := _problem(value, hint, limits)) is not None:
             raise ConfigError(f"{field.name} {why}")
+        args = typing.get_args(hint)
+        if typing.get_origin(hint) is tuple and len(args) == 2 and set(args) <= {int, float} and value[0] > value[1]:
+            raise ConfigError(f"--{field.name.replace('_', '-')}: min {value[0]} is above max {value[1]}")
 
 
 def to_dict(config: Any) -> dict:

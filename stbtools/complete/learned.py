@@ -139,6 +139,8 @@ def load_weights(path: str | Path = DEFAULT_WEIGHTS):
     torch = require("torch", "learn")
     torch.set_num_threads(torch_threads())  # one per worker unless told otherwise: see ExecutionConfig
     path = Path(path)
+    if not path.exists():
+        raise InputError("no such weights file", path)
     try:
         with open_regular(path, MAX_WEIGHTS_BYTES) as handle:
             blob = torch.load(handle, map_location="cpu", weights_only=True)

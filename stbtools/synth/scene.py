@@ -26,7 +26,6 @@ import numpy as np
 from stbtools.cad import (
     ShapeRanges,
     StrawberryShape,
-    check_ranges,
     cylinder_mesh,
     leaf_outline,
     sample_shape,
@@ -111,7 +110,6 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         check_config(self)
-        check_ranges(self)
         if self.cluster_gap_m[0] <= 0:
             raise ConfigError("--cluster-gap-m must be above 0: berries may not touch")
 
