@@ -15,6 +15,9 @@ MIN_BERRY_POINTS = 10
 PLAUSIBLE_EXTENT_M = (0.005, 0.2)
 # The visible cap of a far or heavily occluded berry can span a few millimetres only.
 MIN_PARTIAL_EXTENT_M = 0.003
+# No transform of this project moves anything further (a berry, a camera on its arm): a larger
+# translation is a unit mistake or junk, and would overflow what is computed from it.
+MAX_TRANSLATION_M = 1000.0
 
 
 def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -139,4 +142,12 @@ def check_rigid(matrix: object, what: str = "transform", path: str | Path | None
         raise InputError(f"{what} is not a rigid transform (its rotation is not orthonormal with determinant 1)", path)
     if not np.allclose(array[3], [0, 0, 0, 1]):
         raise InputError(f"{what}'s last row must be 0 0 0 1", path)
+    check_translation(array, what, path)
     return array
+
+
+def check_translation(matrix: np.ndarray, what: str, path: str | Path | None = None) -> None:
+    """:class:`InputError` when the (4, 4) ``matrix`` translates by more than :data:`MAX_TRANSLATION_M`
+    along an axis."""
+    if (distance := float(np.abs(matrix[:3, 3]).max())) > MAX_TRANSLATION_M:  # a norm could overflow
+        raise InputError(f"{what} translates by {distance:.3g} m (at most {MAX_TRANSLATION_M:g}; millimetres?)", path)

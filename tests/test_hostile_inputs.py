@@ -286,3 +286,83 @@ def test_train_on_a_folder_of_one_pair_is_one_line(tmp_path):
     pytest.importorskip("torch")
     result = stb("train", _pairs(tmp_path / "p", ["a"]), tmp_path / "o", "--epochs", "1")
     _one_error_line(result, r"no pair left to train on: of 1 pairs .*--val-fraction 0")
+
+
+# --- values checked where they enter ---------------------------------------------------------------
+
+
+def test_reversed_ranges_are_refused_for_every_config(synthetic_frames, tmp_path):
+    from stbtools.colour_segment import ColourSegmentConfig
+    from stbtools.errors import ConfigError
+    from stbtools.segment import SegmentConfig
+
+    result = stb("segment", synthetic_frames, tmp_path / "o", "--berry-extent-m", "0.05", "0.012")
+    _one_error_line(result, r"--berry-extent-m: min 0.05 is above max 0.012")
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(ConfigError, match="--berry-radius-m: min 0.03 is above max 0.01"):
+        ColourSegmentConfig(berry_radius_m=(0.03, 0.01))
+    assert SegmentConfig(berry_extent_m=(0.02, 0.02)).berry_extent_m == (0.02, 0.02)  # one value is a range
+
+
+@pytest.mark.parametrize("option", ["--depth-scale", "--start-s"])
+def test_capture_numbers_that_are_nan_are_refused(synthetic_frames, tmp_path, option):
+    result = stb("capture", "convert", synthetic_frames, tmp_path / "o", option, "nan")
+    _one_error_line(result, f"{option.removeprefix('--').replace('-', '_')} must be a finite number, got nan")
+
+
+def test_class_map_naming_a_class_twice_is_refused():
+    from stbtools.io.masks import parse_class_map
+
+    for text in ("0=ripe,0=unripe", "Red=ripe, red =ripe"):
+        with pytest.raises(InputError, match="is in the class map twice"):
+            parse_class_map(text)
+    assert parse_class_map("red=ripe,0=unripe") == {"red": "ripe", "0": "unripe"}
+
+
+def test_decisions_translating_by_1e300_are_refused(tmp_path):
+    import json
+
+    pairs = _pairs(tmp_path / "p", ["a"])
+    moved = np.eye(4)
+    moved[0, 3] = 1e300
+    decisions = tmp_path / "d.json"
+    decisions.write_text(
+        json.dumps(
+            {
+                "kind": "label-decisions",
+                "decisions": [{"sample": "a", "decision": "fitted", "fitted_transform": moved.tolist()}],
+            }
+        )
+    )
+    result = stb("annotate", "apply", decisions, pairs, tmp_path / "o")
+    _one_error_line(result, r"fitted_transform translates by 1e\+300 m \(at most 1000")
+    assert not (tmp_path / "o" / "changes.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("scale", "with_scale", "message"),
+    [
+        (1000.0, True, "scales the template by 1000 .at most 2 either way"),
+        (1.1, False, "scales the template by 1.1; a scaled start needs --scale-mode"),
+    ],
+)
+def test_init_poses_of_implausible_scale_are_refused(tmp_path, scale, with_scale, message):
+    import json
+
+    pose = np.diag([scale, scale, scale, 1.0])
+    path = tmp_path / "pose.json"
+    path.write_text(json.dumps({"transform": pose.tolist()}))
+    with pytest.raises(InputError, match=message):
+        read_pose(path, with_scale)
+    pose[:3, :3] = np.eye(3) * 1.05
+    path.write_text(json.dumps(pose.tolist()))
+    assert read_pose(path, True)[0, 0] == 1.05
+
+
+def test_init_that_is_a_fifo_is_read_and_refused_not_ignored(tmp_path):
+    from stbtools.io.poses import pose_file
+
+    pipe = _fifo(tmp_path / "init")
+    assert pose_file(pipe, tmp_path / "a.npz") == pipe
+    with pytest.raises(InputError, match="not a regular file"):
+        read_pose(pipe)

@@ -31,7 +31,7 @@ from typing import Literal
 import numpy as np
 
 from stbtools.batch import Outcome, OutputFolder, Sample, run_batch
-from stbtools.config import to_dict
+from stbtools.config import check_config, to_dict
 from stbtools.errors import ConfigError, InputError, StbError
 from stbtools.io.clouds import write_ply
 from stbtools.io.frames import CAMERA_FILE, check_camera, write_camera, write_frame
@@ -74,6 +74,7 @@ class CaptureConfig:
     """ROS bags: CameraInfo topic (blank = the colour topic's camera_info, or the only one)."""
 
     def __post_init__(self) -> None:
+        check_config(self)  # types, finite numbers (a NaN --depth-scale or --start-s), non-negative
         if self.format not in ("auto", *FORMATS):
             raise ConfigError(f"format must be auto or one of {', '.join(FORMATS)}, got {self.format!r}")
         if self.every_n < 1 or self.max_frames < 0:

@@ -110,25 +110,29 @@ def parse_class_map(text: str) -> dict[str, Ripeness]:
         (path None) on an entry without exactly one ``=``, an empty name, or a ripeness other
         than ripe/unripe.
     """
-    entries: dict[str, str] = {}
     if not text.strip():
         return {}
+    entries = []
     for entry in text.split(","):
         parts = entry.split("=")
         if len(parts) != 2 or not parts[0].strip():
             raise InputError(f"bad class map entry '{entry.strip()}': expected NAME=ripe or NAME=unripe")
-        entries[parts[0]] = parts[1]
+        entries.append((parts[0], parts[1]))
     return _normalise_class_map(entries)
 
 
-def _normalise_class_map(mapping: Mapping[str, str]) -> dict[str, Ripeness]:
-    """Lower-case and strip names and ripeness values, rejecting ripeness other than ripe/unripe."""
+def _normalise_class_map(mapping: Mapping[str, str] | Iterable[tuple[str, str]]) -> dict[str, Ripeness]:
+    """Lower-case and strip names and ripeness values, rejecting ripeness other than ripe/unripe
+    and a class named twice (after lower-casing: which entry would be meant?)."""
     out: dict[str, Ripeness] = {}
-    for name, ripeness in mapping.items():
+    for name, ripeness in mapping.items() if isinstance(mapping, Mapping) else mapping:
         value = str(ripeness).strip().lower()
         if value not in RIPENESS:
             raise InputError(f"class '{name}' maps to '{ripeness}': the ripeness must be ripe or unripe")
-        out[str(name).strip().lower()] = value
+        key = str(name).strip().lower()
+        if key in out:
+            raise InputError(f"class '{key}' is in the class map twice; name each class once")
+        out[key] = value
     return out
 
 
