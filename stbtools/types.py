@@ -27,7 +27,9 @@ def as_ripeness(kind: str) -> Ripeness:
 
 @dataclass(frozen=True)
 class Camera:
-    """Pinhole intrinsics of a depth-aligned colour camera.
+    """Intrinsics of a depth-aligned colour camera: pinhole, with Brown-Conrady ``distortion``
+    (k1 k2 p1 p2 [k3 [k4 k5 k6]], OpenCV's order) when it has any, which :meth:`project` and
+    :meth:`backproject` apply through OpenCV (``io.frames.check_camera`` refuses other models).
 
     ``depth_scale`` is in depth units per metre: 1000 for RealSense uint16 depth (1 mm units),
     5000 for TUM. Float depth images are metres and ignore it.
@@ -52,6 +54,11 @@ class Camera:
         """(n, 2) float64 pixel coordinates (column u, row v) of (n, 3) camera-frame points, metres
         (z > 0; pixel centres at whole numbers)."""
         points = np.asarray(points, np.float64).reshape(-1, 3)
+        if any(self.distortion):
+            import cv2
+
+            zero = np.zeros(3)
+            return cv2.projectPoints(points, zero, zero, self.K, np.asarray(self.distortion))[0].reshape(-1, 2)
         return np.column_stack(
             [self.fx * points[:, 0] / points[:, 2] + self.cx, self.fy * points[:, 1] / points[:, 2] + self.cy]
         )
@@ -62,6 +69,17 @@ class Camera:
         pixels = np.flatnonzero(depth_m > 0) if pixels is None else np.asarray(pixels)
         z = np.asarray(depth_m).ravel()[pixels].astype(np.float64)
         v, u = np.divmod(pixels, self.width)
+        if any(self.distortion):  # the rays of the pixels, undistorted
+            import cv2
+
+            seen = np.column_stack([u, v]).astype(np.float64).reshape(-1, 1, 2)
+            stop = (
+                cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS,
+                100,
+                1e-10,
+            )  # OpenCV's default 5 steps miss by a pixel
+            rays = cv2.undistortPoints(seen, self.K, np.asarray(self.distortion), None, None, None, stop).reshape(-1, 2)
+            return np.column_stack([rays * z[:, None], z])
         return np.stack([(u - self.cx) * (z / self.fx), (v - self.cy) * (z / self.fy), z], axis=1)
 
     def to_dict(self) -> dict:

@@ -366,3 +366,39 @@ def test_init_that_is_a_fifo_is_read_and_refused_not_ignored(tmp_path):
     assert pose_file(pipe, tmp_path / "a.npz") == pipe
     with pytest.raises(InputError, match="not a regular file"):
         read_pose(pipe)
+
+
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        (
+            {"model": "kannala_brandt4", "distortion": [0.1, -0.02, 0.003, -0.001]},
+            "'kannala_brandt4' with 4 distortion",
+        ),
+        ({"model": "inverse_brown_conrady", "distortion": [0.1, 0, 0, 0, 0]}, "'inverse_brown_conrady' with 5"),
+        ({"model": "plumb_bob", "distortion": [0.1, 0.2, 0.0]}, "'plumb_bob' with 3 distortion coefficients"),
+        ({"model": 5}, "the camera model must be a name, got 5"),
+    ],
+)
+def test_camera_models_the_tool_does_not_model_are_refused(tmp_path, fields, message):
+    import json
+
+    from stbtools.io.frames import read_camera
+
+    path = tmp_path / "camera.json"
+    path.write_text(json.dumps({"width": 640, "height": 480, "fx": 600, "fy": 600, "cx": 320, "cy": 240} | fields))
+    with pytest.raises(InputError, match=message):
+        read_camera(path)
+
+
+def test_brown_conrady_distortion_is_applied_both_ways():
+    from stbtools.types import Camera
+
+    camera = Camera(640, 480, 600.0, 600.0, 320.0, 240.0, 1000.0, "plumb_bob", (-0.4, 0.1, 0.001, 0.0, 0.0))
+    pixels = np.array([0, 1000, 200000, 307199])
+    points = camera.backproject(np.full((480, 640), 0.5), pixels)
+    np.testing.assert_allclose(camera.project(points), np.column_stack([pixels % 640, pixels // 640]), atol=1e-6)
+    # Barrel distortion (k1 < 0) draws the corner in: its ray leaves wider than the pinhole one.
+    assert points[0, 0] < (0 - 320) * 0.5 / 600 - 0.05
+    pinhole = Camera(640, 480, 600.0, 600.0, 320.0, 240.0)
+    np.testing.assert_allclose(pinhole.backproject(np.full((480, 640), 0.5), pixels[:1]), [[-320 / 1200, -0.2, 0.5]])

@@ -42,6 +42,11 @@ def read_camera(path: str | Path) -> Camera:
 MAX_IMAGE_SIDE_PX = 20000
 
 
+# Distortion models that OpenCV's point undistortion takes (k1 k2 p1 p2 [k3 [k4 k5 k6]]):
+# Brown-Conrady, under the names sources give it (a ROS camera_info without a model is plumb_bob).
+BROWN_CONRADY = frozenset({"pinhole", "plumb_bob", "brown_conrady", "radtan", "rational_polynomial", "opencv"})
+
+
 def parse_camera(data: object, path: str | Path | None = None) -> Camera:
     """A :class:`Camera` from its JSON form (``width, height, fx, fy, cx, cy`` and optional
     ``depth_scale``, ``model``, ``distortion``), every value checked: sizes whole and positive, focal
@@ -51,6 +56,8 @@ def parse_camera(data: object, path: str | Path | None = None) -> Camera:
     missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in data]
     if missing:
         raise InputError(f"missing intrinsics: {', '.join(missing)}", path)
+    if not isinstance(data.get("model", "pinhole"), str):
+        raise InputError(f"the camera model must be a name, got {data['model']!r}"[:200], path)
     try:
         distortion = data.get("distortion", ())
         if not isinstance(distortion, (list, tuple)):
@@ -73,8 +80,10 @@ def parse_camera(data: object, path: str | Path | None = None) -> Camera:
 
 def check_camera(camera: Camera, path: str | Path | None = None) -> Camera:
     """``camera`` if its intrinsics are plausible (sizes 1 to 20000 pixels; focal lengths and depth
-    scale positive; everything finite), else :class:`InputError` naming the value and ``path``.
-    Every capture source checks its camera before any frame is written."""
+    scale positive; everything finite; distortion only of the Brown-Conrady models, which
+    :class:`~stbtools.types.Camera` projects and back-projects through OpenCV), else
+    :class:`InputError` naming the value and ``path``. Every capture source checks its camera
+    before any frame is written."""
     for name in ("fx", "fy", "cx", "cy", "depth_scale", *(() if not camera.distortion else ("distortion",))):
         values = np.atleast_1d(getattr(camera, name))
         if not np.isfinite(values).all() or np.abs(values).max(initial=0) > 1e9:
@@ -85,6 +94,15 @@ def check_camera(camera: Camera, path: str | Path | None = None) -> Camera:
     for name in ("fx", "fy", "depth_scale"):
         if getattr(camera, name) <= 0:
             raise InputError(f"{name} must be positive, got {getattr(camera, name)}", path)
+    if any(camera.distortion) and (
+        camera.model.lower() not in BROWN_CONRADY or len(camera.distortion) not in (4, 5, 8)
+    ):
+        raise InputError(
+            f"camera model {camera.model!r} with {len(camera.distortion)} distortion coefficients is not modelled"
+            " (pinhole, or Brown-Conrady with 4, 5 or 8: plumb_bob, brown_conrady, rational_polynomial); undistort"
+            " the images first",
+            path,
+        )
     return camera
 
 
