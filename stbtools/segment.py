@@ -406,7 +406,8 @@ def segment_folder(
     samples = frame_samples(src)
     if source is not None:
         _check_mask_names(source, [s.inputs[1] for s in samples])
-        samples = [replace(s, inputs=s.inputs + _mask_files(Path(masks), s.id)) for s in samples]
+        own = _mask_files(Path(masks))
+        samples = [replace(s, inputs=s.inputs + own(s.id)) for s in samples]
     used = "colour" if source is None else f"{source.kind}:{Path(masks).resolve()}"
     settings = to_dict(replace(config, masks=used))
     output = OutputFolder(out, "segment", settings, overwrite, inputs=(src,) if source is None else (src, Path(masks)))
@@ -487,7 +488,8 @@ def _segment_images(
         name = write_instances(folder, sample.id, records, dropped, depth=False)
         return [f"{sample.id}/masks.png", f"{sample.id}/overlay.png", f"{sample.id}/{name}"]
 
-    samples = [Sample(p.stem, (p, *(_mask_files(Path(masks), p.stem) if source else ()))) for p in files]
+    own = _mask_files(Path(masks)) if source else lambda frame_id: ()
+    samples = [Sample(p.stem, (p, *own(p.stem))) for p in files]
     return run_batch(samples, process, output, on_outcome)
 
 
@@ -572,9 +574,18 @@ def _check_mask_names(source: MaskSource, rgb_files: list[Path]) -> None:
         raise InputError(f"annotates images that are not in the frames folder: {shown}", source.path)
 
 
-def _mask_files(masks: Path, frame_id: str) -> tuple[Path, ...]:
-    """The mask files of one frame, hashed with its inputs so that changed masks are redone."""
+def _mask_files(masks: Path) -> Callable[[str], tuple[Path, ...]]:
+    """The mask files of a frame by its id (``masks/<id>.*`` and ``masks/<id>/*.png``), hashed with
+    its inputs so that changed masks are redone. Names are compared, never made into a pattern: a
+    frame id holding glob characters (``a*``, ``[ab]``) names its own files only. The folder is
+    listed once for every frame."""
     if masks.is_file():
-        return (masks,)
-    own = sorted(masks.glob(f"{frame_id}.*")) + sorted((masks / frame_id).glob("*.png"))
-    return tuple(p for p in own if p.is_file())
+        return lambda frame_id: (masks,)
+    by_frame: dict[str, list[Path]] = {}
+    for path in sorted(masks.iterdir()) if masks.is_dir() else ():
+        parts = path.name.split(".")
+        for end in range(1, len(parts)) if path.is_file() else ():  # "a.b.png" is of frames "a" and "a.b"
+            by_frame.setdefault(".".join(parts[:end]), []).append(path)
+    return lambda frame_id: tuple(
+        [*by_frame.get(frame_id, ()), *sorted(p for p in (masks / frame_id).glob("*.png") if p.is_file())]
+    )

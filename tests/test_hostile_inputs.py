@@ -402,3 +402,20 @@ def test_brown_conrady_distortion_is_applied_both_ways():
     assert points[0, 0] < (0 - 320) * 0.5 / 600 - 0.05
     pinhole = Camera(640, 480, 600.0, 600.0, 320.0, 240.0)
     np.testing.assert_allclose(pinhole.backproject(np.full((480, 640), 0.5), pixels[:1]), [[-320 / 1200, -0.2, 0.5]])
+
+
+# --- names are data: never a pattern ----------------------------------------------------------------
+
+
+def test_mask_files_of_a_frame_id_holding_glob_characters_are_its_own(tmp_path):
+    from stbtools.segment import _mask_files
+
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for name in ("a.png", "a*.png", "[a].png", "ab.txt", "a.b.png"):
+        (masks / name).write_bytes(b"")
+    own = _mask_files(masks)
+    assert own("a*") == (masks / "a*.png",)
+    assert own("[a]") == (masks / "[a].png",)
+    assert own("a") == (masks / "a.b.png", masks / "a.png")
+    assert own("?") == ()
