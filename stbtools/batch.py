@@ -422,7 +422,9 @@ class OutputFolder:
 
     def owned(self) -> AbstractContextManager[list[str]]:
         """The block in which samples write: see :func:`stbtools.io.atomic.owned_tree`."""
-        return owned_tree(self.root, self.written | set(self.summaries) | {MANIFEST, LOG})
+        # Summaries are the stage's (capture writes camera.json with its first frame); the manifest
+        # and the log are the folder's, which a sample named "manifest" must not replace.
+        return owned_tree(self.root, self.written | set(self.summaries), {MANIFEST, LOG})
 
     def record(self, sample: str, inputs_hash: str, outcome: Outcome) -> None:
         for out in outcome.outputs:

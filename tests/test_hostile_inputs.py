@@ -419,3 +419,18 @@ def test_mask_files_of_a_frame_id_holding_glob_characters_are_its_own(tmp_path):
     assert own("[a]") == (masks / "[a].png",)
     assert own("a") == (masks / "a.b.png", masks / "a.png")
     assert own("?") == ()
+
+
+def test_sample_named_like_a_bookkeeping_file_fails_alone_and_every_rerun_works(tmp_path):
+    from stbtools.align import load_template
+    from stbtools.io.manifest import MANIFEST, read_manifest
+
+    truth = load_template("default").points + [0.0, 0.0, 0.4]
+    pairs = tmp_path / "p"
+    for name in ("a", "manifest"):
+        write_pair(pairs / f"{name}.npz", CompletionPair(truth[truth[:, 2] < 0.4][:300], truth, np.eye(4)))
+    for _ in range(2):
+        result = stb("annotate", "align", pairs, tmp_path / "o", "--template", "default")
+        assert result.exit_code == 1, result.output
+        assert "'manifest.json' is this folder's own bookkeeping" in result.output
+        assert read_manifest(tmp_path / "o" / MANIFEST).stage == "annotate-align"

@@ -33,9 +33,10 @@ TEMP_PREFIX = ".stbtools-tmp."
 class _Tree:
     """An output folder and the files (relative paths) stbtools wrote there."""
 
-    def __init__(self, root: Path, files: Iterable[str]):
+    def __init__(self, root: Path, files: Iterable[str], reserved: Iterable[str] = ()):
         self.root = Path(os.path.abspath(root))
         self.files = set(files)
+        self.reserved = set(reserved)  # the folder's bookkeeping: no sample's output may take its name
         self.new: list[str] = []  # written inside the block, in order
 
     def relative(self, path: Path) -> str | None:
@@ -50,6 +51,12 @@ class _Tree:
         relative = self.relative(path)
         if relative is None:
             return None
+        if relative in self.reserved:
+            raise OutputConflictError(
+                f"{relative!r} is this folder's own bookkeeping, and no sample's output may take its name; rename the"
+                " sample",
+                self.root,
+            )
         check_no_link(self.root, relative)
         target = self.root / relative
         if os.path.lexists(target) and relative not in self.files:
@@ -81,11 +88,12 @@ def check_no_link(root: Path, relative: str) -> None:
 
 
 @contextmanager
-def owned_tree(root: str | Path, files: Iterable[str]) -> Iterator[list[str]]:
+def owned_tree(root: str | Path, files: Iterable[str], reserved: Iterable[str] = ()) -> Iterator[list[str]]:
     """Inside the block every :func:`atomic_write` below ``root`` is checked (module docstring);
-    ``files`` are those stbtools wrote there, and each write adds its own. Yields the list of the
+    ``files`` are those stbtools wrote there, and each write adds its own; ``reserved`` (the
+    folder's manifest and log) are written by no one inside it. Yields the list of the
     files written inside the block (relative paths), filled as they are written."""
-    tree = _Tree(Path(root), files)
+    tree = _Tree(Path(root), files, reserved)
     token = _tree.set(tree)
     try:
         yield tree.new
