@@ -48,7 +48,17 @@ from typing import Annotated
 from stbtools import __version__
 from stbtools.config import Range, check_config
 from stbtools.errors import BatchIncompleteError, ConfigError, InputError, OutputConflictError, StbError
-from stbtools.io.atomic import JOURNAL, TEMP_PREFIX, check_no_link, journal_files, owned_tree, write_bytes
+from stbtools.io.atomic import (
+    JOURNAL,
+    MAX_JSON_BYTES,
+    TEMP_PREFIX,
+    check_no_link,
+    journal_files,
+    open_regular,
+    owned_tree,
+    read_regular_file,
+    write_bytes,
+)
 from stbtools.io.batchlog import LOG, BatchLog, LogRecord, append_batch_log, read_batch_log
 from stbtools.io.manifest import MANIFEST, Manifest, Run, read_manifest, write_manifest
 from stbtools.io.paths import holds, leaves_folder, name_problem, same_file
@@ -63,13 +73,11 @@ _INPUTS_HASH = b"stbtools inputs: name and sha256 of each file\0"
 
 def _file_digest(path: Path) -> bytes:
     """The sha256 of one input's bytes; :class:`InputError` when it is missing or unreadable."""
-    try:
-        if not path.is_file():  # a FIFO or a device would block or never end
-            raise InputError("no such file" if not path.exists() else "not a regular file", path)
-        with open(path, "rb") as handle:
+    with open_regular(path) as handle:
+        try:
             return hashlib.file_digest(handle, "sha256").digest()
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
+        except OSError as exc:
+            raise InputError(f"cannot read: {exc.strerror or exc}", path) from None
 
 
 def hash_inputs(paths: Iterable[Path], digests: dict[Path, bytes] | None = None, key: str = "") -> str:
@@ -93,7 +101,7 @@ def hash_inputs(paths: Iterable[Path], digests: dict[Path, bytes] | None = None,
 
 def hash_bytes(path: Path) -> str:
     """sha256 of one file's bytes."""
-    with open(path, "rb") as handle:
+    with open_regular(path) as handle:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
@@ -108,10 +116,16 @@ class Sample:
 
 
 def frame_samples(folder: Path) -> list[Sample]:
-    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth."""
-    from stbtools.io.frames import CAMERA_FILE, frame_files, list_frames  # numpy and cv2: not for `--help`
+    """One batch sample per frame of a frames folder; its inputs are camera.json, colour and depth.
+    Nothing is read here: a file that vanished since the listing, or a frame with two depth files,
+    fails as that frame."""
+    from stbtools.io.frames import CAMERA_FILE, frame_paths, list_frames  # numpy and cv2: not for `--help`
 
-    return [Sample(i, (folder / CAMERA_FILE, *frame_files(folder, i))) for i in list_frames(folder)]
+    samples = []
+    for frame_id in list_frames(folder):
+        rgb, depths = frame_paths(folder, frame_id)
+        samples.append(Sample(frame_id, (folder / CAMERA_FILE, rgb, *depths)))
+    return samples
 
 
 @dataclass(frozen=True)
@@ -283,7 +297,7 @@ class OutputFolder:
             try:
                 self._inspect()  # again, under the lock: another process may have written meanwhile
                 manifest_path = self.root / MANIFEST
-                self._before = manifest_path.read_bytes() if self.manifest is not None else None
+                self._before = read_regular_file(manifest_path, MAX_JSON_BYTES) if self.manifest is not None else None
             except BaseException:
                 self._release()
                 raise
@@ -430,7 +444,9 @@ class OutputFolder:
 
     def owned(self) -> AbstractContextManager[list[str]]:
         """The block in which samples write: see :func:`stbtools.io.atomic.owned_tree`."""
-        return owned_tree(self.root, self.written | set(self.summaries) | {MANIFEST, LOG})
+        # Summaries are the stage's (capture writes camera.json with its first frame); the manifest
+        # and the log are the folder's, which a sample named "manifest" must not replace.
+        return owned_tree(self.root, self.written | set(self.summaries), {MANIFEST, LOG})
 
     def record(self, result: Result) -> None:
         """Append a finished sample's line to the log (its sizes and sha256 were taken where it ran)."""

@@ -91,6 +91,8 @@ def write_review_page(path: Path, records: list[QARecord], pairs: dict[str, Comp
         pair = pairs.get(record.sample)
         entry: dict = {key: getattr(record, key) for key in ("sample", "flagged", "reasons", "partial_to_gt_mean_m",
                                                   "near_fraction", "free_space_violation")}  # fmt: skip
+        # A sample that failed its check has no clouds and no fit: the page lists it, undrawn.
+        entry |= {"clouds": None, "fitted_transform": None, "fit_moved": None, "centre": None, "transform": None}
         if pair is not None and pair.complete is not None and record.fitted_transform is not None:
             centre = pair.complete.mean(axis=0)
             # Points centred on the label in mm, to 0.01 mm: the page's distances match the library's.

@@ -31,7 +31,7 @@ from stbtools.denoise import DenoiseConfig, DenoisedFrame, denoise_frame
 from stbtools.errors import InputError
 from stbtools.io.clouds import CLOUD_SUFFIXES, read_cloud, write_ply
 from stbtools.io.documents import INSTANCES_FILE, DroppedRecord, InstanceRecord, InstancesIndex, write_instances
-from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, frame_files, read_camera, read_frame
+from stbtools.io.frames import CAMERA_FILE, RGB_SUFFIXES, read_camera, read_frame
 from stbtools.io.images import read_image, write_png
 from stbtools.io.masks import MaskSource, open_masks, parse_class_map
 from stbtools.io.paths import input_files
@@ -408,8 +408,9 @@ def segment_folder(
     source = None if masks == "colour" else open_masks(masks, parse_class_map(config.class_map))
     samples = frame_samples(src)
     if source is not None:
-        _check_mask_names(source, [frame_files(src, s.id)[0] for s in samples])
-        samples = [replace(s, inputs=s.inputs + _mask_files(Path(masks), s.id)) for s in samples]
+        _check_mask_names(source, [s.inputs[1] for s in samples])
+        own = _mask_files(Path(masks))
+        samples = [replace(s, inputs=s.inputs + own(s.id)) for s in samples]
     used = "colour" if source is None else f"{source.kind}:{Path(masks).resolve()}"
     settings = to_dict(replace(config, masks=used))
     output = OutputFolder(out, "segment", settings, overwrite, inputs=(src,) if source is None else (src, Path(masks)))
@@ -419,7 +420,7 @@ def segment_folder(
         if source is None:  # the raw depth: the segmenter reads the sensor's noise from it, unsmoothed
             detections = segment_by_colour(frame.rgb, config.colour, depth_m=frame.depth_m(), camera=camera)
         else:
-            detections = source.read(sample.id, frame_files(src, sample.id)[0].name, frame.depth.shape)
+            detections = source.read(sample.id, sample.inputs[1].name, frame.depth.shape)
         result = perceive(frame, detections, config)
         written = []
         if config.overlay:
@@ -488,7 +489,8 @@ def _segment_images(
         write_instances(folder / INSTANCES_FILE, InstancesIndex(sample.id, records, dropped, depth=False))
         return [f"{sample.id}/masks.png", f"{sample.id}/overlay.png", f"{sample.id}/{INSTANCES_FILE}"]
 
-    samples = [Sample(p.stem, (p, *(_mask_files(Path(masks), p.stem) if source else ()))) for p in files]
+    own = _mask_files(Path(masks)) if source else lambda frame_id: ()
+    samples = [Sample(p.stem, (p, *own(p.stem))) for p in files]
     return run_batch(samples, process, output, on_outcome)
 
 
@@ -574,9 +576,18 @@ def _check_mask_names(source: MaskSource, rgb_files: list[Path]) -> None:
         raise InputError(f"annotates images that are not in the frames folder: {shown}", source.path)
 
 
-def _mask_files(masks: Path, frame_id: str) -> tuple[Path, ...]:
-    """The mask files of one frame, hashed with its inputs so that changed masks are redone."""
+def _mask_files(masks: Path) -> Callable[[str], tuple[Path, ...]]:
+    """The mask files of a frame by its id (``masks/<id>.*`` and ``masks/<id>/*.png``), hashed with
+    its inputs so that changed masks are redone. Names are compared, never made into a pattern: a
+    frame id holding glob characters (``a*``, ``[ab]``) names its own files only. The folder is
+    listed once for every frame."""
     if masks.is_file():
-        return (masks,)
-    own = sorted(masks.glob(f"{frame_id}.*")) + sorted((masks / frame_id).glob("*.png"))
-    return tuple(p for p in own if p.is_file())
+        return lambda frame_id: (masks,)
+    by_frame: dict[str, list[Path]] = {}
+    for path in sorted(masks.iterdir()) if masks.is_dir() else ():
+        parts = path.name.split(".")
+        for end in range(1, len(parts)) if path.is_file() else ():  # "a.b.png" is of frames "a" and "a.b"
+            by_frame.setdefault(".".join(parts[:end]), []).append(path)
+    return lambda frame_id: tuple(
+        [*by_frame.get(frame_id, ()), *sorted(p for p in (masks / frame_id).glob("*.png") if p.is_file())]
+    )

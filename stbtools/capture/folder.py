@@ -22,6 +22,7 @@ import numpy as np
 
 from stbtools.capture import CaptureConfig, CapturedFrame, Item, Source
 from stbtools.errors import InputError
+from stbtools.io.atomic import read_regular_file
 from stbtools.io.frames import read_camera, read_depth
 from stbtools.io.images import read_image
 from stbtools.types import Camera
@@ -89,7 +90,13 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     if note and not config.depth_scale and any(depth.suffix.lower() == ".png" for _, depth in pairs.values()):
         notes.append(note)
     items = [
-        Item(key, None, _loader(rgb, depth), {"rgb_file": rgb.name, "depth_file": depth.name}, (rgb, depth))
+        Item(
+            key,
+            None,
+            _loader(rgb, depth, (camera.width, camera.height), intrinsics.name),
+            {"rgb_file": rgb.name, "depth_file": depth.name},
+            (rgb, depth),
+        )
         for key, (rgb, depth) in pairs.items()
     ]
     return Source(
@@ -103,8 +110,11 @@ def open_source(path: Path, config: CaptureConfig) -> Source:
     )
 
 
-def _loader(rgb: Path, depth: Path):
-    return lambda: CapturedFrame(read_image(rgb, color=True), read_depth(depth))
+def _loader(rgb: Path, depth: Path, size: tuple[int, int], sized_by: str):
+    """Reads one pair, each image's size checked against the camera's from its header."""
+    return lambda: CapturedFrame(
+        read_image(rgb, color=True, size=size, sized_by=sized_by), read_depth(depth, size, sized_by)
+    )
 
 
 def find_intrinsics(folder: Path, option: str) -> Path:
@@ -122,6 +132,9 @@ def find_intrinsics(folder: Path, option: str) -> Path:
     return found
 
 
+MAX_INTRINSICS_BYTES = 1 << 20  # a K matrix or a camera_info YAML is under a KiB
+
+
 def read_intrinsics(path: Path, image_size: Callable[[], tuple[int, int]]) -> tuple[Camera, str]:
     """A camera from a camera.json, a ROS camera_info YAML or a 3x3 K text file.
 
@@ -132,14 +145,14 @@ def read_intrinsics(path: Path, image_size: Callable[[], tuple[int, int]]) -> tu
     default_note = f"depth scale not stated: {DEFAULT_DEPTH_SCALE:g} units/m (1 mm) assumed; set --depth-scale"
     if path.suffix.lower() == ".json":
         camera = read_camera(path)
-        stated = "depth_scale" in json.loads(path.read_text())
+        stated = "depth_scale" in json.loads(read_regular_file(path))  # read_camera took it: it parses
         return camera, "" if stated else default_note
     if path.suffix.lower() in (".yaml", ".yml"):
         return _read_camera_info_yaml(path), default_note
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path) from None
+        text = read_regular_file(path, MAX_INTRINSICS_BYTES).decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path) from None
     # Any separators: "fx 0 cx / 0 fy cy / 0 0 1", commas, or a printed numpy array with brackets.
     values = np.array([float(v) for v in _NUMBER.findall(text)])
     if values.size != 9:
@@ -156,9 +169,9 @@ def read_intrinsics(path: Path, image_size: Callable[[], tuple[int, int]]) -> tu
 def _read_camera_info_yaml(path: Path) -> Camera:
     """ROS camera_calibration YAML: image_width, image_height, camera_matrix, distortion_*."""
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path) from None
+        text = read_regular_file(path, MAX_INTRINSICS_BYTES).decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path) from None
     # OpenCV parses YAML with its directive line; ROS files have none. PyYAML is not a dependency.
     try:
         storage = cv2.FileStorage(

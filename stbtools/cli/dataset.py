@@ -14,6 +14,7 @@ from stbtools.cli.common import (
     error_line,
     out,
     print_json,
+    printable,
     reports_errors,
     run_stage,
     stage_options,
@@ -62,7 +63,8 @@ def split_command(
     out.print(
         f"{split.berries} berries: "
         + ", ".join(f"{s} {len(getattr(split, s))} pairs" for s in SPLITS)
-        + f"; written {out_file}"
+        + f"; written {printable(out_file)}",
+        soft_wrap=True,
     )
 
 

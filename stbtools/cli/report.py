@@ -6,7 +6,16 @@ from pathlib import Path
 
 import typer
 
-from stbtools.cli.common import JSON_OPTION, error_line, out, print_json, reports_errors, typer_app, warning_line
+from stbtools.cli.common import (
+    JSON_OPTION,
+    error_line,
+    out,
+    print_json,
+    printable,
+    reports_errors,
+    typer_app,
+    warning_line,
+)
 from stbtools.report import write_report
 
 app = typer_app("HTML, Markdown and JSON reports of a results folder.")
@@ -56,6 +65,6 @@ def report(
     if as_json:
         print_json(doc)
     else:
-        out.print(f"report: {(out_dir / 'index.html').resolve()}")
+        out.print(f"report: {printable((out_dir / 'index.html').resolve())}")
     if not_compared:
         raise typer.Exit(1)

@@ -10,6 +10,7 @@ Layout::
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,11 @@ def read_camera(path: str | Path) -> Camera:
 MAX_IMAGE_SIDE_PX = 20000
 
 
+# Distortion models that OpenCV's point undistortion takes (k1 k2 p1 p2 [k3 [k4 k5 k6]]):
+# Brown-Conrady, under the names sources give it (a ROS camera_info without a model is plumb_bob).
+BROWN_CONRADY = frozenset({"pinhole", "plumb_bob", "brown_conrady", "radtan", "rational_polynomial", "opencv"})
+
+
 def parse_camera(data: object, path: str | Path | None = None) -> Camera:
     """A :class:`Camera` from its JSON form (``width, height, fx, fy, cx, cy`` and optional
     ``depth_scale``, ``model``, ``distortion``), every value checked: sizes whole and positive, focal
@@ -49,6 +55,8 @@ def parse_camera(data: object, path: str | Path | None = None) -> Camera:
     missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in data]
     if missing:
         raise InputError(f"missing intrinsics: {', '.join(missing)}", path)
+    if not isinstance(data.get("model", "pinhole"), str):
+        raise InputError(f"the camera model must be a name, got {data['model']!r}"[:200], path)
     try:
         distortion = data.get("distortion", ())
         if not isinstance(distortion, (list, tuple)):
@@ -71,8 +79,10 @@ def parse_camera(data: object, path: str | Path | None = None) -> Camera:
 
 def check_camera(camera: Camera, path: str | Path | None = None) -> Camera:
     """``camera`` if its intrinsics are plausible (sizes 1 to 20000 pixels; focal lengths and depth
-    scale positive; everything finite), else :class:`InputError` naming the value and ``path``.
-    Every capture source checks its camera before any frame is written."""
+    scale positive; everything finite; distortion only of the Brown-Conrady models, which
+    :class:`~stbtools.types.Camera` projects and back-projects through OpenCV), else
+    :class:`InputError` naming the value and ``path``. Every capture source checks its camera
+    before any frame is written."""
     for name in ("fx", "fy", "cx", "cy", "depth_scale", *(() if not camera.distortion else ("distortion",))):
         values = np.atleast_1d(getattr(camera, name))
         if not np.isfinite(values).all() or np.abs(values).max(initial=0) > 1e9:
@@ -83,6 +93,15 @@ def check_camera(camera: Camera, path: str | Path | None = None) -> Camera:
     for name in ("fx", "fy", "depth_scale"):
         if getattr(camera, name) <= 0:
             raise InputError(f"{name} must be positive, got {getattr(camera, name)}", path)
+    if any(camera.distortion) and (
+        camera.model.lower() not in BROWN_CONRADY or len(camera.distortion) not in (4, 5, 8)
+    ):
+        raise InputError(
+            f"camera model {camera.model!r} with {len(camera.distortion)} distortion coefficients is not modelled"
+            " (pinhole, or Brown-Conrady with 4, 5 or 8: plumb_bob, brown_conrady, rational_polynomial); undistort"
+            " the images first",
+            path,
+        )
     return camera
 
 
@@ -117,16 +136,23 @@ def list_frames(folder: str | Path) -> list[str]:
     return ids
 
 
+def frame_paths(folder: Path, frame_id: str) -> tuple[Path, list[Path]]:
+    """The colour file of a frame and every depth file there is for it (a link counts, even one that
+    leads nowhere: it fails as that frame's input). Where there is none, the name it should have."""
+    rgb = next((p for s in RGB_SUFFIXES if os.path.lexists(p := folder / "rgb" / f"{frame_id}{s}")), None)
+    depths = [p for s in (".png", ".npy") if os.path.lexists(p := folder / "depth" / f"{frame_id}{s}")]
+    return rgb or folder / "rgb" / f"{frame_id}.png", depths or [folder / "depth" / f"{frame_id}.png"]
+
+
 def frame_files(folder: str | Path, frame_id: str) -> tuple[Path, Path]:
-    """The colour and depth files of one frame (the depth path is where it should be, even if missing)."""
-    folder = Path(folder)
-    rgb = next((p for s in RGB_SUFFIXES if (p := folder / "rgb" / f"{frame_id}{s}").exists()), None)
-    if rgb is None:
-        raise InputError("missing colour image", folder / "rgb" / f"{frame_id}.png")
-    depth = folder / "depth" / f"{frame_id}.png"
-    if not depth.exists() and (folder / "depth" / f"{frame_id}.npy").exists():
-        depth = folder / "depth" / f"{frame_id}.npy"
-    return rgb, depth
+    """The colour and depth files of one frame (where one is missing, the path it should have);
+    :class:`InputError` when the frame has two depth files (.png and .npy): which one is meant?"""
+    rgb, depths = frame_paths(Path(folder), frame_id)
+    if len(depths) > 1:
+        raise InputError(
+            f"two depth files for frame {frame_id} ({depths[0].name} and {depths[1].name}); keep one", depths[1]
+        )
+    return rgb, depths[0]
 
 
 def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) -> Frame:
@@ -134,34 +160,33 @@ def read_frame(folder: str | Path, frame_id: str, camera: Camera | None = None) 
     folder = Path(folder)
     camera = camera or read_camera(folder / CAMERA_FILE)
     rgb_path, depth_path = frame_files(folder, frame_id)
-    if not depth_path.exists():
+    if not os.path.lexists(rgb_path):
+        raise InputError("missing colour image", rgb_path)
+    if not os.path.lexists(depth_path):
         raise InputError("missing depth image", depth_path)
-    rgb = read_image(rgb_path, color=True)
-    depth = read_depth(depth_path)
-    if rgb.shape[:2] != depth.shape:
-        raise InputError(
-            f"depth is {_size(depth.shape)} but the colour image {rgb_path.name} is {_size(rgb.shape)}",
-            depth_path,
-        )
-    if rgb.shape[:2] != (camera.height, camera.width):
-        raise InputError(
-            f"image is {_size(rgb.shape)} but camera.json says {camera.width}x{camera.height}",
-            rgb_path,
-        )
+    # The headers' sizes are checked against camera.json before decoding: a huge image is never allocated.
+    size = (camera.width, camera.height)
+    rgb = read_image(rgb_path, color=True, size=size, sized_by=CAMERA_FILE)
+    depth = read_depth(depth_path, size, CAMERA_FILE)
     if not np.any(depth > 0):  # NaN compares false, so all-NaN is caught too
         raise InputError("depth image has no valid measurement (all zero or NaN)", depth_path)
     return Frame(frame_id, rgb, depth, camera)
 
 
-def read_depth(path: Path) -> np.ndarray:
+def read_depth(path: Path, size: tuple[int, int] | None = None, sized_by: str = "") -> np.ndarray:
+    """A depth image (16-bit PNG or a ``.npy`` array), of ``size`` (width, height) when given (see
+    :func:`~stbtools.io.images.read_image`)."""
     if path.suffix.lower() == ".npy":
         depth = read_npy(path)
+        if size is not None and depth.shape != tuple(size)[::-1]:
+            shown = "x".join(map(str, depth.shape[::-1]))
+            raise InputError(f"depth is {shown} but {sized_by or 'its camera'} says {size[0]}x{size[1]}", path)
         if depth.ndim != 2 or depth.dtype.kind not in "fu":
             raise InputError(f"expected a (h, w) float depth array, got {depth.dtype} {depth.shape}", path)
         if depth.dtype == np.uint16:
             return depth
         return check_float_depth(depth.astype(np.float32), path)
-    depth = read_image(path, color=False)
+    depth = read_image(path, color=False, size=size, sized_by=sized_by)
     if depth.dtype != np.uint16:
         raise InputError(f"depth PNG must be 16-bit, got {depth.dtype.itemsize * 8}-bit", path)
     return depth
@@ -178,10 +203,6 @@ def check_float_depth(depth: np.ndarray, path: Path | None = None) -> np.ndarray
             path,
         )
     return depth
-
-
-def _size(shape: tuple[int, ...]) -> str:
-    return f"{shape[1]}x{shape[0]}"
 
 
 def write_frame(folder: str | Path, frame: Frame) -> None:

@@ -48,7 +48,7 @@ from typing import TypeGuard
 import numpy as np
 
 from stbtools.errors import InputError
-from stbtools.io.atomic import write_json
+from stbtools.io.atomic import MAX_JSON_BYTES, open_regular, read_regular_file, write_json
 from stbtools.io.images import read_image, write_png
 from stbtools.types import RIPENESS, Instance, Ripeness
 
@@ -110,25 +110,29 @@ def parse_class_map(text: str) -> dict[str, Ripeness]:
         (path None) on an entry without exactly one ``=``, an empty name, or a ripeness other
         than ripe/unripe.
     """
-    entries: dict[str, str] = {}
     if not text.strip():
         return {}
+    entries = []
     for entry in text.split(","):
         parts = entry.split("=")
         if len(parts) != 2 or not parts[0].strip():
             raise InputError(f"bad class map entry '{entry.strip()}': expected NAME=ripe or NAME=unripe")
-        entries[parts[0]] = parts[1]
+        entries.append((parts[0], parts[1]))
     return _normalise_class_map(entries)
 
 
-def _normalise_class_map(mapping: Mapping[str, str]) -> dict[str, Ripeness]:
-    """Lower-case and strip names and ripeness values, rejecting ripeness other than ripe/unripe."""
+def _normalise_class_map(mapping: Mapping[str, str] | Iterable[tuple[str, str]]) -> dict[str, Ripeness]:
+    """Lower-case and strip names and ripeness values, rejecting ripeness other than ripe/unripe
+    and a class named twice (after lower-casing: which entry would be meant?)."""
     out: dict[str, Ripeness] = {}
-    for name, ripeness in mapping.items():
+    for name, ripeness in mapping.items() if isinstance(mapping, Mapping) else mapping:
         value = str(ripeness).strip().lower()
         if value not in RIPENESS:
             raise InputError(f"class '{name}' maps to '{ripeness}': the ripeness must be ripe or unripe")
-        out[str(name).strip().lower()] = value
+        key = str(name).strip().lower()
+        if key in out:
+            raise InputError(f"class '{key}' is in the class map twice; name each class once")
+        out[key] = value
     return out
 
 
@@ -536,9 +540,7 @@ def _list_dir(folder: Path) -> list[Path]:
 
 def _read_text(path: Path) -> str:
     try:
-        return path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise InputError(f"cannot read the file: {err.strerror}", path) from None
+        return read_regular_file(path, MAX_JSON_BYTES).decode("utf-8")
     except UnicodeDecodeError:
         raise InputError("the file is not UTF-8 text", path) from None
 
@@ -564,7 +566,7 @@ def _read_mask_png(path: Path, shape: tuple[int, int]) -> np.ndarray:
     uint16). The header's size is checked before decoding, so that a PNG declaring a huge image
     is refused without allocating it."""
     try:
-        with path.open("rb") as file:
+        with open_regular(path) as file:
             head = file.read(24)
     except OSError as err:
         raise InputError(f"cannot read image: {err.strerror}", path) from None
