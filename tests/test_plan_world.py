@@ -213,10 +213,26 @@ def test_evaluation_is_repeatable_rejudged_and_drawn(scenes, tmp_path):
                     record = as_json_value(verdicts[(scene, condition, attempt["target_id"])])
                     assert {k: attempt[k] for k in record} == record
     assert planned == len(verdicts) > 0
-    scene, condition, target = sorted(verdicts)[0]
+    # The picture of an attempt that hit a berry where one did (else the first): its legend names
+    # what is drawn, its title the attempt and its verdict, and it is large enough to read.
+    scene, condition, target = min(verdicts, key=lambda key: (not verdicts[key].hit_ids, key))
+    verdict = verdicts[(scene, condition, target)]
     picture = tmp_path / "attempt.png"
-    render_attempt(one / scene / condition / f"{target:03d}" / "plan.json", scenes, picture)
-    assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    figure = render_attempt(one / scene / condition / f"{target:03d}" / "plan.json", scenes, picture)
+    legend = [t.get_text() for t in figure.legends[0].get_texts()]
+    assert legend[0] == f"target berry {target} (truth)"
+    assert {"other berries (truth)", "arm at the grasp", "gripper at the grasp", "TCP path"} <= set(legend)
+    assert "leaves and stems (truth)" in legend  # SMALL places a leaf or two
+    hits = ", ".join(map(str, sorted(verdict.hit_ids)))
+    assert ("berries hit (truth): " + hits in legend) == bool(verdict.hit_ids)
+    title = figure.get_suptitle()
+    assert title.startswith(f"scene {scene} · condition {condition} · target berry {target}: ")
+    assert title.split(": ", 1)[1].startswith("success" if verdict.success else "failed (")
+    assert (f"hit berr{'y' if len(verdict.hit_ids) == 1 else 'ies'} {hits}" in title) == bool(hits)
+    texts = [t for t in figure.findobj(pytest.importorskip("matplotlib.text").Text) if t.get_visible() and t.get_text()]
+    assert min(t.get_fontsize() for t in texts) >= 10
+    header = picture.read_bytes()[:24]
+    assert header[:8] == b"\x89PNG\r\n\x1a\n" and int.from_bytes(header[16:20], "big") >= 1000  # IHDR width
 
 
 def _written(folder: Path, items: list[dict]) -> dict[int, bytes]:
