@@ -211,6 +211,18 @@ def test_evaluate_says_why_a_condition_is_left_out_and_prints_json(tmp_path):
     assert f"planned (rho_a) {row['attempts']}/{row['detections']} (" in " ".join(result.stderr.split())
 
 
+def test_a_dollar_in_a_sample_name_is_text_in_its_picture(tmp_path):
+    """matplotlib reads "$...$" as maths (and fails on "$_$"): a name is text."""
+    from stbtools.report import plots
+
+    pairs = _pairs(tmp_path / "pairs", ["a$_$b", "cost $5"])
+    assert stb("complete", pairs, tmp_path / "done", "--method", "none").exit_code == 0
+    result = stb("view", pairs, tmp_path / "pictures", "--completed", tmp_path / "done")
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "pictures" / "a$_$b.png").stat().st_size > 10_000
+    assert plots._FIGURES[1.0].title.get_text().startswith("cost $5 · none")  # the last drawn, as named
+
+
 def test_a_view_is_titled_with_sample_method_and_cd_and_has_a_fixed_legend(tmp_path):
     from stbtools.report import plots
 

@@ -100,7 +100,7 @@ def render_attempt(plan_file: str | Path, scenes: str | Path, path: str | Path, 
     if shaded:
         handles.append(_patch(SUPPORT_STYLE[0].format(names=", ".join(sorted(shaded))), SUPPORT_STYLE[1]))
     figure.legend(handles=handles, loc="center left", bbox_to_anchor=(0.7, 0.5), fontsize=11, frameon=False)
-    figure.suptitle(_title(plan, target, hit), fontsize=13)
+    figure.suptitle(_title(plan, target, hit), fontsize=13, parse_math=False)  # a "$" in a scene name is text
     _save(figure, Path(path), tight=False)
     return figure
 

@@ -133,7 +133,7 @@ class _SampleFigure:
         self.mappable = ScalarMappable(Normalize(0.0, ERROR_RANGE_MM), "viridis")
         self.bar_axes = self.figure.add_axes((0.955, 0.14, 0.012, 0.72))
         self.bar = self.figure.colorbar(self.mappable, cax=self.bar_axes)
-        self.title = self.figure.suptitle("", fontsize=11)
+        self.title = self.figure.suptitle("", fontsize=11, parse_math=False)  # a "$" in a name is text
         self.legend = None
 
     def draw(self, title: str, clouds: dict[str, np.ndarray], colours: np.ndarray | None, bar_label: str):
