@@ -50,18 +50,21 @@ from stbtools.stage import StageRun
 REVIEW_PAGE = "review.html"
 
 
-def refit(pair: CompletionPair, source: str | Path | None = None) -> np.ndarray:
+def refit(pair: CompletionPair, source: str | Path | None = None, start: np.ndarray | None = None) -> np.ndarray:
     """(4, 4) correction taking the label's ground truth onto the pose that fits the partial
-    best near it: trimmed two-way ICP of the ground truth's own shape, started at the label.
-    The shape is refined about its own centre (about the camera a small turn would swing it)."""
+    best near it: trimmed two-way ICP of the ground truth's own shape (``annotate align``'s
+    refinement), started at the label, or at the label moved by the correction ``start`` (the
+    pose on the review page: "refine from here"). The shape is refined about its own centre
+    (about the camera a small turn would swing it)."""
     if pair.complete is None:
         raise InputError("no ground truth ('model_pcd_transformed') to refit", source)
     centre = pair.complete.mean(axis=0)
-    start = np.eye(4)
-    start[:3, 3] = centre
+    centred = np.eye(4)
+    centred[:3, 3] = centre
     shape = make_template(pair.complete - centre, source=source)
-    fitted = align_template(pair.partial, shape, AlignConfig(), init=start, source=source).transform
-    return fitted @ np.linalg.inv(start)
+    init = centred if start is None else start @ centred
+    fitted = align_template(pair.partial, shape, AlignConfig(), init=init, source=source).transform
+    return fitted @ np.linalg.inv(centred)
 
 
 def pose_change(correction: np.ndarray, centre: np.ndarray) -> tuple[float, float]:

@@ -4,8 +4,12 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
+import signal
+import subprocess
+import sys
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -14,15 +18,19 @@ import cv2
 import numpy as np
 import pytest
 from helpers import TEMPLATE, labelled_pairs
+from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
+from stbtools.align import AlignConfig, align_template, load_template
 from stbtools.annotate import check_pair
 from stbtools.cli.main import app
 from stbtools.errors import InputError
 from stbtools.geometry import transform_points
+from stbtools.io.atomic import TEMP_PREFIX
 from stbtools.io.clouds import CompletionPair, read_pair, write_pair
 from stbtools.io.documents import read_decisions
-from stbtools.review import pose_change
+from stbtools.metrics import chamfer_l1
+from stbtools.review import pose_change, refit
 from stbtools.review_server import DECISIONS_FILE, ReviewServer
 from stbtools.synth.partials import hanging_pose, synthetic_partial
 
@@ -175,10 +183,22 @@ def test_the_served_page_saves_each_decision_and_a_reload_restores_it(checked, t
         page.wait_for_function("document.getElementById('saved').textContent === 'saved to decisions.json'")
         saved = read_decisions(qa / DECISIONS_FILE).decisions
         assert [(d.sample, d.decision) for d in saved] == [(first, "reject")]
+        # open, nudge, refine, keep: four actions fix a label
+        page.click("a.show:text-is('s0')")
+        page.keyboard.press("ArrowRight")  # 1 mm along camera x
+        page.click("#refine")
+        page.wait_for_function("document.getElementById('refined').textContent.startsWith('refined pose of s0')")
+        page.click("#keep")
+        page.wait_for_function("document.getElementById('kinds').textContent.includes('1 edited')")
+        page.wait_for_function("document.getElementById('saved').textContent === 'saved to decisions.json'")
         page.reload()
-        page.wait_for_function("document.getElementById('decided').textContent === '1 of 8 decided'")
+        page.wait_for_function("document.getElementById('decided').textContent === '2 of 8 decided'")
         assert page.is_checked(f"input[name$='-{first}'][value='reject']")
         browser.close()
+    saved = {d.sample: d for d in read_decisions(qa / DECISIONS_FILE).decisions}
+    pair, nudged = read_pair(checked[0] / "s0.npz"), np.eye(4)
+    nudged[0, 3] = 0.001
+    np.testing.assert_allclose(saved["s0"].transform, refit(pair, None, nudged) @ pair.transform, atol=1e-9)
 
 
 def request(url, data=None, headers=None):
@@ -239,3 +259,81 @@ def test_bad_decision_files_are_one_line(tmp_path):
         path.write_text(json.dumps(doc))
         with pytest.raises(InputError, match=message):
             read_decisions(path)
+
+
+def planted(centre, rng, shift_m=0.005, turn_deg=15.0):
+    """A correction shifting a label centred at ``centre`` by ``shift_m`` and turning it by
+    ``turn_deg`` about it, both in seeded random directions."""
+    axis, along = rng.normal(size=(2, 3))
+    turn = Rotation.from_rotvec(np.radians(turn_deg) * axis / np.linalg.norm(axis)).as_matrix()
+    correction = np.eye(4)
+    correction[:3, :3], correction[:3, 3] = turn, centre + shift_m * along / np.linalg.norm(along) - turn @ centre
+    return correction
+
+
+def test_refine_from_a_planted_offset_on_published_pairs(seed_data):
+    """Refine from here, started 5 mm and 15 degrees off the published test labels, against
+    annotate align's pose started at the label (CD-L1 of the two posed templates). Only labels
+    whose transform_gt poses the template onto their ground truth (39 of 67) have that pose."""
+    template = load_template(seed_data / "template" / "strawberry_fruit.xyz")
+    rng = np.random.default_rng(0)
+    rows = []
+    for path in sorted((seed_data / "test").glob("*.npz")):
+        pair = read_pair(path)
+        if np.abs(transform_points(pair.transform, template.points) - pair.complete).max() > 1e-6:
+            continue  # a stale transform_gt: annotate align cannot start at this label
+        start = planted(pair.complete.mean(axis=0), rng)
+        truth = align_template(pair.partial, template, AlignConfig(), init=pair.transform)
+        refined = refit(pair, path, start) @ pair.transform
+        scored = align_template(pair.partial, template, AlignConfig(refine_iterations=0), init=refined)
+        rows.append((chamfer_l1(transform_points(refined, template.points), truth.apply(template)),
+                     chamfer_l1(transform_points(start @ pair.transform, template.points), truth.apply(template)),
+                     scored.visible_chamfer_m - truth.visible_chamfer_m))  # fmt: skip
+    landed, started, fit = np.array(rows).T
+    assert len(rows) == 39
+    # measured: every pose nearer than its start (at most 0.85 of its distance), median 2.86 -> 1.22 mm
+    assert (landed < 0.9 * started).all() and np.median(landed) < 0.5 * np.median(started)
+    # the partial fits both poses as well (visible-side Chamfer: median 0.007 mm apart, at most
+    # 0.14): its visible side does not pin
+    # the pose down to 0.05 mm, so refining lands on another pose of the same fit
+    assert abs(np.median(fit)) < 5e-5 and np.abs(fit).max() < 2.5e-4
+
+
+def test_the_server_refines_the_pose_it_is_sent(checked, tmp_path):
+    labels, qa_source, _ = checked
+    qa = tmp_path / "qa"
+    shutil.copytree(qa_source, qa)
+    pair = read_pair(labels / "s5.npz")
+    start = planted(pair.complete.mean(axis=0), np.random.default_rng(3), 0.002, 5.0)
+    with ReviewServer(qa) as server:
+        body = json.dumps({"sample": "s5", "correction": start.tolist()}).encode()
+        status, answer = request(server.url + "refine", body)
+        assert status == 200
+        np.testing.assert_array_equal(json.loads(answer)["correction"], refit(pair, None, start))
+        for doc, message in (({"sample": "nope", "correction": start.tolist()}, b"checked pair"),
+                             ({"sample": "s5", "correction": [[2, 0, 0, 0]] * 4}, b"not a rigid transform")):  # fmt: skip
+            status, answer = request(server.url + "refine", json.dumps(doc).encode())
+            assert status == 400 and message in answer
+
+
+def test_a_killed_server_keeps_every_decision_it_answered(checked, tmp_path):
+    qa = tmp_path / "qa"
+    shutil.copytree(checked[1], qa)
+    server = subprocess.Popen([sys.executable, "-m", "stbtools", "annotate", "review", str(qa)],
+                              stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    try:
+        assert server.stdout is not None
+        url = re.search(r"http://127\.0\.0\.1:\d+/", server.stdout.readline())
+        assert url, "the server printed no URL"
+        doc = {"kind": "label-decisions", "decisions": [{"sample": "s1", "decision": "accept"},
+               {"sample": "s0", "decision": "edited", "transform": read_pair(checked[0] / "s0.npz").transform.tolist()}]}  # fmt: skip
+        assert request(url.group() + "decisions.json", json.dumps(doc).encode()) == (200, b'{"saved": 2}')
+    finally:
+        server.send_signal(signal.SIGKILL)
+        server.wait(10)
+        server.stdout.close()
+    assert server.returncode == -signal.SIGKILL
+    saved = read_decisions(qa / DECISIONS_FILE)
+    assert [(d.sample, d.decision) for d in saved.decisions] == [("s1", "accept"), ("s0", "edited")]
+    assert saved.decisions[1].transform == doc["decisions"][1]["transform"]
+    assert not [p for p in qa.iterdir() if p.name.startswith(TEMP_PREFIX)]  # no half-written file left
