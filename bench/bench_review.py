@@ -1,0 +1,77 @@
+"""The review page's load time in headless chromium (Debian's package, driven by playwright).
+
+The page of ``annotate check`` on the published test pairs (``../shared/seed-data/test``, 67
+samples) is opened from disk, three times; the time counts from the navigation until the first
+sample's 3-D view is drawn (a plotly plot in ``#viewer``). ``--baseline QA`` opens another
+``annotate check`` folder's page the same way in the same run: the page of an older checkout, say
+
+    git archive REV | tar -x -C /tmp/base
+    PYTHONPATH=/tmp/base .venv/bin/python -m stbtools annotate check seed-data/test /tmp/qa-base
+    .venv/bin/python bench/bench_review.py --baseline /tmp/qa-base
+
+``--qa QA`` opens a page made already instead of running ``annotate check`` (about 40 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from playwright.sync_api import sync_playwright
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED = Path(os.environ.get("STB_SEED_DATA", ROOT.parent / "shared" / "seed-data"))
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                "--disable-sync", "--no-first-run", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]  # fmt: skip
+
+
+def load_times(page_file: Path, runs: int) -> list[float]:
+    """Seconds from navigation to the first 3-D view drawn, each run in a fresh browser page."""
+    times = []
+    with sync_playwright() as driver:
+        browser = driver.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
+        for _ in range(runs):
+            page = browser.new_page(viewport={"width": 1400, "height": 900})
+            page.set_default_timeout(300_000)
+            start = time.perf_counter()
+            page.goto(page_file.as_uri())
+            page.wait_for_function("document.querySelector('#viewer .main-svg') !== null")
+            times.append(time.perf_counter() - start)
+            page.close()
+        browser.close()
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--qa", type=Path, help="an annotate check folder made already")
+    parser.add_argument("--baseline", type=Path, help="another annotate check folder to time the same way")
+    parser.add_argument("--runs", type=int, default=3)
+    args = parser.parse_args()
+    qa = args.qa
+    if qa is None:
+        if not (SEED / "test").is_dir():
+            sys.exit(f"published seed data not found at {SEED} (set STB_SEED_DATA)")
+        qa = Path(tempfile.mkdtemp()) / "qa"
+        check = [sys.executable, "-m", "stbtools", "annotate", "check", str(SEED / "test"), str(qa)]
+        subprocess.run(check, check=True, stdout=subprocess.DEVNULL)
+    pages = {"this checkout": qa} | ({"baseline": args.baseline} if args.baseline else {})
+    print(f"load average {os.getloadavg()[0]:.2f}; {args.runs} runs, seconds to the first 3-D view drawn")
+    for name, folder in pages.items():
+        page_file = folder / "review.html"
+        times = load_times(page_file, args.runs)
+        size = page_file.stat().st_size / 1e6
+        print(f"{name:14s} median {statistics.median(times):6.2f} s  best {min(times):6.2f} s  page {size:5.1f} MB")
+    print(f"load average {os.getloadavg()[0]:.2f} after")
+
+
+if __name__ == "__main__":
+    main()
