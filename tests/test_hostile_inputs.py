@@ -434,3 +434,23 @@ def test_sample_named_like_a_bookkeeping_file_fails_alone_and_every_rerun_works(
         assert result.exit_code == 1, result.output
         assert "'manifest.json' is this folder's own bookkeeping" in result.output
         assert read_manifest(tmp_path / "o" / MANIFEST).stage == "annotate-align"
+
+
+# --- names are data: defused for Markdown ------------------------------------------------------------
+
+
+def test_report_markdown_shows_names_holding_backticks_and_link_syntax_literally(tmp_path):
+    pytest.importorskip("jinja2")
+    from markdown_it import MarkdownIt
+
+    ticked, linked = "a`[x](http:evil.example)`", "[click](http:evil.example)"
+    pairs = _pairs(tmp_path / "p", [ticked, "b"])
+    (pairs / f"{linked}.npz").write_bytes(b"not a pair")
+    assert stb("complete", pairs, tmp_path / "r" / "c", "--method", "none").exit_code == 1
+    result = stb("report", tmp_path / "r", tmp_path / "rep")
+    assert result.exit_code == 0, result.output
+    html = MarkdownIt("commonmark").enable("table").render((tmp_path / "rep" / "report.md").read_text())
+    assert "<a " not in html and "evil.example" in html
+    assert f"<code>{ticked}</code>" in html.replace("&quot;", '"')  # the sample, as one code span
+    failure = next(line for line in html.splitlines() if "malformed" in line or "not a pair" in line)
+    assert f"<code>{linked}</code>" in failure and f"{linked}.npz" in failure  # the name and the path, literal

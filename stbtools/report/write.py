@@ -92,16 +92,45 @@ def _attempt_renders(report: dict, figures: Path) -> None:
             example["render"] = f"figures/{name}"
 
 
+class _Markdown(str):
+    """Text that is Markdown already (a defused code span): the finalizer passes it as it is."""
+
+
+def _shown(text: str) -> str:
+    """``text`` with every character that is not printable (a newline would end the span or the
+    table row) as its Python escape."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
+# Inline syntax of CommonMark and GFM (emphasis, links, images, code, strikethrough, maths) and the
+# ':' and '.' that start a bare autolink ("http://", "www."): each is shown by a backslash escape.
+_INLINE = re.compile(r"[\\`*_\[\]!~$]|(?<=[A-Za-z]):(?=//)|(?<=www)\.", re.IGNORECASE)
+
+
 def _markdown_text(value):
-    """Text from the results as Markdown shows it literally: HTML and table syntax defused."""
-    if not isinstance(value, str):
+    """Text from the results as Markdown shows it literally: HTML, table and inline syntax defused."""
+    if not isinstance(value, str) or isinstance(value, _Markdown):
         return value
+    value = _INLINE.sub(lambda m: "\\" + m.group(), _shown(value))
     return value.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace("|", "\\|")
+
+
+def _code(value: object, cell: bool = False) -> _Markdown:
+    """``value`` (a name or a path) as one Markdown code span that shows it literally: fenced by
+    more backticks than its longest run and padded where it starts or ends with one; in a table
+    ``cell``, ``|`` is escaped (the cell would end there, even in a code span)."""
+    text = _shown(str(value))
+    if cell:
+        text = text.replace("|", "\\|")
+    fence = "`" * (max((len(run) for run in re.findall("`+", text)), default=0) + 1)
+    pad = " " if text[:1] in ("`", " ") or text[-1:] in ("`", " ") else ""
+    return _Markdown(f"{fence}{pad}{text}{pad}{fence}")
 
 
 def environment(markdown: bool = False):
     """The Jinja environment of the shipped templates (the top-level ``templates/``): for HTML pages
-    everything the results hold is escaped; for Markdown, HTML and table syntax are defused."""
+    everything the results hold is escaped; for Markdown, HTML, table and inline syntax are
+    defused, and names and paths are shown by the ``code`` filter."""
     jinja2 = require("jinja2", "report")
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(TEMPLATES),
@@ -111,6 +140,7 @@ def environment(markdown: bool = False):
         trim_blocks=True,
         lstrip_blocks=True,
     )
+    env.filters["code"] = _code
     env.filters["mm"] = lambda v: "–" if v is None else f"{v:.2f}"
     env.filters["pct"] = lambda v: "–" if v is None else f"{100 * v:.1f}"
     env.filters["ratio"] = lambda v: "–" if v is None else f"{v:.2f}"
