@@ -113,6 +113,9 @@ class Sample:
     id: str
     inputs: tuple[Path, ...]
     key: str = ""
+    name: str = ""
+    """The name its outputs are made from, where that is not its id (an export's id is its split
+    and its name); empty: the id."""
 
 
 def frame_samples(folder: Path) -> list[Sample]:
@@ -1010,12 +1013,11 @@ def run_batch(
 
 
 def _name_problem(sample: Sample) -> InputError | None:
-    """Why a sample's id cannot name an output, or None."""
-    if (problem := name_problem(sample.id)) is None:
+    """Why a sample's name (else its id) cannot name an output, or None."""
+    name = sample.name or sample.id
+    if (problem := name_problem(name)) is None:
         return None
-    return InputError(
-        f"{ascii(sample.id)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None
-    )
+    return InputError(f"{ascii(name)} cannot name an output: {problem}", sample.inputs[0] if sample.inputs else None)
 
 
 def _run_stream(samples: Iterable[Sample], run: Callable[..., Result], output: OutputFolder, report) -> list[Outcome]:

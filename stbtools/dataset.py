@@ -40,7 +40,7 @@ from stbtools.io.documents import (
 )
 from stbtools.io.images import decode_image
 from stbtools.io.manifest import MANIFEST
-from stbtools.io.paths import check_name, referenced, same_file
+from stbtools.io.paths import holds, referenced, same_file
 from stbtools.pairs import STAT_NAMES, load_pairs, pair_statistics, split_by_group
 from stbtools.synth.partials import synthetic_partial
 from stbtools.types import Cloud
@@ -290,7 +290,9 @@ def export_folder(
     are their folders joined in with ``__``. ``out/split.json`` records the split used, and each
     sample of the batch log (``<split>-<name>``) lists the files it became.
     """
-    src = Path(src)
+    src, out = Path(src), Path(out)
+    if holds(src, out):  # its next run would list what this one wrote as new pairs
+        raise OutputConflictError("is inside the folder it exports; export somewhere else", out)
     own = None if config.resplit else folder_split(src)
     split = read_split(Path(config.split)) if config.split else own or split_pairs(src)
     entries = [(name, rel) for name in SPLITS for rel in getattr(split, name)]
@@ -327,7 +329,9 @@ def export_folder(
     samples, where = [], {}
     for (name, rel), model in models.items():
         path = referenced(src, rel, f"split entry of {name}", base=src)
-        sample = Sample(f"{name}-{check_name(model, path)}", (path,))  # one log line per split and name
+        # One log line per split and name; the batch checks the name its files take (pcn: the
+        # model's; npz: the published one), one bad name failing its sample alone.
+        sample = Sample(f"{name}-{model}", (path,), name=model if config.layout == "pcn" else files[(name, rel)])
         where[sample.id] = (name, model, files[(name, rel)])
         samples.append(sample)
     outcomes = run_batch(samples, process, output, on_outcome)

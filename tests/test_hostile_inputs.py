@@ -454,3 +454,26 @@ def test_report_markdown_shows_names_holding_backticks_and_link_syntax_literally
     assert f"<code>{ticked}</code>" in html.replace("&quot;", '"')  # the sample, as one code span
     failure = next(line for line in html.splitlines() if "malformed" in line or "not a pair" in line)
     assert f"<code>{linked}</code>" in failure and f"{linked}.npz" in failure  # the name and the path, literal
+
+
+# --- dataset export: its own output never an input, one name one sample --------------------------
+
+
+def test_export_into_its_own_input_is_refused(tmp_path):
+    pairs = _pairs(tmp_path / "p", ["a", "b", "c"])
+    result = stb("dataset", "export", pairs, pairs / "exp")
+    _one_error_line(result, r"is inside the folder it exports; export somewhere else")
+    assert not (pairs / "exp").exists()
+
+
+def test_export_fails_a_bad_name_alone_and_takes_a_name_every_command_takes(tmp_path):
+    import json
+
+    longest = "b" * 200  # the longest name an output may take: 'test-' must not make it too long
+    pairs = _pairs(tmp_path / "p", ["a", longest, ".hidden"])
+    split = tmp_path / "split.json"
+    split.write_text(json.dumps({"train": ["a.npz", ".hidden.npz"], "val": [], "test": [f"{longest}.npz"]}))
+    result = stb("dataset", "export", pairs, tmp_path / "o", "--layout", "pcn", "--views", "2", "--split", split)
+    assert result.exit_code == 1, result.output
+    assert "2 done, 1 failed" in result.output and "'.hidden' cannot name an output: a hidden name" in result.output
+    assert (tmp_path / "o" / "test" / "complete" / "strawberry" / f"{longest}.pcd").is_file()
