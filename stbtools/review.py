@@ -141,6 +141,8 @@ def apply_folder(
     decisions_file = Path(config.decisions)
     decisions = {d.sample: d for d in read_decisions(decisions_file).decisions}
     files = input_files(src, (".npz",), "completion pairs (.npz)")
+    if not decisions.keys() & {f.stem for f in files}:  # another folder's review: nothing here was decided
+        raise InputError(f"names none of the {len(files)} pairs of {ascii(str(src))}", decisions_file)
     output = OutputFolder(out, "annotate-apply", to_dict(config), overwrite, inputs=(Path(src), decisions_file),
                           summaries=(CHANGES_FILE,))  # fmt: skip
 

@@ -477,3 +477,22 @@ def test_export_fails_a_bad_name_alone_and_takes_a_name_every_command_takes(tmp_
     assert result.exit_code == 1, result.output
     assert "2 done, 1 failed" in result.output and "'.hidden' cannot name an output: a hidden name" in result.output
     assert (tmp_path / "o" / "test" / "complete" / "strawberry" / f"{longest}.pcd").is_file()
+
+
+# --- annotate apply: decisions of these pairs, one each ----------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("samples", "message"),
+    [(["x", "y"], r"names none of the 2 pairs of"), (["a", "b", "a"], r"two decisions for sample 'a'; keep one")],
+)
+def test_decisions_of_other_pairs_or_twice_for_one_are_refused(tmp_path, samples, message):
+    import json
+
+    pairs = _pairs(tmp_path / "p", ["a", "b"])
+    decisions = tmp_path / "d.json"
+    items = [{"sample": s, "decision": "accept"} for s in samples]
+    decisions.write_text(json.dumps({"kind": "label-decisions", "decisions": items}))
+    result = stb("annotate", "apply", decisions, pairs, tmp_path / "o")
+    _one_error_line(result, message)
+    assert not (tmp_path / "o").exists()

@@ -621,8 +621,8 @@ class Decisions:
 
 def read_decisions(path: str | Path) -> Decisions:
     """A review page's export; InputError for another kind of file, a decision outside
-    :data:`DECISIONS`, a fitted one without a rigid ``fitted_transform`` or an edited one without
-    a rigid ``transform``."""
+    :data:`DECISIONS`, a fitted one without a rigid ``fitted_transform``, an edited one without
+    a rigid ``transform``, or two decisions for one sample."""
     path = Path(path)
     return parse_decisions(read_json(path), path)
 
@@ -631,6 +631,7 @@ def parse_decisions(doc: Any, path: Path) -> Decisions:
     """:func:`read_decisions` of a parsed document (a review server's POST); ``path`` names it."""
     if not isinstance(doc, dict) or doc.get("kind") != "label-decisions" or not isinstance(doc.get("decisions"), list):
         raise InputError("not a review page's decisions (kind 'label-decisions' with a list of decisions)", path)
+    seen: set[str] = set()
     for n, item in enumerate(doc["decisions"]):
         if (
             not isinstance(item, dict)
@@ -638,6 +639,9 @@ def parse_decisions(doc: Any, path: Path) -> Decisions:
             or item.get("decision") not in DECISIONS
         ):
             raise InputError(f"decision {n} needs a sample name and a decision, one of {', '.join(DECISIONS)}", path)
+        if item["sample"] in seen:  # which one the reviewer meant is not ours to guess
+            raise InputError(f"two decisions for sample {ascii(item['sample'])}; keep one", path)
+        seen.add(item["sample"])
         if item["decision"] == "fitted":
             check_rigid(item.get("fitted_transform"), f"decision {n}'s fitted_transform", path)
         if item["decision"] == "edited":

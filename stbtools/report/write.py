@@ -111,15 +111,20 @@ def _markdown_text(value):
     """Text from the results as Markdown shows it literally: HTML, table and inline syntax defused."""
     if not isinstance(value, str) or isinstance(value, _Markdown):
         return value
-    value = _INLINE.sub(lambda m: "\\" + m.group(), _shown(value))
-    return value.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace("|", "\\|")
+    return _html_defused(_INLINE.sub(lambda m: "\\" + m.group(), _shown(value))).replace("|", "\\|")
+
+
+def _html_defused(text: str) -> str:
+    """``text`` with no HTML tag left in the Markdown source, even in a code span (a page that
+    embeds the source raw must not run one)."""
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
 
 
 def _code(value: object, cell: bool = False) -> _Markdown:
     """``value`` (a name or a path) as one Markdown code span that shows it literally: fenced by
     more backticks than its longest run and padded where it starts or ends with one; in a table
     ``cell``, ``|`` is escaped (the cell would end there, even in a code span)."""
-    text = _shown(str(value))
+    text = _html_defused(_shown(str(value)))
     if cell:
         text = text.replace("|", "\\|")
     fence = "`" * (max((len(run) for run in re.findall("`+", text)), default=0) + 1)
