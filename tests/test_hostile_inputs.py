@@ -434,3 +434,65 @@ def test_sample_named_like_a_bookkeeping_file_fails_alone_and_every_rerun_works(
         assert result.exit_code == 1, result.output
         assert "'manifest.json' is this folder's own bookkeeping" in result.output
         assert read_manifest(tmp_path / "o" / MANIFEST).stage == "annotate-align"
+
+
+# --- names are data: defused for Markdown ------------------------------------------------------------
+
+
+def test_report_markdown_shows_names_holding_backticks_and_link_syntax_literally(tmp_path):
+    pytest.importorskip("jinja2")
+    from markdown_it import MarkdownIt
+
+    ticked, linked = "a`[x](http:evil.example)`", "[click](http:evil.example)"
+    pairs = _pairs(tmp_path / "p", [ticked, "b"])
+    (pairs / f"{linked}.npz").write_bytes(b"not a pair")
+    assert stb("complete", pairs, tmp_path / "r" / "c", "--method", "none").exit_code == 1
+    result = stb("report", tmp_path / "r", tmp_path / "rep")
+    assert result.exit_code == 0, result.output
+    html = MarkdownIt("commonmark").enable("table").render((tmp_path / "rep" / "report.md").read_text())
+    assert "<a " not in html and "evil.example" in html
+    assert f"<code>{ticked}</code>" in html.replace("&quot;", '"')  # the sample, as one code span
+    failure = next(line for line in html.splitlines() if "malformed" in line or "not a pair" in line)
+    assert f"<code>{linked}</code>" in failure and f"{linked}.npz" in failure  # the name and the path, literal
+
+
+# --- dataset export: its own output never an input, one name one sample --------------------------
+
+
+def test_export_into_its_own_input_is_refused(tmp_path):
+    pairs = _pairs(tmp_path / "p", ["a", "b", "c"])
+    result = stb("dataset", "export", pairs, pairs / "exp")
+    _one_error_line(result, r"is inside the folder it exports; export somewhere else")
+    assert not (pairs / "exp").exists()
+
+
+def test_export_fails_a_bad_name_alone_and_takes_a_name_every_command_takes(tmp_path):
+    import json
+
+    longest = "b" * 200  # the longest name an output may take: 'test-' must not make it too long
+    pairs = _pairs(tmp_path / "p", ["a", longest, ".hidden"])
+    split = tmp_path / "split.json"
+    split.write_text(json.dumps({"train": ["a.npz", ".hidden.npz"], "val": [], "test": [f"{longest}.npz"]}))
+    result = stb("dataset", "export", pairs, tmp_path / "o", "--layout", "pcn", "--views", "2", "--split", split)
+    assert result.exit_code == 1, result.output
+    assert "2 done, 1 failed" in result.output and "'.hidden' cannot name an output: a hidden name" in result.output
+    assert (tmp_path / "o" / "test" / "complete" / "strawberry" / f"{longest}.pcd").is_file()
+
+
+# --- annotate apply: decisions of these pairs, one each ----------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("samples", "message"),
+    [(["x", "y"], r"names none of the 2 pairs of"), (["a", "b", "a"], r"two decisions for sample 'a'; keep one")],
+)
+def test_decisions_of_other_pairs_or_twice_for_one_are_refused(tmp_path, samples, message):
+    import json
+
+    pairs = _pairs(tmp_path / "p", ["a", "b"])
+    decisions = tmp_path / "d.json"
+    items = [{"sample": s, "decision": "accept"} for s in samples]
+    decisions.write_text(json.dumps({"kind": "label-decisions", "decisions": items}))
+    result = stb("annotate", "apply", decisions, pairs, tmp_path / "o")
+    _one_error_line(result, message)
+    assert not (tmp_path / "o").exists()
