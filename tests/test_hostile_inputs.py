@@ -496,3 +496,32 @@ def test_decisions_of_other_pairs_or_twice_for_one_are_refused(tmp_path, samples
     result = stb("annotate", "apply", decisions, pairs, tmp_path / "o")
     _one_error_line(result, message)
     assert not (tmp_path / "o").exists()
+
+
+def test_a_berry_behind_the_camera_is_refused_not_planned(tmp_path):
+    """A cloud with z <= 0 in the camera frame cannot have been seen: the scene is one line, not a grasp."""
+    from stbtools.io.clouds import write_ply
+    from stbtools.io.scene import read_scene, write_scene
+    from stbtools.types import Cloud
+
+    points = np.random.default_rng(0).normal([0.0, 0.0, -0.4], 0.01, (200, 3))
+    write_ply(tmp_path / "001_ripe.ply", Cloud(points))
+    write_scene(tmp_path / "scene.json", [{"id": 1, "label": "ripe", "cloud": "001_ripe.ply"}])
+    with pytest.raises(InputError, match="lies behind the camera") as info:
+        read_scene(tmp_path)
+    assert info.value.path == tmp_path / "001_ripe.ply"
+    write_ply(tmp_path / "001_ripe.ply", Cloud(points * [1, 1, -1]))
+    assert len(read_scene(tmp_path).berries) == 1
+
+
+def test_a_frame_missing_its_instance_id_png_fails_instead_of_having_no_berries(tmp_path):
+    from stbtools.io.masks import open_masks, write_id_masks
+
+    ids = np.zeros((48, 64), np.uint16)
+    ids[10:20, 10:20] = 1
+    write_id_masks(tmp_path / "masks", "000000", ids, {1: "ripe"})
+    source = open_masks(tmp_path / "masks")
+    assert [m.id for m in source.read("000000", "000000.png", ids.shape)] == [1]
+    with pytest.raises(InputError, match="no instance-id PNG for this frame") as info:
+        source.read("000001", "000001.png", ids.shape)
+    assert info.value.path == tmp_path / "masks" / "000001.png"

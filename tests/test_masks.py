@@ -293,7 +293,8 @@ def test_id_png_without_sidecar(tmp_path):
     np.testing.assert_array_equal(first.mask, b)
     np.testing.assert_array_equal(second.mask, a)
     assert {i.class_name for i in (first, second)} == {"unripe"}
-    assert source.read("f2", "f2.png", SHAPE) == []
+    with pytest.raises(InputError, match="no instance-id PNG for this frame"):  # not "0 berries"
+        source.read("f2", "f2.png", SHAPE)
 
 
 def test_id_png_with_sidecar(tmp_path):

@@ -378,8 +378,9 @@ class _IdPngSource(MaskSource):
 
     def read(self, frame_id: str, rgb_name: str, shape: tuple[int, int]) -> list[Instance]:
         png = self.path / f"{frame_id}.png"
-        if not _is_regular(png):
-            return []
+        if not os.path.lexists(png):  # an id-PNG writer writes every frame's, all zeros where there is no berry
+            raise InputError("no instance-id PNG for this frame in the masks folder (a frame without berries "
+                             "has an all-zero one)", png)  # fmt: skip
         ids_image = _read_mask_png(png, shape)
         ids = [int(v) for v in np.unique(ids_image) if v != 0]
         _check_count(len(ids), shape, png)

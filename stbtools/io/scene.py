@@ -117,6 +117,13 @@ def _berry(item: object, n: int, path: Path, detected: bool = True) -> Berry:
     loaded = read_cloud(cloud_path)
     if not len(loaded.points):
         raise InputError(f"instance {item['id']}'s cloud is empty", cloud_path)
+    depth = float(loaded.points[:, 2].mean())
+    if depth <= 0:  # no camera sees behind itself: another frame, or a sign flipped
+        raise InputError(
+            f"instance {item['id']}'s cloud lies behind the camera (mean z {depth:.3f} m; clouds are in the "
+            "camera frame, z forward)",
+            cloud_path,
+        )
     return Berry(item["id"], item["label"], loaded.points, loaded.sigma_mm, detected)
 
 
