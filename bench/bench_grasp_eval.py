@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import statistics
 import sys
 import time
 from dataclasses import replace
@@ -29,7 +30,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 ROW = ("detections", "reachable", "reachable_by_search", "attempts", "successes", "clean_successes", "hits",
        "leaf_stem_contacts", "rho_a", "rho_s", "rho_s_clean", "rho_h", "success_of_reachable",
-       "first_pick_successes", "first_picks", "plan_ms_median", "plan_total_s")  # fmt: skip
+       "first_pick_successes", "first_picks")  # fmt: skip
+
+
+def planning_ms(out: Path) -> dict[str, list[float]]:
+    """Each condition's planning times per attempt, ms, from the batch log (results hold no timings)."""
+    from stbtools.io.batchlog import LOG, read_batch_log
+
+    times: dict[str, list[float]] = {}
+    for record in read_batch_log(out / LOG).latest().values():
+        for key, seconds in record.timings.items():
+            if key.endswith("/plan_s"):
+                times.setdefault(key.split("/")[0], []).append(1000 * seconds)
+    return times
 
 
 def hits_by_map(out: Path, condition: str) -> tuple[int, int]:
@@ -93,10 +106,13 @@ def main() -> int:
           f"with {args.workers} workers; failed: {[(o.sample, o.message) for o in outcomes if o.status == 'failed']}")  # fmt: skip
     summary = json.loads((out / "summary.json").read_text())
     rows = summary["conditions"]
-    print("| condition | " + " | ".join(ROW) + " |")
-    print("|---" * (len(ROW) + 1) + "|")
+    times = planning_ms(out)
+    print("| condition | " + " | ".join(ROW) + " | plan_ms_median | plan_total_s |")
+    print("|---" * (len(ROW) + 3) + "|")
     for name, row in rows.items():
-        print(f"| {name} | " + " | ".join(str(row[k]) for k in ROW) + " |")
+        spent = times.get(name, [])
+        timing = f"{statistics.median(spent):.1f} | {sum(spent) / 1000:.1f}" if spent else "- | -"
+        print(f"| {name} | " + " | ".join(str(row[k]) for k in ROW) + f" | {timing} |")
     print("failures by cause:")
     for name, row in rows.items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in row["failures"].items() if v))
@@ -117,7 +133,7 @@ def main() -> int:
         "completed succeeds at least as often as the better partial variant": comparison.get("completed_succeeds_at_least_as_often"),
         "oracle succeeds on >= 85 % of the reachable": (rows["oracle"]["success_of_reachable"] or 0) >= 0.85,
         "no clean success outside the reachable set": all(r["clean_successes"] == r["clean_successes_of_reachable"] for r in rows.values()),
-        "median planning time per attempt <= 100 ms": all((r["plan_ms_median"] or 0) <= 100 for r in rows.values()),
+        "median planning time per attempt <= 100 ms": all(statistics.median(t) <= 100 for t in times.values() if t),
     }  # fmt: skip
     for text, ok in checks.items():
         print(f"{'PASS' if ok else 'FAIL'}: {text}")
