@@ -55,6 +55,8 @@ def test_the_tutorial_runs_as_written(tmp_path, monkeypatch):
         result = runner.invoke(app, args)
         times.append((time.perf_counter() - start, " ".join(args)))
         assert result.exit_code == 0, f"stbtools {' '.join(args)}\n{result.output}"
+        errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+        assert not errors, f"stbtools {' '.join(args)}: {errors}"  # the tutorial runs with no error line
     assert (tmp_path / "tut-report" / "index.html").is_file()
     assert json.loads((tmp_path / "tut" / "fixed" / "changes.json").read_text())["samples"]
     for seconds, line in times:
