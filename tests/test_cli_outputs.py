@@ -238,3 +238,23 @@ def test_a_view_is_titled_with_sample_method_and_cd_and_has_a_fixed_legend(tmp_p
                       "ground truth": plots.COLOURS["ground truth"]}  # fmt: skip
     index = (tmp_path / "pictures" / "index.html").read_text()
     assert index.count("<img ") == 2 and 'href="a.png"' in index and "<h1>2 pictures</h1>" in index
+
+
+def test_every_command_that_prints_a_summary_prints_it_as_json(tmp_path):
+    """`--json`: one JSON document on stdout (the folder, counts, summary lines and outcomes), the
+    human summary on stderr; here on synth occlude and view, and on a failing sample."""
+    pairs = _pairs(tmp_path / "pairs", ["a", "b"])
+    (tmp_path / "pairs" / "bad.npz").write_bytes(b"not a zip")
+    occluded = stb("synth", "occlude", pairs, tmp_path / "occluded", "--coverage", "0.2", "--json")
+    doc = json.loads(occluded.stdout)
+    assert occluded.exit_code == 1 and doc["counts"] == {"done": 2, "skipped": 0, "failed": 1}
+    assert doc["output"] == str(tmp_path / "occluded") and "bad" in occluded.stderr
+    assert {o["sample"]: o["status"] for o in doc["outcomes"]} == {
+        "a.npz": "done",
+        "b.npz": "done",
+        "bad.npz": "failed",
+    }
+    (tmp_path / "pairs" / "bad.npz").unlink()
+    assert stb("complete", pairs, tmp_path / "done", "--method", "none").exit_code == 0
+    shown = stb("view", pairs, tmp_path / "pictures", "--completed", tmp_path / "done", "--json")
+    assert shown.exit_code == 0 and json.loads(shown.stdout)["counts"]["done"] == 2

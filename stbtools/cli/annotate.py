@@ -33,6 +33,7 @@ def align(
         ..., metavar="INPUT", help="A partial cloud, or a folder of them (PLY, PCD, XYZ, or published .npz)."
     ),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: <stem>.json and <stem>.npz per sample."),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -54,6 +55,7 @@ def align(
         "partials",
         lines,
         next_step=f"stbtools annotate check {out_dir} {out_dir}-qa to review the labels",
+        as_json=as_json,
     )
 
 
@@ -110,6 +112,7 @@ def review(
 def apply(
     input: Path = typer.Argument(..., metavar="INPUT", help="The folder of .npz pairs that was checked."),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: the corrected pairs and changes.json."),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -130,4 +133,5 @@ def apply(
         "pairs",
         [line],
         next_step=f"stbtools annotate check {out_dir} {out_dir}-qa to check them again",
+        as_json=as_json,
     )

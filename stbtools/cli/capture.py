@@ -10,6 +10,7 @@ from stbtools.batch import ExecutionConfig
 from stbtools.capture import FRAMES_INDEX, CaptureConfig, capture_folder
 from stbtools.capture.colmap import ColmapConfig, SfmConfig, colmap_folder, sfm_folder
 from stbtools.cli.common import (
+    JSON_OPTION,
     OutputOptions,
     batch_progress,
     console,
@@ -37,6 +38,7 @@ def convert(
     out_dir: Path = typer.Argument(
         ..., metavar="OUT", help="Output frames folder (camera.json, rgb/, depth/, frames.json)."
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -50,6 +52,7 @@ def convert(
         "frames",
         [f"{src}: {index.description}, format {index.format}", *index.notes],
         next_step=f"stbtools run {out_dir} {out_dir}-results (every stage)",
+        as_json=as_json,
     )
 
 
@@ -61,6 +64,7 @@ def sfm(
     out_dir: Path = typer.Argument(
         ..., metavar="OUT", help="Output: points.ply, cameras.json, poses.json, summary.json, sparse/."
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -75,7 +79,14 @@ def sfm(
             on_outcome=advance,
             on_stage=lambda stage: console.print(f"  {stage} ..."),
         )
-    summarise(outcomes, out_dir, "models", [o.message for o in outcomes], next_step=f"open {out_dir}/points.ply")
+    summarise(
+        outcomes,
+        out_dir,
+        "models",
+        [o.message for o in outcomes],
+        next_step=f"open {out_dir}/points.ply",
+        as_json=as_json,
+    )
 
 
 @app.command()
@@ -86,10 +97,18 @@ def colmap(
     out_dir: Path = typer.Argument(
         ..., metavar="OUT", help="Output: points.ply, cameras.json, poses.json, summary.json, sparse/."
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
     """Convert an existing COLMAP model (binary or text) to a sparse cloud, cameras and poses."""
     config, options = configs
     outcomes = run_stage("convert model", colmap_folder, model, out_dir, config, ExecutionConfig(), options)
-    summarise(outcomes, out_dir, "models", [o.message for o in outcomes], next_step=f"open {out_dir}/points.ply")
+    summarise(
+        outcomes,
+        out_dir,
+        "models",
+        [o.message for o in outcomes],
+        next_step=f"open {out_dir}/points.ply",
+        as_json=as_json,
+    )

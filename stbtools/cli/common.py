@@ -380,12 +380,21 @@ def summarise(
     *,
     next_step: str = "",
     quiet: bool = False,
+    as_json: bool = False,
 ) -> None:
     """Print what happened (done, resumed and failed counts, then ``lines``: the stage's own
     summary; on stderr when ``quiet``, for a command whose stdout is JSON), where to look next,
-    and each failure's one-line reason; exit 1 if any failed."""
-    shown = console if quiet else out
+    and each failure's one-line reason; exit 1 if any failed. With ``as_json`` (``--json`` of a
+    command with no document of its own to print) stdout gets one JSON document of the same: the
+    output folder, the counts, the summary lines and every outcome; the rest goes to stderr."""
     counts = {s: sum(o.status == s for o in outcomes) for s in ("done", "skipped", "failed")}
+    if as_json:
+        from stbtools.io.documents import as_json_value
+
+        print_json({"output": str(out_dir), "counts": counts, "summary": list(lines),
+                    "outcomes": as_json_value(list(outcomes))})  # fmt: skip
+        quiet = True
+    shown = console if quiet else out
     shown.print(
         f"{what}: {counts['done']} done"
         + (f", {counts['skipped']} already done (resumed)" if counts["skipped"] else "")

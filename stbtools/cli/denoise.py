@@ -7,7 +7,15 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, stage_options, summarise, typer_app
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    reports_errors,
+    run_stage,
+    stage_options,
+    summarise,
+    typer_app,
+)
 from stbtools.denoise import DenoiseConfig, denoise_folder
 
 app = typer_app("Depth frames to clean scene clouds.")
@@ -19,6 +27,7 @@ app = typer_app("Depth frames to clean scene clouds.")
 def denoise(
     frames: Path = typer.Argument(..., help="Frames folder (camera.json, rgb/, depth/)."),
     out: Path = typer.Argument(..., help="Output folder: one coloured PLY per frame."),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -30,4 +39,5 @@ def denoise(
         out,
         "frames",
         next_step=f"stbtools segment {frames} {out}-segmented for per-berry clouds",
+        as_json=as_json,
     )

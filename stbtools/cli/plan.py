@@ -7,7 +7,15 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, stage_options, summarise, typer_app
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    reports_errors,
+    run_stage,
+    stage_options,
+    summarise,
+    typer_app,
+)
 from stbtools.plan.planner import PlanConfig
 from stbtools.plan.run import plan_folder
 
@@ -26,6 +34,7 @@ def plan(
     out: Path = typer.Argument(
         ..., help="Output folder: plan.json and occupancy.npz (per frame for a folder of frames)."
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -39,4 +48,10 @@ def plan(
         else f"{r.frame}: no plan: {r.reason}"
         for r in rows
     ]
-    summarise(result.outcomes, out, "scenes", [f"{result.summary.planned} of {len(rows)} planned", *lines[:20]])
+    summarise(
+        result.outcomes,
+        out,
+        "scenes",
+        [f"{result.summary.planned} of {len(rows)} planned", *lines[:20]],
+        as_json=as_json,
+    )

@@ -9,7 +9,15 @@ from pathlib import Path
 import typer
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, reports_errors, run_stage, stage_options, summarise, typer_app
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    reports_errors,
+    run_stage,
+    stage_options,
+    summarise,
+    typer_app,
+)
 from stbtools.io.documents import INSTANCES_FILE, read_instances
 from stbtools.io.manifest import MANIFEST, read_manifest
 from stbtools.segment import SegmentConfig, segment_folder
@@ -25,6 +33,7 @@ def segment(
         ..., help="Frames folder (camera.json, rgb/, depth/, optional masks/), or a folder of masked scene clouds."
     ),
     out: Path = typer.Argument(..., help="Output folder: <frame>/instances.json and one PLY per berry."),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -42,6 +51,7 @@ def segment(
             if depth
             else f"open the overlay.png of each image in {out}; masks.png holds the instance ids (no depth, so no clouds)"
         ),
+        as_json=as_json,
     )
 
 

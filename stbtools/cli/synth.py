@@ -9,7 +9,16 @@ import typer
 from rich.table import Table
 
 from stbtools.batch import ExecutionConfig
-from stbtools.cli.common import OutputOptions, out, reports_errors, run_stage, stage_options, summarise, typer_app
+from stbtools.cli.common import (
+    JSON_OPTION,
+    OutputOptions,
+    out,
+    reports_errors,
+    run_stage,
+    stage_options,
+    summarise,
+    typer_app,
+)
 from stbtools.dataset import pair_files
 from stbtools.pairs import STAT_NAMES, pair_statistics
 from stbtools.synth.dataset import SynthConfig, synthesize_folder
@@ -27,6 +36,7 @@ def scenes(
     out_dir: Path = typer.Argument(
         ..., metavar="OUT", help="Output folder (frames/, pairs/, scenes/, truth/, coco.json, dataset.json)."
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
@@ -42,6 +52,7 @@ def scenes(
             f"{counts['berries']} berries ({counts['ripe']} ripe, {counts['unripe']} unripe), {counts['visible_berries']} visible",
             f"{counts['pairs']} pairs: {counts['pairs_train']} train, {counts['pairs_val']} val, {counts['pairs_test']} test",
         ],
+        as_json=as_json,
     )
 
 
@@ -52,13 +63,14 @@ def clusters(
     out_dir: Path = typer.Argument(
         ..., metavar="OUT", help="Output folder: <scene>/truth.json, scene.json and partial/<id>.ply."
     ),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
     """Dense clusters of ellipsoid berries with their exact geometry (the grasp evaluation's scenes)."""
     config, run, options = configs
     outcomes = run_stage("synth clusters", clusters_folder, None, out_dir, config, run, options)
-    summarise(outcomes, out_dir, "scenes")
+    summarise(outcomes, out_dir, "scenes", as_json=as_json)
 
 
 @app.command()
@@ -66,13 +78,14 @@ def clusters(
 @stage_options(PartialsConfig, ExecutionConfig, OutputOptions)
 def partials(
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: partial_<k>.npz pairs."),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
     """Exact-truth completion pairs: a template at known poses seen by the simulated D435i behind a leaf."""
     config, run, options = configs
     outcomes = run_stage("synth partials", partials_folder, None, out_dir, config, run, options)
-    summarise(outcomes, out_dir, "pairs", next_step=f"stbtools complete {out_dir} {out_dir}-completed")
+    summarise(outcomes, out_dir, "pairs", next_step=f"stbtools complete {out_dir} {out_dir}-completed", as_json=as_json)
 
 
 @app.command()
@@ -83,13 +96,14 @@ def occlude(
         ..., metavar="INPUT", help="A published-format .npz pair or .ply partial, or a folder of them."
     ),
     out_dir: Path = typer.Argument(..., metavar="OUT", help="Output folder: coverage_<share>/<file> per coverage."),
+    as_json: bool = JSON_OPTION,
     *,
     configs: list,
 ) -> None:
     """Hide a view-consistent region of each partial cloud (the ground truth is kept as it is)."""
     config, run, options = configs
     outcomes = run_stage("synth occlude", occlude_folder, source, out_dir, config, run, options)
-    summarise(outcomes, out_dir, "partials")
+    summarise(outcomes, out_dir, "partials", as_json=as_json)
 
 
 @app.command()
