@@ -79,14 +79,7 @@ def sfm(
             on_outcome=advance,
             on_stage=lambda stage: console.print(f"  {stage} ..."),
         )
-    summarise(
-        outcomes,
-        out_dir,
-        "models",
-        [o.message for o in outcomes],
-        next_step=f"open {out_dir}/points.ply",
-        as_json=as_json,
-    )
+    _model_summary(outcomes, out_dir, as_json)
 
 
 @app.command()
@@ -104,11 +97,10 @@ def colmap(
     """Convert an existing COLMAP model (binary or text) to a sparse cloud, cameras and poses."""
     config, options = configs
     outcomes = run_stage("convert model", colmap_folder, model, out_dir, config, ExecutionConfig(), options)
-    summarise(
-        outcomes,
-        out_dir,
-        "models",
-        [o.message for o in outcomes],
-        next_step=f"open {out_dir}/points.ply",
-        as_json=as_json,
-    )
+    _model_summary(outcomes, out_dir, as_json)
+
+
+def _model_summary(outcomes: list, out_dir: Path, as_json: bool) -> None:
+    """What `capture sfm` and `capture colmap` print: the model's one outcome and where to look."""
+    summarise(outcomes, out_dir, "models", [o.message for o in outcomes], next_step=f"open {out_dir}/points.ply",
+              as_json=as_json)  # fmt: skip
