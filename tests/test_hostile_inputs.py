@@ -40,7 +40,7 @@ def _pairs(folder: Path, names: list[str], points: int = 893) -> Path:
     return folder
 
 
-def _one_error_line(result, pattern: str) -> None:
+def assert_one_error_line(result, pattern: str) -> None:
     """Exit 2 with one error line matching ``pattern`` and no traceback."""
     assert result.exit_code == 2, result.output
     assert "Traceback" not in result.output
@@ -53,10 +53,10 @@ def _one_error_line(result, pattern: str) -> None:
 
 
 def test_run_config_that_is_a_fifo_or_a_device_is_refused_without_reading(synthetic_frames, tmp_path):
-    _one_error_line(
+    assert_one_error_line(
         stb("run", synthetic_frames, tmp_path / "o", "--config", _fifo(tmp_path / "c.toml")), "not a regular file"
     )
-    _one_error_line(stb("run", synthetic_frames, tmp_path / "o", "--config", "/dev/zero"), "not a regular file")
+    assert_one_error_line(stb("run", synthetic_frames, tmp_path / "o", "--config", "/dev/zero"), "not a regular file")
     assert not (tmp_path / "o").exists()
 
 
@@ -64,7 +64,7 @@ def test_run_config_over_the_size_limit_is_refused_from_its_size(synthetic_frame
     big = tmp_path / "big.toml"
     with open(big, "wb") as handle:
         handle.truncate(2 << 20)  # sparse: the size alone refuses it
-    _one_error_line(
+    assert_one_error_line(
         stb("run", synthetic_frames, tmp_path / "o", "--config", big), r"2097152 bytes is larger .*at most 1048576"
     )
 
@@ -72,7 +72,7 @@ def test_run_config_over_the_size_limit_is_refused_from_its_size(synthetic_frame
 def test_toml_integer_of_5000_digits_is_one_config_line(synthetic_frames, tmp_path):
     config = tmp_path / "c.toml"
     config.write_text(f"[segment]\nmin_points = {'9' * 5000}\n")
-    _one_error_line(stb("run", synthetic_frames, tmp_path / "o", "--config", config), "not valid TOML: .*digits")
+    assert_one_error_line(stb("run", synthetic_frames, tmp_path / "o", "--config", config), "not valid TOML: .*digits")
 
 
 def test_weights_that_are_a_fifo_are_refused(tmp_path):
@@ -206,7 +206,7 @@ HOSTILE = "\x1b]0;owned\x07\x1b[2J\u202e"  # set the title, clear the screen, re
 def test_error_lines_show_control_characters_as_escapes(synthetic_frames, tmp_path):
     folder = tmp_path / f"in{HOSTILE}"
     result = stb("run", synthetic_frames, tmp_path / "o", "--config", folder / "c.toml")
-    _one_error_line(result, r"in\\x1b\]0;owned\\x07\\x1b\[2J\\u202e")
+    assert_one_error_line(result, r"in\\x1b\]0;owned\\x07\\x1b\[2J\\u202e")
     assert not any(c in result.output for c in "\x1b\x07\u202e")
 
 
@@ -226,7 +226,7 @@ def test_paths_holding_rich_markup_are_printed_as_text(tmp_path):
     assert result.exit_code == 0, result.output
     assert "written " in result.output and "[bold]split[/].json" in result.output
     result = stb("run", tmp_path / "[/]missing", tmp_path / "o")
-    _one_error_line(result, r"\[/\]missing")
+    assert_one_error_line(result, r"\[/\]missing")
 
 
 # --- a batch survives what happens to one sample ---------------------------------------------------
@@ -285,7 +285,7 @@ def test_annotate_check_with_the_template_on_truths_of_another_point_count(tmp_p
 def test_train_on_a_folder_of_one_pair_is_one_line(tmp_path):
     pytest.importorskip("torch")
     result = stb("train", _pairs(tmp_path / "p", ["a"]), tmp_path / "o", "--epochs", "1")
-    _one_error_line(result, r"no pair left to train on: of 1 pairs .*--val-fraction 0")
+    assert_one_error_line(result, r"no pair left to train on: of 1 pairs .*--val-fraction 0")
 
 
 # --- values checked where they enter ---------------------------------------------------------------
@@ -297,7 +297,7 @@ def test_reversed_ranges_are_refused_for_every_config(synthetic_frames, tmp_path
     from stbtools.segment import SegmentConfig
 
     result = stb("segment", synthetic_frames, tmp_path / "o", "--berry-extent-m", "0.05", "0.012")
-    _one_error_line(result, r"--berry-extent-m: min 0.05 is above max 0.012")
+    assert_one_error_line(result, r"--berry-extent-m: min 0.05 is above max 0.012")
     assert not (tmp_path / "o").exists()
     with pytest.raises(ConfigError, match="--berry-radius-m: min 0.03 is above max 0.01"):
         ColourSegmentConfig(berry_radius_m=(0.03, 0.01))
@@ -307,7 +307,7 @@ def test_reversed_ranges_are_refused_for_every_config(synthetic_frames, tmp_path
 @pytest.mark.parametrize("option", ["--depth-scale", "--start-s"])
 def test_capture_numbers_that_are_nan_are_refused(synthetic_frames, tmp_path, option):
     result = stb("capture", "convert", synthetic_frames, tmp_path / "o", option, "nan")
-    _one_error_line(result, f"{option.removeprefix('--').replace('-', '_')} must be a finite number, got nan")
+    assert_one_error_line(result, f"{option.removeprefix('--').replace('-', '_')} must be a finite number, got nan")
 
 
 def test_class_map_naming_a_class_twice_is_refused():
@@ -335,7 +335,7 @@ def test_decisions_translating_by_1e300_are_refused(tmp_path):
         )
     )
     result = stb("annotate", "apply", decisions, pairs, tmp_path / "o")
-    _one_error_line(result, r"fitted_transform translates by 1e\+300 m \(at most 1000")
+    assert_one_error_line(result, r"fitted_transform translates by 1e\+300 m \(at most 1000")
     assert not (tmp_path / "o" / "changes.json").exists()
 
 
@@ -462,7 +462,7 @@ def test_report_markdown_shows_names_holding_backticks_and_link_syntax_literally
 def test_export_into_its_own_input_is_refused(tmp_path):
     pairs = _pairs(tmp_path / "p", ["a", "b", "c"])
     result = stb("dataset", "export", pairs, pairs / "exp")
-    _one_error_line(result, r"is inside the folder it exports; export somewhere else")
+    assert_one_error_line(result, r"is inside the folder it exports; export somewhere else")
     assert not (pairs / "exp").exists()
 
 
@@ -494,7 +494,7 @@ def test_decisions_of_other_pairs_or_twice_for_one_are_refused(tmp_path, samples
     items = [{"sample": s, "decision": "accept"} for s in samples]
     decisions.write_text(json.dumps({"kind": "label-decisions", "decisions": items}))
     result = stb("annotate", "apply", decisions, pairs, tmp_path / "o")
-    _one_error_line(result, message)
+    assert_one_error_line(result, message)
     assert not (tmp_path / "o").exists()
 
 
