@@ -248,3 +248,31 @@ def test_a_cloud_outside_the_scene_folder_is_read_only_when_allowed(tmp_path):
         read_scene(tmp_path / "scene")
     with outside_reads(True):
         assert len(read_scene(tmp_path / "scene").berries[0].points) == 600
+
+
+def test_a_second_search_with_more_orientations_finds_the_grasp_the_first_missed(tmp_path):
+    from stbtools.plan.evaluate import condition_scene
+    from stbtools.plan.world import find_scenes, load_world, sense
+    from stbtools.synth.dataset import SynthConfig, synthesize_folder
+    from stbtools.synth.scene import SceneConfig
+
+    # Scene 2 of seed 1's dense trusses: berry 4 (its true centre, the oracle's cloud) is reached
+    # at no grasp of the first 512 orientations' candidates, and at one of the second search's.
+    synthesize_folder(tmp_path, SynthConfig(count=3, seed=1, scene=SceneConfig(layout="cluster", berries=(6, 8))))
+    source = next(s for s in find_scenes(tmp_path) if s.name == "000002")
+    world = load_world(source)
+    scene = condition_scene(world, sense(source, world, views=1), "oracle")
+    results = {}
+    for retry in (0, 1536):
+        config = PlanConfig(orientation_retry_samples=retry)
+        results[retry] = plan_scene(scene, config, make_robot(scene, config), 4, world.supports, world.centre_base(4))
+    assert results[0].trajectory is None and results[0].cause == "no_ik"
+    assert results[1536].trajectory is not None and results[1536].cause == ""
+    # A plan the first search finds (scene 0's berry 6) is the same with a second search allowed:
+    # only the attempts that fail pay for it.
+    source = next(s for s in find_scenes(tmp_path) if s.name == "000000")
+    world = load_world(source)
+    scene = condition_scene(world, sense(source, world, views=1), "oracle")
+    plans = [plan_scene(scene, PlanConfig(orientation_retry_samples=r), make_robot(scene, PlanConfig()), 6,
+                        world.supports, world.centre_base(6)) for r in (0, 1536)]  # fmt: skip
+    assert plans[0].trajectory is not None and np.array_equal(plans[0].trajectory, plans[1].trajectory)

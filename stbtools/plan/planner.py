@@ -125,6 +125,12 @@ class PlanConfig:
     """Position-only IK solves from seeded random starts that put the TCP at the target's centre
     (solved at once): each is a grasp the arm reaches, checked with one collision check and tried
     first when free; its approach direction also seeds the IK of the even directions."""
+    orientation_retry_samples: Annotated[int, Range(0, 10_000)] = 1536
+    """When no tier finds a plan (and neither the target nor the start is the reason), this many
+    more reaching configurations are drawn and every tier is searched again with all of them: the
+    grasps the first search misses are mostly orientations its samples did not reach, and only the
+    attempts that fail pay for more (chosen on 30 scenes of seed 1, docs/plan.md); 0: no second
+    search, the planner before it."""
     ik_restarts: Annotated[int, Range(0, 1000)] = 2
     """Random restarts of each IK solve after the seeded start."""
     ik_time_s: float = 0.0
@@ -441,36 +447,38 @@ def plan_scene(
     failures: list[tuple[int, str]] = []
     tried = 0
     rng = np.random.default_rng([config.seed, target_id & 0x7FFFFFFF])
-    reached = [
-        (robot.tcp_pose(q)[:3, :3].copy(), q)
-        for q in _reaching(robot.chain, centre, start_q, rng, config.orientation_samples)
-    ]
-    candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
-                                  config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
     solved: dict[bytes, np.ndarray] = {}  # each grasp pose's IK solutions, solved once for every tier
-    ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]] = {}  # by scene_pushed
-    lap("grasp")  # the reaching configurations and the candidates
-    for margin, pushed in ((m, p) for m in margins for p in pushes):
-        base = voxels
-        if margin == config.margin_m and config.tight_voxel_size_m != config.voxel_size_m:
-            if not fine:
-                fine.append(_voxelised(clouds, chosen, rest, config.tight_voxel_size_m, config, supports))
-            base = fine[0]
-        used = replace(base, margin_m=margin, scene_pushed=pushed)
-        transit = CollisionChecker(robot, used.obstacles(True) + fences)
-        approach = CollisionChecker(robot, used.obstacles(False) + fences + unseen_fence)
-        lap("occupancy")
-        found = _plan_tier(robot, config, transit, approach, used, start_q, candidates, reached, rng, lap, target_id,
-                           solved, ranked, unseen_points)  # fmt: skip
-        for checker in (transit, approach):
-            checks[0] += checker.checks
-            checks[1] += checker.seconds
-        tried += found.tried
-        if found.trajectory is not None:
-            return result("", "", target_id, found.grasp, found.trajectory, found.pregrasp, tried, centre, used)
-        failures.append((found.rank, found.reason))
-        if found.rank == -1:  # the target itself is the problem: no tier helps
-            break
+    reached: list[tuple[np.ndarray, np.ndarray]] = []
+    for search, samples in enumerate((config.orientation_samples, config.orientation_retry_samples)):
+        if search and (not samples or min(rank for rank, _ in failures) < 0):
+            break  # no second search, or the target or the start is the problem: more samples do not help
+        reached += [(robot.tcp_pose(q)[:3, :3].copy(), q)
+                    for q in _reaching(robot.chain, centre, start_q if not search else None, rng, samples)]  # fmt: skip
+        candidates = grasp_candidates(clouds[chosen], camera, config.max_opening_m, config.jaw_clearance_m,
+                                      config.max_approach_deg, centre=centre, reached=reached)  # fmt: skip
+        ranked: dict[bool, tuple[list[GraspCandidate], list[GraspCandidate]]] = {}  # by scene_pushed
+        lap("grasp")  # the reaching configurations and the candidates
+        for margin, pushed in ((m, p) for m in margins for p in pushes):
+            base = voxels
+            if margin == config.margin_m and config.tight_voxel_size_m != config.voxel_size_m:
+                if not fine:
+                    fine.append(_voxelised(clouds, chosen, rest, config.tight_voxel_size_m, config, supports))
+                base = fine[0]
+            used = replace(base, margin_m=margin, scene_pushed=pushed)
+            transit = CollisionChecker(robot, used.obstacles(True) + fences)
+            approach = CollisionChecker(robot, used.obstacles(False) + fences + unseen_fence)
+            lap("occupancy")
+            found = _plan_tier(robot, config, transit, approach, used, start_q, candidates, reached, rng, lap,
+                               target_id, solved, ranked, unseen_points)  # fmt: skip
+            for checker in (transit, approach):
+                checks[0] += checker.checks
+                checks[1] += checker.seconds
+            tried += found.tried
+            if found.trajectory is not None:
+                return result("", "", target_id, found.grasp, found.trajectory, found.pregrasp, tried, centre, used)
+            failures.append((found.rank, found.reason))
+            if found.rank == -1:  # the target itself is the problem: no tier helps
+                break
     rank, reason = max(failures, key=lambda f: f[0])
     cause = {-2: "start_invalid", -1: "no_grasp"}.get(rank) or SEARCH_CAUSES[rank]
     return result(reason, cause, target_id, tried=tried, centre=centre)
@@ -669,12 +677,15 @@ def _approach_line(
     return path[::-1].copy()
 
 
-def _reaching(chain: Chain, point: np.ndarray, start_q: np.ndarray, rng: np.random.Generator, count: int) -> np.ndarray:
-    """(k, 6) joint values putting the TCP at ``point`` (orientation free), from ``start_q`` and
-    ``count - 1`` random starts, solved at once; the starts that do not converge give none."""
+def _reaching(
+    chain: Chain, point: np.ndarray, start_q: np.ndarray | None, rng: np.random.Generator, count: int
+) -> np.ndarray:
+    """(k, 6) joint values putting the TCP at ``point`` (orientation free), from ``start_q`` (if
+    given) and random starts, ``count`` in all, solved at once; the starts that do not converge give none."""
     if not count:
         return np.empty((0, 6))
-    starts = np.concatenate([start_q[None], rng.uniform(chain.lower, chain.upper, (count - 1, 6))])
+    given = np.empty((0, 6)) if start_q is None else start_q[None]
+    starts = np.concatenate([given, rng.uniform(chain.lower, chain.upper, (count - len(given), 6))])
     q, converged = solve_batch(chain, starts, np.tile(point, (count, 1)), iterations=40)
     return q[converged]
 
