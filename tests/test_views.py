@@ -88,6 +88,28 @@ def test_fusing_one_view_keeps_view_0_as_it_was_segmented(scenes, tmp_path):
         assert np.array_equal(berry.points, next(b.points for b in segmented.berries if b.id == berry.id))
 
 
+def test_cli_fuse_writes_what_run_fuses_and_says_when_nothing_is_fused(scenes, tmp_path):
+    from stbtools.cli.fuse import app as fuse_app
+
+    segment_folder(scenes / "frames", tmp_path / "seg")
+    fuse_folder(tmp_path / "seg", tmp_path / "lib", frames=scenes / "frames")
+    result = CliRunner().invoke(
+        fuse_app, [str(tmp_path / "seg"), str(tmp_path / "cli"), "--frames", str(scenes / "frames")]
+    )
+    assert result.exit_code == 0, result.output
+    fused = read_instances(tmp_path / "cli" / SCENE / "instances.json")
+    counts = [len(r.views) for r in fused.instances]
+    assert f"{len(counts)} berries: {counts.count(3)} seen in 3 views" in result.output
+    assert "stands alone" not in result.output and f"stbtools complete {tmp_path / 'cli'}" in result.output
+    for name in os.listdir(tmp_path / "lib" / SCENE):  # the same bytes as the library's (and run's) fuse
+        assert (tmp_path / "cli" / SCENE / name).read_bytes() == (tmp_path / "lib" / SCENE / name).read_bytes()
+    alone = CliRunner().invoke(fuse_app, [str(tmp_path / "seg"), str(tmp_path / "one"), "--frames",
+                                          str(scenes / "frames"), "--views", "1"])  # fmt: skip
+    assert alone.exit_code == 0 and "every frame stands alone" in alone.output
+    missing = CliRunner().invoke(fuse_app, [str(tmp_path / "seg"), str(tmp_path / "none"), "--frames", str(tmp_path)])
+    assert missing.exit_code != 0 and "frames.json" in missing.output and len(missing.output.strip().splitlines()) == 1
+
+
 # --- export --layout prbonn, read by the PRBonn loader's logic -------------------------------------
 
 

@@ -32,6 +32,7 @@ COMMANDS = {
     ),
     "denoise": ("stbtools.cli.denoise", "Depth frames to clean scene clouds (median blur, voxel density filter)."),
     "segment": ("stbtools.cli.segment", "Per-berry clouds from masks (or colour) and denoised depth."),
+    "fuse": ("stbtools.cli.fuse", "Fuse the registered views of each scene (several views of one plant)."),
     "annotate": ("stbtools.cli.annotate", "Label partial clouds with the CAD template, and review labels."),
     "complete": ("stbtools.cli.complete", "Complete partial berry clouds (learned, template, geometric)."),
     "train": ("stbtools.cli.train", "Train the learned completion on published-format pairs."),
