@@ -18,7 +18,7 @@ from stbtools.cli.common import (
     summarise,
     typer_app,
 )
-from stbtools.fuse import FuseConfig, fuse_folder, fused_scenes
+from stbtools.fuse import FuseConfig, fuse_folder
 from stbtools.io.documents import INSTANCES_FILE, read_instances
 
 app = typer_app("Fuse the registered views of each scene.")
@@ -42,12 +42,14 @@ def fuse(
     """Merge each berry's points of every view of its scene in view 0's camera frame, as `run` does
     before completion: berries found again by id or by centroid, each one's views recorded."""
     config, run, options = configs
-    several = fused_scenes(frames, config.views) is not None
     outcomes = run_stage("fuse", partial(fuse_folder, frames=frames), segmented, out, config, run, options)
     views: Counter[int] = Counter()
+    several = False  # whether any scene had two or more views to fuse
     for outcome in outcomes:
         if outcome.status != "failed":
-            views.update(len(r.views or ()) for r in read_instances(out / outcome.sample / INSTANCES_FILE).instances)
+            index = read_instances(out / outcome.sample / INSTANCES_FILE)
+            several |= len(index.views or ()) > 1
+            views.update(len(r.views or ()) for r in index.instances)
     lines = [
         f"{sum(views.values())} berries: "
         + ", ".join(f"{n} seen in {k} view{'s' if k != 1 else ''}" for k, n in sorted(views.items(), reverse=True))
