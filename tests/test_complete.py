@@ -436,7 +436,7 @@ def test_paired_difference_of_recipes_on_the_same_folds():
 
 
 @pytest.mark.slow
-def test_cli_cross_validates_a_recipe_against_the_shipped_one(tmp_path):
+def test_cli_cross_validates_a_recipe_against_the_shipped_one(tmp_path, monkeypatch):
     from stbtools.io.documents import read_cross_validation
 
     _write_copied_berries(tmp_path / "pairs", range(4))
@@ -459,6 +459,25 @@ def test_cli_cross_validates_a_recipe_against_the_shipped_one(tmp_path):
     lines = [line.split(":")[0] + line.split(":")[1] for line in result.output.splitlines() if ": fold " in line]
     assert lines[:3] == ["shipped fold 0, seed 0", "width=32 +extra fold 0, seed 0", "shipped fold 0, seed 1"]
     assert len(lines) == 8
+    # The shipped networks of that run, reused: the same scores, and only the compared recipe trains.
+    import stbtools.complete.train as training
+
+    trained, real_train = [], training.train
+    monkeypatch.setattr(
+        training, "train", lambda pairs, *a, **k: trained.append(len(pairs.stems)) or real_train(pairs, *a, **k)
+    )
+    earlier = ["--shipped-from", str(tmp_path / "cv" / "cross-validation.json")]
+    reuse = [*args[:2], str(tmp_path / "reused"), *args[3:], "--folds", "2", "--seeds", "2", *compared, *earlier]
+    result = CliRunner().invoke(app, reuse)
+    assert result.exit_code == 0, result.output
+    again = read_cross_validation(tmp_path / "reused" / "cross-validation.json")
+    assert again.recipes == report.recipes and trained == [12] * 4  # the compared recipe's 6 + 6 extra pairs
+    # Made on other folds or with other settings, it is refused in one line.
+    epochs = [str(tmp_path / "pairs"), str(tmp_path / "cv2"), "--epochs", "2", "--threads", "1"]
+    for bad, problem in (([*args[1:], "--folds", "2", "--seeds", "2", "--seed", "1"], "fold seed, training seeds"),
+                         ([*epochs, "--folds", "2"], "training settings")):  # fmt: skip
+        result = CliRunner().invoke(app, ["train", *bad, *earlier])
+        assert result.exit_code != 0 and f"differs from 'shipped' in its {problem}" in result.output, result.output
     # The shipped recipe given as the compared one is trained once.
     once = ["train", str(tmp_path / "pairs"), str(tmp_path / "once"), "--epochs", "1", "--threads", "1", "--folds", "2"]
     assert CliRunner().invoke(app, once).exit_code == 0
@@ -466,7 +485,7 @@ def test_cli_cross_validates_a_recipe_against_the_shipped_one(tmp_path):
     for bad, message in (
         (["--folds", "5"], "at most one per berry"),
         (["--folds", "2", "--val", str(tmp_path / "pairs")], "takes no --val"),
-        (["--extra", str(tmp_path / "extra")], "--extra adds training pairs to a recipe compared by --folds"),
+        (["--extra", str(tmp_path / "extra")], "--extra and --shipped-from belong to a recipe compared by --folds"),
         (["--folds", "2", "--extra", str(tmp_path / "none")], "no .npz completion pairs"),
     ):
         result = CliRunner().invoke(app, [*args, *bad])

@@ -276,6 +276,24 @@ def test_partials_spin_turns_the_berry_about_its_long_axis(tmp_path):
     assert np.allclose(turn[:3, 1], [0, 1, 0], atol=1e-9) and 30 < abs(angle) < 150
 
 
+def test_partials_without_flying_pixels_keep_the_pose_and_lose_the_points_off_the_surface(tmp_path):
+    from stbtools.metrics import nearest_distances
+
+    default, still = tmp_path / "default", tmp_path / "still"
+    assert synth("partials", default, "--count", "3", "--seed", "3").exit_code == 0
+    result = synth("partials", still, "--count", "3", "--seed", "3", "--flying-pixel-fraction", "0")
+    assert result.exit_code == 0, result.output
+    far = {}
+    for name, folder in (("default", default), ("still", still)):
+        pairs = [read_pair(path) for path in sorted(folder.glob("*.npz"))]
+        far[name] = [int((nearest_distances(p.partial, p.complete)[0] > 0.003).sum()) for p in pairs]
+    # Seed 3's pairs 0 and 2 have points flown off the leaf's edge (3 and 19 more than 3 mm off the
+    # surface); without flying pixels none is, and the poses and truths are the same.
+    assert far["default"][0] > 0 and far["default"][2] > 0 and far["still"] == [0, 0, 0]
+    for path in sorted(default.glob("*.npz")):
+        np.testing.assert_array_equal(read_pair(path).transform, read_pair(still / path.name).transform)
+
+
 def test_partials_with_a_missing_template_fail_in_one_line(tmp_path):
     result = synth("partials", tmp_path / "out", "--template", tmp_path / "none.ply")
     assert result.exit_code == 2 and "no such template file" in _error_lines(result)[0]

@@ -86,3 +86,32 @@ def test_a_point_seen_in_two_views_maps_to_the_same_base_point(views):
     assert np.median(distance) < 0.0015
     # With view 2's pose for view 1, the berries' pixels that land on each other are far apart.
     assert np.median(np.concatenate(wrong)) > 0.004
+
+
+def test_pairs_of_fused_views_hold_more_of_the_berry_on_its_true_surface(views, tmp_path):
+    from stbtools.io.clouds import read_pair
+    from stbtools.metrics import nearest_distances
+    from stbtools.synth.dataset import DatasetConfig
+
+    fused = tmp_path / "fused"
+    config = SynthConfig(count=1, seed=4, views=3, scene=SceneConfig(layout="cluster", berries=(6, 6)),
+                         dataset=DatasetConfig(pair_views=3))  # fmt: skip
+    synthesize_folder(fused, config)
+    one_view = {p.name: read_pair(p) for p in views.glob("pairs/*/*.npz")}
+    three = {p.name: read_pair(p) for p in fused.glob("pairs/*/*.npz")}
+    assert one_view and set(one_view) <= set(three)  # more points seen: no berry loses its pair
+    for name, pair in three.items():
+        # In view 0's frame, on the berry's true surface, and covering more of it than view 0 alone.
+        assert np.median(nearest_distances(pair.partial, pair.complete)[0]) < 0.0015
+        covered = (nearest_distances(pair.complete, pair.partial)[0] < 0.003).mean()
+        if name in one_view:
+            np.testing.assert_array_equal(pair.complete, one_view[name].complete)
+            assert covered > (nearest_distances(pair.complete, one_view[name].partial)[0] < 0.003).mean()
+
+
+def test_more_pair_views_than_views_are_refused():
+    from stbtools.errors import ConfigError
+    from stbtools.synth.dataset import DatasetConfig
+
+    with pytest.raises(ConfigError, match=r"pair_views \(3\) must be at most views \(2\)"):
+        SynthConfig(views=2, dataset=DatasetConfig(pair_views=3))

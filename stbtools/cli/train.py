@@ -16,6 +16,7 @@ from stbtools.io.documents import (
     CrossValidation,
     EpochRecord,
     FoldScore,
+    read_cross_validation,
     write_cross_validation,
 )
 from stbtools.pairs import load_pairs
@@ -63,6 +64,13 @@ def train_command(
         help="With --folds: a folder of pairs the compared recipe also trains on in every fold, never scored "
         "(exact-truth pairs of `synth partials`, for example); repeatable.",
     ),
+    shipped_from: Path = typer.Option(
+        None,
+        metavar="FILE",
+        help=f"With --folds: the shipped recipe's scores from an earlier {CROSS_VALIDATION_FILE} on the same "
+        "DATASET, --folds, --seed and --epochs, instead of training its networks again (seeded: they would "
+        "score the same); a file made otherwise is refused.",
+    ),
     *,
     configs: list,
 ) -> None:
@@ -71,9 +79,9 @@ def train_command(
         raise ConfigError("give at least one dataset folder and then the output folder")
     *folders, out_dir = datasets
     config, net = configs
-    if extra and not folds:
+    if (extra or shipped_from) and not folds:
         raise ConfigError(
-            "--extra adds training pairs to a recipe compared by --folds; to train on them, give them as DATASET"
+            "--extra and --shipped-from belong to a recipe compared by --folds; to train on pairs, give them as DATASET"
         )
     if ensemble:
         if folds or ensemble < 2 or not init_weights:
@@ -100,7 +108,10 @@ def train_command(
                 # printed as it goes, so that a log file keeps the networks of a run that is stopped
                 console.print(f"{name}: fold {score.fold}, seed {score.seed}: CD-L1 {score.cd_l1_mm:.3f} mm")
 
-            report = cross_validate(load_pairs(folders), recipes, folds, range(seed, seed + seeds), seed, on_network)
+            earlier = read_cross_validation(shipped_from) if shipped_from else None
+            report = cross_validate(
+                load_pairs(folders), recipes, folds, range(seed, seed + seeds), seed, on_network, earlier
+            )
         write_cross_validation(Path(out_dir) / CROSS_VALIDATION_FILE, report)
         _print_cross_validation(report, Path(out_dir))
         return

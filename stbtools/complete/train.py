@@ -343,6 +343,7 @@ def cross_validate(
     seeds: Sequence[int] = (0,),
     fold_seed: int = 0,
     on_network: Callable[[str, FoldScore], None] = lambda name, score: None,
+    earlier: CrossValidation | None = None,
 ) -> CrossValidation:
     """Berry-grouped k-fold cross-validation of each recipe on ``pairs``, the first recipe being
     the reference (the shipped one) the others are compared with on the same folds and seeds.
@@ -353,16 +354,27 @@ def cross_validate(
     first recipe's ``max_label_gap_m`` from their label are neither trained nor scored.
 
     The recipes take turns within each fold and seed, so that the networks done when a run is
-    stopped are paired (``on_network`` sees each as it is scored)."""
+    stopped are paired (``on_network`` sees each as it is scored).
+
+    ``earlier``: a report of this function on the same pairs, folds and seeds whose first recipe
+    has the configs of ``recipes[0]``; its scores are taken instead of training those networks
+    again (training is seeded: they would score the same), so that a sweep of recipes trains the
+    reference once. Anything else is refused (:class:`ConfigError`)."""
     gap = recipes[0].config.max_label_gap_m
     gaps = label_gaps(pairs)
     index = folds_by_group(pairs.groups, folds, fold_seed)
     scored = [np.array([i for i in held if gaps[i] <= gap], dtype=np.intp) for held in index]
+    left_out = [pairs.stems[i] for i, g in enumerate(gaps) if g > gap]
+    known = {} if earlier is None else _earlier_scores(earlier, recipes[0], folds, fold_seed, seeds, scored, left_out)
     scores: list[list[FoldScore]] = [[] for _ in recipes]
     for k, held in enumerate(scored):
         rest = subset(pairs, np.concatenate([index[j] for j in range(folds) if j != k]))
         for seed in seeds:
-            for recipe, done in zip(recipes, scores):
+            for n, (recipe, done) in enumerate(zip(recipes, scores)):
+                if n == 0 and (k, seed) in known:
+                    done.append(known[k, seed])
+                    on_network(recipe.name, done[-1])
+                    continue
                 trained = rest if recipe.extra is None else joined(rest, recipe.extra)
                 with tempfile.TemporaryDirectory() as tmp:
                     train(trained, tmp, replace(recipe.config, val_fraction=0.0), recipe.net, seed)
@@ -380,9 +392,44 @@ def cross_validate(
         seeds=list(seeds),
         fold_berries=[len({pairs.groups[i] for i in held}) for held in index],
         fold_pairs=[len(held) for held in scored],
-        left_out_mislabelled=[pairs.stems[i] for i, g in enumerate(gaps) if g > gap],
+        left_out_mislabelled=left_out,
         recipes=results,
     )
+
+
+def _earlier_scores(
+    earlier: CrossValidation,
+    reference: Recipe,
+    folds: int,
+    fold_seed: int,
+    seeds: Sequence[int],
+    scored: list[np.ndarray],
+    left_out: list[str],
+) -> dict[tuple[int, int], FoldScore]:
+    """The reference recipe's scores by (fold, seed) in ``earlier``, which must have been made on
+    the same folds of the same pairs with the same configs."""
+    first = earlier.recipes[0]
+    differences = [
+        name
+        for name, same in (
+            ("folds", earlier.folds == folds),
+            ("fold seed", earlier.fold_seed == fold_seed),
+            ("training seeds", set(seeds) <= set(earlier.seeds)),
+            (
+                "pairs",
+                earlier.fold_pairs == [len(held) for held in scored] and earlier.left_out_mislabelled == left_out,
+            ),
+            ("training settings", first.config == asdict(reference.config) and first.net == asdict(reference.net)),
+            ("training pairs", first.extra_pairs == (0 if reference.extra is None else len(reference.extra.stems))),
+        )
+        if not same
+    ]
+    if differences:
+        raise ConfigError(
+            f"the earlier cross-validation's {first.name!r} differs from {reference.name!r} in its "
+            + ", ".join(differences)
+        )
+    return {(score.fold, score.seed): score for score in first.scores if score.seed in seeds}
 
 
 def _recipe_scores(

@@ -14,7 +14,8 @@ Layout of ``OUT``::
 With ``views`` above 1, each scene also has frames ``<frame>_v<j>`` (and their masks): registered
 views from poses a wrist camera on the Z1 can take (:mod:`stbtools.synth.views`), listed in the
 truth file's ``views`` with their ``camera_to_base``. Masks, pairs, COCO and the USD stage are
-view 0's.
+view 0's; with ``dataset.pair_views`` above 1 each pair's partial is what the first that many
+views saw of the berry, fused into view 0's frame as ``stbtools fuse`` fuses (by the true poses).
 
 Each berry's partial cloud is made the way real ones are: the simulated frame and the berries'
 true masks go through the one perception path (:func:`stbtools.segment.perceive`: the denoise
@@ -37,6 +38,7 @@ from stbtools.cad import ShapeRanges, read_template
 from stbtools.config import FRACTION, Range, check_config, to_dict
 from stbtools.data import template_path
 from stbtools.errors import ConfigError
+from stbtools.fuse import fuse_by_id
 from stbtools.geometry import farthest_point_sample, transform_points
 from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.io.documents import (
@@ -65,7 +67,7 @@ from stbtools.synth.scene import SceneConfig, SynthScene, check_scene_config, sa
 from stbtools.synth.sensor import SensorConfig, simulate_depth
 from stbtools.synth.usd import write_stage
 from stbtools.synth.views import render_views
-from stbtools.types import Frame, Instance, Mesh
+from stbtools.types import Frame, Instance, Mesh, Ripeness
 
 SPLITS = ("train", "val", "test")
 COCO_CATEGORIES = [CocoCategory(1, "ripe", "strawberry"), CocoCategory(2, "unripe", "strawberry")]
@@ -86,6 +88,10 @@ class DatasetConfig:
     min_partial_points: Annotated[int, Range(1, None)] = 512
     """Berries with fewer filtered visible points get no pair (recorded in the truth file); 512,
     as every published pair has 512 distinct points, so no partial is padded."""
+    pair_views: Annotated[int, Range(1, 16)] = 1
+    """Views whose points of a berry make its pair's partial, fused in view 0's frame as
+    :func:`stbtools.fuse.fuse_by_id` fuses (voxel-merged, by the true poses); at most ``views``.
+    1: view 0 alone, as the published pairs are one view each."""
     train_fraction: Annotated[float, FRACTION] = 0.8
     """Share of scenes whose pairs go to pairs/train."""
     val_fraction: Annotated[float, FRACTION] = 0.1
@@ -209,13 +215,14 @@ def write_synth_scene(
     :func:`~stbtools.synth.views.render_views`); returns the paths written, relative to it."""
     rng = np.random.default_rng([seed, 1])
     camera = scene.camera
-    labels = {b.id: b.label for b in scene.berries if (ideal.instance_ids == b.id).any()}
+    labels = visible_labels(scene, ideal)
     written = []
     views = views or []
     for seen, render_j, frame_j in [(scene, ideal, frame), *views]:
         written += _write_view(root, seen, render_j, frame_j)
-    detections = [Instance(k, label, 1.0, ideal.instance_ids == k) for k, label in labels.items()]
-    extracted = {i.id: kept_cloud(i).points for i in perceive(frame, detections).instances}
+    paired = [(scene, ideal, frame), *views][: config.pair_views]
+    to_view0 = [np.eye(4)] + [np.linalg.inv(_mount(scene)) @ _mount(v) for v, _, _ in paired[1:]]
+    berry_points, _ = fuse_by_id([_berry_points(*view, config, sensor) for view in paired], to_view0)
     records = []
     for berry in scene.berries:
         silhouette = _silhouette(scene.objects[berry.id - 1].mesh, camera)
@@ -226,9 +233,7 @@ def write_synth_scene(
             obj = scene.objects[index]
             if obj.kind != "background":
                 occluders.append({"object": int(index), "kind": obj.kind, "berry": obj.berry, "pixels": int(px)})
-        points = extracted.get(berry.id, np.zeros((0, 3)))
-        if config.surface_sigmas > 0:
-            points = points[on_surface(points, ideal.depth_m, camera, sensor, config.surface_sigmas)]
+        points = berry_points.get(berry.id, np.zeros((0, 3)))
         record = {
             "id": berry.id,
             "label": berry.label,
@@ -276,6 +281,31 @@ def write_synth_scene(
     ]
 
 
+def visible_labels(scene: SynthScene, ideal: Render) -> dict[int, Ripeness]:
+    """The label of each berry the render shows at least one pixel of, by id."""
+    return {b.id: b.label for b in scene.berries if (ideal.instance_ids == b.id).any()}
+
+
+def _mount(scene: SynthScene) -> np.ndarray:
+    assert scene.camera_to_base is not None  # render_views refuses views of a scene without one
+    return scene.camera_to_base
+
+
+def _berry_points(
+    scene: SynthScene, ideal: Render, frame: Frame, config: DatasetConfig, sensor: SensorConfig
+) -> dict[int, np.ndarray]:
+    """Each berry's points in one view: its true mask through the one perception path, less the
+    points further than ``config.surface_sigmas`` noise sigmas from its pixel's true depth."""
+    labels = visible_labels(scene, ideal)
+    detections = [Instance(k, label, 1.0, ideal.instance_ids == k) for k, label in labels.items()]
+    points = {i.id: kept_cloud(i).points for i in perceive(frame, detections).instances}
+    if config.surface_sigmas > 0:
+        points = {
+            k: p[on_surface(p, ideal.depth_m, scene.camera, sensor, config.surface_sigmas)] for k, p in points.items()
+        }
+    return points
+
+
 def _view_records(views: list[tuple[SynthScene, Frame]]) -> list[dict]:
     """The truth file's ``views``: each view's frame id and ``camera_to_base``, view 0 first."""
     return [{"frame": f.id, "camera_to_base": v.camera_to_base.tolist()} for v, f in views
@@ -284,7 +314,7 @@ def _view_records(views: list[tuple[SynthScene, Frame]]) -> list[dict]:
 
 def _write_view(root: Path, scene: SynthScene, ideal: Render, frame: Frame) -> list[str]:
     """Write one view's frame and its instance masks (the berries it shows)."""
-    labels = {b.id: b.label for b in scene.berries if (ideal.instance_ids == b.id).any()}
+    labels = visible_labels(scene, ideal)
     write_frame(root / "frames", frame)
     write_id_masks(root / "frames" / "masks", frame.id, ideal.instance_ids, labels)
     return [f"frames/{kind}/{frame.id}.{ext}" for kind, ext in (("rgb", "png"), ("depth", "png"),
@@ -327,6 +357,8 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         check_config(self)
+        if self.dataset.pair_views > self.views:
+            raise ConfigError(f"pair_views ({self.dataset.pair_views}) must be at most views ({self.views})")
 
 
 def split_scenes(count: int, seed: int, config: DatasetConfig) -> list[str]:

@@ -132,12 +132,17 @@ Spin = Literal["hanging", "label", "mixed"]
 
 
 def exact_truth_pair(
-    template: Template, seed: int, index: int, spin: Spin = "hanging", leaf_max: float = 0.4
+    template: Template,
+    seed: int,
+    index: int,
+    spin: Spin = "hanging",
+    leaf_max: float = 0.4,
+    sensor: SensorConfig = SensorConfig(),
 ) -> tuple[CompletionPair, float]:
     """Pair ``index`` of the exact-truth set ``seed``: the template at :func:`hanging_pose` (turned
     by :func:`label_spin` with ``spin`` 'label', or on odd indices with 'mixed') behind a leaf that
-    hides a share ``c ~ U(0, leaf_max)`` of what the camera sees, and the template at that pose as
-    its truth. Returns the pair (``transform`` the pose) and ``c``."""
+    hides a share ``c ~ U(0, leaf_max)`` of what the camera sees, seen by ``sensor``, and the
+    template at that pose as its truth. Returns the pair (``transform`` the pose) and ``c``."""
     rng = np.random.default_rng([seed, index])
     pose = hanging_pose(rng)
     if spin == "label" or (spin == "mixed" and index % 2):
@@ -145,7 +150,7 @@ def exact_truth_pair(
     cover = float(rng.uniform(0, leaf_max))
     noise_seed = int(rng.integers(1 << 31))
     visible = seen_share(template, pose, noise_seed) * (1 - cover) if cover > 0 else 1.0
-    partial = synthetic_partial(template, pose, visible, noise_seed)
+    partial = synthetic_partial(template, pose, visible, noise_seed, sensor=sensor)
     return CompletionPair(partial, transform_points(pose, template.points), pose), cover
 
 
@@ -165,6 +170,9 @@ class PartialsConfig:
     (as the published real labels have it) or 'mixed' (alternately)."""
     leaf_max: Annotated[float, Range(0, 1, open_high=True)] = 0.4
     """Largest share of what the camera sees that the leaf hides (drawn uniformly from 0 to this)."""
+    sensor: SensorConfig = SensorConfig()
+    """The simulated D435i's artefacts (``--flying-pixel-fraction 0``: pairs without the flying
+    pixels at the leaf's edge)."""
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -185,7 +193,9 @@ def partials_folder(
     index = {f"partial_{k:05d}": k for k in range(config.count)}
 
     def process(sample: Sample) -> list[str]:
-        pair, _ = exact_truth_pair(template, config.seed, index[sample.id], config.spin, config.leaf_max)
+        pair, _ = exact_truth_pair(
+            template, config.seed, index[sample.id], config.spin, config.leaf_max, config.sensor
+        )
         write_pair(output.root / f"{sample.id}.npz", pair)
         return [f"{sample.id}.npz"]
 
