@@ -433,6 +433,13 @@ def test_paired_difference_of_recipes_on_the_same_folds():
     assert scores.against_shipped.mean_mm == pytest.approx(diff.mean())
     assert scores.against_shipped.standard_error_mm == pytest.approx(np.std(diff, ddof=1) / np.sqrt(6))
     assert (scores.against_shipped.networks, scores.against_shipped.lower) == (6, 6)
+    # Runs on other partitions pool by concatenation; networks that do not pair are refused.
+    from stbtools.complete.train import paired_difference
+
+    pooled = paired_difference(better + better[:2], shipped + [FoldScore(0, 0, 3, 0.7), FoldScore(0, 1, 3, 0.9)])
+    assert (pooled.networks, pooled.lower) == (8, 6) and pooled.mean_mm == pytest.approx((diff.sum() + 0.1 - 0.0) / 8)
+    with pytest.raises(ValueError, match="same folds and seeds"):
+        paired_difference(better[::-1], shipped)
 
 
 @pytest.mark.slow

@@ -67,9 +67,9 @@ def train_command(
     shipped_from: Path = typer.Option(
         None,
         metavar="FILE",
-        help=f"With --folds: the shipped recipe's scores from an earlier {CROSS_VALIDATION_FILE} on the same "
-        "DATASET, --folds, --seed and --epochs, instead of training its networks again (seeded: they would "
-        "score the same); a file made otherwise is refused.",
+        help=f"With --folds: the shipped recipe's scores from an earlier {CROSS_VALIDATION_FILE} of this "
+        "version on the same DATASET, --folds, --seed and --epochs, instead of training its networks again "
+        "(seeded: they would score the same); a file made on other folds or settings is refused.",
     ),
     *,
     configs: list,

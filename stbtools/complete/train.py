@@ -440,13 +440,6 @@ def _recipe_scores(
     def std(values: np.ndarray) -> float | None:
         return float(np.std(values, ddof=1)) if len(values) > 1 else None
 
-    against = None
-    if shipped is not None:
-        diff = table.ravel() - np.array([s.cd_l1_mm for s in shipped])
-        error = std(diff)
-        against = PairedDifference(
-            float(diff.mean()), None if error is None else error / np.sqrt(len(diff)), len(diff), int((diff < 0).sum())
-        )
     return RecipeScores(
         recipe.name,
         asdict(recipe.config),
@@ -455,9 +448,20 @@ def _recipe_scores(
         float(table.mean()),
         std(table.mean(axis=1)),
         std(table.mean(axis=0)),
-        against,
+        None if shipped is None else paired_difference(scores, shipped),
         0 if recipe.extra is None else len(recipe.extra.stems),
     )
+
+
+def paired_difference(scores: Sequence[FoldScore], reference: Sequence[FoldScore]) -> PairedDifference:
+    """``scores`` minus ``reference`` network by network (the same fold and seed of the same folds;
+    the two in the same order): mean, standard error, networks and how many are lower. Networks of
+    several runs (other fold seeds) pool by concatenating each run's lists."""
+    if [(s.fold, s.seed) for s in scores] != [(s.fold, s.seed) for s in reference]:
+        raise ValueError("paired scores need the same folds and seeds in the same order")
+    diff = np.array([s.cd_l1_mm for s in scores]) - np.array([s.cd_l1_mm for s in reference])
+    error = float(np.std(diff, ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else None
+    return PairedDifference(float(diff.mean()), error, len(diff), int((diff < 0).sum()))
 
 
 def train_step(network, optimiser, pairs: Pairs, chunk: np.ndarray, net: NetConfig, config: TrainConfig, rng) -> float:

@@ -193,9 +193,7 @@ def partials_folder(
     index = {f"partial_{k:05d}": k for k in range(config.count)}
 
     def process(sample: Sample) -> list[str]:
-        pair, _ = exact_truth_pair(
-            template, config.seed, index[sample.id], config.spin, config.leaf_max, config.sensor
-        )
+        pair, _ = exact_truth_pair(template, config.seed, index[sample.id], config.spin, config.leaf_max, config.sensor)
         write_pair(output.root / f"{sample.id}.npz", pair)
         return [f"{sample.id}.npz"]
 
