@@ -8,8 +8,8 @@ shipped ones (same fold, same seed); the pairs of every file with that recipe ar
 (:func:`stbtools.complete.train.paired_difference`). Prints a Markdown table (recipe, fold seeds,
 networks, mean difference from shipped in mm with its standard error, networks lower) and the
 shipped recipe's mean per fold seed. Shipped networks of one fold seed in several files are the
-same networks (training is seeded); a file whose shipped scores differ from another's of its fold
-seed is named, since its differences would not pair with the rest.
+same networks when one version of stbtools trained them (training is seeded); a file whose shipped
+scores differ from another's of its fold seed is named (its differences still pair within it).
 """
 
 from __future__ import annotations
