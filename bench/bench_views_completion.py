@@ -10,7 +10,8 @@ frame); every fused berry completed by each method; each completion scored again
 true complete cloud (its pair's ``model_pcd_transformed``: 893 points of the true surface, view 0's
 camera frame) as CD-L1 at the truth's size (``cd_l1_fps_mm``: a denser output farthest-point
 sampled to 893 points first). Scored are the berries that have a pair (enough points in view 0),
-the same berries at every number of views. Methods: ``learned`` (the shipped weights, their input a
+the same berries at every number of views (``--weights W`` adds the learned method with other
+weights; ``--only-learned`` leaves the rest out). Methods: ``learned`` (the shipped weights, their input a
 seeded random 512 of the partial's points), ``template`` and ``ellipsoid`` as shipped, and two
 candidate adaptations to the denser, wider fused partials: ``learned, FPS input`` (the partial
 farthest-point sampled to 512 first) and ``template, scale bounded`` (``template_scale =
@@ -49,6 +50,8 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=24)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--weights", type=Path, help="also the learned method with these weights")
+    parser.add_argument("--only-learned", action="store_true", help="leave the other methods out")
     args = parser.parse_args()
     data = args.out / "scenes"
     scene = SceneConfig(layout="cluster", berries=(6, 8))
@@ -67,6 +70,13 @@ def main() -> None:
         "template, scale bounded": (make_completer(CompleteConfig("template", template_scale="bounded")), False),
         "ellipsoid": (make_completer(CompleteConfig("ellipsoid")), False),
     }
+    if args.only_learned:
+        methods = {"learned": methods["learned"]}
+    if args.weights:
+        methods[f"learned, {args.weights}"] = (
+            make_completer(CompleteConfig("learned", weights=str(args.weights))),
+            False,
+        )
     scores: dict[tuple[str, int, str], list[float]] = {}
     for views in (1, 2, 3):
         fused = args.out / f"fused-{views}"
