@@ -100,6 +100,7 @@ def train_command(
             if (given.config, given.net, given.extra) == (shipped.config, shipped.net, None)
             else [shipped, given]
         )
+        earlier = read_cross_validation(shipped_from) if shipped_from else None  # a bad file fails before any work
         with batch_progress("cross-validate") as advance:
             advance.expect(len(recipes) * folds * seeds)
 
@@ -108,7 +109,6 @@ def train_command(
                 # printed as it goes, so that a log file keeps the networks of a run that is stopped
                 console.print(f"{name}: fold {score.fold}, seed {score.seed}: CD-L1 {score.cd_l1_mm:.3f} mm")
 
-            earlier = read_cross_validation(shipped_from) if shipped_from else None
             report = cross_validate(
                 load_pairs(folders), recipes, folds, range(seed, seed + seeds), seed, on_network, earlier
             )
