@@ -295,6 +295,14 @@ def test_cli_trains_weights_that_the_learned_method_loads(tmp_path):
     assert CompleteConfig(weights=weights).uncertainty_method() == "residual_point"
     ((points, sigma),) = make_completer(CompleteConfig(weights=weights)).complete_with_sigma([_berry_pair(9)[0]])
     assert np.array_equal(points, completed) and sigma.shape == (256,) and (sigma > 0).all()
+    # every method of one network is calibrated on them; weights calibrated before it was are named
+    assert set(stored) == {"residual_point", "residual", "residual_tta", "tta", "mc_dropout", "constant"}
+    ((_, tta),) = make_completer(CompleteConfig(weights=weights, uncertainty="tta")).complete_with_sigma(
+        [_berry_pair(9)[0]]
+    )
+    assert tta.shape == (256,) and (tta > 0).all()
+    del stored["tta"]
+    (tmp_path / "w" / "posenet.calibration.json").write_text(json.dumps(stored))
     with pytest.raises(ConfigError, match="no calibration for it in .*posenet.calibration.json"):
         make_completer(CompleteConfig(weights=weights, uncertainty="tta"))
 
@@ -556,3 +564,63 @@ def test_cli_trains_an_ensemble_that_the_learned_method_loads_with_its_sigma(tmp
     assert "needs K >= 2 and --init-weights" in CliRunner().invoke(app, without).output
     with pytest.raises(ConfigError, match="--uncertainty ensemble needs ensemble weights"):
         make_completer(CompleteConfig(weights=str(tmp_path / "a" / "posenet.pt"), uncertainty="ensemble"))
+
+
+def test_cli_calibrates_a_final_model_on_every_berry_cross_fitted(tmp_path):
+    """--val-fraction 0 --calibrate-folds 2: the final model is what --val-fraction 0 trains, and its
+    sigma is fitted on out-of-fold completions of two networks that each never saw their fold."""
+    import torch
+
+    from stbtools.complete.learned import Learned
+    from stbtools.complete.uncertainty import calibrate
+    from stbtools.pairs import load_pairs
+
+    _write_copied_berries(tmp_path / "pairs", range(5))
+    args = ["train", str(tmp_path / "pairs"), str(tmp_path / "w"), *SMALL_TRAINING, "--val-fraction", "0"]
+    result = CliRunner().invoke(app, [*args, "--calibrate-folds", "2"])
+    assert result.exit_code == 0, result.output
+    assert "sigma calibrated on 2 folds' out-of-fold completions" in " ".join(result.output.split())
+    plain = CliRunner().invoke(app, [*args[:2], str(tmp_path / "plain"), *args[3:]])
+    assert plain.exit_code == 0, plain.output
+    final, alone = (torch.load(tmp_path / d / "posenet.pt", weights_only=True)["state_dict"] for d in ("w", "plain"))
+    assert all(torch.equal(final[name], alone[name]) for name in alone)  # the same final model
+    pairs = load_pairs([tmp_path / "pairs"])
+    held_out, seen = [], []
+    for k in range(2):
+        fold = json.loads((tmp_path / "w" / "calibration-folds" / str(k) / "train-log.json").read_text())
+        held = [pairs.stems.index(s) for s in fold["val_samples"]]
+        assert fold["train_pairs"] + len(held) == 15 and fold["seed"] == 1 + k
+        assert len({pairs.groups[i] for i in held}) in (2, 3)  # whole berries
+        seen.append(set(fold["val_samples"]))
+        held_out.append(
+            (
+                Learned(tmp_path / "w" / "calibration-folds" / str(k) / "posenet.pt"),
+                [pairs.partials[i] for i in held],
+                [pairs.completes[i] for i in held],
+            )
+        )
+    assert not seen[0] & seen[1] and seen[0] | seen[1] == set(pairs.stems)
+    stored = json.loads((tmp_path / "w" / "posenet.calibration.json").read_text())
+    log = json.loads((tmp_path / "w" / "train-log.json").read_text())
+    assert (
+        stored["residual_point"] == log["calibration"]
+        and "out-of-fold completions of 15 pairs" in log["calibration"]["fitted_on"]
+    )
+    refit = calibrate(held_out, fitted_on=log["calibration"]["fitted_on"])["residual_point"]
+    assert refit.scale == pytest.approx(stored["residual_point"]["scale"], rel=1e-9)
+    assert list(refit.shape_prior) == pytest.approx(stored["residual_point"]["shape_prior"], rel=1e-9)
+    assert CompleteConfig(weights=str(tmp_path / "w" / "posenet.pt")).uncertainty_method() == "residual_point"
+    # run again into the same folder: every network is kept, the calibration is the same
+    made = [(tmp_path / "w" / d / "posenet.pt").stat().st_mtime_ns for d in ("", "calibration-folds/0")]
+    again = CliRunner().invoke(app, [*args, "--calibrate-folds", "2"])
+    assert again.exit_code == 0, again.output
+    assert [(tmp_path / "w" / d / "posenet.pt").stat().st_mtime_ns for d in ("", "calibration-folds/0")] == made
+    assert json.loads((tmp_path / "w" / "posenet.calibration.json").read_text()) == stored
+    for bad in (
+        [*args[:-1], "0.2", "--calibrate-folds", "2"],
+        [*args, "--calibrate-folds", "1"],
+        [*args, "--calibrate-folds", "2", "--folds", "2"],
+    ):
+        broken = CliRunner().invoke(app, [bad[0], bad[1], str(tmp_path / "x"), *bad[3:]])
+        assert broken.exit_code != 0 and "--calibrate-folds K (K >= 2)" in " ".join(broken.output.split())
+        assert not (tmp_path / "x").exists()

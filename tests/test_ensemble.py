@@ -172,10 +172,13 @@ def test_ensemble_sigma_is_the_members_disagreement_along_the_normal_and_needs_a
     truths = [
         np.array([0.002 * s, 0.0, 0.35]) + fibonacci_sphere(893) * np.array([0.018, 0.02, 0.018]) for s in range(3)
     ]
-    fitted = calibrate(ensemble, partials, truths, fitted_on="test")
+    fitted = calibrate([(ensemble, partials, truths)], fitted_on="test")
     assert set(fitted) == {"residual_point", "residual", "ensemble", "ensemble_point"}
     assert fitted["ensemble_point"].shape_prior == fitted["residual_point"].shape_prior != ()
-    assert set(calibrate(one, partials, truths, fitted_on="test")) == {"residual_point", "residual"}
+    alone = calibrate([(one, partials, truths)], fitted_on="test")
+    assert set(alone) == {"residual_point", "residual", "residual_tta", "tta", "mc_dropout", "constant"}
+    with pytest.raises(ValueError, match="all ensembles or none"):
+        calibrate([(one, partials, truths), (ensemble, partials, truths)], fitted_on="test")
     with pytest.raises(ConfigError, match="--uncertainty ensemble needs ensemble weights"):
         UncertainLearned(one, UncertaintyConfig(method="ensemble"))
     with pytest.raises(ConfigError, match="mc_dropout needs the weights of one network"):

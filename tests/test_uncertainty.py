@@ -90,7 +90,13 @@ def test_shape_prior_frame_turns_with_the_shape_and_its_fit_recovers_known_coeff
     known = np.array([1.0, 0.1, -0.05, 0.2, 0.3, -0.1, 0.05, 0.2, 0.0, -0.15])
     known[0] += 1 - np.mean(design @ known)  # a relative error: mean 1 over the berry
     errors = [level * (design @ known) for level in (0.8, 1.5, 2.4)]
-    np.testing.assert_allclose(fit_shape_prior(design, errors), known, atol=1e-9)
+    np.testing.assert_allclose(fit_shape_prior([design] * 3, errors), known, atol=1e-9)
+    # berries completed by networks of other canonical shapes: each error pattern on its own design
+    # berries completed by networks whose canonical points come in another order: each its own design
+    order = rng.permutation(400)
+    mixed = [design, shape_prior_design(turned[order]), design]
+    errors = [level * (d @ known) for level, d in zip((0.8, 1.5, 2.4), mixed)]
+    np.testing.assert_allclose(fit_shape_prior(mixed, errors), known, atol=1e-9)
     assert np.array_equal(shape_prior(design, ()), np.ones(400))  # no prior
     assert shape_prior(design, [-1.0, *[0.0] * 9]).min() > 0  # never zero or below
 
@@ -232,12 +238,13 @@ def test_uncertainty_is_an_option_of_the_learned_method_only():
 
 
 def test_a_stored_calibration_is_read_and_a_broken_one_named(tmp_path):
-    from stbtools.complete.uncertainty import SHIPPED_CALIBRATIONS, calibration_file, weights_calibrations
+    from stbtools.complete.uncertainty import calibration_file, weights_calibrations
+    from stbtools.data import shipped_weights
     from stbtools.io.documents import write_calibrations
 
     weights = tmp_path / "posenet.pt"
     assert calibration_file(weights) == tmp_path / "posenet.calibration.json" and weights_calibrations(weights) == {}
-    residual = SHIPPED_CALIBRATIONS["residual"]
+    residual = weights_calibrations(shipped_weights())["residual"]
     write_calibrations(calibration_file(weights), {"residual": residual})
     assert weights_calibrations(weights) == {"residual": residual}
     calibration_file(weights).write_text(json.dumps({"residual": {"method": "residual"}}))

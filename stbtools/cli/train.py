@@ -8,7 +8,15 @@ import typer
 
 from stbtools.cli.common import batch_progress, console, out, printable, reports_errors, typer_app
 from stbtools.complete.learned import NetConfig
-from stbtools.complete.train import Recipe, TrainConfig, cross_validate, train, train_ensemble
+from stbtools.complete.train import (
+    CALIBRATION_FOLDS_DIR,
+    Recipe,
+    TrainConfig,
+    cross_validate,
+    train,
+    train_cross_fitted,
+    train_ensemble,
+)
 from stbtools.config import cli_options
 from stbtools.errors import ConfigError
 from stbtools.io.documents import (
@@ -57,6 +65,13 @@ def train_command(
         "one weights file; sigma from their disagreement is calibrated on the validation berries no member "
         "saw (--uncertainty ensemble). 0: one network.",
     ),
+    calibrate_folds: int = typer.Option(
+        0,
+        metavar="K",
+        help="With --val-fraction 0 (a final model on every berry): calibrate its sigma cross-fitted, on the "
+        "completions of K more networks trained alike, network k on all berries but fold k of K and scored on "
+        f"fold k (in OUT/{CALIBRATION_FOLDS_DIR}/k; a stopped run goes on where it stopped). 0: no sigma.",
+    ),
     seeds: int = typer.Option(1, min=1, help="With --folds: training seeds per fold (--seed, --seed+1, ...)."),
     extra: list[Path] = typer.Option(
         [],
@@ -83,6 +98,14 @@ def train_command(
         raise ConfigError(
             "--extra and --shipped-from belong to a recipe compared by --folds; to train on pairs, give them as DATASET"
         )
+    if calibrate_folds:
+        if folds or ensemble or val or init_weights or config.val_fraction != 0 or calibrate_folds < 2:
+            raise ConfigError(
+                "--calibrate-folds K (K >= 2) calibrates a final model of new networks on every berry: give"
+                " --val-fraction 0 and no --folds, --ensemble, --val or --init-weights"
+            )
+        _train_cross_fitted(folders, Path(out_dir), calibrate_folds, config, net, seed)
+        return
     if ensemble:
         if folds or ensemble < 2 or not init_weights:
             raise ConfigError(
@@ -161,6 +184,28 @@ def _train_ensemble(
     out.print(
         f"ensemble of {members}: consensus CD-L1 {log.best_val_cd_l1_mm:.3f} mm on {log.val_pairs} validation pairs"
         f" no member saw; weights, train-log.json, posenet.calibration.json (sigma) in {printable(out_dir)}"
+    )
+
+
+def _train_cross_fitted(
+    folders: list[Path], out_dir: Path, folds: int, config: TrainConfig, net: NetConfig, seed: int
+) -> None:
+    pairs = load_pairs(folders)
+    with batch_progress("train") as advance:
+        advance.expect(config.epochs * (folds + 1))
+
+        def on_epoch(network: str, record: EpochRecord) -> None:
+            advance.tick()
+            if record.epoch % max(1, config.epochs // 10) == 0:
+                console.print(f"{network}: epoch {record.epoch}: train CD-L1 {record.train_cd_l1_mm:.3f} mm")
+
+        log = train_cross_fitted(pairs, out_dir, folds, config, net, seed, on_epoch)
+    assert log.calibration is not None
+    out.print(
+        f"final model on {log.train_pairs} pairs, weights of the last epoch ({log.kept_epoch}); sigma calibrated on"
+        f" {folds} folds' out-of-fold completions (scale {log.calibration.scale:.3f});"
+        f" {len(log.left_out_mislabelled)} mislabelled pairs left out; weights, train-log.json,"
+        f" posenet.calibration.json and curve.png in {printable(out_dir)}"
     )
 
 

@@ -129,21 +129,18 @@ class CompleteConfig:
                 return None
             from stbtools.complete.uncertainty import weights_calibrations
 
-            if self.shipped_weights():
-                return "residual_point"
             # Weights calibrated before residual_point existed keep the per-berry residual. An
             # ensemble's too is residual_point: its members' disagreement added nothing on the
             # shipped split's validation berries (docs/uncertainty-research.md, "Ensemble").
-            stored = weights_calibrations(self.weights)
+            stored = weights_calibrations(self.weights_file())
             return next((m for m in ("residual_point", "residual") if m in stored), None)
         return None if self.uncertainty == "none" else self.uncertainty
 
-    def shipped_weights(self) -> bool:
-        """Whether the learned method runs the shipped weights (no ``weights``, or their own path),
-        whose calibrations ship with them."""
+    def weights_file(self) -> Path:
+        """The learned method's weights: ``weights``, or the shipped file (whose calibration ships beside it)."""
         from stbtools.data import shipped_weights
 
-        return not self.weights or Path(self.weights).resolve() == shipped_weights().resolve()
+        return Path(self.weights) if self.weights else shipped_weights()
 
     def options(self) -> dict[str, str]:
         """The keyword arguments of the method's class (its file, when one is given)."""
@@ -172,7 +169,6 @@ def make_completer(config: CompleteConfig) -> Completer:
     if (uncertainty := config.uncertainty_method()) is None:
         return completer
     from stbtools.complete.uncertainty import (
-        SHIPPED_CALIBRATIONS,
         UncertainLearned,
         UncertaintyConfig,
         calibration_file,
@@ -181,11 +177,11 @@ def make_completer(config: CompleteConfig) -> Completer:
     )
 
     check_network(completer.network, uncertainty)
-    shipped = config.shipped_weights()
-    calibrations = SHIPPED_CALIBRATIONS if shipped else weights_calibrations(config.weights)
+    calibrations = weights_calibrations(config.weights_file())
     if uncertainty not in calibrations:
-        where = "the shipped weights" if shipped else calibration_file(config.weights)
-        raise ConfigError(f"--uncertainty {uncertainty}: no calibration for it in {where}")
+        raise ConfigError(
+            f"--uncertainty {uncertainty}: no calibration for it in {calibration_file(config.weights_file())}"
+        )
     return UncertainLearned(completer, UncertaintyConfig(method=uncertainty), calibrations[uncertainty])  # type: ignore[arg-type]
 
 

@@ -299,8 +299,9 @@ class Learned:
     name = "learned"
 
     def __init__(self, weights: str | Path = DEFAULT_WEIGHTS, batch_size: int = 8):
+        self.weights = Path(weights)
         self.network, self.config = load_weights(weights)
-        self.weights_sha256 = weights_digest(Path(weights))
+        self.weights_sha256 = weights_digest(self.weights)
         self.batch_size = batch_size
 
     def provenance(self) -> dict[str, str]:

@@ -199,21 +199,91 @@ def train(
     return log
 
 
-def _calibrated(log: TrainLog, out_dir: Path, val_pairs: Pairs) -> TrainLog:
-    """Fit sigma of ``out_dir/posenet.pt`` on its validation pairs, store it beside the weights and
-    in the log (rewritten)."""
+def _calibrated(
+    log: TrainLog, out_dir: Path, val_pairs: Pairs, held_out: Sequence[tuple[Path, Pairs]] = (), fitted_on: str = ""
+) -> TrainLog:
+    """Fit sigma of ``out_dir/posenet.pt`` on its validation pairs (or, given ``held_out``, on
+    each of those weights' completions of the pairs they did not see), store it beside the
+    weights and in the log (rewritten)."""
     from stbtools.complete.uncertainty import calibrate, calibration_file
 
     weights = out_dir / "posenet.pt"
+    held_out = held_out or [(weights, val_pairs)]
     calibrations = calibrate(
-        Learned(weights),
-        val_pairs.partials,
-        val_pairs.completes,
-        fitted_on=f"validation pairs of {weights} ({len(val_pairs.stems)})",
+        [(Learned(w), p.partials, p.completes) for w, p in held_out],
+        fitted_on=fitted_on or f"validation pairs of {weights} ({len(val_pairs.stems)})",
     )
     write_calibrations(calibration_file(weights), calibrations)
     log = replace(log, calibration=calibrations["residual_point"])
     write_train_log(out_dir / TRAIN_LOG_FILE, log)
+    return log
+
+
+CALIBRATION_FOLDS_DIR = "calibration-folds"
+
+
+def train_cross_fitted(
+    pairs: Pairs,
+    out_dir: str | Path,
+    folds: int,
+    config: TrainConfig = TrainConfig(val_fraction=0.0),
+    net: NetConfig = NetConfig(),
+    seed: int = 0,
+    on_epoch: Callable[[str, EpochRecord], None] = lambda network, record: None,
+) -> TrainLog:
+    """Train a final model on every pair (``config.val_fraction`` must be 0, so nothing is left to
+    calibrate on) and calibrate its sigma cross-fitted: ``folds`` more networks train as it does
+    (same settings, seed ``seed + 1 + k``), network k on all berries but fold k of a berry-grouped
+    split, and complete fold k; their pooled out-of-fold errors and spreads fit the calibration
+    (as split conformal calibration, but on every labelled berry). The fold networks have seen a
+    share ``1/folds`` fewer berries than the final model, so the sigma is, if anything, wide.
+
+    The final network lives in ``out_dir``, fold k's in ``out_dir/calibration-folds/<k>/``; a
+    network that a stopped run into the same ``out_dir`` finished with the same settings is kept."""
+    if config.val_fraction != 0:
+        raise ConfigError("cross-fitted calibration trains on every berry: give --val-fraction 0")
+    out_dir = Path(out_dir)
+    gaps = label_gaps(pairs)
+    kept = np.array([i for i, g in enumerate(gaps) if g <= config.max_label_gap_m], dtype=np.intp)
+    mislabelled = [pairs.stems[i] for i, g in enumerate(gaps) if g > config.max_label_gap_m]
+    log = _finished_run(out_dir, config, seed, None, len(kept), [], functools.partial(on_epoch, "final")) or train(
+        pairs, out_dir, config, net, seed, functools.partial(on_epoch, "final"), calibrate_sigma=False
+    )
+    index = [kept[held] for held in folds_by_group([pairs.groups[i] for i in kept], folds, seed)]
+    held_out = []
+    for k, held in enumerate(index):
+        rest = np.concatenate([index[j] for j in range(folds) if j != k])
+        train_fold_network(pairs, out_dir, k, rest, held, config, net, seed + 1 + k, on_epoch)
+        held_out.append((out_dir / CALIBRATION_FOLDS_DIR / str(k) / "posenet.pt", subset(pairs, held)))
+    log = replace(log, left_out_mislabelled=mislabelled)
+    fitted_on = (
+        f"out-of-fold completions of {len(kept)} pairs ({len(set(pairs.groups[i] for i in kept))} berries) by"
+        f" {folds} networks trained as {out_dir / 'posenet.pt'} on the other folds"
+    )
+    return _calibrated(log, out_dir, subset(pairs, kept), held_out, fitted_on)
+
+
+def train_fold_network(
+    pairs: Pairs,
+    out_dir: Path,
+    k: int,
+    rest: np.ndarray,
+    held: np.ndarray,
+    config: TrainConfig,
+    net: NetConfig,
+    seed: int,
+    on_epoch: Callable[[str, EpochRecord], None] = lambda network, record: None,
+) -> TrainLog:
+    """Fold ``k``'s network of :func:`train_cross_fitted` (trained on ``rest``, blind to ``held``),
+    or the one a stopped run finished with the same settings. Its log names the held-out pairs."""
+    fold_dir = out_dir / CALIBRATION_FOLDS_DIR / str(k)
+    held_stems = [pairs.stems[i] for i in held]
+    done = _finished_run(fold_dir, config, seed, None, len(rest), held_stems, functools.partial(on_epoch, f"fold {k}"))
+    if done:
+        return done
+    log = train(subset(pairs, rest), fold_dir, config, net, seed, functools.partial(on_epoch, f"fold {k}"))
+    log = replace(log, val_samples=held_stems)
+    write_train_log(fold_dir / TRAIN_LOG_FILE, log)
     return log
 
 
@@ -258,7 +328,7 @@ def train_ensemble(
         rest = np.concatenate([folds[j] for j in range(members) if j != k])
         member_dir = out_dir / ENSEMBLE_MEMBERS_DIR / str(k)
         member_pairs, fold = subset(pairs, train_idx[rest]), subset(pairs, train_idx[held])
-        done = _finished_member(member_dir, config, seed + k, init_weights, member_pairs, fold)
+        done = _finished_run(member_dir, config, seed + k, init_weights, len(member_pairs.stems), fold.stems)
         logs.append(
             done
             or train(
@@ -298,24 +368,36 @@ def train_ensemble(
     return _calibrated(log, out_dir, val_pairs)
 
 
-def _finished_member(
-    member_dir: Path, config: TrainConfig, seed: int, init_weights: str | Path, pairs: Pairs, fold: Pairs
+def _finished_run(
+    run_dir: Path,
+    config: TrainConfig,
+    seed: int,
+    init_weights: str | Path | None,
+    train_pairs: int,
+    val_stems: list[str],
+    on_epoch: Callable[[EpochRecord], None] = lambda record: None,
 ) -> TrainLog | None:
-    """The log of an ensemble member that a stopped run already trained as this one would (same
-    config, seed, starting weights and pairs), so that running the command again goes on where it
-    stopped; None otherwise."""
-    path = member_dir / TRAIN_LOG_FILE
-    if not path.is_file() or not (member_dir / "posenet.pt").is_file():
+    """The log of a network (an ensemble member, a fold network) that a stopped run already
+    trained as this one would (same config, seed, starting weights, number of training pairs and
+    validation or held-out pairs), so that running the command again goes on where it stopped;
+    None otherwise. ``on_epoch`` sees the kept run's epochs again (a progress bar counts them)."""
+    path = run_dir / TRAIN_LOG_FILE
+    if not path.is_file() or not (run_dir / "posenet.pt").is_file():
         return None
     log = read_train_log(path)
+    start = None if init_weights is None else WeightsRecord(str(init_weights), weights_digest(Path(init_weights)))
     same = (
         log.config == asdict(config)
         and log.seed == seed
-        and log.init_weights == WeightsRecord(str(init_weights), weights_digest(Path(init_weights)))
-        and log.val_samples == fold.stems
-        and log.train_pairs == len(pairs.stems)
+        and log.init_weights == start
+        and log.val_samples == val_stems
+        and log.train_pairs == train_pairs
     )
-    return log if same else None
+    if not same:
+        return None
+    for record in log.history:
+        on_epoch(record)
+    return log
 
 
 def label_gaps(pairs: Pairs) -> list[float]:

@@ -80,6 +80,8 @@ UncertaintyMethod = Literal[
 ]
 ENSEMBLE_METHODS = ("ensemble", "ensemble_point")
 """The methods that need ensemble weights (``stbtools train --ensemble``)."""
+SINGLE_NETWORK_METHODS = ("residual_tta", "tta", "mc_dropout", "constant")
+"""The methods besides ``residual_point`` and ``residual`` that :func:`calibrate` fits for one network."""
 
 
 @dataclass(frozen=True)
@@ -157,34 +159,13 @@ def shape_prior(design: np.ndarray, coefficients: Sequence[float]) -> np.ndarray
     return np.maximum(design @ np.asarray(coefficients, dtype=np.float64), PRIOR_MIN)
 
 
-def fit_shape_prior(design: np.ndarray, errors_mm: Sequence[np.ndarray]) -> tuple[float, ...]:
+def fit_shape_prior(designs: Sequence[np.ndarray], errors_mm: Sequence[np.ndarray]) -> tuple[float, ...]:
     """Least-squares coefficients of the prior: each berry's point errors (mm, one per canonical
-    point, in the order of ``design``) relative to that berry's mean, against ``design``."""
-    target = np.mean([np.asarray(e) / np.mean(e) for e in errors_mm], axis=0)
-    return tuple(float(c) for c in np.linalg.lstsq(design, target, rcond=None)[0])
-
-
-# Fitted by `bench/bench_uncertainty.py` (16 passes) on the validation split of the shipped weights
-# (stbtools/data/weights/train-log.json: 63 pairs, 39 of them real); nothing of test/ was used.
-_FITTED = "validation split of the shipped weights (bench/bench_uncertainty.py)"
-SHIPPED_CALIBRATIONS: dict[str, Calibration] = {
-    # The prior on the 39 real validation pairs only (13 berries), then the calibration as for the others.
-    "residual_point": Calibration(
-        "residual_point",
-        1.25,
-        0.5,
-        0.848619,
-        LEVELS,
-        (0.888700, 1.243623, 1.590175),
-        _FITTED,
-        (1.036021, -0.021847, 0.021184, 0.016747, 0.034422, -0.31393, -0.269327, -0.16317, -0.113991, 0.036818),
-    ),
-    "residual": Calibration("residual", 0.75, 0.5, 1.380977, LEVELS, (0.876963, 1.243157, 1.620838), _FITTED),
-    "residual_tta": Calibration("residual_tta", 0.25, 0.125, 4.502203, LEVELS, (0.879967, 1.238321, 1.615585), _FITTED),
-    "tta": Calibration("tta", 0.75, 0.25, 1.809569, LEVELS, (0.885615, 1.223579, 1.602059), _FITTED),
-    "mc_dropout": Calibration("mc_dropout", 0.25, 0.0, 5.499201, LEVELS, (0.884566, 1.220628, 1.601649), _FITTED),
-    "constant": Calibration("constant", 0.0, 1.0, 1.3748, LEVELS, (0.884566, 1.220628, 1.601649), _FITTED),
-}
+    point, in the order of its network's ``design``) relative to that berry's mean, against the
+    design (one per berry: networks' canonical shapes differ, their principal frames agree). With
+    one network this is the fit to the berries' mean relative error."""
+    target = np.concatenate([np.asarray(e) / np.mean(e) for e in errors_mm])
+    return tuple(float(c) for c in np.linalg.lstsq(np.vstack(designs), target, rcond=None)[0])
 
 
 def calibration_file(weights: str | Path) -> Path:
@@ -202,24 +183,38 @@ def weights_calibrations(weights: str | Path) -> dict[str, Calibration]:
 
 
 def calibrate(
-    learned: Learned, partials: Sequence[np.ndarray], truths: Sequence[np.ndarray], fitted_on: str
+    held_out: Sequence[tuple[Learned, Sequence[np.ndarray], Sequence[np.ndarray]]], fitted_on: str
 ) -> dict[str, Calibration]:
-    """Fit the default uncertainty (``residual_point``) of ``learned`` and its per-berry level
-    (``residual``), and for an ensemble also ``ensemble`` and ``ensemble_point``, on validation
-    pairs (metres); every pair sets the scale and the multipliers. The prior of ``residual_point``
-    is fitted first and shapes ``ensemble_point`` too."""
+    """Fit the default uncertainty (``residual_point``), its per-berry level (``residual``) and, for
+    one network, the others but the ensemble's (``tta``, ``mc_dropout``, ...), for ensembles
+    ``ensemble`` and ``ensemble_point``, on pairs (metres) held out from
+    training: per network its partials and truths, one network (validation pairs) or several
+    trained alike (the folds of a cross-fitted calibration), pooled. Every pair sets the scale
+    and the multipliers. The prior of ``residual_point`` is fitted first and shapes
+    ``ensemble_point`` too."""
     out: dict[str, Calibration] = {}
-    methods = ("residual_point", "residual", *(ENSEMBLE_METHODS if is_ensemble(learned.network) else ()))
+    ensembles = {is_ensemble(learned.network) for learned, _, _ in held_out}
+    if len(ensembles) != 1:
+        raise ValueError("calibrate networks of one kind: all ensembles or none")
+    methods = ("residual_point", "residual", *(ENSEMBLE_METHODS if ensembles.pop() else SINGLE_NETWORK_METHODS))
     prior: tuple[float, ...] = ()
     for method in methods:
-        model = UncertainLearned(learned, UncertaintyConfig(method=method))  # type: ignore[arg-type]
-        spread = model.raw_spread(list(partials), prior_coefficients=())
+        models = [UncertainLearned(learned, UncertaintyConfig(method=method)) for learned, _, _ in held_out]  # type: ignore[arg-type]
+        spread = [
+            s for model, (_, p, _) in zip(models, held_out) for s in model.raw_spread(list(p), prior_coefficients=())
+        ]
+        truths = [t for _, _, group in held_out for t in group]
         errors = [point_errors(completed, truth) for (completed, _), truth in zip(spread, truths)]
         if method == "residual_point":  # the prior first, then the calibration of the spread it shapes
-            prior = fit_shape_prior(model.prior_design, errors)
+            designs = [model.prior_design for model, (_, p, _) in zip(models, held_out) for _ in p]
+            prior = fit_shape_prior(designs, errors)
         uses_prior = method in ("residual_point", "ensemble_point")
         if uses_prior:
-            spread = model.raw_spread(list(partials), prior_coefficients=prior)
+            spread = [
+                s
+                for model, (_, p, _) in zip(models, held_out)
+                for s in model.raw_spread(list(p), prior_coefficients=prior)
+            ]
         fitted = fit_calibration(errors, [u for _, u in spread], [True] * len(errors), method, fitted_on=fitted_on)
         out[method] = replace(fitted, shape_prior=prior if uses_prior else ())
     return out
@@ -364,7 +359,9 @@ class UncertainLearned:
         self.learned = learned if learned is not None else Learned()
         self.config = config
         check_network(self.learned.network, config.method)
-        self.calibration = calibration if calibration is not None else SHIPPED_CALIBRATIONS.get(config.method)
+        self.calibration = (
+            calibration if calibration is not None else weights_calibrations(self.learned.weights).get(config.method)
+        )
         from stbtools.align import make_template
 
         shape = self.learned.network.shape.detach().numpy().astype(np.float64)
