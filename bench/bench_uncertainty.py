@@ -290,6 +290,11 @@ def main() -> None:
         sys.exit(f"no published pairs at {ARGS.data}")
     start = time.perf_counter()
     weights = ARGS.weights or DEFAULT_WEIGHTS
+    if not load_sets_validation(weights):
+        sys.exit(
+            f"{weights} has no validation split to calibrate on (trained on every berry, its calibration is"
+            " cross-fitted): score its stored calibrations with bench/bench_weights.py, or give --weights of a validated run"
+        )
     sets = load_sets(ARGS.data, ARGS.synthetic, ARGS.seed, weights)
     print(
         "uncertainty benchmark: "

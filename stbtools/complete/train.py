@@ -245,7 +245,6 @@ def train_cross_fitted(
     out_dir = Path(out_dir)
     gaps = label_gaps(pairs)
     kept = np.array([i for i, g in enumerate(gaps) if g <= config.max_label_gap_m], dtype=np.intp)
-    mislabelled = [pairs.stems[i] for i, g in enumerate(gaps) if g > config.max_label_gap_m]
     log = _finished_run(out_dir, config, seed, None, len(kept), [], functools.partial(on_epoch, "final")) or train(
         pairs, out_dir, config, net, seed, functools.partial(on_epoch, "final"), calibrate_sigma=False
     )
@@ -255,10 +254,9 @@ def train_cross_fitted(
         rest = np.concatenate([index[j] for j in range(folds) if j != k])
         train_fold_network(pairs, out_dir, k, rest, held, config, net, seed + 1 + k, on_epoch)
         held_out.append((out_dir / CALIBRATION_FOLDS_DIR / str(k) / "posenet.pt", subset(pairs, held)))
-    log = replace(log, left_out_mislabelled=mislabelled)
     fitted_on = (
         f"out-of-fold completions of {len(kept)} pairs ({len(set(pairs.groups[i] for i in kept))} berries) by"
-        f" {folds} networks trained as {out_dir / 'posenet.pt'} on the other folds"
+        f" {folds} networks trained as the final model was, each on the other folds"
     )
     return _calibrated(log, out_dir, subset(pairs, kept), held_out, fitted_on)
 
