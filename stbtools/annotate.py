@@ -63,7 +63,8 @@ class AnnotateConfig:
     of <stem>.json/.csv; the pose is then refined instead of searched. Empty: searched."""
     prior: Literal["none", "learned"] = "none"
     """learned: pose partials without a starting pose as the published labellers did (the learned
-    completion completes the partial and the template is fitted to it); needs the learn extra."""
+    completion trained on their labels alone completes the partial and the template is fitted to
+    it); needs the learn extra."""
     seed: int = 0
     """Seed of the hypothesis grid and subsamples."""
     align: AlignConfig = AlignConfig()
@@ -151,8 +152,10 @@ def align_folder(
     completer = None
     if config.prior == "learned":
         from stbtools.complete import CompleteConfig, make_completer
+        from stbtools.data import labelling_prior_weights
 
-        completer = make_completer(CompleteConfig("learned"))  # the weights load once, before any sample
+        # the weights load once, before any sample
+        completer = make_completer(CompleteConfig("learned", weights=str(labelling_prior_weights())))
     template_file = template_path(config.template)
     template = load_template(template_file)
     init = Path(config.init) if config.init else None

@@ -207,7 +207,7 @@ def test_learned_golden_number_on_published_test_pairs(seed_data):
     pairs = [read_pair(p) for p in sorted((seed_data / "test").glob("*.npz"))[::7]]
     completed = Learned().complete([p.partial for p in pairs])
     mean_mm = np.mean([chamfer_l1(c, p.complete) for c, p in zip(completed, pairs)]) * 1000
-    assert mean_mm == pytest.approx(1.571, abs=0.02)  # measured here (on all 67: 1.592)
+    assert mean_mm == pytest.approx(1.521, abs=0.02)  # measured here (on all 67: 1.561)
 
 
 def test_split_keeps_copies_together_and_ignores_added_folders():

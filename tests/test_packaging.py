@@ -22,7 +22,10 @@ MAPPED = {"stbtools.data.cad": "cad", "stbtools.data.templates": "templates"}
 
 def test_pyproject_names_every_package_and_maps_the_top_level_homes():
     in_tree = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "stbtools").rglob("__init__.py")}
-    assert set(SETUPTOOLS["packages"]) == in_tree | set(MAPPED) | {"stbtools.data.weights"}
+    assert set(SETUPTOOLS["packages"]) == in_tree | set(MAPPED) | {
+        "stbtools.data.weights",
+        "stbtools.data.weights.labels",
+    }
     assert SETUPTOOLS["package-dir"] == MAPPED
 
 
@@ -53,7 +56,8 @@ def test_the_wheel_carries_every_shipped_file(tmp_path):
         for p in (ROOT / folder).iterdir()
         if p.suffix in (".ply", ".obj", ".j2")
     }
-    shipped |= {f"stbtools/data/weights/{p.name}" for p in (ROOT / "stbtools" / "data" / "weights").iterdir()}
+    weights = ROOT / "stbtools" / "data" / "weights"
+    shipped |= {f"stbtools/data/{p.relative_to(weights.parent).as_posix()}" for p in weights.rglob("*") if p.is_file()}
     assert shipped | {"stbtools/data/z1.urdf", "stbtools/data/cad/README.md"} <= names
     assert {f"stbtools/data/cad/{f}" for f in CAD_TEMPLATES.values()} <= names
     assert not any(n.startswith(("cad/", "templates/")) for n in names)  # inside the package, not beside it

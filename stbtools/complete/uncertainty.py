@@ -37,10 +37,11 @@ A raw spread comes first, then a calibration fitted on validation pairs only map
   (:func:`fit_shape_prior`). Chosen on the real validation berries of the shipped split and on
   exact-truth pairs of ``synth partials`` (docs/uncertainty-research.md).
 
-The calibration: ``sigma = scale * sqrt(floor**2 + (gain * raw)**2)``; ``floor`` and ``gain`` are
-chosen on a grid by the quantile (pinball) loss at the reported levels over all validation pairs
-of the shipped split (real and simulated, so that the gain sees berries of different difficulty),
-and ``scale`` and the per-level multipliers on its real berries alone.
+The calibration: ``sigma = scale * sqrt(floor**2 + (gain * raw)**2)``; :func:`calibrate` chooses
+``floor`` and ``gain`` on a grid by the quantile (pinball) loss at the reported levels, then
+``scale`` and the per-level multipliers, on pairs the completing network never saw: a validation
+split, or the out-of-fold completions of ``stbtools train --calibrate-folds`` (how the shipped
+weights' ``posenet.calibration.json`` was fitted, on every labelled berry).
 """
 
 from __future__ import annotations

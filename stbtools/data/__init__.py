@@ -47,6 +47,12 @@ def shipped_weights() -> Path:
     return data_path("weights", "posenet.pt")
 
 
+def labelling_prior_weights() -> Path:
+    """The weights ``annotate align --prior learned`` completes with: trained on the published
+    labels alone, whose canonical shape the labellers' template fits best (weights/README.md)."""
+    return data_path("weights", "labels", "posenet.pt")
+
+
 def template_path(template: str | Path) -> Path:
     """A template file, or the shipped template of that name (:data:`CAD_TEMPLATES`)."""
     name = str(template)
