@@ -89,7 +89,8 @@ def train_command(
     *,
     configs: list,
 ) -> None:
-    """Train the learned method on the CPU: weights of the best validation epoch, log and curve in OUT."""
+    """Train the learned method on the CPU: weights of the best validation epoch (the last without
+    validation), log and curve in OUT."""
     if len(datasets) < 2:
         raise ConfigError("give at least one dataset folder and then the output folder")
     *folders, out_dir = datasets
