@@ -549,7 +549,7 @@ def test_cli_trains_an_ensemble_that_the_learned_method_loads_with_its_sigma(tmp
     # run again into the same folder, the finished members are kept; with other settings, trained anew
     made = (tmp_path / "e" / "members" / "0" / "posenet.pt").stat().st_mtime_ns
     again = CliRunner().invoke(app, args)
-    assert again.exit_code == 0 and "member 0:" not in again.output
+    assert again.exit_code == 0, again.output
     assert (tmp_path / "e" / "members" / "0" / "posenet.pt").stat().st_mtime_ns == made
     other = CliRunner().invoke(app, [*args, "--learning-rate", "1e-4"])
     assert other.exit_code == 0 and "member 0: 2 epochs" in other.output

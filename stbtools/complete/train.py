@@ -326,7 +326,15 @@ def train_ensemble(
         rest = np.concatenate([folds[j] for j in range(members) if j != k])
         member_dir = out_dir / ENSEMBLE_MEMBERS_DIR / str(k)
         member_pairs, fold = subset(pairs, train_idx[rest]), subset(pairs, train_idx[held])
-        done = _finished_run(member_dir, config, seed + k, init_weights, len(member_pairs.stems), fold.stems)
+        done = _finished_run(
+            member_dir,
+            config,
+            seed + k,
+            init_weights,
+            len(member_pairs.stems),
+            fold.stems,
+            functools.partial(on_epoch, k),
+        )
         logs.append(
             done
             or train(
