@@ -151,11 +151,10 @@ def align_folder(
     """
     completer = None
     if config.prior == "learned":
-        from stbtools.complete import CompleteConfig, make_completer
+        from stbtools.complete.learned import Learned
         from stbtools.data import labelling_prior_weights
 
-        # the weights load once, before any sample
-        completer = make_completer(CompleteConfig("learned", weights=str(labelling_prior_weights())))
+        completer = Learned(labelling_prior_weights())  # the weights load once, before any sample
     template_file = template_path(config.template)
     template = load_template(template_file)
     init = Path(config.init) if config.init else None

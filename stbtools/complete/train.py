@@ -195,23 +195,21 @@ def train(
     _plot(history, out_dir / "curve.png")
     if len(val_idx) and calibrate_sigma:
         # Sigma of the new weights, fitted on the same validation pairs that chose the epoch.
-        log = _calibrated(log, out_dir, subset(val_pairs, val_idx))
+        log = _calibrated(log, out_dir, [(out_dir / "posenet.pt", subset(val_pairs, val_idx))])
     return log
 
 
-def _calibrated(
-    log: TrainLog, out_dir: Path, val_pairs: Pairs, held_out: Sequence[tuple[Path, Pairs]] = (), fitted_on: str = ""
-) -> TrainLog:
-    """Fit sigma of ``out_dir/posenet.pt`` on its validation pairs (or, given ``held_out``, on
-    each of those weights' completions of the pairs they did not see), store it beside the
-    weights and in the log (rewritten)."""
+def _calibrated(log: TrainLog, out_dir: Path, held_out: Sequence[tuple[Path, Pairs]], fitted_on: str = "") -> TrainLog:
+    """Fit sigma of ``out_dir/posenet.pt`` on each weights file's completions of the pairs it did
+    not see (the weights themselves and their validation pairs, or the folds of a cross-fitted
+    calibration), store it beside the weights and in the log (rewritten)."""
     from stbtools.complete.uncertainty import calibrate, calibration_file
 
     weights = out_dir / "posenet.pt"
-    held_out = held_out or [(weights, val_pairs)]
+    held = sum(len(p.stems) for _, p in held_out)
     calibrations = calibrate(
         [(Learned(w), p.partials, p.completes) for w, p in held_out],
-        fitted_on=fitted_on or f"validation pairs of {weights} ({len(val_pairs.stems)})",
+        fitted_on=fitted_on or f"validation pairs of {weights} ({held})",
     )
     write_calibrations(calibration_file(weights), calibrations)
     log = replace(log, calibration=calibrations["residual_point"])
@@ -258,7 +256,7 @@ def train_cross_fitted(
         f"out-of-fold completions of {len(kept)} pairs ({len(set(pairs.groups[i] for i in kept))} berries) by"
         f" {folds} networks trained as the final model was, each on the other folds"
     )
-    return _calibrated(log, out_dir, subset(pairs, kept), held_out, fitted_on)
+    return _calibrated(log, out_dir, held_out, fitted_on)
 
 
 def train_fold_network(
@@ -371,7 +369,7 @@ def train_ensemble(
         members=[f"{ENSEMBLE_MEMBERS_DIR}/{k}" for k in range(members)],
     )
     write_train_log(out_dir / TRAIN_LOG_FILE, log)
-    return _calibrated(log, out_dir, val_pairs)
+    return _calibrated(log, out_dir, [(weights, val_pairs)])
 
 
 def _finished_run(
