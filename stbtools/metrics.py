@@ -16,6 +16,7 @@ truth's 893 points by farthest-point sampling, and ``score_completion`` reports 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import comb
 
 import numpy as np
 
@@ -293,3 +294,17 @@ def spearman(a, b) -> float | None:
     ra, rb = _ranks(a) - (len(a) + 1) / 2, _ranks(b) - (len(b) + 1) / 2
     norm = np.sqrt((ra @ ra) * (rb @ rb))
     return None if norm == 0 else float(ra @ rb / norm)
+
+
+def mcnemar_p(only_first: int, only_second: int) -> float:
+    """Exact two-sided McNemar p-value of a paired comparison of two binary outcomes: of the pairs
+    where they disagree, ``only_first`` were a success for the first alone and ``only_second`` for
+    the second alone; under no difference each such pair is a fair coin (the binomial test of
+    ``min`` against n/2, doubled, at most 1). Pairs where both agree carry no information."""
+    if only_first < 0 or only_second < 0:
+        raise ValueError(f"counts must be non-negative, got {only_first} and {only_second}")
+    n = only_first + only_second
+    if n == 0:
+        return 1.0
+    tail = sum(comb(n, k) for k in range(min(only_first, only_second) + 1))
+    return min(1.0, 2 * tail / 2**n)

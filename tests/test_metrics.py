@@ -211,3 +211,17 @@ def test_spearman_matches_scipy_with_ties_and_has_known_answers():
     assert spearman([1, 2, np.nan], [1, 2, 3]) is None
     with pytest.raises(ValueError):
         spearman([1, 2, 3], [1, 2])
+
+
+def test_mcnemar_p_is_the_exact_binomial_test_of_the_discordant_pairs():
+    from scipy.stats import binomtest
+
+    from stbtools.metrics import mcnemar_p
+
+    for a, b in ((11, 16), (22, 14), (7, 0), (3, 3), (0, 1), (40, 25)):
+        assert mcnemar_p(a, b) == pytest.approx(binomtest(a, a + b, 0.5).pvalue, rel=1e-12)
+        assert mcnemar_p(a, b) == mcnemar_p(b, a)
+    assert mcnemar_p(7, 0) == pytest.approx(2 / 2**7)  # all 7 disagreements one way
+    assert mcnemar_p(0, 0) == 1.0  # no disagreement: no evidence of a difference
+    with pytest.raises(ValueError):
+        mcnemar_p(-1, 2)

@@ -16,7 +16,7 @@ from stbtools.complete.run import complete_folder
 from stbtools.io.clouds import CompletionPair, write_pair
 from stbtools.plan.evaluate import evaluate_folder
 from stbtools.report import write_report
-from stbtools.report.assemble import best_and_worst, partial_keys
+from stbtools.report.assemble import best_and_worst, paired_detections, partial_keys
 from stbtools.synth.ellipsoid_scenes import ClustersConfig, clusters_folder
 
 runner = CliRunner()
@@ -164,6 +164,46 @@ def test_baseline_matches_samples_by_content(results, tmp_path):
     }
     html = (tmp_path / "rep" / "index.html").read_text()
     assert "Against the baseline" in html and "another partial cloud under the same name" in html
+    for entry in doc["baseline"]["planning"]:  # the same evaluation: every detection agrees
+        paired = entry["paired"]
+        detections = doc["planning"][0]["conditions"][entry["condition"]]["detections"]
+        assert paired["detections"] == detections > 0 and paired["not_compared_scenes"] == []
+        assert paired["success"] == paired["clean"] == {"current_only": 0, "baseline_only": 0, "p_value": 1.0}
+    scene = next((other / "plan-evaluate").glob("cluster_*.json"))
+    record = json.loads(scene.read_text())
+    assert record["scene_sha256"] == doc["planning"][0]["scene_sha256"][scene.stem] != ""
+    record["scene_sha256"] = "0" * 64  # another scene under the same name
+    scene.write_text(json.dumps(record))
+    result = runner.invoke(app, [str(results), str(tmp_path / "rep3"), "--baseline", str(other)])
+    assert result.exit_code == 1
+    assert f"error: completed: scene {scene.stem} not compared: other scene files under the same name" in result.output
+    paired = json.loads((tmp_path / "rep3" / "report.json").read_text())["baseline"]["planning"][0]["paired"]
+    assert paired["detections"] == 0 and paired["not_compared_scenes"] == [scene.stem]
+
+
+def test_paired_detections_count_what_one_run_alone_achieved():
+    """Detections of three scenes: s0 the same in both runs, s1 recorded before scene hashes (paired
+    by name), s2 other files under its name (left out). The current run succeeds alone on 7
+    detections, the baseline alone on none; clean successes split 2 and 1."""
+
+    def section(outcomes: dict, digests: dict) -> dict:
+        return {"scene_sha256": digests, "outcomes": {"completed": outcomes}}
+
+    now, before = {}, {}
+    for k in range(10):
+        now[f"s0/{k}"] = {"success": k < 7, "clean": k < 2}
+        before[f"s0/{k}"] = {"success": False, "clean": k == 9}
+    now["s1/0"] = before["s1/0"] = {"success": True, "clean": True}
+    now["s2/0"], before["s2/0"] = {"success": True, "clean": True}, {"success": False, "clean": False}
+    now["s3/0"] = {"success": True, "clean": True}  # in one run only
+    paired = paired_detections(
+        section(now, {"s0": "a", "s1": "", "s2": "b", "s3": "c"}),
+        section(before, {"s0": "a", "s1": "x", "s2": "c"}),
+        "completed",
+    )
+    assert paired["detections"] == 11 and paired["not_compared_scenes"] == ["s2"] and paired["unverified_scenes"] == 1
+    assert paired["success"] == {"current_only": 7, "baseline_only": 0, "p_value": pytest.approx(2 / 2**7)}
+    assert paired["clean"] == {"current_only": 2, "baseline_only": 1, "p_value": pytest.approx(1.0)}
 
 
 def test_pairs_are_found_through_the_manifest_or_pairs(results, tmp_path):

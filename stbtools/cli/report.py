@@ -33,7 +33,8 @@ def report(
     baseline: Path = typer.Option(
         None,
         help="Another results folder to compare with: samples are matched by their partial cloud's content, "
-        "and a name both have for different berries is listed as not compared (exit status 1).",
+        "and a name both have for different berries is listed as not compared (exit status 1); grasp "
+        "evaluations are paired by detection, scene by scene (its files' hash).",
     ),
     pairs: list[Path] = typer.Option(
         [],
@@ -60,6 +61,17 @@ def report(
         for sample in c["not_compared"]:
             error_line(f"{c['method']}: {sample['sample']} not compared: {sample['reason']}")
         not_compared += len(c["not_compared"])
+    for p in (doc["baseline"] or {}).get("planning", []):
+        paired = p["paired"]
+        if not as_json:
+            out.print(
+                f"{p['condition']}: on {paired['detections']} paired detections, clean successes here only "
+                f"{paired['clean']['current_only']}, in the baseline only {paired['clean']['baseline_only']} "
+                f"(exact McNemar p = {paired['clean']['p_value']:.3f})"
+            )
+        for scene in paired["not_compared_scenes"]:
+            error_line(f"{p['condition']}: scene {scene} not compared: other scene files under the same name")
+        not_compared += len(paired["not_compared_scenes"])
     if doc["missing"]:
         warning_line(f"{len(doc['missing'])} missing or unreadable parts (listed in the report)")
     if as_json:

@@ -371,6 +371,10 @@ class SceneEvaluation:
     reachable: dict[str, ReachRecord]
     conditions: dict[str, list[Attempt]]
     first_pick: dict[str, int | None]
+    scene_sha256: str = ""
+    """The hash of the scene's own files (``stbtools.batch.hash_inputs``: names and contents), so
+    that ``report --baseline`` pairs a detection only with the same detection of the same scene;
+    "" in records written before it."""
 
 
 def scene_evaluation_file(scene: str) -> str:

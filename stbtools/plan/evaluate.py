@@ -44,7 +44,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 
-from stbtools.batch import Outcome, OutputFolder, Sample, note_timing, run_batch
+from stbtools.batch import Outcome, OutputFolder, Sample, hash_inputs, note_timing, run_batch
 from stbtools.complete import CompleteConfig, Completer, complete_with_sigma, make_completer
 from stbtools.config import Range, check_config, to_dict
 from stbtools.errors import ConfigError, InputError
@@ -287,6 +287,7 @@ def evaluate_scene(
         },
         conditions={},
         first_pick={},
+        scene_sha256=hash_inputs(source.files),
     )
     if set(COMPLETED) & set(conditions) and completed_dir is None and completer is None:
         completer = make_completer(config.complete)

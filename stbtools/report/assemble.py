@@ -38,7 +38,7 @@ from stbtools.io.documents import (
     read_synth_dataset,
 )
 from stbtools.io.manifest import MANIFEST, Manifest, read_manifest
-from stbtools.metrics import DEFINITIONS, spearman
+from stbtools.metrics import DEFINITIONS, mcnemar_p, spearman
 
 # The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
 CD_KEY = "cd_l1_mm"
@@ -294,7 +294,9 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
     to draw (``examples``: each condition's first success and first berry hit, else its first
     planned failure, and the first hit of each cause, ``kind`` 'hit: <cause>'), found in the scenes
     the evaluation read (the manifest's inputs); with several numbers of views, ``by_views``: each
-    condition's hit and success rates and hits by cause against its number of views."""
+    condition's hit and success rates and hits by cause against its number of views; and, for a
+    comparison of the same detections, each detection's ``outcomes`` (``<scene>/<target>``:
+    success, clean) per condition and each scene's ``scene_sha256``."""
     from stbtools.plan.evaluate import HIT_CAUSES, split_key, summarise_attempts  # the evaluation's definitions
 
     view = _manifest_view(manifest)
@@ -307,7 +309,8 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
             continue
         doc = problems.read(read_scene_evaluation, path)
         if doc is not None:
-            scenes.append({"scene": path.stem, "reachable": {k: {"by": r.by} for k, r in doc.reachable.items()},
+            scenes.append({"scene": path.stem, "scene_sha256": doc.scene_sha256,
+                           "reachable": {k: {"by": r.by} for k, r in doc.reachable.items()},
                            "conditions": {name: [_attempt(a, timings.get(path.stem, {}), name) for a in attempts]
                                           for name, attempts in doc.conditions.items()}})  # fmt: skip
     examples = []
@@ -354,6 +357,16 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
         "examples": examples,
         "by_views": by_views,
         "views_figure": None,
+        "scene_sha256": {s["scene"]: s["scene_sha256"] for s in scenes},
+        "outcomes": {
+            condition: {
+                f"{s['scene']}/{a['target_id']}": {"success": a["success"], "clean": a["success"] and not a["hit"]}
+                for s in scenes
+                for a in s["conditions"].get(condition, [])
+                if a["target_id"] is not None
+            }
+            for condition in summary
+        },
     }
 
 
@@ -509,17 +522,43 @@ def match_samples(now: list[dict], before: list[dict]) -> tuple[list[tuple[dict,
     return pairs, not_compared, left_out
 
 
+def paired_detections(now: dict, before: dict, condition: str) -> dict:
+    """A condition's detections that two planning sections share (same scene, same target; a
+    scene whose files differ between them is ``not_compared_scenes``; one recorded before its hash
+    was, paired by name, counts in ``unverified_scenes``), and per outcome (``success``, ``clean``:
+    a success hitting no berry) how many succeeded in one run alone, with the exact McNemar
+    p-value: whether the runs differ on the same detections, not only in their rates."""
+    digests, base_digests = now.get("scene_sha256", {}), before.get("scene_sha256", {})
+    outcomes, base_outcomes = now.get("outcomes", {}).get(condition, {}), before.get("outcomes", {}).get(condition, {})
+    shared = [key for key in outcomes if key in base_outcomes]
+    scenes = {key.rsplit("/", 1)[0] for key in shared}
+    known = {s for s in scenes if digests.get(s) and base_digests.get(s)}
+    other = sorted(s for s in known if digests[s] != base_digests[s])
+    keys = [key for key in shared if key.rsplit("/", 1)[0] not in other]
+    out: dict = {"detections": len(keys), "not_compared_scenes": other, "unverified_scenes": len(scenes - known)}
+    for outcome in ("success", "clean"):
+        only_now = sum(outcomes[k][outcome] and not base_outcomes[k][outcome] for k in keys)
+        only_before = sum(base_outcomes[k][outcome] and not outcomes[k][outcome] for k in keys)
+        out[outcome] = {
+            "current_only": only_now,
+            "baseline_only": only_before,
+            "p_value": mcnemar_p(only_now, only_before),
+        }
+    return out
+
+
 def compare(current: dict, baseline: dict) -> dict:
     """Differences (current - baseline) of the completion metrics per method, over the samples
     both have with the same input (``shared_samples``; ``not_compared`` lists each name both have
     for different or unknown inputs; ``left_out`` counts those only one has), and of the planning
-    ratios per condition, for the methods and conditions both reports have."""
+    ratios per condition with its detections paired (:func:`paired_detections`), for the methods
+    and conditions both reports have."""
 
     def by_method(report):
         return {c["method"]: c for c in report["completion"]}
 
     def by_condition(report):
-        return {k: v for p in report["planning"] for k, v in p["conditions"].items()}
+        return {k: (v, p) for p in report["planning"] for k, v in p["conditions"].items()}
 
     completion = []
     base_methods = by_method(baseline)
@@ -543,11 +582,11 @@ def compare(current: dict, baseline: dict) -> dict:
         completion.append(entry)
     planning = []
     base_conditions = by_condition(baseline)
-    for condition, row in by_condition(current).items():
+    for condition, (row, section) in by_condition(current).items():
         if condition not in base_conditions:
             continue
-        base = base_conditions[condition]
-        entry = {"condition": condition}
+        base, base_section = base_conditions[condition]
+        entry = {"condition": condition, "paired": paired_detections(section, base_section, condition)}
         for key in ("rho_a", "rho_s", "rho_s_clean", "rho_s_over_rho_a", "rho_h"):
             now, before = row.get(key), base.get(key)  # a baseline from before rho_s_clean has none
             entry[key] = {
