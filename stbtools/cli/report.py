@@ -65,7 +65,7 @@ def report(
         paired = p["paired"]
         if not as_json:
             out.print(
-                f"{p['condition']}: on {paired['detections']} paired detections, clean successes here only "
+                f"{printable(p['condition'])}: on {paired['detections']} paired detections, clean successes here only "
                 f"{paired['clean']['current_only']}, in the baseline only {paired['clean']['baseline_only']} "
                 f"(exact McNemar p = {paired['clean']['p_value']:.3f})"
             )
