@@ -300,6 +300,11 @@ def test_cli_clusters_plan_and_evaluate(tmp_path):
         assert row["clean_successes"] == row["clean_successes_of_reachable"] <= row["successes"]
         assert row["reachable_by_search"] <= row["reachable"]
     assert f"clean (no berry hit) {rows['oracle']['clean_successes']}/{rows['oracle']['detections']} (" in result.output
+    paired = summary["comparison"]["paired_completed"]
+    assert (
+        f"completed against {paired['partial']} on the same {rows['completed']['detections']} detections: clean"
+        f" successes under it alone {paired['clean']['completed_only']}" in " ".join(result.output.split())
+    )
 
 
 def test_cli_bad_scene_is_one_clear_line(tmp_path):

@@ -56,6 +56,19 @@ def test_each_condition_at_each_number_of_views_with_hits_by_cause(evaluated):
     assert summary["conditions"]["completed@2v"]["detections"] >= summary["conditions"]["completed@1v"]["detections"]
     assert "hit_rate_ratio_completed_unknown@2v_over_partial@2v" in summary["comparison"]
     assert summary["comparison"]["better_partial@1v"] in ("partial@1v", "partial_centred@1v")
+    for views in (1, 2):  # each completed condition paired with the better partial on the same detections
+        better = summary["comparison"][f"better_partial@{views}v"]
+        for name in ("completed", "completed_unknown"):
+            key = f"{name}@{views}v"
+            rows = {c: {(s["scene"], a["target_id"]): a for s in summary["per_scene"] for a in s["conditions"][c]}
+                    for c in (key, better)}  # fmt: skip
+            clean = {c: {t for t, a in r.items() if a.get("success") and not a.get("hit")} for c, r in rows.items()}
+            paired = summary["comparison"][f"paired_{key}"]
+            assert set(rows[key]) == set(rows[better]) and paired["partial"] == better
+            assert paired["detections"] == len(rows[key]) > 0
+            assert paired["clean"]["completed_only"] == len(clean[key] - clean[better])
+            assert paired["clean"]["partial_only"] == len(clean[better] - clean[key])
+            assert 0 < paired["clean"]["p_value"] <= 1 and 0 < paired["success"]["p_value"] <= 1
     # The batch log holds each attempt's CPU time, and the unknown map's and bodies' of the scene.
     [record] = read_batch_log(out / LOG).records
     attempts = sum(row["detections"] for row in summary["conditions"].values())

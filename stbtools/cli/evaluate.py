@@ -77,6 +77,14 @@ def evaluate(
             f"{_by_cause(row.hits_by_cause)}; "
             f"{counted(row.leaf_stem_contacts, 'leaf/stem contact')}; failures: {causes or 'none'}"
         )
+    for key, paired in result.summary.comparison.items():
+        if key.startswith("paired_"):
+            clean = paired["clean"]
+            lines.append(
+                f"{key.removeprefix('paired_')} against {paired['partial']} on the same {paired['detections']} "
+                f"detections: clean successes under it alone {clean['completed_only']}, under {paired['partial']} "
+                f"alone {clean['partial_only']} (exact McNemar p = {clean['p_value']:.3f})"
+            )
     if config.conditions == "auto" and "completed_sigma" not in config.condition_names:
         why = (
             "completions from --completed carry no promise of sigma (name it in --conditions to have it)"

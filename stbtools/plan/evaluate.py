@@ -72,6 +72,7 @@ from stbtools.io.documents import (
     write_scene_evaluation,
 )
 from stbtools.io.scene import Berry, Scene
+from stbtools.metrics import mcnemar_p
 from stbtools.plan.judge import JUDGED_CAUSES, JudgeConfig, judge_plan
 from stbtools.plan.occupancy import OccupancyMap
 from stbtools.plan.planner import PlanConfig, PlanResult, choose_target, make_robot, plan_scene
@@ -492,11 +493,46 @@ def summarise_attempts(scenes: list[dict], conditions: tuple[str, ...]) -> dict:
     return summary
 
 
-def compare_conditions(summary: dict) -> dict:
+def detection_outcomes(scenes: list[dict], condition: str) -> dict[str, dict[str, bool]]:
+    """Each detection's outcome under ``condition`` (scene records as :func:`summarise_attempts`
+    reads them): ``<scene>/<target>`` -> ``success`` and ``clean`` (a success hitting no berry)."""
+    return {
+        f"{s['scene']}/{a['target_id']}": {
+            "success": bool(a.get("success")),
+            "clean": bool(a.get("success")) and not a.get("hit"),
+        }
+        for s in scenes
+        for a in s["conditions"].get(condition, [])
+        if a.get("target_id") is not None and a["target_id"] >= 0
+    }
+
+
+def paired_outcomes(
+    first: dict[str, dict[str, bool]],
+    second: dict[str, dict[str, bool]],
+    keys: list[str],
+    names: tuple[str, str] = ("first_only", "second_only"),
+) -> dict:
+    """Two runs of the same detections ``keys`` (:func:`detection_outcomes`), per outcome
+    (``success``, ``clean``): how many detections succeeded in one alone (under ``names``) and
+    the exact McNemar p-value, whether they differ on the same detections (their rates alone
+    cannot say: most detections succeed or fail under both)."""
+    out = {}
+    for outcome in ("success", "clean"):
+        only_first = sum(first[k][outcome] and not second[k][outcome] for k in keys)
+        only_second = sum(second[k][outcome] and not first[k][outcome] for k in keys)
+        out[outcome] = {names[0]: only_first, names[1]: only_second, "p_value": mcnemar_p(only_first, only_second)}
+    return out
+
+
+def compare_conditions(summary: dict, scenes: list[dict] | None = None) -> dict:
     """The issue's comparisons where the conditions are there, at each number of views: each
     completed condition's hit rate over each partial variant's, and its success rate against the
     better partial variant's, under keys named by the condition keys (``better_partial`` with one
-    number of views, ``better_partial@3v`` with several)."""
+    number of views, ``better_partial@3v`` with several); with the ``scenes`` (as
+    :func:`summarise_attempts` reads them) also each completed condition paired with the better
+    partial variant on the same detections (``paired_<condition>``: that ``partial``, the
+    ``detections`` and :func:`paired_outcomes`)."""
     out: dict = {}
     for suffix in dict.fromkeys(k[len(split_key(k)[0]) :] for k in summary):
         rows = {split_key(k)[0]: summary[k] for k in summary if k[len(split_key(k)[0]) :] == suffix}
@@ -515,6 +551,15 @@ def compare_conditions(summary: dict) -> dict:
             )
             for partial, base in partials.items():
                 out[f"hit_rate_ratio_{name}{suffix}_over_{partial}{suffix}"] = _ratio_of(row["rho_h"], base["rho_h"])
+            if scenes is not None:
+                completed = detection_outcomes(scenes, f"{name}{suffix}")
+                partial_outcomes = detection_outcomes(scenes, f"{better}{suffix}")
+                keys = [k for k in completed if k in partial_outcomes]
+                out[f"paired_{name}{suffix}"] = {
+                    "partial": f"{better}{suffix}",
+                    "detections": len(keys),
+                    **paired_outcomes(completed, partial_outcomes, keys, ("completed_only", "partial_only")),
+                }
     return out
 
 
@@ -566,10 +611,11 @@ def evaluate_folder(
     done = [
         read_scene_evaluation(output.root / scene_evaluation_file(o.sample)) for o in outcomes if o.status != "failed"
     ]
-    conditions = summarise_attempts([as_json_value(d) for d in done], config.condition_keys)
+    scenes = [as_json_value(d) for d in done]
+    conditions = summarise_attempts(scenes, config.condition_keys)
     summary = EvaluateSummary(
         conditions={name: ConditionSummary(**row) for name, row in conditions.items()},
-        comparison=compare_conditions(conditions),
+        comparison=compare_conditions(conditions, scenes),
         scenes=len(done),
         failed=[SceneFailure(o.sample, o.message) for o in outcomes if o.status == "failed"],
         per_scene=done,

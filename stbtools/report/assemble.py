@@ -38,7 +38,7 @@ from stbtools.io.documents import (
     read_synth_dataset,
 )
 from stbtools.io.manifest import MANIFEST, Manifest, read_manifest
-from stbtools.metrics import DEFINITIONS, mcnemar_p, spearman
+from stbtools.metrics import DEFINITIONS, spearman
 
 # The completion metrics a report shows, with their labels; F-scores are shares, shown in %.
 CD_KEY = "cd_l1_mm"
@@ -297,7 +297,12 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
     condition's hit and success rates and hits by cause against its number of views; and, for a
     comparison of the same detections, each detection's ``outcomes`` (``<scene>/<target>``:
     success, clean) per condition and each scene's ``scene_sha256``."""
-    from stbtools.plan.evaluate import HIT_CAUSES, split_key, summarise_attempts  # the evaluation's definitions
+    from stbtools.plan.evaluate import (  # the evaluation's definitions
+        HIT_CAUSES,
+        detection_outcomes,
+        split_key,
+        summarise_attempts,
+    )
 
     view = _manifest_view(manifest)
     listed = view["config"].get("conditions")
@@ -358,15 +363,7 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
         "by_views": by_views,
         "views_figure": None,
         "scene_sha256": {s["scene"]: s["scene_sha256"] for s in scenes},
-        "outcomes": {
-            condition: {
-                f"{s['scene']}/{a['target_id']}": {"success": a["success"], "clean": a["success"] and not a["hit"]}
-                for s in scenes
-                for a in s["conditions"].get(condition, [])
-                if a["target_id"] is not None
-            }
-            for condition in summary
-        },
+        "outcomes": {condition: detection_outcomes(scenes, condition) for condition in summary},
     }
 
 
@@ -528,6 +525,8 @@ def paired_detections(now: dict, before: dict, condition: str) -> dict:
     was, paired by name, counts in ``unverified_scenes``), and per outcome (``success``, ``clean``:
     a success hitting no berry) how many succeeded in one run alone, with the exact McNemar
     p-value: whether the runs differ on the same detections, not only in their rates."""
+    from stbtools.plan.evaluate import paired_outcomes  # the evaluation's definitions
+
     digests, base_digests = now.get("scene_sha256", {}), before.get("scene_sha256", {})
     outcomes, base_outcomes = now.get("outcomes", {}).get(condition, {}), before.get("outcomes", {}).get(condition, {})
     shared = [key for key in outcomes if key in base_outcomes]
@@ -535,16 +534,8 @@ def paired_detections(now: dict, before: dict, condition: str) -> dict:
     known = {s for s in scenes if digests.get(s) and base_digests.get(s)}
     other = sorted(s for s in known if digests[s] != base_digests[s])
     keys = [key for key in shared if key.rsplit("/", 1)[0] not in other]
-    out: dict = {"detections": len(keys), "not_compared_scenes": other, "unverified_scenes": len(scenes - known)}
-    for outcome in ("success", "clean"):
-        only_now = sum(outcomes[k][outcome] and not base_outcomes[k][outcome] for k in keys)
-        only_before = sum(base_outcomes[k][outcome] and not outcomes[k][outcome] for k in keys)
-        out[outcome] = {
-            "current_only": only_now,
-            "baseline_only": only_before,
-            "p_value": mcnemar_p(only_now, only_before),
-        }
-    return out
+    paired = paired_outcomes(outcomes, base_outcomes, keys, ("current_only", "baseline_only"))
+    return {"detections": len(keys), "not_compared_scenes": other, "unverified_scenes": len(scenes - known), **paired}
 
 
 def compare(current: dict, baseline: dict) -> dict:
