@@ -83,6 +83,12 @@ def test_numbers_match_the_per_sample_files(results, tmp_path):
         assert row["successes"] == sum(a.get("success", False) for a in records)
         assert sum(row["failures"].values()) == row["detections"] - row["successes"]
         assert row["reachable"] == sum(a.get("reachable", False) for a in records)
+    evaluated = json.loads((results / "plan-evaluate" / "summary.json").read_text())["comparison"]
+    assert doc["planning"][0]["paired"] == {  # the same pairing of detections as evaluate's
+        k.removeprefix("paired_"): v for k, v in evaluated.items() if k.startswith("paired_")
+    }
+    assert set(doc["planning"][0]["paired"]) == {"completed", "completed_sigma"}
+    assert "Completed against the better partial" in (tmp_path / "rep" / "report.md").read_text()
     examples = doc["planning"][0]["examples"]
     assert examples and all(e["render"] and (tmp_path / "rep" / e["render"]).is_file() for e in examples)
     for e in examples:  # the first success, and the first hit (else the first planned failure)

@@ -296,9 +296,11 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
     the evaluation read (the manifest's inputs); with several numbers of views, ``by_views``: each
     condition's hit and success rates and hits by cause against its number of views; and, for a
     comparison of the same detections, each detection's ``outcomes`` (``<scene>/<target>``:
-    success, clean) per condition and each scene's ``scene_sha256``."""
+    success, clean) per condition and each scene's ``scene_sha256``; ``paired``: each completed
+    condition against the better partial variant on the same detections (as ``evaluate``'s)."""
     from stbtools.plan.evaluate import (  # the evaluation's definitions
         HIT_CAUSES,
+        compare_conditions,
         detection_outcomes,
         split_key,
         summarise_attempts,
@@ -364,6 +366,9 @@ def planning_section(folder: Path, manifest: Manifest, root: Path, problems: Pro
         "views_figure": None,
         "scene_sha256": {s["scene"]: s["scene_sha256"] for s in scenes},
         "outcomes": {condition: detection_outcomes(scenes, condition) for condition in summary},
+        "paired": {
+            k[len("paired_") :]: v for k, v in compare_conditions(summary, scenes).items() if k.startswith("paired_")
+        },
     }
 
 
