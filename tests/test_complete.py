@@ -487,6 +487,24 @@ def test_cli_cross_validates_a_recipe_against_the_shipped_one(tmp_path, monkeypa
     assert result.exit_code == 0, result.output
     again = read_cross_validation(tmp_path / "reused" / "cross-validation.json")
     assert again.recipes == report.recipes and trained == [12] * 4  # the compared recipe's 6 + 6 extra pairs
+    # --equal-steps: the compared recipe takes the shipped networks' optimiser steps, not their epochs.
+    runs = []
+    monkeypatch.setattr(
+        training,
+        "train",
+        lambda pairs, out, config, *a, **k: (
+            runs.append((len(pairs.stems), config.epochs, config.batch_size)) or real_train(pairs, out, config, *a, **k)
+        ),
+    )
+    steps = ["train", str(tmp_path / "pairs"), str(tmp_path / "steps"), "--epochs", "6", "--threads", "1"]
+    compared_steps = ["--folds", "2", "--batch-size", "4", "--extra", str(tmp_path / "extra"), "--equal-steps"]
+    result = CliRunner().invoke(app, [*steps, *compared_steps])
+    assert result.exit_code == 0, result.output
+    # shipped: 6 epochs of one batch (6 pairs, batches of 32); compared: 12 pairs in 3 batches, so 2 epochs
+    assert runs == [(6, 6, 32), (12, 2, 4)] * 2
+    assert training.matched_epochs(training.TrainConfig(epochs=6), 6, training.TrainConfig(batch_size=4), 12) == 2
+    recipe = read_cross_validation(tmp_path / "steps" / "cross-validation.json").recipes[1]
+    assert recipe.equal_steps and recipe.name == "batch_size=4 +extra (equal steps)" and recipe.config["epochs"] == 6
     # Made on other folds or with other settings, it is refused in one line.
     epochs = [str(tmp_path / "pairs"), str(tmp_path / "cv2"), "--epochs", "2", "--threads", "1"]
     for bad, problem in (([*args[1:], "--folds", "2", "--seeds", "2", "--seed", "1"], "fold seed, training seeds"),
@@ -500,7 +518,8 @@ def test_cli_cross_validates_a_recipe_against_the_shipped_one(tmp_path, monkeypa
     for bad, message in (
         (["--folds", "5"], "at most one per berry"),
         (["--folds", "2", "--val", str(tmp_path / "pairs")], "takes no --val"),
-        (["--extra", str(tmp_path / "extra")], "--extra and --shipped-from belong to a recipe compared by --folds"),
+        (["--extra", str(tmp_path / "extra")], "--extra, --equal-steps and --shipped-from belong to a recipe"),
+        (["--equal-steps"], "--extra, --equal-steps and --shipped-from belong to a recipe compared by --folds"),
         (["--folds", "2", "--extra", str(tmp_path / "none")], "no .npz completion pairs"),
     ):
         result = CliRunner().invoke(app, [*args, *bad])

@@ -79,6 +79,12 @@ def train_command(
         help="With --folds: a folder of pairs the compared recipe also trains on in every fold, never scored "
         "(exact-truth pairs of `synth partials`, for example); repeatable.",
     ),
+    equal_steps: bool = typer.Option(
+        False,
+        "--equal-steps",
+        help="With --folds: the compared recipe trains as many optimiser steps as the shipped one on each fold "
+        "(with --extra pairs, fewer epochs), so that a difference is the pairs', not a longer training's.",
+    ),
     shipped_from: Path = typer.Option(
         None,
         metavar="FILE",
@@ -95,9 +101,10 @@ def train_command(
         raise ConfigError("give at least one dataset folder and then the output folder")
     *folders, out_dir = datasets
     config, net = configs
-    if (extra or shipped_from) and not folds:
+    if (extra or shipped_from or equal_steps) and not folds:
         raise ConfigError(
-            "--extra and --shipped-from belong to a recipe compared by --folds; to train on pairs, give them as DATASET"
+            "--extra, --equal-steps and --shipped-from belong to a recipe compared by --folds; to train on pairs,"
+            " give them as DATASET"
         )
     if calibrate_folds:
         if folds or ensemble or val or init_weights or config.val_fraction != 0 or calibrate_folds < 2:
@@ -118,7 +125,8 @@ def train_command(
         if val or init_weights:
             raise ConfigError("--folds cross-validates new networks on DATASET: it takes no --val or --init-weights")
         shipped = Recipe("shipped", TrainConfig(epochs=config.epochs, threads=config.threads), NetConfig())
-        given = Recipe(recipe_name(shipped, config, net, extra), config, net, load_pairs(extra) if extra else None)
+        name = recipe_name(shipped, config, net, extra) + (" (equal steps)" if equal_steps else "")
+        given = Recipe(name, config, net, load_pairs(extra) if extra else None, equal_steps)
         recipes = (
             [shipped]
             if (given.config, given.net, given.extra) == (shipped.config, shipped.net, None)

@@ -420,6 +420,17 @@ class Recipe:
     extra: Pairs | None = None
     """Pairs this recipe also trains on in every fold and that are never scored (exact-truth
     synthetic pairs, for example), so that every recipe is scored on the same held-out berries."""
+    equal_steps: bool = False
+    """Train as many optimiser steps as the reference recipe on each fold (with extra pairs, fewer
+    epochs: :func:`matched_epochs`), so that a difference is the pairs' and not a longer training's:
+    at 30 epochs, more steps alone lower CD-L1 (docs/complete.md)."""
+
+
+def matched_epochs(reference: TrainConfig, reference_pairs: int, config: TrainConfig, pairs: int) -> int:
+    """Epochs of ``config`` over ``pairs`` training pairs that take as many optimiser steps as
+    ``reference``'s epochs over ``reference_pairs`` do (to the nearest epoch, at least one)."""
+    steps = reference.epochs * int(np.ceil(reference_pairs / reference.batch_size))
+    return max(1, round(steps / int(np.ceil(pairs / config.batch_size))))
 
 
 def cross_validate(
@@ -453,8 +464,16 @@ def cross_validate(
     left_out = [pairs.stems[i] for i, g in enumerate(gaps) if g > gap]
     known = {} if earlier is None else _earlier_scores(earlier, recipes[0], folds, fold_seed, seeds, scored, left_out)
     scores: list[list[FoldScore]] = [[] for _ in recipes]
+    extra_gaps = [[] if r.extra is None else label_gaps(r.extra) for r in recipes]
+
+    def kept(config: TrainConfig, rest_index: np.ndarray, n: int) -> int:
+        """Pairs that ``train`` keeps (not mislabelled) of the fold's and recipe ``n``'s extra ones."""
+        threshold = config.max_label_gap_m
+        return sum(gaps[i] <= threshold for i in rest_index) + sum(g <= threshold for g in extra_gaps[n])
+
     for k, held in enumerate(scored):
-        rest = subset(pairs, np.concatenate([index[j] for j in range(folds) if j != k]))
+        rest_index = np.concatenate([index[j] for j in range(folds) if j != k])
+        rest = subset(pairs, rest_index)
         for seed in seeds:
             for n, (recipe, done) in enumerate(zip(recipes, scores)):
                 if n == 0 and (k, seed) in known:
@@ -462,8 +481,15 @@ def cross_validate(
                     on_network(recipe.name, done[-1])
                     continue
                 trained = rest if recipe.extra is None else joined(rest, recipe.extra)
+                config = replace(recipe.config, val_fraction=0.0)
+                if recipe.equal_steps:
+                    reference = recipes[0].config
+                    epochs = matched_epochs(
+                        reference, kept(reference, rest_index, 0), config, kept(config, rest_index, n)
+                    )
+                    config = replace(config, epochs=epochs)
                 with tempfile.TemporaryDirectory() as tmp:
-                    train(trained, tmp, replace(recipe.config, val_fraction=0.0), recipe.net, seed)
+                    train(trained, tmp, config, recipe.net, seed)
                     completed = Learned(Path(tmp) / "posenet.pt").complete([pairs.partials[i] for i in held])
                 cd = [metrics.score_completion(c, pairs.completes[i]).cd_l1_fps_mm for c, i in zip(completed, held)]
                 done.append(FoldScore(k, seed, len(held), float(np.mean(cd))))
@@ -536,6 +562,7 @@ def _recipe_scores(
         std(table.mean(axis=0)),
         None if shipped is None else paired_difference(scores, shipped),
         0 if recipe.extra is None else len(recipe.extra.stems),
+        recipe.equal_steps,
     )
 
 

@@ -936,6 +936,9 @@ class RecipeScores:
     against_shipped: PairedDifference | None = None
     extra_pairs: int = 0
     """Pairs the recipe also trained on in every fold and never scored (``train --folds --extra``)."""
+    equal_steps: bool = False
+    """Trained for as many optimiser steps as the shipped recipe on each fold, not as many epochs
+    (``train --folds --equal-steps``)."""
 
 
 @dataclass(frozen=True)
