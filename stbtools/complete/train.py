@@ -464,7 +464,9 @@ def cross_validate(
     left_out = [pairs.stems[i] for i, g in enumerate(gaps) if g > gap]
     known = {} if earlier is None else _earlier_scores(earlier, recipes[0], folds, fold_seed, seeds, scored, left_out)
     scores: list[list[FoldScore]] = [[] for _ in recipes]
-    extra_gaps = [[] if r.extra is None else label_gaps(r.extra) for r in recipes]
+    # The extra pairs' label gaps, for matching steps only (train() finds its own mislabelled pairs).
+    matching = any(r.equal_steps for r in recipes)
+    extra_gaps = [label_gaps(r.extra) if matching and r.extra is not None else [] for r in recipes]
 
     def kept(config: TrainConfig, rest_index: np.ndarray, n: int) -> int:
         """Pairs that ``train`` keeps (not mislabelled) of the fold's and recipe ``n``'s extra ones."""
