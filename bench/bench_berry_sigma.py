@@ -49,9 +49,8 @@ from bench_weights import berry_resamples, resampled_spearman
 from scipy.spatial import cKDTree
 
 from stbtools.complete.learned import Learned
-from stbtools.complete.train import CALIBRATION_FOLDS_DIR
+from stbtools.complete.train import calibration_fold_networks
 from stbtools.complete.uncertainty import UncertainLearned, UncertaintyConfig, weights_calibrations
-from stbtools.io.documents import read_train_log
 from stbtools.metrics import score_completion, spearman
 from stbtools.pairs import load_pairs, subset
 
@@ -98,14 +97,11 @@ def main() -> None:
     calibration = weights_calibrations(ARGS.out / "posenet.pt")["residual_point"]
     by_stem = {stem: i for i, stem in enumerate(pairs.stems)}
     rows: list[dict] = []
-    fold_dirs = sorted((ARGS.out / CALIBRATION_FOLDS_DIR).iterdir(), key=lambda d: int(d.name))
-    if not fold_dirs:
-        sys.exit(f"{ARGS.out}: no {CALIBRATION_FOLDS_DIR}/ (train with --calibrate-folds)")
-    for k, fold in enumerate(fold_dirs):
-        held = [by_stem[s] for s in read_train_log(fold / "train-log.json").val_samples]
-        part = subset(pairs, held)
+    networks = calibration_fold_networks(ARGS.out)
+    for k, (weights, held_stems) in enumerate(networks):
+        part = subset(pairs, [by_stem[s] for s in held_stems])
         for stem, group, row in zip(
-            part.stems, part.groups, features(fold / "posenet.pt", calibration, part.partials, part.completes)
+            part.stems, part.groups, features(weights, calibration, part.partials, part.completes)
         ):
             rows.append(
                 row | {"set": "folds, real" if stem.startswith("train/") else "folds, other", "fold": k, "berry": group}
@@ -119,7 +115,7 @@ def main() -> None:
         rhos = [spearman([r[feature] for r in v], [r["cd"] for r in v]) for v in sets.values()]
         print(f"  {feature:14s}" + "".join(f"{'-' if r is None else f'{r:+.3f}':>10s}" for r in rhos))
     folded = [r for r in rows if r["fold"] >= 0]
-    for k in range(len(fold_dirs)):  # cross-fitted: each fold's pairs predicted by the others' fit
+    for k in range(len(networks)):  # cross-fitted: each fold's pairs predicted by the others' fit
         mine = [r for r in folded if r["fold"] == k]
         for r, p in zip(mine, design(mine) @ fit([r for r in folded if r["fold"] != k])):
             r["combined"] = float(p)

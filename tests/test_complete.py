@@ -591,6 +591,7 @@ def test_cli_calibrates_a_final_model_on_every_berry_cross_fitted(tmp_path):
     import torch
 
     from stbtools.complete.learned import Learned
+    from stbtools.complete.train import calibration_fold_networks
     from stbtools.complete.uncertainty import calibrate
     from stbtools.pairs import load_pairs
 
@@ -605,20 +606,18 @@ def test_cli_calibrates_a_final_model_on_every_berry_cross_fitted(tmp_path):
     assert all(torch.equal(final[name], alone[name]) for name in alone)  # the same final model
     pairs = load_pairs([tmp_path / "pairs"])
     held_out, seen = [], []
-    for k in range(2):
-        fold = json.loads((tmp_path / "w" / "calibration-folds" / str(k) / "train-log.json").read_text())
-        held = [pairs.stems.index(s) for s in fold["val_samples"]]
+    networks = calibration_fold_networks(tmp_path / "w")
+    assert [w for w, _ in networks] == [tmp_path / "w" / "calibration-folds" / str(k) / "posenet.pt" for k in (0, 1)]
+    for k, (weights, held_stems) in enumerate(networks):
+        fold = json.loads((weights.parent / "train-log.json").read_text())
+        held = [pairs.stems.index(s) for s in held_stems]
         assert fold["train_pairs"] + len(held) == 15 and fold["seed"] == 1 + k
         assert len({pairs.groups[i] for i in held}) in (2, 3)  # whole berries
-        seen.append(set(fold["val_samples"]))
-        held_out.append(
-            (
-                Learned(tmp_path / "w" / "calibration-folds" / str(k) / "posenet.pt"),
-                [pairs.partials[i] for i in held],
-                [pairs.completes[i] for i in held],
-            )
-        )
+        seen.append(set(held_stems))
+        held_out.append((Learned(weights), [pairs.partials[i] for i in held], [pairs.completes[i] for i in held]))
     assert not seen[0] & seen[1] and seen[0] | seen[1] == set(pairs.stems)
+    with pytest.raises(InputError, match="not a run of train --calibrate-folds"):
+        calibration_fold_networks(tmp_path / "plain")
     stored = json.loads((tmp_path / "w" / "posenet.calibration.json").read_text())
     log = json.loads((tmp_path / "w" / "train-log.json").read_text())
     assert (

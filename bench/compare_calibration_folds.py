@@ -1,0 +1,105 @@
+"""Two recipes compared on the same folds at their full training length: the fold networks of two
+`stbtools train DATASET... OUT --val-fraction 0 --calibrate-folds K` runs, each scored on the
+pairs that both runs' fold k held out.
+
+    .venv/bin/python bench/compare_calibration_folds.py REFERENCE OTHER DATASET... [--json F]
+
+`stbtools train` deals each dataset folder's berries to the folds in turn, the first folder first
+(`stbtools.pairs.folds_by_group`), so two runs with the same first DATASET, `--seed`, `--folds` and
+label gap hold out the same berries of it whatever else they trained on:
+`../shared/seed-data/train` alone, and followed by a folder of fused views, for example. The
+pairs scored are those of the folders both runs held out pairs of; a fold whose two networks held
+out different pairs of those folders is refused (the runs are not paired). DATASET: every folder
+either run trained on, so that the logs' stems resolve.
+
+Per fold: the pairs scored, each run's mean CD-L1 at the truth's size, and OTHER minus REFERENCE;
+then the mean difference, its standard error over the folds and the folds on which OTHER is lower.
+`train --folds` asks the same question at any length but trains both recipes; here the networks
+are the ones each run's calibration trained anyway (the final model's length, 400 epochs by
+default), so a recipe question at that length costs no training beyond the runs themselves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import single_core
+
+
+def parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("reference", type=Path, help="a `train --calibrate-folds` output folder")
+    p.add_argument("other", type=Path, help="another, on the same folds")
+    p.add_argument("datasets", type=Path, nargs="+", help="every DATASET folder either run trained on")
+    p.add_argument("--json", type=Path, help="write every number here")
+    return p.parse_args()
+
+
+ARGS = parse_args() if __name__ == "__main__" else None
+if ARGS is not None:
+    single_core()
+
+import numpy as np
+
+from stbtools.complete.learned import Learned
+from stbtools.complete.train import calibration_fold_networks
+from stbtools.metrics import score_completion
+from stbtools.pairs import load_pairs
+
+
+def folder(stem: str) -> str:
+    return stem.rsplit("/", 1)[0]
+
+
+def paired_folds(reference: Path, other: Path) -> list[tuple[Path, Path, list[str]]]:
+    """Per fold: both weights files and the stems they score (held out by both)."""
+    first, second = calibration_fold_networks(reference), calibration_fold_networks(other)
+    if len(first) != len(second):
+        sys.exit(f"{reference} has {len(first)} fold networks, {other} {len(second)}: not the same folds")
+    shared = {folder(s) for _, held in first for s in held} & {folder(s) for _, held in second for s in held}
+    folds = []
+    for k, ((a, held_a), (b, held_b)) in enumerate(zip(first, second)):
+        scored_a = [s for s in held_a if folder(s) in shared]
+        if scored_a != [s for s in held_b if folder(s) in shared]:
+            sys.exit(f"fold {k}: the two runs held out different pairs of {sorted(shared)}: not the same folds")
+        folds.append((a, b, scored_a))
+    return folds
+
+
+def main() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    args = ARGS
+    assert args is not None
+    pairs = load_pairs(args.datasets)
+    by_stem = {stem: i for i, stem in enumerate(pairs.stems)}
+    rows = []
+    print(f"{'fold':>4s} {'pairs':>5s} {'reference':>9s} {'other':>7s} {'other - reference':>17s}")
+    for k, (a, b, stems) in enumerate(paired_folds(args.reference, args.other)):
+        index = [by_stem[s] for s in stems]
+        partials, truths = [pairs.partials[i] for i in index], [pairs.completes[i] for i in index]
+        means = [
+            float(np.mean([score_completion(c, t).cd_l1_fps_mm for c, t in zip(Learned(w).complete(partials), truths)]))
+            for w in (a, b)
+        ]
+        rows.append({"fold": k, "pairs": len(index), "reference_mm": means[0], "other_mm": means[1]})
+        print(f"{k:4d} {len(index):5d} {means[0]:9.3f} {means[1]:7.3f} {means[1] - means[0]:+17.3f}")
+    differences = np.array([r["other_mm"] - r["reference_mm"] for r in rows])
+    error = float(differences.std(ddof=1) / np.sqrt(len(differences)))
+    lower = int((differences < 0).sum())
+    print(
+        f"other minus reference: {differences.mean():+.3f} mm (s.e. {error:.3f}), lower on {lower} of {len(rows)} folds"
+    )
+    if args.json:
+        summary = {"difference_mm": float(differences.mean()), "standard_error_mm": error, "lower_folds": lower}
+        args.json.write_text(json.dumps({"folds": rows} | summary, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
