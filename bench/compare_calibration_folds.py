@@ -13,7 +13,10 @@ out different pairs of those folders is refused (the runs are not paired). DATAS
 either run trained on, so that the logs' stems resolve.
 
 Per fold: the pairs scored, each run's mean CD-L1 at the truth's size, and OTHER minus REFERENCE;
-then the mean difference, its standard error over the folds and the folds on which OTHER is lower.
+then the mean difference, its standard error over the folds and the folds on which OTHER is lower,
+and the mean difference over every scored pair with its 95 % interval over resamples of the
+berries (a berry's translated copies go with it; the interval holds the networks fixed, so it
+leaves out what another training seed would change, which the folds' standard error keeps).
 `train --folds` asks the same question at any length but trains both recipes; here the networks
 are the ones each run's calibration trained anyway (the final model's length, 400 epochs by
 default), so a recipe question at that length costs no training beyond the runs themselves.
@@ -36,6 +39,7 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("reference", type=Path, help="a `train --calibrate-folds` output folder")
     p.add_argument("other", type=Path, help="another, on the same folds")
     p.add_argument("datasets", type=Path, nargs="+", help="every DATASET folder either run trained on")
+    p.add_argument("--draws", type=int, default=4000, help="bootstrap resamples of the berries")
     p.add_argument("--json", type=Path, help="write every number here")
     return p.parse_args()
 
@@ -45,6 +49,7 @@ if ARGS is not None:
     single_core()
 
 import numpy as np
+from bench_weights import berry_resamples
 
 from stbtools.complete.learned import Learned
 from stbtools.complete.train import calibration_fold_networks
@@ -79,15 +84,17 @@ def main() -> None:
     assert args is not None
     pairs = load_pairs(args.datasets)
     by_stem = {stem: i for i, stem in enumerate(pairs.stems)}
-    rows = []
+    rows, by_pair, berries = [], [], []
     print(f"{'fold':>4s} {'pairs':>5s} {'reference':>9s} {'other':>7s} {'other - reference':>17s}")
     for k, (a, b, stems) in enumerate(paired_folds(args.reference, args.other)):
         index = [by_stem[s] for s in stems]
         partials, truths = [pairs.partials[i] for i in index], [pairs.completes[i] for i in index]
-        means = [
-            float(np.mean([score_completion(c, t).cd_l1_fps_mm for c, t in zip(Learned(w).complete(partials), truths)]))
-            for w in (a, b)
+        cds = [
+            [score_completion(c, t).cd_l1_fps_mm for c, t in zip(Learned(w).complete(partials), truths)] for w in (a, b)
         ]
+        by_pair.extend(np.subtract(cds[1], cds[0]))
+        berries.extend(pairs.groups[i] for i in index)
+        means = [float(np.mean(c)) for c in cds]
         rows.append({"fold": k, "pairs": len(index), "reference_mm": means[0], "other_mm": means[1]})
         print(f"{k:4d} {len(index):5d} {means[0]:9.3f} {means[1]:7.3f} {means[1] - means[0]:+17.3f}")
     differences = np.array([r["other_mm"] - r["reference_mm"] for r in rows])
@@ -96,8 +103,22 @@ def main() -> None:
     print(
         f"other minus reference: {differences.mean():+.3f} mm (s.e. {error:.3f}), lower on {lower} of {len(rows)} folds"
     )
+    pair_differences = np.array(by_pair)
+    draws = [pair_differences[pick].mean() for pick in berry_resamples(berries, args.draws)]
+    interval = np.percentile(draws, [2.5, 97.5])
+    print(
+        f"over the {len(by_pair)} pairs: {pair_differences.mean():+.3f} mm, 95 % over resamples of the"
+        f" {len(set(berries))} berries {interval[0]:+.3f} to {interval[1]:+.3f}"
+    )
     if args.json:
-        summary = {"difference_mm": float(differences.mean()), "standard_error_mm": error, "lower_folds": lower}
+        summary = {
+            "difference_mm": float(differences.mean()),
+            "standard_error_mm": error,
+            "lower_folds": lower,
+            "pair_difference_mm": float(pair_differences.mean()),
+            "pair_difference_interval_95_mm": interval.tolist(),
+            "berries": len(set(berries)),
+        }
         args.json.write_text(json.dumps({"folds": rows} | summary, indent=2) + "\n")
 
 
