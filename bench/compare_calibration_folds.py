@@ -9,8 +9,9 @@ pairs that both runs' fold k held out.
 label gap hold out the same berries of it whatever else they trained on:
 `../shared/seed-data/train` alone, and followed by a folder of fused views, for example. The
 pairs scored are those of the folders both runs held out pairs of; a fold whose two networks held
-out different pairs of those folders is refused (the runs are not paired). DATASET: every folder
-either run trained on, so that the logs' stems resolve.
+out different pairs of those folders is refused (the runs are not paired). Only the folds both runs finished are
+compared, so a run whose other folds still train can be looked at. DATASET: every folder either
+run trained on, so that the logs' stems resolve.
 
 Per fold: the pairs scored, each run's mean CD-L1 at the truth's size, and OTHER minus REFERENCE;
 then the mean difference, its standard error over the folds and the folds on which OTHER is lower,
@@ -61,18 +62,23 @@ def folder(stem: str) -> str:
     return stem.rsplit("/", 1)[0]
 
 
-def paired_folds(reference: Path, other: Path) -> list[tuple[Path, Path, list[str]]]:
-    """Per fold: both weights files and the stems they score (held out by both)."""
-    first, second = calibration_fold_networks(reference), calibration_fold_networks(other)
-    if len(first) != len(second):
-        sys.exit(f"{reference} has {len(first)} fold networks, {other} {len(second)}: not the same folds")
-    shared = {folder(s) for _, held in first for s in held} & {folder(s) for _, held in second for s in held}
+def paired_folds(reference: Path, other: Path) -> list[tuple[int, Path, Path, list[str]]]:
+    """Per fold both runs finished: its number, both weights files and the stems they score (held
+    out by both)."""
+    first, second = (
+        {int(w.parent.name): (w, held) for w, held in calibration_fold_networks(run)} for run in (reference, other)
+    )
+    common = sorted(first.keys() & second.keys())
+    if not common:
+        sys.exit(f"{reference} and {other} have no finished fold network of the same fold")
+    first_folders, second_folders = ({folder(s) for k in common for s in run[k][1]} for run in (first, second))
+    shared = first_folders & second_folders
     folds = []
-    for k, ((a, held_a), (b, held_b)) in enumerate(zip(first, second)):
-        scored_a = [s for s in held_a if folder(s) in shared]
-        if scored_a != [s for s in held_b if folder(s) in shared]:
+    for k in common:
+        scored = [s for s in first[k][1] if folder(s) in shared]
+        if scored != [s for s in second[k][1] if folder(s) in shared]:
             sys.exit(f"fold {k}: the two runs held out different pairs of {sorted(shared)}: not the same folds")
-        folds.append((a, b, scored_a))
+        folds.append((k, first[k][0], second[k][0], scored))
     return folds
 
 
@@ -86,7 +92,7 @@ def main() -> None:
     by_stem = {stem: i for i, stem in enumerate(pairs.stems)}
     rows, by_pair, berries = [], [], []
     print(f"{'fold':>4s} {'pairs':>5s} {'reference':>9s} {'other':>7s} {'other - reference':>17s}")
-    for k, (a, b, stems) in enumerate(paired_folds(args.reference, args.other)):
+    for k, a, b, stems in paired_folds(args.reference, args.other):
         index = [by_stem[s] for s in stems]
         partials, truths = [pairs.partials[i] for i in index], [pairs.completes[i] for i in index]
         cds = [

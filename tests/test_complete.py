@@ -608,6 +608,9 @@ def test_cli_calibrates_a_final_model_on_every_berry_cross_fitted(tmp_path):
     held_out, seen = [], []
     networks = calibration_fold_networks(tmp_path / "w")
     assert [w for w, _ in networks] == [tmp_path / "w" / "calibration-folds" / str(k) / "posenet.pt" for k in (0, 1)]
+    (tmp_path / "w" / "calibration-folds" / "2").mkdir()  # a fold network still training: no log yet
+    assert calibration_fold_networks(tmp_path / "w") == networks
+    (tmp_path / "w" / "calibration-folds" / "2").rmdir()
     for k, (weights, held_stems) in enumerate(networks):
         fold = json.loads((weights.parent / "train-log.json").read_text())
         held = [pairs.stems.index(s) for s in held_stems]
