@@ -98,8 +98,8 @@ def main() -> None:
     by_stem = {stem: i for i, stem in enumerate(pairs.stems)}
     rows: list[dict] = []
     networks = calibration_fold_networks(ARGS.out)
-    for k, (weights, held_stems) in enumerate(networks):
-        part = subset(pairs, [by_stem[s] for s in held_stems])
+    for k, (weights, log) in enumerate(networks):
+        part = subset(pairs, [by_stem[s] for s in log.val_samples])
         for stem, group, row in zip(
             part.stems, part.groups, features(weights, calibration, part.partials, part.completes)
         ):

@@ -53,7 +53,9 @@ import numpy as np
 from bench_weights import berry_resamples
 
 from stbtools.complete.learned import Learned
-from stbtools.complete.train import calibration_fold_networks
+from stbtools.complete.train import calibration_fold_networks, paired_difference
+from stbtools.errors import InputError
+from stbtools.io.documents import FoldScore
 from stbtools.metrics import score_completion
 from stbtools.pairs import load_pairs
 
@@ -62,23 +64,28 @@ def folder(stem: str) -> str:
     return stem.rsplit("/", 1)[0]
 
 
-def paired_folds(reference: Path, other: Path) -> list[tuple[int, Path, Path, list[str]]]:
-    """Per fold both runs finished: its number, both weights files and the stems they score (held
-    out by both)."""
+def paired_folds(reference: Path, other: Path) -> list[tuple[int, int, Path, Path, list[str]]]:
+    """Per fold both runs finished: its number, the networks' training seed, both weights files and
+    the stems they score (held out by both)."""
     first, second = (
-        {int(w.parent.name): (w, held) for w, held in calibration_fold_networks(run)} for run in (reference, other)
+        {int(w.parent.name): (w, log) for w, log in calibration_fold_networks(run)} for run in (reference, other)
     )
     common = sorted(first.keys() & second.keys())
     if not common:
-        sys.exit(f"{reference} and {other} have no finished fold network of the same fold")
-    first_folders, second_folders = ({folder(s) for k in common for s in run[k][1]} for run in (first, second))
+        sys.exit(f"error: {reference} and {other} have no finished fold network of the same fold")
+    first_folders, second_folders = (
+        {folder(s) for k in common for s in run[k][1].val_samples} for run in (first, second)
+    )
     shared = first_folders & second_folders
     folds = []
     for k in common:
-        scored = [s for s in first[k][1] if folder(s) in shared]
-        if scored != [s for s in second[k][1] if folder(s) in shared]:
-            sys.exit(f"fold {k}: the two runs held out different pairs of {sorted(shared)}: not the same folds")
-        folds.append((k, first[k][0], second[k][0], scored))
+        (a, log_a), (b, log_b) = first[k], second[k]
+        scored = [s for s in log_a.val_samples if folder(s) in shared]
+        if scored != [s for s in log_b.val_samples if folder(s) in shared]:
+            sys.exit(f"error: fold {k}: the two runs held out different pairs of {sorted(shared)}: not the same folds")
+        if log_a.seed != log_b.seed:
+            sys.exit(f"error: fold {k}: the networks trained with seeds {log_a.seed} and {log_b.seed}: not paired")
+        folds.append((k, log_a.seed, a, b, scored))
     return folds
 
 
@@ -88,11 +95,18 @@ def main() -> None:
     torch.set_num_threads(1)
     args = ARGS
     assert args is not None
-    pairs = load_pairs(args.datasets)
+    try:
+        pairs = load_pairs(args.datasets)
+        folds = paired_folds(args.reference, args.other)
+    except InputError as bad:
+        sys.exit(f"error: {bad}")
     by_stem = {stem: i for i, stem in enumerate(pairs.stems)}
-    rows, by_pair, berries = [], [], []
+    rows: list[dict] = []
+    by_pair: list[float] = []
+    berries: list[str] = []
+    scores: tuple[list[FoldScore], list[FoldScore]] = ([], [])
     print(f"{'fold':>4s} {'pairs':>5s} {'reference':>9s} {'other':>7s} {'other - reference':>17s}")
-    for k, a, b, stems in paired_folds(args.reference, args.other):
+    for k, seed, a, b, stems in folds:
         index = [by_stem[s] for s in stems]
         partials, truths = [pairs.partials[i] for i in index], [pairs.completes[i] for i in index]
         cds = [
@@ -100,14 +114,16 @@ def main() -> None:
         ]
         by_pair.extend(np.subtract(cds[1], cds[0]))
         berries.extend(pairs.groups[i] for i in index)
-        means = [float(np.mean(c)) for c in cds]
+        for run, cd in zip(scores, cds):
+            run.append(FoldScore(k, seed, len(index), float(np.mean(cd))))
+        means = [run[-1].cd_l1_mm for run in scores]
         rows.append({"fold": k, "pairs": len(index), "reference_mm": means[0], "other_mm": means[1]})
         print(f"{k:4d} {len(index):5d} {means[0]:9.3f} {means[1]:7.3f} {means[1] - means[0]:+17.3f}")
-    differences = np.array([r["other_mm"] - r["reference_mm"] for r in rows])
-    error = float(differences.std(ddof=1) / np.sqrt(len(differences)))
-    lower = int((differences < 0).sum())
+    paired = paired_difference(scores[1], scores[0])
+    error = "-" if paired.standard_error_mm is None else f"{paired.standard_error_mm:.3f}"
     print(
-        f"other minus reference: {differences.mean():+.3f} mm (s.e. {error:.3f}), lower on {lower} of {len(rows)} folds"
+        f"other minus reference: {paired.mean_mm:+.3f} mm (s.e. {error}), lower on {paired.lower} of"
+        f" {paired.networks} folds"
     )
     pair_differences = np.array(by_pair)
     draws = [pair_differences[pick].mean() for pick in berry_resamples(berries, args.draws)]
@@ -118,9 +134,9 @@ def main() -> None:
     )
     if args.json:
         summary = {
-            "difference_mm": float(differences.mean()),
-            "standard_error_mm": error,
-            "lower_folds": lower,
+            "difference_mm": paired.mean_mm,
+            "standard_error_mm": paired.standard_error_mm,
+            "lower_folds": paired.lower,
             "pair_difference_mm": float(pair_differences.mean()),
             "pair_difference_interval_95_mm": interval.tolist(),
             "berries": len(set(berries)),

@@ -593,6 +593,7 @@ def test_cli_calibrates_a_final_model_on_every_berry_cross_fitted(tmp_path):
     from stbtools.complete.learned import Learned
     from stbtools.complete.train import calibration_fold_networks
     from stbtools.complete.uncertainty import calibrate
+    from stbtools.io.documents import read_train_log
     from stbtools.pairs import load_pairs
 
     _write_copied_berries(tmp_path / "pairs", range(5))
@@ -611,12 +612,12 @@ def test_cli_calibrates_a_final_model_on_every_berry_cross_fitted(tmp_path):
     (tmp_path / "w" / "calibration-folds" / "2").mkdir()  # a fold network still training: no log yet
     assert calibration_fold_networks(tmp_path / "w") == networks
     (tmp_path / "w" / "calibration-folds" / "2").rmdir()
-    for k, (weights, held_stems) in enumerate(networks):
-        fold = json.loads((weights.parent / "train-log.json").read_text())
-        held = [pairs.stems.index(s) for s in held_stems]
-        assert fold["train_pairs"] + len(held) == 15 and fold["seed"] == 1 + k
+    for k, (weights, fold) in enumerate(networks):
+        assert fold == read_train_log(weights.parent / "train-log.json")
+        held = [pairs.stems.index(s) for s in fold.val_samples]
+        assert fold.train_pairs + len(held) == 15 and fold.seed == 1 + k
         assert len({pairs.groups[i] for i in held}) in (2, 3)  # whole berries
-        seen.append(set(held_stems))
+        seen.append(set(fold.val_samples))
         held_out.append((Learned(weights), [pairs.partials[i] for i in held], [pairs.completes[i] for i in held]))
     assert not seen[0] & seen[1] and seen[0] | seen[1] == set(pairs.stems)
     with pytest.raises(InputError, match="not a run of train --calibrate-folds"):

@@ -283,17 +283,17 @@ def train_fold_network(
     return log
 
 
-def calibration_fold_networks(out_dir: str | Path) -> list[tuple[Path, list[str]]]:
+def calibration_fold_networks(out_dir: str | Path) -> list[tuple[Path, TrainLog]]:
     """The fold networks that a :func:`train_cross_fitted` run in ``out_dir`` finished (a network
     still training has no log yet), in fold order: each weights file (``.../<k>/posenet.pt``) with
-    the stems of the pairs it never trained on (its log's)."""
+    its log, whose ``val_samples`` are the stems of the pairs it never trained on."""
     folds = Path(out_dir) / CALIBRATION_FOLDS_DIR
     if not folds.is_dir():
         raise InputError(f"no {CALIBRATION_FOLDS_DIR}/: not a run of train --calibrate-folds", out_dir)
     runs = sorted(
         (d for d in folds.iterdir() if d.name.isdigit() and (d / TRAIN_LOG_FILE).is_file()), key=lambda d: int(d.name)
     )
-    return [(d / "posenet.pt", read_train_log(d / TRAIN_LOG_FILE).val_samples) for d in runs]
+    return [(d / "posenet.pt", read_train_log(d / TRAIN_LOG_FILE)) for d in runs]
 
 
 ENSEMBLE_MEMBERS_DIR = "members"
